@@ -1,0 +1,1 @@
+"""Subcommands of the `gemsmpc` CLI, one module each."""

@@ -1,0 +1,14 @@
+//! Numerics of GEM-SMPC, free of Python.
+//!
+//! - [`engine`]: the virtual HCCI engine (the plant and the data source).
+//! - [`mlp`]: batched multilayer perceptrons with analytic first and second derivatives.
+//! - [`pce`]: Hermite polynomial chaos: multi-indices, basis, ridge projection.
+//!
+//! Every fallible function returns [`Result`]; nothing here panics on bad input.
+
+pub mod engine;
+pub mod error;
+pub mod mlp;
+pub mod pce;
+
+pub use error::{Error, Result};
