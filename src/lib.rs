@@ -9,6 +9,7 @@ use pyo3::prelude::*;
 mod engine;
 mod error;
 mod mlp;
+mod ocp;
 mod pce;
 
 pub use error::PyCoreErr;
@@ -19,5 +20,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     engine::register(m)?;
     mlp::register(m)?;
     pce::register(m)?;
+    ocp::register(m)?;
     Ok(())
 }

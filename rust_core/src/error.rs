@@ -21,7 +21,11 @@ pub enum Error {
 
 impl Error {
     /// Shape error helper.
-    pub fn shape(what: impl Into<String>, expected: impl Into<String>, got: impl Into<String>) -> Self {
+    pub fn shape(
+        what: impl Into<String>,
+        expected: impl Into<String>,
+        got: impl Into<String>,
+    ) -> Self {
         Error::Shape {
             what: what.into(),
             expected: expected.into(),
@@ -33,7 +37,11 @@ impl Error {
 impl fmt::Display for Error {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Error::Shape { what, expected, got } => {
+            Error::Shape {
+                what,
+                expected,
+                got,
+            } => {
                 write!(f, "{what}: expected shape {expected}, got {got}")
             }
             Error::NonFinite { what } => write!(f, "{what}: contains NaN or infinity"),

@@ -3,12 +3,16 @@
 //! - [`engine`]: the virtual HCCI engine (the plant and the data source).
 //! - [`mlp`]: batched multilayer perceptrons with analytic first and second derivatives.
 //! - [`pce`]: Hermite polynomial chaos: multi-indices, basis, ridge projection.
+//! - [`model`]: the batched twice-differentiable map the OCP consumes ([`model::BatchModel`]).
+//! - [`ocp`]: the NLPs of the four controllers with exact first and second derivatives.
 //!
 //! Every fallible function returns [`Result`]; nothing here panics on bad input.
 
 pub mod engine;
 pub mod error;
 pub mod mlp;
+pub mod model;
+pub mod ocp;
 pub mod pce;
 
 pub use error::{Error, Result};
