@@ -193,6 +193,7 @@ def test_bad_inputs_raise_value_error():
         lambda: pce.projection_matrix(z, idx, 0.0, w),
         lambda: pce.projection_matrix(z, idx, -1.0, w),
         lambda: pce.projection_matrix(z, idx, np.nan, w),
+        lambda: pce.projection_matrix(z, idx, "big", w),
         lambda: pce.projection_matrix(z, idx, 1.0, (1.0, 0.3)),
         lambda: pce.projection_matrix(z, idx, 1.0, (1.0, 0.3, 0.0)),
         lambda: pce.projection_matrix(z, idx, 1.0, (1.0, 0.3, np.inf)),

@@ -93,10 +93,14 @@ def projection_matrix(
     """
     if method not in ("auto", "direct", "woodbury"):
         raise ValueError(f"method must be 'auto', 'direct' or 'woodbury', got {method!r}")
+    try:
+        lam_f = float(lam)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"lam must be a number, got {lam!r}") from e
     return _core.pce_projection_matrix(
         _as_f64("z", z, 2),
         _as_indices(indices),
-        float(lam),
+        lam_f,
         _as_f64("degree_weights", degree_weights, 1),
         method,
     )
@@ -196,7 +200,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SampleSets:
     """Fixed draws and projection matrices of one OCP, built offline (arrays read-only).
 
