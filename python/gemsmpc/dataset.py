@@ -447,8 +447,7 @@ def _check_schema(schema: pa.Schema, path: Path) -> None:
         got = schema.field(idx).type
         if got != fld.type:
             raise DatasetError(
-                f"wrong schema in {path}: column {fld.name!r} has type {got}, "
-                f"expected {fld.type}"
+                f"wrong schema in {path}: column {fld.name!r} has type {got}, expected {fld.type}"
             )
     extra = [name for name in schema.names if name not in COLUMNS]
     if extra:

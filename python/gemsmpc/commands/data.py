@@ -1,0 +1,174 @@
+"""`gemsmpc data`: run the excitation campaign, write the dataset and its figures."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from gemsmpc.campaign import DPMAX_LIMIT, MIN_CYCLES, SAFETY_CYCLES
+
+# Settings that change the data: an existing dataset with other values is not overwritten
+# without --force.
+_SETTING_KEYS = ("seed", "n_cycles", "engine_version", "schema_version")
+_FILTER_KEYS = ("safety_cycles", "dpmax_limit")
+
+
+def _int_at_least(minimum: int) -> Any:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "data",
+        help="run the excitation campaign on the virtual engine and write the dataset",
+        description=(
+            "Run the APRBS excitation campaign (with safety filter) on the virtual HCCI engine, "
+            "write DIR/campaign.parquet + DIR/metadata.json and the data figures (PNG)."
+        ),
+    )
+    p.add_argument(
+        "--cycles",
+        type=_int_at_least(MIN_CYCLES),
+        default=50_000,
+        metavar="N",
+        help=f"number of records (default 50000, at least {MIN_CYCLES})",
+    )
+    p.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=0,
+        metavar="S",
+        help="seed of all randomness (default 0)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/data"),
+        metavar="DIR",
+        help="output directory (default results/data)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite an existing dataset made with different settings",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | None:
+    """Refuse (ValueError) to replace a dataset made with other settings unless ``force``.
+
+    Returns a note for the summary, or None if there is nothing to replace.
+    """
+    from gemsmpc.dataset import METADATA_NAME, PARQUET_NAME, DatasetError, read_metadata
+
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+    if not ((out / PARQUET_NAME).exists() or (out / METADATA_NAME).exists()):
+        return None
+    try:
+        meta = read_metadata(out)
+        have = {k: meta.get(k) for k in _SETTING_KEYS}
+        have.update({k: meta.get("settings", {}).get(k) for k in _FILTER_KEYS})
+    except DatasetError as exc:
+        if force:
+            return f"replaced an unreadable dataset ({exc})"
+        raise ValueError(
+            f"{out} holds a dataset whose metadata cannot be read ({exc}); "
+            "use --force to overwrite it"
+        ) from exc
+    diff = {k: (have[k], wanted[k]) for k in wanted if have.get(k) != wanted[k]}
+    if not diff:
+        return "regenerated an existing dataset with identical settings"
+    text = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in diff.items())
+    if not force:
+        raise ValueError(
+            f"{out} already holds a dataset with different settings ({text}); "
+            "use --force to overwrite it or choose another --out"
+        )
+    return f"overwrote a dataset with different settings ({text})"
+
+
+def run(args: argparse.Namespace) -> int:
+    from gemsmpc.campaign import run_campaign
+    from gemsmpc.dataset import SCHEMA_VERSION, load_dataset, update_generation, write_dataset
+    from gemsmpc.engine import VirtualEngine
+
+    t_start = time.perf_counter()
+    engine = VirtualEngine()
+    out: Path = args.out
+    wanted = {
+        "seed": args.seed,
+        "n_cycles": args.cycles,
+        "engine_version": str(engine.VERSION),
+        "schema_version": SCHEMA_VERSION,
+        "safety_cycles": SAFETY_CYCLES,
+        "dpmax_limit": DPMAX_LIMIT,
+    }
+    note = _check_existing(out, wanted, args.force)
+
+    campaign = run_campaign(args.cycles, args.seed, progress=not args.no_progress, engine=engine)
+    t_write = time.perf_counter()
+    meta = write_dataset(campaign, out)
+    t_written = time.perf_counter()
+
+    pngs: list[Path] = []
+    if args.no_plots:
+        from gemsmpc.plots import data as plots
+
+        # Figures of an earlier run would no longer match the data.
+        for name in (plots.TIMESERIES_NAME, plots.HISTOGRAMS_NAME, plots.RESIDUALS_NAME):
+            (out / name).unlink(missing_ok=True)
+    else:
+        from gemsmpc.plots.data import plot_all
+
+        pngs = plot_all(load_dataset(out), out, engine=engine)
+    t_end = time.perf_counter()
+    timing = {
+        "campaign_s": round(campaign.wall_time_s, 3),
+        "write_s": round(t_written - t_write, 3),
+        "plots_s": round(t_end - t_written, 3),
+        "total_s": round(t_end - t_start, 3),
+    }
+    update_generation(out, command="gemsmpc data", timing=timing, plots=[p.name for p in pngs])
+
+    c = meta["counts"]
+    sp = meta["split"]
+    lines = [
+        f"gemsmpc data: {campaign.n_cycles} cycles, seed {campaign.seed}, "
+        f"engine {campaign.engine_version}",
+        f"  wall time     {timing['total_s']:.2f} s (campaign {timing['campaign_s']:.2f} s, "
+        f"write {timing['write_s']:.2f} s, plots {timing['plots_s']:.2f} s)",
+        f"  misfires      {c['misfires']}",
+        f"  safety        {c['safety_interventions']} interventions "
+        f"({c['misfire_triggers']} misfire / {c['dpmax_triggers']} DPmax triggers), "
+        f"{c['safety_records']} records at u_safe",
+        f"  split         {sp['n_train']} train / {sp['n_test']} test (time-ordered)",
+    ]
+    for op in meta["operating_point_counts"]:
+        lines.append(
+            f"  near ({op['ca50']:g} °CA, {op['imep']:g} bar) "
+            f"±{op['tol_ca50']:g}/±{op['tol_imep']:g}: {op['count']} records "
+            f"({op['train']} train, {op['test']} test)"
+        )
+    lines.append(f"  wrote         {out / 'campaign.parquet'}, {out / 'metadata.json'}")
+    for p in pngs:
+        lines.append(f"                {p}")
+    if note:
+        lines.append(f"  note          {note}")
+    print("\n".join(lines), file=sys.stdout)
+    return 0
