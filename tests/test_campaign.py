@@ -61,6 +61,16 @@ def test_default_engine_is_the_virtual_engine(engine):
     assert a.engine_version == str(VirtualEngine.VERSION)
 
 
+def test_fast_path_equals_public_step(camp):
+    # A subclass goes through VirtualEngine.step instead of the direct binding call.
+    class Wrapped(VirtualEngine):
+        pass
+
+    slow = run_campaign(N, seed=7, progress=False, engine=Wrapped())
+    for name in ("x", "u", "x_next", "misfire", "safety"):
+        assert np.array_equal(getattr(camp, name), getattr(slow, name)), name
+
+
 def test_records_are_consecutive_and_start_at_steady_state(camp, engine):
     assert np.array_equal(camp.x[1:], camp.x_next[:-1])
     assert np.allclose(camp.x[0], engine.steady_state(np.array(engine.SAFE_INPUT)), atol=1e-9)

@@ -181,7 +181,7 @@ def run_campaign(
     safe_row = u_safe.tolist()
     safe_left = 0
     interventions = misfire_triggers = dpmax_triggers = 0
-    step = eng.step
+    step = _fast_step(eng)
 
     from tqdm.auto import tqdm
 
@@ -205,10 +205,14 @@ def run_campaign(
                         left[j] = hd[s][j]
                     left[j] -= 1
                 us[k] = cur
-            x_next, mis = step(xs[k], us[k], w[k])
-            xs[k + 1] = x_next
+            if step is None:
+                x_next, mis = eng.step(xs[k], us[k], w[k])
+                xs[k + 1] = x_next
+            else:
+                x_next, mis = step(xs[k : k + 1], us[k : k + 1], w[k : k + 1])
+                xs[k + 1] = x_next[0]
             is_mis = bool(mis)
-            too_hard = float(x_next[2]) > dpmax_limit
+            too_hard = float(xs[k + 1, 2]) > dpmax_limit
             if is_mis or too_hard:
                 misfire[k] = is_mis
                 if safe_left == 0:
@@ -262,6 +266,24 @@ def run_campaign(
         counts=counts,
         wall_time_s=wall,
     )
+
+
+def _fast_step(eng: Any) -> Any:
+    """The Rust batch step `_core.engine_step` for the stock engine, else None.
+
+    `VirtualEngine.step` validates and broadcasts its arguments (~90 µs a call); the campaign
+    passes (1, 3)/(1, 2) C-contiguous float64 rows that are valid by construction, so it
+    calls the binding directly (~4 µs). Any other engine object (a subclass included) goes
+    through its own `step`. The tests check that both paths give identical records.
+    """
+    try:
+        from gemsmpc import _core
+        from gemsmpc.engine import VirtualEngine
+    except ImportError:
+        return None
+    if type(eng) is VirtualEngine and hasattr(_core, "engine_step"):
+        return _core.engine_step
+    return None
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:

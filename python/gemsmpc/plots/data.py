@@ -147,7 +147,7 @@ def plot_histograms(ds: Dataset, path: str | os.PathLike[str]) -> Path:
         if y.size:
             lo, hi = np.quantile(y, [0.002, 0.998])
             inside = (y >= lo) & (y <= hi)
-            ax.hist(y[inside], bins=80, color="C0", alpha=0.85)
+            ax.hist(y[inside], bins=80, color="C0", alpha=0.85, histtype="stepfilled")
             ax.set_title(f"{_STATE_LABELS[j]}  ({int((~inside).sum())} outside range)", fontsize=9)
         ax.axvline(slo[j], ls="--", lw=0.8, color="0.3")
         ax.axvline(shi[j], ls="--", lw=0.8, color="0.3")
@@ -161,6 +161,7 @@ def plot_histograms(ds: Dataset, path: str | os.PathLike[str]) -> Path:
             range=(ulo[j], uhi[j]),
             color="C2",
             alpha=0.85,
+            histtype="stepfilled",
             label="APRBS",
         )
         ax.hist(
@@ -169,6 +170,7 @@ def plot_histograms(ds: Dataset, path: str | os.PathLike[str]) -> Path:
             range=(ulo[j], uhi[j]),
             color="orange",
             alpha=0.9,
+            histtype="stepfilled",
             label="safety filter",
         )
         ax.set_xlabel(_INPUT_LABELS[j])
