@@ -368,3 +368,22 @@ def test_property_finite(x, u, w):
     xn, _ = ENG.step(x, u, w)
     assert np.isfinite(xn).all()
     assert np.isfinite(ENG.residual(x, w)).all()
+
+
+# --- closed-loop sanity figure (benches/engine_closed_loop.py) ---------------------------
+
+
+def test_closed_loop_sanity_figure():
+    """One-step controller knowing f: var(CA50) ≈ 4.6–5.0 °CA², IMEP RMSE ≈ 0.13 bar."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benches" / "engine_closed_loop.py"
+    spec = importlib.util.spec_from_file_location("engine_closed_loop", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    var, rmse, misfires = mod.run(seed=0)
+    assert 4.0 < var < 5.6
+    assert 0.11 < rmse < 0.15
+    assert misfires == 0
