@@ -202,6 +202,25 @@ def test_centring_matches_scipy_quad(b):
     np.testing.assert_allclose(ENG.centring(b), _centring_scipy(b), rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("b", [0.0078, 0.4, 0.6656, 1.0])
+def test_centring_matches_monte_carlo(b):
+    rng = np.random.default_rng(7)
+    w1, w2 = rng.standard_normal((2, 1_000_000))
+    sh = _shape(b)
+    S = np.sinh((np.arcsinh(w1) + sh["eps"]) / sh["delta"])
+    h = 1 / (1 + np.exp(-(w2 - sh["q"]) / 0.2))
+    m_s, s_s, m_h, m_v, m_w = ENG.centring(b)
+    vp2 = np.maximum(sh["sigma"] * (S - m_s) / s_s, 0) ** 2
+    for est, val, sample in [
+        (S.mean(), m_s, S),
+        (h.mean(), m_h, h),
+        (vp2.mean(), m_v, vp2),
+        ((w2 * (1 - h)).mean(), m_w, w2 * (1 - h)),
+    ]:
+        assert abs(est - val) < 4 * sample.std() / np.sqrt(S.size) + 1e-12
+    assert S.std() == pytest.approx(s_s, rel=5e-3)
+
+
 def test_centring_shapes():
     assert ENG.centring(0.2).shape == (5,)
     assert ENG.centring([[0.1, 0.2, 0.3]]).shape == (1, 3, 5)
