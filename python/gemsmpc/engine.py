@@ -21,8 +21,9 @@ Input rules (the same in every method):
   naming the argument.
 
 A cycle whose realised IMEP is below 0.5 bar is a misfire (flagged by :meth:`step`; the
-state is kept as computed). Misfires happen at low NVO with much ethanol, e.g.
-u = (172, 0.5, 0.4) from x = (20, 1, 0.1).
+state is kept as computed). Misfires happen at low NVO with much ethanol: u = (172, 0.5,
+0.4) misfires at once from the nominal steady state (CA50' ≈ 81 °CA, IMEP' ≈ 0) and its
+attracting steady state is a misfire (76.8 °CA, 0 bar).
 """
 
 from __future__ import annotations
