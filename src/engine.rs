@@ -9,6 +9,7 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
+use crate::arrays::contiguous;
 use crate::error::PyCoreResult;
 
 /// The flat row-major data of a `(n, width)` array, checking the width and contiguity.
@@ -21,10 +22,7 @@ fn rows<'a>(
     if w != width {
         return Err(Error::shape(what, format!("(n, {width})"), format!("({n}, {w})")).into());
     }
-    let s = a
-        .as_slice()
-        .map_err(|_| Error::InvalidArgument(format!("{what}: array must be C-contiguous")))?;
-    Ok((n, s))
+    Ok((n, contiguous(what, a)?))
 }
 
 fn same_rows(what: &str, n: usize, m: usize, width: usize) -> PyCoreResult<()> {
@@ -126,9 +124,7 @@ fn engine_steady_state<'py>(
     u: PyReadonlyArray1<'py, f64>,
     require_stable: bool,
 ) -> PyCoreResult<Bound<'py, PyArray1<f64>>> {
-    let s = u
-        .as_slice()
-        .map_err(|_| Error::InvalidArgument("u: array must be C-contiguous".into()))?;
+    let s = contiguous("u", &u)?;
     let u: [f64; 3] = s
         .try_into()
         .map_err(|_| Error::shape("u", "(3,)", format!("({},)", s.len())))?;
@@ -148,9 +144,7 @@ fn engine_centring<'py>(
     py: Python<'py>,
     b: PyReadonlyArray1<'py, f64>,
 ) -> PyCoreResult<Bound<'py, PyArray2<f64>>> {
-    let bs = b
-        .as_slice()
-        .map_err(|_| Error::InvalidArgument("b: array must be C-contiguous".into()))?;
+    let bs = contiguous("b", &b)?;
     let n = bs.len();
     let out = py.detach(|| {
         let mut out = vec![0.0; 5 * n];

@@ -6,20 +6,8 @@ use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
+use crate::arrays::contiguous;
 use crate::error::PyCoreResult;
-
-/// The data of a C-contiguous array. `as_slice` alone also accepts Fortran order, whose
-/// flat data would be silently read transposed, so C order is checked explicitly.
-fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
-    what: &str,
-    a: &'a numpy::PyReadonlyArray<'_, T, D>,
-) -> PyCoreResult<&'a [T]> {
-    let err = || Error::InvalidArgument(format!("{what}: array must be C-contiguous")).into();
-    if !a.is_c_contiguous() {
-        return Err(err());
-    }
-    a.as_slice().map_err(|_| err())
-}
 
 /// `(P, dim)` int64 table -> core multi-index set, rejecting negative exponents.
 fn to_indices(indices: &PyReadonlyArray2<'_, i64>) -> PyCoreResult<MultiIndices> {

@@ -406,3 +406,11 @@ def test_closed_loop_sanity_figure():
     assert 4.0 < var < 5.6
     assert 0.11 < rmse < 0.15
     assert misfires == 0
+
+
+def test_raw_binding_rejects_fortran_order() -> None:
+    """Fortran-order data would be read transposed: the binding must refuse it."""
+    x = np.asfortranarray(np.array([[7.0, 3.0, 2.5], [2.0, 2.2, 2.0]]))
+    u = np.ascontiguousarray(np.array([[195.0, 0.735, 0.1], [230.0, 0.58, 0.0]]))
+    with pytest.raises(ValueError, match="x: array must be C-contiguous"):
+        _core.engine_f(x, u)
