@@ -1,0 +1,66 @@
+"""The trained model set and its export to the OCP."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
+from gemsmpc.models.networks import F64, MlpSpec
+from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.prediction import PredictionModel
+from gemsmpc.models.wae import WaeModel
+
+
+@dataclass(frozen=True)
+class OcpNetworks:
+    """What the Rust OCP consumes, everything in normalised units.
+
+    - ``fhat``: ``_core.Mlp`` R⁶ → R³, input [x_n (3), u_n (3)] → next x_n (3).
+    - ``decoder``: ``_core.Mlp`` R⁴ → R², input [w (2), x_n[0:2]] → residual on
+      (CA50, IMEP) in normalised state units (physical residual / x_std[:2]).
+    - ``gaussian_a`` (2,), ``gaussian_b`` (2, 2), ``gaussian_c`` (2, 2) lower triangular:
+      y_n = a + B x_n[0:2] + C w in the same units.
+    - ``normalisation``: the affine maps x_n = (x − x_mean)/x_std, u_n = (u − u_mean)/u_std.
+    - ``fhat_spec``, ``decoder_spec``: the same networks as numpy :class:`MlpSpec`.
+    """
+
+    fhat: Any
+    decoder: Any
+    gaussian_a: F64
+    gaussian_b: F64
+    gaussian_c: F64
+    normalisation: Normalisation
+    fhat_spec: MlpSpec
+    decoder_spec: MlpSpec
+
+
+@dataclass(frozen=True)
+class Models:
+    """f̂, the WAE uncertainty model, the Gaussian residual model and their normalisation.
+
+    ``info`` holds the provenance written to ``models.json`` (seed, data SHA-256, training
+    configuration, metrics, loss histories).
+    """
+
+    normalisation: Normalisation
+    prediction: PredictionModel
+    uncertainty: WaeModel
+    gaussian: GaussianResidualModel
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def ocp_networks(self) -> OcpNetworks:
+        """The folded Rust networks and the Gaussian parameters for the OCP."""
+        g: GaussianParameters = self.gaussian.normalised()
+        fhat_spec = self.prediction.net
+        dec_spec = self.uncertainty.folded_decoder()
+        return OcpNetworks(
+            fhat=fhat_spec.to_core(),
+            decoder=dec_spec.to_core(),
+            gaussian_a=g.a,
+            gaussian_b=g.B,
+            gaussian_c=g.C,
+            normalisation=self.normalisation,
+            fhat_spec=fhat_spec,
+            decoder_spec=dec_spec,
+        )

@@ -1,0 +1,280 @@
+"""Versioned model files: ``models.json`` (metadata) + ``weights.npz`` (all tensors, float64).
+
+Format ``gemsmpc-models``, version 1:
+
+- ``models.json``: ``format``, ``format_version``, ``gemsmpc_version``, ``created``,
+  ``seed``, ``data`` (SHA-256 of the data set's parquet file, record counts, data metadata),
+  ``normalisation`` (x/u means and stds, physical units), ``networks`` (for each of
+  ``prediction``, ``encoder``, ``decoder``: layer sizes and activations), ``wae``
+  (config; the residual scaling lives in the weights), ``prediction`` (config),
+  ``gaussian`` (description), ``training`` (histories, timings), ``metrics``, and
+  ``weights`` (file name and its SHA-256).
+- ``weights.npz`` (no pickles): ``{net}.{i}.weight`` (out, in), ``{net}.{i}.bias`` (out,)
+  for net ∈ {prediction, encoder, decoder}; ``wae.residual_mean`` (2,),
+  ``wae.residual_std`` (2,) (normalised state units); ``gaussian.a`` (2,), ``gaussian.B``
+  (2, 2), ``gaussian.C`` (2, 2) (physical units).
+
+Both files are written atomically (temporary file in the same directory, fsync,
+``os.replace``), weights first; the JSON records the weights' SHA-256, so a JSON that does
+not belong to the weights next to it is detected on load.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.models.bundle import Models
+from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
+from gemsmpc.models.networks import F64, MlpSpec
+from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.prediction import PredictionConfig, PredictionModel
+from gemsmpc.models.wae import WaeConfig, WaeModel
+
+FORMAT = "gemsmpc-models"
+FORMAT_VERSION = 1
+JSON_NAME = "models.json"
+WEIGHTS_NAME = "weights.npz"
+NETS = ("prediction", "encoder", "decoder")
+# Keys save_models derives from the models themselves (not copied from Models.info).
+GENERATED = frozenset({
+    "format", "format_version", "gemsmpc_version", "created", "seed", "data", "normalisation",
+    "networks", "prediction", "wae", "gaussian", "weights",
+})
+
+
+class ModelFileError(ValueError):
+    """A model directory is missing, corrupt or inconsistent (the message names the problem)."""
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def _net_arrays(name: str, spec: MlpSpec) -> dict[str, F64]:
+    out: dict[str, F64] = {}
+    for i, (w, b) in enumerate(zip(spec.weights, spec.biases, strict=True)):
+        out[f"{name}.{i}.weight"] = np.asarray(w, dtype=np.float64)
+        out[f"{name}.{i}.bias"] = np.asarray(b, dtype=np.float64)
+    return out
+
+
+def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
+    """Write ``models.json`` and ``weights.npz`` into ``out_dir`` (created if needed).
+
+    Returns the path of ``models.json``.
+    """
+    from gemsmpc import __version__
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    wae = models.uncertainty
+    gp = models.gaussian.params
+    arrays: dict[str, F64] = {}
+    arrays.update(_net_arrays("prediction", models.prediction.net))
+    arrays.update(_net_arrays("encoder", wae.encoder))
+    arrays.update(_net_arrays("decoder", wae.decoder))
+    arrays["wae.residual_mean"] = wae.residual_mean
+    arrays["wae.residual_std"] = wae.residual_std
+    arrays["gaussian.a"] = gp.a
+    arrays["gaussian.B"] = gp.B
+    arrays["gaussian.C"] = gp.C
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.ascontiguousarray(v, dtype=np.float64) for k, v in arrays.items()})
+    wbytes = buf.getvalue()
+    info = dict(models.info)
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "gemsmpc_version": __version__,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "seed": info.pop("seed", None),
+        "data": info.pop("data", {}),
+        "normalisation": models.normalisation.to_dict(),
+        "networks": {
+            name: {"sizes": spec.sizes, "activations": list(spec.activations)}
+            for name, spec in (
+                ("prediction", models.prediction.net),
+                ("encoder", wae.encoder),
+                ("decoder", wae.decoder),
+            )
+        },
+        "prediction": {
+            "config": models.prediction.config.to_dict(),
+            "input": "[x_n (3), u_n (3)]",
+            "output": "x_{k+1,n} (3)",
+        },
+        "wae": {
+            "config": wae.config.to_dict(),
+            "encoder_input": "[y_r (2), x_n[0:2] (2)]"
+            if wae.config.encoder_conditioning
+            else "[y_r (2)]",
+            "encoder_output": "[mean (n_w), log-variance (n_w)]",
+            "decoder_input": "[w (n_w), x_n[0:2] (2)]",
+            "decoder_output": "y_r (2); y_n = y_r * residual_std + residual_mean",
+        },
+        "gaussian": {
+            "model": "y = a + B x_c + C w, physical units, x_c = (CA50_k, IMEP_k)",
+            "fit": "OLS for (a, B); C = chol(cov of OLS residuals, denominator n - 3)",
+        },
+        "weights": {"file": WEIGHTS_NAME, "sha256": _sha256(wbytes)},
+    }
+    # Provenance (training histories, metrics, ...) never overrides the generated keys.
+    doc.update({k: v for k, v in info.items() if k not in doc and k not in GENERATED})
+    jbytes = (json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
+    _atomic_write(out / WEIGHTS_NAME, wbytes)
+    _atomic_write(out / JSON_NAME, jbytes)
+    return out / JSON_NAME
+
+
+def _require(d: Any, key: str, where: str) -> Any:
+    if not isinstance(d, dict) or key not in d:
+        raise ModelFileError(f"{JSON_NAME}: missing {where}{key!r}")
+    return d[key]
+
+
+def _load_net(name: str, desc: Any, arrays: dict[str, F64]) -> MlpSpec:
+    sizes = _require(desc, "sizes", f"networks.{name}.")
+    acts = _require(desc, "activations", f"networks.{name}.")
+    if (
+        not isinstance(sizes, list)
+        or not isinstance(acts, list)
+        or len(sizes) < 2
+        or len(acts) != len(sizes) - 1
+    ):
+        raise ModelFileError(f"{JSON_NAME}: networks.{name} has inconsistent sizes/activations")
+    ws, bs = [], []
+    for i in range(len(acts)):
+        for part, shape in (("weight", (sizes[i + 1], sizes[i])), ("bias", (sizes[i + 1],))):
+            key = f"{name}.{i}.{part}"
+            if key not in arrays:
+                raise ModelFileError(f"{WEIGHTS_NAME}: missing array {key!r}")
+            a = arrays[key]
+            if a.shape != tuple(shape):
+                raise ModelFileError(
+                    f"{WEIGHTS_NAME}: {key} has shape {a.shape}, {JSON_NAME} says {tuple(shape)}"
+                )
+            (ws if part == "weight" else bs).append(a)
+    try:
+        return MlpSpec(tuple(ws), tuple(bs), tuple(acts))
+    except ValueError as exc:
+        raise ModelFileError(f"network {name!r}: {exc}") from None
+
+
+def load_models(model_dir: str | os.PathLike[str]) -> Models:
+    """Load and validate a model directory written by :func:`save_models`.
+
+    # Errors
+    :class:`ModelFileError` (a ValueError) naming the problem: missing directory or file,
+    invalid JSON, wrong format or version, weights not matching the JSON's SHA-256, missing
+    or extra arrays, wrong shapes, non-finite values, inconsistent configuration.
+    """
+    d = Path(model_dir)
+    if not d.is_dir():
+        raise ModelFileError(f"model directory {str(d)!r} does not exist")
+    jpath, wpath = d / JSON_NAME, d / WEIGHTS_NAME
+    if not jpath.is_file():
+        raise ModelFileError(f"{JSON_NAME} missing in {str(d)!r}")
+    try:
+        doc = json.loads(jpath.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{JSON_NAME} is not valid JSON: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise ModelFileError(f"{JSON_NAME}: not a {FORMAT!r} file")
+    version = doc.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{JSON_NAME}: format_version {version!r} not supported (expected {FORMAT_VERSION})"
+        )
+    if not wpath.is_file():
+        raise ModelFileError(f"{WEIGHTS_NAME} missing in {str(d)!r}")
+    wbytes = wpath.read_bytes()
+    expected_sha = _require(_require(doc, "weights", ""), "sha256", "weights.")
+    if _sha256(wbytes) != expected_sha:
+        raise ModelFileError(
+            f"{WEIGHTS_NAME} does not match {JSON_NAME} (SHA-256 differs): corrupt or mixed files"
+        )
+    try:
+        with np.load(io.BytesIO(wbytes), allow_pickle=False) as npz:
+            arrays = {k: np.asarray(npz[k]) for k in npz.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise ModelFileError(f"{WEIGHTS_NAME} cannot be read: {exc}") from None
+    for k, a in arrays.items():
+        if a.dtype != np.float64:
+            raise ModelFileError(f"{WEIGHTS_NAME}: {k} has dtype {a.dtype}, expected float64")
+        if not np.all(np.isfinite(a)):
+            raise ModelFileError(f"{WEIGHTS_NAME}: {k} has non-finite values")
+    nets_desc = _require(doc, "networks", "")
+    specs = {name: _load_net(name, _require(nets_desc, name, "networks."), arrays)
+             for name in NETS}
+    fixed = {"wae.residual_mean": (2,), "wae.residual_std": (2,), "gaussian.a": (2,),
+             "gaussian.B": (2, 2), "gaussian.C": (2, 2)}
+    for key, shape in fixed.items():
+        if key not in arrays:
+            raise ModelFileError(f"{WEIGHTS_NAME}: missing array {key!r}")
+        if arrays[key].shape != shape:
+            raise ModelFileError(
+                f"{WEIGHTS_NAME}: {key} has shape {arrays[key].shape}, expected {shape}"
+            )
+    expected_keys = set(fixed) | {
+        f"{n}.{i}.{p}" for n in NETS for i in range(len(specs[n].weights))
+        for p in ("weight", "bias")
+    }
+    extra = sorted(set(arrays) - expected_keys)
+    if extra:
+        raise ModelFileError(f"{WEIGHTS_NAME}: unexpected arrays {extra}")
+    try:
+        norm = Normalisation.from_dict(_require(doc, "normalisation", ""))
+        pcfg = PredictionConfig.from_dict(
+            _require(_require(doc, "prediction", ""), "config", "prediction.")
+        )
+        wcfg = WaeConfig.from_dict(_require(_require(doc, "wae", ""), "config", "wae."))
+        prediction = PredictionModel(specs["prediction"], norm, pcfg)
+        wae = WaeModel(specs["encoder"], specs["decoder"], arrays["wae.residual_mean"],
+                       arrays["wae.residual_std"], norm, wcfg)
+        gauss = GaussianResidualModel(
+            GaussianParameters(arrays["gaussian.a"], arrays["gaussian.B"],
+                               arrays["gaussian.C"]),
+            norm,
+        )
+    except ModelFileError:
+        raise
+    except (ValueError, TypeError) as exc:
+        raise ModelFileError(f"{JSON_NAME}/{WEIGHTS_NAME} inconsistent: {exc}") from None
+    info = {k: v for k, v in doc.items() if k not in GENERATED or k in ("seed", "data")}
+    return Models(norm, prediction, wae, gauss, info)

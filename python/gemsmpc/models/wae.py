@@ -1,0 +1,287 @@
+"""The uncertainty model: a conditional Wasserstein autoencoder (paper eqs. w-loss-complete,
+objective_wasser; Setup section; method-notes Pipeline 4).
+
+Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (CA50_k, IMEP_k).
+
+- Residual scaling: the network works on residual z-scores y_r = (y_n − m_r) / s_r, where
+  y_n is the residual in normalised state units (y / x_std[:2]) and (m_r, s_r) are its
+  training mean and std per component. This puts CA50 and IMEP on equal footing in the MSE
+  (in state units the IMEP residual is ~5× smaller). The affine map is folded into the
+  decoder's last layer on export (:meth:`WaeModel.folded_decoder`).
+- Encoder Q(W | Y, X): ``[y_r (2), x_n (2)] → 3 × 30 ReLU → (mean (2), log-variance (2))``,
+  then the reparameterised sampling layer w = mean + exp(½ logvar) ⊙ ε, ε ~ N(0, I).
+  The paper writes Q(W | Y), but in its conditional setting (all laws conditioned on X) the
+  encoder needs x to map the conditional law of y to one latent law; ``encoder_conditioning``
+  (default True) switches between Q(W | Y, X) and Q(W | Y).
+- Decoder g(w, x): ``[w (2), x_n (2)] → 3 × 30 (tanh by default) → y_r (2)``, deterministic.
+  Smooth activation because the OCP differentiates the decoder twice (ReLU has a zero Hessian
+  almost everywhere); see docs/models.md for the activation study.
+- Loss per batch: MSE(y_r, g(w, x)) + λ · MMD²_u(encoded w, fresh N(0, I) draws), Gaussian
+  kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from gemsmpc.models.networks import (
+    ACTIVATIONS,
+    F64,
+    MlpSpec,
+    build_mlp,
+    deterministic_torch,
+)
+from gemsmpc.models.normalisation import Normalisation
+
+LOGVAR_CLAMP = (-30.0, 10.0)
+LATENT_MMD = ("marginal", "joint")
+
+
+@dataclass(frozen=True)
+class WaeConfig:
+    """WAE architecture and training (defaults = the paper / method-notes)."""
+
+    latent_dim: int = 2
+    encoder_hidden: tuple[int, ...] = (30, 30, 30)
+    decoder_hidden: tuple[int, ...] = (30, 30, 30)
+    encoder_activation: str = "relu"
+    decoder_activation: str = "tanh"
+    encoder_conditioning: bool = True
+    mmd_bandwidth: float = 0.5
+    mmd_weight: float = 2.5
+    latent_mmd: str = "marginal"
+    state_bandwidth: float = 0.5
+    batch_size: int = 320
+    epochs: int = 15
+    learning_rate: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("encoder_hidden", "decoder_hidden"):
+            object.__setattr__(self, name, tuple(int(h) for h in getattr(self, name)))
+        for name in ("encoder_activation", "decoder_activation"):
+            if getattr(self, name) not in ACTIVATIONS:
+                raise ValueError(f"WaeConfig.{name}: {getattr(self, name)!r} not in "
+                                 f"{ACTIVATIONS}")
+        if self.latent_mmd not in LATENT_MMD:
+            raise ValueError(f"WaeConfig.latent_mmd: {self.latent_mmd!r} not in {LATENT_MMD}")
+        if not self.state_bandwidth > 0:
+            raise ValueError("WaeConfig.state_bandwidth must be > 0")
+        if self.latent_dim < 1 or self.epochs < 1 or self.batch_size < 2:
+            raise ValueError("WaeConfig: latent_dim, epochs >= 1 and batch_size >= 2 needed")
+        if not (self.mmd_bandwidth > 0 and self.mmd_weight >= 0 and self.learning_rate > 0):
+            raise ValueError("WaeConfig: bandwidth, learning rate > 0 and weight >= 0 needed")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["encoder_hidden"] = list(self.encoder_hidden)
+        d["decoder_hidden"] = list(self.decoder_hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> WaeConfig:
+        d = dict(d)
+        for k in ("encoder_hidden", "decoder_hidden"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+def mmd2_gaussian(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    sigma: float,
+    weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Unbiased MMD² (U-statistic) of samples a (n, d), b (m, d), Gaussian kernel
+    k(p, q) = exp(−‖p − q‖² / (2σ²)).
+
+    ``weight`` (n, n), for n = m: an extra factor on every kernel entry, k(p_i, q_j) ·
+    weight[i, j], with weight[i, i] = 1 (a product kernel with a second, shared coordinate:
+    the joint MMD of (a_i, x_i) against (b_i, x_i)).
+    """
+    n, m = a.shape[0], b.shape[0]
+    g = -0.5 / sigma**2
+    kaa = torch.exp(g * torch.cdist(a, a).pow(2))
+    kbb = torch.exp(g * torch.cdist(b, b).pow(2))
+    kab = torch.exp(g * torch.cdist(a, b).pow(2))
+    if weight is not None:
+        kaa, kbb, kab = kaa * weight, kbb * weight, kab * weight
+    # The Gaussian kernel is 1 on the diagonal: drop it for the U-statistic.
+    return (
+        (kaa.sum() - n) / (n * (n - 1))
+        + (kbb.sum() - m) / (m * (m - 1))
+        - 2.0 * kab.mean()
+    )
+
+
+@dataclass(frozen=True)
+class WaeModel:
+    """Trained WAE. ``decoder``: [w, x_n[:2]] → residual z-score; see module docstring."""
+
+    encoder: MlpSpec
+    decoder: MlpSpec
+    residual_mean: F64
+    residual_std: F64
+    normalisation: Normalisation
+    config: WaeConfig = field(default_factory=WaeConfig)
+
+    def __post_init__(self) -> None:
+        nw = self.config.latent_dim
+        n_enc_in = 4 if self.config.encoder_conditioning else 2
+        if (self.encoder.n_in, self.encoder.n_out) != (n_enc_in, 2 * nw):
+            raise ValueError(f"WAE encoder must map R^{n_enc_in} → R^{2 * nw}, got "
+                             f"R^{self.encoder.n_in} → R^{self.encoder.n_out}")
+        if (self.decoder.n_in, self.decoder.n_out) != (nw + 2, 2):
+            raise ValueError(f"WAE decoder must map R^{nw + 2} → R^2, got "
+                             f"R^{self.decoder.n_in} → R^{self.decoder.n_out}")
+        for name in ("residual_mean", "residual_std"):
+            v = np.array(getattr(self, name), dtype=np.float64)
+            if v.shape != (2,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"WAE {name} must be finite (2,), got {v}")
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        if not np.all(self.residual_std > 0):
+            raise ValueError(f"WAE residual_std must be > 0, got {self.residual_std}")
+
+    @property
+    def latent_dim(self) -> int:
+        return self.config.latent_dim
+
+    def _cond_n(self, x: F64) -> F64:
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim == 0 or x.shape[-1] not in (2, 3):
+            raise ValueError(f"conditioning state must be (..., 2) or (..., 3), got {x.shape}")
+        return self.normalisation.x_to_n(x[..., :2])
+
+    def decode_n(self, w: F64, xn2: F64) -> F64:
+        """Latent w (..., n_w), normalised (CA50, IMEP) (..., 2) → residual (..., 2) in
+        normalised state units."""
+        w = np.asarray(w, dtype=np.float64)
+        xn2 = np.asarray(xn2, dtype=np.float64)
+        if w.shape[-1:] != (self.latent_dim,) or xn2.shape[-1:] != (2,):
+            raise ValueError(f"decode_n: need w (..., {self.latent_dim}), x (..., 2), got "
+                             f"{w.shape}, {xn2.shape}")
+        w, xn2 = _bcast(w, xn2)
+        out = self.decoder.forward(np.concatenate([w, xn2], axis=-1))
+        return out * self.residual_std + self.residual_mean
+
+    def decode(self, w: F64, x: F64) -> F64:
+        """Latent w (..., n_w) and physical states (..., 2|3) → physical residual (..., 2)."""
+        return self.normalisation.residual_from_n(self.decode_n(w, self._cond_n(x)))
+
+    def generate(self, x: F64, seed: int | np.random.Generator | None = None) -> F64:
+        """One residual draw per state: x (m, 2|3) physical → (m, 2) physical."""
+        x = np.asarray(x, dtype=np.float64)
+        rng = np.random.default_rng(seed)
+        w = rng.standard_normal(x.shape[:-1] + (self.latent_dim,))
+        return self.decode(w, x)
+
+    def sample(self, x: F64, n: int, seed: int | np.random.Generator | None = None) -> F64:
+        """n residual draws at one state x ((2,) or (3,), physical) → (n, 2) physical."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape not in ((2,), (3,)):
+            raise ValueError(f"sample: x must be (2,) or (3,), got {x.shape}")
+        if int(n) < 1:
+            raise ValueError(f"sample: n must be >= 1, got {n}")
+        rng = np.random.default_rng(seed)
+        w = rng.standard_normal((int(n), self.latent_dim))
+        return self.decode(w, np.broadcast_to(x, (int(n), x.shape[0])))
+
+    def encode(self, y: F64, x: F64) -> tuple[F64, F64]:
+        """Encoder mean and log-variance (..., n_w) of physical residuals y (..., 2) at
+        physical states x (..., 2|3)."""
+        yn = self.normalisation.residual_to_n(np.asarray(y, dtype=np.float64))
+        yr = (yn - self.residual_mean) / self.residual_std
+        inp = np.concatenate([yr, self._cond_n(x)], axis=-1) if (
+            self.config.encoder_conditioning) else yr
+        out = self.encoder.forward(inp)
+        return out[..., : self.latent_dim], out[..., self.latent_dim:]
+
+    def folded_decoder(self) -> MlpSpec:
+        """Decoder R^{n_w+2} → R² with input [w, x_n[:2]] and output the residual in
+        normalised state units (the residual scaling folded into the last layer)."""
+        return self.decoder.fold_affine(out_scale=self.residual_std,
+                                        out_shift=self.residual_mean)
+
+
+def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
+    lead = np.broadcast_shapes(w.shape[:-1], xn2.shape[:-1])
+    return (np.broadcast_to(w, lead + w.shape[-1:]), np.broadcast_to(xn2, lead + (2,)))
+
+
+def train_wae(
+    y_n: F64,
+    xc_n: F64,
+    config: WaeConfig,
+    seed: int,
+    progress: bool = False,
+) -> tuple[MlpSpec, MlpSpec, F64, F64, dict[str, list[float]]]:
+    """Train the WAE on residuals y_n (n, 2) (normalised state units) at normalised
+    conditioning states xc_n (n, 2).
+
+    Returns (encoder, decoder, residual_mean (2,), residual_std (2,), history) with history
+    keys ``epoch_loss, epoch_mse, epoch_mmd`` (per-epoch means over batches).
+    """
+    y_n = np.asarray(y_n, dtype=np.float64)
+    xc_n = np.asarray(xc_n, dtype=np.float64)
+    n = y_n.shape[0]
+    if y_n.shape != (n, 2) or xc_n.shape != (n, 2) or n < 2:
+        raise ValueError(f"train_wae: need y (n, 2), x (n, 2), got {y_n.shape}, {xc_n.shape}")
+    if not (np.all(np.isfinite(y_n)) and np.all(np.isfinite(xc_n))):
+        raise ValueError("train_wae: non-finite training data")
+    r_mean = y_n.mean(0)
+    r_std = y_n.std(0)
+    if not np.all(r_std > 0):
+        raise ValueError(f"train_wae: residual has zero spread {r_std}")
+    yr = torch.from_numpy((y_n - r_mean) / r_std)
+    xc = torch.from_numpy(xc_n.copy())
+    nw = config.latent_dim
+    n_enc_in = 4 if config.encoder_conditioning else 2
+    bs = min(config.batch_size, n)
+    steps = math.ceil(n / bs)
+    hist: dict[str, list[float]] = {"epoch_loss": [], "epoch_mse": [], "epoch_mmd": []}
+    with deterministic_torch(seed) as gen:
+        enc = build_mlp([n_enc_in, *config.encoder_hidden, 2 * nw], config.encoder_activation)
+        dec = build_mlp([nw + 2, *config.decoder_hidden, 2], config.decoder_activation)
+        opt = torch.optim.Adam([*enc.parameters(), *dec.parameters()], lr=config.learning_rate)
+        bar = tqdm(range(config.epochs), desc="WAE (uncertainty)", unit="ep",
+                   disable=not progress, leave=False)
+        for _ in bar:
+            perm = torch.randperm(n, generator=gen)
+            sums = [0.0, 0.0, 0.0]
+            n_batches = 0
+            for i in range(steps):
+                idx = perm[i * bs:(i + 1) * bs]
+                if len(idx) < 2:
+                    continue
+                yb, xb = yr[idx], xc[idx]
+                out = enc(torch.cat([yb, xb], 1) if config.encoder_conditioning else yb)
+                mu = out[:, :nw]
+                logvar = out[:, nw:].clamp(*LOGVAR_CLAMP)
+                eps = torch.randn(mu.shape, generator=gen, dtype=torch.float64)
+                w = mu + torch.exp(0.5 * logvar) * eps
+                prior = torch.randn(mu.shape, generator=gen, dtype=torch.float64)
+                mse = torch.mean((dec(torch.cat([w, xb], 1)) - yb) ** 2)
+                kx = None
+                if config.latent_mmd == "joint":
+                    kx = torch.exp((-0.5 / config.state_bandwidth**2) * torch.cdist(xb, xb).pow(2))
+                mmd = mmd2_gaussian(w, prior, config.mmd_bandwidth, kx)
+                loss = mse + config.mmd_weight * mmd
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sums[0] += float(loss.detach())
+                sums[1] += float(mse.detach())
+                sums[2] += float(mmd.detach())
+                n_batches += 1
+            for key, s in zip(("epoch_loss", "epoch_mse", "epoch_mmd"), sums, strict=True):
+                hist[key].append(s / max(n_batches, 1))
+            bar.set_postfix(mse=f"{hist['epoch_mse'][-1]:.4g}",
+                            mmd=f"{hist['epoch_mmd'][-1]:.3g}")
+    return MlpSpec.from_torch(enc), MlpSpec.from_torch(dec), r_mean, r_std, hist
