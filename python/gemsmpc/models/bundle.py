@@ -12,7 +12,7 @@ from gemsmpc.models.prediction import PredictionModel
 from gemsmpc.models.wae import WaeModel
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class OcpNetworks:
     """What the Rust OCP consumes, everything in normalised units.
 
@@ -35,7 +35,7 @@ class OcpNetworks:
     decoder_spec: MlpSpec
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Models:
     """f̂, the WAE uncertainty model, the Gaussian residual model and their normalisation.
 

@@ -30,7 +30,7 @@ def _arr(name: str, v: F64, shape: tuple[int, ...]) -> F64:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class GaussianParameters:
     """(a (2,), B (2, 2), C (2, 2) lower triangular) of y = a + B x + C w."""
 
@@ -46,7 +46,7 @@ class GaussianParameters:
             raise ValueError("Gaussian model C must be lower triangular")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class GaussianResidualModel:
     """Linear-Gaussian residual model in physical units (see module docstring)."""
 

@@ -61,7 +61,7 @@ def _np_activation(name: str, z: F64) -> F64:
     raise ValueError(f"unknown activation {name!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MlpSpec:
     """A feed-forward network: weights (out, in), biases (out,), one activation per layer."""
 

@@ -48,7 +48,7 @@ def _last_dim(name: str, a: Any, dims: tuple[int, ...]) -> F64:
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Normalisation:
     """z-score maps of states and inputs (all arrays (3,), physical units)."""
 
@@ -62,6 +62,14 @@ class Normalisation:
         object.__setattr__(self, "x_std", _vec3("x_std", self.x_std, positive=True))
         object.__setattr__(self, "u_mean", _vec3("u_mean", self.u_mean))
         object.__setattr__(self, "u_std", _vec3("u_std", self.u_std, positive=True))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Normalisation):
+            return NotImplemented
+        return all(np.array_equal(getattr(self, k), getattr(other, k))
+                   for k in ("x_mean", "x_std", "u_mean", "u_std"))
+
+    __hash__ = None  # type: ignore[assignment]
 
     @classmethod
     def fit(cls, x: F64, u: F64) -> Normalisation:

@@ -31,7 +31,7 @@ from gemsmpc.models.normalisation import Normalisation
 class PredictionConfig:
     """Architecture and optimiser of f̂ (see module docstring)."""
 
-    hidden: tuple[int, ...] = (64, 64)
+    hidden: tuple[int, ...] = (32, 32)
     activation: str = "tanh"
     epochs: int = 120
     batch_size: int = 500
@@ -61,7 +61,7 @@ class PredictionConfig:
         return cls(**{**d, "hidden": tuple(d.get("hidden", cls.hidden))})
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PredictionModel:
     """f̂ with its normalisation; ``net`` works in normalised units (R⁶ → R³)."""
 

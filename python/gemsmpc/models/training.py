@@ -66,11 +66,17 @@ def data_provenance(ds: DatasetLike) -> dict[str, Any]:
     """SHA-256 and metadata of the data set for models.json."""
     meta = dict(getattr(ds, "metadata", {}) or {})
     sha = None
-    for key in ("sha256", "parquet_sha256", "data_sha256"):
+    for key in ("file_sha256", "sha256", "parquet_sha256"):
         if isinstance(meta.get(key), str):
             sha = meta[key]
             break
-    return {"sha256": sha, "metadata": meta}
+    return {
+        "sha256": sha,
+        "data_sha256": meta.get("data_sha256"),
+        "seed": meta.get("seed"),
+        "engine_version": meta.get("engine_version"),
+        "metadata": meta,
+    }
 
 
 def rmse_per_state(err: F64) -> dict[str, float]:

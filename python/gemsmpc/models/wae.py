@@ -17,7 +17,19 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   Smooth activation because the OCP differentiates the decoder twice (ReLU has a zero Hessian
   almost everywhere); see docs/models.md for the activation study.
 - Loss per batch: MSE(y_r, g(w, x)) + λ · MMD²_u(encoded w, fresh N(0, I) draws), Gaussian
-  kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam.
+  kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam
+  (learning rate 1e-3; the paper gives none).
+- ``latent_mmd``: which law the MMD matches to the prior.
+  ``"marginal"`` (the paper's text): the batch of encoded w against N(0, I) draws, i.e. only
+  the aggregate Q_w = P_w. Nothing then stops the code from depending on x (measured: the
+  encoder keeps the marginal residual scale in w and the decoder largely ignores x, so
+  conditional samples come out close to the marginal law).
+  ``"joint"`` (default): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
+  k_w(w, w') · exp(−‖x − x'‖² / (2 σ_x²)), σ_x = ``state_bandwidth`` (0.5, normalised state
+  units). That estimates the constraint of the paper's Theorem in its conditional form,
+  Q(W | X = x) = P_w for every x (W ⟂ X, as the paper's remark assumes), so that fresh
+  N(0, I) draws decoded at x give the conditional law. Same kernel width, weight, batch and
+  epochs; see docs/models.md for the measured difference.
 """
 
 from __future__ import annotations
@@ -55,7 +67,7 @@ class WaeConfig:
     encoder_conditioning: bool = True
     mmd_bandwidth: float = 0.5
     mmd_weight: float = 2.5
-    latent_mmd: str = "marginal"
+    latent_mmd: str = "joint"
     state_bandwidth: float = 0.5
     batch_size: int = 320
     epochs: int = 15
@@ -120,7 +132,7 @@ def mmd2_gaussian(
     )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class WaeModel:
     """Trained WAE. ``decoder``: [w, x_n[:2]] → residual z-score; see module docstring."""
 

@@ -1,0 +1,374 @@
+"""Evaluation of the residual models against data and against the engine's TRUE law.
+
+Residual samples are compared in *scaled units*: each component divided by the training
+residual std (physical, (CA50, IMEP)), so both components weigh alike. Statistics:
+
+- moments per component (mean, std, skewness, excess kurtosis) and the CA50–IMEP correlation,
+  on all samples (10,000 per set by default);
+- MMD² (unbiased U-statistic), Gaussian kernel k(a, b) = exp(−‖a − b‖² / (2 h²)) with a fixed
+  bandwidth h = 1 scaled unit (fixed rather than median-heuristic so that rows are
+  comparable), on a random subsample of ``n_kernel`` (4,000) per set (the full 10k × 10k
+  kernel costs ~7 s per row on the shared 2-core machine);
+- permutation p-value of that MMD² from ``n_permutations`` (200) random relabellings of a
+  pooled subsample of ``n_perm_subsample`` (1,000) per set: p = (1 + #{perm ≥ obs}) /
+  (1 + n_perm), so the smallest reportable p is 1/201 ≈ 0.005;
+- energy distance 2 E‖X − Y‖ − E‖X − X'‖ − E‖Y − Y'‖ (Székely's squared form, U-statistics
+  for the within-set terms) on the same ``n_kernel`` subsample.
+
+Cases: (a) marginal — one model draw at each usable test state vs the test residuals
+(y = x_{k+1} − f̂); the engine's true law at the same states (``engine`` row) shows what a
+perfect uncertainty model would score, given f̂'s error. (b) conditional — at fixed states,
+``n_samples`` model draws vs ``n_samples`` draws of the engine's r(x, w) with fresh
+w ~ N(0, I); ``truth_resample`` (a second independent truth draw) is the sampling floor of
+every statistic. (c) both for the WAE and the Gaussian model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from gemsmpc.models.bundle import Models
+from gemsmpc.models.networks import F64
+from gemsmpc.models.normalisation import STATE_NAMES
+from gemsmpc.models.training import DatasetLike, residuals, rmse_per_state, usable_mask
+
+PAPER_POINTS = ((7.0, 3.0), (2.0, 2.2))
+GRID_POINTS = ((4.0, 2.6), (4.0, 3.4), (10.0, 2.6), (10.0, 3.4), (12.0, 3.9), (6.5, 2.5))
+COMPONENTS = ("CA50", "IMEP")
+_BLOCK = 2048
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Sizes, kernel and states of the evaluation (see module docstring)."""
+
+    n_samples: int = 10_000
+    n_kernel: int = 4_000
+    n_perm_subsample: int = 1_000
+    n_permutations: int = 200
+    bandwidth: float = 1.0
+    near_tolerance: tuple[float, float] = (0.5, 0.1)
+    points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if min(self.n_samples, self.n_kernel, self.n_perm_subsample) < 2:
+            raise ValueError("EvaluationConfig: sample sizes must be >= 2")
+        if self.n_permutations < 1 or not self.bandwidth > 0:
+            raise ValueError("EvaluationConfig: n_permutations >= 1 and bandwidth > 0 needed")
+
+
+# --- statistics -----------------------------------------------------------------------------
+
+
+def _as2(name: str, a: F64) -> F64:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[0] < 2:
+        raise ValueError(f"{name}: expected (n >= 2, d) samples, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: non-finite samples")
+    return a
+
+
+def moments(s: F64) -> dict[str, Any]:
+    """Per-component mean, std (ddof 0), skewness, excess kurtosis, and the correlation of
+    the first two components, of samples s (n, d)."""
+    s = _as2("samples", s)
+    m = s.mean(0)
+    c = s - m
+    sd = np.sqrt((c**2).mean(0))
+    z = c / np.where(sd > 0, sd, 1.0)
+    out: dict[str, Any] = {
+        "mean": m.tolist(),
+        "std": sd.tolist(),
+        "skewness": (z**3).mean(0).tolist(),
+        "kurtosis": ((z**4).mean(0) - 3.0).tolist(),
+    }
+    if s.shape[1] >= 2:
+        out["corr"] = float((z[:, 0] * z[:, 1]).mean())
+    return out
+
+
+def _pair_sums(a: F64, b: F64, bandwidth: float, same: bool) -> tuple[float, float]:
+    """(Σ k(a_i, b_j), Σ ‖a_i − b_j‖) over all pairs (blockwise; diagonal included)."""
+    g = -0.5 / bandwidth**2
+    bb = (b * b).sum(1)
+    ks = 0.0
+    ds = 0.0
+    for i in range(0, a.shape[0], _BLOCK):
+        ai = a[i:i + _BLOCK]
+        d2 = (ai * ai).sum(1)[:, None] + bb[None, :] - 2.0 * ai @ b.T
+        np.maximum(d2, 0.0, out=d2)
+        if same:
+            # exact zeros on the diagonal (rounding in the expansion is not exactly 0)
+            r = np.arange(ai.shape[0])
+            d2[r, i + r] = 0.0
+        ks += float(np.exp(g * d2).sum())
+        ds += float(np.sqrt(d2).sum())
+    return ks, ds
+
+
+def kernel_and_energy(a: F64, b: F64, bandwidth: float) -> tuple[float, float]:
+    """(unbiased MMD², energy distance) of samples a (n, d), b (m, d), Gaussian kernel
+    width ``bandwidth`` (same units as the samples)."""
+    a = _as2("a", a)
+    b = _as2("b", b)
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"samples of different dimension: {a.shape}, {b.shape}")
+    n, m = a.shape[0], b.shape[0]
+    kaa, daa = _pair_sums(a, a, bandwidth, True)
+    kbb, dbb = _pair_sums(b, b, bandwidth, True)
+    kab, dab = _pair_sums(a, b, bandwidth, False)
+    mmd2 = (kaa - n) / (n * (n - 1)) + (kbb - m) / (m * (m - 1)) - 2.0 * kab / (n * m)
+    energy = 2.0 * dab / (n * m) - daa / (n * (n - 1)) - dbb / (m * (m - 1))
+    return float(mmd2), float(energy)
+
+
+def mmd2(a: F64, b: F64, bandwidth: float) -> float:
+    """Unbiased MMD² of a (n, d) and b (m, d), Gaussian kernel of width ``bandwidth``."""
+    return kernel_and_energy(a, b, bandwidth)[0]
+
+
+def energy_distance(a: F64, b: F64) -> float:
+    """Energy distance 2E‖X−Y‖ − E‖X−X'‖ − E‖Y−Y'‖ (U-statistics within sets)."""
+    return kernel_and_energy(a, b, 1.0)[1]
+
+
+def mmd_permutation_test(
+    a: F64, b: F64, bandwidth: float, n_permutations: int = 200,
+    seed: int | np.random.Generator | None = None,
+) -> tuple[float, float]:
+    """(unbiased MMD², permutation p-value) of a (n, d) vs b (m, d); all relabellings are
+    evaluated at once from the pooled kernel matrix ((n + m)² entries: subsample first)."""
+    a = _as2("a", a)
+    b = _as2("b", b)
+    rng = np.random.default_rng(seed)
+    n, m = a.shape[0], b.shape[0]
+    z = np.concatenate([a, b])
+    sq = (z * z).sum(1)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * z @ z.T, 0.0)
+    np.fill_diagonal(d2, 0.0)
+    k = np.exp((-0.5 / bandwidth**2) * d2)
+    labels = np.zeros((n + m, n_permutations + 1))
+    labels[:n, 0] = 1.0
+    for j in range(1, n_permutations + 1):
+        labels[rng.permutation(n + m)[:n], j] = 1.0
+    ka = k @ labels
+    krow = k.sum(1)
+    sxx = (labels * ka).sum(0)
+    sxy = ((1.0 - labels) * ka).sum(0)
+    syy = krow.sum() - sxx - 2.0 * sxy
+    stat = (sxx - n) / (n * (n - 1)) + (syy - m) / (m * (m - 1)) - 2.0 * sxy / (n * m)
+    p = (1.0 + np.count_nonzero(stat[1:] >= stat[0])) / (1.0 + n_permutations)
+    return float(stat[0]), float(p)
+
+
+def compare(truth: F64, model: F64, scale: F64, cfg: EvaluationConfig,
+            rng: np.random.Generator) -> dict[str, Any]:
+    """Statistics of model samples against truth samples (both (n, 2) physical)."""
+    truth = _as2("truth", truth)
+    model = _as2("model", model)
+    ts, ms = truth / scale, model / scale
+    it = rng.permutation(ts.shape[0])
+    im = rng.permutation(ms.shape[0])
+    mmd, energy = kernel_and_energy(ts[it[:cfg.n_kernel]], ms[im[:cfg.n_kernel]], cfg.bandwidth)
+    _, p = mmd_permutation_test(ts[it[:cfg.n_perm_subsample]], ms[im[:cfg.n_perm_subsample]],
+                                cfg.bandwidth, cfg.n_permutations, rng)
+    mo = moments(model)
+    tm = moments(truth)
+    return {
+        **mo,
+        "n": int(model.shape[0]),
+        "mmd2": mmd,
+        "mmd2_p_value": p,
+        "energy_distance": energy,
+        "std_ratio": (np.array(mo["std"]) / np.array(tm["std"])).tolist(),
+    }
+
+
+# --- the evaluation -------------------------------------------------------------------------
+
+
+@dataclass
+class Evaluation:
+    """``summary`` (JSON-ready dict, written to evaluation.json) and ``samples`` (arrays for
+    the figures: physical residuals)."""
+
+    summary: dict[str, Any]
+    samples: dict[str, Any] = field(default_factory=dict)
+
+
+def _engine_default() -> Any:
+    from gemsmpc.engine import VirtualEngine
+
+    return VirtualEngine()
+
+
+def evaluate_models(
+    models: Models,
+    ds: DatasetLike,
+    engine: Any = None,
+    config: EvaluationConfig | None = None,
+    progress: bool = False,
+) -> Evaluation:
+    """Evaluate f̂, the WAE and the Gaussian model (see module docstring).
+
+    ``engine`` needs ``f(x, u) -> (..., 3)`` and ``residual(x, w) -> (..., 2)`` (default: the
+    virtual engine). Deterministic for a fixed ``config.seed``.
+    """
+    cfg = config or EvaluationConfig()
+    eng = engine if engine is not None else _engine_default()
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0xE7A1]))
+    usable = usable_mask(ds)
+    is_train = np.asarray(ds.is_train, dtype=bool)
+    x, u, xn = (np.asarray(a, dtype=np.float64) for a in (ds.x, ds.u, ds.x_next))
+    tr, te = usable & is_train, usable & ~is_train
+    if te.sum() < 2:
+        raise ValueError("evaluation needs usable test records")
+    pred = models.prediction
+    y_all = np.full((x.shape[0], 2), np.nan)
+    y_all[usable] = residuals(pred, x[usable], u[usable], xn[usable])
+    scale = y_all[tr].std(0)
+    y_te = y_all[te]
+
+    fx = np.asarray(eng.f(x[te], u[te]))
+    fhat = pred.predict(x[te], u[te])
+    prediction = {
+        "n_test": int(te.sum()),
+        "test_rmse": rmse_per_state(xn[te] - fhat),
+        "noise_floor_rmse": rmse_per_state(xn[te] - fx),
+        "model_error_rmse": rmse_per_state(fhat - fx),
+        "note": "noise floor = RMSE of the engine's own f on the same records; for DPmax "
+                "f gives D(f_CA50, f_IMEP), not E[D], so f̂ may undercut it there",
+    }
+
+    gen: dict[str, Callable[[F64, np.random.Generator], F64]] = {
+        "wae": lambda xs, r: models.uncertainty.generate(xs, r),
+        "gaussian": lambda xs, r: models.gaussian.generate(xs, r),
+        "engine": lambda xs, r: np.asarray(
+            eng.residual(xs[:, :2], r.standard_normal((len(xs), 2)))
+        ),
+    }
+    total = 3 + len(cfg.points) * 3
+    bar = tqdm(total=total, desc="evaluation", unit="row", disable=not progress, leave=False)
+    marginal_rows: dict[str, Any] = {}
+    samples: dict[str, Any] = {"marginal": {"truth": y_te}, "conditional": []}
+    for name, g in gen.items():
+        s = g(x[te], rng)
+        samples["marginal"][name] = s
+        marginal_rows[name] = compare(y_te, s, scale, cfg, rng)
+        bar.update()
+    marginal = {"n_states": int(te.sum()), "truth": moments(y_te), "models": marginal_rows,
+                "truth_label": "test residuals y = x_{k+1} - f̂(x_k, u_k)"}
+
+    conditional = []
+    tol = np.asarray(cfg.near_tolerance, dtype=np.float64)
+    for point in cfg.points:
+        xc = np.asarray(point, dtype=np.float64)
+        xs = np.broadcast_to(xc, (cfg.n_samples, 2))
+        truth = np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2))))
+        rows = {
+            "wae": models.uncertainty.sample(xc, cfg.n_samples, rng),
+            "gaussian": models.gaussian.sample(xc, cfg.n_samples, rng),
+            "truth_resample": np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2)))),
+        }
+        near = usable & np.all(np.abs(x[:, :2] - xc) <= tol, axis=1)
+        entry: dict[str, Any] = {
+            "state": xc.tolist(),
+            "stress": float(np.asarray(eng.stress(xc))) if hasattr(eng, "stress") else None,
+            "truth": moments(truth),
+            "models": {},
+            "n_data_near": int(near.sum()),
+            "data_near": moments(y_all[near]) if near.sum() >= 2 else None,
+        }
+        for name, s in rows.items():
+            entry["models"][name] = compare(truth, s, scale, cfg, rng)
+            bar.update()
+        conditional.append(entry)
+        samples["conditional"].append({"state": xc, "truth": truth, **rows,
+                                       "data_near": y_all[near]})
+    bar.close()
+
+    summary = {
+        "config": {**asdict(cfg), "points": [list(p) for p in cfg.points]},
+        "units": "moments in physical units (degCA, bar); MMD2 / energy in scaled units",
+        "scale": dict(zip(COMPONENTS, scale.tolist(), strict=True)),
+        "prediction": prediction,
+        "marginal": marginal,
+        "conditional": conditional,
+        "done_criterion": done_criterion(conditional),
+    }
+    return Evaluation(summary, samples)
+
+
+def done_criterion(conditional: list[dict[str, Any]], point: tuple[float, float] = (7.0, 3.0),
+                   rel_tol: float = 0.2) -> dict[str, Any]:
+    """At ``point``: generated CA50 std within ``rel_tol`` of the truth's, and the CA50–IMEP
+    correlation of the truth's sign, for each model."""
+    entry = next((e for e in conditional if np.allclose(e["state"], point)), None)
+    if entry is None:
+        return {"point": list(point), "available": False}
+    t_std = entry["truth"]["std"][0]
+    t_corr = entry["truth"]["corr"]
+    out: dict[str, Any] = {"point": list(point), "truth_ca50_std": t_std, "truth_corr": t_corr}
+    for name in ("wae", "gaussian"):
+        row = entry["models"][name]
+        ratio = row["std"][0] / t_std
+        out[name] = {
+            "ca50_std": row["std"][0],
+            "ca50_std_rel_error": ratio - 1.0,
+            "corr": row["corr"],
+            "std_within_tolerance": bool(abs(ratio - 1.0) <= rel_tol),
+            "corr_sign_matches": bool(np.sign(row["corr"]) == np.sign(t_corr)),
+        }
+        out[name]["passed"] = out[name]["std_within_tolerance"] and out[name]["corr_sign_matches"]
+    return out
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """A plain-text table of the main rows (marginal and the conditional points)."""
+    lines = []
+    p = summary["prediction"]
+    lines.append("f̂ test RMSE vs noise floor (engine f) and model error |f̂ − f|:")
+    for s in STATE_NAMES:
+        lines.append(f"  {s:6s} f̂ {p['test_rmse'][s]:.4f}  floor {p['noise_floor_rmse'][s]:.4f}"
+                     f"  |f̂−f| {p['model_error_rmse'][s]:.4f}")
+    hdr = (f"{'case':22s} {'model':15s} {'mean CA50':>9s} {'IMEP':>7s} {'std CA50':>8s} "
+           f"{'IMEP':>6s} {'skew CA50':>9s} {'IMEP':>6s} {'kurt CA50':>9s} {'IMEP':>6s} "
+           f"{'corr':>6s} {'MMD2':>8s} {'p':>6s} {'energy':>7s}")
+    lines.append(hdr)
+
+    def row(case: str, name: str, r: dict[str, Any]) -> str:
+        extra = (f" {r['mmd2']:8.5f} {r['mmd2_p_value']:6.3f} {r['energy_distance']:7.4f}"
+                 if "mmd2" in r else "")
+        return (f"{case:22s} {name:15s} {r['mean'][0]:9.3f} {r['mean'][1]:7.4f} "
+                f"{r['std'][0]:8.3f} {r['std'][1]:6.4f} {r['skewness'][0]:9.2f} "
+                f"{r['skewness'][1]:6.2f} {r['kurtosis'][0]:9.2f} {r['kurtosis'][1]:6.2f} "
+                f"{r['corr']:6.2f}" + extra)
+
+    m = summary["marginal"]
+    lines.append(row("marginal", "test data", m["truth"]))
+    for name, r in m["models"].items():
+        lines.append(row("marginal", name, r))
+    for e in summary["conditional"]:
+        case = f"({e['state'][0]:g}, {e['state'][1]:g}) b={e['stress']:.2f}" if e.get(
+            "stress") is not None else f"({e['state'][0]:g}, {e['state'][1]:g})"
+        lines.append(row(case, "truth r(x,w)", e["truth"]))
+        for name, r in e["models"].items():
+            lines.append(row(case, name, r))
+        if e.get("data_near"):
+            lines.append(row(case, f"data near n={e['n_data_near']}", e["data_near"]))
+    d = summary["done_criterion"]
+    for name in ("wae", "gaussian"):
+        if name in d:
+            r = d[name]
+            lines.append(f"done criterion at {tuple(d['point'])} [{name}]: CA50 std "
+                         f"{r['ca50_std']:.3f} vs truth {d['truth_ca50_std']:.3f} "
+                         f"({100 * r['ca50_std_rel_error']:+.1f} %), corr {r['corr']:.2f} vs "
+                         f"{d['truth_corr']:.2f} -> {'PASS' if r['passed'] else 'FAIL'}")
+    return "\n".join(lines)

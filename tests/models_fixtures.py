@@ -1,0 +1,39 @@
+"""Shared tiny data set and fast training configuration of the model tests."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from gemsmpc.models import PredictionConfig, TrainConfig, WaeConfig
+
+N_CYCLES = 3000
+
+
+def fast_config(seed: int = 0, **wae: object) -> TrainConfig:
+    """Small f̂ and the paper-sized WAE (3 × 30), very few epochs."""
+    return TrainConfig(
+        seed=seed,
+        prediction=PredictionConfig(hidden=(16, 16), epochs=2, batch_size=256),
+        wae=WaeConfig(epochs=1, **wae),  # type: ignore[arg-type]
+    )
+
+
+@lru_cache(maxsize=1)
+def _campaign():
+    from gemsmpc.campaign import run_campaign
+
+    return run_campaign(N_CYCLES, seed=11, progress=False)
+
+
+def write_tiny_dataset(directory: Path) -> Path:
+    from gemsmpc.dataset import write_dataset
+
+    write_dataset(_campaign(), directory)
+    return directory
+
+
+def tiny_dataset(directory: Path):
+    from gemsmpc.dataset import load_dataset
+
+    return load_dataset(write_tiny_dataset(directory))
