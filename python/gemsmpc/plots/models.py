@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import PowerNorm
 from matplotlib.figure import Figure
 
 MARGINAL_SCATTER_NAME = "models_marginal_scatter.png"
@@ -21,6 +22,7 @@ GRID_NAME = "models_conditional_grid.png"
 HISTORY_NAME = "models_training.png"
 _DPI = 110
 _LABELS = ("CA50 residual [°CA]", "IMEP residual [bar]")
+_COLORS = {"truth": "C0", "wae": "C1", "gaussian": "C2", "engine": "0.4"}
 _TITLES = {"truth": "test data", "wae": "WAE", "gaussian": "Gaussian", "engine": "engine r(x,w)"}
 
 
@@ -50,8 +52,7 @@ def plot_marginal_scatter(samples: dict[str, Any], path: str | os.PathLike[str])
     axes = fig.subplots(1, len(names), sharex=True, sharey=True)
     for ax, k in zip(np.atleast_1d(axes), names, strict=True):
         s = samples[k]
-        ax.scatter(s[:, 0], s[:, 1], s=2, alpha=0.25, color="C0" if k == "truth" else "C1",
-                   rasterized=True)
+        ax.scatter(s[:, 0], s[:, 1], s=2, alpha=0.25, color=_COLORS[k], rasterized=True)
         ax.set_title(f"{_TITLES[k]} (n = {len(s)})")
         ax.set_xlim(*lims[0])
         ax.set_ylim(*lims[1])
@@ -75,14 +76,15 @@ def plot_marginal_hist2d(samples: dict[str, Any], path: str | os.PathLike[str],
     axes = fig.subplots(1, len(names), sharex=True, sharey=True)
     im = None
     for ax, k, h in zip(np.atleast_1d(axes), names, hists, strict=True):
-        im = ax.pcolormesh(edges[0], edges[1], h.T, vmin=0.0, vmax=vmax, cmap="viridis",
-                           rasterized=True)
+        im = ax.pcolormesh(edges[0], edges[1], h.T, norm=PowerNorm(0.5, 0.0, vmax),
+                           cmap="viridis", rasterized=True)
         ax.set_title(_TITLES[k])
         ax.set_xlabel(_LABELS[0])
     np.atleast_1d(axes)[0].set_ylabel(_LABELS[1])
     if im is not None:
         fig.colorbar(im, ax=list(np.atleast_1d(axes)), label="density [1/(°CA·bar)]")
-    fig.suptitle("Marginal residual density (2-D histograms, same colour scale)")
+    fig.suptitle("Marginal residual density (2-D histograms, same colour scale, "
+                 "square-root colour map to show the tails)")
     return _save(fig, path)
 
 
@@ -105,7 +107,8 @@ def plot_conditional(cond: list[dict[str, Any]], path: str | os.PathLike[str],
             s = e[k]
             ax.scatter(s[:, 0], s[:, 1], s=2, alpha=0.15, color=color, rasterized=True)
             if len(near):
-                ax.scatter(near[:, 0], near[:, 1], s=9, color="red", alpha=0.8,
+                ax.scatter(near[:, 0], near[:, 1], s=9 if len(near) < 300 else 4, color="red",
+                           alpha=0.8 if len(near) < 300 else 0.5,
                            label=f"data near (±{tolerance[0]:g} °CA, ±{tolerance[1]:g} bar), "
                                  f"n = {len(near)}")
             name = "truth r(x, w)" if k == "truth" else _TITLES[k]
