@@ -128,8 +128,8 @@ class MlpSpec:
         for w, b, a in zip(self.weights, self.biases, self.activations, strict=True):
             lin = nn.Linear(w.shape[1], w.shape[0], dtype=torch.float64)
             with torch.no_grad():
-                lin.weight.copy_(torch.from_numpy(np.ascontiguousarray(w)))
-                lin.bias.copy_(torch.from_numpy(np.ascontiguousarray(b)))
+                lin.weight.copy_(torch.from_numpy(np.array(w, dtype=np.float64)))
+                lin.bias.copy_(torch.from_numpy(np.array(b, dtype=np.float64)))
             layers.append(lin)
             if a != "identity":
                 layers.append(torch_activation(a))
