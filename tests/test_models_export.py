@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from models_fixtures import fast_config, tiny_dataset
-
 from gemsmpc import _core
 from gemsmpc.models import load_models, save_models, train_models
+from models_fixtures import fast_config, tiny_dataset
 
 HAS_MLP = hasattr(_core, "Mlp")
 needs_mlp = pytest.mark.skipif(not HAS_MLP, reason="gemsmpc._core.Mlp not built (mlp branch)")
