@@ -62,6 +62,7 @@ pub enum Activation {
     Silu,
 }
 
+
 impl Activation {
     /// All activations, in declaration order.
     pub const ALL: [Activation; 5] = [
@@ -90,63 +91,66 @@ impl Activation {
 
     /// σ(z).
     pub fn value(self, z: f64) -> f64 {
-        self.eval0(z)
+        self.eval0::<false>(z)
     }
 
     /// σ'(z).
     pub fn derivative(self, z: f64) -> f64 {
-        self.eval1(z).1
+        self.eval1::<false>(z).1
     }
 
     /// σ''(z).
     pub fn second_derivative(self, z: f64) -> f64 {
-        self.eval2(z).2
+        self.eval2::<false>(z).2
     }
 
     #[inline(always)]
-    fn eval0(self, z: f64) -> f64 {
+    fn eval0<const F: bool>(self, z: f64) -> f64 {
         match self {
             Activation::Identity => z,
             Activation::Relu => relu(z),
-            Activation::Tanh => vmath::tanh(z),
-            Activation::Softplus => vmath::softplus(z),
-            Activation::Silu => z * vmath::sigmoid_pair(z).0,
+            Activation::Tanh => vmath::tanh::<F>(z),
+            Activation::Softplus => vmath::softplus::<F>(z),
+            Activation::Silu => z * vmath::sigmoid_pair::<F>(z).0,
         }
     }
 
     #[inline(always)]
-    fn eval1(self, z: f64) -> (f64, f64) {
+    fn eval1<const F: bool>(self, z: f64) -> (f64, f64) {
         match self {
             Activation::Identity => (z, 1.0),
             Activation::Relu => (relu(z), step(z)),
             Activation::Tanh => {
-                let t = vmath::tanh(z);
+                let t = vmath::tanh::<F>(z);
                 (t, 1.0 - t * t)
             }
-            Activation::Softplus => (vmath::softplus(z), vmath::sigmoid_pair(z).0),
+            Activation::Softplus => {
+                let (v, s, _) = vmath::softplus_sigmoid::<F>(z);
+                (v, s)
+            }
             Activation::Silu => {
-                let (s, c) = vmath::sigmoid_pair(z);
+                let (s, c) = vmath::sigmoid_pair::<F>(z);
                 (z * s, s * (1.0 + z * c))
             }
         }
     }
 
     #[inline(always)]
-    fn eval2(self, z: f64) -> (f64, f64, f64) {
+    fn eval2<const F: bool>(self, z: f64) -> (f64, f64, f64) {
         match self {
             Activation::Identity => (z, 1.0, 0.0),
             Activation::Relu => (relu(z), step(z), 0.0),
             Activation::Tanh => {
-                let t = vmath::tanh(z);
+                let t = vmath::tanh::<F>(z);
                 let d = 1.0 - t * t;
                 (t, d, -2.0 * t * d)
             }
             Activation::Softplus => {
-                let (s, c) = vmath::sigmoid_pair(z);
-                (vmath::softplus(z), s, s * c)
+                let (v, s, c) = vmath::softplus_sigmoid::<F>(z);
+                (v, s, s * c)
             }
             Activation::Silu => {
-                let (s, c) = vmath::sigmoid_pair(z);
+                let (s, c) = vmath::sigmoid_pair::<F>(z);
                 (z * s, s * (1.0 + z * c), s * c * (2.0 + z * (c - s)))
             }
         }
@@ -200,9 +204,13 @@ impl fmt::Display for Activation {
 ///
 /// Buffers grow to the largest batch chunk seen and are then reused without allocation. One
 /// workspace may serve several MLPs (it grows to the largest).
+///
+/// Internal layout (why: every elementwise step is then a long contiguous loop over
+/// samples): per-layer arrays are column-major `(n, d)`; stacked tangents are column-major
+/// `(n_in·n, d)` with row `i·n + j` for input direction `i` and sample `j`.
 #[derive(Debug, Default, Clone)]
 pub struct MlpWorkspace {
-    /// Per layer: pre-activations, overwritten in place by the post-activations `(n, d_{l+1})`.
+    /// Per layer: pre-activations, overwritten in place by the post-activations.
     act: Vec<Vec<f64>>,
     /// Per layer: σ'(z_l).
     d1: Vec<Vec<f64>>,
@@ -214,8 +222,10 @@ pub struct MlpWorkspace {
     zeta: Vec<f64>,
     /// Ping-pong buffers of the stacked tangents (forward) or adjoints (reverse) of a layer.
     tan: [Vec<f64>; 2],
-    /// One row of curvature-weighted tangents.
-    row: Vec<f64>,
+    /// Curvature-weighted tangents of one input direction, `(n, d)`.
+    tmp: Vec<f64>,
+    /// Hessian lower triangles, `(n, n_in(n_in+1)/2)` column-major.
+    hacc: Vec<f64>,
 }
 
 impl MlpWorkspace {
@@ -264,8 +274,10 @@ pub struct Mlp {
     weights: Vec<Vec<f64>>,
     biases: Vec<Vec<f64>>,
     activations: Vec<Activation>,
-    /// W_0ᵀ, (n_in, d_1): the tangents ∇z_0 of every sample, one row per input direction.
-    w0t: Vec<f64>,
+    /// `p0[k·P + p] = W_0[k,i1] W_0[k,i2]` for the pairs p = (i1 >= i2), P = n_in(n_in+1)/2:
+    /// the first layer's tangents are the same for every sample, so its Hessian term is
+    /// one GEMM of the curvature weights with `p0`.
+    p0: Vec<f64>,
     /// First and last layer with curvature, if any.
     curved: Option<(usize, usize)>,
     /// Workspaces of the [`BatchModel`] methods (which take `&self`).
@@ -279,7 +291,7 @@ impl Clone for Mlp {
             weights: self.weights.clone(),
             biases: self.biases.clone(),
             activations: self.activations.clone(),
-            w0t: self.w0t.clone(),
+            p0: self.p0.clone(),
             curved: self.curved,
             pool: Mutex::new(Vec::new()),
         }
@@ -290,6 +302,9 @@ impl Clone for Mlp {
 /// bounds memory for large batches. The 155-sample OCP batches fit in one chunk.
 const CHUNK_ROWS: usize = 1024;
 
+/// Whether `f64::mul_add` is a native instruction in the portable build.
+const NATIVE_FMA: bool = cfg!(any(target_arch = "aarch64", target_feature = "fma"));
+
 /// What one chunk evaluation computes; lengths already validated.
 struct Chunk<'a> {
     x: &'a [f64],
@@ -298,6 +313,12 @@ struct Chunk<'a> {
     y: Option<&'a mut [f64]>,
     jac: Option<&'a mut [f64]>,
     hess: Option<&'a mut [f64]>,
+}
+
+/// Index of the pair (i1, i2), i2 <= i1, in the packed lower triangle.
+#[inline(always)]
+fn pair(i1: usize, i2: usize) -> usize {
+    i1 * (i1 + 1) / 2 + i2
 }
 
 impl Mlp {
@@ -363,10 +384,14 @@ impl Mlp {
             check_finite(&what, &biases[l])?;
         }
         let (n_in, d1) = (dims[0], dims[1]);
-        let mut w0t = vec![0.0; n_in * d1];
+        let np = n_in * (n_in + 1) / 2;
+        let mut p0 = vec![0.0; d1 * np];
         for k in 0..d1 {
-            for i in 0..n_in {
-                w0t[i * d1 + k] = weights[0][k * n_in + i];
+            let w = &weights[0][k * n_in..(k + 1) * n_in];
+            for i1 in 0..n_in {
+                for i2 in 0..=i1 {
+                    p0[k * np + pair(i1, i2)] = w[i1] * w[i2];
+                }
             }
         }
         let first = activations.iter().position(|a| a.has_curvature());
@@ -376,7 +401,7 @@ impl Mlp {
             weights,
             biases,
             activations,
-            w0t,
+            p0,
             curved: first.zip(last),
             pool: Mutex::new(Vec::new()),
         })
@@ -468,7 +493,9 @@ impl Mlp {
 
     /// Outputs, Jacobians and contracted Hessians in one pass (shapes as in
     /// [`Mlp::forward_jacobian_with`] and [`Mlp::hessian_contracted_with`]). Cheaper than the
-    /// separate calls: the Jacobian is a by-product of the Hessian's forward tangents.
+    /// separate calls: the forward pass is shared and the Jacobian is a by-product of the
+    /// Hessian's forward tangents. Uses a pooled workspace; see [`Mlp::evaluate_with`] to pass
+    /// your own.
     ///
     /// # Errors
     /// As [`Mlp::hessian_contracted_with`].
@@ -541,7 +568,8 @@ impl Mlp {
                 x: &x[start * n_in..end * n_in],
                 n: m,
                 lambda: lambda.map(|l| &l[start * n_out..end * n_out]),
-                y: y.as_deref_mut().map(|v| &mut v[start * n_out..end * n_out]),
+                y: y.as_deref_mut()
+                    .map(|v| &mut v[start * n_out..end * n_out]),
                 jac: jac
                     .as_deref_mut()
                     .map(|v| &mut v[start * n_out * n_in..end * n_out * n_in]),
@@ -571,31 +599,47 @@ impl Mlp {
         r
     }
 
-    /// Dispatches to the AVX2 build of the kernel when the CPU has it.
+    /// Dispatches to the best build of the kernel for this CPU.
     fn eval_chunk(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is available (checked just above).
-            unsafe { self.eval_chunk_avx2(ws, c) };
-            return;
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") && has!("avx512dq") && has!("avx2") && has!("fma") {
+                // SAFETY: the enabled features are available (checked just above).
+                unsafe { self.eval_chunk_avx512(ws, c) };
+                return;
+            }
+            if has!("avx2") && has!("fma") {
+                // SAFETY: as above.
+                unsafe { self.eval_chunk_avx2(ws, c) };
+                return;
+            }
         }
-        self.eval_chunk_impl(ws, c);
+        self.eval_chunk_impl::<NATIVE_FMA>(ws, c);
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     fn eval_chunk_avx2(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
-        self.eval_chunk_impl(ws, c);
+        self.eval_chunk_impl::<true>(ws, c);
         // faer's AVX-512 GEMM kernels return with dirty upper register halves; without this,
         // every legacy-SSE instruction of the caller (libm, most of the binary) pays a
         // transition penalty (measured: libm tanh 18 ns -> 226 ns).
         std::arch::x86_64::_mm256_zeroupper();
     }
 
+    /// The AVX-512 build: 8 lanes for the activations (their divisions dominate).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+    fn eval_chunk_avx512(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
+        self.eval_chunk_impl::<true>(ws, c);
+        std::arch::x86_64::_mm256_zeroupper();
+    }
+
     /// One chunk, all requested outputs. Inlined into the multiversioned callers so that the
-    /// elementwise loops are vectorized for the dispatched target.
+    /// elementwise loops are vectorized for the dispatched target; `F`: use fused mul-add.
     #[inline(always)]
-    fn eval_chunk_impl(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
+    fn eval_chunk_impl<const F: bool>(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
         let Chunk {
             x,
             n,
@@ -604,6 +648,9 @@ impl Mlp {
             jac,
             hess,
         } = c;
+        if n == 0 {
+            return;
+        }
         let nl = self.n_layers();
         let n_out = self.n_out();
         let want_hess = hess.is_some() && self.curved.is_some();
@@ -614,42 +661,42 @@ impl Mlp {
         for l in 0..nl {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
             let (prev, cur) = ws.act.split_at_mut(l);
-            let input: &[f64] = match prev.last() {
-                Some(a) => &a[..n * din],
-                None => x,
+            let lhs = match prev.last() {
+                Some(a) => MatRef::from_column_major_slice(&a[..n * din], n, din),
+                None => MatRef::from_row_major_slice(x, n, din),
             };
             let za = grown(&mut cur[0], n * dout);
-            for row in za.chunks_exact_mut(dout) {
-                row.copy_from_slice(&self.biases[l]);
+            for (col, &b) in za.chunks_exact_mut(n).zip(&self.biases[l]) {
+                col.fill(b);
             }
-            gemm(
-                za,
+            matmul(
+                MatMut::from_column_major_slice_mut(za, n, dout),
                 Accum::Add,
-                input,
-                n,
+                lhs,
                 MatRef::from_row_major_slice(&self.weights[l], dout, din).transpose(),
+                1.0,
+                Par::Seq,
             );
             let act = self.activations[l];
             if want_hess && act.has_curvature() {
                 let d1 = grown(&mut ws.d1[l], n * dout);
                 let d2 = grown(&mut ws.d2[l], n * dout);
-                act_slice2(act, za, d1, d2);
+                act_slice2::<F>(act, za, d1, d2);
             } else if want_d1 {
-                act_slice1(act, za, grown(&mut ws.d1[l], n * dout));
+                act_slice1::<F>(act, za, grown(&mut ws.d1[l], n * dout));
             } else {
-                act_slice0(act, za);
+                act_slice0::<F>(act, za);
             }
         }
         if let Some(y) = y {
-            y.copy_from_slice(&ws.act[nl - 1][..n * n_out]);
+            transpose_into(y, &ws.act[nl - 1][..n * n_out], n, n_out);
         }
 
         match (hess, lambda, self.curved) {
             (Some(hess), Some(lambda), Some((first, last))) => {
-                hess.fill(0.0);
                 self.backward_adjoints(ws, n, lambda, first);
                 let end = if jac.is_some() { nl - 1 } else { last };
-                self.forward_tangents(ws, n, end, Some(hess), jac);
+                self.forward_tangents::<F>(ws, n, end, Some(hess), jac);
             }
             (hess, _, _) => {
                 // Without curvature the map is piecewise affine: zero Hessian.
@@ -657,7 +704,7 @@ impl Mlp {
                     hess.fill(0.0);
                 }
                 if let Some(jac) = jac {
-                    self.jacobian_only(ws, n, jac);
+                    self.jacobian_only::<F>(ws, n, jac);
                 }
             }
         }
@@ -665,17 +712,15 @@ impl Mlp {
 
     /// Jacobian by whichever mode needs fewer flops.
     #[inline(always)]
-    fn jacobian_only(&self, ws: &mut MlpWorkspace, n: usize, jac: &mut [f64]) {
+    fn jacobian_only<const F: bool>(&self, ws: &mut MlpWorkspace, n: usize, jac: &mut [f64]) {
         let (n_in, n_out) = (self.n_in(), self.n_out());
-        let inner: usize = self.dims[1..].windows(2).map(|w| w[0] * w[1]).sum();
-        let inner_rev: usize = self.dims[..self.dims.len() - 1]
-            .windows(2)
-            .map(|w| w[0] * w[1])
-            .sum();
-        if n_out * inner_rev < n_in * inner {
+        let d = &self.dims;
+        let fwd: usize = d[1..].windows(2).map(|w| w[0] * w[1]).sum();
+        let rev: usize = d[..d.len() - 1].windows(2).map(|w| w[0] * w[1]).sum();
+        if n_out * rev < n_in * fwd {
             self.reverse_jacobian(ws, n, jac);
         } else {
-            self.forward_tangents(ws, n, self.n_layers() - 1, None, Some(jac));
+            self.forward_tangents::<F>(ws, n, self.n_layers() - 1, None, Some(jac));
         }
     }
 
@@ -684,17 +729,20 @@ impl Mlp {
     #[inline(always)]
     fn backward_adjoints(&self, ws: &mut MlpWorkspace, n: usize, lambda: &[f64], first: usize) {
         let nl = self.n_layers();
-        grown(&mut ws.adj[nl - 1], lambda.len()).copy_from_slice(lambda);
+        let n_out = self.n_out();
+        transpose_into(grown(&mut ws.adj[nl - 1], n * n_out), lambda, n_out, n);
         for l in (first + 1..nl).rev() {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
+            let (lower, upper) = ws.adj.split_at_mut(l);
             let zeta = grown(&mut ws.zeta, n * dout);
-            mul_into(zeta, &ws.adj[l][..n * dout], &ws.d1[l][..n * dout]);
-            gemm(
-                grown(&mut ws.adj[l - 1], n * din),
+            mul_into(zeta, &upper[0][..n * dout], &ws.d1[l][..n * dout]);
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(&mut lower[l - 1], n * din), n, din),
                 Accum::Replace,
-                zeta,
-                n,
+                MatRef::from_column_major_slice(zeta, n, dout),
                 MatRef::from_row_major_slice(&self.weights[l], dout, din),
+                1.0,
+                Par::Seq,
             );
         }
         for l in first..nl {
@@ -705,171 +753,211 @@ impl Mlp {
         }
     }
 
-    /// Forward tangents ∇z_l for l = 0..=end, stacked per sample as (n_in, d_{l+1}) blocks.
-    /// Adds the curvature terms of layers with curvature to `hess` (then symmetrizes), and
-    /// extracts `jac` from ∇z_{L-1} when `end` is the last layer.
+    /// Forward tangents ∇z_l for l = 0..=end (∇z_0 = W_0 is not materialized). Adds the
+    /// curvature terms of the layers with curvature to `hess`, and extracts `jac` when `end`
+    /// is the last layer.
     #[inline(always)]
-    fn forward_tangents(
+    fn forward_tangents<const F: bool>(
         &self,
         ws: &mut MlpWorkspace,
         n: usize,
         end: usize,
-        mut hess: Option<&mut [f64]>,
+        hess: Option<&mut [f64]>,
         mut jac: Option<&mut [f64]>,
     ) {
+        let MlpWorkspace {
+            d1,
+            adj,
+            tan,
+            tmp,
+            hacc,
+            ..
+        } = ws;
         let n_in = self.n_in();
         let nl = self.n_layers();
-        // ws.tan[cur] holds ∇z_l for l >= 1; ∇z_0 = W_0 for every sample (stride 0).
+        let nn = n_in * n;
+        let np = n_in * (n_in + 1) / 2;
+        let mut hacc = hess.is_some().then(|| {
+            let h = grown(hacc, n * np);
+            h.fill(0.0);
+            h
+        });
+        let w0 = &self.weights[0];
+        // tan[cur] holds ∇z_l, (nn, d) column-major, for l >= 1.
         let mut cur = 0;
         for l in 0..=end {
             let d = self.dims[l + 1];
-            let block = n_in * d;
-            {
-                let (g, stride): (&[f64], usize) = if l == 0 {
-                    (&self.w0t, 0)
-                } else {
-                    (&ws.tan[cur][..n * block], block)
-                };
-                if let Some(h) = hess.as_deref_mut() {
-                    if self.activations[l].has_curvature() {
-                        let c = &ws.adj[l][..n * d];
-                        let row = grown(&mut ws.row, d);
-                        for j in 0..n {
-                            add_curvature(
-                                &mut h[j * n_in * n_in..(j + 1) * n_in * n_in],
-                                &g[j * stride..j * stride + block],
-                                &c[j * d..(j + 1) * d],
-                                row,
-                                n_in,
-                            );
+            let curved = self.activations[l].has_curvature();
+            let d1l = &d1[l][..n * d];
+            if l == 0 {
+                if let (Some(h), true) = (hacc.as_deref_mut(), curved) {
+                    matmul(
+                        MatMut::from_column_major_slice_mut(h, n, np),
+                        Accum::Add,
+                        MatRef::from_column_major_slice(&adj[0][..n * d], n, d),
+                        MatRef::from_row_major_slice(&self.p0, d, np),
+                        1.0,
+                        Par::Seq,
+                    );
+                }
+                if l == nl - 1 {
+                    if let Some(jac) = jac.as_deref_mut() {
+                        jacobian_from_w0(jac, w0, d1l, n, n_in, d);
+                    }
+                }
+            } else {
+                let g = &tan[cur][..nn * d];
+                if let (Some(h), true) = (hacc.as_deref_mut(), curved) {
+                    let c = &adj[l][..n * d];
+                    let t = grown(tmp, n * d);
+                    for i1 in 0..n_in {
+                        for k in 0..d {
+                            let (ck, gk) = (&c[k * n..(k + 1) * n], &g[k * nn + i1 * n..][..n]);
+                            mul_into(&mut t[k * n..(k + 1) * n], ck, gk);
+                        }
+                        for i2 in 0..=i1 {
+                            let acc = &mut h[pair(i1, i2) * n..][..n];
+                            add_column_dots::<F>(acc, t, n, &g[i2 * n..], nn, d);
                         }
                     }
                 }
                 if l == nl - 1 {
                     if let Some(jac) = jac.as_deref_mut() {
-                        extract_jacobian(jac, g, stride, &ws.d1[l][..n * d], n, n_in, d);
+                        // jac[j, o, i] = σ'(z_{L-1})[j, o] ∇z_{L-1}[o][i, j].
+                        for (jj, j) in jac.chunks_exact_mut(d * n_in).zip(0..n) {
+                            for o in 0..d {
+                                let s = d1l[o * n + j];
+                                for i in 0..n_in {
+                                    jj[o * n_in + i] = s * g[o * nn + i * n + j];
+                                }
+                            }
+                        }
                     }
                 }
             }
             if l == end {
                 break;
             }
-            // S_l = ∇z_l ⊙ σ'(z_l) (row-broadcast per sample), then ∇z_{l+1} = S_l W_{l+1}ᵀ.
-            let [t0, t1] = &mut ws.tan;
+            // S_l = ∇z_l ⊙ σ'(z_l) (broadcast over directions), then ∇z_{l+1} = S_l W_{l+1}ᵀ.
+            let [t0, t1] = tan;
             let (src, dst) = if cur == 0 { (t0, t1) } else { (t1, t0) };
-            let d1 = &ws.d1[l][..n * d];
-            let s = grown(src, n * block);
-            if l == 0 {
-                for (sj, dj) in s.chunks_exact_mut(block).zip(d1.chunks_exact(d)) {
-                    for (srow, wrow) in sj.chunks_exact_mut(d).zip(self.w0t.chunks_exact(d)) {
-                        mul_into(srow, wrow, dj);
-                    }
-                }
-            } else {
-                for (sj, dj) in s.chunks_exact_mut(block).zip(d1.chunks_exact(d)) {
-                    for srow in sj.chunks_exact_mut(d) {
-                        mul_assign(srow, dj);
+            let s = grown(src, nn * d);
+            for k in 0..d {
+                let dk = &d1l[k * n..(k + 1) * n];
+                for i in 0..n_in {
+                    let sk = &mut s[k * nn + i * n..][..n];
+                    if l == 0 {
+                        scale_into(sk, dk, w0[k * n_in + i]);
+                    } else {
+                        mul_assign(sk, dk);
                     }
                 }
             }
             let dn = self.dims[l + 2];
-            gemm(
-                grown(dst, n * n_in * dn),
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(dst, nn * dn), nn, dn),
                 Accum::Replace,
-                s,
-                n * n_in,
+                MatRef::from_column_major_slice(s, nn, d),
                 MatRef::from_row_major_slice(&self.weights[l + 1], dn, d).transpose(),
+                1.0,
+                Par::Seq,
             );
             cur = 1 - cur;
         }
-        if let Some(h) = hess {
-            for hj in h.chunks_exact_mut(n_in * n_in) {
+        if let (Some(hess), Some(h)) = (hess, hacc) {
+            for (hj, j) in hess.chunks_exact_mut(n_in * n_in).zip(0..n) {
                 for i1 in 0..n_in {
-                    for i2 in 0..i1 {
-                        hj[i2 * n_in + i1] = hj[i1 * n_in + i2];
+                    for i2 in 0..=i1 {
+                        let v = h[pair(i1, i2) * n + j];
+                        hj[i1 * n_in + i2] = v;
+                        hj[i2 * n_in + i1] = v;
                     }
                 }
             }
         }
     }
 
-    /// Reverse-mode Jacobian: adjoints stacked per sample as (n_out, d) blocks.
+    /// Reverse-mode Jacobian: adjoints stacked as (n_out·n, d) column-major, row o·n + j.
     #[inline(always)]
     fn reverse_jacobian(&self, ws: &mut MlpWorkspace, n: usize, jac: &mut [f64]) {
         let nl = self.n_layers();
-        let n_out = self.n_out();
+        let (n_in, n_out) = (self.n_in(), self.n_out());
         let last = nl - 1;
-        let dlast = self.dims[last];
-        let d1 = &ws.d1[last][..n * n_out];
+        let d1last = &ws.d1[last][..n * n_out];
+        if nl == 1 {
+            jacobian_from_w0(jac, &self.weights[0], d1last, n, n_in, n_out);
+            return;
+        }
+        let m = n_out * n;
+        let dl = self.dims[last];
         let w = &self.weights[last];
         let [ra, rb] = &mut ws.tan;
         let (mut ra, mut rb) = (ra, rb);
-        // R[(j,o), :] = σ'(z_{L-1})[j,o] W_{L-1}[o, :], the adjoints of a_{L-1}.
-        let r: &mut [f64] = if nl == 1 {
-            jac
-        } else {
-            grown(ra, n * n_out * dlast)
-        };
-        for (rj, dj) in r
-            .chunks_exact_mut(n_out * dlast)
-            .zip(d1.chunks_exact(n_out))
-        {
-            for ((row, wrow), &s) in rj
-                .chunks_exact_mut(dlast)
-                .zip(w.chunks_exact(dlast))
-                .zip(dj)
-            {
-                scale_into(row, wrow, s);
+        // R[k][o, j] = σ'(z_{L-1})[j, o] W_{L-1}[o, k], the adjoints of a_{L-1}.
+        let r = grown(ra, m * dl);
+        for k in 0..dl {
+            for o in 0..n_out {
+                scale_into(&mut r[k * m + o * n..][..n], &d1last[o * n..(o + 1) * n], w[o * dl + k]);
             }
         }
-        if nl == 1 {
-            return;
-        }
-        let mut out = Some(jac);
         for l in (0..last).rev() {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
-            let block = n_out * dout;
-            let r = &mut ra[..n * block];
-            let d1 = &ws.d1[l][..n * dout];
-            for (rj, dj) in r.chunks_exact_mut(block).zip(d1.chunks_exact(dout)) {
-                for row in rj.chunks_exact_mut(dout) {
-                    mul_assign(row, dj);
+            let r = &mut ra[..m * dout];
+            let d1l = &ws.d1[l][..n * dout];
+            for k in 0..dout {
+                for o in 0..n_out {
+                    mul_assign(&mut r[k * m + o * n..][..n], &d1l[k * n..(k + 1) * n]);
                 }
             }
-            let wl = MatRef::from_row_major_slice(&self.weights[l], dout, din);
-            if l == 0 {
-                if let Some(jac) = out.take() {
-                    gemm(jac, Accum::Replace, r, n * n_out, wl);
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(rb, m * din), m, din),
+                Accum::Replace,
+                MatRef::from_column_major_slice(r, m, dout),
+                MatRef::from_row_major_slice(&self.weights[l], dout, din),
+                1.0,
+                Par::Seq,
+            );
+            std::mem::swap(&mut ra, &mut rb);
+        }
+        // ra: (n_out·n, n_in) column-major.
+        let r = &ra[..m * n_in];
+        for (jj, j) in jac.chunks_exact_mut(n_out * n_in).zip(0..n) {
+            for o in 0..n_out {
+                for i in 0..n_in {
+                    jj[o * n_in + i] = r[i * m + o * n + j];
                 }
-            } else {
-                gemm(grown(rb, n * n_out * din), Accum::Replace, r, n * n_out, wl);
-                std::mem::swap(&mut ra, &mut rb);
             }
         }
     }
 }
 
-/// `dst (m, b.ncols()) = [dst +] a (m, k) · b`, all row-major except `b` (any strides).
+/// `dst` (rows, cols) row-major = `src` (rows, cols) column-major.
 #[inline(always)]
-fn gemm(dst: &mut [f64], accum: Accum, a: &[f64], m: usize, b: MatRef<'_, f64>) {
-    let (k, ncols) = (b.nrows(), b.ncols());
-    matmul(
-        MatMut::from_row_major_slice_mut(dst, m, ncols),
-        accum,
-        MatRef::from_row_major_slice(a, m, k),
-        b,
-        1.0,
-        Par::Seq,
-    );
+fn transpose_into(dst: &mut [f64], src: &[f64], rows: usize, cols: usize) {
+    for (r, drow) in dst.chunks_exact_mut(cols).enumerate().take(rows) {
+        for (c, v) in drow.iter_mut().enumerate() {
+            *v = src[c * rows + r];
+        }
+    }
+}
+
+/// Single-layer Jacobian `jac[j, o, i] = σ'[o][j] W_0[o, i]`, σ' column-major (n, d).
+#[inline(always)]
+fn jacobian_from_w0(jac: &mut [f64], w0: &[f64], d1: &[f64], n: usize, n_in: usize, d: usize) {
+    for (jj, j) in jac.chunks_exact_mut(d * n_in).zip(0..n) {
+        for o in 0..d {
+            scale_into(&mut jj[o * n_in..(o + 1) * n_in], &w0[o * n_in..(o + 1) * n_in], d1[o * n + j]);
+        }
+    }
 }
 
 #[inline(always)]
-fn act_slice0(act: Activation, za: &mut [f64]) {
+fn act_slice0<const F: bool>(act: Activation, za: &mut [f64]) {
     // One loop per activation so that each is a straight-line vectorizable body.
     macro_rules! run {
         ($a:expr) => {
             for v in za.iter_mut() {
-                *v = $a.eval0(*v);
+                *v = $a.eval0::<F>(*v);
             }
         };
     }
@@ -883,11 +971,11 @@ fn act_slice0(act: Activation, za: &mut [f64]) {
 }
 
 #[inline(always)]
-fn act_slice1(act: Activation, za: &mut [f64], d1: &mut [f64]) {
+fn act_slice1<const F: bool>(act: Activation, za: &mut [f64], d1: &mut [f64]) {
     macro_rules! run {
         ($a:expr) => {
             for (v, g) in za.iter_mut().zip(d1.iter_mut()) {
-                (*v, *g) = $a.eval1(*v);
+                (*v, *g) = $a.eval1::<F>(*v);
             }
         };
     }
@@ -901,11 +989,11 @@ fn act_slice1(act: Activation, za: &mut [f64], d1: &mut [f64]) {
 }
 
 #[inline(always)]
-fn act_slice2(act: Activation, za: &mut [f64], d1: &mut [f64], d2: &mut [f64]) {
+fn act_slice2<const F: bool>(act: Activation, za: &mut [f64], d1: &mut [f64], d2: &mut [f64]) {
     macro_rules! run {
         ($a:expr) => {
             for ((v, g), h) in za.iter_mut().zip(d1.iter_mut()).zip(d2.iter_mut()) {
-                (*v, *g, *h) = $a.eval2(*v);
+                (*v, *g, *h) = $a.eval2::<F>(*v);
             }
         };
     }
@@ -942,56 +1030,67 @@ fn scale_into(dst: &mut [f64], a: &[f64], s: f64) {
     }
 }
 
-/// Dot product with 8 independent accumulators (strict IEEE order forbids LLVM from
-/// vectorizing a plain sum).
-#[inline(always)]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0f64; 8];
-    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ar, br) = (ac.remainder(), bc.remainder());
-    for (x, y) in ac.zip(bc) {
-        for i in 0..8 {
-            acc[i] += x[i] * y[i];
-        }
-    }
-    let mut tail = 0.0;
-    for (x, y) in ar.iter().zip(br) {
-        tail += x * y;
-    }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
-}
+/// Samples per register block of [`add_column_dots`]: 4 AVX2 accumulators, enough to hide
+/// the FMA latency at two loads per FMA.
+const DOT_BLOCK: usize = 64;
 
-/// Lower triangle of `h (n_in, n_in) += g diag(c) gᵀ` for one sample, `g` (n_in, d).
+/// One register block of [`add_column_dots`] starting at sample `j0` (a named function, as
+/// closures are not reliably inlined into the multiversioned callers).
 #[inline(always)]
-fn add_curvature(h: &mut [f64], g: &[f64], c: &[f64], row: &mut [f64], n_in: usize) {
-    let d = c.len();
-    for i1 in 0..n_in {
-        mul_into(row, &g[i1 * d..(i1 + 1) * d], c);
-        for i2 in 0..=i1 {
-            h[i1 * n_in + i2] += dot(row, &g[i2 * d..(i2 + 1) * d]);
-        }
-    }
-}
-
-/// `jac[j, o, i] = σ'[j, o] · g[j·stride + i·d + o]` (g: tangents of the last layer).
-#[inline(always)]
-fn extract_jacobian(
-    jac: &mut [f64],
+fn dots_block<const F: bool>(
+    t: &[f64],
+    ldt: usize,
     g: &[f64],
-    stride: usize,
-    d1: &[f64],
-    n: usize,
-    n_in: usize,
+    ldg: usize,
+    d: usize,
+    j0: usize,
+) -> [f64; DOT_BLOCK] {
+    let mut a = [0.0; DOT_BLOCK];
+    for k in 0..d {
+        let tk = &t[k * ldt + j0..][..DOT_BLOCK];
+        let gk = &g[k * ldg + j0..][..DOT_BLOCK];
+        for u in 0..DOT_BLOCK {
+            a[u] = vmath::fmadd::<F>(tk[u], gk[u], a[u]);
+        }
+    }
+    a
+}
+
+/// `acc[j] += Σ_k t[k·ldt + j] g[k·ldg + j]` for `j < acc.len()`: per-sample dot products
+/// over the columns of two column-major matrices, accumulated in registers per block of
+/// samples (the last block overlaps the previous one instead of a scalar tail).
+#[inline(always)]
+fn add_column_dots<const F: bool>(
+    acc: &mut [f64],
+    t: &[f64],
+    ldt: usize,
+    g: &[f64],
+    ldg: usize,
     d: usize,
 ) {
-    for j in 0..n {
-        let gj = &g[j * stride..j * stride + n_in * d];
-        let jj = &mut jac[j * d * n_in..(j + 1) * d * n_in];
-        for o in 0..d {
-            let s = d1[j * d + o];
-            for i in 0..n_in {
-                jj[o * n_in + i] = s * gj[i * d + o];
+    const B: usize = DOT_BLOCK;
+    let n = acc.len();
+        if n < B {
+        for (j, v) in acc.iter_mut().enumerate() {
+            for k in 0..d {
+                *v = vmath::fmadd::<F>(t[k * ldt + j], g[k * ldg + j], *v);
             }
+        }
+        return;
+    }
+    let mut j0 = 0;
+    while j0 + B <= n {
+        let a = dots_block::<F>(t, ldt, g, ldg, d, j0);
+        for (v, a) in acc[j0..j0 + B].iter_mut().zip(a) {
+            *v += a;
+        }
+        j0 += B;
+    }
+    if j0 < n {
+        let start = n - B;
+        let a = dots_block::<F>(t, ldt, g, ldg, d, start);
+        for (v, a) in acc[j0..].iter_mut().zip(&a[j0 - start..]) {
+            *v += a;
         }
     }
 }
@@ -1018,6 +1117,7 @@ fn check_len(what: &str, len: usize, n: usize, inner: &[usize]) -> Result<()> {
         )),
     }
 }
+
 
 impl BatchModel for Mlp {
     fn n_in(&self) -> usize {

@@ -34,21 +34,32 @@ const INV_FACT: [f64; 12] = [
     1.0 / 6_227_020_800.0,
 ];
 
+/// `a * b + c`, fused when `F` (only instantiated with `F = true` where FMA is available;
+/// otherwise `mul_add` would be a slow libm call).
+#[inline(always)]
+pub fn fmadd<const F: bool>(a: f64, b: f64, c: f64) -> f64 {
+    if F {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
 /// Returns (2^k, e^r - 1) with x = k ln2 + r, |r| <= ln2/2, x clamped to ±708.
 #[inline(always)]
-fn exp_reduce(x: f64) -> (f64, f64) {
+fn exp_reduce<const F: bool>(x: f64) -> (f64, f64) {
     let x = x.clamp(-EXP_CLAMP, EXP_CLAMP);
-    let t = x * LOG2E + ROUND_MAGIC;
+    let t = fmadd::<F>(x, LOG2E, ROUND_MAGIC);
     let k = t - ROUND_MAGIC;
-    let r = (x - k * LN2_HI) - k * LN2_LO;
+    let r = fmadd::<F>(-k, LN2_LO, fmadd::<F>(-k, LN2_HI, x));
     // Horner for r + r^2/2! + ... + r^13/13!; truncation < 1e-17 relative on |r| <= 0.347.
     let mut p = INV_FACT[11];
     let mut i = 11;
     while i > 0 {
         i -= 1;
-        p = p * r + INV_FACT[i];
+        p = fmadd::<F>(p, r, INV_FACT[i]);
     }
-    let em1 = r + r * r * p;
+    let em1 = fmadd::<F>(r * r, p, r);
     // t's low bits hold k + 2^51; move k + 1023 into the exponent field.
     let bits = t
         .to_bits()
@@ -60,24 +71,30 @@ fn exp_reduce(x: f64) -> (f64, f64) {
 
 /// e^x for x in [-708, 708]; outside, the value at the clamp (only used where it saturates).
 #[inline(always)]
-pub fn exp(x: f64) -> f64 {
-    let (s, em1) = exp_reduce(x);
-    s + s * em1
+pub fn exp<const F: bool>(x: f64) -> f64 {
+    let (s, em1) = exp_reduce::<F>(x);
+    fmadd::<F>(s, em1, s)
 }
 
 /// e^x - 1 with full relative accuracy near 0; x clamped to ±708.
 #[inline(always)]
-pub fn expm1(x: f64) -> f64 {
-    let (s, em1) = exp_reduce(x);
-    s * em1 + (s - 1.0)
+pub fn expm1<const F: bool>(x: f64) -> f64 {
+    let (s, em1) = exp_reduce::<F>(x);
+    fmadd::<F>(s, em1, s - 1.0)
 }
 
 /// ln(1 + w) for w in [0, 1] (the range softplus needs).
 #[inline(always)]
-pub fn log1p_unit(w: f64) -> f64 {
+pub fn log1p_unit<const F: bool>(w: f64) -> f64 {
     let u = 1.0 + w;
+    log1p_core::<F>(w, u, 1.0 / u)
+}
+
+/// ln(1 + w) given u = fl(1 + w) and 1/u.
+#[inline(always)]
+fn log1p_core<const F: bool>(w: f64, u: f64, inv_u: f64) -> f64 {
     // The rounding error of 1 + w, as a first-order correction (fdlibm's trick).
-    let c = (w - (u - 1.0)) / u;
+    let c = (w - (u - 1.0)) * inv_u;
     let big = u > std::f64::consts::SQRT_2;
     let m = if big { 0.5 * u } else { u };
     let k = if big { 1.0 } else { 0.0 };
@@ -89,32 +106,43 @@ pub fn log1p_unit(w: f64) -> f64 {
     let mut j = 11;
     while j > 0 {
         j -= 1;
-        q = q * s2 + 1.0 / (2 * j + 1) as f64;
+        q = fmadd::<F>(q, s2, 1.0 / (2 * j + 1) as f64);
     }
     let log1pf = 2.0 * s * q;
-    k * LN2_HI + (log1pf + (k * LN2_LO + c))
+    fmadd::<F>(k, LN2_HI, log1pf + fmadd::<F>(k, LN2_LO, c))
 }
 
 /// tanh(z), a few ulp everywhere (via expm1, so no cancellation near 0).
 #[inline(always)]
-pub fn tanh(z: f64) -> f64 {
-    let u = expm1(-2.0 * z.abs());
+pub fn tanh<const F: bool>(z: f64) -> f64 {
+    let u = expm1::<F>(-2.0 * z.abs());
     let t = -u / (2.0 + u);
     t.copysign(z)
 }
 
 /// Logistic sigmoid s = 1/(1+e^{-z}) and its complement 1 - s = e^{-z} s, both accurate.
 #[inline(always)]
-pub fn sigmoid_pair(z: f64) -> (f64, f64) {
-    let e = exp(-z);
+pub fn sigmoid_pair<const F: bool>(z: f64) -> (f64, f64) {
+    let e = exp::<F>(-z);
     let s = 1.0 / (1.0 + e);
     (s, e * s)
 }
 
 /// softplus(z) = ln(1 + e^z), computed as max(z, 0) + ln(1 + e^{-|z|}).
 #[inline(always)]
-pub fn softplus(z: f64) -> f64 {
-    z.max(0.0) + log1p_unit(exp(-z.abs()))
+pub fn softplus<const F: bool>(z: f64) -> f64 {
+    z.max(0.0) + log1p_unit::<F>(exp::<F>(-z.abs()))
+}
+
+/// softplus(z) with the sigmoid s(z) and 1 - s(z), sharing one exp and one division:
+/// with w = e^{-|z|}, 1/(1+w) is s(|z|) and also the rounding correction of ln(1+w).
+#[inline(always)]
+pub fn softplus_sigmoid<const F: bool>(z: f64) -> (f64, f64, f64) {
+    let w = exp::<F>(-z.abs());
+    let u = 1.0 + w;
+    let inv = 1.0 / u;
+    let (s, c) = if z > 0.0 { (inv, w * inv) } else { (w * inv, inv) };
+    (z.max(0.0) + log1p_core::<F>(w, u, inv), s, c)
 }
 
 #[cfg(test)]
@@ -147,10 +175,15 @@ mod tests {
 
     #[test]
     fn exp_expm1_match_libm() {
+        exp_expm1::<false>();
+        exp_expm1::<true>();
+    }
+
+    fn exp_expm1<const F: bool>() {
         let mut worst = (0.0f64, 0.0f64);
         for &x in grid().iter().filter(|x| x.abs() <= 700.0) {
-            worst.0 = worst.0.max(rel(exp(x), x.exp()));
-            worst.1 = worst.1.max(rel(expm1(x), x.exp_m1()));
+            worst.0 = worst.0.max(rel(exp::<F>(x), x.exp()));
+            worst.1 = worst.1.max(rel(expm1::<F>(x), x.exp_m1()));
         }
         assert!(worst.0 < 1e-15, "exp worst rel err {}", worst.0);
         assert!(worst.1 < 1e-15, "expm1 worst rel err {}", worst.1);
@@ -158,18 +191,23 @@ mod tests {
 
     #[test]
     fn log1p_tanh_sigmoid_softplus_match_libm() {
+        others::<false>();
+        others::<true>();
+    }
+
+    fn others<const F: bool>() {
         let mut w = 0.0f64;
         for i in 0..=20000 {
             let x = i as f64 / 20000.0;
-            w = w.max(rel(log1p_unit(x), x.ln_1p()));
+            w = w.max(rel(log1p_unit::<F>(x), x.ln_1p()));
             let tiny = 10f64.powf(-(i as f64) / 20000.0 * 300.0);
-            w = w.max(rel(log1p_unit(tiny), tiny.ln_1p()));
+            w = w.max(rel(log1p_unit::<F>(tiny), tiny.ln_1p()));
         }
         assert!(w < 1e-15, "log1p worst rel err {w}");
         let (mut wt, mut ws, mut wc, mut wp) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         for &z in grid().iter().filter(|z| z.abs() <= 700.0) {
-            wt = wt.max(rel(tanh(z), z.tanh()));
-            let (s, c) = sigmoid_pair(z);
+            wt = wt.max(rel(tanh::<F>(z), z.tanh()));
+            let (s, c) = sigmoid_pair::<F>(z);
             ws = ws.max(rel(s, 1.0 / (1.0 + (-z).exp())));
             wc = wc.max(rel(c, 1.0 / (1.0 + z.exp())));
             let sp = if z > 0.0 {
@@ -177,7 +215,11 @@ mod tests {
             } else {
                 z.exp().ln_1p()
             };
-            wp = wp.max(rel(softplus(z), sp));
+            wp = wp.max(rel(softplus::<F>(z), sp));
+            let (v, s2, c2) = softplus_sigmoid::<F>(z);
+            wp = wp.max(rel(v, sp));
+            ws = ws.max(rel(s2, 1.0 / (1.0 + (-z).exp())));
+            wc = wc.max(rel(c2, 1.0 / (1.0 + z.exp())));
         }
         assert!(wt < 1e-15, "tanh worst rel err {wt}");
         assert!(ws < 1e-15, "sigmoid worst rel err {ws}");
@@ -187,12 +229,17 @@ mod tests {
 
     #[test]
     fn saturation_is_finite() {
+        saturation::<false>();
+        saturation::<true>();
+    }
+
+    fn saturation<const F: bool>() {
         for z in [-1e300, -800.0, -710.0, 710.0, 800.0, 1e300] {
-            assert!(tanh(z).abs() == 1.0);
-            let (s, c) = sigmoid_pair(z);
+            assert!(tanh::<F>(z).abs() == 1.0);
+            let (s, c) = sigmoid_pair::<F>(z);
             assert!(s.is_finite() && c.is_finite() && (s + c - 1.0).abs() < 1e-15);
-            assert!(softplus(z).is_finite());
+            assert!(softplus::<F>(z).is_finite());
         }
-        assert_eq!(softplus(1e300), 1e300);
+        assert_eq!(softplus::<F>(1e300), 1e300);
     }
 }
