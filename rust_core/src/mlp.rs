@@ -62,7 +62,6 @@ pub enum Activation {
     Silu,
 }
 
-
 impl Activation {
     /// All activations, in declaration order.
     pub const ALL: [Activation; 5] = [
@@ -568,8 +567,7 @@ impl Mlp {
                 x: &x[start * n_in..end * n_in],
                 n: m,
                 lambda: lambda.map(|l| &l[start * n_out..end * n_out]),
-                y: y.as_deref_mut()
-                    .map(|v| &mut v[start * n_out..end * n_out]),
+                y: y.as_deref_mut().map(|v| &mut v[start * n_out..end * n_out]),
                 jac: jac
                     .as_deref_mut()
                     .map(|v| &mut v[start * n_out * n_in..end * n_out * n_in]),
@@ -615,13 +613,13 @@ impl Mlp {
                 return;
             }
         }
-        self.eval_chunk_impl::<NATIVE_FMA>(ws, c);
+        self.eval_chunk_impl::<NATIVE_FMA, 4>(ws, c);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn eval_chunk_avx2(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
-        self.eval_chunk_impl::<true>(ws, c);
+        self.eval_chunk_impl::<true, 4>(ws, c);
         // faer's AVX-512 GEMM kernels return with dirty upper register halves; without this,
         // every legacy-SSE instruction of the caller (libm, most of the binary) pays a
         // transition penalty (measured: libm tanh 18 ns -> 226 ns).
@@ -632,14 +630,15 @@ impl Mlp {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
     fn eval_chunk_avx512(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
-        self.eval_chunk_impl::<true>(ws, c);
+        self.eval_chunk_impl::<true, 8>(ws, c);
         std::arch::x86_64::_mm256_zeroupper();
     }
 
     /// One chunk, all requested outputs. Inlined into the multiversioned callers so that the
-    /// elementwise loops are vectorized for the dispatched target; `F`: use fused mul-add.
+    /// elementwise loops are vectorized for the dispatched target; `F`: use fused mul-add;
+    /// `W`: samples per register block of the fused tangent pass (the SIMD width).
     #[inline(always)]
-    fn eval_chunk_impl<const F: bool>(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
+    fn eval_chunk_impl<const F: bool, const W: usize>(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
         let Chunk {
             x,
             n,
@@ -651,6 +650,9 @@ impl Mlp {
         if n == 0 {
             return;
         }
+        // Internal arrays have ld >= n rows so that every column is whole SIMD blocks; the
+        // padding rows hold finite junk that never reaches an output.
+        let ld = n.next_multiple_of(LANES);
         let nl = self.n_layers();
         let n_out = self.n_out();
         let want_hess = hess.is_some() && self.curved.is_some();
@@ -661,42 +663,49 @@ impl Mlp {
         for l in 0..nl {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
             let (prev, cur) = ws.act.split_at_mut(l);
-            let lhs = match prev.last() {
-                Some(a) => MatRef::from_column_major_slice(&a[..n * din], n, din),
-                None => MatRef::from_row_major_slice(x, n, din),
-            };
-            let za = grown(&mut cur[0], n * dout);
-            for (col, &b) in za.chunks_exact_mut(n).zip(&self.biases[l]) {
+            let za = grown(&mut cur[0], ld * dout);
+            for (col, &b) in za.chunks_exact_mut(ld).zip(&self.biases[l]) {
                 col.fill(b);
             }
-            matmul(
-                MatMut::from_column_major_slice_mut(za, n, dout),
-                Accum::Add,
-                lhs,
-                MatRef::from_row_major_slice(&self.weights[l], dout, din).transpose(),
-                1.0,
-                Par::Seq,
-            );
+            let w = MatRef::from_row_major_slice(&self.weights[l], dout, din).transpose();
+            match prev.last() {
+                Some(a) => matmul(
+                    MatMut::from_column_major_slice_mut(za, ld, dout),
+                    Accum::Add,
+                    MatRef::from_column_major_slice(&a[..ld * din], ld, din),
+                    w,
+                    1.0,
+                    Par::Seq,
+                ),
+                None => matmul(
+                    MatMut::from_column_major_slice_with_stride_mut(za, n, dout, ld),
+                    Accum::Add,
+                    MatRef::from_row_major_slice(x, n, din),
+                    w,
+                    1.0,
+                    Par::Seq,
+                ),
+            }
             let act = self.activations[l];
             if want_hess && act.has_curvature() {
-                let d1 = grown(&mut ws.d1[l], n * dout);
-                let d2 = grown(&mut ws.d2[l], n * dout);
+                let d1 = grown(&mut ws.d1[l], ld * dout);
+                let d2 = grown(&mut ws.d2[l], ld * dout);
                 act_slice2::<F>(act, za, d1, d2);
             } else if want_d1 {
-                act_slice1::<F>(act, za, grown(&mut ws.d1[l], n * dout));
+                act_slice1::<F>(act, za, grown(&mut ws.d1[l], ld * dout));
             } else {
                 act_slice0::<F>(act, za);
             }
         }
         if let Some(y) = y {
-            transpose_into(y, &ws.act[nl - 1][..n * n_out], n, n_out);
+            rm_from_cm(y, &ws.act[nl - 1][..ld * n_out], n, n_out, ld);
         }
 
         match (hess, lambda, self.curved) {
             (Some(hess), Some(lambda), Some((first, last))) => {
-                self.backward_adjoints(ws, n, lambda, first);
+                self.backward_adjoints(ws, n, ld, lambda, first);
                 let end = if jac.is_some() { nl - 1 } else { last };
-                self.forward_tangents::<F>(ws, n, end, Some(hess), jac);
+                self.forward_tangents::<F, W>(ws, n, ld, end, Some(hess), jac);
             }
             (hess, _, _) => {
                 // Without curvature the map is piecewise affine: zero Hessian.
@@ -704,7 +713,7 @@ impl Mlp {
                     hess.fill(0.0);
                 }
                 if let Some(jac) = jac {
-                    self.jacobian_only::<F>(ws, n, jac);
+                    self.jacobian_only::<F, W>(ws, n, ld, jac);
                 }
             }
         }
@@ -712,34 +721,47 @@ impl Mlp {
 
     /// Jacobian by whichever mode needs fewer flops.
     #[inline(always)]
-    fn jacobian_only<const F: bool>(&self, ws: &mut MlpWorkspace, n: usize, jac: &mut [f64]) {
+    fn jacobian_only<const F: bool, const W: usize>(
+        &self,
+        ws: &mut MlpWorkspace,
+        n: usize,
+        ld: usize,
+        jac: &mut [f64],
+    ) {
         let (n_in, n_out) = (self.n_in(), self.n_out());
         let d = &self.dims;
         let fwd: usize = d[1..].windows(2).map(|w| w[0] * w[1]).sum();
         let rev: usize = d[..d.len() - 1].windows(2).map(|w| w[0] * w[1]).sum();
         if n_out * rev < n_in * fwd {
-            self.reverse_jacobian(ws, n, jac);
+            self.reverse_jacobian(ws, n, ld, jac);
         } else {
-            self.forward_tangents::<F>(ws, n, self.n_layers() - 1, None, Some(jac));
+            self.forward_tangents::<F, W>(ws, n, ld, self.n_layers() - 1, None, Some(jac));
         }
     }
 
     /// Reverse sweep of the vectors δ_l = ∂(λ·y)/∂a_{l+1} down to layer `first`, leaving the
     /// curvature weights δ_l ⊙ σ''(z_l) in `ws.adj[l]` for the layers with curvature.
     #[inline(always)]
-    fn backward_adjoints(&self, ws: &mut MlpWorkspace, n: usize, lambda: &[f64], first: usize) {
+    fn backward_adjoints(
+        &self,
+        ws: &mut MlpWorkspace,
+        n: usize,
+        ld: usize,
+        lambda: &[f64],
+        first: usize,
+    ) {
         let nl = self.n_layers();
         let n_out = self.n_out();
-        transpose_into(grown(&mut ws.adj[nl - 1], n * n_out), lambda, n_out, n);
+        cm_from_rm(grown(&mut ws.adj[nl - 1], ld * n_out), lambda, n, n_out, ld);
         for l in (first + 1..nl).rev() {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
             let (lower, upper) = ws.adj.split_at_mut(l);
-            let zeta = grown(&mut ws.zeta, n * dout);
-            mul_into(zeta, &upper[0][..n * dout], &ws.d1[l][..n * dout]);
+            let zeta = grown(&mut ws.zeta, ld * dout);
+            mul_into(zeta, &upper[0][..ld * dout], &ws.d1[l][..ld * dout]);
             matmul(
-                MatMut::from_column_major_slice_mut(grown(&mut lower[l - 1], n * din), n, din),
+                MatMut::from_column_major_slice_mut(grown(&mut lower[l - 1], ld * din), ld, din),
                 Accum::Replace,
-                MatRef::from_column_major_slice(zeta, n, dout),
+                MatRef::from_column_major_slice(zeta, ld, dout),
                 MatRef::from_row_major_slice(&self.weights[l], dout, din),
                 1.0,
                 Par::Seq,
@@ -747,7 +769,7 @@ impl Mlp {
         }
         for l in first..nl {
             if self.activations[l].has_curvature() {
-                let len = n * self.dims[l + 1];
+                let len = ld * self.dims[l + 1];
                 mul_assign(&mut ws.adj[l][..len], &ws.d2[l][..len]);
             }
         }
@@ -757,10 +779,11 @@ impl Mlp {
     /// curvature terms of the layers with curvature to `hess`, and extracts `jac` when `end`
     /// is the last layer.
     #[inline(always)]
-    fn forward_tangents<const F: bool>(
+    fn forward_tangents<const F: bool, const W: usize>(
         &self,
         ws: &mut MlpWorkspace,
         n: usize,
+        ld: usize,
         end: usize,
         hess: Option<&mut [f64]>,
         mut jac: Option<&mut [f64]>,
@@ -775,10 +798,10 @@ impl Mlp {
         } = ws;
         let n_in = self.n_in();
         let nl = self.n_layers();
-        let nn = n_in * n;
+        let nn = n_in * ld;
         let np = n_in * (n_in + 1) / 2;
         let mut hacc = hess.is_some().then(|| {
-            let h = grown(hacc, n * np);
+            let h = grown(hacc, ld * np);
             h.fill(0.0);
             h
         });
@@ -788,13 +811,13 @@ impl Mlp {
         for l in 0..=end {
             let d = self.dims[l + 1];
             let curved = self.activations[l].has_curvature();
-            let d1l = &d1[l][..n * d];
+            let d1l = &d1[l][..ld * d];
             if l == 0 {
                 if let (Some(h), true) = (hacc.as_deref_mut(), curved) {
                     matmul(
-                        MatMut::from_column_major_slice_mut(h, n, np),
+                        MatMut::from_column_major_slice_mut(h, ld, np),
                         Accum::Add,
-                        MatRef::from_column_major_slice(&adj[0][..n * d], n, d),
+                        MatRef::from_column_major_slice(&adj[0][..ld * d], ld, d),
                         MatRef::from_row_major_slice(&self.p0, d, np),
                         1.0,
                         Par::Seq,
@@ -802,33 +825,52 @@ impl Mlp {
                 }
                 if l == nl - 1 {
                     if let Some(jac) = jac.as_deref_mut() {
-                        jacobian_from_w0(jac, w0, d1l, n, n_in, d);
+                        jacobian_from_w0(jac, w0, d1l, n, ld, n_in, d);
                     }
                 }
             } else {
-                let g = &tan[cur][..nn * d];
-                if let (Some(h), true) = (hacc.as_deref_mut(), curved) {
-                    let c = &adj[l][..n * d];
-                    let t = grown(tmp, n * d);
-                    for i1 in 0..n_in {
-                        for k in 0..d {
-                            let (ck, gk) = (&c[k * n..(k + 1) * n], &g[k * nn + i1 * n..][..n]);
-                            mul_into(&mut t[k * n..(k + 1) * n], ck, gk);
-                        }
-                        for i2 in 0..=i1 {
-                            let acc = &mut h[pair(i1, i2) * n..][..n];
-                            add_column_dots::<F>(acc, t, n, &g[i2 * n..], nn, d);
+                let scale = l != end;
+                if n_in <= MAX_FUSED_IN {
+                    // One pass over ∇z_l: curvature terms and the σ' scaling for the next GEMM.
+                    let g = &mut tan[cur][..nn * d];
+                    let with_h = curved && hacc.is_some();
+                    let c = if with_h { &adj[l][..ld * d] } else { &[][..] };
+                    let p = TangentPass {
+                        g,
+                        ld,
+                        d,
+                        c,
+                        d1: if scale { d1l } else { &[][..] },
+                        acc: hacc.as_deref_mut().filter(|_| with_h),
+                    };
+                    tangent_pass_dispatch::<F, W>(p, n_in);
+                } else {
+                    let g = &tan[cur][..nn * d];
+                    if let (Some(h), true) = (hacc.as_deref_mut(), curved) {
+                        let c = &adj[l][..ld * d];
+                        let t = grown(tmp, ld * d);
+                        for i1 in 0..n_in {
+                            for k in 0..d {
+                                let ck = &c[k * ld..(k + 1) * ld];
+                                let gk = &g[k * nn + i1 * ld..][..ld];
+                                mul_into(&mut t[k * ld..(k + 1) * ld], ck, gk);
+                            }
+                            for i2 in 0..=i1 {
+                                let acc = &mut h[pair(i1, i2) * ld..][..ld];
+                                add_column_dots::<F>(acc, t, ld, &g[i2 * ld..], nn, d);
+                            }
                         }
                     }
                 }
+                let g = &tan[cur][..nn * d];
                 if l == nl - 1 {
                     if let Some(jac) = jac.as_deref_mut() {
                         // jac[j, o, i] = σ'(z_{L-1})[j, o] ∇z_{L-1}[o][i, j].
                         for (jj, j) in jac.chunks_exact_mut(d * n_in).zip(0..n) {
                             for o in 0..d {
-                                let s = d1l[o * n + j];
+                                let s = d1l[o * ld + j];
                                 for i in 0..n_in {
-                                    jj[o * n_in + i] = s * g[o * nn + i * n + j];
+                                    jj[o * n_in + i] = s * g[o * nn + i * ld + j];
                                 }
                             }
                         }
@@ -842,14 +884,16 @@ impl Mlp {
             let [t0, t1] = tan;
             let (src, dst) = if cur == 0 { (t0, t1) } else { (t1, t0) };
             let s = grown(src, nn * d);
-            for k in 0..d {
-                let dk = &d1l[k * n..(k + 1) * n];
-                for i in 0..n_in {
-                    let sk = &mut s[k * nn + i * n..][..n];
-                    if l == 0 {
-                        scale_into(sk, dk, w0[k * n_in + i]);
-                    } else {
-                        mul_assign(sk, dk);
+            if l == 0 || n_in > MAX_FUSED_IN {
+                for k in 0..d {
+                    let dk = &d1l[k * ld..(k + 1) * ld];
+                    for i in 0..n_in {
+                        let sk = &mut s[k * nn + i * ld..][..ld];
+                        if l == 0 {
+                            scale_into(sk, dk, w0[k * n_in + i]);
+                        } else {
+                            mul_assign(sk, dk);
+                        }
                     }
                 }
             }
@@ -868,7 +912,7 @@ impl Mlp {
             for (hj, j) in hess.chunks_exact_mut(n_in * n_in).zip(0..n) {
                 for i1 in 0..n_in {
                     for i2 in 0..=i1 {
-                        let v = h[pair(i1, i2) * n + j];
+                        let v = h[pair(i1, i2) * ld + j];
                         hj[i1 * n_in + i2] = v;
                         hj[i2 * n_in + i1] = v;
                     }
@@ -879,16 +923,16 @@ impl Mlp {
 
     /// Reverse-mode Jacobian: adjoints stacked as (n_out·n, d) column-major, row o·n + j.
     #[inline(always)]
-    fn reverse_jacobian(&self, ws: &mut MlpWorkspace, n: usize, jac: &mut [f64]) {
+    fn reverse_jacobian(&self, ws: &mut MlpWorkspace, n: usize, ld: usize, jac: &mut [f64]) {
         let nl = self.n_layers();
         let (n_in, n_out) = (self.n_in(), self.n_out());
         let last = nl - 1;
-        let d1last = &ws.d1[last][..n * n_out];
+        let d1last = &ws.d1[last][..ld * n_out];
         if nl == 1 {
-            jacobian_from_w0(jac, &self.weights[0], d1last, n, n_in, n_out);
+            jacobian_from_w0(jac, &self.weights[0], d1last, n, ld, n_in, n_out);
             return;
         }
-        let m = n_out * n;
+        let m = n_out * ld;
         let dl = self.dims[last];
         let w = &self.weights[last];
         let [ra, rb] = &mut ws.tan;
@@ -897,16 +941,20 @@ impl Mlp {
         let r = grown(ra, m * dl);
         for k in 0..dl {
             for o in 0..n_out {
-                scale_into(&mut r[k * m + o * n..][..n], &d1last[o * n..(o + 1) * n], w[o * dl + k]);
+                scale_into(
+                    &mut r[k * m + o * ld..][..ld],
+                    &d1last[o * ld..(o + 1) * ld],
+                    w[o * dl + k],
+                );
             }
         }
         for l in (0..last).rev() {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
             let r = &mut ra[..m * dout];
-            let d1l = &ws.d1[l][..n * dout];
+            let d1l = &ws.d1[l][..ld * dout];
             for k in 0..dout {
                 for o in 0..n_out {
-                    mul_assign(&mut r[k * m + o * n..][..n], &d1l[k * n..(k + 1) * n]);
+                    mul_assign(&mut r[k * m + o * ld..][..ld], &d1l[k * ld..(k + 1) * ld]);
                 }
             }
             matmul(
@@ -919,34 +967,57 @@ impl Mlp {
             );
             std::mem::swap(&mut ra, &mut rb);
         }
-        // ra: (n_out·n, n_in) column-major.
+        // ra: (n_out·ld, n_in) column-major.
         let r = &ra[..m * n_in];
         for (jj, j) in jac.chunks_exact_mut(n_out * n_in).zip(0..n) {
             for o in 0..n_out {
                 for i in 0..n_in {
-                    jj[o * n_in + i] = r[i * m + o * n + j];
+                    jj[o * n_in + i] = r[i * m + o * ld + j];
                 }
             }
         }
     }
 }
 
-/// `dst` (rows, cols) row-major = `src` (rows, cols) column-major.
+/// `dst` (rows, cols) row-major = the first `rows` rows of `src` (ld, cols) column-major.
 #[inline(always)]
-fn transpose_into(dst: &mut [f64], src: &[f64], rows: usize, cols: usize) {
+fn rm_from_cm(dst: &mut [f64], src: &[f64], rows: usize, cols: usize, ld: usize) {
     for (r, drow) in dst.chunks_exact_mut(cols).enumerate().take(rows) {
         for (c, v) in drow.iter_mut().enumerate() {
-            *v = src[c * rows + r];
+            *v = src[c * ld + r];
         }
     }
 }
 
-/// Single-layer Jacobian `jac[j, o, i] = σ'[o][j] W_0[o, i]`, σ' column-major (n, d).
+/// `dst` (ld, cols) column-major = `src` (rows, cols) row-major, zero-padded to ld rows.
 #[inline(always)]
-fn jacobian_from_w0(jac: &mut [f64], w0: &[f64], d1: &[f64], n: usize, n_in: usize, d: usize) {
+fn cm_from_rm(dst: &mut [f64], src: &[f64], rows: usize, cols: usize, ld: usize) {
+    for (c, dcol) in dst.chunks_exact_mut(ld).enumerate().take(cols) {
+        for (r, v) in dcol.iter_mut().enumerate() {
+            *v = if r < rows { src[r * cols + c] } else { 0.0 };
+        }
+    }
+}
+
+/// Single-layer Jacobian `jac[j, o, i] = σ'[o][j] W_0[o, i]`, σ' column-major (ld, d).
+#[inline(always)]
+fn jacobian_from_w0(
+    jac: &mut [f64],
+    w0: &[f64],
+    d1: &[f64],
+    n: usize,
+    ld: usize,
+    n_in: usize,
+    d: usize,
+) {
     for (jj, j) in jac.chunks_exact_mut(d * n_in).zip(0..n) {
         for o in 0..d {
-            scale_into(&mut jj[o * n_in..(o + 1) * n_in], &w0[o * n_in..(o + 1) * n_in], d1[o * n + j]);
+            let s = d1[o * ld + j];
+            scale_into(
+                &mut jj[o * n_in..(o + 1) * n_in],
+                &w0[o * n_in..(o + 1) * n_in],
+                s,
+            );
         }
     }
 }
@@ -1009,24 +1080,145 @@ fn act_slice2<const F: bool>(act: Activation, za: &mut [f64], d1: &mut [f64], d2
     }
 }
 
+/// SIMD block of the elementwise loops and padding unit of the internal leading dimension.
+/// Explicit fixed-size blocks vectorize without a scalar tail (LLVM's own vectorization of
+/// a length-155 loop leaves up to 31 scalar iterations).
+const LANES: usize = 8;
+
 #[inline(always)]
 fn mul_into(dst: &mut [f64], a: &[f64], b: &[f64]) {
-    for ((d, &a), &b) in dst.iter_mut().zip(a).zip(b) {
+    let mut d = dst.chunks_exact_mut(LANES);
+    let (mut ac, mut bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    for ((d, a), b) in (&mut d).zip(&mut ac).zip(&mut bc) {
+        for u in 0..LANES {
+            d[u] = a[u] * b[u];
+        }
+    }
+    let (d, a, b) = (d.into_remainder(), ac.remainder(), bc.remainder());
+    for ((d, &a), &b) in d.iter_mut().zip(a).zip(b) {
         *d = a * b;
     }
 }
 
 #[inline(always)]
 fn mul_assign(dst: &mut [f64], a: &[f64]) {
-    for (d, &a) in dst.iter_mut().zip(a) {
+    let mut d = dst.chunks_exact_mut(LANES);
+    let mut ac = a.chunks_exact(LANES);
+    for (d, a) in (&mut d).zip(&mut ac) {
+        for u in 0..LANES {
+            d[u] *= a[u];
+        }
+    }
+    for (d, &a) in d.into_remainder().iter_mut().zip(ac.remainder()) {
         *d *= a;
     }
 }
 
 #[inline(always)]
 fn scale_into(dst: &mut [f64], a: &[f64], s: f64) {
-    for (d, &a) in dst.iter_mut().zip(a) {
+    let mut d = dst.chunks_exact_mut(LANES);
+    let mut ac = a.chunks_exact(LANES);
+    for (d, a) in (&mut d).zip(&mut ac) {
+        for u in 0..LANES {
+            d[u] = a[u] * s;
+        }
+    }
+    for (d, &a) in d.into_remainder().iter_mut().zip(ac.remainder()) {
         *d = a * s;
+    }
+}
+
+/// Largest input dimension with a register-blocked [`tangent_pass`]; above it, separate
+/// passes ([`add_column_dots`]).
+const MAX_FUSED_IN: usize = 8;
+
+/// Operands of [`tangent_pass`] for one layer l >= 1.
+struct TangentPass<'a> {
+    /// ∇z_l, (N·ld, d) column-major, row i·ld + j; scaled in place by σ' if `d1` is given.
+    g: &'a mut [f64],
+    ld: usize,
+    d: usize,
+    /// Curvature weights (ld, d), used when `acc` is given.
+    c: &'a [f64],
+    /// σ'(z_l) (ld, d), or empty for no scaling.
+    d1: &'a [f64],
+    /// Packed Hessian lower triangles (ld, N(N+1)/2), or `None`.
+    acc: Option<&'a mut [f64]>,
+}
+
+#[inline(always)]
+fn tangent_pass_dispatch<const F: bool, const W: usize>(p: TangentPass<'_>, n_in: usize) {
+    match n_in {
+        1 => tangent_pass::<F, W, 1>(p),
+        2 => tangent_pass::<F, W, 2>(p),
+        3 => tangent_pass::<F, W, 3>(p),
+        4 => tangent_pass::<F, W, 4>(p),
+        5 => tangent_pass::<F, W, 5>(p),
+        6 => tangent_pass::<F, W, 6>(p),
+        7 => tangent_pass::<F, W, 7>(p),
+        _ => tangent_pass::<F, W, 8>(p),
+    }
+}
+
+/// For blocks of W samples (outer) and columns k (inner): `acc[(i1,i2)] += Σ_k c_k g_{i1,k}
+/// g_{i2,k}` with the N(N+1)/2 accumulators in registers, and `g ← g ⊙ σ'` in the same pass,
+/// so that the (L2-resident) tangents are read and written once.
+#[inline(always)]
+fn tangent_pass<const F: bool, const W: usize, const N: usize>(p: TangentPass<'_>) {
+    let TangentPass {
+        g,
+        ld,
+        d,
+        c,
+        d1,
+        mut acc,
+    } = p;
+    let nn = N * ld;
+    let curv = acc.is_some();
+    let scale = !d1.is_empty();
+    let mut jb = 0;
+    while jb + W <= ld {
+        let mut a = [[[0.0f64; W]; N]; N];
+        for k in 0..d {
+            let mut gi = [[0.0f64; W]; N];
+            for (i, gv) in gi.iter_mut().enumerate() {
+                gv.copy_from_slice(&g[k * nn + i * ld + jb..][..W]);
+            }
+            if curv {
+                let ck = &c[k * ld + jb..][..W];
+                for i1 in 0..N {
+                    let mut t = [0.0f64; W];
+                    for u in 0..W {
+                        t[u] = ck[u] * gi[i1][u];
+                    }
+                    for i2 in 0..=i1 {
+                        for u in 0..W {
+                            a[i1][i2][u] = vmath::fmadd::<F>(t[u], gi[i2][u], a[i1][i2][u]);
+                        }
+                    }
+                }
+            }
+            if scale {
+                let dk = &d1[k * ld + jb..][..W];
+                for (i, gv) in gi.iter().enumerate() {
+                    let dst = &mut g[k * nn + i * ld + jb..][..W];
+                    for u in 0..W {
+                        dst[u] = gv[u] * dk[u];
+                    }
+                }
+            }
+        }
+        if let Some(acc) = acc.as_deref_mut() {
+            for i1 in 0..N {
+                for i2 in 0..=i1 {
+                    let dst = &mut acc[pair(i1, i2) * ld + jb..][..W];
+                    for u in 0..W {
+                        dst[u] += a[i1][i2][u];
+                    }
+                }
+            }
+        }
+        jb += W;
     }
 }
 
@@ -1070,7 +1262,7 @@ fn add_column_dots<const F: bool>(
 ) {
     const B: usize = DOT_BLOCK;
     let n = acc.len();
-        if n < B {
+    if n < B {
         for (j, v) in acc.iter_mut().enumerate() {
             for k in 0..d {
                 *v = vmath::fmadd::<F>(t[k * ldt + j], g[k * ldg + j], *v);
@@ -1117,7 +1309,6 @@ fn check_len(what: &str, len: usize, n: usize, inner: &[usize]) -> Result<()> {
         )),
     }
 }
-
 
 impl BatchModel for Mlp {
     fn n_in(&self) -> usize {

@@ -141,7 +141,11 @@ pub fn softplus_sigmoid<const F: bool>(z: f64) -> (f64, f64, f64) {
     let w = exp::<F>(-z.abs());
     let u = 1.0 + w;
     let inv = 1.0 / u;
-    let (s, c) = if z > 0.0 { (inv, w * inv) } else { (w * inv, inv) };
+    let (s, c) = if z > 0.0 {
+        (inv, w * inv)
+    } else {
+        (w * inv, inv)
+    };
     (z.max(0.0) + log1p_core::<F>(w, u, inv), s, c)
 }
 
