@@ -277,6 +277,14 @@ pub struct Mlp {
     /// the first layer's tangents are the same for every sample, so its Hessian term is
     /// one GEMM of the curvature weights with `p0`.
     p0: Vec<f64>,
+    /// `m1[k, m·n_in + i] = W_0[k,i] W_1[m,k]`, row-major (d_1, d_2·n_in), when small enough:
+    /// then ∇z_1 = σ'(z_0) · m1 is one wide GEMM whose output is already in the stacked
+    /// tangent layout (no scaled copy of W_0 per sample). Empty if not used.
+    m1: Vec<f64>,
+    /// With an Identity output layer, `mrev[k, m·n_out + o] = W_{L-1}[o,k] W_{L-2}[k,m]`,
+    /// row-major (d_{L-1}, d_{L-2}·n_out): the same trick for the reverse-mode Jacobian.
+    /// Empty if not used.
+    mrev: Vec<f64>,
     /// First and last layer with curvature, if any.
     curved: Option<(usize, usize)>,
     /// Workspaces of the [`BatchModel`] methods (which take `&self`).
@@ -291,6 +299,8 @@ impl Clone for Mlp {
             biases: self.biases.clone(),
             activations: self.activations.clone(),
             p0: self.p0.clone(),
+            m1: self.m1.clone(),
+            mrev: self.mrev.clone(),
             curved: self.curved,
             pool: Mutex::new(Vec::new()),
         }
@@ -300,6 +310,9 @@ impl Clone for Mlp {
 /// Rows of the stacked tangent matrices per batch chunk: keeps the working set in L2 and
 /// bounds memory for large batches. The 155-sample OCP batches fit in one chunk.
 const CHUNK_ROWS: usize = 1024;
+
+/// Largest precomputed first-layer product [`Mlp`]`::m1` (8 MB).
+const MAX_M1_LEN: usize = 1 << 20;
 
 /// Whether `f64::mul_add` is a native instruction in the portable build.
 const NATIVE_FMA: bool = cfg!(any(target_arch = "aarch64", target_feature = "fma"));
@@ -393,6 +406,35 @@ impl Mlp {
                 }
             }
         }
+        let mut m1 = Vec::new();
+        if n_layers >= 2 && n_in.saturating_mul(d1).saturating_mul(dims[2]) <= MAX_M1_LEN {
+            let d2 = dims[2];
+            m1 = vec![0.0; d1 * d2 * n_in];
+            for k in 0..d1 {
+                for m in 0..d2 {
+                    let w1 = weights[1][m * d1 + k];
+                    for i in 0..n_in {
+                        m1[k * d2 * n_in + m * n_in + i] = weights[0][k * n_in + i] * w1;
+                    }
+                }
+            }
+        }
+        let mut mrev = Vec::new();
+        let n_out = dims[n_layers];
+        if n_layers >= 2 && activations[n_layers - 1] == Activation::Identity {
+            let (dl, dm) = (dims[n_layers - 1], dims[n_layers - 2]);
+            if n_out.saturating_mul(dl).saturating_mul(dm) <= MAX_M1_LEN {
+                let (wl, wm) = (&weights[n_layers - 1], &weights[n_layers - 2]);
+                mrev = vec![0.0; dl * dm * n_out];
+                for k in 0..dl {
+                    for m in 0..dm {
+                        for o in 0..n_out {
+                            mrev[k * dm * n_out + m * n_out + o] = wl[o * dl + k] * wm[k * dm + m];
+                        }
+                    }
+                }
+            }
+        }
         let first = activations.iter().position(|a| a.has_curvature());
         let last = activations.iter().rposition(|a| a.has_curvature());
         Ok(Mlp {
@@ -401,6 +443,8 @@ impl Mlp {
             biases,
             activations,
             p0,
+            m1,
+            mrev,
             curved: first.zip(last),
             pool: Mutex::new(Vec::new()),
         })
@@ -883,6 +927,19 @@ impl Mlp {
             // S_l = ∇z_l ⊙ σ'(z_l) (broadcast over directions), then ∇z_{l+1} = S_l W_{l+1}ᵀ.
             let [t0, t1] = tan;
             let (src, dst) = if cur == 0 { (t0, t1) } else { (t1, t0) };
+            let dn = self.dims[l + 2];
+            if l == 0 && !self.m1.is_empty() {
+                matmul(
+                    MatMut::from_column_major_slice_mut(grown(dst, nn * dn), ld, dn * n_in),
+                    Accum::Replace,
+                    MatRef::from_column_major_slice(d1l, ld, d),
+                    MatRef::from_row_major_slice(&self.m1, d, dn * n_in),
+                    1.0,
+                    Par::Seq,
+                );
+                cur = 1 - cur;
+                continue;
+            }
             let s = grown(src, nn * d);
             if l == 0 || n_in > MAX_FUSED_IN {
                 for k in 0..d {
@@ -897,7 +954,6 @@ impl Mlp {
                     }
                 }
             }
-            let dn = self.dims[l + 2];
             matmul(
                 MatMut::from_column_major_slice_mut(grown(dst, nn * dn), nn, dn),
                 Accum::Replace,
@@ -933,22 +989,35 @@ impl Mlp {
             return;
         }
         let m = n_out * ld;
-        let dl = self.dims[last];
-        let w = &self.weights[last];
         let [ra, rb] = &mut ws.tan;
         let (mut ra, mut rb) = (ra, rb);
-        // R[k][o, j] = σ'(z_{L-1})[j, o] W_{L-1}[o, k], the adjoints of a_{L-1}.
-        let r = grown(ra, m * dl);
-        for k in 0..dl {
-            for o in 0..n_out {
-                scale_into(
-                    &mut r[k * m + o * ld..][..ld],
-                    &d1last[o * ld..(o + 1) * ld],
-                    w[o * dl + k],
-                );
+        // ra: adjoints of a_top, (n_out·ld, d_top) column-major, row o·ld + j.
+        let top = if self.mrev.is_empty() {
+            // R[k][o, j] = σ'(z_{L-1})[j, o] W_{L-1}[o, k].
+            let dl = self.dims[last];
+            let w = &self.weights[last];
+            let r = grown(ra, m * dl);
+            for k in 0..dl {
+                for o in 0..n_out {
+                    let (dst, src) = (&mut r[k * m + o * ld..][..ld], &d1last[o * ld..(o + 1) * ld]);
+                    scale_into(dst, src, w[o * dl + k]);
+                }
             }
-        }
-        for l in (0..last).rev() {
+            last
+        } else {
+            // Identity output: the adjoints of a_{L-2} are σ'(z_{L-2}) · mrev.
+            let (dl, dm) = (self.dims[last], self.dims[last - 1]);
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(ra, m * dm), ld, dm * n_out),
+                Accum::Replace,
+                MatRef::from_column_major_slice(&ws.d1[last - 1][..ld * dl], ld, dl),
+                MatRef::from_row_major_slice(&self.mrev, dl, dm * n_out),
+                1.0,
+                Par::Seq,
+            );
+            last - 1
+        };
+        for l in (0..top).rev() {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
             let r = &mut ra[..m * dout];
             let d1l = &ws.d1[l][..ld * dout];
@@ -1199,12 +1268,15 @@ fn tangent_pass<const F: bool, const W: usize, const N: usize>(p: TangentPass<'_
                 }
             }
             if scale {
-                let dk = &d1[k * ld + jb..][..W];
+                // Loads into locals before the stores: lets LLVM vectorize without alias checks.
+                let mut dk = [0.0f64; W];
+                dk.copy_from_slice(&d1[k * ld + jb..][..W]);
                 for (i, gv) in gi.iter().enumerate() {
-                    let dst = &mut g[k * nn + i * ld + jb..][..W];
+                    let mut out = [0.0f64; W];
                     for u in 0..W {
-                        dst[u] = gv[u] * dk[u];
+                        out[u] = gv[u] * dk[u];
                     }
+                    g[k * nn + i * ld + jb..][..W].copy_from_slice(&out);
                 }
             }
         }
@@ -1212,9 +1284,12 @@ fn tangent_pass<const F: bool, const W: usize, const N: usize>(p: TangentPass<'_
             for i1 in 0..N {
                 for i2 in 0..=i1 {
                     let dst = &mut acc[pair(i1, i2) * ld + jb..][..W];
+                    let mut sum = [0.0f64; W];
+                    sum.copy_from_slice(dst);
                     for u in 0..W {
-                        dst[u] += a[i1][i2][u];
+                        sum[u] += a[i1][i2][u];
                     }
+                    dst.copy_from_slice(&sum);
                 }
             }
         }
