@@ -999,7 +999,10 @@ impl Mlp {
             let r = grown(ra, m * dl);
             for k in 0..dl {
                 for o in 0..n_out {
-                    let (dst, src) = (&mut r[k * m + o * ld..][..ld], &d1last[o * ld..(o + 1) * ld]);
+                    let (dst, src) = (
+                        &mut r[k * m + o * ld..][..ld],
+                        &d1last[o * ld..(o + 1) * ld],
+                    );
                     scale_into(dst, src, w[o * dl + k]);
                 }
             }

@@ -465,3 +465,59 @@ proptest! {
         check_fd(&m, &x, n, &lam, 1e-6);
     }
 }
+
+/// The portable build (no SIMD multiversioning, no FMA) agrees with the dispatched one.
+#[test]
+fn portable_build_matches_dispatched() {
+    use Activation::*;
+    for (dims, acts) in [
+        (vec![4, 30, 30, 30, 2], vec![Tanh, Softplus, Silu, Identity]),
+        (vec![3, 7, 5], vec![Silu, Tanh]),
+        (vec![10, 6, 2], vec![Softplus, Identity]),
+        (vec![2, 9, 6], vec![Tanh, Identity]),
+    ] {
+        let m = random_mlp(&dims, &acts, 13);
+        let (ni, no) = (m.n_in(), m.n_out());
+        let n = 37;
+        let mut g = Lcg(17);
+        let x = g.vec(n * ni, 1.0);
+        let lam = g.vec(n * no, 1.0);
+        let fast = eval_all(&m, &x, n, &lam);
+        let mut ws = MlpWorkspace::new();
+        let (mut y, mut jac, mut hess) = (
+            vec![0.0; n * no],
+            vec![0.0; n * no * ni],
+            vec![0.0; n * ni * ni],
+        );
+        let chunk = |y, jac, hess| Chunk {
+            x: &x,
+            n,
+            lambda: Some(&lam),
+            y,
+            jac,
+            hess,
+        };
+        m.eval_chunk_impl::<false, 4>(&mut ws, chunk(Some(&mut y), None, Some(&mut hess)));
+        // Jacobian alone (reverse or forward mode, as dispatched).
+        m.eval_chunk_impl::<false, 4>(&mut ws, chunk(None, Some(&mut jac), None));
+        let tol = |v: &[f64]| 1e-13 * max_abs(v).max(1.0);
+        assert!(max_diff(&y, &fast.y) <= tol(&y), "{dims:?}");
+        assert!(max_diff(&jac, &fast.jac) <= tol(&jac), "{dims:?}");
+        assert!(max_diff(&hess, &fast.hess) <= tol(&hess), "{dims:?}");
+    }
+}
+
+/// Wide inputs take the unfused assembly and skip the precomputed first-layer product.
+#[test]
+fn fallback_paths_for_wide_inputs() {
+    use Activation::*;
+    let dims = [65, 128, 128, 2];
+    let m = random_mlp(&dims, &[Tanh, Silu, Identity], 23);
+    assert!(m.n_in() > MAX_FUSED_IN);
+    assert!(m.m1.is_empty(), "65·128·128 exceeds MAX_M1_LEN");
+    let mut g = Lcg(29);
+    let n = 3;
+    let x = g.vec(n * 65, 1.0);
+    let lam = g.vec(n * 2, 1.0);
+    check_fd(&m, &x, n, &lam, 1e-6);
+}
