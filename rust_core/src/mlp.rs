@@ -7,6 +7,8 @@
 //!
 //! - Jacobians: forward mode (tangents `∇z_l` stacked as an `(n·n_in) × width` matrix) or
 //!   reverse mode (adjoints stacked as `(n·n_out) × width`), whichever needs fewer flops.
+//!   The first (last) layer's sample-independent factor is folded into a precomputed wide
+//!   matrix, so ∇z_1 (the last adjoint step) is one `n × d_1` by `d_1 × (d_2·n_in)` GEMM.
 //! - Contracted Hessians `Σ_o λ_o ∇²y_o`: the exact decomposition
 //!   `H = Σ_l Σ_k δ_{l,k} σ_l''(z_{l,k}) ∇z_{l,k} ∇z_{l,k}ᵀ`, where `δ_{l,k} = ∂(λ·y)/∂a_{l+1,k}`
 //!   comes from one batched reverse sweep of vectors and `∇z_l` from the forward tangents.
@@ -1300,9 +1302,9 @@ fn tangent_pass<const F: bool, const W: usize, const N: usize>(p: TangentPass<'_
     }
 }
 
-/// Samples per register block of [`add_column_dots`]: 4 AVX2 accumulators, enough to hide
-/// the FMA latency at two loads per FMA.
-const DOT_BLOCK: usize = 64;
+/// Samples per register block of [`add_column_dots`] (the path for n_in > 8): 4 AVX-512 or
+/// 8 AVX2 accumulators, enough to hide the FMA latency at two loads per FMA.
+const DOT_BLOCK: usize = 32;
 
 /// One register block of [`add_column_dots`] starting at sample `j0` (a named function, as
 /// closures are not reliably inlined into the multiversioned callers).
