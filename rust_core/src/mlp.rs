@@ -627,6 +627,20 @@ impl Mlp {
         Ok(())
     }
 
+    /// [`Mlp::evaluate_with`] with a workspace from the internal pool.
+    ///
+    /// # Errors
+    /// As [`Mlp::evaluate_with`].
+    pub fn evaluate(
+        &self,
+        x: &[f64],
+        n: usize,
+        lambda: Option<&[f64]>,
+        out: MlpOutputs<'_>,
+    ) -> Result<()> {
+        self.with_pooled(|ws| self.evaluate_with(ws, x, n, lambda, out))
+    }
+
     /// Runs `f` with a workspace from the pool (a new one if all are in use).
     fn with_pooled<R>(&self, f: impl FnOnce(&mut MlpWorkspace) -> R) -> R {
         let ws = self
