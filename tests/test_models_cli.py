@@ -69,12 +69,12 @@ def test_writes_models_evaluation_and_figures(run_dir):
 def test_encoder_input_and_latent_mmd_flags(run_dir, tmp_path):
     data, _, _ = run_dir
     rc, _ = _run(["train", "--data", str(data), "--out", str(tmp_path / "m"), "--epochs-fhat",
-                  "1", "--epochs-wae", "1", "--eval-samples", "200", "--encoder-input", "y",
-                  "--latent-mmd", "marginal", "--no-plots", "--no-progress"])
+                  "1", "--epochs-wae", "1", "--eval-samples", "200", "--encoder-input", "yx",
+                  "--latent-mmd", "joint", "--no-plots", "--no-progress"])
     assert rc == 0
     m = load_models(tmp_path / "m")
-    assert m.uncertainty.encoder.n_in == 2
-    assert m.uncertainty.config.latent_mmd == "marginal"
+    assert m.uncertainty.encoder.n_in == 4
+    assert m.uncertainty.config.latent_mmd == "joint"
     assert not (tmp_path / "m" / MARGINAL_SCATTER_NAME).exists()
 
 

@@ -158,7 +158,7 @@ def test_training_is_deterministic(ds, latent_mmd):
 def test_training_outputs(models):
     m = models
     assert m.prediction.net.sizes == [6, 16, 16, 3]
-    assert m.uncertainty.encoder.sizes == [4, 30, 30, 30, 4]
+    assert m.uncertainty.encoder.sizes == [2, 30, 30, 30, 4]  # Q(W|Y): y_r (2) -> (mean, log-variance)
     assert m.uncertainty.decoder.sizes == [4, 30, 30, 30, 2]
     assert m.uncertainty.encoder.activations == ("relu",) * 3 + ("identity",)
     assert m.uncertainty.decoder.activations == ("tanh",) * 3 + ("identity",)
@@ -169,7 +169,8 @@ def test_training_outputs(models):
         assert m.info["metrics"]["prediction_test_rmse"][k] > 0
 
 
-def test_encoder_without_state_input(ds):
+def test_encoder_with_and_without_state_input(ds):
+    assert train_models(ds, fast_config(encoder_conditioning=True)).uncertainty.encoder.n_in == 4
     m = train_models(ds, fast_config(encoder_conditioning=False))
     assert m.uncertainty.encoder.n_in == 2
     mu, lv = m.uncertainty.encode(np.zeros((3, 2)), np.tile([7.0, 3.0], (3, 1)))

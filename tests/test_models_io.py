@@ -206,9 +206,9 @@ def test_bad_normalisation(copy):
 
 def test_config_mismatch(copy):
     doc = _doc(copy)
-    doc["wae"]["config"]["encoder_conditioning"] = False  # encoder has 4 inputs
+    doc["wae"]["config"]["encoder_conditioning"] = True  # encoder has 2 inputs
     _write_doc(copy, doc)
-    with pytest.raises(ModelFileError, match="encoder must map R\\^2"):
+    with pytest.raises(ModelFileError, match="encoder must map R\\^4"):
         load_models(copy)
     doc["wae"]["config"] = {"bogus": 1}
     _write_doc(copy, doc)

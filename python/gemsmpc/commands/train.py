@@ -49,11 +49,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="WAE training epochs (default 15, the paper's)")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],
                    default="tanh", help="WAE decoder hidden activation (default tanh)")
-    p.add_argument("--encoder-input", choices=("yx", "y"), default="yx",
-                   help="WAE encoder Q(W|Y,X) (yx, default) or the literal Q(W|Y) (y)")
+    p.add_argument("--encoder-input", choices=("y", "yx"), default="y",
+                   help="WAE encoder Q(W|Y) (y, default: method-notes) or Q(W|Y,X) (yx)")
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,
-                   help="latent MMD on w alone (marginal) or on (w, x) (joint); default: "
-                        "the WaeConfig default")
+                   help="latent MMD on w alone (marginal, default: method-notes) or on the "
+                        "pairs (w, x) (joint)")
     p.add_argument("--eval-samples", type=_int_at_least(100), default=10_000, metavar="N",
                    help="samples per conditional state in the evaluation (default 10000)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")

@@ -11,8 +11,8 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
 - Encoder Q(W | Y, X): ``[y_r (2), x_n (2)] → 3 × 30 ReLU → (mean (2), log-variance (2))``,
   then the reparameterised sampling layer w = mean + exp(½ logvar) ⊙ ε, ε ~ N(0, I).
   The paper writes Q(W | Y), but in its conditional setting (all laws conditioned on X) the
-  encoder needs x to map the conditional law of y to one latent law; ``encoder_conditioning``
-  (default True) switches between Q(W | Y, X) and Q(W | Y).
+  encoder may need x to map the conditional law of y to one latent law; ``encoder_conditioning``
+  switches between Q(W | Y) (default: method-notes, binding) and Q(W | Y, X).
 - Decoder g(w, x): ``[w (2), x_n (2)] → 3 × 30 (tanh by default) → y_r (2)``, deterministic.
   Smooth activation because the OCP differentiates the decoder twice (ReLU has a zero Hessian
   almost everywhere); see docs/models.md for the activation study.
@@ -20,11 +20,11 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam
   (learning rate 1e-3; the paper gives none).
 - ``latent_mmd``: which law the MMD matches to the prior.
-  ``"marginal"`` (the paper's text): the batch of encoded w against N(0, I) draws, i.e. only
+  ``"marginal"`` (default: the paper's text and method-notes, binding): the batch of encoded w against N(0, I) draws, i.e. only
   the aggregate Q_w = P_w. Nothing then stops the code from depending on x (measured: the
   encoder keeps the marginal residual scale in w and the decoder largely ignores x, so
   conditional samples come out close to the marginal law).
-  ``"joint"`` (default): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
+  ``"joint"`` (option): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
   k_w(w, w') · exp(−‖x − x'‖² / (2 σ_x²)), σ_x = ``state_bandwidth`` (0.5, normalised state
   units). That estimates the constraint of the paper's Theorem in its conditional form,
   Q(W | X = x) = P_w for every x (W ⟂ X, as the paper's remark assumes), so that fresh
@@ -64,10 +64,10 @@ class WaeConfig:
     decoder_hidden: tuple[int, ...] = (30, 30, 30)
     encoder_activation: str = "relu"
     decoder_activation: str = "tanh"
-    encoder_conditioning: bool = True
+    encoder_conditioning: bool = False
     mmd_bandwidth: float = 0.5
     mmd_weight: float = 2.5
-    latent_mmd: str = "joint"
+    latent_mmd: str = "marginal"
     state_bandwidth: float = 0.5
     batch_size: int = 320
     epochs: int = 15
