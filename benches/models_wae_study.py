@@ -17,7 +17,6 @@ import time
 from dataclasses import replace
 
 import numpy as np
-
 from gemsmpc.dataset import load_dataset
 from gemsmpc.engine import VirtualEngine
 from gemsmpc.models import TrainConfig, WaeConfig, WaeModel, train_models, usable_mask
