@@ -158,7 +158,7 @@ def test_training_is_deterministic(ds, latent_mmd):
 def test_training_outputs(models):
     m = models
     assert m.prediction.net.sizes == [6, 16, 16, 3]
-    assert m.uncertainty.encoder.sizes == [2, 30, 30, 30, 4]  # Q(W|Y): y_r (2) -> (mean, log-variance)
+    assert m.uncertainty.encoder.sizes == [2, 30, 30, 30, 4]  # Q(W|Y): mean, log-var
     assert m.uncertainty.decoder.sizes == [4, 30, 30, 30, 2]
     assert m.uncertainty.encoder.activations == ("relu",) * 3 + ("identity",)
     assert m.uncertainty.decoder.activations == ("tanh",) * 3 + ("identity",)

@@ -20,8 +20,8 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam
   (learning rate 1e-3; the paper gives none).
 - ``latent_mmd``: which law the MMD matches to the prior.
-  ``"marginal"`` (default: the paper's text and method-notes, binding): the batch of encoded w against N(0, I) draws, i.e. only
-  the aggregate Q_w = P_w. Nothing then stops the code from depending on x (measured: the
+  ``"marginal"`` (default: the paper's text and method-notes, binding): the batch of
+  encoded w against N(0, I) draws, i.e. only the aggregate Q_w = P_w. Nothing then stops the code from depending on x (measured: the
   encoder keeps the marginal residual scale in w and the decoder largely ignores x, so
   conditional samples come out close to the marginal law).
   ``"joint"`` (option): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
