@@ -22,8 +22,9 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
 - ``latent_mmd``: which law the MMD matches to the prior.
   ``"marginal"`` (default: the paper's text and method-notes, binding): the batch of
   encoded w against N(0, I) draws, i.e. only the aggregate Q_w = P_w. Nothing then stops
-  the code from depending on x (measured: the encoder keeps the marginal residual scale in w and the decoder largely ignores x, so
-  conditional samples come out close to the marginal law).
+  the code from depending on x (measured: the encoder keeps the marginal residual scale
+  in w and the decoder largely ignores x, so conditional samples come out close to the
+  marginal law).
   ``"joint"`` (option): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
   k_w(w, w') · exp(−‖x − x'‖² / (2 σ_x²)), σ_x = ``state_bandwidth`` (0.5, normalised state
   units). That estimates the constraint of the paper's Theorem in its conditional form,
