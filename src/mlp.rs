@@ -41,11 +41,15 @@ impl Mlp {
     }
 }
 
-/// Formats a shape with `None` as `n`.
-fn shape_str(dims: &[Option<usize>]) -> String {
+/// Formats a shape, `None` entries by their name in `names`.
+fn shape_str(dims: &[Option<usize>], names: &[&str]) -> String {
     let parts: Vec<String> = dims
         .iter()
-        .map(|d| d.map_or_else(|| "n".to_string(), |v| v.to_string()))
+        .enumerate()
+        .map(|(i, d)| match d {
+            Some(v) => v.to_string(),
+            None => names.get(i).copied().unwrap_or("?").to_string(),
+        })
         .collect();
     if parts.len() == 1 {
         format!("({},)", parts[0])
@@ -59,13 +63,14 @@ fn value_error(msg: String) -> PyErr {
 }
 
 /// A read-only view of `obj` as a float64 C-contiguous array of shape `expected` (`None`:
-/// any length), or a `ValueError` naming `what`.
+/// any length, shown by its name in `names`), or a `ValueError` naming `what`.
 fn f64_view<'py>(
     obj: &Bound<'py, PyAny>,
     what: &str,
     expected: &[Option<usize>],
+    names: &[&str],
 ) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
-    let want = shape_str(expected);
+    let want = shape_str(expected, names);
     let Ok(arr) = obj.cast::<PyUntypedArray>() else {
         let ty = obj
             .get_type()
@@ -95,7 +100,7 @@ fn f64_view<'py>(
         let got: Vec<Option<usize>> = shape.iter().map(|&s| Some(s)).collect();
         return Err(value_error(format!(
             "{what}: expected shape {want}, got {}",
-            shape_str(&got)
+            shape_str(&got, names)
         )));
     }
     if !arr.is_c_contiguous() {
@@ -124,7 +129,9 @@ fn compute_into<'py, const D: usize>(
 ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
     let out = PyArray::<f64, _>::zeros(py, shape.to_vec(), false);
     {
-        let mut rw = out.try_readwrite().map_err(|e| value_error(e.to_string()))?;
+        let mut rw = out
+            .try_readwrite()
+            .map_err(|e| value_error(e.to_string()))?;
         let slice = rw.as_slice_mut().map_err(|e| value_error(e.to_string()))?;
         py.detach(|| f(slice)).map_err(PyCoreErr::from)?;
     }
@@ -171,15 +178,8 @@ impl Mlp {
         for (l, w) in weights.iter().enumerate() {
             let what = format!("weights[{l}]");
             let prev = dims.last().copied();
-            let view = f64_view(w, &what, &[None, prev])
-                .or_else(|e| match prev {
-                    // Name the expected input width when the layers do not chain.
-                    Some(p) => Err(value_error(format!(
-                        "{e} (its second dimension must equal the output width {p} of layer {})",
-                        l - 1
-                    ))),
-                    None => Err(e),
-                })?;
+            // The second dimension must chain with the previous layer's output width.
+            let view = f64_view(w, &what, &[None, prev], &["out", "in"])?;
             let shape = view.shape().to_vec();
             if prev.is_none() {
                 dims.push(shape[1]);
@@ -187,7 +187,7 @@ impl Mlp {
             dims.push(shape[0]);
             ws.push(as_slice(&view, &what)?.to_vec());
             let what = format!("biases[{l}]");
-            let bview = f64_view(&biases[l], &what, &[Some(shape[0])])?;
+            let bview = f64_view(&biases[l], &what, &[Some(shape[0])], &[])?;
             bs.push(as_slice(&bview, &what)?.to_vec());
         }
         let acts = activations
@@ -222,7 +222,11 @@ impl Mlp {
     /// Activation names, one per layer.
     #[getter]
     fn activations(&self) -> Vec<&'static str> {
-        self.inner.activations().iter().map(|a| a.as_str()).collect()
+        self.inner
+            .activations()
+            .iter()
+            .map(|a| a.as_str())
+            .collect()
     }
 
     /// Copies of the weights, each (out, in).
@@ -256,7 +260,7 @@ impl Mlp {
         x: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)])?;
+        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
         let xs = as_slice(&xv, "x")?;
         let m = &*self.inner;
@@ -270,7 +274,7 @@ impl Mlp {
         x: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)])?;
+        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
         let xs = as_slice(&xv, "x")?;
         let m = &*self.inner;
@@ -292,9 +296,9 @@ impl Mlp {
         lam: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)])?;
+        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
-        let lv = f64_view(lam, "lam", &[Some(n), Some(no)])?;
+        let lv = f64_view(lam, "lam", &[Some(n), Some(no)], &[])?;
         let (xs, ls) = (as_slice(&xv, "x")?, as_slice(&lv, "lam")?);
         let m = &*self.inner;
         compute_into(py, [n, ni, ni], |h| m.hessian_contracted(xs, n, ls, h))
@@ -309,9 +313,9 @@ impl Mlp {
         lam: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyTuple>> {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)])?;
+        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
-        let lv = f64_view(lam, "lam", &[Some(n), Some(no)])?;
+        let lv = f64_view(lam, "lam", &[Some(n), Some(no)], &[])?;
         let (xs, ls) = (as_slice(&xv, "x")?, as_slice(&lv, "lam")?);
         let m = &*self.inner;
         let y = PyArray::<f64, _>::zeros(py, vec![n, no], false);
@@ -335,7 +339,12 @@ impl Mlp {
     }
 
     fn __repr__(&self) -> String {
-        let acts: Vec<&str> = self.inner.activations().iter().map(|a| a.as_str()).collect();
+        let acts: Vec<&str> = self
+            .inner
+            .activations()
+            .iter()
+            .map(|a| a.as_str())
+            .collect();
         format!("Mlp(dims={:?}, activations={acts:?})", self.inner.dims())
     }
 
