@@ -1,1 +1,356 @@
-//! (being written)
+//! The NLPs of the four controllers, with exact first and second derivatives.
+//!
+//! Two problem types, both implementing [`Nlp`]:
+//!
+//! - [`SampleOcp`] — GEM-SMPC ([`SampleKind::Gem`], MMD objective) and PC-SMPC
+//!   ([`SampleKind::Pc`], quadratic objective on PCE moments): sample-based moment propagation
+//!   through the prediction model f̂ and the decoder g (paper eqs. state_samples …  MMD_obj).
+//! - [`MeanOcp`] — nominal NMPC and Gaussian SMPC: multiple shooting on the mean with a linear
+//!   residual mean and fixed backoffs.
+//!
+//! All quantities are in **normalised units** (the Python side maps physical ↔ normalised).
+//! Models enter only through [`BatchModel`](crate::model::BatchModel):
+//! f̂: R⁶ → R³, input `[x (3), u (3)]`; decoder g: R^{n_w+2} → R², input
+//! `[w (n_w), x₀, x₁]`, output the residual on (CA50, IMEP). One sample of the next state is
+//! `f̂(x, u) + [g(w, x₀₁); 0]`.
+//!
+//! # SampleOcp: decision vector
+//!
+//! `v = [ũ₀ (3); for i = 1..N−1: x̲_i (3), L_i (6), K̃_i (9), ũ_i (3); s (6)]`,
+//! `n_v = 3 + 21 (N−1) + 6`. `L_i` is lower triangular, stored row-major by rows of the triangle
+//! (L00, L10, L11, L20, L21, L22); `K̃_i` is 3×3 row-major. The horizon N is the number of
+//! sample sets: one for step 0 plus one per step i = 1..N−1.
+//!
+//! Samples: step 0, `x̄₁⁽ʲ⁾ = f̂(x₀, ũ₀) + [g(w₀⁽ʲ⁾, x₀,₀₁); 0]` (the decoder part is a constant of
+//! the parameters, computed in `set_parameters`); step i ≥ 1, `x⁽ʲ⁾ = L_i ξ⁽ʲ⁾ + x̲_i`,
+//! `u⁽ʲ⁾ = K̃_i ξ⁽ʲ⁾ + ũ_i`, `x̄_{i+1}⁽ʲ⁾ = f̂(x⁽ʲ⁾, u⁽ʲ⁾) + [g(w⁽ʲ⁾, x⁽ʲ⁾₀₁); 0]`. PCE
+//! coefficients `X̂_{i+1} = A_i x̄_{i+1}` (P×3); mean `X̂[0]`, `X̃ = X̂[1..]`, covariance `X̃ᵀX̃`.
+//!
+//! Constraints, grouped per step i = 1..N−1 (rows per step: 21 with
+//! [`CovarianceMode::Equality`], 15 with [`CovarianceMode::Frobenius`]), in this order:
+//!
+//! 1. mean (3): `A_{i−1}[0,:] x̄_i − x̲_i = 0`;
+//! 2. covariance (6, equality mode only): `(X̃ᵀX̃ − L_i L_iᵀ)_ab = 0` for (a,b) in
+//!    (0,0), (1,0), (1,1), (2,0), (2,1), (2,2);
+//! 3. state upper (3): `x̲_{i,r} + κ_x σ_r − s_r ≤ x_hi_r`;
+//! 4. state lower (3): `−x̲_{i,r} + κ_x σ_r − s_r ≤ −x_lo_r`;
+//! 5. input upper (3): `ũ_{i,r} + κ_u τ_r − s_{3+r} ≤ u_hi_r`;
+//! 6. input lower (3): `−ũ_{i,r} + κ_u τ_r − s_{3+r} ≤ −u_lo_r`;
+//!
+//! with `σ_r = sqrt(Σ_c L_{i,rc}² + δ²)`, `τ_r = sqrt(Σ_c K̃_{i,rc}² + δ²)`. Since
+//! `Cov x = L Lᵀ`, the standard deviation of `x_r` is the norm of **row** r of L; the paper's
+//! `‖L G_xᵀ‖` (with `G_x` a row selector, a column norm of L) is a typo. δ (default 1e-6,
+//! [`SampleOcpConfig::sigma_smoothing`]) keeps the square root differentiable at L = 0; it
+//! overstates the standard deviation by at most δ. Step 0 has the hard box on ũ₀ as variable
+//! bounds; the diagonal of every L_i and the slacks s are ≥ 0 by variable bounds; everything else
+//! is free. Infinite box entries give infinite constraint bounds.
+//!
+//! Objectives (ρ Σ s, the exact penalty on the slacks, is added to both):
+//!
+//! - GEM: `Σ_{i=1..N} MMD²_i + Σ_{i=0..N−1} (ũ_i − u_trim)ᵀ R (ũ_i − u_trim)`, with
+//!   `MMD²_i = 1 + A_{i−1}[0,:] χ`, `χ_j = (1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)` on the
+//!   samples x̄_i, Gaussian kernel `k(a,b) = exp(−‖a−b‖²/(2h²))` on all three states. The
+//!   constant 1 = k(x_ref, x_ref) is kept so that the value is the MMD² estimate.
+//! - PC (paper eq. objective_ref on deviations):
+//!   `Σ_{i=0..N−1} [(E x_i − x_ref)ᵀQ(·) + Tr(Q Cov x_i) + (E u_i − u_trim)ᵀR(·) + Tr(R Cov u_i)]
+//!   + (E x_N − x_ref)ᵀQ_T(·) + Tr(Q_T Cov x_N)` with `E x₀ = x₀` (a constant term, kept),
+//!   `Cov x₀ = Cov u₀ = 0`, `E x_i = x̲_i`, `Cov x_i = L_iL_iᵀ`, `E u_i = ũ_i`,
+//!   `Cov u_i = K̃_iK̃_iᵀ`, and `E x_N`, `Cov x_N` the PCE moments of the last propagation.
+//! - Frobenius mode adds `w_F Σ_{i=1..N−1} ‖X̃_iᵀX̃_i − L_iL_iᵀ‖²_F` (full 3×3 norm) instead of
+//!   the covariance equalities.
+//!
+//! # MeanOcp: decision vector
+//!
+//! `v = [u₀ (3); for i = 1..N−1: x_i (3), u_i (3); x_N (3); s (6)]`, `n_v = 6N + 6`.
+//! Constraints: dynamics of step 0 `x₁ − F(x₀, u₀) = 0` (3 rows), then per step i = 1..N−1:
+//! dynamics `x_{i+1} − F(x_i, u_i) = 0` (3), state upper `x_{i,r} + b − s_r ≤ x_hi_r` (3), state
+//! lower `−x_{i,r} + b − s_r ≤ −x_lo_r` (3), input upper (3), input lower (3), where the b are
+//! the backoffs and `F(x, u) = f̂(x, u) + [a + B x₀₁; 0]`. `n_g = 3 + 15 (N−1)`.
+//!
+//! # Sparse formats
+//!
+//! [`Sparsity`] lists structural nonzeros in compressed-column order (column-major, rows
+//! ascending within a column); values are returned in the same order. The constraint Jacobian
+//! pattern is exact (every listed entry is structurally nonzero). The Hessian of the Lagrangian
+//! `σ ∇²f + Σ_k λ_k ∇²g_k` is given by its **lower triangle** (row ≥ col); its pattern is dense
+//! within each stage block (all entries couple through the networks): block-diagonal for
+//! equality covariance, with Frobenius mode adding the coupling of the L entries of block i to
+//! block i−1.
+//!
+//! # Cost
+//!
+//! The sample Jacobians are affine-structured: at step i ≥ 1 the model input of sample j is
+//! `Θ ζ_j` with `ζ_j = (1, ξ_j)` and `Θ` (6×4) holding (x̲, L, ũ, K̃), so the Jacobian of sample j
+//! with respect to the block is `D_j ⊗ ζ_jᵀ` with `D_j` the 3×6 model Jacobian, and the model
+//! second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM. The MMD sample Hessian is built
+//! once per step from the kernel matrix and mapped with two GEMMs.
+
+mod linalg;
+pub mod mean;
+pub mod sample;
+#[doc(hidden)]
+pub mod testing;
+#[cfg(test)]
+mod tests;
+
+pub use mean::{MeanOcp, MeanOcpConfig};
+pub use sample::{CovarianceMode, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets};
+
+use crate::{Error, Result};
+
+/// Number of states.
+pub const NX: usize = 3;
+/// Number of inputs.
+pub const NU: usize = 3;
+/// Number of slack variables (one per state row, then one per input row).
+pub const NS: usize = 6;
+
+/// A sparsity pattern in compressed-column order.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Sparsity {
+    /// Number of rows.
+    pub nrows: usize,
+    /// Number of columns.
+    pub ncols: usize,
+    /// Row index of each nonzero.
+    pub rows: Vec<usize>,
+    /// Column index of each nonzero.
+    pub cols: Vec<usize>,
+    /// Column pointers (length ncols + 1): the nonzeros of column c are
+    /// `colptr[c]..colptr[c+1]`.
+    pub colptr: Vec<usize>,
+}
+
+impl Sparsity {
+    /// Number of structural nonzeros.
+    pub fn nnz(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// Builds the pattern from (row, col, source) triplets; returns it with the source index of
+    /// each nonzero in CCS order. Duplicates are a bug of the caller.
+    fn from_triplets(
+        nrows: usize,
+        ncols: usize,
+        mut t: Vec<(usize, usize, usize)>,
+    ) -> (Self, Vec<usize>) {
+        t.sort_unstable_by_key(|&(r, c, _)| (c, r));
+        debug_assert!(t.windows(2).all(|w| (w[0].0, w[0].1) != (w[1].0, w[1].1)));
+        let mut colptr = vec![0usize; ncols + 1];
+        for &(_, c, _) in &t {
+            colptr[c + 1] += 1;
+        }
+        for c in 0..ncols {
+            colptr[c + 1] += colptr[c];
+        }
+        let rows = t.iter().map(|x| x.0).collect();
+        let cols = t.iter().map(|x| x.1).collect();
+        let src = t.iter().map(|x| x.2).collect();
+        (
+            Sparsity {
+                nrows,
+                ncols,
+                rows,
+                cols,
+                colptr,
+            },
+            src,
+        )
+    }
+
+    /// Dense row-major (nrows × ncols) copy of `values` given in this pattern's order.
+    pub fn to_dense(&self, values: &[f64]) -> Vec<f64> {
+        let mut d = vec![0.0; self.nrows * self.ncols];
+        for ((&r, &c), &x) in self.rows.iter().zip(&self.cols).zip(values) {
+            d[r * self.ncols + c] = x;
+        }
+        d
+    }
+}
+
+/// Variable and constraint bounds (infinite entries are ±`f64::INFINITY`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Bounds {
+    /// Lower bounds of v.
+    pub lbx: Vec<f64>,
+    /// Upper bounds of v.
+    pub ubx: Vec<f64>,
+    /// Lower bounds of g(v).
+    pub lbg: Vec<f64>,
+    /// Upper bounds of g(v).
+    pub ubg: Vec<f64>,
+}
+
+/// Everything one evaluation returns: f, g, ∇f, Jacobian values (in
+/// [`Nlp::jac_sparsity`] order) and Lagrangian Hessian values (in [`Nlp::hess_sparsity`] order).
+#[derive(Clone, Debug, Default)]
+pub struct Evaluation {
+    /// Objective value.
+    pub f: f64,
+    /// Constraint values (n_cons).
+    pub g: Vec<f64>,
+    /// Objective gradient (n_vars).
+    pub grad: Vec<f64>,
+    /// Jacobian nonzeros.
+    pub jac: Vec<f64>,
+    /// Lower-triangle Hessian nonzeros.
+    pub hess: Vec<f64>,
+}
+
+impl Evaluation {
+    /// Buffers of the right sizes for `nlp`.
+    pub fn new(nlp: &dyn Nlp) -> Self {
+        Evaluation {
+            f: 0.0,
+            g: vec![0.0; nlp.n_cons()],
+            grad: vec![0.0; nlp.n_vars()],
+            jac: vec![0.0; nlp.jac_sparsity().nnz()],
+            hess: vec![0.0; nlp.hess_sparsity().nnz()],
+        }
+    }
+}
+
+/// A named slice of a vector: (name, start, length).
+pub type Slice = (String, usize, usize);
+
+/// The interface IPOPT-style solvers need. Evaluations take `&mut self` because they reuse
+/// scratch buffers and cache the last point: calling `eval_f_g`, `eval_grad_jac` and
+/// `eval_hess` at the same v shares the sample propagation.
+pub trait Nlp: Send {
+    /// Number of decision variables.
+    fn n_vars(&self) -> usize;
+    /// Number of constraints.
+    fn n_cons(&self) -> usize;
+    /// Variable and constraint bounds.
+    fn bounds(&self) -> Bounds;
+    /// Pattern of the constraint Jacobian (n_cons × n_vars).
+    fn jac_sparsity(&self) -> &Sparsity;
+    /// Pattern of the lower triangle of the Lagrangian Hessian (n_vars × n_vars).
+    fn hess_sparsity(&self) -> &Sparsity;
+    /// Names of the slices of v.
+    fn var_layout(&self) -> Vec<Slice>;
+    /// Names of the slices of g.
+    fn con_layout(&self) -> Vec<Slice>;
+    /// Objective and constraints: returns f, writes g (n_cons).
+    ///
+    /// # Errors
+    /// Shape errors on wrong lengths, [`Error::NonFinite`] on a non-finite v, model errors.
+    fn eval_f_g(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64>;
+    /// Objective gradient (n_vars) and Jacobian nonzeros.
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_f_g`].
+    fn eval_grad_jac(&mut self, v: &[f64], grad: &mut [f64], jac: &mut [f64]) -> Result<()>;
+    /// Lower-triangle nonzeros of `σ ∇²f + Σ_k λ_k ∇²g_k`.
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_f_g`], also on a wrong λ length or non-finite σ, λ.
+    fn eval_hess(&mut self, v: &[f64], sigma: f64, lambda: &[f64], hess: &mut [f64]) -> Result<()>;
+    /// Everything in one pass.
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_hess`], also on wrongly sized buffers in `out`.
+    fn eval_all(
+        &mut self,
+        v: &[f64],
+        sigma: f64,
+        lambda: &[f64],
+        out: &mut Evaluation,
+    ) -> Result<()>;
+}
+
+/// Box constraints in normalised units; entries may be infinite.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Boxes {
+    /// State lower bounds.
+    pub x_lo: [f64; NX],
+    /// State upper bounds.
+    pub x_hi: [f64; NX],
+    /// Input lower bounds.
+    pub u_lo: [f64; NU],
+    /// Input upper bounds.
+    pub u_hi: [f64; NU],
+}
+
+impl Boxes {
+    /// No constraints at all.
+    pub fn unbounded() -> Self {
+        Boxes {
+            x_lo: [f64::NEG_INFINITY; NX],
+            x_hi: [f64::INFINITY; NX],
+            u_lo: [f64::NEG_INFINITY; NU],
+            u_hi: [f64::INFINITY; NU],
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let pairs = [("x", &self.x_lo, &self.x_hi), ("u", &self.u_lo, &self.u_hi)];
+        for (name, lo, hi) in pairs {
+            for r in 0..3 {
+                if lo[r].is_nan() || hi[r].is_nan() || lo[r] > hi[r] {
+                    return Err(Error::InvalidArgument(format!(
+                        "box on {name}[{r}]: need lo <= hi, got [{}, {}]",
+                        lo[r], hi[r]
+                    )));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Cantelli factor `κ = sqrt((1 − ε)/ε)` for a chance-constraint level ε in (0, 1].
+///
+/// # Errors
+/// [`Error::InvalidArgument`] if ε is not in (0, 1].
+pub fn cantelli_kappa(eps: f64) -> Result<f64> {
+    if eps > 0.0 && eps <= 1.0 {
+        Ok(((1.0 - eps) / eps).sqrt())
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "chance level eps must be in (0, 1], got {eps}"
+        )))
+    }
+}
+
+/// Checks that a 3×3 row-major matrix is finite and symmetric.
+fn check_sym3(what: &str, m: &[f64; 9]) -> Result<()> {
+    crate::error::check_finite(what, m)?;
+    let scale = m.iter().fold(0.0f64, |a, x| a.max(x.abs())).max(1e-300);
+    for a in 0..3 {
+        for b in 0..a {
+            if (m[3 * a + b] - m[3 * b + a]).abs() > 1e-12 * scale {
+                return Err(Error::InvalidArgument(format!("{what} must be symmetric")));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn check_len(what: &str, got: usize, expected: usize) -> Result<()> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(Error::shape(
+            what,
+            format!("({expected},)"),
+            format!("({got},)"),
+        ))
+    }
+}
+
+/// `(y − r)ᵀ M (y − r)` with gradient `2 M (y − r)` written to `grad` (added).
+fn quad3(m: &[f64; 9], y: &[f64], r: &[f64], grad: Option<&mut [f64]>) -> f64 {
+    let d = [y[0] - r[0], y[1] - r[1], y[2] - r[2]];
+    let md = [
+        m[0] * d[0] + m[1] * d[1] + m[2] * d[2],
+        m[3] * d[0] + m[4] * d[1] + m[5] * d[2],
+        m[6] * d[0] + m[7] * d[1] + m[8] * d[2],
+    ];
+    if let Some(g) = grad {
+        for k in 0..3 {
+            g[k] += 2.0 * md[k];
+        }
+    }
+    d[0] * md[0] + d[1] * md[1] + d[2] * md[2]
+}
