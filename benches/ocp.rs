@@ -1,0 +1,253 @@
+//! eval_all of the three NLPs at the paper's sizes (N = 4, 20 + 3×45 samples, P = 10 / 21,
+//! f̂ 6→32→32→3 and decoder 4→30→30→30→2 tanh, fixed pseudo-random weights), plus a
+//! split into model time and OCP time, and a flop estimate of one eval_all.
+//!
+//! Run: `cargo bench -p gemsmpc-core --bench ocp`.
+
+use std::hint::black_box;
+use std::sync::Arc;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use gemsmpc_core::model::BatchModel;
+use gemsmpc_core::ocp::testing::{
+    paper_models, random_sample_point, random_sample_sets, Rng, TanhMlp,
+};
+use gemsmpc_core::ocp::{
+    Boxes, Evaluation, MeanOcp, MeanOcpConfig, Nlp, SampleKind, SampleOcp, SampleOcpConfig,
+};
+
+const N: usize = 4;
+const N0: usize = 20;
+const P0: usize = 10;
+const NS: usize = 45;
+const P: usize = 21;
+
+fn boxes() -> Boxes {
+    Boxes {
+        x_lo: [-2.0, -2.0, -3.0],
+        x_hi: [2.0, 2.0, 2.0],
+        u_lo: [-2.0; 3],
+        u_hi: [2.0; 3],
+    }
+}
+
+type Models = (Arc<dyn BatchModel>, Arc<dyn BatchModel>);
+
+fn models() -> Models {
+    let (f, g) = paper_models(1);
+    (f, g)
+}
+
+fn sample_ocp(kind: SampleKind, m: &Models) -> SampleOcp {
+    let sets = random_sample_sets(N, N0, P0, NS, P, 2, 2).expect("sample sets");
+    let mut ocp = SampleOcp::new(
+        SampleOcpConfig::new(kind, boxes()),
+        m.0.clone(),
+        m.1.clone(),
+        sets,
+    )
+    .expect("ocp");
+    ocp.set_parameters(&[0.2, -0.1, 0.3], &[0.0, 0.1, 0.0], &[0.1, 0.0, -0.1])
+        .expect("params");
+    ocp
+}
+
+/// Multiply–add counts (1 flop each for mul and add: 2 per FMA) of one eval_all.
+fn flop_estimate(f_sizes: &[usize], g_sizes: &[usize]) -> (f64, f64, f64) {
+    // MLP of widths n_0..n_L on n samples: forward Σ n_l n_{l+1}; forward-mode Jacobian
+    // Σ n_l n_{l+1} n_in; contracted Hessian: a backward pass plus Σ_hidden n_l n_in².
+    let mlp = |s: &[usize], n: f64| {
+        let n_in = s[0] as f64;
+        let lin: f64 = s.windows(2).map(|w| (w[0] * w[1]) as f64).sum();
+        let hid: f64 = s[1..s.len() - 1].iter().map(|&w| w as f64).sum();
+        let fwd = 2.0 * lin;
+        let jac = 2.0 * lin * n_in;
+        let hess = 2.0 * lin + 2.0 * hid * n_in * n_in;
+        n * (fwd + jac + hess)
+    };
+    let samples = (NS * (N - 1)) as f64;
+    let model = mlp(f_sizes, samples + 1.0) + mlp(g_sizes, samples);
+    // OCP kernels per stage i ≥ 1 (n = 45, nb = 21): Z = A𝒥 (2 P n 3nb), MMD sample Hessian
+    // (n² pairs × ~40), W𝒥 (2 (3n)² nb), 𝒥ᵀ(W𝒥) (2 3n nb²), Σ_j H_j ⊗ ζζᵀ (2·36·16 n),
+    // Σ_p Z_pᵀ S Z_p (2 3P nb²), kernel + gradient (n² × 20).
+    let (n, nb, p) = (NS as f64, 21.0, P as f64);
+    let stage = 2.0 * p * n * 3.0 * nb
+        + 40.0 * n * n / 2.0
+        + 2.0 * (3.0 * n).powi(2) * nb
+        + 2.0 * 3.0 * n * nb * nb
+        + 2.0 * 36.0 * 16.0 * n
+        + 2.0 * 3.0 * p * nb * nb
+        + 20.0 * n * n;
+    let gem_ocp = stage * (N - 1) as f64;
+    let pc_ocp = gem_ocp
+        - (N - 1) as f64
+            * (40.0 * n * n / 2.0
+                + 2.0 * (3.0 * n).powi(2) * nb
+                + 2.0 * 3.0 * n * nb * nb
+                + 20.0 * n * n);
+    (model, gem_ocp, pc_ocp)
+}
+
+/// CPU time of this thread in ns (Linux; the machine is shared, so wall time is noisy).
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
+/// Median CPU µs per call of `f` over `rounds` rounds of `reps` calls.
+fn cpu_median_us(mut f: impl FnMut(), reps: usize, rounds: usize) -> Option<f64> {
+    let mut t = Vec::with_capacity(rounds);
+    for _ in 0..rounds {
+        let a = thread_cpu_ns()?;
+        for _ in 0..reps {
+            f();
+        }
+        let b = thread_cpu_ns()?;
+        t.push((b - a) as f64 / reps as f64 / 1e3);
+    }
+    t.sort_by(|a, b| a.total_cmp(b));
+    Some(t[rounds / 2])
+}
+
+/// With `OCP_BENCH_CPU=1` (or a substring of the name), prints the median thread CPU time.
+fn report_cpu(name: &str, f: impl FnMut()) {
+    let Ok(sel) = std::env::var("OCP_BENCH_CPU") else {
+        return;
+    };
+    if sel != "1" && !name.contains(&sel) {
+        return;
+    }
+    if let Some(us) = cpu_median_us(f, 20, 15) {
+        eprintln!("cpu-time median {name}: {us:.1} µs");
+    }
+}
+
+fn bench(c: &mut Criterion) {
+    let m = models();
+    let (fm, gm, pm) = flop_estimate(&[6, 32, 32, 3], &[4, 30, 30, 30, 2]);
+    eprintln!(
+        "flop estimate of eval_all: models {:.2} Mflop; OCP kernels GEM {:.2} / PC {:.2} Mflop; total GEM {:.2}, PC {:.2} Mflop",
+        fm / 1e6,
+        gm / 1e6,
+        pm / 1e6,
+        (fm + gm) / 1e6,
+        (fm + pm) / 1e6
+    );
+    for (name, kind) in [("gem", SampleKind::Gem), ("pc", SampleKind::Pc)] {
+        let mut ocp = sample_ocp(kind, &m);
+        let v = random_sample_point(&ocp, 0.3, 3);
+        let lambda = Rng::new(4).normals(ocp.n_cons(), 1.0);
+        let mut out = Evaluation::new(&ocp);
+        // Perturb v every call so the cache never hits.
+        let mut k = 0u64;
+        report_cpu(&format!("eval_all_{name}"), || {
+            k += 1;
+            let mut w = v.clone();
+            w[0] += 1e-9 * (k % 7) as f64;
+            ocp.eval_all(&w, 1.0, &lambda, &mut out).expect("eval");
+        });
+        c.bench_function(&format!("eval_all_{name}"), |b| {
+            b.iter(|| {
+                k += 1;
+                let mut w = v.clone();
+                w[0] += 1e-9 * (k % 7) as f64;
+                ocp.eval_all(black_box(&w), 1.0, &lambda, &mut out)
+                    .expect("eval");
+                black_box(out.f)
+            })
+        });
+        let mut g = vec![0.0; ocp.n_cons()];
+        c.bench_function(&format!("eval_f_g_{name}"), |b| {
+            b.iter(|| {
+                k += 1;
+                let mut w = v.clone();
+                w[0] += 1e-9 * (k % 7) as f64;
+                black_box(ocp.eval_f_g(black_box(&w), &mut g).expect("eval"))
+            })
+        });
+    }
+    {
+        let mut ocp = MeanOcp::new(MeanOcpConfig::new(N, boxes()), m.0.clone()).expect("mean ocp");
+        ocp.set_parameters(
+            &[0.2, -0.1, 0.3],
+            &[0.0, 0.1, 0.0],
+            &[0.1, 0.0, -0.1],
+            &[0.05; 36],
+        )
+        .expect("params");
+        let v = Rng::new(5).normals(ocp.n_vars(), 0.3);
+        let lambda = Rng::new(6).normals(ocp.n_cons(), 1.0);
+        let mut out = Evaluation::new(&ocp);
+        let mut k = 0u64;
+        report_cpu("eval_all_mean", || {
+            k += 1;
+            let mut w = v.clone();
+            w[0] += 1e-9 * (k % 7) as f64;
+            ocp.eval_all(&w, 1.0, &lambda, &mut out).expect("eval");
+        });
+        c.bench_function("eval_all_mean", |b| {
+            b.iter(|| {
+                k += 1;
+                let mut w = v.clone();
+                w[0] += 1e-9 * (k % 7) as f64;
+                ocp.eval_all(black_box(&w), 1.0, &lambda, &mut out)
+                    .expect("eval");
+                black_box(out.f)
+            })
+        });
+    }
+    // The model share: the batched calls eval_all makes at the sample stages.
+    {
+        let mut rng = Rng::new(7);
+        let xf = rng.normals(NS * 6, 0.5);
+        let xg = rng.normals(NS * 4, 0.5);
+        let lf = rng.normals(NS * 3, 1.0);
+        let lg = rng.normals(NS * 2, 1.0);
+        let (mut y, mut j, mut h) = (vec![0.0; NS * 3], vec![0.0; NS * 18], vec![0.0; NS * 36]);
+        let (mut yg, mut jg, mut hg) = (vec![0.0; NS * 2], vec![0.0; NS * 8], vec![0.0; NS * 16]);
+        report_cpu("models_one_stage_45", || {
+            m.0.forward_jacobian(&xf, NS, &mut y, &mut j).expect("f");
+            m.0.hessian_contracted(&xf, NS, &lf, &mut h).expect("f");
+            m.1.forward_jacobian(&xg, NS, &mut yg, &mut jg).expect("g");
+            m.1.hessian_contracted(&xg, NS, &lg, &mut hg).expect("g");
+        });
+        c.bench_function("models_one_stage_45", |b| {
+            b.iter(|| {
+                m.0.forward_jacobian(&xf, NS, &mut y, &mut j).expect("f");
+                m.0.hessian_contracted(&xf, NS, &lf, &mut h).expect("f");
+                m.1.forward_jacobian(&xg, NS, &mut yg, &mut jg).expect("g");
+                m.1.hessian_contracted(&xg, NS, &lg, &mut hg).expect("g");
+                black_box(h[0] + hg[0])
+            })
+        });
+    }
+    // OCP share: the same NLP with tiny networks (6→2→3, 4→2→2), so the model cost is small.
+    {
+        let f: Arc<dyn BatchModel> = Arc::new(TanhMlp::random(&[6, 2, 3], 1.0, 8));
+        let g: Arc<dyn BatchModel> = Arc::new(TanhMlp::random(&[4, 2, 2], 1.0, 9));
+        let mut ocp = sample_ocp(SampleKind::Gem, &(f, g));
+        let v = random_sample_point(&ocp, 0.3, 3);
+        let lambda = Rng::new(4).normals(ocp.n_cons(), 1.0);
+        let mut out = Evaluation::new(&ocp);
+        let mut k = 0u64;
+        report_cpu("eval_all_gem_tiny_models", || {
+            k += 1;
+            let mut w = v.clone();
+            w[0] += 1e-9 * (k % 7) as f64;
+            ocp.eval_all(&w, 1.0, &lambda, &mut out).expect("eval");
+        });
+        c.bench_function("eval_all_gem_tiny_models", |b| {
+            b.iter(|| {
+                k += 1;
+                let mut w = v.clone();
+                w[0] += 1e-9 * (k % 7) as f64;
+                ocp.eval_all(black_box(&w), 1.0, &lambda, &mut out)
+                    .expect("eval");
+                black_box(out.f)
+            })
+        });
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
