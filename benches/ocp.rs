@@ -10,7 +10,7 @@ use std::sync::Arc;
 use criterion::{criterion_group, criterion_main, Criterion};
 use gemsmpc_core::model::BatchModel;
 use gemsmpc_core::ocp::testing::{
-    paper_models, random_sample_point, random_sample_sets, Rng, TanhMlp,
+    paper_mlps, random_mlp, random_sample_point, random_sample_sets, Rng,
 };
 use gemsmpc_core::ocp::{
     Boxes, Evaluation, MeanOcp, MeanOcpConfig, Nlp, SampleKind, SampleOcp, SampleOcpConfig,
@@ -34,7 +34,7 @@ fn boxes() -> Boxes {
 type Models = (Arc<dyn BatchModel>, Arc<dyn BatchModel>);
 
 fn models() -> Models {
-    let (f, g) = paper_models(1);
+    let (f, g) = paper_mlps(1).expect("paper models");
     (f, g)
 }
 
@@ -88,10 +88,26 @@ fn flop_estimate(f_sizes: &[usize], g_sizes: &[usize]) -> (f64, f64, f64) {
     (model, gem_ocp, pc_ocp)
 }
 
-/// CPU time of this thread in ns (Linux; the machine is shared, so wall time is noisy).
+#[repr(C)]
+struct Timespec {
+    tv_sec: i64,
+    tv_nsec: i64,
+}
+
+extern "C" {
+    fn clock_gettime(clk: i32, ts: *mut Timespec) -> i32;
+}
+
+/// CPU time of this thread in ns (Linux CLOCK_THREAD_CPUTIME_ID; the machine is shared, so
+/// wall time is noisy).
 fn thread_cpu_ns() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    s.split_whitespace().next()?.parse().ok()
+    let mut ts = Timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec to a valid pointer.
+    let rc = unsafe { clock_gettime(3, &mut ts) };
+    (rc == 0).then(|| ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64)
 }
 
 /// Median CPU µs per call of `f` over `rounds` rounds of `reps` calls.
@@ -109,6 +125,39 @@ fn cpu_median_us(mut f: impl FnMut(), reps: usize, rounds: usize) -> Option<f64>
     Some(t[rounds / 2])
 }
 
+/// CPU medians of the phases of one NLP: f/g at a fresh point, gradient/Jacobian at a fresh
+/// point, the Hessian at a cached point, and eval_all at a fresh point.
+fn report_phases(name: &str, ocp: &mut dyn Nlp, v: &[f64], lambda: &[f64]) {
+    let mut out = Evaluation::new(&*ocp);
+    let mut g = vec![0.0; ocp.n_cons()];
+    let mut k = 0u64;
+    let fresh = |k: &mut u64| {
+        *k += 1;
+        let mut w = v.to_vec();
+        w[0] += 1e-9 * (*k % 7) as f64;
+        w
+    };
+    report_cpu(&format!("{name}: eval_f_g"), || {
+        let w = fresh(&mut k);
+        ocp.eval_f_g(&w, &mut g).expect("eval");
+    });
+    report_cpu(&format!("{name}: eval_grad_jac"), || {
+        let w = fresh(&mut k);
+        ocp.eval_grad_jac(&w, &mut out.grad, &mut out.jac)
+            .expect("eval");
+    });
+    report_cpu(&format!("{name}: eval_hess (cached point)"), || {
+        ocp.eval_hess(v, 1.0, lambda, &mut out.hess).expect("eval");
+    });
+    report_cpu(&format!("{name}: eval_hess sigma=0 (cached point)"), || {
+        ocp.eval_hess(v, 0.0, lambda, &mut out.hess).expect("eval");
+    });
+    report_cpu(&format!("{name}: eval_all"), || {
+        let w = fresh(&mut k);
+        ocp.eval_all(&w, 1.0, lambda, &mut out).expect("eval");
+    });
+}
+
 /// With `OCP_BENCH_CPU=1` (or a substring of the name), prints the median thread CPU time.
 fn report_cpu(name: &str, f: impl FnMut()) {
     let Ok(sel) = std::env::var("OCP_BENCH_CPU") else {
@@ -117,7 +166,7 @@ fn report_cpu(name: &str, f: impl FnMut()) {
     if sel != "1" && !name.contains(&sel) {
         return;
     }
-    if let Some(us) = cpu_median_us(f, 20, 15) {
+    if let Some(us) = cpu_median_us(f, 10, 31) {
         eprintln!("cpu-time median {name}: {us:.1} µs");
     }
 }
@@ -140,12 +189,7 @@ fn bench(c: &mut Criterion) {
         let mut out = Evaluation::new(&ocp);
         // Perturb v every call so the cache never hits.
         let mut k = 0u64;
-        report_cpu(&format!("eval_all_{name}"), || {
-            k += 1;
-            let mut w = v.clone();
-            w[0] += 1e-9 * (k % 7) as f64;
-            ocp.eval_all(&w, 1.0, &lambda, &mut out).expect("eval");
-        });
+        report_phases(name, &mut ocp, &v, &lambda);
         c.bench_function(&format!("eval_all_{name}"), |b| {
             b.iter(|| {
                 k += 1;
@@ -179,12 +223,7 @@ fn bench(c: &mut Criterion) {
         let lambda = Rng::new(6).normals(ocp.n_cons(), 1.0);
         let mut out = Evaluation::new(&ocp);
         let mut k = 0u64;
-        report_cpu("eval_all_mean", || {
-            k += 1;
-            let mut w = v.clone();
-            w[0] += 1e-9 * (k % 7) as f64;
-            ocp.eval_all(&w, 1.0, &lambda, &mut out).expect("eval");
-        });
+        report_phases("mean", &mut ocp, &v, &lambda);
         c.bench_function("eval_all_mean", |b| {
             b.iter(|| {
                 k += 1;
@@ -221,21 +260,39 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    // The two MMD-Hessian GEMMs of one stage: W (135×135) · 𝒥 (135×21), then 𝒥ᵀ (W𝒥).
+    {
+        use faer::{Accum, MatMut, MatRef, Par};
+        let mut rng = Rng::new(10);
+        let w = rng.normals(135 * 135, 1.0);
+        let jc = rng.normals(135 * 21, 1.0);
+        let mut wj = vec![0.0; 135 * 21];
+        let mut hb = vec![0.0; 21 * 21];
+        report_cpu("gemm_w_jcal_135x135x21", || {
+            let dst = MatMut::from_row_major_slice_mut(&mut wj, 135, 21);
+            let a = MatRef::from_row_major_slice(&w, 135, 135);
+            let b = MatRef::from_row_major_slice(&jc, 135, 21);
+            faer::linalg::matmul::matmul(dst, Accum::Replace, a, b, 1.0, Par::Seq);
+            black_box(&wj);
+        });
+        report_cpu("gemm_jcalT_wj_21x135x21", || {
+            let dst = MatMut::from_row_major_slice_mut(&mut hb, 21, 21);
+            let a = MatRef::from_row_major_slice(&jc, 135, 21).transpose();
+            let b = MatRef::from_row_major_slice(&wj, 135, 21);
+            faer::linalg::matmul::matmul(dst, Accum::Add, a, b, 1.0, Par::Seq);
+            black_box(&hb);
+        });
+    }
     // OCP share: the same NLP with tiny networks (6→2→3, 4→2→2), so the model cost is small.
     {
-        let f: Arc<dyn BatchModel> = Arc::new(TanhMlp::random(&[6, 2, 3], 1.0, 8));
-        let g: Arc<dyn BatchModel> = Arc::new(TanhMlp::random(&[4, 2, 2], 1.0, 9));
+        let f: Arc<dyn BatchModel> = Arc::new(random_mlp(&[6, 2, 3], 1.0, 8).expect("mlp"));
+        let g: Arc<dyn BatchModel> = Arc::new(random_mlp(&[4, 2, 2], 1.0, 9).expect("mlp"));
         let mut ocp = sample_ocp(SampleKind::Gem, &(f, g));
         let v = random_sample_point(&ocp, 0.3, 3);
         let lambda = Rng::new(4).normals(ocp.n_cons(), 1.0);
         let mut out = Evaluation::new(&ocp);
         let mut k = 0u64;
-        report_cpu("eval_all_gem_tiny_models", || {
-            k += 1;
-            let mut w = v.clone();
-            w[0] += 1e-9 * (k % 7) as f64;
-            ocp.eval_all(&w, 1.0, &lambda, &mut out).expect("eval");
-        });
+        report_phases("gem_tiny_models", &mut ocp, &v, &lambda);
         c.bench_function("eval_all_gem_tiny_models", |b| {
             b.iter(|| {
                 k += 1;

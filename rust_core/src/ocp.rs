@@ -85,8 +85,12 @@
 //! second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM. The MMD sample Hessian is built
 //! once per step from the kernel matrix and mapped with two GEMMs.
 
+// Index loops mirror the formulas (rows, components, block entries).
+#![allow(clippy::needless_range_loop)]
+
 mod linalg;
 pub mod mean;
+mod mmd;
 pub mod sample;
 #[doc(hidden)]
 pub mod testing;

@@ -3,6 +3,7 @@
 use std::sync::Arc;
 
 use super::linalg::{gemm, gemv_t, sym_from_tri_multipliers};
+use super::mmd;
 use super::{
     cantelli_kappa, check_len, check_sym3, quad3, Bounds, Boxes, Evaluation, Nlp, Slice, Sparsity,
     NS, NU, NX,
@@ -252,6 +253,8 @@ struct Stage {
     gy: Vec<f64>,
     gj: Vec<f64>,
     xbar: Vec<f64>,
+    /// x̄ component-major (3 × n): the layout of every sample-space vector below.
+    xs: Vec<f64>,
     xhat: Vec<f64>,
     kmat: Vec<f64>,
     kref: Vec<f64>,
@@ -261,6 +264,7 @@ struct Stage {
     jcal: Vec<f64>,
     z: Vec<f64>,
     lam: Vec<f64>,
+    lamf: Vec<f64>,
     lamg: Vec<f64>,
     psi: Vec<f64>,
     hf: Vec<f64>,
@@ -432,6 +436,7 @@ impl SampleOcp {
                 gy: vec![0.0; n * 2],
                 gj: vec![0.0; n * 2 * gin],
                 xbar: vec![0.0; n * 3],
+                xs: vec![0.0; n * 3],
                 xhat: vec![0.0; p * 3],
                 kmat: vec![0.0; n * n],
                 kref: vec![0.0; n],
@@ -441,6 +446,7 @@ impl SampleOcp {
                 jcal: vec![0.0; n * 3 * nb],
                 z: vec![0.0; p * 3 * nb],
                 lam: vec![0.0; n * 3],
+                lamf: vec![0.0; n * 3],
                 lamg: vec![0.0; n * 2],
                 psi: vec![0.0; p * 3],
                 hf: vec![0.0; ne * 36],
@@ -762,31 +768,21 @@ impl SampleOcp {
                 st.xhat[3 * p + 1] = s1;
                 st.xhat[3 * p + 2] = s2;
             }
-            if gem {
-                // Kernel matrix once per step; MMD² = 1 + c Σ_{j≠z} a_j K_jz − 2 Σ_j a_j K^ref_j.
-                let c = 1.0 / (n as f64 - 1.0);
-                let inv = -0.5 / h2;
-                let mut val = 1.0;
-                for j in 0..n {
-                    let xj = &st.xbar[3 * j..3 * j + 3];
-                    st.kmat[j * n + j] = 1.0;
-                    for z in j + 1..n {
-                        let xz = &st.xbar[3 * z..3 * z + 3];
-                        let d2 = (xj[0] - xz[0]).powi(2)
-                            + (xj[1] - xz[1]).powi(2)
-                            + (xj[2] - xz[2]).powi(2);
-                        let k = (inv * d2).exp();
-                        st.kmat[j * n + z] = k;
-                        st.kmat[z * n + j] = k;
-                        val += c * (st.a[j] + st.a[z]) * k;
-                    }
-                    let r = &self.x_ref;
-                    let d2 =
-                        (xj[0] - r[0]).powi(2) + (xj[1] - r[1]).powi(2) + (xj[2] - r[2]).powi(2);
-                    st.kref[j] = (inv * d2).exp();
-                    val -= 2.0 * st.a[j] * st.kref[j];
+            for j in 0..n {
+                for o in 0..3 {
+                    st.xs[o * n + j] = st.xbar[3 * j + o];
                 }
-                st.mmd = val;
+            }
+            if gem {
+                // Kernel matrix once per step.
+                let smp = mmd::Samples {
+                    n,
+                    xs: &st.xs,
+                    a: &st.a[..n],
+                    x_ref: self.x_ref,
+                    h2,
+                };
+                st.mmd = mmd::kernel(smp, &mut st.kmat, &mut st.kref);
             }
         }
         self.assemble_values(v);
@@ -896,39 +892,43 @@ impl SampleOcp {
                         }
                     }
                 }
+                // 𝒥 is component-major: row (o n + j) holds ∂x̄_{j,o}/∂(block) = D_j[o, r_k] ζ_j[c_k].
                 for j in 0..n {
                     let zt = &st.zeta[4 * j..4 * j + 4];
                     for o in 0..3 {
                         let drow = &st.d[18 * j + 6 * o..18 * j + 6 * o + 6];
-                        let jrow = &mut st.jcal[(3 * j + o) * NB..(3 * j + o + 1) * NB];
+                        let jrow = &mut st.jcal[(o * n + j) * NB..(o * n + j + 1) * NB];
                         for (k, &(r, c)) in ENTRY.iter().enumerate() {
                             jrow[k] = drow[r] * zt[c];
                         }
                     }
                 }
             } else {
-                for j in 0..n {
-                    for o in 0..3 {
+                for o in 0..3 {
+                    for j in 0..n {
                         for k in 0..3 {
-                            st.jcal[(3 * j + o) * 3 + k] = st.d[6 * o + 3 + k];
+                            st.jcal[(o * n + j) * 3 + k] = st.d[6 * o + 3 + k];
                         }
                     }
                 }
             }
             let need_z = s + 1 < nh || (pc && s == nh - 1);
             if need_z {
-                gemm(
-                    &mut st.z,
-                    p,
-                    3 * nb,
-                    n,
-                    false,
-                    1.0,
-                    &st.a,
-                    false,
-                    &st.jcal,
-                    false,
-                );
+                // Z is component-major too: rows (o p + q) = A[q, :] 𝒥_o.
+                for o in 0..3 {
+                    gemm(
+                        &mut st.z[o * p * nb..(o + 1) * p * nb],
+                        p,
+                        nb,
+                        n,
+                        false,
+                        1.0,
+                        &st.a,
+                        false,
+                        &st.jcal[o * n * nb..(o + 1) * n * nb],
+                        false,
+                    );
+                }
             }
             // Objective adjoint on x̄: Λ_f = Aᵀ Ψ_f + ∂MMD/∂x̄.
             st.psi.fill(0.0);
@@ -943,21 +943,16 @@ impl SampleOcp {
                 let sf = scale9(&self.steps[s].e, 4.0 * wf);
                 add_rows_times_sym(&mut st.psi, &st.xhat, p, &sf);
             }
-            st.lam.fill(0.0);
-            for pp in 0..p {
-                let ps = [st.psi[3 * pp], st.psi[3 * pp + 1], st.psi[3 * pp + 2]];
-                if ps == [0.0; 3] {
-                    continue;
-                }
-                let arow = &st.a[pp * n..(pp + 1) * n];
-                for j in 0..n {
-                    for o in 0..3 {
-                        st.lam[3 * j + o] += arow[j] * ps[o];
-                    }
-                }
-            }
+            adjoint_from_psi(&mut st.lam, &st.a, &st.psi, n, p);
             if gem {
-                mmd_gradient(st, &self.x_ref, h2);
+                let smp = mmd::Samples {
+                    n,
+                    xs: &st.xs,
+                    a: &st.a[..n],
+                    x_ref: self.x_ref,
+                    h2,
+                };
+                mmd::gradient(smp, &st.kmat, &st.kref, &mut st.dmmd);
                 for (l, d) in st.lam.iter_mut().zip(&st.dmmd) {
                     *l += d;
                 }
@@ -979,14 +974,14 @@ impl SampleOcp {
                 let goff = self.jgrp_off[i - 1];
                 let loc = &mut self.jloc[goff..goff + m * ncl];
                 for a in 0..3 {
-                    loc[a * ncl..a * ncl + nb].copy_from_slice(&st.z[a * nb..(a + 1) * nb]);
+                    loc[a * ncl..a * ncl + nb].copy_from_slice(&st.z[a * p * nb..(a * p + 1) * nb]);
                 }
                 // ∂C_ab = Σ_{p≥1} X̃_pb Z_p[a] + X̃_pa Z_p[b].
                 let step = &mut self.steps[s];
                 let mut t3 = [0.0f64; 9 * NB];
                 for pp in 1..p {
                     for a in 0..3 {
-                        let zr = &st.z[(3 * pp + a) * nb..(3 * pp + a + 1) * nb];
+                        let zr = &st.z[(a * p + pp) * nb..(a * p + pp + 1) * nb];
                         for b in 0..3 {
                             let x = st.xhat[3 * pp + b];
                             let tr = &mut t3[(3 * a + b) * nb..(3 * a + b + 1) * nb];
@@ -1142,19 +1137,7 @@ impl SampleOcp {
                 add9(&mut srest, &self.cfg.q_t, 2.0 * sigma);
             }
             add_rows_times_sym(&mut st.psi, &st.xhat, p, &srest);
-            st.lam.fill(0.0);
-            for pp in 0..p {
-                let ps = [st.psi[3 * pp], st.psi[3 * pp + 1], st.psi[3 * pp + 2]];
-                if ps == [0.0; 3] {
-                    continue;
-                }
-                let arow = &st.a[pp * n..(pp + 1) * n];
-                for j in 0..n {
-                    for o in 0..3 {
-                        st.lam[3 * j + o] += arow[j] * ps[o];
-                    }
-                }
-            }
+            adjoint_from_psi(&mut st.lam, &st.a, &st.psi, n, p);
             if gem {
                 for (l, d) in st.lam.iter_mut().zip(&st.dmmd) {
                     *l += sigma * d;
@@ -1164,10 +1147,8 @@ impl SampleOcp {
             // Model second order.
             if s == 0 {
                 let mut ls = [0.0; 3];
-                for j in 0..n {
-                    for o in 0..3 {
-                        ls[o] += st.lam[3 * j + o];
-                    }
+                for o in 0..3 {
+                    ls[o] = st.lam[o * n..(o + 1) * n].iter().sum();
                 }
                 self.fhat.hessian_contracted(&st.xin, 1, &ls, &mut st.hf)?;
                 for k in 0..3 {
@@ -1176,12 +1157,16 @@ impl SampleOcp {
                     }
                 }
             } else {
-                self.fhat
-                    .hessian_contracted(&st.xin, n, &st.lam, &mut st.hf)?;
+                // The models take per-sample multipliers (sample-major).
                 for j in 0..n {
-                    st.lamg[2 * j] = st.lam[3 * j];
-                    st.lamg[2 * j + 1] = st.lam[3 * j + 1];
+                    for o in 0..3 {
+                        st.lamf[3 * j + o] = st.lam[o * n + j];
+                    }
+                    st.lamg[2 * j] = st.lam[j];
+                    st.lamg[2 * j + 1] = st.lam[n + j];
                 }
+                self.fhat
+                    .hessian_contracted(&st.xin, n, &st.lamf, &mut st.hf)?;
                 self.dec
                     .hessian_contracted(&st.din, n, &st.lamg, &mut st.hg)?;
                 for j in 0..n {
@@ -1208,11 +1193,12 @@ impl SampleOcp {
                 for pp in 0..p {
                     let sm = if pp == 0 { &s0 } else { &srest };
                     for a in 0..3 {
-                        let dst = &mut st.sz[(3 * pp + a) * nb..(3 * pp + a + 1) * nb];
+                        let dst = &mut st.sz[(a * p + pp) * nb..(a * p + pp + 1) * nb];
+                        let (z0, z1, z2) = (pp * nb, (p + pp) * nb, (2 * p + pp) * nb);
                         for k in 0..nb {
-                            dst[k] = sm[3 * a] * st.z[(3 * pp) * nb + k]
-                                + sm[3 * a + 1] * st.z[(3 * pp + 1) * nb + k]
-                                + sm[3 * a + 2] * st.z[(3 * pp + 2) * nb + k];
+                            dst[k] = sm[3 * a] * st.z[z0 + k]
+                                + sm[3 * a + 1] * st.z[z1 + k]
+                                + sm[3 * a + 2] * st.z[z2 + k];
                         }
                     }
                 }
@@ -1220,7 +1206,14 @@ impl SampleOcp {
             }
             // MMD: σ 𝒥ᵀ W 𝒥.
             if gem && sigma != 0.0 {
-                mmd_hessian(st, &self.x_ref, h2, sigma);
+                let smp = mmd::Samples {
+                    n,
+                    xs: &st.xs,
+                    a: &st.a[..n],
+                    x_ref: self.x_ref,
+                    h2,
+                };
+                mmd::hessian(smp, &st.kmat, &st.kref, sigma, &mut st.wm);
                 gemm(
                     &mut st.wj,
                     3 * n,
@@ -1613,63 +1606,17 @@ fn add_rows_times_sym(psi: &mut [f64], xhat: &[f64], p: usize, s: &[f64; 9]) {
     }
 }
 
-/// ∂MMD²/∂x̄_j into `st.dmmd` (uses the kernel matrix of `forward`).
-fn mmd_gradient(st: &mut Stage, x_ref: &[f64; 3], h2: f64) {
-    let n = st.n;
-    let c = 1.0 / (n as f64 - 1.0);
-    st.dmmd.fill(0.0);
-    for j in 0..n {
-        for z in j + 1..n {
-            let w = c * (st.a[j] + st.a[z]) * st.kmat[j * n + z] / h2;
-            for o in 0..3 {
-                let d = st.xbar[3 * j + o] - st.xbar[3 * z + o];
-                st.dmmd[3 * j + o] -= w * d;
-                st.dmmd[3 * z + o] += w * d;
-            }
-        }
-        let w = 2.0 * st.a[j] * st.kref[j] / h2;
+/// Sample adjoint `Λ = Aᵀ Ψ`, component-major (3 × n), from the PCE adjoint Ψ (p × 3).
+fn adjoint_from_psi(lam: &mut [f64], a: &[f64], psi: &[f64], n: usize, p: usize) {
+    lam.fill(0.0);
+    for pp in 0..p {
+        let arow = &a[pp * n..(pp + 1) * n];
         for o in 0..3 {
-            st.dmmd[3 * j + o] += w * (st.xbar[3 * j + o] - x_ref[o]);
-        }
-    }
-}
-
-/// σ ∇²MMD² with respect to x̄ (3n × 3n) into `st.wm`.
-fn mmd_hessian(st: &mut Stage, x_ref: &[f64; 3], h2: f64, sigma: f64) {
-    let n = st.n;
-    let n3 = 3 * n;
-    let c = 1.0 / (n as f64 - 1.0);
-    let h4 = h2 * h2;
-    st.wm.fill(0.0);
-    for j in 0..n {
-        for z in j + 1..n {
-            let wk = sigma * c * (st.a[j] + st.a[z]) * st.kmat[j * n + z];
-            let d = [
-                st.xbar[3 * j] - st.xbar[3 * z],
-                st.xbar[3 * j + 1] - st.xbar[3 * z + 1],
-                st.xbar[3 * j + 2] - st.xbar[3 * z + 2],
-            ];
-            for a in 0..3 {
-                for b in 0..3 {
-                    let id = if a == b { 1.0 / h2 } else { 0.0 };
-                    let hab = wk * (d[a] * d[b] / h4 - id);
-                    st.wm[(3 * j + a) * n3 + 3 * j + b] += hab;
-                    st.wm[(3 * z + a) * n3 + 3 * z + b] += hab;
-                    st.wm[(3 * j + a) * n3 + 3 * z + b] -= hab;
-                    st.wm[(3 * z + a) * n3 + 3 * j + b] -= hab;
+            let ps = psi[3 * pp + o];
+            if ps != 0.0 {
+                for (l, &x) in lam[o * n..(o + 1) * n].iter_mut().zip(arow) {
+                    *l += x * ps;
                 }
-            }
-        }
-        let wk = -2.0 * sigma * st.a[j] * st.kref[j];
-        let e = [
-            st.xbar[3 * j] - x_ref[0],
-            st.xbar[3 * j + 1] - x_ref[1],
-            st.xbar[3 * j + 2] - x_ref[2],
-        ];
-        for a in 0..3 {
-            for b in 0..3 {
-                let id = if a == b { 1.0 / h2 } else { 0.0 };
-                st.wm[(3 * j + a) * n3 + 3 * j + b] += wk * (e[a] * e[b] / h4 - id);
             }
         }
     }

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use super::sample::{SampleOcp, SampleSet, SampleSets};
 use super::Nlp;
+use crate::mlp::{Activation, Mlp};
 use crate::model::BatchModel;
 use crate::{Error, Result};
 
@@ -288,6 +289,30 @@ pub fn paper_models(seed: u64) -> (Arc<TanhMlp>, Arc<TanhMlp>) {
         Arc::new(TanhMlp::random(&[6, 32, 32, 3], 1.0, seed)),
         Arc::new(TanhMlp::random(&[4, 30, 30, 30, 2], 1.0, seed + 1)),
     )
+}
+
+/// A real [`Mlp`] with tanh hidden layers, linear output and the weights of
+/// [`TanhMlp::random`] with the same arguments.
+///
+/// # Errors
+/// As [`Mlp::new`].
+pub fn random_mlp(sizes: &[usize], scale: f64, seed: u64) -> Result<Mlp> {
+    let t = TanhMlp::random(sizes, scale, seed);
+    let nl = sizes.len() - 1;
+    let mut acts = vec![Activation::Tanh; nl];
+    acts[nl - 1] = Activation::Identity;
+    Mlp::new(sizes, t.w, t.b, acts)
+}
+
+/// The paper's sizes as real [`Mlp`]s: f̂ 6→32→32→3, decoder 4→30→30→30→2 (tanh).
+///
+/// # Errors
+/// As [`Mlp::new`].
+pub fn paper_mlps(seed: u64) -> Result<(Arc<Mlp>, Arc<Mlp>)> {
+    Ok((
+        Arc::new(random_mlp(&[6, 32, 32, 3], 1.0, seed)?),
+        Arc::new(random_mlp(&[4, 30, 30, 30, 2], 1.0, seed + 1)?),
+    ))
 }
 
 /// A random interior point of a [`SampleOcp`]: entries N(0, scale²), L diagonals and slacks

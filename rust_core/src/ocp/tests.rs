@@ -550,3 +550,37 @@ fn paper_size_directional_derivatives() -> R {
     }
     Ok(())
 }
+
+/// The real batched [`crate::mlp::Mlp`] through the same checks (and it agrees with the
+/// hand-coded test network holding the same weights).
+#[test]
+fn real_mlp_models() -> R {
+    let f = Arc::new(random_mlp(&[6, 5, 4, 3], 1.5, 80)?);
+    let g = Arc::new(random_mlp(&[4, 4, 2], 1.5, 81)?);
+    let (tf, tg) = (
+        TanhMlp::random(&[6, 5, 4, 3], 1.5, 80),
+        TanhMlp::random(&[4, 4, 2], 1.5, 81),
+    );
+    let x = Rng::new(82).normals(12, 1.0);
+    let (mut y1, mut y2) = ([0.0; 6], [0.0; 6]);
+    f.forward(&x, 2, &mut y1)?;
+    tf.forward(&x, 2, &mut y2)?;
+    assert!(rel_err(&y1, &y2) < 1e-14);
+    let _ = tg;
+    let sets = random_sample_sets(3, 5, 3, 7, 4, 2, 83)?;
+    for (kind, cov) in [
+        (SampleKind::Gem, CovarianceMode::Equality),
+        (SampleKind::Pc, CovarianceMode::Frobenius { weight: 2.0 }),
+    ] {
+        let mut cfg = SampleOcpConfig::new(kind, boxes());
+        cfg.covariance = cov;
+        cfg.rho = 1.7;
+        let mut ocp = SampleOcp::new(cfg, f.clone(), g.clone(), sets.clone())?;
+        ocp.set_parameters(&[0.1, 0.2, -0.3], &[0.0, -0.1, 0.1], &[0.2, -0.2, 0.0])?;
+        let v = random_sample_point(&ocp, 0.5, 84);
+        check_nlp(&mut ocp, &v, 85, false)?;
+    }
+    let mut m = MeanOcp::new(MeanOcpConfig::new(3, boxes()), f)?;
+    let v = Rng::new(86).normals(m.n_vars(), 0.5);
+    check_nlp(&mut m, &v, 87, false)
+}

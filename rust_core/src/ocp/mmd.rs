@@ -1,0 +1,301 @@
+//! The PCE-weighted MMD² of one sample set and its first and second derivatives.
+//!
+//! `MMD² = 1 + c Σ_j a_j Σ_{z≠j} K_jz − 2 Σ_j a_j K^ref_j`, `c = 1/(n−1)`,
+//! `K_jz = exp(−‖x_j − x_z‖²/(2h²))`, `K^ref_j = k(x_ref, x_j)`.
+//!
+//! Samples are component-major (`xs[a·n + j]`), so every loop runs contiguously over samples;
+//! the loops use a branch-free `exp` and are compiled for AVX-512 and AVX2 as well as the
+//! baseline, chosen at run time. (libm calls neither vectorize nor mix well with faer's
+//! AVX-512 kernels, which leave the upper register halves dirty.)
+
+const LOG2E: f64 = std::f64::consts::LOG2_E;
+// fdlibm's split of ln 2 (the high part has 32 significant bits, so k·LN2_HI is exact).
+const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
+// Adding 1.5·2^52 rounds to an integer and leaves it in the low mantissa bits.
+const ROUND: f64 = 6_755_399_441_055_744.0;
+
+/// e^x for x ≤ 0, branch-free (vectorizes): Cody–Waite reduction and the Taylor series to
+/// degree 13 on |r| ≤ ln2/2 (truncation < 1e-17 relative). Arguments below −708 give
+/// e^−708 ≈ 3e−308 instead of a smaller number.
+#[inline(always)]
+pub(crate) fn exp_neg(x: f64) -> f64 {
+    let x = x.clamp(-708.0, 0.0);
+    let t = x * LOG2E + ROUND;
+    let k = t - ROUND;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    let mut p = 1.0 / 6_227_020_800.0;
+    p = p * r + 1.0 / 479_001_600.0;
+    p = p * r + 1.0 / 39_916_800.0;
+    p = p * r + 1.0 / 3_628_800.0;
+    p = p * r + 1.0 / 362_880.0;
+    p = p * r + 1.0 / 40_320.0;
+    p = p * r + 1.0 / 5_040.0;
+    p = p * r + 1.0 / 720.0;
+    p = p * r + 1.0 / 120.0;
+    p = p * r + 1.0 / 24.0;
+    p = p * r + 1.0 / 6.0;
+    p = p * r + 0.5;
+    p = p * r + 1.0;
+    p = p * r + 1.0;
+    // 2^k from the integer in the low bits of t (k in [−1022, 0]).
+    let kbits = t.to_bits().wrapping_sub(ROUND.to_bits());
+    let scale = f64::from_bits(kbits.wrapping_add(1023) << 52);
+    p * scale
+}
+
+/// Read-only inputs of one sample set.
+#[derive(Clone, Copy)]
+pub(crate) struct Samples<'a> {
+    /// Number of samples n ≥ 2.
+    pub n: usize,
+    /// Component-major samples, 3 × n.
+    pub xs: &'a [f64],
+    /// PCE mean weights A[0, :], n.
+    pub a: &'a [f64],
+    /// Reference x_ref.
+    pub x_ref: [f64; 3],
+    /// Squared bandwidth h².
+    pub h2: f64,
+}
+
+macro_rules! multiversion {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? => $imp:ident, $v512:ident, $v2:ident) => {
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports AVX-512F (checked on the line above).
+                    return unsafe { $v512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU supports AVX2 (checked on the line above).
+                    return unsafe { $v2($($arg),*) };
+                }
+            }
+            $imp($($arg),*)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn $v512($($arg: $ty),*) $(-> $ret)? {
+            $imp($($arg),*)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        unsafe fn $v2($($arg: $ty),*) $(-> $ret)? {
+            $imp($($arg),*)
+        }
+    };
+}
+
+multiversion!(
+    /// Kernel matrix (n × n, both triangles), K^ref (n) and the MMD² value.
+    pub(crate) fn kernel(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64
+        => kernel_impl, kernel_avx512, kernel_avx2
+);
+
+multiversion!(
+    /// ∂MMD²/∂x̄, component-major (3 × n), from the kernel values of [`kernel`].
+    pub(crate) fn gradient(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64])
+        => gradient_impl, gradient_avx512, gradient_avx2
+);
+
+multiversion!(
+    /// σ ∇²MMD² with respect to x̄ in component-major order, (3n × 3n) row-major: entry
+    /// `[(a n + j), (b n + z)]`. Every entry is written (no clearing pass needed).
+    pub(crate) fn hessian(s: Samples<'_>, kmat: &[f64], kref: &[f64], sigma: f64, wm: &mut [f64])
+        => hessian_impl, hessian_avx512, hessian_avx2
+);
+
+const L: usize = 8;
+
+#[inline(always)]
+fn hsum(acc: &[f64; L]) -> f64 {
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
+}
+
+/// One kernel row: `row[z] = exp(inv ‖p − x_z‖²)`; returns Σ_z row[z]. Eight-lane chunks so
+/// that the loop vectorizes (one sequential accumulator would not).
+#[inline(always)]
+fn kernel_row(p: [f64; 3], x: [&[f64]; 3], inv: f64, row: &mut [f64]) -> f64 {
+    let n = row.len();
+    let (x0, x1, x2) = (&x[0][..n], &x[1][..n], &x[2][..n]);
+    let mut acc = [0.0f64; L];
+    let mut rc = row.chunks_exact_mut(L);
+    let chunks = x0
+        .chunks_exact(L)
+        .zip(x1.chunks_exact(L))
+        .zip(x2.chunks_exact(L));
+    for (r, ((c0, c1), c2)) in (&mut rc).zip(chunks) {
+        for l in 0..L {
+            let (d0, d1, d2) = (p[0] - c0[l], p[1] - c1[l], p[2] - c2[l]);
+            let k = exp_neg(inv * (d0 * d0 + d1 * d1 + d2 * d2));
+            r[l] = k;
+            acc[l] += k;
+        }
+    }
+    let full = n / L * L;
+    let mut sum = hsum(&acc);
+    for (z, r) in rc.into_remainder().iter_mut().enumerate() {
+        let z = full + z;
+        let (d0, d1, d2) = (p[0] - x0[z], p[1] - x1[z], p[2] - x2[z]);
+        let k = exp_neg(inv * (d0 * d0 + d1 * d1 + d2 * d2));
+        *r = k;
+        sum += k;
+    }
+    sum
+}
+
+/// `Σ_z (aj + a_z) K_z (p − x_z)` over one kernel row.
+#[inline(always)]
+fn weighted_diff_sum(aj: f64, a: &[f64], krow: &[f64], p: f64, x: &[f64]) -> f64 {
+    let n = krow.len();
+    let (a, x) = (&a[..n], &x[..n]);
+    let mut acc = [0.0f64; L];
+    let chunks = a
+        .chunks_exact(L)
+        .zip(krow.chunks_exact(L))
+        .zip(x.chunks_exact(L));
+    for ((ca, ck), cx) in chunks {
+        for l in 0..L {
+            acc[l] += (aj + ca[l]) * ck[l] * (p - cx[l]);
+        }
+    }
+    let mut sum = hsum(&acc);
+    for z in n / L * L..n {
+        sum += (aj + a[z]) * krow[z] * (p - x[z]);
+    }
+    sum
+}
+
+/// `Σ_z v[z]` with eight lanes.
+#[inline(always)]
+fn lane_sum(v: &[f64]) -> f64 {
+    let mut acc = [0.0f64; L];
+    let mut it = v.chunks_exact(L);
+    for c in &mut it {
+        for l in 0..L {
+            acc[l] += c[l];
+        }
+    }
+    hsum(&acc) + it.remainder().iter().sum::<f64>()
+}
+
+/// One row of a Hessian block: `row[z] = −c (aj + a_z) K_z ((pa − xa_z)(pb − xb_z)/h⁴ − id)`;
+/// returns Σ_z row[z]. A pure map, then a lane sum: each vectorizes on its own.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn hessian_row(
+    c: f64,
+    aj: f64,
+    a: &[f64],
+    krow: &[f64],
+    pa: f64,
+    xa: &[f64],
+    pb: f64,
+    xb: &[f64],
+    ih4: f64,
+    id: f64,
+    row: &mut [f64],
+) -> f64 {
+    let n = row.len();
+    let (a, krow, xa, xb) = (&a[..n], &krow[..n], &xa[..n], &xb[..n]);
+    for z in 0..n {
+        let w = c * (aj + a[z]) * krow[z];
+        row[z] = w * (id - (pa - xa[z]) * (pb - xb[z]) * ih4);
+    }
+    lane_sum(row)
+}
+
+#[inline(always)]
+fn kernel_impl(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
+    let n = s.n;
+    let (x0, rest) = s.xs[..3 * n].split_at(n);
+    let (x1, x2) = rest.split_at(n);
+    let inv = -0.5 / s.h2;
+    let c = 1.0 / (n as f64 - 1.0);
+    let mut pair = 0.0;
+    for j in 0..n {
+        let sum = kernel_row(
+            [x0[j], x1[j], x2[j]],
+            [x0, x1, x2],
+            inv,
+            &mut kmat[j * n..(j + 1) * n],
+        );
+        // K_jj = 1 exactly (d² = 0).
+        pair += s.a[j] * (sum - 1.0);
+    }
+    kernel_row(s.x_ref, [x0, x1, x2], inv, &mut kref[..n]);
+    let refs: f64 = s.a[..n].iter().zip(&kref[..n]).map(|(a, k)| a * k).sum();
+    1.0 + c * pair - 2.0 * refs
+}
+
+#[inline(always)]
+fn gradient_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64]) {
+    let n = s.n;
+    let xs = &s.xs[..3 * n];
+    let c = 1.0 / (n as f64 - 1.0);
+    let ih2 = 1.0 / s.h2;
+    for j in 0..n {
+        let row = &kmat[j * n..(j + 1) * n];
+        let aj = s.a[j];
+        for o in 0..3 {
+            let xo = &xs[o * n..(o + 1) * n];
+            let p = xo[j];
+            let acc = weighted_diff_sum(aj, s.a, row, p, xo);
+            out[o * n + j] = -c * ih2 * acc + 2.0 * aj * ih2 * kref[j] * (p - s.x_ref[o]);
+        }
+    }
+}
+
+#[inline(always)]
+fn hessian_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], sigma: f64, wm: &mut [f64]) {
+    let n = s.n;
+    let n3 = 3 * n;
+    let xs = &s.xs[..3 * n];
+    let c = sigma / (n as f64 - 1.0);
+    let (ih2, ih4) = (1.0 / s.h2, 1.0 / (s.h2 * s.h2));
+    const PAIRS: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
+    for j in 0..n {
+        let krow = &kmat[j * n..(j + 1) * n];
+        let aj = s.a[j];
+        let wref = -2.0 * sigma * aj * kref[j];
+        for &(a, b) in &PAIRS {
+            let (xa, xb) = (&xs[a * n..(a + 1) * n], &xs[b * n..(b + 1) * n]);
+            let (pa, pb) = (xa[j], xb[j]);
+            let id = if a == b { ih2 } else { 0.0 };
+            // Row (a n + j), column block b: −ω_jz K_jz (d_a d_b / h⁴ − δ_ab / h²).
+            let ro = (a * n + j) * n3 + b * n;
+            let row = &mut wm[ro..ro + n];
+            let sum = hessian_row(c, aj, s.a, krow, pa, xa, pb, xb, ih4, id, row);
+            // The z = j term of the loop is 2 c a_j δ_ab/h²; the diagonal block is minus the
+            // sum of the others plus the reference term.
+            let vjj = 2.0 * c * aj * id;
+            let (ea, eb) = (pa - s.x_ref[a], pb - s.x_ref[b]);
+            row[j] = -(sum - vjj) + wref * (ea * eb * ih4 - id);
+            if a != b {
+                let ro2 = (b * n + j) * n3 + a * n;
+                wm.copy_within(ro..ro + n, ro2);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_neg_matches_libm() {
+        let mut worst = 0.0f64;
+        for i in 0..20000 {
+            let x = -(i as f64) * 0.035;
+            let e = x.exp();
+            let rel = ((exp_neg(x) - e) / e).abs();
+            worst = worst.max(rel);
+        }
+        assert!(worst < 4e-16, "worst relative error {worst}");
+        assert_eq!(exp_neg(0.0), 1.0);
+    }
+}
