@@ -1,6 +1,689 @@
-//! (being written)
-use pyo3::prelude::*;
+//! `gemsmpc._core.SampleOcp` and `gemsmpc._core.MeanOcp`: the controllers' NLPs with exact
+//! derivatives, for IPOPT callbacks.
+//!
+//! Array arguments must be float64 and C-contiguous (zero-copy views); anything else is a
+//! `ValueError` naming the argument and the expected shape. Every evaluation releases the
+//! GIL. Sparse values come in the order of `jac_sparsity()` / `hess_sparsity()` (compressed
+//! columns; the Hessian as its lower triangle). The layouts are in the core docs
+//! (`gemsmpc_core::ocp`).
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use std::sync::Arc;
+
+use gemsmpc_core::model::BatchModel;
+use gemsmpc_core::ocp::{
+    Boxes, CovarianceMode, Evaluation, MeanOcp as CoreMean, MeanOcpConfig, Nlp, SampleKind,
+    SampleOcp as CoreSample, SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity,
+};
+use numpy::{
+    dtype, PyArray1, PyArray2, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn,
+    PyUntypedArray, PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PySlice};
+
+use crate::error::PyCoreErr;
+use crate::mlp::Mlp;
+
+fn value_error(msg: String) -> PyErr {
+    PyValueError::new_err(msg)
+}
+
+fn shape_str(dims: &[Option<usize>]) -> String {
+    let parts: Vec<String> = dims
+        .iter()
+        .map(|d| d.map_or_else(|| "n".to_string(), |v| v.to_string()))
+        .collect();
+    if parts.len() == 1 {
+        format!("({},)", parts[0])
+    } else {
+        format!("({})", parts.join(", "))
+    }
+}
+
+/// A read-only float64 C-contiguous view of `obj` with shape `expected` (`None`: any), or a
+/// `ValueError` naming `what`.
+fn view<'py>(
+    obj: &Bound<'py, PyAny>,
+    what: &str,
+    expected: &[Option<usize>],
+) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+    let want = shape_str(expected);
+    let Ok(arr) = obj.cast::<PyUntypedArray>() else {
+        let ty = obj
+            .get_type()
+            .name()
+            .map_or_else(|_| "?".to_string(), |n| n.to_string());
+        return Err(value_error(format!(
+            "{what}: expected a float64 numpy array of shape {want}, got {ty}"
+        )));
+    };
+    if !arr.dtype().is_equiv_to(&dtype::<f64>(obj.py())) {
+        let got = arr
+            .dtype()
+            .str()
+            .map_or_else(|_| "?".to_string(), |s| s.to_string());
+        return Err(value_error(format!(
+            "{what}: expected dtype float64, got {got}"
+        )));
+    }
+    let shape = arr.shape();
+    let ok = shape.len() == expected.len()
+        && shape
+            .iter()
+            .zip(expected)
+            .all(|(&s, e)| e.is_none_or(|e| e == s));
+    if !ok {
+        let got: Vec<Option<usize>> = shape.iter().map(|&s| Some(s)).collect();
+        return Err(value_error(format!(
+            "{what}: expected shape {want}, got {}",
+            shape_str(&got)
+        )));
+    }
+    if !arr.is_c_contiguous() {
+        return Err(value_error(format!(
+            "{what}: must be C-contiguous (use np.ascontiguousarray({what}))"
+        )));
+    }
+    arr.cast::<PyArrayDyn<f64>>()
+        .map_err(|_| value_error(format!("{what}: expected a float64 array")))?
+        .try_readonly()
+        .map_err(|e| value_error(format!("{what}: {e}")))
+}
+
+fn slice_of<'a>(v: &'a PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
+    v.as_slice()
+        .map_err(|e| value_error(format!("{what}: {e}")))
+}
+
+fn vec_of(obj: &Bound<'_, PyAny>, what: &str, expected: &[Option<usize>]) -> PyResult<Vec<f64>> {
+    let v = view(obj, what, expected)?;
+    Ok(slice_of(&v, what)?.to_vec())
+}
+
+fn arr3(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 3]> {
+    let v = vec_of(obj, what, &[Some(3)])?;
+    Ok([v[0], v[1], v[2]])
+}
+
+fn mat3(obj: Option<&Bound<'_, PyAny>>, what: &str, default: [f64; 9]) -> PyResult<[f64; 9]> {
+    match obj {
+        None => Ok(default),
+        Some(o) => {
+            let v = vec_of(o, what, &[Some(3), Some(3)])?;
+            let mut m = [0.0; 9];
+            m.copy_from_slice(&v);
+            Ok(m)
+        }
+    }
+}
+
+fn boxes(
+    x_lo: &Bound<'_, PyAny>,
+    x_hi: &Bound<'_, PyAny>,
+    u_lo: &Bound<'_, PyAny>,
+    u_hi: &Bound<'_, PyAny>,
+) -> PyResult<Boxes> {
+    Ok(Boxes {
+        x_lo: arr3(x_lo, "x_lo")?,
+        x_hi: arr3(x_hi, "x_hi")?,
+        u_lo: arr3(u_lo, "u_lo")?,
+        u_hi: arr3(u_hi, "u_hi")?,
+    })
+}
+
+fn sample_set(
+    z: &Bound<'_, PyAny>,
+    a: &Bound<'_, PyAny>,
+    what: &str,
+    dim: usize,
+) -> PyResult<SampleSet> {
+    let zv = view(z, &format!("{what} draws"), &[None, Some(dim)])?;
+    let n = zv.shape()[0];
+    let av = view(a, &format!("{what} projection"), &[None, Some(n)])?;
+    let p = av.shape()[0];
+    Ok(SampleSet::new(
+        what,
+        slice_of(&zv, what)?.to_vec(),
+        n,
+        dim,
+        slice_of(&av, what)?.to_vec(),
+        p,
+    )
+    .map_err(PyCoreErr::from)?)
+}
+
+// --- shared NLP glue -------------------------------------------------------------------------
+
+fn v_view<'py>(
+    obj: &Bound<'py, PyAny>,
+    n: usize,
+    what: &str,
+) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+    view(obj, what, &[Some(n)])
+}
+
+type Arr<'py> = Bound<'py, PyArray1<f64>>;
+type Four<'py> = (Arr<'py>, Arr<'py>, Arr<'py>, Arr<'py>);
+
+fn bounds_py<'py>(py: Python<'py>, nlp: &dyn Nlp) -> Four<'py> {
+    let b = nlp.bounds();
+    (
+        PyArray1::from_vec(py, b.lbx),
+        PyArray1::from_vec(py, b.ubx),
+        PyArray1::from_vec(py, b.lbg),
+        PyArray1::from_vec(py, b.ubg),
+    )
+}
+
+type Pair<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>);
+
+fn sparsity_py<'py>(py: Python<'py>, sp: &Sparsity) -> Pair<'py> {
+    let r: Vec<i64> = sp.rows.iter().map(|&x| x as i64).collect();
+    let c: Vec<i64> = sp.cols.iter().map(|&x| x as i64).collect();
+    (PyArray1::from_vec(py, r), PyArray1::from_vec(py, c))
+}
+
+fn eval_f_g_py<'py>(
+    py: Python<'py>,
+    nlp: &mut dyn Nlp,
+    v: &Bound<'py, PyAny>,
+) -> PyResult<(f64, Bound<'py, PyArray1<f64>>)> {
+    let vv = v_view(v, nlp.n_vars(), "v")?;
+    let vs = slice_of(&vv, "v")?;
+    let mut g = vec![0.0; nlp.n_cons()];
+    let f = py
+        .detach(|| nlp.eval_f_g(vs, &mut g))
+        .map_err(PyCoreErr::from)?;
+    Ok((f, PyArray1::from_vec(py, g)))
+}
+
+fn eval_grad_jac_py<'py>(
+    py: Python<'py>,
+    nlp: &mut dyn Nlp,
+    v: &Bound<'py, PyAny>,
+) -> PyResult<(Arr<'py>, Arr<'py>)> {
+    let vv = v_view(v, nlp.n_vars(), "v")?;
+    let vs = slice_of(&vv, "v")?;
+    let mut grad = vec![0.0; nlp.n_vars()];
+    let mut jac = vec![0.0; nlp.jac_sparsity().nnz()];
+    py.detach(|| nlp.eval_grad_jac(vs, &mut grad, &mut jac))
+        .map_err(PyCoreErr::from)?;
+    Ok((PyArray1::from_vec(py, grad), PyArray1::from_vec(py, jac)))
+}
+
+fn eval_hess_py<'py>(
+    py: Python<'py>,
+    nlp: &mut dyn Nlp,
+    v: &Bound<'py, PyAny>,
+    sigma: f64,
+    lam: &Bound<'py, PyAny>,
+) -> PyResult<Arr<'py>> {
+    let vv = v_view(v, nlp.n_vars(), "v")?;
+    let vs = slice_of(&vv, "v")?;
+    let lv = v_view(lam, nlp.n_cons(), "lam")?;
+    let ls = slice_of(&lv, "lam")?;
+    let mut hess = vec![0.0; nlp.hess_sparsity().nnz()];
+    py.detach(|| nlp.eval_hess(vs, sigma, ls, &mut hess))
+        .map_err(PyCoreErr::from)?;
+    Ok(PyArray1::from_vec(py, hess))
+}
+
+type All<'py> = (f64, Arr<'py>, Arr<'py>, Arr<'py>, Arr<'py>);
+
+fn eval_all_py<'py>(
+    py: Python<'py>,
+    nlp: &mut dyn Nlp,
+    v: &Bound<'py, PyAny>,
+    sigma: f64,
+    lam: &Bound<'py, PyAny>,
+) -> PyResult<All<'py>> {
+    let vv = v_view(v, nlp.n_vars(), "v")?;
+    let vs = slice_of(&vv, "v")?;
+    let lv = v_view(lam, nlp.n_cons(), "lam")?;
+    let ls = slice_of(&lv, "lam")?;
+    let mut out = Evaluation::new(&*nlp);
+    py.detach(|| nlp.eval_all(vs, sigma, ls, &mut out))
+        .map_err(PyCoreErr::from)?;
+    Ok((
+        out.f,
+        PyArray1::from_vec(py, out.g),
+        PyArray1::from_vec(py, out.grad),
+        PyArray1::from_vec(py, out.jac),
+        PyArray1::from_vec(py, out.hess),
+    ))
+}
+
+fn layout_dict<'py>(py: Python<'py>, layout: &[Slice]) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (name, start, len) in layout {
+        d.set_item(
+            name,
+            PySlice::new(py, *start as isize, (*start + *len) as isize, 1),
+        )?;
+    }
+    Ok(d)
+}
+
+fn as_model(m: &PyRef<'_, Mlp>) -> Arc<dyn BatchModel> {
+    m.inner()
+}
+
+// --- SampleOcp -------------------------------------------------------------------------------
+
+/// The GEM-SMPC / PC-SMPC NLP (kind "gem" | "pc"); see the stubs for the layout.
+#[pyclass(module = "gemsmpc._core", name = "SampleOcp")]
+pub struct PySampleOcp {
+    inner: CoreSample,
+}
+
+#[pymethods]
+impl PySampleOcp {
+    #[new]
+    #[pyo3(signature = (
+        kind, fhat, decoder, z0, a0, z, a, x_lo, x_hi, u_lo, u_hi, *,
+        kappa_x = 0.229_415_733_870_562_2, kappa_u = 0.229_415_733_870_562_2, rho = 1e3,
+        bandwidth = 2.5, sigma_smoothing = 1e-6, covariance = "equality",
+        frobenius_weight = 1e2, q = None, r = None, q_t = None
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn py_new(
+        kind: &str,
+        fhat: PyRef<'_, Mlp>,
+        decoder: PyRef<'_, Mlp>,
+        z0: &Bound<'_, PyAny>,
+        a0: &Bound<'_, PyAny>,
+        z: Vec<Bound<'_, PyAny>>,
+        a: Vec<Bound<'_, PyAny>>,
+        x_lo: &Bound<'_, PyAny>,
+        x_hi: &Bound<'_, PyAny>,
+        u_lo: &Bound<'_, PyAny>,
+        u_hi: &Bound<'_, PyAny>,
+        kappa_x: f64,
+        kappa_u: f64,
+        rho: f64,
+        bandwidth: f64,
+        sigma_smoothing: f64,
+        covariance: &str,
+        frobenius_weight: f64,
+        q: Option<&Bound<'_, PyAny>>,
+        r: Option<&Bound<'_, PyAny>>,
+        q_t: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let kind = match kind {
+            "gem" => SampleKind::Gem,
+            "pc" => SampleKind::Pc,
+            other => {
+                return Err(value_error(format!(
+                    "kind: expected 'gem' or 'pc', got {other:?}"
+                )))
+            }
+        };
+        let mut cfg = SampleOcpConfig::new(kind, boxes(x_lo, x_hi, u_lo, u_hi)?);
+        cfg.covariance = match covariance {
+            "equality" => CovarianceMode::Equality,
+            "frobenius" => CovarianceMode::Frobenius {
+                weight: frobenius_weight,
+            },
+            other => {
+                return Err(value_error(format!(
+                    "covariance: expected 'equality' or 'frobenius', got {other:?}"
+                )))
+            }
+        };
+        cfg.kappa_x = kappa_x;
+        cfg.kappa_u = kappa_u;
+        cfg.rho = rho;
+        cfg.bandwidth = bandwidth;
+        cfg.sigma_smoothing = sigma_smoothing;
+        cfg.q = mat3(q, "q", cfg.q)?;
+        cfg.r = mat3(r, "r", cfg.r)?;
+        cfg.q_t = mat3(q_t, "q_t", cfg.q_t)?;
+        let n_w = decoder.inner().n_in().saturating_sub(2);
+        if z.len() != a.len() {
+            return Err(value_error(format!(
+                "z and a: one projection per step, got {} draw sets and {} projections",
+                z.len(),
+                a.len()
+            )));
+        }
+        let step0 = sample_set(z0, a0, "step 0", n_w)?;
+        let steps = z
+            .iter()
+            .zip(&a)
+            .enumerate()
+            .map(|(i, (zi, ai))| sample_set(zi, ai, &format!("step {}", i + 1), 3 + n_w))
+            .collect::<PyResult<Vec<_>>>()?;
+        let inner = CoreSample::new(
+            cfg,
+            as_model(&fhat),
+            as_model(&decoder),
+            SampleSets { step0, steps },
+        )
+        .map_err(PyCoreErr::from)?;
+        Ok(PySampleOcp { inner })
+    }
+
+    /// Horizon N.
+    #[getter]
+    fn horizon(&self) -> usize {
+        self.inner.horizon()
+    }
+
+    /// "gem" or "pc".
+    #[getter]
+    fn kind(&self) -> &'static str {
+        match self.inner.config().kind {
+            SampleKind::Gem => "gem",
+            SampleKind::Pc => "pc",
+        }
+    }
+
+    /// "equality" or "frobenius".
+    #[getter]
+    fn covariance(&self) -> &'static str {
+        match self.inner.config().covariance {
+            CovarianceMode::Equality => "equality",
+            CovarianceMode::Frobenius { .. } => "frobenius",
+        }
+    }
+
+    fn n_vars(&self) -> usize {
+        self.inner.n_vars()
+    }
+
+    fn n_cons(&self) -> usize {
+        self.inner.n_cons()
+    }
+
+    fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
+        bounds_py(py, &self.inner)
+    }
+
+    fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+        sparsity_py(py, self.inner.jac_sparsity())
+    }
+
+    fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+        sparsity_py(py, self.inner.hess_sparsity())
+    }
+
+    fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        layout_dict(py, &self.inner.var_layout())
+    }
+
+    fn var_layout(&self) -> Vec<Slice> {
+        self.inner.var_layout()
+    }
+
+    fn con_layout(&self) -> Vec<Slice> {
+        self.inner.con_layout()
+    }
+
+    fn set_parameters(
+        &mut self,
+        x0: &Bound<'_, PyAny>,
+        x_ref: &Bound<'_, PyAny>,
+        u_trim: &Bound<'_, PyAny>,
+    ) -> PyResult<()> {
+        let (a, b, c) = (
+            arr3(x0, "x0")?,
+            arr3(x_ref, "x_ref")?,
+            arr3(u_trim, "u_trim")?,
+        );
+        let inner = &mut self.inner;
+        x0.py()
+            .detach(|| inner.set_parameters(&a, &b, &c))
+            .map_err(PyCoreErr::from)?;
+        Ok(())
+    }
+
+    fn parameters<'py>(&self, py: Python<'py>) -> (Arr<'py>, Arr<'py>, Arr<'py>) {
+        let (a, b, c) = self.inner.parameters();
+        (
+            PyArray1::from_slice(py, &a),
+            PyArray1::from_slice(py, &b),
+            PyArray1::from_slice(py, &c),
+        )
+    }
+
+    fn eval_f_g<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+    ) -> PyResult<(f64, Arr<'py>)> {
+        eval_f_g_py(py, &mut self.inner, v)
+    }
+
+    fn eval_grad_jac<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+    ) -> PyResult<(Arr<'py>, Arr<'py>)> {
+        eval_grad_jac_py(py, &mut self.inner, v)
+    }
+
+    fn eval_hess<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+        sigma: f64,
+        lam: &Bound<'py, PyAny>,
+    ) -> PyResult<Arr<'py>> {
+        eval_hess_py(py, &mut self.inner, v, sigma, lam)
+    }
+
+    fn eval_all<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+        sigma: f64,
+        lam: &Bound<'py, PyAny>,
+    ) -> PyResult<All<'py>> {
+        eval_all_py(py, &mut self.inner, v, sigma, lam)
+    }
+
+    fn terminal_moments<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+    ) -> PyResult<(Arr<'py>, Bound<'py, PyArray2<f64>>)> {
+        let vv = v_view(v, self.inner.n_vars(), "v")?;
+        let vs = slice_of(&vv, "v")?;
+        let inner = &mut self.inner;
+        let (m, c) = py
+            .detach(|| inner.terminal_moments(vs))
+            .map_err(PyCoreErr::from)?;
+        let cov = PyArray1::from_slice(py, &c).reshape([3, 3])?;
+        Ok((PyArray1::from_slice(py, &m), cov))
+    }
+
+    fn samples<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+    ) -> PyResult<Vec<Bound<'py, PyArray2<f64>>>> {
+        let vv = v_view(v, self.inner.n_vars(), "v")?;
+        let vs = slice_of(&vv, "v")?;
+        let inner = &mut self.inner;
+        let all = py.detach(|| inner.samples(vs)).map_err(PyCoreErr::from)?;
+        all.into_iter()
+            .map(|s| {
+                let n = s.len() / 3;
+                PyArray1::from_vec(py, s).reshape([n, 3])
+            })
+            .collect()
+    }
+}
+
+// --- MeanOcp ---------------------------------------------------------------------------------
+
+/// The mean-only NLP of NMPC and Gaussian SMPC; see the stubs for the layout.
+#[pyclass(module = "gemsmpc._core", name = "MeanOcp")]
+pub struct PyMeanOcp {
+    inner: CoreMean,
+}
+
+#[pymethods]
+impl PyMeanOcp {
+    #[new]
+    #[pyo3(signature = (
+        fhat, horizon, x_lo, x_hi, u_lo, u_hi, *, rho = 1e3, q = None, r = None, q_t = None,
+        residual_a = None, residual_b = None
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn py_new(
+        fhat: PyRef<'_, Mlp>,
+        horizon: usize,
+        x_lo: &Bound<'_, PyAny>,
+        x_hi: &Bound<'_, PyAny>,
+        u_lo: &Bound<'_, PyAny>,
+        u_hi: &Bound<'_, PyAny>,
+        rho: f64,
+        q: Option<&Bound<'_, PyAny>>,
+        r: Option<&Bound<'_, PyAny>>,
+        q_t: Option<&Bound<'_, PyAny>>,
+        residual_a: Option<&Bound<'_, PyAny>>,
+        residual_b: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let mut cfg = MeanOcpConfig::new(horizon, boxes(x_lo, x_hi, u_lo, u_hi)?);
+        cfg.rho = rho;
+        cfg.q = mat3(q, "q", cfg.q)?;
+        cfg.r = mat3(r, "r", cfg.r)?;
+        cfg.q_t = mat3(q_t, "q_t", cfg.q_t)?;
+        if let Some(a) = residual_a {
+            let v = vec_of(a, "residual_a", &[Some(2)])?;
+            cfg.residual_a = [v[0], v[1]];
+        }
+        if let Some(b) = residual_b {
+            let v = vec_of(b, "residual_b", &[Some(2), Some(2)])?;
+            cfg.residual_b = [v[0], v[1], v[2], v[3]];
+        }
+        let inner = CoreMean::new(cfg, as_model(&fhat)).map_err(PyCoreErr::from)?;
+        Ok(PyMeanOcp { inner })
+    }
+
+    /// Horizon N.
+    #[getter]
+    fn horizon(&self) -> usize {
+        self.inner.horizon()
+    }
+
+    fn n_vars(&self) -> usize {
+        self.inner.n_vars()
+    }
+
+    fn n_cons(&self) -> usize {
+        self.inner.n_cons()
+    }
+
+    fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
+        bounds_py(py, &self.inner)
+    }
+
+    fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+        sparsity_py(py, self.inner.jac_sparsity())
+    }
+
+    fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+        sparsity_py(py, self.inner.hess_sparsity())
+    }
+
+    fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        layout_dict(py, &self.inner.var_layout())
+    }
+
+    fn var_layout(&self) -> Vec<Slice> {
+        self.inner.var_layout()
+    }
+
+    fn con_layout(&self) -> Vec<Slice> {
+        self.inner.con_layout()
+    }
+
+    #[pyo3(signature = (x0, x_ref, u_trim, backoffs = None))]
+    fn set_parameters(
+        &mut self,
+        x0: &Bound<'_, PyAny>,
+        x_ref: &Bound<'_, PyAny>,
+        u_trim: &Bound<'_, PyAny>,
+        backoffs: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<()> {
+        let (a, b, c) = (
+            arr3(x0, "x0")?,
+            arr3(x_ref, "x_ref")?,
+            arr3(u_trim, "u_trim")?,
+        );
+        let nb = self.inner.horizon() - 1;
+        let bo = match backoffs {
+            None => vec![0.0; 12 * nb],
+            Some(o) => {
+                // (N−1, 12) or flat (12 (N−1),).
+                let shape = o
+                    .cast::<PyUntypedArray>()
+                    .map(|a| a.shape().len())
+                    .unwrap_or(2);
+                if shape == 1 {
+                    vec_of(o, "backoffs", &[Some(12 * nb)])?
+                } else {
+                    vec_of(o, "backoffs", &[Some(nb), Some(12)])?
+                }
+            }
+        };
+        self.inner
+            .set_parameters(&a, &b, &c, &bo)
+            .map_err(PyCoreErr::from)?;
+        Ok(())
+    }
+
+    fn set_residual(&mut self, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<()> {
+        let av = vec_of(a, "a", &[Some(2)])?;
+        let bv = vec_of(b, "b", &[Some(2), Some(2)])?;
+        self.inner
+            .set_residual([av[0], av[1]], [bv[0], bv[1], bv[2], bv[3]])
+            .map_err(PyCoreErr::from)?;
+        Ok(())
+    }
+
+    fn eval_f_g<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+    ) -> PyResult<(f64, Arr<'py>)> {
+        eval_f_g_py(py, &mut self.inner, v)
+    }
+
+    fn eval_grad_jac<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+    ) -> PyResult<(Arr<'py>, Arr<'py>)> {
+        eval_grad_jac_py(py, &mut self.inner, v)
+    }
+
+    fn eval_hess<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+        sigma: f64,
+        lam: &Bound<'py, PyAny>,
+    ) -> PyResult<Arr<'py>> {
+        eval_hess_py(py, &mut self.inner, v, sigma, lam)
+    }
+
+    fn eval_all<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+        sigma: f64,
+        lam: &Bound<'py, PyAny>,
+    ) -> PyResult<All<'py>> {
+        eval_all_py(py, &mut self.inner, v, sigma, lam)
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PySampleOcp>()?;
+    m.add_class::<PyMeanOcp>()?;
     Ok(())
 }

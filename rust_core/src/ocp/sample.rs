@@ -535,9 +535,36 @@ impl SampleOcp {
         (self.x0, self.x_ref, self.u_trim)
     }
 
-    /// Propagated samples x̄_{s+1} (n × 3 row-major) of stage s at the last evaluated point.
-    pub fn last_samples(&self, s: usize) -> Option<&[f64]> {
-        self.stages.get(s).map(|st| st.xbar.as_slice())
+    /// PCE mean (3) and covariance (3×3 row-major, `X̃ᵀX̃`) of the state at step N, the
+    /// moments the PC objective uses, at v.
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_f_g`].
+    pub fn terminal_moments(&mut self, v: &[f64]) -> Result<([f64; 3], [f64; 9])> {
+        self.ensure_values(v)?;
+        let st = &self.stages[self.horizon - 1];
+        Ok(pce_moments(&st.xhat, st.p))
+    }
+
+    /// The propagated samples at v: for each stage s = 0..N−1 the samples x̄_{s+1}, (n_s × 3)
+    /// row-major.
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_f_g`].
+    pub fn samples(&mut self, v: &[f64]) -> Result<Vec<Vec<f64>>> {
+        self.ensure_values(v)?;
+        Ok(self.stages.iter().map(|st| st.xbar.clone()).collect())
+    }
+
+    fn ensure_values(&mut self, v: &[f64]) -> Result<()> {
+        self.check_v(v)?;
+        if !self.cached(v, Level::Values) {
+            self.level = Level::None;
+            self.forward(v, false)?;
+            self.cache_v.copy_from_slice(v);
+            self.level = Level::Values;
+        }
+        Ok(())
     }
 
     fn update_g0(&mut self) -> Result<()> {
@@ -1430,14 +1457,8 @@ impl Nlp for SampleOcp {
     }
 
     fn eval_f_g(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
-        self.check_v(v)?;
         check_len("g", g.len(), self.n_g)?;
-        if !self.cached(v, Level::Values) {
-            self.level = Level::None;
-            self.forward(v, false)?;
-            self.cache_v.copy_from_slice(v);
-            self.level = Level::Values;
-        }
+        self.ensure_values(v)?;
         g.copy_from_slice(&self.g_val);
         Ok(self.f_val)
     }

@@ -477,6 +477,16 @@ fn gem_value_matches_direct_formula() -> R {
         (fv - expect).abs() < 1e-12 * expect.abs().max(1.0),
         "{fv} vs {expect}"
     );
+    // Accessors: samples and terminal moments at v.
+    let smp = ocp.samples(&v)?;
+    assert_eq!(smp.len(), 2);
+    assert!(
+        (smp[0][3 * 2] - x1[2][0]).abs() < 1e-14 && (smp[1][3 * 4 + 2] - x2[4][2]).abs() < 1e-14
+    );
+    let (tm, tc) = ocp.terminal_moments(&v)?;
+    let m0: f64 = (0..s1.n_draws).map(|j| s1.projection[j] * x2[j][0]).sum();
+    assert!((tm[0] - m0).abs() < 1e-14);
+    assert!((tc[1] - tc[3]).abs() < 1e-15);
     // Mean constraint of step 1.
     for a in 0..3 {
         let m: f64 = (0..s0.n_draws).map(|j| s0.projection[j] * x1[j][a]).sum();
