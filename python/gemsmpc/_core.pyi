@@ -53,3 +53,129 @@ class Mlp:
 # --- pce ----------------------------------------------------------------------------------
 
 # --- ocp ----------------------------------------------------------------------------------
+
+I64 = npt.NDArray[np.int64]
+Layout = list[tuple[str, int, int]]
+
+class SampleOcp:
+    """GEM-SMPC (kind "gem") / PC-SMPC (kind "pc") NLP with exact derivatives (normalised units).
+
+    Decision vector ``v = [u_0 (3); for i = 1..N-1: xbar_i (3), L_i (6: L00 L10 L11 L20 L21
+    L22), K_i (9, row-major), u_i (3); s (6)]``, ``n_vars = 3 + 21 (N-1) + 6``; N = len(z) + 1.
+    Constraints per step i = 1..N-1: mean (3, = 0), covariance (6 lower-triangle entries of
+    X̃ᵀX̃ − LLᵀ, = 0; equality mode only), x_hi (3), x_lo (3), u_hi (3), u_lo (3) (<= bound).
+    Sample sets: ``z0 (n0, n_w)``, ``a0 (P0, n0)``; per step ``z[i-1] (n, 3 + n_w)`` with columns
+    (xi, w), ``a[i-1] (P, n)``. Boxes (3,) each, may be ±inf. ``q, r, q_t`` (3, 3) symmetric
+    (defaults diag(10, 10, 0.1), diag(0.2, 1, 0.5), diag(10, 10, 0.1)); q, q_t only for "pc".
+    Sparse values follow ``jac_sparsity()`` / ``hess_sparsity()`` (compressed-column order;
+    Hessian: lower triangle, row >= col). Evaluations cache the last v and release the GIL.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        fhat: Mlp,
+        decoder: Mlp,
+        z0: F64,
+        a0: F64,
+        z: list[F64],
+        a: list[F64],
+        x_lo: F64,
+        x_hi: F64,
+        u_lo: F64,
+        u_hi: F64,
+        *,
+        kappa_x: float = 0.2294157338705622,
+        kappa_u: float = 0.2294157338705622,
+        rho: float = 1e3,
+        bandwidth: float = 2.5,
+        sigma_smoothing: float = 1e-6,
+        covariance: str = "equality",
+        frobenius_weight: float = 1e2,
+        q: F64 | None = None,
+        r: F64 | None = None,
+        q_t: F64 | None = None,
+    ) -> None: ...
+    @property
+    def horizon(self) -> int: ...
+    @property
+    def kind(self) -> str: ...
+    @property
+    def covariance(self) -> str: ...
+    def n_vars(self) -> int: ...
+    def n_cons(self) -> int: ...
+    def bounds(self) -> tuple[F64, F64, F64, F64]:
+        """(lbx, ubx, lbg, ubg); infinite bounds are ±inf."""
+    def jac_sparsity(self) -> tuple[I64, I64]:
+        """(rows, cols) of the Jacobian nonzeros, compressed-column order, exact pattern."""
+    def hess_sparsity(self) -> tuple[I64, I64]:
+        """(rows, cols) of the lower-triangle Hessian nonzeros, compressed-column order."""
+    def layout(self) -> dict[str, slice]:
+        """Named slices of v ("u_0", "xbar_1", "L_1", "K_1", "u_1", ..., "s")."""
+    def var_layout(self) -> Layout:
+        """[(name, start, length)] of v."""
+    def con_layout(self) -> Layout:
+        """[(name, start, length)] of g ("mean_1", "cov_1", "x_hi_1", ...)."""
+    def set_parameters(self, x0: F64, x_ref: F64, u_trim: F64) -> None:
+        """Measured state, reference and trim input (3,) each; invalidates the cache."""
+    def parameters(self) -> tuple[F64, F64, F64]: ...
+    def eval_f_g(self, v: F64) -> tuple[float, F64]:
+        """(f, g (n_cons,))."""
+    def eval_grad_jac(self, v: F64) -> tuple[F64, F64]:
+        """(grad (n_vars,), jacobian values (nnz,))."""
+    def eval_hess(self, v: F64, sigma: float, lam: F64) -> F64:
+        """Lower-triangle values of sigma ∇²f + Σ lam_k ∇²g_k; lam (n_cons,)."""
+    def eval_all(self, v: F64, sigma: float, lam: F64) -> tuple[float, F64, F64, F64, F64]:
+        """(f, g, grad, jacobian values, hessian values) in one pass."""
+    def terminal_moments(self, v: F64) -> tuple[F64, F64]:
+        """PCE mean (3,) and covariance (3, 3) of the state at step N."""
+    def samples(self, v: F64) -> list[F64]:
+        """Propagated samples of x_1..x_N, each (n_s, 3)."""
+
+class MeanOcp:
+    """Mean-only NLP of NMPC and Gaussian SMPC (normalised units), multiple shooting.
+
+    ``v = [u_0 (3); for i = 1..N-1: x_i (3), u_i (3); x_N (3); s (6)]``, ``n_vars = 6N + 6``.
+    Constraints: dyn_0 (3), then per step i = 1..N-1: dyn_i (3) ``x_{i+1} − F(x_i, u_i) = 0``,
+    x_hi, x_lo, u_hi, u_lo (3 each) ``±x_{i,r} + backoff − s_r <= ±bound``;
+    ``F(x, u) = fhat(x, u) + [a + B x_01; 0]``. ``n_cons = 3 + 15 (N-1)``.
+    """
+
+    def __init__(
+        self,
+        fhat: Mlp,
+        horizon: int,
+        x_lo: F64,
+        x_hi: F64,
+        u_lo: F64,
+        u_hi: F64,
+        *,
+        rho: float = 1e3,
+        q: F64 | None = None,
+        r: F64 | None = None,
+        q_t: F64 | None = None,
+        residual_a: F64 | None = None,
+        residual_b: F64 | None = None,
+    ) -> None: ...
+    @property
+    def horizon(self) -> int: ...
+    def n_vars(self) -> int: ...
+    def n_cons(self) -> int: ...
+    def bounds(self) -> tuple[F64, F64, F64, F64]: ...
+    def jac_sparsity(self) -> tuple[I64, I64]: ...
+    def hess_sparsity(self) -> tuple[I64, I64]: ...
+    def layout(self) -> dict[str, slice]:
+        """Named slices of v ("u_0", "x_1", "u_1", ..., "x_N", "s")."""
+    def var_layout(self) -> Layout: ...
+    def con_layout(self) -> Layout: ...
+    def set_parameters(
+        self, x0: F64, x_ref: F64, u_trim: F64, backoffs: F64 | None = None
+    ) -> None:
+        """x0, x_ref, u_trim (3,); backoffs (N-1, 12) (or flat), per step
+        [x_hi (3), x_lo (3), u_hi (3), u_lo (3)], default zeros."""
+    def set_residual(self, a: F64, b: F64) -> None:
+        """Linear residual mean a (2,) + B (2, 2) x_01."""
+    def eval_f_g(self, v: F64) -> tuple[float, F64]: ...
+    def eval_grad_jac(self, v: F64) -> tuple[F64, F64]: ...
+    def eval_hess(self, v: F64, sigma: float, lam: F64) -> F64: ...
+    def eval_all(self, v: F64, sigma: float, lam: F64) -> tuple[float, F64, F64, F64, F64]: ...

@@ -1,0 +1,267 @@
+"""Typed constructors of the Rust NLPs (:class:`gemsmpc._core.SampleOcp`,
+:class:`gemsmpc._core.MeanOcp`) and helpers to (un)pack their decision vectors.
+
+Everything is in normalised units. Boxes are ``(3, 2)`` arrays of (low, high) rows (±inf
+allowed); weight matrices are ``(3, 3)`` symmetric or their diagonal ``(3,)``. The Cantelli
+factor is ``kappa = sqrt((1 - eps) / eps)`` (paper default eps = 0.95, kappa ≈ 0.229).
+
+Layouts (see the stubs of ``gemsmpc._core`` for the constraint order):
+
+- ``SampleOcp``: ``v = [u_0; (xbar_i, L_i, K_i, u_i) for i = 1..N-1; s]``, L_i as the row-major
+  lower triangle (L00, L10, L11, L20, L21, L22), K_i row-major 3×3.
+- ``MeanOcp``: ``v = [u_0; (x_i, u_i) for i = 1..N-1; x_N; s]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from gemsmpc._core import MeanOcp, Mlp, SampleOcp
+
+__all__ = [
+    "MeanOcp",
+    "MeanPlan",
+    "SampleOcp",
+    "SamplePlan",
+    "kappa",
+    "mean_ocp",
+    "pack_mean",
+    "pack_sample",
+    "sample_ocp",
+    "tri_to_mat",
+    "mat_to_tri",
+    "unpack_mean",
+    "unpack_sample",
+]
+
+F64 = npt.NDArray[np.float64]
+TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+
+
+class SampleSetsLike(Protocol):
+    """What :func:`sample_ocp` reads from a sample-set object (e.g.
+    ``gemsmpc.pce.build_sample_sets``): ``z0 (n0, n_w)``, ``A0 (P0, n0)``, ``z[i] (n, 3 + n_w)``,
+    ``A[i] (P, n)`` for steps i = 1..N-1."""
+
+    @property
+    def z0(self) -> F64: ...
+    @property
+    def A0(self) -> F64: ...
+    @property
+    def z(self) -> Sequence[F64]: ...
+    @property
+    def A(self) -> Sequence[F64]: ...
+
+
+def kappa(eps: float) -> float:
+    """Cantelli factor sqrt((1 - eps)/eps) for a chance level eps in (0, 1]."""
+    if not 0.0 < eps <= 1.0:
+        raise ValueError(f"eps: must lie in (0, 1], got {eps!r}")
+    return math.sqrt((1.0 - eps) / eps)
+
+
+def _f64(name: str, a: npt.ArrayLike, shape: tuple[int, ...] | None = None) -> F64:
+    arr = np.ascontiguousarray(a, dtype=np.float64)
+    if shape is not None and arr.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
+    return arr
+
+
+def _matrix(name: str, m: npt.ArrayLike | None) -> F64 | None:
+    if m is None:
+        return None
+    a = np.asarray(m, dtype=np.float64)
+    if a.shape == (3,):
+        a = np.diag(a)
+    if a.shape != (3, 3):
+        raise ValueError(f"{name}: expected shape (3, 3) or (3,), got {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+def _box(name: str, box: npt.ArrayLike) -> tuple[F64, F64]:
+    b = np.asarray(box, dtype=np.float64)
+    if b.shape != (3, 2):
+        raise ValueError(f"{name}: expected shape (3, 2) of (low, high) rows, got {b.shape}")
+    return np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1])
+
+
+def sample_ocp(
+    kind: Literal["gem", "pc"],
+    fhat: Mlp,
+    decoder: Mlp,
+    sample_sets: SampleSetsLike,
+    *,
+    x_box: npt.ArrayLike,
+    u_box: npt.ArrayLike,
+    eps_x: float = 0.95,
+    eps_u: float = 0.95,
+    rho: float = 1e3,
+    bandwidth: float = 2.5,
+    covariance: Literal["equality", "frobenius"] = "equality",
+    frobenius_weight: float = 1e2,
+    q: npt.ArrayLike | None = None,
+    r: npt.ArrayLike | None = None,
+    q_t: npt.ArrayLike | None = None,
+    sigma_smoothing: float = 1e-6,
+) -> SampleOcp:
+    """The GEM-SMPC / PC-SMPC NLP for models ``fhat`` (6 → 3) and ``decoder`` (n_w + 2 → 2).
+
+    The horizon is ``len(sample_sets.z) + 1``. Parameters start at zero: call
+    ``set_parameters(x0, x_ref, u_trim)`` before evaluating.
+    """
+    x_lo, x_hi = _box("x_box", x_box)
+    u_lo, u_hi = _box("u_box", u_box)
+    z = [_f64(f"z[{i}]", zi) for i, zi in enumerate(sample_sets.z)]
+    a = [_f64(f"A[{i}]", ai) for i, ai in enumerate(sample_sets.A)]
+    return SampleOcp(
+        kind,
+        fhat,
+        decoder,
+        _f64("z0", sample_sets.z0),
+        _f64("A0", sample_sets.A0),
+        z,
+        a,
+        x_lo,
+        x_hi,
+        u_lo,
+        u_hi,
+        kappa_x=kappa(eps_x),
+        kappa_u=kappa(eps_u),
+        rho=float(rho),
+        bandwidth=float(bandwidth),
+        sigma_smoothing=float(sigma_smoothing),
+        covariance=covariance,
+        frobenius_weight=float(frobenius_weight),
+        q=_matrix("q", q),
+        r=_matrix("r", r),
+        q_t=_matrix("q_t", q_t),
+    )
+
+
+def mean_ocp(
+    fhat: Mlp,
+    horizon: int,
+    *,
+    x_box: npt.ArrayLike,
+    u_box: npt.ArrayLike,
+    rho: float = 1e3,
+    q: npt.ArrayLike | None = None,
+    r: npt.ArrayLike | None = None,
+    q_t: npt.ArrayLike | None = None,
+    residual_a: npt.ArrayLike | None = None,
+    residual_b: npt.ArrayLike | None = None,
+) -> MeanOcp:
+    """The mean-only NLP (NMPC: no residual; Gaussian SMPC: ``a (2,)``, ``B (2, 2)``)."""
+    x_lo, x_hi = _box("x_box", x_box)
+    u_lo, u_hi = _box("u_box", u_box)
+    return MeanOcp(
+        fhat,
+        int(horizon),
+        x_lo,
+        x_hi,
+        u_lo,
+        u_hi,
+        rho=float(rho),
+        q=_matrix("q", q),
+        r=_matrix("r", r),
+        q_t=_matrix("q_t", q_t),
+        residual_a=None if residual_a is None else _f64("residual_a", residual_a, (2,)),
+        residual_b=None if residual_b is None else _f64("residual_b", residual_b, (2, 2)),
+    )
+
+
+def tri_to_mat(l6: npt.ArrayLike) -> F64:
+    """Row-major lower triangle (6,) → (3, 3)."""
+    v = np.asarray(l6, dtype=np.float64)
+    m = np.zeros((3, 3))
+    for k, (i, j) in enumerate(TRI):
+        m[i, j] = v[k]
+    return m
+
+
+def mat_to_tri(m: npt.ArrayLike) -> F64:
+    """(3, 3) → row-major lower triangle (6,)."""
+    a = np.asarray(m, dtype=np.float64)
+    return np.array([a[i, j] for i, j in TRI])
+
+
+@dataclass(frozen=True)
+class SamplePlan:
+    """A SampleOcp decision vector by parts: ``u (N, 3)`` (row 0 = u_0, rows i = ũ_i),
+    ``xbar (N-1, 3)``, ``L (N-1, 3, 3)`` lower triangular, ``K (N-1, 3, 3)``, ``s (6,)``."""
+
+    u: F64
+    xbar: F64
+    L: F64
+    K: F64
+    s: F64
+
+
+@dataclass(frozen=True)
+class MeanPlan:
+    """A MeanOcp decision vector by parts: ``u (N, 3)``, ``x (N, 3)`` (x_1..x_N), ``s (6,)``."""
+
+    u: F64
+    x: F64
+    s: F64
+
+
+def _vec(ocp: SampleOcp | MeanOcp, v: npt.ArrayLike) -> F64:
+    return _f64("v", v, (ocp.n_vars(),))
+
+
+def unpack_sample(ocp: SampleOcp, v: npt.ArrayLike) -> SamplePlan:
+    """Split a SampleOcp decision vector by its layout."""
+    x = _vec(ocp, v)
+    sl = ocp.layout()
+    n = ocp.horizon
+    return SamplePlan(
+        u=np.array([x[sl[f"u_{i}"]] for i in range(n)]),
+        xbar=np.array([x[sl[f"xbar_{i}"]] for i in range(1, n)]).reshape(n - 1, 3),
+        L=np.array([tri_to_mat(x[sl[f"L_{i}"]]) for i in range(1, n)]).reshape(n - 1, 3, 3),
+        K=np.array([x[sl[f"K_{i}"]].reshape(3, 3) for i in range(1, n)]).reshape(n - 1, 3, 3),
+        s=x[sl["s"]].copy(),
+    )
+
+
+def pack_sample(ocp: SampleOcp, plan: SamplePlan) -> F64:
+    """Inverse of :func:`unpack_sample` (the upper triangles of L are ignored)."""
+    v = np.zeros(ocp.n_vars())
+    sl = ocp.layout()
+    for i in range(ocp.horizon):
+        v[sl[f"u_{i}"]] = plan.u[i]
+    for i in range(1, ocp.horizon):
+        v[sl[f"xbar_{i}"]] = plan.xbar[i - 1]
+        v[sl[f"L_{i}"]] = mat_to_tri(plan.L[i - 1])
+        v[sl[f"K_{i}"]] = np.asarray(plan.K[i - 1]).ravel()
+    v[sl["s"]] = plan.s
+    return v
+
+
+def unpack_mean(ocp: MeanOcp, v: npt.ArrayLike) -> MeanPlan:
+    """Split a MeanOcp decision vector by its layout."""
+    x = _vec(ocp, v)
+    sl = ocp.layout()
+    n = ocp.horizon
+    return MeanPlan(
+        u=np.array([x[sl[f"u_{i}"]] for i in range(n)]),
+        x=np.array([x[sl[f"x_{i}"]] for i in range(1, n + 1)]),
+        s=x[sl["s"]].copy(),
+    )
+
+
+def pack_mean(ocp: MeanOcp, plan: MeanPlan) -> F64:
+    """Inverse of :func:`unpack_mean`."""
+    v = np.zeros(ocp.n_vars())
+    sl = ocp.layout()
+    for i in range(ocp.horizon):
+        v[sl[f"u_{i}"]] = plan.u[i]
+        v[sl[f"x_{i + 1}"]] = plan.x[i]
+    v[sl["s"]] = plan.s
+    return v

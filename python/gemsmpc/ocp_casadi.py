@@ -1,0 +1,406 @@
+"""Pure CasADi (SX) formulation of the same NLPs as :mod:`gemsmpc.ocp` (the Rust core): an
+independent reference for tests and the basis of a ``casadi`` backend.
+
+:func:`sample_nlp` and :func:`mean_nlp` take the same arguments as
+:func:`gemsmpc.ocp.sample_ocp` and :func:`gemsmpc.ocp.mean_ocp` and return a
+:class:`CasadiNlp`: symbols ``v`` (decision vector, same layout as the Rust NLP) and ``p``
+(parameters), expressions ``f`` and ``g``, and the bounds. The networks are rebuilt
+symbolically from the weights of the :class:`gemsmpc._core.Mlp` objects.
+
+Parameters ``p``: ``[x0 (3), x_ref (3), u_trim (3)]`` for the sample NLP, followed by the
+backoffs ``(N-1, 12)`` row-major for the mean NLP (see :meth:`CasadiNlp.parameters`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+import numpy.typing as npt
+
+from gemsmpc._core import Mlp
+from gemsmpc.ocp import SampleSetsLike, kappa
+
+__all__ = ["CasadiNlp", "mean_nlp", "mlp_sx", "sample_nlp", "solver"]
+
+F64 = npt.NDArray[np.float64]
+Layout = list[tuple[str, int, int]]
+TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+Q_DEFAULT = np.diag([10.0, 10.0, 0.1])
+R_DEFAULT = np.diag([0.2, 1.0, 0.5])
+
+
+@dataclass
+class CasadiNlp:
+    """A symbolic NLP: minimise f(v, p) s.t. lbg <= g(v, p) <= ubg, lbx <= v <= ubx."""
+
+    v: ca.SX
+    p: ca.SX
+    f: ca.SX
+    g: ca.SX
+    lbx: F64
+    ubx: F64
+    lbg: F64
+    ubg: F64
+    var_layout: Layout
+    con_layout: Layout
+    horizon: int
+    n_backoffs: int = 0
+    _fns: dict[str, ca.Function] = field(default_factory=dict, repr=False)
+
+    def parameters(
+        self,
+        x0: npt.ArrayLike,
+        x_ref: npt.ArrayLike,
+        u_trim: npt.ArrayLike,
+        backoffs: npt.ArrayLike | None = None,
+    ) -> F64:
+        """The parameter vector p for these values (backoffs only for the mean NLP)."""
+        parts = [np.asarray(a, dtype=np.float64).ravel() for a in (x0, x_ref, u_trim)]
+        if self.n_backoffs:
+            b = np.zeros(self.n_backoffs) if backoffs is None else np.asarray(backoffs)
+            parts.append(np.asarray(b, dtype=np.float64).ravel())
+        p = np.concatenate(parts)
+        if p.shape != (self.p.numel(),):
+            raise ValueError(f"parameters: expected {self.p.numel()} values, got {p.size}")
+        return p
+
+    def derivative_function(self) -> ca.Function:
+        """``(v, p, sigma, lam) -> (f, g, grad f, jac g, hess L)`` with the dense Lagrangian
+        Hessian ``sigma ∇²f + Σ lam_k ∇²g_k`` (built once, cached)."""
+        if "all" not in self._fns:
+            sig = ca.SX.sym("sigma")
+            lam = ca.SX.sym("lam", self.g.numel())
+            lag = sig * self.f + ca.dot(lam, self.g)
+            hess = ca.hessian(lag, self.v)[0]
+            self._fns["all"] = ca.Function(
+                "nlp_all",
+                [self.v, self.p, sig, lam],
+                [self.f, self.g, ca.gradient(self.f, self.v), ca.jacobian(self.g, self.v), hess],
+            )
+        return self._fns["all"]
+
+    def evaluate(
+        self, v: npt.ArrayLike, p: npt.ArrayLike, sigma: float, lam: npt.ArrayLike
+    ) -> tuple[float, F64, F64, F64, F64]:
+        """Numeric ``(f, g, grad, jac (n_cons, n_vars), hess (n_vars, n_vars))``."""
+        out = self.derivative_function()(v, p, sigma, lam)
+        f, g, grad, jac, hess = (np.array(o.full()) for o in out)
+        return float(f.squeeze()), g.ravel(), grad.ravel(), jac, hess
+
+
+def _activation(name: str, z: ca.SX) -> ca.SX:
+    if name == "identity":
+        return z
+    if name == "tanh":
+        return ca.tanh(z)
+    if name == "relu":
+        return ca.fmax(z, 0)
+    if name == "softplus":
+        return ca.log1p(ca.exp(z))
+    if name == "silu":
+        return z / (1 + ca.exp(-z))
+    raise ValueError(f"activation {name!r} has no CasADi counterpart")
+
+
+def mlp_sx(mlp: Mlp, x: ca.SX) -> ca.SX:
+    """The network applied to a column ``x`` (n_in × 1), from its weights."""
+    a = x
+    for w, b, act in zip(mlp.weights(), mlp.biases(), mlp.activations, strict=True):
+        a = _activation(act, ca.mtimes(ca.DM(w), a) + ca.DM(b))
+    return a
+
+
+def _box(name: str, box: npt.ArrayLike) -> tuple[F64, F64]:
+    b = np.asarray(box, dtype=np.float64)
+    if b.shape != (3, 2):
+        raise ValueError(f"{name}: expected shape (3, 2), got {b.shape}")
+    return b[:, 0].copy(), b[:, 1].copy()
+
+
+def _matrix(m: npt.ArrayLike | None, default: F64) -> F64:
+    if m is None:
+        return default
+    a = np.asarray(m, dtype=np.float64)
+    return np.diag(a) if a.shape == (3,) else a
+
+
+def _quad(m: F64, d: ca.SX) -> ca.SX:
+    return ca.mtimes([d.T, ca.DM(m), d])
+
+
+def _kernel(a: ca.SX, b: ca.SX, h: float) -> ca.SX:
+    d = a - b
+    return ca.exp(-ca.dot(d, d) / (2 * h * h))
+
+
+def _mmd(xs: list[ca.SX], a0: F64, x_ref: ca.SX, h: float) -> ca.SX:
+    """1 + Σ_j a0_j [(1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)] (paper eq. MMD_obj)."""
+    n = len(xs)
+    km = [[None] * n for _ in range(n)]
+    for j in range(n):
+        for z in range(j + 1, n):
+            km[j][z] = km[z][j] = _kernel(xs[j], xs[z], h)
+    total = ca.SX(1.0)
+    for j in range(n):
+        chi = sum((km[j][z] for z in range(n) if z != j), ca.SX(0.0)) / (n - 1)
+        chi = chi - 2 * _kernel(x_ref, xs[j], h)
+        total = total + float(a0[j]) * chi
+    return total
+
+
+def _pce(a: F64, xs: list[ca.SX]) -> tuple[ca.SX, ca.SX]:
+    """Mean (3 × 1) and covariance X̃ᵀX̃ (3 × 3) of the samples through projection A."""
+    xbar = ca.horzcat(*xs).T  # n × 3
+    xhat = ca.mtimes(ca.DM(a), xbar)  # P × 3
+    xt = xhat[1:, :]
+    return xhat[0, :].T, ca.mtimes(xt.T, xt)
+
+
+def sample_nlp(
+    kind: Literal["gem", "pc"],
+    fhat: Mlp,
+    decoder: Mlp,
+    sample_sets: SampleSetsLike,
+    *,
+    x_box: npt.ArrayLike,
+    u_box: npt.ArrayLike,
+    eps_x: float = 0.95,
+    eps_u: float = 0.95,
+    rho: float = 1e3,
+    bandwidth: float = 2.5,
+    covariance: Literal["equality", "frobenius"] = "equality",
+    frobenius_weight: float = 1e2,
+    q: npt.ArrayLike | None = None,
+    r: npt.ArrayLike | None = None,
+    q_t: npt.ArrayLike | None = None,
+    sigma_smoothing: float = 1e-6,
+) -> CasadiNlp:
+    """GEM-SMPC / PC-SMPC as CasADi SX (same layout, constraints and objective as the Rust
+    ``SampleOcp``; see :mod:`gemsmpc.ocp`)."""
+    if kind not in ("gem", "pc"):
+        raise ValueError(f"kind: expected 'gem' or 'pc', got {kind!r}")
+    if covariance not in ("equality", "frobenius"):
+        raise ValueError(f"covariance: expected 'equality' or 'frobenius', got {covariance!r}")
+    x_lo, x_hi = _box("x_box", x_box)
+    u_lo, u_hi = _box("u_box", u_box)
+    qm, rm, qtm = _matrix(q, Q_DEFAULT), _matrix(r, R_DEFAULT), _matrix(q_t, Q_DEFAULT)
+    kx, ku = kappa(eps_x), kappa(eps_u)
+    d2 = sigma_smoothing**2
+    z0 = np.asarray(sample_sets.z0, dtype=np.float64)
+    a0 = np.asarray(sample_sets.A0, dtype=np.float64)
+    zs = [np.asarray(z, dtype=np.float64) for z in sample_sets.z]
+    As = [np.asarray(a, dtype=np.float64) for a in sample_sets.A]
+    n = len(zs) + 1
+    nv = 3 + 21 * (n - 1) + 6
+    v = ca.SX.sym("v", nv)
+    p = ca.SX.sym("p", 9)
+    x0, x_ref, u_trim = p[0:3], p[3:6], p[6:9]
+
+    layout: Layout = [("u_0", 0, 3)]
+    blocks = []
+    for i in range(1, n):
+        o = 3 + 21 * (i - 1)
+        layout += [(f"xbar_{i}", o, 3), (f"L_{i}", o + 3, 6), (f"K_{i}", o + 9, 9)]
+        layout += [(f"u_{i}", o + 18, 3)]
+        lm = ca.SX.zeros(3, 3)
+        for k, (a, b) in enumerate(TRI):
+            lm[a, b] = v[o + 3 + k]
+        km = ca.reshape(v[o + 9 : o + 18], 3, 3).T  # row-major
+        blocks.append({"xm": v[o : o + 3], "L": lm, "K": km, "u": v[o + 18 : o + 21]})
+    so = 3 + 21 * (n - 1)
+    layout.append(("s", so, 6))
+    s = v[so : so + 6]
+    u0 = v[0:3]
+
+    # Propagation: samples of x_1 .. x_N.
+    y0 = mlp_sx(fhat, ca.vertcat(x0, u0))
+    samples: list[list[ca.SX]] = []
+    cur = []
+    for j in range(z0.shape[0]):
+        res = mlp_sx(decoder, ca.vertcat(ca.DM(z0[j]), x0[0], x0[1]))
+        cur.append(y0 + ca.vertcat(res, 0))
+    samples.append(cur)
+    for i in range(1, n):
+        blk = blocks[i - 1]
+        cur = []
+        for row in zs[i - 1]:
+            xi, w = ca.DM(row[:3]), ca.DM(row[3:])
+            x = ca.mtimes(blk["L"], xi) + blk["xm"]
+            u = ca.mtimes(blk["K"], xi) + blk["u"]
+            res = mlp_sx(decoder, ca.vertcat(w, x[0], x[1]))
+            cur.append(mlp_sx(fhat, ca.vertcat(x, u)) + ca.vertcat(res, 0))
+        samples.append(cur)
+    projections = [a0, *As]
+
+    f = rho * ca.sum1(s)
+    f = f + _quad(rm, u0 - u_trim)
+    if kind == "pc":
+        f = f + _quad(qm, x0 - x_ref)
+    g: list[ca.SX] = []
+    lbg: list[float] = []
+    ubg: list[float] = []
+    con: Layout = []
+    for i in range(1, n):
+        blk = blocks[i - 1]
+        mean, cov = _pce(projections[i - 1], samples[i - 1])
+        llt = ca.mtimes(blk["L"], blk["L"].T)
+        r0 = len(lbg)
+        con.append((f"mean_{i}", r0, 3))
+        g.append(mean - blk["xm"])
+        lbg += [0.0] * 3
+        ubg += [0.0] * 3
+        if covariance == "equality":
+            con.append((f"cov_{i}", r0 + 3, 6))
+            g.append(ca.vertcat(*[cov[a, b] - llt[a, b] for a, b in TRI]))
+            lbg += [0.0] * 6
+            ubg += [0.0] * 6
+        else:
+            e = cov - llt
+            f = f + frobenius_weight * ca.sum1(ca.sum2(e * e))
+        sig = [ca.sqrt(ca.sumsqr(blk["L"][rr, :]) + d2) for rr in range(3)]
+        tau = [ca.sqrt(ca.sumsqr(blk["K"][rr, :]) + d2) for rr in range(3)]
+        rows = [
+            ("x_hi", [blk["xm"][rr] + kx * sig[rr] - s[rr] for rr in range(3)], x_hi),
+            ("x_lo", [-blk["xm"][rr] + kx * sig[rr] - s[rr] for rr in range(3)], -x_lo),
+            ("u_hi", [blk["u"][rr] + ku * tau[rr] - s[3 + rr] for rr in range(3)], u_hi),
+            ("u_lo", [-blk["u"][rr] + ku * tau[rr] - s[3 + rr] for rr in range(3)], -u_lo),
+        ]
+        for name, exprs, ub in rows:
+            con.append((f"{name}_{i}", len(lbg), 3))
+            g.append(ca.vertcat(*exprs))
+            lbg += [-np.inf] * 3
+            ubg += list(ub)
+        f = f + _quad(rm, blk["u"] - u_trim)
+        if kind == "pc":
+            f = f + _quad(qm, blk["xm"] - x_ref)
+            f = f + ca.trace(ca.mtimes(ca.DM(qm), llt))
+            f = f + ca.trace(ca.mtimes([ca.DM(rm), blk["K"], blk["K"].T]))
+    if kind == "gem":
+        for i in range(1, n + 1):
+            f = f + _mmd(samples[i - 1], projections[i - 1][0], x_ref, bandwidth)
+    else:
+        mean, cov = _pce(projections[n - 1], samples[n - 1])
+        f = f + _quad(qtm, mean - x_ref) + ca.trace(ca.mtimes(ca.DM(qtm), cov))
+
+    lbx = np.full(nv, -np.inf)
+    ubx = np.full(nv, np.inf)
+    lbx[0:3], ubx[0:3] = u_lo, u_hi
+    for i in range(1, n):
+        o = 3 + 21 * (i - 1) + 3
+        lbx[[o, o + 2, o + 5]] = 0.0
+    lbx[so : so + 6] = 0.0
+    return CasadiNlp(
+        v=v,
+        p=p,
+        f=f,
+        g=ca.vertcat(*g) if g else ca.SX(0, 1),
+        lbx=lbx,
+        ubx=ubx,
+        lbg=np.array(lbg),
+        ubg=np.array(ubg),
+        var_layout=layout,
+        con_layout=con,
+        horizon=n,
+    )
+
+
+def mean_nlp(
+    fhat: Mlp,
+    horizon: int,
+    *,
+    x_box: npt.ArrayLike,
+    u_box: npt.ArrayLike,
+    rho: float = 1e3,
+    q: npt.ArrayLike | None = None,
+    r: npt.ArrayLike | None = None,
+    q_t: npt.ArrayLike | None = None,
+    residual_a: npt.ArrayLike | None = None,
+    residual_b: npt.ArrayLike | None = None,
+) -> CasadiNlp:
+    """NMPC / Gaussian SMPC mean NLP as CasADi SX (same layout as the Rust ``MeanOcp``)."""
+    n = int(horizon)
+    if n < 1:
+        raise ValueError(f"horizon: must be >= 1, got {horizon}")
+    x_lo, x_hi = _box("x_box", x_box)
+    u_lo, u_hi = _box("u_box", u_box)
+    qm, rm, qtm = _matrix(q, Q_DEFAULT), _matrix(r, R_DEFAULT), _matrix(q_t, Q_DEFAULT)
+    ra = np.zeros(2) if residual_a is None else np.asarray(residual_a, dtype=np.float64)
+    rb = np.zeros((2, 2)) if residual_b is None else np.asarray(residual_b, dtype=np.float64)
+    nv = 6 * n + 6
+    nb = 12 * (n - 1)
+    v = ca.SX.sym("v", nv)
+    p = ca.SX.sym("p", 9 + nb)
+    x0, x_ref, u_trim = p[0:3], p[3:6], p[6:9]
+    bo = p[9:]
+
+    def x_at(i: int) -> ca.SX:
+        return x0 if i == 0 else v[3 + 6 * (i - 1) : 6 + 6 * (i - 1)]
+
+    def u_at(i: int) -> ca.SX:
+        return v[0:3] if i == 0 else v[6 + 6 * (i - 1) : 9 + 6 * (i - 1)]
+
+    def dyn(x: ca.SX, u: ca.SX) -> ca.SX:
+        res = ca.DM(ra) + ca.mtimes(ca.DM(rb), x[0:2])
+        return mlp_sx(fhat, ca.vertcat(x, u)) + ca.vertcat(res, 0)
+
+    layout: Layout = [("u_0", 0, 3)]
+    for i in range(1, n):
+        layout += [(f"x_{i}", 3 + 6 * (i - 1), 3), (f"u_{i}", 6 + 6 * (i - 1), 3)]
+    layout += [(f"x_{n}", 3 + 6 * (n - 1), 3), ("s", 6 * n, 6)]
+    s = v[6 * n : 6 * n + 6]
+    g: list[ca.SX] = []
+    lbg: list[float] = []
+    ubg: list[float] = []
+    con: Layout = []
+    f = rho * ca.sum1(s) + _quad(qm, x0 - x_ref)
+    for i in range(n):
+        x, u = x_at(i), u_at(i)
+        con.append((f"dyn_{i}", len(lbg), 3))
+        g.append(x_at(i + 1) - dyn(x, u))
+        lbg += [0.0] * 3
+        ubg += [0.0] * 3
+        f = f + _quad(rm, u - u_trim)
+        if i > 0:
+            f = f + _quad(qm, x - x_ref)
+            b = bo[12 * (i - 1) : 12 * i]
+            rows = [
+                ("x_hi", [x[k] + b[k] - s[k] for k in range(3)], x_hi),
+                ("x_lo", [-x[k] + b[3 + k] - s[k] for k in range(3)], -x_lo),
+                ("u_hi", [u[k] + b[6 + k] - s[3 + k] for k in range(3)], u_hi),
+                ("u_lo", [-u[k] + b[9 + k] - s[3 + k] for k in range(3)], -u_lo),
+            ]
+            for name, exprs, ub in rows:
+                con.append((f"{name}_{i}", len(lbg), 3))
+                g.append(ca.vertcat(*exprs))
+                lbg += [-np.inf] * 3
+                ubg += list(ub)
+    f = f + _quad(qtm, x_at(n) - x_ref)
+    lbx = np.full(nv, -np.inf)
+    ubx = np.full(nv, np.inf)
+    lbx[0:3], ubx[0:3] = u_lo, u_hi
+    lbx[6 * n :] = 0.0
+    return CasadiNlp(
+        v=v,
+        p=p,
+        f=f,
+        g=ca.vertcat(*g),
+        lbx=lbx,
+        ubx=ubx,
+        lbg=np.array(lbg),
+        ubg=np.array(ubg),
+        var_layout=layout,
+        con_layout=con,
+        horizon=n,
+        n_backoffs=nb,
+    )
+
+
+def solver(nlp: CasadiNlp, options: dict[str, Any] | None = None) -> ca.Function:
+    """An IPOPT solver on the symbolic NLP (exact Hessian from CasADi's AD)."""
+    prob = {"x": nlp.v, "p": nlp.p, "f": nlp.f, "g": nlp.g}
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
+    opts.update(options or {})
+    return ca.nlpsol("ocp_casadi", "ipopt", prob, opts)
