@@ -168,9 +168,7 @@ class MeanOcp:
         """Named slices of v ("u_0", "x_1", "u_1", ..., "x_N", "s")."""
     def var_layout(self) -> Layout: ...
     def con_layout(self) -> Layout: ...
-    def set_parameters(
-        self, x0: F64, x_ref: F64, u_trim: F64, backoffs: F64 | None = None
-    ) -> None:
+    def set_parameters(self, x0: F64, x_ref: F64, u_trim: F64, backoffs: F64 | None = None) -> None:
         """x0, x_ref, u_trim (3,); backoffs (N-1, 12) (or flat), per step
         [x_hi (3), x_lo (3), u_hi (3), u_lo (3)], default zeros."""
     def set_residual(self, a: F64, b: F64) -> None:
