@@ -52,40 +52,40 @@ fn sample_ocp(kind: SampleKind, m: &Models) -> SampleOcp {
     ocp
 }
 
-/// Multiply–add counts (1 flop each for mul and add: 2 per FMA) of one eval_all.
+/// Flop estimate (a multiply and an add count 2) of one GEM / PC eval_all at these sizes:
+/// `(models, GEM OCP kernels, PC OCP kernels)`.
+///
+/// Models, per sample: forward `2 Σ n_l n_{l+1}`, forward-mode Jacobian
+/// `2 Σ n_l n_{l+1} n_in`, contracted Hessian (backward sweep plus
+/// `Σ_hidden 2 n_l n_in²`). OCP per stage (n samples, nb = 21 block entries, P basis):
+/// sample Jacobians `3 n nb`, Z = A𝒥 `2 P n 3nb`, adjoint `2 P n 3`, gradient `2·3n nb`,
+/// model-Hessian map `2·36·16 n`, Σ_p Z_pᵀ S Z_p `2·3P nb² + 18 P nb`; GEM adds the kernel
+/// matrix `n² (8 + ~30 for exp)`, its gradient `3 n² · 5`, the sample Hessian `6 n² · 7`,
+/// W𝒥 `2 (3n)² nb` and 𝒥ᵀ(W𝒥) `2·3n nb²`.
 fn flop_estimate(f_sizes: &[usize], g_sizes: &[usize]) -> (f64, f64, f64) {
-    // MLP of widths n_0..n_L on n samples: forward Σ n_l n_{l+1}; forward-mode Jacobian
-    // Σ n_l n_{l+1} n_in; contracted Hessian: a backward pass plus Σ_hidden n_l n_in².
     let mlp = |s: &[usize], n: f64| {
         let n_in = s[0] as f64;
         let lin: f64 = s.windows(2).map(|w| (w[0] * w[1]) as f64).sum();
         let hid: f64 = s[1..s.len() - 1].iter().map(|&w| w as f64).sum();
-        let fwd = 2.0 * lin;
-        let jac = 2.0 * lin * n_in;
-        let hess = 2.0 * lin + 2.0 * hid * n_in * n_in;
-        n * (fwd + jac + hess)
+        n * (2.0 * lin + 2.0 * lin * n_in + 2.0 * lin + 2.0 * hid * n_in * n_in)
     };
     let samples = (NS * (N - 1)) as f64;
     let model = mlp(f_sizes, samples + 1.0) + mlp(g_sizes, samples);
-    // OCP kernels per stage i ≥ 1 (n = 45, nb = 21): Z = A𝒥 (2 P n 3nb), MMD sample Hessian
-    // (n² pairs × ~40), W𝒥 (2 (3n)² nb), 𝒥ᵀ(W𝒥) (2 3n nb²), Σ_j H_j ⊗ ζζᵀ (2·36·16 n),
-    // Σ_p Z_pᵀ S Z_p (2 3P nb²), kernel + gradient (n² × 20).
     let (n, nb, p) = (NS as f64, 21.0, P as f64);
-    let stage = 2.0 * p * n * 3.0 * nb
-        + 40.0 * n * n / 2.0
-        + 2.0 * (3.0 * n).powi(2) * nb
-        + 2.0 * 3.0 * n * nb * nb
+    let common = 3.0 * n * nb
+        + 2.0 * p * n * 3.0 * nb
+        + 2.0 * p * n * 3.0
+        + 2.0 * 3.0 * n * nb
         + 2.0 * 36.0 * 16.0 * n
         + 2.0 * 3.0 * p * nb * nb
-        + 20.0 * n * n;
-    let gem_ocp = stage * (N - 1) as f64;
-    let pc_ocp = gem_ocp
-        - (N - 1) as f64
-            * (40.0 * n * n / 2.0
-                + 2.0 * (3.0 * n).powi(2) * nb
-                + 2.0 * 3.0 * n * nb * nb
-                + 20.0 * n * n);
-    (model, gem_ocp, pc_ocp)
+        + 18.0 * p * nb;
+    let mmd = 38.0 * n * n
+        + 15.0 * n * n
+        + 42.0 * n * n
+        + 2.0 * (3.0 * n).powi(2) * nb
+        + 2.0 * 3.0 * n * nb * nb;
+    let st = (N - 1) as f64;
+    (model, st * (common + mmd), st * common)
 }
 
 #[repr(C)]

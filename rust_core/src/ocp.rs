@@ -77,13 +77,43 @@
 //! equality covariance, with Frobenius mode adding the coupling of the L entries of block i to
 //! block i−1.
 //!
+//! # Decisions (where the paper and method-notes leave room)
+//!
+//! - Covariance match: equality constraints by default; the Frobenius alternative uses the
+//!   full 3×3 norm (off-diagonal entries count twice), weight chosen by the caller (the Python
+//!   constructors default to 1e2).
+//! - Cantelli constraints use row norms of L and K̃ (see above) with smoothing δ; they share
+//!   six global slacks: `s_r` for state row r (upper and lower, every step), `s_{3+r}` for
+//!   input row r, penalised by `ρ Σ s` (ρ = 1e3 by default).
+//! - MMD: kernel on all three normalised states, bandwidth h = 2.5 by default; the constant
+//!   `k(x_ref, x_ref) = 1` is kept; the kernel matrix is computed once per step (both
+//!   triangles, K_jj = 1 excluded) and reused for value, gradient and Hessian.
+//! - Step 0: all samples share `f̂(x₀, ũ₀)` (one model evaluation); the decoder residuals of
+//!   step 0 depend on the parameter x₀ only and are computed in `set_parameters`.
+//! - PC objective keeps the constant `(x₀ − x_ref)ᵀQ(x₀ − x_ref)` so that the value is the
+//!   paper's expected cost; `Cov u₀ = 0`.
+//! - The latent dimension n_w is the decoder's input width minus 2 (2 in the paper).
+//! - MeanOcp backoffs enter the constraint values (the bounds stay fixed between solves).
+//! - Evaluations cache the last v (values, then first derivatives); `set_parameters`
+//!   invalidates the cache. The Hessian at a cached point reuses the sample Jacobians.
+//!
 //! # Cost
 //!
 //! The sample Jacobians are affine-structured: at step i ≥ 1 the model input of sample j is
 //! `Θ ζ_j` with `ζ_j = (1, ξ_j)` and `Θ` (6×4) holding (x̲, L, ũ, K̃), so the Jacobian of sample j
 //! with respect to the block is `D_j ⊗ ζ_jᵀ` with `D_j` the 3×6 model Jacobian, and the model
 //! second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM. The MMD sample Hessian is built
-//! once per step from the kernel matrix and mapped with two GEMMs.
+//! once per step from the kernel matrix and mapped with two GEMMs. Sample-space vectors are
+//! stored component-major (`[a·n + j]`) so that the kernel, gradient and sample-Hessian loops
+//! run contiguously over samples; they are compiled for AVX-512 / AVX2 and chosen at run time,
+//! with a branch-free `exp` (libm calls neither vectorize nor mix well with faer's AVX-512
+//! kernels).
+//!
+//! Measured at the paper's sizes (N = 4, 20 + 3×45 samples, f̂ 6→32→32→3, decoder
+//! 4→30→30→30→2, `cargo bench -p gemsmpc-core --bench ocp`, shared 2-core Xeon): eval_all
+//! ≈ 430 µs GEM, ≈ 330 µs PC, ≈ 10 µs MeanOcp; about 2/3 of the GEM figure is the networks'
+//! Jacobians and contracted Hessians. Flop estimate of one GEM eval_all ≈ 11 Mflop (7.1 in the
+//! networks).
 
 // Index loops mirror the formulas (rows, components, block entries).
 #![allow(clippy::needless_range_loop)]

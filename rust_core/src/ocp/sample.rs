@@ -941,7 +941,9 @@ impl SampleOcp {
             }
             let need_z = s + 1 < nh || (pc && s == nh - 1);
             if need_z {
-                // Z is component-major too: rows (o p + q) = A[q, :] 𝒥_o.
+                // Z is component-major too: rows (o p + q) = A[q, :] 𝒥_o. Contiguous
+                // destinations on purpose: with a row-strided destination faer 0.24's small
+                // GEMM path (nano-gemm, masked AVX stores) wrote past the end of the slice.
                 for o in 0..3 {
                     gemm(
                         &mut st.z[o * p * nb..(o + 1) * p * nb],
