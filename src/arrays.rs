@@ -1,7 +1,12 @@
 //! Shared numpy-array helpers of the binding layer.
 
 use gemsmpc_core::Error;
-use numpy::PyUntypedArrayMethods;
+use numpy::{
+    dtype, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
 
 use crate::error::PyCoreResult;
 
@@ -16,4 +21,84 @@ pub fn contiguous<'a, T: numpy::Element, D: numpy::ndarray::Dimension>(
         return Err(err());
     }
     a.as_slice().map_err(|_| err())
+}
+
+/// Formats a shape, `None` entries by their name in `names` (default "n").
+pub fn shape_str(dims: &[Option<usize>], names: &[&str]) -> String {
+    let parts: Vec<String> = dims
+        .iter()
+        .enumerate()
+        .map(|(i, d)| match d {
+            Some(v) => v.to_string(),
+            None => names.get(i).copied().unwrap_or("n").to_string(),
+        })
+        .collect();
+    if parts.len() == 1 {
+        format!("({},)", parts[0])
+    } else {
+        format!("({})", parts.join(", "))
+    }
+}
+
+pub fn value_error(msg: String) -> PyErr {
+    PyValueError::new_err(msg)
+}
+
+/// A read-only view of `obj` as a float64 C-contiguous array of shape `expected` (`None`:
+/// any length, shown by its name in `names`), or a `ValueError` naming `what`.
+pub fn f64_view<'py>(
+    obj: &Bound<'py, PyAny>,
+    what: &str,
+    expected: &[Option<usize>],
+    names: &[&str],
+) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+    let want = shape_str(expected, names);
+    let Ok(arr) = obj.cast::<PyUntypedArray>() else {
+        let ty = obj
+            .get_type()
+            .name()
+            .map_or_else(|_| "?".to_string(), |n| n.to_string());
+        return Err(value_error(format!(
+            "{what}: expected a float64 numpy array of shape {want}, got {ty}"
+        )));
+    };
+    let py = obj.py();
+    if !arr.dtype().is_equiv_to(&dtype::<f64>(py)) {
+        let got = arr
+            .dtype()
+            .str()
+            .map_or_else(|_| "?".to_string(), |s| s.to_string());
+        return Err(value_error(format!(
+            "{what}: expected dtype float64, got {got} (convert with np.asarray({what}, dtype=np.float64))"
+        )));
+    }
+    let shape = arr.shape();
+    let matches = shape.len() == expected.len()
+        && shape
+            .iter()
+            .zip(expected)
+            .all(|(&s, e)| e.is_none_or(|e| e == s));
+    if !matches {
+        let got: Vec<Option<usize>> = shape.iter().map(|&s| Some(s)).collect();
+        return Err(value_error(format!(
+            "{what}: expected shape {want}, got {}",
+            shape_str(&got, names)
+        )));
+    }
+    if !arr.is_c_contiguous() {
+        return Err(value_error(format!(
+            "{what}: must be C-contiguous (got a strided or Fortran-ordered array; use np.ascontiguousarray({what}))"
+        )));
+    }
+    let typed = arr
+        .cast::<PyArrayDyn<f64>>()
+        .map_err(|_| value_error(format!("{what}: expected a float64 array")))?;
+    typed
+        .try_readonly()
+        .map_err(|e| value_error(format!("{what}: {e}")))
+}
+
+pub fn slice_of<'a>(v: &'a PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
+    v.as_slice()
+        .map_err(|e| value_error(format!("{what}: {e}")))
 }

@@ -9,14 +9,11 @@ use std::sync::Arc;
 
 use gemsmpc_core::mlp::{Activation, Mlp as CoreMlp, MlpOutputs};
 use gemsmpc_core::model::BatchModel;
-use numpy::{
-    dtype, PyArray, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn,
-    PyUntypedArray, PyUntypedArrayMethods,
-};
-use pyo3::exceptions::PyValueError;
+use numpy::{PyArray, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyList, PyTuple};
 
+use crate::arrays::{f64_view, slice_of, value_error};
 use crate::error::{PyCoreErr, PyCoreResult};
 
 /// A multilayer perceptron y = m(x) with analytic first and second derivatives.
@@ -39,86 +36,6 @@ impl Mlp {
     pub fn from_core(inner: Arc<CoreMlp>) -> Self {
         Mlp { inner }
     }
-}
-
-/// Formats a shape, `None` entries by their name in `names`.
-fn shape_str(dims: &[Option<usize>], names: &[&str]) -> String {
-    let parts: Vec<String> = dims
-        .iter()
-        .enumerate()
-        .map(|(i, d)| match d {
-            Some(v) => v.to_string(),
-            None => names.get(i).copied().unwrap_or("?").to_string(),
-        })
-        .collect();
-    if parts.len() == 1 {
-        format!("({},)", parts[0])
-    } else {
-        format!("({})", parts.join(", "))
-    }
-}
-
-fn value_error(msg: String) -> PyErr {
-    PyValueError::new_err(msg)
-}
-
-/// A read-only view of `obj` as a float64 C-contiguous array of shape `expected` (`None`:
-/// any length, shown by its name in `names`), or a `ValueError` naming `what`.
-fn f64_view<'py>(
-    obj: &Bound<'py, PyAny>,
-    what: &str,
-    expected: &[Option<usize>],
-    names: &[&str],
-) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
-    let want = shape_str(expected, names);
-    let Ok(arr) = obj.cast::<PyUntypedArray>() else {
-        let ty = obj
-            .get_type()
-            .name()
-            .map_or_else(|_| "?".to_string(), |n| n.to_string());
-        return Err(value_error(format!(
-            "{what}: expected a float64 numpy array of shape {want}, got {ty}"
-        )));
-    };
-    let py = obj.py();
-    if !arr.dtype().is_equiv_to(&dtype::<f64>(py)) {
-        let got = arr
-            .dtype()
-            .str()
-            .map_or_else(|_| "?".to_string(), |s| s.to_string());
-        return Err(value_error(format!(
-            "{what}: expected dtype float64, got {got} (convert with np.asarray({what}, dtype=np.float64))"
-        )));
-    }
-    let shape = arr.shape();
-    let matches = shape.len() == expected.len()
-        && shape
-            .iter()
-            .zip(expected)
-            .all(|(&s, e)| e.is_none_or(|e| e == s));
-    if !matches {
-        let got: Vec<Option<usize>> = shape.iter().map(|&s| Some(s)).collect();
-        return Err(value_error(format!(
-            "{what}: expected shape {want}, got {}",
-            shape_str(&got, names)
-        )));
-    }
-    if !arr.is_c_contiguous() {
-        return Err(value_error(format!(
-            "{what}: must be C-contiguous (got a strided or Fortran-ordered array; use np.ascontiguousarray({what}))"
-        )));
-    }
-    let typed = arr
-        .cast::<PyArrayDyn<f64>>()
-        .map_err(|_| value_error(format!("{what}: expected a float64 array")))?;
-    typed
-        .try_readonly()
-        .map_err(|e| value_error(format!("{what}: {e}")))
-}
-
-fn as_slice<'a>(v: &'a PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
-    v.as_slice()
-        .map_err(|e| value_error(format!("{what}: {e}")))
 }
 
 /// A new zeroed float64 array of `shape` and its data, filled by `f` without the GIL.
@@ -185,10 +102,10 @@ impl Mlp {
                 dims.push(shape[1]);
             }
             dims.push(shape[0]);
-            ws.push(as_slice(&view, &what)?.to_vec());
+            ws.push(slice_of(&view, &what)?.to_vec());
             let what = format!("biases[{l}]");
             let bview = f64_view(&biases[l], &what, &[Some(shape[0])], &[])?;
-            bs.push(as_slice(&bview, &what)?.to_vec());
+            bs.push(slice_of(&bview, &what)?.to_vec());
         }
         let acts = activations
             .iter()
@@ -262,7 +179,7 @@ impl Mlp {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
         let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
-        let xs = as_slice(&xv, "x")?;
+        let xs = slice_of(&xv, "x")?;
         let m = &*self.inner;
         compute_into(py, [n, no], |y| m.forward(xs, n, y))
     }
@@ -276,7 +193,7 @@ impl Mlp {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
         let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
-        let xs = as_slice(&xv, "x")?;
+        let xs = slice_of(&xv, "x")?;
         let m = &*self.inner;
         compute_into(py, [n, no, ni], |jac| {
             let out = MlpOutputs {
@@ -299,7 +216,7 @@ impl Mlp {
         let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
         let lv = f64_view(lam, "lam", &[Some(n), Some(no)], &[])?;
-        let (xs, ls) = (as_slice(&xv, "x")?, as_slice(&lv, "lam")?);
+        let (xs, ls) = (slice_of(&xv, "x")?, slice_of(&lv, "lam")?);
         let m = &*self.inner;
         compute_into(py, [n, ni, ni], |h| m.hessian_contracted(xs, n, ls, h))
     }
@@ -316,7 +233,7 @@ impl Mlp {
         let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
         let n = xv.shape()[0];
         let lv = f64_view(lam, "lam", &[Some(n), Some(no)], &[])?;
-        let (xs, ls) = (as_slice(&xv, "x")?, as_slice(&lv, "lam")?);
+        let (xs, ls) = (slice_of(&xv, "x")?, slice_of(&lv, "lam")?);
         let m = &*self.inner;
         let y = PyArray::<f64, _>::zeros(py, vec![n, no], false);
         let jac = PyArray::<f64, _>::zeros(py, vec![n, no, ni], false);

@@ -15,89 +15,17 @@ use gemsmpc_core::ocp::{
     SampleOcp as CoreSample, SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity,
 };
 use numpy::{
-    dtype, PyArray1, PyArray2, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn,
-    PyUntypedArray, PyUntypedArrayMethods,
+    PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
 };
-use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PySlice};
 
+use crate::arrays::{f64_view, slice_of, value_error};
 use crate::error::PyCoreErr;
 use crate::mlp::Mlp;
 
-fn value_error(msg: String) -> PyErr {
-    PyValueError::new_err(msg)
-}
-
-fn shape_str(dims: &[Option<usize>]) -> String {
-    let parts: Vec<String> = dims
-        .iter()
-        .map(|d| d.map_or_else(|| "n".to_string(), |v| v.to_string()))
-        .collect();
-    if parts.len() == 1 {
-        format!("({},)", parts[0])
-    } else {
-        format!("({})", parts.join(", "))
-    }
-}
-
-/// A read-only float64 C-contiguous view of `obj` with shape `expected` (`None`: any), or a
-/// `ValueError` naming `what`.
-fn view<'py>(
-    obj: &Bound<'py, PyAny>,
-    what: &str,
-    expected: &[Option<usize>],
-) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
-    let want = shape_str(expected);
-    let Ok(arr) = obj.cast::<PyUntypedArray>() else {
-        let ty = obj
-            .get_type()
-            .name()
-            .map_or_else(|_| "?".to_string(), |n| n.to_string());
-        return Err(value_error(format!(
-            "{what}: expected a float64 numpy array of shape {want}, got {ty}"
-        )));
-    };
-    if !arr.dtype().is_equiv_to(&dtype::<f64>(obj.py())) {
-        let got = arr
-            .dtype()
-            .str()
-            .map_or_else(|_| "?".to_string(), |s| s.to_string());
-        return Err(value_error(format!(
-            "{what}: expected dtype float64, got {got}"
-        )));
-    }
-    let shape = arr.shape();
-    let ok = shape.len() == expected.len()
-        && shape
-            .iter()
-            .zip(expected)
-            .all(|(&s, e)| e.is_none_or(|e| e == s));
-    if !ok {
-        let got: Vec<Option<usize>> = shape.iter().map(|&s| Some(s)).collect();
-        return Err(value_error(format!(
-            "{what}: expected shape {want}, got {}",
-            shape_str(&got)
-        )));
-    }
-    if !arr.is_c_contiguous() {
-        return Err(value_error(format!(
-            "{what}: must be C-contiguous (use np.ascontiguousarray({what}))"
-        )));
-    }
-    arr.cast::<PyArrayDyn<f64>>()
-        .map_err(|_| value_error(format!("{what}: expected a float64 array")))?
-        .try_readonly()
-        .map_err(|e| value_error(format!("{what}: {e}")))
-}
-
-fn slice_of<'a>(v: &'a PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
-    v.as_slice()
-        .map_err(|e| value_error(format!("{what}: {e}")))
-}
-
 fn vec_of(obj: &Bound<'_, PyAny>, what: &str, expected: &[Option<usize>]) -> PyResult<Vec<f64>> {
-    let v = view(obj, what, expected)?;
+    let v = f64_view(obj, what, expected, &[])?;
     Ok(slice_of(&v, what)?.to_vec())
 }
 
@@ -138,9 +66,9 @@ fn sample_set(
     what: &str,
     dim: usize,
 ) -> PyResult<SampleSet> {
-    let zv = view(z, &format!("{what} draws"), &[None, Some(dim)])?;
+    let zv = f64_view(z, &format!("{what} draws"), &[None, Some(dim)], &[])?;
     let n = zv.shape()[0];
-    let av = view(a, &format!("{what} projection"), &[None, Some(n)])?;
+    let av = f64_view(a, &format!("{what} projection"), &[None, Some(n)], &[])?;
     let p = av.shape()[0];
     Ok(SampleSet::new(
         what,
@@ -160,7 +88,7 @@ fn v_view<'py>(
     n: usize,
     what: &str,
 ) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
-    view(obj, what, &[Some(n)])
+    f64_view(obj, what, &[Some(n)], &[])
 }
 
 type Arr<'py> = Bound<'py, PyArray1<f64>>;
