@@ -1,0 +1,473 @@
+"""IPOPT (through CasADi) on an NLP whose values and exact derivatives come from outside CasADi.
+
+`RustNlpSolver` wraps any object with the duck-typed NLP interface of the Rust OCP objects
+(`gemsmpc._core.SampleOcp`, `gemsmpc._core.MeanOcp`):
+
+- `n_vars()`, `n_cons()`; `bounds() -> (lbx, ubx, lbg, ubg)`;
+- `jac_sparsity() -> (rows, cols)` of ∂g/∂v; `hess_sparsity() -> (rows, cols)`, lower triangle
+  (row >= col) of the Lagrangian Hessian;
+- `set_parameters(...)`;
+- `eval_f_g(v) -> (f, g)`; `eval_grad_jac(v) -> (grad, jac_values)`;
+  `eval_hess(v, sigma, lam) -> hess_values` (values in the order of the sparsity triplets).
+
+CasADi's IPOPT interface asks for f and g (`nlp_f`, `nlp_g`), (f, ∇f) (`nlp_grad_f`),
+(g, ∂g/∂v) (`nlp_jac_g`) and the upper-triangular Lagrangian Hessian (`nlp_hess_l`) as separate
+functions, often at the same point. Each is a `casadi.Callback` over one shared cache keyed by
+the exact bytes of v, so an IPOPT iteration costs at most one `eval_f_g` per trial point, one
+`eval_grad_jac` and one `eval_hess` (the tests count them). The callbacks use CasADi's
+copy-free `eval_buffer` interface (measured: see `tests/test_solver.py::test_eval_buffer_cost`)
+and report failures to IPOPT as evaluation errors (IPOPT then shortens the step) instead of
+raising.
+
+Two IPOPT instances share the callbacks: a cold one, and a warm one with
+`warm_start_init_point` and tighter bound pushes for primal-dual warm starts.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+SUCCESS_STATUSES = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
+
+# Default IPOPT options (cold start). Exact Hessian; MUMPS; quiet.
+DEFAULT_IPOPT: dict[str, Any] = {
+    "tol": 1e-8,
+    "acceptable_tol": 1e-6,
+    "max_iter": 200,
+    "print_level": 0,
+    "sb": "yes",
+    "mu_strategy": "adaptive",
+    "hessian_approximation": "exact",
+}
+
+# Extra options of the warm-started instance (primal-dual warm start).
+DEFAULT_WARM_IPOPT: dict[str, Any] = {
+    "warm_start_init_point": "yes",
+    "warm_start_bound_push": 1e-6,
+    "warm_start_bound_frac": 1e-6,
+    "warm_start_slack_bound_push": 1e-6,
+    "warm_start_slack_bound_frac": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
+    "mu_init": 1e-4,
+}
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one IPOPT solve. Never raised: failures are flagged in `success`/`status`.
+
+    `x`, `lam_g`, `lam_x` are the last iterate (NaN-filled if IPOPT never produced one).
+    Times in seconds; `callback_time` is spent in the NLP callbacks (the Rust core and the
+    Python glue around it), the rest of `wall_time` is IPOPT and CasADi.
+    """
+
+    x: np.ndarray
+    f: float
+    g: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    wall_time: float
+    callback_time: float
+    calls: dict[str, int] = field(default_factory=dict)
+    warm: bool = False
+    error: str | None = None
+
+    @property
+    def ipopt_time(self) -> float:
+        """Wall time outside the NLP callbacks [s]."""
+        return max(self.wall_time - self.callback_time, 0.0)
+
+
+def _get(obj: Any, name: str) -> Any:
+    attr = getattr(obj, name)
+    return attr() if callable(attr) else attr
+
+
+def _ccs_permutation(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], what: str):
+    """Sparsity (CCS) of the triplets and the permutation `perm` with ccs_values = values[perm]."""
+    rows = np.asarray(rows, dtype=np.int64).ravel()
+    cols = np.asarray(cols, dtype=np.int64).ravel()
+    if rows.shape != cols.shape:
+        raise ValueError(f"{what}: rows and cols differ in length ({rows.size} vs {cols.size})")
+    nr, nc = shape
+    if rows.size and (rows.min() < 0 or rows.max() >= nr or cols.min() < 0 or cols.max() >= nc):
+        raise ValueError(f"{what}: index out of range for shape {shape}")
+    perm = np.lexsort((rows, cols))  # by column, then row: CasADi's nonzero order
+    r, c = rows[perm], cols[perm]
+    if r.size > 1 and np.any((np.diff(r) == 0) & (np.diff(c) == 0)):
+        raise ValueError(f"{what}: duplicate entries in the sparsity pattern")
+    sp = ca.Sparsity.triplet(nr, nc, r.tolist(), c.tolist())
+    if sp.nnz() != r.size:
+        raise ValueError(f"{what}: sparsity construction lost entries")
+    return sp, perm
+
+
+class _Oracle:
+    """The NLP object behind a cache keyed by v; counts calls and time per Rust method."""
+
+    def __init__(self, nlp: Any) -> None:
+        self.nlp = nlp
+        self.nx = int(_get(nlp, "n_vars"))
+        self.ng = int(_get(nlp, "n_cons"))
+        jr, jc = nlp.jac_sparsity()
+        self.jac_sp, self.jac_perm = _ccs_permutation(jr, jc, (self.ng, self.nx), "jac_sparsity")
+        hr, hc = nlp.hess_sparsity()
+        hr = np.asarray(hr, dtype=np.int64).ravel()
+        hc = np.asarray(hc, dtype=np.int64).ravel()
+        if np.any(hr < hc):
+            raise ValueError("hess_sparsity: expected the lower triangle (row >= col)")
+        # CasADi's IPOPT interface wants the upper triangle: transpose the lower one.
+        self.hess_sp, self.hess_perm = _ccs_permutation(hc, hr, (self.nx, self.nx), "hess")
+        self.reset_counters()
+        self.invalidate()
+
+    def reset_counters(self) -> None:
+        self.calls = {"eval_f_g": 0, "eval_grad_jac": 0, "eval_hess": 0}
+        self.time = 0.0
+
+    def invalidate(self) -> None:
+        self._fg_key: bytes | None = None
+        self._fg: tuple[float, np.ndarray] | None = None
+        self._d_key: bytes | None = None
+        self._d: tuple[np.ndarray, np.ndarray] | None = None
+
+    def fg(self, v: np.ndarray) -> tuple[float, np.ndarray]:
+        key = v.tobytes()
+        if key != self._fg_key:
+            t = time.perf_counter()
+            try:
+                f, g = self.nlp.eval_f_g(v)
+            finally:
+                self.calls["eval_f_g"] += 1
+                self.time += time.perf_counter() - t
+            self._fg = (float(f), np.asarray(g, dtype=np.float64).ravel())
+            self._fg_key = key
+        assert self._fg is not None
+        return self._fg
+
+    def derivs(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = v.tobytes()
+        if key != self._d_key:
+            t = time.perf_counter()
+            try:
+                grad, jac = self.nlp.eval_grad_jac(v)
+            finally:
+                self.calls["eval_grad_jac"] += 1
+                self.time += time.perf_counter() - t
+            self._d = (
+                np.asarray(grad, dtype=np.float64).ravel(),
+                np.asarray(jac, dtype=np.float64).ravel()[self.jac_perm],
+            )
+            self._d_key = key
+        assert self._d is not None
+        return self._d
+
+    def hess(self, v: np.ndarray, sigma: float, lam: np.ndarray) -> np.ndarray:
+        t = time.perf_counter()
+        try:
+            h = self.nlp.eval_hess(v, sigma, lam)
+        finally:
+            self.calls["eval_hess"] += 1
+            self.time += time.perf_counter() - t
+        return np.asarray(h, dtype=np.float64).ravel()[self.hess_perm]
+
+
+def _finite(*arrays: Any) -> bool:
+    return all(np.all(np.isfinite(a)) for a in arrays)
+
+
+class _BufferCallback(ca.Callback):
+    """Base of the four callbacks: copy-free buffers, exceptions become evaluation errors."""
+
+    def __init__(self, name: str, oracle: _Oracle, sp_in: list, sp_out: list, names_in, names_out):
+        ca.Callback.__init__(self)
+        self.oracle = oracle
+        self._sp_in = sp_in
+        self._sp_out = sp_out
+        self._names_in = names_in
+        self._names_out = names_out
+        self.last_error: str | None = None
+        self.construct(name, {"enable_fd": False})
+
+    def get_n_in(self) -> int:
+        return len(self._sp_in)
+
+    def get_n_out(self) -> int:
+        return len(self._sp_out)
+
+    def get_name_in(self, i: int) -> str:
+        return self._names_in[i]
+
+    def get_name_out(self, i: int) -> str:
+        return self._names_out[i]
+
+    def get_sparsity_in(self, i: int):
+        return self._sp_in[i]
+
+    def get_sparsity_out(self, i: int):
+        return self._sp_out[i]
+
+    def has_eval_buffer(self) -> bool:
+        return True
+
+    def eval_buffer(self, arg, res) -> int:
+        try:
+            ok = self._eval(arg, res)
+        except Exception as exc:  # reported to IPOPT as a failed evaluation
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return 1
+        return 0 if ok else 1
+
+    def _eval(self, arg, res) -> bool:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+
+def _out(res, i: int, values) -> None:
+    """Write into output buffer i; CasADi passes None for outputs it does not need."""
+    buf = res[i]
+    if buf is not None:
+        np.frombuffer(buf, dtype=np.float64)[:] = values
+
+
+def _x(arg) -> np.ndarray:
+    # Copy: CasADi reuses the input buffer, and the cache key must not alias it.
+    return np.frombuffer(arg[0], dtype=np.float64).copy()
+
+
+class _FG(_BufferCallback):
+    def _eval(self, arg, res) -> bool:
+        f, g = self.oracle.fg(_x(arg))
+        if not (math.isfinite(f) and _finite(g)):
+            self.last_error = "non-finite f or g"
+            return False
+        _out(res, 0, f)
+        if self.oracle.ng:
+            _out(res, 1, g)
+        return True
+
+
+class _GradF(_BufferCallback):
+    def _eval(self, arg, res) -> bool:
+        v = _x(arg)
+        if res[0] is not None:
+            f, _ = self.oracle.fg(v)
+            if not math.isfinite(f):
+                self.last_error = "non-finite f"
+                return False
+            _out(res, 0, f)
+        grad, _ = self.oracle.derivs(v)
+        if not _finite(grad):
+            self.last_error = "non-finite gradient"
+            return False
+        _out(res, 1, grad)
+        return True
+
+
+class _JacG(_BufferCallback):
+    def _eval(self, arg, res) -> bool:
+        if not self.oracle.ng:
+            return True
+        v = _x(arg)
+        if res[0] is not None:
+            _, g = self.oracle.fg(v)
+            if not _finite(g):
+                self.last_error = "non-finite g"
+                return False
+            _out(res, 0, g)
+        _, jac = self.oracle.derivs(v)
+        if not _finite(jac):
+            self.last_error = "non-finite Jacobian"
+            return False
+        _out(res, 1, jac)
+        return True
+
+
+class _HessL(_BufferCallback):
+    def _eval(self, arg, res) -> bool:
+        v = _x(arg)
+        sigma = float(np.frombuffer(arg[2], dtype=np.float64)[0])
+        lam = np.frombuffer(arg[3], dtype=np.float64).copy()
+        h = self.oracle.hess(v, sigma, lam)
+        if not _finite(h):
+            self.last_error = "non-finite Hessian"
+            return False
+        _out(res, 0, h)
+        return True
+
+
+def _prefixed(opts: Mapping[str, Any]) -> dict[str, Any]:
+    return {k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in opts.items()}
+
+
+class RustNlpSolver:
+    """IPOPT on `nlp` (duck-typed interface above) with exact derivatives from `nlp`.
+
+    `ipopt_options`: IPOPT options of the cold instance (merged over `DEFAULT_IPOPT`);
+    `warm_options`: extra options of the warm instance (merged over `DEFAULT_WARM_IPOPT`).
+
+    Raises ValueError at construction if the NLP's sparsity is malformed; `solve` never raises.
+    """
+
+    def __init__(
+        self,
+        nlp: Any,
+        ipopt_options: Mapping[str, Any] | None = None,
+        warm_options: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.nlp = nlp
+        self.oracle = _Oracle(nlp)
+        nx, ng = self.oracle.nx, self.oracle.ng
+        dx, d1, d0 = ca.Sparsity.dense(nx, 1), ca.Sparsity.dense(1, 1), ca.Sparsity(0, 1)
+        dg = ca.Sparsity.dense(ng, 1)
+        o = self.oracle
+        self._fg = _FG("rust_fg", o, [dx], [d1, dg], ["x"], ["f", "g"])
+        self._grad_f = _GradF("rust_grad_f", o, [dx, d0], [d1, dx], ["x", "p"], ["f", "grad"])
+        self._jac_g = _JacG("rust_jac_g", o, [dx, d0], [dg, o.jac_sp], ["x", "p"], ["g", "jac"])
+        self._hess_l = _HessL(
+            "rust_hess_l",
+            o,
+            [dx, d0, d1, dg],
+            [o.hess_sp],
+            ["x", "p", "lam_f", "lam_g"],
+            ["hess"],
+        )
+        x = ca.MX.sym("x", nx)
+        fg = self._fg(x)
+        self._problem = {"x": x, "f": fg[0], "g": fg[1]}
+        self.ipopt_options = {**DEFAULT_IPOPT, **dict(ipopt_options or {})}
+        self.warm_options = {**self.ipopt_options, **DEFAULT_WARM_IPOPT, **dict(warm_options or {})}
+        self._cold = self._make("rust_ipopt_cold", self.ipopt_options)
+        self._warm = self._make("rust_ipopt_warm", self.warm_options)
+
+    def _make(self, name: str, ipopt_opts: Mapping[str, Any]) -> ca.Function:
+        opts = {
+            "grad_f": self._grad_f,
+            "jac_g": self._jac_g,
+            "hess_lag": self._hess_l,
+            # These would need CasADi derivatives of the callbacks, which do not exist.
+            "no_nlp_grad": True,
+            "calc_lam_p": False,
+            "calc_lam_x": False,
+            "calc_f": False,
+            "calc_g": False,
+            "bound_consistency": False,
+            "error_on_fail": False,
+            "print_time": False,
+            "verbose_init": False,
+            **_prefixed(ipopt_opts),
+        }
+        return ca.nlpsol(name, "ipopt", self._problem, opts)
+
+    @property
+    def n_vars(self) -> int:
+        return self.oracle.nx
+
+    @property
+    def n_cons(self) -> int:
+        return self.oracle.ng
+
+    def set_parameters(self, params: Any) -> None:
+        """Forward `params` (mapping → keywords, sequence → positional) and drop the cache."""
+        if params is None:
+            return
+        if isinstance(params, Mapping):
+            self.nlp.set_parameters(**params)
+        elif isinstance(params, tuple | list):
+            self.nlp.set_parameters(*params)
+        else:
+            self.nlp.set_parameters(params)
+        self.oracle.invalidate()
+
+    def solve(
+        self,
+        x0_guess: np.ndarray | None = None,
+        lam_g0: np.ndarray | None = None,
+        lam_x0: np.ndarray | None = None,
+        params: Any = None,
+        warm: bool | None = None,
+    ) -> SolveResult:
+        """Solve from `x0_guess` (default: zero clipped to the bounds).
+
+        With both multipliers given (and `warm` not False) the warm instance runs a primal-dual
+        warm start; otherwise the cold instance starts from `x0_guess` alone. Never raises.
+        """
+        nx, ng = self.n_vars, self.n_cons
+        nan_res = dict(
+            x=np.full(nx, np.nan),
+            f=math.nan,
+            g=np.full(ng, np.nan),
+            lam_g=np.full(ng, np.nan),
+            lam_x=np.full(nx, np.nan),
+        )
+        t0 = time.perf_counter()
+        self.oracle.reset_counters()
+        for cb in (self._fg, self._grad_f, self._jac_g, self._hess_l):
+            cb.last_error = None
+        use_warm = lam_g0 is not None and lam_x0 is not None if warm is None else bool(warm)
+        try:
+            self.set_parameters(params)
+            lbx, ubx, lbg, ubg = (
+                np.asarray(b, dtype=np.float64).ravel() for b in self.nlp.bounds()
+            )
+            if x0_guess is None:
+                x0 = np.clip(np.zeros(nx), lbx, ubx)
+            else:
+                x0 = np.asarray(x0_guess, dtype=np.float64).ravel()
+                if x0.shape != (nx,):
+                    raise ValueError(f"x0_guess: expected {nx} values, got {x0.shape}")
+            args: dict[str, Any] = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+            if use_warm:
+                if lam_g0 is None or lam_x0 is None:
+                    raise ValueError("warm start needs lam_g0 and lam_x0")
+                args["lam_g0"] = np.asarray(lam_g0, dtype=np.float64).ravel()
+                args["lam_x0"] = np.asarray(lam_x0, dtype=np.float64).ravel()
+            solver = self._warm if use_warm else self._cold
+            out = solver(**args)
+            stats = solver.stats()
+        except Exception as exc:  # anything from CasADi/IPOPT/the NLP: flagged, not raised
+            return SolveResult(
+                **nan_res,
+                success=False,
+                status="Exception",
+                iterations=0,
+                wall_time=time.perf_counter() - t0,
+                callback_time=self.oracle.time,
+                calls=dict(self.oracle.calls),
+                warm=use_warm,
+                error=f"{type(exc).__name__}: {exc}",
+            )
+        wall = time.perf_counter() - t0
+        status = str(stats.get("return_status", "Unknown"))
+        x = np.asarray(out["x"], dtype=np.float64).ravel()
+        try:
+            f, g = self.oracle.fg(x)  # cached: IPOPT evaluated its last iterate
+        except Exception:
+            f, g = math.nan, np.full(ng, np.nan)
+        errors = [cb.last_error for cb in (self._fg, self._grad_f, self._jac_g, self._hess_l)]
+        error = next((e for e in errors if e), None)
+        success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
+        return SolveResult(
+            x=x,
+            f=float(f),
+            g=np.asarray(g, dtype=np.float64),
+            lam_g=np.asarray(out["lam_g"], dtype=np.float64).ravel(),
+            lam_x=np.asarray(out["lam_x"], dtype=np.float64).ravel(),
+            success=success,
+            status=status,
+            iterations=int(stats.get("iter_count", 0)),
+            wall_time=wall,
+            callback_time=self.oracle.time,
+            calls=dict(self.oracle.calls),
+            warm=use_warm,
+            error=None if success else error,
+        )
