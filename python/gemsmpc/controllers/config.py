@@ -1,0 +1,269 @@
+"""One validated configuration of the four controllers, with the paper's defaults.
+
+Frozen dataclasses; every field is checked in `__post_init__` and a bad value raises
+ValueError naming the field. Matrices are stored as tuples of tuples (hashable, immutable);
+`ControllerConfig.q()` etc. return numpy copies.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Literal
+
+import numpy as np
+
+Matrix = tuple[tuple[float, ...], ...]
+
+# Physical boxes of the virtual engine (virtual-engine.md, "Signals").
+STATE_BOX: tuple[tuple[float, float], ...] = ((2.0, 13.0), (2.0, 4.5), (0.0, 5.0))
+INPUT_BOX: tuple[tuple[float, float], ...] = ((172.0, 232.0), (0.5, 0.97), (0.0, 0.4))
+
+
+def _matrix(value: Any, n: int, name: str) -> Matrix:
+    """A (n, n) matrix from a full matrix or its diagonal; ValueError naming `name`."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: not a numeric matrix ({exc})") from None
+    if a.shape == (n,):
+        a = np.diag(a)
+    if a.shape != (n, n):
+        raise ValueError(f"{name}: expected shape ({n}, {n}) or ({n},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or infinity")
+    if not np.allclose(a, a.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(a).max())):
+        raise ValueError(f"{name}: not symmetric")
+    return tuple(tuple(float(x) for x in row) for row in a)
+
+
+def _psd(m: Matrix, name: str, strict: bool) -> None:
+    ev = np.linalg.eigvalsh(np.asarray(m))
+    tol = 1e-12 * max(1.0, float(np.abs(ev).max()))
+    if strict and ev.min() <= tol:
+        raise ValueError(f"{name}: must be positive definite (smallest eigenvalue {ev.min():.3g})")
+    if ev.min() < -tol:
+        raise ValueError(
+            f"{name}: must be positive semidefinite (smallest eigenvalue {ev.min():.3g})"
+        )
+
+
+def _positive(value: Any, name: str, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"{name}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {v}")
+    return v
+
+
+def _box(value: Any, n: int, name: str) -> tuple[tuple[float, float], ...]:
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape != (n, 2):
+        raise ValueError(f"{name}: expected shape ({n}, 2) of (low, high), got {a.shape}")
+    if not np.all(np.isfinite(a)) or np.any(a[:, 0] >= a[:, 1]):
+        raise ValueError(f"{name}: every row must be finite with low < high")
+    return tuple((float(lo), float(hi)) for lo, hi in a)
+
+
+@dataclass(frozen=True)
+class PceStepConfig:
+    """Polynomial-chaos settings of one prediction step (fixed draws, ridge projection).
+
+    `weights[d]` is the ridge weight of the basis terms of total degree d (the diagonal of W);
+    `lam` the density scaling λ of eq. ls_problem.
+    """
+
+    n_draws: int
+    degree: int
+    lam: float
+    weights: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_draws, int | np.integer) or self.n_draws < 2:
+            raise ValueError(f"n_draws: must be an integer >= 2, got {self.n_draws!r}")
+        if not isinstance(self.degree, int | np.integer) or self.degree < 1:
+            raise ValueError(f"degree: must be an integer >= 1, got {self.degree!r}")
+        _positive(self.lam, "lam")
+        w = tuple(float(x) for x in self.weights)
+        if len(w) != self.degree + 1:
+            raise ValueError(
+                f"weights: need one weight per degree 0..{self.degree} "
+                f"({self.degree + 1}), got {len(w)}"
+            )
+        for i, x in enumerate(w):
+            _positive(x, f"weights[{i}]")
+        object.__setattr__(self, "weights", w)
+
+
+@dataclass(frozen=True)
+class IpoptConfig:
+    """IPOPT options. `cold` goes to every solve; `warm` is added on primal-dual warm starts."""
+
+    tol: float = 1e-8
+    acceptable_tol: float = 1e-6
+    acceptable_iter: int = 5
+    max_iter: int = 200
+    print_level: int = 0
+    mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
+    linear_solver: str = "mumps"
+    # warm start (primal-dual): small pushes keep the warm iterate where it was
+    warm_mu_init: float = 1e-4
+    warm_bound_push: float = 1e-6
+    extra: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        _positive(self.tol, "ipopt.tol")
+        _positive(self.acceptable_tol, "ipopt.acceptable_tol")
+        _positive(self.warm_mu_init, "ipopt.warm_mu_init")
+        _positive(self.warm_bound_push, "ipopt.warm_bound_push")
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"ipopt.max_iter: must be an integer >= 1, got {self.max_iter!r}")
+        if not isinstance(self.acceptable_iter, int) or self.acceptable_iter < 0:
+            raise ValueError("ipopt.acceptable_iter: must be an integer >= 0")
+        if self.print_level not in range(13):
+            raise ValueError(f"ipopt.print_level: must be in 0..12, got {self.print_level!r}")
+        if self.mu_strategy not in ("adaptive", "monotone"):
+            raise ValueError(
+                f"ipopt.mu_strategy: 'adaptive' or 'monotone', got {self.mu_strategy!r}"
+            )
+        if isinstance(self.extra, dict):
+            object.__setattr__(self, "extra", tuple(self.extra.items()))
+
+    def cold(self) -> dict[str, Any]:
+        """Options of the cold-start IPOPT instance."""
+        return {
+            "tol": self.tol,
+            "acceptable_tol": self.acceptable_tol,
+            "acceptable_iter": self.acceptable_iter,
+            "max_iter": self.max_iter,
+            "print_level": self.print_level,
+            "mu_strategy": self.mu_strategy,
+            "linear_solver": self.linear_solver,
+            "sb": "yes",
+            **dict(self.extra),
+        }
+
+    def warm(self) -> dict[str, Any]:
+        """Additional options of the warm-start instance."""
+        p = self.warm_bound_push
+        return {
+            "warm_start_init_point": "yes",
+            "warm_start_bound_push": p,
+            "warm_start_bound_frac": p,
+            "warm_start_slack_bound_push": p,
+            "warm_start_slack_bound_frac": p,
+            "warm_start_mult_bound_push": p,
+            "mu_init": self.warm_mu_init,
+        }
+
+
+def _default_pce0() -> PceStepConfig:
+    return PceStepConfig(n_draws=20, degree=3, lam=200.0, weights=(1.0, 0.3, 0.1, 0.03))
+
+
+def _default_pce() -> PceStepConfig:
+    return PceStepConfig(n_draws=45, degree=2, lam=2000.0, weights=(1.0, 0.3, 0.1))
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Configuration shared by NMPC, Gaussian SMPC, PC-SMPC and GEM-SMPC (paper's defaults).
+
+    Weights and bandwidths are in normalised units. `eps_x`, `eps_u` are the Cantelli
+    violation levels ε (κ = sqrt((1 − ε)/ε)); `covariance_mode` selects the covariance moment
+    match: "equality" (eq. covariance_constraint) or "frobenius" (the relaxed penalty).
+    `warm_start`: "shift" (plan shifted by one step) or "reuse" (previous plan as is) as the
+    primal guess; "none" solves cold every time.
+    """
+
+    horizon: int = 4
+    Q: Any = (10.0, 10.0, 0.1)
+    R: Any = (0.2, 1.0, 0.5)
+    eps_x: float = 0.95
+    eps_u: float = 0.95
+    mmd_bandwidth: float = 2.5
+    pce0: PceStepConfig = field(default_factory=_default_pce0)
+    pce: PceStepConfig = field(default_factory=_default_pce)
+    pce_seed: int = 0
+    slack_penalty: float = 1e3
+    covariance_mode: Literal["equality", "frobenius"] = "equality"
+    frobenius_weight: float = 1e2
+    state_box: Any = STATE_BOX
+    input_box: Any = INPUT_BOX
+    backend: Literal["rust", "casadi"] = "rust"
+    warm_start: Literal["shift", "reuse", "none"] = "shift"
+    ipopt: IpoptConfig = field(default_factory=IpoptConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.horizon, int | np.integer) or isinstance(self.horizon, bool):
+            raise ValueError(f"horizon: must be an integer, got {self.horizon!r}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon: must be >= 1, got {self.horizon}")
+        q = _matrix(self.Q, 3, "Q")
+        _psd(q, "Q", strict=False)
+        r = _matrix(self.R, 3, "R")
+        _psd(r, "R", strict=True)
+        object.__setattr__(self, "Q", q)
+        object.__setattr__(self, "R", r)
+        for name in ("eps_x", "eps_u"):
+            e = getattr(self, name)
+            if not isinstance(e, float | int) or not (0.0 < float(e) < 1.0):
+                raise ValueError(f"{name}: must lie in the open interval (0, 1), got {e!r}")
+            object.__setattr__(self, name, float(e))
+        object.__setattr__(self, "mmd_bandwidth", _positive(self.mmd_bandwidth, "mmd_bandwidth"))
+        object.__setattr__(self, "slack_penalty", _positive(self.slack_penalty, "slack_penalty"))
+        object.__setattr__(
+            self, "frobenius_weight", _positive(self.frobenius_weight, "frobenius_weight")
+        )
+        for name in ("pce0", "pce"):
+            if not isinstance(getattr(self, name), PceStepConfig):
+                raise ValueError(f"{name}: expected a PceStepConfig")
+        if not isinstance(self.ipopt, IpoptConfig):
+            raise ValueError("ipopt: expected an IpoptConfig")
+        if self.covariance_mode not in ("equality", "frobenius"):
+            raise ValueError(
+                f"covariance_mode: 'equality' or 'frobenius', got {self.covariance_mode!r}"
+            )
+        if self.backend not in ("rust", "casadi"):
+            raise ValueError(f"backend: 'rust' or 'casadi', got {self.backend!r}")
+        if self.warm_start not in ("shift", "reuse", "none"):
+            raise ValueError(f"warm_start: 'shift', 'reuse' or 'none', got {self.warm_start!r}")
+        if not isinstance(self.pce_seed, int | np.integer) or self.pce_seed < 0:
+            raise ValueError(f"pce_seed: must be a non-negative integer, got {self.pce_seed!r}")
+        object.__setattr__(self, "state_box", _box(self.state_box, 3, "state_box"))
+        object.__setattr__(self, "input_box", _box(self.input_box, 3, "input_box"))
+
+    # --- derived values ---------------------------------------------------------------------
+    @property
+    def kappa_x(self) -> float:
+        """Cantelli factor of the state chance constraints, sqrt((1 − ε_x)/ε_x)."""
+        return math.sqrt((1.0 - self.eps_x) / self.eps_x)
+
+    @property
+    def kappa_u(self) -> float:
+        """Cantelli factor of the input chance constraints, sqrt((1 − ε_u)/ε_u)."""
+        return math.sqrt((1.0 - self.eps_u) / self.eps_u)
+
+    def q(self) -> np.ndarray:
+        return np.array(self.Q)
+
+    def r(self) -> np.ndarray:
+        return np.array(self.R)
+
+    def x_box(self) -> np.ndarray:
+        """(3, 2) physical state box."""
+        return np.array(self.state_box)
+
+    def u_box(self) -> np.ndarray:
+        """(3, 2) physical input box."""
+        return np.array(self.input_box)
+
+    def with_(self, **changes: Any) -> ControllerConfig:
+        """A validated copy with some fields replaced."""
+        names = {f.name for f in fields(self)}
+        bad = sorted(set(changes) - names)
+        if bad:
+            raise ValueError(f"unknown configuration field(s): {', '.join(bad)}")
+        return replace(self, **changes)
