@@ -143,3 +143,23 @@ def test_trim_unreachable_raises_and_cache_works():
     n = len(calls)
     b = ts(0.2, 0.1)
     assert a is b and len(calls) == n
+
+
+def test_gaussian_covariance_matches_monte_carlo_on_a_linear_model():
+    from gemsmpc.controllers.gaussian import propagate_covariance, state_backoffs
+
+    rng = np.random.default_rng(7)
+    M = 0.5 * rng.normal(size=(3, 3))
+    Bg = 0.2 * rng.normal(size=(2, 2))
+    Cg = np.array([[0.3, 0.1], [-0.05, 0.2]])
+    n_steps, n_mc = 4, 200_000
+    sig = propagate_covariance(np.repeat(M[None], n_steps, axis=0), Bg, Cg)
+    x = np.zeros((n_mc, 3))
+    for i in range(n_steps):
+        w = rng.normal(size=(n_mc, 2))
+        y = x[:, :2] @ Bg.T + w @ Cg.T
+        x = x @ M.T + np.hstack([y, np.zeros((n_mc, 1))])
+        np.testing.assert_allclose(np.cov(x.T), sig[i + 1], atol=0.01 * np.abs(sig[i + 1]).max())
+    assert np.all(sig[0] == 0)
+    b = state_backoffs(sig, 0.5)
+    np.testing.assert_allclose(b[2], 0.5 * np.sqrt(np.diag(sig[2])))

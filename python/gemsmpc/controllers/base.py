@@ -1,0 +1,266 @@
+"""The common receding-horizon machinery of the four controllers.
+
+`Controller.solve(x, reference)` normalises the measured state, looks up the trim of the
+reference, sets the OCP's parameters, builds the initial guess (the previous solution shifted
+by one step, or reused as is, with its multipliers: a primal-dual warm start; or a cold guess
+from a rollout at the trim input), runs IPOPT and returns a `Solution` in physical units.
+
+Failure rule (documented fallback): when IPOPT does not report success, the applied input is
+the next unused input of the last successful plan (its second input after one failure, its
+third after two, ...), or the trim input once that plan is used up or if there never was one.
+The failure, its status and the fallback are recorded in the `Solution`; the next solve then
+starts cold (the failed iterate is not trusted as a warm start).
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.controllers.config import ControllerConfig
+from gemsmpc.controllers.trim import Trim
+from gemsmpc.solver import SolveResult
+
+DEFAULT_CA50_REF = 7.0
+SLACK_ACTIVE_TOL = 1e-6
+
+
+@dataclass
+class Plan:
+    """A decoded OCP solution in normalised units: inputs u (N, 3), state means (N+1, 3)
+    (row 0 is the measured state), state covariances (N+1, 3, 3), slacks (n_s,)."""
+
+    u: np.ndarray
+    x_mean: np.ndarray
+    x_cov: np.ndarray
+    slacks: np.ndarray
+
+
+@dataclass
+class Solution:
+    """One controller solve, physical units.
+
+    `u0` is the input to apply (clipped to the input box; the fallback input on failure);
+    `u_plan` (N, 3) the planned mean inputs; `x_mean` (N+1, 3) and `x_cov` (N+1, 3, 3) the
+    predicted state means and covariances (row 0: the measured state, zero covariance);
+    `slacks` the slack values (normalised units) and `slack_active` whether any exceeds 1e-6.
+    """
+
+    u0: np.ndarray
+    u_plan: np.ndarray
+    x_mean: np.ndarray
+    x_cov: np.ndarray
+    slacks: np.ndarray
+    slack_active: bool
+    objective: float
+    success: bool
+    status: str
+    iterations: int
+    wall_time: float
+    solver_time: float
+    callback_time: float
+    warm: bool
+    fallback: str | None = None
+    error: str | None = None
+    x_ref: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    u_trim: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+
+
+@dataclass
+class _WarmState:
+    v: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    plan: Plan
+    used: int = 1  # inputs of `plan` already applied
+
+
+def parse_reference(reference: float | Sequence[float]) -> tuple[float, float]:
+    """(CA50_ref, IMEP_ref) from an IMEP reference or a pair; CA50 defaults to 7 °CA."""
+    if np.ndim(reference) == 0:
+        pair = (DEFAULT_CA50_REF, float(reference))  # type: ignore[arg-type]
+    else:
+        r = np.asarray(reference, dtype=np.float64).ravel()
+        if r.shape != (2,):
+            raise ValueError(f"reference: expected IMEP_ref or (CA50_ref, IMEP_ref), got {r}")
+        pair = (float(r[0]), float(r[1]))
+    if not all(np.isfinite(pair)):
+        raise ValueError(f"reference: must be finite, got {pair}")
+    return pair
+
+
+class Controller(ABC):
+    """Receding-horizon controller over one OCP. Subclasses define the OCP and its layout.
+
+    Subclass hooks (all in normalised units):
+    `_build_solver()` → an object with `solve(x0_guess, lam_g0, lam_x0, params, warm)`
+    returning `SolveResult`; `_params(x_n, trim)` → the OCP's `set_parameters` keywords;
+    `_cold_guess(x_n, trim)` → v; `_shift(v, lam_g, lam_x)` → shifted (v, lam_g, lam_x);
+    `_decode(v, x_n)` → `Plan`.
+    """
+
+    name: str = "controller"
+
+    def __init__(self, models: Any, config: ControllerConfig | None = None) -> None:
+        self.config = config if config is not None else ControllerConfig()
+        self.models = models
+        self.norm = models.normalisation
+        box_x = self.config.x_box()
+        box_u = self.config.u_box()
+        self.x_lo_n = self.norm.x_to_n(box_x[:, 0])
+        self.x_hi_n = self.norm.x_to_n(box_x[:, 1])
+        self.u_lo_n = self.norm.u_to_n(box_u[:, 0])
+        self.u_hi_n = self.norm.u_to_n(box_u[:, 1])
+        self.u_lo, self.u_hi = box_u[:, 0], box_u[:, 1]
+        self._warm: _WarmState | None = None
+        self._last_good: _WarmState | None = None
+        self.solver = self._build_solver()
+
+    # --- hooks ---------------------------------------------------------------------------------
+    @abstractmethod
+    def _build_solver(self) -> Any: ...
+
+    @abstractmethod
+    def trim(self, ca50: float, imep: float) -> Trim: ...
+
+    @abstractmethod
+    def _params(self, x_n: np.ndarray, trim: Trim) -> dict[str, Any]: ...
+
+    @abstractmethod
+    def _cold_guess(self, x_n: np.ndarray, trim: Trim) -> np.ndarray: ...
+
+    @abstractmethod
+    def _shift(
+        self, v: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+    @abstractmethod
+    def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan: ...
+
+    def _before_solve(self, x_n: np.ndarray, trim: Trim) -> None:
+        """Per-solve preparation (e.g. Gaussian SMPC's covariance propagation)."""
+
+    # --- public API ----------------------------------------------------------------------------
+    @property
+    def horizon(self) -> int:
+        return self.config.horizon
+
+    def reset(self) -> None:
+        """Forget the previous solution (the next solve starts cold)."""
+        self._warm = None
+        self._last_good = None
+
+    def solve(
+        self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None = None
+    ) -> Solution:
+        """One receding-horizon step at the measured physical state x (3,).
+
+        `reference`: IMEP_ref [bar] or (CA50_ref [°CA], IMEP_ref [bar]). `warm=False` forces a
+        cold start (benchmarks); by default the previous solution warm-starts this one.
+        Raises ValueError only for a malformed state or reference; solver failures are
+        returned as flagged Solutions with the fallback input.
+        """
+        t0 = time.perf_counter()
+        x = np.asarray(x, dtype=np.float64).ravel()
+        if x.shape != (3,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"x: expected 3 finite values, got {x}")
+        ca50_ref, imep_ref = parse_reference(reference)
+        trim = self.trim(ca50_ref, imep_ref)
+        x_n = self.norm.x_to_n(x)
+        use_warm = self._warm is not None and self.config.warm_start != "none"
+        if warm is not None:
+            use_warm = use_warm and warm
+        try:
+            self._before_solve(x_n, trim)
+            params = self._params(x_n, trim)
+            if use_warm:
+                assert self._warm is not None
+                w = self._warm
+                if self.config.warm_start == "shift":
+                    v0, lg0, lx0 = self._shift(w.v, w.lam_g, w.lam_x)
+                else:
+                    v0, lg0, lx0 = w.v, w.lam_g, w.lam_x
+                res = self.solver.solve(v0, lg0, lx0, params=params, warm=True)
+            else:
+                res = self.solver.solve(self._cold_guess(x_n, trim), params=params, warm=False)
+        except Exception as exc:  # a hook failed: flag, never raise
+            res = SolveResult(
+                x=np.full(1, np.nan),
+                f=float("nan"),
+                g=np.zeros(0),
+                lam_g=np.zeros(0),
+                lam_x=np.zeros(0),
+                success=False,
+                status="Exception",
+                iterations=0,
+                wall_time=0.0,
+                callback_time=0.0,
+                warm=use_warm,
+                error=f"{type(exc).__name__}: {exc}",
+            )
+        return self._finish(res, x_n, trim, t0)
+
+    # --- internals -----------------------------------------------------------------------------
+    def _finish(self, res: SolveResult, x_n: np.ndarray, trim: Trim, t0: float) -> Solution:
+        fallback = None
+        plan = None
+        if res.success:
+            try:
+                plan = self._decode(res.x, x_n)
+            except Exception as exc:
+                res.success, res.status = False, "DecodeFailed"
+                res.error = f"{type(exc).__name__}: {exc}"
+        if res.success and plan is not None:
+            state = _WarmState(res.x.copy(), res.lam_g.copy(), res.lam_x.copy(), plan)
+            self._warm = state
+            self._last_good = state
+            u0_n = plan.u[0]
+        else:
+            self._warm = None
+            good = self._last_good
+            if good is not None and good.used < good.plan.u.shape[0]:
+                u0_n = good.plan.u[good.used]
+                fallback = f"previous plan, input {good.used}"
+                good.used += 1
+                plan = good.plan
+            else:
+                u0_n = trim.u_trim
+                fallback = "trim input"
+                self._last_good = None
+        u0 = np.clip(self.norm.u_from_n(u0_n), self.u_lo, self.u_hi)
+        n = self.horizon
+        if plan is None:
+            plan = Plan(
+                u=np.tile(trim.u_trim, (n, 1)),
+                x_mean=np.vstack([x_n, np.full((n, 3), np.nan)]),
+                x_cov=np.full((n + 1, 3, 3), np.nan),
+                slacks=np.full(6, np.nan),
+            )
+        std = self.norm.x_std
+        x_cov = plan.x_cov * std[None, :, None] * std[None, None, :]
+        slacks = np.asarray(plan.slacks, dtype=np.float64)
+        return Solution(
+            u0=u0,
+            u_plan=self.norm.u_from_n(plan.u),
+            x_mean=self.norm.x_from_n(plan.x_mean),
+            x_cov=x_cov,
+            slacks=slacks,
+            slack_active=bool(np.nanmax(slacks, initial=0.0) > SLACK_ACTIVE_TOL),
+            objective=float(res.f),
+            success=bool(res.success),
+            status=res.status,
+            iterations=int(res.iterations),
+            wall_time=time.perf_counter() - t0,
+            solver_time=float(res.wall_time),
+            callback_time=float(res.callback_time),
+            warm=bool(res.warm),
+            fallback=fallback,
+            error=res.error,
+            x_ref=self.norm.x_from_n(trim.x_ref),
+            u_trim=self.norm.u_from_n(trim.u_trim),
+        )
