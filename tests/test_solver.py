@@ -192,3 +192,28 @@ def test_malformed_sparsity_raises_at_construction():
         RustNlpSolver(Upper())
     with pytest.raises(ValueError, match="duplicate"):
         RustNlpSolver(Duplicate())
+
+
+def test_sx_backend_matches_callback_backend():
+    from gemsmpc.solver import SxNlpSolver
+
+    nlp = ToyNlp()
+    x0p, refp = ca.SX.sym("x0", 2), ca.SX.sym("ref")
+    # the toy's SX builder bakes the parameters in: substitute symbols for them
+    nlp.set_parameters([0.0, 0.0], 0.0)
+    nlp.x0 = x0p
+    nlp.ref = refp
+    prob = toy_sx(nlp)
+    prob["p"] = ca.vertcat(x0p, refp)
+    nlp2 = ToyNlp()
+    sx = SxNlpSolver(prob, nlp2.bounds, lambda p: np.r_[p["x0"], p["x_ref"]], {"tol": 1e-10})
+    rust = RustNlpSolver(nlp2, {"tol": 1e-10})
+    for p in ({"x0": [0.3, 0.2], "x_ref": 1.8}, {"x0": [1.5, -1.0], "x_ref": 2.0}):
+        a, b = sx.solve(params=p), rust.solve(params=p)
+        assert a.success and b.success
+        np.testing.assert_allclose(a.x, b.x, atol=1e-7)
+        assert abs(a.f - b.f) < 1e-9
+        w = sx.solve(a.x, a.lam_g, a.lam_x, params=p)
+        assert w.success and w.warm and w.iterations <= a.iterations
+    bad = sx.solve(np.zeros(2), params=p)
+    assert not bad.success and "x0_guess" in bad.error

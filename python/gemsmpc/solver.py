@@ -471,3 +471,110 @@ class RustNlpSolver:
             warm=use_warm,
             error=None if success else error,
         )
+
+
+class SxNlpSolver:
+    """The same solve API on an NLP written in CasADi SX (the reference backend).
+
+    `problem`: {"x", "f", "g", "p"} SX expressions; `bounds()` → (lbx, ubx, lbg, ubg);
+    `param_vector(params)` → the numeric value of p for `solve(..., params=...)`.
+    IPOPT gets CasADi's own exact Hessian. `callback_time` is CasADi's time in the NLP
+    functions (its `t_wall_nlp_*` statistics).
+    """
+
+    def __init__(
+        self,
+        problem: Mapping[str, Any],
+        bounds: Any,
+        param_vector: Any,
+        ipopt_options: Mapping[str, Any] | None = None,
+        warm_options: Mapping[str, Any] | None = None,
+    ) -> None:
+        self._bounds = bounds
+        self._param_vector = param_vector
+        self.n_vars = int(problem["x"].numel())
+        self.n_cons = int(problem["g"].numel())
+        self.ipopt_options = {**DEFAULT_IPOPT, **dict(ipopt_options or {})}
+        self.warm_options = {**self.ipopt_options, **DEFAULT_WARM_IPOPT, **dict(warm_options or {})}
+        base = {"print_time": False, "error_on_fail": False, "verbose_init": False}
+        self._cold = ca.nlpsol(
+            "sx_ipopt_cold", "ipopt", dict(problem), {**base, **_prefixed(self.ipopt_options)}
+        )
+        self._warm = ca.nlpsol(
+            "sx_ipopt_warm", "ipopt", dict(problem), {**base, **_prefixed(self.warm_options)}
+        )
+        self._p = np.zeros(int(problem["p"].numel())) if "p" in problem else np.zeros(0)
+
+    def set_parameters(self, params: Any) -> None:
+        if params is not None:
+            self._p = np.asarray(self._param_vector(params), dtype=np.float64).ravel()
+
+    def solve(
+        self,
+        x0_guess: np.ndarray | None = None,
+        lam_g0: np.ndarray | None = None,
+        lam_x0: np.ndarray | None = None,
+        params: Any = None,
+        warm: bool | None = None,
+    ) -> SolveResult:
+        """As `RustNlpSolver.solve`. Never raises."""
+        nx, ng = self.n_vars, self.n_cons
+        t0 = time.perf_counter()
+        use_warm = lam_g0 is not None and lam_x0 is not None if warm is None else bool(warm)
+        try:
+            self.set_parameters(params)
+            lbx, ubx, lbg, ubg = (np.asarray(b, dtype=np.float64).ravel() for b in self._bounds())
+            x0 = (
+                np.clip(np.zeros(nx), lbx, ubx)
+                if x0_guess is None
+                else np.asarray(x0_guess, dtype=np.float64).ravel()
+            )
+            if x0.shape != (nx,):
+                raise ValueError(f"x0_guess: expected {nx} values, got {x0.shape}")
+            args: dict[str, Any] = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=self._p)
+            if use_warm:
+                if lam_g0 is None or lam_x0 is None:
+                    raise ValueError("warm start needs lam_g0 and lam_x0")
+                args["lam_g0"] = np.asarray(lam_g0, dtype=np.float64).ravel()
+                args["lam_x0"] = np.asarray(lam_x0, dtype=np.float64).ravel()
+            solver = self._warm if use_warm else self._cold
+            out = solver(**args)
+            stats = solver.stats()
+        except Exception as exc:
+            return SolveResult(
+                x=np.full(nx, np.nan),
+                f=math.nan,
+                g=np.full(ng, np.nan),
+                lam_g=np.full(ng, np.nan),
+                lam_x=np.full(nx, np.nan),
+                success=False,
+                status="Exception",
+                iterations=0,
+                wall_time=time.perf_counter() - t0,
+                callback_time=0.0,
+                warm=use_warm,
+                error=f"{type(exc).__name__}: {exc}",
+            )
+        wall = time.perf_counter() - t0
+        status = str(stats.get("return_status", "Unknown"))
+        x = np.asarray(out["x"], dtype=np.float64).ravel()
+        cb = sum(float(v) for k, v in stats.items() if k.startswith("t_wall_nlp_"))
+        calls = {
+            k[len("n_call_") :]: int(v) for k, v in stats.items() if k.startswith("n_call_nlp_")
+        }
+        success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
+        return SolveResult(
+            x=x,
+            f=float(out["f"]),
+            g=np.asarray(out["g"], dtype=np.float64).ravel(),
+            lam_g=np.asarray(out["lam_g"], dtype=np.float64).ravel(),
+            lam_x=np.asarray(out["lam_x"], dtype=np.float64).ravel(),
+            success=success,
+            status=status,
+            iterations=int(stats.get("iter_count", 0)),
+            wall_time=wall,
+            callback_time=cb,
+            calls=calls,
+            warm=use_warm,
+            error=None if success else status,
+        )

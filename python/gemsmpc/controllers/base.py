@@ -144,6 +144,7 @@ class Controller(ABC):
 
     def _before_solve(self, x_n: np.ndarray, trim: Trim) -> None:
         """Per-solve preparation (e.g. Gaussian SMPC's covariance propagation)."""
+        return None
 
     # --- public API ----------------------------------------------------------------------------
     @property
