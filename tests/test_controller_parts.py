@@ -163,3 +163,26 @@ def test_gaussian_covariance_matches_monte_carlo_on_a_linear_model():
     assert np.all(sig[0] == 0)
     b = state_backoffs(sig, 0.5)
     np.testing.assert_allclose(b[2], 0.5 * np.sqrt(np.diag(sig[2])))
+
+
+@pytest.mark.parametrize("act", ["tanh", "softplus", "silu", "identity"])
+def test_mlp_jacobian_matches_central_differences(act):
+    from gemsmpc.controllers.model_fns import FhatFns, mlp_value_jacobian
+    from gemsmpc.models import MlpSpec
+
+    rng = np.random.default_rng(11)
+    sizes = [6, 8, 5, 3]
+    spec = MlpSpec(
+        tuple(rng.normal(size=(o, i)) for i, o in zip(sizes[:-1], sizes[1:], strict=True)),
+        tuple(rng.normal(size=o) for o in sizes[1:]),
+        (act, act, "identity"),
+    )
+    z = rng.normal(size=6)
+    y, jac = mlp_value_jacobian(spec, z)
+    np.testing.assert_allclose(y, spec.forward(z), rtol=1e-14, atol=1e-14)
+    h = 1e-6
+    fd = np.array([(spec.forward(z + h * e) - spec.forward(z - h * e)) / (2 * h) for e in np.eye(6)])
+    np.testing.assert_allclose(jac, fd.T, atol=1e-8)
+    fns = FhatFns(spec)
+    a, b = fns.jac_x_u(z[:3], z[3:])
+    np.testing.assert_array_equal(np.hstack([a, b]), jac)

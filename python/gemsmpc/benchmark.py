@@ -1,0 +1,189 @@
+"""Solve-time benchmark of the four controllers on both backends (`gemsmpc bench`).
+
+States: one closed loop of GEM-SMPC (Rust backend) on the virtual engine over the protocol's
+reference steps (120 cycles, IMEP 2.8 / 2.2 / 3.2 / 3.9 bar, CA50 7 °CA, seeded plant noise),
+starting at the engine's steady state under the model trim of the first reference. From its
+recorded states, `n_states` indices are taken evenly spaced (index ≥ 1); every controller and
+backend solves the same set:
+
+- cold: `reset()`, then one solve from the cold guess;
+- warm: `reset()`, an untimed solve at the recorded state one cycle earlier, then the timed
+  solve, warm-started from it (primal-dual, plan shifted): exactly the closed-loop situation.
+
+Reported per (controller, backend, cold|warm): median / p95 / max wall time of
+`Controller.solve`, median IPOPT iterations, median time in the NLP callbacks and outside them
+(IPOPT + CasADi), failures. `ocp_eval_us` is the median wall time of one full evaluation
+(`eval_all`: f, g, ∇f, Jacobian, Hessian) of the Rust NLP at the paper's sizes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.controllers import CONTROLLERS, ControllerConfig, make_controller
+from gemsmpc.controllers.base import Controller, Solution
+from gemsmpc.engine import VirtualEngine
+
+PROTOCOL_BLOCKS: tuple[tuple[int, float], ...] = ((30, 2.8), (30, 2.2), (30, 3.2), (30, 3.9))
+
+
+def protocol_references(n_cycles: int = 120) -> np.ndarray:
+    """IMEP reference per cycle [bar]: 2.8 / 2.2 / 3.2 / 3.9 in blocks of 30 cycles."""
+    refs = np.concatenate([np.full(n, r) for n, r in PROTOCOL_BLOCKS])
+    if n_cycles > refs.size:
+        refs = np.concatenate([refs, np.full(n_cycles - refs.size, refs[-1])])
+    return refs[:n_cycles]
+
+
+def initial_state(controller: Controller, engine: VirtualEngine, imep_ref: float) -> np.ndarray:
+    """The engine's steady state under the model trim input of the first reference."""
+    u = controller.trim_physical(7.0, imep_ref)[1]
+    try:
+        return engine.steady_state(u)
+    except (ArithmeticError, ValueError):
+        return engine.steady_state(engine.SAFE_INPUT)
+
+
+def closed_loop(
+    controller: Controller,
+    engine: VirtualEngine,
+    refs: Sequence[float],
+    seed: int = 0,
+    x0: np.ndarray | None = None,
+) -> tuple[np.ndarray, list[Solution]]:
+    """Run the receding-horizon loop; returns states (n+1, 3) and the solutions (n)."""
+    rng = np.random.default_rng(seed)
+    controller.reset()
+    x = initial_state(controller, engine, refs[0]) if x0 is None else np.asarray(x0, float)
+    states = [x]
+    sols: list[Solution] = []
+    for r in refs:
+        sol = controller.solve(x, r)
+        sols.append(sol)
+        x, _ = engine.step(x, sol.u0, rng.standard_normal(2))
+        states.append(x)
+    return np.asarray(states), sols
+
+
+def _stats(sols: list[Solution]) -> dict[str, Any]:
+    t = np.array([s.wall_time for s in sols])
+    return {
+        "n": len(sols),
+        "median_s": float(np.median(t)),
+        "p95_s": float(np.percentile(t, 95)),
+        "max_s": float(t.max()),
+        "mean_s": float(t.mean()),
+        "iterations_median": float(np.median([s.iterations for s in sols])),
+        "iterations_max": int(max(s.iterations for s in sols)),
+        "callback_s_median": float(np.median([s.callback_time for s in sols])),
+        "ipopt_s_median": float(np.median([s.solver_time - s.callback_time for s in sols])),
+        "failures": int(sum(not s.success for s in sols)),
+        "slack_active": int(sum(s.slack_active for s in sols)),
+    }
+
+
+def time_solves(
+    controller: Controller, states: np.ndarray, refs: np.ndarray, idx: Sequence[int]
+) -> dict[str, Any]:
+    """Cold and warm solve statistics over the states `states[idx]` (see module doc)."""
+    cold, warm = [], []
+    for j in idx:
+        controller.reset()
+        cold.append(controller.solve(states[j], refs[j], warm=False))
+    for j in idx:
+        controller.reset()
+        controller.solve(states[j - 1], refs[j - 1])
+        warm.append(controller.solve(states[j], refs[j]))
+    return {"cold": _stats(cold), "warm": _stats(warm)}
+
+
+def ocp_eval_us(controller: Controller, v: np.ndarray, lam: np.ndarray, reps: int = 200) -> float:
+    """Median wall time [µs] of one `eval_all` of the controller's Rust NLP at (v, λ)."""
+    nlp = controller.rust_nlp()
+    nlp.eval_all(v, 1.0, lam)
+    t = np.empty(reps)
+    for k in range(reps):
+        t0 = time.perf_counter()
+        nlp.eval_all(v, 1.0, lam)
+        t[k] = time.perf_counter() - t0
+    return float(np.median(t) * 1e6)
+
+
+def run_benchmark(
+    models: Any,
+    n_states: int = 60,
+    seed: int = 0,
+    controllers: Sequence[str] = CONTROLLERS,
+    backends: Sequence[str] = ("rust", "casadi"),
+    config: ControllerConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """The whole benchmark; returns the JSON-ready dict (keys in the module doc)."""
+    say = progress or (lambda s: None)
+    cfg = config or ControllerConfig()
+    engine = VirtualEngine()
+    refs_all = protocol_references(120)
+    say("recording the closed loop (GEM-SMPC, rust) ...")
+    gem = make_controller("gem", models, cfg.with_(backend="rust"))
+    states, sols = closed_loop(gem, engine, refs_all, seed=seed)
+    states = states[:-1]
+    n_states = max(1, min(n_states, len(states) - 1))
+    idx = np.unique(np.linspace(1, len(states) - 1, n_states).round().astype(int))
+    out: dict[str, Any] = {
+        "n_states": int(idx.size),
+        "seed": seed,
+        "closed_loop": {
+            "cycles": len(sols),
+            "failures": int(sum(not s.success for s in sols)),
+            "ca50_mean": float(states[:, 0].mean()),
+            "ca50_var": float(states[:, 0].var()),
+        },
+        "solve": {},
+        "speedup_casadi_over_rust": {},
+        "ocp_eval_us": {},
+    }
+    for name in controllers:
+        out["solve"][name] = {}
+        for backend in backends:
+            say(f"timing {name} / {backend} ...")
+            ctrl = make_controller(name, models, cfg.with_(backend=backend))
+            out["solve"][name][backend] = time_solves(ctrl, states, refs_all, idx)
+            if backend == "rust":
+                ctrl.reset()
+                sol = ctrl.solve(states[idx[0]], refs_all[idx[0]], warm=False)
+                w = ctrl._last_good
+                if sol.success and w is not None:
+                    out["ocp_eval_us"][name] = ocp_eval_us(ctrl, w.v, w.lam_g)
+        s = out["solve"][name]
+        if "rust" in s and "casadi" in s:
+            out["speedup_casadi_over_rust"][name] = (
+                s["casadi"]["warm"]["median_s"] / s["rust"]["warm"]["median_s"]
+            )
+    return out
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """A plain-text table of the benchmark result."""
+    head = (
+        f"{'controller':<10} {'backend':<7} {'start':<5} {'median ms':>9} {'p95 ms':>8} "
+        f"{'max ms':>8} {'iter':>5} {'cb ms':>7} {'ipopt ms':>8} {'fail':>4}"
+    )
+    lines = [head, "-" * len(head)]
+    for name, per_backend in result["solve"].items():
+        for backend, per_start in per_backend.items():
+            for start, s in per_start.items():
+                lines.append(
+                    f"{name:<10} {backend:<7} {start:<5} {1e3 * s['median_s']:>9.2f} "
+                    f"{1e3 * s['p95_s']:>8.2f} {1e3 * s['max_s']:>8.2f} "
+                    f"{s['iterations_median']:>5.0f} {1e3 * s['callback_s_median']:>7.2f} "
+                    f"{1e3 * s['ipopt_s_median']:>8.2f} {s['failures']:>4d}"
+                )
+    for name, x in result["speedup_casadi_over_rust"].items():
+        lines.append(f"speedup casadi/rust (warm median) {name}: {x:.1f}x")
+    for name, x in result["ocp_eval_us"].items():
+        lines.append(f"one eval_all {name}: {x:.1f} us")
+    return "\n".join(lines)

@@ -1,0 +1,64 @@
+"""`gemsmpc bench`: solve times of the four controllers on both backends (JSON + table)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "bench",
+        help="time the controllers' solves (cold/warm, rust/casadi)",
+        description=(
+            "Solve-time benchmark: every controller on both backends, cold and warm-started, "
+            "over states recorded from a GEM-SMPC closed loop on the virtual engine."
+        ),
+    )
+    p.add_argument("--models", required=True, type=Path, help="directory of trained models")
+    p.add_argument("--out", required=True, type=Path, help="JSON file to write")
+    p.add_argument("--quick", action="store_true", help="10 states instead of 60 (tests)")
+    p.add_argument("--states", type=int, default=None, help="number of states (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="plant noise seed of the closed loop")
+    p.add_argument(
+        "--controllers",
+        default="nmpc,gaussian,pc,gem",
+        help="comma-separated subset of nmpc,gaussian,pc,gem",
+    )
+    p.add_argument("--backends", default="rust,casadi", help="comma-separated subset")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from gemsmpc.benchmark import format_table, run_benchmark
+    from gemsmpc.controllers import CONTROLLERS
+    from gemsmpc.models import load_models
+
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    bad = [c for c in names if c not in CONTROLLERS]
+    if bad or not names:
+        raise ValueError(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    if not backends or any(b not in ("rust", "casadi") for b in backends):
+        raise ValueError(f"--backends: choose from rust, casadi; got {args.backends!r}")
+    n = args.states if args.states is not None else (10 if args.quick else 60)
+    if n < 1:
+        raise ValueError(f"--states: must be >= 1, got {n}")
+    if not args.models.is_dir():
+        raise FileNotFoundError(f"--models: no such directory: {args.models}")
+    models = load_models(args.models)
+    result = run_benchmark(
+        models,
+        n_states=n,
+        seed=args.seed,
+        controllers=names,
+        backends=backends,
+        progress=lambda s: print(s, file=sys.stderr),
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(format_table(result))
+    print(f"wrote {args.out}")
+    return 0
