@@ -186,3 +186,27 @@ def test_mlp_jacobian_matches_central_differences(act):
     fns = FhatFns(spec)
     a, b = fns.jac_x_u(z[:3], z[3:])
     np.testing.assert_array_equal(np.hstack([a, b]), jac)
+
+
+def test_layout_shift_moves_every_step_one_back():
+    from gemsmpc.controllers.layout import shift_index, slices
+
+    # MeanOcp-like, N = 3: u_0, (x_1, u_1), (x_2, u_2), x_3, s
+    lay = [("u_0", 0, 3), ("x_1", 3, 3), ("u_1", 6, 3), ("x_2", 9, 3), ("u_2", 12, 3)]
+    lay += [("x_3", 15, 3), ("s", 18, 6)]
+    v = np.arange(24.0)
+    w = v[shift_index(lay, 24)]
+    sl = slices(lay)
+    np.testing.assert_array_equal(w[sl["u_0"]], v[sl["u_1"]])
+    np.testing.assert_array_equal(w[sl["u_1"]], v[sl["u_2"]])
+    np.testing.assert_array_equal(w[sl["u_2"]], v[sl["u_2"]])  # last input repeated
+    np.testing.assert_array_equal(w[sl["x_1"]], v[sl["x_2"]])
+    np.testing.assert_array_equal(w[sl["x_2"]], v[sl["x_3"]])
+    np.testing.assert_array_equal(w[sl["x_3"]], v[sl["x_3"]])
+    np.testing.assert_array_equal(w[sl["s"]], v[sl["s"]])
+    # constraint layouts with multi-part names
+    cl = [("x_hi_1", 0, 3), ("x_lo_1", 3, 3), ("x_hi_2", 6, 3), ("x_lo_2", 9, 3)]
+    g = np.arange(12.0)[shift_index(cl, 12)]
+    np.testing.assert_array_equal(g, [6, 7, 8, 9, 10, 11, 6, 7, 8, 9, 10, 11])
+    with pytest.raises(ValueError, match="cover"):
+        shift_index(lay[:-1], 24)

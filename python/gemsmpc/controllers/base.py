@@ -23,8 +23,11 @@ from typing import Any
 import numpy as np
 
 from gemsmpc.controllers.config import ControllerConfig
-from gemsmpc.controllers.trim import Trim
-from gemsmpc.solver import SolveResult
+from gemsmpc.controllers.layout import as_layout, shift_index, slices
+from gemsmpc.controllers.model_fns import FhatFns
+from gemsmpc.controllers.terminal import TerminalCost, terminal_cost
+from gemsmpc.controllers.trim import Trim, TrimSolver
+from gemsmpc.solver import RustNlpSolver, SolveResult
 
 DEFAULT_CA50_REF = 7.0
 SLACK_ACTIVE_TOL = 1e-6
@@ -95,12 +98,16 @@ def parse_reference(reference: float | Sequence[float]) -> tuple[float, float]:
 
 
 class Controller(ABC):
-    """Receding-horizon controller over one OCP. Subclasses define the OCP and its layout.
+    """Receding-horizon controller over one OCP. Subclasses define the OCP.
 
-    Subclass hooks (all in normalised units):
-    `_build_solver()` → an object with `solve(x0_guess, lam_g0, lam_x0, params, warm)`
-    returning `SolveResult`; `_params(x_n, trim)` → the OCP's `set_parameters` keywords;
-    `_cold_guess(x_n, trim)` → v; `_shift(v, lam_g, lam_x)` → shifted (v, lam_g, lam_x);
+    Common parts, all in normalised units: f̂ (`self.fhat`), the trim per reference
+    (`trim`, cached), the terminal weight Q_T (`self.terminal`: DARE gain and Lyapunov
+    equation on f̂ linearised at the mean operating point, i.e. the training means), the Rust
+    NLP (`rust_nlp()`) and its layouts, the shift of the previous solution by name.
+
+    Subclass hooks: `_make_rust_nlp()` → the Rust NLP object; `_make_casadi_solver()` → an
+    object with the `RustNlpSolver.solve` API on the same NLP in CasADi SX;
+    `_params(x_n, trim)` → `set_parameters` keywords; `_cold_guess(x_n, trim)` → v;
     `_decode(v, x_n)` → `Plan`.
     """
 
@@ -117,16 +124,42 @@ class Controller(ABC):
         self.u_lo_n = self.norm.u_to_n(box_u[:, 0])
         self.u_hi_n = self.norm.u_to_n(box_u[:, 1])
         self.u_lo, self.u_hi = box_u[:, 0], box_u[:, 1]
+        self.fhat = FhatFns(models.prediction.net)
+        self._trims = TrimSolver(
+            self.fhat.f,
+            self.fhat.jac,
+            self.norm.x_to_n,
+            self.norm.u_to_n(np.asarray(self.config.u_nominal)),
+            self.u_lo_n,
+            self.u_hi_n,
+        )
+        # mean operating point: the training means (the origin of the z-score coordinates)
+        a, b = self.fhat.jac_x_u(
+            self.norm.x_to_n(self.norm.x_mean), self.norm.u_to_n(self.norm.u_mean)
+        )
+        self.terminal: TerminalCost = terminal_cost(a, b, self.config.q(), self.config.r())
         self._warm: _WarmState | None = None
         self._last_good: _WarmState | None = None
-        self.solver = self._build_solver()
+        self._nlp = self._make_rust_nlp()
+        self.var_layout = as_layout(self._nlp.var_layout())
+        self.con_layout = as_layout(self._nlp.con_layout())
+        self.vsl = slices(self.var_layout)
+        self.gsl = slices(self.con_layout)
+        nv, ng = int(self._nlp.n_vars()), int(self._nlp.n_cons())
+        self._vshift = shift_index(self.var_layout, nv)
+        self._gshift = shift_index(self.con_layout, ng) if ng else np.zeros(0, dtype=int)
+        ip = self.config.ipopt
+        if self.config.backend == "rust":
+            self.solver: Any = RustNlpSolver(self._nlp, ip.cold(), ip.warm())
+        else:
+            self.solver = self._make_casadi_solver()
 
     # --- hooks ---------------------------------------------------------------------------------
     @abstractmethod
-    def _build_solver(self) -> Any: ...
+    def _make_rust_nlp(self) -> Any: ...
 
     @abstractmethod
-    def trim(self, ca50: float, imep: float) -> Trim: ...
+    def _make_casadi_solver(self) -> Any: ...
 
     @abstractmethod
     def _params(self, x_n: np.ndarray, trim: Trim) -> dict[str, Any]: ...
@@ -135,14 +168,38 @@ class Controller(ABC):
     def _cold_guess(self, x_n: np.ndarray, trim: Trim) -> np.ndarray: ...
 
     @abstractmethod
-    def _shift(
-        self, v: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
-
-    @abstractmethod
     def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan: ...
 
-    def _before_solve(self, x_n: np.ndarray, trim: Trim) -> None:
+    def _shift(
+        self, v: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The previous solution moved one step back (by layout name)."""
+        return v[self._vshift], lam_g[self._gshift], lam_x[self._vshift]
+
+    def trim(self, ca50: float, imep: float) -> Trim:
+        """Trim of f̂ for the reference (physical CA50, IMEP), normalised, cached."""
+        return self._trims(ca50, imep)
+
+    def trim_physical(self, ca50: float, imep: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x_ref, u_trim) of the reference in physical units."""
+        t = self.trim(ca50, imep)
+        return self.norm.x_from_n(t.x_ref), self.norm.u_from_n(t.u_trim)
+
+    def rust_nlp(self) -> Any:
+        """The Rust NLP object (also built for the CasADi backend: layouts, benchmarks)."""
+        return self._nlp
+
+    def rollout(self, x_n: np.ndarray, u_n: np.ndarray) -> np.ndarray:
+        """Mean prediction (len(u)+1, 3) of this controller's model from x_n under inputs u_n."""
+        xs = [np.asarray(x_n, dtype=np.float64)]
+        for u in np.atleast_2d(u_n):
+            xs.append(self._mean_step(xs[-1], u))
+        return np.asarray(xs)
+
+    def _mean_step(self, x_n: np.ndarray, u_n: np.ndarray) -> np.ndarray:
+        return self.fhat.step(x_n, u_n)
+
+    def _before_solve(self, x_n: np.ndarray, trim: Trim, warm: bool) -> None:
         """Per-solve preparation (e.g. Gaussian SMPC's covariance propagation)."""
         return None
 
@@ -177,7 +234,7 @@ class Controller(ABC):
         if warm is not None:
             use_warm = use_warm and warm
         try:
-            self._before_solve(x_n, trim)
+            self._before_solve(x_n, trim, use_warm)
             params = self._params(x_n, trim)
             if use_warm:
                 assert self._warm is not None
@@ -186,7 +243,10 @@ class Controller(ABC):
                     v0, lg0, lx0 = self._shift(w.v, w.lam_g, w.lam_x)
                 else:
                     v0, lg0, lx0 = w.v, w.lam_g, w.lam_x
-                res = self.solver.solve(v0, lg0, lx0, params=params, warm=True)
+                if self.config.warm_dual:
+                    res = self.solver.solve(v0, lg0, lx0, params=params, warm=True)
+                else:
+                    res = self.solver.solve(v0, params=params, warm=False)
             else:
                 res = self.solver.solve(self._cold_guess(x_n, trim), params=params, warm=False)
         except Exception as exc:  # a hook failed: flag, never raise

@@ -175,7 +175,9 @@ class ControllerConfig:
     violation levels ε (κ = sqrt((1 − ε)/ε)); `covariance_mode` selects the covariance moment
     match: "equality" (eq. covariance_constraint) or "frobenius" (the relaxed penalty).
     `warm_start`: "shift" (plan shifted by one step) or "reuse" (previous plan as is) as the
-    primal guess; "none" solves cold every time.
+    primal guess; "none" solves cold every time. `warm_dual`: also pass the (shifted)
+    multipliers and run IPOPT's warm-start instance (primal-dual); False: primal guess only.
+    `u_nominal`: the physical input the trim rule stays closest to (see `trim.py`).
     """
 
     horizon: int = 4
@@ -194,6 +196,8 @@ class ControllerConfig:
     input_box: Any = INPUT_BOX
     backend: Literal["rust", "casadi"] = "rust"
     warm_start: Literal["shift", "reuse", "none"] = "shift"
+    warm_dual: bool = True
+    u_nominal: Any = (195.0, 0.735, 0.10)
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
 
     def __post_init__(self) -> None:
@@ -232,6 +236,12 @@ class ControllerConfig:
             raise ValueError(f"warm_start: 'shift', 'reuse' or 'none', got {self.warm_start!r}")
         if not isinstance(self.pce_seed, int | np.integer) or self.pce_seed < 0:
             raise ValueError(f"pce_seed: must be a non-negative integer, got {self.pce_seed!r}")
+        if not isinstance(self.warm_dual, bool):
+            raise ValueError(f"warm_dual: expected a bool, got {self.warm_dual!r}")
+        un = np.asarray(self.u_nominal, dtype=np.float64)
+        if un.shape != (3,) or not np.all(np.isfinite(un)):
+            raise ValueError(f"u_nominal: expected 3 finite values, got {self.u_nominal!r}")
+        object.__setattr__(self, "u_nominal", tuple(float(x) for x in un))
         object.__setattr__(self, "state_box", _box(self.state_box, 3, "state_box"))
         object.__setattr__(self, "input_box", _box(self.input_box, 3, "input_box"))
 

@@ -1,0 +1,62 @@
+"""Named slices of the OCP vectors (the NLP objects' `var_layout` / `con_layout`) and the
+receding-horizon shift built from them.
+
+A layout is a list of (name, start, length); names are `<kind>_<step>` (e.g. "u_0", "x_2",
+"L_1", "mean_3", "x_hi_1") or plain (e.g. "s"). Shifting by one step moves every `<kind>_<i>`
+entry to `<kind>_<i−1>`; the last step of each kind keeps its value (there is nothing beyond
+the horizon to shift in), plain entries are kept. So v' = v[shift_index(layout, n)].
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable
+
+import numpy as np
+
+_STEP = re.compile(r"^(.*)_(\d+)$")
+
+Layout = list[tuple[str, int, int]]
+
+
+def as_layout(raw: Iterable) -> Layout:
+    """Normalise a layout from the binding (tuples or dicts) to [(name, start, length)]."""
+    out: Layout = []
+    for item in raw:
+        if isinstance(item, dict):
+            out.append((str(item["name"]), int(item["start"]), int(item["len"])))
+        else:
+            name, start, length = item
+            out.append((str(name), int(start), int(length)))
+    return out
+
+
+def slices(layout: Layout) -> dict[str, slice]:
+    """name → slice into the vector."""
+    return {name: slice(s, s + n) for name, s, n in layout}
+
+
+def shift_index(layout: Layout, size: int) -> np.ndarray:
+    """Index array `src` (size,) with shifted[k] = original[src[k]] (see module doc)."""
+    src = np.arange(size)
+    by_key: dict[tuple[str, int], tuple[int, int]] = {}
+    for name, start, length in layout:
+        m = _STEP.match(name)
+        if m:
+            by_key[(m.group(1), int(m.group(2)))] = (start, length)
+    covered = np.zeros(size, dtype=bool)
+    for name, start, length in layout:
+        if start < 0 or start + length > size:
+            raise ValueError(f"layout entry {name!r} [{start}, {start + length}) outside 0..{size}")
+        covered[start : start + length] = True
+        m = _STEP.match(name)
+        if not m:
+            continue
+        nxt = by_key.get((m.group(1), int(m.group(2)) + 1))
+        if nxt is not None:
+            if nxt[1] != length:
+                raise ValueError(f"layout: {name!r} and its successor differ in length")
+            src[start : start + length] = np.arange(nxt[0], nxt[0] + length)
+    if not covered.all():
+        raise ValueError("layout does not cover the vector")
+    return src

@@ -1,0 +1,136 @@
+"""Nominal NMPC and Gaussian SMPC: multiple shooting on the mean (the Rust `MeanOcp`).
+
+- NMPC: f̂ alone (no residual model), quadratic objective on the nominal trajectory, the box
+  constraints softened by the global slacks (zero backoffs).
+- Gaussian SMPC: mean dynamics f̂(x, u) + [a + B x₀₁; 0] with the linear-Gaussian residual
+  model; covariances propagated by linearising f̂ along the previous plan (shifted; the cold
+  guess on the first solve), see `gaussian.py`; state backoffs κ_x σ in the Cantelli
+  constraints. The covariance is fixed during a solve, so Tr(Q Σ) is a constant and the
+  quadratic objective on the means is the paper's objective_ref up to that constant.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.controllers.base import Controller, Plan
+from gemsmpc.controllers.config import ControllerConfig
+from gemsmpc.controllers.gaussian import propagate_covariance, state_backoffs
+from gemsmpc.controllers.trim import Trim
+
+
+class _MeanController(Controller):
+    uses_residual = False
+
+    def __init__(self, models: Any, config: Any = None) -> None:
+        self._res_a = np.zeros(2)
+        self._res_b = np.zeros((2, 2))
+        self._res_c = np.zeros((2, 2))
+        if self.uses_residual:
+            g = models.gaussian.normalised()
+            self._res_a = np.asarray(g.a, dtype=np.float64)
+            self._res_b = np.asarray(g.B, dtype=np.float64)
+            self._res_c = np.asarray(g.C, dtype=np.float64)
+        n = (config if config is not None else ControllerConfig()).horizon
+        self._backoffs = np.zeros((max(n - 1, 0), 12))
+        self._cov = np.zeros((n + 1, 3, 3))
+        super().__init__(models, config)
+
+    # --- model ---------------------------------------------------------------------------------
+    def _mean_step(self, x_n: np.ndarray, u_n: np.ndarray) -> np.ndarray:
+        y = self.fhat.step(x_n, u_n)
+        y[:2] += self._res_a + self._res_b @ x_n[:2]
+        return y
+
+    def _make_rust_nlp(self) -> Any:
+        from gemsmpc import ocp as ocp_mod
+
+        return ocp_mod.mean_ocp(
+            self.models,
+            self.config,
+            terminal=self.terminal.QT,
+            residual=self.uses_residual,
+            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
+        )
+
+    def _make_casadi_solver(self) -> Any:
+        from gemsmpc import ocp_casadi
+
+        return ocp_casadi.mean_solver(
+            self.models,
+            self.config,
+            terminal=self.terminal.QT,
+            residual=self.uses_residual,
+            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
+        )
+
+    # --- layout --------------------------------------------------------------------------------
+    def _unpack(self, v: np.ndarray, x_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Inputs (N, 3) and states (N+1, 3) (row 0 = x_n) of a decision vector."""
+        n = self.horizon
+        u = np.array([v[self.vsl[f"u_{i}"]] for i in range(n)])
+        x = np.array([x_n] + [v[self.vsl[f"x_{i}"]] for i in range(1, n + 1)])
+        return u, x
+
+    def _pack(self, u: np.ndarray, x: np.ndarray, s: np.ndarray) -> np.ndarray:
+        v = np.zeros(int(self._nlp.n_vars()))
+        for i in range(self.horizon):
+            v[self.vsl[f"u_{i}"]] = u[i]
+        for i in range(1, self.horizon + 1):
+            v[self.vsl[f"x_{i}"]] = x[i]
+        v[self.vsl["s"]] = s
+        return v
+
+    # --- hooks ---------------------------------------------------------------------------------
+    def _params(self, x_n: np.ndarray, trim: Trim) -> dict[str, Any]:
+        return {
+            "x0": x_n,
+            "x_ref": trim.x_ref,
+            "u_trim": trim.u_trim,
+            "backoffs": np.ascontiguousarray(self._backoffs.ravel()),
+        }
+
+    def _cold_guess(self, x_n: np.ndarray, trim: Trim) -> np.ndarray:
+        u = np.tile(trim.u_trim, (self.horizon, 1))
+        return self._pack(u, self.rollout(x_n, u), np.zeros(6))
+
+    def _covariances(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.zeros((self.horizon + 1, 3, 3))
+
+    def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan:
+        u, x = self._unpack(v, x_n)
+        return Plan(u=u, x_mean=x, x_cov=self._covariances(x, u), slacks=v[self.vsl["s"]].copy())
+
+
+class NMPC(_MeanController):
+    """Nominal NMPC: f̂ alone, quadratic objective, softened boxes."""
+
+    name = "nmpc"
+
+
+class GaussianSMPC(_MeanController):
+    """Gaussian SMPC: linear-Gaussian residual, linearised covariance, Cantelli backoffs."""
+
+    name = "gaussian"
+    uses_residual = True
+
+    def _covariances(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        jac = np.array([self.fhat.jac_x_u(x[i], u[i])[0] for i in range(self.horizon)])
+        return propagate_covariance(jac, self._res_b, self._res_c)
+
+    def _before_solve(self, x_n: np.ndarray, trim: Trim, warm: bool) -> None:
+        # linearise along the plan the solver starts from
+        if warm and self._warm is not None:
+            v0 = self._warm.v[self._vshift] if self.config.warm_start == "shift" else self._warm.v
+            u, x = self._unpack(v0, x_n)
+        else:
+            u = np.tile(trim.u_trim, (self.horizon, 1))
+            x = self.rollout(x_n, u)
+        self._cov = self._covariances(x, u)
+        b = state_backoffs(self._cov, self.config.kappa_x)
+        n = self.horizon
+        self._backoffs = np.zeros((n - 1, 12))
+        self._backoffs[:, 0:3] = b[1:n]
+        self._backoffs[:, 3:6] = b[1:n]

@@ -1,0 +1,113 @@
+"""PC-SMPC and GEM-SMPC: the sample-based PCE NLP (the Rust `SampleOcp`, kind "pc" | "gem").
+
+Decision variables per step i ≥ 1: mean x̲_i, Cholesky factor L_i (row-major lower triangle),
+feedback K̃_i, feed-forward ũ_i; step 0: ũ_0 with the hard input box; global slacks s.
+
+Cold guess: ũ_i = u_trim, x̲_i the f̂ rollout under u_trim, K̃_i = 0 and L_i the Cholesky
+factor of the one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP,
+plus a small DPmax variance), a scale the moment constraints will not be far from.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.controllers.base import Controller, Plan
+from gemsmpc.controllers.trim import Trim
+
+_TRI = [(0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)]
+
+
+def tri_to_mat(l6: np.ndarray) -> np.ndarray:
+    """Row-major lower triangle (L00, L10, L11, L20, L21, L22) → (3, 3)."""
+    m = np.zeros((3, 3))
+    for k, (r, c) in enumerate(_TRI):
+        m[r, c] = l6[k]
+    return m
+
+
+def mat_to_tri(m: np.ndarray) -> np.ndarray:
+    return np.array([m[r, c] for r, c in _TRI])
+
+
+class _SampleController(Controller):
+    kind = "gem"
+
+    def _make_rust_nlp(self) -> Any:
+        from gemsmpc import ocp as ocp_mod
+
+        return ocp_mod.sample_ocp(
+            self.kind,
+            self.models,
+            self.config,
+            terminal=self.terminal.QT,
+            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
+        )
+
+    def _make_casadi_solver(self) -> Any:
+        from gemsmpc import ocp_casadi
+
+        return ocp_casadi.sample_solver(
+            self.kind,
+            self.models,
+            self.config,
+            terminal=self.terminal.QT,
+            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
+        )
+
+    def _l_guess(self) -> np.ndarray:
+        g = self.models.gaussian.normalised()
+        c = np.asarray(g.C, dtype=np.float64)
+        cov = np.diag([0.0, 0.0, 0.05])
+        cov[:2, :2] += c @ c.T
+        return mat_to_tri(np.linalg.cholesky(cov))
+
+    def _params(self, x_n: np.ndarray, trim: Trim) -> dict[str, Any]:
+        return {"x0": x_n, "x_ref": trim.x_ref, "u_trim": trim.u_trim}
+
+    def _cold_guess(self, x_n: np.ndarray, trim: Trim) -> np.ndarray:
+        n = self.horizon
+        u = np.tile(trim.u_trim, (n, 1))
+        x = self.rollout(x_n, u)
+        v = np.zeros(int(self._nlp.n_vars()))
+        v[self.vsl["u_0"]] = trim.u_trim
+        lg = self._l_guess()
+        for i in range(1, n):
+            v[self.vsl[f"xbar_{i}"]] = x[i]
+            v[self.vsl[f"L_{i}"]] = lg
+            v[self.vsl[f"u_{i}"]] = trim.u_trim
+        return v
+
+    def _last_moments(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """PCE mean (3,) and covariance (3, 3) of the state at step N."""
+        return self._nlp.terminal_moments(v)
+
+    def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan:
+        n = self.horizon
+        u = np.array([v[self.vsl[f"u_{i}"]] for i in range(n)])
+        xm = [x_n]
+        cov = [np.zeros((3, 3))]
+        for i in range(1, n):
+            xm.append(v[self.vsl[f"xbar_{i}"]].copy())
+            lm = tri_to_mat(v[self.vsl[f"L_{i}"]])
+            cov.append(lm @ lm.T)
+        mean_n, cov_n = self._last_moments(v)
+        xm.append(np.asarray(mean_n))
+        cov.append(np.asarray(cov_n))
+        return Plan(u=u, x_mean=np.array(xm), x_cov=np.array(cov), slacks=v[self.vsl["s"]].copy())
+
+
+class PCSMPC(_SampleController):
+    """PC-SMPC: PCE propagation through f̂ and the decoder, quadratic moment objective."""
+
+    name = "pc"
+    kind = "pc"
+
+
+class GEMSMPC(_SampleController):
+    """GEM-SMPC: PCE propagation through f̂ and the decoder, MMD objective."""
+
+    name = "gem"
+    kind = "gem"
