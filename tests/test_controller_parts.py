@@ -181,7 +181,9 @@ def test_mlp_jacobian_matches_central_differences(act):
     y, jac = mlp_value_jacobian(spec, z)
     np.testing.assert_allclose(y, spec.forward(z), rtol=1e-14, atol=1e-14)
     h = 1e-6
-    fd = np.array([(spec.forward(z + h * e) - spec.forward(z - h * e)) / (2 * h) for e in np.eye(6)])
+    fd = np.array(
+        [(spec.forward(z + h * e) - spec.forward(z - h * e)) / (2 * h) for e in np.eye(6)]
+    )
     np.testing.assert_allclose(jac, fd.T, atol=1e-8)
     fns = FhatFns(spec)
     a, b = fns.jac_x_u(z[:3], z[3:])

@@ -27,7 +27,9 @@ def make_controller(name: str, models: Any, config: ControllerConfig | None = No
     try:
         cls = _CLASSES[name]
     except KeyError:
-        raise ValueError(f"controller: unknown {name!r}; choose from {', '.join(CONTROLLERS)}")
+        raise ValueError(
+            f"controller: unknown {name!r}; choose from {', '.join(CONTROLLERS)}"
+        ) from None
     return cls(models, config)
 
 
