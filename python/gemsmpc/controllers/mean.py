@@ -117,6 +117,10 @@ class GaussianSMPC(_MeanController):
     uses_residual = True
 
     def _covariances(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The covariances behind this solve's backoffs (linearised along the start plan)."""
+        return self._cov.copy()
+
+    def _linearised_covariances(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         jac = np.array([self.fhat.jac_x_u(x[i], u[i])[0] for i in range(self.horizon)])
         return propagate_covariance(jac, self._res_b, self._res_c)
 
@@ -128,7 +132,7 @@ class GaussianSMPC(_MeanController):
         else:
             u = np.tile(trim.u_trim, (self.horizon, 1))
             x = self.rollout(x_n, u)
-        self._cov = self._covariances(x, u)
+        self._cov = self._linearised_covariances(x, u)
         b = state_backoffs(self._cov, self.config.kappa_x)
         n = self.horizon
         self._backoffs = np.zeros((n - 1, 12))

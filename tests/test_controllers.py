@@ -1,0 +1,161 @@
+"""The four controllers on a small trained model set (tests/tinymodels.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from tinymodels import tiny_models
+
+from gemsmpc.controllers import CONTROLLERS, ControllerConfig, IpoptConfig, make_controller
+from gemsmpc.controllers.sample import tri_to_mat
+from gemsmpc.engine import VirtualEngine
+from gemsmpc.solver import RustNlpSolver
+
+U_LO = np.array([172.0, 0.5, 0.0])
+U_HI = np.array([232.0, 0.97, 0.4])
+
+# (state, IMEP reference): near the set points and off them
+CASES = [
+    (np.array([7.0, 2.8, 2.4]), 2.8),
+    (np.array([9.5, 2.5, 1.8]), 3.2),
+    (np.array([5.0, 3.6, 3.5]), 2.2),
+    (np.array([11.0, 3.0, 1.5]), 3.9),
+]
+
+
+@pytest.fixture(scope="module")
+def models():
+    return tiny_models()
+
+
+@pytest.fixture(scope="module")
+def rust(models):
+    return {name: make_controller(name, models) for name in CONTROLLERS}
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_solves_and_respects_the_hard_input_box(rust, name):
+    c = rust[name]
+    for x, ref in CASES:
+        c.reset()
+        sol = c.solve(x, ref)
+        assert sol.success, (name, sol.status, sol.error)
+        assert sol.fallback is None
+        # the planned first input (before the final clip) lies in the box: a hard bound
+        span = U_HI - U_LO
+        assert np.all(sol.u_plan[0] >= U_LO - 1e-6 * span)
+        assert np.all(sol.u_plan[0] <= U_HI + 1e-6 * span)
+        assert np.all(sol.u0 >= U_LO) and np.all(sol.u0 <= U_HI)
+        np.testing.assert_allclose(sol.u0, np.clip(sol.u_plan[0], U_LO, U_HI))
+        assert sol.x_mean.shape == (c.horizon + 1, 3) and sol.x_cov.shape == (c.horizon + 1, 3, 3)
+        np.testing.assert_allclose(sol.x_mean[0], x)
+        assert np.all(sol.x_cov[0] == 0)
+        assert np.all(np.isfinite(sol.x_mean)) and np.all(np.isfinite(sol.x_cov))
+
+
+def test_nmpc_at_its_trim_applies_the_trim(rust):
+    c = rust["nmpc"]
+    c.reset()
+    x_ref, u_trim = c.trim_physical(7.0, 2.8)
+    sol = c.solve(x_ref, 2.8)
+    assert sol.success
+    np.testing.assert_allclose(sol.u0, u_trim, rtol=1e-5)
+    assert sol.objective == pytest.approx(0.0, abs=1e-8)
+    assert not sol.slack_active
+
+
+def _constraint_values(c, v):
+    nlp = c.rust_nlp()
+    _, g = nlp.eval_f_g(v)
+    return np.asarray(g)
+
+
+@pytest.mark.parametrize("name", ["gaussian", "pc", "gem"])
+def test_backoffs_are_the_cantelli_formula(models, name):
+    cfg = ControllerConfig(eps_x=0.3, eps_u=0.3)  # κ ≈ 1.53: backoffs clearly visible
+    c = make_controller(name, models, cfg)
+    x, ref = CASES[1]
+    sol = c.solve(x, ref)
+    assert sol.success
+    v = c._last_good.v
+    g = _constraint_values(c, v)
+    kappa = np.sqrt((1 - 0.3) / 0.3)
+    s = v[c.vsl["s"]]
+    std = c.norm.x_std
+    for i in range(1, c.horizon):
+        mean_n = c.norm.x_to_n(sol.x_mean[i])
+        cov_n = sol.x_cov[i] / np.outer(std, std)
+        if name == "gaussian":
+            sigma = np.sqrt(np.diag(cov_n))
+        else:
+            lmat = tri_to_mat(v[c.vsl[f"L_{i}"]])
+            np.testing.assert_allclose(lmat @ lmat.T, cov_n, atol=1e-12)
+            sigma = np.sqrt(np.sum(lmat**2, axis=1) + 1e-12)
+        want_hi = mean_n + kappa * sigma - s[:3]
+        want_lo = -mean_n + kappa * sigma - s[:3]
+        np.testing.assert_allclose(g[c.gsl[f"x_hi_{i}"]], want_hi, atol=1e-9)
+        np.testing.assert_allclose(g[c.gsl[f"x_lo_{i}"]], want_lo, atol=1e-9)
+        assert np.all(want_hi <= c.x_hi_n + 1e-6) and np.all(want_lo <= -c.x_lo_n + 1e-6)
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_rust_and_casadi_backends_reach_the_same_optimum(models, rust, name):
+    cas = make_controller(name, models, ControllerConfig(backend="casadi"))
+    r = rust[name]
+    for x, ref in CASES[:3]:
+        r.reset()
+        cas.reset()
+        a = r.solve(x, ref, warm=False)
+        b = cas.solve(x, ref, warm=False)
+        assert a.success and b.success, (a.status, b.status)
+        assert a.objective == pytest.approx(b.objective, rel=1e-6, abs=1e-8)
+        np.testing.assert_allclose(a.u0, b.u0, atol=1e-5 * (U_HI - U_LO))
+
+
+def test_warm_start_reduces_iterations_along_a_closed_loop(models):
+    eng = VirtualEngine()
+    rng = np.random.default_rng(0)
+    warm = make_controller("gem", models)
+    cold = make_controller("gem", models, ControllerConfig(warm_start="none"))
+    x = np.array([7.0, 2.8, 2.4])
+    it_w, it_c = [], []
+    for _ in range(8):
+        sw = warm.solve(x, 2.8)
+        sc = cold.solve(x, 2.8)
+        assert sw.success and sc.success
+        it_w.append(sw.iterations)
+        it_c.append(sc.iterations)
+        np.testing.assert_allclose(sw.u0, sc.u0, atol=1e-4 * (U_HI - U_LO))
+        x, _ = eng.step(x, sw.u0, rng.standard_normal(2))
+    assert sum(it_w[1:]) < sum(it_c[1:]), (it_w, it_c)
+
+
+def test_failure_falls_back_and_is_recorded(models):
+    good = make_controller("nmpc", models)
+    bad_cfg = ControllerConfig(ipopt=IpoptConfig(max_iter=1))
+    c = make_controller("nmpc", models, bad_cfg)
+    x, ref = CASES[1]
+    sol = c.solve(x, ref)
+    assert not sol.success and sol.fallback == "trim input"
+    np.testing.assert_allclose(sol.u0, np.clip(c.trim_physical(7.0, ref)[1], U_LO, U_HI))
+    # with a previous successful plan, its second input is applied
+    ok = good.solve(x, ref)
+    assert ok.success
+    good.solver = RustNlpSolver(good.rust_nlp(), {"max_iter": 1})  # the same OCP, now failing
+    sol2 = good.solve(x, ref, warm=False)
+    assert not sol2.success and sol2.fallback == "previous plan, input 1"
+    np.testing.assert_allclose(sol2.u0, np.clip(ok.u_plan[1], U_LO, U_HI))
+    sol3 = good.solve(x, ref, warm=False)
+    assert sol3.fallback == "previous plan, input 2"
+    np.testing.assert_allclose(sol3.u0, np.clip(ok.u_plan[2], U_LO, U_HI))
+
+
+def test_bad_arguments(models, rust):
+    with pytest.raises(ValueError, match="controller"):
+        make_controller("lqr", models)
+    with pytest.raises(ValueError, match="x"):
+        rust["nmpc"].solve(np.array([7.0, np.nan, 2.0]), 2.8)
+    with pytest.raises(ValueError, match="reference"):
+        rust["nmpc"].solve(np.array([7.0, 2.8, 2.0]), (7.0, 2.8, 1.0))
+    with pytest.raises(ValueError, match="horizon"):
+        make_controller("gem", models, ControllerConfig(horizon=0))
