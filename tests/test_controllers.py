@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from tinymodels import tiny_models
-
 from gemsmpc.controllers import CONTROLLERS, ControllerConfig, IpoptConfig, make_controller
 from gemsmpc.controllers.sample import tri_to_mat
 from gemsmpc.engine import VirtualEngine
 from gemsmpc.solver import RustNlpSolver
+from tinymodels import tiny_models
 
 U_LO = np.array([172.0, 0.5, 0.0])
 U_HI = np.array([232.0, 0.97, 0.4])
