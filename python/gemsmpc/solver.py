@@ -15,8 +15,10 @@ CasADi's IPOPT interface asks for f and g (`nlp_f`, `nlp_g`), (f, ∇f) (`nlp_gr
 functions, often at the same point. Each is a `casadi.Callback` over one shared cache keyed by
 the exact bytes of v, so an IPOPT iteration costs at most one `eval_f_g` per trial point, one
 `eval_grad_jac` and one `eval_hess` (the tests count them). The callbacks use CasADi's
-copy-free `eval_buffer` interface (measured: see `tests/test_solver.py::test_eval_buffer_cost`)
-and report failures to IPOPT as evaluation errors (IPOPT then shortens the step) instead of
+copy-free `eval_buffer` interface, which halves the glue cost against plain `eval` (DM in and
+out): measured 0.39 vs 0.82 ms per IPOPT iteration outside the NLP evaluations on a 12-variable
+toy, 0.54 vs 1.36 ms on 120 variables (`benches/bench_callbacks.py`, shared 2-core machine).
+They report failures to IPOPT as evaluation errors (IPOPT then shortens the step) instead of
 raising.
 
 Two IPOPT instances share the callbacks: a cold one, and a warm one with
