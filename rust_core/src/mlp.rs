@@ -7,6 +7,8 @@
 //!
 //! - Jacobians: forward mode (tangents `∇z_l` stacked as an `(n·n_in) × width` matrix) or
 //!   reverse mode (adjoints stacked as `(n·n_out) × width`), whichever needs fewer flops.
+//!   The first (last) layer's sample-independent factor is folded into a precomputed wide
+//!   matrix, so ∇z_1 (the last adjoint step) is one `n × d_1` by `d_1 × (d_2·n_in)` GEMM.
 //! - Contracted Hessians `Σ_o λ_o ∇²y_o`: the exact decomposition
 //!   `H = Σ_l Σ_k δ_{l,k} σ_l''(z_{l,k}) ∇z_{l,k} ∇z_{l,k}ᵀ`, where `δ_{l,k} = ∂(λ·y)/∂a_{l+1,k}`
 //!   comes from one batched reverse sweep of vectors and `∇z_l` from the forward tangents.
@@ -90,63 +92,66 @@ impl Activation {
 
     /// σ(z).
     pub fn value(self, z: f64) -> f64 {
-        self.eval0(z)
+        self.eval0::<false>(z)
     }
 
     /// σ'(z).
     pub fn derivative(self, z: f64) -> f64 {
-        self.eval1(z).1
+        self.eval1::<false>(z).1
     }
 
     /// σ''(z).
     pub fn second_derivative(self, z: f64) -> f64 {
-        self.eval2(z).2
+        self.eval2::<false>(z).2
     }
 
     #[inline(always)]
-    fn eval0(self, z: f64) -> f64 {
+    fn eval0<const F: bool>(self, z: f64) -> f64 {
         match self {
             Activation::Identity => z,
             Activation::Relu => relu(z),
-            Activation::Tanh => vmath::tanh(z),
-            Activation::Softplus => vmath::softplus(z),
-            Activation::Silu => z * vmath::sigmoid_pair(z).0,
+            Activation::Tanh => vmath::tanh::<F>(z),
+            Activation::Softplus => vmath::softplus::<F>(z),
+            Activation::Silu => z * vmath::sigmoid_pair::<F>(z).0,
         }
     }
 
     #[inline(always)]
-    fn eval1(self, z: f64) -> (f64, f64) {
+    fn eval1<const F: bool>(self, z: f64) -> (f64, f64) {
         match self {
             Activation::Identity => (z, 1.0),
             Activation::Relu => (relu(z), step(z)),
             Activation::Tanh => {
-                let t = vmath::tanh(z);
+                let t = vmath::tanh::<F>(z);
                 (t, 1.0 - t * t)
             }
-            Activation::Softplus => (vmath::softplus(z), vmath::sigmoid_pair(z).0),
+            Activation::Softplus => {
+                let (v, s, _) = vmath::softplus_sigmoid::<F>(z);
+                (v, s)
+            }
             Activation::Silu => {
-                let (s, c) = vmath::sigmoid_pair(z);
+                let (s, c) = vmath::sigmoid_pair::<F>(z);
                 (z * s, s * (1.0 + z * c))
             }
         }
     }
 
     #[inline(always)]
-    fn eval2(self, z: f64) -> (f64, f64, f64) {
+    fn eval2<const F: bool>(self, z: f64) -> (f64, f64, f64) {
         match self {
             Activation::Identity => (z, 1.0, 0.0),
             Activation::Relu => (relu(z), step(z), 0.0),
             Activation::Tanh => {
-                let t = vmath::tanh(z);
+                let t = vmath::tanh::<F>(z);
                 let d = 1.0 - t * t;
                 (t, d, -2.0 * t * d)
             }
             Activation::Softplus => {
-                let (s, c) = vmath::sigmoid_pair(z);
-                (vmath::softplus(z), s, s * c)
+                let (v, s, c) = vmath::softplus_sigmoid::<F>(z);
+                (v, s, s * c)
             }
             Activation::Silu => {
-                let (s, c) = vmath::sigmoid_pair(z);
+                let (s, c) = vmath::sigmoid_pair::<F>(z);
                 (z * s, s * (1.0 + z * c), s * c * (2.0 + z * (c - s)))
             }
         }
@@ -200,9 +205,13 @@ impl fmt::Display for Activation {
 ///
 /// Buffers grow to the largest batch chunk seen and are then reused without allocation. One
 /// workspace may serve several MLPs (it grows to the largest).
+///
+/// Internal layout (why: every elementwise step is then a long contiguous loop over
+/// samples): per-layer arrays are column-major `(n, d)`; stacked tangents are column-major
+/// `(n_in·n, d)` with row `i·n + j` for input direction `i` and sample `j`.
 #[derive(Debug, Default, Clone)]
 pub struct MlpWorkspace {
-    /// Per layer: pre-activations, overwritten in place by the post-activations `(n, d_{l+1})`.
+    /// Per layer: pre-activations, overwritten in place by the post-activations.
     act: Vec<Vec<f64>>,
     /// Per layer: σ'(z_l).
     d1: Vec<Vec<f64>>,
@@ -214,8 +223,10 @@ pub struct MlpWorkspace {
     zeta: Vec<f64>,
     /// Ping-pong buffers of the stacked tangents (forward) or adjoints (reverse) of a layer.
     tan: [Vec<f64>; 2],
-    /// One row of curvature-weighted tangents.
-    row: Vec<f64>,
+    /// Curvature-weighted tangents of one input direction, `(n, d)`.
+    tmp: Vec<f64>,
+    /// Hessian lower triangles, `(n, n_in(n_in+1)/2)` column-major.
+    hacc: Vec<f64>,
 }
 
 impl MlpWorkspace {
@@ -264,8 +275,18 @@ pub struct Mlp {
     weights: Vec<Vec<f64>>,
     biases: Vec<Vec<f64>>,
     activations: Vec<Activation>,
-    /// W_0ᵀ, (n_in, d_1): the tangents ∇z_0 of every sample, one row per input direction.
-    w0t: Vec<f64>,
+    /// `p0[k·P + p] = W_0[k,i1] W_0[k,i2]` for the pairs p = (i1 >= i2), P = n_in(n_in+1)/2:
+    /// the first layer's tangents are the same for every sample, so its Hessian term is
+    /// one GEMM of the curvature weights with `p0`.
+    p0: Vec<f64>,
+    /// `m1[k, m·n_in + i] = W_0[k,i] W_1[m,k]`, row-major (d_1, d_2·n_in), when small enough:
+    /// then ∇z_1 = σ'(z_0) · m1 is one wide GEMM whose output is already in the stacked
+    /// tangent layout (no scaled copy of W_0 per sample). Empty if not used.
+    m1: Vec<f64>,
+    /// With an Identity output layer, `mrev[k, m·n_out + o] = W_{L-1}[o,k] W_{L-2}[k,m]`,
+    /// row-major (d_{L-1}, d_{L-2}·n_out): the same trick for the reverse-mode Jacobian.
+    /// Empty if not used.
+    mrev: Vec<f64>,
     /// First and last layer with curvature, if any.
     curved: Option<(usize, usize)>,
     /// Workspaces of the [`BatchModel`] methods (which take `&self`).
@@ -279,7 +300,9 @@ impl Clone for Mlp {
             weights: self.weights.clone(),
             biases: self.biases.clone(),
             activations: self.activations.clone(),
-            w0t: self.w0t.clone(),
+            p0: self.p0.clone(),
+            m1: self.m1.clone(),
+            mrev: self.mrev.clone(),
             curved: self.curved,
             pool: Mutex::new(Vec::new()),
         }
@@ -290,6 +313,12 @@ impl Clone for Mlp {
 /// bounds memory for large batches. The 155-sample OCP batches fit in one chunk.
 const CHUNK_ROWS: usize = 1024;
 
+/// Largest precomputed first-layer product [`Mlp`]`::m1` (8 MB).
+const MAX_M1_LEN: usize = 1 << 20;
+
+/// Whether `f64::mul_add` is a native instruction in the portable build.
+const NATIVE_FMA: bool = cfg!(any(target_arch = "aarch64", target_feature = "fma"));
+
 /// What one chunk evaluation computes; lengths already validated.
 struct Chunk<'a> {
     x: &'a [f64],
@@ -298,6 +327,12 @@ struct Chunk<'a> {
     y: Option<&'a mut [f64]>,
     jac: Option<&'a mut [f64]>,
     hess: Option<&'a mut [f64]>,
+}
+
+/// Index of the pair (i1, i2), i2 <= i1, in the packed lower triangle.
+#[inline(always)]
+fn pair(i1: usize, i2: usize) -> usize {
+    i1 * (i1 + 1) / 2 + i2
 }
 
 impl Mlp {
@@ -363,10 +398,43 @@ impl Mlp {
             check_finite(&what, &biases[l])?;
         }
         let (n_in, d1) = (dims[0], dims[1]);
-        let mut w0t = vec![0.0; n_in * d1];
+        let np = n_in * (n_in + 1) / 2;
+        let mut p0 = vec![0.0; d1 * np];
         for k in 0..d1 {
-            for i in 0..n_in {
-                w0t[i * d1 + k] = weights[0][k * n_in + i];
+            let w = &weights[0][k * n_in..(k + 1) * n_in];
+            for i1 in 0..n_in {
+                for i2 in 0..=i1 {
+                    p0[k * np + pair(i1, i2)] = w[i1] * w[i2];
+                }
+            }
+        }
+        let mut m1 = Vec::new();
+        if n_layers >= 2 && n_in.saturating_mul(d1).saturating_mul(dims[2]) <= MAX_M1_LEN {
+            let d2 = dims[2];
+            m1 = vec![0.0; d1 * d2 * n_in];
+            for k in 0..d1 {
+                for m in 0..d2 {
+                    let w1 = weights[1][m * d1 + k];
+                    for i in 0..n_in {
+                        m1[k * d2 * n_in + m * n_in + i] = weights[0][k * n_in + i] * w1;
+                    }
+                }
+            }
+        }
+        let mut mrev = Vec::new();
+        let n_out = dims[n_layers];
+        if n_layers >= 2 && activations[n_layers - 1] == Activation::Identity {
+            let (dl, dm) = (dims[n_layers - 1], dims[n_layers - 2]);
+            if n_out.saturating_mul(dl).saturating_mul(dm) <= MAX_M1_LEN {
+                let (wl, wm) = (&weights[n_layers - 1], &weights[n_layers - 2]);
+                mrev = vec![0.0; dl * dm * n_out];
+                for k in 0..dl {
+                    for m in 0..dm {
+                        for o in 0..n_out {
+                            mrev[k * dm * n_out + m * n_out + o] = wl[o * dl + k] * wm[k * dm + m];
+                        }
+                    }
+                }
             }
         }
         let first = activations.iter().position(|a| a.has_curvature());
@@ -376,7 +444,9 @@ impl Mlp {
             weights,
             biases,
             activations,
-            w0t,
+            p0,
+            m1,
+            mrev,
             curved: first.zip(last),
             pool: Mutex::new(Vec::new()),
         })
@@ -468,7 +538,9 @@ impl Mlp {
 
     /// Outputs, Jacobians and contracted Hessians in one pass (shapes as in
     /// [`Mlp::forward_jacobian_with`] and [`Mlp::hessian_contracted_with`]). Cheaper than the
-    /// separate calls: the Jacobian is a by-product of the Hessian's forward tangents.
+    /// separate calls: the forward pass is shared and the Jacobian is a by-product of the
+    /// Hessian's forward tangents. Uses a pooled workspace; see [`Mlp::evaluate_with`] to pass
+    /// your own.
     ///
     /// # Errors
     /// As [`Mlp::hessian_contracted_with`].
@@ -555,6 +627,20 @@ impl Mlp {
         Ok(())
     }
 
+    /// [`Mlp::evaluate_with`] with a workspace from the internal pool.
+    ///
+    /// # Errors
+    /// As [`Mlp::evaluate_with`].
+    pub fn evaluate(
+        &self,
+        x: &[f64],
+        n: usize,
+        lambda: Option<&[f64]>,
+        out: MlpOutputs<'_>,
+    ) -> Result<()> {
+        self.with_pooled(|ws| self.evaluate_with(ws, x, n, lambda, out))
+    }
+
     /// Runs `f` with a workspace from the pool (a new one if all are in use).
     fn with_pooled<R>(&self, f: impl FnOnce(&mut MlpWorkspace) -> R) -> R {
         let ws = self
@@ -571,31 +657,48 @@ impl Mlp {
         r
     }
 
-    /// Dispatches to the AVX2 build of the kernel when the CPU has it.
+    /// Dispatches to the best build of the kernel for this CPU.
     fn eval_chunk(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is available (checked just above).
-            unsafe { self.eval_chunk_avx2(ws, c) };
-            return;
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") && has!("avx512dq") && has!("avx2") && has!("fma") {
+                // SAFETY: the enabled features are available (checked just above).
+                unsafe { self.eval_chunk_avx512(ws, c) };
+                return;
+            }
+            if has!("avx2") && has!("fma") {
+                // SAFETY: as above.
+                unsafe { self.eval_chunk_avx2(ws, c) };
+                return;
+            }
         }
-        self.eval_chunk_impl(ws, c);
+        self.eval_chunk_impl::<NATIVE_FMA, 4>(ws, c);
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     fn eval_chunk_avx2(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
-        self.eval_chunk_impl(ws, c);
+        self.eval_chunk_impl::<true, 4>(ws, c);
         // faer's AVX-512 GEMM kernels return with dirty upper register halves; without this,
         // every legacy-SSE instruction of the caller (libm, most of the binary) pays a
         // transition penalty (measured: libm tanh 18 ns -> 226 ns).
         std::arch::x86_64::_mm256_zeroupper();
     }
 
+    /// The AVX-512 build: 8 lanes for the activations (their divisions dominate).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512dq,avx2,fma")]
+    fn eval_chunk_avx512(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
+        self.eval_chunk_impl::<true, 8>(ws, c);
+        std::arch::x86_64::_mm256_zeroupper();
+    }
+
     /// One chunk, all requested outputs. Inlined into the multiversioned callers so that the
-    /// elementwise loops are vectorized for the dispatched target.
+    /// elementwise loops are vectorized for the dispatched target; `F`: use fused mul-add;
+    /// `W`: samples per register block of the fused tangent pass (the SIMD width).
     #[inline(always)]
-    fn eval_chunk_impl(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
+    fn eval_chunk_impl<const F: bool, const W: usize>(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
         let Chunk {
             x,
             n,
@@ -604,6 +707,12 @@ impl Mlp {
             jac,
             hess,
         } = c;
+        if n == 0 {
+            return;
+        }
+        // Internal arrays have ld >= n rows so that every column is whole SIMD blocks; the
+        // padding rows hold finite junk that never reaches an output.
+        let ld = n.next_multiple_of(LANES);
         let nl = self.n_layers();
         let n_out = self.n_out();
         let want_hess = hess.is_some() && self.curved.is_some();
@@ -614,42 +723,49 @@ impl Mlp {
         for l in 0..nl {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
             let (prev, cur) = ws.act.split_at_mut(l);
-            let input: &[f64] = match prev.last() {
-                Some(a) => &a[..n * din],
-                None => x,
-            };
-            let za = grown(&mut cur[0], n * dout);
-            for row in za.chunks_exact_mut(dout) {
-                row.copy_from_slice(&self.biases[l]);
+            let za = grown(&mut cur[0], ld * dout);
+            for (col, &b) in za.chunks_exact_mut(ld).zip(&self.biases[l]) {
+                col.fill(b);
             }
-            gemm(
-                za,
-                Accum::Add,
-                input,
-                n,
-                MatRef::from_row_major_slice(&self.weights[l], dout, din).transpose(),
-            );
+            let w = MatRef::from_row_major_slice(&self.weights[l], dout, din).transpose();
+            match prev.last() {
+                Some(a) => matmul(
+                    MatMut::from_column_major_slice_mut(za, ld, dout),
+                    Accum::Add,
+                    MatRef::from_column_major_slice(&a[..ld * din], ld, din),
+                    w,
+                    1.0,
+                    Par::Seq,
+                ),
+                None => matmul(
+                    MatMut::from_column_major_slice_with_stride_mut(za, n, dout, ld),
+                    Accum::Add,
+                    MatRef::from_row_major_slice(x, n, din),
+                    w,
+                    1.0,
+                    Par::Seq,
+                ),
+            }
             let act = self.activations[l];
             if want_hess && act.has_curvature() {
-                let d1 = grown(&mut ws.d1[l], n * dout);
-                let d2 = grown(&mut ws.d2[l], n * dout);
-                act_slice2(act, za, d1, d2);
+                let d1 = grown(&mut ws.d1[l], ld * dout);
+                let d2 = grown(&mut ws.d2[l], ld * dout);
+                act_slice2::<F>(act, za, d1, d2);
             } else if want_d1 {
-                act_slice1(act, za, grown(&mut ws.d1[l], n * dout));
+                act_slice1::<F>(act, za, grown(&mut ws.d1[l], ld * dout));
             } else {
-                act_slice0(act, za);
+                act_slice0::<F>(act, za);
             }
         }
         if let Some(y) = y {
-            y.copy_from_slice(&ws.act[nl - 1][..n * n_out]);
+            rm_from_cm(y, &ws.act[nl - 1][..ld * n_out], n, n_out, ld);
         }
 
         match (hess, lambda, self.curved) {
             (Some(hess), Some(lambda), Some((first, last))) => {
-                hess.fill(0.0);
-                self.backward_adjoints(ws, n, lambda, first);
+                self.backward_adjoints(ws, n, ld, lambda, first);
                 let end = if jac.is_some() { nl - 1 } else { last };
-                self.forward_tangents(ws, n, end, Some(hess), jac);
+                self.forward_tangents::<F, W>(ws, n, ld, end, Some(hess), jac);
             }
             (hess, _, _) => {
                 // Without curvature the map is piecewise affine: zero Hessian.
@@ -657,7 +773,7 @@ impl Mlp {
                     hess.fill(0.0);
                 }
                 if let Some(jac) = jac {
-                    self.jacobian_only(ws, n, jac);
+                    self.jacobian_only::<F, W>(ws, n, ld, jac);
                 }
             }
         }
@@ -665,211 +781,342 @@ impl Mlp {
 
     /// Jacobian by whichever mode needs fewer flops.
     #[inline(always)]
-    fn jacobian_only(&self, ws: &mut MlpWorkspace, n: usize, jac: &mut [f64]) {
+    fn jacobian_only<const F: bool, const W: usize>(
+        &self,
+        ws: &mut MlpWorkspace,
+        n: usize,
+        ld: usize,
+        jac: &mut [f64],
+    ) {
         let (n_in, n_out) = (self.n_in(), self.n_out());
-        let inner: usize = self.dims[1..].windows(2).map(|w| w[0] * w[1]).sum();
-        let inner_rev: usize = self.dims[..self.dims.len() - 1]
-            .windows(2)
-            .map(|w| w[0] * w[1])
-            .sum();
-        if n_out * inner_rev < n_in * inner {
-            self.reverse_jacobian(ws, n, jac);
+        let d = &self.dims;
+        let fwd: usize = d[1..].windows(2).map(|w| w[0] * w[1]).sum();
+        let rev: usize = d[..d.len() - 1].windows(2).map(|w| w[0] * w[1]).sum();
+        if n_out * rev < n_in * fwd {
+            self.reverse_jacobian(ws, n, ld, jac);
         } else {
-            self.forward_tangents(ws, n, self.n_layers() - 1, None, Some(jac));
+            self.forward_tangents::<F, W>(ws, n, ld, self.n_layers() - 1, None, Some(jac));
         }
     }
 
     /// Reverse sweep of the vectors δ_l = ∂(λ·y)/∂a_{l+1} down to layer `first`, leaving the
     /// curvature weights δ_l ⊙ σ''(z_l) in `ws.adj[l]` for the layers with curvature.
     #[inline(always)]
-    fn backward_adjoints(&self, ws: &mut MlpWorkspace, n: usize, lambda: &[f64], first: usize) {
+    fn backward_adjoints(
+        &self,
+        ws: &mut MlpWorkspace,
+        n: usize,
+        ld: usize,
+        lambda: &[f64],
+        first: usize,
+    ) {
         let nl = self.n_layers();
-        grown(&mut ws.adj[nl - 1], lambda.len()).copy_from_slice(lambda);
+        let n_out = self.n_out();
+        cm_from_rm(grown(&mut ws.adj[nl - 1], ld * n_out), lambda, n, n_out, ld);
         for l in (first + 1..nl).rev() {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
-            let zeta = grown(&mut ws.zeta, n * dout);
-            mul_into(zeta, &ws.adj[l][..n * dout], &ws.d1[l][..n * dout]);
-            gemm(
-                grown(&mut ws.adj[l - 1], n * din),
+            let (lower, upper) = ws.adj.split_at_mut(l);
+            let zeta = grown(&mut ws.zeta, ld * dout);
+            mul_into(zeta, &upper[0][..ld * dout], &ws.d1[l][..ld * dout]);
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(&mut lower[l - 1], ld * din), ld, din),
                 Accum::Replace,
-                zeta,
-                n,
+                MatRef::from_column_major_slice(zeta, ld, dout),
                 MatRef::from_row_major_slice(&self.weights[l], dout, din),
+                1.0,
+                Par::Seq,
             );
         }
         for l in first..nl {
             if self.activations[l].has_curvature() {
-                let len = n * self.dims[l + 1];
+                let len = ld * self.dims[l + 1];
                 mul_assign(&mut ws.adj[l][..len], &ws.d2[l][..len]);
             }
         }
     }
 
-    /// Forward tangents ∇z_l for l = 0..=end, stacked per sample as (n_in, d_{l+1}) blocks.
-    /// Adds the curvature terms of layers with curvature to `hess` (then symmetrizes), and
-    /// extracts `jac` from ∇z_{L-1} when `end` is the last layer.
+    /// Forward tangents ∇z_l for l = 0..=end (∇z_0 = W_0 is not materialized). Adds the
+    /// curvature terms of the layers with curvature to `hess`, and extracts `jac` when `end`
+    /// is the last layer.
     #[inline(always)]
-    fn forward_tangents(
+    fn forward_tangents<const F: bool, const W: usize>(
         &self,
         ws: &mut MlpWorkspace,
         n: usize,
+        ld: usize,
         end: usize,
-        mut hess: Option<&mut [f64]>,
+        hess: Option<&mut [f64]>,
         mut jac: Option<&mut [f64]>,
     ) {
+        let MlpWorkspace {
+            d1,
+            adj,
+            tan,
+            tmp,
+            hacc,
+            ..
+        } = ws;
         let n_in = self.n_in();
         let nl = self.n_layers();
-        // ws.tan[cur] holds ∇z_l for l >= 1; ∇z_0 = W_0 for every sample (stride 0).
+        let nn = n_in * ld;
+        let np = n_in * (n_in + 1) / 2;
+        let mut hacc = hess.is_some().then(|| {
+            let h = grown(hacc, ld * np);
+            h.fill(0.0);
+            h
+        });
+        let w0 = &self.weights[0];
+        // tan[cur] holds ∇z_l, (nn, d) column-major, for l >= 1.
         let mut cur = 0;
         for l in 0..=end {
             let d = self.dims[l + 1];
-            let block = n_in * d;
-            {
-                let (g, stride): (&[f64], usize) = if l == 0 {
-                    (&self.w0t, 0)
-                } else {
-                    (&ws.tan[cur][..n * block], block)
-                };
-                if let Some(h) = hess.as_deref_mut() {
-                    if self.activations[l].has_curvature() {
-                        let c = &ws.adj[l][..n * d];
-                        let row = grown(&mut ws.row, d);
-                        for j in 0..n {
-                            add_curvature(
-                                &mut h[j * n_in * n_in..(j + 1) * n_in * n_in],
-                                &g[j * stride..j * stride + block],
-                                &c[j * d..(j + 1) * d],
-                                row,
-                                n_in,
-                            );
-                        }
-                    }
+            let curved = self.activations[l].has_curvature();
+            let d1l = &d1[l][..ld * d];
+            if l == 0 {
+                if let (Some(h), true) = (hacc.as_deref_mut(), curved) {
+                    matmul(
+                        MatMut::from_column_major_slice_mut(h, ld, np),
+                        Accum::Add,
+                        MatRef::from_column_major_slice(&adj[0][..ld * d], ld, d),
+                        MatRef::from_row_major_slice(&self.p0, d, np),
+                        1.0,
+                        Par::Seq,
+                    );
                 }
                 if l == nl - 1 {
                     if let Some(jac) = jac.as_deref_mut() {
-                        extract_jacobian(jac, g, stride, &ws.d1[l][..n * d], n, n_in, d);
+                        jacobian_from_w0(jac, w0, d1l, n, ld, n_in, d);
+                    }
+                }
+            } else {
+                let scale = l != end;
+                if n_in <= MAX_FUSED_IN {
+                    // One pass over ∇z_l: curvature terms and the σ' scaling for the next GEMM.
+                    let g = &mut tan[cur][..nn * d];
+                    let with_h = curved && hacc.is_some();
+                    let c = if with_h { &adj[l][..ld * d] } else { &[][..] };
+                    let p = TangentPass {
+                        g,
+                        ld,
+                        d,
+                        c,
+                        d1: if scale { d1l } else { &[][..] },
+                        acc: hacc.as_deref_mut().filter(|_| with_h),
+                    };
+                    tangent_pass_dispatch::<F, W>(p, n_in);
+                } else {
+                    let g = &tan[cur][..nn * d];
+                    if let (Some(h), true) = (hacc.as_deref_mut(), curved) {
+                        let c = &adj[l][..ld * d];
+                        let t = grown(tmp, ld * d);
+                        for i1 in 0..n_in {
+                            for k in 0..d {
+                                let ck = &c[k * ld..(k + 1) * ld];
+                                let gk = &g[k * nn + i1 * ld..][..ld];
+                                mul_into(&mut t[k * ld..(k + 1) * ld], ck, gk);
+                            }
+                            for i2 in 0..=i1 {
+                                let acc = &mut h[pair(i1, i2) * ld..][..ld];
+                                add_column_dots::<F>(acc, t, ld, &g[i2 * ld..], nn, d);
+                            }
+                        }
+                    }
+                }
+                let g = &tan[cur][..nn * d];
+                if l == nl - 1 {
+                    if let Some(jac) = jac.as_deref_mut() {
+                        // jac[j, o, i] = σ'(z_{L-1})[j, o] ∇z_{L-1}[o][i, j].
+                        for (jj, j) in jac.chunks_exact_mut(d * n_in).zip(0..n) {
+                            for o in 0..d {
+                                let s = d1l[o * ld + j];
+                                for i in 0..n_in {
+                                    jj[o * n_in + i] = s * g[o * nn + i * ld + j];
+                                }
+                            }
+                        }
                     }
                 }
             }
             if l == end {
                 break;
             }
-            // S_l = ∇z_l ⊙ σ'(z_l) (row-broadcast per sample), then ∇z_{l+1} = S_l W_{l+1}ᵀ.
-            let [t0, t1] = &mut ws.tan;
+            // S_l = ∇z_l ⊙ σ'(z_l) (broadcast over directions), then ∇z_{l+1} = S_l W_{l+1}ᵀ.
+            let [t0, t1] = tan;
             let (src, dst) = if cur == 0 { (t0, t1) } else { (t1, t0) };
-            let d1 = &ws.d1[l][..n * d];
-            let s = grown(src, n * block);
-            if l == 0 {
-                for (sj, dj) in s.chunks_exact_mut(block).zip(d1.chunks_exact(d)) {
-                    for (srow, wrow) in sj.chunks_exact_mut(d).zip(self.w0t.chunks_exact(d)) {
-                        mul_into(srow, wrow, dj);
-                    }
-                }
-            } else {
-                for (sj, dj) in s.chunks_exact_mut(block).zip(d1.chunks_exact(d)) {
-                    for srow in sj.chunks_exact_mut(d) {
-                        mul_assign(srow, dj);
+            let dn = self.dims[l + 2];
+            if l == 0 && !self.m1.is_empty() {
+                matmul(
+                    MatMut::from_column_major_slice_mut(grown(dst, nn * dn), ld, dn * n_in),
+                    Accum::Replace,
+                    MatRef::from_column_major_slice(d1l, ld, d),
+                    MatRef::from_row_major_slice(&self.m1, d, dn * n_in),
+                    1.0,
+                    Par::Seq,
+                );
+                cur = 1 - cur;
+                continue;
+            }
+            let s = grown(src, nn * d);
+            if l == 0 || n_in > MAX_FUSED_IN {
+                for k in 0..d {
+                    let dk = &d1l[k * ld..(k + 1) * ld];
+                    for i in 0..n_in {
+                        let sk = &mut s[k * nn + i * ld..][..ld];
+                        if l == 0 {
+                            scale_into(sk, dk, w0[k * n_in + i]);
+                        } else {
+                            mul_assign(sk, dk);
+                        }
                     }
                 }
             }
-            let dn = self.dims[l + 2];
-            gemm(
-                grown(dst, n * n_in * dn),
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(dst, nn * dn), nn, dn),
                 Accum::Replace,
-                s,
-                n * n_in,
+                MatRef::from_column_major_slice(s, nn, d),
                 MatRef::from_row_major_slice(&self.weights[l + 1], dn, d).transpose(),
+                1.0,
+                Par::Seq,
             );
             cur = 1 - cur;
         }
-        if let Some(h) = hess {
-            for hj in h.chunks_exact_mut(n_in * n_in) {
+        if let (Some(hess), Some(h)) = (hess, hacc) {
+            for (hj, j) in hess.chunks_exact_mut(n_in * n_in).zip(0..n) {
                 for i1 in 0..n_in {
-                    for i2 in 0..i1 {
-                        hj[i2 * n_in + i1] = hj[i1 * n_in + i2];
+                    for i2 in 0..=i1 {
+                        let v = h[pair(i1, i2) * ld + j];
+                        hj[i1 * n_in + i2] = v;
+                        hj[i2 * n_in + i1] = v;
                     }
                 }
             }
         }
     }
 
-    /// Reverse-mode Jacobian: adjoints stacked per sample as (n_out, d) blocks.
+    /// Reverse-mode Jacobian: adjoints stacked as (n_out·n, d) column-major, row o·n + j.
     #[inline(always)]
-    fn reverse_jacobian(&self, ws: &mut MlpWorkspace, n: usize, jac: &mut [f64]) {
+    fn reverse_jacobian(&self, ws: &mut MlpWorkspace, n: usize, ld: usize, jac: &mut [f64]) {
         let nl = self.n_layers();
-        let n_out = self.n_out();
+        let (n_in, n_out) = (self.n_in(), self.n_out());
         let last = nl - 1;
-        let dlast = self.dims[last];
-        let d1 = &ws.d1[last][..n * n_out];
-        let w = &self.weights[last];
-        let [ra, rb] = &mut ws.tan;
-        let (mut ra, mut rb) = (ra, rb);
-        // R[(j,o), :] = σ'(z_{L-1})[j,o] W_{L-1}[o, :], the adjoints of a_{L-1}.
-        let r: &mut [f64] = if nl == 1 {
-            jac
-        } else {
-            grown(ra, n * n_out * dlast)
-        };
-        for (rj, dj) in r
-            .chunks_exact_mut(n_out * dlast)
-            .zip(d1.chunks_exact(n_out))
-        {
-            for ((row, wrow), &s) in rj
-                .chunks_exact_mut(dlast)
-                .zip(w.chunks_exact(dlast))
-                .zip(dj)
-            {
-                scale_into(row, wrow, s);
-            }
-        }
+        let d1last = &ws.d1[last][..ld * n_out];
         if nl == 1 {
+            jacobian_from_w0(jac, &self.weights[0], d1last, n, ld, n_in, n_out);
             return;
         }
-        let mut out = Some(jac);
-        for l in (0..last).rev() {
-            let (din, dout) = (self.dims[l], self.dims[l + 1]);
-            let block = n_out * dout;
-            let r = &mut ra[..n * block];
-            let d1 = &ws.d1[l][..n * dout];
-            for (rj, dj) in r.chunks_exact_mut(block).zip(d1.chunks_exact(dout)) {
-                for row in rj.chunks_exact_mut(dout) {
-                    mul_assign(row, dj);
+        let m = n_out * ld;
+        let [ra, rb] = &mut ws.tan;
+        let (mut ra, mut rb) = (ra, rb);
+        // ra: adjoints of a_top, (n_out·ld, d_top) column-major, row o·ld + j.
+        let top = if self.mrev.is_empty() {
+            // R[k][o, j] = σ'(z_{L-1})[j, o] W_{L-1}[o, k].
+            let dl = self.dims[last];
+            let w = &self.weights[last];
+            let r = grown(ra, m * dl);
+            for k in 0..dl {
+                for o in 0..n_out {
+                    let (dst, src) = (
+                        &mut r[k * m + o * ld..][..ld],
+                        &d1last[o * ld..(o + 1) * ld],
+                    );
+                    scale_into(dst, src, w[o * dl + k]);
                 }
             }
-            let wl = MatRef::from_row_major_slice(&self.weights[l], dout, din);
-            if l == 0 {
-                if let Some(jac) = out.take() {
-                    gemm(jac, Accum::Replace, r, n * n_out, wl);
+            last
+        } else {
+            // Identity output: the adjoints of a_{L-2} are σ'(z_{L-2}) · mrev.
+            let (dl, dm) = (self.dims[last], self.dims[last - 1]);
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(ra, m * dm), ld, dm * n_out),
+                Accum::Replace,
+                MatRef::from_column_major_slice(&ws.d1[last - 1][..ld * dl], ld, dl),
+                MatRef::from_row_major_slice(&self.mrev, dl, dm * n_out),
+                1.0,
+                Par::Seq,
+            );
+            last - 1
+        };
+        for l in (0..top).rev() {
+            let (din, dout) = (self.dims[l], self.dims[l + 1]);
+            let r = &mut ra[..m * dout];
+            let d1l = &ws.d1[l][..ld * dout];
+            for k in 0..dout {
+                for o in 0..n_out {
+                    mul_assign(&mut r[k * m + o * ld..][..ld], &d1l[k * ld..(k + 1) * ld]);
                 }
-            } else {
-                gemm(grown(rb, n * n_out * din), Accum::Replace, r, n * n_out, wl);
-                std::mem::swap(&mut ra, &mut rb);
+            }
+            matmul(
+                MatMut::from_column_major_slice_mut(grown(rb, m * din), m, din),
+                Accum::Replace,
+                MatRef::from_column_major_slice(r, m, dout),
+                MatRef::from_row_major_slice(&self.weights[l], dout, din),
+                1.0,
+                Par::Seq,
+            );
+            std::mem::swap(&mut ra, &mut rb);
+        }
+        // ra: (n_out·ld, n_in) column-major.
+        let r = &ra[..m * n_in];
+        for (jj, j) in jac.chunks_exact_mut(n_out * n_in).zip(0..n) {
+            for o in 0..n_out {
+                for i in 0..n_in {
+                    jj[o * n_in + i] = r[i * m + o * ld + j];
+                }
             }
         }
     }
 }
 
-/// `dst (m, b.ncols()) = [dst +] a (m, k) · b`, all row-major except `b` (any strides).
+/// `dst` (rows, cols) row-major = the first `rows` rows of `src` (ld, cols) column-major.
 #[inline(always)]
-fn gemm(dst: &mut [f64], accum: Accum, a: &[f64], m: usize, b: MatRef<'_, f64>) {
-    let (k, ncols) = (b.nrows(), b.ncols());
-    matmul(
-        MatMut::from_row_major_slice_mut(dst, m, ncols),
-        accum,
-        MatRef::from_row_major_slice(a, m, k),
-        b,
-        1.0,
-        Par::Seq,
-    );
+fn rm_from_cm(dst: &mut [f64], src: &[f64], rows: usize, cols: usize, ld: usize) {
+    for (r, drow) in dst.chunks_exact_mut(cols).enumerate().take(rows) {
+        for (c, v) in drow.iter_mut().enumerate() {
+            *v = src[c * ld + r];
+        }
+    }
+}
+
+/// `dst` (ld, cols) column-major = `src` (rows, cols) row-major, zero-padded to ld rows.
+#[inline(always)]
+fn cm_from_rm(dst: &mut [f64], src: &[f64], rows: usize, cols: usize, ld: usize) {
+    for (c, dcol) in dst.chunks_exact_mut(ld).enumerate().take(cols) {
+        for (r, v) in dcol.iter_mut().enumerate() {
+            *v = if r < rows { src[r * cols + c] } else { 0.0 };
+        }
+    }
+}
+
+/// Single-layer Jacobian `jac[j, o, i] = σ'[o][j] W_0[o, i]`, σ' column-major (ld, d).
+#[inline(always)]
+fn jacobian_from_w0(
+    jac: &mut [f64],
+    w0: &[f64],
+    d1: &[f64],
+    n: usize,
+    ld: usize,
+    n_in: usize,
+    d: usize,
+) {
+    for (jj, j) in jac.chunks_exact_mut(d * n_in).zip(0..n) {
+        for o in 0..d {
+            let s = d1[o * ld + j];
+            scale_into(
+                &mut jj[o * n_in..(o + 1) * n_in],
+                &w0[o * n_in..(o + 1) * n_in],
+                s,
+            );
+        }
+    }
 }
 
 #[inline(always)]
-fn act_slice0(act: Activation, za: &mut [f64]) {
+fn act_slice0<const F: bool>(act: Activation, za: &mut [f64]) {
     // One loop per activation so that each is a straight-line vectorizable body.
     macro_rules! run {
         ($a:expr) => {
             for v in za.iter_mut() {
-                *v = $a.eval0(*v);
+                *v = $a.eval0::<F>(*v);
             }
         };
     }
@@ -883,11 +1130,11 @@ fn act_slice0(act: Activation, za: &mut [f64]) {
 }
 
 #[inline(always)]
-fn act_slice1(act: Activation, za: &mut [f64], d1: &mut [f64]) {
+fn act_slice1<const F: bool>(act: Activation, za: &mut [f64], d1: &mut [f64]) {
     macro_rules! run {
         ($a:expr) => {
             for (v, g) in za.iter_mut().zip(d1.iter_mut()) {
-                (*v, *g) = $a.eval1(*v);
+                (*v, *g) = $a.eval1::<F>(*v);
             }
         };
     }
@@ -901,11 +1148,11 @@ fn act_slice1(act: Activation, za: &mut [f64], d1: &mut [f64]) {
 }
 
 #[inline(always)]
-fn act_slice2(act: Activation, za: &mut [f64], d1: &mut [f64], d2: &mut [f64]) {
+fn act_slice2<const F: bool>(act: Activation, za: &mut [f64], d1: &mut [f64], d2: &mut [f64]) {
     macro_rules! run {
         ($a:expr) => {
             for ((v, g), h) in za.iter_mut().zip(d1.iter_mut()).zip(d2.iter_mut()) {
-                (*v, *g, *h) = $a.eval2(*v);
+                (*v, *g, *h) = $a.eval2::<F>(*v);
             }
         };
     }
@@ -921,77 +1168,215 @@ fn act_slice2(act: Activation, za: &mut [f64], d1: &mut [f64], d2: &mut [f64]) {
     }
 }
 
+/// SIMD block of the elementwise loops and padding unit of the internal leading dimension.
+/// Explicit fixed-size blocks vectorize without a scalar tail (LLVM's own vectorization of
+/// a length-155 loop leaves up to 31 scalar iterations).
+const LANES: usize = 8;
+
 #[inline(always)]
 fn mul_into(dst: &mut [f64], a: &[f64], b: &[f64]) {
-    for ((d, &a), &b) in dst.iter_mut().zip(a).zip(b) {
+    let mut d = dst.chunks_exact_mut(LANES);
+    let (mut ac, mut bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    for ((d, a), b) in (&mut d).zip(&mut ac).zip(&mut bc) {
+        for u in 0..LANES {
+            d[u] = a[u] * b[u];
+        }
+    }
+    let (d, a, b) = (d.into_remainder(), ac.remainder(), bc.remainder());
+    for ((d, &a), &b) in d.iter_mut().zip(a).zip(b) {
         *d = a * b;
     }
 }
 
 #[inline(always)]
 fn mul_assign(dst: &mut [f64], a: &[f64]) {
-    for (d, &a) in dst.iter_mut().zip(a) {
+    let mut d = dst.chunks_exact_mut(LANES);
+    let mut ac = a.chunks_exact(LANES);
+    for (d, a) in (&mut d).zip(&mut ac) {
+        for u in 0..LANES {
+            d[u] *= a[u];
+        }
+    }
+    for (d, &a) in d.into_remainder().iter_mut().zip(ac.remainder()) {
         *d *= a;
     }
 }
 
 #[inline(always)]
 fn scale_into(dst: &mut [f64], a: &[f64], s: f64) {
-    for (d, &a) in dst.iter_mut().zip(a) {
+    let mut d = dst.chunks_exact_mut(LANES);
+    let mut ac = a.chunks_exact(LANES);
+    for (d, a) in (&mut d).zip(&mut ac) {
+        for u in 0..LANES {
+            d[u] = a[u] * s;
+        }
+    }
+    for (d, &a) in d.into_remainder().iter_mut().zip(ac.remainder()) {
         *d = a * s;
     }
 }
 
-/// Dot product with 8 independent accumulators (strict IEEE order forbids LLVM from
-/// vectorizing a plain sum).
-#[inline(always)]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0f64; 8];
-    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ar, br) = (ac.remainder(), bc.remainder());
-    for (x, y) in ac.zip(bc) {
-        for i in 0..8 {
-            acc[i] += x[i] * y[i];
-        }
-    }
-    let mut tail = 0.0;
-    for (x, y) in ar.iter().zip(br) {
-        tail += x * y;
-    }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+/// Largest input dimension with a register-blocked [`tangent_pass`]; above it, separate
+/// passes ([`add_column_dots`]).
+const MAX_FUSED_IN: usize = 8;
+
+/// Operands of [`tangent_pass`] for one layer l >= 1.
+struct TangentPass<'a> {
+    /// ∇z_l, (N·ld, d) column-major, row i·ld + j; scaled in place by σ' if `d1` is given.
+    g: &'a mut [f64],
+    ld: usize,
+    d: usize,
+    /// Curvature weights (ld, d), used when `acc` is given.
+    c: &'a [f64],
+    /// σ'(z_l) (ld, d), or empty for no scaling.
+    d1: &'a [f64],
+    /// Packed Hessian lower triangles (ld, N(N+1)/2), or `None`.
+    acc: Option<&'a mut [f64]>,
 }
 
-/// Lower triangle of `h (n_in, n_in) += g diag(c) gᵀ` for one sample, `g` (n_in, d).
 #[inline(always)]
-fn add_curvature(h: &mut [f64], g: &[f64], c: &[f64], row: &mut [f64], n_in: usize) {
-    let d = c.len();
-    for i1 in 0..n_in {
-        mul_into(row, &g[i1 * d..(i1 + 1) * d], c);
-        for i2 in 0..=i1 {
-            h[i1 * n_in + i2] += dot(row, &g[i2 * d..(i2 + 1) * d]);
-        }
+fn tangent_pass_dispatch<const F: bool, const W: usize>(p: TangentPass<'_>, n_in: usize) {
+    match n_in {
+        1 => tangent_pass::<F, W, 1>(p),
+        2 => tangent_pass::<F, W, 2>(p),
+        3 => tangent_pass::<F, W, 3>(p),
+        4 => tangent_pass::<F, W, 4>(p),
+        5 => tangent_pass::<F, W, 5>(p),
+        6 => tangent_pass::<F, W, 6>(p),
+        7 => tangent_pass::<F, W, 7>(p),
+        _ => tangent_pass::<F, W, 8>(p),
     }
 }
 
-/// `jac[j, o, i] = σ'[j, o] · g[j·stride + i·d + o]` (g: tangents of the last layer).
+/// For blocks of W samples (outer) and columns k (inner): `acc[(i1,i2)] += Σ_k c_k g_{i1,k}
+/// g_{i2,k}` with the N(N+1)/2 accumulators in registers, and `g ← g ⊙ σ'` in the same pass,
+/// so that the (L2-resident) tangents are read and written once.
 #[inline(always)]
-fn extract_jacobian(
-    jac: &mut [f64],
+fn tangent_pass<const F: bool, const W: usize, const N: usize>(p: TangentPass<'_>) {
+    let TangentPass {
+        g,
+        ld,
+        d,
+        c,
+        d1,
+        mut acc,
+    } = p;
+    let nn = N * ld;
+    let curv = acc.is_some();
+    let scale = !d1.is_empty();
+    let mut jb = 0;
+    while jb + W <= ld {
+        let mut a = [[[0.0f64; W]; N]; N];
+        for k in 0..d {
+            let mut gi = [[0.0f64; W]; N];
+            for (i, gv) in gi.iter_mut().enumerate() {
+                gv.copy_from_slice(&g[k * nn + i * ld + jb..][..W]);
+            }
+            if curv {
+                let ck = &c[k * ld + jb..][..W];
+                for i1 in 0..N {
+                    let mut t = [0.0f64; W];
+                    for u in 0..W {
+                        t[u] = ck[u] * gi[i1][u];
+                    }
+                    for i2 in 0..=i1 {
+                        for u in 0..W {
+                            a[i1][i2][u] = vmath::fmadd::<F>(t[u], gi[i2][u], a[i1][i2][u]);
+                        }
+                    }
+                }
+            }
+            if scale {
+                // Loads into locals before the stores: lets LLVM vectorize without alias checks.
+                let mut dk = [0.0f64; W];
+                dk.copy_from_slice(&d1[k * ld + jb..][..W]);
+                for (i, gv) in gi.iter().enumerate() {
+                    let mut out = [0.0f64; W];
+                    for u in 0..W {
+                        out[u] = gv[u] * dk[u];
+                    }
+                    g[k * nn + i * ld + jb..][..W].copy_from_slice(&out);
+                }
+            }
+        }
+        if let Some(acc) = acc.as_deref_mut() {
+            for i1 in 0..N {
+                for i2 in 0..=i1 {
+                    let dst = &mut acc[pair(i1, i2) * ld + jb..][..W];
+                    let mut sum = [0.0f64; W];
+                    sum.copy_from_slice(dst);
+                    for u in 0..W {
+                        sum[u] += a[i1][i2][u];
+                    }
+                    dst.copy_from_slice(&sum);
+                }
+            }
+        }
+        jb += W;
+    }
+}
+
+/// Samples per register block of [`add_column_dots`] (the path for n_in > 8): 4 AVX-512 or
+/// 8 AVX2 accumulators, enough to hide the FMA latency at two loads per FMA.
+const DOT_BLOCK: usize = 32;
+
+/// One register block of [`add_column_dots`] starting at sample `j0` (a named function, as
+/// closures are not reliably inlined into the multiversioned callers).
+#[inline(always)]
+fn dots_block<const F: bool>(
+    t: &[f64],
+    ldt: usize,
     g: &[f64],
-    stride: usize,
-    d1: &[f64],
-    n: usize,
-    n_in: usize,
+    ldg: usize,
+    d: usize,
+    j0: usize,
+) -> [f64; DOT_BLOCK] {
+    let mut a = [0.0; DOT_BLOCK];
+    for k in 0..d {
+        let tk = &t[k * ldt + j0..][..DOT_BLOCK];
+        let gk = &g[k * ldg + j0..][..DOT_BLOCK];
+        for u in 0..DOT_BLOCK {
+            a[u] = vmath::fmadd::<F>(tk[u], gk[u], a[u]);
+        }
+    }
+    a
+}
+
+/// `acc[j] += Σ_k t[k·ldt + j] g[k·ldg + j]` for `j < acc.len()`: per-sample dot products
+/// over the columns of two column-major matrices, accumulated in registers per block of
+/// samples (the last block overlaps the previous one instead of a scalar tail).
+#[inline(always)]
+fn add_column_dots<const F: bool>(
+    acc: &mut [f64],
+    t: &[f64],
+    ldt: usize,
+    g: &[f64],
+    ldg: usize,
     d: usize,
 ) {
-    for j in 0..n {
-        let gj = &g[j * stride..j * stride + n_in * d];
-        let jj = &mut jac[j * d * n_in..(j + 1) * d * n_in];
-        for o in 0..d {
-            let s = d1[j * d + o];
-            for i in 0..n_in {
-                jj[o * n_in + i] = s * gj[i * d + o];
+    const B: usize = DOT_BLOCK;
+    let n = acc.len();
+    if n < B {
+        for (j, v) in acc.iter_mut().enumerate() {
+            for k in 0..d {
+                *v = vmath::fmadd::<F>(t[k * ldt + j], g[k * ldg + j], *v);
             }
+        }
+        return;
+    }
+    let mut j0 = 0;
+    while j0 + B <= n {
+        let a = dots_block::<F>(t, ldt, g, ldg, d, j0);
+        for (v, a) in acc[j0..j0 + B].iter_mut().zip(a) {
+            *v += a;
+        }
+        j0 += B;
+    }
+    if j0 < n {
+        let start = n - B;
+        let a = dots_block::<F>(t, ldt, g, ldg, d, start);
+        for (v, a) in acc[j0..].iter_mut().zip(&a[j0 - start..]) {
+            *v += a;
         }
     }
 }
