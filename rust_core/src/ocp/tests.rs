@@ -477,6 +477,16 @@ fn gem_value_matches_direct_formula() -> R {
         (fv - expect).abs() < 1e-12 * expect.abs().max(1.0),
         "{fv} vs {expect}"
     );
+    // Accessors: samples and terminal moments at v.
+    let smp = ocp.samples(&v)?;
+    assert_eq!(smp.len(), 2);
+    assert!(
+        (smp[0][3 * 2] - x1[2][0]).abs() < 1e-14 && (smp[1][3 * 4 + 2] - x2[4][2]).abs() < 1e-14
+    );
+    let (tm, tc) = ocp.terminal_moments(&v)?;
+    let m0: f64 = (0..s1.n_draws).map(|j| s1.projection[j] * x2[j][0]).sum();
+    assert!((tm[0] - m0).abs() < 1e-14);
+    assert!((tc[1] - tc[3]).abs() < 1e-15);
     // Mean constraint of step 1.
     for a in 0..3 {
         let m: f64 = (0..s0.n_draws).map(|j| s0.projection[j] * x1[j][a]).sum();
@@ -549,4 +559,38 @@ fn paper_size_directional_derivatives() -> R {
         assert!(e < 1e-6, "{kind:?}: hessian-vector error {e}");
     }
     Ok(())
+}
+
+/// The real batched [`crate::mlp::Mlp`] through the same checks (and it agrees with the
+/// hand-coded test network holding the same weights).
+#[test]
+fn real_mlp_models() -> R {
+    let f = Arc::new(random_mlp(&[6, 5, 4, 3], 1.5, 80)?);
+    let g = Arc::new(random_mlp(&[4, 4, 2], 1.5, 81)?);
+    let (tf, tg) = (
+        TanhMlp::random(&[6, 5, 4, 3], 1.5, 80),
+        TanhMlp::random(&[4, 4, 2], 1.5, 81),
+    );
+    let x = Rng::new(82).normals(12, 1.0);
+    let (mut y1, mut y2) = ([0.0; 6], [0.0; 6]);
+    f.forward(&x, 2, &mut y1)?;
+    tf.forward(&x, 2, &mut y2)?;
+    assert!(rel_err(&y1, &y2) < 1e-14);
+    let _ = tg;
+    let sets = random_sample_sets(3, 5, 3, 7, 4, 2, 83)?;
+    for (kind, cov) in [
+        (SampleKind::Gem, CovarianceMode::Equality),
+        (SampleKind::Pc, CovarianceMode::Frobenius { weight: 2.0 }),
+    ] {
+        let mut cfg = SampleOcpConfig::new(kind, boxes());
+        cfg.covariance = cov;
+        cfg.rho = 1.7;
+        let mut ocp = SampleOcp::new(cfg, f.clone(), g.clone(), sets.clone())?;
+        ocp.set_parameters(&[0.1, 0.2, -0.3], &[0.0, -0.1, 0.1], &[0.2, -0.2, 0.0])?;
+        let v = random_sample_point(&ocp, 0.5, 84);
+        check_nlp(&mut ocp, &v, 85, false)?;
+    }
+    let mut m = MeanOcp::new(MeanOcpConfig::new(3, boxes()), f)?;
+    let v = Rng::new(86).normals(m.n_vars(), 0.5);
+    check_nlp(&mut m, &v, 87, false)
 }
