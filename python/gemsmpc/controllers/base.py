@@ -27,7 +27,7 @@ from gemsmpc.controllers.layout import as_layout, shift_index, slices
 from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import TerminalCost, terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
-from gemsmpc.solver import RustNlpSolver, SolveResult
+from gemsmpc.solver import RustNlpSolver, SolveResult, SxNlpSolver
 
 DEFAULT_CA50_REF = 7.0
 SLACK_ACTIVE_TOL = 1e-6
@@ -105,8 +105,8 @@ class Controller(ABC):
     equation on f̂ linearised at the mean operating point, i.e. the training means), the Rust
     NLP (`rust_nlp()`) and its layouts, the shift of the previous solution by name.
 
-    Subclass hooks: `_make_rust_nlp()` → the Rust NLP object; `_make_casadi_solver()` → an
-    object with the `RustNlpSolver.solve` API on the same NLP in CasADi SX;
+    Subclass hooks: `_make_rust_nlp()` → the Rust NLP object; `_make_casadi_nlp()` → the same
+    NLP in CasADi SX (`gemsmpc.ocp_casadi.CasadiNlp`);
     `_params(x_n, trim)` → `set_parameters` keywords; `_cold_guess(x_n, trim)` → v;
     `_decode(v, x_n)` → `Plan`.
     """
@@ -124,7 +124,10 @@ class Controller(ABC):
         self.u_lo_n = self.norm.u_to_n(box_u[:, 0])
         self.u_hi_n = self.norm.u_to_n(box_u[:, 1])
         self.u_lo, self.u_hi = box_u[:, 0], box_u[:, 1]
-        self.fhat = FhatFns(models.prediction.net)
+        self.x_box_n = np.column_stack([self.x_lo_n, self.x_hi_n])
+        self.u_box_n = np.column_stack([self.u_lo_n, self.u_hi_n])
+        self.networks = models.ocp_networks()
+        self.fhat = FhatFns(self.networks.fhat_spec)
         self._trims = TrimSolver(
             self.fhat.f,
             self.fhat.jac,
@@ -159,7 +162,20 @@ class Controller(ABC):
     def _make_rust_nlp(self) -> Any: ...
 
     @abstractmethod
-    def _make_casadi_solver(self) -> Any: ...
+    def _make_casadi_nlp(self) -> Any: ...
+
+    def _make_casadi_solver(self) -> Any:
+        nlp = self._make_casadi_nlp()
+        if nlp.v.numel() != int(self._nlp.n_vars()) or nlp.g.numel() != int(self._nlp.n_cons()):
+            raise ValueError("the CasADi and Rust NLPs differ in size")
+        ip = self.config.ipopt
+        return SxNlpSolver(
+            {"x": nlp.v, "p": nlp.p, "f": nlp.f, "g": nlp.g},
+            lambda: (nlp.lbx, nlp.ubx, nlp.lbg, nlp.ubg),
+            lambda params: nlp.parameters(**params),
+            ip.cold(),
+            ip.warm(),
+        )
 
     @abstractmethod
     def _params(self, x_n: np.ndarray, trim: Trim) -> dict[str, Any]: ...

@@ -188,7 +188,7 @@ class ControllerConfig:
     mmd_bandwidth: float = 2.5
     pce0: PceStepConfig = field(default_factory=_default_pce0)
     pce: PceStepConfig = field(default_factory=_default_pce)
-    pce_seed: int = 0
+    pce_seed: int = 20250101
     slack_penalty: float = 1e3
     covariance_mode: Literal["equality", "frobenius"] = "equality"
     frobenius_weight: float = 1e2

@@ -44,27 +44,29 @@ class _MeanController(Controller):
         y[:2] += self._res_a + self._res_b @ x_n[:2]
         return y
 
+    def _ocp_kwargs(self) -> dict[str, Any]:
+        kw: dict[str, Any] = {
+            "x_box": self.x_box_n,
+            "u_box": self.u_box_n,
+            "rho": self.config.slack_penalty,
+            "q": self.config.q(),
+            "r": self.config.r(),
+            "q_t": self.terminal.QT,
+        }
+        if self.uses_residual:
+            kw["residual_a"] = self._res_a
+            kw["residual_b"] = self._res_b
+        return kw
+
     def _make_rust_nlp(self) -> Any:
         from gemsmpc import ocp as ocp_mod
 
-        return ocp_mod.mean_ocp(
-            self.models,
-            self.config,
-            terminal=self.terminal.QT,
-            residual=self.uses_residual,
-            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
-        )
+        return ocp_mod.mean_ocp(self.networks.fhat, self.horizon, **self._ocp_kwargs())
 
-    def _make_casadi_solver(self) -> Any:
+    def _make_casadi_nlp(self) -> Any:
         from gemsmpc import ocp_casadi
 
-        return ocp_casadi.mean_solver(
-            self.models,
-            self.config,
-            terminal=self.terminal.QT,
-            residual=self.uses_residual,
-            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
-        )
+        return ocp_casadi.mean_nlp(self.networks.fhat, self.horizon, **self._ocp_kwargs())
 
     # --- layout --------------------------------------------------------------------------------
     def _unpack(self, v: np.ndarray, x_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

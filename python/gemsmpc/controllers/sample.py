@@ -35,27 +35,56 @@ def mat_to_tri(m: np.ndarray) -> np.ndarray:
 class _SampleController(Controller):
     kind = "gem"
 
+    def _sample_sets(self) -> Any:
+        from gemsmpc.pce import PceSettings, build_sample_sets
+
+        c = self.config
+        n_w = int(self.networks.decoder.n_in) - 2
+        settings = PceSettings(
+            n_w=n_w,
+            n_xi=3,
+            n_draws0=c.pce0.n_draws,
+            degree0=c.pce0.degree,
+            lam0=c.pce0.lam,
+            weights0=c.pce0.weights,
+            n_draws=c.pce.n_draws,
+            degree=c.pce.degree,
+            lam=c.pce.lam,
+            weights=c.pce.weights,
+        )
+        return build_sample_sets(settings, horizon=self.horizon, seed=c.pce_seed)
+
+    def _ocp_args(self) -> tuple[tuple[Any, ...], dict[str, Any]]:
+        c = self.config
+        if not hasattr(self, "_sets"):
+            self._sets = self._sample_sets()
+        args = (self.kind, self.networks.fhat, self.networks.decoder, self._sets)
+        kw: dict[str, Any] = {
+            "x_box": self.x_box_n,
+            "u_box": self.u_box_n,
+            "eps_x": c.eps_x,
+            "eps_u": c.eps_u,
+            "rho": c.slack_penalty,
+            "bandwidth": c.mmd_bandwidth,
+            "covariance": c.covariance_mode,
+            "frobenius_weight": c.frobenius_weight,
+            "q": c.q(),
+            "r": c.r(),
+            "q_t": self.terminal.QT,
+        }
+        return args, kw
+
     def _make_rust_nlp(self) -> Any:
         from gemsmpc import ocp as ocp_mod
 
-        return ocp_mod.sample_ocp(
-            self.kind,
-            self.models,
-            self.config,
-            terminal=self.terminal.QT,
-            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
-        )
+        args, kw = self._ocp_args()
+        return ocp_mod.sample_ocp(*args, **kw)
 
-    def _make_casadi_solver(self) -> Any:
+    def _make_casadi_nlp(self) -> Any:
         from gemsmpc import ocp_casadi
 
-        return ocp_casadi.sample_solver(
-            self.kind,
-            self.models,
-            self.config,
-            terminal=self.terminal.QT,
-            boxes=(self.x_lo_n, self.x_hi_n, self.u_lo_n, self.u_hi_n),
-        )
+        args, kw = self._ocp_args()
+        return ocp_casadi.sample_nlp(*args, **kw)
 
     def _l_guess(self) -> np.ndarray:
         g = self.models.gaussian.normalised()
