@@ -52,6 +52,8 @@ class Solution:
     `u_plan` (N, 3) the planned mean inputs; `x_mean` (N+1, 3) and `x_cov` (N+1, 3, 3) the
     predicted state means and covariances (row 0: the measured state, zero covariance);
     `slacks` the slack values (normalised units) and `slack_active` whether any exceeds 1e-6.
+    `warm`: the solve started from the previous solution; `retried`: the status of a failed
+    warm-started attempt that was followed by a cold one (iterations and times are totals).
     """
 
     u0: np.ndarray
@@ -70,6 +72,7 @@ class Solution:
     warm: bool
     fallback: str | None = None
     error: str | None = None
+    retried: str | None = None
     x_ref: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     u_trim: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
@@ -112,9 +115,12 @@ class Controller(ABC):
     """
 
     name: str = "controller"
+    default_warm_start: str = "shift"
 
     def __init__(self, models: Any, config: ControllerConfig | None = None) -> None:
         self.config = config if config is not None else ControllerConfig()
+        ws = self.config.warm_start
+        self.warm_mode: str = self.default_warm_start if ws == "auto" else ws
         self.models = models
         self.norm = models.normalisation
         box_x = self.config.x_box()
@@ -246,16 +252,19 @@ class Controller(ABC):
         ca50_ref, imep_ref = parse_reference(reference)
         trim = self.trim(ca50_ref, imep_ref)
         x_n = self.norm.x_to_n(x)
-        use_warm = self._warm is not None and self.config.warm_start != "none"
+        use_warm = self._warm is not None and self.warm_mode != "none"
         if warm is not None:
             use_warm = use_warm and warm
+        retried: str | None = None
         try:
             self._before_solve(x_n, trim, use_warm)
             params = self._params(x_n, trim)
+            # the Rust NLP also serves the guesses (sample propagation) on either backend
+            self._nlp.set_parameters(**params)
             if use_warm:
                 assert self._warm is not None
                 w = self._warm
-                if self.config.warm_start == "shift":
+                if self.warm_mode == "shift":
                     v0, lg0, lx0 = self._shift(w.v, w.lam_g, w.lam_x)
                 else:
                     v0, lg0, lx0 = w.v, w.lam_g, w.lam_x
@@ -263,6 +272,14 @@ class Controller(ABC):
                     res = self.solver.solve(v0, lg0, lx0, params=params, warm=True)
                 else:
                     res = self.solver.solve(v0, params=params, warm=False)
+                if not res.success and self.config.retry_cold:
+                    first = res
+                    res = self.solver.solve(self._cold_guess(x_n, trim), params=params, warm=False)
+                    res.iterations += first.iterations
+                    res.wall_time += first.wall_time
+                    res.callback_time += first.callback_time
+                    res.warm = True
+                    retried = first.status
             else:
                 res = self.solver.solve(self._cold_guess(x_n, trim), params=params, warm=False)
         except Exception as exc:  # a hook failed: flag, never raise
@@ -280,7 +297,9 @@ class Controller(ABC):
                 warm=use_warm,
                 error=f"{type(exc).__name__}: {exc}",
             )
-        return self._finish(res, x_n, trim, t0)
+        sol = self._finish(res, x_n, trim, t0)
+        sol.retried = retried
+        return sol
 
     # --- internals -----------------------------------------------------------------------------
     def _finish(self, res: SolveResult, x_n: np.ndarray, trim: Trim, t0: float) -> Solution:

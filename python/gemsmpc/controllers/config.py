@@ -108,10 +108,17 @@ class IpoptConfig:
     print_level: int = 0
     mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
     linear_solver: str = "mumps"
-    # warm start (primal-dual): small pushes keep the warm iterate where it was
-    warm_mu_init: float = 1e-4
-    warm_bound_push: float = 1e-6
+    # warm start (primal-dual), measured on closed loops (docs/controllers.md): a monotone
+    # barrier from a small mu and tiny bound pushes keep the warm iterate where it was; the
+    # adaptive barrier drove mu to 1e-11 at once and jammed at bounds in some solves. A warm
+    # solve is capped at `warm_max_iter`; the controller then retries cold (`retry_cold`).
+    warm_mu_init: float = 1e-6
+    warm_mu_strategy: Literal["adaptive", "monotone"] = "monotone"
+    warm_bound_push: float = 1e-9
+    warm_max_iter: int = 60
+    warm_nlp_scaling: Literal["none", "gradient-based"] = "gradient-based"
     extra: tuple[tuple[str, Any], ...] = ()
+    warm_extra: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         _positive(self.tol, "ipopt.tol")
@@ -120,6 +127,14 @@ class IpoptConfig:
         _positive(self.warm_bound_push, "ipopt.warm_bound_push")
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ValueError(f"ipopt.max_iter: must be an integer >= 1, got {self.max_iter!r}")
+        if not isinstance(self.warm_max_iter, int) or self.warm_max_iter < 1:
+            raise ValueError(
+                f"ipopt.warm_max_iter: must be an integer >= 1, got {self.warm_max_iter!r}"
+            )
+        if self.warm_mu_strategy not in ("adaptive", "monotone"):
+            raise ValueError(
+                f"ipopt.warm_mu_strategy: 'adaptive' or 'monotone', got {self.warm_mu_strategy!r}"
+            )
         if not isinstance(self.acceptable_iter, int) or self.acceptable_iter < 0:
             raise ValueError("ipopt.acceptable_iter: must be an integer >= 0")
         if self.print_level not in range(13):
@@ -128,8 +143,13 @@ class IpoptConfig:
             raise ValueError(
                 f"ipopt.mu_strategy: 'adaptive' or 'monotone', got {self.mu_strategy!r}"
             )
-        if isinstance(self.extra, dict):
-            object.__setattr__(self, "extra", tuple(self.extra.items()))
+        if self.warm_nlp_scaling not in ("none", "gradient-based"):
+            raise ValueError(
+                f"ipopt.warm_nlp_scaling: 'none' or 'gradient-based', got {self.warm_nlp_scaling!r}"
+            )
+        for name in ("extra", "warm_extra"):
+            if isinstance(getattr(self, name), dict):
+                object.__setattr__(self, name, tuple(getattr(self, name).items()))
 
     def cold(self) -> dict[str, Any]:
         """Options of the cold-start IPOPT instance."""
@@ -156,6 +176,10 @@ class IpoptConfig:
             "warm_start_slack_bound_frac": p,
             "warm_start_mult_bound_push": p,
             "mu_init": self.warm_mu_init,
+            "mu_strategy": self.warm_mu_strategy,
+            "max_iter": min(self.warm_max_iter, self.max_iter),
+            "nlp_scaling_method": self.warm_nlp_scaling,
+            **dict(self.warm_extra),
         }
 
 
@@ -175,9 +199,14 @@ class ControllerConfig:
     violation levels ε (κ = sqrt((1 − ε)/ε)); `covariance_mode` selects the covariance moment
     match: "equality" (eq. covariance_constraint) or "frobenius" (the relaxed penalty).
     `warm_start`: "shift" (plan shifted by one step) or "reuse" (previous plan as is) as the
-    primal guess; "none" solves cold every time. `warm_dual`: also pass the (shifted)
-    multipliers and run IPOPT's warm-start instance (primal-dual); False: primal guess only.
+    primal guess; "none" solves cold every time; "auto" (default) is each controller's
+    measured best: "reuse" for GEM-SMPC, "shift" for the others (docs/controllers.md).
+    `warm_dual`: also pass the (shifted) multipliers and run IPOPT's warm-start instance
+    (primal-dual); False: primal guess only. `retry_cold`: when a warm-started solve fails,
+    solve again from the cold guess before falling back.
     `u_nominal`: the physical input the trim rule stays closest to (see `trim.py`).
+    `repair_guess` (sample OCPs): propagate every initial guess (cold or shifted) through the
+    PCE once so that it satisfies the moment equalities (see `sample.py`).
     """
 
     horizon: int = 4
@@ -195,8 +224,10 @@ class ControllerConfig:
     state_box: Any = STATE_BOX
     input_box: Any = INPUT_BOX
     backend: Literal["rust", "casadi"] = "rust"
-    warm_start: Literal["shift", "reuse", "none"] = "shift"
+    warm_start: Literal["auto", "shift", "reuse", "none"] = "auto"
     warm_dual: bool = True
+    retry_cold: bool = True
+    repair_guess: bool = True
     u_nominal: Any = (195.0, 0.735, 0.10)
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
 
@@ -232,12 +263,15 @@ class ControllerConfig:
             )
         if self.backend not in ("rust", "casadi"):
             raise ValueError(f"backend: 'rust' or 'casadi', got {self.backend!r}")
-        if self.warm_start not in ("shift", "reuse", "none"):
-            raise ValueError(f"warm_start: 'shift', 'reuse' or 'none', got {self.warm_start!r}")
+        if self.warm_start not in ("auto", "shift", "reuse", "none"):
+            raise ValueError(
+                f"warm_start: 'auto', 'shift', 'reuse' or 'none', got {self.warm_start!r}"
+            )
         if not isinstance(self.pce_seed, int | np.integer) or self.pce_seed < 0:
             raise ValueError(f"pce_seed: must be a non-negative integer, got {self.pce_seed!r}")
-        if not isinstance(self.warm_dual, bool):
-            raise ValueError(f"warm_dual: expected a bool, got {self.warm_dual!r}")
+        for name in ("warm_dual", "retry_cold", "repair_guess"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         un = np.asarray(self.u_nominal, dtype=np.float64)
         if un.shape != (3,) or not np.all(np.isfinite(un)):
             raise ValueError(f"u_nominal: expected 3 finite values, got {self.u_nominal!r}")

@@ -129,7 +129,7 @@ class GaussianSMPC(_MeanController):
     def _before_solve(self, x_n: np.ndarray, trim: Trim, warm: bool) -> None:
         # linearise along the plan the solver starts from
         if warm and self._warm is not None:
-            v0 = self._warm.v[self._vshift] if self.config.warm_start == "shift" else self._warm.v
+            v0 = self._warm.v[self._vshift] if self.warm_mode == "shift" else self._warm.v
             u, x = self._unpack(v0, x_n)
         else:
             u = np.tile(trim.u_trim, (self.horizon, 1))

@@ -107,7 +107,33 @@ class _SampleController(Controller):
             v[self.vsl[f"xbar_{i}"]] = x[i]
             v[self.vsl[f"L_{i}"]] = lg
             v[self.vsl[f"u_{i}"]] = trim.u_trim
+        return self._repair(v) if self.config.repair_guess else v
+
+    def _repair(self, v: np.ndarray) -> np.ndarray:
+        """Make a guess consistent with the moment equalities by propagating it: step by step,
+        x̲_i and L_i become the PCE mean and the Cholesky factor of the PCE covariance of the
+        samples propagated from step i−1 with the guess's inputs and gains (the parameters
+        x₀, x_ref, u_trim must be set). The inputs, gains and slacks are kept."""
+        v = v.copy()
+        sets = self._sets
+        projections = [np.asarray(sets.A0)] + [np.asarray(a) for a in sets.A]
+        for i in range(1, self.horizon):
+            xs = self._nlp.samples(v)[i - 1]
+            coef = projections[i - 1] @ xs
+            cov = coef[1:].T @ coef[1:]
+            v[self.vsl[f"xbar_{i}"]] = coef[0]
+            try:
+                lm = np.linalg.cholesky(cov + 1e-10 * np.eye(3))
+            except np.linalg.LinAlgError:
+                lm = np.diag(np.sqrt(np.maximum(np.diag(cov), 1e-10)))
+            v[self.vsl[f"L_{i}"]] = mat_to_tri(lm)
         return v
+
+    def _shift(
+        self, v: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        v1, lg, lx = super()._shift(v, lam_g, lam_x)
+        return (self._repair(v1) if self.config.repair_guess else v1), lg, lx
 
     def _last_moments(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """PCE mean (3,) and covariance (3, 3) of the state at step N."""
@@ -136,7 +162,14 @@ class PCSMPC(_SampleController):
 
 
 class GEMSMPC(_SampleController):
-    """GEM-SMPC: PCE propagation through f̂ and the decoder, MMD objective."""
+    """GEM-SMPC: PCE propagation through f̂ and the decoder, MMD objective.
+
+    Warm start by reuse, not shift: each step has its own fixed draws, and the GEM optimum
+    adapts the gains to them (it leans on the signs of the PCE weights A[0, :]), so a plan
+    shifted onto the next step's draws is far from that step's optimum (measured: median 63
+    warm iterations shifted against 4 reused).
+    """
 
     name = "gem"
     kind = "gem"
+    default_warm_start = "reuse"
