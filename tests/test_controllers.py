@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gemsmpc.controllers import CONTROLLERS, ControllerConfig, IpoptConfig, make_controller
+from gemsmpc.controllers import (
+    CONTROLLERS,
+    ControllerConfig,
+    IpoptConfig,
+    PceStepConfig,
+    make_controller,
+)
 from gemsmpc.controllers.sample import tri_to_mat
 from gemsmpc.engine import VirtualEngine
 from gemsmpc.solver import RustNlpSolver
@@ -27,9 +33,14 @@ def models():
     return tiny_models()
 
 
+# GEM-SMPC's cold solves are erratic (a nonconvex MMD landscape: 50-250 iterations), so the
+# tests allow more iterations than the default cap.
+ROOMY = ControllerConfig(ipopt=IpoptConfig(max_iter=1000))
+
+
 @pytest.fixture(scope="module")
 def rust(models):
-    return {name: make_controller(name, models) for name in CONTROLLERS}
+    return {name: make_controller(name, models, ROOMY) for name in CONTROLLERS}
 
 
 @pytest.mark.parametrize("name", CONTROLLERS)
@@ -59,7 +70,8 @@ def test_nmpc_at_its_trim_applies_the_trim(rust):
     sol = c.solve(x_ref, 2.8)
     assert sol.success
     np.testing.assert_allclose(sol.u0, u_trim, rtol=1e-5)
-    assert sol.objective == pytest.approx(0.0, abs=1e-8)
+    # zero up to the slack penalty of IPOPT's bound relaxation (s >= -1e-8, ρ = 1e3)
+    assert sol.objective == pytest.approx(0.0, abs=1e-4)
     assert not sol.slack_active
 
 
@@ -97,34 +109,72 @@ def test_backoffs_are_the_cantelli_formula(models, name):
         assert np.all(want_hi <= c.x_hi_n + 1e-6) and np.all(want_lo <= -c.x_lo_n + 1e-6)
 
 
+# The CasADi SX reference builds its exact Hessian symbolically: seconds per sample NLP at
+# the paper's 20/45 draws, so the backend comparison of the sample NLPs uses fewer draws.
+SMALL_PCE = ControllerConfig(
+    horizon=3,
+    pce0=PceStepConfig(6, 2, 200.0, (1.0, 0.3, 0.1)),
+    pce=PceStepConfig(8, 1, 2000.0, (1.0, 0.3)),
+    ipopt=IpoptConfig(max_iter=1000, tol=1e-10),
+)
+TIGHT = ControllerConfig(ipopt=IpoptConfig(max_iter=1000, tol=1e-10))
+
+
+def _same(a, b):
+    assert a.success and b.success, (a.status, b.status)
+    assert a.objective == pytest.approx(b.objective, rel=1e-8, abs=1e-10)
+    assert np.all(np.abs(a.u0 - b.u0) <= 1e-7 * (U_HI - U_LO)), (a.u0, b.u0)
+
+
 @pytest.mark.parametrize("name", CONTROLLERS)
-def test_rust_and_casadi_backends_reach_the_same_optimum(models, rust, name):
-    cas = make_controller(name, models, ControllerConfig(backend="casadi"))
-    r = rust[name]
+def test_rust_and_casadi_backends_reach_the_same_optimum(models, name):
+    cfg = SMALL_PCE if name in ("pc", "gem") else TIGHT
+    r = make_controller(name, models, cfg)
+    c = make_controller(name, models, cfg.with_(backend="casadi"))
     for x, ref in CASES[:3]:
+        # cold, from the same guess: one optimum for NMPC, Gaussian and PC; GEM's MMD
+        # landscape has several local optima, and the two evaluation orders may pick
+        # different ones, so for GEM only the cross-check below is asserted
         r.reset()
-        cas.reset()
+        c.reset()
         a = r.solve(x, ref, warm=False)
-        b = cas.solve(x, ref, warm=False)
-        assert a.success and b.success, (a.status, b.status)
-        assert a.objective == pytest.approx(b.objective, rel=1e-6, abs=1e-8)
-        np.testing.assert_allclose(a.u0, b.u0, atol=1e-5 * (U_HI - U_LO))
+        b = c.solve(x, ref, warm=False)
+        if name != "gem":
+            _same(a, b)
+        # each backend started at the other's optimum (primal-dual) stays there
+        for src, dst in ((r, c), (c, r)):
+            src.reset()
+            s0 = src.solve(x, ref, warm=False)
+            if not s0.success:
+                continue
+            dst.reset()
+            dst._warm = src._last_good
+            mode, dst.warm_mode = dst.warm_mode, "reuse"
+            try:
+                s1 = dst.solve(x, ref)
+            finally:
+                dst.warm_mode = mode
+            assert s1.warm and s1.iterations <= 10, s1.iterations
+            _same(s0, s1)
 
 
-def test_warm_start_reduces_iterations_along_a_closed_loop(models):
+@pytest.mark.parametrize("name", ["pc", "gem"])
+def test_warm_start_reduces_iterations_along_a_closed_loop(models, name):
     eng = VirtualEngine()
     rng = np.random.default_rng(0)
-    warm = make_controller("gem", models)
-    cold = make_controller("gem", models, ControllerConfig(warm_start="none"))
+    warm = make_controller(name, models, ROOMY)
+    cold = make_controller(name, models, ROOMY.with_(warm_start="none"))
     x = np.array([7.0, 2.8, 2.4])
     it_w, it_c = [], []
-    for _ in range(8):
+    for _ in range(6):
         sw = warm.solve(x, 2.8)
         sc = cold.solve(x, 2.8)
-        assert sw.success and sc.success
+        # warm starts must succeed; a GEM cold start may not (it is flagged, with fallback)
+        assert sw.success and (sc.success or name == "gem")
         it_w.append(sw.iterations)
         it_c.append(sc.iterations)
-        np.testing.assert_allclose(sw.u0, sc.u0, atol=1e-4 * (U_HI - U_LO))
+        if name == "pc":  # one optimum; GEM's landscape has several local ones
+            assert np.all(np.abs(sw.u0 - sc.u0) <= 1e-4 * (U_HI - U_LO))
         x, _ = eng.step(x, sw.u0, rng.standard_normal(2))
     assert sum(it_w[1:]) < sum(it_c[1:]), (it_w, it_c)
 

@@ -104,9 +104,9 @@ class IpoptConfig:
     tol: float = 1e-8
     acceptable_tol: float = 1e-6
     acceptable_iter: int = 5
-    max_iter: int = 200
+    max_iter: int = 300
     print_level: int = 0
-    mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
+    mu_strategy: Literal["adaptive", "monotone"] = "monotone"
     linear_solver: str = "mumps"
     # warm start (primal-dual), measured on closed loops (docs/controllers.md): a monotone
     # barrier from a small mu and tiny bound pushes keep the warm iterate where it was; the
