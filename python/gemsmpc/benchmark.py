@@ -7,8 +7,13 @@ recorded states, `n_states` indices are taken evenly spaced (index ≥ 1); every
 backend solves the same set:
 
 - cold: `reset()`, then one solve from the cold guess;
-- warm: `reset()`, an untimed solve at the recorded state one cycle earlier, then the timed
-  solve, warm-started from it (primal-dual, plan shifted): exactly the closed-loop situation.
+- warm: each controller (Rust backend) solves along the whole recorded trajectory with its
+  warm starts, as in closed loop (the states are the recording's, the inputs are not applied);
+  the solves at the chosen states are the Rust warm timings, and the warm state each of them
+  started from is handed to the CasADi backend (the same NLP and layout) for its warm timing.
+
+`warm_variants` (with `ablation`): the same warm chain for shift / reuse of the previous plan,
+with and without its multipliers (Rust backend).
 
 Reported per (controller, backend, cold|warm): median / p95 / max wall time of
 `Controller.solve`, median IPOPT iterations, median time in the NLP callbacks and outside them
@@ -18,6 +23,7 @@ Reported per (controller, backend, cold|warm): median / p95 / max wall time of
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -27,6 +33,14 @@ import numpy as np
 from gemsmpc.controllers import CONTROLLERS, ControllerConfig, make_controller
 from gemsmpc.controllers.base import Controller, Solution
 from gemsmpc.engine import VirtualEngine
+
+# Warm-start variants of the ablation (Rust backend, on the same warm chain).
+WARM_VARIANTS: dict[str, dict[str, Any]] = {
+    "shift_primal_dual": {"warm_start": "shift"},
+    "reuse_primal_dual": {"warm_start": "reuse"},
+    "shift_primal_only": {"warm_start": "shift", "warm_dual": False},
+    "reuse_primal_only": {"warm_start": "reuse", "warm_dual": False},
+}
 
 PROTOCOL_BLOCKS: tuple[tuple[int, float], ...] = ((30, 2.8), (30, 2.2), (30, 3.2), (30, 3.9))
 
@@ -86,19 +100,51 @@ def _stats(sols: list[Solution]) -> dict[str, Any]:
     }
 
 
-def time_solves(
+def warm_chain(
     controller: Controller, states: np.ndarray, refs: np.ndarray, idx: Sequence[int]
-) -> dict[str, Any]:
-    """Cold and warm solve statistics over the states `states[idx]` (see module doc)."""
-    cold, warm = [], []
+) -> tuple[dict[int, Any], list[Solution]]:
+    """Solve along the recorded trajectory with warm starts (the closed-loop situation, on
+    the recorded states); returns, for each j in idx, a copy of the warm state the solve at j
+    started from, and the solutions at idx."""
+    want = set(int(j) for j in idx)
+    snaps: dict[int, Any] = {}
+    sols: list[Solution] = []
+    controller.reset()
+    for j in range(int(max(want)) + 1):
+        if j in want:
+            snaps[j] = copy.deepcopy(controller._warm)
+        sol = controller.solve(states[j], refs[j])
+        if j in want:
+            sols.append(sol)
+    return snaps, sols
+
+
+def time_cold(
+    controller: Controller, states: np.ndarray, refs: np.ndarray, idx: Sequence[int]
+) -> list[Solution]:
+    """Cold solves (`reset()` first) at states[idx]."""
+    out = []
     for j in idx:
         controller.reset()
-        cold.append(controller.solve(states[j], refs[j], warm=False))
+        out.append(controller.solve(states[j], refs[j], warm=False))
+    return out
+
+
+def time_warm_from(
+    controller: Controller,
+    snaps: dict[int, Any],
+    states: np.ndarray,
+    refs: np.ndarray,
+    idx: Sequence[int],
+) -> list[Solution]:
+    """Warm solves at states[idx], each from the given warm state (same NLP layout)."""
+    out = []
     for j in idx:
         controller.reset()
-        controller.solve(states[j - 1], refs[j - 1])
-        warm.append(controller.solve(states[j], refs[j]))
-    return {"cold": _stats(cold), "warm": _stats(warm)}
+        controller._warm = copy.deepcopy(snaps[j])
+        controller._last_good = controller._warm
+        out.append(controller.solve(states[j], refs[j]))
+    return out
 
 
 def ocp_eval_us(controller: Controller, v: np.ndarray, lam: np.ndarray, reps: int = 200) -> float:
@@ -121,6 +167,7 @@ def run_benchmark(
     backends: Sequence[str] = ("rust", "casadi"),
     config: ControllerConfig | None = None,
     progress: Callable[[str], None] | None = None,
+    ablation: bool = False,
 ) -> dict[str, Any]:
     """The whole benchmark; returns the JSON-ready dict (keys in the module doc)."""
     say = progress or (lambda s: None)
@@ -145,24 +192,44 @@ def run_benchmark(
         "solve": {},
         "speedup_casadi_over_rust": {},
         "ocp_eval_us": {},
+        "warm_variants": {},
     }
     for name in controllers:
         out["solve"][name] = {}
+        say(f"{name}: rust warm chain over the recorded trajectory ...")
+        rust = make_controller(name, models, cfg.with_(backend="rust"))
+        snaps, warm_rust = warm_chain(rust, states, refs_all, idx)
         for backend in backends:
-            say(f"timing {name} / {backend} ...")
-            ctrl = make_controller(name, models, cfg.with_(backend=backend))
-            out["solve"][name][backend] = time_solves(ctrl, states, refs_all, idx)
-            if backend == "rust":
-                ctrl.reset()
-                sol = ctrl.solve(states[idx[0]], refs_all[idx[0]], warm=False)
-                w = ctrl._last_good
-                if sol.success and w is not None:
-                    out["ocp_eval_us"][name] = ocp_eval_us(ctrl, w.v, w.lam_g)
+            say(f"{name}: timing {backend} ...")
+            ctrl = (
+                rust
+                if backend == "rust"
+                else make_controller(name, models, cfg.with_(backend=backend))
+            )
+            cold = time_cold(ctrl, states, refs_all, idx)
+            warm = (
+                warm_rust
+                if backend == "rust"
+                else time_warm_from(ctrl, snaps, states, refs_all, idx)
+            )
+            out["solve"][name][backend] = {"cold": _stats(cold), "warm": _stats(warm)}
+        rust.reset()
+        sol = rust.solve(states[idx[0]], refs_all[idx[0]], warm=False)
+        w = rust._last_good
+        if sol.success and w is not None:
+            out["ocp_eval_us"][name] = ocp_eval_us(rust, w.v, w.lam_g)
         s = out["solve"][name]
         if "rust" in s and "casadi" in s:
             out["speedup_casadi_over_rust"][name] = (
                 s["casadi"]["warm"]["median_s"] / s["rust"]["warm"]["median_s"]
             )
+        if ablation:
+            out["warm_variants"][name] = {}
+            for label, changes in WARM_VARIANTS.items():
+                say(f"{name}: warm variant {label} ...")
+                c = make_controller(name, models, cfg.with_(backend="rust", **changes))
+                _, sols_v = warm_chain(c, states, refs_all, idx)
+                out["warm_variants"][name][label] = _stats(sols_v)
     return out
 
 
@@ -186,4 +253,11 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(f"speedup casadi/rust (warm median) {name}: {x:.1f}x")
     for name, x in result["ocp_eval_us"].items():
         lines.append(f"one eval_all {name}: {x:.1f} us")
+    for name, per in result.get("warm_variants", {}).items():
+        for label, st in per.items():
+            lines.append(
+                f"warm variant {name:<8} {label:<18} median {1e3 * st['median_s']:7.2f} ms "
+                f"p95 {1e3 * st['p95_s']:7.2f} ms iterations {st['iterations_median']:.0f} "
+                f"(max {st['iterations_max']}) failures {st['failures']}"
+            )
     return "\n".join(lines)

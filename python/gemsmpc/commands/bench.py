@@ -28,6 +28,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="comma-separated subset of nmpc,gaussian,pc,gem",
     )
     p.add_argument("--backends", default="rust,casadi", help="comma-separated subset")
+    p.add_argument(
+        "--no-ablation",
+        action="store_true",
+        help="skip the warm-start variants (always skipped with --quick)",
+    )
     return p
 
 
@@ -56,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         controllers=names,
         backends=backends,
         progress=lambda s: print(s, file=sys.stderr),
+        ablation=not (args.quick or args.no_ablation),
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
