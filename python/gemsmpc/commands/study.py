@@ -1,0 +1,180 @@
+"""`gemsmpc study`: the closed-loop Monte Carlo study (resumable, parallel, paired)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from gemsmpc.experiments.protocol import KNOWN_CONTROLLERS, START_POLICIES, StudySettings
+
+PAPER_CONTROLLERS = "nmpc,gaussian,pc,gem"
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def controller_list(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise argparse.ArgumentTypeError("give at least one controller")
+    for n in names:
+        if n not in KNOWN_CONTROLLERS:
+            raise argparse.ArgumentTypeError(
+                f"unknown controller {n!r} (known: {', '.join(KNOWN_CONTROLLERS)})"
+            )
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"duplicate controller in {text!r}")
+    return names
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("give at least one value")
+    return values
+
+
+def add_study_options(p: argparse.ArgumentParser) -> None:
+    """The protocol options shared by `study` and `paper`."""
+    p.add_argument("--ca50-ref", type=float, default=7.0, help="CA50 reference [°CA] (7)")
+    p.add_argument(
+        "--imep-ref", type=float_list, default=(2.8, 2.2, 3.2, 3.9),
+        help="IMEP references [bar], each held for --segment cycles (2.8,2.2,3.2,3.9)",
+    )
+    p.add_argument("--segment", type=positive_int, default=30, help="cycles per IMEP step (30)")
+    p.add_argument(
+        "--start", choices=START_POLICIES, default="trim",
+        help="start state: trim = engine steady state holding the first reference; "
+        "safe = steady state under the safe input (trim)",
+    )
+    p.add_argument(
+        "--controller-config", type=Path, default=None, metavar="JSON",
+        help="JSON file {controller: {option: value}} passed to the controllers",
+    )
+    p.add_argument(
+        "--workers", type=positive_int, default=os.cpu_count() or 1,
+        help="local worker processes (default: CPU count); 1 runs in this process",
+    )
+    p.add_argument(
+        "--scheduler", default=None, metavar="ADDRESS",
+        help="run on a Dask cluster (e.g. tcp://host:8786) instead of local processes",
+    )
+    p.add_argument("--bootstrap", type=positive_int, default=2000, help="bootstrap resamples")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "study",
+        help="closed-loop Monte Carlo study of the controllers",
+        description="Closed-loop Monte Carlo study on the virtual engine: R paired runs per "
+        "controller (run r has the same plant noise for every controller), one Parquet file "
+        "per (controller, run) written as it finishes; rerun the same command to resume.",
+    )
+    p.add_argument("--models", type=Path, default=None, help="trained models directory")
+    p.add_argument(
+        "--controllers", type=controller_list, default=controller_list(PAPER_CONTROLLERS),
+        help=f"comma-separated, from {','.join(KNOWN_CONTROLLERS)} ({PAPER_CONTROLLERS}); "
+        "oracle = labelled baseline that knows the engine's f",
+    )
+    p.add_argument("--runs", type=positive_int, default=50, help="runs per controller (50)")
+    p.add_argument("--cycles", type=positive_int, default=120, help="cycles per run (120)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="study seed (0)")
+    p.add_argument("--out", type=Path, required=True, help="study directory")
+    p.add_argument(
+        "--plant", choices=("virtual-engine", "toy"), default="virtual-engine",
+        help="plant (virtual-engine); 'toy' is a linear test plant for the machinery's tests",
+    )
+    add_study_options(p)
+    return p
+
+
+def read_controller_config(path: Path | None) -> dict[str, Any]:
+    if path is None:
+        return {}
+    try:
+        cfg = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--controller-config {path}: not valid JSON ({exc})") from exc
+    if not isinstance(cfg, dict) or not all(isinstance(v, dict) for v in cfg.values()):
+        raise ValueError(f"--controller-config {path}: expected {{controller: {{...}}}}")
+    return cfg
+
+
+def settings_from_args(args: argparse.Namespace) -> StudySettings:
+    return StudySettings(
+        controllers=tuple(args.controllers),
+        runs=args.runs,
+        cycles=args.cycles,
+        seed=args.seed,
+        ca50_ref=args.ca50_ref,
+        imep_refs=tuple(args.imep_ref),
+        segment=args.segment,
+        start=args.start,
+        plant=args.plant,
+        controller_config=read_controller_config(args.controller_config),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from gemsmpc.experiments.runner import run_study
+    from gemsmpc.experiments.summary import summarize
+
+    settings = settings_from_args(args)
+    res = run_study(
+        settings,
+        args.out,
+        models_dir=args.models,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        progress=not args.no_progress,
+    )
+    verb = "resumed" if res.resumed else "created"
+    print(
+        f"study {verb} in {res.study_dir}: {len(res.computed)} runs computed, "
+        f"{res.skipped} already finished"
+    )
+    summary = summarize(res.study_dir, n_boot=args.bootstrap)
+    print(format_summary(summary))
+    return 0
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """Short text table of a summary (one line per controller)."""
+    lines = [
+        f"{'controller':<10} {'runs':>4} {'var CA50':>9} {'>=13':>7} {'<=2':>7} "
+        f"{'RMSE CA50':>9} {'RMSE IMEP':>9} {'t mean [ms]':>11} {'fail':>5}"
+    ]
+    for name, m in summary["controllers"].items():
+        lines.append(
+            f"{name:<10} {m['runs']:>4} {m['ca50_variance']:>9.4f} "
+            f"{100 * m['share_ca50_ge_13']:>6.2f}% {100 * m['share_ca50_le_2']:>6.2f}% "
+            f"{m['rmse_ca50']:>9.4f} {m['rmse_imep']:>9.4f} "
+            f"{1e3 * m['solve_time_s']['mean']:>11.2f} {m['failures']:>5}"
+        )
+    return "\n".join(lines)

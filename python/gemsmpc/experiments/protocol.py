@@ -1,0 +1,131 @@
+"""The closed-loop protocol: settings of a study, the reference profile and the noise seeds.
+
+Everything that decides a study's numbers lives in `StudySettings`; its canonical JSON is
+the study manifest, and its hash tags every per-run file. Nothing else (executor, worker
+count, order of completion) enters the numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+
+#: Controllers the study knows. `oracle` is the labelled baseline of `gemsmpc.experiments.oracle`
+#: (a one-step controller that knows the engine's true f); the others are `gemsmpc.controllers`.
+KNOWN_CONTROLLERS: tuple[str, ...] = ("nmpc", "gaussian", "pc", "gem", "oracle")
+#: Controllers that need a models directory.
+MODEL_CONTROLLERS: frozenset[str] = frozenset({"nmpc", "gaussian", "pc", "gem"})
+#: Start policies (see `StudySettings.start`).
+START_POLICIES: tuple[str, ...] = ("trim", "safe")
+
+#: Version of the per-run file layout and of the manifest format.
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """Every setting that decides the numbers of a closed-loop study.
+
+    - `controllers`: names from `KNOWN_CONTROLLERS`, in report order.
+    - `runs`, `cycles`: Monte Carlo runs per controller, engine cycles per run.
+    - `seed`: study seed; run r's plant noise depends on (seed, r) only (`run_noise`).
+    - `ca50_ref` [°CA]; `imep_refs` [bar] held for `segment` cycles each, the last one held
+      to the end (paper: 7; 2.8/2.2/3.2/3.9; 30).
+    - `start`: "trim" = steady state of the true engine under the input that holds
+      (ca50_ref, imep_refs[0]) in steady state (ethanol near its safe value); "safe" = steady
+      state under the engine's safe input (195, 0.735, 0.10).
+    - `plant`: plant name (`gemsmpc.experiments.plant.make_plant`).
+    - `models_hash`: sha256 of the models directory's content ("" if no model controller).
+    - `controller_config`: JSON-able options passed to the controllers' config model.
+    - `slack_tol`: a slack counts as active above this value (its own units, normalised).
+    """
+
+    controllers: tuple[str, ...]
+    runs: int = 50
+    cycles: int = 120
+    seed: int = 0
+    ca50_ref: float = 7.0
+    imep_refs: tuple[float, ...] = (2.8, 2.2, 3.2, 3.9)
+    segment: int = 30
+    start: str = "trim"
+    plant: str = "virtual-engine"
+    models_hash: str = ""
+    controller_config: dict[str, Any] = field(default_factory=dict)
+    slack_tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if not self.controllers:
+            raise ValueError("controllers: give at least one controller")
+        for name in self.controllers:
+            if name not in KNOWN_CONTROLLERS:
+                raise ValueError(
+                    f"controllers: unknown controller {name!r} (known: {', '.join(KNOWN_CONTROLLERS)})"
+                )
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ValueError(f"controllers: duplicate names in {list(self.controllers)}")
+        for key in ("runs", "cycles", "segment"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{key}: must be a positive integer, got {value!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed: must be a non-negative integer, got {self.seed!r}")
+        if not self.imep_refs:
+            raise ValueError("imep_refs: give at least one IMEP reference")
+        values = (self.ca50_ref, *self.imep_refs, self.slack_tol)
+        if not all(np.isfinite(v) for v in values):
+            raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
+        if self.start not in START_POLICIES:
+            raise ValueError(f"start: must be one of {START_POLICIES}, got {self.start!r}")
+
+    # -- derived ------------------------------------------------------------------------------
+
+    def reference(self) -> F64:
+        """(cycles, 2) reference per cycle: column 0 CA50 [°CA], column 1 IMEP [bar]."""
+        k = np.arange(self.cycles)
+        seg = np.minimum(k // self.segment, len(self.imep_refs) - 1)
+        ref = np.empty((self.cycles, 2))
+        ref[:, 0] = self.ca50_ref
+        ref[:, 1] = np.asarray(self.imep_refs, dtype=np.float64)[seg]
+        return ref
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-able dict (the manifest's `settings`)."""
+        d = dataclasses.asdict(self)
+        d["controllers"] = list(self.controllers)
+        d["imep_refs"] = list(self.imep_refs)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> StudySettings:
+        d = dict(d)
+        d["controllers"] = tuple(d["controllers"])
+        d["imep_refs"] = tuple(float(v) for v in d["imep_refs"])
+        return cls(**d)
+
+    def digest(self) -> str:
+        """sha256 of the canonical JSON: equal digests mean equal numbers."""
+        text = json.dumps(self.to_json(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def run_seed_entropy(seed: int, run: int) -> list[int]:
+    """The SeedSequence entropy of run `run`: (study seed, run) and nothing else."""
+    return [int(seed), int(run)]
+
+
+def run_noise(seed: int, run: int, cycles: int) -> F64:
+    """(cycles, 2) standard-normal plant noise w_k of run `run`.
+
+    The same for every controller (common random numbers: paired comparisons) and a prefix
+    of the sequence for a longer run, so cycle k's draw never depends on `cycles`.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence(run_seed_entropy(seed, run)))
+    return rng.standard_normal((cycles, 2))

@@ -1,0 +1,253 @@
+"""Run a study: tasks (controller, run), three executors, atomic results, resumption.
+
+Workers compute, the driver writes: every executor returns a run's columns to the calling
+process, which writes the run file atomically as soon as it arrives. So a study on a Dask
+cluster needs no shared filesystem for results, only the models directory on each worker.
+
+Executors (the numbers do not depend on the choice, only the wall time does):
+- in-process (`workers=1`, no scheduler);
+- a local process pool (`workers>1`): `ProcessPoolExecutor` with the spawn context (CasADi/
+  IPOPT is not thread-safe; fork after threads is unsafe), BLAS/OpenMP threads set to 1;
+- Dask distributed (`scheduler="tcp://..."`): one task per run. Run the workers with
+  `--nthreads 1` (a process-wide lock serialises runs inside a worker process anyway).
+
+Each worker process builds a controller once and reuses it for every run it gets (`reset()`
+between runs), because construction (model loading, CasADi graphs) is the slow part.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.experiments.closed_loop import simulate_run
+from gemsmpc.experiments.plant import Plant, initial_state, make_plant
+from gemsmpc.experiments.protocol import MODEL_CONTROLLERS, StudySettings
+from gemsmpc.experiments.registry import Controller, build_controller, models_hash
+from gemsmpc.experiments.storage import (
+    finished_runs,
+    make_manifest,
+    open_study_dir,
+    write_run,
+)
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One unit of work: run `run` of `controller` (picklable, sent to workers)."""
+
+    settings: dict[str, Any]  # StudySettings.to_json()
+    controller: str
+    run: int
+    models_dir: str | None
+    x0: tuple[float, float, float]
+    u_start: tuple[float, float, float]
+
+
+# Per-process cache: (settings digest, controller) -> (plant, controller).
+_CACHE: dict[tuple[str, str], tuple[Plant, Controller]] = {}
+_LOCK = threading.Lock()
+
+
+def compute_run(task: RunTask) -> dict[str, Any]:
+    """Worker side: simulate one run with this process's (cached) controller."""
+    settings = StudySettings.from_json(task.settings)
+    key = (settings.digest(), task.controller)
+    with _LOCK:
+        if key not in _CACHE:
+            plant = make_plant(settings.plant)
+            ctrl = build_controller(
+                task.controller, plant, task.models_dir, settings.controller_config
+            )
+            _CACHE[key] = (plant, ctrl)
+        plant, ctrl = _CACHE[key]
+        cols = simulate_run(
+            ctrl,
+            plant,
+            settings,
+            task.run,
+            np.asarray(task.x0),
+            np.asarray(task.u_start),
+            task.controller,
+        )
+    return {"controller": task.controller, "run": task.run, "columns": cols, "pid": os.getpid()}
+
+
+def _init_worker() -> None:
+    # Threads would only oversubscribe: one worker per core, runs are sequential in it.
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Spawned children inherit the environment: one BLAS/OpenMP thread each."""
+    old = {k: os.environ.get(k) for k in _THREAD_VARS}
+    for k in _THREAD_VARS:
+        os.environ[k] = "1"
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _iter_in_process(tasks: list[RunTask]) -> Iterator[dict[str, Any]]:
+    for t in tasks:
+        yield compute_run(t)
+
+
+def _iter_pool(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with _single_threaded_children():
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker
+        )
+    try:
+        futures = [pool.submit(compute_run, t) for t in tasks]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _iter_dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
+    try:
+        from distributed import Client, as_completed
+    except ImportError as exc:
+        raise ValueError(
+            "--scheduler needs dask.distributed (pip install 'gemsmpc[cluster]')"
+        ) from exc
+    client = Client(scheduler, set_as_default=False, timeout="30s")
+    try:
+        futures = [
+            client.submit(
+                compute_run,
+                t,
+                pure=False,
+                key=f"gemsmpc-run-{t.controller}-{t.run}-{StudySettings.from_json(t.settings).digest()[:12]}",
+            )
+            for t in tasks
+        ]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            client.cancel(futures)
+    finally:
+        client.close()
+
+
+@dataclass
+class StudyResult:
+    """What `run_study` did: the directory, whether it resumed, runs computed and skipped."""
+
+    study_dir: Path
+    resumed: bool
+    computed: list[tuple[str, int]]
+    skipped: int
+
+
+@dataclass
+class PreparedStudy:
+    """An opened study directory: final settings (with the models hash), pending tasks."""
+
+    settings: StudySettings
+    tasks: list[RunTask]
+    n_done: int
+    resumed: bool
+    study_dir: Path
+
+
+def prepare_study(
+    settings: StudySettings, out_dir: str | Path, models_dir: str | Path | None
+) -> PreparedStudy:
+    """Open (create or check) the study directory and list the runs still to compute.
+
+    # Errors
+    ValueError for a model controller without models, a settings mismatch with an existing
+    study (StudyMismatchError), an invalid run file.
+    """
+    out = Path(out_dir)
+    needs_models = any(c in MODEL_CONTROLLERS for c in settings.controllers)
+    if needs_models and models_dir is None:
+        raise ValueError("--models is required for the controllers nmpc, gaussian, pc, gem")
+    mhash = models_hash(models_dir) if needs_models else ""
+    if settings.models_hash and settings.models_hash != mhash:
+        raise ValueError("settings.models_hash does not match the models directory")
+    if settings.models_hash != mhash:
+        settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash})
+    plant = make_plant(settings.plant)
+    x0, u_start = initial_state(plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
+    mdir = None if models_dir is None or not needs_models else str(Path(models_dir).resolve())
+    manifest = make_manifest(settings, plant.version, x0, u_start, mdir)
+    resumed = open_study_dir(out, manifest)
+    done = finished_runs(out, settings)
+    # Run-major order: an interrupted study holds complete, paired runs of every controller.
+    tasks = [
+        RunTask(settings.to_json(), c, r, mdir, tuple(x0), tuple(u_start))  # type: ignore[arg-type]
+        for r in range(settings.runs)
+        for c in settings.controllers
+        if (c, r) not in done
+    ]
+    return PreparedStudy(settings, tasks, len(done), resumed, out)
+
+
+def run_study(
+    settings: StudySettings,
+    out_dir: str | Path,
+    models_dir: str | Path | None = None,
+    workers: int = 1,
+    scheduler: str | None = None,
+    progress: bool = True,
+    on_run: Callable[[str, int, Path], None] | None = None,
+) -> StudyResult:
+    """Run (or resume) a study into `out_dir`; finished runs are skipped, never recomputed.
+
+    `workers=1` runs in this process; `workers>1` in a spawn process pool; `scheduler` (an
+    address) on a Dask cluster. `on_run(controller, run, path)` is called after each file.
+    """
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: must be a positive integer, got {workers!r}")
+    prep = prepare_study(settings, out_dir, models_dir)
+    settings, tasks, n_done, out = prep.settings, prep.tasks, prep.n_done, prep.study_dir
+    computed: list[tuple[str, int]] = []
+    if tasks:
+        if scheduler:
+            results = _iter_dask(tasks, scheduler)
+        elif workers == 1 or len(tasks) == 1:
+            results = _iter_in_process(tasks)
+        else:
+            results = _iter_pool(tasks, min(workers, len(tasks)))
+        from tqdm.auto import tqdm
+
+        total = n_done + len(tasks)
+        with tqdm(
+            total=total, initial=n_done, unit="run", desc="study", disable=not progress
+        ) as bar:
+            for res in results:
+                path = write_run(out, settings, res["controller"], res["run"], res["columns"])
+                computed.append((res["controller"], res["run"]))
+                bar.update(1)
+                if on_run is not None:
+                    on_run(res["controller"], res["run"], path)
+    return StudyResult(out, prep.resumed, computed, n_done)

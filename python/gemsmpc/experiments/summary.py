@@ -1,0 +1,154 @@
+"""`summary.json` of a study: metrics per controller, bootstrap CIs, paired differences.
+
+Keys are documented in the README ("The closed-loop study"). The bootstrap is seeded from
+the study seed and resamples runs; all controllers with the same runs share one resample
+matrix, which makes the differences to GEM-SMPC paired (run r of both controllers saw the
+same plant noise).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from gemsmpc.experiments.metrics import (
+    RUN_METRICS,
+    Trajectories,
+    bootstrap_counts,
+    bca_ci,
+    bootstrap_replicates,
+    jackknife_weights,
+    run_metrics,
+    solve_statistics,
+)
+from gemsmpc.experiments.storage import SUMMARY, atomic_write_json, load_runs, read_manifest
+
+REFERENCE_CONTROLLER = "gem"
+
+
+def _grid(table: pa.Table, column: str, runs: list[int], cycles: int) -> np.ndarray:
+    """(R, K) array of `column`, rows in the order of `runs`."""
+    run = table.column("run").to_numpy()
+    cyc = table.column("cycle").to_numpy()
+    val = table.column(column).to_numpy(zero_copy_only=False)
+    pos = {r: i for i, r in enumerate(runs)}
+    out = np.empty((len(runs), cycles), dtype=val.dtype)
+    out[[pos[r] for r in run], cyc] = val
+    return out
+
+
+def controller_arrays(table: pa.Table, cycles: int) -> dict[str, Any]:
+    """Per-run grids (R, K) of one controller's table; keys: runs, traj, and solve columns."""
+    runs = sorted(set(table.column("run").to_pylist()))
+    g = {c: _grid(table, c, runs, cycles) for c in (
+        "ca50", "imep", "ref_ca50", "ref_imep", "solve_time_s", "iterations", "success",
+        "fallback", "slack_active", "misfire",
+    )}
+    traj = Trajectories(
+        ca50=g["ca50"].astype(np.float64),
+        imep=g["imep"].astype(np.float64),
+        ref_ca50=g["ref_ca50"][0].astype(np.float64),
+        ref_imep=g["ref_imep"][0].astype(np.float64),
+    )
+    return {"runs": runs, "traj": traj, **g}
+
+
+def summarize(
+    study_dir: str | Path, n_boot: int = 2000, level: float = 0.95, write: bool = True
+) -> dict[str, Any]:
+    """Compute the summary of the study in `study_dir` (its finished runs); write summary.json.
+
+    # Errors
+    FileNotFoundError if it is not a study directory; ValueError if it has no finished run.
+    """
+    study_dir = Path(study_dir)
+    manifest = read_manifest(study_dir)
+    s = manifest["settings"]
+    cycles, seed = int(s["cycles"]), int(s["seed"])
+    tables = load_runs(study_dir)
+    if not tables:
+        raise ValueError(f"{study_dir} holds no finished runs to summarise")
+    arrays = {c: controller_arrays(t, cycles) for c, t in tables.items()}
+    counts_by_r: dict[int, np.ndarray] = {}
+
+    def counts_for(n: int) -> np.ndarray:
+        if n not in counts_by_r:
+            counts_by_r[n] = bootstrap_counts(n, n_boot, seed)
+        return counts_by_r[n]
+
+    ci_key = f"ci{round(level * 100)}"
+    out: dict[str, Any] = {}
+    for c, a in arrays.items():
+        point, ci, _ = run_metrics(a["traj"], counts_for(len(a["runs"])), level)
+        entry: dict[str, Any] = {"runs": len(a["runs"]), "cycles": cycles, **point, ci_key: ci}
+        entry.update(
+            solve_statistics(
+                a["solve_time_s"], a["iterations"], a["success"], a["fallback"],
+                a["slack_active"], a["misfire"],
+            )
+        )
+        out[c] = entry
+
+    ref = arrays.get(REFERENCE_CONTROLLER)
+    if ref is not None:
+        for c, a in arrays.items():
+            if c == REFERENCE_CONTROLLER:
+                continue
+            common = sorted(set(a["runs"]) & set(ref["runs"]))
+            if not common:
+                continue
+            ta, tr = _subset(a, common), _subset(ref, common)
+            counts = counts_for(len(common))
+            ones = np.ones((1, len(common)))
+            jw = jackknife_weights(len(common)) if len(common) >= 3 else None
+            diff = {}
+            for name, fn in RUN_METRICS.items():
+                d_point = float(fn(ta, ones)[0] - fn(tr, ones)[0])
+                d_boot = bootstrap_replicates(name, ta, counts) - bootstrap_replicates(
+                    name, tr, counts
+                )
+                d_jack = fn(ta, jw) - fn(tr, jw) if jw is not None else None
+                diff[name] = {"mean": d_point, ci_key: bca_ci(d_point, d_boot, d_jack, level)}
+            out[c]["paired_difference_vs_gem"] = {"runs": len(common), **diff}
+
+    expected = int(s["runs"])
+    summary = {
+        "study": {
+            "settings": s,
+            "settings_digest": manifest["settings_digest"],
+            "plant_version": manifest.get("plant_version"),
+            "complete": all(len(arrays.get(c, {"runs": []})["runs"]) == expected
+                            for c in s["controllers"]),
+            "bootstrap": {
+                "method": "BCa over runs",
+                "resamples": n_boot,
+                "level": level,
+                "seed_entropy": [seed, 0xB0075],
+            },
+        },
+        "controllers": out,
+    }
+    if write:
+        atomic_write_json(study_dir / SUMMARY, _jsonable(summary))
+    return summary
+
+
+def _subset(a: dict[str, Any], runs: list[int]) -> Trajectories:
+    pos = [a["runs"].index(r) for r in runs]
+    t: Trajectories = a["traj"]
+    return Trajectories(t.ca50[pos], t.imep[pos], t.ref_ca50, t.ref_imep)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    return obj
