@@ -7,7 +7,7 @@ import importlib
 import sys
 
 # Each entry is a module in `gemsmpc.commands` with `add_parser(subparsers)` and `run(args)`.
-COMMANDS: list[str] = ["study"]
+COMMANDS: list[str] = ["study", "report", "paper"]
 
 
 def build_parser() -> argparse.ArgumentParser:

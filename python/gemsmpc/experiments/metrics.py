@@ -28,6 +28,7 @@ F64 = npt.NDArray[np.float64]
 
 CA50_UPPER = 13.0  # °CA, the CA50 box (virtual-engine.md)
 CA50_LOWER = 2.0
+CYCLE_TIME_S = 0.08  # one engine cycle at 1,500 rpm: the real-time budget of a solve
 
 
 @dataclass(frozen=True)
@@ -243,6 +244,7 @@ def solve_statistics(
             "median": float(np.median(t)),
             "p95": float(np.percentile(t, 95)),
             "max": float(np.max(t)),
+            "share_within_cycle": float(np.mean(t <= CYCLE_TIME_S)),
         },
         "iterations": {
             "mean": float(np.mean(it)) if it.size else None,

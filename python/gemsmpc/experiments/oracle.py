@@ -1,4 +1,10 @@
-"""ORACLE baseline: a one-step controller that knows the plant's true conditional mean f.
+"""Labelled baselines that know the plant (not methods of the paper).
+
+ORACLE (`OracleController`): a one-step controller that knows the plant's true conditional
+mean f. OPEN LOOP (`OpenLoopController`): applies the true trim input of the current
+reference, no feedback.
+
+ORACLE details:
 
 Not a method of the paper and not one of the four compared controllers. It inverts the
 plant's own f (which no real controller may see) one cycle ahead: it picks the input u in
@@ -83,5 +89,32 @@ class OracleController:
             status=str(sol.message),
             success=bool(sol.success),
             iterations=int(sol.nfev),
+            wall_time_s=time.perf_counter() - t0,
+        )
+
+
+class OpenLoopController:
+    """OPEN-LOOP baseline: the plant's true trim input of the reference, no feedback.
+
+    Shows what the engine does on its own at the right mean input (labelled baseline).
+    """
+
+    def __init__(self, plant: Plant) -> None:
+        self._plant = plant
+        self._trims: dict[tuple[float, float], F64] = {}
+
+    def reset(self) -> None:
+        """Nothing to forget (no warm start)."""
+
+    def solve(self, x: F64, reference: F64) -> OracleSolution:
+        t0 = time.perf_counter()
+        key = (float(reference[0]), float(reference[1]))
+        if key not in self._trims:
+            self._trims[key] = trim_input(self._plant, key[0], key[1])
+        return OracleSolution(
+            u0=self._trims[key].copy(),
+            status="open loop",
+            success=True,
+            iterations=0,
             wall_time_s=time.perf_counter() - t0,
         )

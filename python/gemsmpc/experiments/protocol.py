@@ -18,9 +18,10 @@ import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
-#: Controllers the study knows. `oracle` is the labelled baseline of `gemsmpc.experiments.oracle`
-#: (a one-step controller that knows the engine's true f); the others are `gemsmpc.controllers`.
-KNOWN_CONTROLLERS: tuple[str, ...] = ("nmpc", "gaussian", "pc", "gem", "oracle")
+#: Controllers the study knows. `oracle` and `openloop` are the labelled baselines of
+#: `gemsmpc.experiments.oracle` (they know the engine's true f); the others are
+#: `gemsmpc.controllers`.
+KNOWN_CONTROLLERS: tuple[str, ...] = ("nmpc", "gaussian", "pc", "gem", "oracle", "openloop")
 #: Controllers that need a models directory.
 MODEL_CONTROLLERS: frozenset[str] = frozenset({"nmpc", "gaussian", "pc", "gem"})
 #: Start policies (see `StudySettings.start`).

@@ -33,6 +33,7 @@ DISPLAY_NAMES: dict[str, str] = {
     "pc": "PC-SMPC",
     "gem": "GEM-SMPC",
     "oracle": "ORACLE (knows f)",
+    "openloop": "OPEN LOOP (true trim)",
 }
 
 
@@ -69,6 +70,10 @@ def build_controller(
         from gemsmpc.experiments.oracle import OracleController
 
         return OracleController(plant, **config.get("oracle", {}))
+    if name == "openloop":
+        from gemsmpc.experiments.oracle import OpenLoopController
+
+        return OpenLoopController(plant)
     if name not in CONTROLLER_CLASSES:
         raise ValueError(f"unknown controller {name!r}")
     ok, why = controllers_available()

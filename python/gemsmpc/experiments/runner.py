@@ -149,7 +149,7 @@ def _iter_dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]
             for t in tasks
         ]
         try:
-            for fut in as_completed(futures):
+            for fut in as_completed(futures, loop=client.loop):
                 yield fut.result()
         finally:
             client.cancel(futures)

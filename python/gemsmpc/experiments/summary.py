@@ -57,9 +57,17 @@ def controller_arrays(table: pa.Table, cycles: int) -> dict[str, Any]:
 
 
 def summarize(
-    study_dir: str | Path, n_boot: int = 2000, level: float = 0.95, write: bool = True
+    study_dir: str | Path,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    write: bool = True,
+    reference: str | None = None,
 ) -> dict[str, Any]:
     """Compute the summary of the study in `study_dir` (its finished runs); write summary.json.
+
+    Paired differences are against `reference` (default: GEM-SMPC if in the study, else
+    the first controller listed), key `paired_difference_vs_<reference>`, for every other
+    controller.
 
     # Errors
     FileNotFoundError if it is not a study directory; ValueError if it has no finished run.
@@ -72,6 +80,10 @@ def summarize(
     if not tables:
         raise ValueError(f"{study_dir} holds no finished runs to summarise")
     arrays = {c: controller_arrays(t, cycles) for c, t in tables.items()}
+    if reference is None:
+        reference = REFERENCE_CONTROLLER if REFERENCE_CONTROLLER in s["controllers"] else (
+            s["controllers"][0]
+        )
     counts_by_r: dict[int, np.ndarray] = {}
 
     def counts_for(n: int) -> np.ndarray:
@@ -92,10 +104,10 @@ def summarize(
         )
         out[c] = entry
 
-    ref = arrays.get(REFERENCE_CONTROLLER)
+    ref = arrays.get(reference)
     if ref is not None:
         for c, a in arrays.items():
-            if c == REFERENCE_CONTROLLER:
+            if c == reference:
                 continue
             common = sorted(set(a["runs"]) & set(ref["runs"]))
             if not common:
@@ -112,7 +124,7 @@ def summarize(
                 )
                 d_jack = fn(ta, jw) - fn(tr, jw) if jw is not None else None
                 diff[name] = {"mean": d_point, ci_key: bca_ci(d_point, d_boot, d_jack, level)}
-            out[c]["paired_difference_vs_gem"] = {"runs": len(common), **diff}
+            out[c][f"paired_difference_vs_{reference}"] = {"runs": len(common), **diff}
 
     expected = int(s["runs"])
     summary = {
@@ -120,6 +132,7 @@ def summarize(
             "settings": s,
             "settings_digest": manifest["settings_digest"],
             "plant_version": manifest.get("plant_version"),
+            "paired_reference": reference,
             "complete": all(len(arrays.get(c, {"runs": []})["runs"]) == expected
                             for c in s["controllers"]),
             "bootstrap": {
@@ -132,7 +145,7 @@ def summarize(
         "controllers": out,
     }
     if write:
-        atomic_write_json(study_dir / SUMMARY, _jsonable(summary))
+        atomic_write_json(study_dir / SUMMARY, _jsonable(summary), sort_keys=False)
     return summary
 
 

@@ -1,0 +1,284 @@
+"""`gemsmpc paper`: the main job, data → models → closed-loop study → report.
+
+Each stage writes into its own folder of `--out` (`data/`, `models/`, `study/`, `report/`)
+and is skipped when its outputs are complete and valid, so an interrupted job resumes where
+it stopped (the study stage also resumes inside, run by run). A stage that is not part of
+this build (its module is missing) is skipped with a message, and so is every stage that
+needs it. `DIR/paper.json` holds the job's settings; another job into the same folder
+(e.g. `--quick` after a full job) is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import importlib.util
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gemsmpc.commands.study import PAPER_CONTROLLERS, positive_int
+
+JOB_FILE = "paper.json"
+MARKER = ".stage.json"
+
+
+@dataclass(frozen=True)
+class JobSettings:
+    """The embedded defaults of the main job (paper: 50,000 cycles, 50 runs × 120 cycles)."""
+
+    data_cycles: int = 50_000
+    data_seed: int = 0
+    train_options: tuple[str, ...] = ()
+    controllers: str = PAPER_CONTROLLERS
+    runs: int = 50
+    cycles: int = 120
+    segment: int = 30
+    study_seed: int = 0
+    bootstrap: int = 2000
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+
+
+FULL = JobSettings()
+#: `--quick`: a small end-to-end run (minutes): small data, 3 runs of 24 cycles (4 IMEP steps
+#: of 6 cycles each).
+QUICK = JobSettings(data_cycles=6_000, runs=3, cycles=24, segment=6, bootstrap=500)
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "paper",
+        help="the main job: data, models, closed-loop study of the four controllers, report",
+        description="Run every stage of the paper's study into OUT/{data,models,study,report}; "
+        "complete stages are skipped, an interrupted job resumes.",
+    )
+    p.add_argument("--out", type=Path, default=Path("results"), help="job directory (results)")
+    p.add_argument("--quick", action="store_true", help="small end-to-end run (for testing)")
+    p.add_argument(
+        "--workers", type=positive_int, default=2,
+        help="worker processes of the study (2: one per core of the target machine)",
+    )
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+# -- stage machinery ----------------------------------------------------------------------------
+
+
+def _module_available(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def _subparser(name: str) -> tuple[Any, argparse.ArgumentParser]:
+    module = importlib.import_module(f"gemsmpc.commands.{name}")
+    parser = argparse.ArgumentParser(prog="gemsmpc")
+    sub = parser.add_subparsers(dest="command")
+    module.add_parser(sub)
+    return module, parser
+
+
+def _has_option(name: str, option: str) -> bool:
+    _, parser = _subparser(name)
+    sub = parser._subparsers._group_actions[0].choices[name]  # type: ignore[union-attr]
+    return any(option in a.option_strings for a in sub._actions)
+
+
+def invoke(name: str, argv: list[str]) -> None:
+    """Run `gemsmpc <name> <argv>` in this process; raise RuntimeError if it fails."""
+    module, parser = _subparser(name)
+    try:
+        args = parser.parse_args([name, *argv])
+    except SystemExit as exc:
+        raise RuntimeError(f"gemsmpc {name} {' '.join(argv)}: bad arguments") from exc
+    rc = int(module.run(args) or 0)
+    if rc != 0:
+        raise RuntimeError(f"gemsmpc {name} {' '.join(argv)} exited with {rc}")
+
+
+def _fingerprint(*parts: Any) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _marker_ok(folder: Path, fingerprint: str) -> bool:
+    try:
+        return bool(json.loads((folder / MARKER).read_text()).get("fingerprint") == fingerprint)
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _write_marker(folder: Path, fingerprint: str, seconds: float) -> None:
+    from gemsmpc.experiments.storage import atomic_write_json
+
+    atomic_write_json(folder / MARKER, {"fingerprint": fingerprint, "seconds": seconds})
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _check_job(out: Path, job: JobSettings, quick: bool) -> None:
+    from gemsmpc.experiments.storage import atomic_write_json
+
+    path = out / JOB_FILE
+    wanted = {"quick": quick, "settings": job.to_json()}
+    if path.exists():
+        have = json.loads(path.read_text())
+        if have != wanted:
+            raise ValueError(
+                f"{out} holds a paper job with other settings ({'quick' if have.get('quick') else 'full'}"
+                f" job); choose another --out"
+            )
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, wanted)
+
+
+# -- the stages ---------------------------------------------------------------------------------
+
+
+def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
+    folder = out / "data"
+    if not _module_available("gemsmpc.commands.data"):
+        _say("[data] skipped: the data stage (gemsmpc.commands.data) is not part of this build")
+        return None
+    argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder)]
+    fp = _fingerprint("data", argv)
+    if _marker_ok(folder, fp) and _valid_data(folder):
+        _say(f"[data] complete, skipped ({folder})")
+        return fp
+    _say(f"[data] excitation campaign, {job.data_cycles} cycles -> {folder}")
+    extra = (["--force"] if _has_option("data", "--force") else []) + (
+        [] if progress or not _has_option("data", "--no-progress") else ["--no-progress"]
+    )
+    t0 = time.perf_counter()
+    invoke("data", argv + extra)
+    if not _valid_data(folder):
+        raise RuntimeError(f"[data] finished but {folder} does not load as a dataset")
+    _write_marker(folder, fp, time.perf_counter() - t0)
+    _say(f"[data] done in {time.perf_counter() - t0:.1f} s")
+    return fp
+
+
+def _valid_data(folder: Path) -> bool:
+    try:
+        from gemsmpc.dataset import load_dataset
+
+        load_dataset(folder)
+        return True
+    except Exception:
+        return False
+
+
+def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: bool) -> str | None:
+    folder = out / "models"
+    if upstream is None:
+        _say("[models] skipped: no data")
+        return None
+    if not _module_available("gemsmpc.commands.train"):
+        _say("[models] skipped: the training stage (gemsmpc.commands.train) is not part of this build")
+        return None
+    argv = ["--data", str(out / "data"), "--out", str(folder), *job.train_options]
+    fp = _fingerprint("models", argv, upstream)
+    if _marker_ok(folder, fp) and _valid_models(folder):
+        _say(f"[models] complete, skipped ({folder})")
+        return fp
+    _say(f"[models] training prediction and uncertainty models -> {folder}")
+    extra = [] if progress or not _has_option("train", "--no-progress") else ["--no-progress"]
+    if _has_option("train", "--force"):
+        extra.append("--force")
+    t0 = time.perf_counter()
+    invoke("train", argv + extra)
+    if not _valid_models(folder):
+        raise RuntimeError(f"[models] finished but {folder} does not load as models")
+    _write_marker(folder, fp, time.perf_counter() - t0)
+    _say(f"[models] done in {time.perf_counter() - t0:.1f} s")
+    return fp
+
+
+def _valid_models(folder: Path) -> bool:
+    try:
+        from gemsmpc.models import load_models
+
+        load_models(folder)
+        return True
+    except Exception:
+        return False
+
+
+def _stage_study(
+    out: Path, job: JobSettings, upstream: str | None, args: argparse.Namespace
+) -> str | None:
+    from gemsmpc.experiments.protocol import StudySettings
+    from gemsmpc.experiments.registry import controllers_available
+
+    folder = out / "study"
+    if upstream is None:
+        _say("[study] skipped: no trained models")
+        return None
+    ok, why = controllers_available()
+    if not ok:
+        _say(f"[study] skipped: the controllers are not part of this build ({why})")
+        return None
+    from gemsmpc.experiments.runner import run_study
+    from gemsmpc.experiments.summary import summarize
+
+    settings = StudySettings(
+        controllers=tuple(job.controllers.split(",")),
+        runs=job.runs,
+        cycles=job.cycles,
+        seed=job.study_seed,
+        segment=job.segment,
+    )
+    n = len(settings.controllers) * settings.runs
+    _say(f"[study] {len(settings.controllers)} controllers × {job.runs} runs × {job.cycles} "
+         f"cycles ({n} runs, {'Dask ' + args.scheduler if args.scheduler else f'{args.workers} workers'})"
+         f" -> {folder}")
+    t0 = time.perf_counter()
+    res = run_study(settings, folder, models_dir=out / "models", workers=args.workers,
+                    scheduler=args.scheduler, progress=not args.no_progress)
+    summary = summarize(folder, n_boot=job.bootstrap)
+    _say(f"[study] {len(res.computed)} runs computed, {res.skipped} already finished, "
+         f"{time.perf_counter() - t0:.1f} s")
+    return _fingerprint("study", summary["study"]["settings_digest"],
+                        {c: e["runs"] for c, e in summary["controllers"].items()})
+
+
+def _stage_report(out: Path, job: JobSettings, upstream: str | None) -> None:
+    folder = out / "report"
+    if upstream is None:
+        _say("[report] skipped: no study")
+        return
+    fp = _fingerprint("report", upstream, job.bootstrap)
+    if _marker_ok(folder, fp) and (folder / "report.md").exists() and (folder / "report.html").exists():
+        _say(f"[report] complete, skipped ({folder})")
+        return
+    from gemsmpc.report import build_report
+
+    t0 = time.perf_counter()
+    path = build_report(out / "study", folder, models_dir=out / "models", n_boot=job.bootstrap)
+    _write_marker(folder, fp, time.perf_counter() - t0)
+    _say(f"[report] {path} and {path.with_suffix('.html')}")
+
+
+def run(args: argparse.Namespace) -> int:
+    job = QUICK if args.quick else FULL
+    out: Path = args.out
+    _check_job(out, job, args.quick)
+    t0 = time.perf_counter()
+    progress = not args.no_progress
+    fp_data = _stage_data(out, job, progress)
+    fp_models = _stage_models(out, job, fp_data, progress)
+    fp_study = _stage_study(out, job, fp_models, args)
+    _stage_report(out, job, fp_study)
+    _say(f"[paper] finished in {time.perf_counter() - t0:.1f} s ({out})")
+    return 0

@@ -1,0 +1,123 @@
+"""Figures of the closed-loop study (the paper's Figs. exp:ca50 and exp:mean, solve times).
+
+Inputs are the per-controller grids of `gemsmpc.experiments.summary.controller_arrays`
+((R, K) arrays, physical units). Rendering uses `matplotlib.figure.Figure` with the Agg
+canvas: no pyplot state, no display.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from gemsmpc.experiments.metrics import CA50_LOWER, CA50_UPPER
+from gemsmpc.experiments.registry import DISPLAY_NAMES
+
+COLOURS = {
+    "nmpc": "#d62728",
+    "gaussian": "#ff7f0e",
+    "pc": "#2ca02c",
+    "gem": "#1f77b4",
+    "oracle": "#7f7f7f",
+    "openloop": "#9467bd",
+}
+BAND = (5.0, 95.0)  # percentiles of the shaded band across runs
+CYCLE_TIME_S = 0.08  # one engine cycle at 1,500 rpm
+PAPER_SOLVE_TIME_S = 1.25  # GEM-SMPC's mean solve time in the paper
+_PNG_META = {"Software": None}  # reproducible bytes
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130, metadata=_PNG_META)
+    return path
+
+
+def _phase_lines(ax: Any, ref_imep: np.ndarray) -> None:
+    for k in np.flatnonzero(np.diff(ref_imep) != 0) + 1:
+        ax.axvline(k - 0.5, color="0.85", lw=0.8, zorder=0)
+
+
+def plot_ca50_trajectories(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
+    """One panel per controller: mean CA50 (bold), 5–95 % band across runs, set point,
+    constraint box [2, 13] (the paper's Fig. exp:ca50)."""
+    names = list(arrays)
+    ncols = 2 if len(names) > 1 else 1
+    nrows = int(np.ceil(len(names) / ncols))
+    fig = Figure(figsize=(6.0 * ncols, 3.0 * nrows), layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharex=True, sharey=True)
+    for ax, name in zip(axes.ravel(), names, strict=False):
+        a = arrays[name]
+        y = a["traj"].ca50
+        k = np.arange(y.shape[1])
+        lo, hi = np.percentile(y, BAND, axis=0)
+        c = COLOURS.get(name, "k")
+        _phase_lines(ax, a["traj"].ref_imep)
+        ax.fill_between(k, lo, hi, color=c, alpha=0.25, lw=0, label=f"{BAND[0]:g}–{BAND[1]:g} %")
+        ax.plot(k, y.mean(axis=0), color=c, lw=2.0, label="mean")
+        ax.plot(k, a["traj"].ref_ca50, "k--", lw=1.0, label="set point")
+        for bound in (CA50_LOWER, CA50_UPPER):
+            ax.axhline(bound, color="0.4", lw=0.8, ls=":")
+        ax.set_title(f"{DISPLAY_NAMES.get(name, name)} ({y.shape[0]} runs)")
+        ax.set_ylabel("CA50 [°CA]")
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(names):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("cycle")
+    axes.ravel()[0].legend(loc="upper right", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_mean_trajectories(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
+    """Mean CA50 (top) and mean IMEP (bottom) of every controller against the reference
+    (the paper's Fig. exp:mean)."""
+    fig = Figure(figsize=(8.0, 6.0), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    first = next(iter(arrays.values()))["traj"]
+    k = np.arange(first.ca50.shape[1])
+    for ax in (ax1, ax2):
+        _phase_lines(ax, first.ref_imep)
+    for name, a in arrays.items():
+        t = a["traj"]
+        c = COLOURS.get(name, None)
+        label = DISPLAY_NAMES.get(name, name)
+        ax1.plot(k, t.ca50.mean(axis=0), color=c, lw=1.5, label=label)
+        ax2.plot(k, t.imep.mean(axis=0), color=c, lw=1.5, label=label)
+    ax1.plot(k, first.ref_ca50, "k--", lw=1.0, label="reference")
+    ax2.step(k, first.ref_imep, "k--", lw=1.0, where="mid", label="reference")
+    ax1.set_ylabel("mean CA50 [°CA]")
+    ax2.set_ylabel("mean IMEP [bar]")
+    ax2.set_xlabel("cycle")
+    ax1.legend(fontsize=8, ncol=3)
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_solve_times(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Path:
+    """Histogram of solve times per controller (log axis), with the 80 ms engine cycle and
+    the paper's 1.25 s mean."""
+    fig = Figure(figsize=(8.0, 3.5), layout="constrained")
+    ax = fig.subplots()
+    all_t = np.concatenate([np.ravel(a["solve_time_s"]) for a in arrays.values()])
+    lo = max(float(np.min(all_t)), 1e-5)
+    hi = max(float(np.max(all_t)), PAPER_SOLVE_TIME_S) * 1.2
+    bins = np.geomspace(lo, hi, 60)
+    for name, a in arrays.items():
+        ax.hist(
+            np.ravel(a["solve_time_s"]), bins=bins, histtype="step", lw=1.5,
+            color=COLOURS.get(name, None), label=DISPLAY_NAMES.get(name, name),
+        )
+    ax.axvline(CYCLE_TIME_S, color="k", ls=":", lw=1.0, label="one cycle (80 ms)")
+    ax.axvline(PAPER_SOLVE_TIME_S, color="k", ls="--", lw=1.0, label="paper GEM-SMPC mean (1.25 s)")
+    ax.set_xscale("log")
+    ax.set_xlabel("solve time [s]")
+    ax.set_ylabel("solves")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)

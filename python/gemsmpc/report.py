@@ -1,0 +1,332 @@
+"""The study report: figures, our tables with CIs beside the paper's, solve times.
+
+`build_report(study_dir, out_dir)` writes `report.md` (images relative), `report.html`
+(self-contained: images embedded as base64) and the PNG figures into `out_dir`, and copies
+the uncertainty-model figures of the models directory (if any) into `out_dir/models/`.
+The paper's numbers are quoted as "measured on the paper's engine": context, not targets.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gemsmpc.experiments.metrics import CYCLE_TIME_S
+from gemsmpc.experiments.registry import DISPLAY_NAMES
+from gemsmpc.experiments.storage import SUMMARY, atomic_write_bytes, load_runs, read_manifest
+from gemsmpc.experiments.summary import controller_arrays, summarize
+
+#: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
+PAPER_TABLE: dict[str, dict[str, float]] = {
+    "nmpc": {"ca50_variance": 5.6541, "share_ca50_ge_13": 0.0217, "share_ca50_le_2": 0.00017,
+             "rmse_ca50": 1.1410, "rmse_imep": 0.0933},
+    "gaussian": {"ca50_variance": 5.1725, "share_ca50_ge_13": 0.0102, "share_ca50_le_2": 0.0032,
+                 "rmse_ca50": 0.9141, "rmse_imep": 0.0788},
+    "pc": {"ca50_variance": 5.2215, "share_ca50_ge_13": 0.00017, "share_ca50_le_2": 0.0068,
+           "rmse_ca50": 0.5632, "rmse_imep": 0.0964},
+    "gem": {"ca50_variance": 3.7025, "share_ca50_ge_13": 0.001, "share_ca50_le_2": 0.0042,
+            "rmse_ca50": 0.3738, "rmse_imep": 0.0580},
+}
+PAPER_GEM_SOLVE_TIME_S = 1.25
+PAPER_LABEL = "measured on the paper's engine"
+
+_METRIC_LABELS = {
+    "ca50_variance": ("CA50 variance [°CA²]", False),
+    "share_ca50_ge_13": ("share CA50 ≥ 13", True),
+    "share_ca50_le_2": ("share CA50 ≤ 2", True),
+    "rmse_ca50": ("RMSE CA50 [°CA]", False),
+    "rmse_imep": ("RMSE IMEP [bar]", False),
+}
+
+
+# -- a tiny document model rendered to Markdown and to HTML -------------------------------------
+
+
+@dataclass
+class Heading:
+    text: str
+    level: int = 2
+
+
+@dataclass
+class Para:
+    text: str
+
+
+@dataclass
+class Table:
+    header: list[str]
+    rows: list[list[str]]
+
+
+@dataclass
+class Image:
+    path: str  # relative to the report directory
+    caption: str
+
+
+Block = Heading | Para | Table | Image
+
+
+def render_markdown(blocks: list[Block]) -> str:
+    out: list[str] = []
+    for b in blocks:
+        if isinstance(b, Heading):
+            out.append(f"{'#' * b.level} {b.text}\n")
+        elif isinstance(b, Para):
+            out.append(b.text + "\n")
+        elif isinstance(b, Table):
+            out.append("| " + " | ".join(b.header) + " |")
+            out.append("|" + "|".join("---" for _ in b.header) + "|")
+            out.extend("| " + " | ".join(r) + " |" for r in b.rows)
+            out.append("")
+        elif isinstance(b, Image):
+            out.append(f"![{b.caption}]({b.path})\n\n*{b.caption}*\n")
+    return "\n".join(out)
+
+
+def render_html(blocks: list[Block], root: Path, title: str) -> str:
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{html.escape(title)}</title>",
+        "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
+        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;"
+        "padding:3px 8px;text-align:right}th{background:#eee}td:first-child{text-align:left}"
+        "img{max-width:100%}figcaption{font-style:italic;color:#444}</style>",
+        "</head><body>",
+    ]
+    for b in blocks:
+        if isinstance(b, Heading):
+            parts.append(f"<h{b.level}>{html.escape(b.text)}</h{b.level}>")
+        elif isinstance(b, Para):
+            parts.append(f"<p>{_inline_html(b.text)}</p>")
+        elif isinstance(b, Table):
+            parts.append("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in b.header)
+                         + "</tr>")
+            for r in b.rows:
+                parts.append("<tr>" + "".join(f"<td>{_inline_html(c)}</td>" for c in r) + "</tr>")
+            parts.append("</table>")
+        elif isinstance(b, Image):
+            data = base64.b64encode((root / b.path).read_bytes()).decode()
+            parts.append(
+                f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(b.caption)}">'
+                f"<figcaption>{html.escape(b.caption)}</figcaption></figure>"
+            )
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"
+
+
+def _inline_html(text: str) -> str:
+    """Escape, then the two bits of inline Markdown the report uses: **bold** and `code`."""
+    import re
+
+    t = html.escape(text)
+    t = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", t)
+    return re.sub(r"`(.+?)`", r"<code>\1</code>", t)
+
+
+# -- formatting -------------------------------------------------------------------------------
+
+
+def _fmt(value: float | None, share: bool) -> str:
+    if value is None:
+        return "—"
+    return f"{100 * value:.3g} %" if share else f"{value:.4g}"
+
+
+def _fmt_ci(ci: list[float] | None, share: bool) -> str:
+    if not ci or ci[0] is None:
+        return "—"
+    return f"[{_fmt(ci[0], share)}, {_fmt(ci[1], share)}]"
+
+
+def _name(c: str) -> str:
+    return DISPLAY_NAMES.get(c, c)
+
+
+def _metric_table(summary: dict[str, Any], metrics: list[str]) -> Table:
+    header = ["controller"]
+    for m in metrics:
+        label = _METRIC_LABELS[m][0]
+        header += [f"{label}: ours", "95 % CI", f"{label}: paper"]
+    rows = []
+    for c, entry in summary["controllers"].items():
+        row = [_name(c)]
+        for m in metrics:
+            share = _METRIC_LABELS[m][1]
+            paper = PAPER_TABLE.get(c, {}).get(m)
+            row += [_fmt(entry[m], share), _fmt_ci(entry.get("ci95", {}).get(m), share),
+                    _fmt(paper, share)]
+        rows.append(row)
+    return Table(header, rows)
+
+
+def _paired_table(summary: dict[str, Any]) -> Table | None:
+    rows = []
+    metrics = list(_METRIC_LABELS)
+    ref = summary["study"].get("paired_reference", "gem")
+    for c, entry in summary["controllers"].items():
+        d = entry.get(f"paired_difference_vs_{ref}")
+        if not d:
+            continue
+        row = [f"{_name(c)} − {_name(ref)} ({d['runs']} paired runs)"]
+        for m in metrics:
+            share = _METRIC_LABELS[m][1]
+            row.append(f"{_fmt(d[m]['mean'], share)} {_fmt_ci(d[m].get('ci95'), share)}")
+        rows.append(row)
+    if not rows:
+        return None
+    return Table(["difference"] + [_METRIC_LABELS[m][0] for m in metrics], rows)
+
+
+def _timing_table(summary: dict[str, Any]) -> Table:
+    header = ["controller", "mean [ms]", "median [ms]", "p95 [ms]", "max [ms]",
+              f"≤ {1e3 * CYCLE_TIME_S:.0f} ms", "vs paper's 1.25 s", "iterations mean / median",
+              "failures", "fallbacks", "slack active", "misfires", "solves"]
+    rows = []
+    for c, e in summary["controllers"].items():
+        t = e["solve_time_s"]
+        it = e["iterations"]
+        its = "—" if it["mean"] is None else f"{it['mean']:.1f} / {it['median']:.0f}"
+        rows.append([
+            _name(c), f"{1e3 * t['mean']:.2f}", f"{1e3 * t['median']:.2f}", f"{1e3 * t['p95']:.2f}",
+            f"{1e3 * t['max']:.1f}", f"{100 * t['share_within_cycle']:.1f} %",
+            f"{PAPER_GEM_SOLVE_TIME_S / t['mean']:.0f}× faster" if t["mean"] > 0 else "—",
+            its, str(e["failures"]), str(e["fallbacks"]), f"{100 * e['slack_active_share']:.2f} %",
+            str(e["misfires"]), str(e["solves"]),
+        ])
+    return Table(header, rows)
+
+
+# -- the report ---------------------------------------------------------------------------------
+
+
+def _load_or_summarize(study_dir: Path, n_boot: int) -> dict[str, Any]:
+    """summary.json if it matches the study's finished runs, else a fresh summary."""
+    path = study_dir / SUMMARY
+    manifest = read_manifest(study_dir)
+    if path.exists():
+        s = json.loads(path.read_text())
+        tables = load_runs(study_dir)
+        fresh = s.get("study", {}).get("settings_digest") == manifest["settings_digest"] and {
+            c: e["runs"] for c, e in s.get("controllers", {}).items()
+        } == {c: len(set(t.column("run").to_pylist())) for c, t in tables.items()}
+        if fresh and s["study"]["bootstrap"]["resamples"] == n_boot:
+            return s  # type: ignore[no-any-return]
+    return summarize(study_dir, n_boot=n_boot, write=True)
+
+
+def copy_model_figures(models_dir: Path | None, out_dir: Path) -> list[Path]:
+    """Copy the models directory's PNG figures into out_dir/models/; their new paths."""
+    if models_dir is None or not Path(models_dir).is_dir():
+        return []
+    copied = []
+    for src in sorted(Path(models_dir).rglob("*.png")):
+        dst = out_dir / "models" / src.relative_to(models_dir)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
+        copied.append(dst)
+    return copied
+
+
+def build_report(
+    study_dir: str | Path,
+    out_dir: str | Path,
+    models_dir: str | Path | None = None,
+    n_boot: int = 2000,
+) -> Path:
+    """Write report.md, report.html and the figures into out_dir; returns report.md's path.
+
+    `models_dir` defaults to the one recorded in the study manifest.
+
+    # Errors
+    FileNotFoundError if study_dir is not a study; ValueError if it has no finished run.
+    """
+    from gemsmpc.plots.study import (
+        plot_ca50_trajectories,
+        plot_mean_trajectories,
+        plot_solve_times,
+    )
+
+    study_dir, out = Path(study_dir), Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = read_manifest(study_dir)
+    settings = manifest["settings"]
+    summary = _load_or_summarize(study_dir, n_boot)
+    tables = load_runs(study_dir)
+    arrays = {c: controller_arrays(t, int(settings["cycles"])) for c, t in tables.items()}
+    plot_ca50_trajectories(arrays, out / "ca50_trajectories.png")
+    plot_mean_trajectories(arrays, out / "mean_trajectories.png")
+    plot_solve_times(arrays, out / "solve_times.png")
+    mdir = models_dir if models_dir is not None else manifest.get("models_dir")
+    model_figs = copy_model_figures(Path(mdir) if mdir else None, out)
+
+    runs = {c: e["runs"] for c, e in summary["controllers"].items()}
+    complete = summary["study"]["complete"]
+    refs = ", ".join(f"{v:g}" for v in settings["imep_refs"])
+    blocks: list[Block] = [
+        Heading("GEM-SMPC closed-loop study", 1),
+        Para(
+            f"Plant: `{settings['plant']}` (version {manifest.get('plant_version')}). "
+            f"{settings['cycles']} cycles per run; CA50 reference {settings['ca50_ref']:g} °CA; "
+            f"IMEP reference {refs} bar, each for {settings['segment']} cycles. Runs per "
+            f"controller: {', '.join(f'{_name(c)} {n}' for c, n in runs.items())} of "
+            f"{settings['runs']}{'' if complete else ' (study incomplete: partial results)'}. "
+            f"Study seed {settings['seed']}; run r's plant noise is the same for every "
+            "controller (paired comparison). Start: "
+            + ("the engine's steady state under the trim input of the first reference."
+               if settings["start"] == "trim" else "the engine's steady state under the safe input.")
+        ),
+        Para(
+            "Confidence intervals: 95 % BCa bootstrap over runs "
+            f"({summary['study']['bootstrap']['resamples']} resamples, seeded). Paper columns "
+            f"are **{PAPER_LABEL}** (its data-driven plant and hardware): context, not targets; "
+            "the virtual engine is another plant, so only the ranking and orders of magnitude "
+            "are comparable."
+        ),
+        Heading("CA50 variance and constraint violations (paper: Table teble:variance)"),
+        _metric_table(summary, ["ca50_variance", "share_ca50_ge_13", "share_ca50_le_2"]),
+        Heading("Mean tracking (paper: Table teble:mean)"),
+        Para("RMSE over cycles of the run-mean trajectory against the reference."),
+        _metric_table(summary, ["rmse_ca50", "rmse_imep"]),
+    ]
+    paired = _paired_table(summary)
+    if paired is not None:
+        blocks += [
+            Heading(f"Paired differences to {_name(summary['study']['paired_reference'])}"),
+            Para("Metric of the controller minus that of the reference controller on the same "
+                 "runs (same plant noise), with the 95 % paired-bootstrap BCa CI; negative = "
+                 "lower than the reference."),
+            paired,
+        ]
+    blocks += [
+        Heading("Solve times"),
+        Para(
+            f"Wall time of one `controller.solve` call on this machine; the paper reports "
+            f"{PAPER_GEM_SOLVE_TIME_S} s per GEM-SMPC solve on its hardware; one engine cycle "
+            "at 1,500 rpm lasts 80 ms. Failures: IPOPT did not report success; fallbacks: "
+            "the applied input was the controller's fallback."
+        ),
+        _timing_table(summary),
+        Heading("Figures"),
+        Image("ca50_trajectories.png",
+              "CA50 over the cycles per controller: mean (bold), 5–95 % band across runs, set "
+              "point (dashed), constraint box [2, 13] °CA (dotted); vertical lines: IMEP steps."),
+        Image("mean_trajectories.png",
+              "Mean CA50 (top) and mean IMEP (bottom) of every controller against the reference."),
+        Image("solve_times.png", "Solve-time histogram per controller."),
+    ]
+    if model_figs:
+        blocks.append(Heading("Uncertainty model (from the models directory)"))
+        blocks += [Image(p.relative_to(out).as_posix(), p.stem.replace("_", " "))
+                   for p in model_figs]
+    md = render_markdown(blocks)
+    atomic_write_bytes(out / "report.md", md.encode())
+    atomic_write_bytes(out / "report.html", render_html(blocks, out, "GEM-SMPC study").encode())
+    return out / "report.md"
