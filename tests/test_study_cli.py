@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
 from gemsmpc.cli import main
-
-PLANT = os.environ.get("GEMSMPC_TEST_PLANT", "toy")
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
@@ -51,17 +47,33 @@ def test_study_needs_out_and_models(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert main(["study", "--out", str(tmp_path / "s"), "--controllers", "gem"]) == 2
     assert "--models is required" in capsys.readouterr().err
     missing = tmp_path / "nope"
-    rc = main(["study", "--out", str(tmp_path / "s"), "--controllers", "gem", "--models",
-               str(missing)])
+    rc = main(
+        ["study", "--out", str(tmp_path / "s"), "--controllers", "gem", "--models", str(missing)]
+    )
     assert rc == 2
     assert "does not exist" in capsys.readouterr().err
 
 
 def test_study_then_report_end_to_end(tmp_path: Path) -> None:
     study, rep = tmp_path / "study", tmp_path / "report"
-    args = ["study", "--plant", PLANT, "--controllers", "oracle,openloop", "--runs", "3",
-            "--cycles", "16", "--segment", "4", "--out", str(study), "--workers", "1",
-            "--bootstrap", "200", "--no-progress"]
+    args = [
+        "study",
+        "--controllers",
+        "oracle,openloop",
+        "--runs",
+        "3",
+        "--cycles",
+        "16",
+        "--segment",
+        "4",
+        "--out",
+        str(study),
+        "--workers",
+        "1",
+        "--bootstrap",
+        "200",
+        "--no-progress",
+    ]
     out = _cli(*args)
     assert out.returncode == 0, out.stderr
     assert "3 runs computed" not in out.stdout and "6 runs computed, 0 already" in out.stdout
@@ -82,13 +94,22 @@ def test_study_then_report_end_to_end(tmp_path: Path) -> None:
     # the report, with a models directory holding a figure to include
     models = tmp_path / "models"
     (models / "figures").mkdir(parents=True)
-    png = (rep.parent / "x.png")
+    png = rep.parent / "x.png"
     from matplotlib.figure import Figure
 
     Figure(figsize=(1, 1)).savefig(png)
     (models / "figures" / "uncertainty_scatter.png").write_bytes(png.read_bytes())
-    r = _cli("report", "--study", str(study), "--out", str(rep), "--models", str(models),
-             "--bootstrap", "200")
+    r = _cli(
+        "report",
+        "--study",
+        str(study),
+        "--out",
+        str(rep),
+        "--models",
+        str(models),
+        "--bootstrap",
+        "200",
+    )
     assert r.returncode == 0, r.stderr
     md = (rep / "report.md").read_text()
     html = (rep / "report.html").read_text()

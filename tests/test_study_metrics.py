@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from gemsmpc.experiments.closed_loop import COLUMNS
 from gemsmpc.experiments.metrics import (
     Trajectories,
@@ -196,8 +195,8 @@ def _hand_run(settings: StudySettings, name: str, run: int, ca50: np.ndarray) ->
 
 
 def test_summary_of_hand_made_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    st = StudySettings(controllers=("oracle", "openloop"), runs=2, cycles=3, plant="toy")
-    open_study_dir(tmp_path, make_manifest(st, "toy-1", np.zeros(3), np.zeros(3), None))
+    st = StudySettings(controllers=("oracle", "openloop"), runs=2, cycles=3)
+    open_study_dir(tmp_path, make_manifest(st, "hand-made", np.zeros(3), np.zeros(3), None))
     # oracle: CA50 runs (1,2,3), (3,4,5); openloop: (7,7,7), (7,7,13)
     write_run(tmp_path, st, "oracle", 0, _hand_run(st, "oracle", 0, np.array([1.0, 2.0, 3.0])))
     write_run(tmp_path, st, "oracle", 1, _hand_run(st, "oracle", 1, np.array([3.0, 4.0, 5.0])))
@@ -205,7 +204,8 @@ def test_summary_of_hand_made_runs(tmp_path) -> None:  # type: ignore[no-untyped
     write_run(tmp_path, st, "openloop", 1, _hand_run(st, "openloop", 1, np.array([7.0, 7, 13])))
     s = summarize(tmp_path, n_boot=200)
     assert json.loads((tmp_path / SUMMARY).read_text())["controllers"].keys() == {
-        "oracle", "openloop"
+        "oracle",
+        "openloop",
     }
     o, p = s["controllers"]["oracle"], s["controllers"]["openloop"]
     assert o["ca50_variance"] == pytest.approx(2.0)

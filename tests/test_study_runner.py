@@ -15,21 +15,23 @@ import pandas as pd
 import polars as pl
 import pyarrow.parquet as pq
 import pytest
-
 from gemsmpc.experiments import StudyMismatchError, StudySettings, load_study, run_noise, run_study
 from gemsmpc.experiments.closed_loop import TIMING_COLUMNS
-from gemsmpc.experiments.plant import ToyPlant, initial_state, make_plant
+from gemsmpc.experiments.plant import VirtualEnginePlant, initial_state, make_plant
 from gemsmpc.experiments.storage import run_path
 from gemsmpc.experiments.summary import summarize
 
-PLANT = os.environ.get("GEMSMPC_TEST_PLANT", "toy")
 BASELINES = ("oracle", "openloop")
 
 
 def _settings(runs: int = 4, cycles: int = 24, **kw) -> StudySettings:  # type: ignore[no-untyped-def]
     return StudySettings(
-        controllers=kw.pop("controllers", BASELINES), runs=runs, cycles=cycles, segment=6,
-        plant=PLANT, seed=kw.pop("seed", 3), **kw,
+        controllers=kw.pop("controllers", BASELINES),
+        runs=runs,
+        cycles=cycles,
+        segment=6,
+        seed=kw.pop("seed", 3),
+        **kw,
     )
 
 
@@ -44,8 +46,8 @@ def _files(study: Path) -> dict[str, tuple[int, int]]:
 def _contents(study: Path) -> dict[str, pd.DataFrame]:
     out = {}
     for p in sorted((study / "runs").rglob("*.parquet")):
-        out[str(p.relative_to(study))] = pq.read_table(p).to_pandas().drop(
-            columns=list(TIMING_COLUMNS)
+        out[str(p.relative_to(study))] = (
+            pq.read_table(p).to_pandas().drop(columns=list(TIMING_COLUMNS))
         )
     return out
 
@@ -67,7 +69,7 @@ def test_run_noise_depends_on_seed_and_run_only() -> None:
 
 
 def test_start_state_is_the_steady_state_of_the_first_reference() -> None:
-    plant = make_plant(PLANT)
+    plant = make_plant("virtual-engine")
     x0, u = initial_state(plant, "trim", 7.0, 2.8)
     np.testing.assert_allclose(x0[:2], [7.0, 2.8], atol=1e-4)
     np.testing.assert_allclose(plant.f(x0, u), x0, atol=1e-6)
@@ -115,9 +117,25 @@ def test_executors_and_worker_counts_give_identical_runs(tmp_path: Path) -> None
 
 def _spawn_study(out: Path, runs: int) -> subprocess.Popen[bytes]:
     cmd = [
-        sys.executable, "-m", "gemsmpc.cli", "study", "--plant", PLANT,
-        "--controllers", ",".join(BASELINES), "--runs", str(runs), "--cycles", "24",
-        "--segment", "6", "--seed", "3", "--out", str(out), "--workers", "2", "--no-progress",
+        sys.executable,
+        "-m",
+        "gemsmpc.cli",
+        "study",
+        "--controllers",
+        ",".join(BASELINES),
+        "--runs",
+        str(runs),
+        "--cycles",
+        "24",
+        "--segment",
+        "6",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--no-progress",
     ]
     return subprocess.Popen(
         cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
@@ -131,7 +149,11 @@ def test_resume_after_sigkill_recomputes_nothing_and_matches(tmp_path: Path) -> 
     deadline = time.monotonic() + 120
     try:
         while time.monotonic() < deadline:
-            if len(list((study / "runs").rglob("*.parquet"))) >= 6 if (study / "runs").exists() else False:
+            if (
+                len(list((study / "runs").rglob("*.parquet"))) >= 6
+                if (study / "runs").exists()
+                else False
+            ):
                 break
             if proc.poll() is not None:
                 pytest.fail(f"study ended before the kill: {proc.stderr.read().decode()}")  # type: ignore[union-attr]
@@ -148,7 +170,10 @@ def test_resume_after_sigkill_recomputes_nothing_and_matches(tmp_path: Path) -> 
 
     computed: list[tuple[str, int]] = []
     res = run_study(
-        _settings(runs=runs), study, workers=1, progress=False,
+        _settings(runs=runs),
+        study,
+        workers=1,
+        progress=False,
         on_run=lambda c, r, p: computed.append((c, r)),
     )
     assert res.resumed and res.skipped == len(before)
@@ -212,11 +237,14 @@ def test_a_failing_solve_is_recorded_and_the_previous_input_applied() -> None:
 
             return OracleSolution(
                 u0=np.array([200.0, 0.7, 0.1]) if self.k != 3 else np.array([np.nan, 0, 0]),
-                status="ok", success=True, iterations=1, wall_time_s=0.0,
+                status="ok",
+                success=True,
+                iterations=1,
+                wall_time_s=0.0,
                 slack=np.array([0.0, 0.5]),
             )
 
-    plant = ToyPlant()
+    plant = VirtualEnginePlant()
     st = _settings(runs=1, cycles=4, controllers=("oracle",))
     cols = simulate_run(Flaky(), plant, st, 0, np.array([7.0, 2.8, 2.0]), plant.safe_input, "x")
     assert cols["success"].tolist() == [True, False, False, True]

@@ -23,14 +23,34 @@ from gemsmpc.experiments.summary import controller_arrays, summarize
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
 PAPER_TABLE: dict[str, dict[str, float]] = {
-    "nmpc": {"ca50_variance": 5.6541, "share_ca50_ge_13": 0.0217, "share_ca50_le_2": 0.00017,
-             "rmse_ca50": 1.1410, "rmse_imep": 0.0933},
-    "gaussian": {"ca50_variance": 5.1725, "share_ca50_ge_13": 0.0102, "share_ca50_le_2": 0.0032,
-                 "rmse_ca50": 0.9141, "rmse_imep": 0.0788},
-    "pc": {"ca50_variance": 5.2215, "share_ca50_ge_13": 0.00017, "share_ca50_le_2": 0.0068,
-           "rmse_ca50": 0.5632, "rmse_imep": 0.0964},
-    "gem": {"ca50_variance": 3.7025, "share_ca50_ge_13": 0.001, "share_ca50_le_2": 0.0042,
-            "rmse_ca50": 0.3738, "rmse_imep": 0.0580},
+    "nmpc": {
+        "ca50_variance": 5.6541,
+        "share_ca50_ge_13": 0.0217,
+        "share_ca50_le_2": 0.00017,
+        "rmse_ca50": 1.1410,
+        "rmse_imep": 0.0933,
+    },
+    "gaussian": {
+        "ca50_variance": 5.1725,
+        "share_ca50_ge_13": 0.0102,
+        "share_ca50_le_2": 0.0032,
+        "rmse_ca50": 0.9141,
+        "rmse_imep": 0.0788,
+    },
+    "pc": {
+        "ca50_variance": 5.2215,
+        "share_ca50_ge_13": 0.00017,
+        "share_ca50_le_2": 0.0068,
+        "rmse_ca50": 0.5632,
+        "rmse_imep": 0.0964,
+    },
+    "gem": {
+        "ca50_variance": 3.7025,
+        "share_ca50_ge_13": 0.001,
+        "share_ca50_le_2": 0.0042,
+        "rmse_ca50": 0.3738,
+        "rmse_imep": 0.0580,
+    },
 }
 PAPER_GEM_SOLVE_TIME_S = 1.25
 PAPER_LABEL = "measured on the paper's engine"
@@ -107,8 +127,9 @@ def render_html(blocks: list[Block], root: Path, title: str) -> str:
         elif isinstance(b, Para):
             parts.append(f"<p>{_inline_html(b.text)}</p>")
         elif isinstance(b, Table):
-            parts.append("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in b.header)
-                         + "</tr>")
+            parts.append(
+                "<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in b.header) + "</tr>"
+            )
             for r in b.rows:
                 parts.append("<tr>" + "".join(f"<td>{_inline_html(c)}</td>" for c in r) + "</tr>")
             parts.append("</table>")
@@ -161,8 +182,11 @@ def _metric_table(summary: dict[str, Any], metrics: list[str]) -> Table:
         for m in metrics:
             share = _METRIC_LABELS[m][1]
             paper = PAPER_TABLE.get(c, {}).get(m)
-            row += [_fmt(entry[m], share), _fmt_ci(entry.get("ci95", {}).get(m), share),
-                    _fmt(paper, share)]
+            row += [
+                _fmt(entry[m], share),
+                _fmt_ci(entry.get("ci95", {}).get(m), share),
+                _fmt(paper, share),
+            ]
         rows.append(row)
     return Table(header, rows)
 
@@ -186,21 +210,43 @@ def _paired_table(summary: dict[str, Any]) -> Table | None:
 
 
 def _timing_table(summary: dict[str, Any]) -> Table:
-    header = ["controller", "mean [ms]", "median [ms]", "p95 [ms]", "max [ms]",
-              f"≤ {1e3 * CYCLE_TIME_S:.0f} ms", "vs paper's 1.25 s", "iterations mean / median",
-              "failures", "fallbacks", "slack active", "misfires", "solves"]
+    header = [
+        "controller",
+        "mean [ms]",
+        "median [ms]",
+        "p95 [ms]",
+        "max [ms]",
+        f"≤ {1e3 * CYCLE_TIME_S:.0f} ms",
+        "vs paper's 1.25 s",
+        "iterations mean / median",
+        "failures",
+        "fallbacks",
+        "slack active",
+        "misfires",
+        "solves",
+    ]
     rows = []
     for c, e in summary["controllers"].items():
         t = e["solve_time_s"]
         it = e["iterations"]
         its = "—" if it["mean"] is None else f"{it['mean']:.1f} / {it['median']:.0f}"
-        rows.append([
-            _name(c), f"{1e3 * t['mean']:.2f}", f"{1e3 * t['median']:.2f}", f"{1e3 * t['p95']:.2f}",
-            f"{1e3 * t['max']:.1f}", f"{100 * t['share_within_cycle']:.1f} %",
-            f"{PAPER_GEM_SOLVE_TIME_S / t['mean']:.0f}× faster" if t["mean"] > 0 else "—",
-            its, str(e["failures"]), str(e["fallbacks"]), f"{100 * e['slack_active_share']:.2f} %",
-            str(e["misfires"]), str(e["solves"]),
-        ])
+        rows.append(
+            [
+                _name(c),
+                f"{1e3 * t['mean']:.2f}",
+                f"{1e3 * t['median']:.2f}",
+                f"{1e3 * t['p95']:.2f}",
+                f"{1e3 * t['max']:.1f}",
+                f"{100 * t['share_within_cycle']:.1f} %",
+                f"{PAPER_GEM_SOLVE_TIME_S / t['mean']:.0f}× faster" if t["mean"] > 0 else "—",
+                its,
+                str(e["failures"]),
+                str(e["fallbacks"]),
+                f"{100 * e['slack_active_share']:.2f} %",
+                str(e["misfires"]),
+                str(e["solves"]),
+            ]
+        )
     return Table(header, rows)
 
 
@@ -280,8 +326,11 @@ def build_report(
             f"{settings['runs']}{'' if complete else ' (study incomplete: partial results)'}. "
             f"Study seed {settings['seed']}; run r's plant noise is the same for every "
             "controller (paired comparison). Start: "
-            + ("the engine's steady state under the trim input of the first reference."
-               if settings["start"] == "trim" else "the engine's steady state under the safe input.")
+            + (
+                "the engine's steady state under the trim input of the first reference."
+                if settings["start"] == "trim"
+                else "the engine's steady state under the safe input."
+            )
         ),
         Para(
             "Confidence intervals: 95 % BCa bootstrap over runs "
@@ -300,9 +349,11 @@ def build_report(
     if paired is not None:
         blocks += [
             Heading(f"Paired differences to {_name(summary['study']['paired_reference'])}"),
-            Para("Metric of the controller minus that of the reference controller on the same "
-                 "runs (same plant noise), with the 95 % paired-bootstrap BCa CI; negative = "
-                 "lower than the reference."),
+            Para(
+                "Metric of the controller minus that of the reference controller on the same "
+                "runs (same plant noise), with the 95 % paired-bootstrap BCa CI; negative = "
+                "lower than the reference."
+            ),
             paired,
         ]
     blocks += [
@@ -315,17 +366,22 @@ def build_report(
         ),
         _timing_table(summary),
         Heading("Figures"),
-        Image("ca50_trajectories.png",
-              "CA50 over the cycles per controller: mean (bold), 5–95 % band across runs, set "
-              "point (dashed), constraint box [2, 13] °CA (dotted); vertical lines: IMEP steps."),
-        Image("mean_trajectories.png",
-              "Mean CA50 (top) and mean IMEP (bottom) of every controller against the reference."),
+        Image(
+            "ca50_trajectories.png",
+            "CA50 over the cycles per controller: mean (bold), 5–95 % band across runs, set "
+            "point (dashed), constraint box [2, 13] °CA (dotted); vertical lines: IMEP steps.",
+        ),
+        Image(
+            "mean_trajectories.png",
+            "Mean CA50 (top) and mean IMEP (bottom) of every controller against the reference.",
+        ),
         Image("solve_times.png", "Solve-time histogram per controller."),
     ]
     if model_figs:
         blocks.append(Heading("Uncertainty model (from the models directory)"))
-        blocks += [Image(p.relative_to(out).as_posix(), p.stem.replace("_", " "))
-                   for p in model_figs]
+        blocks += [
+            Image(p.relative_to(out).as_posix(), p.stem.replace("_", " ")) for p in model_figs
+        ]
     md = render_markdown(blocks)
     atomic_write_bytes(out / "report.md", md.encode())
     atomic_write_bytes(out / "report.html", render_html(blocks, out, "GEM-SMPC study").encode())

@@ -61,7 +61,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), help="job directory (results)")
     p.add_argument("--quick", action="store_true", help="small end-to-end run (for testing)")
     p.add_argument(
-        "--workers", type=positive_int, default=2,
+        "--workers",
+        type=positive_int,
+        default=2,
         help="worker processes of the study (2: one per core of the target machine)",
     )
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler")
@@ -134,9 +136,9 @@ def _check_job(out: Path, job: JobSettings, quick: bool) -> None:
     if path.exists():
         have = json.loads(path.read_text())
         if have != wanted:
+            kind = "quick" if have.get("quick") else "full"
             raise ValueError(
-                f"{out} holds a paper job with other settings ({'quick' if have.get('quick') else 'full'}"
-                f" job); choose another --out"
+                f"{out} holds a paper job with other settings ({kind} job); choose another --out"
             )
         return
     out.mkdir(parents=True, exist_ok=True)
@@ -185,7 +187,7 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
         _say("[models] skipped: no data")
         return None
     if not _module_available("gemsmpc.commands.train"):
-        _say("[models] skipped: the training stage (gemsmpc.commands.train) is not part of this build")
+        _say("[models] skipped: the training stage (gemsmpc.commands.train) is not in this build")
         return None
     argv = ["--data", str(out / "data"), "--out", str(folder), *job.train_options]
     fp = _fingerprint("models", argv, upstream)
@@ -240,17 +242,30 @@ def _stage_study(
         segment=job.segment,
     )
     n = len(settings.controllers) * settings.runs
-    _say(f"[study] {len(settings.controllers)} controllers × {job.runs} runs × {job.cycles} "
-         f"cycles ({n} runs, {'Dask ' + args.scheduler if args.scheduler else f'{args.workers} workers'})"
-         f" -> {folder}")
+    where = f"Dask {args.scheduler}" if args.scheduler else f"{args.workers} workers"
+    _say(
+        f"[study] {len(settings.controllers)} controllers × {job.runs} runs × {job.cycles} "
+        f"cycles ({n} runs, {where}) -> {folder}"
+    )
     t0 = time.perf_counter()
-    res = run_study(settings, folder, models_dir=out / "models", workers=args.workers,
-                    scheduler=args.scheduler, progress=not args.no_progress)
+    res = run_study(
+        settings,
+        folder,
+        models_dir=out / "models",
+        workers=args.workers,
+        scheduler=args.scheduler,
+        progress=not args.no_progress,
+    )
     summary = summarize(folder, n_boot=job.bootstrap)
-    _say(f"[study] {len(res.computed)} runs computed, {res.skipped} already finished, "
-         f"{time.perf_counter() - t0:.1f} s")
-    return _fingerprint("study", summary["study"]["settings_digest"],
-                        {c: e["runs"] for c, e in summary["controllers"].items()})
+    _say(
+        f"[study] {len(res.computed)} runs computed, {res.skipped} already finished, "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    return _fingerprint(
+        "study",
+        summary["study"]["settings_digest"],
+        {c: e["runs"] for c, e in summary["controllers"].items()},
+    )
 
 
 def _stage_report(out: Path, job: JobSettings, upstream: str | None) -> None:
@@ -259,7 +274,11 @@ def _stage_report(out: Path, job: JobSettings, upstream: str | None) -> None:
         _say("[report] skipped: no study")
         return
     fp = _fingerprint("report", upstream, job.bootstrap)
-    if _marker_ok(folder, fp) and (folder / "report.md").exists() and (folder / "report.html").exists():
+    if (
+        _marker_ok(folder, fp)
+        and (folder / "report.md").exists()
+        and (folder / "report.html").exists()
+    ):
         _say(f"[report] complete, skipped ({folder})")
         return
     from gemsmpc.report import build_report

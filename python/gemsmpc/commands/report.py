@@ -19,7 +19,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--study", type=Path, required=True, help="study directory")
     p.add_argument("--out", type=Path, required=True, help="report directory")
     p.add_argument(
-        "--models", type=Path, default=None,
+        "--models",
+        type=Path,
+        default=None,
         help="models directory whose figures to include (default: the study's)",
     )
     p.add_argument("--bootstrap", type=positive_int, default=2000, help="bootstrap resamples")

@@ -63,25 +63,36 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
     """The protocol options shared by `study` and `paper`."""
     p.add_argument("--ca50-ref", type=float, default=7.0, help="CA50 reference [°CA] (7)")
     p.add_argument(
-        "--imep-ref", type=float_list, default=(2.8, 2.2, 3.2, 3.9),
+        "--imep-ref",
+        type=float_list,
+        default=(2.8, 2.2, 3.2, 3.9),
         help="IMEP references [bar], each held for --segment cycles (2.8,2.2,3.2,3.9)",
     )
     p.add_argument("--segment", type=positive_int, default=30, help="cycles per IMEP step (30)")
     p.add_argument(
-        "--start", choices=START_POLICIES, default="trim",
+        "--start",
+        choices=START_POLICIES,
+        default="trim",
         help="start state: trim = engine steady state holding the first reference; "
         "safe = steady state under the safe input (trim)",
     )
     p.add_argument(
-        "--controller-config", type=Path, default=None, metavar="JSON",
+        "--controller-config",
+        type=Path,
+        default=None,
+        metavar="JSON",
         help="JSON file {controller: {option: value}} passed to the controllers",
     )
     p.add_argument(
-        "--workers", type=positive_int, default=os.cpu_count() or 1,
+        "--workers",
+        type=positive_int,
+        default=os.cpu_count() or 1,
         help="local worker processes (default: CPU count); 1 runs in this process",
     )
     p.add_argument(
-        "--scheduler", default=None, metavar="ADDRESS",
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
         help="run on a Dask cluster (e.g. tcp://host:8786) instead of local processes",
     )
     p.add_argument("--bootstrap", type=positive_int, default=2000, help="bootstrap resamples")
@@ -98,7 +109,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--models", type=Path, default=None, help="trained models directory")
     p.add_argument(
-        "--controllers", type=controller_list, default=controller_list(PAPER_CONTROLLERS),
+        "--controllers",
+        type=controller_list,
+        default=controller_list(PAPER_CONTROLLERS),
         help=f"comma-separated, from {','.join(KNOWN_CONTROLLERS)} ({PAPER_CONTROLLERS}); "
         "oracle = labelled baseline that knows the engine's f",
     )
@@ -106,10 +119,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--cycles", type=positive_int, default=120, help="cycles per run (120)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="study seed (0)")
     p.add_argument("--out", type=Path, required=True, help="study directory")
-    p.add_argument(
-        "--plant", choices=("virtual-engine", "toy"), default="virtual-engine",
-        help="plant (virtual-engine); 'toy' is a linear test plant for the machinery's tests",
-    )
     add_study_options(p)
     return p
 
@@ -136,7 +145,6 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         imep_refs=tuple(args.imep_ref),
         segment=args.segment,
         start=args.start,
-        plant=args.plant,
         controller_config=read_controller_config(args.controller_config),
     )
 

@@ -78,6 +78,8 @@ def across_run_variance(y: F64, c: npt.ArrayLike | None = None) -> F64:
     """(B,) mean over cycles of the across-run variance (ddof = 1, weighted runs)."""
     r, _ = y.shape
     c = _weights(np.ones(r) if c is None else c, r)
+    if r < 2:  # one run has no across-run spread
+        return np.full(c.shape[0], np.nan)
     d = y - np.mean(y)
     n = c.sum(axis=1)[:, None]
     m1 = (c @ d) / n
@@ -187,11 +189,12 @@ def bootstrap_replicates(name: str, traj: Trajectories, counts: F64) -> F64:
     """(B,) bootstrap replicates of metric `name` for resample counts (B, R).
 
     The across-run variance is rescaled by R/(R − 1) (the bootstrap expectation of a
-    ddof = 1 variance of R resampled runs is (R − 1)/R of it). For the RMSE metrics each replicate is sqrt(max(0, rmse*² − excess)) with the excess
-    of `rmse_resampling_excess`: without it every replicate lies above the estimate (the
-    bootstrap counts the noise floor twice) and the interval misses the estimate. The CI
-    then covers the RMSE a study with R runs gives in expectation (noise floor included,
-    as in the paper's definition); it is conservative when that floor dominates.
+    ddof = 1 variance of R resampled runs is (R − 1)/R of it). For the RMSE metrics each
+    replicate is sqrt(max(0, rmse*² − excess)) with the excess of `rmse_resampling_excess`:
+    without it every replicate lies above the estimate (the bootstrap counts the noise floor
+    twice) and the interval misses the estimate. The CI then covers the RMSE a study with R
+    runs gives in expectation (noise floor included, as in the paper's definition); it is
+    conservative when that floor dominates.
     """
     rep = RUN_METRICS[name](traj, counts)
     if name == "ca50_variance_across_runs":

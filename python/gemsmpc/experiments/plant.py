@@ -3,8 +3,8 @@
 `Plant` is what the study needs from the engine: the step with explicit noise, the
 conditional-mean map f, steady states, the input box and the safe input. `make_plant(name)`
 builds it: "virtual-engine" is `gemsmpc.engine.VirtualEngine` (the project's test bench and
-the plant of every reported study); "toy" is `ToyPlant`, a two-line stable cycle model used
-only by the tests of the study machinery (resumption, executors), never in a report.
+the plant of every study). The name is part of the study settings, so another plant can be
+added without touching the runner.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ class VirtualEnginePlant:
 
 def _input_box(engine: object) -> tuple[F64, F64]:
     """(lower, upper) input box of the engine, whatever the attribute is called."""
-    for lo_name, hi_name in (("U_MIN", "U_MAX"), ("U_LOWER", "U_UPPER"), ("u_min", "u_max")):
+    for lo_name, hi_name in (("INPUT_LOW", "INPUT_HIGH"), ("U_MIN", "U_MAX")):
         if hasattr(engine, lo_name) and hasattr(engine, hi_name):
             lo = np.asarray(getattr(engine, lo_name), dtype=np.float64)
             hi = np.asarray(getattr(engine, hi_name), dtype=np.float64)
@@ -90,55 +90,11 @@ def _input_box(engine: object) -> tuple[F64, F64]:
     return np.array([172.0, 0.5, 0.0]), np.array([232.0, 0.97, 0.4])
 
 
-class ToyPlant:
-    """A small stable cycle model for testing the study machinery only (not an engine).
-
-    x_{k+1} = A x_k + B (u_k − u_s) + c + G w_k on (CA50, IMEP), DPmax = the engine's formula.
-    Linear, so its steady state and f are exact and cheap; the numbers mean nothing physical.
-    """
-
-    name = "toy"
-    version = "toy-1"
-
-    def __init__(self) -> None:
-        self.u_lower = np.array([172.0, 0.5, 0.0])
-        self.u_upper = np.array([232.0, 0.97, 0.4])
-        self.safe_input = np.array([195.0, 0.735, 0.10])
-        self._a = np.array([[0.3, 0.2], [-0.05, 0.1]])
-        self._b = np.array([[0.12, -6.0, -8.0], [-0.01, 5.0, 1.5]])
-        self._c = (np.eye(2) - self._a) @ np.array([7.0, 3.13])
-        self._g = np.array([[1.6, 0.0], [-0.03, 0.05]])
-
-    @staticmethod
-    def _dpmax(ca50: float, imep: float) -> float:
-        return float(2.4 * (max(imep, 1e-3) / 3.0) ** 1.4 * np.exp(-0.15 * (ca50 - 7.0)))
-
-    def _mean(self, x: F64, u: F64) -> F64:
-        uc = np.clip(u, self.u_lower, self.u_upper)
-        return self._a @ x[:2] + self._b @ (uc - self.safe_input) + self._c
-
-    def f(self, x: F64, u: F64) -> F64:
-        m = self._mean(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64))
-        return np.array([m[0], m[1], self._dpmax(m[0], m[1])])
-
-    def step(self, x: F64, u: F64, w: F64) -> tuple[F64, bool]:
-        m = self._mean(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64))
-        m = m + self._g @ np.asarray(w, dtype=np.float64)
-        return np.array([m[0], m[1], self._dpmax(m[0], m[1])]), bool(m[1] < 0.5)
-
-    def steady_state(self, u: F64) -> F64:
-        uc = np.clip(np.asarray(u, dtype=np.float64), self.u_lower, self.u_upper)
-        xs = np.linalg.solve(np.eye(2) - self._a, self._b @ (uc - self.safe_input) + self._c)
-        return np.array([xs[0], xs[1], self._dpmax(xs[0], xs[1])])
-
-
 def make_plant(name: str) -> Plant:
-    """Build the plant called `name` ("virtual-engine" or "toy")."""
+    """Build the plant called `name` (only "virtual-engine" so far)."""
     if name == "virtual-engine":
         return VirtualEnginePlant()
-    if name == "toy":
-        return ToyPlant()
-    raise ValueError(f"plant: unknown plant {name!r} (known: 'virtual-engine', 'toy')")
+    raise ValueError(f"plant: unknown plant {name!r} (known: 'virtual-engine')")
 
 
 def trim_input(plant: Plant, ca50: float, imep: float, tw: float | None = None) -> F64:

@@ -67,9 +67,8 @@ class StudySettings:
             raise ValueError("controllers: give at least one controller")
         for name in self.controllers:
             if name not in KNOWN_CONTROLLERS:
-                raise ValueError(
-                    f"controllers: unknown controller {name!r} (known: {', '.join(KNOWN_CONTROLLERS)})"
-                )
+                known = ", ".join(KNOWN_CONTROLLERS)
+                raise ValueError(f"controllers: unknown controller {name!r} (known: {known})")
         if len(set(self.controllers)) != len(self.controllers):
             raise ValueError(f"controllers: duplicate names in {list(self.controllers)}")
         for key in ("runs", "cycles", "segment"):

@@ -149,7 +149,9 @@ def open_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
             tmp.unlink(missing_ok=True)
         return True
     if any(p.name != ".gitkeep" for p in study_dir.iterdir()):
-        raise ValueError(f"{study_dir} is not empty and holds no study manifest; choose another --out")
+        raise ValueError(
+            f"{study_dir} is not empty and holds no study manifest; choose another --out"
+        )
     atomic_write_json(mpath, manifest)
     return False
 
@@ -168,8 +170,10 @@ def write_run(
     study_dir: Path, settings: StudySettings, controller: str, run: int, columns: dict[str, Any]
 ) -> Path:
     """Write one run's record atomically; returns its path."""
-    arrays = [pa.array(list(columns[n]) if COLUMNS[n] == "str" else columns[n], type=f.type)
-              for n, f in zip(SCHEMA.names, SCHEMA, strict=True)]
+    arrays = [
+        pa.array(list(columns[n]) if COLUMNS[n] == "str" else columns[n], type=f.type)
+        for n, f in zip(SCHEMA.names, SCHEMA, strict=True)
+    ]
     meta = {
         "settings_digest": settings.digest(),
         "controller": controller,
@@ -190,7 +194,9 @@ def check_run_file(path: Path, settings: StudySettings, controller: str, run: in
         pf = pq.ParquetFile(path)
         meta = json.loads(pf.schema_arrow.metadata[_META_KEY])
     except Exception as exc:
-        raise ValueError(f"{path} is not a readable run file ({exc}); delete it to recompute") from exc
+        raise ValueError(
+            f"{path} is not a readable run file ({exc}); delete it to recompute"
+        ) from exc
     expected = {"settings_digest": settings.digest(), "controller": controller, "run": run}
     got = {k: meta.get(k) for k in expected}
     if got != expected or pf.metadata.num_rows != settings.cycles:
@@ -212,9 +218,7 @@ def finished_runs(study_dir: Path, settings: StudySettings) -> set[tuple[str, in
     return done
 
 
-def load_runs(
-    study_dir: Path, controllers: Iterable[str] | None = None
-) -> dict[str, pa.Table]:
+def load_runs(study_dir: Path, controllers: Iterable[str] | None = None) -> dict[str, pa.Table]:
     """Per controller, the concatenated run records (ordered by run), as pyarrow Tables.
 
     Reads every run file present (a study in progress gives its finished runs).
@@ -226,7 +230,9 @@ def load_runs(
     for c in names:
         files = sorted((study_dir / "runs" / c).glob("run_*.parquet"))
         if files:
-            out[c] = pa.concat_tables([pq.read_table(f) for f in files]).replace_schema_metadata(None)
+            out[c] = pa.concat_tables([pq.read_table(f) for f in files]).replace_schema_metadata(
+                None
+            )
     return out
 
 

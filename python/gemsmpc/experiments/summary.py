@@ -17,8 +17,8 @@ import pyarrow as pa
 from gemsmpc.experiments.metrics import (
     RUN_METRICS,
     Trajectories,
-    bootstrap_counts,
     bca_ci,
+    bootstrap_counts,
     bootstrap_replicates,
     jackknife_weights,
     run_metrics,
@@ -43,10 +43,21 @@ def _grid(table: pa.Table, column: str, runs: list[int], cycles: int) -> np.ndar
 def controller_arrays(table: pa.Table, cycles: int) -> dict[str, Any]:
     """Per-run grids (R, K) of one controller's table; keys: runs, traj, and solve columns."""
     runs = sorted(set(table.column("run").to_pylist()))
-    g = {c: _grid(table, c, runs, cycles) for c in (
-        "ca50", "imep", "ref_ca50", "ref_imep", "solve_time_s", "iterations", "success",
-        "fallback", "slack_active", "misfire",
-    )}
+    g = {
+        c: _grid(table, c, runs, cycles)
+        for c in (
+            "ca50",
+            "imep",
+            "ref_ca50",
+            "ref_imep",
+            "solve_time_s",
+            "iterations",
+            "success",
+            "fallback",
+            "slack_active",
+            "misfire",
+        )
+    }
     traj = Trajectories(
         ca50=g["ca50"].astype(np.float64),
         imep=g["imep"].astype(np.float64),
@@ -81,8 +92,10 @@ def summarize(
         raise ValueError(f"{study_dir} holds no finished runs to summarise")
     arrays = {c: controller_arrays(t, cycles) for c, t in tables.items()}
     if reference is None:
-        reference = REFERENCE_CONTROLLER if REFERENCE_CONTROLLER in s["controllers"] else (
-            s["controllers"][0]
+        reference = (
+            REFERENCE_CONTROLLER
+            if REFERENCE_CONTROLLER in s["controllers"]
+            else (s["controllers"][0])
         )
     counts_by_r: dict[int, np.ndarray] = {}
 
@@ -98,8 +111,12 @@ def summarize(
         entry: dict[str, Any] = {"runs": len(a["runs"]), "cycles": cycles, **point, ci_key: ci}
         entry.update(
             solve_statistics(
-                a["solve_time_s"], a["iterations"], a["success"], a["fallback"],
-                a["slack_active"], a["misfire"],
+                a["solve_time_s"],
+                a["iterations"],
+                a["success"],
+                a["fallback"],
+                a["slack_active"],
+                a["misfire"],
             )
         )
         out[c] = entry
@@ -133,8 +150,9 @@ def summarize(
             "settings_digest": manifest["settings_digest"],
             "plant_version": manifest.get("plant_version"),
             "paired_reference": reference,
-            "complete": all(len(arrays.get(c, {"runs": []})["runs"]) == expected
-                            for c in s["controllers"]),
+            "complete": all(
+                len(arrays.get(c, {"runs": []})["runs"]) == expected for c in s["controllers"]
+            ),
             "bootstrap": {
                 "method": "BCa over runs",
                 "resamples": n_boot,

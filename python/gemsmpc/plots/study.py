@@ -65,7 +65,7 @@ def plot_ca50_trajectories(arrays: Mapping[str, Mapping[str, Any]], path: Path) 
         ax.set_title(f"{DISPLAY_NAMES.get(name, name)} ({y.shape[0]} runs)")
         ax.set_ylabel("CA50 [°CA]")
         ax.grid(alpha=0.3)
-    for ax in axes.ravel()[len(names):]:
+    for ax in axes.ravel()[len(names) :]:
         ax.set_visible(False)
     for ax in axes[-1]:
         ax.set_xlabel("cycle")
@@ -110,8 +110,12 @@ def plot_solve_times(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Pat
     bins = np.geomspace(lo, hi, 60)
     for name, a in arrays.items():
         ax.hist(
-            np.ravel(a["solve_time_s"]), bins=bins, histtype="step", lw=1.5,
-            color=COLOURS.get(name, None), label=DISPLAY_NAMES.get(name, name),
+            np.ravel(a["solve_time_s"]),
+            bins=bins,
+            histtype="step",
+            lw=1.5,
+            color=COLOURS.get(name, None),
+            label=DISPLAY_NAMES.get(name, name),
         )
     ax.axvline(CYCLE_TIME_S, color="k", ls=":", lw=1.0, label="one cycle (80 ms)")
     ax.axvline(PAPER_SOLVE_TIME_S, color="k", ls="--", lw=1.0, label="paper GEM-SMPC mean (1.25 s)")
