@@ -1,0 +1,70 @@
+"""`gemsmpc paper --quick`: the main job end to end, stage skipping and resumption."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from gemsmpc.commands.paper import QUICK, _module_available
+from gemsmpc.experiments.registry import controllers_available
+
+
+def _paper(out: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "gemsmpc.cli",
+            "paper",
+            "--out",
+            str(out),
+            "--quick",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+
+
+def _mtimes(folder: Path) -> dict[str, int]:
+    return {
+        str(p.relative_to(folder)): p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()
+    }
+
+
+def test_quick_job_runs_the_stages_that_exist_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    first = _paper(out)
+    assert first.returncode == 0, first.stderr
+    assert json.loads((out / "paper.json").read_text())["quick"] is True
+    assert (out / "data" / "campaign.parquet").exists()
+    has_train = _module_available("gemsmpc.commands.train")
+    has_ctrl = controllers_available()[0]
+    if not has_train:
+        assert "[models] skipped: the training stage" in first.stderr
+    if has_train and has_ctrl:
+        summary = json.loads((out / "study" / "summary.json").read_text())
+        assert summary["study"]["complete"]
+        assert list(summary["controllers"]) == QUICK.controllers.split(",")
+        assert (out / "report" / "report.html").exists()
+
+    before = _mtimes(out)
+    second = _paper(out)  # everything complete: every stage skipped, nothing rewritten
+    assert second.returncode == 0, second.stderr
+    assert "[data] complete, skipped" in second.stderr
+    if has_train:
+        assert "[models] complete, skipped" in second.stderr
+    after = _mtimes(out)
+    for name, stamp in before.items():
+        if not name.startswith("study/summary") and not name.startswith("report/"):
+            assert after[name] == stamp, name
+
+    # a damaged stage output is detected and that stage runs again
+    (out / "data" / "campaign.parquet").unlink()
+    third = _paper(out)
+    assert third.returncode == 0, third.stderr
+    assert "[data] excitation campaign" in third.stderr
+    assert (out / "data" / "campaign.parquet").exists()
