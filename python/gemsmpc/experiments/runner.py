@@ -18,6 +18,7 @@ between runs), because construction (model loading, CasADi graphs) is the slow p
 from __future__ import annotations
 
 import os
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -81,13 +82,12 @@ def compute_run(task: RunTask) -> dict[str, Any]:
 
 
 def _init_worker() -> None:
-    # Threads would only oversubscribe: one worker per core, runs are sequential in it.
-    try:
-        import torch
-
+    # Threads would only oversubscribe: one worker per core, runs are sequential in it. The
+    # environment (OMP_NUM_THREADS=1, ...) covers BLAS, OpenMP and torch; torch is not
+    # imported here (it costs seconds and hundreds of MB) but capped if a controller did.
+    torch = sys.modules.get("torch")
+    if torch is not None:
         torch.set_num_threads(1)
-    except ImportError:
-        pass
 
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
