@@ -110,7 +110,7 @@ def plot_solve_times(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Pat
     bins = np.geomspace(lo, hi, 60)
     for name, a in arrays.items():
         ax.hist(
-            np.ravel(a["solve_time_s"]),
+            np.clip(np.ravel(a["solve_time_s"]), bins[0], bins[-1]),
             bins=bins,
             histtype="step",
             lw=1.5,
