@@ -19,7 +19,7 @@ from typing import Any
 from gemsmpc.experiments.metrics import CYCLE_TIME_S
 from gemsmpc.experiments.registry import DISPLAY_NAMES
 from gemsmpc.experiments.storage import SUMMARY, atomic_write_bytes, load_runs, read_manifest
-from gemsmpc.experiments.summary import controller_arrays, summarize
+from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
 PAPER_TABLE: dict[str, dict[str, float]] = {
@@ -209,6 +209,39 @@ def _paired_table(summary: dict[str, Any]) -> Table | None:
     return Table(["difference"] + [_METRIC_LABELS[m][0] for m in metrics], rows)
 
 
+def _segment_table(summary: dict[str, Any]) -> Table:
+    header = [
+        "controller",
+        "cycles",
+        "IMEP ref [bar]",
+        "mean CA50",
+        "CA50 variance",
+        "share ≥ 13",
+        "share ≤ 2",
+        "RMSE CA50",
+        "mean IMEP",
+        "RMSE IMEP",
+    ]
+    rows = []
+    for c, e in summary["controllers"].items():
+        for seg in e.get("per_segment", []):
+            rows.append(
+                [
+                    _name(c),
+                    f"{seg['cycles'][0]}–{seg['cycles'][1]}",
+                    f"{seg['ref_imep']:g}",
+                    f"{seg['mean_ca50']:.3f}",
+                    f"{seg['ca50_variance']:.3f}",
+                    _fmt(seg["share_ca50_ge_13"], True),
+                    _fmt(seg["share_ca50_le_2"], True),
+                    f"{seg['rmse_ca50']:.4f}",
+                    f"{seg['mean_imep']:.4f}",
+                    f"{seg['rmse_imep']:.4f}",
+                ]
+            )
+    return Table(header, rows)
+
+
 def _timing_table(summary: dict[str, Any]) -> Table:
     header = [
         "controller",
@@ -260,9 +293,13 @@ def _load_or_summarize(study_dir: Path, n_boot: int) -> dict[str, Any]:
     if path.exists():
         s = json.loads(path.read_text())
         tables = load_runs(study_dir)
-        fresh = s.get("study", {}).get("settings_digest") == manifest["settings_digest"] and {
-            c: e["runs"] for c, e in s.get("controllers", {}).items()
-        } == {c: len(set(t.column("run").to_pylist())) for c, t in tables.items()}
+        study = s.get("study", {})
+        fresh = (
+            study.get("summary_version") == SUMMARY_VERSION
+            and study.get("settings_digest") == manifest["settings_digest"]
+            and {c: e["runs"] for c, e in s.get("controllers", {}).items()}
+            == {c: len(set(t.column("run").to_pylist())) for c, t in tables.items()}
+        )
         if fresh and s["study"]["bootstrap"]["resamples"] == n_boot:
             return s  # type: ignore[no-any-return]
     return summarize(study_dir, n_boot=n_boot, write=True)
@@ -357,6 +394,9 @@ def build_report(
             paired,
         ]
     blocks += [
+        Heading("Per IMEP step"),
+        Para("The same metrics per reference segment (point estimates, no CIs)."),
+        _segment_table(summary),
         Heading("Solve times"),
         Para(
             f"Wall time of one `controller.solve` call on this machine; the paper reports "

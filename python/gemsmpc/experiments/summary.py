@@ -27,6 +27,8 @@ from gemsmpc.experiments.metrics import (
 from gemsmpc.experiments.storage import SUMMARY, atomic_write_json, load_runs, read_manifest
 
 REFERENCE_CONTROLLER = "gem"
+#: Version of the summary's layout: a report recomputes an older summary.
+SUMMARY_VERSION = 2
 
 
 def _grid(table: pa.Table, column: str, runs: list[int], cycles: int) -> np.ndarray:
@@ -119,6 +121,7 @@ def summarize(
                 a["misfire"],
             )
         )
+        entry["per_segment"] = per_segment(a["traj"])
         out[c] = entry
 
     ref = arrays.get(reference)
@@ -146,6 +149,7 @@ def summarize(
     expected = int(s["runs"])
     summary = {
         "study": {
+            "summary_version": SUMMARY_VERSION,
             "settings": s,
             "settings_digest": manifest["settings_digest"],
             "plant_version": manifest.get("plant_version"),
@@ -165,6 +169,30 @@ def summarize(
     if write:
         atomic_write_json(study_dir / SUMMARY, _jsonable(summary), sort_keys=False)
     return summary
+
+
+def per_segment(traj: Trajectories) -> list[dict[str, Any]]:
+    """Point metrics per reference segment (maximal runs of cycles with one reference)."""
+    ref = np.stack([traj.ref_ca50, traj.ref_imep], axis=1)
+    change = np.flatnonzero(np.any(np.diff(ref, axis=0) != 0, axis=1)) + 1
+    bounds = [0, *change.tolist(), ref.shape[0]]
+    out = []
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        t = Trajectories(
+            traj.ca50[:, lo:hi], traj.imep[:, lo:hi], traj.ref_ca50[lo:hi], traj.ref_imep[lo:hi]
+        )
+        point, _, _ = run_metrics(t)
+        out.append(
+            {
+                "cycles": [lo, hi - 1],
+                "ref_ca50": float(traj.ref_ca50[lo]),
+                "ref_imep": float(traj.ref_imep[lo]),
+                "mean_ca50": float(np.mean(t.ca50)),
+                "mean_imep": float(np.mean(t.imep)),
+                **point,
+            }
+        )
+    return out
 
 
 def _subset(a: dict[str, Any], runs: list[int]) -> Trajectories:
