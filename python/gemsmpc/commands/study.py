@@ -81,7 +81,8 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="JSON",
-        help="JSON file {controller: {option: value}} passed to the controllers",
+        help="JSON file {controller or \"*\": {ControllerConfig field: value}}: changes to the "
+        "controllers' defaults (\"*\" applies to all)",
     )
     p.add_argument(
         "--workers",

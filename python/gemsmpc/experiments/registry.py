@@ -83,19 +83,27 @@ def build_controller(
         raise ValueError(f"controller {name!r} needs a models directory (--models)")
     import gemsmpc.controllers as mod
 
-    cls = getattr(mod, CONTROLLER_CLASSES[name])
-    return _construct(mod, cls, Path(models_dir), config.get(name, {}))
+    options = {**config.get("*", {}), **config.get(name, {})}
+    return _construct(mod, name, Path(models_dir), options)
 
 
-def _construct(mod: Any, cls: Any, models_dir: Path, options: dict[str, Any]) -> Controller:
-    """Construct one of `gemsmpc.controllers`' classes from the models directory."""
+def _construct(mod: Any, name: str, models_dir: Path, options: dict[str, Any]) -> Controller:
+    """Construct controller `name` of `gemsmpc.controllers` from the models directory.
+
+    `options` are ControllerConfig fields (changes to the paper defaults).
+    """
     from gemsmpc.models import load_models
 
     models = load_models(models_dir)
-    config_cls = getattr(mod, "ControllerConfig", None)
-    if config_cls is not None:
-        return cls(models, config_cls(**options))  # type: ignore[no-any-return]
-    return cls(models, **options)  # type: ignore[no-any-return]
+    config = None
+    if options:
+        base = mod.ControllerConfig()
+        config = (
+            base.with_(**options) if hasattr(base, "with_") else mod.ControllerConfig(**options)
+        )
+    if hasattr(mod, "make_controller"):
+        return mod.make_controller(name, models, config)  # type: ignore[no-any-return]
+    return getattr(mod, CONTROLLER_CLASSES[name])(models, config)  # type: ignore[no-any-return]
 
 
 #: Files of a models directory that do not decide any number (figures, logs).
