@@ -48,7 +48,14 @@ class JobSettings:
 FULL = JobSettings()
 #: `--quick`: a small end-to-end run (minutes): small data, 3 runs of 24 cycles (4 IMEP steps
 #: of 6 cycles each).
-QUICK = JobSettings(data_cycles=6_000, runs=3, cycles=24, segment=6, bootstrap=500)
+QUICK = JobSettings(
+    data_cycles=6_000,
+    train_options=("--epochs-fhat", "5", "--epochs-wae", "5", "--eval-samples", "1000"),
+    runs=3,
+    cycles=24,
+    segment=6,
+    bootstrap=500,
+)
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -229,7 +236,7 @@ def _stage_study(
         return None
     ok, why = controllers_available()
     if not ok:
-        _say(f"[study] skipped: the controllers are not part of this build ({why})")
+        _say(f"[study] skipped: {why}")
         return None
     from gemsmpc.experiments.runner import run_study
     from gemsmpc.experiments.summary import summarize
