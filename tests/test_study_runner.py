@@ -212,7 +212,10 @@ def test_non_study_directory_and_foreign_run_files_are_refused(tmp_path: Path) -
     with pytest.raises(ValueError, match="not empty"):
         run_study(_settings(runs=1, cycles=6), tmp_path / "other", progress=False)
     study = tmp_path / "s"
+    study.mkdir()
+    (study / ".manifest.json.4242.tmp").write_text("{")  # killed while writing the manifest
     run_study(_settings(runs=2, cycles=6), study, progress=False)
+    assert not (study / ".manifest.json.4242.tmp").exists()
     # a corrupt file in place of a finished run: named in the error, not silently replaced
     run_path(study, "oracle", 1).write_bytes(b"not parquet")
     with pytest.raises(ValueError, match="run_0001.parquet is not a readable run file"):

@@ -148,6 +148,9 @@ def open_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
         for tmp in (study_dir / "runs").rglob(f"*{_TMP_SUFFIX}"):
             tmp.unlink(missing_ok=True)
         return True
+    # A kill while the manifest was being written leaves only its temporary file.
+    for tmp in study_dir.glob(f".{MANIFEST}.*{_TMP_SUFFIX}"):
+        tmp.unlink(missing_ok=True)
     if any(p.name != ".gitkeep" for p in study_dir.iterdir()):
         raise ValueError(
             f"{study_dir} is not empty and holds no study manifest; choose another --out"
