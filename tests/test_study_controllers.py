@@ -9,7 +9,6 @@ from pathlib import Path
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-
 from gemsmpc.experiments import StudySettings, run_study
 from gemsmpc.experiments.closed_loop import TIMING_COLUMNS
 from gemsmpc.experiments.registry import controllers_available
