@@ -62,8 +62,14 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_four_controllers_same_runs_on_one_or_two_workers(tiny_models: Path, tmp_path: Path):
+    # tiny models hold only mid-range loads in steady state: references 2.8 and 3.2 bar
     st = StudySettings(
-        controllers=("nmpc", "gaussian", "pc", "gem"), runs=2, cycles=8, segment=2, seed=1
+        controllers=("nmpc", "gaussian", "pc", "gem"),
+        runs=2,
+        cycles=8,
+        segment=4,
+        imep_refs=(2.8, 3.2),
+        seed=1,
     )
     a = run_study(st, tmp_path / "one", models_dir=tiny_models, workers=1, progress=False)
     b = run_study(st, tmp_path / "two", models_dir=tiny_models, workers=2, progress=False)
@@ -73,4 +79,4 @@ def test_four_controllers_same_runs_on_one_or_two_workers(tiny_models: Path, tmp
         da = pq.read_table(f).to_pandas().drop(columns=list(TIMING_COLUMNS))
         db = pq.read_table(g).to_pandas().drop(columns=list(TIMING_COLUMNS))
         pd.testing.assert_frame_equal(da, db, check_exact=True)
-        assert (da.iterations >= 0).all()
+        assert (da.iterations >= 0).all(), da.status.tolist()  # no solve raised

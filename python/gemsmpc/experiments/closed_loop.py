@@ -106,7 +106,7 @@ def simulate_run(
             success = bool(_field(sol, "success", default=True))
             fallback = bool(_field(sol, "failed", "fallback", default=False))
             iters = int(_field(sol, "iterations", "iter_count", default=-1))
-            solver_t = float(_field(sol, "wall_time_s", default=math.nan))
+            solver_t = float(_field(sol, "wall_time_s", "wall_time", default=math.nan))
             slack = np.asarray(_field(sol, "slack", "slacks", default=np.zeros(0)), dtype=float)
             slack_max = float(np.max(np.abs(slack))) if slack.size else 0.0
             slack_flag = _field(sol, "slack_active", default=None)
