@@ -250,7 +250,7 @@ def _timing_table(summary: dict[str, Any]) -> Table:
         "p95 [ms]",
         "max [ms]",
         f"≤ {1e3 * CYCLE_TIME_S:.0f} ms",
-        "vs paper's 1.25 s",
+        "paper's GEM-SMPC 1.25 s / mean",
         "iterations mean / median",
         "failures",
         "fallbacks",

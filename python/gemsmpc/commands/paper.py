@@ -34,7 +34,9 @@ class JobSettings:
     data_cycles: int = 50_000
     data_seed: int = 0
     train_options: tuple[str, ...] = ()
-    controllers: str = PAPER_CONTROLLERS
+    # The paper's four, then the labelled ORACLE baseline (knows the engine's f; cheap): the
+    # noise floor of the virtual engine, for context.
+    controllers: str = PAPER_CONTROLLERS + ",oracle"
     runs: int = 50
     cycles: int = 120
     segment: int = 30
@@ -46,15 +48,15 @@ class JobSettings:
 
 
 FULL = JobSettings()
-#: `--quick`: a small end-to-end run (minutes): small data, 3 runs of 24 cycles (4 IMEP steps
-#: of 6 cycles each).
+#: `--quick`: a small end-to-end run (about a minute): small data, short training, 2 runs of
+#: 16 cycles (4 IMEP steps of 4 cycles each).
 QUICK = JobSettings(
-    data_cycles=6_000,
-    train_options=("--epochs-fhat", "5", "--epochs-wae", "5", "--eval-samples", "1000"),
-    runs=3,
-    cycles=24,
-    segment=6,
-    bootstrap=500,
+    data_cycles=5_000,
+    train_options=("--epochs-fhat", "4", "--epochs-wae", "3", "--eval-samples", "300"),
+    runs=2,
+    cycles=16,
+    segment=4,
+    bootstrap=300,
 )
 
 
