@@ -9,24 +9,12 @@ from pathlib import Path
 from typing import Any
 
 from gemsmpc.campaign import DPMAX_LIMIT, MIN_CYCLES, SAFETY_CYCLES
+from gemsmpc.commands import int_at_least
 
 # Settings that change the data: an existing dataset with other values is not overwritten
 # without --force.
 _SETTING_KEYS = ("seed", "n_cycles", "engine_version", "schema_version")
 _FILTER_KEYS = ("safety_cycles", "dpmax_limit")
-
-
-def _int_at_least(minimum: int) -> Any:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    return parse
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -40,14 +28,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--cycles",
-        type=_int_at_least(MIN_CYCLES),
+        type=int_at_least(MIN_CYCLES),
         default=50_000,
         metavar="N",
         help=f"number of records (default 50000, at least {MIN_CYCLES})",
     )
     p.add_argument(
         "--seed",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=0,
         metavar="S",
         help="seed of all randomness (default 0)",

@@ -8,23 +8,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from gemsmpc.commands import int_at_least
 from gemsmpc.models.networks import ACTIVATIONS
 from gemsmpc.models.wae import LATENT_MMD
 
 EVALUATION_NAME = "evaluation.json"
-
-
-def _int_at_least(minimum: int) -> Any:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-
-    return parse
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -41,11 +29,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True, metavar="DIR", help="dataset directory")
     p.add_argument("--out", type=Path, default=Path("results/models"), metavar="DIR",
                    help="output directory (default results/models)")
-    p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S",
+    p.add_argument("--seed", type=int_at_least(0), default=0, metavar="S",
                    help="seed of training and evaluation (default 0)")
-    p.add_argument("--epochs-fhat", type=_int_at_least(1), default=None, metavar="N",
+    p.add_argument("--epochs-fhat", type=int_at_least(1), default=None, metavar="N",
                    help="f̂ training epochs (default 120)")
-    p.add_argument("--epochs-wae", type=_int_at_least(1), default=None, metavar="N",
+    p.add_argument("--epochs-wae", type=int_at_least(1), default=None, metavar="N",
                    help="WAE training epochs (default 15, the paper's)")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],
                    default="tanh", help="WAE decoder hidden activation (default tanh)")
@@ -54,7 +42,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,
                    help="latent MMD on w alone (marginal, default: method-notes) or on the "
                         "pairs (w, x) (joint)")
-    p.add_argument("--eval-samples", type=_int_at_least(100), default=10_000, metavar="N",
+    p.add_argument("--eval-samples", type=int_at_least(100), default=10_000, metavar="N",
                    help="samples per conditional state in the evaluation (default 10000)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
