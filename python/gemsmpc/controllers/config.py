@@ -207,6 +207,9 @@ class ControllerConfig:
     `u_nominal`: the physical input the trim rule stays closest to (see `trim.py`).
     `repair_guess` (sample OCPs): propagate every initial guess (cold or shifted) through the
     PCE once so that it satisfies the moment equalities (see `sample.py`).
+    `cold_gains` (sample OCPs): the feedback gains K̃ of a cold guess, "template" (those of
+    one solve at the mean operating point, made at construction) or "zero"; "auto" (default)
+    is each controller's measured best: "template" for GEM-SMPC, "zero" for PC-SMPC.
     """
 
     horizon: int = 4
@@ -228,6 +231,7 @@ class ControllerConfig:
     warm_dual: bool = True
     retry_cold: bool = True
     repair_guess: bool = True
+    cold_gains: Literal["auto", "template", "zero"] = "auto"
     u_nominal: Any = (195.0, 0.735, 0.10)
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
 
@@ -266,6 +270,10 @@ class ControllerConfig:
         if self.warm_start not in ("auto", "shift", "reuse", "none"):
             raise ValueError(
                 f"warm_start: 'auto', 'shift', 'reuse' or 'none', got {self.warm_start!r}"
+            )
+        if self.cold_gains not in ("auto", "template", "zero"):
+            raise ValueError(
+                f"cold_gains: 'auto', 'template' or 'zero', got {self.cold_gains!r}"
             )
         if not isinstance(self.pce_seed, int | np.integer) or self.pce_seed < 0:
             raise ValueError(f"pce_seed: must be a non-negative integer, got {self.pce_seed!r}")

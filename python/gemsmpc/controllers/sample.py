@@ -3,9 +3,14 @@
 Decision variables per step i ≥ 1: mean x̲_i, Cholesky factor L_i (row-major lower triangle),
 feedback K̃_i, feed-forward ũ_i; step 0: ũ_0 with the hard input box; global slacks s.
 
-Cold guess: ũ_i = u_trim, x̲_i the f̂ rollout under u_trim, K̃_i = 0 and L_i the Cholesky
-factor of the one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP,
-plus a small DPmax variance), a scale the moment constraints will not be far from.
+Cold guess: ũ_i = u_trim, x̲_i the f̂ rollout under u_trim, L_i the Cholesky factor of the
+one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP, plus a small
+DPmax variance), a scale the moment constraints will not be far from, and K̃_i the gain
+template: the gains of one cold solve (from K̃ = 0) at the trim of (7 °CA, mean training
+IMEP), made at construction (`cold_gains="template"`, GEM-SMPC's default; "zero", PC-SMPC's
+default, keeps K̃_i = 0). The gains are
+in normalised units and nearly state-independent, and they are what a cold GEM solve spends
+most of its iterations on (docs/controllers.md).
 """
 
 from __future__ import annotations
@@ -14,8 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers.base import Controller, Plan
+from gemsmpc.controllers.base import DEFAULT_CA50_REF, Controller, Plan, Solution
+from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.trim import Trim
+from gemsmpc.solver import RustNlpSolver
 
 _TRI = [(0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)]
 
@@ -34,6 +41,38 @@ def mat_to_tri(m: np.ndarray) -> np.ndarray:
 
 class _SampleController(Controller):
     kind = "gem"
+    default_cold_gains = "zero"
+
+    def __init__(self, models: Any, config: ControllerConfig | None = None) -> None:
+        super().__init__(models, config)
+        self.gain_template: dict[str, np.ndarray] | None = None
+        self.template_solution: Solution | None = None
+        cg = self.config.cold_gains
+        self.cold_gains: str = self.default_cold_gains if cg == "auto" else cg
+        if self.cold_gains == "template":
+            self._make_gain_template()
+
+    def _make_gain_template(self) -> None:
+        """Solve once from K̃ = 0 at the trim of (7 °CA, mean training IMEP) and keep the
+        gains K̃_i (normalised) for later cold guesses; always on the Rust backend, so both
+        backends start cold from the same guess. A failed solve leaves K̃ = 0."""
+        imep = float(self.norm.x_mean[1])
+        solver = self.solver
+        if self.config.backend != "rust":
+            ip = self.config.ipopt
+            self.solver = RustNlpSolver(self._nlp, ip.cold(), ip.warm())
+        try:
+            x_ref, _ = self.trim_physical(DEFAULT_CA50_REF, imep)
+            sol = self.solve(x_ref, (DEFAULT_CA50_REF, imep), warm=False)
+            good = self._last_good
+            if sol.success and sol.fallback is None and good is not None:
+                self.gain_template = {
+                    f"K_{i}": good.v[self.vsl[f"K_{i}"]].copy() for i in range(1, self.horizon)
+                }
+            self.template_solution = sol
+        finally:
+            self.solver = solver
+            self.reset()
 
     def _sample_sets(self) -> Any:
         from gemsmpc.pce import PceSettings, build_sample_sets
@@ -107,6 +146,8 @@ class _SampleController(Controller):
             v[self.vsl[f"xbar_{i}"]] = x[i]
             v[self.vsl[f"L_{i}"]] = lg
             v[self.vsl[f"u_{i}"]] = trim.u_trim
+        for name, k in (self.gain_template or {}).items():
+            v[self.vsl[name]] = k
         return self._repair(v) if self.config.repair_guess else v
 
     def _repair(self, v: np.ndarray) -> np.ndarray:
@@ -173,3 +214,4 @@ class GEMSMPC(_SampleController):
     name = "gem"
     kind = "gem"
     default_warm_start = "reuse"
+    default_cold_gains = "template"
