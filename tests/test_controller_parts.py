@@ -48,6 +48,7 @@ def test_config_defaults_are_the_papers():
         ({"covariance_mode": "diag"}, "covariance_mode"),
         ({"backend": "torch"}, "backend"),
         ({"warm_start": "maybe"}, "warm_start"),
+        ({"cold_gains": "lqr"}, "cold_gains"),
         ({"state_box": [[2, 1], [2, 4.5], [0, 5]]}, "state_box"),
         ({"nonsense": 1}, "nonsense"),
     ],

@@ -202,6 +202,36 @@ def test_failure_falls_back_and_is_recorded(models):
     np.testing.assert_allclose(sol3.u0, np.clip(ok.u_plan[2], U_LO, U_HI))
 
 
+def test_gem_cold_guess_starts_from_the_gain_template(models, rust):
+    gem, pc = rust["gem"], rust["pc"]
+    assert gem.cold_gains == "template" and pc.cold_gains == "zero"
+    assert gem.template_solution is not None and gem.template_solution.success
+    assert pc.gain_template is None and pc.template_solution is None
+    x, ref = CASES[1]
+    x_n = gem.norm.x_to_n(x)
+    trim = gem.trim(7.0, ref)
+    gem._nlp.set_parameters(**gem._params(x_n, trim))
+    guess = gem._cold_guess(x_n, trim)
+    names = [f"K_{i}" for i in range(1, gem.horizon)]
+    assert sorted(gem.gain_template) == names
+    for k in names:
+        np.testing.assert_array_equal(guess[gem.vsl[k]], gem.gain_template[k])
+        assert np.any(gem.gain_template[k] != 0.0)
+    plain = make_controller("gem", models, ROOMY.with_(cold_gains="zero"))
+    assert plain.gain_template is None
+    plain._nlp.set_parameters(**plain._params(x_n, trim))
+    guess0 = plain._cold_guess(x_n, trim)
+    for k in names:
+        np.testing.assert_array_equal(guess0[plain.vsl[k]], 0.0)
+    # the template is what a cold solve of the same OCP from zero gains finds at that point
+    imep = float(gem.norm.x_mean[1])
+    x_t, _ = plain.trim_physical(7.0, imep)
+    sol = plain.solve(x_t, (7.0, imep), warm=False)
+    assert sol.success
+    for k in names:
+        np.testing.assert_allclose(plain._last_good.v[plain.vsl[k]], gem.gain_template[k])
+
+
 def test_bad_arguments(models, rust):
     with pytest.raises(ValueError, match="controller"):
         make_controller("lqr", models)

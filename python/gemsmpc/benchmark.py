@@ -19,6 +19,8 @@ Reported per (controller, backend, cold|warm): median / p95 / max wall time of
 `Controller.solve`, median IPOPT iterations, median time in the NLP callbacks and outside them
 (IPOPT + CasADi), failures. `ocp_eval_us` is the median wall time of one full evaluation
 (`eval_all`: f, g, ∇f, Jacobian, Hessian) of the Rust NLP at the paper's sizes.
+`construct_s` is each controller's construction time, which for GEM-SMPC includes the
+one-off template solve behind its cold guesses (`gain_template`: its time and iterations).
 """
 
 from __future__ import annotations
@@ -197,7 +199,16 @@ def run_benchmark(
     for name in controllers:
         out["solve"][name] = {}
         say(f"{name}: rust warm chain over the recorded trajectory ...")
+        t_build = time.perf_counter()
         rust = make_controller(name, models, cfg.with_(backend="rust"))
+        out.setdefault("construct_s", {})[name] = time.perf_counter() - t_build
+        tmpl = getattr(rust, "template_solution", None)
+        if tmpl is not None:
+            out.setdefault("gain_template", {})[name] = {
+                "wall_s": tmpl.wall_time,
+                "iterations": tmpl.iterations,
+                "success": tmpl.success,
+            }
         snaps, warm_rust = warm_chain(rust, states, refs_all, idx)
         for backend in backends:
             say(f"{name}: timing {backend} ...")
@@ -253,6 +264,11 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(f"speedup casadi/rust (warm median) {name}: {x:.1f}x")
     for name, x in result["ocp_eval_us"].items():
         lines.append(f"one eval_all {name}: {x:.1f} us")
+    for name, t in result.get("gain_template", {}).items():
+        lines.append(
+            f"gain template {name} (once, at construction): {1e3 * t['wall_s']:.1f} ms, "
+            f"{t['iterations']} iterations"
+        )
     for name, per in result.get("warm_variants", {}).items():
         for label, st in per.items():
             lines.append(

@@ -1,0 +1,80 @@
+"""Cold solves of PC- and GEM-SMPC with and without the gain template, on the same states.
+
+    .venv/bin/python benches/bench_cold_guess.py --models DIR [--states 50] [--seed 0]
+        [--controllers gem,pc] [--compare DIR ...]
+
+Records one GEM-SMPC closed loop (the states of `gemsmpc bench`), then solves cold at
+`--states` of them for each controller with `cold_gains="zero"` and `"template"`, and
+prints JSON: construction time (the template solve included), median / p95 / max wall
+time, median / p90 / max IPOPT iterations, failures and the median objective. The models of
+`--models` record the loop; `--compare DIR ...` adds the same cold and warm measurements for
+other model directories (e.g. other decoder activations) on the same states.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gemsmpc import benchmark as B
+from gemsmpc.controllers import ControllerConfig, make_controller
+from gemsmpc.engine import VirtualEngine
+from gemsmpc.models import load_models
+
+
+def _summary(sols: list[Any]) -> dict[str, Any]:
+    t = np.array([s.wall_time for s in sols])
+    it = np.array([s.iterations for s in sols])
+    return {
+        "median_ms": float(1e3 * np.median(t)),
+        "p95_ms": float(1e3 * np.percentile(t, 95)),
+        "max_ms": float(1e3 * t.max()),
+        "iterations_median": float(np.median(it)),
+        "iterations_p90": float(np.percentile(it, 90)),
+        "iterations_max": int(it.max()),
+        "failures": int(sum(not s.success for s in sols)),
+        "objective_median": float(np.median([s.objective for s in sols])),
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--models", type=Path, required=True)
+    p.add_argument("--states", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--controllers", default="gem,pc")
+    p.add_argument("--compare", type=Path, nargs="*", default=[])
+    args = p.parse_args()
+    models = load_models(args.models)
+    refs = B.protocol_references(120)
+    gem = make_controller("gem", models, ControllerConfig())
+    states, _ = B.closed_loop(gem, VirtualEngine(), refs, seed=args.seed)
+    states = states[:-1]
+    idx = np.unique(np.linspace(1, len(states) - 1, args.states).round().astype(int))
+    out: dict[str, Any] = {"n_states": int(idx.size), "cold_gains": {}, "compare": {}}
+    for name in args.controllers.split(","):
+        for gains in ("zero", "template"):
+            t0 = time.perf_counter()
+            c = make_controller(name, models, ControllerConfig(cold_gains=gains))
+            row = {"construct_ms": 1e3 * (time.perf_counter() - t0)}
+            row.update(_summary(B.time_cold(c, states, refs, idx)))
+            out["cold_gains"][f"{name}.{gains}"] = row
+            print(name, gains, json.dumps(row), flush=True)
+    for d in args.compare:
+        m = load_models(d)
+        c = make_controller("gem", m, ControllerConfig())
+        act = m.ocp_networks().decoder_spec.activations
+        row = {"decoder": list(act), "cold": _summary(B.time_cold(c, states, refs, idx))}
+        _, warm = B.warm_chain(c, states, refs, idx)
+        row["warm"] = _summary(warm)
+        out["compare"][str(d)] = row
+        print(d, json.dumps(row), flush=True)
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
