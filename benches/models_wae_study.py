@@ -26,12 +26,20 @@ from gemsmpc.models.training import residuals
 from gemsmpc.models.wae import train_wae
 
 POINTS = ((7.0, 3.0), (2.0, 2.2), (4.0, 2.6), (10.0, 3.4), (12.0, 3.9), (4.0, 3.4))
+PAPER = dict(latent_mmd="marginal", encoder_conditioning=False)  # method-notes, literally
+JOINT = dict(latent_mmd="joint", encoder_conditioning=True)  # the `joint` option
+# Explicit settings, independent of WaeConfig's defaults.
 VARIANTS = {
-    "paper (marginal MMD, Q(W|Y))": dict(latent_mmd="marginal", encoder_conditioning=False),
-    "marginal MMD, Q(W|Y,X)": dict(latent_mmd="marginal"),
-    "joint MMD, Q(W|Y,X) [default]": dict(),
-    "joint, softplus decoder": dict(decoder_activation="softplus"),
-    "joint, silu decoder": dict(decoder_activation="silu"),
+    "paper (marginal MMD, Q(W|Y)), tanh": dict(PAPER, decoder_activation="tanh"),
+    "paper, softplus": dict(PAPER, decoder_activation="softplus"),
+    "paper, silu": dict(PAPER, decoder_activation="silu"),
+    "paper, relu": dict(PAPER, decoder_activation="relu"),
+    "marginal MMD, Q(W|Y,X), silu": dict(
+        latent_mmd="marginal", encoder_conditioning=True, decoder_activation="silu"
+    ),
+    "joint MMD, Q(W|Y,X), tanh": dict(JOINT, decoder_activation="tanh"),
+    "joint, softplus": dict(JOINT, decoder_activation="softplus"),
+    "joint, silu": dict(JOINT, decoder_activation="silu"),
 }
 
 
@@ -64,6 +72,8 @@ def main() -> None:
     ap.add_argument("--data", required=True)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--hessian-only", action="store_true")
+    ap.add_argument("--variants", nargs="+", default=None, metavar="PREFIX",
+                    help="only the variants whose label starts with one of these")
     args = ap.parse_args()
     hessian_cost()
     if args.hessian_only:
@@ -82,6 +92,8 @@ def main() -> None:
         print(f"  {p}: {t['std'][0]:.3f} / {t['std'][1]:.4f}, {t['skewness'][0]:+.2f}, "
               f"{t['corr']:+.2f}")
     for label, kw in VARIANTS.items():
+        if args.variants and not any(label.startswith(v) for v in args.variants):
+            continue
         for seed in args.seeds:
             cfg = replace(WaeConfig(), **kw)
             t0 = time.perf_counter()

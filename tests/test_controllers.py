@@ -83,11 +83,11 @@ def _constraint_values(c, v):
 
 @pytest.mark.parametrize("name", ["gaussian", "pc", "gem"])
 def test_backoffs_are_the_cantelli_formula(models, name):
-    cfg = ControllerConfig(eps_x=0.3, eps_u=0.3)  # κ ≈ 1.53: backoffs clearly visible
+    # κ ≈ 1.53: backoffs clearly visible. GEM's cold solves at this κ can be long (from
+    # CASES[3] the test models' SiLU decoder exceeds the default cap of 300 iterations);
+    # the backoff identity needs a converged solution, hence the roomy cap.
+    cfg = ControllerConfig(eps_x=0.3, eps_u=0.3, ipopt=IpoptConfig(max_iter=3000))
     c = make_controller(name, models, cfg)
-    # With κ ≈ 1.53 and the literal-paper WAE (marginal latent MMD), GEM's cold solve hits
-    # the iteration cap from CASES[0], [1] and [2] (measured; see the issue notes). The
-    # backoff identity needs a converged solution, so it is checked from CASES[3].
     x, ref = CASES[3]
     sol = c.solve(x, ref)
     assert sol.success, (name, sol.status)

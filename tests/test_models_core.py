@@ -161,7 +161,7 @@ def test_training_outputs(models):
     assert m.uncertainty.encoder.sizes == [2, 30, 30, 30, 4]  # Q(W|Y): mean, log-var
     assert m.uncertainty.decoder.sizes == [4, 30, 30, 30, 2]
     assert m.uncertainty.encoder.activations == ("relu",) * 3 + ("identity",)
-    assert m.uncertainty.decoder.activations == ("tanh",) * 3 + ("identity",)
+    assert m.uncertainty.decoder.activations == ("silu",) * 3 + ("identity",)
     hist = m.info["training"]
     assert len(hist["prediction_history"]["epoch_loss"]) == 2
     assert len(hist["wae_history"]["epoch_mse"]) == 1

@@ -61,7 +61,7 @@ def test_round_trip(saved):
     assert doc["format"] == "gemsmpc-models" and doc["format_version"] == FORMAT_VERSION
     assert doc["seed"] == 2
     assert doc["data"]["sha256"] == ds.metadata["file_sha256"]
-    assert doc["networks"]["decoder"]["activations"] == ["tanh"] * 3 + ["identity"]
+    assert doc["networks"]["decoder"]["activations"] == ["silu"] * 3 + ["identity"]
     assert doc["wae"]["config"]["mmd_weight"] == 2.5
     assert all(a.dtype == np.float64 for a in _arrays(d).values())
     m2 = load_models(d)

@@ -36,7 +36,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--epochs-wae", type=int_at_least(1), default=None, metavar="N",
                    help="WAE training epochs (default 15, the paper's)")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],
-                   default="tanh", help="WAE decoder hidden activation (default tanh)")
+                   default="silu", help="WAE decoder hidden activation (default silu)")
     p.add_argument("--encoder-input", choices=("y", "yx"), default="y",
                    help="WAE encoder Q(W|Y) (y, default: method-notes) or Q(W|Y,X) (yx)")
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,

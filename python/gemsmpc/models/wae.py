@@ -13,7 +13,7 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   The paper writes Q(W | Y), but in its conditional setting (all laws conditioned on X) the
   encoder may need x to map the conditional law of y to one latent law; ``encoder_conditioning``
   switches between Q(W | Y) (default: method-notes, binding) and Q(W | Y, X).
-- Decoder g(w, x): ``[w (2), x_n (2)] → 3 × 30 (tanh by default) → y_r (2)``, deterministic.
+- Decoder g(w, x): ``[w (2), x_n (2)] → 3 × 30 (SiLU by default) → y_r (2)``, deterministic.
   Smooth activation because the OCP differentiates the decoder twice (ReLU has a zero Hessian
   almost everywhere); see docs/models.md for the activation study.
 - Loss per batch: MSE(y_r, g(w, x)) + λ · MMD²_u(encoded w, fresh N(0, I) draws), Gaussian
@@ -64,7 +64,7 @@ class WaeConfig:
     encoder_hidden: tuple[int, ...] = (30, 30, 30)
     decoder_hidden: tuple[int, ...] = (30, 30, 30)
     encoder_activation: str = "relu"
-    decoder_activation: str = "tanh"
+    decoder_activation: str = "silu"
     encoder_conditioning: bool = False
     mmd_bandwidth: float = 0.5
     mmd_weight: float = 2.5
