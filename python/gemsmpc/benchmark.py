@@ -150,13 +150,20 @@ def time_warm_from(
 
 
 def ocp_eval_us(controller: Controller, v: np.ndarray, lam: np.ndarray, reps: int = 200) -> float:
-    """Median wall time [µs] of one `eval_all` of the controller's Rust NLP at (v, λ)."""
+    """Median wall time [µs] of one `eval_all` of the controller's Rust NLP at (v, λ).
+
+    The NLP caches values and first derivatives per point, so every call gets its own point
+    (v with its first entry moved by ≤ 7e-9), as at a new IPOPT iterate."""
     nlp = controller.rust_nlp()
+    points = [v.copy() for _ in range(7)]
+    for k, w in enumerate(points):
+        w[0] += 1e-9 * (k + 1)
     nlp.eval_all(v, 1.0, lam)
     t = np.empty(reps)
     for k in range(reps):
+        w = points[k % 7]
         t0 = time.perf_counter()
-        nlp.eval_all(v, 1.0, lam)
+        nlp.eval_all(w, 1.0, lam)
         t[k] = time.perf_counter() - t0
     return float(np.median(t) * 1e6)
 
