@@ -5,8 +5,8 @@
 
 Records one GEM-SMPC closed loop (the states of `gemsmpc bench`), then solves cold at
 `--states` of them for each controller with `cold_gains="zero"` and `"template"`, and
-prints JSON: construction time (the template solve included), median / p95 / max wall
-time, median / p90 / max IPOPT iterations, failures and the median objective. The models of
+prints JSON: construction time (the template solve included), the statistics of `gemsmpc
+bench` (seconds) with the p90 of the IPOPT iterations and the median objective. The models of
 `--models` record the loop; `--compare DIR ...` adds the same cold and warm measurements for
 other model directories (e.g. other decoder activations) on the same states.
 """
@@ -27,16 +27,10 @@ from gemsmpc.models import load_models
 
 
 def _summary(sols: list[Any]) -> dict[str, Any]:
-    t = np.array([s.wall_time for s in sols])
-    it = np.array([s.iterations for s in sols])
+    """`gemsmpc bench`'s statistics plus the p90 of the iterations and the median optimum."""
     return {
-        "median_ms": float(1e3 * np.median(t)),
-        "p95_ms": float(1e3 * np.percentile(t, 95)),
-        "max_ms": float(1e3 * t.max()),
-        "iterations_median": float(np.median(it)),
-        "iterations_p90": float(np.percentile(it, 90)),
-        "iterations_max": int(it.max()),
-        "failures": int(sum(not s.success for s in sols)),
+        **B._stats(sols),
+        "iterations_p90": float(np.percentile([s.iterations for s in sols], 90)),
         "objective_median": float(np.median([s.objective for s in sols])),
     }
 

@@ -10,7 +10,7 @@ from typing import Any
 
 from gemsmpc.commands import int_at_least
 from gemsmpc.models.networks import ACTIVATIONS
-from gemsmpc.models.wae import LATENT_MMD
+from gemsmpc.models.wae import LATENT_MMD, WaeConfig
 
 EVALUATION_NAME = "evaluation.json"
 
@@ -36,7 +36,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--epochs-wae", type=int_at_least(1), default=None, metavar="N",
                    help="WAE training epochs (default 15, the paper's)")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],
-                   default="silu", help="WAE decoder hidden activation (default silu)")
+                   default=None,
+                   help=f"WAE decoder hidden activation (default {WaeConfig.decoder_activation})")
     p.add_argument("--encoder-input", choices=("y", "yx"), default="y",
                    help="WAE encoder Q(W|Y) (y, default: method-notes) or Q(W|Y,X) (yx)")
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,
@@ -73,7 +74,6 @@ def run(args: argparse.Namespace) -> int:
     from gemsmpc.models.io import _jsonable, save_models
     from gemsmpc.models.prediction import PredictionConfig
     from gemsmpc.models.training import TrainConfig, train_models
-    from gemsmpc.models.wae import WaeConfig
 
     t_start = time.perf_counter()
     progress = not args.no_progress
@@ -85,8 +85,9 @@ def run(args: argparse.Namespace) -> int:
     pcfg = PredictionConfig()
     if args.epochs_fhat is not None:
         pcfg = replace(pcfg, epochs=args.epochs_fhat)
-    wcfg = replace(WaeConfig(), decoder_activation=args.decoder_activation,
-                   encoder_conditioning=args.encoder_input == "yx")
+    wcfg = replace(WaeConfig(), encoder_conditioning=args.encoder_input == "yx")
+    if args.decoder_activation is not None:
+        wcfg = replace(wcfg, decoder_activation=args.decoder_activation)
     if args.epochs_wae is not None:
         wcfg = replace(wcfg, epochs=args.epochs_wae)
     if args.latent_mmd is not None:

@@ -8,9 +8,8 @@ one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP, 
 DPmax variance), a scale the moment constraints will not be far from, and K̃_i the gain
 template: the gains of one cold solve (from K̃ = 0) at the trim of (7 °CA, mean training
 IMEP), made at construction (`cold_gains="template"`, GEM-SMPC's default; "zero", PC-SMPC's
-default, keeps K̃_i = 0). The gains are
-in normalised units and nearly state-independent, and they are what a cold GEM solve spends
-most of its iterations on (docs/controllers.md).
+default, keeps K̃_i = 0). The gains are in normalised units and nearly state-independent, and
+they are what a cold GEM solve spends most of its iterations on (docs/controllers.md).
 """
 
 from __future__ import annotations
@@ -19,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers.base import DEFAULT_CA50_REF, Controller, Plan, Solution
+from gemsmpc.controllers.base import DEFAULT_CA50_REF, Controller, Plan
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.trim import Trim
-from gemsmpc.solver import RustNlpSolver
+from gemsmpc.solver import RustNlpSolver, SolveResult
 
 _TRI = [(0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)]
 
@@ -46,7 +45,7 @@ class _SampleController(Controller):
     def __init__(self, models: Any, config: ControllerConfig | None = None) -> None:
         super().__init__(models, config)
         self.gain_template: dict[str, np.ndarray] | None = None
-        self.template_solution: Solution | None = None
+        self.template_solution: SolveResult | None = None
         cg = self.config.cold_gains
         self.cold_gains: str = self.default_cold_gains if cg == "auto" else cg
         if self.cold_gains == "template":
@@ -54,25 +53,21 @@ class _SampleController(Controller):
 
     def _make_gain_template(self) -> None:
         """Solve once from K̃ = 0 at the trim of (7 °CA, mean training IMEP) and keep the
-        gains K̃_i (normalised) for later cold guesses; always on the Rust backend, so both
+        gains K̃_i (normalised) for later cold guesses; always on the Rust NLP, so both
         backends start cold from the same guess. A failed solve leaves K̃ = 0."""
-        imep = float(self.norm.x_mean[1])
         solver = self.solver
         if self.config.backend != "rust":
             ip = self.config.ipopt
-            self.solver = RustNlpSolver(self._nlp, ip.cold(), ip.warm())
-        try:
-            x_ref, _ = self.trim_physical(DEFAULT_CA50_REF, imep)
-            sol = self.solve(x_ref, (DEFAULT_CA50_REF, imep), warm=False)
-            good = self._last_good
-            if sol.success and sol.fallback is None and good is not None:
-                self.gain_template = {
-                    f"K_{i}": good.v[self.vsl[f"K_{i}"]].copy() for i in range(1, self.horizon)
-                }
-            self.template_solution = sol
-        finally:
-            self.solver = solver
-            self.reset()
+            solver = RustNlpSolver(self._nlp, ip.cold(), ip.warm())
+        trim = self.trim(DEFAULT_CA50_REF, float(self.norm.x_mean[1]))
+        params = self._params(trim.x_ref, trim)
+        self._nlp.set_parameters(**params)
+        res = solver.solve(self._cold_guess(trim.x_ref, trim), params=params, warm=False)
+        if res.success:
+            self.gain_template = {
+                f"K_{i}": res.x[self.vsl[f"K_{i}"]].copy() for i in range(1, self.horizon)
+            }
+        self.template_solution = res
 
     def _sample_sets(self) -> Any:
         from gemsmpc.pce import PceSettings, build_sample_sets
