@@ -17,7 +17,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-import gemsmpc.solver as S  # noqa: E402
+import gemsmpc.nlp.ipopt as S  # noqa: E402
 from toynlp import ToyNlp  # noqa: E402
 
 

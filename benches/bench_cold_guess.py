@@ -20,10 +20,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from gemsmpc import benchmark as B
 from gemsmpc.controllers import ControllerConfig, make_controller
-from gemsmpc.engine import VirtualEngine
+from gemsmpc.experiments import benchmark as B
 from gemsmpc.models import load_models
+from gemsmpc.plant.engine import VirtualEngine
 
 
 def _summary(sols: list[Any]) -> dict[str, Any]:

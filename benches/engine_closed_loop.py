@@ -15,7 +15,7 @@ import sys
 import time
 
 import numpy as np
-from gemsmpc.engine import F64, VirtualEngine
+from gemsmpc.plant.engine import F64, VirtualEngine
 from scipy.optimize import least_squares
 
 ENG = VirtualEngine()

@@ -17,13 +17,13 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from gemsmpc.dataset import load_dataset
-from gemsmpc.engine import VirtualEngine
 from gemsmpc.models import TrainConfig, WaeConfig, WaeModel, train_models, usable_mask
 from gemsmpc.models.evaluation import moments
 from gemsmpc.models.networks import MlpSpec, build_mlp, deterministic_torch
 from gemsmpc.models.training import residuals
 from gemsmpc.models.wae import train_wae
+from gemsmpc.plant.dataset import load_dataset
+from gemsmpc.plant.engine import VirtualEngine
 
 POINTS = ((7.0, 3.0), (2.0, 2.2), (4.0, 2.6), (10.0, 3.4), (12.0, 3.9), (4.0, 3.4))
 PAPER = dict(latent_mmd="marginal", encoder_conditioning=False)  # method-notes, literally

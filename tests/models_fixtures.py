@@ -21,19 +21,19 @@ def fast_config(seed: int = 0, **wae: object) -> TrainConfig:
 
 @lru_cache(maxsize=1)
 def _campaign():
-    from gemsmpc.campaign import run_campaign
+    from gemsmpc.plant.campaign import run_campaign
 
     return run_campaign(N_CYCLES, seed=11, progress=False)
 
 
 def write_tiny_dataset(directory: Path) -> Path:
-    from gemsmpc.dataset import write_dataset
+    from gemsmpc.plant.dataset import write_dataset
 
     write_dataset(_campaign(), directory)
     return directory
 
 
 def tiny_dataset(directory: Path):
-    from gemsmpc.dataset import load_dataset
+    from gemsmpc.plant.dataset import load_dataset
 
     return load_dataset(write_tiny_dataset(directory))

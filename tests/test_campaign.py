@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from gemsmpc.campaign import (
+from gemsmpc.plant.campaign import (
     DPMAX_LIMIT,
     HOLD_MAX,
     HOLD_MIN,
@@ -13,7 +13,7 @@ from gemsmpc.campaign import (
     run_campaign,
     split_sizes,
 )
-from gemsmpc.engine import VirtualEngine
+from gemsmpc.plant.engine import VirtualEngine
 
 N = 3000
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from gemsmpc.cli import main
-from gemsmpc.dataset import load_dataset
+from gemsmpc.plant.dataset import load_dataset
 from matplotlib.image import imread
 
 PNGS = ("data_timeseries.png", "data_histograms.png", "data_residuals.png")

@@ -168,7 +168,7 @@ def test_gaussian_covariance_matches_monte_carlo_on_a_linear_model():
 
 @pytest.mark.parametrize("act", ["tanh", "softplus", "silu", "identity"])
 def test_mlp_jacobian_matches_central_differences(act):
-    from gemsmpc.controllers.model_fns import FhatFns, mlp_value_jacobian
+    from gemsmpc.controllers.model_fns import FhatFns
     from gemsmpc.models import MlpSpec
 
     rng = np.random.default_rng(11)
@@ -179,8 +179,8 @@ def test_mlp_jacobian_matches_central_differences(act):
         (act, act, "identity"),
     )
     z = rng.normal(size=6)
-    y, jac = mlp_value_jacobian(spec, z)
-    np.testing.assert_allclose(y, spec.forward(z), rtol=1e-14, atol=1e-14)
+    y, jac = spec.value_jacobian(z)
+    np.testing.assert_array_equal(y, spec.forward(z))
     h = 1e-6
     fd = np.array(
         [(spec.forward(z + h * e) - spec.forward(z - h * e)) / (2 * h) for e in np.eye(6)]

@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gemsmpc.controllers import (
-    CONTROLLERS,
+    OCP,
     ControllerConfig,
     IpoptConfig,
     PceStepConfig,
     make_controller,
 )
-from gemsmpc.controllers.sample import tri_to_mat
-from gemsmpc.engine import VirtualEngine
-from gemsmpc.solver import RustNlpSolver
+from gemsmpc.nlp.ipopt import RustNlpSolver
+from gemsmpc.nlp.ocp import tri_to_mat
+from gemsmpc.plant.engine import VirtualEngine
 from tinymodels import tiny_models
 
 U_LO = np.array([172.0, 0.5, 0.0])
@@ -40,10 +40,10 @@ ROOMY = ControllerConfig(ipopt=IpoptConfig(max_iter=1000))
 
 @pytest.fixture(scope="module")
 def rust(models):
-    return {name: make_controller(name, models, ROOMY) for name in CONTROLLERS}
+    return {name: make_controller(name, models, ROOMY) for name in OCP}
 
 
-@pytest.mark.parametrize("name", CONTROLLERS)
+@pytest.mark.parametrize("name", OCP)
 def test_solves_and_respects_the_hard_input_box(rust, name):
     c = rust[name]
     for x, ref in CASES:
@@ -129,7 +129,7 @@ def _same(a, b):
     assert np.all(np.abs(a.u0 - b.u0) <= 1e-7 * (U_HI - U_LO)), (a.u0, b.u0)
 
 
-@pytest.mark.parametrize("name", CONTROLLERS)
+@pytest.mark.parametrize("name", OCP)
 def test_rust_and_casadi_backends_reach_the_same_optimum(models, name):
     cfg = SMALL_PCE if name in ("pc", "gem") else TIGHT
     r = make_controller(name, models, cfg)

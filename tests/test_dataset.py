@@ -11,16 +11,16 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
-from gemsmpc.campaign import run_campaign
-from gemsmpc.dataset import (
+from gemsmpc.fileio import sha256_file
+from gemsmpc.plant.campaign import run_campaign
+from gemsmpc.plant.dataset import (
     COLUMNS,
     METADATA_KEY,
     DatasetError,
     load_dataset,
-    sha256_file,
     write_dataset,
 )
-from gemsmpc.engine import VirtualEngine
+from gemsmpc.plant.engine import VirtualEngine
 
 N = 1000
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gemsmpc import _core
-from gemsmpc.engine import VirtualEngine
+from gemsmpc.plant.engine import VirtualEngine
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from gemsmpc._core import Mlp
-from gemsmpc.mlp import from_torch, to_arrays
+from gemsmpc.models import MlpSpec
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch import nn
@@ -22,6 +22,11 @@ ACT_LAYERS = {
     "softplus": nn.Softplus,
     "silu": nn.SiLU,
 }
+
+
+def from_torch(module: nn.Module) -> Mlp:
+    """The Rust network with the parameters of a torch module (through `MlpSpec`)."""
+    return MlpSpec.from_torch(module).to_core()  # type: ignore[arg-type]
 
 
 def make_torch(dims: list[int], acts: list[str], seed: int) -> nn.Sequential:
@@ -290,7 +295,8 @@ def test_from_torch_structure() -> None:
         nn.Softplus(),
         nn.Linear(4, 2),
     ).eval()
-    weights, biases, acts = to_arrays(model)
+    spec = MlpSpec.from_torch(model)
+    weights, biases, acts = spec.weights, spec.biases, list(spec.activations)
     assert acts == ["silu", "identity", "softplus", "identity"]
     assert [w.shape for w in weights] == [(5, 3), (4, 5), (4, 4), (2, 4)]
     assert all(w.dtype == np.float64 and w.flags.c_contiguous for w in weights)

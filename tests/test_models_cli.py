@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from gemsmpc.cli import main
 from gemsmpc.models import load_models
-from gemsmpc.plots.models import (
+from gemsmpc.report.model_figures import (
     CONDITIONAL_NAME,
     GRID_NAME,
     HISTORY_NAME,

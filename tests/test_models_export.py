@@ -5,12 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from gemsmpc import _core
 from gemsmpc.models import load_models, save_models, train_models
 from models_fixtures import fast_config, tiny_dataset
-
-HAS_MLP = hasattr(_core, "Mlp")
-needs_mlp = pytest.mark.skipif(not HAS_MLP, reason="gemsmpc._core.Mlp not built (mlp branch)")
 
 
 @pytest.fixture(scope="module", params=["tanh", "softplus", "silu"])
@@ -61,7 +57,6 @@ def test_numpy_specs_equal_torch(setup):
     np.testing.assert_allclose(m.uncertainty.decode(w, x), got, rtol=0, atol=1e-12)
 
 
-@needs_mlp
 def test_rust_nets_equal_torch(setup):
     m, ds = setup
     x, u, w = _inputs(ds)
@@ -75,7 +70,6 @@ def test_rust_nets_equal_torch(setup):
     np.testing.assert_allclose(got, _torch_decoder_physical(m, w, x), rtol=0, atol=1e-10)
 
 
-@needs_mlp
 def test_rust_derivatives_equal_torch_autograd(setup):
     m, ds = setup
     x, u, w = _inputs(ds, 20)
@@ -99,10 +93,9 @@ def test_rust_derivatives_equal_torch_autograd(setup):
 def test_gaussian_export_units(setup):
     m, _ = setup
     g = m.gaussian.normalised()
-    if HAS_MLP:
-        ocp = m.ocp_networks()
-        np.testing.assert_array_equal(ocp.gaussian_a, g.a)
-        np.testing.assert_array_equal(ocp.gaussian_c, g.C)
+    ocp = m.ocp_networks()
+    np.testing.assert_array_equal(ocp.gaussian_a, g.a)
+    np.testing.assert_array_equal(ocp.gaussian_c, g.C)
     n = m.normalisation
     x = np.array([[7.0, 3.0], [2.0, 2.2]])
     w = np.array([[0.3, -1.0], [1.2, 0.4]])

@@ -1,5 +1,5 @@
 """The Rust NLPs (gemsmpc._core.SampleOcp / MeanOcp) against an independent CasADi SX
-formulation (gemsmpc.ocp_casadi) and against central finite differences."""
+formulation (gemsmpc.nlp.casadi_ref) and against central finite differences."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from gemsmpc import ocp, ocp_casadi
 from gemsmpc._core import MeanOcp, Mlp, SampleOcp
+from gemsmpc.nlp import casadi_ref as ocp_casadi
+from gemsmpc.nlp import ocp
 
 X_BOX = np.array([[-1.0, 1.0], [-1.5, 1.5], [-np.inf, 2.0]])
 U_BOX = np.array([[-2.0, 2.0], [-2.0, 2.0], [-2.0, 2.0]])
@@ -221,18 +222,14 @@ def test_mean_ocp_finite_differences(models) -> None:
     fd_check(o, random_point(o, 40), 41)
 
 
-def test_pack_unpack_and_layout(models) -> None:
+def test_layout_moments_and_samples(models) -> None:
     fhat, dec = models
     o = ocp.sample_ocp("gem", fhat, dec, sample_sets(4, 5, 7, 50), x_box=X_BOX, u_box=U_BOX)
     assert o.n_vars() == 3 + 21 * 3 + 6 and o.n_cons() == 21 * 3 and o.horizon == 4
     v = random_point(o, 51)
-    plan = ocp.unpack_sample(o, v)
-    assert plan.u.shape == (4, 3) and plan.L.shape == (3, 3, 3) and plan.K.shape == (3, 3, 3)
-    assert np.allclose(np.triu(plan.L[1], 1), 0.0)
-    np.testing.assert_array_equal(ocp.pack_sample(o, plan), v)
-    m = ocp.mean_ocp(fhat, 4, x_box=X_BOX, u_box=U_BOX)
-    w = random_point(m, 52)
-    np.testing.assert_array_equal(ocp.pack_mean(m, ocp.unpack_mean(m, w)), w)
+    lm = ocp.tri_to_mat(v[o.layout()["L_2"]])
+    assert np.allclose(np.triu(lm, 1), 0.0)
+    np.testing.assert_array_equal(ocp.mat_to_tri(lm), v[o.layout()["L_2"]])
     mean, cov = o.terminal_moments(v)
     assert mean.shape == (3,) and cov.shape == (3, 3) and np.allclose(cov, cov.T)
     smp = o.samples(v)

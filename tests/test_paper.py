@@ -7,8 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from gemsmpc.commands.paper import QUICK, _module_available
-from gemsmpc.experiments.registry import controllers_available
+from gemsmpc.commands.paper import QUICK
 
 
 def _paper(out: Path) -> subprocess.CompletedProcess[str]:
@@ -35,28 +34,22 @@ def _mtimes(folder: Path) -> dict[str, int]:
     }
 
 
-def test_quick_job_runs_the_stages_that_exist_and_resumes(tmp_path: Path) -> None:
+def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     out = tmp_path / "results"
     first = _paper(out)
     assert first.returncode == 0, first.stderr
     assert json.loads((out / "paper.json").read_text())["quick"] is True
     assert (out / "data" / "campaign.parquet").exists()
-    has_train = _module_available("gemsmpc.commands.train")
-    has_ctrl = controllers_available()[0]
-    if not has_train:
-        assert "[models] skipped: the training stage" in first.stderr
-    if has_train and has_ctrl:
-        summary = json.loads((out / "study" / "summary.json").read_text())
-        assert summary["study"]["complete"]
-        assert list(summary["controllers"]) == QUICK.controllers.split(",")
-        assert (out / "report" / "report.html").exists()
+    summary = json.loads((out / "study" / "summary.json").read_text())
+    assert summary["study"]["complete"]
+    assert list(summary["controllers"]) == list(QUICK.controllers)
+    assert (out / "report" / "report.html").exists()
 
     before = _mtimes(out)
     second = _paper(out)  # everything complete: every stage skipped, nothing rewritten
     assert second.returncode == 0, second.stderr
     assert "[data] complete, skipped" in second.stderr
-    if has_train:
-        assert "[models] complete, skipped" in second.stderr
+    assert "[models] complete, skipped" in second.stderr
     after = _mtimes(out)
     for name, stamp in before.items():
         if not name.startswith("study/summary") and not name.startswith("report/"):

@@ -1,4 +1,4 @@
-"""Tests of gemsmpc.pce: basis, multi-indices, projection matrix, moments, sample sets."""
+"""Tests of gemsmpc.nlp.pce: basis, multi-indices, projection matrix, moments, sample sets."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from gemsmpc import _core, pce
+from gemsmpc import _core
+from gemsmpc.nlp import pce
 from numpy.polynomial import hermite_e
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from gemsmpc.solver import RustNlpSolver
+from gemsmpc.nlp.ipopt import RustNlpSolver
 from toynlp import ToyNlp, toy_sx
 
 
@@ -195,7 +195,7 @@ def test_malformed_sparsity_raises_at_construction():
 
 
 def test_sx_backend_matches_callback_backend():
-    from gemsmpc.solver import SxNlpSolver
+    from gemsmpc.nlp.ipopt import SxNlpSolver
 
     nlp = ToyNlp()
     x0p, refp = ca.SX.sym("x0", 2), ca.SX.sym("ref")

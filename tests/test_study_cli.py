@@ -20,13 +20,13 @@ def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--runs", "0"], "--runs: expected a positive integer, got 0"),
-        (["--cycles", "x"], "--cycles: expected a positive integer, got 'x'"),
-        (["--seed", "-1"], "--seed: expected an integer >= 0"),
+        (["--runs", "0"], "--runs: must be >= 1, got 0"),
+        (["--cycles", "x"], "--cycles: must be an integer, got 'x'"),
+        (["--seed", "-1"], "--seed: must be >= 0, got -1"),
         (["--controllers", "nmpc,foo"], "unknown controller 'foo'"),
         (["--controllers", "gem,gem"], "duplicate controller"),
         (["--imep-ref", "2.8,abc"], "--imep-ref: expected comma-separated numbers"),
-        (["--workers", "0"], "--workers: expected a positive integer"),
+        (["--workers", "0"], "--workers: must be >= 1, got 0"),
         (["--start", "cold"], "--start: invalid choice"),
     ],
 )

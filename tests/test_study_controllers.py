@@ -1,6 +1,6 @@
-"""The study with the paper's four controllers (skipped until `gemsmpc.controllers` runs):
-a short study on tiny models, in-process and on two processes, must give identical runs.
-This checks the controllers' `reset()` and warm-start state as much as the runner."""
+"""The study with the paper's four controllers: a short study on tiny models, in-process
+and on two processes, must give identical runs. This checks the controllers' `reset()` and
+warm-start state as much as the runner."""
 
 from __future__ import annotations
 
@@ -11,10 +11,6 @@ import pyarrow.parquet as pq
 import pytest
 from gemsmpc.experiments import StudySettings, run_study
 from gemsmpc.experiments.closed_loop import TIMING_COLUMNS
-from gemsmpc.experiments.registry import controllers_available
-
-ok, why = controllers_available()
-pytestmark = pytest.mark.skipif(not ok, reason=why)
 
 
 @pytest.fixture(scope="module")

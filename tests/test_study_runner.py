@@ -17,9 +17,9 @@ import pyarrow.parquet as pq
 import pytest
 from gemsmpc.experiments import StudyMismatchError, StudySettings, load_study, run_noise, run_study
 from gemsmpc.experiments.closed_loop import TIMING_COLUMNS
-from gemsmpc.experiments.plant import VirtualEnginePlant, initial_state, make_plant
 from gemsmpc.experiments.storage import run_path
 from gemsmpc.experiments.summary import summarize
+from gemsmpc.plant.interface import VirtualEnginePlant, initial_state, make_plant
 
 BASELINES = ("oracle", "openloop")
 
@@ -236,15 +236,15 @@ def test_a_failing_solve_is_recorded_and_the_previous_input_applied() -> None:
             self.k += 1
             if self.k == 2:
                 raise ArithmeticError("boom")
-            from gemsmpc.experiments.oracle import OracleSolution
+            from gemsmpc.controllers.baselines import BaselineSolution
 
-            return OracleSolution(
+            return BaselineSolution(
                 u0=np.array([200.0, 0.7, 0.1]) if self.k != 3 else np.array([np.nan, 0, 0]),
                 status="ok",
                 success=True,
                 iterations=1,
-                wall_time_s=0.0,
-                slack=np.array([0.0, 0.5]),
+                wall_time=0.0,
+                slacks=np.array([0.0, 0.5]),
             )
 
     plant = VirtualEnginePlant()

@@ -9,8 +9,8 @@ from __future__ import annotations
 import functools
 import types
 
-from gemsmpc.campaign import run_campaign
 from gemsmpc.models import PredictionConfig, TrainConfig, WaeConfig, train_models
+from gemsmpc.plant.campaign import run_campaign
 
 
 @functools.lru_cache(maxsize=1)

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from gemsmpc.controllers.table import OCP
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -24,8 +26,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--seed", type=int, default=0, help="plant noise seed of the closed loop")
     p.add_argument(
         "--controllers",
-        default="nmpc,gaussian,pc,gem",
-        help="comma-separated subset of nmpc,gaussian,pc,gem",
+        default=",".join(OCP),
+        help=f"comma-separated subset of {','.join(OCP)}",
     )
     p.add_argument("--backends", default="rust,casadi", help="comma-separated subset")
     p.add_argument(
@@ -37,14 +39,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def run(args: argparse.Namespace) -> int:
-    from gemsmpc.benchmark import format_table, run_benchmark
-    from gemsmpc.controllers import CONTROLLERS
+    from gemsmpc.experiments.benchmark import format_table, run_benchmark
     from gemsmpc.models import load_models
 
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    bad = [c for c in names if c not in CONTROLLERS]
+    bad = [c for c in names if c not in OCP]
     if bad or not names:
-        raise ValueError(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
+        raise ValueError(f"--controllers: unknown {bad}; choose from {', '.join(OCP)}")
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     if not backends or any(b not in ("rust", "casadi") for b in backends):
         raise ValueError(f"--backends: choose from rust, casadi; got {args.backends!r}")

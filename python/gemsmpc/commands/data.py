@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from gemsmpc.campaign import DPMAX_LIMIT, MIN_CYCLES, SAFETY_CYCLES
 from gemsmpc.commands import int_at_least
+from gemsmpc.plant.campaign import DPMAX_LIMIT, MIN_CYCLES, SAFETY_CYCLES
 
 # Settings that change the data: an existing dataset with other values is not overwritten
 # without --force.
@@ -62,7 +62,7 @@ def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | Non
 
     Returns a note for the summary, or None if there is nothing to replace.
     """
-    from gemsmpc.dataset import METADATA_NAME, PARQUET_NAME, DatasetError, read_metadata
+    from gemsmpc.plant.dataset import METADATA_NAME, PARQUET_NAME, DatasetError, read_metadata
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
@@ -92,9 +92,9 @@ def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | Non
 
 
 def run(args: argparse.Namespace) -> int:
-    from gemsmpc.campaign import run_campaign
-    from gemsmpc.dataset import SCHEMA_VERSION, load_dataset, update_generation, write_dataset
-    from gemsmpc.engine import VirtualEngine
+    from gemsmpc.plant.campaign import run_campaign
+    from gemsmpc.plant.dataset import SCHEMA_VERSION, load_dataset, update_generation, write_dataset
+    from gemsmpc.plant.engine import VirtualEngine
 
     t_start = time.perf_counter()
     engine = VirtualEngine()
@@ -116,13 +116,13 @@ def run(args: argparse.Namespace) -> int:
 
     pngs: list[Path] = []
     if args.no_plots:
-        from gemsmpc.plots import data as plots
+        from gemsmpc.report import data_figures as plots
 
         # Figures of an earlier run would no longer match the data.
         for name in (plots.TIMESERIES_NAME, plots.HISTOGRAMS_NAME, plots.RESIDUALS_NAME):
             (out / name).unlink(missing_ok=True)
     else:
-        from gemsmpc.plots.data import plot_all
+        from gemsmpc.report.data_figures import plot_all
 
         pngs = plot_all(load_dataset(out), out, engine=engine)
     t_end = time.perf_counter()

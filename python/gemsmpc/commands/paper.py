@@ -2,18 +2,15 @@
 
 Each stage writes into its own folder of `--out` (`data/`, `models/`, `study/`, `report/`)
 and is skipped when its outputs are complete and valid, so an interrupted job resumes where
-it stopped (the study stage also resumes inside, run by run). A stage that is not part of
-this build (its module is missing) is skipped with a message, and so is every stage that
-needs it. `DIR/paper.json` holds the job's settings; another job into the same folder
-(e.g. `--quick` after a full job) is refused.
+it stopped (the study stage also resumes inside, run by run). `DIR/paper.json` holds the
+job's settings; another job into the same folder (e.g. `--quick` after a full job) is
+refused.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib
-import importlib.util
 import json
 import sys
 import time
@@ -21,7 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gemsmpc.commands.study import PAPER_CONTROLLERS, positive_int
+from gemsmpc.commands import int_at_least
+from gemsmpc.controllers.table import PAPER
 
 JOB_FILE = "paper.json"
 MARKER = ".stage.json"
@@ -36,7 +34,7 @@ class JobSettings:
     train_options: tuple[str, ...] = ()
     # The paper's four, then the labelled ORACLE baseline (knows the engine's f; cheap): the
     # noise floor of the virtual engine, for context.
-    controllers: str = PAPER_CONTROLLERS + ",oracle"
+    controllers: tuple[str, ...] = (*PAPER, "oracle")
     runs: int = 50
     cycles: int = 120
     segment: int = 30
@@ -71,7 +69,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="small end-to-end run (for testing)")
     p.add_argument(
         "--workers",
-        type=positive_int,
+        type=int_at_least(1),
         default=2,
         help="worker processes of the study (2: one per core of the target machine)",
     )
@@ -83,35 +81,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 # -- stage machinery ----------------------------------------------------------------------------
 
 
-def _module_available(name: str) -> bool:
-    try:
-        return importlib.util.find_spec(name) is not None
-    except (ImportError, ValueError):
-        return False
-
-
-def _subparser(name: str) -> tuple[Any, argparse.ArgumentParser]:
-    module = importlib.import_module(f"gemsmpc.commands.{name}")
-    parser = argparse.ArgumentParser(prog="gemsmpc")
-    sub = parser.add_subparsers(dest="command")
-    module.add_parser(sub)
-    return module, parser
-
-
-def _has_option(name: str, option: str) -> bool:
-    _, parser = _subparser(name)
-    sub = parser._subparsers._group_actions[0].choices[name]  # type: ignore[union-attr]
-    return any(option in a.option_strings for a in sub._actions)
-
-
 def invoke(name: str, argv: list[str]) -> None:
     """Run `gemsmpc <name> <argv>` in this process; raise RuntimeError if it fails."""
-    module, parser = _subparser(name)
+    from gemsmpc.cli import build_parser
+
     try:
-        args = parser.parse_args([name, *argv])
+        args = build_parser().parse_args([name, *argv])
     except SystemExit as exc:
         raise RuntimeError(f"gemsmpc {name} {' '.join(argv)}: bad arguments") from exc
-    rc = int(module.run(args) or 0)
+    rc = int(args._run(args) or 0)
     if rc != 0:
         raise RuntimeError(f"gemsmpc {name} {' '.join(argv)} exited with {rc}")
 
@@ -128,7 +106,7 @@ def _marker_ok(folder: Path, fingerprint: str) -> bool:
 
 
 def _write_marker(folder: Path, fingerprint: str, seconds: float) -> None:
-    from gemsmpc.experiments.storage import atomic_write_json
+    from gemsmpc.fileio import atomic_write_json
 
     atomic_write_json(folder / MARKER, {"fingerprint": fingerprint, "seconds": seconds})
 
@@ -138,7 +116,7 @@ def _say(msg: str) -> None:
 
 
 def _check_job(out: Path, job: JobSettings, quick: bool) -> None:
-    from gemsmpc.experiments.storage import atomic_write_json
+    from gemsmpc.fileio import atomic_write_json
 
     path = out / JOB_FILE
     wanted = {"quick": quick, "settings": job.to_json()}
@@ -159,18 +137,13 @@ def _check_job(out: Path, job: JobSettings, quick: bool) -> None:
 
 def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
     folder = out / "data"
-    if not _module_available("gemsmpc.commands.data"):
-        _say("[data] skipped: the data stage (gemsmpc.commands.data) is not part of this build")
-        return None
     argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder)]
     fp = _fingerprint("data", argv)
     if _marker_ok(folder, fp) and _valid_data(folder):
         _say(f"[data] complete, skipped ({folder})")
         return fp
     _say(f"[data] excitation campaign, {job.data_cycles} cycles -> {folder}")
-    extra = (["--force"] if _has_option("data", "--force") else []) + (
-        [] if progress or not _has_option("data", "--no-progress") else ["--no-progress"]
-    )
+    extra = ["--force"] + ([] if progress else ["--no-progress"])
     t0 = time.perf_counter()
     invoke("data", argv + extra)
     if not _valid_data(folder):
@@ -182,7 +155,7 @@ def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
 
 def _valid_data(folder: Path) -> bool:
     try:
-        from gemsmpc.dataset import load_dataset
+        from gemsmpc.plant.dataset import load_dataset
 
         load_dataset(folder)
         return True
@@ -195,18 +168,13 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
     if upstream is None:
         _say("[models] skipped: no data")
         return None
-    if not _module_available("gemsmpc.commands.train"):
-        _say("[models] skipped: the training stage (gemsmpc.commands.train) is not in this build")
-        return None
     argv = ["--data", str(out / "data"), "--out", str(folder), *job.train_options]
     fp = _fingerprint("models", argv, upstream)
     if _marker_ok(folder, fp) and _valid_models(folder):
         _say(f"[models] complete, skipped ({folder})")
         return fp
     _say(f"[models] training prediction and uncertainty models -> {folder}")
-    extra = [] if progress or not _has_option("train", "--no-progress") else ["--no-progress"]
-    if _has_option("train", "--force"):
-        extra.append("--force")
+    extra = [] if progress else ["--no-progress"]
     t0 = time.perf_counter()
     invoke("train", argv + extra)
     if not _valid_models(folder):
@@ -230,21 +198,16 @@ def _stage_study(
     out: Path, job: JobSettings, upstream: str | None, args: argparse.Namespace
 ) -> str | None:
     from gemsmpc.experiments.protocol import StudySettings
-    from gemsmpc.experiments.registry import controllers_available
 
     folder = out / "study"
     if upstream is None:
         _say("[study] skipped: no trained models")
         return None
-    ok, why = controllers_available()
-    if not ok:
-        _say(f"[study] skipped: {why}")
-        return None
     from gemsmpc.experiments.runner import run_study
     from gemsmpc.experiments.summary import summarize
 
     settings = StudySettings(
-        controllers=tuple(job.controllers.split(",")),
+        controllers=job.controllers,
         runs=job.runs,
         cycles=job.cycles,
         seed=job.study_seed,
@@ -290,7 +253,7 @@ def _stage_report(out: Path, job: JobSettings, upstream: str | None) -> None:
     ):
         _say(f"[report] complete, skipped ({folder})")
         return
-    from gemsmpc.report import build_report
+    from gemsmpc.report.document import build_report
 
     t0 = time.perf_counter()
     path = build_report(out / "study", folder, models_dir=out / "models", n_boot=job.bootstrap)

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from gemsmpc.commands.study import positive_int
+from gemsmpc.commands import int_at_least
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -24,12 +24,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=None,
         help="models directory whose figures to include (default: the study's)",
     )
-    p.add_argument("--bootstrap", type=positive_int, default=2000, help="bootstrap resamples")
+    p.add_argument("--bootstrap", type=int_at_least(1), default=2000, help="bootstrap resamples")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    from gemsmpc.report import build_report
+    from gemsmpc.report.document import build_report
 
     path = build_report(args.study, args.out, models_dir=args.models, n_boot=args.bootstrap)
     print(f"report written: {path} and {path.with_suffix('.html')}")

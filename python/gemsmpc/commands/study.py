@@ -8,29 +8,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-from gemsmpc.experiments.protocol import KNOWN_CONTROLLERS, START_POLICIES, StudySettings
-
-PAPER_CONTROLLERS = "nmpc,gaussian,pc,gem"
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+from gemsmpc.commands import int_at_least
+from gemsmpc.controllers import table
+from gemsmpc.experiments.protocol import START_POLICIES, StudySettings
 
 
 def controller_list(text: str) -> tuple[str, ...]:
@@ -38,10 +18,10 @@ def controller_list(text: str) -> tuple[str, ...]:
     if not names:
         raise argparse.ArgumentTypeError("give at least one controller")
     for n in names:
-        if n not in KNOWN_CONTROLLERS:
-            raise argparse.ArgumentTypeError(
-                f"unknown controller {n!r} (known: {', '.join(KNOWN_CONTROLLERS)})"
-            )
+        try:
+            table.entry(n)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"duplicate controller in {text!r}")
     return names
@@ -68,7 +48,7 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
         default=(2.8, 2.2, 3.2, 3.9),
         help="IMEP references [bar], each held for --segment cycles (2.8,2.2,3.2,3.9)",
     )
-    p.add_argument("--segment", type=positive_int, default=30, help="cycles per IMEP step (30)")
+    p.add_argument("--segment", type=int_at_least(1), default=30, help="cycles per IMEP step (30)")
     p.add_argument(
         "--start",
         choices=START_POLICIES,
@@ -86,7 +66,7 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--workers",
-        type=positive_int,
+        type=int_at_least(1),
         default=os.cpu_count() or 1,
         help="local worker processes (default: CPU count); 1 runs in this process",
     )
@@ -96,7 +76,7 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
         metavar="ADDRESS",
         help="run on a Dask cluster (e.g. tcp://host:8786) instead of local processes",
     )
-    p.add_argument("--bootstrap", type=positive_int, default=2000, help="bootstrap resamples")
+    p.add_argument("--bootstrap", type=int_at_least(1), default=2000, help="bootstrap resamples")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -112,13 +92,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--controllers",
         type=controller_list,
-        default=controller_list(PAPER_CONTROLLERS),
-        help=f"comma-separated, from {','.join(KNOWN_CONTROLLERS)} ({PAPER_CONTROLLERS}); "
-        "oracle = labelled baseline that knows the engine's f",
+        default=table.PAPER,
+        help="comma-separated, from: "
+        + "; ".join(f"{e.name} = {e.help}" for e in table.TABLE.values())
+        + f" (default {','.join(table.PAPER)})",
     )
-    p.add_argument("--runs", type=positive_int, default=50, help="runs per controller (50)")
-    p.add_argument("--cycles", type=positive_int, default=120, help="cycles per run (120)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="study seed (0)")
+    p.add_argument("--runs", type=int_at_least(1), default=50, help="runs per controller (50)")
+    p.add_argument("--cycles", type=int_at_least(1), default=120, help="cycles per run (120)")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="study seed (0)")
     p.add_argument("--out", type=Path, required=True, help="study directory")
     add_study_options(p)
     return p

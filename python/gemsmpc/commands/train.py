@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from gemsmpc.commands import int_at_least
+from gemsmpc.fileio import atomic_write_text
 from gemsmpc.models.networks import ACTIVATIONS
 from gemsmpc.models.wae import LATENT_MMD, WaeConfig
 
@@ -50,30 +51,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    import os
-
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from gemsmpc.dataset import load_dataset
-    from gemsmpc.engine import VirtualEngine
     from gemsmpc.models.evaluation import EvaluationConfig, evaluate_models, format_table
     from gemsmpc.models.io import _jsonable, save_models
     from gemsmpc.models.prediction import PredictionConfig
     from gemsmpc.models.training import TrainConfig, train_models
+    from gemsmpc.plant.dataset import load_dataset
+    from gemsmpc.plant.engine import VirtualEngine
 
     t_start = time.perf_counter()
     progress = not args.no_progress
@@ -119,14 +105,14 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     figures = []
     if not args.no_plots:
-        from gemsmpc.plots.models import plot_all
+        from gemsmpc.report.model_figures import plot_all
 
         figures = plot_all(evaluation, models.info, out)
     t_plots = time.perf_counter() - t0
     s["timings"]["plots_s"] = t_plots
     s["timings"]["total_s"] = time.perf_counter() - t_start
     s["models_file"] = str(json_path.name)
-    _atomic_write_text(out / EVALUATION_NAME,
+    atomic_write_text(out / EVALUATION_NAME,
                        json.dumps(_jsonable(s), indent=2, allow_nan=False) + "\n")
 
     print(format_table(s))

@@ -1,49 +1,45 @@
-"""The four controllers of the study on one OCP interface (see docs in each module).
+"""The controllers: the paper's four on one OCP interface, and the labelled baselines.
 
-`make_controller(name, models, config)` with name in `CONTROLLERS` = ("nmpc", "gaussian",
-"pc", "gem"); every controller has `solve(x, reference) -> Solution` and `reset()`.
+The controller table (`gemsmpc.controllers.table`) lists them all; build one by name with
+`build_controller(name, plant, models, config)` or, for an OCP controller,
+`make_controller(name, models, config)`. Every controller has `solve(x, reference)` and
+`reset()` (`gemsmpc.controllers.base.Controller`).
 """
 
 from __future__ import annotations
 
-from typing import Any
-
-from gemsmpc.controllers.base import Controller, Plan, Solution
+from gemsmpc.controllers.base import Controller, Decision, OcpController, Plan, Solution
 from gemsmpc.controllers.config import ControllerConfig, IpoptConfig, PceStepConfig
 from gemsmpc.controllers.mean import NMPC, GaussianSMPC
 from gemsmpc.controllers.sample import GEMSMPC, PCSMPC
-
-CONTROLLERS: tuple[str, ...] = ("nmpc", "gaussian", "pc", "gem")
-_CLASSES: dict[str, type[Controller]] = {
-    "nmpc": NMPC,
-    "gaussian": GaussianSMPC,
-    "pc": PCSMPC,
-    "gem": GEMSMPC,
-}
-
-
-def make_controller(name: str, models: Any, config: ControllerConfig | None = None) -> Controller:
-    """The controller `name` ∈ CONTROLLERS on `models` (a `gemsmpc.models.Models`)."""
-    try:
-        cls = _CLASSES[name]
-    except KeyError:
-        raise ValueError(
-            f"controller: unknown {name!r}; choose from {', '.join(CONTROLLERS)}"
-        ) from None
-    return cls(models, config)
-
+from gemsmpc.controllers.table import (
+    NAMES,
+    OCP,
+    PAPER,
+    TABLE,
+    ControllerEntry,
+    build_controller,
+    make_controller,
+)
 
 __all__ = [
-    "CONTROLLERS",
     "GEMSMPC",
+    "NAMES",
     "NMPC",
+    "OCP",
+    "PAPER",
     "PCSMPC",
+    "TABLE",
     "Controller",
     "ControllerConfig",
+    "ControllerEntry",
+    "Decision",
     "GaussianSMPC",
     "IpoptConfig",
+    "OcpController",
     "PceStepConfig",
     "Plan",
     "Solution",
+    "build_controller",
     "make_controller",
 ]

@@ -1,6 +1,6 @@
 """The common receding-horizon machinery of the four controllers.
 
-`Controller.solve(x, reference)` normalises the measured state, looks up the trim of the
+`OcpController.solve(x, reference)` normalises the measured state, looks up the trim of the
 reference, sets the OCP's parameters, builds the initial guess (the previous solution shifted
 by one step, or reused as is, with its multipliers: a primal-dual warm start; or a cold guess
 from a rollout at the trim input), runs IPOPT and returns a `Solution` in physical units.
@@ -18,7 +18,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -27,10 +27,37 @@ from gemsmpc.controllers.layout import as_layout, shift_index, slices
 from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import TerminalCost, terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
-from gemsmpc.solver import RustNlpSolver, SolveResult, SxNlpSolver
+from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult, SxNlpSolver
 
 DEFAULT_CA50_REF = 7.0
 SLACK_ACTIVE_TOL = 1e-6
+
+
+class Decision(Protocol):
+    """What the closed loop reads of one solve (every controller's result has these).
+
+    `u0` (3,) physical input to apply; `wall_time` [s] the controller's own figure;
+    `slacks` (n_s,) normalised slack values; `fallback` names the fallback rule when the
+    applied input is not the solver's optimum (None otherwise).
+    """
+
+    u0: np.ndarray
+    status: str
+    success: bool
+    iterations: int
+    wall_time: float
+    slacks: np.ndarray
+    slack_active: bool
+    fallback: str | None
+
+
+class Controller(Protocol):
+    """The interface of every controller of a study: `solve(x (3,), reference (2,))`
+    returns a `Decision`; `reset()` forgets the warm start (a new run)."""
+
+    def solve(self, x: np.ndarray, reference: Any) -> Decision: ...
+
+    def reset(self) -> None: ...
 
 
 @dataclass
@@ -100,7 +127,7 @@ def parse_reference(reference: float | Sequence[float]) -> tuple[float, float]:
     return pair
 
 
-class Controller(ABC):
+class OcpController(ABC):
     """Receding-horizon controller over one OCP. Subclasses define the OCP.
 
     Common parts, all in normalised units: f̂ (`self.fhat`), the trim per reference
@@ -109,7 +136,7 @@ class Controller(ABC):
     NLP (`rust_nlp()`) and its layouts, the shift of the previous solution by name.
 
     Subclass hooks: `_make_rust_nlp()` → the Rust NLP object; `_make_casadi_nlp()` → the same
-    NLP in CasADi SX (`gemsmpc.ocp_casadi.CasadiNlp`);
+    NLP in CasADi SX (`gemsmpc.nlp.casadi_ref.CasadiNlp`);
     `_params(x_n, trim)` → `set_parameters` keywords; `_cold_guess(x_n, trim)` → v;
     `_decode(v, x_n)` → `Plan`.
     """

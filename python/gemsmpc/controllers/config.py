@@ -8,16 +8,26 @@ ValueError naming the field. Matrices are stored as tuples of tuples (hashable, 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
 
+from gemsmpc.nlp.ocp import kappa
+from gemsmpc.plant.engine import VirtualEngine
+
 Matrix = tuple[tuple[float, ...], ...]
 
-# Physical boxes of the virtual engine (virtual-engine.md, "Signals").
-STATE_BOX: tuple[tuple[float, float], ...] = ((2.0, 13.0), (2.0, 4.5), (0.0, 5.0))
-INPUT_BOX: tuple[tuple[float, float], ...] = ((172.0, 232.0), (0.5, 0.97), (0.0, 0.4))
+# The plant's boxes and safe input are the defaults (their home is the engine).
+STATE_BOX: tuple[tuple[float, float], ...] = tuple(
+    (float(lo), float(hi))
+    for lo, hi in zip(VirtualEngine.STATE_LOW, VirtualEngine.STATE_HIGH, strict=True)
+)
+INPUT_BOX: tuple[tuple[float, float], ...] = tuple(
+    (float(lo), float(hi))
+    for lo, hi in zip(VirtualEngine.INPUT_LOW, VirtualEngine.INPUT_HIGH, strict=True)
+)
+SAFE_INPUT: tuple[float, ...] = tuple(float(v) for v in VirtualEngine.SAFE_INPUT)
 
 
 def _matrix(value: Any, n: int, name: str) -> Matrix:
@@ -232,7 +242,7 @@ class ControllerConfig:
     retry_cold: bool = True
     repair_guess: bool = True
     cold_gains: Literal["auto", "template", "zero"] = "auto"
-    u_nominal: Any = (195.0, 0.735, 0.10)
+    u_nominal: Any = SAFE_INPUT
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
 
     def __post_init__(self) -> None:
@@ -290,13 +300,13 @@ class ControllerConfig:
     # --- derived values ---------------------------------------------------------------------
     @property
     def kappa_x(self) -> float:
-        """Cantelli factor of the state chance constraints, sqrt((1 − ε_x)/ε_x)."""
-        return math.sqrt((1.0 - self.eps_x) / self.eps_x)
+        """Cantelli factor of the state chance constraints (`gemsmpc.nlp.ocp.kappa`)."""
+        return kappa(self.eps_x)
 
     @property
     def kappa_u(self) -> float:
-        """Cantelli factor of the input chance constraints, sqrt((1 − ε_u)/ε_u)."""
-        return math.sqrt((1.0 - self.eps_u) / self.eps_u)
+        """Cantelli factor of the input chance constraints (`gemsmpc.nlp.ocp.kappa`)."""
+        return kappa(self.eps_u)
 
     def q(self) -> np.ndarray:
         return np.array(self.Q)
@@ -313,9 +323,37 @@ class ControllerConfig:
         return np.array(self.input_box)
 
     def with_(self, **changes: Any) -> ControllerConfig:
-        """A validated copy with some fields replaced."""
-        names = {f.name for f in fields(self)}
-        bad = sorted(set(changes) - names)
-        if bad:
-            raise ValueError(f"unknown configuration field(s): {', '.join(bad)}")
-        return replace(self, **changes)
+        """A validated copy with some fields replaced.
+
+        A nested setting (`ipopt`, `pce0`, `pce`) takes either its dataclass or a dict of
+        changes to the current value (JSON: `{"ipopt": {"max_iter": 100}}`); see
+        `replace_nested`.
+        """
+        return replace_nested(self, changes, "")
+
+
+def replace_nested(obj: Any, changes: dict[str, Any], prefix: str) -> Any:
+    """A validated copy of the frozen dataclass `obj` with `changes` applied.
+
+    A field that holds a dataclass takes a dict of changes to its current value (applied
+    recursively); the IPOPT `extra`/`warm_extra` option lists take a dict {option: value}.
+    ValueError names an unknown field by its full path (e.g. `ipopt.max_itr`).
+    """
+    if not isinstance(changes, dict):
+        raise ValueError(f"{prefix or 'config'}: expected an object of settings, got {changes!r}")
+    names = {f.name for f in fields(obj)}
+    bad = sorted(set(changes) - names)
+    if bad:
+        raise ValueError(
+            f"unknown configuration field(s): {', '.join(prefix + b for b in bad)} "
+            f"(known{' in ' + prefix.rstrip('.') if prefix else ''}: {', '.join(sorted(names))})"
+        )
+    resolved: dict[str, Any] = {}
+    for key, value in changes.items():
+        current = getattr(obj, key)
+        if is_dataclass(current) and isinstance(value, dict):
+            value = replace_nested(current, value, f"{prefix}{key}.")
+        elif key in ("extra", "warm_extra") and isinstance(value, dict):
+            value = tuple(value.items())
+        resolved[key] = value
+    return replace(obj, **resolved)

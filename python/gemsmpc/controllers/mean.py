@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers.base import Controller, Plan
+from gemsmpc.controllers.base import OcpController, Plan
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.gaussian import propagate_covariance, state_backoffs
 from gemsmpc.controllers.trim import Trim
 
 
-class _MeanController(Controller):
+class _MeanController(OcpController):
     uses_residual = False
 
     def __init__(self, models: Any, config: Any = None) -> None:
@@ -59,12 +59,12 @@ class _MeanController(Controller):
         return kw
 
     def _make_rust_nlp(self) -> Any:
-        from gemsmpc import ocp as ocp_mod
+        from gemsmpc.nlp import ocp as ocp_mod
 
         return ocp_mod.mean_ocp(self.networks.fhat, self.horizon, **self._ocp_kwargs())
 
     def _make_casadi_nlp(self) -> Any:
-        from gemsmpc import ocp_casadi
+        from gemsmpc.nlp import casadi_ref as ocp_casadi
 
         return ocp_casadi.mean_nlp(self.networks.fhat, self.horizon, **self._ocp_kwargs())
 

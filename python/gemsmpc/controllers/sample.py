@@ -18,27 +18,14 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers.base import DEFAULT_CA50_REF, Controller, Plan
+from gemsmpc.controllers.base import DEFAULT_CA50_REF, OcpController, Plan
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.trim import Trim
-from gemsmpc.solver import RustNlpSolver, SolveResult
-
-_TRI = [(0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)]
-
-
-def tri_to_mat(l6: np.ndarray) -> np.ndarray:
-    """Row-major lower triangle (L00, L10, L11, L20, L21, L22) → (3, 3)."""
-    m = np.zeros((3, 3))
-    for k, (r, c) in enumerate(_TRI):
-        m[r, c] = l6[k]
-    return m
+from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult
+from gemsmpc.nlp.ocp import mat_to_tri, tri_to_mat
 
 
-def mat_to_tri(m: np.ndarray) -> np.ndarray:
-    return np.array([m[r, c] for r, c in _TRI])
-
-
-class _SampleController(Controller):
+class _SampleController(OcpController):
     kind = "gem"
     default_cold_gains = "zero"
 
@@ -70,7 +57,7 @@ class _SampleController(Controller):
         self.template_solution = res
 
     def _sample_sets(self) -> Any:
-        from gemsmpc.pce import PceSettings, build_sample_sets
+        from gemsmpc.nlp.pce import PceSettings, build_sample_sets
 
         c = self.config
         n_w = int(self.networks.decoder.n_in) - 2
@@ -109,13 +96,13 @@ class _SampleController(Controller):
         return args, kw
 
     def _make_rust_nlp(self) -> Any:
-        from gemsmpc import ocp as ocp_mod
+        from gemsmpc.nlp import ocp as ocp_mod
 
         args, kw = self._ocp_args()
         return ocp_mod.sample_ocp(*args, **kw)
 
     def _make_casadi_nlp(self) -> Any:
-        from gemsmpc import ocp_casadi
+        from gemsmpc.nlp import casadi_ref as ocp_casadi
 
         args, kw = self._ocp_args()
         return ocp_casadi.sample_nlp(*args, **kw)

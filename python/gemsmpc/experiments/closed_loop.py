@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from gemsmpc.experiments.plant import Plant
+from gemsmpc.controllers.base import Controller
 from gemsmpc.experiments.protocol import StudySettings, run_noise
-from gemsmpc.experiments.registry import Controller
+from gemsmpc.plant.interface import Plant
 
 F64 = npt.NDArray[np.float64]
 
@@ -48,18 +48,11 @@ COLUMNS: dict[str, str] = {
     "success": "bool",  # the solver reported success
     "fallback": "bool",  # the applied input is not the solver's optimum (fallback/failure)
     "slack_max": "float64",  # largest slack value of the solution (0 if none)
-    "slack_active": "bool",  # slack_max > settings.slack_tol (or the controller says so)
+    "slack_active": "bool",  # slack_max > settings.slack_tol
 }
 
 #: Columns that are wall-clock measurements: they differ between repeated runs.
 TIMING_COLUMNS: tuple[str, ...] = ("solve_time_s", "solver_time_s")
-
-
-def _field(sol: Any, *names: str, default: Any = None) -> Any:
-    for n in names:
-        if hasattr(sol, n):
-            return getattr(sol, n)
-    return default
 
 
 def simulate_run(
@@ -99,17 +92,16 @@ def simulate_run(
             u_sol = None
             status = f"exception: {type(err).__name__}: {err}"
             success, fallback = False, True
-            iters, solver_t, slack_max, slack_flag = -1, math.nan, 0.0, None
+            iters, solver_t, slack_max = -1, math.nan, 0.0
         else:
-            u_sol = np.asarray(_field(sol, "u0", "u"), dtype=np.float64).reshape(-1)
-            status = str(_field(sol, "status", default=""))
-            success = bool(_field(sol, "success", default=True))
-            fallback = bool(_field(sol, "failed", "fallback", default=False))
-            iters = int(_field(sol, "iterations", "iter_count", default=-1))
-            solver_t = float(_field(sol, "wall_time_s", "wall_time", default=math.nan))
-            slack = np.asarray(_field(sol, "slack", "slacks", default=np.zeros(0)), dtype=float)
+            u_sol = np.asarray(sol.u0, dtype=np.float64).reshape(-1)
+            status = str(sol.status)
+            success = bool(sol.success)
+            fallback = sol.fallback is not None
+            iters = int(sol.iterations)
+            solver_t = float(sol.wall_time)
+            slack = np.asarray(sol.slacks, dtype=float)
             slack_max = float(np.max(np.abs(slack))) if slack.size else 0.0
-            slack_flag = _field(sol, "slack_active", default=None)
             if u_sol.shape != (3,) or not np.all(np.isfinite(u_sol)):
                 u_sol, success, fallback = None, False, True
                 status = f"non-finite or mis-shaped u0; {status}"
@@ -132,9 +124,7 @@ def simulate_run(
         out["success"][k] = success
         out["fallback"][k] = fallback
         out["slack_max"][k] = slack_max
-        out["slack_active"][k] = (
-            bool(slack_flag) if slack_flag is not None else slack_max > settings.slack_tol
-        )
+        out["slack_active"][k] = slack_max > settings.slack_tol
         x = x_next
         u_prev = u
     return out

@@ -16,14 +16,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from gemsmpc.controllers import table
+
 F64 = npt.NDArray[np.float64]
 
-#: Controllers the study knows. `oracle` and `openloop` are the labelled baselines of
-#: `gemsmpc.experiments.oracle` (they know the engine's true f); the others are
-#: `gemsmpc.controllers`.
-KNOWN_CONTROLLERS: tuple[str, ...] = ("nmpc", "gaussian", "pc", "gem", "oracle", "openloop")
-#: Controllers that need a models directory.
-MODEL_CONTROLLERS: frozenset[str] = frozenset({"nmpc", "gaussian", "pc", "gem"})
 #: Start policies (see `StudySettings.start`).
 START_POLICIES: tuple[str, ...] = ("trim", "safe")
 
@@ -35,7 +31,8 @@ FORMAT_VERSION = 1
 class StudySettings:
     """Every setting that decides the numbers of a closed-loop study.
 
-    - `controllers`: names from `KNOWN_CONTROLLERS`, in report order.
+    - `controllers`: names from the controller table (`gemsmpc.controllers.table`), in
+      report order.
     - `runs`, `cycles`: Monte Carlo runs per controller, engine cycles per run.
     - `seed`: study seed; run r's plant noise depends on (seed, r) only (`run_noise`).
     - `ca50_ref` [°CA]; `imep_refs` [bar] held for `segment` cycles each, the last one held
@@ -43,7 +40,7 @@ class StudySettings:
     - `start`: "trim" = steady state of the true engine under the input that holds
       (ca50_ref, imep_refs[0]) in steady state (ethanol near its safe value); "safe" = steady
       state under the engine's safe input (195, 0.735, 0.10).
-    - `plant`: plant name (`gemsmpc.experiments.plant.make_plant`).
+    - `plant`: plant name (`gemsmpc.plant.interface.make_plant`).
     - `models_hash`: sha256 of the models directory's content ("" if no model controller).
     - `controller_config`: JSON-able options passed to the controllers' config model.
     - `slack_tol`: a slack counts as active above this value (its own units, normalised).
@@ -66,9 +63,10 @@ class StudySettings:
         if not self.controllers:
             raise ValueError("controllers: give at least one controller")
         for name in self.controllers:
-            if name not in KNOWN_CONTROLLERS:
-                known = ", ".join(KNOWN_CONTROLLERS)
-                raise ValueError(f"controllers: unknown controller {name!r} (known: {known})")
+            try:
+                table.entry(name)
+            except ValueError as exc:
+                raise ValueError(f"controllers: {exc}") from None
         if len(set(self.controllers)) != len(self.controllers):
             raise ValueError(f"controllers: duplicate names in {list(self.controllers)}")
         for key in ("runs", "cycles", "segment"):

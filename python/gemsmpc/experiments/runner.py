@@ -28,16 +28,18 @@ from typing import Any
 
 import numpy as np
 
+from gemsmpc.controllers.base import Controller
+from gemsmpc.controllers.table import build_controller, entry
 from gemsmpc.experiments.closed_loop import simulate_run
-from gemsmpc.experiments.plant import Plant, initial_state, make_plant
-from gemsmpc.experiments.protocol import MODEL_CONTROLLERS, StudySettings
-from gemsmpc.experiments.registry import Controller, build_controller, models_hash
+from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.experiments.storage import (
     finished_runs,
     make_manifest,
     open_study_dir,
     write_run,
 )
+from gemsmpc.models.io import models_hash
+from gemsmpc.plant.interface import Plant, initial_state, make_plant
 
 
 @dataclass(frozen=True)
@@ -188,9 +190,10 @@ def prepare_study(
     study (StudyMismatchError), an invalid run file.
     """
     out = Path(out_dir)
-    needs_models = any(c in MODEL_CONTROLLERS for c in settings.controllers)
+    model_ctrls = [c for c in settings.controllers if entry(c).needs_models]
+    needs_models = bool(model_ctrls)
     if needs_models and models_dir is None:
-        raise ValueError("--models is required for the controllers nmpc, gaussian, pc, gem")
+        raise ValueError(f"--models is required for the controllers {', '.join(model_ctrls)}")
     mhash = models_hash(models_dir) if needs_models else ""
     if settings.models_hash and settings.models_hash != mhash:
         raise ValueError("settings.models_hash does not match the models directory")

@@ -14,7 +14,6 @@ a temporary file, which the next start removes.
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -27,11 +26,11 @@ import pyarrow.parquet as pq
 
 from gemsmpc.experiments.closed_loop import COLUMNS
 from gemsmpc.experiments.protocol import FORMAT_VERSION, StudySettings, run_seed_entropy
+from gemsmpc.fileio import TMP_SUFFIX, atomic_write, atomic_write_json
 
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
 _META_KEY = b"gemsmpc.study"
-_TMP_SUFFIX = ".tmp"
 
 _ARROW_TYPES: dict[str, pa.DataType] = {
     "str": pa.string(),
@@ -44,33 +43,6 @@ SCHEMA = pa.schema([(name, _ARROW_TYPES[t]) for name, t in COLUMNS.items()])
 
 class StudyMismatchError(ValueError):
     """The study directory holds a study with other settings."""
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # some filesystems do not open directories; the rename still happened
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path`: temporary file in the same directory, fsync, rename, fsync dir."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}{_TMP_SUFFIX}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def atomic_write_json(path: Path, obj: Any, sort_keys: bool = True) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n").encode())
 
 
 def run_path(study_dir: Path, controller: str, run: int) -> Path:
@@ -145,11 +117,11 @@ def open_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
                 f"{study_dir} holds a study with different settings; resume it with its own "
                 "settings, or choose another --out:\n  " + "\n  ".join(diffs)
             )
-        for tmp in (study_dir / "runs").rglob(f"*{_TMP_SUFFIX}"):
+        for tmp in (study_dir / "runs").rglob(f"*{TMP_SUFFIX}"):
             tmp.unlink(missing_ok=True)
         return True
     # A kill while the manifest was being written leaves only its temporary file.
-    for tmp in study_dir.glob(f".{MANIFEST}.*{_TMP_SUFFIX}"):
+    for tmp in study_dir.glob(f".{MANIFEST}.*{TMP_SUFFIX}"):
         tmp.unlink(missing_ok=True)
     if any(p.name != ".gitkeep" for p in study_dir.iterdir()):
         raise ValueError(
@@ -187,7 +159,7 @@ def write_run(
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink, compression="zstd")
     path = run_path(study_dir, controller, run)
-    atomic_write_bytes(path, sink.getvalue().to_pybytes())
+    atomic_write(path, sink.getvalue().to_pybytes())
     return path
 
 

@@ -24,7 +24,8 @@ from gemsmpc.experiments.metrics import (
     run_metrics,
     solve_statistics,
 )
-from gemsmpc.experiments.storage import SUMMARY, atomic_write_json, load_runs, read_manifest
+from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
+from gemsmpc.fileio import atomic_write_json
 
 REFERENCE_CONTROLLER = "gem"
 #: Version of the summary's layout: a report recomputes an older summary.

@@ -3,7 +3,7 @@ model, their normalisation, files and evaluation (see docs/models.md)."""
 
 from gemsmpc.models.bundle import Models, OcpNetworks
 from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
-from gemsmpc.models.io import FORMAT_VERSION, ModelFileError, load_models, save_models
+from gemsmpc.models.io import FORMAT_VERSION, ModelFileError, load_models, models_hash, save_models
 from gemsmpc.models.networks import MlpSpec
 from gemsmpc.models.normalisation import Normalisation
 from gemsmpc.models.prediction import PredictionConfig, PredictionModel
@@ -25,6 +25,7 @@ __all__ = [
     "WaeConfig",
     "WaeModel",
     "load_models",
+    "models_hash",
     "save_models",
     "train_models",
     "usable_mask",

@@ -204,7 +204,7 @@ class Evaluation:
 
 
 def _engine_default() -> Any:
-    from gemsmpc.engine import VirtualEngine
+    from gemsmpc.plant.engine import VirtualEngine
 
     return VirtualEngine()
 

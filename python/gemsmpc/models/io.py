@@ -22,7 +22,6 @@ not belong to the weights next to it is detected on load.
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import io
 import json
 import os
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from gemsmpc.fileio import atomic_write, sha256_bytes, tree_sha256
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
 from gemsmpc.models.networks import F64, MlpSpec
@@ -53,23 +53,6 @@ GENERATED = frozenset({
 
 class ModelFileError(ValueError):
     """A model directory is missing, corrupt or inconsistent (the message names the problem)."""
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 def _jsonable(obj: Any) -> Any:
@@ -152,13 +135,13 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
             "model": "y = a + B x_c + C w, physical units, x_c = (CA50_k, IMEP_k)",
             "fit": "OLS for (a, B); C = chol(cov of OLS residuals, denominator n - 3)",
         },
-        "weights": {"file": WEIGHTS_NAME, "sha256": _sha256(wbytes)},
+        "weights": {"file": WEIGHTS_NAME, "sha256": sha256_bytes(wbytes)},
     }
     # Provenance (training histories, metrics, ...) never overrides the generated keys.
     doc.update({k: v for k, v in info.items() if k not in doc and k not in GENERATED})
     jbytes = (json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
-    _atomic_write(out / WEIGHTS_NAME, wbytes)
-    _atomic_write(out / JSON_NAME, jbytes)
+    atomic_write(out / WEIGHTS_NAME, wbytes)
+    atomic_write(out / JSON_NAME, jbytes)
     return out / JSON_NAME
 
 
@@ -225,7 +208,7 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
         raise ModelFileError(f"{WEIGHTS_NAME} missing in {str(d)!r}")
     wbytes = wpath.read_bytes()
     expected_sha = _require(_require(doc, "weights", ""), "sha256", "weights.")
-    if _sha256(wbytes) != expected_sha:
+    if sha256_bytes(wbytes) != expected_sha:
         raise ModelFileError(
             f"{WEIGHTS_NAME} does not match {JSON_NAME} (SHA-256 differs): corrupt or mixed files"
         )
@@ -278,3 +261,23 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
         raise ModelFileError(f"{JSON_NAME}/{WEIGHTS_NAME} inconsistent: {exc}") from None
     info = {k: v for k, v in doc.items() if k not in GENERATED or k in ("seed", "data")}
     return Models(norm, prediction, wae, gauss, info)
+
+
+#: Files of a models directory that do not decide any number (figures, logs).
+NOT_HASHED = (".png", ".pdf", ".svg", ".html", ".log", ".md")
+
+
+def models_hash(models_dir: str | Path) -> str:
+    """SHA-256 of a models directory's content: relative paths and bytes of its files,
+    figures and logs left out (`NOT_HASHED`; they decide no number).
+
+    # Errors
+    FileNotFoundError if the directory does not exist; ValueError if it holds no model file.
+    """
+    root = Path(models_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"models directory {root} does not exist")
+    try:
+        return tree_sha256(root, NOT_HASHED)
+    except ValueError:
+        raise ValueError(f"models directory {root} holds no model files") from None

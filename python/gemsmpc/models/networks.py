@@ -61,6 +61,41 @@ def _np_activation(name: str, z: F64) -> F64:
     raise ValueError(f"unknown activation {name!r}")
 
 
+def _np_activation_derivative(name: str, z: F64) -> F64:
+    if name == "identity":
+        return np.ones_like(z)
+    if name == "relu":
+        return (z > 0).astype(np.float64)
+    if name == "tanh":
+        t = np.tanh(z)
+        return 1.0 - t * t
+    s = 1.0 / (1.0 + np.exp(-z))
+    if name == "softplus":
+        return s
+    if name == "silu":
+        return s + z * s * (1.0 - s)
+    raise ValueError(f"unknown activation {name!r}")
+
+
+# torch layer class name -> activation name; layers that are the identity at inference.
+_TORCH_ACTIVATIONS = {
+    "Tanh": "tanh",
+    "ReLU": "relu",
+    "SiLU": "silu",
+    "Softplus": "softplus",
+    "ExactSoftplus": "softplus",
+}
+_NO_OPS = ("Identity", "Dropout")
+
+
+def _flatten(module: nn.Module) -> list[nn.Module]:
+    """The leaf layers of a (possibly nested) nn.Sequential, in order."""
+    out: list[nn.Module] = []
+    for child in module.children():
+        out.extend(_flatten(child) if isinstance(child, nn.Sequential) else [child])
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class MlpSpec:
     """A feed-forward network: weights (out, in), biases (out,), one activation per layer."""
@@ -122,6 +157,19 @@ class MlpSpec:
             z = _np_activation(a, z @ w.T + b)
         return z
 
+    def value_jacobian(self, z: F64) -> tuple[F64, F64]:
+        """y = net(z) (n_out,) and its Jacobian ∂y/∂z (n_out, n_in) at one input z (n_in,)
+        (forward mode through the layers; the same values as `forward`)."""
+        y = np.asarray(z, dtype=np.float64).ravel()
+        if y.shape != (self.n_in,):
+            raise ValueError(f"MlpSpec.value_jacobian: expected ({self.n_in},), got {y.shape}")
+        jac = np.eye(self.n_in)
+        for w, b, a in zip(self.weights, self.biases, self.activations, strict=True):
+            pre = w @ y + b
+            y = _np_activation(a, pre)
+            jac = _np_activation_derivative(a, pre)[:, None] * (w @ jac)
+        return y, jac
+
     def to_torch(self) -> nn.Sequential:
         """A float64 ``nn.Sequential`` with these parameters (Linear, activation, ...)."""
         layers: list[nn.Module] = []
@@ -136,40 +184,71 @@ class MlpSpec:
         return nn.Sequential(*layers)
 
     @classmethod
-    def from_torch(cls, seq: nn.Sequential) -> MlpSpec:
-        """Read an ``nn.Sequential`` of Linear layers each optionally followed by one
-        activation module (Identity, ReLU, Tanh, Softplus(beta=1), ExactSoftplus, SiLU)."""
+    def from_torch(cls, module: nn.Sequential) -> MlpSpec:
+        """The parameters of an ``nn.Sequential`` of ``nn.Linear`` layers, each optionally
+        followed by one activation, as float64 copies (``(out, in)`` weights).
+
+        Supported activations: ``nn.Tanh``, ``nn.ReLU``, ``nn.SiLU``, ``nn.Softplus(beta=1)``
+        with threshold >= 20 and :class:`ExactSoftplus` (the kernels compute the exact
+        softplus, which differs from torch's linear cut-off above the threshold by at most
+        ln(1 + e^-20) = 2.1e-9). ``nn.Identity`` and ``nn.Dropout`` are skipped (inference
+        semantics); nested ``nn.Sequential`` is flattened.
+
+        # Errors
+        TypeError if ``module`` is not an ``nn.Sequential``; ValueError for unsupported
+        layers or orders (an activation first or twice in a row), Softplus with beta != 1 or
+        threshold < 20, or no Linear layer at all.
+        """
+        if not isinstance(module, nn.Sequential):
+            raise TypeError(
+                f"from_torch expects a torch.nn.Sequential, got {type(module).__name__}"
+            )
         weights: list[F64] = []
         biases: list[F64] = []
         acts: list[str] = []
-        for mod in seq:
-            if isinstance(mod, nn.Linear):
-                weights.append(mod.weight.detach().cpu().double().numpy().copy())
-                b = mod.bias
-                biases.append(
-                    np.zeros(mod.out_features)
-                    if b is None
-                    else b.detach().cpu().double().numpy().copy()
-                )
-                acts.append("identity")
+        pending = False  # the last Linear has no activation yet
+        for i, layer in enumerate(_flatten(module)):
+            name = type(layer).__name__
+            if isinstance(layer, nn.Linear):
+                if pending:
+                    acts.append("identity")
+                w = layer.weight.detach().to("cpu", dtype=torch.float64).numpy()
+                weights.append(np.ascontiguousarray(w, dtype=np.float64))
+                if layer.bias is None:
+                    biases.append(np.zeros(w.shape[0]))
+                else:
+                    b = layer.bias.detach().to("cpu", dtype=torch.float64).numpy()
+                    biases.append(np.ascontiguousarray(b, dtype=np.float64))
+                pending = True
+            elif name in _NO_OPS:
                 continue
-            if not weights or acts[-1] != "identity":
-                raise ValueError(f"from_torch: activation {mod} without a preceding Linear")
-            if isinstance(mod, nn.Identity):
-                name = "identity"
-            elif isinstance(mod, nn.ReLU):
-                name = "relu"
-            elif isinstance(mod, nn.Tanh):
-                name = "tanh"
-            elif isinstance(mod, ExactSoftplus) or (
-                isinstance(mod, nn.Softplus) and mod.beta == 1
-            ):
-                name = "softplus"
-            elif isinstance(mod, nn.SiLU):
-                name = "silu"
+            elif name in _TORCH_ACTIVATIONS:
+                if not pending:
+                    where = "first" if not weights else "right after another activation"
+                    raise ValueError(
+                        f"layer {i} ({name}): an activation must follow an nn.Linear, "
+                        f"found it {where}"
+                    )
+                if isinstance(layer, nn.Softplus):
+                    if layer.beta != 1:
+                        raise ValueError(
+                            f"layer {i}: only Softplus(beta=1) is supported, got "
+                            f"beta={layer.beta}"
+                        )
+                    if layer.threshold < 20:
+                        raise ValueError(
+                            f"layer {i}: Softplus threshold must be >= 20 (torch default), "
+                            f"got {layer.threshold}"
+                        )
+                acts.append(_TORCH_ACTIVATIONS[name])
+                pending = False
             else:
-                raise ValueError(f"from_torch: unsupported module {mod}")
-            acts[-1] = name
+                supported = ", ".join(["Linear", *_TORCH_ACTIVATIONS, *_NO_OPS])
+                raise ValueError(f"layer {i}: unsupported layer {name} (supported: {supported})")
+        if not weights:
+            raise ValueError("the module has no nn.Linear layer")
+        if pending:
+            acts.append("identity")
         return cls(tuple(weights), tuple(biases), tuple(acts))
 
     def to_core(self) -> Any:

@@ -25,7 +25,7 @@ MISFIRE_IMEP = 0.5  # bar; the virtual engine's misfire threshold
 
 
 class DatasetLike(Protocol):
-    """What training needs of :class:`gemsmpc.dataset.Dataset`."""
+    """What training needs of :class:`gemsmpc.plant.dataset.Dataset`."""
 
     x: F64
     u: F64

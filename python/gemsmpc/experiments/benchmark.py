@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers import CONTROLLERS, ControllerConfig, make_controller
-from gemsmpc.controllers.base import Controller, Solution
-from gemsmpc.engine import VirtualEngine
+from gemsmpc.controllers import OCP, ControllerConfig, make_controller
+from gemsmpc.controllers.base import OcpController, Solution
+from gemsmpc.plant.engine import VirtualEngine
 
 # Warm-start variants of the ablation (Rust backend, on the same warm chain).
 WARM_VARIANTS: dict[str, dict[str, Any]] = {
@@ -55,7 +55,7 @@ def protocol_references(n_cycles: int = 120) -> np.ndarray:
     return refs[:n_cycles]
 
 
-def initial_state(controller: Controller, engine: VirtualEngine, imep_ref: float) -> np.ndarray:
+def initial_state(controller: OcpController, engine: VirtualEngine, imep_ref: float) -> np.ndarray:
     """The engine's steady state under the model trim input of the first reference."""
     u = controller.trim_physical(7.0, imep_ref)[1]
     try:
@@ -65,7 +65,7 @@ def initial_state(controller: Controller, engine: VirtualEngine, imep_ref: float
 
 
 def closed_loop(
-    controller: Controller,
+    controller: OcpController,
     engine: VirtualEngine,
     refs: Sequence[float],
     seed: int = 0,
@@ -103,7 +103,7 @@ def _stats(sols: list[Solution]) -> dict[str, Any]:
 
 
 def warm_chain(
-    controller: Controller, states: np.ndarray, refs: np.ndarray, idx: Sequence[int]
+    controller: OcpController, states: np.ndarray, refs: np.ndarray, idx: Sequence[int]
 ) -> tuple[dict[int, Any], list[Solution]]:
     """Solve along the recorded trajectory with warm starts (the closed-loop situation, on
     the recorded states); returns, for each j in idx, a copy of the warm state the solve at j
@@ -122,7 +122,7 @@ def warm_chain(
 
 
 def time_cold(
-    controller: Controller, states: np.ndarray, refs: np.ndarray, idx: Sequence[int]
+    controller: OcpController, states: np.ndarray, refs: np.ndarray, idx: Sequence[int]
 ) -> list[Solution]:
     """Cold solves (`reset()` first) at states[idx]."""
     out = []
@@ -133,7 +133,7 @@ def time_cold(
 
 
 def time_warm_from(
-    controller: Controller,
+    controller: OcpController,
     snaps: dict[int, Any],
     states: np.ndarray,
     refs: np.ndarray,
@@ -149,7 +149,9 @@ def time_warm_from(
     return out
 
 
-def ocp_eval_us(controller: Controller, v: np.ndarray, lam: np.ndarray, reps: int = 200) -> float:
+def ocp_eval_us(
+    controller: OcpController, v: np.ndarray, lam: np.ndarray, reps: int = 200
+) -> float:
     """Median wall time [µs] of one `eval_all` of the controller's Rust NLP at (v, λ).
 
     The NLP caches values and first derivatives per point, so every call gets its own point
@@ -172,7 +174,7 @@ def run_benchmark(
     models: Any,
     n_states: int = 60,
     seed: int = 0,
-    controllers: Sequence[str] = CONTROLLERS,
+    controllers: Sequence[str] = OCP,
     backends: Sequence[str] = ("rust", "casadi"),
     config: ControllerConfig | None = None,
     progress: Callable[[str], None] | None = None,

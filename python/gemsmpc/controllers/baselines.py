@@ -24,22 +24,23 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
-from gemsmpc.experiments.plant import Plant, trim_input
+from gemsmpc.plant.interface import Plant, trim_input
 
 F64 = npt.NDArray[np.float64]
 
 
 @dataclass
-class OracleSolution:
-    """Result of one `OracleController.solve` (the controllers' Solution fields)."""
+class BaselineSolution:
+    """Result of one baseline solve (a `gemsmpc.controllers.base.Decision`)."""
 
     u0: F64  # (3,) physical input to apply
     status: str
     success: bool
     iterations: int
-    wall_time_s: float
-    slack: F64 = field(default_factory=lambda: np.zeros(0))
-    failed: bool = False
+    wall_time: float  # [s]
+    slacks: F64 = field(default_factory=lambda: np.zeros(0))
+    slack_active: bool = False
+    fallback: str | None = None
 
 
 class OracleController:
@@ -67,7 +68,7 @@ class OracleController:
             self._trims[key] = trim_input(self._plant, key[0], key[1])
         return self._trims[key]
 
-    def solve(self, x: F64, reference: F64) -> OracleSolution:
+    def solve(self, x: F64, reference: F64) -> BaselineSolution:
         """Input for the measured state x (3,) and reference (CA50, IMEP) (2,)."""
         t0 = time.perf_counter()
         x = np.asarray(x, dtype=np.float64)
@@ -84,12 +85,12 @@ class OracleController:
         z0 = z_trim if self._z_prev is None else self._z_prev
         sol = least_squares(residual, z0, bounds=(0.0, 1.0), xtol=1e-10, ftol=1e-10)
         self._z_prev = sol.x.copy()
-        return OracleSolution(
+        return BaselineSolution(
             u0=lo + sol.x * span,
             status=str(sol.message),
             success=bool(sol.success),
             iterations=int(sol.nfev),
-            wall_time_s=time.perf_counter() - t0,
+            wall_time=time.perf_counter() - t0,
         )
 
 
@@ -106,15 +107,15 @@ class OpenLoopController:
     def reset(self) -> None:
         """Nothing to forget (no warm start)."""
 
-    def solve(self, x: F64, reference: F64) -> OracleSolution:
+    def solve(self, x: F64, reference: F64) -> BaselineSolution:
         t0 = time.perf_counter()
         key = (float(reference[0]), float(reference[1]))
         if key not in self._trims:
             self._trims[key] = trim_input(self._plant, key[0], key[1])
-        return OracleSolution(
+        return BaselineSolution(
             u0=self._trims[key].copy(),
             status="open loop",
             success=True,
             iterations=0,
-            wall_time_s=time.perf_counter() - t0,
+            wall_time=time.perf_counter() - t0,
         )

@@ -122,7 +122,7 @@ def operating_point_counts(x: F64, is_train: Bool) -> list[dict[str, Any]]:
 
 
 def _default_engine() -> Any:
-    from gemsmpc.engine import VirtualEngine
+    from gemsmpc.plant.engine import VirtualEngine
 
     return VirtualEngine()
 
@@ -139,7 +139,7 @@ def run_campaign(
     """Run the excitation campaign on the virtual engine.
 
     ``n_cycles`` records (≥ 5), reproducible from ``seed`` (≥ 0). ``engine`` defaults to
-    ``gemsmpc.engine.VirtualEngine()``. ``progress`` shows a tqdm bar on stderr.
+    ``gemsmpc.plant.engine.VirtualEngine()``. ``progress`` shows a tqdm bar on stderr.
 
     Raises ValueError for bad arguments and RuntimeError if the engine returns non-finite
     values.
@@ -278,7 +278,7 @@ def _fast_step(eng: Any) -> Any:
     """
     try:
         from gemsmpc import _core
-        from gemsmpc.engine import VirtualEngine
+        from gemsmpc.plant.engine import VirtualEngine
     except ImportError:
         return None
     if type(eng) is VirtualEngine and hasattr(_core, "engine_step"):

@@ -1,7 +1,7 @@
 """Figures of the excitation campaign (training data): time series, histograms, residuals.
 
 Each ``plot_*`` writes one PNG and returns its path. ``engine`` arguments default to
-``gemsmpc.engine.VirtualEngine()``.
+``gemsmpc.plant.engine.VirtualEngine()``.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import numpy.typing as npt
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from gemsmpc.campaign import OPERATING_POINT_TOL, OPERATING_POINTS
-from gemsmpc.dataset import Dataset
+from gemsmpc.plant.campaign import OPERATING_POINT_TOL, OPERATING_POINTS
+from gemsmpc.plant.dataset import Dataset
 
 TIMESERIES_NAME = "data_timeseries.png"
 HISTOGRAMS_NAME = "data_histograms.png"
@@ -30,7 +30,7 @@ _DPI = 120
 def _engine(engine: Any) -> Any:
     if engine is not None:
         return engine
-    from gemsmpc.engine import VirtualEngine
+    from gemsmpc.plant.engine import VirtualEngine
 
     return VirtualEngine()
 

@@ -14,17 +14,9 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from gemsmpc.controllers.table import colour, label
 from gemsmpc.experiments.metrics import CA50_LOWER, CA50_UPPER
-from gemsmpc.experiments.registry import DISPLAY_NAMES
 
-COLOURS = {
-    "nmpc": "#d62728",
-    "gaussian": "#ff7f0e",
-    "pc": "#2ca02c",
-    "gem": "#1f77b4",
-    "oracle": "#7f7f7f",
-    "openloop": "#9467bd",
-}
 BAND = (5.0, 95.0)  # percentiles of the shaded band across runs
 CYCLE_TIME_S = 0.08  # one engine cycle at 1,500 rpm
 PAPER_SOLVE_TIME_S = 1.25  # GEM-SMPC's mean solve time in the paper
@@ -55,14 +47,14 @@ def plot_ca50_trajectories(arrays: Mapping[str, Mapping[str, Any]], path: Path) 
         y = a["traj"].ca50
         k = np.arange(y.shape[1])
         lo, hi = np.percentile(y, BAND, axis=0)
-        c = COLOURS.get(name, "k")
+        c = colour(name) or "k"
         _phase_lines(ax, a["traj"].ref_imep)
         ax.fill_between(k, lo, hi, color=c, alpha=0.25, lw=0, label=f"{BAND[0]:g}–{BAND[1]:g} %")
         ax.plot(k, y.mean(axis=0), color=c, lw=2.0, label="mean")
         ax.plot(k, a["traj"].ref_ca50, "k--", lw=1.0, label="set point")
         for bound in (CA50_LOWER, CA50_UPPER):
             ax.axhline(bound, color="0.4", lw=0.8, ls=":")
-        ax.set_title(f"{DISPLAY_NAMES.get(name, name)} ({y.shape[0]} runs)")
+        ax.set_title(f"{label(name)} ({y.shape[0]} runs)")
         ax.set_ylabel("CA50 [°CA]")
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[len(names) :]:
@@ -84,10 +76,10 @@ def plot_mean_trajectories(arrays: Mapping[str, Mapping[str, Any]], path: Path) 
         _phase_lines(ax, first.ref_imep)
     for name, a in arrays.items():
         t = a["traj"]
-        c = COLOURS.get(name, None)
-        label = DISPLAY_NAMES.get(name, name)
-        ax1.plot(k, t.ca50.mean(axis=0), color=c, lw=1.5, label=label)
-        ax2.plot(k, t.imep.mean(axis=0), color=c, lw=1.5, label=label)
+        c = colour(name)
+        lab = label(name)
+        ax1.plot(k, t.ca50.mean(axis=0), color=c, lw=1.5, label=lab)
+        ax2.plot(k, t.imep.mean(axis=0), color=c, lw=1.5, label=lab)
     ax1.plot(k, first.ref_ca50, "k--", lw=1.0, label="reference")
     ax2.step(k, first.ref_imep, "k--", lw=1.0, where="mid", label="reference")
     ax1.set_ylabel("mean CA50 [°CA]")
@@ -114,8 +106,8 @@ def plot_solve_times(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Pat
             bins=bins,
             histtype="step",
             lw=1.5,
-            color=COLOURS.get(name, None),
-            label=DISPLAY_NAMES.get(name, name),
+            color=colour(name),
+            label=label(name),
         )
     ax.axvline(CYCLE_TIME_S, color="k", ls=":", lw=1.0, label="one cycle (80 ms)")
     ax.axvline(PAPER_SOLVE_TIME_S, color="k", ls="--", lw=1.0, label="paper GEM-SMPC mean (1.25 s)")

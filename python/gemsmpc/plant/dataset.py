@@ -32,7 +32,6 @@ import datetime as _dt
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +42,8 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gemsmpc.campaign import Campaign, operating_point_counts
+from gemsmpc.fileio import atomic_write, fsync_dir, sha256_file
+from gemsmpc.plant.campaign import Campaign, operating_point_counts
 
 F64 = npt.NDArray[np.float64]
 Bool = npt.NDArray[np.bool_]
@@ -239,49 +239,6 @@ def _check_campaign(campaign: Campaign) -> None:
             raise DatasetError(f"campaign.{name} contains {int(bad.sum())} NaN/inf values")
 
 
-def _atomic_write(path: Path, write: Any) -> None:
-    """Call ``write(file_object)`` on a temp file next to ``path``, fsync, rename."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp creates 0600; give the usual mode
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def write_dataset(
@@ -301,7 +258,7 @@ def write_dataset(
     meta = campaign_metadata(campaign)
     table = _table(campaign, meta)
     parquet_path = out / PARQUET_NAME
-    _atomic_write(parquet_path, lambda fh: pq.write_table(table, fh, compression="zstd"))
+    atomic_write(parquet_path, lambda fh: pq.write_table(table, fh, compression="zstd"))
     full = dict(meta)
     full["file_sha256"] = sha256_file(parquet_path)
     full["file_bytes"] = parquet_path.stat().st_size
@@ -312,8 +269,8 @@ def write_dataset(
     gen.update(dict(generation or {}))
     full["generation"] = gen
     text = json.dumps(full, indent=2, sort_keys=True) + "\n"
-    _atomic_write(out / METADATA_NAME, lambda fh: fh.write(text.encode()))
-    _fsync_dir(out)
+    atomic_write(out / METADATA_NAME, lambda fh: fh.write(text.encode()))
+    fsync_dir(out)
     return full
 
 
@@ -323,7 +280,7 @@ def update_generation(directory: str | os.PathLike[str], **entries: Any) -> dict
     meta = read_metadata(directory)
     meta.setdefault("generation", {}).update(entries)
     text = json.dumps(meta, indent=2, sort_keys=True) + "\n"
-    _atomic_write(path, lambda fh: fh.write(text.encode()))
+    atomic_write(path, lambda fh: fh.write(text.encode()))
     return meta
 
 

@@ -2,7 +2,8 @@
 
 `Plant` is what the study needs from the engine: the step with explicit noise, the
 conditional-mean map f, steady states, the input box and the safe input. `make_plant(name)`
-builds it: "virtual-engine" is `gemsmpc.engine.VirtualEngine` (the project's test bench and
+builds it: "virtual-engine" is `gemsmpc.plant.engine.VirtualEngine` (the project's test bench
+and
 the plant of every study). The name is part of the study settings, so another plant can be
 added without touching the runner.
 """
@@ -14,6 +15,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
+
+from gemsmpc.plant.engine import VirtualEngine
 
 F64 = npt.NDArray[np.float64]
 
@@ -41,25 +44,16 @@ class Plant(Protocol):
 
 
 class VirtualEnginePlant:
-    """`gemsmpc.engine.VirtualEngine` seen through `Plant`."""
+    """`gemsmpc.plant.engine.VirtualEngine` seen through `Plant`."""
 
     name = "virtual-engine"
 
     def __init__(self) -> None:
-        try:
-            from gemsmpc.engine import VirtualEngine
-        except ImportError as exc:  # the engine is a separate part of the project
-            raise ValueError(
-                "plant 'virtual-engine': gemsmpc.engine.VirtualEngine is not available in this "
-                f"build ({exc})"
-            ) from exc
         self._engine = VirtualEngine()
-        eng = self._engine
-        self.version = str(getattr(eng, "VERSION", getattr(eng, "version", "unknown")))
-        lower, upper = _input_box(eng)
-        self.u_lower = lower
-        self.u_upper = upper
-        self.safe_input = np.asarray(eng.SAFE_INPUT, dtype=np.float64).copy()
+        self.version = VirtualEngine.VERSION
+        self.u_lower = VirtualEngine.INPUT_LOW.copy()
+        self.u_upper = VirtualEngine.INPUT_HIGH.copy()
+        self.safe_input = VirtualEngine.SAFE_INPUT.copy()
 
     def step(self, x: F64, u: F64, w: F64) -> tuple[F64, bool]:
         x_next, misfire = self._engine.step(x, u, w)
@@ -70,24 +64,6 @@ class VirtualEnginePlant:
 
     def steady_state(self, u: F64) -> F64:
         return np.asarray(self._engine.steady_state(u), dtype=np.float64).reshape(3)
-
-
-def _input_box(engine: object) -> tuple[F64, F64]:
-    """(lower, upper) input box of the engine, whatever the attribute is called."""
-    for lo_name, hi_name in (("INPUT_LOW", "INPUT_HIGH"), ("U_MIN", "U_MAX")):
-        if hasattr(engine, lo_name) and hasattr(engine, hi_name):
-            lo = np.asarray(getattr(engine, lo_name), dtype=np.float64)
-            hi = np.asarray(getattr(engine, hi_name), dtype=np.float64)
-            return lo.reshape(3).copy(), hi.reshape(3).copy()
-    for box_name in ("INPUT_BOX", "U_BOX", "input_box"):
-        if hasattr(engine, box_name):
-            box = np.asarray(getattr(engine, box_name), dtype=np.float64)
-            if box.shape == (3, 2):
-                return box[:, 0].copy(), box[:, 1].copy()
-            if box.shape == (2, 3):
-                return box[0].copy(), box[1].copy()
-    # The box is fixed by virtual-engine.md; use it when the engine does not export it.
-    return np.array([172.0, 0.5, 0.0]), np.array([232.0, 0.97, 0.4])
 
 
 def make_plant(name: str) -> Plant:

@@ -16,10 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gemsmpc.controllers.table import label
 from gemsmpc.experiments.metrics import CYCLE_TIME_S
-from gemsmpc.experiments.registry import DISPLAY_NAMES
-from gemsmpc.experiments.storage import SUMMARY, atomic_write_bytes, load_runs, read_manifest
+from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
+from gemsmpc.fileio import atomic_write
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
 PAPER_TABLE: dict[str, dict[str, float]] = {
@@ -168,7 +169,7 @@ def _fmt_ci(ci: list[float] | None, share: bool) -> str:
 
 
 def _name(c: str) -> str:
-    return DISPLAY_NAMES.get(c, c)
+    return label(c)
 
 
 def _metric_table(summary: dict[str, Any], metrics: list[str]) -> Table:
@@ -331,7 +332,7 @@ def build_report(
     # Errors
     FileNotFoundError if study_dir is not a study; ValueError if it has no finished run.
     """
-    from gemsmpc.plots.study import (
+    from gemsmpc.report.study_figures import (
         plot_ca50_trajectories,
         plot_mean_trajectories,
         plot_solve_times,
@@ -423,6 +424,6 @@ def build_report(
             Image(p.relative_to(out).as_posix(), p.stem.replace("_", " ")) for p in model_figs
         ]
     md = render_markdown(blocks)
-    atomic_write_bytes(out / "report.md", md.encode())
-    atomic_write_bytes(out / "report.html", render_html(blocks, out, "GEM-SMPC study").encode())
+    atomic_write(out / "report.md", md.encode())
+    atomic_write(out / "report.html", render_html(blocks, out, "GEM-SMPC study").encode())
     return out / "report.md"

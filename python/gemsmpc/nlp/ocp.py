@@ -1,5 +1,5 @@
 """Typed constructors of the Rust NLPs (:class:`gemsmpc._core.SampleOcp`,
-:class:`gemsmpc._core.MeanOcp`) and helpers to (un)pack their decision vectors.
+:class:`gemsmpc._core.MeanOcp`), the Cantelli factor and the lower-triangle packing of L.
 
 Everything is in normalised units. Boxes are ``(3, 2)`` arrays of (low, high) rows (±inf
 allowed); weight matrices are ``(3, 3)`` symmetric or their diagonal ``(3,)``. The Cantelli
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
@@ -26,18 +25,12 @@ from gemsmpc._core import MeanOcp, Mlp, SampleOcp
 
 __all__ = [
     "MeanOcp",
-    "MeanPlan",
     "SampleOcp",
-    "SamplePlan",
     "kappa",
     "mean_ocp",
-    "pack_mean",
-    "pack_sample",
     "sample_ocp",
     "tri_to_mat",
     "mat_to_tri",
-    "unpack_mean",
-    "unpack_sample",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -46,8 +39,8 @@ TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
 
 class SampleSetsLike(Protocol):
     """What :func:`sample_ocp` reads from a sample-set object (e.g.
-    ``gemsmpc.pce.build_sample_sets``): ``z0 (n0, n_w)``, ``A0 (P0, n0)``, ``z[i] (n, 3 + n_w)``,
-    ``A[i] (P, n)`` for steps i = 1..N-1."""
+    ``gemsmpc.nlp.pce.build_sample_sets``): ``z0 (n0, n_w)``, ``A0 (P0, n0)``,
+    ``z[i] (n, 3 + n_w)``, ``A[i] (P, n)`` for steps i = 1..N-1."""
 
     @property
     def z0(self) -> F64: ...
@@ -189,79 +182,3 @@ def mat_to_tri(m: npt.ArrayLike) -> F64:
     """(3, 3) → row-major lower triangle (6,)."""
     a = np.asarray(m, dtype=np.float64)
     return np.array([a[i, j] for i, j in TRI])
-
-
-@dataclass(frozen=True)
-class SamplePlan:
-    """A SampleOcp decision vector by parts: ``u (N, 3)`` (row 0 = u_0, rows i = ũ_i),
-    ``xbar (N-1, 3)``, ``L (N-1, 3, 3)`` lower triangular, ``K (N-1, 3, 3)``, ``s (6,)``."""
-
-    u: F64
-    xbar: F64
-    L: F64
-    K: F64
-    s: F64
-
-
-@dataclass(frozen=True)
-class MeanPlan:
-    """A MeanOcp decision vector by parts: ``u (N, 3)``, ``x (N, 3)`` (x_1..x_N), ``s (6,)``."""
-
-    u: F64
-    x: F64
-    s: F64
-
-
-def _vec(ocp: SampleOcp | MeanOcp, v: npt.ArrayLike) -> F64:
-    return _f64("v", v, (ocp.n_vars(),))
-
-
-def unpack_sample(ocp: SampleOcp, v: npt.ArrayLike) -> SamplePlan:
-    """Split a SampleOcp decision vector by its layout."""
-    x = _vec(ocp, v)
-    sl = ocp.layout()
-    n = ocp.horizon
-    return SamplePlan(
-        u=np.array([x[sl[f"u_{i}"]] for i in range(n)]),
-        xbar=np.array([x[sl[f"xbar_{i}"]] for i in range(1, n)]).reshape(n - 1, 3),
-        L=np.array([tri_to_mat(x[sl[f"L_{i}"]]) for i in range(1, n)]).reshape(n - 1, 3, 3),
-        K=np.array([x[sl[f"K_{i}"]].reshape(3, 3) for i in range(1, n)]).reshape(n - 1, 3, 3),
-        s=x[sl["s"]].copy(),
-    )
-
-
-def pack_sample(ocp: SampleOcp, plan: SamplePlan) -> F64:
-    """Inverse of :func:`unpack_sample` (the upper triangles of L are ignored)."""
-    v = np.zeros(ocp.n_vars())
-    sl = ocp.layout()
-    for i in range(ocp.horizon):
-        v[sl[f"u_{i}"]] = plan.u[i]
-    for i in range(1, ocp.horizon):
-        v[sl[f"xbar_{i}"]] = plan.xbar[i - 1]
-        v[sl[f"L_{i}"]] = mat_to_tri(plan.L[i - 1])
-        v[sl[f"K_{i}"]] = np.asarray(plan.K[i - 1]).ravel()
-    v[sl["s"]] = plan.s
-    return v
-
-
-def unpack_mean(ocp: MeanOcp, v: npt.ArrayLike) -> MeanPlan:
-    """Split a MeanOcp decision vector by its layout."""
-    x = _vec(ocp, v)
-    sl = ocp.layout()
-    n = ocp.horizon
-    return MeanPlan(
-        u=np.array([x[sl[f"u_{i}"]] for i in range(n)]),
-        x=np.array([x[sl[f"x_{i}"]] for i in range(1, n + 1)]),
-        s=x[sl["s"]].copy(),
-    )
-
-
-def pack_mean(ocp: MeanOcp, plan: MeanPlan) -> F64:
-    """Inverse of :func:`unpack_mean`."""
-    v = np.zeros(ocp.n_vars())
-    sl = ocp.layout()
-    for i in range(ocp.horizon):
-        v[sl[f"u_{i}"]] = plan.u[i]
-        v[sl[f"x_{i + 1}"]] = plan.x[i]
-    v[sl["s"]] = plan.s
-    return v

@@ -1,8 +1,8 @@
-"""Pure CasADi (SX) formulation of the same NLPs as :mod:`gemsmpc.ocp` (the Rust core): an
+"""Pure CasADi (SX) formulation of the same NLPs as :mod:`gemsmpc.nlp.ocp` (the Rust core): an
 independent reference for tests and the basis of a ``casadi`` backend.
 
 :func:`sample_nlp` and :func:`mean_nlp` take the same arguments as
-:func:`gemsmpc.ocp.sample_ocp` and :func:`gemsmpc.ocp.mean_ocp` and return a
+:func:`gemsmpc.nlp.ocp.sample_ocp` and :func:`gemsmpc.nlp.ocp.mean_ocp` and return a
 :class:`CasadiNlp`: symbols ``v`` (decision vector, same layout as the Rust NLP) and ``p``
 (parameters), expressions ``f`` and ``g``, and the bounds. The networks are rebuilt
 symbolically from the weights of the :class:`gemsmpc._core.Mlp` objects.
@@ -14,16 +14,16 @@ backoffs ``(N-1, 12)`` row-major for the mean NLP (see :meth:`CasadiNlp.paramete
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 import numpy.typing as npt
 
 from gemsmpc._core import Mlp
-from gemsmpc.ocp import SampleSetsLike, kappa
+from gemsmpc.nlp.ocp import SampleSetsLike, kappa
 
-__all__ = ["CasadiNlp", "mean_nlp", "mlp_sx", "sample_nlp", "solver"]
+__all__ = ["CasadiNlp", "mean_nlp", "mlp_sx", "sample_nlp"]
 
 F64 = npt.NDArray[np.float64]
 Layout = list[tuple[str, int, int]]
@@ -179,7 +179,7 @@ def sample_nlp(
     sigma_smoothing: float = 1e-6,
 ) -> CasadiNlp:
     """GEM-SMPC / PC-SMPC as CasADi SX (same layout, constraints and objective as the Rust
-    ``SampleOcp``; see :mod:`gemsmpc.ocp`)."""
+    ``SampleOcp``; see :mod:`gemsmpc.nlp.ocp`)."""
     if kind not in ("gem", "pc"):
         raise ValueError(f"kind: expected 'gem' or 'pc', got {kind!r}")
     if covariance not in ("equality", "frobenius"):
@@ -396,11 +396,3 @@ def mean_nlp(
         horizon=n,
         n_backoffs=nb,
     )
-
-
-def solver(nlp: CasadiNlp, options: dict[str, Any] | None = None) -> ca.Function:
-    """An IPOPT solver on the symbolic NLP (exact Hessian from CasADi's AD)."""
-    prob = {"x": nlp.v, "p": nlp.p, "f": nlp.f, "g": nlp.g}
-    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
-    opts.update(options or {})
-    return ca.nlpsol("ocp_casadi", "ipopt", prob, opts)
