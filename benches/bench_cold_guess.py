@@ -23,13 +23,12 @@ import numpy as np
 from gemsmpc.controllers import ControllerConfig, make_controller
 from gemsmpc.experiments import benchmark as B
 from gemsmpc.models import load_models
-from gemsmpc.plant.engine import VirtualEngine
 
 
 def _summary(sols: list[Any]) -> dict[str, Any]:
     """`gemsmpc bench`'s statistics plus the p90 of the iterations and the median optimum."""
     return {
-        **B._stats(sols),
+        **B.solve_stats(sols),
         "iterations_p90": float(np.percentile([s.iterations for s in sols], 90)),
         "objective_median": float(np.median([s.objective for s in sols])),
     }
@@ -44,10 +43,9 @@ def main() -> None:
     p.add_argument("--compare", type=Path, nargs="*", default=[])
     args = p.parse_args()
     models = load_models(args.models)
-    refs = B.protocol_references(120)
     gem = make_controller("gem", models, ControllerConfig())
-    states, _ = B.closed_loop(gem, VirtualEngine(), refs, seed=args.seed)
-    states = states[:-1]
+    settings, states, _ = B.closed_loop(gem, seed=args.seed)
+    refs = settings.reference()
     idx = np.unique(np.linspace(1, len(states) - 1, args.states).round().astype(int))
     out: dict[str, Any] = {"n_states": int(idx.size), "cold_gains": {}, "compare": {}}
     for name in args.controllers.split(","):

@@ -20,7 +20,10 @@ from typing import Any
 
 from gemsmpc.commands import int_at_least
 from gemsmpc.controllers.table import PAPER
+from gemsmpc.experiments.protocol import StudySettings
 
+#: The protocol's defaults (runs, cycles, reference segment) are the study's.
+_STUDY = StudySettings(controllers=PAPER)
 JOB_FILE = "paper.json"
 MARKER = ".stage.json"
 
@@ -35,9 +38,9 @@ class JobSettings:
     # The paper's four, then the labelled ORACLE baseline (knows the engine's f; cheap): the
     # noise floor of the virtual engine, for context.
     controllers: tuple[str, ...] = (*PAPER, "oracle")
-    runs: int = 50
-    cycles: int = 120
-    segment: int = 30
+    runs: int = _STUDY.runs
+    cycles: int = _STUDY.cycles
+    segment: int = _STUDY.segment
     study_seed: int = 0
     bootstrap: int = 2000
 
@@ -197,7 +200,6 @@ def _valid_models(folder: Path) -> bool:
 def _stage_study(
     out: Path, job: JobSettings, upstream: str | None, args: argparse.Namespace
 ) -> str | None:
-    from gemsmpc.experiments.protocol import StudySettings
 
     folder = out / "study"
     if upstream is None:

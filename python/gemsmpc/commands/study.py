@@ -41,14 +41,23 @@ def float_list(text: str) -> tuple[float, ...]:
 
 def add_study_options(p: argparse.ArgumentParser) -> None:
     """The protocol options shared by `study` and `paper`."""
-    p.add_argument("--ca50-ref", type=float, default=7.0, help="CA50 reference [°CA] (7)")
+    d = StudySettings(controllers=table.PAPER)
+    p.add_argument(
+        "--ca50-ref", type=float, default=d.ca50_ref, help=f"CA50 reference [°CA] ({d.ca50_ref})"
+    )
     p.add_argument(
         "--imep-ref",
         type=float_list,
-        default=(2.8, 2.2, 3.2, 3.9),
-        help="IMEP references [bar], each held for --segment cycles (2.8,2.2,3.2,3.9)",
+        default=d.imep_refs,
+        help="IMEP references [bar], each held for --segment cycles "
+        f"({','.join(map(str, d.imep_refs))})",
     )
-    p.add_argument("--segment", type=int_at_least(1), default=30, help="cycles per IMEP step (30)")
+    p.add_argument(
+        "--segment",
+        type=int_at_least(1),
+        default=d.segment,
+        help=f"cycles per IMEP step ({d.segment})",
+    )
     p.add_argument(
         "--start",
         choices=START_POLICIES,
@@ -97,8 +106,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         + "; ".join(f"{e.name} = {e.help}" for e in table.TABLE.values())
         + f" (default {','.join(table.PAPER)})",
     )
-    p.add_argument("--runs", type=int_at_least(1), default=50, help="runs per controller (50)")
-    p.add_argument("--cycles", type=int_at_least(1), default=120, help="cycles per run (120)")
+    d = StudySettings(controllers=table.PAPER)
+    p.add_argument(
+        "--runs", type=int_at_least(1), default=d.runs, help=f"runs per controller ({d.runs})"
+    )
+    p.add_argument(
+        "--cycles", type=int_at_least(1), default=d.cycles, help=f"cycles per run ({d.cycles})"
+    )
     p.add_argument("--seed", type=int_at_least(0), default=0, help="study seed (0)")
     p.add_argument("--out", type=Path, required=True, help="study directory")
     add_study_options(p)

@@ -14,6 +14,7 @@ starts cold (the failed iterate is not trusted as a warm start).
 
 from __future__ import annotations
 
+import copy
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -28,8 +29,9 @@ from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import TerminalCost, terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
 from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult, SxNlpSolver
+from gemsmpc.plant.engine import VirtualEngine
 
-DEFAULT_CA50_REF = 7.0
+DEFAULT_CA50_REF = VirtualEngine.CA50_SET_POINT
 SLACK_ACTIVE_TOL = 1e-6
 
 
@@ -219,6 +221,14 @@ class OcpController(ABC):
     @abstractmethod
     def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan: ...
 
+    def _set_parameters(self, params: dict[str, Any]) -> None:
+        """Set the OCP's parameters once per solve: on the Rust NLP through its solver (which
+        drops its evaluation cache), and, on the CasADi backend, on both NLPs (the Rust NLP
+        also serves the guesses: sample propagation)."""
+        if not isinstance(self.solver, RustNlpSolver) or self.solver.nlp is not self._nlp:
+            self._nlp.set_parameters(**params)
+        self.solver.set_parameters(params)
+
     def _shift(
         self, v: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -262,6 +272,22 @@ class OcpController(ABC):
         self._warm = None
         self._last_good = None
 
+    def warm_state(self) -> Any:
+        """A copy of what the next solve warm-starts from (opaque; None after `reset()` or a
+        failure). `restore_warm_state` puts it back, on this controller or on another one
+        with the same NLP layout (benchmarks hand one backend's state to the other)."""
+        return copy.deepcopy(self._warm)
+
+    def restore_warm_state(self, state: Any) -> None:
+        """Continue as if the solve that left `state` (from `warm_state`) had just run."""
+        self._warm = copy.deepcopy(state)
+        self._last_good = self._warm
+
+    def last_iterate(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(v, λ_g) of the last successful solve (normalised NLP vectors), or None."""
+        w = self._last_good
+        return None if w is None else (w.v.copy(), w.lam_g.copy())
+
     def solve(
         self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None = None
     ) -> Solution:
@@ -285,9 +311,7 @@ class OcpController(ABC):
         retried: str | None = None
         try:
             self._before_solve(x_n, trim, use_warm)
-            params = self._params(x_n, trim)
-            # the Rust NLP also serves the guesses (sample propagation) on either backend
-            self._nlp.set_parameters(**params)
+            self._set_parameters(self._params(x_n, trim))
             if use_warm:
                 assert self._warm is not None
                 w = self._warm
@@ -296,19 +320,19 @@ class OcpController(ABC):
                 else:
                     v0, lg0, lx0 = w.v, w.lam_g, w.lam_x
                 if self.config.warm_dual:
-                    res = self.solver.solve(v0, lg0, lx0, params=params, warm=True)
+                    res = self.solver.solve(v0, lg0, lx0, warm=True)
                 else:
-                    res = self.solver.solve(v0, params=params, warm=False)
+                    res = self.solver.solve(v0, warm=False)
                 if not res.success and self.config.retry_cold:
                     first = res
-                    res = self.solver.solve(self._cold_guess(x_n, trim), params=params, warm=False)
+                    res = self.solver.solve(self._cold_guess(x_n, trim), warm=False)
                     res.iterations += first.iterations
                     res.wall_time += first.wall_time
                     res.callback_time += first.callback_time
                     res.warm = True
                     retried = first.status
             else:
-                res = self.solver.solve(self._cold_guess(x_n, trim), params=params, warm=False)
+                res = self.solver.solve(self._cold_guess(x_n, trim), warm=False)
         except Exception as exc:  # a hook failed: flag, never raise
             res = SolveResult(
                 x=np.full(1, np.nan),

@@ -7,12 +7,13 @@ ValueError naming the field. Matrices are stored as tuples of tuples (hashable, 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
 
+from gemsmpc.checks import positive_number
+from gemsmpc.nlp.ipopt import IpoptConfig
 from gemsmpc.nlp.ocp import kappa
 from gemsmpc.plant.engine import VirtualEngine
 
@@ -58,16 +59,6 @@ def _psd(m: Matrix, name: str, strict: bool) -> None:
         )
 
 
-def _positive(value: Any, name: str, allow_zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ValueError(f"{name}: must be {'>= 0' if allow_zero else '> 0'} and finite, got {v}")
-    return v
-
-
 def _box(value: Any, n: int, name: str) -> tuple[tuple[float, float], ...]:
     a = np.asarray(value, dtype=np.float64)
     if a.shape != (n, 2):
@@ -95,7 +86,7 @@ class PceStepConfig:
             raise ValueError(f"n_draws: must be an integer >= 2, got {self.n_draws!r}")
         if not isinstance(self.degree, int | np.integer) or self.degree < 1:
             raise ValueError(f"degree: must be an integer >= 1, got {self.degree!r}")
-        _positive(self.lam, "lam")
+        positive_number(self.lam, "lam")
         w = tuple(float(x) for x in self.weights)
         if len(w) != self.degree + 1:
             raise ValueError(
@@ -103,94 +94,8 @@ class PceStepConfig:
                 f"({self.degree + 1}), got {len(w)}"
             )
         for i, x in enumerate(w):
-            _positive(x, f"weights[{i}]")
+            positive_number(x, f"weights[{i}]")
         object.__setattr__(self, "weights", w)
-
-
-@dataclass(frozen=True)
-class IpoptConfig:
-    """IPOPT options. `cold` goes to every solve; `warm` is added on primal-dual warm starts."""
-
-    tol: float = 1e-8
-    acceptable_tol: float = 1e-6
-    acceptable_iter: int = 5
-    max_iter: int = 300
-    print_level: int = 0
-    mu_strategy: Literal["adaptive", "monotone"] = "monotone"
-    linear_solver: str = "mumps"
-    # warm start (primal-dual), measured on closed loops (docs/controllers.md): a monotone
-    # barrier from a small mu and tiny bound pushes keep the warm iterate where it was; the
-    # adaptive barrier drove mu to 1e-11 at once and jammed at bounds in some solves. A warm
-    # solve is capped at `warm_max_iter`; the controller then retries cold (`retry_cold`).
-    warm_mu_init: float = 1e-6
-    warm_mu_strategy: Literal["adaptive", "monotone"] = "monotone"
-    warm_bound_push: float = 1e-9
-    warm_max_iter: int = 60
-    warm_nlp_scaling: Literal["none", "gradient-based"] = "gradient-based"
-    extra: tuple[tuple[str, Any], ...] = ()
-    warm_extra: tuple[tuple[str, Any], ...] = ()
-
-    def __post_init__(self) -> None:
-        _positive(self.tol, "ipopt.tol")
-        _positive(self.acceptable_tol, "ipopt.acceptable_tol")
-        _positive(self.warm_mu_init, "ipopt.warm_mu_init")
-        _positive(self.warm_bound_push, "ipopt.warm_bound_push")
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise ValueError(f"ipopt.max_iter: must be an integer >= 1, got {self.max_iter!r}")
-        if not isinstance(self.warm_max_iter, int) or self.warm_max_iter < 1:
-            raise ValueError(
-                f"ipopt.warm_max_iter: must be an integer >= 1, got {self.warm_max_iter!r}"
-            )
-        if self.warm_mu_strategy not in ("adaptive", "monotone"):
-            raise ValueError(
-                f"ipopt.warm_mu_strategy: 'adaptive' or 'monotone', got {self.warm_mu_strategy!r}"
-            )
-        if not isinstance(self.acceptable_iter, int) or self.acceptable_iter < 0:
-            raise ValueError("ipopt.acceptable_iter: must be an integer >= 0")
-        if self.print_level not in range(13):
-            raise ValueError(f"ipopt.print_level: must be in 0..12, got {self.print_level!r}")
-        if self.mu_strategy not in ("adaptive", "monotone"):
-            raise ValueError(
-                f"ipopt.mu_strategy: 'adaptive' or 'monotone', got {self.mu_strategy!r}"
-            )
-        if self.warm_nlp_scaling not in ("none", "gradient-based"):
-            raise ValueError(
-                f"ipopt.warm_nlp_scaling: 'none' or 'gradient-based', got {self.warm_nlp_scaling!r}"
-            )
-        for name in ("extra", "warm_extra"):
-            if isinstance(getattr(self, name), dict):
-                object.__setattr__(self, name, tuple(getattr(self, name).items()))
-
-    def cold(self) -> dict[str, Any]:
-        """Options of the cold-start IPOPT instance."""
-        return {
-            "tol": self.tol,
-            "acceptable_tol": self.acceptable_tol,
-            "acceptable_iter": self.acceptable_iter,
-            "max_iter": self.max_iter,
-            "print_level": self.print_level,
-            "mu_strategy": self.mu_strategy,
-            "linear_solver": self.linear_solver,
-            "sb": "yes",
-            **dict(self.extra),
-        }
-
-    def warm(self) -> dict[str, Any]:
-        """Additional options of the warm-start instance."""
-        p = self.warm_bound_push
-        return {
-            "warm_start_init_point": "yes",
-            "warm_start_bound_push": p,
-            "warm_start_bound_frac": p,
-            "warm_start_slack_bound_push": p,
-            "warm_start_slack_bound_frac": p,
-            "warm_start_mult_bound_push": p,
-            "mu_init": self.warm_mu_init,
-            "mu_strategy": self.warm_mu_strategy,
-            "max_iter": min(self.warm_max_iter, self.max_iter),
-            "nlp_scaling_method": self.warm_nlp_scaling,
-            **dict(self.warm_extra),
-        }
 
 
 def _default_pce0() -> PceStepConfig:
@@ -261,10 +166,14 @@ class ControllerConfig:
             if not isinstance(e, float | int) or not (0.0 < float(e) < 1.0):
                 raise ValueError(f"{name}: must lie in the open interval (0, 1), got {e!r}")
             object.__setattr__(self, name, float(e))
-        object.__setattr__(self, "mmd_bandwidth", _positive(self.mmd_bandwidth, "mmd_bandwidth"))
-        object.__setattr__(self, "slack_penalty", _positive(self.slack_penalty, "slack_penalty"))
         object.__setattr__(
-            self, "frobenius_weight", _positive(self.frobenius_weight, "frobenius_weight")
+            self, "mmd_bandwidth", positive_number(self.mmd_bandwidth, "mmd_bandwidth")
+        )
+        object.__setattr__(
+            self, "slack_penalty", positive_number(self.slack_penalty, "slack_penalty")
+        )
+        object.__setattr__(
+            self, "frobenius_weight", positive_number(self.frobenius_weight, "frobenius_weight")
         )
         for name in ("pce0", "pce"):
             if not isinstance(getattr(self, name), PceStepConfig):
@@ -282,9 +191,7 @@ class ControllerConfig:
                 f"warm_start: 'auto', 'shift', 'reuse' or 'none', got {self.warm_start!r}"
             )
         if self.cold_gains not in ("auto", "template", "zero"):
-            raise ValueError(
-                f"cold_gains: 'auto', 'template' or 'zero', got {self.cold_gains!r}"
-            )
+            raise ValueError(f"cold_gains: 'auto', 'template' or 'zero', got {self.cold_gains!r}")
         if not isinstance(self.pce_seed, int | np.integer) or self.pce_seed < 0:
             raise ValueError(f"pce_seed: must be a non-negative integer, got {self.pce_seed!r}")
         for name in ("warm_dual", "retry_cold", "repair_guess"):

@@ -47,9 +47,8 @@ class _SampleController(OcpController):
             ip = self.config.ipopt
             solver = RustNlpSolver(self._nlp, ip.cold(), ip.warm())
         trim = self.trim(DEFAULT_CA50_REF, float(self.norm.x_mean[1]))
-        params = self._params(trim.x_ref, trim)
-        self._nlp.set_parameters(**params)
-        res = solver.solve(self._cold_guess(trim.x_ref, trim), params=params, warm=False)
+        solver.set_parameters(self._params(trim.x_ref, trim))
+        res = solver.solve(self._cold_guess(trim.x_ref, trim), warm=False)
         if res.success:
             self.gain_template = {
                 f"K_{i}": res.x[self.vsl[f"K_{i}"]].copy() for i in range(1, self.horizon)

@@ -1,10 +1,9 @@
 """Solve-time benchmark of the four controllers on both backends (`gemsmpc bench`).
 
-States: one closed loop of GEM-SMPC (Rust backend) on the virtual engine over the protocol's
-reference steps (120 cycles, IMEP 2.8 / 2.2 / 3.2 / 3.9 bar, CA50 7 °CA, seeded plant noise),
-starting at the engine's steady state under the model trim of the first reference. From its
-recorded states, `n_states` indices are taken evenly spaced (index ≥ 1); every controller and
-backend solves the same set:
+States: run 0 of a study of GEM-SMPC (Rust backend) under the protocol (the study's
+simulator, start state, references and noise of `seed`). From its recorded states,
+`n_states` indices are taken evenly spaced (index ≥ 1); every controller and backend solves
+the same set:
 
 - cold: `reset()`, then one solve from the cold guess;
 - warm: each controller (Rust backend) solves along the whole recorded trajectory with its
@@ -25,7 +24,6 @@ one-off template solve behind its cold guesses (`gain_template`: its time and it
 
 from __future__ import annotations
 
-import copy
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -34,7 +32,9 @@ import numpy as np
 
 from gemsmpc.controllers import OCP, ControllerConfig, make_controller
 from gemsmpc.controllers.base import OcpController, Solution
-from gemsmpc.plant.engine import VirtualEngine
+from gemsmpc.experiments.closed_loop import simulate_run
+from gemsmpc.experiments.protocol import StudySettings
+from gemsmpc.plant.interface import initial_state, make_plant
 
 # Warm-start variants of the ablation (Rust backend, on the same warm chain).
 WARM_VARIANTS: dict[str, dict[str, Any]] = {
@@ -44,48 +44,24 @@ WARM_VARIANTS: dict[str, dict[str, Any]] = {
     "reuse_primal_only": {"warm_start": "reuse", "warm_dual": False},
 }
 
-PROTOCOL_BLOCKS: tuple[tuple[int, float], ...] = ((30, 2.8), (30, 2.2), (30, 3.2), (30, 3.9))
-
-
-def protocol_references(n_cycles: int = 120) -> np.ndarray:
-    """IMEP reference per cycle [bar]: 2.8 / 2.2 / 3.2 / 3.9 in blocks of 30 cycles."""
-    refs = np.concatenate([np.full(n, r) for n, r in PROTOCOL_BLOCKS])
-    if n_cycles > refs.size:
-        refs = np.concatenate([refs, np.full(n_cycles - refs.size, refs[-1])])
-    return refs[:n_cycles]
-
-
-def initial_state(controller: OcpController, engine: VirtualEngine, imep_ref: float) -> np.ndarray:
-    """The engine's steady state under the model trim input of the first reference."""
-    u = controller.trim_physical(7.0, imep_ref)[1]
-    try:
-        return engine.steady_state(u)
-    except (ArithmeticError, ValueError):
-        return engine.steady_state(engine.SAFE_INPUT)
-
-
 def closed_loop(
-    controller: OcpController,
-    engine: VirtualEngine,
-    refs: Sequence[float],
-    seed: int = 0,
-    x0: np.ndarray | None = None,
-) -> tuple[np.ndarray, list[Solution]]:
-    """Run the receding-horizon loop; returns states (n+1, 3) and the solutions (n)."""
-    rng = np.random.default_rng(seed)
-    controller.reset()
-    x = initial_state(controller, engine, refs[0]) if x0 is None else np.asarray(x0, float)
-    states = [x]
+    controller: OcpController, seed: int = 0, cycles: int = 120
+) -> tuple[StudySettings, np.ndarray, list[Solution]]:
+    """Run 0 of a study of `controller` under the protocol (the study's simulator, start
+    state and noise for `seed`); returns the settings, the measured states x_k (cycles, 3)
+    and the solutions."""
+    settings = StudySettings(controllers=("gem",), runs=1, cycles=cycles, seed=seed)
+    plant = make_plant(settings.plant)
+    x0, u0 = initial_state(plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
     sols: list[Solution] = []
-    for r in refs:
-        sol = controller.solve(x, r)
-        sols.append(sol)
-        x, _ = engine.step(x, sol.u0, rng.standard_normal(2))
-        states.append(x)
-    return np.asarray(states), sols
+    cols = simulate_run(
+        controller, plant, settings, 0, x0, u0, "bench", on_solve=lambda _k, s: sols.append(s)
+    )
+    states = np.column_stack([cols["ca50_meas"], cols["imep_meas"], cols["dpmax_meas"]])
+    return settings, states.astype(np.float64), sols
 
 
-def _stats(sols: list[Solution]) -> dict[str, Any]:
+def solve_stats(sols: list[Solution]) -> dict[str, Any]:
     t = np.array([s.wall_time for s in sols])
     return {
         "n": len(sols),
@@ -114,7 +90,7 @@ def warm_chain(
     controller.reset()
     for j in range(int(max(want)) + 1):
         if j in want:
-            snaps[j] = copy.deepcopy(controller._warm)
+            snaps[j] = controller.warm_state()
         sol = controller.solve(states[j], refs[j])
         if j in want:
             sols.append(sol)
@@ -143,8 +119,7 @@ def time_warm_from(
     out = []
     for j in idx:
         controller.reset()
-        controller._warm = copy.deepcopy(snaps[j])
-        controller._last_good = controller._warm
+        controller.restore_warm_state(snaps[j])
         out.append(controller.solve(states[j], refs[j]))
     return out
 
@@ -183,12 +158,10 @@ def run_benchmark(
     """The whole benchmark; returns the JSON-ready dict (keys in the module doc)."""
     say = progress or (lambda s: None)
     cfg = config or ControllerConfig()
-    engine = VirtualEngine()
-    refs_all = protocol_references(120)
     say("recording the closed loop (GEM-SMPC, rust) ...")
     gem = make_controller("gem", models, cfg.with_(backend="rust"))
-    states, sols = closed_loop(gem, engine, refs_all, seed=seed)
-    states = states[:-1]
+    settings, states, sols = closed_loop(gem, seed=seed)
+    refs_all = settings.reference()
     n_states = max(1, min(n_states, len(states) - 1))
     idx = np.unique(np.linspace(1, len(states) - 1, n_states).round().astype(int))
     out: dict[str, Any] = {
@@ -232,12 +205,12 @@ def run_benchmark(
                 if backend == "rust"
                 else time_warm_from(ctrl, snaps, states, refs_all, idx)
             )
-            out["solve"][name][backend] = {"cold": _stats(cold), "warm": _stats(warm)}
+            out["solve"][name][backend] = {"cold": solve_stats(cold), "warm": solve_stats(warm)}
         rust.reset()
         sol = rust.solve(states[idx[0]], refs_all[idx[0]], warm=False)
-        w = rust._last_good
-        if sol.success and w is not None:
-            out["ocp_eval_us"][name] = ocp_eval_us(rust, w.v, w.lam_g)
+        last = rust.last_iterate()
+        if sol.success and last is not None:
+            out["ocp_eval_us"][name] = ocp_eval_us(rust, *last)
         s = out["solve"][name]
         if "rust" in s and "casadi" in s:
             out["speedup_casadi_over_rust"][name] = (
@@ -249,7 +222,7 @@ def run_benchmark(
                 say(f"{name}: warm variant {label} ...")
                 c = make_controller(name, models, cfg.with_(backend="rust", **changes))
                 _, sols_v = warm_chain(c, states, refs_all, idx)
-                out["warm_variants"][name][label] = _stats(sols_v)
+                out["warm_variants"][name][label] = solve_stats(sols_v)
     return out
 
 

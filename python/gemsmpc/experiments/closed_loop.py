@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -63,12 +64,14 @@ def simulate_run(
     x0: F64,
     u_start: F64,
     controller_name: str,
+    on_solve: Callable[[int, Any], None] | None = None,
 ) -> dict[str, npt.NDArray[Any]]:
     """Simulate run `run` of one controller; returns the columns of `COLUMNS` (length cycles).
 
     The controller is `reset()` first, so a reused controller gives the same run as a fresh
     one. A solve that raises, or returns a non-finite u0, applies the previous input (the
     start input at cycle 0) and is recorded as failed with `fallback` set.
+    `on_solve(k, result)` sees each cycle's solve result (None when the solve raised).
     """
     n = settings.cycles
     ref = settings.reference()
@@ -87,6 +90,8 @@ def simulate_run(
         except Exception as exc:  # recorded as a failure; the study goes on
             sol, err = None, exc
         dt = time.perf_counter() - t0
+        if on_solve is not None:
+            on_solve(k, sol)
 
         if sol is None:
             u_sol = None

@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc.controllers import table
+from gemsmpc.plant.engine import VirtualEngine
 
 F64 = npt.NDArray[np.float64]
 
@@ -50,9 +51,9 @@ class StudySettings:
     runs: int = 50
     cycles: int = 120
     seed: int = 0
-    ca50_ref: float = 7.0
-    imep_refs: tuple[float, ...] = (2.8, 2.2, 3.2, 3.9)
-    segment: int = 30
+    ca50_ref: float = VirtualEngine.CA50_SET_POINT
+    imep_refs: tuple[float, ...] = VirtualEngine.IMEP_REFERENCES
+    segment: int = VirtualEngine.REFERENCE_SEGMENT
     start: str = "trim"
     plant: str = "virtual-engine"
     models_hash: str = ""

@@ -31,34 +31,100 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
 
+from gemsmpc.checks import positive_number
+
 SUCCESS_STATUSES = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
 
-# Default IPOPT options (cold start). Exact Hessian; MUMPS; quiet.
-DEFAULT_IPOPT: dict[str, Any] = {
-    "tol": 1e-8,
-    "acceptable_tol": 1e-6,
-    "max_iter": 200,
-    "print_level": 0,
-    "sb": "yes",
-    "mu_strategy": "adaptive",
-    "hessian_approximation": "exact",
-}
+@dataclass(frozen=True)
+class IpoptConfig:
+    """IPOPT options. `cold` goes to every solve; `warm` is added on primal-dual warm starts."""
 
-# Extra options of the warm-started instance (primal-dual warm start).
-DEFAULT_WARM_IPOPT: dict[str, Any] = {
-    "warm_start_init_point": "yes",
-    "warm_start_bound_push": 1e-6,
-    "warm_start_bound_frac": 1e-6,
-    "warm_start_slack_bound_push": 1e-6,
-    "warm_start_slack_bound_frac": 1e-6,
-    "warm_start_mult_bound_push": 1e-6,
-    "mu_init": 1e-4,
-}
+    tol: float = 1e-8
+    acceptable_tol: float = 1e-6
+    acceptable_iter: int = 5
+    max_iter: int = 300
+    print_level: int = 0
+    mu_strategy: Literal["adaptive", "monotone"] = "monotone"
+    linear_solver: str = "mumps"
+    # warm start (primal-dual), measured on closed loops (docs/controllers.md): a monotone
+    # barrier from a small mu and tiny bound pushes keep the warm iterate where it was; the
+    # adaptive barrier drove mu to 1e-11 at once and jammed at bounds in some solves. A warm
+    # solve is capped at `warm_max_iter`; the controller then retries cold (`retry_cold`).
+    warm_mu_init: float = 1e-6
+    warm_mu_strategy: Literal["adaptive", "monotone"] = "monotone"
+    warm_bound_push: float = 1e-9
+    warm_max_iter: int = 60
+    warm_nlp_scaling: Literal["none", "gradient-based"] = "gradient-based"
+    extra: tuple[tuple[str, Any], ...] = ()
+    warm_extra: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        positive_number(self.tol, "ipopt.tol")
+        positive_number(self.acceptable_tol, "ipopt.acceptable_tol")
+        positive_number(self.warm_mu_init, "ipopt.warm_mu_init")
+        positive_number(self.warm_bound_push, "ipopt.warm_bound_push")
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"ipopt.max_iter: must be an integer >= 1, got {self.max_iter!r}")
+        if not isinstance(self.warm_max_iter, int) or self.warm_max_iter < 1:
+            raise ValueError(
+                f"ipopt.warm_max_iter: must be an integer >= 1, got {self.warm_max_iter!r}"
+            )
+        if self.warm_mu_strategy not in ("adaptive", "monotone"):
+            raise ValueError(
+                f"ipopt.warm_mu_strategy: 'adaptive' or 'monotone', got {self.warm_mu_strategy!r}"
+            )
+        if not isinstance(self.acceptable_iter, int) or self.acceptable_iter < 0:
+            raise ValueError("ipopt.acceptable_iter: must be an integer >= 0")
+        if self.print_level not in range(13):
+            raise ValueError(f"ipopt.print_level: must be in 0..12, got {self.print_level!r}")
+        if self.mu_strategy not in ("adaptive", "monotone"):
+            raise ValueError(
+                f"ipopt.mu_strategy: 'adaptive' or 'monotone', got {self.mu_strategy!r}"
+            )
+        if self.warm_nlp_scaling not in ("none", "gradient-based"):
+            raise ValueError(
+                f"ipopt.warm_nlp_scaling: 'none' or 'gradient-based', got {self.warm_nlp_scaling!r}"
+            )
+        for name in ("extra", "warm_extra"):
+            if isinstance(getattr(self, name), dict):
+                object.__setattr__(self, name, tuple(getattr(self, name).items()))
+
+    def cold(self) -> dict[str, Any]:
+        """Options of the cold-start IPOPT instance."""
+        return {
+            "tol": self.tol,
+            "acceptable_tol": self.acceptable_tol,
+            "acceptable_iter": self.acceptable_iter,
+            "max_iter": self.max_iter,
+            "print_level": self.print_level,
+            "mu_strategy": self.mu_strategy,
+            "linear_solver": self.linear_solver,
+            "sb": "yes",
+            "hessian_approximation": "exact",
+            **dict(self.extra),
+        }
+
+    def warm(self) -> dict[str, Any]:
+        """Additional options of the warm-start instance."""
+        p = self.warm_bound_push
+        return {
+            "warm_start_init_point": "yes",
+            "warm_start_bound_push": p,
+            "warm_start_bound_frac": p,
+            "warm_start_slack_bound_push": p,
+            "warm_start_slack_bound_frac": p,
+            "warm_start_mult_bound_push": p,
+            "mu_init": self.warm_mu_init,
+            "mu_strategy": self.warm_mu_strategy,
+            "max_iter": min(self.warm_max_iter, self.max_iter),
+            "nlp_scaling_method": self.warm_nlp_scaling,
+            **dict(self.warm_extra),
+        }
 
 
 @dataclass
@@ -307,6 +373,16 @@ class _HessL(_BufferCallback):
         return True
 
 
+def _options(
+    cold: Mapping[str, Any] | None, warm: Mapping[str, Any] | None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(cold, warm) IPOPT options of the two instances; the defaults are `IpoptConfig()`'s."""
+    base = IpoptConfig()
+    cold_opts = dict(base.cold() if cold is None else cold)
+    warm_opts = {**cold_opts, **dict(base.warm() if warm is None else warm)}
+    return cold_opts, warm_opts
+
+
 def _prefixed(opts: Mapping[str, Any]) -> dict[str, Any]:
     return {k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in opts.items()}
 
@@ -314,8 +390,8 @@ def _prefixed(opts: Mapping[str, Any]) -> dict[str, Any]:
 class RustNlpSolver:
     """IPOPT on `nlp` (duck-typed interface above) with exact derivatives from `nlp`.
 
-    `ipopt_options`: IPOPT options of the cold instance (merged over `DEFAULT_IPOPT`);
-    `warm_options`: extra options of the warm instance (merged over `DEFAULT_WARM_IPOPT`).
+    `ipopt_options`: IPOPT options of the cold instance (default `IpoptConfig().cold()`);
+    `warm_options`: extra options of the warm instance (default `IpoptConfig().warm()`).
 
     Raises ValueError at construction if the NLP's sparsity is malformed; `solve` never raises.
     """
@@ -346,8 +422,7 @@ class RustNlpSolver:
         x = ca.MX.sym("x", nx)
         fg = self._fg(x)
         self._problem = {"x": x, "f": fg[0], "g": fg[1]}
-        self.ipopt_options = {**DEFAULT_IPOPT, **dict(ipopt_options or {})}
-        self.warm_options = {**self.ipopt_options, **DEFAULT_WARM_IPOPT, **dict(warm_options or {})}
+        self.ipopt_options, self.warm_options = _options(ipopt_options, warm_options)
         self._cold = self._make("rust_ipopt_cold", self.ipopt_options)
         self._warm = self._make("rust_ipopt_warm", self.warm_options)
 
@@ -496,8 +571,7 @@ class SxNlpSolver:
         self._param_vector = param_vector
         self.n_vars = int(problem["x"].numel())
         self.n_cons = int(problem["g"].numel())
-        self.ipopt_options = {**DEFAULT_IPOPT, **dict(ipopt_options or {})}
-        self.warm_options = {**self.ipopt_options, **DEFAULT_WARM_IPOPT, **dict(warm_options or {})}
+        self.ipopt_options, self.warm_options = _options(ipopt_options, warm_options)
         base = {"print_time": False, "error_on_fail": False, "verbose_init": False}
         self._cold = ca.nlpsol(
             "sx_ipopt_cold", "ipopt", dict(problem), {**base, **_prefixed(self.ipopt_options)}
