@@ -26,7 +26,7 @@ from gemsmpc.models.training import residuals
 from gemsmpc.models.wae import train_wae
 
 POINTS = ((7.0, 3.0), (2.0, 2.2), (4.0, 2.6), (10.0, 3.4), (12.0, 3.9), (4.0, 3.4))
-PAPER = dict(latent_mmd="marginal", encoder_conditioning=False)  # method-notes, literally
+PAPER = dict(latent_mmd="marginal", encoder_conditioning=False)  # the paper, literally
 JOINT = dict(latent_mmd="joint", encoder_conditioning=True)  # the `joint` option
 # Explicit settings, independent of WaeConfig's defaults.
 VARIANTS = {

@@ -1,4 +1,4 @@
-"""The virtual HCCI engine against the spec (shared/spec/virtual-engine.md)."""
+"""The virtual HCCI engine against the spec (docs/virtual-engine.md)."""
 
 from __future__ import annotations
 

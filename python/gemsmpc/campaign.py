@@ -1,6 +1,6 @@
 """The excitation campaign: training data from the virtual HCCI engine.
 
-Imitates a bench campaign (virtual-engine.md, "Excitation experiment"): consecutive-cycle
+Imitates a bench campaign (docs/virtual-engine.md, "Excitation experiment"): consecutive-cycle
 records (x_k, u_k, x_{k+1}) under APRBS excitation with a bench-style safety filter.
 
 APRBS

@@ -130,7 +130,7 @@ class Dataset:
         """(n,) bool: records fit for model fitting, i.e. neither x_k nor x_{k+1} misfired.
 
         A misfire state (IMEP < 0.5 bar, CA50 meaningless) must not enter a regression, neither
-        as target nor as conditioning state (virtual-engine.md, Pitfalls).
+        as target nor as conditioning state (docs/virtual-engine.md, "Pitfalls").
         """
         return ~self.misfire & (self.x[:, 1] >= 0.5)
 

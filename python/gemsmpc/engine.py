@@ -1,4 +1,4 @@
-"""The virtual HCCI engine: the plant and the data source (``shared/spec/virtual-engine.md``).
+"""The virtual HCCI engine: the plant and the data source (``docs/virtual-engine.md``).
 
 One cycle maps x_k to x_{k+1} = f(x_k, u_k) + r(x_k, w_k), w_k ~ N(0, I_2), with state
 x = (CA50 [°CA], IMEP [bar], DPmax [bar/°CA]) and input u = (NVO [°CA], gasoline

@@ -11,7 +11,7 @@ Projection (ridge least squares, eq. ls_solution)::
     A = (lam Phi^T G^2 Phi + W^2)^-1 lam Phi^T G^2,   G = diag(exp(-|z_j|^2 / 2)),
 
 with ``W = diag(degree_weights[|alpha|])``. ``G`` is the standard normal density divided
-by its peak value (method-notes.md), not the raw density. Coefficients of outputs
+by its peak value (docs/method.md, "PCE sample sets"), not the raw density. Coefficients of outputs
 ``nu (n, m)`` sampled at the draws are ``A @ nu (P, m)``; building ``A`` is offline work.
 """
 
@@ -147,7 +147,7 @@ def _check_int(name: str, value: int, minimum: int) -> None:
 
 @dataclass(frozen=True)
 class PceSettings:
-    """PCE settings of the OCP (paper, Setup section; method-notes.md, OCP details).
+    """PCE settings of the OCP (paper, Setup section; docs/method.md, "PCE sample sets").
 
     Step 0 expands in the latent ``w`` (``n_w`` variables) only; steps >= 1 in the lifted
     ``(xi, w)`` with ``xi`` in R^n_xi first, then ``w`` (columns ``[:n_xi]`` and

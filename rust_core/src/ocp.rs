@@ -77,7 +77,7 @@
 //! equality covariance, with Frobenius mode adding the coupling of the L entries of block i to
 //! block i−1.
 //!
-//! # Decisions (where the paper and method-notes leave room)
+//! # Decisions (where the paper and `docs/method.md` leave room)
 //!
 //! - Covariance match: equality constraints by default; the Frobenius alternative uses the
 //!   full 3×3 norm (off-diagonal entries count twice), weight chosen by the caller (the Python

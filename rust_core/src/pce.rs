@@ -7,7 +7,7 @@
 //!
 //! `A = (λ Φᵀ Γ² Φ + W²)⁻¹ λ Φᵀ Γ²`,  `Γ = diag(exp(−‖z_j‖²/2))`,  `W = diag(w_{|α|})`,
 //!
-//! where Γ is the standard normal density divided by its peak (see `method-notes.md`).
+//! where Γ is the standard normal density divided by its peak (see `docs/method.md`).
 //! Matrices are row-major `Vec<f64>`; shapes are given as `(rows, cols)`.
 
 use crate::error::{check_finite, Error, Result};
@@ -654,7 +654,7 @@ mod tests {
 
     #[test]
     fn default_sets_row0_sums_near_one() {
-        // Peak-normalised Γ: Σ_j A[0, j] ≈ 1 (method-notes: ≈ 0.99–0.997 at steps ≥ 1).
+        // Peak-normalised Γ: Σ_j A[0, j] ≈ 1 (docs/method.md: ≈ 0.97–0.997 at steps ≥ 1).
         for &(dim, degree, n, lam, ref wd) in &[
             (2usize, 3usize, 20usize, 200.0, vec![1.0, 0.3, 0.1, 0.03]),
             (5, 2, 45, 2000.0, vec![1.0, 0.3, 0.1]),

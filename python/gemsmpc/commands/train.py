@@ -39,9 +39,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    default=None,
                    help=f"WAE decoder hidden activation (default {WaeConfig.decoder_activation})")
     p.add_argument("--encoder-input", choices=("y", "yx"), default="y",
-                   help="WAE encoder Q(W|Y) (y, default: method-notes) or Q(W|Y,X) (yx)")
+                   help="WAE encoder Q(W|Y) (y, default: the paper) or Q(W|Y,X) (yx)")
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,
-                   help="latent MMD on w alone (marginal, default: method-notes) or on the "
+                   help="latent MMD on w alone (marginal, default: the paper) or on the "
                         "pairs (w, x) (joint)")
     p.add_argument("--eval-samples", type=int_at_least(100), default=10_000, metavar="N",
                    help="samples per conditional state in the evaluation (default 10000)")

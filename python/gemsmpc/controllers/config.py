@@ -15,7 +15,7 @@ import numpy as np
 
 Matrix = tuple[tuple[float, ...], ...]
 
-# Physical boxes of the virtual engine (virtual-engine.md, "Signals").
+# Physical boxes of the virtual engine (docs/virtual-engine.md, "Signals").
 STATE_BOX: tuple[tuple[float, float], ...] = ((2.0, 13.0), (2.0, 4.5), (0.0, 5.0))
 INPUT_BOX: tuple[tuple[float, float], ...] = ((172.0, 232.0), (0.5, 0.97), (0.0, 0.4))
 

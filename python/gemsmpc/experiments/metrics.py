@@ -26,7 +26,7 @@ import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
-CA50_UPPER = 13.0  # °CA, the CA50 box (virtual-engine.md)
+CA50_UPPER = 13.0  # °CA, the CA50 box (docs/virtual-engine.md)
 CA50_LOWER = 2.0
 CYCLE_TIME_S = 0.08  # one engine cycle at 1,500 rpm: the real-time budget of a solve
 

@@ -10,7 +10,7 @@ Not a method of the paper and not one of the four compared controllers. It inver
 plant's own f (which no real controller may see) one cycle ahead: it picks the input u in
 the box that puts E[x_{k+1} | x_k, u] on the reference, with a weak pull towards the trim
 input of that reference (three inputs, two targets). It has no model error and no
-horizon, so it shows what the noise alone leaves (virtual-engine.md quotes var(CA50)
+horizon, so it shows what the noise alone leaves (docs/virtual-engine.md quotes var(CA50)
 ≈ 4.6–5.0 °CA², IMEP RMSE ≈ 0.13 bar for it), and it is fast: the tests of the study
 machinery run on it. Its interface is the controllers' (`solve`, `reset`).
 """

@@ -86,7 +86,7 @@ def _input_box(engine: object) -> tuple[F64, F64]:
                 return box[:, 0].copy(), box[:, 1].copy()
             if box.shape == (2, 3):
                 return box[0].copy(), box[1].copy()
-    # The box is fixed by virtual-engine.md; use it when the engine does not export it.
+    # The box is fixed by docs/virtual-engine.md; use it when the engine does not export it.
     return np.array([172.0, 0.5, 0.0]), np.array([232.0, 0.97, 0.4])
 
 

@@ -1,5 +1,5 @@
 """The uncertainty model: a conditional Wasserstein autoencoder (paper eqs. w-loss-complete,
-objective_wasser; Setup section; method-notes Pipeline 4).
+objective_wasser; Setup section; docs/method.md, "Uncertainty model").
 
 Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (CA50_k, IMEP_k).
 
@@ -12,7 +12,7 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   then the reparameterised sampling layer w = mean + exp(½ logvar) ⊙ ε, ε ~ N(0, I).
   The paper writes Q(W | Y), but in its conditional setting (all laws conditioned on X) the
   encoder may need x to map the conditional law of y to one latent law; ``encoder_conditioning``
-  switches between Q(W | Y) (default: method-notes, binding) and Q(W | Y, X).
+  switches between Q(W | Y) (default: the paper's text) and Q(W | Y, X).
 - Decoder g(w, x): ``[w (2), x_n (2)] → 3 × 30 (SiLU by default) → y_r (2)``, deterministic.
   Smooth activation because the OCP differentiates the decoder twice (ReLU has a zero Hessian
   almost everywhere); see docs/models.md for the activation study.
@@ -20,7 +20,7 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam
   (learning rate 1e-3; the paper gives none).
 - ``latent_mmd``: which law the MMD matches to the prior.
-  ``"marginal"`` (default: the paper's text and method-notes, binding): the batch of
+  ``"marginal"`` (default: the paper's text, docs/method.md): the batch of
   encoded w against N(0, I) draws, i.e. only the aggregate Q_w = P_w. Nothing then stops
   the code from depending on x (measured: the encoder keeps the marginal residual scale
   in w and the decoder largely ignores x, so conditional samples come out close to the
@@ -58,7 +58,7 @@ LATENT_MMD = ("marginal", "joint")
 
 @dataclass(frozen=True)
 class WaeConfig:
-    """WAE architecture and training (defaults = the paper / method-notes)."""
+    """WAE architecture and training (defaults = the paper; docs/method.md)."""
 
     latent_dim: int = 2
     encoder_hidden: tuple[int, ...] = (30, 30, 30)

@@ -1,4 +1,4 @@
-//! The virtual HCCI engine: the plant and the data source (`shared/spec/virtual-engine.md`).
+//! The virtual HCCI engine: the plant and the data source (`docs/virtual-engine.md`).
 //!
 //! One step maps cycle k to k+1: x' = f(x, u) + r(x, w), w ~ N(0, I₂), with state
 //! x = (CA50 θ [°CA], IMEP I [bar], DPmax D [bar/°CA]) and input
