@@ -19,7 +19,8 @@ from gemsmpc.plant.engine import VirtualEngine
 
 Matrix = tuple[tuple[float, ...], ...]
 
-# The plant's boxes and safe input are the defaults (their home is the engine).
+# The plant's boxes and safe input are the defaults (their home is the engine;
+# docs/virtual-engine.md, "Signals").
 STATE_BOX: tuple[tuple[float, float], ...] = tuple(
     (float(lo), float(hi))
     for lo, hi in zip(VirtualEngine.STATE_LOW, VirtualEngine.STATE_HIGH, strict=True)
