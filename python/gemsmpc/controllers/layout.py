@@ -20,15 +20,8 @@ Layout = list[tuple[str, int, int]]
 
 
 def as_layout(raw: Iterable) -> Layout:
-    """Normalise a layout from the binding (tuples or dicts) to [(name, start, length)]."""
-    out: Layout = []
-    for item in raw:
-        if isinstance(item, dict):
-            out.append((str(item["name"]), int(item["start"]), int(item["len"])))
-        else:
-            name, start, length = item
-            out.append((str(name), int(start), int(length)))
-    return out
+    """A layout from the binding's list of (name, start, length) tuples, typed."""
+    return [(str(name), int(start), int(length)) for name, start, length in raw]
 
 
 def slices(layout: Layout) -> dict[str, slice]:

@@ -24,6 +24,7 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gemsmpc.errors import StudyMismatchError
 from gemsmpc.experiments.closed_loop import COLUMNS
 from gemsmpc.experiments.protocol import FORMAT_VERSION, StudySettings, run_seed_entropy
 from gemsmpc.fileio import TMP_SUFFIX, atomic_write, atomic_write_json
@@ -39,10 +40,6 @@ _ARROW_TYPES: dict[str, pa.DataType] = {
     "bool": pa.bool_(),
 }
 SCHEMA = pa.schema([(name, _ARROW_TYPES[t]) for name, t in COLUMNS.items()])
-
-
-class StudyMismatchError(ValueError):
-    """The study directory holds a study with other settings."""
 
 
 def run_path(study_dir: Path, controller: str, run: int) -> Path:

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from gemsmpc.errors import ModelFileError
 from gemsmpc.fileio import atomic_write, sha256_bytes, tree_sha256
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
@@ -49,10 +50,6 @@ GENERATED = frozenset({
     "format", "format_version", "gemsmpc_version", "created", "seed", "data", "normalisation",
     "networks", "prediction", "wae", "gaussian", "weights",
 })
-
-
-class ModelFileError(ValueError):
-    """A model directory is missing, corrupt or inconsistent (the message names the problem)."""
 
 
 def _jsonable(obj: Any) -> Any:

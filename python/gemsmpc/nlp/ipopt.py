@@ -180,8 +180,12 @@ def _ccs_permutation(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int],
     return sp, perm
 
 
-class _Oracle:
-    """The NLP object behind a cache keyed by v; counts calls and time per Rust method."""
+class _EvalCache:
+    """The NLP object behind a cache keyed by the exact bytes of v, shared by the four
+    CasADi callbacks (IPOPT asks for f, g, ∇f, ∂g/∂v separately, often at the same point:
+    this spares those repeated crossings into the NLP); counts calls and time per method.
+    The Rust NLPs keep their own per-point cache of values and first derivatives, which
+    `eval_hess` reuses; this one only saves the binding crossings and array copies."""
 
     def __init__(self, nlp: Any) -> None:
         self.nlp = nlp
@@ -257,7 +261,9 @@ def _finite(*arrays: Any) -> bool:
 class _BufferCallback(ca.Callback):
     """Base of the four callbacks: copy-free buffers, exceptions become evaluation errors."""
 
-    def __init__(self, name: str, oracle: _Oracle, sp_in: list, sp_out: list, names_in, names_out):
+    def __init__(
+        self, name: str, oracle: _EvalCache, sp_in: list, sp_out: list, names_in, names_out
+    ):
         ca.Callback.__init__(self)
         self.oracle = oracle
         self._sp_in = sp_in
@@ -403,7 +409,7 @@ class RustNlpSolver:
         warm_options: Mapping[str, Any] | None = None,
     ) -> None:
         self.nlp = nlp
-        self.oracle = _Oracle(nlp)
+        self.oracle = _EvalCache(nlp)
         nx, ng = self.oracle.nx, self.oracle.ng
         dx, d1, d0 = ca.Sparsity.dense(nx, 1), ca.Sparsity.dense(1, 1), ca.Sparsity(0, 1)
         dg = ca.Sparsity.dense(ng, 1)

@@ -42,6 +42,7 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gemsmpc.errors import DatasetError
 from gemsmpc.fileio import atomic_write, fsync_dir, sha256_file
 from gemsmpc.plant.campaign import Campaign, operating_point_counts
 
@@ -71,10 +72,6 @@ SCHEMA = pa.schema(
 COLUMNS = tuple(SCHEMA.names)
 # metadata.json-only keys: they describe the file, so the file cannot contain them.
 _FILE_ONLY_KEYS = ("file_sha256", "file_bytes", "generation")
-
-
-class DatasetError(ValueError):
-    """A dataset directory is missing, incomplete, corrupt or inconsistent."""
 
 
 @dataclass(frozen=True, eq=False)

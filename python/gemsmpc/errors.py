@@ -1,0 +1,24 @@
+"""The package's error types, in one place.
+
+Every error a user can cause (bad input, a damaged file, a study folder in use or holding
+another study) is a `GemsmpcError`, a `ValueError` whose message names the problem; the CLI
+prints it as one line. Anything else escaping is a bug.
+"""
+
+from __future__ import annotations
+
+
+class GemsmpcError(ValueError):
+    """Base of the package's errors (a ValueError: bad input or bad files)."""
+
+
+class DatasetError(GemsmpcError):
+    """A dataset directory is missing, incomplete, corrupt or inconsistent."""
+
+
+class ModelFileError(GemsmpcError):
+    """A model directory is missing, corrupt or inconsistent (the message names the problem)."""
+
+
+class StudyMismatchError(GemsmpcError):
+    """The study directory holds a study with other settings."""
