@@ -213,15 +213,19 @@ class _EvalCache:
         self._d_key: bytes | None = None
         self._d: tuple[np.ndarray, np.ndarray] | None = None
 
+    def _timed(self, method: str, *args: Any) -> Any:
+        """`nlp.<method>(*args)`, counted and timed (also when it raises)."""
+        t = time.perf_counter()
+        try:
+            return getattr(self.nlp, method)(*args)
+        finally:
+            self.calls[method] += 1
+            self.time += time.perf_counter() - t
+
     def fg(self, v: np.ndarray) -> tuple[float, np.ndarray]:
         key = v.tobytes()
         if key != self._fg_key:
-            t = time.perf_counter()
-            try:
-                f, g = self.nlp.eval_f_g(v)
-            finally:
-                self.calls["eval_f_g"] += 1
-                self.time += time.perf_counter() - t
+            f, g = self._timed("eval_f_g", v)
             self._fg = (float(f), np.asarray(g, dtype=np.float64).ravel())
             self._fg_key = key
         assert self._fg is not None
@@ -230,12 +234,7 @@ class _EvalCache:
     def derivs(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         key = v.tobytes()
         if key != self._d_key:
-            t = time.perf_counter()
-            try:
-                grad, jac = self.nlp.eval_grad_jac(v)
-            finally:
-                self.calls["eval_grad_jac"] += 1
-                self.time += time.perf_counter() - t
+            grad, jac = self._timed("eval_grad_jac", v)
             self._d = (
                 np.asarray(grad, dtype=np.float64).ravel(),
                 np.asarray(jac, dtype=np.float64).ravel()[self.jac_perm],
@@ -245,12 +244,7 @@ class _EvalCache:
         return self._d
 
     def hess(self, v: np.ndarray, sigma: float, lam: np.ndarray) -> np.ndarray:
-        t = time.perf_counter()
-        try:
-            h = self.nlp.eval_hess(v, sigma, lam)
-        finally:
-            self.calls["eval_hess"] += 1
-            self.time += time.perf_counter() - t
+        h = self._timed("eval_hess", v, sigma, lam)
         return np.asarray(h, dtype=np.float64).ravel()[self.hess_perm]
 
 
@@ -270,6 +264,7 @@ class _BufferCallback(ca.Callback):
         self._sp_out = sp_out
         self._names_in = names_in
         self._names_out = names_out
+        self._writes_nothing = not any(sp.nnz() for sp in sp_out)
         self.last_error: str | None = None
         self.construct(name, {"enable_fd": False})
 
@@ -330,40 +325,39 @@ class _FG(_BufferCallback):
         return True
 
 
-class _GradF(_BufferCallback):
-    def _eval(self, arg, res) -> bool:
-        v = _x(arg)
-        if res[0] is not None:
-            f, _ = self.oracle.fg(v)
-            if not math.isfinite(f):
-                self.last_error = "non-finite f"
-                return False
-            _out(res, 0, f)
-        grad, _ = self.oracle.derivs(v)
-        if not _finite(grad):
-            self.last_error = "non-finite gradient"
-            return False
-        _out(res, 1, grad)
-        return True
+class _ValueAndDerivative(_BufferCallback):
+    """Outputs (value, derivative) at x: (f, ∇f) for `part` 0, (g, ∂g/∂v) for `part` 1; the
+    value only when CasADi asks for it."""
 
+    part: int
+    names: tuple[str, str]
 
-class _JacG(_BufferCallback):
     def _eval(self, arg, res) -> bool:
-        if not self.oracle.ng:
+        if self._writes_nothing:  # g and ∂g/∂v of an NLP without constraints
             return True
         v = _x(arg)
         if res[0] is not None:
-            _, g = self.oracle.fg(v)
-            if not _finite(g):
-                self.last_error = "non-finite g"
+            value = self.oracle.fg(v)[self.part]
+            if not _finite(value):
+                self.last_error = f"non-finite {self.names[0]}"
                 return False
-            _out(res, 0, g)
-        _, jac = self.oracle.derivs(v)
-        if not _finite(jac):
-            self.last_error = "non-finite Jacobian"
+            _out(res, 0, value)
+        deriv = self.oracle.derivs(v)[self.part]
+        if not _finite(deriv):
+            self.last_error = f"non-finite {self.names[1]}"
             return False
-        _out(res, 1, jac)
+        _out(res, 1, deriv)
         return True
+
+
+class _GradF(_ValueAndDerivative):
+    part = 0
+    names = ("f", "gradient")
+
+
+class _JacG(_ValueAndDerivative):
+    part = 1
+    names = ("g", "Jacobian")
 
 
 class _HessL(_BufferCallback):
@@ -393,7 +387,141 @@ def _prefixed(opts: Mapping[str, Any]) -> dict[str, Any]:
     return {k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in opts.items()}
 
 
-class RustNlpSolver:
+class _TwoInstanceSolver:
+    """What both backends share: a cold and a warm IPOPT instance on one problem, and the
+    `solve` around them. A backend sets `n_vars`, `n_cons`, `set_parameters` and `_bounds`;
+    the hooks below say where its final f, g and its callback statistics come from."""
+
+    n_vars: int
+    n_cons: int
+
+    def _instances(
+        self,
+        prefix: str,
+        problem: Mapping[str, Any],
+        nlpsol_options: Mapping[str, Any],
+        ipopt_options: Mapping[str, Any] | None,
+        warm_options: Mapping[str, Any] | None,
+    ) -> None:
+        self.ipopt_options, self.warm_options = _options(ipopt_options, warm_options)
+        self._cold = ca.nlpsol(
+            f"{prefix}_ipopt_cold",
+            "ipopt",
+            dict(problem),
+            {**nlpsol_options, **_prefixed(self.ipopt_options)},
+        )
+        self._warm = ca.nlpsol(
+            f"{prefix}_ipopt_warm",
+            "ipopt",
+            dict(problem),
+            {**nlpsol_options, **_prefixed(self.warm_options)},
+        )
+
+    def set_parameters(self, params: Any) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _bounds(self) -> Any:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _begin(self) -> None:
+        """Before a solve."""
+
+    def _solver_args(self) -> dict[str, Any]:
+        """Arguments of the IPOPT instance besides the start and the bounds."""
+        return {}
+
+    def _final_fg(self, out: Mapping[str, Any], x: np.ndarray) -> tuple[float, np.ndarray]:
+        """f and g at the last iterate `x`."""
+        return float(out["f"]), np.asarray(out["g"], dtype=np.float64).ravel()
+
+    def _callback_stats(self, stats: Mapping[str, Any] | None) -> tuple[float, dict[str, int]]:
+        """(callback_time, calls) of the solve (`stats` None: the solve raised)."""
+        return 0.0, {}
+
+    def _error(self, status: str) -> str | None:
+        """The error of a failed solve that ended with `status`."""
+        return status
+
+    def solve(
+        self,
+        x0_guess: np.ndarray | None = None,
+        lam_g0: np.ndarray | None = None,
+        lam_x0: np.ndarray | None = None,
+        params: Any = None,
+        warm: bool | None = None,
+    ) -> SolveResult:
+        """Solve from `x0_guess` (default: zero clipped to the bounds).
+
+        With both multipliers given (and `warm` not False) the warm instance runs a primal-dual
+        warm start; otherwise the cold instance starts from `x0_guess` alone. Never raises.
+        """
+        nx, ng = self.n_vars, self.n_cons
+        t0 = time.perf_counter()
+        self._begin()
+        use_warm = lam_g0 is not None and lam_x0 is not None if warm is None else bool(warm)
+        try:
+            self.set_parameters(params)
+            lbx, ubx, lbg, ubg = (np.asarray(b, dtype=np.float64).ravel() for b in self._bounds())
+            x0 = (
+                np.clip(np.zeros(nx), lbx, ubx)
+                if x0_guess is None
+                else np.asarray(x0_guess, dtype=np.float64).ravel()
+            )
+            if x0.shape != (nx,):
+                raise ValueError(f"x0_guess: expected {nx} values, got {x0.shape}")
+            args: dict[str, Any] = dict(
+                x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **self._solver_args()
+            )
+            if use_warm:
+                if lam_g0 is None or lam_x0 is None:
+                    raise ValueError("warm start needs lam_g0 and lam_x0")
+                args["lam_g0"] = np.asarray(lam_g0, dtype=np.float64).ravel()
+                args["lam_x0"] = np.asarray(lam_x0, dtype=np.float64).ravel()
+            solver = self._warm if use_warm else self._cold
+            out = solver(**args)
+            stats = solver.stats()
+        except Exception as exc:  # anything from CasADi/IPOPT/the NLP: flagged, not raised
+            wall = time.perf_counter() - t0
+            callback_time, calls = self._callback_stats(None)
+            return SolveResult(
+                x=np.full(nx, np.nan),
+                f=math.nan,
+                g=np.full(ng, np.nan),
+                lam_g=np.full(ng, np.nan),
+                lam_x=np.full(nx, np.nan),
+                success=False,
+                status="Exception",
+                iterations=0,
+                wall_time=wall,
+                callback_time=callback_time,
+                calls=calls,
+                warm=use_warm,
+                error=f"{type(exc).__name__}: {exc}",
+            )
+        wall = time.perf_counter() - t0
+        status = str(stats.get("return_status", "Unknown"))
+        x = np.asarray(out["x"], dtype=np.float64).ravel()
+        f, g = self._final_fg(out, x)
+        callback_time, calls = self._callback_stats(stats)
+        success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
+        return SolveResult(
+            x=x,
+            f=float(f),
+            g=np.asarray(g, dtype=np.float64).ravel(),
+            lam_g=np.asarray(out["lam_g"], dtype=np.float64).ravel(),
+            lam_x=np.asarray(out["lam_x"], dtype=np.float64).ravel(),
+            success=success,
+            status=status,
+            iterations=int(stats.get("iter_count", 0)),
+            wall_time=wall,
+            callback_time=callback_time,
+            calls=calls,
+            warm=use_warm,
+            error=None if success else self._error(status),
+        )
+
+
+class RustNlpSolver(_TwoInstanceSolver):
     """IPOPT on `nlp` (duck-typed interface above) with exact derivatives from `nlp`.
 
     `ipopt_options`: IPOPT options of the cold instance (default `IpoptConfig().cold()`);
@@ -428,12 +556,7 @@ class RustNlpSolver:
         x = ca.MX.sym("x", nx)
         fg = self._fg(x)
         self._problem = {"x": x, "f": fg[0], "g": fg[1]}
-        self.ipopt_options, self.warm_options = _options(ipopt_options, warm_options)
-        self._cold = self._make("rust_ipopt_cold", self.ipopt_options)
-        self._warm = self._make("rust_ipopt_warm", self.warm_options)
-
-    def _make(self, name: str, ipopt_opts: Mapping[str, Any]) -> ca.Function:
-        opts = {
+        nlpsol_options = {
             "grad_f": self._grad_f,
             "jac_g": self._jac_g,
             "hess_lag": self._hess_l,
@@ -447,9 +570,8 @@ class RustNlpSolver:
             "error_on_fail": False,
             "print_time": False,
             "verbose_init": False,
-            **_prefixed(ipopt_opts),
         }
-        return ca.nlpsol(name, "ipopt", self._problem, opts)
+        self._instances("rust", self._problem, nlpsol_options, ipopt_options, warm_options)
 
     @property
     def n_vars(self) -> int:
@@ -471,92 +593,31 @@ class RustNlpSolver:
             self.nlp.set_parameters(params)
         self.oracle.invalidate()
 
-    def solve(
-        self,
-        x0_guess: np.ndarray | None = None,
-        lam_g0: np.ndarray | None = None,
-        lam_x0: np.ndarray | None = None,
-        params: Any = None,
-        warm: bool | None = None,
-    ) -> SolveResult:
-        """Solve from `x0_guess` (default: zero clipped to the bounds).
+    def _callbacks(self) -> tuple[_BufferCallback, ...]:
+        return (self._fg, self._grad_f, self._jac_g, self._hess_l)
 
-        With both multipliers given (and `warm` not False) the warm instance runs a primal-dual
-        warm start; otherwise the cold instance starts from `x0_guess` alone. Never raises.
-        """
-        nx, ng = self.n_vars, self.n_cons
-        nan_res = dict(
-            x=np.full(nx, np.nan),
-            f=math.nan,
-            g=np.full(ng, np.nan),
-            lam_g=np.full(ng, np.nan),
-            lam_x=np.full(nx, np.nan),
-        )
-        t0 = time.perf_counter()
+    def _bounds(self) -> Any:
+        return self.nlp.bounds()
+
+    def _begin(self) -> None:
         self.oracle.reset_counters()
-        for cb in (self._fg, self._grad_f, self._jac_g, self._hess_l):
+        for cb in self._callbacks():
             cb.last_error = None
-        use_warm = lam_g0 is not None and lam_x0 is not None if warm is None else bool(warm)
+
+    def _final_fg(self, out: Mapping[str, Any], x: np.ndarray) -> tuple[float, np.ndarray]:
         try:
-            self.set_parameters(params)
-            lbx, ubx, lbg, ubg = (
-                np.asarray(b, dtype=np.float64).ravel() for b in self.nlp.bounds()
-            )
-            if x0_guess is None:
-                x0 = np.clip(np.zeros(nx), lbx, ubx)
-            else:
-                x0 = np.asarray(x0_guess, dtype=np.float64).ravel()
-                if x0.shape != (nx,):
-                    raise ValueError(f"x0_guess: expected {nx} values, got {x0.shape}")
-            args: dict[str, Any] = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-            if use_warm:
-                if lam_g0 is None or lam_x0 is None:
-                    raise ValueError("warm start needs lam_g0 and lam_x0")
-                args["lam_g0"] = np.asarray(lam_g0, dtype=np.float64).ravel()
-                args["lam_x0"] = np.asarray(lam_x0, dtype=np.float64).ravel()
-            solver = self._warm if use_warm else self._cold
-            out = solver(**args)
-            stats = solver.stats()
-        except Exception as exc:  # anything from CasADi/IPOPT/the NLP: flagged, not raised
-            return SolveResult(
-                **nan_res,
-                success=False,
-                status="Exception",
-                iterations=0,
-                wall_time=time.perf_counter() - t0,
-                callback_time=self.oracle.time,
-                calls=dict(self.oracle.calls),
-                warm=use_warm,
-                error=f"{type(exc).__name__}: {exc}",
-            )
-        wall = time.perf_counter() - t0
-        status = str(stats.get("return_status", "Unknown"))
-        x = np.asarray(out["x"], dtype=np.float64).ravel()
-        try:
-            f, g = self.oracle.fg(x)  # cached: IPOPT evaluated its last iterate
+            return self.oracle.fg(x)  # cached: IPOPT evaluated its last iterate
         except Exception:
-            f, g = math.nan, np.full(ng, np.nan)
-        errors = [cb.last_error for cb in (self._fg, self._grad_f, self._jac_g, self._hess_l)]
-        error = next((e for e in errors if e), None)
-        success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
-        return SolveResult(
-            x=x,
-            f=float(f),
-            g=np.asarray(g, dtype=np.float64),
-            lam_g=np.asarray(out["lam_g"], dtype=np.float64).ravel(),
-            lam_x=np.asarray(out["lam_x"], dtype=np.float64).ravel(),
-            success=success,
-            status=status,
-            iterations=int(stats.get("iter_count", 0)),
-            wall_time=wall,
-            callback_time=self.oracle.time,
-            calls=dict(self.oracle.calls),
-            warm=use_warm,
-            error=None if success else error,
-        )
+            return math.nan, np.full(self.n_cons, np.nan)
+
+    def _callback_stats(self, stats: Mapping[str, Any] | None) -> tuple[float, dict[str, int]]:
+        return self.oracle.time, dict(self.oracle.calls)
+
+    def _error(self, status: str) -> str | None:
+        return next((cb.last_error for cb in self._callbacks() if cb.last_error), None)
 
 
-class SxNlpSolver:
+class SxNlpSolver(_TwoInstanceSolver):
     """The same solve API on an NLP written in CasADi SX (the reference backend).
 
     `problem`: {"x", "f", "g", "p"} SX expressions; `bounds()` → (lbx, ubx, lbg, ubg);
@@ -573,90 +634,29 @@ class SxNlpSolver:
         ipopt_options: Mapping[str, Any] | None = None,
         warm_options: Mapping[str, Any] | None = None,
     ) -> None:
-        self._bounds = bounds
+        self._bounds_of = bounds
         self._param_vector = param_vector
         self.n_vars = int(problem["x"].numel())
         self.n_cons = int(problem["g"].numel())
-        self.ipopt_options, self.warm_options = _options(ipopt_options, warm_options)
         base = {"print_time": False, "error_on_fail": False, "verbose_init": False}
-        self._cold = ca.nlpsol(
-            "sx_ipopt_cold", "ipopt", dict(problem), {**base, **_prefixed(self.ipopt_options)}
-        )
-        self._warm = ca.nlpsol(
-            "sx_ipopt_warm", "ipopt", dict(problem), {**base, **_prefixed(self.warm_options)}
-        )
+        self._instances("sx", problem, base, ipopt_options, warm_options)
         self._p = np.zeros(int(problem["p"].numel())) if "p" in problem else np.zeros(0)
 
     def set_parameters(self, params: Any) -> None:
         if params is not None:
             self._p = np.asarray(self._param_vector(params), dtype=np.float64).ravel()
 
-    def solve(
-        self,
-        x0_guess: np.ndarray | None = None,
-        lam_g0: np.ndarray | None = None,
-        lam_x0: np.ndarray | None = None,
-        params: Any = None,
-        warm: bool | None = None,
-    ) -> SolveResult:
-        """As `RustNlpSolver.solve`. Never raises."""
-        nx, ng = self.n_vars, self.n_cons
-        t0 = time.perf_counter()
-        use_warm = lam_g0 is not None and lam_x0 is not None if warm is None else bool(warm)
-        try:
-            self.set_parameters(params)
-            lbx, ubx, lbg, ubg = (np.asarray(b, dtype=np.float64).ravel() for b in self._bounds())
-            x0 = (
-                np.clip(np.zeros(nx), lbx, ubx)
-                if x0_guess is None
-                else np.asarray(x0_guess, dtype=np.float64).ravel()
-            )
-            if x0.shape != (nx,):
-                raise ValueError(f"x0_guess: expected {nx} values, got {x0.shape}")
-            args: dict[str, Any] = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=self._p)
-            if use_warm:
-                if lam_g0 is None or lam_x0 is None:
-                    raise ValueError("warm start needs lam_g0 and lam_x0")
-                args["lam_g0"] = np.asarray(lam_g0, dtype=np.float64).ravel()
-                args["lam_x0"] = np.asarray(lam_x0, dtype=np.float64).ravel()
-            solver = self._warm if use_warm else self._cold
-            out = solver(**args)
-            stats = solver.stats()
-        except Exception as exc:
-            return SolveResult(
-                x=np.full(nx, np.nan),
-                f=math.nan,
-                g=np.full(ng, np.nan),
-                lam_g=np.full(ng, np.nan),
-                lam_x=np.full(nx, np.nan),
-                success=False,
-                status="Exception",
-                iterations=0,
-                wall_time=time.perf_counter() - t0,
-                callback_time=0.0,
-                warm=use_warm,
-                error=f"{type(exc).__name__}: {exc}",
-            )
-        wall = time.perf_counter() - t0
-        status = str(stats.get("return_status", "Unknown"))
-        x = np.asarray(out["x"], dtype=np.float64).ravel()
+    def _bounds(self) -> Any:
+        return self._bounds_of()
+
+    def _solver_args(self) -> dict[str, Any]:
+        return {"p": self._p}
+
+    def _callback_stats(self, stats: Mapping[str, Any] | None) -> tuple[float, dict[str, int]]:
+        if stats is None:
+            return 0.0, {}
         cb = sum(float(v) for k, v in stats.items() if k.startswith("t_wall_nlp_"))
         calls = {
             k[len("n_call_") :]: int(v) for k, v in stats.items() if k.startswith("n_call_nlp_")
         }
-        success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
-        return SolveResult(
-            x=x,
-            f=float(out["f"]),
-            g=np.asarray(out["g"], dtype=np.float64).ravel(),
-            lam_g=np.asarray(out["lam_g"], dtype=np.float64).ravel(),
-            lam_x=np.asarray(out["lam_x"], dtype=np.float64).ravel(),
-            success=success,
-            status=status,
-            iterations=int(stats.get("iter_count", 0)),
-            wall_time=wall,
-            callback_time=cb,
-            calls=calls,
-            warm=use_warm,
-            error=None if success else status,
-        )
+        return cb, calls
