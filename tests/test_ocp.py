@@ -3,6 +3,7 @@ formulation (gemsmpc.nlp.casadi_ref) and against central finite differences."""
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 
 import numpy as np
@@ -160,6 +161,18 @@ def test_sample_ocp_matches_casadi(models, kind: str, covariance: str) -> None:
     p = ref.parameters(x0, xr, ut)
     for seed in (13, 14):
         compare(o, ref, p, random_point(o, seed), seed)
+
+
+@pytest.mark.parametrize(
+    ("rust", "reference"),
+    [(ocp.sample_ocp, ocp_casadi.sample_nlp), (ocp.mean_ocp, ocp_casadi.mean_nlp)],
+)
+def test_reference_takes_the_same_arguments(rust, reference) -> None:
+    """The reference repeats the signature of the Rust constructor on purpose (callers pass
+    one set of keywords to either): names, order, kinds and defaults must agree."""
+    assert list(inspect.signature(reference).parameters.values()) == list(
+        inspect.signature(rust).parameters.values()
+    )
 
 
 def test_mean_ocp_matches_casadi(models) -> None:

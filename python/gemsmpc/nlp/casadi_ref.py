@@ -21,13 +21,13 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc._core import Mlp
-from gemsmpc.nlp.ocp import SampleSetsLike, kappa
+from gemsmpc.nlp.ocp import TRI, SampleSetsLike, _box, kappa
+from gemsmpc.nlp.ocp import _matrix as _checked_matrix
 
 __all__ = ["CasadiNlp", "mean_nlp", "mlp_sx", "sample_nlp"]
 
 F64 = npt.NDArray[np.float64]
 Layout = list[tuple[str, int, int]]
-TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
 Q_DEFAULT = np.diag([10.0, 10.0, 0.1])
 R_DEFAULT = np.diag([0.2, 1.0, 0.5])
 
@@ -113,18 +113,69 @@ def mlp_sx(mlp: Mlp, x: ca.SX) -> ca.SX:
     return a
 
 
-def _box(name: str, box: npt.ArrayLike) -> tuple[F64, F64]:
-    b = np.asarray(box, dtype=np.float64)
-    if b.shape != (3, 2):
-        raise ValueError(f"{name}: expected shape (3, 2), got {b.shape}")
-    return b[:, 0].copy(), b[:, 1].copy()
+def _matrix(name: str, m: npt.ArrayLike | None, default: F64) -> F64:
+    """The (3, 3) weight, checked as for the Rust NLP; `default` is the Rust core's."""
+    a = _checked_matrix(name, m)
+    return default if a is None else a
 
 
-def _matrix(m: npt.ArrayLike | None, default: F64) -> F64:
-    if m is None:
-        return default
-    a = np.asarray(m, dtype=np.float64)
-    return np.diag(a) if a.shape == (3,) else a
+def _x_bounds(nv: int, u_lo: F64, u_hi: F64) -> tuple[F64, F64]:
+    """Bounds of v: u_0 in its box, everything else free (callers add their own)."""
+    lbx = np.full(nv, -np.inf)
+    ubx = np.full(nv, np.inf)
+    lbx[0:3], ubx[0:3] = u_lo, u_hi
+    return lbx, ubx
+
+
+@dataclass
+class _Constraints:
+    """The rows of g in the order they are added, with their bounds and layout."""
+
+    g: list[ca.SX] = field(default_factory=list)
+    lbg: list[float] = field(default_factory=list)
+    ubg: list[float] = field(default_factory=list)
+    layout: Layout = field(default_factory=list)
+
+    def add(self, name: str, expr: ca.SX, lb: list[float], ub: list[float]) -> None:
+        self.layout.append((name, len(self.lbg), len(lb)))
+        self.g.append(expr)
+        self.lbg += lb
+        self.ubg += ub
+
+    def add_zero(self, name: str, expr: ca.SX, n: int) -> None:
+        """``expr == 0`` (n rows)."""
+        self.add(name, expr, [0.0] * n, [0.0] * n)
+
+    def add_upper(self, i: int, rows: list[tuple[str, list[ca.SX], F64]]) -> None:
+        """Rows ``(name, exprs, ub)`` of ``exprs <= ub``, named ``{name}_{i}``."""
+        for name, exprs, ub in rows:
+            self.add(f"{name}_{i}", ca.vertcat(*exprs), [-np.inf] * len(exprs), list(ub))
+
+    def nlp(
+        self,
+        v: ca.SX,
+        p: ca.SX,
+        f: ca.SX,
+        bounds: tuple[F64, F64],
+        layout: Layout,
+        horizon: int,
+        n_backoffs: int = 0,
+    ) -> CasadiNlp:
+        lbx, ubx = bounds
+        return CasadiNlp(
+            v=v,
+            p=p,
+            f=f,
+            g=ca.vertcat(*self.g) if self.g else ca.SX(0, 1),
+            lbx=lbx,
+            ubx=ubx,
+            lbg=np.array(self.lbg),
+            ubg=np.array(self.ubg),
+            var_layout=layout,
+            con_layout=self.layout,
+            horizon=horizon,
+            n_backoffs=n_backoffs,
+        )
 
 
 def _quad(m: F64, d: ca.SX) -> ca.SX:
@@ -186,7 +237,8 @@ def sample_nlp(
         raise ValueError(f"covariance: expected 'equality' or 'frobenius', got {covariance!r}")
     x_lo, x_hi = _box("x_box", x_box)
     u_lo, u_hi = _box("u_box", u_box)
-    qm, rm, qtm = _matrix(q, Q_DEFAULT), _matrix(r, R_DEFAULT), _matrix(q_t, Q_DEFAULT)
+    qm, rm = _matrix("q", q, Q_DEFAULT), _matrix("r", r, R_DEFAULT)
+    qtm = _matrix("q_t", q_t, Q_DEFAULT)
     kx, ku = kappa(eps_x), kappa(eps_u)
     d2 = sigma_smoothing**2
     z0 = np.asarray(sample_sets.z0, dtype=np.float64)
@@ -239,24 +291,14 @@ def sample_nlp(
     f = f + _quad(rm, u0 - u_trim)
     if kind == "pc":
         f = f + _quad(qm, x0 - x_ref)
-    g: list[ca.SX] = []
-    lbg: list[float] = []
-    ubg: list[float] = []
-    con: Layout = []
+    cons = _Constraints()
     for i in range(1, n):
         blk = blocks[i - 1]
         mean, cov = _pce(projections[i - 1], samples[i - 1])
         llt = ca.mtimes(blk["L"], blk["L"].T)
-        r0 = len(lbg)
-        con.append((f"mean_{i}", r0, 3))
-        g.append(mean - blk["xm"])
-        lbg += [0.0] * 3
-        ubg += [0.0] * 3
+        cons.add_zero(f"mean_{i}", mean - blk["xm"], 3)
         if covariance == "equality":
-            con.append((f"cov_{i}", r0 + 3, 6))
-            g.append(ca.vertcat(*[cov[a, b] - llt[a, b] for a, b in TRI]))
-            lbg += [0.0] * 6
-            ubg += [0.0] * 6
+            cons.add_zero(f"cov_{i}", ca.vertcat(*[cov[a, b] - llt[a, b] for a, b in TRI]), 6)
         else:
             e = cov - llt
             f = f + frobenius_weight * ca.sum1(ca.sum2(e * e))
@@ -268,11 +310,7 @@ def sample_nlp(
             ("u_hi", [blk["u"][rr] + ku * tau[rr] - s[3 + rr] for rr in range(3)], u_hi),
             ("u_lo", [-blk["u"][rr] + ku * tau[rr] - s[3 + rr] for rr in range(3)], -u_lo),
         ]
-        for name, exprs, ub in rows:
-            con.append((f"{name}_{i}", len(lbg), 3))
-            g.append(ca.vertcat(*exprs))
-            lbg += [-np.inf] * 3
-            ubg += list(ub)
+        cons.add_upper(i, rows)
         f = f + _quad(rm, blk["u"] - u_trim)
         if kind == "pc":
             f = f + _quad(qm, blk["xm"] - x_ref)
@@ -285,26 +323,12 @@ def sample_nlp(
         mean, cov = _pce(projections[n - 1], samples[n - 1])
         f = f + _quad(qtm, mean - x_ref) + ca.trace(ca.mtimes(ca.DM(qtm), cov))
 
-    lbx = np.full(nv, -np.inf)
-    ubx = np.full(nv, np.inf)
-    lbx[0:3], ubx[0:3] = u_lo, u_hi
+    lbx, ubx = _x_bounds(nv, u_lo, u_hi)
     for i in range(1, n):
         o = 3 + 21 * (i - 1) + 3
         lbx[[o, o + 2, o + 5]] = 0.0
     lbx[so : so + 6] = 0.0
-    return CasadiNlp(
-        v=v,
-        p=p,
-        f=f,
-        g=ca.vertcat(*g) if g else ca.SX(0, 1),
-        lbx=lbx,
-        ubx=ubx,
-        lbg=np.array(lbg),
-        ubg=np.array(ubg),
-        var_layout=layout,
-        con_layout=con,
-        horizon=n,
-    )
+    return cons.nlp(v, p, f, (lbx, ubx), layout, n)
 
 
 def mean_nlp(
@@ -326,7 +350,8 @@ def mean_nlp(
         raise ValueError(f"horizon: must be >= 1, got {horizon}")
     x_lo, x_hi = _box("x_box", x_box)
     u_lo, u_hi = _box("u_box", u_box)
-    qm, rm, qtm = _matrix(q, Q_DEFAULT), _matrix(r, R_DEFAULT), _matrix(q_t, Q_DEFAULT)
+    qm, rm = _matrix("q", q, Q_DEFAULT), _matrix("r", r, R_DEFAULT)
+    qtm = _matrix("q_t", q_t, Q_DEFAULT)
     ra = np.zeros(2) if residual_a is None else np.asarray(residual_a, dtype=np.float64)
     rb = np.zeros((2, 2)) if residual_b is None else np.asarray(residual_b, dtype=np.float64)
     nv = 6 * n + 6
@@ -351,17 +376,11 @@ def mean_nlp(
         layout += [(f"x_{i}", 3 + 6 * (i - 1), 3), (f"u_{i}", 6 + 6 * (i - 1), 3)]
     layout += [(f"x_{n}", 3 + 6 * (n - 1), 3), ("s", 6 * n, 6)]
     s = v[6 * n : 6 * n + 6]
-    g: list[ca.SX] = []
-    lbg: list[float] = []
-    ubg: list[float] = []
-    con: Layout = []
+    cons = _Constraints()
     f = rho * ca.sum1(s) + _quad(qm, x0 - x_ref)
     for i in range(n):
         x, u = x_at(i), u_at(i)
-        con.append((f"dyn_{i}", len(lbg), 3))
-        g.append(x_at(i + 1) - dyn(x, u))
-        lbg += [0.0] * 3
-        ubg += [0.0] * 3
+        cons.add_zero(f"dyn_{i}", x_at(i + 1) - dyn(x, u), 3)
         f = f + _quad(rm, u - u_trim)
         if i > 0:
             f = f + _quad(qm, x - x_ref)
@@ -372,27 +391,8 @@ def mean_nlp(
                 ("u_hi", [u[k] + b[6 + k] - s[3 + k] for k in range(3)], u_hi),
                 ("u_lo", [-u[k] + b[9 + k] - s[3 + k] for k in range(3)], -u_lo),
             ]
-            for name, exprs, ub in rows:
-                con.append((f"{name}_{i}", len(lbg), 3))
-                g.append(ca.vertcat(*exprs))
-                lbg += [-np.inf] * 3
-                ubg += list(ub)
+            cons.add_upper(i, rows)
     f = f + _quad(qtm, x_at(n) - x_ref)
-    lbx = np.full(nv, -np.inf)
-    ubx = np.full(nv, np.inf)
-    lbx[0:3], ubx[0:3] = u_lo, u_hi
+    lbx, ubx = _x_bounds(nv, u_lo, u_hi)
     lbx[6 * n :] = 0.0
-    return CasadiNlp(
-        v=v,
-        p=p,
-        f=f,
-        g=ca.vertcat(*g),
-        lbx=lbx,
-        ubx=ubx,
-        lbg=np.array(lbg),
-        ubg=np.array(ubg),
-        var_layout=layout,
-        con_layout=con,
-        horizon=n,
-        n_backoffs=nb,
-    )
+    return cons.nlp(v, p, f, (lbx, ubx), layout, n, n_backoffs=nb)
