@@ -138,32 +138,67 @@ def _check_job(out: Path, job: JobSettings, quick: bool) -> None:
 # -- the stages ---------------------------------------------------------------------------------
 
 
-def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
-    folder = out / "data"
-    argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder)]
-    fp = _fingerprint("data", argv)
-    if _marker_ok(folder, fp) and _valid_data(folder):
-        _say(f"[data] complete, skipped ({folder})")
-        return fp
-    _say(f"[data] excitation campaign, {job.data_cycles} cycles -> {folder}")
-    extra = ["--force"] + ([] if progress else ["--no-progress"])
-    t0 = time.perf_counter()
-    invoke("data", argv + extra)
-    if not _valid_data(folder):
-        raise RuntimeError(f"[data] finished but {folder} does not load as a dataset")
-    _write_marker(folder, fp, time.perf_counter() - t0)
-    _say(f"[data] done in {time.perf_counter() - t0:.1f} s")
-    return fp
-
-
-def _valid_data(folder: Path) -> bool:
+def _loads(load: Any, folder: Path) -> bool:
     try:
-        from gemsmpc.plant.dataset import load_dataset
-
-        load_dataset(folder)
+        load(folder)
         return True
     except Exception:
         return False
+
+
+def _valid_data(folder: Path) -> bool:
+    from gemsmpc.plant.dataset import load_dataset
+
+    return _loads(load_dataset, folder)
+
+
+def _valid_models(folder: Path) -> bool:
+    from gemsmpc.models import load_models
+
+    return _loads(load_models, folder)
+
+
+def _command_stage(
+    stage: str,
+    command: str,
+    folder: Path,
+    argv: list[str],
+    fp: str,
+    *,
+    valid: Any,
+    noun: str,
+    doing: str,
+    extra: list[str],
+) -> str:
+    """Run `gemsmpc <command> <argv + extra>` into `folder` unless its marker says `fp` and
+    `valid(folder)`; afterwards `folder` must be valid (load as `noun`). Returns `fp`."""
+    if _marker_ok(folder, fp) and valid(folder):
+        _say(f"[{stage}] complete, skipped ({folder})")
+        return fp
+    _say(f"[{stage}] {doing} -> {folder}")
+    t0 = time.perf_counter()
+    invoke(command, argv + extra)
+    if not valid(folder):
+        raise RuntimeError(f"[{stage}] finished but {folder} does not load as {noun}")
+    _write_marker(folder, fp, time.perf_counter() - t0)
+    _say(f"[{stage}] done in {time.perf_counter() - t0:.1f} s")
+    return fp
+
+
+def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
+    folder = out / "data"
+    argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder)]
+    return _command_stage(
+        "data",
+        "data",
+        folder,
+        argv,
+        _fingerprint("data", argv),
+        valid=_valid_data,
+        noun="a dataset",
+        doing=f"excitation campaign, {job.data_cycles} cycles",
+        extra=["--force"] + ([] if progress else ["--no-progress"]),
+    )
 
 
 def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: bool) -> str | None:
@@ -172,29 +207,17 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
         _say("[models] skipped: no data")
         return None
     argv = ["--data", str(out / "data"), "--out", str(folder), *job.train_options]
-    fp = _fingerprint("models", argv, upstream)
-    if _marker_ok(folder, fp) and _valid_models(folder):
-        _say(f"[models] complete, skipped ({folder})")
-        return fp
-    _say(f"[models] training prediction and uncertainty models -> {folder}")
-    extra = [] if progress else ["--no-progress"]
-    t0 = time.perf_counter()
-    invoke("train", argv + extra)
-    if not _valid_models(folder):
-        raise RuntimeError(f"[models] finished but {folder} does not load as models")
-    _write_marker(folder, fp, time.perf_counter() - t0)
-    _say(f"[models] done in {time.perf_counter() - t0:.1f} s")
-    return fp
-
-
-def _valid_models(folder: Path) -> bool:
-    try:
-        from gemsmpc.models import load_models
-
-        load_models(folder)
-        return True
-    except Exception:
-        return False
+    return _command_stage(
+        "models",
+        "train",
+        folder,
+        argv,
+        _fingerprint("models", argv, upstream),
+        valid=_valid_models,
+        noun="models",
+        doing="training prediction and uncertainty models",
+        extra=[] if progress else ["--no-progress"],
+    )
 
 
 def _stage_study(
