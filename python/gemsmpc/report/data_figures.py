@@ -12,11 +12,11 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from gemsmpc.plant.campaign import OPERATING_POINT_TOL, OPERATING_POINTS
 from gemsmpc.plant.dataset import Dataset
+from gemsmpc.report.png import save_png
 
 TIMESERIES_NAME = "data_timeseries.png"
 HISTOGRAMS_NAME = "data_histograms.png"
@@ -36,11 +36,7 @@ def _engine(engine: Any) -> Any:
 
 
 def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(out, dpi=_DPI)
-    return out
+    return save_png(fig, path, dpi=_DPI)
 
 
 def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -155,24 +151,17 @@ def plot_histograms(ds: Dataset, path: str | os.PathLike[str]) -> Path:
     axes[0, 0].set_ylabel("records")
     for j in range(3):
         ax = axes[1, j]
-        ax.hist(
-            ds.u[~ds.safety, j],
-            bins=60,
-            range=(ulo[j], uhi[j]),
-            color="C2",
-            alpha=0.85,
-            histtype="stepfilled",
-            label="APRBS",
-        )
-        ax.hist(
-            ds.u[ds.safety, j],
-            bins=60,
-            range=(ulo[j], uhi[j]),
-            color="orange",
-            alpha=0.9,
-            histtype="stepfilled",
-            label="safety filter",
-        )
+        layers = ((~ds.safety, "C2", 0.85, "APRBS"), (ds.safety, "orange", 0.9, "safety filter"))
+        for rows, color, alpha, name in layers:  # on the same bins
+            ax.hist(
+                ds.u[rows, j],
+                bins=60,
+                range=(ulo[j], uhi[j]),
+                color=color,
+                alpha=alpha,
+                histtype="stepfilled",
+                label=name,
+            )
         ax.set_xlabel(_INPUT_LABELS[j])
         ax.set_yscale("log")
     axes[1, 0].set_ylabel("records (log)")
@@ -195,6 +184,11 @@ def true_residuals(ds: Dataset, engine: Any = None) -> tuple[npt.NDArray[np.floa
     r = ds.x_next[mask, :2] - fx[:, :2]
     b = np.asarray(eng.stress(x), dtype=np.float64)
     return r, b, mask
+
+
+def _stress_scatter(ax: Any, r: np.ndarray, b: np.ndarray, **kw: Any) -> Any:
+    """Residuals r (CA50, IMEP) coloured by the stress b on the colour bar's one 0..1 scale."""
+    return ax.scatter(r[:, 0], r[:, 1], c=b, cmap="viridis", vmin=0, vmax=1, lw=0, **kw)
 
 
 def plot_residuals(
@@ -220,17 +214,7 @@ def plot_residuals(
     fig = Figure(figsize=(15, 5), layout="constrained")
     axes = fig.subplots(1, 3)
     order = np.argsort(b)  # high stress on top
-    sc = axes[0].scatter(
-        r[order, 0],
-        r[order, 1],
-        c=b[order],
-        s=2,
-        cmap="viridis",
-        vmin=0,
-        vmax=1,
-        rasterized=True,
-        lw=0,
-    )
+    sc = _stress_scatter(axes[0], r[order], b[order], s=2, rasterized=True)
     lo0, hi0 = np.quantile(r[:, 0], [0.001, 0.999])
     lo1, hi1 = np.quantile(r[:, 1], [0.001, 0.999])
     axes[0].set_xlim(lo0 - 1, hi0 + 1)
@@ -255,17 +239,7 @@ def plot_residuals(
             lw=0,
             label=f"engine r(x_op, w), {n_reference} draws",
         )
-        ax.scatter(
-            r[near, 0],
-            r[near, 1],
-            c=b[near],
-            s=8,
-            cmap="viridis",
-            vmin=0,
-            vmax=1,
-            lw=0,
-            label=f"data, {int(near.sum())} records",
-        )
+        _stress_scatter(ax, r[near], b[near], s=8, label=f"data, {int(near.sum())} records")
         ax.set_title(
             f"near ({ca50:g} °CA, {imep:g} bar), b = {b_op:.3f}: ±{OPERATING_POINT_TOL[0]} °CA, "
             f"±{OPERATING_POINT_TOL[1]} bar",

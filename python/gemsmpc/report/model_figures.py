@@ -11,9 +11,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import PowerNorm
 from matplotlib.figure import Figure
+
+from gemsmpc.report.png import save_png
 
 MARGINAL_SCATTER_NAME = "models_marginal_scatter.png"
 MARGINAL_HIST_NAME = "models_marginal_hist2d.png"
@@ -27,11 +28,7 @@ _TITLES = {"truth": "test data", "wae": "WAE", "gaussian": "Gaussian", "engine":
 
 
 def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(out, dpi=_DPI)
-    return out
+    return save_png(fig, path, dpi=_DPI)
 
 
 def _limits(*sets: np.ndarray, q: float = 0.002) -> list[tuple[float, float]]:

@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 
 from gemsmpc.controllers.table import colour, label
 from gemsmpc.experiments.metrics import CA50_LOWER, CA50_UPPER
+from gemsmpc.report.png import save_png
 
 BAND = (5.0, 95.0)  # percentiles of the shaded band across runs
 CYCLE_TIME_S = 0.08  # one engine cycle at 1,500 rpm
@@ -24,9 +25,7 @@ _PNG_META = {"Software": None}  # reproducible bytes
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130, metadata=_PNG_META)
-    return path
+    return save_png(fig, path, dpi=130, metadata=_PNG_META)
 
 
 def _phase_lines(ax: Any, ref_imep: np.ndarray) -> None:
