@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gemsmpc.models.latent import LatentSampling
 from gemsmpc.models.networks import F64
 from gemsmpc.models.normalisation import Normalisation
 
@@ -47,11 +48,12 @@ class GaussianParameters:
 
 
 @dataclass(frozen=True, eq=False)
-class GaussianResidualModel:
+class GaussianResidualModel(LatentSampling):
     """Linear-Gaussian residual model in physical units (see module docstring)."""
 
     params: GaussianParameters
     normalisation: Normalisation
+    latent_dim = 2  # w ~ N(0, I₂) (a class constant, not a field)
 
     @classmethod
     def fit(cls, x_cond: F64, y: F64, normalisation: Normalisation) -> GaussianResidualModel:
@@ -87,22 +89,6 @@ class GaussianResidualModel:
         if w.shape[-1:] != (2,):
             raise ValueError(f"w must be (..., 2), got {w.shape}")
         return self.mean(x) + w @ self.params.C.T
-
-    def generate(self, x: F64, seed: int | np.random.Generator | None = None) -> F64:
-        """One draw per state: x (m, 2|3) → (m, 2) physical."""
-        x = np.asarray(x, dtype=np.float64)
-        w = np.random.default_rng(seed).standard_normal(x.shape[:-1] + (2,))
-        return self.decode(w, x)
-
-    def sample(self, x: F64, n: int, seed: int | np.random.Generator | None = None) -> F64:
-        """n draws at one state x ((2,) or (3,), physical) → (n, 2) physical."""
-        x = np.asarray(x, dtype=np.float64)
-        if x.shape not in ((2,), (3,)):
-            raise ValueError(f"sample: x must be (2,) or (3,), got {x.shape}")
-        if int(n) < 1:
-            raise ValueError(f"sample: n must be >= 1, got {n}")
-        w = np.random.default_rng(seed).standard_normal((int(n), 2))
-        return self.decode(w, x)
 
     def normalised(self) -> GaussianParameters:
         """(a_n, B_n, C_n) with y_n = a_n + B_n x_n[:2] + C_n w in normalised state units

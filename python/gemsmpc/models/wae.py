@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from gemsmpc.models.latent import LatentSampling
 from gemsmpc.models.networks import (
     ACTIVATIONS,
     F64,
@@ -134,7 +135,7 @@ def mmd2_gaussian(
 
 
 @dataclass(frozen=True, eq=False)
-class WaeModel:
+class WaeModel(LatentSampling):
     """Trained WAE. ``decoder``: [w, x_n[:2]] → residual z-score; see module docstring."""
 
     encoder: MlpSpec
@@ -187,24 +188,6 @@ class WaeModel:
     def decode(self, w: F64, x: F64) -> F64:
         """Latent w (..., n_w) and physical states (..., 2|3) → physical residual (..., 2)."""
         return self.normalisation.residual_from_n(self.decode_n(w, self._cond_n(x)))
-
-    def generate(self, x: F64, seed: int | np.random.Generator | None = None) -> F64:
-        """One residual draw per state: x (m, 2|3) physical → (m, 2) physical."""
-        x = np.asarray(x, dtype=np.float64)
-        rng = np.random.default_rng(seed)
-        w = rng.standard_normal(x.shape[:-1] + (self.latent_dim,))
-        return self.decode(w, x)
-
-    def sample(self, x: F64, n: int, seed: int | np.random.Generator | None = None) -> F64:
-        """n residual draws at one state x ((2,) or (3,), physical) → (n, 2) physical."""
-        x = np.asarray(x, dtype=np.float64)
-        if x.shape not in ((2,), (3,)):
-            raise ValueError(f"sample: x must be (2,) or (3,), got {x.shape}")
-        if int(n) < 1:
-            raise ValueError(f"sample: n must be >= 1, got {n}")
-        rng = np.random.default_rng(seed)
-        w = rng.standard_normal((int(n), self.latent_dim))
-        return self.decode(w, np.broadcast_to(x, (int(n), x.shape[0])))
 
     def encode(self, y: F64, x: F64) -> tuple[F64, F64]:
         """Encoder mean and log-variance (..., n_w) of physical residuals y (..., 2) at
