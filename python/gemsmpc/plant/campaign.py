@@ -65,23 +65,33 @@ def split_sizes(n_cycles: int) -> tuple[int, int]:
     return n_train, n_cycles - n_train
 
 
-@dataclass(frozen=True)
-class Campaign:
-    """The records of one excitation campaign (n records, time-ordered).
+@dataclass(frozen=True, eq=False)
+class Records:
+    """The record arrays of an excitation campaign (n records, time-ordered), as run
+    (:class:`Campaign`) or as loaded (:class:`gemsmpc.plant.dataset.Dataset`).
 
-    Arrays: ``cycle`` (n,) int64; ``x``, ``u``, ``x_next`` (n, 3) float64 in physical units
-    (x = (CA50 °CA, IMEP bar, DPmax bar/°CA), u = (NVO °CA, fuel ms, ethanol ms), u the input
-    actually applied); ``misfire``, ``safety``, ``is_train`` (n,) bool. ``misfire[k]`` flags
+    ``x``, ``u``, ``x_next`` (n, 3) float64 in physical units (x = (CA50 °CA, IMEP bar,
+    DPmax bar/°CA), u = (NVO °CA, fuel ms, ethanol ms), u the input actually applied);
+    ``misfire``, ``safety``, ``is_train`` (n,) bool; ``cycle`` (n,) int64. ``misfire[k]`` flags
     x_{k+1}; ``safety[k]`` says the filter set u_k.
     """
 
-    cycle: I64
     x: F64
     u: F64
     x_next: F64
     misfire: Bool
     safety: Bool
     is_train: Bool
+    cycle: I64
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+
+@dataclass(frozen=True)
+class Campaign(Records):
+    """The records of one excitation campaign (see :class:`Records`) with how they were made."""
+
     seed: int
     engine_version: str
     settings: dict[str, Any] = field(default_factory=dict)

@@ -44,7 +44,7 @@ import pyarrow.parquet as pq
 
 from gemsmpc.errors import DatasetError
 from gemsmpc.fileio import atomic_write, fsync_dir, sha256_file
-from gemsmpc.plant.campaign import Campaign, operating_point_counts
+from gemsmpc.plant.campaign import Campaign, Records, operating_point_counts
 
 F64 = npt.NDArray[np.float64]
 Bool = npt.NDArray[np.bool_]
@@ -75,25 +75,12 @@ _FILE_ONLY_KEYS = ("file_sha256", "file_bytes", "generation")
 
 
 @dataclass(frozen=True, eq=False)
-class Dataset:
-    """A loaded campaign (n records). Arrays are read-only.
+class Dataset(Records):
+    """A loaded campaign (n records, the arrays of :class:`Records`, read-only) and its
+    ``metadata`` as in metadata.json (a subset from `train`/`test`/`subset` keeps the
+    campaign's metadata)."""
 
-    ``x``, ``u``, ``x_next`` (n, 3) float64 physical units; ``misfire``, ``safety``,
-    ``is_train`` (n,) bool; ``cycle`` (n,) int64; ``metadata`` as in metadata.json (a
-    subset from `train`/`test`/`subset` keeps the campaign's metadata).
-    """
-
-    x: F64
-    u: F64
-    x_next: F64
-    misfire: Bool
-    safety: Bool
-    is_train: Bool
-    cycle: I64
     metadata: dict[str, Any]
-
-    def __len__(self) -> int:
-        return int(self.x.shape[0])
 
     @property
     def n(self) -> int:
