@@ -125,24 +125,49 @@ fn cpu_median_us(mut f: impl FnMut(), reps: usize, rounds: usize) -> Option<f64>
     Some(t[rounds / 2])
 }
 
+/// `v` with its first entry moved by one of seven tiny steps (the `k`-th call's), so that the
+/// NLP's per-point cache never hits.
+fn fresh_point(v: &[f64], k: &mut u64) -> Vec<f64> {
+    *k += 1;
+    let mut w = v.to_vec();
+    w[0] += 1e-9 * (*k % 7) as f64;
+    w
+}
+
+/// The phase report and the criterion benchmark `eval_all_{name}` of one NLP at (perturbed)
+/// `v`; `k` counts the perturbations.
+fn bench_eval_all(
+    c: &mut Criterion,
+    name: &str,
+    ocp: &mut dyn Nlp,
+    v: &[f64],
+    lambda: &[f64],
+    k: &mut u64,
+) {
+    let mut out = Evaluation::new(&*ocp);
+    report_phases(name, ocp, v, lambda);
+    c.bench_function(&format!("eval_all_{name}"), |b| {
+        b.iter(|| {
+            let w = fresh_point(v, k);
+            ocp.eval_all(black_box(&w), 1.0, lambda, &mut out)
+                .expect("eval");
+            black_box(out.f)
+        })
+    });
+}
+
 /// CPU medians of the phases of one NLP: f/g at a fresh point, gradient/Jacobian at a fresh
 /// point, the Hessian at a cached point, and eval_all at a fresh point.
 fn report_phases(name: &str, ocp: &mut dyn Nlp, v: &[f64], lambda: &[f64]) {
     let mut out = Evaluation::new(&*ocp);
     let mut g = vec![0.0; ocp.n_cons()];
     let mut k = 0u64;
-    let fresh = |k: &mut u64| {
-        *k += 1;
-        let mut w = v.to_vec();
-        w[0] += 1e-9 * (*k % 7) as f64;
-        w
-    };
     report_cpu(&format!("{name}: eval_f_g"), || {
-        let w = fresh(&mut k);
+        let w = fresh_point(v, &mut k);
         ocp.eval_f_g(&w, &mut g).expect("eval");
     });
     report_cpu(&format!("{name}: eval_grad_jac"), || {
-        let w = fresh(&mut k);
+        let w = fresh_point(v, &mut k);
         ocp.eval_grad_jac(&w, &mut out.grad, &mut out.jac)
             .expect("eval");
     });
@@ -153,7 +178,7 @@ fn report_phases(name: &str, ocp: &mut dyn Nlp, v: &[f64], lambda: &[f64]) {
         ocp.eval_hess(v, 0.0, lambda, &mut out.hess).expect("eval");
     });
     report_cpu(&format!("{name}: eval_all"), || {
-        let w = fresh(&mut k);
+        let w = fresh_point(v, &mut k);
         ocp.eval_all(&w, 1.0, lambda, &mut out).expect("eval");
     });
 }
@@ -186,26 +211,12 @@ fn bench(c: &mut Criterion) {
         let mut ocp = sample_ocp(kind, &m);
         let v = random_sample_point(&ocp, 0.3, 3);
         let lambda = Rng::new(4).normals(ocp.n_cons(), 1.0);
-        let mut out = Evaluation::new(&ocp);
-        // Perturb v every call so the cache never hits.
         let mut k = 0u64;
-        report_phases(name, &mut ocp, &v, &lambda);
-        c.bench_function(&format!("eval_all_{name}"), |b| {
-            b.iter(|| {
-                k += 1;
-                let mut w = v.clone();
-                w[0] += 1e-9 * (k % 7) as f64;
-                ocp.eval_all(black_box(&w), 1.0, &lambda, &mut out)
-                    .expect("eval");
-                black_box(out.f)
-            })
-        });
+        bench_eval_all(c, name, &mut ocp, &v, &lambda, &mut k);
         let mut g = vec![0.0; ocp.n_cons()];
         c.bench_function(&format!("eval_f_g_{name}"), |b| {
             b.iter(|| {
-                k += 1;
-                let mut w = v.clone();
-                w[0] += 1e-9 * (k % 7) as f64;
+                let w = fresh_point(&v, &mut k);
                 black_box(ocp.eval_f_g(black_box(&w), &mut g).expect("eval"))
             })
         });
@@ -221,19 +232,7 @@ fn bench(c: &mut Criterion) {
         .expect("params");
         let v = Rng::new(5).normals(ocp.n_vars(), 0.3);
         let lambda = Rng::new(6).normals(ocp.n_cons(), 1.0);
-        let mut out = Evaluation::new(&ocp);
-        let mut k = 0u64;
-        report_phases("mean", &mut ocp, &v, &lambda);
-        c.bench_function("eval_all_mean", |b| {
-            b.iter(|| {
-                k += 1;
-                let mut w = v.clone();
-                w[0] += 1e-9 * (k % 7) as f64;
-                ocp.eval_all(black_box(&w), 1.0, &lambda, &mut out)
-                    .expect("eval");
-                black_box(out.f)
-            })
-        });
+        bench_eval_all(c, "mean", &mut ocp, &v, &lambda, &mut 0);
     }
     // The model share: the batched calls eval_all makes at the sample stages.
     {
@@ -290,19 +289,7 @@ fn bench(c: &mut Criterion) {
         let mut ocp = sample_ocp(SampleKind::Gem, &(f, g));
         let v = random_sample_point(&ocp, 0.3, 3);
         let lambda = Rng::new(4).normals(ocp.n_cons(), 1.0);
-        let mut out = Evaluation::new(&ocp);
-        let mut k = 0u64;
-        report_phases("gem_tiny_models", &mut ocp, &v, &lambda);
-        c.bench_function("eval_all_gem_tiny_models", |b| {
-            b.iter(|| {
-                k += 1;
-                let mut w = v.clone();
-                w[0] += 1e-9 * (k % 7) as f64;
-                ocp.eval_all(black_box(&w), 1.0, &lambda, &mut out)
-                    .expect("eval");
-                black_box(out.f)
-            })
-        });
+        bench_eval_all(c, "gem_tiny_models", &mut ocp, &v, &lambda, &mut 0);
     }
 }
 

@@ -30,20 +30,21 @@ fn bench(c: &mut Criterion) {
     let z = normals(45 * 5, 2);
     let w0 = [1.0, 0.3, 0.1, 0.03];
     let w = [1.0, 0.3, 0.1];
+    // A0 of step 0 and A of a step >= 1, as the default sets build them.
+    let a0 = || {
+        projection_matrix(
+            black_box(&z0),
+            20,
+            2,
+            &idx0,
+            200.0,
+            &w0,
+            ProjectionMethod::Auto,
+        )
+    };
+    let a_step = |method| projection_matrix(black_box(&z), 45, 5, &idx, 2000.0, &w, method);
 
-    c.bench_function("pce/A0 step0 (P=10, n=20)", |b| {
-        b.iter(|| {
-            projection_matrix(
-                black_box(&z0),
-                20,
-                2,
-                &idx0,
-                200.0,
-                &w0,
-                ProjectionMethod::Auto,
-            )
-        })
-    });
+    c.bench_function("pce/A0 step0 (P=10, n=20)", |b| b.iter(a0));
     for (name, method) in [
         (
             "pce/A step>=1 direct (P=21, n=45)",
@@ -54,35 +55,12 @@ fn bench(c: &mut Criterion) {
             ProjectionMethod::Woodbury,
         ),
     ] {
-        c.bench_function(name, |b| {
-            b.iter(|| projection_matrix(black_box(&z), 45, 5, &idx, 2000.0, &w, method))
-        });
+        c.bench_function(name, |b| b.iter(|| a_step(method)));
     }
     c.bench_function("pce/all default sets (horizon 4)", |b| {
         b.iter(|| {
-            let a0 = projection_matrix(
-                black_box(&z0),
-                20,
-                2,
-                &idx0,
-                200.0,
-                &w0,
-                ProjectionMethod::Auto,
-            );
-            let a: Vec<_> = (0..3)
-                .map(|_| {
-                    projection_matrix(
-                        black_box(&z),
-                        45,
-                        5,
-                        &idx,
-                        2000.0,
-                        &w,
-                        ProjectionMethod::Auto,
-                    )
-                })
-                .collect();
-            (a0, a)
+            let a: Vec<_> = (0..3).map(|_| a_step(ProjectionMethod::Auto)).collect();
+            (a0(), a)
         })
     });
     c.bench_function("pce/basis (n=45, P=21)", |b| {
