@@ -118,6 +118,7 @@
 // Index loops mirror the formulas (rows, components, block entries).
 #![allow(clippy::needless_range_loop)]
 
+mod eval;
 mod linalg;
 pub mod mean;
 mod mmd;
@@ -128,8 +129,12 @@ pub mod testing;
 mod tests;
 
 pub use mean::{MeanOcp, MeanOcpConfig};
-pub use sample::{CovarianceMode, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets};
+pub use sample::{
+    CovarianceMode, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets,
+    DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_SIGMA_SMOOTHING,
+};
 
+use crate::model::BatchModel;
 use crate::{Error, Result};
 
 /// Number of states.
@@ -333,18 +338,43 @@ impl Boxes {
     }
 }
 
+/// The paper's chance-constraint level ε of the state and input constraints (both).
+///
+/// With the convention of [`cantelli_kappa`] this gives κ = sqrt(0.05/0.95) ≈ 0.229.
+pub const PAPER_EPS: f64 = 0.95;
+
+/// Default state weight Q and terminal weight Q_T of both NLPs: diag(10, 10, 0.1), 3×3
+/// row-major, normalised units.
+pub const DEFAULT_Q: [f64; 9] = [10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 0.1];
+
+/// Default input weight R of both NLPs: diag(0.2, 1, 0.5), 3×3 row-major, normalised units.
+pub const DEFAULT_R: [f64; 9] = [0.2, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5];
+
+/// Default exact-penalty weight ρ of the slacks of both NLPs.
+pub const DEFAULT_RHO: f64 = 1e3;
+
 /// Cantelli factor `κ = sqrt((1 − ε)/ε)` for a chance-constraint level ε in (0, 1].
 ///
 /// # Errors
 /// [`Error::InvalidArgument`] if ε is not in (0, 1].
 pub fn cantelli_kappa(eps: f64) -> Result<f64> {
     if eps > 0.0 && eps <= 1.0 {
-        Ok(((1.0 - eps) / eps).sqrt())
+        Ok(kappa_of(eps))
     } else {
         Err(Error::InvalidArgument(format!(
             "chance level eps must be in (0, 1], got {eps}"
         )))
     }
+}
+
+/// κ at the paper's level [`PAPER_EPS`]: the default of both Cantelli factors.
+pub fn paper_kappa() -> f64 {
+    kappa_of(PAPER_EPS)
+}
+
+/// The formula of [`cantelli_kappa`], unchecked.
+fn kappa_of(eps: f64) -> f64 {
+    ((1.0 - eps) / eps).sqrt()
 }
 
 /// Checks that a 3×3 row-major matrix is finite and symmetric.
@@ -361,30 +391,85 @@ fn check_sym3(what: &str, m: &[f64; 9]) -> Result<()> {
     Ok(())
 }
 
-fn check_len(what: &str, got: usize, expected: usize) -> Result<()> {
-    if got == expected {
+/// Checks the settings both NLPs share: the boxes, ρ ≥ 0 and symmetric Q, R, Q_T.
+fn check_common(boxes: &Boxes, rho: f64, q: &[f64; 9], r: &[f64; 9], q_t: &[f64; 9]) -> Result<()> {
+    boxes.validate()?;
+    check_nonneg("rho", rho)?;
+    check_sym3("Q", q)?;
+    check_sym3("R", r)?;
+    check_sym3("Q_T", q_t)
+}
+
+/// `x` finite and ≥ 0, or an error naming it.
+fn check_nonneg(what: &str, x: f64) -> Result<()> {
+    if x.is_finite() && x >= 0.0 {
+        Ok(())
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "{what} must be finite and >= 0, got {x}"
+        )))
+    }
+}
+
+/// The prediction model f̂ must map R⁶ → R³.
+fn check_prediction_model(fhat: &dyn BatchModel) -> Result<()> {
+    if fhat.n_in() == NX + NU && fhat.n_out() == NX {
         Ok(())
     } else {
         Err(Error::shape(
-            what,
-            format!("({expected},)"),
-            format!("({got},)"),
+            "prediction model (n_in, n_out)",
+            "(6, 3)",
+            format!("({}, {})", fhat.n_in(), fhat.n_out()),
         ))
     }
 }
 
-/// `(y − r)ᵀ M (y − r)` with gradient `2 M (y − r)` written to `grad` (added).
-fn quad3(m: &[f64; 9], y: &[f64], r: &[f64], grad: Option<&mut [f64]>) -> f64 {
-    let d = [y[0] - r[0], y[1] - r[1], y[2] - r[2]];
-    let md = [
-        m[0] * d[0] + m[1] * d[1] + m[2] * d[2],
-        m[3] * d[0] + m[4] * d[1] + m[5] * d[2],
-        m[6] * d[0] + m[7] * d[1] + m[8] * d[2],
-    ];
-    if let Some(g) = grad {
-        for k in 0..3 {
-            g[k] += 2.0 * md[k];
-        }
+/// Rows of the box constraints of one step, in this order: state upper, state lower, input
+/// upper, input lower (3 each). Both NLPs write them as `±x_r + b_r − s_r ≤ bound` with a
+/// backoff b (fixed in [`MeanOcp`], `κ σ_r` in [`SampleOcp`]) and shared slacks s.
+const BOX_ROWS: usize = 12;
+
+/// Names of the four groups of [`BOX_ROWS`], in order.
+const BOX_NAMES: [&str; 4] = ["x_hi", "x_lo", "u_hi", "u_lo"];
+
+/// Bounds both NLPs share: v free except the hard box on u₀ (the first 3 entries) and the
+/// slacks ≥ 0 (the last [`NS`]); g unbounded. The caller adds the rest.
+fn base_bounds(n_v: usize, n_g: usize, boxes: &Boxes) -> Bounds {
+    let inf = f64::INFINITY;
+    let mut lbx = vec![-inf; n_v];
+    let mut ubx = vec![inf; n_v];
+    lbx[..3].copy_from_slice(&boxes.u_lo);
+    ubx[..3].copy_from_slice(&boxes.u_hi);
+    lbx[n_v - NS..].fill(0.0);
+    Bounds {
+        lbx,
+        ubx,
+        lbg: vec![-inf; n_g],
+        ubg: vec![inf; n_g],
     }
-    d[0] * md[0] + d[1] * md[1] + d[2] * md[2]
+}
+
+/// Makes rows `r0..r0 + n` equalities (`= 0`).
+fn set_equalities(b: &mut Bounds, r0: usize, n: usize) {
+    b.lbg[r0..r0 + n].fill(0.0);
+    b.ubg[r0..r0 + n].fill(0.0);
+}
+
+/// Upper bounds of the [`BOX_ROWS`] rows of one step starting at `row`.
+fn set_box_rows(b: &mut Bounds, row: usize, boxes: &Boxes) {
+    for r in 0..3 {
+        b.ubg[row + r] = boxes.x_hi[r];
+        b.ubg[row + 3 + r] = -boxes.x_lo[r];
+        b.ubg[row + 6 + r] = boxes.u_hi[r];
+        b.ubg[row + 9 + r] = -boxes.u_lo[r];
+    }
+}
+
+/// Appends the [`BOX_ROWS`] slices of step i starting at `row`; returns the next row.
+fn box_layout(out: &mut Vec<Slice>, i: usize, mut row: usize) -> usize {
+    for name in BOX_NAMES {
+        out.push((format!("{name}_{i}"), row, 3));
+        row += 3;
+    }
+    row
 }

@@ -1,4 +1,5 @@
-//! Small dense kernels on row-major slices (faer's GEMM for the large products).
+//! Small dense kernels on row-major slices (faer's GEMM for the large products) and the
+//! 3×3 quadratic form both NLPs use for their costs.
 
 use faer::{Accum, MatMut, MatRef, Par};
 
@@ -68,4 +69,20 @@ pub(crate) fn sym_from_tri_multipliers(mu: &[f64]) -> [f64; 9] {
         mu[4],
         2.0 * mu[5],
     ]
+}
+
+/// `(y − r)ᵀ M (y − r)` for a 3×3 row-major M, adding its gradient `2 M (y − r)` to `grad`.
+pub(crate) fn quad3(m: &[f64; 9], y: &[f64], r: &[f64], grad: Option<&mut [f64]>) -> f64 {
+    let d = [y[0] - r[0], y[1] - r[1], y[2] - r[2]];
+    let md = [
+        m[0] * d[0] + m[1] * d[1] + m[2] * d[2],
+        m[3] * d[0] + m[4] * d[1] + m[5] * d[2],
+        m[6] * d[0] + m[7] * d[1] + m[8] * d[2],
+    ];
+    if let Some(g) = grad {
+        for k in 0..3 {
+            g[k] += 2.0 * md[k];
+        }
+    }
+    d[0] * md[0] + d[1] * md[1] + d[2] * md[2]
 }

@@ -1,0 +1,305 @@
+//! The evaluation machinery both NLPs share, written once: the per-point cache, the
+//! assembly of sparse values from dense local blocks, the parameters of a solve and the
+//! [`Nlp`] entry points (argument checks, then "evaluate up to the level this call needs").
+//!
+//! A problem implements [`Problem`] (its passes: values, first order, second order) and gets
+//! [`Nlp`] from the blanket impl here. Why a cache: an IPOPT iteration asks for f, g, ∇f, J
+//! and ∇²L at the same v in separate callbacks, and all of them share the model evaluations.
+
+use super::{Bounds, Evaluation, Nlp, Slice, Sparsity, NX};
+use crate::error::check_finite;
+use crate::{Error, Result};
+
+/// How far the cached point has been evaluated; each level includes the ones below.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub(crate) enum Level {
+    /// Nothing valid.
+    None,
+    /// f and g (and the model inputs and outputs behind them).
+    Values,
+    /// Also ∇f and the Jacobian values.
+    Derivs,
+}
+
+/// A sparse matrix filled from dense per-block buffers: a problem writes its derivatives
+/// into [`Assembly::local`] with plain block indexing, and `values[k] = local[src[k]]` puts
+/// them into the compressed-column order of [`Assembly::pattern`].
+pub(crate) struct Assembly {
+    /// The structural nonzeros.
+    pub pattern: Sparsity,
+    /// For each nonzero of `pattern`, its index in `local`.
+    src: Vec<usize>,
+    /// The dense local blocks, laid out by the problem.
+    pub local: Vec<f64>,
+}
+
+impl Assembly {
+    /// From `(row, col, index into local)` triplets; `local` gets `local_len` zeros.
+    pub fn new(
+        nrows: usize,
+        ncols: usize,
+        local_len: usize,
+        triplets: Vec<(usize, usize, usize)>,
+    ) -> Self {
+        let (pattern, src) = Sparsity::from_triplets(nrows, ncols, triplets);
+        Assembly {
+            pattern,
+            src,
+            local: vec![0.0; local_len],
+        }
+    }
+
+    /// `values` (nnz) in pattern order from the local blocks.
+    fn gather(&self, values: &mut [f64]) {
+        for (x, &s) in values.iter_mut().zip(&self.src) {
+            *x = self.local[s];
+        }
+    }
+}
+
+/// The outputs of the last evaluation and the point they belong to.
+pub(crate) struct EvalState {
+    /// Objective value at the cached point.
+    pub f: f64,
+    /// Constraint values (n_cons).
+    pub g: Vec<f64>,
+    /// Objective gradient (n_vars).
+    pub grad: Vec<f64>,
+    /// The constraint Jacobian: pattern and local blocks.
+    pub jac: Assembly,
+    /// The Lagrangian Hessian (lower triangle): pattern and local blocks.
+    pub hess: Assembly,
+    /// Jacobian values in pattern order, gathered once per point.
+    jac_values: Vec<f64>,
+    /// The cached point (n_vars).
+    v: Vec<f64>,
+    /// How far `v` has been evaluated.
+    level: Level,
+}
+
+impl EvalState {
+    /// Zeroed outputs for `n_vars` variables, `n_cons` constraints and the given patterns.
+    pub fn new(n_vars: usize, n_cons: usize, jac: Assembly, hess: Assembly) -> Self {
+        EvalState {
+            f: 0.0,
+            g: vec![0.0; n_cons],
+            grad: vec![0.0; n_vars],
+            jac_values: vec![0.0; jac.pattern.nnz()],
+            jac,
+            hess,
+            v: vec![0.0; n_vars],
+            level: Level::None,
+        }
+    }
+
+    /// Forgets the cached point (after a change of parameters).
+    pub fn invalidate(&mut self) {
+        self.level = Level::None;
+    }
+
+    fn n_vars(&self) -> usize {
+        self.grad.len()
+    }
+
+    fn n_cons(&self) -> usize {
+        self.g.len()
+    }
+
+    fn holds(&self, v: &[f64], level: Level) -> bool {
+        self.level >= level && self.v == v
+    }
+}
+
+/// The parameters of one solve (normalised): measured state x₀, reference x_ref and trim
+/// input u_trim.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(crate) struct Parameters {
+    /// Measured state x₀.
+    pub x0: [f64; NX],
+    /// Reference state x_ref.
+    pub x_ref: [f64; NX],
+    /// Trim input u_trim.
+    pub u_trim: [f64; NX],
+}
+
+impl Parameters {
+    /// Checked parameters (3 finite values each).
+    ///
+    /// # Errors
+    /// Shape or non-finite errors naming the argument.
+    pub fn new(x0: &[f64], x_ref: &[f64], u_trim: &[f64]) -> Result<Self> {
+        for (what, x) in [("x0", x0), ("x_ref", x_ref), ("u_trim", u_trim)] {
+            check_len(what, x.len(), 3)?;
+            check_finite(what, x)?;
+        }
+        let arr = |x: &[f64]| [x[0], x[1], x[2]];
+        Ok(Parameters {
+            x0: arr(x0),
+            x_ref: arr(x_ref),
+            u_trim: arr(u_trim),
+        })
+    }
+}
+
+/// The passes of one NLP; [`Nlp`] follows from the blanket impl below.
+pub(crate) trait Problem: Send {
+    /// What [`Nlp::eval_hess`] needs cached before [`Problem::second_order`].
+    const HESSIAN_NEEDS: Level;
+    /// The shared evaluation state.
+    fn state(&self) -> &EvalState;
+    /// The shared evaluation state, mutably.
+    fn state_mut(&mut self) -> &mut EvalState;
+    /// Variable and constraint bounds.
+    fn nlp_bounds(&self) -> Bounds;
+    /// Named slices of v.
+    fn variables(&self) -> Vec<Slice>;
+    /// Named slices of g.
+    fn constraints(&self) -> Vec<Slice>;
+    /// f and g at v into the state (and the model Jacobians if `with_jac`).
+    ///
+    /// # Errors
+    /// Model errors, non-finite model outputs.
+    fn values(&mut self, v: &[f64], with_jac: bool) -> Result<()>;
+    /// ∇f and the Jacobian's local blocks at v (after `values(v, true)`).
+    fn first_order(&mut self, v: &[f64]);
+    /// The Hessian's local blocks at v (after what [`Problem::HESSIAN_NEEDS`] names).
+    ///
+    /// # Errors
+    /// Model errors.
+    fn second_order(&mut self, v: &[f64], sigma: f64, lambda: &[f64]) -> Result<()>;
+}
+
+/// Evaluates `p` at v up to `level` unless the cache holds it already (v is not checked).
+///
+/// # Errors
+/// As the passes; the cache is left invalid on an error.
+pub(crate) fn ensure<P: Problem>(p: &mut P, v: &[f64], level: Level) -> Result<()> {
+    if p.state().holds(v, level) {
+        return Ok(());
+    }
+    p.state_mut().level = Level::None;
+    match level {
+        Level::None => return Ok(()),
+        Level::Values => p.values(v, false)?,
+        Level::Derivs => {
+            p.values(v, true)?;
+            p.first_order(v);
+            let s = p.state_mut();
+            s.jac.gather(&mut s.jac_values);
+        }
+    }
+    let s = p.state_mut();
+    s.v.copy_from_slice(v);
+    s.level = level;
+    Ok(())
+}
+
+/// Checks that v has the problem's length and is finite.
+///
+/// # Errors
+/// Shape or non-finite errors.
+pub(crate) fn check_v<P: Problem>(p: &P, v: &[f64]) -> Result<()> {
+    check_len("v", v.len(), p.state().n_vars())?;
+    check_finite("v", v)
+}
+
+fn check_multipliers<P: Problem>(p: &P, sigma: f64, lambda: &[f64]) -> Result<()> {
+    check_len("lambda", lambda.len(), p.state().n_cons())?;
+    check_finite("lambda", lambda)?;
+    check_finite("sigma", &[sigma])
+}
+
+/// A length check with a numpy-style shape in the message.
+pub(crate) fn check_len(what: &str, got: usize, expected: usize) -> Result<()> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(Error::shape(
+            what,
+            format!("({expected},)"),
+            format!("({got},)"),
+        ))
+    }
+}
+
+impl<P: Problem> Nlp for P {
+    fn n_vars(&self) -> usize {
+        self.state().n_vars()
+    }
+
+    fn n_cons(&self) -> usize {
+        self.state().n_cons()
+    }
+
+    fn bounds(&self) -> Bounds {
+        self.nlp_bounds()
+    }
+
+    fn jac_sparsity(&self) -> &Sparsity {
+        &self.state().jac.pattern
+    }
+
+    fn hess_sparsity(&self) -> &Sparsity {
+        &self.state().hess.pattern
+    }
+
+    fn var_layout(&self) -> Vec<Slice> {
+        self.variables()
+    }
+
+    fn con_layout(&self) -> Vec<Slice> {
+        self.constraints()
+    }
+
+    fn eval_f_g(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
+        check_v(self, v)?;
+        check_len("g", g.len(), self.n_cons())?;
+        ensure(self, v, Level::Values)?;
+        g.copy_from_slice(&self.state().g);
+        Ok(self.state().f)
+    }
+
+    fn eval_grad_jac(&mut self, v: &[f64], grad: &mut [f64], jac: &mut [f64]) -> Result<()> {
+        check_v(self, v)?;
+        check_len("grad", grad.len(), self.n_vars())?;
+        check_len("jac", jac.len(), self.jac_sparsity().nnz())?;
+        ensure(self, v, Level::Derivs)?;
+        grad.copy_from_slice(&self.state().grad);
+        jac.copy_from_slice(&self.state().jac_values);
+        Ok(())
+    }
+
+    fn eval_hess(&mut self, v: &[f64], sigma: f64, lambda: &[f64], hess: &mut [f64]) -> Result<()> {
+        check_v(self, v)?;
+        check_multipliers(self, sigma, lambda)?;
+        check_len("hess", hess.len(), self.hess_sparsity().nnz())?;
+        ensure(self, v, P::HESSIAN_NEEDS)?;
+        self.second_order(v, sigma, lambda)?;
+        self.state().hess.gather(hess);
+        Ok(())
+    }
+
+    fn eval_all(
+        &mut self,
+        v: &[f64],
+        sigma: f64,
+        lambda: &[f64],
+        out: &mut Evaluation,
+    ) -> Result<()> {
+        check_v(self, v)?;
+        check_multipliers(self, sigma, lambda)?;
+        check_len("out.g", out.g.len(), self.n_cons())?;
+        check_len("out.grad", out.grad.len(), self.n_vars())?;
+        check_len("out.jac", out.jac.len(), self.jac_sparsity().nnz())?;
+        check_len("out.hess", out.hess.len(), self.hess_sparsity().nnz())?;
+        ensure(self, v, Level::Derivs)?;
+        self.second_order(v, sigma, lambda)?;
+        let s = self.state();
+        out.f = s.f;
+        out.g.copy_from_slice(&s.g);
+        out.grad.copy_from_slice(&s.grad);
+        out.jac.copy_from_slice(&s.jac_values);
+        s.hess.gather(&mut out.hess);
+        Ok(())
+    }
+}

@@ -1,0 +1,123 @@
+//! The GEM-SMPC objective: the PCE-weighted MMD² of each stage's samples to the Dirac at
+//! x_ref (paper eq. MMD_obj; formulas in [`mmd`](super::super::mmd)).
+//!
+//! The kernel matrix of a stage is computed once per point in the values pass and reused
+//! for the gradient and the Hessian, which is why it lives here between the passes.
+
+use super::super::linalg::gemm;
+use super::super::mmd;
+use super::propagation::Stage;
+
+/// The kernel data of one stage (n samples), kept between the passes.
+pub(super) struct Kernel {
+    /// Kernel matrix K_jz between the samples, (n, n), diagonal excluded from the sums.
+    kmat: Vec<f64>,
+    /// k(x_ref, x_j), (n).
+    kref: Vec<f64>,
+    /// The stage's MMD² estimate.
+    pub mmd: f64,
+    /// ∂MMD²/∂x̄, component-major (3 × n); also used by the second-order pass.
+    dmmd: Vec<f64>,
+    /// ∂²MMD²/∂x̄² (times σ), (3n, 3n).
+    wm: Vec<f64>,
+    /// wm 𝒥, (3n, nb).
+    wj: Vec<f64>,
+}
+
+impl Kernel {
+    /// Buffers for a stage of n samples and a block of nb entries.
+    pub fn new(n: usize, nb: usize) -> Self {
+        Kernel {
+            kmat: vec![0.0; n * n],
+            kref: vec![0.0; n],
+            mmd: 0.0,
+            dmmd: vec![0.0; n * 3],
+            wm: vec![0.0; 9 * n * n],
+            wj: vec![0.0; 3 * n * nb],
+        }
+    }
+
+    /// Values pass: the kernel matrix and the MMD² of the stage's samples.
+    pub fn value(&mut self, st: &Stage, x_ref: [f64; 3], h2: f64) {
+        self.mmd = mmd::kernel(samples(st, x_ref, h2), &mut self.kmat, &mut self.kref);
+    }
+
+    /// First-order pass: adds ∂MMD²/∂x̄ to the sample adjoint `st.lam`.
+    pub fn add_adjoint(&mut self, st: &mut Stage, x_ref: [f64; 3], h2: f64) {
+        mmd::gradient(
+            samples(st, x_ref, h2),
+            &self.kmat,
+            &self.kref,
+            &mut self.dmmd,
+        );
+        for (l, d) in st.lam.iter_mut().zip(&self.dmmd) {
+            *l += d;
+        }
+    }
+
+    /// Second-order pass, part 1: adds σ ∂MMD²/∂x̄ to the sample adjoint (the models'
+    /// curvature term).
+    pub fn add_scaled_adjoint(&self, st: &mut Stage, sigma: f64) {
+        for (l, d) in st.lam.iter_mut().zip(&self.dmmd) {
+            *l += sigma * d;
+        }
+    }
+
+    /// Second-order pass, part 2: `hb += σ 𝒥ᵀ (∂²MMD²/∂x̄²) 𝒥` (hb: nb × nb); the sample
+    /// Hessian is built once from the kernel matrix and mapped with two GEMMs.
+    pub fn add_hessian(
+        &mut self,
+        st: &Stage,
+        x_ref: [f64; 3],
+        h2: f64,
+        sigma: f64,
+        hb: &mut [f64],
+    ) {
+        if sigma == 0.0 {
+            return;
+        }
+        let (n, nb) = (st.n, st.nb());
+        mmd::hessian(
+            samples(st, x_ref, h2),
+            &self.kmat,
+            &self.kref,
+            sigma,
+            &mut self.wm,
+        );
+        gemm(
+            &mut self.wj,
+            3 * n,
+            nb,
+            3 * n,
+            false,
+            1.0,
+            &self.wm,
+            false,
+            &st.jcal,
+            false,
+        );
+        gemm(
+            hb,
+            nb,
+            nb,
+            3 * n,
+            true,
+            1.0,
+            &st.jcal,
+            true,
+            &self.wj,
+            false,
+        );
+    }
+}
+
+/// The read-only MMD inputs of a stage: its samples and PCE mean weights A[0, :].
+fn samples(st: &Stage, x_ref: [f64; 3], h2: f64) -> mmd::Samples<'_> {
+    mmd::Samples {
+        n: st.n,
+        xs: &st.xs,
+        a: &st.a[..st.n],
+        x_ref,
+        h2,
+    }
+}

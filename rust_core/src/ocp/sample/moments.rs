@@ -1,0 +1,225 @@
+//! Moment matching (paper eqs. mean_constraint, covariance_constraint): the PCE mean and
+//! covariance of the samples of stage i−1 must equal x̲_i and L_iL_iᵀ.
+//!
+//! The mean always enters as 3 equality rows. The covariance match `C = X̃ᵀX̃ = LLᵀ` enters
+//! either as the 6 lower-triangle equality rows of `E = C − LLᵀ` or, in Frobenius mode, as the
+//! penalty `w_F ‖E‖²_F` on the objective (the full 3×3 norm: off-diagonal entries count twice).
+//! Its Hessian is Gauss–Newton plus the exact curvature of LLᵀ; the curvature of C through
+//! the samples is carried by the PCE adjoint like every other term on X̂.
+
+use super::super::linalg::sym_from_tri_multipliers;
+use super::layout::{block_len, Group, Layout, LO, NB, TRI, XM};
+use super::propagation::Stage;
+use super::tri::{add9, add_rows_times_sym, gram_l, jac_llt, pce_moments, scale9, sym_times_l};
+use super::CovarianceMode;
+
+/// Per constrained step i = 1..N−1: the covariance pieces shared by the passes.
+#[derive(Clone)]
+pub(super) struct Step {
+    /// E = X̃ᵀX̃ − LLᵀ (full 3×3) at the cached point.
+    pub e: [f64; 9],
+    /// ∂C_t/∂(block i−1) for the lower-triangle pairs t, (6, nb_{i−1}).
+    jc: Vec<f64>,
+    /// ∂(LLᵀ)_t/∂L_e, (6, 6).
+    jl: [f64; 36],
+}
+
+impl Step {
+    /// Zeroed, for a previous block of `nbp` entries.
+    pub fn new(nbp: usize) -> Self {
+        Step {
+            e: [0.0; 9],
+            jc: vec![0.0; 6 * nbp],
+            jl: [0.0; 36],
+        }
+    }
+
+    /// Values: the mean rows and the covariance rows (equality mode, `g` from the step's
+    /// first row) or `f += w_F ‖E‖²` (Frobenius mode), from the samples `st` of stage i−1
+    /// and block `blk` of step i. Returns LLᵀ (the PC objective uses it too).
+    pub fn values(
+        &mut self,
+        st: &Stage,
+        blk: &[f64],
+        cov: CovarianceMode,
+        g: &mut [f64],
+        f: &mut f64,
+    ) -> [f64; 9] {
+        let (mean, cmat) = pce_moments(&st.xhat, st.p);
+        let llt = gram_l(&blk[LO..LO + 6]);
+        for k in 0..9 {
+            self.e[k] = cmat[k] - llt[k];
+        }
+        for a in 0..3 {
+            g[a] = mean[a] - blk[XM + a];
+        }
+        match cov {
+            CovarianceMode::Equality => {
+                for (t, &(a, b)) in TRI.iter().enumerate() {
+                    g[3 + t] = self.e[3 * a + b];
+                }
+            }
+            CovarianceMode::Frobenius { weight } => {
+                *f += weight * self.e.iter().map(|x| x * x).sum::<f64>();
+            }
+        }
+        llt
+    }
+
+    /// First order, Frobenius mode: adds `∂(w_F ‖E‖²)/∂X̂` to the PCE adjoint of stage i−1.
+    pub fn add_penalty_adjoint(&self, st: &mut Stage, wf: f64) {
+        let sf = scale9(&self.e, 4.0 * wf);
+        add_rows_times_sym(&mut st.psi, &st.xhat, st.p, &sf);
+    }
+
+    /// First order, the columns of block i−1 in the step's Jacobian group: the mean rows are
+    /// row 0 of Z, ∂C is built from Z and X̃.
+    pub fn sample_jacobian(&mut self, st: &Stage, cov: CovarianceMode, grp: &mut Group<'_>) {
+        let (p, nb) = (st.p, st.nb());
+        let (loc, ncl) = (&mut *grp.loc, grp.ncl);
+        for a in 0..3 {
+            loc[a * ncl..a * ncl + nb].copy_from_slice(&st.z[a * p * nb..(a * p + 1) * nb]);
+        }
+        // ∂C_ab = Σ_{p≥1} X̃_pb Z_p[a] + X̃_pa Z_p[b].
+        let mut t3 = [0.0f64; 9 * NB];
+        for pp in 1..p {
+            for a in 0..3 {
+                let zr = &st.z[(a * p + pp) * nb..(a * p + pp + 1) * nb];
+                for b in 0..3 {
+                    let x = st.xhat[3 * pp + b];
+                    let tr = &mut t3[(3 * a + b) * nb..(3 * a + b + 1) * nb];
+                    for (t, zv) in tr.iter_mut().zip(zr) {
+                        *t += x * zv;
+                    }
+                }
+            }
+        }
+        for (t, &(a, b)) in TRI.iter().enumerate() {
+            for k in 0..nb {
+                self.jc[t * nb + k] = t3[(3 * a + b) * nb + k] + t3[(3 * b + a) * nb + k];
+            }
+        }
+        if cov == CovarianceMode::Equality {
+            for t in 0..6 {
+                loc[(3 + t) * ncl..(3 + t) * ncl + nb]
+                    .copy_from_slice(&self.jc[t * nb..(t + 1) * nb]);
+            }
+        }
+    }
+
+    /// First order, the direct derivatives in block i: −1 on x̲ in the mean rows, −∂(LLᵀ) in
+    /// the covariance rows, or the penalty's gradient `−4 w_F E L` on L (into `grad`, block
+    /// i's slice of ∇f).
+    pub fn direct_jacobian(
+        &mut self,
+        blk: &[f64],
+        cov: CovarianceMode,
+        grp: &mut Group<'_>,
+        grad: &mut [f64],
+    ) {
+        let (loc, ncl, nbp) = (&mut *grp.loc, grp.ncl, grp.nbp);
+        let l6 = &blk[LO..LO + 6];
+        self.jl = jac_llt(l6);
+        for a in 0..3 {
+            loc[a * ncl + nbp + XM + a] = -1.0;
+        }
+        match cov {
+            CovarianceMode::Equality => {
+                for t in 0..6 {
+                    for e in 0..6 {
+                        loc[(3 + t) * ncl + nbp + LO + e] = -self.jl[6 * t + e];
+                    }
+                }
+            }
+            CovarianceMode::Frobenius { weight } => {
+                // ∂/∂L of w‖C − LLᵀ‖² = −4w E L.
+                let el = sym_times_l(&scale9(&self.e, -4.0 * weight), l6);
+                for e in 0..6 {
+                    grad[LO + e] += el[e];
+                }
+            }
+        }
+    }
+
+    /// Second order: the PCE adjoint of the step's rows on the samples of stage i−1: the
+    /// mean multipliers on row 0 of Ψ, and the form S (rows ≥ 1) of the covariance rows or
+    /// of the penalty (σ-scaled), added to `srest`. `lambda` holds the step's multipliers.
+    pub fn adjoint(
+        &self,
+        st: &mut Stage,
+        cov: CovarianceMode,
+        sigma: f64,
+        lambda: &[f64],
+        srest: &mut [f64; 9],
+    ) {
+        st.psi[..3].copy_from_slice(&lambda[..3]);
+        match cov {
+            CovarianceMode::Equality => {
+                let sc = sym_from_tri_multipliers(&lambda[3..9]);
+                add9(srest, &sc, 1.0);
+            }
+            CovarianceMode::Frobenius { weight } => add9(srest, &self.e, 4.0 * weight * sigma),
+        }
+    }
+
+    /// Second order, Frobenius mode: the Gauss–Newton part `2 w_F σ Σ ∂E_abᵀ ∂E_ab` (pairs
+    /// off the diagonal twice) of step i = s + 1, into the local Hessian `hloc`: the diagonal
+    /// blocks of stages s and i (L entries only) and their cross block.
+    pub fn add_penalty_gauss_newton(
+        &self,
+        s: usize,
+        lay: &Layout,
+        wf: f64,
+        sigma: f64,
+        hloc: &mut [f64],
+    ) {
+        if sigma == 0.0 {
+            return;
+        }
+        let nb = block_len(s);
+        let (prev_off, hb_off, cross_off) =
+            (lay.hess_diag[s], lay.hess_diag[s + 1], lay.hess_cross[s]);
+        {
+            let hb = &mut hloc[prev_off..prev_off + nb * nb];
+            for (t, &(a, b)) in TRI.iter().enumerate() {
+                let gam = sigma * wf * if a == b { 2.0 } else { 4.0 };
+                let jc = &self.jc[t * nb..(t + 1) * nb];
+                for k in 0..nb {
+                    for k2 in 0..nb {
+                        hb[nb * k + k2] += gam * jc[k] * jc[k2];
+                    }
+                }
+            }
+        }
+        for (t, &(a, b)) in TRI.iter().enumerate() {
+            let gam = sigma * wf * if a == b { 2.0 } else { 4.0 };
+            let jl = &self.jl[6 * t..6 * t + 6];
+            let jc = &self.jc[t * nb..(t + 1) * nb];
+            for e in 0..6 {
+                for e2 in 0..6 {
+                    hloc[hb_off + NB * (LO + e) + LO + e2] += gam * jl[e] * jl[e2];
+                }
+                for k in 0..nb {
+                    hloc[cross_off + nb * (LO + e) + k] -= gam * jl[e] * jc[k];
+                }
+            }
+        }
+    }
+
+    /// Second order: the form S of the direct curvature `½ tr(S LLᵀ)` of the step's terms in
+    /// L (multipliers of the covariance rows, or the penalty's −4 w_F σ E), added to `sl`.
+    pub fn add_gram_form(
+        &self,
+        cov: CovarianceMode,
+        sigma: f64,
+        lambda: &[f64],
+        sl: &mut [f64; 9],
+    ) {
+        match cov {
+            CovarianceMode::Equality => {
+                add9(sl, &sym_from_tri_multipliers(&lambda[3..9]), -1.0);
+            }
+            CovarianceMode::Frobenius { weight } => add9(sl, &self.e, -4.0 * weight * sigma),
+        }
+    }
+}
