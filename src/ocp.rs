@@ -11,8 +11,10 @@ use std::sync::Arc;
 
 use gemsmpc_core::model::BatchModel;
 use gemsmpc_core::ocp::{
-    Boxes, CovarianceMode, Evaluation, MeanOcp as CoreMean, MeanOcpConfig, Nlp, SampleKind,
-    SampleOcp as CoreSample, SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity,
+    cantelli_kappa as core_cantelli_kappa, paper_kappa, Boxes, CovarianceMode, Evaluation,
+    MeanOcp as CoreMean, MeanOcpConfig, Nlp, SampleKind, SampleOcp as CoreSample, SampleOcpConfig,
+    SampleSet, SampleSets, Slice, Sparsity, DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT,
+    DEFAULT_RHO, DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
 };
 use numpy::{
     PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
@@ -34,6 +36,19 @@ fn arr3(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 3]> {
     Ok([v[0], v[1], v[2]])
 }
 
+/// The parameters `(x0, x_ref, u_trim)` of `set_parameters`, (3,) each.
+fn params3(
+    x0: &Bound<'_, PyAny>,
+    x_ref: &Bound<'_, PyAny>,
+    u_trim: &Bound<'_, PyAny>,
+) -> PyResult<[[f64; 3]; 3]> {
+    Ok([
+        arr3(x0, "x0")?,
+        arr3(x_ref, "x_ref")?,
+        arr3(u_trim, "u_trim")?,
+    ])
+}
+
 fn mat3(obj: Option<&Bound<'_, PyAny>>, what: &str, default: [f64; 9]) -> PyResult<[f64; 9]> {
     match obj {
         None => Ok(default),
@@ -44,6 +59,32 @@ fn mat3(obj: Option<&Bound<'_, PyAny>>, what: &str, default: [f64; 9]) -> PyResu
             Ok(m)
         }
     }
+}
+
+/// The weights (Q, R, Q_T), (3, 3) each, or the `defaults` where not given.
+fn weights(
+    q: Option<&Bound<'_, PyAny>>,
+    r: Option<&Bound<'_, PyAny>>,
+    q_t: Option<&Bound<'_, PyAny>>,
+    defaults: [[f64; 9]; 3],
+) -> PyResult<[[f64; 9]; 3]> {
+    Ok([
+        mat3(q, "q", defaults[0])?,
+        mat3(r, "r", defaults[1])?,
+        mat3(q_t, "q_t", defaults[2])?,
+    ])
+}
+
+/// The constant a (2,) of the linear residual mean `a + B x₀₁`.
+fn residual_mean_a(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 2]> {
+    let v = vec_of(obj, what, &[Some(2)])?;
+    Ok([v[0], v[1]])
+}
+
+/// The slope B (2, 2) of the linear residual mean `a + B x₀₁`, row-major.
+fn residual_mean_b(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 4]> {
+    let v = vec_of(obj, what, &[Some(2), Some(2)])?;
+    Ok([v[0], v[1], v[2], v[3]])
 }
 
 fn boxes(
@@ -197,7 +238,92 @@ fn as_model(m: &PyRef<'_, Mlp>) -> Arc<dyn BatchModel> {
     m.inner()
 }
 
-// --- SampleOcp -------------------------------------------------------------------------------
+// --- the classes ----------------------------------------------------------------------------
+
+/// One `#[pymethods]` block per class (pyo3 without `multiple-pymethods` takes one): the
+/// class's own methods `$own`, then the [`Nlp`] methods both classes share.
+macro_rules! nlp_pymethods {
+    ($class:ident { $($own:tt)* }) => {
+        #[pymethods]
+        impl $class {
+            $($own)*
+
+            /// Horizon N.
+            #[getter]
+            fn horizon(&self) -> usize {
+                self.inner.horizon()
+            }
+
+            fn n_vars(&self) -> usize {
+                self.inner.n_vars()
+            }
+
+            fn n_cons(&self) -> usize {
+                self.inner.n_cons()
+            }
+
+            fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
+                bounds_py(py, &self.inner)
+            }
+
+            fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+                sparsity_py(py, self.inner.jac_sparsity())
+            }
+
+            fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+                sparsity_py(py, self.inner.hess_sparsity())
+            }
+
+            fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+                layout_dict(py, &self.inner.var_layout())
+            }
+
+            fn var_layout(&self) -> Vec<Slice> {
+                self.inner.var_layout()
+            }
+
+            fn con_layout(&self) -> Vec<Slice> {
+                self.inner.con_layout()
+            }
+
+            fn eval_f_g<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+            ) -> PyResult<(f64, Arr<'py>)> {
+                eval_f_g_py(py, &mut self.inner, v)
+            }
+
+            fn eval_grad_jac<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+            ) -> PyResult<(Arr<'py>, Arr<'py>)> {
+                eval_grad_jac_py(py, &mut self.inner, v)
+            }
+
+            fn eval_hess<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+                sigma: f64,
+                lam: &Bound<'py, PyAny>,
+            ) -> PyResult<Arr<'py>> {
+                eval_hess_py(py, &mut self.inner, v, sigma, lam)
+            }
+
+            fn eval_all<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+                sigma: f64,
+                lam: &Bound<'py, PyAny>,
+            ) -> PyResult<All<'py>> {
+                eval_all_py(py, &mut self.inner, v, sigma, lam)
+            }
+        }
+    };
+}
 
 /// The GEM-SMPC / PC-SMPC NLP (kind "gem" | "pc"); see the stubs for the layout.
 #[pyclass(module = "gemsmpc._core", name = "SampleOcp")]
@@ -205,14 +331,14 @@ pub struct PySampleOcp {
     inner: CoreSample,
 }
 
-#[pymethods]
-impl PySampleOcp {
+nlp_pymethods!(PySampleOcp {
     #[new]
     #[pyo3(signature = (
         kind, fhat, decoder, z0, a0, z, a, x_lo, x_hi, u_lo, u_hi, *,
-        kappa_x = 0.229_415_733_870_562_2, kappa_u = 0.229_415_733_870_562_2, rho = 1e3,
-        bandwidth = 2.5, sigma_smoothing = 1e-6, covariance = "equality",
-        frobenius_weight = 1e2, q = None, r = None, q_t = None
+        kappa_x = paper_kappa(), kappa_u = paper_kappa(), rho = DEFAULT_RHO,
+        bandwidth = DEFAULT_BANDWIDTH, sigma_smoothing = DEFAULT_SIGMA_SMOOTHING,
+        covariance = "equality", frobenius_weight = DEFAULT_FROBENIUS_WEIGHT, q = None,
+        r = None, q_t = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -264,9 +390,7 @@ impl PySampleOcp {
         cfg.rho = rho;
         cfg.bandwidth = bandwidth;
         cfg.sigma_smoothing = sigma_smoothing;
-        cfg.q = mat3(q, "q", cfg.q)?;
-        cfg.r = mat3(r, "r", cfg.r)?;
-        cfg.q_t = mat3(q_t, "q_t", cfg.q_t)?;
+        [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
         let n_w = decoder.inner().n_in().saturating_sub(2);
         if z.len() != a.len() {
             return Err(value_error(format!(
@@ -292,12 +416,6 @@ impl PySampleOcp {
         Ok(PySampleOcp { inner })
     }
 
-    /// Horizon N.
-    #[getter]
-    fn horizon(&self) -> usize {
-        self.inner.horizon()
-    }
-
     /// "gem" or "pc".
     #[getter]
     fn kind(&self) -> &'static str {
@@ -316,49 +434,13 @@ impl PySampleOcp {
         }
     }
 
-    fn n_vars(&self) -> usize {
-        self.inner.n_vars()
-    }
-
-    fn n_cons(&self) -> usize {
-        self.inner.n_cons()
-    }
-
-    fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
-        bounds_py(py, &self.inner)
-    }
-
-    fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.jac_sparsity())
-    }
-
-    fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.hess_sparsity())
-    }
-
-    fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        layout_dict(py, &self.inner.var_layout())
-    }
-
-    fn var_layout(&self) -> Vec<Slice> {
-        self.inner.var_layout()
-    }
-
-    fn con_layout(&self) -> Vec<Slice> {
-        self.inner.con_layout()
-    }
-
     fn set_parameters(
         &mut self,
         x0: &Bound<'_, PyAny>,
         x_ref: &Bound<'_, PyAny>,
         u_trim: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
-        let (a, b, c) = (
-            arr3(x0, "x0")?,
-            arr3(x_ref, "x_ref")?,
-            arr3(u_trim, "u_trim")?,
-        );
+        let [a, b, c] = params3(x0, x_ref, u_trim)?;
         let inner = &mut self.inner;
         x0.py()
             .detach(|| inner.set_parameters(&a, &b, &c))
@@ -373,42 +455,6 @@ impl PySampleOcp {
             PyArray1::from_slice(py, &b),
             PyArray1::from_slice(py, &c),
         )
-    }
-
-    fn eval_f_g<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(f64, Arr<'py>)> {
-        eval_f_g_py(py, &mut self.inner, v)
-    }
-
-    fn eval_grad_jac<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(Arr<'py>, Arr<'py>)> {
-        eval_grad_jac_py(py, &mut self.inner, v)
-    }
-
-    fn eval_hess<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<Arr<'py>> {
-        eval_hess_py(py, &mut self.inner, v, sigma, lam)
-    }
-
-    fn eval_all<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<All<'py>> {
-        eval_all_py(py, &mut self.inner, v, sigma, lam)
     }
 
     fn terminal_moments<'py>(
@@ -442,9 +488,7 @@ impl PySampleOcp {
             })
             .collect()
     }
-}
-
-// --- MeanOcp ---------------------------------------------------------------------------------
+});
 
 /// The mean-only NLP of NMPC and Gaussian SMPC; see the stubs for the layout.
 #[pyclass(module = "gemsmpc._core", name = "MeanOcp")]
@@ -452,12 +496,11 @@ pub struct PyMeanOcp {
     inner: CoreMean,
 }
 
-#[pymethods]
-impl PyMeanOcp {
+nlp_pymethods!(PyMeanOcp {
     #[new]
     #[pyo3(signature = (
-        fhat, horizon, x_lo, x_hi, u_lo, u_hi, *, rho = 1e3, q = None, r = None, q_t = None,
-        residual_a = None, residual_b = None
+        fhat, horizon, x_lo, x_hi, u_lo, u_hi, *, rho = DEFAULT_RHO, q = None, r = None,
+        q_t = None, residual_a = None, residual_b = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -476,57 +519,15 @@ impl PyMeanOcp {
     ) -> PyResult<Self> {
         let mut cfg = MeanOcpConfig::new(horizon, boxes(x_lo, x_hi, u_lo, u_hi)?);
         cfg.rho = rho;
-        cfg.q = mat3(q, "q", cfg.q)?;
-        cfg.r = mat3(r, "r", cfg.r)?;
-        cfg.q_t = mat3(q_t, "q_t", cfg.q_t)?;
+        [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
         if let Some(a) = residual_a {
-            let v = vec_of(a, "residual_a", &[Some(2)])?;
-            cfg.residual_a = [v[0], v[1]];
+            cfg.residual_a = residual_mean_a(a, "residual_a")?;
         }
         if let Some(b) = residual_b {
-            let v = vec_of(b, "residual_b", &[Some(2), Some(2)])?;
-            cfg.residual_b = [v[0], v[1], v[2], v[3]];
+            cfg.residual_b = residual_mean_b(b, "residual_b")?;
         }
         let inner = CoreMean::new(cfg, as_model(&fhat)).map_err(PyCoreErr::from)?;
         Ok(PyMeanOcp { inner })
-    }
-
-    /// Horizon N.
-    #[getter]
-    fn horizon(&self) -> usize {
-        self.inner.horizon()
-    }
-
-    fn n_vars(&self) -> usize {
-        self.inner.n_vars()
-    }
-
-    fn n_cons(&self) -> usize {
-        self.inner.n_cons()
-    }
-
-    fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
-        bounds_py(py, &self.inner)
-    }
-
-    fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.jac_sparsity())
-    }
-
-    fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.hess_sparsity())
-    }
-
-    fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        layout_dict(py, &self.inner.var_layout())
-    }
-
-    fn var_layout(&self) -> Vec<Slice> {
-        self.inner.var_layout()
-    }
-
-    fn con_layout(&self) -> Vec<Slice> {
-        self.inner.con_layout()
     }
 
     #[pyo3(signature = (x0, x_ref, u_trim, backoffs = None))]
@@ -537,11 +538,7 @@ impl PyMeanOcp {
         u_trim: &Bound<'_, PyAny>,
         backoffs: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<()> {
-        let (a, b, c) = (
-            arr3(x0, "x0")?,
-            arr3(x_ref, "x_ref")?,
-            arr3(u_trim, "u_trim")?,
-        );
+        let [a, b, c] = params3(x0, x_ref, u_trim)?;
         let nb = self.inner.horizon() - 1;
         let bo = match backoffs {
             None => vec![0.0; 12 * nb],
@@ -565,52 +562,22 @@ impl PyMeanOcp {
     }
 
     fn set_residual(&mut self, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<()> {
-        let av = vec_of(a, "a", &[Some(2)])?;
-        let bv = vec_of(b, "b", &[Some(2), Some(2)])?;
-        self.inner
-            .set_residual([av[0], av[1]], [bv[0], bv[1], bv[2], bv[3]])
-            .map_err(PyCoreErr::from)?;
+        let (av, bv) = (residual_mean_a(a, "a")?, residual_mean_b(b, "b")?);
+        self.inner.set_residual(av, bv).map_err(PyCoreErr::from)?;
         Ok(())
     }
+});
 
-    fn eval_f_g<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(f64, Arr<'py>)> {
-        eval_f_g_py(py, &mut self.inner, v)
-    }
-
-    fn eval_grad_jac<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(Arr<'py>, Arr<'py>)> {
-        eval_grad_jac_py(py, &mut self.inner, v)
-    }
-
-    fn eval_hess<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<Arr<'py>> {
-        eval_hess_py(py, &mut self.inner, v, sigma, lam)
-    }
-
-    fn eval_all<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<All<'py>> {
-        eval_all_py(py, &mut self.inner, v, sigma, lam)
-    }
+/// Cantelli factor `κ = sqrt((1 − ε)/ε)` for a chance level ε in (0, 1] (ValueError
+/// otherwise); `cantelli_kappa(PAPER_EPS)` is the default of both factors of `SampleOcp`.
+#[pyfunction]
+fn cantelli_kappa(eps: f64) -> PyResult<f64> {
+    Ok(core_cantelli_kappa(eps).map_err(PyCoreErr::from)?)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("PAPER_EPS", PAPER_EPS)?;
+    m.add_function(wrap_pyfunction!(cantelli_kappa, m)?)?;
     m.add_class::<PySampleOcp>()?;
     m.add_class::<PyMeanOcp>()?;
     Ok(())

@@ -97,6 +97,13 @@ def pce_projection_matrix(
 I64 = npt.NDArray[np.int64]
 Layout = list[tuple[str, int, int]]
 
+PAPER_EPS: float
+"""The paper's chance-constraint level eps of the state and input constraints (0.95)."""
+
+def cantelli_kappa(eps: float) -> float:
+    """Cantelli factor sqrt((1 - eps) / eps) for a chance level eps in (0, 1]; ValueError
+    otherwise. ``cantelli_kappa(PAPER_EPS)`` is the default of both factors of SampleOcp."""
+
 class SampleOcp:
     """GEM-SMPC (kind "gem") / PC-SMPC (kind "pc") NLP with exact derivatives (normalised units).
 
@@ -125,8 +132,8 @@ class SampleOcp:
         u_lo: F64,
         u_hi: F64,
         *,
-        kappa_x: float = 0.2294157338705622,
-        kappa_u: float = 0.2294157338705622,
+        kappa_x: float = ...,  # cantelli_kappa(PAPER_EPS)
+        kappa_u: float = ...,  # cantelli_kappa(PAPER_EPS)
         rho: float = 1e3,
         bandwidth: float = 2.5,
         sigma_smoothing: float = 1e-6,

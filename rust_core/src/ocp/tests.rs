@@ -373,6 +373,10 @@ fn bad_inputs_are_errors() -> R {
         .is_err());
     assert!(cantelli_kappa(0.0).is_err());
     assert!((cantelli_kappa(0.95)? - (0.05f64 / 0.95).sqrt()).abs() < 1e-15);
+    // One formula: the default factors are κ(PAPER_EPS), bit for bit.
+    let cfg = SampleOcpConfig::new(SampleKind::Gem, boxes());
+    assert_eq!(paper_kappa(), cantelli_kappa(PAPER_EPS)?);
+    assert_eq!((cfg.kappa_x, cfg.kappa_u), (paper_kappa(), paper_kappa()));
     Ok(())
 }
 
