@@ -14,5 +14,6 @@ pub mod mlp;
 pub mod model;
 pub mod ocp;
 pub mod pce;
+mod vmath;
 
 pub use error::{Error, Result};

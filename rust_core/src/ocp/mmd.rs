@@ -4,45 +4,11 @@
 //! `K_jz = exp(−‖x_j − x_z‖²/(2h²))`, `K^ref_j = k(x_ref, x_j)`.
 //!
 //! Samples are component-major (`xs[a·n + j]`), so every loop runs contiguously over samples;
-//! the loops use a branch-free `exp` and are compiled for AVX-512 and AVX2 as well as the
-//! baseline, chosen at run time. (libm calls neither vectorize nor mix well with faer's
+//! the loops use the branch-free [`exp_neg`] and are compiled for AVX-512 and AVX2 as well as
+//! the baseline, chosen at run time. (libm calls neither vectorize nor mix well with faer's
 //! AVX-512 kernels, which leave the upper register halves dirty.)
 
-const LOG2E: f64 = std::f64::consts::LOG2_E;
-// fdlibm's split of ln 2 (the high part has 32 significant bits, so k·LN2_HI is exact).
-const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
-const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
-// Adding 1.5·2^52 rounds to an integer and leaves it in the low mantissa bits.
-const ROUND: f64 = 6_755_399_441_055_744.0;
-
-/// e^x for x ≤ 0, branch-free (vectorizes): Cody–Waite reduction and the Taylor series to
-/// degree 13 on |r| ≤ ln2/2 (truncation < 1e-17 relative). Arguments below −708 give
-/// e^−708 ≈ 3e−308 instead of a smaller number.
-#[inline(always)]
-pub(crate) fn exp_neg(x: f64) -> f64 {
-    let x = x.clamp(-708.0, 0.0);
-    let t = x * LOG2E + ROUND;
-    let k = t - ROUND;
-    let r = (x - k * LN2_HI) - k * LN2_LO;
-    let mut p = 1.0 / 6_227_020_800.0;
-    p = p * r + 1.0 / 479_001_600.0;
-    p = p * r + 1.0 / 39_916_800.0;
-    p = p * r + 1.0 / 3_628_800.0;
-    p = p * r + 1.0 / 362_880.0;
-    p = p * r + 1.0 / 40_320.0;
-    p = p * r + 1.0 / 5_040.0;
-    p = p * r + 1.0 / 720.0;
-    p = p * r + 1.0 / 120.0;
-    p = p * r + 1.0 / 24.0;
-    p = p * r + 1.0 / 6.0;
-    p = p * r + 0.5;
-    p = p * r + 1.0;
-    p = p * r + 1.0;
-    // 2^k from the integer in the low bits of t (k in [−1022, 0]).
-    let kbits = t.to_bits().wrapping_sub(ROUND.to_bits());
-    let scale = f64::from_bits(kbits.wrapping_add(1023) << 52);
-    p * scale
-}
+use crate::vmath::exp_neg;
 
 /// Read-only inputs of one sample set.
 #[derive(Clone, Copy)]
@@ -279,23 +245,5 @@ fn hessian_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], sigma: f64, wm: &mut
                 wm.copy_within(ro..ro + n, ro2);
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn exp_neg_matches_libm() {
-        let mut worst = 0.0f64;
-        for i in 0..20000 {
-            let x = -(i as f64) * 0.035;
-            let e = x.exp();
-            let rel = ((exp_neg(x) - e) / e).abs();
-            worst = worst.max(rel);
-        }
-        assert!(worst < 4e-16, "worst relative error {worst}");
-        assert_eq!(exp_neg(0.0), 1.0);
     }
 }

@@ -1,4 +1,5 @@
-//! Branch-free, auto-vectorizable `exp`, `expm1`, `log1p` and the activations built on them.
+//! Vector math: branch-free, auto-vectorizable `exp`, `expm1`, `log1p` and the activations
+//! built on them, and the elementwise slice kernels of the MLP ([`slices`]).
 //!
 //! libm calls do not vectorize, and after faer's AVX-512 kernels (which leave the upper
 //! register halves dirty) each legacy-SSE libm call pays an SSE/AVX transition penalty of
@@ -6,7 +7,10 @@
 //! vectorizes the loops that call them. Accuracy: a few ulp (tested against libm).
 //!
 //! Every function is `#[inline(always)]` so that it is compiled with the target features of
-//! the (multiversioned) loop that calls it.
+//! the (multiversioned) loop that calls it. `F` selects fused multiply-adds (instantiate it
+//! with `true` only where FMA is available; otherwise `mul_add` is a slow libm call).
+
+pub(crate) mod slices;
 
 const LOG2E: f64 = std::f64::consts::LOG2_E;
 // fdlibm's split of ln 2: `LN2_HI` has 32 significant bits, so `k * LN2_HI` is exact.
@@ -34,8 +38,7 @@ const INV_FACT: [f64; 12] = [
     1.0 / 6_227_020_800.0,
 ];
 
-/// `a * b + c`, fused when `F` (only instantiated with `F = true` where FMA is available;
-/// otherwise `mul_add` would be a slow libm call).
+/// `a * b + c`, fused when `F`.
 #[inline(always)]
 pub fn fmadd<const F: bool>(a: f64, b: f64, c: f64) -> f64 {
     if F {
@@ -45,28 +48,52 @@ pub fn fmadd<const F: bool>(a: f64, b: f64, c: f64) -> f64 {
     }
 }
 
-/// Returns (2^k, e^r - 1) with x = k ln2 + r, |r| <= ln2/2, x clamped to ±708.
+/// Returns (2^k, r) with x = k ln2 + r, |r| <= ln2/2 (Cody–Waite), x clamped to ±708.
 #[inline(always)]
-fn exp_reduce<const F: bool>(x: f64) -> (f64, f64) {
+fn reduce<const F: bool>(x: f64) -> (f64, f64) {
     let x = x.clamp(-EXP_CLAMP, EXP_CLAMP);
     let t = fmadd::<F>(x, LOG2E, ROUND_MAGIC);
     let k = t - ROUND_MAGIC;
     let r = fmadd::<F>(-k, LN2_LO, fmadd::<F>(-k, LN2_HI, x));
-    // Horner for r + r^2/2! + ... + r^13/13!; truncation < 1e-17 relative on |r| <= 0.347.
-    let mut p = INV_FACT[11];
-    let mut i = 11;
-    while i > 0 {
-        i -= 1;
-        p = fmadd::<F>(p, r, INV_FACT[i]);
-    }
-    let em1 = fmadd::<F>(r * r, p, r);
     // t's low bits hold k + 2^51; move k + 1023 into the exponent field.
     let bits = t
         .to_bits()
         .wrapping_sub(ROUND_MAGIC_BITS)
         .wrapping_add(1023)
         << 52;
-    (f64::from_bits(bits), em1)
+    (f64::from_bits(bits), r)
+}
+
+/// `Σ_{k=2..13} r^{k-2}/k!` by Horner: e^r = 1 + r + r² · this; truncation < 1e-17
+/// relative on |r| <= 0.347.
+#[inline(always)]
+fn taylor_tail<const F: bool>(r: f64) -> f64 {
+    let mut p = INV_FACT[11];
+    let mut i = 11;
+    while i > 0 {
+        i -= 1;
+        p = fmadd::<F>(p, r, INV_FACT[i]);
+    }
+    p
+}
+
+/// Returns (2^k, e^r - 1) with x = k ln2 + r, |r| <= ln2/2, x clamped to ±708.
+#[inline(always)]
+fn exp_reduce<const F: bool>(x: f64) -> (f64, f64) {
+    let (s, r) = reduce::<F>(x);
+    let em1 = fmadd::<F>(r * r, taylor_tail::<F>(r), r);
+    (s, em1)
+}
+
+/// e^x for x <= 0 (the MMD's Gaussian kernels), without FMA: the same reduction and series
+/// as [`exp`], but e^r is summed by Horner down to the constant term, `((p r + 1) r + 1)`.
+/// The MMD kernels use this form; [`exp`] rounds differently in the last bit, so switching
+/// would move the MMD's values at the 1e-16 level.
+#[inline(always)]
+pub fn exp_neg(x: f64) -> f64 {
+    let (s, r) = reduce::<false>(x);
+    let p = taylor_tail::<false>(r);
+    ((p * r + 1.0) * r + 1.0) * s
 }
 
 /// e^x for x in [-708, 708]; outside, the value at the clamp (only used where it saturates).
@@ -229,6 +256,19 @@ mod tests {
         assert!(ws < 1e-15, "sigmoid worst rel err {ws}");
         assert!(wc < 1e-15, "1-sigmoid worst rel err {wc}");
         assert!(wp < 1e-15, "softplus worst rel err {wp}");
+    }
+
+    #[test]
+    fn exp_neg_matches_libm() {
+        let mut worst = 0.0f64;
+        for i in 0..20000 {
+            let x = -(i as f64) * 0.035;
+            let e = x.exp();
+            let rel = ((exp_neg(x) - e) / e).abs();
+            worst = worst.max(rel);
+        }
+        assert!(worst < 4e-16, "worst relative error {worst}");
+        assert_eq!(exp_neg(0.0), 1.0);
     }
 
     #[test]
