@@ -64,3 +64,16 @@ pub fn check_finite(what: &str, values: &[f64]) -> Result<()> {
         Err(Error::NonFinite { what: what.into() })
     }
 }
+
+/// Fails with [`Error::Shape`] unless `len` is that of an (n, width) row-major batch.
+pub(crate) fn check_rows(what: &str, len: usize, n: usize, width: usize) -> Result<()> {
+    if len == n * width {
+        Ok(())
+    } else {
+        Err(Error::shape(
+            what,
+            format!("({n}, {width})"),
+            format!("{len} values"),
+        ))
+    }
+}

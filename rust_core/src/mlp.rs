@@ -230,24 +230,20 @@ impl Mlp {
             let len = din.checked_mul(dout).ok_or_else(|| {
                 Error::InvalidArgument(format!("layer {l} of size {dout} x {din} is too large"))
             })?;
-            let what = format!("weights[{l}]");
-            if weights[l].len() != len {
-                return Err(Error::shape(
-                    what,
-                    format!("({dout}, {din}) = {len} values"),
-                    format!("{} values", weights[l].len()),
-                ));
-            }
-            check_finite(&what, &weights[l])?;
-            let what = format!("biases[{l}]");
-            if biases[l].len() != dout {
-                return Err(Error::shape(
-                    what,
-                    format!("({dout},)"),
-                    format!("({},)", biases[l].len()),
-                ));
-            }
-            check_finite(&what, &biases[l])?;
+            check_param(
+                &format!("weights[{l}]"),
+                &weights[l],
+                len,
+                format!("({dout}, {din}) = {len} values"),
+                format!("{} values", weights[l].len()),
+            )?;
+            check_param(
+                &format!("biases[{l}]"),
+                &biases[l],
+                dout,
+                format!("({dout},)"),
+                format!("({},)", biases[l].len()),
+            )?;
         }
         let (n_in, d1) = (dims[0], dims[1]);
         let np = n_in * (n_in + 1) / 2;
@@ -940,6 +936,15 @@ fn jacobian_from_w0(
             );
         }
     }
+}
+
+/// A parameter array of `len` finite values, or an error naming it (`expected`, `got`: the
+/// shapes for the message).
+fn check_param(what: &str, v: &[f64], len: usize, expected: String, got: String) -> Result<()> {
+    if v.len() != len {
+        return Err(Error::shape(what, expected, got));
+    }
+    check_finite(what, v)
 }
 
 /// Checks `len == n · Π inner`, naming `what` and the expected shape.

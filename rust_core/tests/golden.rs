@@ -17,10 +17,11 @@ use std::sync::Arc;
 
 use gemsmpc_core::mlp::{Activation, Mlp, MlpOutputs};
 use gemsmpc_core::model::BatchModel;
-use gemsmpc_core::ocp::testing::{random_sample_point, random_sample_sets, Rng, TanhMlp};
+use gemsmpc_core::ocp::testing::{
+    random_sample_point, random_sample_sets, random_sym as sym, test_boxes as boxes, Rng, TanhMlp,
+};
 use gemsmpc_core::ocp::{
-    Boxes, CovarianceMode, Evaluation, MeanOcp, MeanOcpConfig, Nlp, SampleKind, SampleOcp,
-    SampleOcpConfig,
+    CovarianceMode, Evaluation, MeanOcp, MeanOcpConfig, Nlp, SampleKind, SampleOcp, SampleOcpConfig,
 };
 use gemsmpc_core::Result;
 
@@ -131,26 +132,6 @@ impl Recorder {
         }
         Ok(())
     }
-}
-
-fn boxes() -> Boxes {
-    Boxes {
-        x_lo: [-1.0, -1.5, f64::NEG_INFINITY],
-        x_hi: [1.0, 1.5, 2.0],
-        u_lo: [-2.0, -2.0, -2.0],
-        u_hi: [2.0, 2.0, 2.0],
-    }
-}
-
-fn sym(rng: &mut Rng, diag: f64) -> [f64; 9] {
-    let a = rng.normals(9, 0.3);
-    let mut m = [0.0; 9];
-    for r in 0..3 {
-        for c in 0..3 {
-            m[3 * r + c] = a[3 * r + c] + a[3 * c + r] + if r == c { diag } else { 0.0 };
-        }
-    }
-    m
 }
 
 /// An [`Mlp`] with the weights of [`TanhMlp::random`] and the given hidden activation.

@@ -23,7 +23,7 @@ mod residual;
 
 pub use residual::{centring, centring_exact, residual, stress, Centring, CENTRING_GRID, W_CLIP};
 
-use crate::error::check_finite;
+use crate::error::{check_finite, check_rows};
 use crate::{Error, Result};
 
 /// Version of the engine equations; stored with every data set.
@@ -121,14 +121,9 @@ pub fn step(x: [f64; 3], u: [f64; 3], w: [f64; 2]) -> ([f64; 3], bool) {
     ([theta, imep, dpmax(theta, imep)], imep < MISFIRE_IMEP)
 }
 
+/// An (n, width) row-major input batch: its length and finiteness.
 fn check_batch(what: &str, values: &[f64], n: usize, width: usize) -> Result<()> {
-    if values.len() != n * width {
-        return Err(Error::shape(
-            what,
-            format!("({n}, {width})"),
-            format!("{} values", values.len()),
-        ));
-    }
+    check_rows(what, values.len(), n, width)?;
     check_finite(what, values)
 }
 
@@ -141,19 +136,7 @@ fn row<const K: usize>(values: &[f64], j: usize) -> [f64; K] {
 /// # Errors
 /// [`Error::Shape`] on a length mismatch, [`Error::NonFinite`] on NaN/inf in `x` or `u`.
 pub fn f_batch(x: &[f64], u: &[f64], n: usize, out: &mut [f64]) -> Result<()> {
-    check_batch("x", x, n, 3)?;
-    check_batch("u", u, n, 3)?;
-    if out.len() != 3 * n {
-        return Err(Error::shape(
-            "out",
-            format!("({n}, 3)"),
-            format!("{} values", out.len()),
-        ));
-    }
-    for (j, o) in out.chunks_exact_mut(3).enumerate() {
-        o.copy_from_slice(&f(row(x, j), row(u, j)));
-    }
-    Ok(())
+    map_pairs(("x", x), ("u", u), n, out, f)
 }
 
 /// Residual over a batch: `x`, `w` and `out` are (n, 2) row-major (x holds (θ, I)).
@@ -161,17 +144,23 @@ pub fn f_batch(x: &[f64], u: &[f64], n: usize, out: &mut [f64]) -> Result<()> {
 /// # Errors
 /// [`Error::Shape`] on a length mismatch, [`Error::NonFinite`] on NaN/inf.
 pub fn residual_batch(x: &[f64], w: &[f64], n: usize, out: &mut [f64]) -> Result<()> {
-    check_batch("x", x, n, 2)?;
-    check_batch("w", w, n, 2)?;
-    if out.len() != 2 * n {
-        return Err(Error::shape(
-            "out",
-            format!("({n}, 2)"),
-            format!("{} values", out.len()),
-        ));
-    }
-    for (j, o) in out.chunks_exact_mut(2).enumerate() {
-        o.copy_from_slice(&residual(row(x, j), row(w, j)));
+    map_pairs(("x", x), ("w", w), n, out, residual)
+}
+
+/// `out[j] = map(a[j], b[j])` over a batch of (n, W) inputs `a`, `b` (named for the errors)
+/// and (n, O) outputs, row-major.
+fn map_pairs<const W: usize, const O: usize>(
+    (name_a, a): (&str, &[f64]),
+    (name_b, b): (&str, &[f64]),
+    n: usize,
+    out: &mut [f64],
+    map: fn([f64; W], [f64; W]) -> [f64; O],
+) -> Result<()> {
+    check_batch(name_a, a, n, W)?;
+    check_batch(name_b, b, n, W)?;
+    check_rows("out", out.len(), n, O)?;
+    for (j, o) in out.chunks_exact_mut(O).enumerate() {
+        o.copy_from_slice(&map(row(a, j), row(b, j)));
     }
     Ok(())
 }
@@ -236,13 +225,7 @@ pub fn step_batch(
 /// [`Error::Shape`] on a length mismatch, [`Error::NonFinite`] on NaN/inf.
 pub fn centring_batch(b: &[f64], out: &mut [f64]) -> Result<()> {
     check_finite("b", b)?;
-    if out.len() != 5 * b.len() {
-        return Err(Error::shape(
-            "out",
-            format!("({}, 5)", b.len()),
-            format!("{} values", out.len()),
-        ));
-    }
+    check_rows("out", out.len(), b.len(), 5)?;
     for (o, &bj) in out.chunks_exact_mut(5).zip(b) {
         o.copy_from_slice(&centring(bj).to_array());
     }

@@ -45,6 +45,17 @@ impl Centring {
     pub fn to_array(self) -> [f64; 5] {
         [self.m_s, self.s_s, self.m_h, self.m_v, self.m_w]
     }
+
+    /// From an array (m_S, s_S, m_h, m_v, m_w).
+    fn from_array([m_s, s_s, m_h, m_v, m_w]: [f64; 5]) -> Self {
+        Centring {
+            m_s,
+            s_s,
+            m_h,
+            m_v,
+            m_w,
+        }
+    }
 }
 
 /// The shape parameters of the residual at stress `b`.
@@ -143,13 +154,7 @@ fn centring_quadrature(b: f64, rule: &Rule, panel: f64, domain: f64) -> Centring
     } else {
         0.0
     };
-    Centring {
-        m_s,
-        s_s,
-        m_h,
-        m_v,
-        m_w,
-    }
+    Centring::from_array([m_s, s_s, m_h, m_v, m_w])
 }
 
 /// Centring constants at `b` by direct quadrature (no table; ~3000 function evaluations).
@@ -194,14 +199,7 @@ fn table() -> &'static Table {
 pub fn centring(b: f64) -> Centring {
     let b = b.clamp(0.0, 1.0);
     let t = table();
-    let [m_s, s_s, m_h, m_v, m_w] = std::array::from_fn(|k| t.splines[k].eval(b));
-    Centring {
-        m_s,
-        s_s,
-        m_h,
-        m_v,
-        m_w,
-    }
+    Centring::from_array(std::array::from_fn(|k| t.splines[k].eval(b)))
 }
 
 /// Residual r(x, w) = (r_CA50, r_IMEP) at state (θ, I) = `x` for noise `w`.

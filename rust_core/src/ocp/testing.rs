@@ -5,10 +5,11 @@
 use std::sync::Arc;
 
 use super::sample::{SampleOcp, SampleSet, SampleSets};
-use super::Nlp;
+use super::{Boxes, Nlp};
+use crate::error::check_rows;
 use crate::mlp::{Activation, Mlp};
 use crate::model::BatchModel;
-use crate::{Error, Result};
+use crate::Result;
 
 /// SplitMix64 with Box–Muller normals: reproducible without dependencies.
 #[derive(Clone, Debug)]
@@ -88,16 +89,26 @@ impl TanhMlp {
         self.w.len()
     }
 
-    fn check(&self, what: &str, got: usize, n: usize, width: usize) -> Result<()> {
-        if got == n * width {
-            Ok(())
-        } else {
-            Err(Error::shape(
-                what,
-                format!("({n}, {width})"),
-                format!("{got} values"),
-            ))
+    /// Outputs (n, n_out) and, if given, Jacobians (n, n_out, n_in) of a batch.
+    fn run(&self, x: &[f64], n: usize, y: &mut [f64], mut jac: Option<&mut [f64]>) -> Result<()> {
+        let (ni, no) = (self.n_in(), self.n_out());
+        check_rows("x", x.len(), n, ni)?;
+        check_rows("y", y.len(), n, no)?;
+        if let Some(j) = &jac {
+            check_rows("jac", j.len(), n, no * ni)?;
         }
+        let (mut a, mut j) = (Vec::new(), Vec::new());
+        for s in 0..n {
+            self.sample(
+                &x[s * ni..(s + 1) * ni],
+                &mut a,
+                &mut j,
+                &mut y[s * no..(s + 1) * no],
+                jac.as_deref_mut()
+                    .map(|jac| &mut jac[s * no * ni..(s + 1) * no * ni]),
+            );
+        }
+        Ok(())
     }
 
     /// One sample: activations and ∂z/∂x of every hidden layer, output and its Jacobian.
@@ -157,38 +168,11 @@ impl BatchModel for TanhMlp {
     }
 
     fn forward(&self, x: &[f64], n: usize, y: &mut [f64]) -> Result<()> {
-        let (ni, no) = (self.n_in(), self.n_out());
-        self.check("x", x.len(), n, ni)?;
-        self.check("y", y.len(), n, no)?;
-        let (mut a, mut j) = (Vec::new(), Vec::new());
-        for s in 0..n {
-            self.sample(
-                &x[s * ni..(s + 1) * ni],
-                &mut a,
-                &mut j,
-                &mut y[s * no..(s + 1) * no],
-                None,
-            );
-        }
-        Ok(())
+        self.run(x, n, y, None)
     }
 
     fn forward_jacobian(&self, x: &[f64], n: usize, y: &mut [f64], jac: &mut [f64]) -> Result<()> {
-        let (ni, no) = (self.n_in(), self.n_out());
-        self.check("x", x.len(), n, ni)?;
-        self.check("y", y.len(), n, no)?;
-        self.check("jac", jac.len(), n, no * ni)?;
-        let (mut a, mut j) = (Vec::new(), Vec::new());
-        for s in 0..n {
-            self.sample(
-                &x[s * ni..(s + 1) * ni],
-                &mut a,
-                &mut j,
-                &mut y[s * no..(s + 1) * no],
-                Some(&mut jac[s * no * ni..(s + 1) * no * ni]),
-            );
-        }
-        Ok(())
+        self.run(x, n, y, Some(jac))
     }
 
     fn hessian_contracted(
@@ -199,9 +183,9 @@ impl BatchModel for TanhMlp {
         hess: &mut [f64],
     ) -> Result<()> {
         let (ni, no) = (self.n_in(), self.n_out());
-        self.check("x", x.len(), n, ni)?;
-        self.check("lambda", lambda.len(), n, no)?;
-        self.check("hess", hess.len(), n, ni * ni)?;
+        check_rows("x", x.len(), n, ni)?;
+        check_rows("lambda", lambda.len(), n, no)?;
+        check_rows("hess", hess.len(), n, ni * ni)?;
         let (mut acts, mut jz) = (Vec::new(), Vec::new());
         let mut y = vec![0.0; no];
         for s in 0..n {
@@ -243,6 +227,29 @@ impl BatchModel for TanhMlp {
         }
         Ok(())
     }
+}
+
+/// The boxes of the derivative tests: finite and infinite entries, loose enough that random
+/// points are mostly inside.
+pub fn test_boxes() -> Boxes {
+    Boxes {
+        x_lo: [-1.0, -1.5, f64::NEG_INFINITY],
+        x_hi: [1.0, 1.5, 2.0],
+        u_lo: [-2.0, -2.0, -2.0],
+        u_hi: [2.0, 2.0, 2.0],
+    }
+}
+
+/// A random symmetric 3×3 matrix (row-major): `A + Aᵀ + diag·I`, A with N(0, 0.3²) entries.
+pub fn random_sym(rng: &mut Rng, diag: f64) -> [f64; 9] {
+    let a = rng.normals(9, 0.3);
+    let mut m = [0.0; 9];
+    for r in 0..3 {
+        for c in 0..3 {
+            m[3 * r + c] = a[3 * r + c] + a[3 * c + r] + if r == c { diag } else { 0.0 };
+        }
+    }
+    m
 }
 
 /// Random sample sets: step 0 with (n0 draws, p0 basis), steps 1..N−1 with (n, p); draws

@@ -2,31 +2,11 @@
 
 use std::sync::Arc;
 
-use super::testing::*;
+use super::testing::{random_sym as sym, test_boxes as boxes, *};
 use super::*;
 use crate::model::BatchModel;
 
 type R = crate::Result<()>;
-
-fn boxes() -> Boxes {
-    Boxes {
-        x_lo: [-1.0, -1.5, f64::NEG_INFINITY],
-        x_hi: [1.0, 1.5, 2.0],
-        u_lo: [-2.0, -2.0, -2.0],
-        u_hi: [2.0, 2.0, 2.0],
-    }
-}
-
-fn sym(rng: &mut Rng, diag: f64) -> [f64; 9] {
-    let a = rng.normals(9, 0.3);
-    let mut m = [0.0; 9];
-    for r in 0..3 {
-        for c in 0..3 {
-            m[3 * r + c] = a[3 * r + c] + a[3 * c + r] + if r == c { diag } else { 0.0 };
-        }
-    }
-    m
-}
 
 fn sample_ocp(kind: SampleKind, cov: CovarianceMode, seed: u64) -> crate::Result<SampleOcp> {
     let (f, g) = small_models(seed);
