@@ -54,20 +54,14 @@ pub fn f64_view<'py>(
 ) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
     let want = shape_str(expected, names);
     let Ok(arr) = obj.cast::<PyUntypedArray>() else {
-        let ty = obj
-            .get_type()
-            .name()
-            .map_or_else(|_| "?".to_string(), |n| n.to_string());
+        let ty = name_or_unknown(obj.get_type().name());
         return Err(value_error(format!(
             "{what}: expected a float64 numpy array of shape {want}, got {ty}"
         )));
     };
     let py = obj.py();
     if !arr.dtype().is_equiv_to(&dtype::<f64>(py)) {
-        let got = arr
-            .dtype()
-            .str()
-            .map_or_else(|_| "?".to_string(), |s| s.to_string());
+        let got = name_or_unknown(arr.dtype().str());
         return Err(value_error(format!(
             "{what}: expected dtype float64, got {got} (convert with np.asarray({what}, dtype=np.float64))"
         )));
@@ -98,6 +92,46 @@ pub fn f64_view<'py>(
         .map_err(|e| value_error(format!("{what}: {e}")))
 }
 
+/// A Python name for an error message, "?" if it cannot be had.
+fn name_or_unknown<T: std::fmt::Display>(name: PyResult<T>) -> String {
+    name.map_or_else(|_| "?".to_string(), |n| n.to_string())
+}
+
+/// A float64 C-contiguous array of shape `expected` (as [`f64_view`]) copied into a `Vec`.
+pub fn vec_of(
+    obj: &Bound<'_, PyAny>,
+    what: &str,
+    expected: &[Option<usize>],
+) -> PyResult<Vec<f64>> {
+    let v = f64_view(obj, what, expected, &[])?;
+    Ok(slice_of(&v, what)?.to_vec())
+}
+
+/// A float64 C-contiguous array of the fixed shape `expected` (N values) as an array.
+pub fn array_of<const N: usize>(
+    obj: &Bound<'_, PyAny>,
+    what: &str,
+    expected: &[usize],
+) -> PyResult<[f64; N]> {
+    let dims: Vec<Option<usize>> = expected.iter().map(|&d| Some(d)).collect();
+    let v = vec_of(obj, what, &dims)?;
+    v.try_into()
+        .map_err(|_| value_error(format!("{what}: expected {N} values")))
+}
+
+/// A new `(rows, cols)` numpy array owning `v` (row-major).
+pub fn to_2d<T: numpy::Element>(
+    py: Python<'_>,
+    rows: usize,
+    cols: usize,
+    v: Vec<T>,
+) -> PyCoreResult<Bound<'_, numpy::PyArray2<T>>> {
+    let a = numpy::ndarray::Array2::from_shape_vec((rows, cols), v)
+        .map_err(|e| Error::Numerical(format!("internal shape error: {e}")))?;
+    Ok(numpy::IntoPyArray::into_pyarray(a, py))
+}
+
+/// The data of a read-only view (C-contiguous by construction of [`f64_view`]).
 pub fn slice_of<'a>(v: &'a PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
     v.as_slice()
         .map_err(|e| value_error(format!("{what}: {e}")))

@@ -3,13 +3,12 @@
 
 use gemsmpc_core::engine;
 use gemsmpc_core::Error;
-use numpy::ndarray::Array2;
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
 
-use crate::arrays::contiguous;
+use crate::arrays::{contiguous, to_2d};
 use crate::error::PyCoreResult;
 
 /// The flat row-major data of a `(n, width)` array, checking the width and contiguity.
@@ -33,17 +32,6 @@ fn same_rows(what: &str, n: usize, m: usize, width: usize) -> PyCoreResult<()> {
     }
 }
 
-fn to_2d(
-    py: Python<'_>,
-    rows: usize,
-    cols: usize,
-    v: Vec<f64>,
-) -> PyCoreResult<Bound<'_, PyArray2<f64>>> {
-    let a = Array2::from_shape_vec((rows, cols), v)
-        .map_err(|e| Error::Numerical(format!("internal shape error: {e}")))?;
-    Ok(a.into_pyarray(py))
-}
-
 /// Deterministic part f(x, u): `x (n, 3)`, `u (n, 3)` -> `(n, 3)`; u clipped to the box.
 #[pyfunction]
 fn engine_f<'py>(
@@ -51,14 +39,7 @@ fn engine_f<'py>(
     x: PyReadonlyArray2<'py, f64>,
     u: PyReadonlyArray2<'py, f64>,
 ) -> PyCoreResult<Bound<'py, PyArray2<f64>>> {
-    let (n, xs) = rows("x", &x, 3)?;
-    let (m, us) = rows("u", &u, 3)?;
-    same_rows("u", n, m, 3)?;
-    let out = py.detach(|| {
-        let mut out = vec![0.0; 3 * n];
-        engine::f_batch(xs, us, n, &mut out).map(|()| out)
-    })?;
-    to_2d(py, n, 3, out)
+    batch_of_pairs(py, ("x", &x), ("u", &u), 3, engine::f_batch)
 }
 
 /// Residual r(x, w): `x (n, 2)` (CA50, IMEP), `w (n, 2)` -> `(n, 2)`.
@@ -68,14 +49,28 @@ fn engine_residual<'py>(
     x: PyReadonlyArray2<'py, f64>,
     w: PyReadonlyArray2<'py, f64>,
 ) -> PyCoreResult<Bound<'py, PyArray2<f64>>> {
-    let (n, xs) = rows("x", &x, 2)?;
-    let (m, ws) = rows("w", &w, 2)?;
-    same_rows("w", n, m, 2)?;
+    batch_of_pairs(py, ("x", &x), ("w", &w), 2, engine::residual_batch)
+}
+
+/// A core batch function `(a, b, n, out)` of two `(n, width)` inputs into `(n, width)`.
+type PairMap = fn(&[f64], &[f64], usize, &mut [f64]) -> gemsmpc_core::Result<()>;
+
+/// A core batch map of two `(n, width)` arrays to an `(n, width)` array, without the GIL.
+fn batch_of_pairs<'py>(
+    py: Python<'py>,
+    (name_a, a): (&str, &PyReadonlyArray2<'py, f64>),
+    (name_b, b): (&str, &PyReadonlyArray2<'py, f64>),
+    width: usize,
+    map: PairMap,
+) -> PyCoreResult<Bound<'py, PyArray2<f64>>> {
+    let (n, a) = rows(name_a, a, width)?;
+    let (m, b) = rows(name_b, b, width)?;
+    same_rows(name_b, n, m, width)?;
     let out = py.detach(|| {
-        let mut out = vec![0.0; 2 * n];
-        engine::residual_batch(xs, ws, n, &mut out).map(|()| out)
+        let mut out = vec![0.0; width * n];
+        map(a, b, n, &mut out).map(|()| out)
     })?;
-    to_2d(py, n, 2, out)
+    to_2d(py, n, width, out)
 }
 
 /// Stress b(θ, I): `x (n, 2)` -> `(n,)`.

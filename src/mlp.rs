@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use gemsmpc_core::mlp::{Activation, Mlp as CoreMlp, MlpOutputs};
 use gemsmpc_core::model::BatchModel;
-use numpy::{PyArray, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use numpy::{PyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::{PyList, PyTuple};
 
@@ -35,6 +35,39 @@ impl Mlp {
     /// Wraps an existing core model.
     pub fn from_core(inner: Arc<CoreMlp>) -> Self {
         Mlp { inner }
+    }
+
+    /// The input batch `x` (n, n_in) as a view, and n.
+    fn inputs<'py>(
+        &self,
+        x: &Bound<'py, PyAny>,
+    ) -> PyResult<(PyReadonlyArrayDyn<'py, f64>, usize)> {
+        let xv = f64_view(x, "x", &[None, Some(self.inner.n_in())], &["n"])?;
+        let n = xv.shape()[0];
+        Ok((xv, n))
+    }
+
+    /// `f(model, x, n, out)` for the input batch `x` into a new array of shape `shape(n)`.
+    fn map_inputs<'py, const D: usize>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+        shape: impl FnOnce(usize) -> [usize; D],
+        f: impl FnOnce(&CoreMlp, &[f64], usize, &mut [f64]) -> gemsmpc_core::Result<()> + Send,
+    ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+        let (xv, n) = self.inputs(x)?;
+        let xs = slice_of(&xv, "x")?;
+        let m = &*self.inner;
+        compute_into(py, shape(n), |out| f(m, xs, n, out))
+    }
+
+    /// The Hessian weights `lam` (n, n_out) as a view.
+    fn weights_of<'py>(
+        &self,
+        lam: &Bound<'py, PyAny>,
+        n: usize,
+    ) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+        f64_view(lam, "lam", &[Some(n), Some(self.inner.n_out())], &[])
     }
 }
 
@@ -176,12 +209,8 @@ impl Mlp {
         py: Python<'py>,
         x: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-        let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
-        let n = xv.shape()[0];
-        let xs = slice_of(&xv, "x")?;
-        let m = &*self.inner;
-        compute_into(py, [n, no], |y| m.forward(xs, n, y))
+        let no = self.inner.n_out();
+        self.map_inputs(py, x, |n| [n, no], |m, xs, n, y| m.forward(xs, n, y))
     }
 
     /// Jacobians (n, n_out, n_in), `jac[j, o, i] = ∂y_o/∂x_i` at x[j].
@@ -191,17 +220,18 @@ impl Mlp {
         x: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
-        let n = xv.shape()[0];
-        let xs = slice_of(&xv, "x")?;
-        let m = &*self.inner;
-        compute_into(py, [n, no, ni], |jac| {
-            let out = MlpOutputs {
-                jac: Some(jac),
-                ..MlpOutputs::default()
-            };
-            m.evaluate(xs, n, None, out)
-        })
+        self.map_inputs(
+            py,
+            x,
+            |n| [n, no, ni],
+            |m, xs, n, jac| {
+                let out = MlpOutputs {
+                    jac: Some(jac),
+                    ..MlpOutputs::default()
+                };
+                m.evaluate(xs, n, None, out)
+            },
+        )
     }
 
     /// Contracted Hessians (n, n_in, n_in), `hess[j] = Σ_o lam[j, o] ∇²y_o(x[j])`; `lam` is
@@ -212,10 +242,9 @@ impl Mlp {
         x: &Bound<'py, PyAny>,
         lam: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-        let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
-        let n = xv.shape()[0];
-        let lv = f64_view(lam, "lam", &[Some(n), Some(no)], &[])?;
+        let ni = self.inner.n_in();
+        let (xv, n) = self.inputs(x)?;
+        let lv = self.weights_of(lam, n)?;
         let (xs, ls) = (slice_of(&xv, "x")?, slice_of(&lv, "lam")?);
         let m = &*self.inner;
         compute_into(py, [n, ni, ni], |h| m.hessian_contracted(xs, n, ls, h))
@@ -230,9 +259,8 @@ impl Mlp {
         lam: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyTuple>> {
         let (ni, no) = (self.inner.n_in(), self.inner.n_out());
-        let xv = f64_view(x, "x", &[None, Some(ni)], &["n"])?;
-        let n = xv.shape()[0];
-        let lv = f64_view(lam, "lam", &[Some(n), Some(no)], &[])?;
+        let (xv, n) = self.inputs(x)?;
+        let lv = self.weights_of(lam, n)?;
         let (xs, ls) = (slice_of(&xv, "x")?, slice_of(&lv, "lam")?);
         let m = &*self.inner;
         let y = PyArray::<f64, _>::zeros(py, vec![n, no], false);

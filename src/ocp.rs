@@ -22,19 +22,9 @@ use numpy::{
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PySlice};
 
-use crate::arrays::{f64_view, slice_of, value_error};
+use crate::arrays::{array_of, f64_view, slice_of, value_error, vec_of};
 use crate::error::PyCoreErr;
 use crate::mlp::Mlp;
-
-fn vec_of(obj: &Bound<'_, PyAny>, what: &str, expected: &[Option<usize>]) -> PyResult<Vec<f64>> {
-    let v = f64_view(obj, what, expected, &[])?;
-    Ok(slice_of(&v, what)?.to_vec())
-}
-
-fn arr3(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 3]> {
-    let v = vec_of(obj, what, &[Some(3)])?;
-    Ok([v[0], v[1], v[2]])
-}
 
 /// The parameters `(x0, x_ref, u_trim)` of `set_parameters`, (3,) each.
 fn params3(
@@ -43,22 +33,15 @@ fn params3(
     u_trim: &Bound<'_, PyAny>,
 ) -> PyResult<[[f64; 3]; 3]> {
     Ok([
-        arr3(x0, "x0")?,
-        arr3(x_ref, "x_ref")?,
-        arr3(u_trim, "u_trim")?,
+        array_of(x0, "x0", &[3])?,
+        array_of(x_ref, "x_ref", &[3])?,
+        array_of(u_trim, "u_trim", &[3])?,
     ])
 }
 
+/// A (3, 3) weight, row-major, or `default` if not given.
 fn mat3(obj: Option<&Bound<'_, PyAny>>, what: &str, default: [f64; 9]) -> PyResult<[f64; 9]> {
-    match obj {
-        None => Ok(default),
-        Some(o) => {
-            let v = vec_of(o, what, &[Some(3), Some(3)])?;
-            let mut m = [0.0; 9];
-            m.copy_from_slice(&v);
-            Ok(m)
-        }
-    }
+    obj.map_or(Ok(default), |o| array_of(o, what, &[3, 3]))
 }
 
 /// The weights (Q, R, Q_T), (3, 3) each, or the `defaults` where not given.
@@ -75,18 +58,6 @@ fn weights(
     ])
 }
 
-/// The constant a (2,) of the linear residual mean `a + B x₀₁`.
-fn residual_mean_a(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 2]> {
-    let v = vec_of(obj, what, &[Some(2)])?;
-    Ok([v[0], v[1]])
-}
-
-/// The slope B (2, 2) of the linear residual mean `a + B x₀₁`, row-major.
-fn residual_mean_b(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 4]> {
-    let v = vec_of(obj, what, &[Some(2), Some(2)])?;
-    Ok([v[0], v[1], v[2], v[3]])
-}
-
 fn boxes(
     x_lo: &Bound<'_, PyAny>,
     x_hi: &Bound<'_, PyAny>,
@@ -94,10 +65,10 @@ fn boxes(
     u_hi: &Bound<'_, PyAny>,
 ) -> PyResult<Boxes> {
     Ok(Boxes {
-        x_lo: arr3(x_lo, "x_lo")?,
-        x_hi: arr3(x_hi, "x_hi")?,
-        u_lo: arr3(u_lo, "u_lo")?,
-        u_hi: arr3(u_hi, "u_hi")?,
+        x_lo: array_of(x_lo, "x_lo", &[3])?,
+        x_hi: array_of(x_hi, "x_hi", &[3])?,
+        u_lo: array_of(u_lo, "u_lo", &[3])?,
+        u_hi: array_of(u_hi, "u_hi", &[3])?,
     })
 }
 
@@ -130,6 +101,18 @@ fn v_view<'py>(
     what: &str,
 ) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
     f64_view(obj, what, &[Some(n)], &[])
+}
+
+/// Views of a point v (n_vars) and the multipliers lam (n_cons).
+fn point_views<'py>(
+    nlp: &dyn Nlp,
+    v: &Bound<'py, PyAny>,
+    lam: &Bound<'py, PyAny>,
+) -> PyResult<(PyReadonlyArrayDyn<'py, f64>, PyReadonlyArrayDyn<'py, f64>)> {
+    Ok((
+        v_view(v, nlp.n_vars(), "v")?,
+        v_view(lam, nlp.n_cons(), "lam")?,
+    ))
 }
 
 type Arr<'py> = Bound<'py, PyArray1<f64>>;
@@ -188,10 +171,8 @@ fn eval_hess_py<'py>(
     sigma: f64,
     lam: &Bound<'py, PyAny>,
 ) -> PyResult<Arr<'py>> {
-    let vv = v_view(v, nlp.n_vars(), "v")?;
-    let vs = slice_of(&vv, "v")?;
-    let lv = v_view(lam, nlp.n_cons(), "lam")?;
-    let ls = slice_of(&lv, "lam")?;
+    let (vv, lv) = point_views(nlp, v, lam)?;
+    let (vs, ls) = (slice_of(&vv, "v")?, slice_of(&lv, "lam")?);
     let mut hess = vec![0.0; nlp.hess_sparsity().nnz()];
     py.detach(|| nlp.eval_hess(vs, sigma, ls, &mut hess))
         .map_err(PyCoreErr::from)?;
@@ -207,10 +188,8 @@ fn eval_all_py<'py>(
     sigma: f64,
     lam: &Bound<'py, PyAny>,
 ) -> PyResult<All<'py>> {
-    let vv = v_view(v, nlp.n_vars(), "v")?;
-    let vs = slice_of(&vv, "v")?;
-    let lv = v_view(lam, nlp.n_cons(), "lam")?;
-    let ls = slice_of(&lv, "lam")?;
+    let (vv, lv) = point_views(nlp, v, lam)?;
+    let (vs, ls) = (slice_of(&vv, "v")?, slice_of(&lv, "lam")?);
     let mut out = Evaluation::new(&*nlp);
     py.detach(|| nlp.eval_all(vs, sigma, ls, &mut out))
         .map_err(PyCoreErr::from)?;
@@ -521,10 +500,10 @@ nlp_pymethods!(PyMeanOcp {
         cfg.rho = rho;
         [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
         if let Some(a) = residual_a {
-            cfg.residual_a = residual_mean_a(a, "residual_a")?;
+            cfg.residual_a = array_of(a, "residual_a", &[2])?;
         }
         if let Some(b) = residual_b {
-            cfg.residual_b = residual_mean_b(b, "residual_b")?;
+            cfg.residual_b = array_of(b, "residual_b", &[2, 2])?;
         }
         let inner = CoreMean::new(cfg, as_model(&fhat)).map_err(PyCoreErr::from)?;
         Ok(PyMeanOcp { inner })
@@ -562,7 +541,7 @@ nlp_pymethods!(PyMeanOcp {
     }
 
     fn set_residual(&mut self, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<()> {
-        let (av, bv) = (residual_mean_a(a, "a")?, residual_mean_b(b, "b")?);
+        let (av, bv) = (array_of(a, "a", &[2])?, array_of(b, "b", &[2, 2])?);
         self.inner.set_residual(av, bv).map_err(PyCoreErr::from)?;
         Ok(())
     }

@@ -2,11 +2,10 @@
 
 use gemsmpc_core::pce::{self, MultiIndices, ProjectionMethod};
 use gemsmpc_core::Error;
-use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-use crate::arrays::contiguous;
+use crate::arrays::{contiguous, to_2d};
 use crate::error::PyCoreResult;
 
 /// `(P, dim)` int64 table -> core multi-index set, rejecting negative exponents.
@@ -26,17 +25,6 @@ fn to_indices(indices: &PyReadonlyArray2<'_, i64>) -> PyCoreResult<MultiIndices>
     Ok(MultiIndices::from_flat(dim, data)?)
 }
 
-fn to_2d(
-    py: Python<'_>,
-    rows: usize,
-    cols: usize,
-    v: Vec<f64>,
-) -> PyCoreResult<Bound<'_, PyArray2<f64>>> {
-    let a = Array2::from_shape_vec((rows, cols), v)
-        .map_err(|e| Error::Numerical(format!("internal shape error: {e}")))?;
-    Ok(a.into_pyarray(py))
-}
-
 /// All multi-indices with total degree `<= degree`, `(P, dim)` int64, graded and within a
 /// degree in descending lexicographic order.
 #[pyfunction]
@@ -51,9 +39,7 @@ fn pce_multi_indices(
         .iter()
         .map(|&a| i64::try_from(a).map_err(|_| Error::Numerical("exponent overflow".into())))
         .collect::<Result<Vec<i64>, _>>()?;
-    let a = Array2::from_shape_vec((idx.len(), dim), data)
-        .map_err(|e| Error::Numerical(format!("internal shape error: {e}")))?;
-    Ok(a.into_pyarray(py))
+    to_2d(py, idx.len(), dim, data)
 }
 
 /// Orthonormal Hermite basis `(n, P)` at the draws `z (n, dim)`.
