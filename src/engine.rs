@@ -156,6 +156,8 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("ENGINE_STATE_HIGH", engine::STATE_HIGH)?;
     m.add("ENGINE_SAFE_INPUT", engine::SAFE_INPUT)?;
     m.add("ENGINE_MISFIRE_IMEP", engine::MISFIRE_IMEP)?;
+    m.add("ENGINE_CA50_SET_POINT", engine::CA50_SET_POINT)?;
+    m.add("ENGINE_IMEP_REFERENCES", engine::IMEP_REFERENCES)?;
     m.add("ENGINE_W_CLIP", engine::W_CLIP)?;
     m.add_function(wrap_pyfunction!(engine_f, m)?)?;
     m.add_function(wrap_pyfunction!(engine_residual, m)?)?;

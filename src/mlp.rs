@@ -32,11 +32,6 @@ impl Mlp {
         Arc::clone(&self.inner)
     }
 
-    /// Wraps an existing core model.
-    pub fn from_core(inner: Arc<CoreMlp>) -> Self {
-        Mlp { inner }
-    }
-
     /// The input batch `x` (n, n_in) as a view, and n.
     fn inputs<'py>(
         &self,

@@ -20,6 +20,8 @@ ENGINE_STATE_LOW: list[float]
 ENGINE_STATE_HIGH: list[float]
 ENGINE_SAFE_INPUT: list[float]
 ENGINE_MISFIRE_IMEP: float
+ENGINE_CA50_SET_POINT: float
+ENGINE_IMEP_REFERENCES: list[float]
 ENGINE_W_CLIP: float
 
 def engine_f(x: F64, u: F64) -> F64:
