@@ -9,7 +9,7 @@
 //!   residual mean and fixed backoffs.
 //!
 //! All quantities are in **normalised units** (the Python side maps physical ↔ normalised).
-//! Models enter only through [`BatchModel`](crate::model::BatchModel):
+//! Models enter only through [`BatchModel`]:
 //! f̂: R⁶ → R³, input `[x (3), u (3)]`; decoder g: R^{n_w+2} → R², input
 //! `[w (n_w), x₀, x₁]`, output the residual on (CA50, IMEP). One sample of the next state is
 //! `f̂(x, u) + [g(w, x₀₁); 0]`.

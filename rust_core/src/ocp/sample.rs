@@ -5,13 +5,13 @@
 //! the submodules, in a fixed order (the order of the floating-point sums is part of the
 //! results):
 //!
-//! - [`layout`]: where everything sits in v, g and the local derivative buffers;
-//! - [`propagation`]: the samples through f̂ and the decoder, their Jacobians, and the
+//! - `layout`: where everything sits in v, g and the local derivative buffers;
+//! - `propagation`: the samples through f̂ and the decoder, their Jacobians, and the
 //!   mapping of adjoints on the PCE coefficients back to the decision blocks;
-//! - [`gem`]: the MMD objective; [`pc`]: the expected quadratic cost;
-//! - [`moments`]: the mean and covariance matching; [`chance`]: the Cantelli constraints
+//! - `gem`: the MMD objective; `pc`: the expected quadratic cost;
+//! - `moments`: the mean and covariance matching; `chance`: the Cantelli constraints
 //!   and their slacks;
-//! - [`tri`]: the 3×3 algebra of L, LLᵀ and the PCE moments.
+//! - `tri`: the 3×3 algebra of L, LLᵀ and the PCE moments.
 //!
 //! The input cost `(ũ_i − u_trim)ᵀR(·)` and the slack penalty ρ Σ s are shared by both
 //! objectives and written here.

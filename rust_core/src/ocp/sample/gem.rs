@@ -1,5 +1,5 @@
 //! The GEM-SMPC objective: the PCE-weighted MMD² of each stage's samples to the Dirac at
-//! x_ref (paper eq. MMD_obj; formulas in [`mmd`](super::super::mmd)).
+//! x_ref (paper eq. MMD_obj; formulas in [`mmd`]).
 //!
 //! The kernel matrix of a stage is computed once per point in the values pass and reused
 //! for the gradient and the Hessian, which is why it lives here between the passes.

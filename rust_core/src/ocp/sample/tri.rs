@@ -4,7 +4,7 @@
 
 use super::layout::{lidx, LO, NB, TRI};
 
-/// Mean X̂[0] and covariance X̃ᵀX̃ (full 3×3) of PCE coefficients X̂ (p × 3): with an
+/// Mean `X̂[0]` and covariance X̃ᵀX̃ (full 3×3) of PCE coefficients X̂ (p × 3): with an
 /// orthonormal basis the mean is the first coefficient and the covariance the Gram matrix of
 /// the others.
 pub(super) fn pce_moments(xhat: &[f64], p: usize) -> ([f64; 3], [f64; 9]) {
