@@ -11,8 +11,10 @@ use std::sync::Arc;
 
 use gemsmpc_core::model::BatchModel;
 use gemsmpc_core::ocp::{
-    Boxes, CovarianceMode, Evaluation, MeanOcp as CoreMean, MeanOcpConfig, Nlp, SampleKind,
-    SampleOcp as CoreSample, SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity,
+    cantelli_kappa as core_cantelli_kappa, paper_kappa, Boxes, CovarianceMode, Evaluation,
+    MeanOcp as CoreMean, MeanOcpConfig, Nlp, SampleKind, SampleOcp as CoreSample, SampleOcpConfig,
+    SampleSet, SampleSets, Slice, Sparsity, DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT,
+    DEFAULT_RHO, DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
 };
 use numpy::{
     PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
@@ -20,30 +22,40 @@ use numpy::{
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PySlice};
 
-use crate::arrays::{f64_view, slice_of, value_error};
+use crate::arrays::{array_of, f64_view, slice_of, value_error, vec_of};
 use crate::error::PyCoreErr;
 use crate::mlp::Mlp;
 
-fn vec_of(obj: &Bound<'_, PyAny>, what: &str, expected: &[Option<usize>]) -> PyResult<Vec<f64>> {
-    let v = f64_view(obj, what, expected, &[])?;
-    Ok(slice_of(&v, what)?.to_vec())
+/// The parameters `(x0, x_ref, u_trim)` of `set_parameters`, (3,) each.
+fn params3(
+    x0: &Bound<'_, PyAny>,
+    x_ref: &Bound<'_, PyAny>,
+    u_trim: &Bound<'_, PyAny>,
+) -> PyResult<[[f64; 3]; 3]> {
+    Ok([
+        array_of(x0, "x0", &[3])?,
+        array_of(x_ref, "x_ref", &[3])?,
+        array_of(u_trim, "u_trim", &[3])?,
+    ])
 }
 
-fn arr3(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<[f64; 3]> {
-    let v = vec_of(obj, what, &[Some(3)])?;
-    Ok([v[0], v[1], v[2]])
-}
-
+/// A (3, 3) weight, row-major, or `default` if not given.
 fn mat3(obj: Option<&Bound<'_, PyAny>>, what: &str, default: [f64; 9]) -> PyResult<[f64; 9]> {
-    match obj {
-        None => Ok(default),
-        Some(o) => {
-            let v = vec_of(o, what, &[Some(3), Some(3)])?;
-            let mut m = [0.0; 9];
-            m.copy_from_slice(&v);
-            Ok(m)
-        }
-    }
+    obj.map_or(Ok(default), |o| array_of(o, what, &[3, 3]))
+}
+
+/// The weights (Q, R, Q_T), (3, 3) each, or the `defaults` where not given.
+fn weights(
+    q: Option<&Bound<'_, PyAny>>,
+    r: Option<&Bound<'_, PyAny>>,
+    q_t: Option<&Bound<'_, PyAny>>,
+    defaults: [[f64; 9]; 3],
+) -> PyResult<[[f64; 9]; 3]> {
+    Ok([
+        mat3(q, "q", defaults[0])?,
+        mat3(r, "r", defaults[1])?,
+        mat3(q_t, "q_t", defaults[2])?,
+    ])
 }
 
 fn boxes(
@@ -53,10 +65,10 @@ fn boxes(
     u_hi: &Bound<'_, PyAny>,
 ) -> PyResult<Boxes> {
     Ok(Boxes {
-        x_lo: arr3(x_lo, "x_lo")?,
-        x_hi: arr3(x_hi, "x_hi")?,
-        u_lo: arr3(u_lo, "u_lo")?,
-        u_hi: arr3(u_hi, "u_hi")?,
+        x_lo: array_of(x_lo, "x_lo", &[3])?,
+        x_hi: array_of(x_hi, "x_hi", &[3])?,
+        u_lo: array_of(u_lo, "u_lo", &[3])?,
+        u_hi: array_of(u_hi, "u_hi", &[3])?,
     })
 }
 
@@ -89,6 +101,18 @@ fn v_view<'py>(
     what: &str,
 ) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
     f64_view(obj, what, &[Some(n)], &[])
+}
+
+/// Views of a point v (n_vars) and the multipliers lam (n_cons).
+fn point_views<'py>(
+    nlp: &dyn Nlp,
+    v: &Bound<'py, PyAny>,
+    lam: &Bound<'py, PyAny>,
+) -> PyResult<(PyReadonlyArrayDyn<'py, f64>, PyReadonlyArrayDyn<'py, f64>)> {
+    Ok((
+        v_view(v, nlp.n_vars(), "v")?,
+        v_view(lam, nlp.n_cons(), "lam")?,
+    ))
 }
 
 type Arr<'py> = Bound<'py, PyArray1<f64>>;
@@ -147,10 +171,8 @@ fn eval_hess_py<'py>(
     sigma: f64,
     lam: &Bound<'py, PyAny>,
 ) -> PyResult<Arr<'py>> {
-    let vv = v_view(v, nlp.n_vars(), "v")?;
-    let vs = slice_of(&vv, "v")?;
-    let lv = v_view(lam, nlp.n_cons(), "lam")?;
-    let ls = slice_of(&lv, "lam")?;
+    let (vv, lv) = point_views(nlp, v, lam)?;
+    let (vs, ls) = (slice_of(&vv, "v")?, slice_of(&lv, "lam")?);
     let mut hess = vec![0.0; nlp.hess_sparsity().nnz()];
     py.detach(|| nlp.eval_hess(vs, sigma, ls, &mut hess))
         .map_err(PyCoreErr::from)?;
@@ -166,10 +188,8 @@ fn eval_all_py<'py>(
     sigma: f64,
     lam: &Bound<'py, PyAny>,
 ) -> PyResult<All<'py>> {
-    let vv = v_view(v, nlp.n_vars(), "v")?;
-    let vs = slice_of(&vv, "v")?;
-    let lv = v_view(lam, nlp.n_cons(), "lam")?;
-    let ls = slice_of(&lv, "lam")?;
+    let (vv, lv) = point_views(nlp, v, lam)?;
+    let (vs, ls) = (slice_of(&vv, "v")?, slice_of(&lv, "lam")?);
     let mut out = Evaluation::new(&*nlp);
     py.detach(|| nlp.eval_all(vs, sigma, ls, &mut out))
         .map_err(PyCoreErr::from)?;
@@ -197,7 +217,92 @@ fn as_model(m: &PyRef<'_, Mlp>) -> Arc<dyn BatchModel> {
     m.inner()
 }
 
-// --- SampleOcp -------------------------------------------------------------------------------
+// --- the classes ----------------------------------------------------------------------------
+
+/// One `#[pymethods]` block per class (pyo3 without `multiple-pymethods` takes one): the
+/// class's own methods `$own`, then the [`Nlp`] methods both classes share.
+macro_rules! nlp_pymethods {
+    ($class:ident { $($own:tt)* }) => {
+        #[pymethods]
+        impl $class {
+            $($own)*
+
+            /// Horizon N.
+            #[getter]
+            fn horizon(&self) -> usize {
+                self.inner.horizon()
+            }
+
+            fn n_vars(&self) -> usize {
+                self.inner.n_vars()
+            }
+
+            fn n_cons(&self) -> usize {
+                self.inner.n_cons()
+            }
+
+            fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
+                bounds_py(py, &self.inner)
+            }
+
+            fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+                sparsity_py(py, self.inner.jac_sparsity())
+            }
+
+            fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
+                sparsity_py(py, self.inner.hess_sparsity())
+            }
+
+            fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+                layout_dict(py, &self.inner.var_layout())
+            }
+
+            fn var_layout(&self) -> Vec<Slice> {
+                self.inner.var_layout()
+            }
+
+            fn con_layout(&self) -> Vec<Slice> {
+                self.inner.con_layout()
+            }
+
+            fn eval_f_g<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+            ) -> PyResult<(f64, Arr<'py>)> {
+                eval_f_g_py(py, &mut self.inner, v)
+            }
+
+            fn eval_grad_jac<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+            ) -> PyResult<(Arr<'py>, Arr<'py>)> {
+                eval_grad_jac_py(py, &mut self.inner, v)
+            }
+
+            fn eval_hess<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+                sigma: f64,
+                lam: &Bound<'py, PyAny>,
+            ) -> PyResult<Arr<'py>> {
+                eval_hess_py(py, &mut self.inner, v, sigma, lam)
+            }
+
+            fn eval_all<'py>(
+                &mut self,
+                py: Python<'py>,
+                v: &Bound<'py, PyAny>,
+                sigma: f64,
+                lam: &Bound<'py, PyAny>,
+            ) -> PyResult<All<'py>> {
+                eval_all_py(py, &mut self.inner, v, sigma, lam)
+            }
+        }
+    };
+}
 
 /// The GEM-SMPC / PC-SMPC NLP (kind "gem" | "pc"); see the stubs for the layout.
 #[pyclass(module = "gemsmpc._core", name = "SampleOcp")]
@@ -205,14 +310,14 @@ pub struct PySampleOcp {
     inner: CoreSample,
 }
 
-#[pymethods]
-impl PySampleOcp {
+nlp_pymethods!(PySampleOcp {
     #[new]
     #[pyo3(signature = (
         kind, fhat, decoder, z0, a0, z, a, x_lo, x_hi, u_lo, u_hi, *,
-        kappa_x = 0.229_415_733_870_562_2, kappa_u = 0.229_415_733_870_562_2, rho = 1e3,
-        bandwidth = 2.5, sigma_smoothing = 1e-6, covariance = "equality",
-        frobenius_weight = 1e2, q = None, r = None, q_t = None
+        kappa_x = paper_kappa(), kappa_u = paper_kappa(), rho = DEFAULT_RHO,
+        bandwidth = DEFAULT_BANDWIDTH, sigma_smoothing = DEFAULT_SIGMA_SMOOTHING,
+        covariance = "equality", frobenius_weight = DEFAULT_FROBENIUS_WEIGHT, q = None,
+        r = None, q_t = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -264,9 +369,7 @@ impl PySampleOcp {
         cfg.rho = rho;
         cfg.bandwidth = bandwidth;
         cfg.sigma_smoothing = sigma_smoothing;
-        cfg.q = mat3(q, "q", cfg.q)?;
-        cfg.r = mat3(r, "r", cfg.r)?;
-        cfg.q_t = mat3(q_t, "q_t", cfg.q_t)?;
+        [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
         let n_w = decoder.inner().n_in().saturating_sub(2);
         if z.len() != a.len() {
             return Err(value_error(format!(
@@ -292,12 +395,6 @@ impl PySampleOcp {
         Ok(PySampleOcp { inner })
     }
 
-    /// Horizon N.
-    #[getter]
-    fn horizon(&self) -> usize {
-        self.inner.horizon()
-    }
-
     /// "gem" or "pc".
     #[getter]
     fn kind(&self) -> &'static str {
@@ -316,49 +413,13 @@ impl PySampleOcp {
         }
     }
 
-    fn n_vars(&self) -> usize {
-        self.inner.n_vars()
-    }
-
-    fn n_cons(&self) -> usize {
-        self.inner.n_cons()
-    }
-
-    fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
-        bounds_py(py, &self.inner)
-    }
-
-    fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.jac_sparsity())
-    }
-
-    fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.hess_sparsity())
-    }
-
-    fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        layout_dict(py, &self.inner.var_layout())
-    }
-
-    fn var_layout(&self) -> Vec<Slice> {
-        self.inner.var_layout()
-    }
-
-    fn con_layout(&self) -> Vec<Slice> {
-        self.inner.con_layout()
-    }
-
     fn set_parameters(
         &mut self,
         x0: &Bound<'_, PyAny>,
         x_ref: &Bound<'_, PyAny>,
         u_trim: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
-        let (a, b, c) = (
-            arr3(x0, "x0")?,
-            arr3(x_ref, "x_ref")?,
-            arr3(u_trim, "u_trim")?,
-        );
+        let [a, b, c] = params3(x0, x_ref, u_trim)?;
         let inner = &mut self.inner;
         x0.py()
             .detach(|| inner.set_parameters(&a, &b, &c))
@@ -373,42 +434,6 @@ impl PySampleOcp {
             PyArray1::from_slice(py, &b),
             PyArray1::from_slice(py, &c),
         )
-    }
-
-    fn eval_f_g<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(f64, Arr<'py>)> {
-        eval_f_g_py(py, &mut self.inner, v)
-    }
-
-    fn eval_grad_jac<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(Arr<'py>, Arr<'py>)> {
-        eval_grad_jac_py(py, &mut self.inner, v)
-    }
-
-    fn eval_hess<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<Arr<'py>> {
-        eval_hess_py(py, &mut self.inner, v, sigma, lam)
-    }
-
-    fn eval_all<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<All<'py>> {
-        eval_all_py(py, &mut self.inner, v, sigma, lam)
     }
 
     fn terminal_moments<'py>(
@@ -442,9 +467,7 @@ impl PySampleOcp {
             })
             .collect()
     }
-}
-
-// --- MeanOcp ---------------------------------------------------------------------------------
+});
 
 /// The mean-only NLP of NMPC and Gaussian SMPC; see the stubs for the layout.
 #[pyclass(module = "gemsmpc._core", name = "MeanOcp")]
@@ -452,12 +475,11 @@ pub struct PyMeanOcp {
     inner: CoreMean,
 }
 
-#[pymethods]
-impl PyMeanOcp {
+nlp_pymethods!(PyMeanOcp {
     #[new]
     #[pyo3(signature = (
-        fhat, horizon, x_lo, x_hi, u_lo, u_hi, *, rho = 1e3, q = None, r = None, q_t = None,
-        residual_a = None, residual_b = None
+        fhat, horizon, x_lo, x_hi, u_lo, u_hi, *, rho = DEFAULT_RHO, q = None, r = None,
+        q_t = None, residual_a = None, residual_b = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -476,57 +498,15 @@ impl PyMeanOcp {
     ) -> PyResult<Self> {
         let mut cfg = MeanOcpConfig::new(horizon, boxes(x_lo, x_hi, u_lo, u_hi)?);
         cfg.rho = rho;
-        cfg.q = mat3(q, "q", cfg.q)?;
-        cfg.r = mat3(r, "r", cfg.r)?;
-        cfg.q_t = mat3(q_t, "q_t", cfg.q_t)?;
+        [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
         if let Some(a) = residual_a {
-            let v = vec_of(a, "residual_a", &[Some(2)])?;
-            cfg.residual_a = [v[0], v[1]];
+            cfg.residual_a = array_of(a, "residual_a", &[2])?;
         }
         if let Some(b) = residual_b {
-            let v = vec_of(b, "residual_b", &[Some(2), Some(2)])?;
-            cfg.residual_b = [v[0], v[1], v[2], v[3]];
+            cfg.residual_b = array_of(b, "residual_b", &[2, 2])?;
         }
         let inner = CoreMean::new(cfg, as_model(&fhat)).map_err(PyCoreErr::from)?;
         Ok(PyMeanOcp { inner })
-    }
-
-    /// Horizon N.
-    #[getter]
-    fn horizon(&self) -> usize {
-        self.inner.horizon()
-    }
-
-    fn n_vars(&self) -> usize {
-        self.inner.n_vars()
-    }
-
-    fn n_cons(&self) -> usize {
-        self.inner.n_cons()
-    }
-
-    fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
-        bounds_py(py, &self.inner)
-    }
-
-    fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.jac_sparsity())
-    }
-
-    fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-        sparsity_py(py, self.inner.hess_sparsity())
-    }
-
-    fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        layout_dict(py, &self.inner.var_layout())
-    }
-
-    fn var_layout(&self) -> Vec<Slice> {
-        self.inner.var_layout()
-    }
-
-    fn con_layout(&self) -> Vec<Slice> {
-        self.inner.con_layout()
     }
 
     #[pyo3(signature = (x0, x_ref, u_trim, backoffs = None))]
@@ -537,11 +517,7 @@ impl PyMeanOcp {
         u_trim: &Bound<'_, PyAny>,
         backoffs: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<()> {
-        let (a, b, c) = (
-            arr3(x0, "x0")?,
-            arr3(x_ref, "x_ref")?,
-            arr3(u_trim, "u_trim")?,
-        );
+        let [a, b, c] = params3(x0, x_ref, u_trim)?;
         let nb = self.inner.horizon() - 1;
         let bo = match backoffs {
             None => vec![0.0; 12 * nb],
@@ -565,52 +541,22 @@ impl PyMeanOcp {
     }
 
     fn set_residual(&mut self, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<()> {
-        let av = vec_of(a, "a", &[Some(2)])?;
-        let bv = vec_of(b, "b", &[Some(2), Some(2)])?;
-        self.inner
-            .set_residual([av[0], av[1]], [bv[0], bv[1], bv[2], bv[3]])
-            .map_err(PyCoreErr::from)?;
+        let (av, bv) = (array_of(a, "a", &[2])?, array_of(b, "b", &[2, 2])?);
+        self.inner.set_residual(av, bv).map_err(PyCoreErr::from)?;
         Ok(())
     }
+});
 
-    fn eval_f_g<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(f64, Arr<'py>)> {
-        eval_f_g_py(py, &mut self.inner, v)
-    }
-
-    fn eval_grad_jac<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-    ) -> PyResult<(Arr<'py>, Arr<'py>)> {
-        eval_grad_jac_py(py, &mut self.inner, v)
-    }
-
-    fn eval_hess<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<Arr<'py>> {
-        eval_hess_py(py, &mut self.inner, v, sigma, lam)
-    }
-
-    fn eval_all<'py>(
-        &mut self,
-        py: Python<'py>,
-        v: &Bound<'py, PyAny>,
-        sigma: f64,
-        lam: &Bound<'py, PyAny>,
-    ) -> PyResult<All<'py>> {
-        eval_all_py(py, &mut self.inner, v, sigma, lam)
-    }
+/// Cantelli factor `κ = sqrt((1 − ε)/ε)` for a chance level ε in (0, 1] (ValueError
+/// otherwise); `cantelli_kappa(PAPER_EPS)` is the default of both factors of `SampleOcp`.
+#[pyfunction]
+fn cantelli_kappa(eps: f64) -> PyResult<f64> {
+    Ok(core_cantelli_kappa(eps).map_err(PyCoreErr::from)?)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("PAPER_EPS", PAPER_EPS)?;
+    m.add_function(wrap_pyfunction!(cantelli_kappa, m)?)?;
     m.add_class::<PySampleOcp>()?;
     m.add_class::<PyMeanOcp>()?;
     Ok(())

@@ -20,6 +20,8 @@ ENGINE_STATE_LOW: list[float]
 ENGINE_STATE_HIGH: list[float]
 ENGINE_SAFE_INPUT: list[float]
 ENGINE_MISFIRE_IMEP: float
+ENGINE_CA50_SET_POINT: float
+ENGINE_IMEP_REFERENCES: list[float]
 ENGINE_W_CLIP: float
 
 def engine_f(x: F64, u: F64) -> F64:
@@ -97,6 +99,13 @@ def pce_projection_matrix(
 I64 = npt.NDArray[np.int64]
 Layout = list[tuple[str, int, int]]
 
+PAPER_EPS: float
+"""The paper's chance-constraint level eps of the state and input constraints (0.95)."""
+
+def cantelli_kappa(eps: float) -> float:
+    """Cantelli factor sqrt((1 - eps) / eps) for a chance level eps in (0, 1]; ValueError
+    otherwise. ``cantelli_kappa(PAPER_EPS)`` is the default of both factors of SampleOcp."""
+
 class SampleOcp:
     """GEM-SMPC (kind "gem") / PC-SMPC (kind "pc") NLP with exact derivatives (normalised units).
 
@@ -125,8 +134,8 @@ class SampleOcp:
         u_lo: F64,
         u_hi: F64,
         *,
-        kappa_x: float = 0.2294157338705622,
-        kappa_u: float = 0.2294157338705622,
+        kappa_x: float = ...,  # cantelli_kappa(PAPER_EPS)
+        kappa_u: float = ...,  # cantelli_kappa(PAPER_EPS)
         rho: float = 1e3,
         bandwidth: float = 2.5,
         sigma_smoothing: float = 1e-6,

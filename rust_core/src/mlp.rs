@@ -35,10 +35,9 @@
 //! # Ok::<(), gemsmpc_core::Error>(())
 //! ```
 
-mod vmath;
+mod activation;
+mod tangents;
 
-use std::fmt;
-use std::str::FromStr;
 use std::sync::{Mutex, PoisonError};
 
 use faer::linalg::matmul::matmul;
@@ -46,160 +45,13 @@ use faer::{Accum, MatMut, MatRef, Par};
 
 use crate::error::check_finite;
 use crate::model::BatchModel;
+use crate::vmath::slices::{
+    add_column_dots, cm_from_rm, mul_assign, mul_into, rm_from_cm, scale_into, LANES,
+};
 use crate::{Error, Result};
-
-/// Elementwise activation function, applied after an affine layer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Activation {
-    /// σ(z) = z.
-    Identity,
-    /// σ(z) = max(z, 0); σ'(0) = 0 as in torch.
-    Relu,
-    /// σ(z) = tanh z.
-    Tanh,
-    /// σ(z) = ln(1 + e^z) (torch's `Softplus(beta=1)` without its linear cut-off above 20,
-    /// which differs by at most 2.1e-9).
-    Softplus,
-    /// σ(z) = z / (1 + e^{-z}) (SiLU, swish).
-    Silu,
-}
-
-impl Activation {
-    /// All activations, in declaration order.
-    pub const ALL: [Activation; 5] = [
-        Activation::Identity,
-        Activation::Relu,
-        Activation::Tanh,
-        Activation::Softplus,
-        Activation::Silu,
-    ];
-
-    /// The lowercase name: `"identity"`, `"relu"`, `"tanh"`, `"softplus"`, `"silu"`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Activation::Identity => "identity",
-            Activation::Relu => "relu",
-            Activation::Tanh => "tanh",
-            Activation::Softplus => "softplus",
-            Activation::Silu => "silu",
-        }
-    }
-
-    /// Whether σ'' is not identically zero (Identity and ReLU have no curvature).
-    pub fn has_curvature(self) -> bool {
-        !matches!(self, Activation::Identity | Activation::Relu)
-    }
-
-    /// σ(z).
-    pub fn value(self, z: f64) -> f64 {
-        self.eval0::<false>(z)
-    }
-
-    /// σ'(z).
-    pub fn derivative(self, z: f64) -> f64 {
-        self.eval1::<false>(z).1
-    }
-
-    /// σ''(z).
-    pub fn second_derivative(self, z: f64) -> f64 {
-        self.eval2::<false>(z).2
-    }
-
-    #[inline(always)]
-    fn eval0<const F: bool>(self, z: f64) -> f64 {
-        match self {
-            Activation::Identity => z,
-            Activation::Relu => relu(z),
-            Activation::Tanh => vmath::tanh::<F>(z),
-            Activation::Softplus => vmath::softplus::<F>(z),
-            Activation::Silu => z * vmath::sigmoid_pair::<F>(z).0,
-        }
-    }
-
-    #[inline(always)]
-    fn eval1<const F: bool>(self, z: f64) -> (f64, f64) {
-        match self {
-            Activation::Identity => (z, 1.0),
-            Activation::Relu => (relu(z), step(z)),
-            Activation::Tanh => {
-                let t = vmath::tanh::<F>(z);
-                (t, 1.0 - t * t)
-            }
-            Activation::Softplus => {
-                let (v, s, _) = vmath::softplus_sigmoid::<F>(z);
-                (v, s)
-            }
-            Activation::Silu => {
-                let (s, c) = vmath::sigmoid_pair::<F>(z);
-                (z * s, s * (1.0 + z * c))
-            }
-        }
-    }
-
-    #[inline(always)]
-    fn eval2<const F: bool>(self, z: f64) -> (f64, f64, f64) {
-        match self {
-            Activation::Identity => (z, 1.0, 0.0),
-            Activation::Relu => (relu(z), step(z), 0.0),
-            Activation::Tanh => {
-                let t = vmath::tanh::<F>(z);
-                let d = 1.0 - t * t;
-                (t, d, -2.0 * t * d)
-            }
-            Activation::Softplus => {
-                let (v, s, c) = vmath::softplus_sigmoid::<F>(z);
-                (v, s, s * c)
-            }
-            Activation::Silu => {
-                let (s, c) = vmath::sigmoid_pair::<F>(z);
-                (z * s, s * (1.0 + z * c), s * c * (2.0 + z * (c - s)))
-            }
-        }
-    }
-}
-
-#[inline(always)]
-fn relu(z: f64) -> f64 {
-    if z > 0.0 {
-        z
-    } else {
-        0.0
-    }
-}
-
-#[inline(always)]
-fn step(z: f64) -> f64 {
-    if z > 0.0 {
-        1.0
-    } else {
-        0.0
-    }
-}
-
-impl FromStr for Activation {
-    type Err = Error;
-
-    /// Parses the lowercase name (see [`Activation::as_str`]).
-    ///
-    /// # Errors
-    /// [`Error::InvalidArgument`] for an unknown name.
-    fn from_str(s: &str) -> Result<Self> {
-        Activation::ALL
-            .into_iter()
-            .find(|a| a.as_str() == s)
-            .ok_or_else(|| {
-                Error::InvalidArgument(format!(
-                    "unknown activation {s:?}; expected one of identity, relu, tanh, softplus, silu"
-                ))
-            })
-    }
-}
-
-impl fmt::Display for Activation {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
+pub use activation::Activation;
+use activation::{act_slice0, act_slice1, act_slice2};
+use tangents::{tangent_pass_dispatch, TangentPass, MAX_FUSED_IN};
 
 /// Reusable scratch memory of the `_with` methods of [`Mlp`].
 ///
@@ -331,7 +183,7 @@ struct Chunk<'a> {
 
 /// Index of the pair (i1, i2), i2 <= i1, in the packed lower triangle.
 #[inline(always)]
-fn pair(i1: usize, i2: usize) -> usize {
+pub(crate) fn pair(i1: usize, i2: usize) -> usize {
     i1 * (i1 + 1) / 2 + i2
 }
 
@@ -378,24 +230,20 @@ impl Mlp {
             let len = din.checked_mul(dout).ok_or_else(|| {
                 Error::InvalidArgument(format!("layer {l} of size {dout} x {din} is too large"))
             })?;
-            let what = format!("weights[{l}]");
-            if weights[l].len() != len {
-                return Err(Error::shape(
-                    what,
-                    format!("({dout}, {din}) = {len} values"),
-                    format!("{} values", weights[l].len()),
-                ));
-            }
-            check_finite(&what, &weights[l])?;
-            let what = format!("biases[{l}]");
-            if biases[l].len() != dout {
-                return Err(Error::shape(
-                    what,
-                    format!("({dout},)"),
-                    format!("({},)", biases[l].len()),
-                ));
-            }
-            check_finite(&what, &biases[l])?;
+            check_param(
+                &format!("weights[{l}]"),
+                &weights[l],
+                len,
+                format!("({dout}, {din}) = {len} values"),
+                format!("{} values", weights[l].len()),
+            )?;
+            check_param(
+                &format!("biases[{l}]"),
+                &biases[l],
+                dout,
+                format!("({dout},)"),
+                format!("({},)", biases[l].len()),
+            )?;
         }
         let (n_in, d1) = (dims[0], dims[1]);
         let np = n_in * (n_in + 1) / 2;
@@ -1067,26 +915,6 @@ impl Mlp {
     }
 }
 
-/// `dst` (rows, cols) row-major = the first `rows` rows of `src` (ld, cols) column-major.
-#[inline(always)]
-fn rm_from_cm(dst: &mut [f64], src: &[f64], rows: usize, cols: usize, ld: usize) {
-    for (r, drow) in dst.chunks_exact_mut(cols).enumerate().take(rows) {
-        for (c, v) in drow.iter_mut().enumerate() {
-            *v = src[c * ld + r];
-        }
-    }
-}
-
-/// `dst` (ld, cols) column-major = `src` (rows, cols) row-major, zero-padded to ld rows.
-#[inline(always)]
-fn cm_from_rm(dst: &mut [f64], src: &[f64], rows: usize, cols: usize, ld: usize) {
-    for (c, dcol) in dst.chunks_exact_mut(ld).enumerate().take(cols) {
-        for (r, v) in dcol.iter_mut().enumerate() {
-            *v = if r < rows { src[r * cols + c] } else { 0.0 };
-        }
-    }
-}
-
 /// Single-layer Jacobian `jac[j, o, i] = σ'[o][j] W_0[o, i]`, σ' column-major (ld, d).
 #[inline(always)]
 fn jacobian_from_w0(
@@ -1110,275 +938,13 @@ fn jacobian_from_w0(
     }
 }
 
-#[inline(always)]
-fn act_slice0<const F: bool>(act: Activation, za: &mut [f64]) {
-    // One loop per activation so that each is a straight-line vectorizable body.
-    macro_rules! run {
-        ($a:expr) => {
-            for v in za.iter_mut() {
-                *v = $a.eval0::<F>(*v);
-            }
-        };
+/// A parameter array of `len` finite values, or an error naming it (`expected`, `got`: the
+/// shapes for the message).
+fn check_param(what: &str, v: &[f64], len: usize, expected: String, got: String) -> Result<()> {
+    if v.len() != len {
+        return Err(Error::shape(what, expected, got));
     }
-    match act {
-        Activation::Identity => {}
-        Activation::Relu => run!(Activation::Relu),
-        Activation::Tanh => run!(Activation::Tanh),
-        Activation::Softplus => run!(Activation::Softplus),
-        Activation::Silu => run!(Activation::Silu),
-    }
-}
-
-#[inline(always)]
-fn act_slice1<const F: bool>(act: Activation, za: &mut [f64], d1: &mut [f64]) {
-    macro_rules! run {
-        ($a:expr) => {
-            for (v, g) in za.iter_mut().zip(d1.iter_mut()) {
-                (*v, *g) = $a.eval1::<F>(*v);
-            }
-        };
-    }
-    match act {
-        Activation::Identity => d1.fill(1.0),
-        Activation::Relu => run!(Activation::Relu),
-        Activation::Tanh => run!(Activation::Tanh),
-        Activation::Softplus => run!(Activation::Softplus),
-        Activation::Silu => run!(Activation::Silu),
-    }
-}
-
-#[inline(always)]
-fn act_slice2<const F: bool>(act: Activation, za: &mut [f64], d1: &mut [f64], d2: &mut [f64]) {
-    macro_rules! run {
-        ($a:expr) => {
-            for ((v, g), h) in za.iter_mut().zip(d1.iter_mut()).zip(d2.iter_mut()) {
-                (*v, *g, *h) = $a.eval2::<F>(*v);
-            }
-        };
-    }
-    match act {
-        Activation::Identity => {
-            d1.fill(1.0);
-            d2.fill(0.0);
-        }
-        Activation::Relu => run!(Activation::Relu),
-        Activation::Tanh => run!(Activation::Tanh),
-        Activation::Softplus => run!(Activation::Softplus),
-        Activation::Silu => run!(Activation::Silu),
-    }
-}
-
-/// SIMD block of the elementwise loops and padding unit of the internal leading dimension.
-/// Explicit fixed-size blocks vectorize without a scalar tail (LLVM's own vectorization of
-/// a length-155 loop leaves up to 31 scalar iterations).
-const LANES: usize = 8;
-
-#[inline(always)]
-fn mul_into(dst: &mut [f64], a: &[f64], b: &[f64]) {
-    let mut d = dst.chunks_exact_mut(LANES);
-    let (mut ac, mut bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    for ((d, a), b) in (&mut d).zip(&mut ac).zip(&mut bc) {
-        for u in 0..LANES {
-            d[u] = a[u] * b[u];
-        }
-    }
-    let (d, a, b) = (d.into_remainder(), ac.remainder(), bc.remainder());
-    for ((d, &a), &b) in d.iter_mut().zip(a).zip(b) {
-        *d = a * b;
-    }
-}
-
-#[inline(always)]
-fn mul_assign(dst: &mut [f64], a: &[f64]) {
-    let mut d = dst.chunks_exact_mut(LANES);
-    let mut ac = a.chunks_exact(LANES);
-    for (d, a) in (&mut d).zip(&mut ac) {
-        for u in 0..LANES {
-            d[u] *= a[u];
-        }
-    }
-    for (d, &a) in d.into_remainder().iter_mut().zip(ac.remainder()) {
-        *d *= a;
-    }
-}
-
-#[inline(always)]
-fn scale_into(dst: &mut [f64], a: &[f64], s: f64) {
-    let mut d = dst.chunks_exact_mut(LANES);
-    let mut ac = a.chunks_exact(LANES);
-    for (d, a) in (&mut d).zip(&mut ac) {
-        for u in 0..LANES {
-            d[u] = a[u] * s;
-        }
-    }
-    for (d, &a) in d.into_remainder().iter_mut().zip(ac.remainder()) {
-        *d = a * s;
-    }
-}
-
-/// Largest input dimension with a register-blocked [`tangent_pass`]; above it, separate
-/// passes ([`add_column_dots`]).
-const MAX_FUSED_IN: usize = 8;
-
-/// Operands of [`tangent_pass`] for one layer l >= 1.
-struct TangentPass<'a> {
-    /// ∇z_l, (N·ld, d) column-major, row i·ld + j; scaled in place by σ' if `d1` is given.
-    g: &'a mut [f64],
-    ld: usize,
-    d: usize,
-    /// Curvature weights (ld, d), used when `acc` is given.
-    c: &'a [f64],
-    /// σ'(z_l) (ld, d), or empty for no scaling.
-    d1: &'a [f64],
-    /// Packed Hessian lower triangles (ld, N(N+1)/2), or `None`.
-    acc: Option<&'a mut [f64]>,
-}
-
-#[inline(always)]
-fn tangent_pass_dispatch<const F: bool, const W: usize>(p: TangentPass<'_>, n_in: usize) {
-    match n_in {
-        1 => tangent_pass::<F, W, 1>(p),
-        2 => tangent_pass::<F, W, 2>(p),
-        3 => tangent_pass::<F, W, 3>(p),
-        4 => tangent_pass::<F, W, 4>(p),
-        5 => tangent_pass::<F, W, 5>(p),
-        6 => tangent_pass::<F, W, 6>(p),
-        7 => tangent_pass::<F, W, 7>(p),
-        _ => tangent_pass::<F, W, 8>(p),
-    }
-}
-
-/// For blocks of W samples (outer) and columns k (inner): `acc[(i1,i2)] += Σ_k c_k g_{i1,k}
-/// g_{i2,k}` with the N(N+1)/2 accumulators in registers, and `g ← g ⊙ σ'` in the same pass,
-/// so that the (L2-resident) tangents are read and written once.
-#[inline(always)]
-fn tangent_pass<const F: bool, const W: usize, const N: usize>(p: TangentPass<'_>) {
-    let TangentPass {
-        g,
-        ld,
-        d,
-        c,
-        d1,
-        mut acc,
-    } = p;
-    let nn = N * ld;
-    let curv = acc.is_some();
-    let scale = !d1.is_empty();
-    let mut jb = 0;
-    while jb + W <= ld {
-        let mut a = [[[0.0f64; W]; N]; N];
-        for k in 0..d {
-            let mut gi = [[0.0f64; W]; N];
-            for (i, gv) in gi.iter_mut().enumerate() {
-                gv.copy_from_slice(&g[k * nn + i * ld + jb..][..W]);
-            }
-            if curv {
-                let ck = &c[k * ld + jb..][..W];
-                for i1 in 0..N {
-                    let mut t = [0.0f64; W];
-                    for u in 0..W {
-                        t[u] = ck[u] * gi[i1][u];
-                    }
-                    for i2 in 0..=i1 {
-                        for u in 0..W {
-                            a[i1][i2][u] = vmath::fmadd::<F>(t[u], gi[i2][u], a[i1][i2][u]);
-                        }
-                    }
-                }
-            }
-            if scale {
-                // Loads into locals before the stores: lets LLVM vectorize without alias checks.
-                let mut dk = [0.0f64; W];
-                dk.copy_from_slice(&d1[k * ld + jb..][..W]);
-                for (i, gv) in gi.iter().enumerate() {
-                    let mut out = [0.0f64; W];
-                    for u in 0..W {
-                        out[u] = gv[u] * dk[u];
-                    }
-                    g[k * nn + i * ld + jb..][..W].copy_from_slice(&out);
-                }
-            }
-        }
-        if let Some(acc) = acc.as_deref_mut() {
-            for i1 in 0..N {
-                for i2 in 0..=i1 {
-                    let dst = &mut acc[pair(i1, i2) * ld + jb..][..W];
-                    let mut sum = [0.0f64; W];
-                    sum.copy_from_slice(dst);
-                    for u in 0..W {
-                        sum[u] += a[i1][i2][u];
-                    }
-                    dst.copy_from_slice(&sum);
-                }
-            }
-        }
-        jb += W;
-    }
-}
-
-/// Samples per register block of [`add_column_dots`] (the path for n_in > 8): 4 AVX-512 or
-/// 8 AVX2 accumulators, enough to hide the FMA latency at two loads per FMA.
-const DOT_BLOCK: usize = 32;
-
-/// One register block of [`add_column_dots`] starting at sample `j0` (a named function, as
-/// closures are not reliably inlined into the multiversioned callers).
-#[inline(always)]
-fn dots_block<const F: bool>(
-    t: &[f64],
-    ldt: usize,
-    g: &[f64],
-    ldg: usize,
-    d: usize,
-    j0: usize,
-) -> [f64; DOT_BLOCK] {
-    let mut a = [0.0; DOT_BLOCK];
-    for k in 0..d {
-        let tk = &t[k * ldt + j0..][..DOT_BLOCK];
-        let gk = &g[k * ldg + j0..][..DOT_BLOCK];
-        for u in 0..DOT_BLOCK {
-            a[u] = vmath::fmadd::<F>(tk[u], gk[u], a[u]);
-        }
-    }
-    a
-}
-
-/// `acc[j] += Σ_k t[k·ldt + j] g[k·ldg + j]` for `j < acc.len()`: per-sample dot products
-/// over the columns of two column-major matrices, accumulated in registers per block of
-/// samples (the last block overlaps the previous one instead of a scalar tail).
-#[inline(always)]
-fn add_column_dots<const F: bool>(
-    acc: &mut [f64],
-    t: &[f64],
-    ldt: usize,
-    g: &[f64],
-    ldg: usize,
-    d: usize,
-) {
-    const B: usize = DOT_BLOCK;
-    let n = acc.len();
-    if n < B {
-        for (j, v) in acc.iter_mut().enumerate() {
-            for k in 0..d {
-                *v = vmath::fmadd::<F>(t[k * ldt + j], g[k * ldg + j], *v);
-            }
-        }
-        return;
-    }
-    let mut j0 = 0;
-    while j0 + B <= n {
-        let a = dots_block::<F>(t, ldt, g, ldg, d, j0);
-        for (v, a) in acc[j0..j0 + B].iter_mut().zip(a) {
-            *v += a;
-        }
-        j0 += B;
-    }
-    if j0 < n {
-        let start = n - B;
-        let a = dots_block::<F>(t, ldt, g, ldg, d, start);
-        for (v, a) in acc[j0..].iter_mut().zip(&a[j0 - start..]) {
-            *v += a;
-        }
-    }
+    check_finite(what, v)
 }
 
 /// Checks `len == n · Π inner`, naming `what` and the expected shape.
