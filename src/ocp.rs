@@ -539,12 +539,6 @@ nlp_pymethods!(PyMeanOcp {
             .map_err(PyCoreErr::from)?;
         Ok(())
     }
-
-    fn set_residual(&mut self, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<()> {
-        let (av, bv) = (array_of(a, "a", &[2])?, array_of(b, "b", &[2, 2])?);
-        self.inner.set_residual(av, bv).map_err(PyCoreErr::from)?;
-        Ok(())
-    }
 });
 
 /// Cantelli factor `κ = sqrt((1 − ε)/ε)` for a chance level ε in (0, 1] (ValueError

@@ -14,13 +14,13 @@ Layouts (see the stubs of ``gemsmpc._core`` for the constraint order):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
+from gemsmpc import _core
 from gemsmpc._core import MeanOcp, Mlp, SampleOcp
 
 __all__ = [
@@ -53,10 +53,9 @@ class SampleSetsLike(Protocol):
 
 
 def kappa(eps: float) -> float:
-    """Cantelli factor sqrt((1 - eps)/eps) for a chance level eps in (0, 1]."""
-    if not 0.0 < eps <= 1.0:
-        raise ValueError(f"eps: must lie in (0, 1], got {eps!r}")
-    return math.sqrt((1.0 - eps) / eps)
+    """Cantelli factor sqrt((1 - eps)/eps) for a chance level eps in (0, 1] (the Rust core's
+    `cantelli_kappa`, the one home of the formula; ValueError otherwise)."""
+    return float(_core.cantelli_kappa(float(eps)))
 
 
 def _f64(name: str, a: npt.ArrayLike, shape: tuple[int, ...] | None = None) -> F64:

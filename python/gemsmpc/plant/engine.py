@@ -93,11 +93,11 @@ class VirtualEngine:
     STATE_HIGH: F64 = _const(_core.ENGINE_STATE_HIGH)
     SAFE_INPUT: F64 = _const(_core.ENGINE_SAFE_INPUT)
     MISFIRE_IMEP: float = _core.ENGINE_MISFIRE_IMEP
-    # The bench's operating protocol (the home of these numbers; the study and the
-    # controllers read them here): CA50 set point [°CA], the IMEP reference steps [bar], each
-    # held for REFERENCE_SEGMENT cycles.
-    CA50_SET_POINT: float = 7.0
-    IMEP_REFERENCES: tuple[float, ...] = (2.8, 2.2, 3.2, 3.9)
+    # The bench's operating protocol (from the Rust core's engine constants; the study and
+    # the controllers read them here): CA50 set point [°CA], the IMEP reference steps [bar],
+    # each held for REFERENCE_SEGMENT cycles.
+    CA50_SET_POINT: float = _core.ENGINE_CA50_SET_POINT
+    IMEP_REFERENCES: tuple[float, ...] = tuple(_core.ENGINE_IMEP_REFERENCES)
     REFERENCE_SEGMENT: int = 30
     STATE_NAMES: tuple[str, str, str] = ("ca50", "imep", "dpmax")
     INPUT_NAMES: tuple[str, str, str] = ("nvo", "fuel", "eth")
