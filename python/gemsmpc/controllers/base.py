@@ -10,11 +10,25 @@ the next unused input of the last successful plan (its second input after one fa
 third after two, ...), or the trim input once that plan is used up or if there never was one.
 The failure, its status and the fallback are recorded in the `Solution`; the next solve then
 starts cold (the failed iterate is not trusted as a warm start).
+
+Threads: a controller may be shared between threads. Every public method that touches its
+state or its solver (`solve`, `reset`, `warm_state`, `restore_warm_state`, `last_iterate`,
+`trim`, `trim_physical`, `rollout`) holds the controller's own lock (`threading.RLock`), so
+calls from several threads run one after the other and give the answers of some sequential
+order of the same calls; they never run concurrently inside CasADi/IPOPT (which is not
+thread-safe: a concurrent solve on one controller crashed the process). Separate controllers
+have separate locks and may solve in parallel threads, but the solves hold the GIL for most of
+their time, so threads buy no speed: parallel studies use processes
+(`gemsmpc.experiments.runner`). Note that the warm start is per controller: two threads
+that interleave solves of different closed loops on one controller warm-start each other's
+solves (correct answers, but not the answers of two separate controllers); give each closed
+loop its own controller, or `reset()`/`restore_warm_state` around the solves.
 """
 
 from __future__ import annotations
 
 import copy
+import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -147,6 +161,8 @@ class OcpController(ABC):
     default_warm_start: str = "shift"
 
     def __init__(self, models: Any, config: ControllerConfig | None = None) -> None:
+        # Serialises every public method (see the module doc, "Threads").
+        self._lock = threading.RLock()
         self.config = config if config is not None else ControllerConfig()
         ws = self.config.warm_start
         self.warm_mode: str = self.default_warm_start if ws == "auto" else ws
@@ -237,12 +253,14 @@ class OcpController(ABC):
 
     def trim(self, ca50: float, imep: float) -> Trim:
         """Trim of f̂ for the reference (physical CA50, IMEP), normalised, cached."""
-        return self._trims(ca50, imep)
+        with self._lock:
+            return self._trims(ca50, imep)
 
     def trim_physical(self, ca50: float, imep: float) -> tuple[np.ndarray, np.ndarray]:
         """(x_ref, u_trim) of the reference in physical units."""
-        t = self.trim(ca50, imep)
-        return self.norm.x_from_n(t.x_ref), self.norm.u_from_n(t.u_trim)
+        with self._lock:
+            t = self.trim(ca50, imep)
+            return self.norm.x_from_n(t.x_ref), self.norm.u_from_n(t.u_trim)
 
     def rust_nlp(self) -> Any:
         """The Rust NLP object (also built for the CasADi backend: layouts, benchmarks)."""
@@ -250,10 +268,11 @@ class OcpController(ABC):
 
     def rollout(self, x_n: np.ndarray, u_n: np.ndarray) -> np.ndarray:
         """Mean prediction (len(u)+1, 3) of this controller's model from x_n under inputs u_n."""
-        xs = [np.asarray(x_n, dtype=np.float64)]
-        for u in np.atleast_2d(u_n):
-            xs.append(self._mean_step(xs[-1], u))
-        return np.asarray(xs)
+        with self._lock:
+            xs = [np.asarray(x_n, dtype=np.float64)]
+            for u in np.atleast_2d(u_n):
+                xs.append(self._mean_step(xs[-1], u))
+            return np.asarray(xs)
 
     def _mean_step(self, x_n: np.ndarray, u_n: np.ndarray) -> np.ndarray:
         return self.fhat.step(x_n, u_n)
@@ -269,24 +288,29 @@ class OcpController(ABC):
 
     def reset(self) -> None:
         """Forget the previous solution (the next solve starts cold)."""
-        self._warm = None
-        self._last_good = None
+        with self._lock:
+            self._warm = None
+            self._last_good = None
 
     def warm_state(self) -> Any:
         """A copy of what the next solve warm-starts from (opaque; None after `reset()` or a
         failure). `restore_warm_state` puts it back, on this controller or on another one
         with the same NLP layout (benchmarks hand one backend's state to the other)."""
-        return copy.deepcopy(self._warm)
+        with self._lock:
+            return copy.deepcopy(self._warm)
 
     def restore_warm_state(self, state: Any) -> None:
         """Continue as if the solve that left `state` (from `warm_state`) had just run."""
-        self._warm = copy.deepcopy(state)
-        self._last_good = self._warm
+        state = copy.deepcopy(state)
+        with self._lock:
+            self._warm = state
+            self._last_good = state
 
     def last_iterate(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(v, λ_g) of the last successful solve (normalised NLP vectors), or None."""
-        w = self._last_good
-        return None if w is None else (w.v.copy(), w.lam_g.copy())
+        with self._lock:
+            w = self._last_good
+            return None if w is None else (w.v.copy(), w.lam_g.copy())
 
     def solve(
         self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None = None
@@ -296,8 +320,16 @@ class OcpController(ABC):
         `reference`: IMEP_ref [bar] or (CA50_ref [°CA], IMEP_ref [bar]). `warm=False` forces a
         cold start (benchmarks); by default the previous solution warm-starts this one.
         Raises ValueError only for a malformed state or reference; solver failures are
-        returned as flagged Solutions with the fallback input.
+        returned as flagged Solutions with the fallback input. Thread-safe: concurrent calls
+        on one controller run one after the other (module doc, "Threads"); `wall_time`
+        counts from the moment the call holds the controller.
         """
+        with self._lock:
+            return self._solve(x, reference, warm)
+
+    def _solve(
+        self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None
+    ) -> Solution:
         t0 = time.perf_counter()
         x = np.asarray(x, dtype=np.float64).ravel()
         if x.shape != (3,) or not np.all(np.isfinite(x)):

@@ -23,11 +23,16 @@ raising.
 
 Two IPOPT instances share the callbacks: a cold one, and a warm one with
 `warm_start_init_point` and tighter bound pushes for primal-dual warm starts.
+
+Threads: CasADi/IPOPT must never run one solver's functions from two threads at once (it
+crashes the process). `RustNlpSolver` and `SxNlpSolver` therefore hold a per-instance lock
+around `solve` and `set_parameters`: concurrent calls on one solver run one after the other.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -402,6 +407,7 @@ class RustNlpSolver:
         ipopt_options: Mapping[str, Any] | None = None,
         warm_options: Mapping[str, Any] | None = None,
     ) -> None:
+        self._lock = threading.RLock()  # one solve at a time (module doc, "Threads")
         self.nlp = nlp
         self.oracle = _Oracle(nlp)
         nx, ng = self.oracle.nx, self.oracle.ng
@@ -457,13 +463,14 @@ class RustNlpSolver:
         """Forward `params` (mapping → keywords, sequence → positional) and drop the cache."""
         if params is None:
             return
-        if isinstance(params, Mapping):
-            self.nlp.set_parameters(**params)
-        elif isinstance(params, tuple | list):
-            self.nlp.set_parameters(*params)
-        else:
-            self.nlp.set_parameters(params)
-        self.oracle.invalidate()
+        with self._lock:
+            if isinstance(params, Mapping):
+                self.nlp.set_parameters(**params)
+            elif isinstance(params, tuple | list):
+                self.nlp.set_parameters(*params)
+            else:
+                self.nlp.set_parameters(params)
+            self.oracle.invalidate()
 
     def solve(
         self,
@@ -477,7 +484,19 @@ class RustNlpSolver:
 
         With both multipliers given (and `warm` not False) the warm instance runs a primal-dual
         warm start; otherwise the cold instance starts from `x0_guess` alone. Never raises.
+        Thread-safe (calls on one solver are serialised).
         """
+        with self._lock:
+            return self._solve(x0_guess, lam_g0, lam_x0, params, warm)
+
+    def _solve(
+        self,
+        x0_guess: np.ndarray | None,
+        lam_g0: np.ndarray | None,
+        lam_x0: np.ndarray | None,
+        params: Any,
+        warm: bool | None,
+    ) -> SolveResult:
         nx, ng = self.n_vars, self.n_cons
         nan_res = dict(
             x=np.full(nx, np.nan),
@@ -567,6 +586,7 @@ class SxNlpSolver:
         ipopt_options: Mapping[str, Any] | None = None,
         warm_options: Mapping[str, Any] | None = None,
     ) -> None:
+        self._lock = threading.RLock()  # one solve at a time (module doc, "Threads")
         self._bounds = bounds
         self._param_vector = param_vector
         self.n_vars = int(problem["x"].numel())
@@ -583,7 +603,8 @@ class SxNlpSolver:
 
     def set_parameters(self, params: Any) -> None:
         if params is not None:
-            self._p = np.asarray(self._param_vector(params), dtype=np.float64).ravel()
+            with self._lock:
+                self._p = np.asarray(self._param_vector(params), dtype=np.float64).ravel()
 
     def solve(
         self,
@@ -593,7 +614,18 @@ class SxNlpSolver:
         params: Any = None,
         warm: bool | None = None,
     ) -> SolveResult:
-        """As `RustNlpSolver.solve`. Never raises."""
+        """As `RustNlpSolver.solve`. Never raises. Thread-safe."""
+        with self._lock:
+            return self._solve(x0_guess, lam_g0, lam_x0, params, warm)
+
+    def _solve(
+        self,
+        x0_guess: np.ndarray | None,
+        lam_g0: np.ndarray | None,
+        lam_x0: np.ndarray | None,
+        params: Any,
+        warm: bool | None,
+    ) -> SolveResult:
         nx, ng = self.n_vars, self.n_cons
         t0 = time.perf_counter()
         use_warm = lam_g0 is not None and lam_x0 is not None if warm is None else bool(warm)
