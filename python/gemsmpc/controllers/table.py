@@ -10,16 +10,18 @@ Controller options (`--controller-config`, `StudySettings.controller_config`) ar
 `{name or "*": {option: value}}`. For the model controllers the options are
 `ControllerConfig` fields (nested ones as dicts, e.g. `{"ipopt": {"max_iter": 100}}`) and
 `"*"` applies to all of them; a baseline takes its own keyword arguments (`oracle`:
-`weight_u`).
+`weight_u`; `openloop`: none). `check_config` refuses, naming the key, a key that names no
+controller (of the study), and every option the controller would refuse.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gemsmpc.checks import positive_number
 from gemsmpc.controllers.base import Controller
 from gemsmpc.controllers.baselines import OpenLoopController, OracleController
 from gemsmpc.controllers.config import ControllerConfig
@@ -29,6 +31,25 @@ from gemsmpc.plant.interface import Plant
 
 #: build(plant, models or None, options) -> controller
 Builder = Callable[[Plant, Any, dict[str, Any]], Controller]
+#: check(options): ValueError naming the first bad option (nothing built)
+Checker = Callable[[dict[str, Any]], None]
+
+
+def _check_ocp_options(options: dict[str, Any]) -> None:
+    ControllerConfig().with_(**options)
+
+
+def _check_oracle_options(options: dict[str, Any]) -> None:
+    bad = sorted(set(options) - {"weight_u"})
+    if bad:
+        raise ValueError(f"unknown option(s) {', '.join(bad)} (known: weight_u)")
+    if "weight_u" in options:
+        positive_number(options["weight_u"], "weight_u", allow_zero=True)
+
+
+def _check_no_options(options: dict[str, Any]) -> None:
+    if options:
+        raise ValueError(f"takes no options, got {', '.join(sorted(options))}")
 
 
 @dataclass(frozen=True)
@@ -44,6 +65,8 @@ class ControllerEntry:
     help: str = ""
     #: the `OcpController` subclass of a model controller (None for a baseline)
     ocp_class: type | None = None
+    #: validates the options without building anything
+    check: Checker = _check_no_options
 
 
 def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str) -> ControllerEntry:
@@ -53,7 +76,9 @@ def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str) -> Cont
         config = ControllerConfig().with_(**options) if options else None
         return cls(models, config)  # type: ignore[no-any-return]
 
-    return ControllerEntry(name, label, colour, build, paper=True, help=help, ocp_class=cls)
+    return ControllerEntry(
+        name, label, colour, build, paper=True, help=help, ocp_class=cls, check=_check_ocp_options
+    )
 
 
 TABLE: dict[str, ControllerEntry] = {
@@ -69,7 +94,8 @@ TABLE: dict[str, ControllerEntry] = {
         ControllerEntry("oracle", "ORACLE (knows f)", "#7f7f7f",
                         lambda plant, _m, opts: OracleController(plant, **opts),
                         needs_models=False,
-                        help="labelled baseline: inverts the engine's true f"),
+                        help="labelled baseline: inverts the engine's true f",
+                        check=_check_oracle_options),
         ControllerEntry("openloop", "OPEN LOOP (true trim)", "#9467bd",
                         lambda plant, _m, _opts: OpenLoopController(plant),
                         needs_models=False,
@@ -114,9 +140,18 @@ def options_for(name: str, config: Mapping[str, Any]) -> dict[str, Any]:
     return dict(config.get(name, {}))
 
 
-def check_config(config: Mapping[str, Any]) -> None:
-    """ValueError unless every key of `config` is "*" or a controller name and every value
-    a dict."""
+def check_config(config: Mapping[str, Any], controllers: Sequence[str] | None = None) -> None:
+    """ValueError, naming the key, unless `config` is a valid `{name or "*": {options}}`.
+
+    Every key must be "*" or a controller name, and every value an object. With the study's
+    `controllers` given, every key must also apply to one of them (a name in the list; "*"
+    only with a model controller in it), so that no option is silently ignored; and the
+    options each of them gets (`options_for`) must be valid for it (`ControllerEntry.check`,
+    which builds nothing).
+    """
+    if not isinstance(config, Mapping):
+        raise ValueError(f"controller config: expected an object {{controller: {{...}}}}, got "
+                         f"{type(config).__name__}")
     for key, value in config.items():
         if key != "*" and key not in TABLE:
             raise ValueError(
@@ -125,6 +160,27 @@ def check_config(config: Mapping[str, Any]) -> None:
             )
         if not isinstance(value, dict):
             raise ValueError(f"controller config: {key!r} must map to an object of options")
+    if controllers is None:
+        names = [k for k in config if k != "*"]
+    else:
+        names = list(controllers)
+        for key in config:
+            if key == "*":
+                if not any(TABLE[n].needs_models for n in names if n in TABLE):
+                    raise ValueError(
+                        "controller config: key \"*\" applies to the model controllers "
+                        f"({', '.join(MODEL)}), and none is in this study ({', '.join(names)})"
+                    )
+            elif key not in names:
+                raise ValueError(
+                    f"controller config: key {key!r} names no controller of this study "
+                    f"({', '.join(names)}); remove it or add the controller"
+                )
+    for name in names:
+        try:
+            entry(name).check(options_for(name, config))
+        except ValueError as exc:
+            raise ValueError(f"controller config of {name!r}: {exc}") from None
 
 
 def build_controller(

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from gemsmpc.checks import is_int
 from gemsmpc.controllers import table
 from gemsmpc.plant.engine import VirtualEngine
 
@@ -43,7 +44,9 @@ class StudySettings:
       state under the engine's safe input (195, 0.735, 0.10).
     - `plant`: plant name (`gemsmpc.plant.interface.make_plant`).
     - `models_hash`: sha256 of the models directory's content ("" if no model controller).
-    - `controller_config`: JSON-able options passed to the controllers' config model.
+    - `controller_config`: JSON-able options of the controllers, `{name or "*": {...}}`
+      (`gemsmpc.controllers.table`); every key must apply to a controller of the study and
+      every option be valid for it (`table.check_config`), else ValueError naming it.
     - `slack_tol`: a slack counts as active above this value (its own units, normalised).
     """
 
@@ -74,7 +77,7 @@ class StudySettings:
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{key}: must be a positive integer, got {value!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
+        if not is_int(self.seed) or self.seed < 0:
             raise ValueError(f"seed: must be a non-negative integer, got {self.seed!r}")
         if not self.imep_refs:
             raise ValueError("imep_refs: give at least one IMEP reference")
@@ -83,6 +86,8 @@ class StudySettings:
             raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
         if self.start not in START_POLICIES:
             raise ValueError(f"start: must be one of {START_POLICIES}, got {self.start!r}")
+        # every key applies to a controller of this study, every option is valid for it
+        table.check_config(self.controller_config, self.controllers)
 
     # -- derived ------------------------------------------------------------------------------
 
@@ -113,6 +118,43 @@ class StudySettings:
         """sha256 of the canonical JSON: equal digests mean equal numbers."""
         text = json.dumps(self.to_json(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
+
+
+# Memory of a study, per unit (bytes; `check_study_memory`): a pending task (its settings
+# travel with it), a loaded run row (pyarrow columns, concatenation, the summary's grids), a
+# bootstrap resample per run (counts and indices) and per cycle (replicate arrays), and the
+# jackknife's (R, R) weights.
+_BYTES_PER_TASK = 2200
+_BYTES_PER_ROW = 700
+_BYTES_PER_RESAMPLE_RUN = 16
+_BYTES_PER_RESAMPLE_CYCLE = 48
+_BYTES_PER_RUN_PAIR = 16
+
+
+def study_memory(settings: StudySettings, n_boot: int = 0) -> float:
+    """Estimated peak memory [bytes] of running (and, with `n_boot` > 0, summarising) a
+    study: the dominant terms of the driver (`gemsmpc.limits`)."""
+    c, r, k = len(settings.controllers), settings.runs, settings.cycles
+    need = float(_BYTES_PER_TASK) * c * r + float(_BYTES_PER_ROW) * c * r * k
+    if n_boot > 0:
+        need += float(n_boot) * (_BYTES_PER_RESAMPLE_RUN * r + _BYTES_PER_RESAMPLE_CYCLE * k)
+        need += float(_BYTES_PER_RUN_PAIR) * r * r
+    return need
+
+
+def check_study_memory(settings: StudySettings, n_boot: int = 0) -> None:
+    """`ResourceLimitError` (one line) if the study cannot fit in memory (`study_memory`)."""
+    from gemsmpc.limits import check_memory
+
+    what = (
+        f"a study of {len(settings.controllers)} controller(s) × {settings.runs} runs × "
+        f"{settings.cycles} cycles"
+    )
+    if n_boot > 0:
+        what += f" with {n_boot} bootstrap resamples"
+    check_memory(
+        study_memory(settings, n_boot), what, "reduce --runs, --cycles or --bootstrap"
+    )
 
 
 def run_seed_entropy(seed: int, run: int) -> list[int]:

@@ -31,15 +31,19 @@ import numpy as np
 from gemsmpc.controllers.base import Controller
 from gemsmpc.controllers.table import build_controller, entry
 from gemsmpc.experiments.closed_loop import simulate_run
-from gemsmpc.experiments.protocol import StudySettings
+from gemsmpc.experiments.protocol import StudySettings, check_study_memory
 from gemsmpc.experiments.storage import (
+    check_study_dir,
     finished_runs,
     make_manifest,
     open_study_dir,
+    study_lock,
     write_run,
 )
+from gemsmpc.fileio import DirectoryLock
 from gemsmpc.models.io import models_hash
 from gemsmpc.plant.interface import Plant, initial_state, make_plant
+from gemsmpc.progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -53,6 +57,12 @@ class RunTask:
     x0: tuple[float, float, float]
     u_start: tuple[float, float, float]
 
+
+#: The message when `--scheduler` is used without Dask installed.
+DASK_MISSING = (
+    "--scheduler needs Dask (dask.distributed), which is an optional extra: "
+    "pip install 'gemsmpc[dask]' (from a source tree: pip install '.[dask]')"
+)
 
 # Per-process cache: (settings digest, controller) -> (plant, controller).
 _CACHE: dict[tuple[str, str], tuple[Plant, Controller]] = {}
@@ -136,9 +146,7 @@ def _iter_dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]
     try:
         from distributed import Client, as_completed
     except ImportError as exc:
-        raise ValueError(
-            "--scheduler needs dask.distributed (pip install 'gemsmpc[cluster]')"
-        ) from exc
+        raise ValueError(DASK_MISSING) from exc
     client = Client(scheduler, set_as_default=False, timeout="30s")
     try:
         futures = [
@@ -171,40 +179,109 @@ class StudyResult:
 
 @dataclass
 class PreparedStudy:
-    """An opened study directory: final settings (with the models hash), pending tasks."""
+    """An opened study directory, held by this process (`lock`) until `close()`: final
+    settings (with the models hash), pending tasks."""
 
     settings: StudySettings
     tasks: list[RunTask]
     n_done: int
     resumed: bool
     study_dir: Path
+    lock: DirectoryLock | None = None
+
+    def close(self) -> None:
+        """Release the study directory (another process may open it then)."""
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+
+    def __enter__(self) -> PreparedStudy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _check_scheduler(scheduler: str | None) -> None:
+    if not scheduler:
+        return
+    try:
+        import distributed  # noqa: F401
+    except ImportError as exc:
+        raise ValueError(DASK_MISSING) from exc
 
 
 def prepare_study(
     settings: StudySettings, out_dir: str | Path, models_dir: str | Path | None
 ) -> PreparedStudy:
-    """Open (create or check) the study directory and list the runs still to compute.
+    """Check everything, then open (create or check) the study directory, hold it, and list
+    the runs still to compute. The caller must `close()` the result (or use it in `with`).
+
+    Everything is checked before anything is written, so a refused start leaves the folder
+    as it was (not even created): the settings (`StudySettings` checks itself, including the
+    controller options), the models (loaded, for any model controller), every controller
+    (built once here with its options; the in-process executor reuses them), the plant and
+    its start state, the study directory (`check_study_dir`). Then the directory is created
+    and locked (`study_lock`, held until `close()`), leftover temporary files are removed,
+    the manifest is created and the finished runs are checked.
 
     # Errors
-    ValueError for a model controller without models, a settings mismatch with an existing
-    study (StudyMismatchError), an invalid run file.
+    ValueError for a model controller without models, unloadable models
+    (`ModelFileError`), bad controller options, a settings mismatch with an existing study
+    (StudyMismatchError), an invalid run file; StudyLockedError if another process holds
+    the directory; ResourceLimitError if the study cannot fit in memory.
     """
     out = Path(out_dir)
+    check_study_memory(settings)
     model_ctrls = [c for c in settings.controllers if entry(c).needs_models]
     needs_models = bool(model_ctrls)
     if needs_models and models_dir is None:
         raise ValueError(f"--models is required for the controllers {', '.join(model_ctrls)}")
-    mhash = models_hash(models_dir) if needs_models else ""
+    models = None
+    mhash = ""
+    if needs_models:
+        assert models_dir is not None
+        mhash = models_hash(models_dir)  # FileNotFoundError names a missing directory
+        from gemsmpc.models import load_models
+
+        models = load_models(Path(models_dir))
     if settings.models_hash and settings.models_hash != mhash:
         raise ValueError("settings.models_hash does not match the models directory")
     if settings.models_hash != mhash:
         settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash})
     plant = make_plant(settings.plant)
+    digest = settings.digest()
+    built: dict[tuple[str, str], tuple[Plant, Controller]] = {}
+    for c in settings.controllers:
+        p = make_plant(settings.plant)
+        try:
+            ctrl = build_controller(c, p, models, settings.controller_config)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"controller {c!r} cannot be built: {exc}") from exc
+        built[(digest, c)] = (p, ctrl)
     x0, u_start = initial_state(plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
     mdir = None if models_dir is None or not needs_models else str(Path(models_dir).resolve())
     manifest = make_manifest(settings, plant.version, x0, u_start, mdir)
-    resumed = open_study_dir(out, manifest)
-    done = finished_runs(out, settings)
+    check_study_dir(out, manifest)  # read-only: a refused start writes nothing
+
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    lock = study_lock(out)
+    try:
+        lock.acquire()
+        resumed = open_study_dir(out, manifest)
+        done = finished_runs(out, settings)
+    except BaseException:
+        lock.release()
+        if created:
+            try:
+                out.rmdir()
+            except OSError:
+                pass
+        raise
+    with _LOCK:
+        for key, value in built.items():
+            _CACHE.setdefault(key, value)
     # Run-major order: an interrupted study holds complete, paired runs of every controller.
     tasks = [
         RunTask(settings.to_json(), c, r, mdir, tuple(x0), tuple(u_start))  # type: ignore[arg-type]
@@ -212,7 +289,7 @@ def prepare_study(
         for c in settings.controllers
         if (c, r) not in done
     ]
-    return PreparedStudy(settings, tasks, len(done), resumed, out)
+    return PreparedStudy(settings, tasks, len(done), resumed, out, lock)
 
 
 def run_study(
@@ -228,29 +305,30 @@ def run_study(
 
     `workers=1` runs in this process; `workers>1` in a spawn process pool; `scheduler` (an
     address) on a Dask cluster. `on_run(controller, run, path)` is called after each file.
+    The study directory belongs to this call from start to end (`prepare_study`): a second
+    process (or thread) that opens it meanwhile gets StudyLockedError naming this pid.
     """
-    if not isinstance(workers, int) or workers < 1:
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers: must be a positive integer, got {workers!r}")
-    prep = prepare_study(settings, out_dir, models_dir)
-    settings, tasks, n_done, out = prep.settings, prep.tasks, prep.n_done, prep.study_dir
-    computed: list[tuple[str, int]] = []
-    if tasks:
-        if scheduler:
-            results = _iter_dask(tasks, scheduler)
-        elif workers == 1 or len(tasks) == 1:
-            results = _iter_in_process(tasks)
-        else:
-            results = _iter_pool(tasks, min(workers, len(tasks)))
-        from tqdm.auto import tqdm
-
-        total = n_done + len(tasks)
-        with tqdm(
-            total=total, initial=n_done, unit="run", desc="study", disable=not progress
-        ) as bar:
-            for res in results:
-                path = write_run(out, settings, res["controller"], res["run"], res["columns"])
-                computed.append((res["controller"], res["run"]))
-                bar.update(1)
-                if on_run is not None:
-                    on_run(res["controller"], res["run"], path)
-    return StudyResult(out, prep.resumed, computed, n_done)
+    _check_scheduler(scheduler)
+    with prepare_study(settings, out_dir, models_dir) as prep:
+        settings, tasks, n_done, out = prep.settings, prep.tasks, prep.n_done, prep.study_dir
+        computed: list[tuple[str, int]] = []
+        if tasks:
+            if scheduler:
+                results = _iter_dask(tasks, scheduler)
+            elif workers == 1 or len(tasks) == 1:
+                results = _iter_in_process(tasks)
+            else:
+                results = _iter_pool(tasks, min(workers, len(tasks)))
+            total = n_done + len(tasks)
+            with progress_bar(
+                total=total, initial=n_done, unit="run", desc="study", enabled=progress
+            ) as bar:
+                for res in results:
+                    path = write_run(out, settings, res["controller"], res["run"], res["columns"])
+                    computed.append((res["controller"], res["run"]))
+                    bar.update(1)
+                    if on_run is not None:
+                        on_run(res["controller"], res["run"], path)
+        return StudyResult(out, prep.resumed, computed, n_done)

@@ -9,6 +9,13 @@ Layout of a study directory:
 A run file appears by `os.replace` of a fsync'ed temporary file in the same directory, so a
 file that exists is complete: a kill at any moment leaves finished runs intact and at most
 a temporary file, which the next start removes.
+
+A study directory belongs to one process at a time: `study_lock` (an exclusive
+`fcntl.flock` on `.gemsmpc.lock`, which records the holder's pid; released by the operating
+system if the holder dies) is held for a study's whole run (`run_study`). A second process
+is refused with `StudyLockedError` naming the holder's pid. Temporary files are removed
+only while holding the lock (so never a live one of a running study), and the manifest is
+created exclusively (`gemsmpc.fileio.atomic_create`).
 """
 
 from __future__ import annotations
@@ -24,9 +31,17 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gemsmpc.checks import check_format_version
 from gemsmpc.experiments.closed_loop import COLUMNS
 from gemsmpc.experiments.protocol import FORMAT_VERSION, StudySettings, run_seed_entropy
-from gemsmpc.fileio import TMP_SUFFIX, atomic_write, atomic_write_json
+from gemsmpc.fileio import (
+    LOCK_NAME,
+    TMP_SUFFIX,
+    DirectoryLock,
+    DirectoryLockedError,
+    atomic_create,
+    atomic_write,
+)
 
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
@@ -43,6 +58,16 @@ SCHEMA = pa.schema([(name, _ARROW_TYPES[t]) for name, t in COLUMNS.items()])
 
 class StudyMismatchError(ValueError):
     """The study directory holds a study with other settings."""
+
+
+#: Another process holds the study directory (`.pid`, `.host`: the holder).
+StudyLockedError = DirectoryLockedError
+
+
+def study_lock(study_dir: Path) -> DirectoryLock:
+    """The lock that makes `study_dir` (which must exist) belong to one process at a time
+    (module doc). Re-entrant in the thread holding it."""
+    return DirectoryLock(study_dir, "study directory")
 
 
 def run_path(study_dir: Path, controller: str, run: int) -> Path:
@@ -93,22 +118,39 @@ def _settings_diff(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     return diffs
 
 
-def open_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
-    """Create the study directory with `manifest`, or check the one that is there.
+def _leftover(p: Path) -> bool:
+    """Files a directory may hold and still count as empty (no study in it yet)."""
+    name = p.name
+    return name in (".gitkeep", LOCK_NAME) or (
+        name.startswith(f".{MANIFEST}.") and name.endswith(TMP_SUFFIX)
+    )
 
-    Returns True if an existing study is resumed. Removes leftover temporary files.
+
+def check_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
+    """Whether `study_dir` can take the study of `manifest`, without writing anything.
+
+    Returns True if it holds this study (resume), False if it does not exist or is empty.
 
     # Errors
-    StudyMismatchError (a ValueError) if the directory holds a study with other settings,
-    naming every differing setting; ValueError if it is not a study directory but not empty.
+    StudyMismatchError (a ValueError) if it holds a study with other settings, naming every
+    differing setting, or an unreadable manifest; ValueError if it is a file, or a non-empty
+    directory without a manifest.
     """
-    study_dir.mkdir(parents=True, exist_ok=True)
+    if not study_dir.exists():
+        return False
+    if not study_dir.is_dir():
+        raise ValueError(f"{study_dir} exists and is not a directory; choose another --out")
     mpath = study_dir / MANIFEST
     if mpath.exists():
         try:
             old = json.loads(mpath.read_text())
-        except json.JSONDecodeError as exc:
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise StudyMismatchError(f"{mpath} is not a valid study manifest ({exc})") from exc
+        if not isinstance(old, dict):
+            raise StudyMismatchError(f"{mpath} is not a valid study manifest (not an object)")
+        check_format_version(
+            old.get("format_version"), FORMAT_VERSION, str(mpath), StudyMismatchError
+        )
         diffs = _settings_diff(
             {k: old.get(k) for k in _COMPARED}, {k: manifest.get(k) for k in _COMPARED}
         )
@@ -117,25 +159,67 @@ def open_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
                 f"{study_dir} holds a study with different settings; resume it with its own "
                 "settings, or choose another --out:\n  " + "\n  ".join(diffs)
             )
-        for tmp in (study_dir / "runs").rglob(f"*{TMP_SUFFIX}"):
-            tmp.unlink(missing_ok=True)
         return True
-    # A kill while the manifest was being written leaves only its temporary file.
-    for tmp in study_dir.glob(f".{MANIFEST}.*{TMP_SUFFIX}"):
-        tmp.unlink(missing_ok=True)
-    if any(p.name != ".gitkeep" for p in study_dir.iterdir()):
+    if any(not _leftover(p) for p in study_dir.iterdir()):
         raise ValueError(
             f"{study_dir} is not empty and holds no study manifest; choose another --out"
         )
-    atomic_write_json(mpath, manifest)
     return False
 
 
+def open_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
+    """Create the study directory with `manifest`, or check the one that is there.
+
+    Returns True if an existing study is resumed. Checks first (`check_study_dir`: a refused
+    start writes nothing, and does not create the directory), then holds the study lock
+    (`study_lock`; re-entrant, so a caller may hold it already) while it checks again,
+    removes leftover temporary files and creates the manifest exclusively.
+
+    # Errors
+    As `check_study_dir`; StudyLockedError if another process holds the directory.
+    """
+    check_study_dir(study_dir, manifest)
+    created = not study_dir.exists()
+    study_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        with study_lock(study_dir):
+            if check_study_dir(study_dir, manifest):
+                for tmp in (study_dir / "runs").rglob(f"*{TMP_SUFFIX}"):
+                    tmp.unlink(missing_ok=True)
+                return True
+            # A kill while the manifest was being written leaves only its temporary file.
+            for tmp in study_dir.glob(f".{MANIFEST}.*{TMP_SUFFIX}"):
+                tmp.unlink(missing_ok=True)
+            text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+            atomic_create(study_dir / MANIFEST, text.encode())
+            return False
+    except BaseException:
+        if created:  # leave the folder as it was: not there
+            try:
+                study_dir.rmdir()
+            except OSError:
+                pass
+        raise
+
+
 def read_manifest(study_dir: Path) -> dict[str, Any]:
+    """The manifest of a study directory, checked to be a manifest of this format version.
+
+    # Errors
+    FileNotFoundError if there is none; StudyMismatchError if it is unreadable or of
+    another format version.
+    """
     mpath = Path(study_dir) / MANIFEST
     if not mpath.exists():
         raise FileNotFoundError(f"{study_dir} is not a study directory (no {MANIFEST})")
-    return json.loads(mpath.read_text())  # type: ignore[no-any-return]
+    try:
+        doc = json.loads(mpath.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise StudyMismatchError(f"{mpath} is not a valid study manifest ({exc})") from exc
+    if not isinstance(doc, dict) or not isinstance(doc.get("settings"), dict):
+        raise StudyMismatchError(f"{mpath} is not a valid study manifest (no settings)")
+    check_format_version(doc.get("format_version"), FORMAT_VERSION, str(mpath), StudyMismatchError)
+    return doc
 
 
 # -- run files ----------------------------------------------------------------------------------

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from gemsmpc.checks import check_format_version
 from gemsmpc.fileio import atomic_write, sha256_bytes, tree_sha256
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
@@ -199,11 +200,7 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
         raise ModelFileError(f"{JSON_NAME} is not valid JSON: {exc}") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ModelFileError(f"{JSON_NAME}: not a {FORMAT!r} file")
-    version = doc.get("format_version")
-    if version != FORMAT_VERSION:
-        raise ModelFileError(
-            f"{JSON_NAME}: format_version {version!r} not supported (expected {FORMAT_VERSION})"
-        )
+    check_format_version(doc.get("format_version"), FORMAT_VERSION, JSON_NAME, ModelFileError)
     if not wpath.is_file():
         raise ModelFileError(f"{WEIGHTS_NAME} missing in {str(d)!r}")
     wbytes = wpath.read_bytes()

@@ -121,6 +121,22 @@ def operating_point_counts(x: F64, is_train: Bool) -> list[dict[str, Any]]:
     return out
 
 
+#: Peak memory per record of a campaign, its dataset file and figures [bytes]: measured
+#: ~570 (`gemsmpc data`, 20k vs 220k cycles), with margin.
+BYTES_PER_CYCLE = 640
+
+
+def check_campaign_memory(n_cycles: int, safety_cycles: int = SAFETY_CYCLES) -> None:
+    """`ResourceLimitError` (one line) if a campaign of `n_cycles` cannot fit in memory."""
+    from gemsmpc.limits import check_memory
+
+    check_memory(
+        float(n_cycles) * BYTES_PER_CYCLE,
+        f"a campaign of {n_cycles} cycles (--cycles)",
+        "choose fewer cycles",
+    )
+
+
 def _default_engine() -> Any:
     from gemsmpc.plant.engine import VirtualEngine
 
@@ -139,14 +155,17 @@ def run_campaign(
     """Run the excitation campaign on the virtual engine.
 
     ``n_cycles`` records (≥ 5), reproducible from ``seed`` (≥ 0). ``engine`` defaults to
-    ``gemsmpc.plant.engine.VirtualEngine()``. ``progress`` shows a tqdm bar on stderr.
+    ``gemsmpc.plant.engine.VirtualEngine()``. ``progress`` shows a progress bar on stderr
+    (`gemsmpc.progress`).
 
-    Raises ValueError for bad arguments and RuntimeError if the engine returns non-finite
+    Raises ValueError for bad arguments, ResourceLimitError (`gemsmpc.limits`) if the
+    campaign cannot fit in memory, and RuntimeError if the engine returns non-finite
     values.
     """
     n_cycles = _check_int("n_cycles", n_cycles, MIN_CYCLES)
     seed = _check_int("seed", seed, 0)
     safety_cycles = _check_int("safety_cycles", safety_cycles, 1)
+    check_campaign_memory(n_cycles, safety_cycles)
     dpmax_limit = float(dpmax_limit)
     if not np.isfinite(dpmax_limit) or dpmax_limit <= 0.0:
         raise ValueError(f"dpmax_limit must be a positive finite number, got {dpmax_limit}")
@@ -183,11 +202,11 @@ def run_campaign(
     interventions = misfire_triggers = dpmax_triggers = 0
     step = _fast_step(eng)
 
-    from tqdm.auto import tqdm
+    from gemsmpc.progress import progress_bar
 
     chunk = 1000
-    with tqdm(
-        total=n, disable=not progress, unit="cycle", desc="campaign", mininterval=0.25
+    with progress_bar(
+        total=n, enabled=progress, unit="cycle", desc="campaign", mininterval=0.25
     ) as bar:
         for k in range(n):
             if safe_left > 0:

@@ -42,6 +42,7 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gemsmpc.checks import is_int
 from gemsmpc.fileio import atomic_write, fsync_dir, sha256_file
 from gemsmpc.plant.campaign import Campaign, operating_point_counts
 
@@ -422,7 +423,7 @@ def _check_metadata(schema: pa.Schema, meta: dict[str, Any], path: Path) -> None
     for source, m in (("metadata.json", meta), (PARQUET_NAME, inner)):
         if m.get("format") != FORMAT_NAME:
             raise DatasetError(f"{source}: format is {m.get('format')!r}, expected {FORMAT_NAME!r}")
-        if m.get("schema_version") != SCHEMA_VERSION:
+        if not is_int(m.get("schema_version")) or m.get("schema_version") != SCHEMA_VERSION:
             raise DatasetError(
                 f"{source}: schema_version is {m.get('schema_version')!r}, this gemsmpc "
                 f"reads version {SCHEMA_VERSION}"

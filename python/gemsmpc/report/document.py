@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gemsmpc.checks import is_int
 from gemsmpc.controllers.table import label
 from gemsmpc.experiments.metrics import CYCLE_TIME_S
 from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
@@ -288,15 +289,21 @@ def _timing_table(summary: dict[str, Any]) -> Table:
 
 
 def _load_or_summarize(study_dir: Path, n_boot: int) -> dict[str, Any]:
-    """summary.json if it matches the study's finished runs, else a fresh summary."""
+    """summary.json if it matches the study's finished runs, else a fresh summary (also
+    when summary.json is unreadable or its `summary_version` is not the integer
+    `SUMMARY_VERSION`)."""
     path = study_dir / SUMMARY
     manifest = read_manifest(study_dir)
-    if path.exists():
-        s = json.loads(path.read_text())
+    try:
+        s = json.loads(path.read_text()) if path.exists() else None
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        s = None  # unreadable: recomputed below
+    if isinstance(s, dict) and isinstance(s.get("study"), dict):
         tables = load_runs(study_dir)
-        study = s.get("study", {})
+        study = s["study"]
         fresh = (
-            study.get("summary_version") == SUMMARY_VERSION
+            is_int(study.get("summary_version"))  # 2.0 or true is not a summary version
+            and study.get("summary_version") == SUMMARY_VERSION
             and study.get("settings_digest") == manifest["settings_digest"]
             and {c: e["runs"] for c, e in s.get("controllers", {}).items()}
             == {c: len(set(t.column("run").to_pylist())) for c, t in tables.items()}
