@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 
 def int_at_least(minimum: int) -> Callable[[str], int]:
@@ -19,3 +21,20 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+def check_output_file(path: Path, option: str) -> None:
+    """ValueError unless a file can be written at `path`: it is not a directory, and its
+    nearest existing ancestor is a writable directory (nothing is created). Commands call it
+    before their work, so a bad output path fails at once, not after the work."""
+    if path.is_dir():
+        raise ValueError(f"{option} {path} is a directory; give the path of the file to write")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{option} {path}: the file is not writable")
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"{option} {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: the directory {parent} is not writable")

@@ -7,7 +7,9 @@ import json
 import sys
 from pathlib import Path
 
+from gemsmpc.commands import check_output_file
 from gemsmpc.controllers.table import OCP
+from gemsmpc.fileio import atomic_write_text
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -54,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--states: must be >= 1, got {n}")
     if not args.models.is_dir():
         raise FileNotFoundError(f"--models: no such directory: {args.models}")
+    check_output_file(args.out, "--out")  # before the benchmark, not after it
     models = load_models(args.models)
     result = run_benchmark(
         models,
@@ -64,8 +67,7 @@ def run(args: argparse.Namespace) -> int:
         progress=lambda s: print(s, file=sys.stderr),
         ablation=not (args.quick or args.no_ablation),
     )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(format_table(result))
     print(f"wrote {args.out}")
     return 0

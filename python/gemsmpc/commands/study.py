@@ -146,10 +146,12 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gemsmpc.experiments.protocol import check_study_memory
     from gemsmpc.experiments.runner import run_study
     from gemsmpc.experiments.summary import summarize
 
     settings = settings_from_args(args)
+    check_study_memory(settings, args.bootstrap)  # the summary too, before anything runs
     res = run_study(
         settings,
         args.out,

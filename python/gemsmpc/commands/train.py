@@ -14,6 +14,9 @@ from gemsmpc.models.networks import ACTIVATIONS
 from gemsmpc.models.wae import LATENT_MMD, WaeConfig
 
 EVALUATION_NAME = "evaluation.json"
+#: Peak memory per `--eval-samples` sample [bytes]: the evaluation keeps 4 sample sets
+#: (n, 2) for each of its 8 states and decodes n latent draws at a time, with margin.
+BYTES_PER_EVAL_SAMPLE = 2048
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -66,6 +69,13 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
+    from gemsmpc.limits import check_memory
+
+    check_memory(
+        float(args.eval_samples) * BYTES_PER_EVAL_SAMPLE,
+        f"an evaluation with {args.eval_samples} samples per state (--eval-samples)",
+        "choose fewer samples",
+    )
     ds = load_dataset(args.data)
 
     pcfg = PredictionConfig()

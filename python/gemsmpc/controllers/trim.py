@@ -28,6 +28,10 @@ import scipy.optimize
 ModelFn = Callable[[np.ndarray], np.ndarray]
 
 
+class TrimError(ValueError):
+    """No steady state of the model holds the reference inside the input box."""
+
+
 @dataclass(frozen=True)
 class Trim:
     """Trim point in normalised coordinates: x_ref (3,), u_trim (3,); `residual` = ‖f̂ − x‖∞."""
@@ -50,7 +54,9 @@ def solve_trim(
     """The steady state of f̂ with x_CA50 = ca50_n, x_IMEP = imep_n closest to u_nom_n.
 
     # Errors
-    ValueError if no steady state with these two coordinates exists inside the input box.
+    TrimError (a ValueError) if no steady state with these two coordinates exists inside
+    the input box (the message gives the normalised coordinates; `TrimSolver` says the
+    physical reference).
     """
     u_nom = np.asarray(u_nom_n, dtype=np.float64)
     lo = np.asarray(u_lo_n, dtype=np.float64)
@@ -106,15 +112,16 @@ def solve_trim(
             best = Trim(x_ref=state(y), u_trim=np.clip(y[1:], lo, hi), residual=res)
             break
     if best is None:
-        raise ValueError(
-            f"trim: no steady state of the model with CA50 = {ca50_n:.4g}, IMEP = {imep_n:.4g} "
-            "(normalised) inside the input box"
+        raise TrimError(
+            f"trim: no steady state of the model with normalised CA50 = {ca50_n:.4g}, "
+            f"IMEP = {imep_n:.4g} inside the input box"
         )
     return best
 
 
 class TrimSolver:
-    """Cached `solve_trim` per reference (physical CA50 and IMEP, rounded to 1e-9)."""
+    """Cached `solve_trim` per reference (physical CA50 and IMEP, rounded to 1e-9); its
+    TrimError names the reference in physical units (°CA, bar)."""
 
     def __init__(
         self,
@@ -134,6 +141,14 @@ class TrimSolver:
         hit = self._cache.get(key)
         if hit is None:
             xn = self._nx(np.array([ca50, imep, 0.0]))
-            hit = solve_trim(self._f, self._jac, float(xn[0]), float(xn[1]), *self._u)
+            try:
+                hit = solve_trim(self._f, self._jac, float(xn[0]), float(xn[1]), *self._u)
+            except TrimError:
+                raise TrimError(
+                    f"trim: no steady state of the model with CA50 = {float(ca50):.4g} °CA, "
+                    f"IMEP = {float(imep):.4g} bar inside the input box (a reference outside "
+                    "what the models learned to hold in steady state: choose one inside the "
+                    "training data's range, or retrain on data that covers it)"
+                ) from None
             self._cache[key] = hit
         return hit

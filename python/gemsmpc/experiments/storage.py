@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -277,17 +278,68 @@ def finished_runs(study_dir: Path, settings: StudySettings) -> set[tuple[str, in
     return done
 
 
+class StrayFileWarning(UserWarning):
+    """Files in a study's runs/ folder that are no runs of the study (ignored)."""
+
+
+def stray_files(study_dir: Path, settings: StudySettings) -> list[Path]:
+    """What `runs/` holds besides the study's run files: folders of controllers not in the
+    study, files whose run index is >= `runs`, files of other names. Temporary files (a
+    write in progress, or a kill's leftover) are not listed."""
+    runs_dir = Path(study_dir) / "runs"
+    if not runs_dir.is_dir():
+        return []
+    expected = {
+        run_path(study_dir, c, r) for c in settings.controllers for r in range(settings.runs)
+    }
+    out: list[Path] = []
+    for entry in sorted(runs_dir.iterdir()):
+        if entry.is_dir() and entry.name in settings.controllers:
+            out.extend(
+                p
+                for p in sorted(entry.iterdir())
+                if p not in expected and not p.name.endswith(TMP_SUFFIX)
+            )
+        elif not entry.name.endswith(TMP_SUFFIX):
+            out.append(entry)
+    return out
+
+
 def load_runs(study_dir: Path, controllers: Iterable[str] | None = None) -> dict[str, pa.Table]:
     """Per controller, the concatenated run records (ordered by run), as pyarrow Tables.
 
-    Reads every run file present (a study in progress gives its finished runs).
+    Reads the study's run files that are present (a study in progress gives its finished
+    runs): `runs/<controller>/run_<r>.parquet` for the study's controllers and r < runs,
+    each checked to belong to this study and run (`check_run_file`: ValueError naming a
+    file that does not). Anything else in `runs/` (a stray `run_0007.parquet` of a study
+    with 3 runs, a folder of a controller not in the study) is no part of the study: it is
+    ignored, with a `StrayFileWarning` naming it (`stray_files`).
     """
     study_dir = Path(study_dir)
     manifest = read_manifest(study_dir)
-    names = manifest["settings"]["controllers"] if controllers is None else list(controllers)
+    try:
+        settings = StudySettings.from_json(manifest["settings"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise StudyMismatchError(f"{study_dir}/{MANIFEST}: invalid settings ({exc})") from exc
+    names = list(settings.controllers) if controllers is None else list(controllers)
+    strays = stray_files(study_dir, settings)
+    if strays:
+        shown = ", ".join(str(p.relative_to(study_dir)) for p in strays[:5])
+        more = f" and {len(strays) - 5} more" if len(strays) > 5 else ""
+        warnings.warn(
+            f"{study_dir}: ignoring {len(strays)} file(s) in runs/ that are no runs of this "
+            f"study ({settings.runs} runs of {', '.join(settings.controllers)}): {shown}{more}",
+            StrayFileWarning,
+            stacklevel=2,
+        )
     out = {}
     for c in names:
-        files = sorted((study_dir / "runs" / c).glob("run_*.parquet"))
+        files = []
+        for r in range(settings.runs):
+            f = run_path(study_dir, c, r)
+            if f.exists():
+                check_run_file(f, settings, c, r)
+                files.append(f)
         if files:
             out[c] = pa.concat_tables([pq.read_table(f) for f in files]).replace_schema_metadata(
                 None

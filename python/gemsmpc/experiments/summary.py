@@ -24,6 +24,7 @@ from gemsmpc.experiments.metrics import (
     run_metrics,
     solve_statistics,
 )
+from gemsmpc.experiments.protocol import StudySettings, check_study_memory
 from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
 from gemsmpc.fileio import atomic_write_json
 
@@ -84,12 +85,15 @@ def summarize(
     controller.
 
     # Errors
-    FileNotFoundError if it is not a study directory; ValueError if it has no finished run.
+    FileNotFoundError if it is not a study directory; ValueError if it has no finished run
+    or an invalid manifest; ResourceLimitError if the bootstrap cannot fit in memory.
     """
     study_dir = Path(study_dir)
     manifest = read_manifest(study_dir)
     s = manifest["settings"]
-    cycles, seed = int(s["cycles"]), int(s["seed"])
+    settings = StudySettings.from_json(s)
+    check_study_memory(settings, n_boot)
+    cycles, seed = settings.cycles, settings.seed
     tables = load_runs(study_dir)
     if not tables:
         raise ValueError(f"{study_dir} holds no finished runs to summarise")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import datetime as _dt
 import io
 import json
+import math
 import os
 import zipfile
 from pathlib import Path
@@ -31,8 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.checks import check_format_version
+from gemsmpc.checks import check_format_version, is_int
 from gemsmpc.fileio import atomic_write, sha256_bytes, tree_sha256
+from gemsmpc.limits import check_memory
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
 from gemsmpc.models.networks import F64, MlpSpec
@@ -152,7 +154,8 @@ def _require(d: Any, key: str, where: str) -> Any:
     return d[key]
 
 
-def _load_net(name: str, desc: Any, arrays: dict[str, F64]) -> MlpSpec:
+def _net_shapes(name: str, desc: Any) -> dict[str, tuple[int, ...]]:
+    """The array shapes {key: shape} that `networks.<name>` of models.json declares."""
     sizes = _require(desc, "sizes", f"networks.{name}.")
     acts = _require(desc, "activations", f"networks.{name}.")
     if (
@@ -162,16 +165,114 @@ def _load_net(name: str, desc: Any, arrays: dict[str, F64]) -> MlpSpec:
         or len(acts) != len(sizes) - 1
     ):
         raise ModelFileError(f"{JSON_NAME}: networks.{name} has inconsistent sizes/activations")
+    if not all(is_int(n) and n >= 1 for n in sizes):
+        raise ModelFileError(
+            f"{JSON_NAME}: networks.{name}.sizes must be positive integers, got {sizes!r}"
+        )
+    out: dict[str, tuple[int, ...]] = {}
+    for i in range(len(acts)):
+        out[f"{name}.{i}.weight"] = (sizes[i + 1], sizes[i])
+        out[f"{name}.{i}.bias"] = (sizes[i + 1],)
+    return out
+
+
+#: Arrays of fixed shape in weights.npz.
+FIXED_SHAPES: dict[str, tuple[int, ...]] = {
+    "wae.residual_mean": (2,),
+    "wae.residual_std": (2,),
+    "gaussian.a": (2,),
+    "gaussian.B": (2, 2),
+    "gaussian.C": (2, 2),
+}
+_F64 = np.dtype("<f8")
+
+
+_Header = tuple[tuple[int, ...], np.dtype, int, zipfile.ZipInfo]
+
+
+def _npz_headers(wbytes: bytes) -> dict[str, _Header]:
+    """{key: (shape, dtype, header bytes, zip entry)} of every array in weights.npz, read from
+    the .npy headers only (nothing is allocated for the data)."""
+    from numpy.lib import format as npy
+
+    out = {}
+    try:
+        with zipfile.ZipFile(io.BytesIO(wbytes)) as zf:
+            for info in zf.infolist():
+                if not info.filename.endswith(".npy"):
+                    raise ModelFileError(
+                        f"{WEIGHTS_NAME}: unexpected entry {info.filename!r} (not an array)"
+                    )
+                with zf.open(info) as fh:
+                    version = npy.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _fortran, dtype = npy.read_array_header_1_0(fh)
+                    elif version == (2, 0):
+                        shape, _fortran, dtype = npy.read_array_header_2_0(fh)
+                    else:
+                        raise ModelFileError(
+                            f"{WEIGHTS_NAME}: {info.filename} has .npy format version "
+                            f"{version}, expected 1.0 or 2.0"
+                        )
+                    header = fh.tell()
+                out[info.filename[: -len(".npy")]] = (tuple(shape), dtype, header, info)
+    except ModelFileError:
+        raise
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        raise ModelFileError(f"{WEIGHTS_NAME} cannot be read: {exc}") from None
+    return out
+
+
+def _check_headers(
+    headers: dict[str, _Header], expected: dict[str, tuple[int, ...]], total_bytes: int
+) -> None:
+    """Names, shapes, dtypes and sizes of weights.npz's arrays against models.json, before
+    any array is allocated: a crafted header (shape 1e11) is refused, not allocated."""
+    for key, shape in expected.items():
+        if key not in headers:
+            raise ModelFileError(f"{WEIGHTS_NAME}: missing array {key!r}")
+        got, dtype, _, _ = headers[key]
+        if got != shape:
+            says = "expected" if key in FIXED_SHAPES else f"{JSON_NAME} says"
+            raise ModelFileError(f"{WEIGHTS_NAME}: {key} has shape {got}, {says} {shape}")
+        if dtype != _F64:
+            raise ModelFileError(f"{WEIGHTS_NAME}: {key} has dtype {dtype}, expected float64")
+    extra = sorted(set(headers) - set(expected))
+    if extra:
+        raise ModelFileError(f"{WEIGHTS_NAME}: unexpected arrays {extra}")
+    stored = 0
+    for key, (shape, _, header, info) in headers.items():
+        nbytes = 8 * math.prod(shape)
+        if info.file_size != header + nbytes:
+            raise ModelFileError(
+                f"{WEIGHTS_NAME}: {key} holds {info.file_size - header} bytes of data, its "
+                f"shape {shape} needs {nbytes}: truncated or corrupt"
+            )
+        if info.compress_type == zipfile.ZIP_STORED and info.compress_size != info.file_size:
+            raise ModelFileError(f"{WEIGHTS_NAME}: {key}: inconsistent sizes in the zip entry")
+        stored += info.compress_size
+    if stored > total_bytes:
+        raise ModelFileError(
+            f"{WEIGHTS_NAME}: its entries claim {stored} bytes, the file has {total_bytes}: "
+            "truncated or corrupt"
+        )
+    need = sum(8 * math.prod(h[0]) for h in headers.values())
+    check_memory(need, f"the arrays of {WEIGHTS_NAME}")
+
+
+def _load_net(name: str, desc: Any, arrays: dict[str, F64]) -> MlpSpec:
+    acts = _require(desc, "activations", f"networks.{name}.")
+    shapes = _net_shapes(name, desc)
     ws, bs = [], []
     for i in range(len(acts)):
-        for part, shape in (("weight", (sizes[i + 1], sizes[i])), ("bias", (sizes[i + 1],))):
+        for part in ("weight", "bias"):
             key = f"{name}.{i}.{part}"
             if key not in arrays:
                 raise ModelFileError(f"{WEIGHTS_NAME}: missing array {key!r}")
             a = arrays[key]
-            if a.shape != tuple(shape):
+            if a.shape != shapes[key]:
                 raise ModelFileError(
-                    f"{WEIGHTS_NAME}: {key} has shape {a.shape}, {JSON_NAME} says {tuple(shape)}"
+                    f"{WEIGHTS_NAME}: {key} has shape {a.shape}, {JSON_NAME} says {shapes[key]}"
                 )
             (ws if part == "weight" else bs).append(a)
     try:
@@ -185,8 +286,10 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
 
     # Errors
     :class:`ModelFileError` (a ValueError) naming the problem: missing directory or file,
-    invalid JSON, wrong format or version, weights not matching the JSON's SHA-256, missing
-    or extra arrays, wrong shapes, non-finite values, inconsistent configuration.
+    invalid JSON, wrong format or version (an integer: not `true`, not `1.0`), weights not
+    matching the JSON's SHA-256, missing or extra arrays, wrong shapes or dtypes, arrays whose
+    .npy headers claim more data than the file holds (all checked on the headers, before any
+    array is allocated), non-finite values, inconsistent configuration.
     """
     d = Path(model_dir)
     if not d.is_dir():
@@ -209,6 +312,14 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
         raise ModelFileError(
             f"{WEIGHTS_NAME} does not match {JSON_NAME} (SHA-256 differs): corrupt or mixed files"
         )
+    # Every .npy header (names, shapes, dtypes, sizes) is checked against models.json before
+    # any array is allocated.
+    nets_desc = _require(doc, "networks", "")
+    expected: dict[str, tuple[int, ...]] = {}
+    for name in NETS:
+        expected.update(_net_shapes(name, _require(nets_desc, name, "networks.")))
+    expected.update(FIXED_SHAPES)
+    _check_headers(_npz_headers(wbytes), expected, len(wbytes))
     try:
         with np.load(io.BytesIO(wbytes), allow_pickle=False) as npz:
             arrays = {k: np.asarray(npz[k]) for k in npz.files}
@@ -219,25 +330,8 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
             raise ModelFileError(f"{WEIGHTS_NAME}: {k} has dtype {a.dtype}, expected float64")
         if not np.all(np.isfinite(a)):
             raise ModelFileError(f"{WEIGHTS_NAME}: {k} has non-finite values")
-    nets_desc = _require(doc, "networks", "")
     specs = {name: _load_net(name, _require(nets_desc, name, "networks."), arrays)
              for name in NETS}
-    fixed = {"wae.residual_mean": (2,), "wae.residual_std": (2,), "gaussian.a": (2,),
-             "gaussian.B": (2, 2), "gaussian.C": (2, 2)}
-    for key, shape in fixed.items():
-        if key not in arrays:
-            raise ModelFileError(f"{WEIGHTS_NAME}: missing array {key!r}")
-        if arrays[key].shape != shape:
-            raise ModelFileError(
-                f"{WEIGHTS_NAME}: {key} has shape {arrays[key].shape}, expected {shape}"
-            )
-    expected_keys = set(fixed) | {
-        f"{n}.{i}.{p}" for n in NETS for i in range(len(specs[n].weights))
-        for p in ("weight", "bias")
-    }
-    extra = sorted(set(arrays) - expected_keys)
-    if extra:
-        raise ModelFileError(f"{WEIGHTS_NAME}: unexpected arrays {extra}")
     try:
         norm = Normalisation.from_dict(_require(doc, "normalisation", ""))
         pcfg = PredictionConfig.from_dict(
