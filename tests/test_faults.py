@@ -468,13 +468,14 @@ def test_unexpected_errors_are_one_line_exit_1_traceback_on_request(
     assert "Traceback" in capsys.readouterr().err
 
     def oom(args):  # type: ignore[no-untyped-def]
-        np.empty(10**19)
+        raise MemoryError  # a bare MemoryError, as numpy or torch raise it
 
     monkeypatch.delenv("GEMSMPC_DEBUG")
     monkeypatch.setattr(data_cmd, "run", oom)
-    rc = main(["data", "--out", str(tmp_path)])
+    assert main(["data", "--out", str(tmp_path)]) == 1
     err = capsys.readouterr().err
-    assert rc in (1, 2) and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("gemsmpc data: error: out of memory (MemoryError)")
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     # argparse errors keep exit code 2
     with pytest.raises(SystemExit) as exc:
         main(["data", "--cycles", "x"])

@@ -25,6 +25,7 @@ import os
 import socket
 import tempfile
 import threading
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import IO, Any
@@ -251,15 +252,24 @@ class DirectoryLock:
                 if fcntl is not None:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
-                if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                if exc.errno in (errno.ENOLCK, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS):
+                    warnings.warn(
+                        f"cannot lock {self.what} {self.directory} ({exc.strerror}: the "
+                        "filesystem has no locks); another process using it at the same time "
+                        "is not detected",
+                        RuntimeWarning,
+                        stacklevel=4,
+                    )
+                elif exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                     os.close(fd)
                     raise
-                try:
-                    os.lseek(fd, 0, os.SEEK_SET)
-                    info = _holder(os.read(fd, 4096).decode("utf-8", "replace"))
-                finally:
-                    os.close(fd)
-                raise self._locked(info) from None
+                else:
+                    try:
+                        os.lseek(fd, 0, os.SEEK_SET)
+                        info = _holder(os.read(fd, 4096).decode("utf-8", "replace"))
+                    finally:
+                        os.close(fd)
+                    raise self._locked(info) from None
             # The holder before us may have removed the file after we opened it: then our
             # lock is on a dead inode, and we start over on the file that is there now.
             try:
