@@ -13,6 +13,10 @@ Executors (the numbers do not depend on the choice, only the wall time does):
 
 Each worker process builds a controller once and reuses it for every run it gets (`reset()`
 between runs), because construction (model loading, CasADi graphs) is the slow part.
+
+A start is checked completely before anything is written (`prepare_study`), and the study
+directory is held by `run_study` from start to end (`storage.study_lock`): a second process
+into the same folder is refused with the holder's pid, and never removes its files.
 """
 
 from __future__ import annotations
