@@ -216,7 +216,10 @@ def _check_scheduler(scheduler: str | None) -> None:
 
 
 def prepare_study(
-    settings: StudySettings, out_dir: str | Path, models_dir: str | Path | None
+    settings: StudySettings,
+    out_dir: str | Path,
+    models_dir: str | Path | None,
+    keep_controllers: bool = True,
 ) -> PreparedStudy:
     """Check everything, then open (create or check) the study directory, hold it, and list
     the runs still to compute. The caller must `close()` the result (or use it in `with`).
@@ -224,7 +227,8 @@ def prepare_study(
     Everything is checked before anything is written, so a refused start leaves the folder
     as it was (not even created): the settings (`StudySettings` checks itself, including the
     controller options), the models (loaded, for any model controller), every controller
-    (built once here with its options; the in-process executor reuses them), the plant and
+    (built once here with its options; with `keep_controllers` the in-process executor
+    reuses them), the plant and
     its start state, the study directory (`check_study_dir`). Then the directory is created
     and locked (`study_lock`, held until `close()`), leftover temporary files are removed,
     the manifest is created and the finished runs are checked.
@@ -283,9 +287,10 @@ def prepare_study(
             except OSError:
                 pass
         raise
-    with _LOCK:
-        for key, value in built.items():
-            _CACHE.setdefault(key, value)
+    if keep_controllers:
+        with _LOCK:
+            for key, value in built.items():
+                _CACHE.setdefault(key, value)
     # Run-major order: an interrupted study holds complete, paired runs of every controller.
     tasks = [
         RunTask(settings.to_json(), c, r, mdir, tuple(x0), tuple(u_start))  # type: ignore[arg-type]
@@ -315,7 +320,8 @@ def run_study(
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers: must be a positive integer, got {workers!r}")
     _check_scheduler(scheduler)
-    with prepare_study(settings, out_dir, models_dir) as prep:
+    in_process = not scheduler and workers == 1
+    with prepare_study(settings, out_dir, models_dir, keep_controllers=in_process) as prep:
         settings, tasks, n_done, out = prep.settings, prep.tasks, prep.n_done, prep.study_dir
         computed: list[tuple[str, int]] = []
         if tasks:
