@@ -184,13 +184,14 @@ def open_study_dir(study_dir: Path, manifest: dict[str, Any]) -> bool:
     study_dir.mkdir(parents=True, exist_ok=True)
     try:
         with study_lock(study_dir):
-            if check_study_dir(study_dir, manifest):
+            resumed = check_study_dir(study_dir, manifest)
+            # A kill while the manifest was being written leaves its temporary file.
+            for tmp in study_dir.glob(f".{MANIFEST}.*{TMP_SUFFIX}"):
+                tmp.unlink(missing_ok=True)
+            if resumed:
                 for tmp in (study_dir / "runs").rglob(f"*{TMP_SUFFIX}"):
                     tmp.unlink(missing_ok=True)
                 return True
-            # A kill while the manifest was being written leaves only its temporary file.
-            for tmp in study_dir.glob(f".{MANIFEST}.*{TMP_SUFFIX}"):
-                tmp.unlink(missing_ok=True)
             text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
             atomic_create(study_dir / MANIFEST, text.encode())
             return False
