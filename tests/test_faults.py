@@ -697,13 +697,8 @@ def test_progress_output_when_stderr_is_not_a_terminal(tmp_path: Path) -> None:
     assert 1 <= len(lines) <= 3, r.stderr  # 30 s between lines: the first and the last
     assert "3000/3000" in lines[-1]
 
-    r = _cli("data", "--cycles", "3000", "--no-plots", "--out", str(tmp_path / "d2"),
-             GEMSMPC_PROGRESS_INTERVAL="0")
-    assert r.returncode == 0 and "\r" not in r.stderr
-    assert len([ln for ln in r.stderr.splitlines() if "campaign" in ln]) >= 3
 
-
-def test_progress_bar_helper() -> None:
+def test_progress_bar_helper(monkeypatch: pytest.MonkeyPatch) -> None:
     from gemsmpc.progress import progress_bar
 
     buf = io.StringIO()  # not a terminal
@@ -713,6 +708,15 @@ def test_progress_bar_helper() -> None:
     text = buf.getvalue()
     assert "\r" not in text and text.strip().splitlines()[-1].startswith("x: 100%")
     assert bar.mininterval >= 30
+    # GEMSMPC_PROGRESS_INTERVAL=0: every update is a plain line of its own
+    monkeypatch.setenv("GEMSMPC_PROGRESS_INTERVAL", "0")
+    buf = io.StringIO()
+    with progress_bar(total=5, desc="y", file=buf, mininterval=0, miniters=1) as bar:
+        for _ in range(5):
+            bar.update(1)
+    lines = buf.getvalue().splitlines()
+    assert len(lines) >= 6 and all(ln.startswith("y: ") for ln in lines)
+    assert "\r" not in buf.getvalue()
     silent = io.StringIO()
     with progress_bar(total=3, file=silent, enabled=False) as bar:
         bar.update(3)
