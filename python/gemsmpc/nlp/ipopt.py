@@ -23,11 +23,16 @@ raising.
 
 Two IPOPT instances share the callbacks: a cold one, and a warm one with
 `warm_start_init_point` and tighter bound pushes for primal-dual warm starts.
+
+Threads: CasADi/IPOPT must never run one solver's functions from two threads at once (it
+crashes the process). `RustNlpSolver` and `SxNlpSolver` therefore hold a per-instance lock
+around `solve` and `set_parameters`: concurrent calls on one solver run one after the other.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -394,6 +399,7 @@ class _TwoInstanceSolver:
 
     n_vars: int
     n_cons: int
+    _lock: threading.RLock  # set first by each backend's __init__: one solve at a time
 
     def _instances(
         self,
@@ -454,7 +460,19 @@ class _TwoInstanceSolver:
 
         With both multipliers given (and `warm` not False) the warm instance runs a primal-dual
         warm start; otherwise the cold instance starts from `x0_guess` alone. Never raises.
+        Thread-safe (calls on one solver are serialised).
         """
+        with self._lock:
+            return self._solve(x0_guess, lam_g0, lam_x0, params, warm)
+
+    def _solve(
+        self,
+        x0_guess: np.ndarray | None,
+        lam_g0: np.ndarray | None,
+        lam_x0: np.ndarray | None,
+        params: Any,
+        warm: bool | None,
+    ) -> SolveResult:
         nx, ng = self.n_vars, self.n_cons
         t0 = time.perf_counter()
         self._begin()
@@ -536,6 +554,7 @@ class RustNlpSolver(_TwoInstanceSolver):
         ipopt_options: Mapping[str, Any] | None = None,
         warm_options: Mapping[str, Any] | None = None,
     ) -> None:
+        self._lock = threading.RLock()  # one solve at a time (module doc, "Threads")
         self.nlp = nlp
         self.oracle = _EvalCache(nlp)
         nx, ng = self.oracle.nx, self.oracle.ng
@@ -585,13 +604,14 @@ class RustNlpSolver(_TwoInstanceSolver):
         """Forward `params` (mapping → keywords, sequence → positional) and drop the cache."""
         if params is None:
             return
-        if isinstance(params, Mapping):
-            self.nlp.set_parameters(**params)
-        elif isinstance(params, tuple | list):
-            self.nlp.set_parameters(*params)
-        else:
-            self.nlp.set_parameters(params)
-        self.oracle.invalidate()
+        with self._lock:
+            if isinstance(params, Mapping):
+                self.nlp.set_parameters(**params)
+            elif isinstance(params, tuple | list):
+                self.nlp.set_parameters(*params)
+            else:
+                self.nlp.set_parameters(params)
+            self.oracle.invalidate()
 
     def _callbacks(self) -> tuple[_BufferCallback, ...]:
         return (self._fg, self._grad_f, self._jac_g, self._hess_l)
@@ -634,6 +654,7 @@ class SxNlpSolver(_TwoInstanceSolver):
         ipopt_options: Mapping[str, Any] | None = None,
         warm_options: Mapping[str, Any] | None = None,
     ) -> None:
+        self._lock = threading.RLock()  # one solve at a time (module doc, "Threads")
         self._bounds_of = bounds
         self._param_vector = param_vector
         self.n_vars = int(problem["x"].numel())
@@ -644,7 +665,8 @@ class SxNlpSolver(_TwoInstanceSolver):
 
     def set_parameters(self, params: Any) -> None:
         if params is not None:
-            self._p = np.asarray(self._param_vector(params), dtype=np.float64).ravel()
+            with self._lock:
+                self._p = np.asarray(self._param_vector(params), dtype=np.float64).ravel()
 
     def _bounds(self) -> Any:
         return self._bounds_of()
