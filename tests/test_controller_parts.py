@@ -146,6 +146,40 @@ def test_trim_unreachable_raises_and_cache_works():
     assert a is b and len(calls) == n
 
 
+def test_trim_does_not_depend_on_the_blas_thread_count():
+    # scipy's SLSQP calls OpenBLAS dtpmv, which takes a threaded path (other summation order)
+    # at any size: without `gemsmpc.blas.one_blas_thread` the trims differ in the last bits
+    # between a one-thread caller (a pool or Dask worker) and a multi-thread one
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(4)
+    A = np.hstack([0.5 * np.eye(3) + 0.05 * rng.normal(size=(3, 3)), 0.4 * rng.normal(size=(3, 3))])
+    B = rng.normal(size=(8, 6))
+    C = 0.3 * rng.normal(size=(3, 8))
+    c = 0.1 * rng.normal(size=3)
+
+    def f(z):
+        return A @ z + C @ np.tanh(B @ z) + c
+
+    def jac(z):
+        return A + C @ ((1 - np.tanh(B @ z) ** 2)[:, None] * B)
+
+    u_nom, lo, hi = np.array([0.1, -0.2, 0.3]), -2 * np.ones(3), 2 * np.ones(3)
+
+    def trims() -> np.ndarray:
+        out = []
+        for a, b in [(0.3, -0.2), (-0.5, 0.4), (0.0, 0.0), (0.8, 0.1), (-0.2, -0.7)]:
+            t = solve_trim(f, jac, a, b, u_nom, lo, hi)
+            out += [t.x_ref, t.u_trim]
+        return np.concatenate(out)
+
+    with threadpool_limits(1):
+        one = trims()
+    with threadpool_limits(4):
+        four = trims()
+    np.testing.assert_array_equal(one.view(np.int64), four.view(np.int64))
+
+
 def test_gaussian_covariance_matches_monte_carlo_on_a_linear_model():
     from gemsmpc.controllers.gaussian import propagate_covariance, state_backoffs
 

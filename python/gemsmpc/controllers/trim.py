@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
+from gemsmpc.blas import one_blas_thread
+
 # f̂ on normalised z = [x_n (3), u_n (3)] -> x_n' (3), and its Jacobian (3, 6).
 ModelFn = Callable[[np.ndarray], np.ndarray]
 
@@ -91,15 +93,17 @@ def solve_trim(
     for u0 in starts:
         u0 = np.clip(u0, lo, hi)
         y0 = np.concatenate([[dp_guess(u0)], u0])
-        sol = scipy.optimize.minimize(
-            obj,
-            y0,
-            jac=obj_grad,
-            method="SLSQP",
-            bounds=[(None, None)] + list(zip(lo, hi, strict=True)),
-            constraints=[{"type": "eq", "fun": cons, "jac": cons_jac}],
-            options={"maxiter": 300, "ftol": 1e-14},
-        )
+        # One BLAS thread: SLSQP's iterates otherwise depend on the thread count (gemsmpc.blas).
+        with one_blas_thread():
+            sol = scipy.optimize.minimize(
+                obj,
+                y0,
+                jac=obj_grad,
+                method="SLSQP",
+                bounds=[(None, None)] + list(zip(lo, hi, strict=True)),
+                constraints=[{"type": "eq", "fun": cons, "jac": cons_jac}],
+                options={"maxiter": 300, "ftol": 1e-14},
+            )
         y = sol.x
         res = float(np.abs(cons(y)).max())
         if sol.success and res <= tol:
