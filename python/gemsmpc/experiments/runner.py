@@ -120,12 +120,14 @@ def _iter_pool(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with _single_threaded_children():
-        pool = ProcessPoolExecutor(
-            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker
-        )
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker
+    )
     try:
-        futures = [pool.submit(compute_run, t) for t in tasks]
+        # The spawn pool starts its workers at submit, not at construction: the environment
+        # must hold until every task is submitted, or the workers get one thread per core.
+        with _single_threaded_children():
+            futures = [pool.submit(compute_run, t) for t in tasks]
         for fut in as_completed(futures):
             yield fut.result()
     finally:
