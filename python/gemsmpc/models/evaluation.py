@@ -30,12 +30,12 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.networks import F64
 from gemsmpc.models.normalisation import STATE_NAMES
 from gemsmpc.models.training import DatasetLike, residuals, rmse_per_state, usable_mask
+from gemsmpc.progress import progress_bar
 
 PAPER_POINTS = ((7.0, 3.0), (2.0, 2.2))
 GRID_POINTS = ((4.0, 2.6), (4.0, 3.4), (10.0, 2.6), (10.0, 3.4), (12.0, 3.9), (6.5, 2.5))
@@ -255,7 +255,7 @@ def evaluate_models(
         ),
     }
     total = 3 + len(cfg.points) * 3
-    bar = tqdm(total=total, desc="evaluation", unit="row", disable=not progress, leave=False)
+    bar = progress_bar(enabled=progress, total=total, desc="evaluation", unit="row", leave=False)
     marginal_rows: dict[str, Any] = {}
     samples: dict[str, Any] = {"marginal": {"truth": y_te}, "conditional": []}
     for name, g in gen.items():

@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from gemsmpc.models.networks import (
     ACTIVATIONS,
@@ -25,6 +24,7 @@ from gemsmpc.models.networks import (
     deterministic_torch,
 )
 from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -130,8 +130,9 @@ def train_prediction(
             net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
         )
         step = 0
-        bar = tqdm(range(config.epochs), desc="f̂ (prediction)", unit="ep", disable=not progress,
-                   leave=False)
+        bar = progress_bar(
+            range(config.epochs), enabled=progress, desc="f̂ (prediction)", unit="ep", leave=False
+        )
         for _ in bar:
             perm = torch.randperm(n, generator=gen)
             acc = 0.0

@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from gemsmpc.models.latent import LatentSampling
 from gemsmpc.models.networks import (
@@ -52,6 +51,7 @@ from gemsmpc.models.networks import (
     deterministic_torch,
 )
 from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.progress import progress_bar
 
 LOGVAR_CLAMP = (-30.0, 10.0)
 LATENT_MMD = ("marginal", "joint")
@@ -246,8 +246,10 @@ def train_wae(
         enc = build_mlp([n_enc_in, *config.encoder_hidden, 2 * nw], config.encoder_activation)
         dec = build_mlp([nw + 2, *config.decoder_hidden, 2], config.decoder_activation)
         opt = torch.optim.Adam([*enc.parameters(), *dec.parameters()], lr=config.learning_rate)
-        bar = tqdm(range(config.epochs), desc="WAE (uncertainty)", unit="ep",
-                   disable=not progress, leave=False)
+        bar = progress_bar(
+            range(config.epochs), enabled=progress, desc="WAE (uncertainty)", unit="ep",
+            leave=False,
+        )
         for _ in bar:
             perm = torch.randperm(n, generator=gen)
             sums = [0.0, 0.0, 0.0]
