@@ -23,6 +23,7 @@ import time
 import zipfile
 from pathlib import Path
 
+import gemsmpc
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
@@ -41,13 +42,15 @@ from gemsmpc.experiments.storage import (
 from gemsmpc.fileio import LOCK_NAME, DirectoryLock, DirectoryLockedError, atomic_create
 from gemsmpc.limits import ResourceLimitError
 
-ROOT = Path(__file__).resolve().parents[1]
+#: Where the gemsmpc under test was imported from (site-packages after `pip install`, or a
+#: source tree on PYTHONPATH): subprocesses must import the same one.
+PACKAGE_PARENT = Path(gemsmpc.__file__).resolve().parents[1]
 
 
 def _env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(
-        [str(ROOT / "python"), *filter(None, [env.get("PYTHONPATH")])]
+        [str(PACKAGE_PARENT), *filter(None, [env.get("PYTHONPATH")])]
     )
     env.pop("GEMSMPC_DEBUG", None)
     env.update(extra)
