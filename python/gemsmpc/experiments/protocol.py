@@ -18,6 +18,7 @@ import numpy.typing as npt
 
 from gemsmpc.checks import is_int
 from gemsmpc.controllers import table
+from gemsmpc.controllers.base import SLACK_ACTIVE_TOL
 from gemsmpc.plant.engine import VirtualEngine
 
 F64 = npt.NDArray[np.float64]
@@ -61,7 +62,7 @@ class StudySettings:
     plant: str = "virtual-engine"
     models_hash: str = ""
     controller_config: dict[str, Any] = field(default_factory=dict)
-    slack_tol: float = 1e-6
+    slack_tol: float = SLACK_ACTIVE_TOL
 
     def __post_init__(self) -> None:
         if not self.controllers:
