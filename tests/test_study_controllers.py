@@ -5,6 +5,7 @@ depends on the executor's environment (BLAS threads, allocator settings)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -59,25 +60,15 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "models"
 
 
-def test_four_controllers_same_runs_on_one_or_two_workers(tiny_models: Path, tmp_path: Path):
-    # tiny models hold only mid-range loads in steady state: references 2.8 and 3.2 bar
-    st = StudySettings(
-        controllers=("nmpc", "gaussian", "pc", "gem"),
-        runs=2,
-        cycles=8,
-        segment=4,
-        imep_refs=(2.8, 3.2),
-        seed=1,
-    )
-    a = run_study(st, tmp_path / "one", models_dir=tiny_models, workers=1, progress=False)
-    b = run_study(st, tmp_path / "two", models_dir=tiny_models, workers=2, progress=False)
-    assert len(a.computed) == len(b.computed) == 8
-    for f in sorted((tmp_path / "one" / "runs").rglob("*.parquet")):
-        g = tmp_path / "two" / f.relative_to(tmp_path / "one")
-        da = pq.read_table(f).to_pandas().drop(columns=list(TIMING_COLUMNS))
-        db = pq.read_table(g).to_pandas().drop(columns=list(TIMING_COLUMNS))
-        pd.testing.assert_frame_equal(da, db, check_exact=True)
-        assert (da.iterations >= 0).all(), da.status.tolist()  # no solve raised
+#: Tiny models hold only mid-range loads in steady state: references 2.8 and 3.2 bar.
+SETTINGS = StudySettings(
+    controllers=("nmpc", "gaussian", "pc", "gem"),
+    runs=2,
+    cycles=8,
+    segment=4,
+    imep_refs=(2.8, 3.2),
+    seed=1,
+)
 
 
 def _runs(study: Path) -> dict[str, pd.DataFrame]:
@@ -88,37 +79,47 @@ def _runs(study: Path) -> dict[str, pd.DataFrame]:
 
 
 def _assert_bitwise_equal(a: pd.DataFrame, b: pd.DataFrame, where: str) -> None:
-    assert list(a.columns) == list(b.columns), where
+    assert list(a.columns) == list(b.columns) and a.dtypes.equals(b.dtypes), where
     for c in a.columns:
         x, y = a[c].to_numpy(), b[c].to_numpy()
         if x.dtype.kind == "f":  # bitwise: no tolerance, and -0.0 != 0.0, NaN payloads count
-            assert x.dtype == y.dtype, (where, c)
             same = x.view(np.int64) == y.view(np.int64)
         else:
             same = x == y
         assert np.all(same), f"{where}: column {c} differs at cycles {np.flatnonzero(~same)}"
 
 
-def test_dask_cluster_and_local_executors_give_bitwise_identical_runs(
-    tiny_models: Path, tmp_path: Path
-):
-    """NMPC and GEM-SMPC on a Dask cluster (2 worker processes, 1 thread each, the nanny's
-    environment: OMP_NUM_THREADS=1, MALLOC_TRIM_THRESHOLD_=65536), on the local spawn pool and
-    in this process with 4 BLAS threads: the same bits in every column but the timings."""
-    from distributed import LocalCluster
+@pytest.fixture(scope="module")
+def local_studies(tiny_models: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The study in this process with 4 BLAS threads (a caller on a many-core machine) and on
+    the local spawn pool of two processes (one BLAS thread each)."""
     from threadpoolctl import threadpool_limits
 
-    st = StudySettings(
-        controllers=("nmpc", "gem"),
-        runs=2,
-        cycles=8,
-        segment=4,
-        imep_refs=(2.8, 3.2),
-        seed=2,
-    )
-    with threadpool_limits(4):  # a caller with many BLAS threads (a many-core machine)
-        run_study(st, tmp_path / "inproc", models_dir=tiny_models, workers=1, progress=False)
-    run_study(st, tmp_path / "pool", models_dir=tiny_models, workers=2, progress=False)
+    root = tmp_path_factory.mktemp("local")
+    with threadpool_limits(4):
+        a = run_study(SETTINGS, root / "inproc", models_dir=tiny_models, workers=1, progress=False)
+    b = run_study(SETTINGS, root / "pool", models_dir=tiny_models, workers=2, progress=False)
+    assert len(a.computed) == len(b.computed) == 8
+    return {"inproc": root / "inproc", "pool": root / "pool"}
+
+
+def test_four_controllers_same_runs_on_one_or_two_workers(local_studies: dict[str, Path]):
+    one, two = _runs(local_studies["inproc"]), _runs(local_studies["pool"])
+    assert one.keys() == two.keys() and len(one) == 8
+    for k in one:
+        _assert_bitwise_equal(one[k], two[k], f"pool {k}")
+        assert (one[k].iterations >= 0).all(), one[k].status.tolist()  # no solve raised
+
+
+def test_dask_cluster_and_local_executors_give_bitwise_identical_runs(
+    tiny_models: Path, local_studies: dict[str, Path], tmp_path: Path
+):
+    """NMPC and GEM-SMPC on a Dask cluster (2 worker processes, 1 thread each, in the
+    nanny's environment: OMP_NUM_THREADS=1, MALLOC_TRIM_THRESHOLD_=65536, ...) give the same
+    bits in every column but the timings as in this process and on the local pool."""
+    from distributed import LocalCluster
+
+    st = dataclasses.replace(SETTINGS, controllers=("nmpc", "gem"))
     with LocalCluster(
         n_workers=2,
         threads_per_worker=1,
@@ -133,11 +134,9 @@ def test_dask_cluster_and_local_executors_give_bitwise_identical_runs(
             scheduler=cluster.scheduler_address,
             progress=False,
         )
-    ref = _runs(tmp_path / "inproc")
-    assert len(ref) == 4
-    for other in ("pool", "dask"):
-        runs = _runs(tmp_path / other)
-        assert runs.keys() == ref.keys()
-        for k in ref:
-            _assert_bitwise_equal(ref[k], runs[k], f"{other} {k}")
-    assert all((d.iterations >= 0).all() for d in ref.values())  # every solve ran
+    dask = _runs(tmp_path / "dask")
+    assert len(dask) == 4
+    for name, study in local_studies.items():
+        local = _runs(study)
+        for k in dask:  # a run's numbers do not depend on the other controllers of the study
+            _assert_bitwise_equal(local[k], dask[k], f"dask vs {name} {k}")
