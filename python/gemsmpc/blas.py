@@ -6,8 +6,9 @@ transposed), which scipy's SLSQP calls in its LDLᵀ update, splits the product 
 threads and adds the partial sums in another order than the one-thread kernel. With n = 4
 the results differ in the last bit in about three cases in four. So SLSQP's iterates, and
 with them the trim of f̂ and every number of a closed-loop run, depended on
-OPENBLAS_NUM_THREADS / OMP_NUM_THREADS (the local pool and a Dask nanny set them to 1; a
-run in the calling process used one thread per core).
+OPENBLAS_NUM_THREADS / OMP_NUM_THREADS and the core count (a Dask nanny sets them to 1;
+OpenBLAS in the calling process uses one thread per core): measured up to 3.4e-14 apart in
+16 columns of NMPC and GEM-SMPC runs in-process and on Dask.
 
 `one_blas_thread()` sets every loaded BLAS to one thread for the block (threadpoolctl) and
 restores it after: the numbers no longer depend on the environment, and problems this small
