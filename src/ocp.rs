@@ -12,9 +12,9 @@ use std::sync::Arc;
 use gemsmpc_core::model::BatchModel;
 use gemsmpc_core::ocp::{
     cantelli_kappa as core_cantelli_kappa, paper_kappa, Boxes, CovarianceMode, Evaluation,
-    MeanOcp as CoreMean, MeanOcpConfig, Nlp, SampleKind, SampleOcp as CoreSample, SampleOcpConfig,
-    SampleSet, SampleSets, Slice, Sparsity, DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT,
-    DEFAULT_RHO, DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
+    MeanOcp as CoreMean, MeanOcpConfig, Nlp, PairTerm, SampleKind, SampleOcp as CoreSample,
+    SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity, DEFAULT_BANDWIDTH,
+    DEFAULT_FROBENIUS_WEIGHT, DEFAULT_RHO, DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
 };
 use numpy::{
     PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
@@ -317,7 +317,7 @@ nlp_pymethods!(PySampleOcp {
         kappa_x = paper_kappa(), kappa_u = paper_kappa(), rho = DEFAULT_RHO,
         bandwidth = DEFAULT_BANDWIDTH, sigma_smoothing = DEFAULT_SIGMA_SMOOTHING,
         covariance = "equality", frobenius_weight = DEFAULT_FROBENIUS_WEIGHT, q = None,
-        r = None, q_t = None
+        r = None, q_t = None, pair_term = "paper", saturation = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -342,6 +342,8 @@ nlp_pymethods!(PySampleOcp {
         q: Option<&Bound<'_, PyAny>>,
         r: Option<&Bound<'_, PyAny>>,
         q_t: Option<&Bound<'_, PyAny>>,
+        pair_term: &str,
+        saturation: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
         let kind = match kind {
             "gem" => SampleKind::Gem,
@@ -370,6 +372,18 @@ nlp_pymethods!(PySampleOcp {
         cfg.bandwidth = bandwidth;
         cfg.sigma_smoothing = sigma_smoothing;
         [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
+        cfg.pair_term = match pair_term {
+            "paper" => PairTerm::Paper,
+            "product" => PairTerm::Product,
+            other => {
+                return Err(value_error(format!(
+                    "pair_term: expected 'paper' or 'product', got {other:?}"
+                )))
+            }
+        };
+        cfg.saturation = saturation
+            .map(|o| array_of(o, "saturation", &[3]))
+            .transpose()?;
         let n_w = decoder.inner().n_in().saturating_sub(2);
         if z.len() != a.len() {
             return Err(value_error(format!(
@@ -402,6 +416,24 @@ nlp_pymethods!(PySampleOcp {
             SampleKind::Gem => "gem",
             SampleKind::Pc => "pc",
         }
+    }
+
+    /// "paper" or "product" (the MMD's pair term).
+    #[getter]
+    fn pair_term(&self) -> &'static str {
+        match self.inner.config().pair_term {
+            PairTerm::Paper => "paper",
+            PairTerm::Product => "product",
+        }
+    }
+
+    /// The saturation half-widths δ (3,) of the sample inputs (normalised), or None.
+    #[getter]
+    fn saturation<'py>(&self, py: Python<'py>) -> Option<Arr<'py>> {
+        self.inner
+            .config()
+            .saturation
+            .map(|d| PyArray1::from_slice(py, &d))
     }
 
     /// "equality" or "frobenius".
@@ -460,14 +492,36 @@ nlp_pymethods!(PySampleOcp {
         let vs = slice_of(&vv, "v")?;
         let inner = &mut self.inner;
         let all = py.detach(|| inner.samples(vs)).map_err(PyCoreErr::from)?;
-        all.into_iter()
-            .map(|s| {
-                let n = s.len() / 3;
-                PyArray1::from_vec(py, s).reshape([n, 3])
-            })
-            .collect()
+        rows_of_three(py, all)
+    }
+
+    fn sample_inputs<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+    ) -> PyResult<Vec<Bound<'py, PyArray2<f64>>>> {
+        let vv = v_view(v, self.inner.n_vars(), "v")?;
+        let vs = slice_of(&vv, "v")?;
+        let inner = &mut self.inner;
+        let all = py
+            .detach(|| inner.sample_inputs(vs))
+            .map_err(PyCoreErr::from)?;
+        rows_of_three(py, all)
     }
 });
+
+/// Flat row-major (n, 3) buffers as (n, 3) arrays.
+fn rows_of_three<'py>(
+    py: Python<'py>,
+    all: Vec<Vec<f64>>,
+) -> PyResult<Vec<Bound<'py, PyArray2<f64>>>> {
+    all.into_iter()
+        .map(|s| {
+            let n = s.len() / 3;
+            PyArray1::from_vec(py, s).reshape([n, 3])
+        })
+        .collect()
+}
 
 /// The mean-only NLP of NMPC and Gaussian SMPC; see the stubs for the layout.
 #[pyclass(module = "gemsmpc._core", name = "MeanOcp")]

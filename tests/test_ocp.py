@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from gemsmpc._core import MeanOcp, Mlp, SampleOcp
 from gemsmpc.nlp import casadi_ref as ocp_casadi
-from gemsmpc.nlp import ocp
+from gemsmpc.nlp import ocp, pce
 
 X_BOX = np.array([[-1.0, 1.0], [-1.5, 1.5], [-np.inf, 2.0]])
 U_BOX = np.array([[-2.0, 2.0], [-2.0, 2.0], [-2.0, 2.0]])
@@ -161,6 +161,47 @@ def test_sample_ocp_matches_casadi(models, kind: str, covariance: str) -> None:
     p = ref.parameters(x0, xr, ut)
     for seed in (13, 14):
         compare(o, ref, p, random_point(o, seed), seed)
+
+
+def cubature_sets(horizon: int, seed: int) -> pce.SampleSets:
+    """The default ("cubature") estimator's sets at small degrees (fast CasADi graphs)."""
+    s = pce.PceSettings(degree0=1, weights0=(1.0, 0.3), degree=1, weights=(1.0, 0.3))
+    return pce.build_sample_sets(s, horizon=horizon, seed=seed)
+
+
+def large_gains(o: SampleOcp, v: np.ndarray) -> np.ndarray:
+    """v with the gains and feed-forward inputs of steps >= 1 scaled up, so that many sample
+    inputs reach the saturation's transitions and beyond."""
+    v = v.copy()
+    for name, sl in o.layout().items():
+        if name.startswith("K_") or (name.startswith("u_") and name != "u_0"):
+            v[sl] *= 3.0
+    return v
+
+
+@pytest.mark.parametrize("kind", ["gem", "pc"])
+@pytest.mark.parametrize("covariance", ["equality", "frobenius"])
+def test_sound_sample_ocp_matches_casadi(models, kind: str, covariance: str) -> None:
+    """The sound formulation (cubature weights, product pair term, saturated sample inputs)
+    has the same values and derivatives in Rust and in the CasADi reference."""
+    fhat, dec = models
+    sets = cubature_sets(3, 21)
+    assert sets.pair_term == "product"
+    kw = settings(22, covariance) | {"saturation": np.array([0.5, 0.4, 0.6])}
+    o = ocp.sample_ocp(kind, fhat, dec, sets, **kw)
+    ref = ocp_casadi.sample_nlp(kind, fhat, dec, sets, **kw)
+    assert o.pair_term == "product"
+    np.testing.assert_array_equal(o.saturation, kw["saturation"])
+    x0, xr, ut = np.array([0.2, -0.1, 0.3]), np.array([0.0, 0.2, -0.1]), np.array([0.1, 0, 0.2])
+    o.set_parameters(x0, xr, ut)
+    p = ref.parameters(x0, xr, ut)
+    for seed in (23, 24):
+        v = large_gains(o, random_point(o, seed))
+        u = np.concatenate(o.sample_inputs(v))
+        clipped = np.isin(u, U_BOX.ravel())
+        inside = (u > U_BOX[:, 0] + kw["saturation"]) & (u < U_BOX[:, 1] - kw["saturation"])
+        assert clipped.mean() > 0.05 and (~clipped & ~inside).mean() > 0.05
+        compare(o, ref, p, v, seed)
 
 
 @pytest.mark.parametrize(

@@ -116,6 +116,13 @@ class SampleOcp:
     Sample sets: ``z0 (n0, n_w)``, ``a0 (P0, n0)``; per step ``z[i-1] (n, 3 + n_w)`` with columns
     (xi, w), ``a[i-1] (P, n)``. Boxes (3,) each, may be ±inf. ``q, r, q_t`` (3, 3) symmetric
     (defaults diag(10, 10, 0.1), diag(0.2, 1, 0.5), diag(10, 10, 0.1)); q, q_t only for "pc".
+    ``pair_term``: the MMD's pair term, "paper" (each sample's pair term the uniform average
+    over the others) or "product" (``Σ_j Σ_z a_j a_z k(x_j, x_z)``, the rule of the weights
+    a = A[0, :] on the product measure). ``saturation``: None (the paper: unsaturated sample
+    inputs) or the half-widths δ (3,) of the C² saturation of the sample inputs of steps >= 1
+    to the input box (finite box, ``0 < 2 δ_r <= u_hi_r − u_lo_r``); the input terms of the
+    objective then go through the saturated samples (GEM: ``(Σ_j a_j s_j − u_trim)ᵀR(·)``, PC:
+    ``Σ_j a_j (s_j − u_trim)ᵀR(·)``).
     Sparse values follow ``jac_sparsity()`` / ``hess_sparsity()`` (compressed-column order;
     Hessian: lower triangle, row >= col). Evaluations cache the last v and release the GIL.
     """
@@ -144,6 +151,8 @@ class SampleOcp:
         q: F64 | None = None,
         r: F64 | None = None,
         q_t: F64 | None = None,
+        pair_term: str = "paper",
+        saturation: F64 | None = None,
     ) -> None: ...
     @property
     def horizon(self) -> int: ...
@@ -151,6 +160,10 @@ class SampleOcp:
     def kind(self) -> str: ...
     @property
     def covariance(self) -> str: ...
+    @property
+    def pair_term(self) -> str: ...
+    @property
+    def saturation(self) -> F64 | None: ...
     def n_vars(self) -> int: ...
     def n_cons(self) -> int: ...
     def bounds(self) -> tuple[F64, F64, F64, F64]:
@@ -180,6 +193,9 @@ class SampleOcp:
         """PCE mean (3,) and covariance (3, 3) of the state at step N."""
     def samples(self, v: F64) -> list[F64]:
         """Propagated samples of x_1..x_N, each (n_s, 3)."""
+    def sample_inputs(self, v: F64) -> list[F64]:
+        """The inputs the samples of steps 1..N-1 are propagated with, each (n_s, 3):
+        ``K_i xi_j + u_i``, saturated if ``saturation`` is set."""
 
 class MeanOcp:
     """Mean-only NLP of NMPC and Gaussian SMPC (normalised units), multiple shooting.

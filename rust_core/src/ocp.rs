@@ -130,7 +130,7 @@ mod tests;
 
 pub use mean::{MeanOcp, MeanOcpConfig};
 pub use sample::{
-    CovarianceMode, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets,
+    CovarianceMode, PairTerm, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets,
     DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_SIGMA_SMOOTHING,
 };
 

@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc._core import Mlp
-from gemsmpc.nlp.ocp import TRI, SampleSetsLike, _box, kappa
+from gemsmpc.nlp.ocp import TRI, SampleSetsLike, _box, kappa, pair_term_of
 from gemsmpc.nlp.ocp import _matrix as _checked_matrix
 
 __all__ = ["CasadiNlp", "mean_nlp", "mlp_sx", "sample_nlp"]
@@ -187,8 +187,9 @@ def _kernel(a: ca.SX, b: ca.SX, h: float) -> ca.SX:
     return ca.exp(-ca.dot(d, d) / (2 * h * h))
 
 
-def _mmd(xs: list[ca.SX], a0: F64, x_ref: ca.SX, h: float) -> ca.SX:
-    """1 + Σ_j a0_j [(1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)] (paper eq. MMD_obj)."""
+def _mmd(xs: list[ca.SX], a0: F64, x_ref: ca.SX, h: float, pair_term: str) -> ca.SX:
+    """"paper": 1 + Σ_j a0_j [(1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)] (paper eq.
+    MMD_obj); "product": 1 + Σ_j Σ_z a0_j a0_z k(x_j, x_z) − 2 Σ_j a0_j k(x_ref, x_j)."""
     n = len(xs)
     km = [[None] * n for _ in range(n)]
     for j in range(n):
@@ -196,10 +197,35 @@ def _mmd(xs: list[ca.SX], a0: F64, x_ref: ca.SX, h: float) -> ca.SX:
             km[j][z] = km[z][j] = _kernel(xs[j], xs[z], h)
     total = ca.SX(1.0)
     for j in range(n):
-        chi = sum((km[j][z] for z in range(n) if z != j), ca.SX(0.0)) / (n - 1)
+        if pair_term == "product":
+            chi = float(a0[j]) + sum(
+                (float(a0[z]) * km[j][z] for z in range(n) if z != j), ca.SX(0.0)
+            )
+        else:
+            chi = sum((km[j][z] for z in range(n) if z != j), ca.SX(0.0)) / (n - 1)
         chi = chi - 2 * _kernel(x_ref, xs[j], h)
         total = total + float(a0[j]) * chi
     return total
+
+
+def _saturate(u: ca.SX, lo: float, hi: float, d: float) -> ca.SX:
+    """The C² saturation of one input to [lo, hi] with half-width d (the Rust core's
+    `saturation` module): identity on [lo + d, hi − d], clipped beyond ±d of the bounds, a
+    quartic ``hi − d + 2d (t − t³ + t⁴/2)``, ``t = (u − hi + d)/(2d)``, in between (mirrored
+    at lo)."""
+
+    def quartic(t: ca.SX) -> ca.SX:
+        return 2 * d * (t - t**3 + t**4 / 2)
+
+    upper = hi - d + quartic((u - hi + d) / (2 * d))
+    lower = lo + d - quartic((lo + d - u) / (2 * d))
+    return ca.if_else(
+        u >= hi + d,
+        hi,
+        ca.if_else(
+            u > hi - d, upper, ca.if_else(u >= lo + d, u, ca.if_else(u > lo - d, lower, lo))
+        ),
+    )
 
 
 def _pce(a: F64, xs: list[ca.SX]) -> tuple[ca.SX, ca.SX]:
@@ -228,15 +254,31 @@ def sample_nlp(
     r: npt.ArrayLike | None = None,
     q_t: npt.ArrayLike | None = None,
     sigma_smoothing: float = 1e-6,
+    pair_term: Literal["paper", "product"] | None = None,
+    saturation: npt.ArrayLike | None = None,
 ) -> CasadiNlp:
     """GEM-SMPC / PC-SMPC as CasADi SX (same layout, constraints and objective as the Rust
-    ``SampleOcp``; see :mod:`gemsmpc.nlp.ocp`)."""
+    ``SampleOcp``, including the pair term and the input saturation; see
+    :func:`gemsmpc.nlp.ocp.sample_ocp`)."""
     if kind not in ("gem", "pc"):
         raise ValueError(f"kind: expected 'gem' or 'pc', got {kind!r}")
     if covariance not in ("equality", "frobenius"):
         raise ValueError(f"covariance: expected 'equality' or 'frobenius', got {covariance!r}")
+    pair = pair_term_of(sample_sets) if pair_term is None else pair_term
+    if pair not in ("paper", "product"):
+        raise ValueError(f"pair_term: expected 'paper' or 'product', got {pair!r}")
     x_lo, x_hi = _box("x_box", x_box)
     u_lo, u_hi = _box("u_box", u_box)
+    sat = None if saturation is None else np.asarray(saturation, dtype=np.float64).reshape(-1)
+    if sat is not None:
+        width = u_hi - u_lo
+        if sat.shape != (3,) or not np.all(np.isfinite(width)) or not np.all(
+            (sat > 0) & (2 * sat <= width)
+        ):
+            raise ValueError(
+                f"saturation: need 3 half-widths with 0 < 2 delta <= hi - lo of a finite "
+                f"input box, got {sat} for widths {width}"
+            )
     qm, rm = _matrix("q", q, Q_DEFAULT), _matrix("r", r, R_DEFAULT)
     qtm = _matrix("q_t", q_t, Q_DEFAULT)
     kx, ku = kappa(eps_x), kappa(eps_u)
@@ -275,16 +317,25 @@ def sample_nlp(
         res = mlp_sx(decoder, ca.vertcat(ca.DM(z0[j]), x0[0], x0[1]))
         cur.append(y0 + ca.vertcat(res, 0))
     samples.append(cur)
+    # The inputs the samples of steps 1..N-1 are propagated with (saturated if asked).
+    sample_u: list[list[ca.SX]] = []
     for i in range(1, n):
         blk = blocks[i - 1]
         cur = []
+        us = []
         for row in zs[i - 1]:
             xi, w = ca.DM(row[:3]), ca.DM(row[3:])
             x = ca.mtimes(blk["L"], xi) + blk["xm"]
             u = ca.mtimes(blk["K"], xi) + blk["u"]
+            if sat is not None:
+                u = ca.vertcat(
+                    *[_saturate(u[r], float(u_lo[r]), float(u_hi[r]), float(sat[r])) for r in range(3)]
+                )
+            us.append(u)
             res = mlp_sx(decoder, ca.vertcat(w, x[0], x[1]))
             cur.append(mlp_sx(fhat, ca.vertcat(x, u)) + ca.vertcat(res, 0))
         samples.append(cur)
+        sample_u.append(us)
     projections = [a0, *As]
 
     f = rho * ca.sum1(s)
@@ -311,14 +362,27 @@ def sample_nlp(
             ("u_lo", [-blk["u"][rr] + ku * tau[rr] - s[3 + rr] for rr in range(3)], -u_lo),
         ]
         cons.add_upper(i, rows)
-        f = f + _quad(rm, blk["u"] - u_trim)
+        if sat is None:
+            f = f + _quad(rm, blk["u"] - u_trim)
+        else:
+            # The input terms through the saturated samples, weights a = A_i[0, :].
+            a = projections[i][0]
+            us = sample_u[i - 1]
+            if kind == "gem":
+                ubar = sum((float(a[j]) * us[j] for j in range(len(us))), ca.SX.zeros(3))
+                f = f + _quad(rm, ubar - u_trim)
+            else:
+                f = f + sum(
+                    (float(a[j]) * _quad(rm, us[j] - u_trim) for j in range(len(us))), ca.SX(0)
+                )
         if kind == "pc":
             f = f + _quad(qm, blk["xm"] - x_ref)
             f = f + ca.trace(ca.mtimes(ca.DM(qm), llt))
-            f = f + ca.trace(ca.mtimes([ca.DM(rm), blk["K"], blk["K"].T]))
+            if sat is None:
+                f = f + ca.trace(ca.mtimes([ca.DM(rm), blk["K"], blk["K"].T]))
     if kind == "gem":
         for i in range(1, n + 1):
-            f = f + _mmd(samples[i - 1], projections[i - 1][0], x_ref, bandwidth)
+            f = f + _mmd(samples[i - 1], projections[i - 1][0], x_ref, bandwidth, pair)
     else:
         mean, cov = _pce(projections[n - 1], samples[n - 1])
         f = f + _quad(qtm, mean - x_ref) + ca.trace(ca.mtimes(ca.DM(qtm), cov))

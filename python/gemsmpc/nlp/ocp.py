@@ -28,6 +28,7 @@ __all__ = [
     "SampleOcp",
     "kappa",
     "mean_ocp",
+    "pair_term_of",
     "sample_ocp",
     "tri_to_mat",
     "mat_to_tri",
@@ -101,11 +102,16 @@ def sample_ocp(
     r: npt.ArrayLike | None = None,
     q_t: npt.ArrayLike | None = None,
     sigma_smoothing: float = 1e-6,
+    pair_term: Literal["paper", "product"] | None = None,
+    saturation: npt.ArrayLike | None = None,
 ) -> SampleOcp:
     """The GEM-SMPC / PC-SMPC NLP for models ``fhat`` (6 → 3) and ``decoder`` (n_w + 2 → 2).
 
     The horizon is ``len(sample_sets.z) + 1``. Parameters start at zero: call
-    ``set_parameters(x0, x_ref, u_trim)`` before evaluating.
+    ``set_parameters(x0, x_ref, u_trim)`` before evaluating. ``pair_term``: the MMD's pair
+    term, by default the one of the sets' estimator (:func:`pair_term_of`).
+    ``saturation``: None (unsaturated sample inputs) or the half-widths δ (3,) of the smooth
+    saturation of the sample inputs to ``u_box`` (normalised units; see the ``_core`` stub).
     """
     x_lo, x_hi = _box("x_box", x_box)
     u_lo, u_hi = _box("u_box", u_box)
@@ -133,7 +139,15 @@ def sample_ocp(
         q=_matrix("q", q),
         r=_matrix("r", r),
         q_t=_matrix("q_t", q_t),
+        pair_term=pair_term_of(sample_sets) if pair_term is None else pair_term,
+        saturation=None if saturation is None else _f64("saturation", saturation, (3,)),
     )
+
+
+def pair_term_of(sample_sets: SampleSetsLike) -> str:
+    """The MMD pair term of a sample-set object: its ``pair_term`` attribute (the estimator's,
+    `gemsmpc.nlp.pce.SampleSets`), "paper" for objects without one."""
+    return str(getattr(sample_sets, "pair_term", "paper"))
 
 
 def mean_ocp(

@@ -1,4 +1,5 @@
-"""Hermite polynomial chaos (paper: eqs. ls_problem, ls_solution, PCE_mean, PCE_variance).
+"""Hermite polynomial chaos (paper: eqs. ls_problem, ls_solution, PCE_mean, PCE_variance) and
+the sample sets of the OCP with their estimators (the one home of the estimator choice).
 
 Basis: tensorised orthonormal probabilists' Hermite polynomials
 ``Phi_alpha(z) = prod_i He_{alpha_i}(z_i) / sqrt(alpha_i!)``, orthonormal under N(0, I).
@@ -13,6 +14,22 @@ Projection (ridge least squares, eq. ls_solution)::
 with ``W = diag(degree_weights[|alpha|])``. ``G`` is the standard normal density divided
 by its peak value (docs/method.md, "PCE sample sets"), not the raw density. Coefficients of outputs
 ``nu (n, m)`` sampled at the draws are ``A @ nu (P, m)``; building ``A`` is offline work.
+
+Estimators of the sample sets (``PceSettings.estimator``; docs/method.md, "Expectations must
+be averages"): every expectation the OCP takes is row 0 of a set's ``A`` applied to its
+samples, and the covariance is ``Σ_{p≥1} c_p c_pᵀ`` of the other rows.
+
+- ``"cubature"`` (default): a positive cubature rule per step (:mod:`gemsmpc.nlp.cubature`;
+  step 0: tensor Gauss–Hermite with ``degree0 + 1`` nodes per axis, 16 points; steps ≥ 1:
+  the degree-5 simplex rule, 43 points in 5-D), each rotated by its own seeded random
+  rotation, and the *complete* spectral projection on it (:func:`spectral_projection`):
+  row 0 is the rule's weights (≥ 0, sum 1), rows 1..P−1 the Hermite coefficients
+  ``w_j Φ_p(z_j)``, the remaining rows an orthonormal completion, so that the covariance is
+  the weighted sample covariance ``Σ_j w_j (x_j − m)(x_j − m)ᵀ``. The MMD uses the
+  product-rule pair term (``pair_term == "product"``). ``n_draws``, ``lam`` and the ridge
+  weights do not apply.
+- ``"paper"``: the paper's fixed random draws and ridge regression (the rows of A have
+  negative entries: row 0 is no average); the MMD uses the paper's singleton pair term.
 """
 
 from __future__ import annotations
@@ -25,8 +42,10 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc import _core
+from gemsmpc.nlp import cubature
 
 __all__ = [
+    "ESTIMATORS",
     "PceSettings",
     "SampleSets",
     "basis",
@@ -35,11 +54,15 @@ __all__ = [
     "mean",
     "multi_indices",
     "projection_matrix",
+    "spectral_projection",
 ]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 Method = Literal["auto", "direct", "woodbury"]
+Estimator = Literal["cubature", "paper"]
+#: The estimators of the sample sets (module doc), the default first.
+ESTIMATORS: tuple[str, ...] = ("cubature", "paper")
 
 
 def _as_f64(name: str, a: npt.ArrayLike, ndim: int) -> F64:
@@ -106,6 +129,42 @@ def projection_matrix(
     )
 
 
+def spectral_projection(z: npt.ArrayLike, weights: npt.ArrayLike, indices: npt.ArrayLike) -> F64:
+    """The complete spectral projection ``A (n, n)`` on a cubature rule: nodes ``z (n, dim)``,
+    weights ``(n,)`` > 0 summing to 1, basis ``indices (P, dim)`` with P ≤ n.
+
+    Rows ``0..P-1`` are ``w_j Φ_p(z_j)`` (row 0 = the weights, the expectation), rows
+    ``P..n-1`` complete them to a basis orthonormal under the rule, so that
+    ``AᵀA = diag(w)``: with ``c = A x``, ``c_0 = Σ_j w_j x_j`` and
+    ``Σ_{p≥1} c_p c_pᵀ = Σ_j w_j (x_j − c_0)(x_j − c_0)ᵀ``, the rule's own mean and
+    covariance. ValueError unless the basis is orthonormal under the rule (the rule must be
+    exact to twice the basis degree) or the inputs are malformed.
+    """
+    zz = _as_f64("z", z, 2)
+    w = _as_f64("weights", weights, 1)
+    idx = _as_indices(indices)
+    n = zz.shape[0]
+    if w.shape != (n,) or np.any(~np.isfinite(w)) or np.any(w <= 0):
+        raise ValueError(f"weights: expected {n} finite positive values, got shape {w.shape}")
+    if abs(w.sum() - 1.0) > 1e-12:
+        raise ValueError(f"weights: must sum to 1, got {w.sum()!r}")
+    phi = basis(zz, idx)
+    p = phi.shape[1]
+    if p > n:
+        raise ValueError(f"spectral projection: {p} basis functions but only {n} nodes")
+    gram = phi.T @ (w[:, None] * phi)
+    err = float(np.abs(gram - np.eye(p)).max())
+    if err > 1e-9:
+        raise ValueError(
+            f"spectral projection: the basis is not orthonormal under the rule (error {err:.3g});"
+            " the rule must be exact to twice the basis degree"
+        )
+    sw = np.sqrt(w)
+    q, _ = np.linalg.qr(sw[:, None] * phi, mode="complete")
+    rest = q[:, p:].T * sw[None, :]
+    return np.ascontiguousarray(np.vstack([(w[:, None] * phi).T, rest]))
+
+
 def _as_coeffs(coeffs: npt.ArrayLike) -> F64:
     c = np.asarray(coeffs, dtype=np.float64)
     if c.ndim == 1:
@@ -151,7 +210,9 @@ class PceSettings:
 
     Step 0 expands in the latent ``w`` (``n_w`` variables) only; steps >= 1 in the lifted
     ``(xi, w)`` with ``xi`` in R^n_xi first, then ``w`` (columns ``[:n_xi]`` and
-    ``[n_xi:]`` of the draws).
+    ``[n_xi:]`` of the draws). ``estimator`` (module doc): "cubature" (default) or "paper";
+    ``n_draws*``, ``lam*``, ``weights*`` and ``method`` are the paper's regression settings
+    and apply to "paper" only; "cubature" needs ``degree <= 2`` and ``2 <= n_xi + n_w <= 6``.
     """
 
     n_w: int = 2
@@ -165,6 +226,7 @@ class PceSettings:
     lam: float = 2000.0
     weights: tuple[float, ...] = (1.0, 0.3, 0.1)
     method: Method = "auto"
+    estimator: Estimator = "cubature"
 
     def __post_init__(self) -> None:
         _check_int("n_w", self.n_w, 1)
@@ -183,6 +245,27 @@ class PceSettings:
         _check_weights("weights", self.weights, self.degree)
         if self.method not in ("auto", "direct", "woodbury"):
             raise ValueError(f"method must be 'auto', 'direct' or 'woodbury', got {self.method!r}")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(
+                f"estimator must be one of {', '.join(map(repr, ESTIMATORS))}, "
+                f"got {self.estimator!r}"
+            )
+        if self.estimator == "cubature":
+            if self.degree > 2:
+                raise ValueError(
+                    f"estimator 'cubature': degree (steps >= 1) must be <= 2 (the degree-5 "
+                    f"rule makes the basis orthonormal up to degree 2), got {self.degree}"
+                )
+            if self.dim not in cubature.SIMPLEX_DIMS:
+                raise ValueError(
+                    "estimator 'cubature': the degree-5 rule has positive weights for "
+                    f"2 <= n_xi + n_w <= 6, got n_xi + n_w = {self.dim}"
+                )
+
+    @property
+    def pair_term(self) -> str:
+        """The MMD's pair term for this estimator: "product" (cubature) or "paper"."""
+        return "product" if self.estimator == "cubature" else "paper"
 
     @property
     def dim0(self) -> int:
@@ -204,9 +287,13 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 class SampleSets:
     """Fixed draws and projection matrices of one OCP, built offline (arrays read-only).
 
-    - ``z0 (n_draws0, n_w)``, ``A0 (P0, n_draws0)``, ``indices0 (P0, n_w)``: step 0.
-    - ``z[i-1] (n_draws, n_xi + n_w)``, ``A[i-1] (P, n_draws)``, for steps ``i = 1..horizon-1``,
-      one independent set of draws per step; ``indices (P, n_xi + n_w)`` is shared.
+    - ``z0 (n0, n_w)``, ``A0 (P0', n0)``, ``indices0 (P0, n_w)``: step 0.
+    - ``z[i-1] (n, n_xi + n_w)``, ``A[i-1] (P', n)``, for steps ``i = 1..horizon-1``,
+      one independent set per step; ``indices (P, n_xi + n_w)`` is shared.
+
+    "paper": n0 = n_draws0, n = n_draws, P0' = P0, P' = P. "cubature": the rules' sizes
+    (16 and 43 at the defaults) and the complete projection, P0' = n0, P' = n. Row 0 of every
+    A is the set's expectation weights (:attr:`expectation_weights`).
     """
 
     settings: PceSettings
@@ -219,21 +306,67 @@ class SampleSets:
     A: tuple[F64, ...]
     indices: I64
 
+    @property
+    def estimator(self) -> str:
+        return self.settings.estimator
+
+    @property
+    def pair_term(self) -> str:
+        """The MMD pair term that belongs to the estimator ("product" or "paper")."""
+        return self.settings.pair_term
+
+    @property
+    def expectation_weights(self) -> tuple[F64, ...]:
+        """Row 0 of A0, A[0], ...: the weights of every expectation at steps 1..horizon."""
+        return (self.A0[0], *(a[0] for a in self.A))
+
+
+def _cubature_sets(s: PceSettings, horizon: int, seed: int) -> SampleSets:
+    """The "cubature" estimator's sets (module doc): rotations drawn from
+    ``default_rng(seed)``, step 0 first, then steps 1..horizon-1 in order."""
+    rng = np.random.default_rng(int(seed))
+    idx0 = multi_indices(s.dim0, s.degree0)
+    idx = multi_indices(s.dim, s.degree)
+    nodes0, w0 = cubature.gauss_hermite(s.dim0, s.degree0 + 1)
+    z0 = nodes0 @ cubature.random_rotation(s.dim0, rng).T
+    a0 = spectral_projection(z0, w0, idx0)
+    nodes, w = cubature.simplex_degree5(s.dim)
+    zs: list[F64] = []
+    As: list[F64] = []
+    for _ in range(1, int(horizon)):
+        zi = nodes @ cubature.random_rotation(s.dim, rng).T
+        zs.append(_frozen(np.ascontiguousarray(zi)))
+        As.append(_frozen(spectral_projection(zi, w, idx)))
+    return SampleSets(
+        settings=s,
+        seed=int(seed),
+        horizon=int(horizon),
+        z0=_frozen(np.ascontiguousarray(z0)),
+        A0=_frozen(a0),
+        indices0=_frozen(idx0),
+        z=tuple(zs),
+        A=tuple(As),
+        indices=_frozen(idx),
+    )
+
 
 def build_sample_sets(
     settings: PceSettings | None = None, horizon: int = 4, seed: int = 20250101
 ) -> SampleSets:
-    """Draw the fixed PCE sample sets and their projection matrices.
+    """The fixed sample sets and their projection matrices of ``settings.estimator``.
 
-    Deterministic in ``seed`` via ``numpy.random.default_rng(seed)``: ``z0`` is drawn first,
-    then ``z[0], z[1], ...`` for steps 1..horizon-1 in order, each an independent
-    standard-normal draw (no draws are shared between steps).
+    Deterministic in ``seed`` via ``numpy.random.default_rng(seed)``. "paper": ``z0`` is drawn
+    first, then ``z[0], z[1], ...`` for steps 1..horizon-1 in order, each an independent
+    standard-normal draw (no draws are shared between steps). "cubature": the same stream
+    draws one random rotation of the rule per set, in the same order.
     """
     s = PceSettings() if settings is None else settings
     if not isinstance(s, PceSettings):
         raise ValueError(f"settings must be a PceSettings, got {type(s).__name__}")
     _check_int("horizon", horizon, 1)
     _check_int("seed", seed, 0)
+    if s.estimator == "cubature":
+        return _cubature_sets(s, int(horizon), int(seed))
     rng = np.random.default_rng(int(seed))
     idx0 = multi_indices(s.dim0, s.degree0)
     idx = multi_indices(s.dim, s.degree)

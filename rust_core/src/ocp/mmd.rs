@@ -1,7 +1,17 @@
-//! The PCE-weighted MMD² of one sample set and its first and second derivatives.
+//! The weighted MMD² of one sample set to the Dirac at x_ref and its first and second
+//! derivatives, with one of two pair terms ([`Samples::product`]):
 //!
-//! `MMD² = 1 + c Σ_j a_j Σ_{z≠j} K_jz − 2 Σ_j a_j K^ref_j`, `c = 1/(n−1)`,
-//! `K_jz = exp(−‖x_j − x_z‖²/(2h²))`, `K^ref_j = k(x_ref, x_j)`.
+//! - the paper's singleton form, `MMD² = 1 + c Σ_j a_j Σ_{z≠j} K_jz − 2 Σ_j a_j K^ref_j`,
+//!   `c = 1/(n−1)` (each sample's pair term is the uniform average over the others, whatever
+//!   the weights);
+//! - the product rule, `MMD² = 1 + Σ_j Σ_z a_j a_z K_jz − 2 Σ_j a_j K^ref_j` (diagonal
+//!   included, `K_jj = 1`): the weights' rule applied to the product measure of (x, x'), the
+//!   consistent pair term for a cubature with weights a (and `‖Σ_j a_j φ(x_j) − φ(x_ref)‖²` in
+//!   feature space, so never negative when a ≥ 0).
+//!
+//! `K_jz = exp(−‖x_j − x_z‖²/(2h²))`, `K^ref_j = k(x_ref, x_j)`. Both pair terms are
+//! `Σ_{j<z} ω_jz K_jz` (+ a constant) with a symmetric pair weight, `ω_jz = c (a_j + a_z)`
+//! (paper) or `ω_jz = 2 a_j a_z` (product), which is all the derivatives need.
 //!
 //! Samples are component-major (`xs[a·n + j]`), so every loop runs contiguously over samples;
 //! the loops use the branch-free [`exp_neg`] and are compiled for AVX-512 and AVX2 as well as
@@ -23,6 +33,29 @@ pub(crate) struct Samples<'a> {
     pub x_ref: [f64; 3],
     /// Squared bandwidth h².
     pub h2: f64,
+    /// The product-rule pair term (else the paper's singleton form).
+    pub product: bool,
+}
+
+/// The pair weight ω_jz without its constant factor: `a_j + a_z` (paper; the factor c is
+/// applied by the caller) or `2 a_j a_z` (product rule). A compile-time switch, so the paper's
+/// arithmetic is unchanged bit for bit.
+#[inline(always)]
+fn omega<const P: bool>(aj: f64, az: f64) -> f64 {
+    if P {
+        2.0 * aj * az
+    } else {
+        aj + az
+    }
+}
+
+/// The constant factor of the pair weights: `c = 1/(n−1)` (paper) or 1 (product).
+fn pair_factor(s: &Samples<'_>) -> f64 {
+    if s.product {
+        1.0
+    } else {
+        1.0 / (s.n as f64 - 1.0)
+    }
 }
 
 macro_rules! multiversion {
@@ -113,9 +146,9 @@ fn kernel_row(p: [f64; 3], x: [&[f64]; 3], inv: f64, row: &mut [f64]) -> f64 {
     sum
 }
 
-/// `Σ_z (aj + a_z) K_z (p − x_z)` over one kernel row.
+/// `Σ_z ω(aj, a_z) K_z (p − x_z)` over one kernel row (ω of [`omega`]).
 #[inline(always)]
-fn weighted_diff_sum(aj: f64, a: &[f64], krow: &[f64], p: f64, x: &[f64]) -> f64 {
+fn weighted_diff_sum<const P: bool>(aj: f64, a: &[f64], krow: &[f64], p: f64, x: &[f64]) -> f64 {
     let n = krow.len();
     let (a, x) = (&a[..n], &x[..n]);
     let mut acc = [0.0f64; L];
@@ -125,12 +158,12 @@ fn weighted_diff_sum(aj: f64, a: &[f64], krow: &[f64], p: f64, x: &[f64]) -> f64
         .zip(x.chunks_exact(L));
     for ((ca, ck), cx) in chunks {
         for l in 0..L {
-            acc[l] += (aj + ca[l]) * ck[l] * (p - cx[l]);
+            acc[l] += omega::<P>(aj, ca[l]) * ck[l] * (p - cx[l]);
         }
     }
     let mut sum = hsum(&acc);
     for z in n / L * L..n {
-        sum += (aj + a[z]) * krow[z] * (p - x[z]);
+        sum += omega::<P>(aj, a[z]) * krow[z] * (p - x[z]);
     }
     sum
 }
@@ -148,11 +181,31 @@ fn lane_sum(v: &[f64]) -> f64 {
     hsum(&acc) + it.remainder().iter().sum::<f64>()
 }
 
-/// One row of a Hessian block: `row[z] = −c (aj + a_z) K_z ((pa − xa_z)(pb − xb_z)/h⁴ − id)`;
+/// `Σ_z a[z] v[z]` with eight lanes.
+#[inline(always)]
+fn lane_dot(a: &[f64], v: &[f64]) -> f64 {
+    let n = v.len();
+    let a = &a[..n];
+    let mut acc = [0.0f64; L];
+    let mut it = a.chunks_exact(L).zip(v.chunks_exact(L));
+    for (ca, cv) in &mut it {
+        for l in 0..L {
+            acc[l] += ca[l] * cv[l];
+        }
+    }
+    let full = n / L * L;
+    let mut sum = hsum(&acc);
+    for z in full..n {
+        sum += a[z] * v[z];
+    }
+    sum
+}
+
+/// One row of a Hessian block: `row[z] = −c ω(aj, a_z) K_z ((pa − xa_z)(pb − xb_z)/h⁴ − id)`;
 /// returns Σ_z row[z]. A pure map, then a lane sum: each vectorizes on its own.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn hessian_row(
+fn hessian_row<const P: bool>(
     c: f64,
     aj: f64,
     a: &[f64],
@@ -168,7 +221,7 @@ fn hessian_row(
     let n = row.len();
     let (a, krow, xa, xb) = (&a[..n], &krow[..n], &xa[..n], &xb[..n]);
     for z in 0..n {
-        let w = c * (aj + a[z]) * krow[z];
+        let w = c * omega::<P>(aj, a[z]) * krow[z];
         row[z] = w * (id - (pa - xa[z]) * (pb - xb[z]) * ih4);
     }
     lane_sum(row)
@@ -176,21 +229,31 @@ fn hessian_row(
 
 #[inline(always)]
 fn kernel_impl(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
+    if s.product {
+        kernel_gen::<true>(s, kmat, kref)
+    } else {
+        kernel_gen::<false>(s, kmat, kref)
+    }
+}
+
+#[inline(always)]
+fn kernel_gen<const P: bool>(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
     let n = s.n;
     let (x0, rest) = s.xs[..3 * n].split_at(n);
     let (x1, x2) = rest.split_at(n);
     let inv = -0.5 / s.h2;
-    let c = 1.0 / (n as f64 - 1.0);
+    let c = pair_factor(&s);
     let mut pair = 0.0;
     for j in 0..n {
-        let sum = kernel_row(
-            [x0[j], x1[j], x2[j]],
-            [x0, x1, x2],
-            inv,
-            &mut kmat[j * n..(j + 1) * n],
-        );
-        // K_jj = 1 exactly (d² = 0).
-        pair += s.a[j] * (sum - 1.0);
+        let row = &mut kmat[j * n..(j + 1) * n];
+        let sum = kernel_row([x0[j], x1[j], x2[j]], [x0, x1, x2], inv, row);
+        if P {
+            // Σ_z a_z K_jz, the diagonal K_jj = 1 included (a node of the product rule).
+            pair += s.a[j] * lane_dot(&s.a[..n], row);
+        } else {
+            // K_jj = 1 exactly (d² = 0).
+            pair += s.a[j] * (sum - 1.0);
+        }
     }
     kernel_row(s.x_ref, [x0, x1, x2], inv, &mut kref[..n]);
     let refs: f64 = s.a[..n].iter().zip(&kref[..n]).map(|(a, k)| a * k).sum();
@@ -199,9 +262,18 @@ fn kernel_impl(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
 
 #[inline(always)]
 fn gradient_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64]) {
+    if s.product {
+        gradient_gen::<true>(s, kmat, kref, out)
+    } else {
+        gradient_gen::<false>(s, kmat, kref, out)
+    }
+}
+
+#[inline(always)]
+fn gradient_gen<const P: bool>(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64]) {
     let n = s.n;
     let xs = &s.xs[..3 * n];
-    let c = 1.0 / (n as f64 - 1.0);
+    let c = pair_factor(&s);
     let ih2 = 1.0 / s.h2;
     for j in 0..n {
         let row = &kmat[j * n..(j + 1) * n];
@@ -209,7 +281,7 @@ fn gradient_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64]) {
         for o in 0..3 {
             let xo = &xs[o * n..(o + 1) * n];
             let p = xo[j];
-            let acc = weighted_diff_sum(aj, s.a, row, p, xo);
+            let acc = weighted_diff_sum::<P>(aj, s.a, row, p, xo);
             out[o * n + j] = -c * ih2 * acc + 2.0 * aj * ih2 * kref[j] * (p - s.x_ref[o]);
         }
     }
@@ -217,10 +289,26 @@ fn gradient_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64]) {
 
 #[inline(always)]
 fn hessian_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], sigma: f64, wm: &mut [f64]) {
+    if s.product {
+        hessian_gen::<true>(s, kmat, kref, sigma, wm)
+    } else {
+        hessian_gen::<false>(s, kmat, kref, sigma, wm)
+    }
+}
+
+#[inline(always)]
+fn hessian_gen<const P: bool>(
+    s: Samples<'_>,
+    kmat: &[f64],
+    kref: &[f64],
+    sigma: f64,
+    wm: &mut [f64],
+) {
     let n = s.n;
     let n3 = 3 * n;
     let xs = &s.xs[..3 * n];
-    let c = sigma / (n as f64 - 1.0);
+    // Paper: σ/(n−1) as before (the same arithmetic, bit for bit).
+    let c = if P { sigma } else { sigma / (n as f64 - 1.0) };
     let (ih2, ih4) = (1.0 / s.h2, 1.0 / (s.h2 * s.h2));
     const PAIRS: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
     for j in 0..n {
@@ -234,10 +322,14 @@ fn hessian_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], sigma: f64, wm: &mut
             // Row (a n + j), column block b: −ω_jz K_jz (d_a d_b / h⁴ − δ_ab / h²).
             let ro = (a * n + j) * n3 + b * n;
             let row = &mut wm[ro..ro + n];
-            let sum = hessian_row(c, aj, s.a, krow, pa, xa, pb, xb, ih4, id, row);
-            // The z = j term of the loop is 2 c a_j δ_ab/h²; the diagonal block is minus the
+            let sum = hessian_row::<P>(c, aj, s.a, krow, pa, xa, pb, xb, ih4, id, row);
+            // The z = j term of the loop is c ω_jj δ_ab/h²; the diagonal block is minus the
             // sum of the others plus the reference term.
-            let vjj = 2.0 * c * aj * id;
+            let vjj = if P {
+                c * omega::<P>(aj, aj) * id
+            } else {
+                2.0 * c * aj * id
+            };
             let (ea, eb) = (pa - s.x_ref[a], pb - s.x_ref[b]);
             row[j] = -(sum - vjj) + wref * (ea * eb * ih4 - id);
             if a != b {

@@ -8,20 +8,24 @@
 //! - `layout`: where everything sits in v, g and the local derivative buffers;
 //! - `propagation`: the samples through f̂ and the decoder, their Jacobians, and the
 //!   mapping of adjoints on the PCE coefficients back to the decision blocks;
-//! - `gem`: the MMD objective; `pc`: the expected quadratic cost;
+//! - `saturation`: the smooth saturation of the sample inputs to the input box (optional);
+//! - `gem`: the MMD objective; `pc`: the expected quadratic cost; `inputs`: the input terms
+//!   through the saturated sample inputs (with a saturation);
 //! - `moments`: the mean and covariance matching; `chance`: the Cantelli constraints
 //!   and their slacks;
 //! - `tri`: the 3×3 algebra of L, LLᵀ and the PCE moments.
 //!
-//! The input cost `(ũ_i − u_trim)ᵀR(·)` and the slack penalty ρ Σ s are shared by both
-//! objectives and written here.
+//! The input cost `(ũ_i − u_trim)ᵀR(·)` (without a saturation) and the slack penalty ρ Σ s are
+//! shared by both objectives and written here.
 
 mod chance;
 mod gem;
+mod inputs;
 mod layout;
 mod moments;
 mod pc;
 mod propagation;
+pub(crate) mod saturation;
 mod tri;
 
 use std::sync::Arc;
@@ -39,6 +43,7 @@ use gem::Kernel;
 use layout::{block_len, block_off, Layout, NB, UO};
 use moments::Step;
 use propagation::{Models, Stage};
+use saturation::Saturation;
 use tri::{add_gram_l_hessian, add_rows_times_sym, pce_moments};
 
 /// Default Gaussian kernel bandwidth h of the MMD (normalised units).
@@ -72,6 +77,19 @@ pub enum CovarianceMode {
     },
 }
 
+/// How the MMD's pair term `E k(x, x')` (x, x' independent) is estimated from the weighted
+/// samples of a step (GEM only; formulas in the module docs of [`super`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PairTerm {
+    /// The paper's singleton form `Σ_j a_j (1/(n−1)) Σ_{z≠j} k(x_j, x_z)`: the uniform
+    /// average over the other samples, weighted by a (the U-statistic for a = 1/n).
+    Paper,
+    /// The product rule `Σ_j Σ_z a_j a_z k(x_j, x_z)` (diagonal included): the expectation
+    /// weights applied to the product measure, the consistent term for a cubature rule; with
+    /// a ≥ 0 the MMD² estimate is a squared norm, never negative.
+    Product,
+}
+
 /// Settings of a [`SampleOcp`]. All matrices are 3×3 row-major and symmetric.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SampleOcpConfig {
@@ -97,12 +115,20 @@ pub struct SampleOcpConfig {
     pub r: [f64; 9],
     /// Terminal weight Q_T (PC only).
     pub q_t: [f64; 9],
+    /// The MMD's pair term (GEM only).
+    pub pair_term: PairTerm,
+    /// Smooth saturation of the sample inputs of steps ≥ 1 to the input box: the transition
+    /// half-width δ_r of each input (normalised units, `0 < 2δ_r ≤ u_hi,r − u_lo,r`, finite
+    /// box), or None (the paper: unsaturated sample inputs). With a saturation the input
+    /// terms of the objective are taken through the saturated samples (module `inputs`).
+    pub saturation: Option<[f64; 3]>,
 }
 
 impl SampleOcpConfig {
-    /// Defaults: equality covariance, κ_x = κ_u = [`paper_kappa`] (ε = 0.95, κ ≈ 0.229),
-    /// ρ = [`DEFAULT_RHO`], h = [`DEFAULT_BANDWIDTH`], δ = [`DEFAULT_SIGMA_SMOOTHING`],
-    /// Q = Q_T = [`DEFAULT_Q`], R = [`DEFAULT_R`].
+    /// Defaults (the paper's formulation): equality covariance, κ_x = κ_u = [`paper_kappa`]
+    /// (ε = 0.95, κ ≈ 0.229), ρ = [`DEFAULT_RHO`], h = [`DEFAULT_BANDWIDTH`],
+    /// δ = [`DEFAULT_SIGMA_SMOOTHING`], Q = Q_T = [`DEFAULT_Q`], R = [`DEFAULT_R`],
+    /// [`PairTerm::Paper`], no input saturation.
     pub fn new(kind: SampleKind, boxes: Boxes) -> Self {
         SampleOcpConfig {
             kind,
@@ -116,7 +142,16 @@ impl SampleOcpConfig {
             q: DEFAULT_Q,
             r: DEFAULT_R,
             q_t: DEFAULT_Q,
+            pair_term: PairTerm::Paper,
+            saturation: None,
         }
+    }
+
+    /// The saturation of the sample inputs, if configured.
+    fn input_saturation(&self) -> Result<Option<Saturation>> {
+        self.saturation
+            .map(|d| Saturation::new(self.boxes.u_lo, self.boxes.u_hi, d))
+            .transpose()
     }
 
     fn validate(&self) -> Result<()> {
@@ -134,7 +169,8 @@ impl SampleOcpConfig {
                 )));
             }
         }
-        check_nonneg("frobenius weight", self.frobenius_weight())
+        check_nonneg("frobenius weight", self.frobenius_weight())?;
+        self.input_saturation().map(|_| ())
     }
 
     /// w_F of the Frobenius mode, 0 in equality mode (no penalty).
@@ -288,13 +324,18 @@ impl SampleOcp {
         }
         let horizon = sets.steps.len() + 1;
         let (lay, jac, hess) = Layout::new(horizon, cfg.covariance == CovarianceMode::Equality);
+        let sat = cfg.input_saturation()?;
         let all = std::iter::once(&sets.step0).chain(sets.steps.iter());
         let stages: Vec<Stage> = all
             .enumerate()
-            .map(|(s, set)| Stage::new(set, s == 0, n_w))
+            .map(|(s, set)| Stage::new(set, s == 0, n_w, sat))
             .collect();
+        let product = cfg.pair_term == PairTerm::Product;
         let kernels = match cfg.kind {
-            SampleKind::Gem => stages.iter().map(|st| Kernel::new(st.n, st.nb())).collect(),
+            SampleKind::Gem => stages
+                .iter()
+                .map(|st| Kernel::new(st.n, st.nb(), product))
+                .collect(),
             SampleKind::Pc => Vec::new(),
         };
         let steps = (1..horizon).map(|i| Step::new(block_len(i - 1))).collect();
@@ -364,8 +405,32 @@ impl SampleOcp {
         Ok(self.stages.iter().map(|st| st.xbar.clone()).collect())
     }
 
+    /// The inputs the samples are propagated with at v: for each stage s = 1..N−1 the
+    /// (n_s × 3) row-major sample inputs `K̃_s ξ⁽ʲ⁾ + ũ_s`, saturated if a saturation is set.
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_f_g`](super::Nlp::eval_f_g).
+    pub fn sample_inputs(&mut self, v: &[f64]) -> Result<Vec<Vec<f64>>> {
+        check_v(self, v)?;
+        ensure(self, v, Level::Values)?;
+        Ok(self.stages[1..]
+            .iter()
+            .map(|st| {
+                st.xin
+                    .chunks_exact(6)
+                    .flat_map(|r| r[3..6].to_vec())
+                    .collect()
+            })
+            .collect())
+    }
+
     fn gem(&self) -> bool {
         self.cfg.kind == SampleKind::Gem
+    }
+
+    /// The input terms go through the saturated samples (module `inputs`).
+    fn saturating(&self) -> bool {
+        self.cfg.saturation.is_some()
     }
 
     /// h² of the MMD kernel.
@@ -375,7 +440,7 @@ impl SampleOcp {
 
     /// f and g from the propagated samples (values pass, after the stages).
     fn assemble_values(&mut self, v: &[f64]) {
-        let gem = self.gem();
+        let (gem, sat) = (self.gem(), self.saturating());
         let (cfg, p, lay) = (&self.cfg, &self.params, &self.lay);
         let sl = lay.slack_off();
         let mut f = 0.0;
@@ -398,9 +463,13 @@ impl SampleOcp {
             let g = &mut self.out.g[r0..r0 + lay.rows_per_step()];
             let llt = self.steps[i - 1].values(&self.stages[i - 1], blk, cfg.covariance, g, &mut f);
             chance::values(cfg, blk, &v[sl..sl + NS], &mut g[lay.box_row()..]);
-            f += quad3(&cfg.r, &blk[UO..UO + 3], &p.u_trim, None);
+            if sat {
+                f += inputs::value(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i]);
+            } else {
+                f += quad3(&cfg.r, &blk[UO..UO + 3], &p.u_trim, None);
+            }
             if !gem {
-                pc::add_stage_cost(cfg, p, blk, &llt, &mut f);
+                pc::add_stage_cost(cfg, p, blk, &llt, !sat, &mut f);
             }
         }
         f += cfg.rho * v[sl..sl + NS].iter().sum::<f64>();
@@ -451,7 +520,7 @@ impl Problem for SampleOcp {
     }
 
     fn first_order(&mut self, v: &[f64]) {
-        let (gem, h2) = (self.gem(), self.h2());
+        let (gem, h2, sat) = (self.gem(), self.h2(), self.saturating());
         let pc = !gem;
         let (cfg, p, lay) = (&self.cfg, &self.params, &self.lay);
         let cov = cfg.covariance;
@@ -493,14 +562,18 @@ impl Problem for SampleOcp {
             let g = &mut grad[o..o + NB];
             self.steps[i - 1].direct_jacobian(blk, cov, &mut grp, g);
             chance::jacobian(cfg, blk, &mut grp, lay.box_row());
-            quad3(
-                &cfg.r,
-                &blk[UO..UO + 3],
-                &p.u_trim,
-                Some(&mut g[UO..UO + 3]),
-            );
+            if sat {
+                inputs::gradient(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i], g);
+            } else {
+                quad3(
+                    &cfg.r,
+                    &blk[UO..UO + 3],
+                    &p.u_trim,
+                    Some(&mut g[UO..UO + 3]),
+                );
+            }
             if pc {
-                pc::add_stage_gradient(cfg, p, blk, g);
+                pc::add_stage_gradient(cfg, p, blk, !sat, g);
             }
         }
         let sl = lay.slack_off();
@@ -508,7 +581,7 @@ impl Problem for SampleOcp {
     }
 
     fn second_order(&mut self, v: &[f64], sigma: f64, lambda: &[f64]) -> Result<()> {
-        let (gem, h2) = (self.gem(), self.h2());
+        let (gem, h2, sat) = (self.gem(), self.h2(), self.saturating());
         let pc = !gem;
         let models = Models {
             fhat: &*self.fhat,
@@ -573,13 +646,17 @@ impl Problem for SampleOcp {
                 pc::add_gram_form(cfg, sigma, &mut sl);
             }
             add_gram_l_hessian(hb, &sl);
-            for a in 0..3 {
-                for b in 0..3 {
-                    hb[NB * (UO + a) + UO + b] += 2.0 * sigma * cfg.r[3 * a + b];
+            if sat {
+                inputs::hessian(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i], sigma, hb);
+            } else {
+                for a in 0..3 {
+                    for b in 0..3 {
+                        hb[NB * (UO + a) + UO + b] += 2.0 * sigma * cfg.r[3 * a + b];
+                    }
                 }
             }
             if pc {
-                pc::add_stage_hessian(cfg, sigma, hb);
+                pc::add_stage_hessian(cfg, sigma, !sat, hb);
             }
         }
         Ok(())

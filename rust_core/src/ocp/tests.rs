@@ -578,3 +578,237 @@ fn real_mlp_models() -> R {
     let v = Rng::new(86).normals(m.n_vars(), 0.5);
     check_nlp(&mut m, &v, 87, false)
 }
+
+/// The sound formulation's settings: product pair term, saturated sample inputs (δ = 0.5 on
+/// the test box [−2, 2] of every input).
+fn sound(cfg: &mut SampleOcpConfig) {
+    cfg.pair_term = PairTerm::Product;
+    cfg.saturation = Some([0.5, 0.4, 0.6]);
+}
+
+/// Share of the sample inputs of `ocp` at v in the saturation's transitions and beyond (so
+/// that a check at v exercises the saturation): (in a transition, clipped).
+fn saturation_shares(ocp: &mut SampleOcp, v: &[f64]) -> crate::Result<(f64, f64)> {
+    let d = ocp.config().saturation.unwrap_or([0.0; 3]);
+    let (lo, hi) = (boxes().u_lo, boxes().u_hi);
+    let (mut trans, mut clip, mut n) = (0usize, 0usize, 0usize);
+    for st in ocp.sample_inputs(v)? {
+        for row in st.chunks_exact(3) {
+            for r in 0..3 {
+                n += 1;
+                assert!(
+                    (lo[r]..=hi[r]).contains(&row[r]),
+                    "sample input outside the box"
+                );
+                if row[r] == lo[r] || row[r] == hi[r] {
+                    clip += 1;
+                } else if row[r] < lo[r] + d[r] || row[r] > hi[r] - d[r] {
+                    trans += 1;
+                }
+            }
+        }
+    }
+    Ok((trans as f64 / n as f64, clip as f64 / n as f64))
+}
+
+#[test]
+fn sound_formulation_derivatives() -> R {
+    for (k, (kind, cov)) in [
+        (SampleKind::Gem, CovarianceMode::Equality),
+        (SampleKind::Gem, CovarianceMode::Frobenius { weight: 3.0 }),
+        (SampleKind::Pc, CovarianceMode::Equality),
+        (SampleKind::Pc, CovarianceMode::Frobenius { weight: 2.0 }),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let seed = 90 + 10 * k as u64;
+        let (f, g) = small_models(seed);
+        let mut cfg = SampleOcpConfig::new(kind, boxes());
+        cfg.covariance = cov;
+        cfg.rho = 1.7;
+        cfg.bandwidth = 1.3;
+        sound(&mut cfg);
+        // Non-negative weights summing to 1 (the sound estimators' rows 0).
+        let mut sets = random_sample_sets(3, 5, 3, 9, 4, 2, seed + 1)?;
+        let all = std::iter::once(&mut sets.step0).chain(sets.steps.iter_mut());
+        for set in all {
+            let n = set.n_draws;
+            let a: Vec<f64> = (0..n).map(|j| 1.0 + 0.5 * (j as f64).cos()).collect();
+            let t: f64 = a.iter().sum();
+            for j in 0..n {
+                set.projection[j] = a[j] / t;
+            }
+        }
+        let mut ocp = SampleOcp::new(cfg, f, g, sets)?;
+        ocp.set_parameters(&[0.2, -0.3, 0.1], &[0.1, 0.0, -0.2], &[0.3, -0.1, 0.2])?;
+        let mut v = random_sample_point(&ocp, 0.5, seed + 2);
+        // Large gains and feed-forward inputs near the bounds: many samples saturate.
+        for (name, start, len) in ocp.var_layout() {
+            if name.starts_with("K_") || (name.starts_with("u_") && name != "u_0") {
+                for x in &mut v[start..start + len] {
+                    *x *= 3.0;
+                }
+            }
+        }
+        let (trans, clip) = saturation_shares(&mut ocp, &v)?;
+        eprintln!("{kind:?} {cov:?}: transition {trans:.2}, clipped {clip:.2}");
+        assert!(
+            trans > 0.05 && clip > 0.05,
+            "the check must exercise the saturation"
+        );
+        check_nlp(&mut ocp, &v, seed + 3, true)?;
+    }
+    Ok(())
+}
+
+/// The sound formulation's objective against a direct evaluation: the product-rule MMD² with
+/// weights a, and the input terms through the saturated sample inputs (GEM: the input of the
+/// expected applied input; PC: the expected input cost).
+#[test]
+fn sound_value_matches_direct_formula() -> R {
+    let (f, g) = small_models(120);
+    let sets = random_sample_sets(2, 4, 2, 6, 3, 2, 121)?;
+    let x0 = [0.2, -0.1, 0.4];
+    let xr = [0.1, 0.0, 0.2];
+    let ut = [0.0, 0.1, -0.1];
+    let delta = [0.5, 0.4, 0.6];
+    let sat = sample::saturation::Saturation::new(boxes().u_lo, boxes().u_hi, delta)?;
+    for kind in [SampleKind::Gem, SampleKind::Pc] {
+        let mut cfg = SampleOcpConfig::new(kind, boxes());
+        sound(&mut cfg);
+        let mut ocp = SampleOcp::new(cfg.clone(), f.clone(), g.clone(), sets.clone())?;
+        ocp.set_parameters(&x0, &xr, &ut)?;
+        let mut v = random_sample_point(&ocp, 0.4, 122);
+        for x in &mut v[3 + 9..3 + 21] {
+            *x *= 4.0;
+        }
+        let mut gv = vec![0.0; ocp.n_cons()];
+        let fv = ocp.eval_f_g(&v, &mut gv)?;
+        let h2 = 2.0 * 2.5f64 * 2.5;
+        let k =
+            |a: &[f64], b: &[f64]| (-(0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>() / h2).exp();
+        let mmd = |xs: &[Vec<f64>], a: &[f64]| {
+            let n = xs.len();
+            let mut m = 1.0;
+            for j in 0..n {
+                for z in 0..n {
+                    m += a[j] * a[z] * k(&xs[j], &xs[z]);
+                }
+                m -= 2.0 * a[j] * k(&xr, &xs[j]);
+            }
+            m
+        };
+        let quad = |m: &[f64; 9], y: &[f64], r: &[f64]| {
+            (0..3)
+                .map(|a| {
+                    (0..3)
+                        .map(|b| (y[a] - r[a]) * m[3 * a + b] * (y[b] - r[b]))
+                        .sum::<f64>()
+                })
+                .sum::<f64>()
+        };
+        let mut fx = [0.0; 3];
+        f.forward(&[x0[0], x0[1], x0[2], v[0], v[1], v[2]], 1, &mut fx)?;
+        let s0 = &sets.step0;
+        let x1: Vec<Vec<f64>> = (0..s0.n_draws)
+            .map(|j| {
+                let mut r = [0.0; 2];
+                let _ = g.forward(
+                    &[s0.draws[2 * j], s0.draws[2 * j + 1], x0[0], x0[1]],
+                    1,
+                    &mut r,
+                );
+                vec![fx[0] + r[0], fx[1] + r[1], fx[2]]
+            })
+            .collect();
+        let blk = &v[3..24];
+        let l = [
+            [blk[3], 0.0, 0.0],
+            [blk[4], blk[5], 0.0],
+            [blk[6], blk[7], blk[8]],
+        ];
+        let s1 = &sets.steps[0];
+        let mut us = Vec::new();
+        let x2: Vec<Vec<f64>> = (0..s1.n_draws)
+            .map(|j| {
+                let d = &s1.draws[5 * j..5 * j + 5];
+                let mut xu = [0.0; 6];
+                for r in 0..3 {
+                    xu[r] = blk[r] + (0..3).map(|c| l[r][c] * d[c]).sum::<f64>();
+                    let u = blk[18 + r] + (0..3).map(|c| blk[9 + 3 * r + c] * d[c]).sum::<f64>();
+                    xu[3 + r] = sat.eval(r, u).0;
+                }
+                us.push(xu[3..6].to_vec());
+                let mut y = [0.0; 3];
+                let mut rr = [0.0; 2];
+                let _ = f.forward(&xu, 1, &mut y);
+                let _ = g.forward(&[d[3], d[4], xu[0], xu[1]], 1, &mut rr);
+                vec![y[0] + rr[0], y[1] + rr[1], y[2]]
+            })
+            .collect();
+        let a1 = &s1.projection[..s1.n_draws];
+        let slack = 1e3 * v[24..30].iter().sum::<f64>();
+        let expect = match kind {
+            SampleKind::Gem => {
+                let ubar: Vec<f64> = (0..3)
+                    .map(|o| (0..us.len()).map(|j| a1[j] * us[j][o]).sum())
+                    .collect();
+                mmd(&x1, &s0.projection[..s0.n_draws])
+                    + mmd(&x2, a1)
+                    + quad(&cfg.r, &v[0..3], &ut)
+                    + quad(&cfg.r, &ubar, &ut)
+                    + slack
+            }
+            SampleKind::Pc => {
+                let lm = [0, 1, 2]
+                    .map(|a| [0, 1, 2].map(|b| (0..3).map(|c| l[a][c] * l[b][c]).sum::<f64>()));
+                let tr_ql: f64 = (0..3)
+                    .map(|a| (0..3).map(|b| cfg.q[3 * a + b] * lm[b][a]).sum::<f64>())
+                    .sum();
+                let eu: f64 = (0..us.len())
+                    .map(|j| a1[j] * quad(&cfg.r, &us[j], &ut))
+                    .sum();
+                // Terminal PCE moments of the last stage.
+                let xh = |p: usize, a: usize| {
+                    (0..s1.n_draws)
+                        .map(|j| s1.projection[p * s1.n_draws + j] * x2[j][a])
+                        .sum::<f64>()
+                };
+                let mean: Vec<f64> = (0..3).map(|a| xh(0, a)).collect();
+                let cov =
+                    |a: usize, b: usize| (1..s1.n_basis).map(|p| xh(p, a) * xh(p, b)).sum::<f64>();
+                let tr_qt: f64 = (0..3)
+                    .map(|a| (0..3).map(|b| cfg.q_t[3 * a + b] * cov(b, a)).sum::<f64>())
+                    .sum();
+                quad(&cfg.q, &x0, &xr)
+                    + quad(&cfg.r, &v[0..3], &ut)
+                    + quad(&cfg.q, &blk[0..3], &xr)
+                    + tr_ql
+                    + eu
+                    + quad(&cfg.q_t, &mean, &xr)
+                    + tr_qt
+                    + slack
+            }
+        };
+        assert!(
+            (fv - expect).abs() < 1e-12 * expect.abs().max(1.0),
+            "{kind:?}: {fv} vs {expect}"
+        );
+        // Something saturates, so the check covers the saturation.
+        assert!(us.iter().flatten().any(|&u| u == 2.0 || u == -2.0));
+        let si = ocp.sample_inputs(&v)?;
+        assert_eq!(si.len(), 1);
+        assert_eq!(si[0].len(), 3 * s1.n_draws);
+        assert_eq!(si[0][3..6], us[1][..]);
+    }
+    // Bad saturation widths are errors naming the problem.
+    let mut cfg = SampleOcpConfig::new(SampleKind::Gem, boxes());
+    cfg.saturation = Some([0.5, 3.0, 0.5]);
+    let err = SampleOcp::new(cfg, f.clone(), g.clone(), sets.clone()).err();
+    assert!(matches!(err, Some(crate::Error::InvalidArgument(m)) if m.contains("input 1")));
+    let mut cfg = SampleOcpConfig::new(SampleKind::Gem, Boxes::unbounded());
+    cfg.saturation = Some([0.5; 3]);
+    assert!(SampleOcp::new(cfg, f, g, sets).is_err());
+    Ok(())
+}

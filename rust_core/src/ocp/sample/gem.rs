@@ -1,5 +1,6 @@
-//! The GEM-SMPC objective: the PCE-weighted MMD² of each stage's samples to the Dirac at
-//! x_ref (paper eq. MMD_obj; formulas in [`mmd`]).
+//! The GEM-SMPC objective: the weighted MMD² of each stage's samples to the Dirac at x_ref
+//! (paper eq. MMD_obj; the two pair terms and the formulas in [`mmd`]), with the stage's
+//! expectation weights A[0, :].
 //!
 //! The kernel matrix of a stage is computed once per point in the values pass and reused
 //! for the gradient and the Hessian, which is why it lives here between the passes.
@@ -22,11 +23,14 @@ pub(super) struct Kernel {
     wm: Vec<f64>,
     /// wm 𝒥, (3n, nb).
     wj: Vec<f64>,
+    /// The product-rule pair term (else the paper's).
+    product: bool,
 }
 
 impl Kernel {
-    /// Buffers for a stage of n samples and a block of nb entries.
-    pub fn new(n: usize, nb: usize) -> Self {
+    /// Buffers for a stage of n samples and a block of nb entries; `product` selects the
+    /// product-rule pair term.
+    pub fn new(n: usize, nb: usize, product: bool) -> Self {
         Kernel {
             kmat: vec![0.0; n * n],
             kref: vec![0.0; n],
@@ -34,18 +38,23 @@ impl Kernel {
             dmmd: vec![0.0; n * 3],
             wm: vec![0.0; 9 * n * n],
             wj: vec![0.0; 3 * n * nb],
+            product,
         }
     }
 
     /// Values pass: the kernel matrix and the MMD² of the stage's samples.
     pub fn value(&mut self, st: &Stage, x_ref: [f64; 3], h2: f64) {
-        self.mmd = mmd::kernel(samples(st, x_ref, h2), &mut self.kmat, &mut self.kref);
+        self.mmd = mmd::kernel(
+            samples(st, x_ref, h2, self.product),
+            &mut self.kmat,
+            &mut self.kref,
+        );
     }
 
     /// First-order pass: adds ∂MMD²/∂x̄ to the sample adjoint `st.lam`.
     pub fn add_adjoint(&mut self, st: &mut Stage, x_ref: [f64; 3], h2: f64) {
         mmd::gradient(
-            samples(st, x_ref, h2),
+            samples(st, x_ref, h2, self.product),
             &self.kmat,
             &self.kref,
             &mut self.dmmd,
@@ -78,7 +87,7 @@ impl Kernel {
         }
         let (n, nb) = (st.n, st.nb());
         mmd::hessian(
-            samples(st, x_ref, h2),
+            samples(st, x_ref, h2, self.product),
             &self.kmat,
             &self.kref,
             sigma,
@@ -111,13 +120,14 @@ impl Kernel {
     }
 }
 
-/// The read-only MMD inputs of a stage: its samples and PCE mean weights A[0, :].
-fn samples(st: &Stage, x_ref: [f64; 3], h2: f64) -> mmd::Samples<'_> {
+/// The read-only MMD inputs of a stage: its samples and expectation weights A[0, :].
+fn samples(st: &Stage, x_ref: [f64; 3], h2: f64, product: bool) -> mmd::Samples<'_> {
     mmd::Samples {
         n: st.n,
         xs: &st.xs,
         a: &st.a[..st.n],
         x_ref,
         h2,
+        product,
     }
 }

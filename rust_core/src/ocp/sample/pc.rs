@@ -27,18 +27,22 @@ pub(super) fn terminal_cost(cfg: &SampleOcpConfig, p: &Parameters, last: &Stage)
     quad3(&cfg.q_t, &mean, &p.x_ref, None) + trace_prod(&cfg.q_t, &cov)
 }
 
-/// `f +=` the state-mean, state-covariance and input-covariance costs of block `blk`
-/// (`llt` = LLᵀ of the block).
+/// `f +=` the state-mean, state-covariance and (if `input_cov`) input-covariance costs of
+/// block `blk` (`llt` = LLᵀ of the block). Without `input_cov` the input terms are taken
+/// through the saturated samples instead (module `inputs`).
 pub(super) fn add_stage_cost(
     cfg: &SampleOcpConfig,
     p: &Parameters,
     blk: &[f64],
     llt: &[f64; 9],
+    input_cov: bool,
     f: &mut f64,
 ) {
     *f += quad3(&cfg.q, &blk[XM..XM + 3], &p.x_ref, None);
     *f += trace_prod(&cfg.q, llt);
-    *f += trace_prod(&cfg.r, &gram_k(&blk[KO..KO + 9]));
+    if input_cov {
+        *f += trace_prod(&cfg.r, &gram_k(&blk[KO..KO + 9]));
+    }
 }
 
 /// First order: the terminal cost's adjoint on the last stage's PCE coefficients (Ψ must be
@@ -56,6 +60,7 @@ pub(super) fn add_stage_gradient(
     cfg: &SampleOcpConfig,
     p: &Parameters,
     blk: &[f64],
+    input_cov: bool,
     g: &mut [f64],
 ) {
     quad3(&cfg.q, &blk[XM..XM + 3], &p.x_ref, Some(&mut g[XM..XM + 3]));
@@ -63,9 +68,11 @@ pub(super) fn add_stage_gradient(
     for e in 0..6 {
         g[LO + e] += ql[e];
     }
-    let rk = sym_times_full(&scale9(&cfg.r, 2.0), &blk[KO..KO + 9]);
-    for e in 0..9 {
-        g[KO + e] += rk[e];
+    if input_cov {
+        let rk = sym_times_full(&scale9(&cfg.r, 2.0), &blk[KO..KO + 9]);
+        for e in 0..9 {
+            g[KO + e] += rk[e];
+        }
     }
 }
 
@@ -94,15 +101,22 @@ pub(super) fn add_gram_form(cfg: &SampleOcpConfig, sigma: f64, sl: &mut [f64; 9]
     add9(sl, &cfg.q, 2.0 * sigma);
 }
 
-/// Second order: the constant Hessians of the state-mean and input-covariance costs in the
-/// block (hb: NB × NB).
-pub(super) fn add_stage_hessian(cfg: &SampleOcpConfig, sigma: f64, hb: &mut [f64]) {
+/// Second order: the constant Hessians of the state-mean and (if `input_cov`)
+/// input-covariance costs in the block (hb: NB × NB).
+pub(super) fn add_stage_hessian(
+    cfg: &SampleOcpConfig,
+    sigma: f64,
+    input_cov: bool,
+    hb: &mut [f64],
+) {
     for a in 0..3 {
         for b in 0..3 {
             let rab = 2.0 * sigma * cfg.r[3 * a + b];
             hb[NB * (XM + a) + XM + b] += 2.0 * sigma * cfg.q[3 * a + b];
-            for c in 0..3 {
-                hb[NB * (KO + 3 * a + c) + KO + 3 * b + c] += rab;
+            if input_cov {
+                for c in 0..3 {
+                    hb[NB * (KO + 3 * a + c) + KO + 3 * b + c] += rab;
+                }
             }
         }
     }

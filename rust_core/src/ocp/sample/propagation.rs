@@ -9,9 +9,15 @@
 //! `∂x̄_j/∂(block) = D_j ⊗ ζ_jᵀ` with `D_j` the 3×6 model Jacobian, and the models'
 //! second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM. Sample-space vectors are stored
 //! component-major (`[o·n + j]`) so that the loops over samples are contiguous.
+//!
+//! With an input saturation ([`Saturation`]) the f̂ input of sample j at a stage s ≥ 1 is
+//! `[Θ_x ζ_j, sat(Θ_u ζ_j)]`: the chain rule scales the input columns of `D_j` by `sat'` and
+//! adds `sat''` times the adjoint of the (saturated) input to the models' second-order term,
+//! which keeps the `Σ_j H_j ⊗ ζ_jζ_jᵀ` structure.
 
 use super::super::linalg::{gemm, gemv_t};
 use super::layout::{ENTRY, NB};
+use super::saturation::Saturation;
 use super::SampleSet;
 use crate::error::check_finite;
 use crate::model::BatchModel;
@@ -42,13 +48,22 @@ pub(super) struct Stage {
     /// Latent draws w⁽ʲ⁾, (n, n_w).
     w: Vec<f64>,
     /// ζ_j = (1, ξ_j), (n, 4); unused at stage 0.
-    zeta: Vec<f64>,
+    pub zeta: Vec<f64>,
     /// ζ_j ζ_jᵀ, (n, 16): the sample weights of the models' second-order term.
     zz: Vec<f64>,
     /// PCE projection A, (P, n); row 0 gives the mean.
     pub a: Vec<f64>,
-    /// f̂ inputs `[x, u]`, (ne, 6).
-    xin: Vec<f64>,
+    /// f̂ inputs `[x, u]`, (ne, 6); at stages ≥ 1 with a saturation, u is the saturated
+    /// sample input.
+    pub xin: Vec<f64>,
+    /// The saturation of the sample inputs (stages ≥ 1 only), if any.
+    pub sat: Option<Saturation>,
+    /// sat' and sat'' of the sample inputs, (n, 3) each (with a saturation).
+    pub sd1: Vec<f64>,
+    /// See `sd1`.
+    pub sd2: Vec<f64>,
+    /// The f̂ Jacobian's input columns before the sat' scaling, (n, 3, 3) (with a saturation).
+    fu: Vec<f64>,
     /// Decoder inputs `[w, x₀, x₁]`, (n, gin).
     din: Vec<f64>,
     /// f̂ outputs, (ne, 3).
@@ -90,8 +105,12 @@ pub(super) struct Stage {
 }
 
 impl Stage {
-    /// Stage `first` (step 0: draws of w) or a later one (draws of (ξ, w)) from its set.
-    pub fn new(set: &SampleSet, first: bool, n_w: usize) -> Self {
+    /// Stage `first` (step 0: draws of w) or a later one (draws of (ξ, w)) from its set;
+    /// `sat` saturates the sample inputs of a later stage (ignored at stage 0, whose input ũ₀
+    /// has the hard box).
+    pub fn new(set: &SampleSet, first: bool, n_w: usize, sat: Option<Saturation>) -> Self {
+        let sat = if first { None } else { sat };
+        let ns = if sat.is_some() { set.n_draws } else { 0 };
         let gin = n_w + 2;
         let n = set.n_draws;
         let p = set.n_basis;
@@ -125,6 +144,10 @@ impl Stage {
             zz,
             a: set.projection.clone(),
             xin: vec![0.0; ne * 6],
+            sat,
+            sd1: vec![0.0; ns * 3],
+            sd2: vec![0.0; ns * 3],
+            fu: vec![0.0; ns * 9],
             din: vec![0.0; n * gin],
             fy: vec![0.0; ne * 3],
             fj: vec![0.0; ne * 18],
@@ -214,6 +237,14 @@ impl Stage {
                         + theta[r][2] * zt[2]
                         + theta[r][3] * zt[3];
                 }
+                if let Some(sat) = &self.sat {
+                    for r in 0..3 {
+                        let (v, d1, d2) = sat.eval(r, self.xin[6 * j + 3 + r]);
+                        self.xin[6 * j + 3 + r] = v;
+                        self.sd1[3 * j + r] = d1;
+                        self.sd2[3 * j + r] = d2;
+                    }
+                }
                 let drow = &mut self.din[j * gin..(j + 1) * gin];
                 drow[..n_w].copy_from_slice(&self.w[j * n_w..(j + 1) * n_w]);
                 drow[n_w] = self.xin[6 * j];
@@ -277,6 +308,18 @@ impl Stage {
                 for o in 0..2 {
                     for c in 0..2 {
                         self.fj[18 * j + 6 * o + c] += self.gj[2 * gin * j + gin * o + n_w + c];
+                    }
+                }
+            }
+            // The input columns through the saturation: keep the raw ones for the Hessian.
+            if self.sat.is_some() {
+                for j in 0..n {
+                    for o in 0..3 {
+                        for c in 0..3 {
+                            let k = 18 * j + 6 * o + 3 + c;
+                            self.fu[9 * j + 3 * o + c] = self.fj[k];
+                            self.fj[k] *= self.sd1[3 * j + c];
+                        }
                     }
                 }
             }
@@ -374,6 +417,9 @@ impl Stage {
                 }
             }
         }
+        if self.sat.is_some() {
+            self.saturate_model_hessian();
+        }
         // T[(r,r'),(c,c')] = Σ_j H_j[r,r'] ζ_jc ζ_jc'.
         gemm(
             &mut self.tz,
@@ -393,6 +439,28 @@ impl Stage {
             }
         }
         Ok(())
+    }
+
+    /// The chain rule of the saturation on the per-sample Hessians `hf` (of the adjoint-weighted
+    /// model outputs with respect to `[x, sat(u)]`): `H ← S H S` with `S = diag(1, 1, 1, sat')`,
+    /// plus `sat''_c · Σ_o lam_o ∂f̂_o/∂u_c` on the diagonal of the input block.
+    fn saturate_model_hessian(&mut self) {
+        for j in 0..self.n {
+            let d1 = &self.sd1[3 * j..3 * j + 3];
+            let d = [1.0, 1.0, 1.0, d1[0], d1[1], d1[2]];
+            let h = &mut self.hf[36 * j..36 * (j + 1)];
+            for a in 0..6 {
+                for b in 0..6 {
+                    h[6 * a + b] *= d[a] * d[b];
+                }
+            }
+            let lam = &self.lamf[3 * j..3 * j + 3];
+            let fu = &self.fu[9 * j..9 * (j + 1)];
+            for c in 0..3 {
+                let gu = lam[0] * fu[c] + lam[1] * fu[3 + c] + lam[2] * fu[6 + c];
+                h[6 * (3 + c) + 3 + c] += self.sd2[3 * j + c] * gu;
+            }
+        }
     }
 
     /// `hb += Σ_p Z_pᵀ S_p Z_p` with `S_0 = s0` and `S_p = srest` for p ≥ 1: the
