@@ -214,6 +214,8 @@ def _saturate(u: ca.SX, lo: float, hi: float, d: float) -> ca.SX:
     quartic ``hi − d + 2d (t − t³ + t⁴/2)``, ``t = (u − hi + d)/(2d)``, in between (mirrored
     at lo)."""
 
+    lo, hi, d = float(lo), float(hi), float(d)
+
     def quartic(t: ca.SX) -> ca.SX:
         return 2 * d * (t - t**3 + t**4 / 2)
 
@@ -328,9 +330,8 @@ def sample_nlp(
             x = ca.mtimes(blk["L"], xi) + blk["xm"]
             u = ca.mtimes(blk["K"], xi) + blk["u"]
             if sat is not None:
-                u = ca.vertcat(
-                    *[_saturate(u[r], float(u_lo[r]), float(u_hi[r]), float(sat[r])) for r in range(3)]
-                )
+                parts = [_saturate(u[r], u_lo[r], u_hi[r], sat[r]) for r in range(3)]
+                u = ca.vertcat(*parts)
             us.append(u)
             res = mlp_sx(decoder, ca.vertcat(w, x[0], x[1]))
             cur.append(mlp_sx(fhat, ca.vertcat(x, u)) + ca.vertcat(res, 0))
