@@ -317,7 +317,7 @@ nlp_pymethods!(PySampleOcp {
         kappa_x = paper_kappa(), kappa_u = paper_kappa(), rho = DEFAULT_RHO,
         bandwidth = DEFAULT_BANDWIDTH, sigma_smoothing = DEFAULT_SIGMA_SMOOTHING,
         covariance = "equality", frobenius_weight = DEFAULT_FROBENIUS_WEIGHT, q = None,
-        r = None, q_t = None, pair_term = "paper", saturation = None
+        r = None, q_t = None, pair_term = "paper", saturation = None, jitter = 0.0
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -344,6 +344,7 @@ nlp_pymethods!(PySampleOcp {
         q_t: Option<&Bound<'_, PyAny>>,
         pair_term: &str,
         saturation: Option<&Bound<'_, PyAny>>,
+        jitter: f64,
     ) -> PyResult<Self> {
         let kind = match kind {
             "gem" => SampleKind::Gem,
@@ -384,6 +385,7 @@ nlp_pymethods!(PySampleOcp {
         cfg.saturation = saturation
             .map(|o| array_of(o, "saturation", &[3]))
             .transpose()?;
+        cfg.jitter = jitter;
         let n_w = decoder.inner().n_in().saturating_sub(2);
         if z.len() != a.len() {
             return Err(value_error(format!(
@@ -434,6 +436,12 @@ nlp_pymethods!(PySampleOcp {
             .config()
             .saturation
             .map(|d| PyArray1::from_slice(py, &d))
+    }
+
+    /// ε added to the diagonal of the matched covariance.
+    #[getter]
+    fn jitter(&self) -> f64 {
+        self.inner.config().jitter
     }
 
     /// "equality" or "frobenius".

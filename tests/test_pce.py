@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 from gemsmpc import _core
-from gemsmpc.nlp import pce
+from gemsmpc.nlp import cubature, pce
 from numpy.polynomial import hermite_e
 
 
@@ -255,12 +255,16 @@ def test_build_sample_sets_validation():
 # --- sample sets -------------------------------------------------------------------------
 
 
-def test_sample_sets_shapes_and_reproducibility():
-    s = pce.PceSettings()
+PAPER = pce.PceSettings(estimator="paper")
+
+
+def test_paper_sample_sets_shapes_and_reproducibility():
+    """The "paper" estimator: the paper's random draws and ridge projection, as before."""
+    s = PAPER
     assert (s.dim0, s.dim) == (2, 5)
     a = pce.build_sample_sets(s, horizon=4, seed=20250101)
-    b = pce.build_sample_sets(horizon=4, seed=20250101)
-    c = pce.build_sample_sets(horizon=4, seed=1)
+    b = pce.build_sample_sets(s, horizon=4, seed=20250101)
+    c = pce.build_sample_sets(s, horizon=4, seed=1)
     assert a.z0.shape == (20, 2) and a.A0.shape == (10, 20)
     assert len(a.z) == len(a.A) == 3
     assert all(zi.shape == (45, 5) for zi in a.z)
@@ -277,15 +281,119 @@ def test_sample_sets_shapes_and_reproducibility():
     assert not np.array_equal(a.z[0], a.z[1])
     np.testing.assert_allclose(a.A[1], pce.projection_matrix(a.z[1], a.indices, 2000.0, s.weights))
     assert not a.A0.flags.writeable and not a.z[0].flags.writeable
-    assert len(pce.build_sample_sets(horizon=1).A) == 0
+    assert len(pce.build_sample_sets(s, horizon=1).A) == 0
+    assert a.pair_term == "paper" and a.estimator == "paper"
 
 
-def test_row0_sum_default_sets():
+def test_row0_sum_paper_sets():
     """Sum_j A[0, j] = 1 - w_0^2 (M^-1)_00 lies in (0, 1) by construction (A applied to the
-    constant 1). Measured for the default sets (seed 20250101): step 0: 0.97958; steps 1..3:
+    constant 1). Measured for the paper's sets (seed 20250101): step 0: 0.97958; steps 1..3:
     0.99465, 0.97027, 0.99391. Over seeds 0..299: step 0 min 0.895 / median 0.991, steps >= 1
-    min 0.966 / median 0.995, so the step-2 value here is a low but ordinary draw."""
-    s = pce.build_sample_sets()
+    min 0.966 / median 0.995, so the step-2 value here is a low but ordinary draw. The same
+    rows have negative mass -1.73, -0.51, -2.07, -1.27: no average (docs/method.md)."""
+    s = pce.build_sample_sets(PAPER)
     sums = [s.A0[0].sum(), *(a[0].sum() for a in s.A)]
     np.testing.assert_allclose(sums, [0.97958, 0.99465, 0.97027, 0.99391], atol=1e-5)
     assert all(0.96 < v < 1.0 for v in sums)
+    neg = [w[w < 0].sum() for w in s.expectation_weights]
+    np.testing.assert_allclose(neg, [-1.7253, -0.5068, -2.0732, -1.2710], atol=1e-4)
+
+
+# --- the sound default: positive cubature rules ------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [20250101, 0, 7])
+@pytest.mark.parametrize("horizon", [1, 2, 4])
+def test_default_sets_have_averages_as_expectations(seed, horizon):
+    """Every expectation weight of the built default sets is >= 0 and each step's sum to 1;
+    the other rows annihilate constants, so the covariance is the weighted sample covariance."""
+    s = pce.build_sample_sets(horizon=horizon, seed=seed)
+    assert s.estimator == "cubature" and s.pair_term == "product"
+    assert len(s.expectation_weights) == horizon
+    assert s.z0.shape == (16, 2) and s.A0.shape == (16, 16)
+    assert all(z.shape == (43, 5) for z in s.z) and all(a.shape == (43, 43) for a in s.A)
+    rng = np.random.default_rng(1)
+    for a, w in zip((s.A0, *s.A), s.expectation_weights, strict=True):
+        np.testing.assert_array_equal(a[0], w)
+        assert np.all(w >= 0) and abs(w.sum() - 1.0) < 1e-14
+        np.testing.assert_allclose(a.T @ a, np.diag(w), atol=1e-13)
+        x = rng.standard_normal((len(w), 3))
+        c = a @ x
+        m = w @ x
+        np.testing.assert_allclose(c[0], m, atol=1e-14)
+        np.testing.assert_allclose(
+            pce.covariance(c), (x - m).T @ (w[:, None] * (x - m)), atol=1e-13
+        )
+    assert not s.A0.flags.writeable and all(not z.flags.writeable for z in s.z)
+    # Deterministic in the seed; the steps differ (their own rotations).
+    t = pce.build_sample_sets(horizon=horizon, seed=seed)
+    for x, y in zip((s.z0, *s.z), (t.z0, *t.z), strict=True):
+        np.testing.assert_array_equal(x, y)
+    if horizon > 2:
+        assert not np.allclose(s.z[0], s.z[1])
+
+
+def test_cubature_sets_integrate_polynomials_exactly():
+    """The spectral coefficients on the rules are exact: degree <= 5 moments of the steps >= 1
+    rule (degree <= 7 at step 0), and the projection of a degree-2 polynomial reproduces it."""
+    s = pce.build_sample_sets()
+    for z, deg in ((s.z0, 7), (s.z[1], 5)):
+        w = s.expectation_weights[0] if z is s.z0 else s.expectation_weights[2]
+        cubature.check_exactness(z, w, deg, tol=1e-11)
+    z, a = s.z[0], s.A[0]
+    x = 1.0 + 2.0 * z[:, 0] - 0.5 * z[:, 3] * z[:, 4] + 0.3 * z[:, 1] ** 2
+    c = a[:21] @ x
+    np.testing.assert_allclose(pce.basis(z, s.indices) @ c, x, atol=1e-12)
+    np.testing.assert_allclose(a[21:] @ x, 0.0, atol=1e-12)
+    # mean 1 + 0.3, variance 4 + 0.25 + 0.3^2 * 2
+    moments = [c[0], pce.covariance(c)[0, 0]]
+    np.testing.assert_allclose(moments, [1.3, 4.0 + 0.25 + 0.18], atol=1e-12)
+
+
+def test_cubature_rules_and_their_checks():
+    for dim in cubature.SIMPLEX_DIMS:
+        nodes, w = cubature.simplex_degree5(dim)
+        assert nodes.shape == (dim * dim + 3 * dim + 3, dim) and np.all(w > 0)
+        assert cubature.check_exactness(nodes, w, 5) < 1e-12
+    assert cubature.simplex_degree5(5)[0].shape == (43, 5)
+    for dim in (1, 7):
+        with pytest.raises(ValueError, match="positive weights"):
+            cubature.simplex_degree5(dim)
+    nodes, w = cubature.gauss_hermite(2, 4)
+    assert nodes.shape == (16, 2) and cubature.check_exactness(nodes, w, 7) < 1e-12
+    # Not exact beyond its degree, and negative weights are refused.
+    with pytest.raises(ValueError, match="not exact"):
+        cubature.check_exactness(nodes, w, 8)
+    with pytest.raises(ValueError, match="negative"):
+        cubature.check_exactness(nodes, -w, 1)
+    q = cubature.random_rotation(5, np.random.default_rng(0))
+    np.testing.assert_allclose(q @ q.T, np.eye(5), atol=1e-14)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"estimator": "nnls"}, "estimator"),
+        ({"degree": 3, "weights": (1.0, 0.3, 0.1, 0.03)}, "degree"),
+        ({"n_xi": 5}, "2 <= n_xi"),
+    ],
+)
+def test_cubature_settings_are_checked(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        pce.PceSettings(**kwargs)
+    if "estimator" not in kwargs:  # the paper's regression has no such limits
+        pce.PceSettings(**kwargs, estimator="paper")
+
+
+def test_spectral_projection_refuses_bad_rules():
+    z = np.random.default_rng(0).standard_normal((30, 2))
+    w = np.full(30, 1 / 30)
+    with pytest.raises(ValueError, match="orthonormal"):
+        pce.spectral_projection(z, w, pce.multi_indices(2, 2))
+    nodes, wg = cubature.gauss_hermite(2, 4)
+    with pytest.raises(ValueError, match="sum to 1"):
+        pce.spectral_projection(nodes, 2 * wg, pce.multi_indices(2, 1))
+    with pytest.raises(ValueError, match="positive"):
+        pce.spectral_projection(nodes, -wg, pce.multi_indices(2, 1))
+    with pytest.raises(ValueError, match="basis functions"):
+        pce.spectral_projection(nodes[:3], np.full(3, 1 / 3), pce.multi_indices(2, 2))

@@ -85,6 +85,13 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
         metavar="ADDRESS",
         help="run on a Dask cluster (e.g. tcp://host:8786) instead of local processes",
     )
+    p.add_argument(
+        "--plan-check-draws",
+        type=int_at_least(0),
+        default=d.plan_check_draws,
+        help="Monte Carlo draws per step of the plan check of the sample controllers after "
+        f"every solve (0: off; default {d.plan_check_draws})",
+    )
     p.add_argument("--bootstrap", type=int_at_least(1), default=2000, help="bootstrap resamples")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -142,6 +149,7 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         segment=args.segment,
         start=args.start,
         controller_config=read_controller_config(args.controller_config),
+        plan_check_draws=args.plan_check_draws,
     )
 
 
@@ -176,6 +184,7 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"{'controller':<10} {'runs':>4} {'var CA50':>9} {'>=13':>7} {'<=2':>7} "
         f"{'RMSE CA50':>9} {'RMSE IMEP':>9} {'t mean [ms]':>11} {'fail':>5}"
     ]
+    checks = []
     for name, m in summary["controllers"].items():
         lines.append(
             f"{name:<10} {m['runs']:>4} {m['ca50_variance']:>9.4f} "
@@ -183,4 +192,18 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"{m['rmse_ca50']:>9.4f} {m['rmse_imep']:>9.4f} "
             f"{1e3 * m['solve_time_s']['mean']:>11.2f} {m['failures']:>5}"
         )
+        c = m.get("plan_check")
+        if c:
+            checks.append(
+                f"{name:<10} {c['cycles']:>6} {c['rel_error']['median']:>9.3f} "
+                f"{c['rel_error']['p95']:>9.3f} {100 * c['within_0.1_or_0.01']:>7.1f}% "
+                f"{100 * c['u_out_share']['median']:>8.2f}% {c['min_weight']:>10.3g}"
+            )
+    if checks:
+        lines.append(
+            f"{'plan check':<10} {'cycles':>6} {'rel med':>9} {'rel p95':>9} "
+            f"{'within':>8} {'u out':>9} {'min weight':>10}   (OCP objective vs Monte Carlo;"
+            " within 10 % or 0.01; sample inputs outside the box)"
+        )
+        lines += checks
     return "\n".join(lines)

@@ -79,12 +79,16 @@ class Controller(Protocol):
 @dataclass
 class Plan:
     """A decoded OCP solution in normalised units: inputs u (N, 3), state means (N+1, 3)
-    (row 0 is the measured state), state covariances (N+1, 3, 3), slacks (n_s,)."""
+    (row 0 is the measured state), state covariances (N+1, 3, 3), slacks (n_s,); for the
+    sample OCPs the predicted samples (see `Solution`), empty tuples otherwise."""
 
     u: np.ndarray
     x_mean: np.ndarray
     x_cov: np.ndarray
     slacks: np.ndarray
+    x_samples: tuple[np.ndarray, ...] = ()
+    u_samples: tuple[np.ndarray, ...] = ()
+    sample_weights: tuple[np.ndarray, ...] = ()
 
 
 @dataclass
@@ -97,6 +101,15 @@ class Solution:
     `slacks` the slack values (normalised units) and `slack_active` whether any exceeds 1e-6.
     `warm`: the solve started from the previous solution; `retried`: the status of a failed
     warm-started attempt that was followed by a cold one (iterations and times are totals).
+
+    The distribution the sample OCPs (PC-SMPC, GEM-SMPC) plan for, physical units (empty
+    tuples for NMPC, Gaussian SMPC and after a failure without a previous plan):
+    `x_samples[i-1]` (n_i, 3) the predicted samples of the state at step i = 1..N (the OCP's
+    propagation x̄_i through f̂ and the decoder), `sample_weights[i-1]` (n_i,) their
+    expectation weights (every expectation of the OCP at step i is this weighted average;
+    ≥ 0 and summing to 1 with the default estimator), `u_samples[i-1]` (n_i', 3) the inputs
+    the samples of step i = 1..N−1 are propagated with (saturated to the input box by
+    default), so `x_samples[i]` is the propagation of `u_samples[i-1]`.
     """
 
     u0: np.ndarray
@@ -118,6 +131,9 @@ class Solution:
     retried: str | None = None
     x_ref: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     u_trim: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    x_samples: tuple[np.ndarray, ...] = ()
+    u_samples: tuple[np.ndarray, ...] = ()
+    sample_weights: tuple[np.ndarray, ...] = ()
 
 
 @dataclass
@@ -194,6 +210,8 @@ class OcpController(ABC):
         self.terminal: TerminalCost = terminal_cost(a, b, self.config.q(), self.config.r())
         self._warm: _WarmState | None = None
         self._last_good: _WarmState | None = None
+        # (v, x_n, trim) of the last solve if it succeeded (plan checks), else None.
+        self._last_solve: tuple[np.ndarray, np.ndarray, Trim] | None = None
         self._nlp = self._make_rust_nlp()
         self.var_layout = as_layout(self._nlp.var_layout())
         self.con_layout = as_layout(self._nlp.con_layout())
@@ -291,6 +309,7 @@ class OcpController(ABC):
         with self._lock:
             self._warm = None
             self._last_good = None
+            self._last_solve = None
 
     def warm_state(self) -> Any:
         """A copy of what the next solve warm-starts from (opaque; None after `reset()` or a
@@ -398,9 +417,11 @@ class OcpController(ABC):
             state = _WarmState(res.x.copy(), res.lam_g.copy(), res.lam_x.copy(), plan)
             self._warm = state
             self._last_good = state
+            self._last_solve = (res.x.copy(), np.asarray(x_n).copy(), trim)
             u0_n = plan.u[0]
         else:
             self._warm = None
+            self._last_solve = None
             good = self._last_good
             if good is not None and good.used < good.plan.u.shape[0]:
                 u0_n = good.plan.u[good.used]
@@ -442,4 +463,7 @@ class OcpController(ABC):
             error=res.error,
             x_ref=self.norm.x_from_n(trim.x_ref),
             u_trim=self.norm.u_from_n(trim.u_trim),
+            x_samples=tuple(self.norm.x_from_n(x) for x in plan.x_samples),
+            u_samples=tuple(self.norm.u_from_n(u) for u in plan.u_samples),
+            sample_weights=tuple(w.copy() for w in plan.sample_weights),
         )

@@ -15,6 +15,7 @@ import numpy as np
 from gemsmpc.checks import positive_number
 from gemsmpc.nlp.ipopt import IpoptConfig
 from gemsmpc.nlp.ocp import kappa
+from gemsmpc.nlp.pce import ESTIMATORS
 from gemsmpc.plant.engine import VirtualEngine
 
 Matrix = tuple[tuple[float, ...], ...]
@@ -121,6 +122,20 @@ class ControllerConfig:
     (primal-dual); False: primal guess only. `retry_cold`: when a warm-started solve fails,
     solve again from the cold guess before falling back.
     `u_nominal`: the physical input the trim rule stays closest to (see `trim.py`).
+    `pce_estimator` (sample OCPs): the estimator of the sample sets, one of
+    `gemsmpc.nlp.pce.ESTIMATORS`: "cubature" (default: positive cubature weights, every
+    expectation an average) or "paper" (the paper's random draws and ridge regression, whose
+    mean row has negative entries); `pce0`/`pce` draw counts, λ and ridge weights apply to
+    "paper" only (docs/method.md, "Expectations must be averages").
+    `input_saturation` (sample OCPs): the half-width δ of the smooth saturation of the sample
+    inputs to the input box, as a fraction of each input's box width (0 < δ ≤ 0.5; default
+    0.05), or 0: unsaturated sample inputs.
+    `covariance_jitter` (sample OCPs): ε ≥ 0 (normalised variance, default 1e-6) added to the
+    diagonal of the covariance the moment equalities match, X̃ᵀX̃ + εI = LLᵀ: the state of
+    step 1 has no DPmax spread (no residual on DPmax), an exactly singular covariance under
+    the cubature estimator, which would pin L₁'s last row at zero where the equality's
+    gradient vanishes. The paper's formulation is
+    `pce_estimator="paper", input_saturation=0, covariance_jitter=0`.
     `repair_guess` (sample OCPs): propagate every initial guess (cold or shifted) through the
     PCE once so that it satisfies the moment equalities (see `sample.py`).
     `cold_gains` (sample OCPs): the feedback gains K̃ of a cold guess, "template" (those of
@@ -149,6 +164,9 @@ class ControllerConfig:
     repair_guess: bool = True
     cold_gains: Literal["auto", "template", "zero"] = "auto"
     u_nominal: Any = SAFE_INPUT
+    pce_estimator: str = "cubature"
+    input_saturation: float = 0.05
+    covariance_jitter: float = 1e-6
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
 
     def __post_init__(self) -> None:
@@ -203,6 +221,23 @@ class ControllerConfig:
             raise ValueError(f"u_nominal: expected 3 finite values, got {self.u_nominal!r}")
         object.__setattr__(self, "u_nominal", tuple(float(x) for x in un))
         object.__setattr__(self, "state_box", _box(self.state_box, 3, "state_box"))
+        if self.pce_estimator not in ESTIMATORS:
+            raise ValueError(
+                f"pce_estimator: one of {', '.join(map(repr, ESTIMATORS))}, "
+                f"got {self.pce_estimator!r}"
+            )
+        sat = self.input_saturation
+        if isinstance(sat, bool) or not isinstance(sat, float | int) or not (0.0 <= sat <= 0.5):
+            raise ValueError(
+                f"input_saturation: a fraction of the input box width in [0, 0.5] "
+                f"(0: off), got {sat!r}"
+            )
+        object.__setattr__(self, "input_saturation", float(sat))
+        object.__setattr__(
+            self,
+            "covariance_jitter",
+            positive_number(self.covariance_jitter, "covariance_jitter", allow_zero=True),
+        )
         object.__setattr__(self, "input_box", _box(self.input_box, 3, "input_box"))
 
     # --- derived values ---------------------------------------------------------------------

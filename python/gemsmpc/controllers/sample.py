@@ -20,6 +20,7 @@ import numpy as np
 
 from gemsmpc.controllers.base import DEFAULT_CA50_REF, OcpController, Plan
 from gemsmpc.controllers.config import ControllerConfig
+from gemsmpc.controllers.plan_check import PlanCheck, check_plan
 from gemsmpc.controllers.trim import Trim
 from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult
 from gemsmpc.nlp.ocp import mat_to_tri, tri_to_mat
@@ -34,9 +35,15 @@ class _SampleController(OcpController):
         self.gain_template: dict[str, np.ndarray] | None = None
         self.template_solution: SolveResult | None = None
         cg = self.config.cold_gains
-        self.cold_gains: str = self.default_cold_gains if cg == "auto" else cg
+        self.cold_gains: str = self._auto_cold_gains() if cg == "auto" else cg
         if self.cold_gains == "template":
             self._make_gain_template()
+
+    def _auto_cold_gains(self) -> str:
+        """The measured best cold gains of this controller and estimator (docs/controllers.md,
+        "Cold guess gains"): `default_cold_gains` with the paper's estimator, "zero" with the
+        sound one (there the template led GEM-SMPC's cold solves into worse local optima)."""
+        return self.default_cold_gains if self.config.pce_estimator == "paper" else "zero"
 
     def _make_gain_template(self) -> None:
         """Solve once from K̃ = 0 at the trim of (7 °CA, mean training IMEP) and keep the
@@ -55,6 +62,18 @@ class _SampleController(OcpController):
             }
         self.template_solution = res
 
+    def check_last_plan(
+        self, n_draws: int = 10_000, seed: int | np.random.SeedSequence = 0
+    ) -> PlanCheck | None:
+        """The plan of the last solve against a Monte Carlo evaluation of the same policy
+        (`gemsmpc.controllers.plan_check`), or None if the last solve failed (or there was
+        none since `reset()`)."""
+        with self._lock:
+            if self._last_solve is None:
+                return None
+            v, x_n, trim = self._last_solve
+            return check_plan(self, v, x_n, trim.x_ref, trim.u_trim, n_draws, seed)
+
     def _sample_sets(self) -> Any:
         from gemsmpc.nlp.pce import PceSettings, build_sample_sets
 
@@ -71,8 +90,17 @@ class _SampleController(OcpController):
             degree=c.pce.degree,
             lam=c.pce.lam,
             weights=c.pce.weights,
+            estimator=c.pce_estimator,  # type: ignore[arg-type]
         )
         return build_sample_sets(settings, horizon=self.horizon, seed=c.pce_seed)
+
+    def saturation_widths(self) -> np.ndarray | None:
+        """The saturation half-widths δ (3,) of the sample inputs, normalised units (a fraction
+        `input_saturation` of each input's normalised box width), or None when off."""
+        frac = self.config.input_saturation
+        if frac == 0.0:
+            return None
+        return frac * (self.u_hi_n - self.u_lo_n)
 
     def _ocp_args(self) -> tuple[tuple[Any, ...], dict[str, Any]]:
         c = self.config
@@ -91,6 +119,9 @@ class _SampleController(OcpController):
             "q": c.q(),
             "r": c.r(),
             "q_t": self.terminal.QT,
+            "pair_term": self._sets.pair_term,
+            "saturation": self.saturation_widths(),
+            "jitter": c.covariance_jitter,
         }
         return args, kw
 
@@ -142,7 +173,7 @@ class _SampleController(OcpController):
         for i in range(1, self.horizon):
             xs = self._nlp.samples(v)[i - 1]
             coef = projections[i - 1] @ xs
-            cov = coef[1:].T @ coef[1:]
+            cov = coef[1:].T @ coef[1:] + self.config.covariance_jitter * np.eye(3)
             v[self.vsl[f"xbar_{i}"]] = coef[0]
             try:
                 lm = np.linalg.cholesky(cov + 1e-10 * np.eye(3))
@@ -173,7 +204,15 @@ class _SampleController(OcpController):
         mean_n, cov_n = self._last_moments(v)
         xm.append(np.asarray(mean_n))
         cov.append(np.asarray(cov_n))
-        return Plan(u=u, x_mean=np.array(xm), x_cov=np.array(cov), slacks=v[self.vsl["s"]].copy())
+        return Plan(
+            u=u,
+            x_mean=np.array(xm),
+            x_cov=np.array(cov),
+            slacks=v[self.vsl["s"]].copy(),
+            x_samples=tuple(np.asarray(x) for x in self._nlp.samples(v)),
+            u_samples=tuple(np.asarray(x) for x in self._nlp.sample_inputs(v)),
+            sample_weights=self._sets.expectation_weights,
+        )
 
 
 class PCSMPC(_SampleController):

@@ -50,7 +50,10 @@ def closed_loop(
     """Run 0 of a study of `controller` under the protocol (the study's simulator, start
     state and noise for `seed`); returns the settings, the measured states x_k (cycles, 3)
     and the solutions."""
-    settings = StudySettings(controllers=("gem",), runs=1, cycles=cycles, seed=seed)
+    # Plan checks off: the loop only records states (and its solve times).
+    settings = StudySettings(
+        controllers=("gem",), runs=1, cycles=cycles, seed=seed, plan_check_draws=0
+    )
     plant = make_plant(settings.plant)
     x0, u0 = initial_state(plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
     sols: list[Solution] = []

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc.controllers.base import Controller
-from gemsmpc.experiments.protocol import StudySettings, run_noise
+from gemsmpc.experiments.protocol import StudySettings, plan_check_entropy, run_noise
 from gemsmpc.plant.interface import Plant
 
 F64 = npt.NDArray[np.float64]
@@ -50,6 +50,15 @@ COLUMNS: dict[str, str] = {
     "fallback": "bool",  # the applied input is not the solver's optimum (fallback/failure)
     "slack_max": "float64",  # largest slack value of the solution (0 if none)
     "slack_active": "bool",  # slack_max > settings.slack_tol
+    # Plan check of the sample controllers (NaN for the others, failed solves, or when off):
+    # the OCP's objective without the slack penalty and its Monte Carlo evaluation
+    # (normalised units), the share of the OCP's sample inputs outside the input box, the
+    # same share under the policy (Monte Carlo), the smallest expectation weight.
+    "plan_objective": "float64",
+    "plan_objective_mc": "float64",
+    "plan_u_out": "float64",
+    "plan_u_out_mc": "float64",
+    "plan_min_weight": "float64",
 }
 
 #: Columns that are wall-clock measurements: they differ between repeated runs.
@@ -72,6 +81,9 @@ def simulate_run(
     one. A solve that raises, or returns a non-finite u0, applies the previous input (the
     start input at cycle 0) and is recorded as failed with `fallback` set.
     `on_solve(k, result)` sees each cycle's solve result (None when the solve raised).
+    With `settings.plan_check_draws` > 0, a controller with `check_last_plan` (the sample
+    controllers) has each successful plan checked (the `plan_*` columns); the check runs
+    after the solve's timing and draws from its own stream.
     """
     n = settings.cycles
     ref = settings.reference()
@@ -92,6 +104,12 @@ def simulate_run(
         dt = time.perf_counter() - t0
         if on_solve is not None:
             on_solve(k, sol)
+        check = None
+        checker = getattr(controller, "check_last_plan", None)
+        ok = sol is not None and sol.success and sol.fallback is None
+        if settings.plan_check_draws > 0 and checker is not None and ok:
+            entropy = plan_check_entropy(settings.seed, run, k)
+            check = checker(settings.plan_check_draws, np.random.SeedSequence(entropy))
 
         if sol is None:
             u_sol = None
@@ -130,6 +148,12 @@ def simulate_run(
         out["fallback"][k] = fallback
         out["slack_max"][k] = slack_max
         out["slack_active"][k] = slack_max > settings.slack_tol
+        nan = math.nan
+        out["plan_objective"][k] = nan if check is None else check.ocp_objective
+        out["plan_objective_mc"][k] = nan if check is None else check.mc_objective
+        out["plan_u_out"][k] = nan if check is None else check.u_out_share
+        out["plan_u_out_mc"][k] = nan if check is None else check.mc_u_out_share
+        out["plan_min_weight"][k] = nan if check is None else check.min_weight
         x = x_next
         u_prev = u
     return out

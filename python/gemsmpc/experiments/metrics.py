@@ -258,3 +258,51 @@ def solve_statistics(
         "slack_active_share": float(np.mean(np.asarray(slack_active, dtype=bool))),
         "misfires": int(np.sum(np.asarray(misfire, dtype=bool))),
     }
+
+
+#: The plan check's tolerances (docs/controllers.md): the OCP's objective within a relative
+#: error of its Monte Carlo value or an absolute one, whichever is larger.
+PLAN_TOLERANCES: tuple[tuple[float, float], ...] = ((0.10, 0.01), (0.25, 0.01))
+
+
+def plan_check_statistics(
+    ocp: F64, mc: F64, u_out: F64, u_out_mc: F64, min_weight: F64
+) -> dict[str, Any] | None:
+    """The distribution over checked cycles of the plan check (`plan_*` columns of the
+    closed loop; NaN rows are cycles without a check): the OCP's objective and its Monte
+    Carlo value, their absolute and relative differences (median, p95), the share of cycles
+    within each tolerance of `PLAN_TOLERANCES` (key `within_<rel>_or_<abs>`), the share of
+    the OCP's sample inputs outside the input box and the same share under the policy
+    (median, p95), the smallest expectation weight. None if no cycle was checked."""
+    o = np.asarray(ocp, dtype=np.float64).ravel()
+    m = np.asarray(mc, dtype=np.float64).ravel()
+    ok = np.isfinite(o) & np.isfinite(m)
+    if not ok.any():
+        return None
+    o, m = o[ok], m[ok]
+    err = np.abs(o - m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = err / np.abs(m)
+
+    def dist(x: F64) -> dict[str, float]:
+        x = x[np.isfinite(x)]
+        if not x.size:
+            return {"median": float("nan"), "p95": float("nan")}
+        return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95))}
+
+    out: dict[str, Any] = {
+        "cycles": int(ok.sum()),
+        "ocp_objective": dist(o),
+        "mc_objective": dist(m),
+        "abs_error": dist(err),
+        "rel_error": dist(rel),
+    }
+    for r_tol, a_tol in PLAN_TOLERANCES:
+        within = err <= np.maximum(r_tol * np.abs(m), a_tol)
+        out[f"within_{r_tol:g}_or_{a_tol:g}"] = float(np.mean(within))
+    uo = np.asarray(u_out, dtype=np.float64).ravel()[ok]
+    um = np.asarray(u_out_mc, dtype=np.float64).ravel()[ok]
+    out["u_out_share"] = dist(uo)
+    out["u_out_share_mc"] = dist(um)
+    out["min_weight"] = float(np.nanmin(np.asarray(min_weight, dtype=np.float64).ravel()[ok]))
+    return out

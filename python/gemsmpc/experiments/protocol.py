@@ -49,6 +49,10 @@ class StudySettings:
       (`gemsmpc.controllers.table`); every key must apply to a controller of the study and
       every option be valid for it (`table.check_config`), else ValueError naming it.
     - `slack_tol`: a slack counts as active above this value (its own units, normalised).
+    - `plan_check_draws`: after every successful solve of a sample controller (PC-SMPC,
+      GEM-SMPC) its plan is checked against a Monte Carlo evaluation of the same policy with
+      this many fresh draws per step (`gemsmpc.controllers.plan_check`; seeded by
+      `plan_check_entropy`); 0 turns the check off. It does not change the closed loop.
     """
 
     controllers: tuple[str, ...]
@@ -63,6 +67,7 @@ class StudySettings:
     models_hash: str = ""
     controller_config: dict[str, Any] = field(default_factory=dict)
     slack_tol: float = SLACK_ACTIVE_TOL
+    plan_check_draws: int = 10_000
 
     def __post_init__(self) -> None:
         if not self.controllers:
@@ -74,6 +79,9 @@ class StudySettings:
                 raise ValueError(f"controllers: {exc}") from None
         if len(set(self.controllers)) != len(self.controllers):
             raise ValueError(f"controllers: duplicate names in {list(self.controllers)}")
+        pcd = self.plan_check_draws
+        if not isinstance(pcd, int) or isinstance(pcd, bool) or pcd < 0 or pcd == 1:
+            raise ValueError(f"plan_check_draws: 0 (off) or an integer >= 2, got {pcd!r}")
         for key in ("runs", "cycles", "segment"):
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -161,6 +169,12 @@ def check_study_memory(settings: StudySettings, n_boot: int = 0) -> None:
 def run_seed_entropy(seed: int, run: int) -> list[int]:
     """The SeedSequence entropy of run `run`: (study seed, run) and nothing else."""
     return [int(seed), int(run)]
+
+
+def plan_check_entropy(seed: int, run: int, cycle: int) -> list[int]:
+    """The SeedSequence entropy of the plan check of cycle `cycle` of run `run` (a stream of
+    its own: the check never touches the plant noise)."""
+    return [int(seed), int(run), int(cycle), 0x9C4EC]
 
 
 def run_noise(seed: int, run: int, cycles: int) -> F64:

@@ -21,6 +21,7 @@ from gemsmpc.experiments.metrics import (
     bootstrap_counts,
     bootstrap_replicates,
     jackknife_weights,
+    plan_check_statistics,
     run_metrics,
     solve_statistics,
 )
@@ -29,8 +30,16 @@ from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
 from gemsmpc.fileio import atomic_write_json
 
 REFERENCE_CONTROLLER = "gem"
+#: The plan-check columns of the closed loop (absent in runs written before they existed).
+PLAN_COLUMNS = (
+    "plan_objective",
+    "plan_objective_mc",
+    "plan_u_out",
+    "plan_u_out_mc",
+    "plan_min_weight",
+)
 #: Version of the summary's layout: a report recomputes an older summary.
-SUMMARY_VERSION = 2
+SUMMARY_VERSION = 3
 
 
 def _grid(table: pa.Table, column: str, runs: list[int], cycles: int) -> np.ndarray:
@@ -60,7 +69,9 @@ def controller_arrays(table: pa.Table, cycles: int) -> dict[str, Any]:
             "fallback",
             "slack_active",
             "misfire",
+            *PLAN_COLUMNS,
         )
+        if c in table.column_names
     }
     traj = Trajectories(
         ca50=g["ca50"].astype(np.float64),
@@ -126,6 +137,10 @@ def summarize(
                 a["misfire"],
             )
         )
+        if all(k in a for k in PLAN_COLUMNS):
+            check = plan_check_statistics(*(a[k] for k in PLAN_COLUMNS))
+            if check is not None:
+                entry["plan_check"] = check
         entry["per_segment"] = per_segment(a["traj"])
         out[c] = entry
 

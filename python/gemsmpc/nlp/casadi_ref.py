@@ -258,6 +258,7 @@ def sample_nlp(
     sigma_smoothing: float = 1e-6,
     pair_term: Literal["paper", "product"] | None = None,
     saturation: npt.ArrayLike | None = None,
+    jitter: float = 0.0,
 ) -> CasadiNlp:
     """GEM-SMPC / PC-SMPC as CasADi SX (same layout, constraints and objective as the Rust
     ``SampleOcp``, including the pair term and the input saturation; see
@@ -347,6 +348,8 @@ def sample_nlp(
     for i in range(1, n):
         blk = blocks[i - 1]
         mean, cov = _pce(projections[i - 1], samples[i - 1])
+        if jitter:
+            cov = cov + float(jitter) * ca.SX.eye(3)
         llt = ca.mtimes(blk["L"], blk["L"].T)
         cons.add_zero(f"mean_{i}", mean - blk["xm"], 3)
         if covariance == "equality":

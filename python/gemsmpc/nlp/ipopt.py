@@ -54,7 +54,8 @@ class IpoptConfig:
     acceptable_iter: int = 5
     max_iter: int = 300
     print_level: int = 0
-    mu_strategy: Literal["adaptive", "monotone"] = "monotone"
+    # cold solves: measured on 20-30 closed-loop states (docs/controllers.md, "IPOPT options")
+    mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
     linear_solver: str = "mumps"
     # warm start (primal-dual), measured on closed loops (docs/controllers.md): a monotone
     # barrier from a small mu and tiny bound pushes keep the warm iterate where it was; the

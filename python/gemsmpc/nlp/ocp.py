@@ -104,6 +104,7 @@ def sample_ocp(
     sigma_smoothing: float = 1e-6,
     pair_term: Literal["paper", "product"] | None = None,
     saturation: npt.ArrayLike | None = None,
+    jitter: float = 0.0,
 ) -> SampleOcp:
     """The GEM-SMPC / PC-SMPC NLP for models ``fhat`` (6 → 3) and ``decoder`` (n_w + 2 → 2).
 
@@ -112,6 +113,7 @@ def sample_ocp(
     term, by default the one of the sets' estimator (:func:`pair_term_of`).
     ``saturation``: None (unsaturated sample inputs) or the half-widths δ (3,) of the smooth
     saturation of the sample inputs to ``u_box`` (normalised units; see the ``_core`` stub).
+    ``jitter``: ε ≥ 0 added to the diagonal of the matched covariance (normalised variance).
     """
     x_lo, x_hi = _box("x_box", x_box)
     u_lo, u_hi = _box("u_box", u_box)
@@ -141,6 +143,7 @@ def sample_ocp(
         q_t=_matrix("q_t", q_t),
         pair_term=pair_term_of(sample_sets) if pair_term is None else pair_term,
         saturation=None if saturation is None else _f64("saturation", saturation, (3,)),
+        jitter=float(jitter),
     )
 
 

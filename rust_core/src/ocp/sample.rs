@@ -117,6 +117,12 @@ pub struct SampleOcpConfig {
     pub q_t: [f64; 9],
     /// The MMD's pair term (GEM only).
     pub pair_term: PairTerm,
+    /// ε ≥ 0 added to the diagonal of the matched covariance, `X̃ᵀX̃ + εI = LLᵀ` (normalised
+    /// variance). Why: without a residual on DPmax the state of step 1 has an exactly
+    /// singular covariance under an estimator whose rows p ≥ 1 annihilate constants (the
+    /// cubature's), which pins the last row of L₁ at zero, where the constraint's gradient
+    /// vanishes (LICQ fails); ε > 0 keeps L₁ regular. 0 in the paper's formulation.
+    pub jitter: f64,
     /// Smooth saturation of the sample inputs of steps ≥ 1 to the input box: the transition
     /// half-width δ_r of each input (normalised units, `0 < 2δ_r ≤ u_hi,r − u_lo,r`, finite
     /// box), or None (the paper: unsaturated sample inputs). With a saturation the input
@@ -128,7 +134,7 @@ impl SampleOcpConfig {
     /// Defaults (the paper's formulation): equality covariance, κ_x = κ_u = [`paper_kappa`]
     /// (ε = 0.95, κ ≈ 0.229), ρ = [`DEFAULT_RHO`], h = [`DEFAULT_BANDWIDTH`],
     /// δ = [`DEFAULT_SIGMA_SMOOTHING`], Q = Q_T = [`DEFAULT_Q`], R = [`DEFAULT_R`],
-    /// [`PairTerm::Paper`], no input saturation.
+    /// [`PairTerm::Paper`], no input saturation, no covariance jitter.
     pub fn new(kind: SampleKind, boxes: Boxes) -> Self {
         SampleOcpConfig {
             kind,
@@ -144,6 +150,7 @@ impl SampleOcpConfig {
             q_t: DEFAULT_Q,
             pair_term: PairTerm::Paper,
             saturation: None,
+            jitter: 0.0,
         }
     }
 
@@ -170,6 +177,7 @@ impl SampleOcpConfig {
             }
         }
         check_nonneg("frobenius weight", self.frobenius_weight())?;
+        check_nonneg("covariance jitter", self.jitter)?;
         self.input_saturation().map(|_| ())
     }
 
@@ -461,7 +469,8 @@ impl SampleOcp {
             let blk = &v[o..o + NB];
             let r0 = lay.step_row(i);
             let g = &mut self.out.g[r0..r0 + lay.rows_per_step()];
-            let llt = self.steps[i - 1].values(&self.stages[i - 1], blk, cfg.covariance, g, &mut f);
+            let st = &self.stages[i - 1];
+            let llt = self.steps[i - 1].values(st, blk, cfg.covariance, cfg.jitter, g, &mut f);
             chance::values(cfg, blk, &v[sl..sl + NS], &mut g[lay.box_row()..]);
             if sat {
                 f += inputs::value(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i]);

@@ -36,16 +36,23 @@ impl Step {
 
     /// Values: the mean rows and the covariance rows (equality mode, `g` from the step's
     /// first row) or `f += w_F ‖E‖²` (Frobenius mode), from the samples `st` of stage i−1
-    /// and block `blk` of step i. Returns LLᵀ (the PC objective uses it too).
+    /// and block `blk` of step i; `jitter` ε is added to the diagonal of the matched
+    /// covariance (`E = X̃ᵀX̃ + εI − LLᵀ`). Returns LLᵀ (the PC objective uses it too).
     pub fn values(
         &mut self,
         st: &Stage,
         blk: &[f64],
         cov: CovarianceMode,
+        jitter: f64,
         g: &mut [f64],
         f: &mut f64,
     ) -> [f64; 9] {
-        let (mean, cmat) = pce_moments(&st.xhat, st.p);
+        let (mean, mut cmat) = pce_moments(&st.xhat, st.p);
+        if jitter != 0.0 {
+            for a in 0..3 {
+                cmat[4 * a] += jitter;
+            }
+        }
         let llt = gram_l(&blk[LO..LO + 6]);
         for k in 0..9 {
             self.e[k] = cmat[k] - llt[k];
