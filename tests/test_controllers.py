@@ -135,15 +135,13 @@ def test_rust_and_casadi_backends_reach_the_same_optimum(models, name):
     r = make_controller(name, models, cfg)
     c = make_controller(name, models, cfg.with_(backend="casadi"))
     for x, ref in CASES[:3]:
-        # cold, from the same guess: one optimum for NMPC, Gaussian and PC; GEM's MMD
-        # landscape has several local optima, and the two evaluation orders may pick
-        # different ones, so for GEM only the cross-check below is asserted
+        # cold, from the same guess: the same optimum (with the paper's estimator GEM's
+        # landscape had many local optima and the backends could part; see the paper test)
         r.reset()
         c.reset()
         a = r.solve(x, ref, warm=False)
         b = c.solve(x, ref, warm=False)
-        if name != "gem":
-            _same(a, b)
+        _same(a, b)
         # each backend started at the other's optimum (primal-dual) stays there
         for src, dst in ((r, c), (c, r)):
             src.reset()
@@ -202,8 +200,19 @@ def test_failure_falls_back_and_is_recorded(models):
     np.testing.assert_allclose(sol3.u0, np.clip(ok.u_plan[2], U_LO, U_HI))
 
 
-def test_gem_cold_guess_starts_from_the_gain_template(models, rust):
-    gem, pc = rust["gem"], rust["pc"]
+def test_cold_gains_auto_is_the_measured_best(models, rust):
+    """"auto": zero gains with the sound estimator (both sample controllers), the template for
+    GEM-SMPC with the paper's (docs/controllers.md, "Cold guess gains")."""
+    assert rust["gem"].cold_gains == "zero" and rust["pc"].cold_gains == "zero"
+    assert rust["gem"].template_solution is None
+    paper = ROOMY.with_(pce_estimator="paper", input_saturation=0.0, covariance_jitter=0.0)
+    assert make_controller("gem", models, paper).cold_gains == "template"
+    assert make_controller("pc", models, paper).cold_gains == "zero"
+
+
+def test_gem_cold_guess_starts_from_the_gain_template(models):
+    gem = make_controller("gem", models, ROOMY.with_(cold_gains="template"))
+    pc = make_controller("pc", models, ROOMY)
     assert gem.cold_gains == "template" and pc.cold_gains == "zero"
     assert gem.template_solution is not None and gem.template_solution.success
     assert pc.gain_template is None and pc.template_solution is None

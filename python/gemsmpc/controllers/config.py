@@ -130,7 +130,7 @@ class ControllerConfig:
     `input_saturation` (sample OCPs): the half-width δ of the smooth saturation of the sample
     inputs to the input box, as a fraction of each input's box width (0 < δ ≤ 0.5; default
     0.05), or 0: unsaturated sample inputs.
-    `covariance_jitter` (sample OCPs): ε ≥ 0 (normalised variance, default 1e-6) added to the
+    `covariance_jitter` (sample OCPs): ε ≥ 0 (normalised variance, default 1e-4) added to the
     diagonal of the covariance the moment equalities match, X̃ᵀX̃ + εI = LLᵀ: the state of
     step 1 has no DPmax spread (no residual on DPmax), an exactly singular covariance under
     the cubature estimator, which would pin L₁'s last row at zero where the equality's
@@ -166,7 +166,7 @@ class ControllerConfig:
     u_nominal: Any = SAFE_INPUT
     pce_estimator: str = "cubature"
     input_saturation: float = 0.05
-    covariance_jitter: float = 1e-6
+    covariance_jitter: float = 1e-4
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
 
     def __post_init__(self) -> None:

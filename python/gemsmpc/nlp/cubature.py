@@ -8,6 +8,9 @@ summing to 1, exact for every polynomial up to a stated total degree.
   for 2 ≤ n ≤ 6 (centre 2/(n+2); at n = 7 the vertex weight is 0, beyond it negative), unlike
   the classic fully symmetric degree-5 rule with 2n² + 1 points, whose axis weight
   (4 − n)/(2(n+2)²) is negative for n ≥ 5.
+- :func:`axis_degree3` — the 2n points ±√n e_i with weights 1/(2n): degree 3 (the smallest
+  positive rule of that degree on the axes; the unscented transform's sigma points without a
+  centre).
 - :func:`gauss_hermite` — the tensor probabilists' Gauss–Hermite rule, q nodes per axis,
   exact to degree 2q − 1 in each variable (q^dim points).
 
@@ -27,7 +30,13 @@ import numpy as np
 import numpy.typing as npt
 from numpy.polynomial import hermite_e
 
-__all__ = ["check_exactness", "gauss_hermite", "random_rotation", "simplex_degree5"]
+__all__ = [
+    "axis_degree3",
+    "check_exactness",
+    "gauss_hermite",
+    "random_rotation",
+    "simplex_degree5",
+]
 
 F64 = npt.NDArray[np.float64]
 
@@ -95,6 +104,17 @@ def simplex_degree5(dim: int) -> tuple[F64, F64]:
     if np.any(weights <= 0):
         raise ValueError(f"simplex rule in {dim}-D has a non-positive weight")
     check_exactness(nodes, weights, 5)
+    return nodes, weights
+
+
+def axis_degree3(dim: int) -> tuple[F64, F64]:
+    """The degree-3 rule ±√dim e_i, weights 1/(2 dim): nodes (2 dim, dim), weights (2 dim,)."""
+    if dim < 1:
+        raise ValueError(f"axis_degree3: need dim >= 1, got {dim}")
+    e = math.sqrt(dim) * np.eye(dim)
+    nodes = np.vstack([e, -e])
+    weights = np.full(2 * dim, 1.0 / (2 * dim))
+    check_exactness(nodes, weights, 3)
     return nodes, weights
 
 

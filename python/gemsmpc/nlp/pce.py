@@ -21,7 +21,8 @@ samples, and the covariance is ``Σ_{p≥1} c_p c_pᵀ`` of the other rows.
 
 - ``"cubature"`` (default): a positive cubature rule per step (:mod:`gemsmpc.nlp.cubature`;
   step 0: tensor Gauss–Hermite with ``degree0 + 1`` nodes per axis, 16 points; steps ≥ 1:
-  the degree-5 simplex rule, 43 points in 5-D), each rotated by its own seeded random
+  the degree-5 simplex rule, 43 points in 5-D, for degree 2, the 2n-point degree-3 axis rule
+  for degree 1 (each rule exact to twice the basis degree)), each rotated by its own seeded random
   rotation, and the *complete* spectral projection on it (:func:`spectral_projection`):
   row 0 is the rule's weights (≥ 0, sum 1), rows 1..P−1 the Hermite coefficients
   ``w_j Φ_p(z_j)``, the remaining rows an orthonormal completion, so that the covariance is
@@ -212,7 +213,8 @@ class PceSettings:
     ``(xi, w)`` with ``xi`` in R^n_xi first, then ``w`` (columns ``[:n_xi]`` and
     ``[n_xi:]`` of the draws). ``estimator`` (module doc): "cubature" (default) or "paper";
     ``n_draws*``, ``lam*``, ``weights*`` and ``method`` are the paper's regression settings
-    and apply to "paper" only; "cubature" needs ``degree <= 2`` and ``2 <= n_xi + n_w <= 6``.
+    and apply to "paper" only; "cubature" needs ``degree`` 1 or 2, and for degree 2
+    ``2 <= n_xi + n_w <= 6``.
     """
 
     n_w: int = 2
@@ -251,12 +253,12 @@ class PceSettings:
                 f"got {self.estimator!r}"
             )
         if self.estimator == "cubature":
-            if self.degree > 2:
+            if self.degree > 2 or self.degree < 1:
                 raise ValueError(
-                    f"estimator 'cubature': degree (steps >= 1) must be <= 2 (the degree-5 "
-                    f"rule makes the basis orthonormal up to degree 2), got {self.degree}"
+                    "estimator 'cubature': degree (steps >= 1) must be 1 or 2 (the rules "
+                    f"make the basis orthonormal up to degree 2), got {self.degree}"
                 )
-            if self.dim not in cubature.SIMPLEX_DIMS:
+            if self.degree == 2 and self.dim not in cubature.SIMPLEX_DIMS:
                 raise ValueError(
                     "estimator 'cubature': the degree-5 rule has positive weights for "
                     f"2 <= n_xi + n_w <= 6, got n_xi + n_w = {self.dim}"
@@ -330,7 +332,10 @@ def _cubature_sets(s: PceSettings, horizon: int, seed: int) -> SampleSets:
     nodes0, w0 = cubature.gauss_hermite(s.dim0, s.degree0 + 1)
     z0 = nodes0 @ cubature.random_rotation(s.dim0, rng).T
     a0 = spectral_projection(z0, w0, idx0)
-    nodes, w = cubature.simplex_degree5(s.dim)
+    if s.degree <= 1:
+        nodes, w = cubature.axis_degree3(s.dim)
+    else:
+        nodes, w = cubature.simplex_degree5(s.dim)
     zs: list[F64] = []
     As: list[F64] = []
     for _ in range(1, int(horizon)):
