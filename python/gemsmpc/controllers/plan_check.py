@@ -48,7 +48,9 @@ class PlanCheck:
     excluded. `u_out_share`: share of the OCP's sample inputs ũ_i + K̃_i ξ_j (its own nodes,
     steps 1..N−1, all three inputs) outside the input box, i.e. inputs the plant would clip;
     `mc_u_out_share`: the same share under the policy (the Monte Carlo draws).
-    `min_weight`: the smallest expectation weight of the OCP's sample sets.
+    `min_weight`: the smallest expectation weight of the OCP's sample sets. `mc_samples`:
+    with `keep_draws`, the Monte Carlo samples of x_1..x_N, (n_draws, 3) each, normalised;
+    empty otherwise.
     """
 
     kind: str
@@ -62,6 +64,7 @@ class PlanCheck:
     mc_u_out_share: float
     min_weight: float
     n_draws: int
+    mc_samples: tuple[F64, ...] = ()
 
     @property
     def error(self) -> float:
@@ -129,11 +132,13 @@ def check_plan(
     u_trim: F64,
     n_draws: int = 10_000,
     seed: int | np.random.SeedSequence = 0,
+    keep_draws: bool = False,
 ) -> PlanCheck:
     """The plan `v` (normalised NLP vector) of a sample controller (`PCSMPC` / `GEMSMPC`) at
     the parameters `x0`, `x_ref`, `u_trim` (normalised, (3,) each) against `n_draws` fresh
     draws per step (module doc). Deterministic in `seed`. The controller's Rust NLP must hold
-    the same parameters (as after its solve)."""
+    the same parameters (as after its solve). `keep_draws` returns the Monte Carlo samples
+    of the states too (`PlanCheck.mc_samples`)."""
     if int(n_draws) < 2:
         raise ValueError(f"n_draws: need at least 2 draws, got {n_draws!r}")
     n_draws = int(n_draws)
@@ -235,4 +240,5 @@ def check_plan(
         mc_u_out_share=mc_share,
         min_weight=float(min(np.min(a) for a in weights)),
         n_draws=n_draws,
+        mc_samples=tuple(mc_x) if keep_draws else (),
     )

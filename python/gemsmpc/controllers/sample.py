@@ -63,16 +63,19 @@ class _SampleController(OcpController):
         self.template_solution = res
 
     def check_last_plan(
-        self, n_draws: int = 10_000, seed: int | np.random.SeedSequence = 0
+        self,
+        n_draws: int = 10_000,
+        seed: int | np.random.SeedSequence = 0,
+        keep_draws: bool = False,
     ) -> PlanCheck | None:
         """The plan of the last solve against a Monte Carlo evaluation of the same policy
-        (`gemsmpc.controllers.plan_check`), or None if the last solve failed (or there was
-        none since `reset()`)."""
+        (`gemsmpc.controllers.plan_check.check_plan`), or None if the last solve failed (or
+        there was none since `reset()`)."""
         with self._lock:
             if self._last_solve is None:
                 return None
             v, x_n, trim = self._last_solve
-            return check_plan(self, v, x_n, trim.x_ref, trim.u_trim, n_draws, seed)
+            return check_plan(self, v, x_n, trim.x_ref, trim.u_trim, n_draws, seed, keep_draws)
 
     def _sample_sets(self) -> Any:
         from gemsmpc.nlp.pce import PceSettings, build_sample_sets

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from gemsmpc.checks import is_int
 from gemsmpc.controllers.table import label
 from gemsmpc.experiments.metrics import CYCLE_TIME_S
@@ -285,6 +287,45 @@ def _timing_table(summary: dict[str, Any]) -> Table:
     return Table(header, rows)
 
 
+def _plan_check_table(summary: dict[str, Any]) -> Table | None:
+    """The plan check of the sample controllers (summary key `plan_check`), or None."""
+    header = [
+        "controller",
+        "checked cycles",
+        "OCP objective (median)",
+        "Monte Carlo (median)",
+        "|OCP − MC| median / p95",
+        "relative median / p95",
+        "within 10 % or 0.01",
+        "within 25 % or 0.01",
+        "sample inputs outside the box: median / p95",
+        "under the policy (MC): median",
+        "smallest weight",
+    ]
+    rows = []
+    for c, e in summary["controllers"].items():
+        k = e.get("plan_check")
+        if not k:
+            continue
+        rows.append(
+            [
+                _name(c),
+                str(k["cycles"]),
+                f"{k['ocp_objective']['median']:.4g}",
+                f"{k['mc_objective']['median']:.4g}",
+                f"{k['abs_error']['median']:.3g} / {k['abs_error']['p95']:.3g}",
+                f"{100 * k['rel_error']['median']:.2f} % / {100 * k['rel_error']['p95']:.2f} %",
+                f"{100 * k['within_0.1_or_0.01']:.1f} %",
+                f"{100 * k['within_0.25_or_0.01']:.1f} %",
+                f"{100 * k['u_out_share']['median']:.2f} % / "
+                f"{100 * k['u_out_share']['p95']:.2f} %",
+                f"{100 * k['u_out_share_mc']['median']:.2f} %",
+                f"{k['min_weight']:.3g}",
+            ]
+        )
+    return Table(header, rows) if rows else None
+
+
 # -- the report ---------------------------------------------------------------------------------
 
 
@@ -311,6 +352,60 @@ def _load_or_summarize(study_dir: Path, n_boot: int) -> dict[str, Any]:
         if fresh and s["study"]["bootstrap"]["resamples"] == n_boot:
             return s  # type: ignore[no-any-return]
     return summarize(study_dir, n_boot=n_boot, write=True)
+
+
+def _predicted_distributions(
+    study_dir: Path,
+    out: Path,
+    settings: dict[str, Any],
+    models_dir: str | Path | None,
+    tables: dict[str, Any],
+) -> list[Block]:
+    """The figure of predicted distributions at one cycle of run 0 (replayed with the models;
+    `gemsmpc.report.plans`), or a note why there is none."""
+    from gemsmpc.controllers.table import entry
+    from gemsmpc.experiments.protocol import StudySettings
+    from gemsmpc.report.plans import replay_cycle, replay_plans
+    from gemsmpc.report.study_figures import plot_predicted_distributions
+
+    st = StudySettings.from_json(settings)
+    head = Heading("Predicted distributions (one cycle)")
+    if not any(n in tables and entry(n).needs_models for n in st.controllers):
+        return []  # baselines only: nothing is planned
+    if models_dir is None or not (Path(models_dir) / "models.json").is_file():
+        return [head, Para("No models directory with models.json: the plans cannot be replayed.")]
+    recorded = {}
+    for name, t in tables.items():
+        grid = controller_arrays(t, st.cycles)
+        if 0 in grid["runs"]:
+            run = t.filter(t.column("run").to_numpy() == 0).sort_by("cycle")
+            recorded[name] = np.column_stack(
+                [run.column(c).to_numpy() for c in ("ca50_meas", "imep_meas", "dpmax_meas")]
+            )
+    k = replay_cycle(st)
+    plans = replay_plans(st, models_dir, recorded, k)
+    if not plans:
+        return []
+    plot_predicted_distributions(plans, k, out / "predicted_distributions.png")
+    same = [n for n, p in plans.items() if p.state_matches]
+    note = (
+        "the replayed state equals the recorded one for every controller"
+        if len(same) == len(plans)
+        else "the replayed state differs from the recorded one for "
+        + ", ".join(_name(n) for n in plans if n not in same)
+        + " (another machine or package version: the plan shown is that of the replay)"
+    )
+    return [
+        head,
+        Para(
+            f"The plans of cycle {k} of run 0, replayed from the study's models and settings "
+            f"({note}). Per controller and predicted step: the OCP's samples of the state "
+            "(marker area ∝ expectation weight; NMPC and Gaussian SMPC have none), a Monte "
+            "Carlo cloud of the same policy (grey), the predicted mean and its 2σ ellipse, "
+            "the reference."
+        ),
+        Image("predicted_distributions.png", f"Predicted distributions at cycle {k} of run 0."),
+    ]
 
 
 def copy_model_figures(models_dir: Path | None, out_dir: Path) -> list[Path]:
@@ -413,6 +508,24 @@ def build_report(
             "the applied input was the controller's fallback."
         ),
         _timing_table(summary),
+    ]
+    check = _plan_check_table(summary)
+    if check is not None:
+        blocks += [
+            Heading("Is a plan what it claims? (OCP objective against Monte Carlo)"),
+            Para(
+                "After every solve of a sample controller its plan (the feedback policy of each "
+                f"step) is evaluated with {settings.get('plan_check_draws', 0)} fresh draws per "
+                "step of (ξ, w) through f̂ and the decoder, inputs clipped to the box as the "
+                "plant clips them, and compared with the OCP's own estimate of its objective "
+                "(normalised units, slack penalty excluded). Sample inputs outside the box: the "
+                "share of the OCP's sample inputs (its nodes, before saturation) that the plant "
+                "would clip. Smallest weight: the smallest expectation weight of the sample "
+                "sets (< 0: an expectation that is no average)."
+            ),
+            check,
+        ]
+    blocks += [
         Heading("Figures"),
         Image(
             "ca50_trajectories.png",
@@ -425,6 +538,7 @@ def build_report(
         ),
         Image("solve_times.png", "Solve-time histogram per controller."),
     ]
+    blocks += _predicted_distributions(study_dir, out, settings, mdir, tables)
     if model_figs:
         blocks.append(Heading("Uncertainty model (from the models directory)"))
         blocks += [

@@ -116,3 +116,50 @@ def plot_solve_times(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Pat
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def plot_predicted_distributions(plans: Mapping[str, Any], cycle: int, path: Path) -> Path:
+    """The distributions the controllers plan for at one cycle (the paper's figure of
+    predicted distributions): one row per controller, one column per predicted step
+    i = 1..N, CA50 against IMEP. Sample controllers: the OCP's predicted samples (marker area
+    ∝ expectation weight) and a Monte Carlo cloud of the same policy (grey); every
+    controller: the predicted mean (×) and its 2σ ellipse; the reference (★).
+
+    `plans[name]`: a `gemsmpc.report.plans.CyclePlan` (physical units)."""
+    names = list(plans)
+    n = max(p.solution.x_mean.shape[0] - 1 for p in plans.values())
+    fig = Figure(figsize=(2.9 * n, 2.7 * len(names)), layout="constrained")
+    axes = fig.subplots(len(names), n, squeeze=False)
+    t = np.linspace(0.0, 2.0 * np.pi, 100)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    for row, name in enumerate(names):
+        p = plans[name]
+        sol = p.solution
+        c = colour(name) or "k"
+        for i in range(1, n + 1):
+            ax = axes[row, i - 1]
+            if i - 1 < len(p.mc_samples):
+                mc = p.mc_samples[i - 1]
+                ax.scatter(mc[:, 0], mc[:, 1], s=2, color="0.6", alpha=0.3, lw=0,
+                           label="Monte Carlo, same policy")
+            if i - 1 < len(sol.x_samples):
+                xs, w = sol.x_samples[i - 1], sol.sample_weights[i - 1]
+                area = 400.0 * np.clip(w, 0.0, None) / max(float(np.max(np.abs(w))), 1e-12)
+                ax.scatter(xs[:, 0], xs[:, 1], s=area + 2.0, color=c, alpha=0.7, lw=0,
+                           label="OCP samples (area ∝ weight)")
+            if i < sol.x_mean.shape[0]:
+                m, cov = sol.x_mean[i], sol.x_cov[i][:2, :2]
+                ax.plot(m[0], m[1], "x", color="k", ms=7, mew=1.5, label="predicted mean")
+                ev, evec = np.linalg.eigh(0.5 * (cov + cov.T))
+                ell = evec @ (2.0 * np.sqrt(np.clip(ev, 0.0, None))[:, None] * circle)
+                ax.plot(m[0] + ell[0], m[1] + ell[1], color="k", lw=0.8, label="2σ")
+            ax.plot(sol.x_ref[0], sol.x_ref[1], "*", color="k", ms=9, label="reference")
+            ax.set_title(f"{label(name)}: step {i}", fontsize=9)
+            ax.grid(alpha=0.3)
+            if i == 1:
+                ax.set_ylabel("IMEP [bar]")
+            if row == len(names) - 1:
+                ax.set_xlabel("CA50 [°CA]")
+        axes[row, 0].legend(fontsize=6, loc="best")
+    fig.suptitle(f"Predicted distributions at cycle {cycle} of run 0", fontsize=10)
+    return _save(fig, path)
