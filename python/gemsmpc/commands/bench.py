@@ -33,6 +33,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     p.add_argument("--backends", default="rust,casadi", help="comma-separated subset")
     p.add_argument(
+        "--controller-config",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="JSON file {controller or \"*\": {ControllerConfig field: value}} (as for study), "
+        "e.g. the paper's estimator: {\"*\": {\"pce_estimator\": \"paper\", "
+        "\"input_saturation\": 0, \"covariance_jitter\": 0}}",
+    )
+    p.add_argument(
         "--no-ablation",
         action="store_true",
         help="skip the warm-start variants (always skipped with --quick)",
@@ -41,6 +50,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def run(args: argparse.Namespace) -> int:
+    from gemsmpc.commands.study import read_controller_config
     from gemsmpc.experiments.benchmark import format_table, run_benchmark
     from gemsmpc.models import load_models
 
@@ -56,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--states: must be >= 1, got {n}")
     if not args.models.is_dir():
         raise FileNotFoundError(f"--models: no such directory: {args.models}")
+    per = read_controller_config(args.controller_config)
     check_output_file(args.out, "--out")  # before the benchmark, not after it
     models = load_models(args.models)
     result = run_benchmark(
@@ -66,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         backends=backends,
         progress=lambda s: print(s, file=sys.stderr),
         ablation=not (args.quick or args.no_ablation),
+        controller_config=per,
     )
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(format_table(result))

@@ -16,7 +16,10 @@ with and without its multipliers (Rust backend).
 
 Reported per (controller, backend, cold|warm): median / p95 / max wall time of
 `Controller.solve`, median IPOPT iterations, median time in the NLP callbacks and outside them
-(IPOPT + CasADi), failures. `ocp_eval_us` is the median wall time of one full evaluation
+(IPOPT + CasADi), failures. `cold_agreement` (both backends timed): per controller, the share
+of the states at which the two backends' cold solves (from the same guess) reach the same
+optimum, objective within 1e-6 relative (`AGREEMENT_RTOL`), and the largest relative
+difference. `ocp_eval_us` is the median wall time of one full evaluation
 (`eval_all`: f, g, ∇f, Jacobian, Hessian) of the Rust NLP at the paper's sizes.
 `construct_s` is each controller's construction time, which for GEM-SMPC includes the
 one-off template solve behind its cold guesses (`gain_template`: its time and iterations).
@@ -25,12 +28,12 @@ one-off template solve behind its cold guesses (`gain_template`: its time and it
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers import OCP, ControllerConfig, make_controller
+from gemsmpc.controllers import OCP, ControllerConfig, make_controller, table
 from gemsmpc.controllers.base import OcpController, Solution
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
@@ -43,6 +46,30 @@ WARM_VARIANTS: dict[str, dict[str, Any]] = {
     "shift_primal_only": {"warm_start": "shift", "warm_dual": False},
     "reuse_primal_only": {"warm_start": "reuse", "warm_dual": False},
 }
+
+#: Relative objective difference under which two cold optima count as the same.
+AGREEMENT_RTOL = 1e-6
+
+
+def cold_agreement(a: Sequence[Solution], b: Sequence[Solution]) -> dict[str, Any]:
+    """Share of paired cold solves whose objectives agree within `AGREEMENT_RTOL` (relative
+    to the larger magnitude; both must succeed), and the largest relative difference."""
+    rel = []
+    for x, y in zip(a, b, strict=True):
+        if not (x.success and y.success):
+            rel.append(float("inf"))
+            continue
+        scale = max(abs(x.objective), abs(y.objective), 1e-300)
+        rel.append(abs(x.objective - y.objective) / scale)
+    r = np.array(rel)
+    return {
+        "states": int(r.size),
+        "share_within": float(np.mean(r <= AGREEMENT_RTOL)),
+        "rtol": AGREEMENT_RTOL,
+        "max_rel_diff": float(r.max()) if r.size else float("nan"),
+        "median_rel_diff": float(np.median(r)) if r.size else float("nan"),
+    }
+
 
 def closed_loop(
     controller: OcpController, seed: int = 0, cycles: int = 120
@@ -157,12 +184,25 @@ def run_benchmark(
     config: ControllerConfig | None = None,
     progress: Callable[[str], None] | None = None,
     ablation: bool = False,
+    controller_config: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The whole benchmark; returns the JSON-ready dict (keys in the module doc)."""
+    """The whole benchmark; returns the JSON-ready dict (keys in the module doc).
+
+    `config`: the controllers' configuration (default `ControllerConfig()`);
+    `controller_config`: changes to it per controller, `{name or "*": {field: value}}` (the
+    study's `--controller-config` format), e.g. `{"*": {"pce_estimator": "paper"}}`."""
     say = progress or (lambda s: None)
-    cfg = config or ControllerConfig()
+    base = config or ControllerConfig()
+    per = dict(controller_config or {})
+    if per:  # the recording loop is GEM-SMPC's, so its options apply too
+        table.check_config(per, list(dict.fromkeys([*controllers, "gem"])))
+
+    def cfg_for(name: str) -> ControllerConfig:
+        opts = table.options_for(name, per)
+        return base.with_(**opts) if opts else base
+
     say("recording the closed loop (GEM-SMPC, rust) ...")
-    gem = make_controller("gem", models, cfg.with_(backend="rust"))
+    gem = make_controller("gem", models, cfg_for("gem").with_(backend="rust"))
     settings, states, sols = closed_loop(gem, seed=seed)
     refs_all = settings.reference()
     n_states = max(1, min(n_states, len(states) - 1))
@@ -180,8 +220,11 @@ def run_benchmark(
         "speedup_casadi_over_rust": {},
         "ocp_eval_us": {},
         "warm_variants": {},
+        "cold_agreement": {},
+        "controller_config": per,
     }
     for name in controllers:
+        cfg = cfg_for(name)
         out["solve"][name] = {}
         say(f"{name}: rust warm chain over the recorded trajectory ...")
         t_build = time.perf_counter()
@@ -195,6 +238,7 @@ def run_benchmark(
                 "success": tmpl.success,
             }
         snaps, warm_rust = warm_chain(rust, states, refs_all, idx)
+        colds: dict[str, list[Solution]] = {}
         for backend in backends:
             say(f"{name}: timing {backend} ...")
             ctrl = (
@@ -203,6 +247,7 @@ def run_benchmark(
                 else make_controller(name, models, cfg.with_(backend=backend))
             )
             cold = time_cold(ctrl, states, refs_all, idx)
+            colds[backend] = cold
             warm = (
                 warm_rust
                 if backend == "rust"
@@ -214,6 +259,8 @@ def run_benchmark(
         last = rust.last_iterate()
         if sol.success and last is not None:
             out["ocp_eval_us"][name] = ocp_eval_us(rust, *last)
+        if "rust" in colds and "casadi" in colds:
+            out["cold_agreement"][name] = cold_agreement(colds["rust"], colds["casadi"])
         s = out["solve"][name]
         if "rust" in s and "casadi" in s:
             out["speedup_casadi_over_rust"][name] = (
@@ -249,6 +296,12 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(f"speedup casadi/rust (warm median) {name}: {x:.1f}x")
     for name, x in result["ocp_eval_us"].items():
         lines.append(f"one eval_all {name}: {x:.1f} us")
+    for name, a in result.get("cold_agreement", {}).items():
+        lines.append(
+            f"cold rust vs casadi {name}: same optimum (rel. {a['rtol']:g}) at "
+            f"{100 * a['share_within']:.0f} % of {a['states']} states, max rel. diff "
+            f"{a['max_rel_diff']:.2g}"
+        )
     for name, t in result.get("gain_template", {}).items():
         lines.append(
             f"gain template {name} (once, at construction): {1e3 * t['wall_s']:.1f} ms, "
