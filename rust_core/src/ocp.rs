@@ -30,7 +30,7 @@
 //! [`CovarianceMode::Equality`], 15 with [`CovarianceMode::Frobenius`]), in this order:
 //!
 //! 1. mean (3): `A_{i−1}[0,:] x̄_i − x̲_i = 0`;
-//! 2. covariance (6, equality mode only): `(X̃ᵀX̃ − L_i L_iᵀ)_ab = 0` for (a,b) in
+//! 2. covariance (6, equality mode only): `(X̃ᵀX̃ + εI − L_i L_iᵀ)_ab = 0` for (a,b) in
 //!    (0,0), (1,0), (1,1), (2,0), (2,1), (2,2);
 //! 3. state upper (3): `x̲_{i,r} + κ_x σ_r − s_r ≤ x_hi_r`;
 //! 4. state lower (3): `−x̲_{i,r} + κ_x σ_r − s_r ≤ −x_lo_r`;
@@ -47,17 +47,29 @@
 //!
 //! Objectives (ρ Σ s, the exact penalty on the slacks, is added to both):
 //!
-//! - GEM: `Σ_{i=1..N} MMD²_i + Σ_{i=0..N−1} (ũ_i − u_trim)ᵀ R (ũ_i − u_trim)`, with
-//!   `MMD²_i = 1 + A_{i−1}[0,:] χ`, `χ_j = (1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)` on the
-//!   samples x̄_i, Gaussian kernel `k(a,b) = exp(−‖a−b‖²/(2h²))` on all three states. The
-//!   constant 1 = k(x_ref, x_ref) is kept so that the value is the MMD² estimate.
+//! - GEM: `Σ_{i=1..N} MMD²_i + Σ_{i=0..N−1} (ũ_i − u_trim)ᵀ R (ũ_i − u_trim)`, with the
+//!   weights `a = A_{i−1}[0,:]` of the samples x̄_i and the pair term of
+//!   [`SampleOcpConfig::pair_term`]: [`PairTerm::Paper`] `MMD²_i = 1 + Σ_j a_j χ_j`,
+//!   `χ_j = (1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)`; [`PairTerm::Product`]
+//!   `MMD²_i = 1 + Σ_j Σ_z a_j a_z k(x_j, x_z) − 2 Σ_j a_j k(x_ref, x_j)` (the rule of the
+//!   weights on the product measure; ≥ 0 for a ≥ 0). Gaussian kernel
+//!   `k(a,b) = exp(−‖a−b‖²/(2h²))` on all three states. The constant 1 = k(x_ref, x_ref) is
+//!   kept so that the value is the MMD² estimate.
 //! - PC (paper eq. objective_ref on deviations):
 //!   `Σ_{i=0..N−1} [(E x_i − x_ref)ᵀQ(·) + Tr(Q Cov x_i) + (E u_i − u_trim)ᵀR(·) + Tr(R Cov u_i)]
 //!   + (E x_N − x_ref)ᵀQ_T(·) + Tr(Q_T Cov x_N)` with `E x₀ = x₀` (a constant term, kept),
 //!   `Cov x₀ = Cov u₀ = 0`, `E x_i = x̲_i`, `Cov x_i = L_iL_iᵀ`, `E u_i = ũ_i`,
 //!   `Cov u_i = K̃_iK̃_iᵀ`, and `E x_N`, `Cov x_N` the PCE moments of the last propagation.
-//! - Frobenius mode adds `w_F Σ_{i=1..N−1} ‖X̃_iᵀX̃_i − L_iL_iᵀ‖²_F` (full 3×3 norm) instead of
-//!   the covariance equalities.
+//! - Frobenius mode adds `w_F Σ_{i=1..N−1} ‖X̃_iᵀX̃_i + εI − L_iL_iᵀ‖²_F` (full 3×3 norm) instead
+//!   of the covariance equalities.
+//!
+//! Input saturation ([`SampleOcpConfig::saturation`], off by default): the sample inputs of
+//! steps i ≥ 1 become `s_j = sat(K̃_i ξ⁽ʲ⁾ + ũ_i)`, a C² saturation to the input box (identity
+//! inside, the plant's clip beyond ±δ of the bounds), and the input terms of steps i ≥ 1 go
+//! through them with the weights a of the stage: GEM `(Σ_j a_j s_j − u_trim)ᵀR(·)`, PC
+//! `Σ_j a_j (s_j − u_trim)ᵀR(·)` (replacing `(ũ_i − u_trim)ᵀR(·) + Tr(R K̃_iK̃_iᵀ)`). The
+//! covariance jitter ε ([`SampleOcpConfig::jitter`], 0 by default) is added to the diagonal
+//! of the matched covariance: `X̃ᵀX̃ + εI − L_iL_iᵀ`.
 //!
 //! # MeanOcp: decision vector
 //!

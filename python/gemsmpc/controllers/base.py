@@ -220,9 +220,8 @@ class OcpController(ABC):
         nv, ng = int(self._nlp.n_vars()), int(self._nlp.n_cons())
         self._vshift = shift_index(self.var_layout, nv)
         self._gshift = shift_index(self.con_layout, ng) if ng else np.zeros(0, dtype=int)
-        ip = self.config.ipopt
         if self.config.backend == "rust":
-            self.solver: Any = RustNlpSolver(self._nlp, ip.cold(), ip.warm())
+            self.solver: Any = RustNlpSolver(self._nlp, *self.ipopt_options())
         else:
             self.solver = self._make_casadi_solver()
 
@@ -237,14 +236,27 @@ class OcpController(ABC):
         nlp = self._make_casadi_nlp()
         if nlp.v.numel() != int(self._nlp.n_vars()) or nlp.g.numel() != int(self._nlp.n_cons()):
             raise ValueError("the CasADi and Rust NLPs differ in size")
-        ip = self.config.ipopt
         return SxNlpSolver(
             {"x": nlp.v, "p": nlp.p, "f": nlp.f, "g": nlp.g},
             lambda: (nlp.lbx, nlp.ubx, nlp.lbg, nlp.ubg),
             lambda params: nlp.parameters(**params),
-            ip.cold(),
-            ip.warm(),
+            *self.ipopt_options(),
         )
+
+    def objective_scale(self) -> float:
+        """IPOPT's `obj_scaling_factor` for this controller's OCP, unless the configuration's
+        `ipopt.extra` sets one: 1 (subclasses whose objective has another natural scale
+        override it; docs/controllers.md, "IPOPT options")."""
+        return 1.0
+
+    def ipopt_options(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(cold, warm) IPOPT options of this controller: the configuration's, with the
+        controller's `objective_scale` (the same for both backends)."""
+        ip = self.config.ipopt
+        cold = ip.cold()
+        if "obj_scaling_factor" not in cold and self.objective_scale() != 1.0:
+            cold["obj_scaling_factor"] = self.objective_scale()
+        return cold, ip.warm()
 
     @abstractmethod
     def _params(self, x_n: np.ndarray, trim: Trim) -> dict[str, Any]: ...

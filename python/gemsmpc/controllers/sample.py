@@ -51,8 +51,7 @@ class _SampleController(OcpController):
         backends start cold from the same guess. A failed solve leaves K̃ = 0."""
         solver = self.solver
         if self.config.backend != "rust":
-            ip = self.config.ipopt
-            solver = RustNlpSolver(self._nlp, ip.cold(), ip.warm())
+            solver = RustNlpSolver(self._nlp, *self.ipopt_options())
         trim = self.trim(DEFAULT_CA50_REF, float(self.norm.x_mean[1]))
         solver.set_parameters(self._params(trim.x_ref, trim))
         res = solver.solve(self._cold_guess(trim.x_ref, trim), warm=False)
@@ -238,3 +237,11 @@ class GEMSMPC(_SampleController):
     kind = "gem"
     default_warm_start = "reuse"
     default_cold_gains = "template"
+
+    def objective_scale(self) -> float:
+        """100 with the sound estimator: its MMD² objective is O(1e-2) at good plans (0.002
+        per step), a hundredth of the scale IPOPT's defaults (tolerances, the barrier's
+        mu_init 0.1) assume; scaled, warm solves take 4 instead of 6 iterations (median, 60
+        closed-loop states; docs/controllers.md). 1 with the paper's estimator (its
+        objective is O(1))."""
+        return 1.0 if self.config.pce_estimator == "paper" else 100.0

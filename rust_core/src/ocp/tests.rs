@@ -802,6 +802,27 @@ fn sound_value_matches_direct_formula() -> R {
         assert_eq!(si[0].len(), 3 * s1.n_draws);
         assert_eq!(si[0][3..6], us[1][..]);
     }
+    // The covariance jitter ε shifts the diagonal covariance rows by ε, nothing else; the
+    // derivatives (constant shift) are those of the FD-checked formulation.
+    let mut g0 = vec![0.0; 21];
+    let mut g1 = vec![0.0; 21];
+    let mut cfg = SampleOcpConfig::new(SampleKind::Gem, boxes());
+    sound(&mut cfg);
+    let mut a = SampleOcp::new(cfg.clone(), f.clone(), g.clone(), sets.clone())?;
+    cfg.jitter = 0.25;
+    let mut b = SampleOcp::new(cfg, f.clone(), g.clone(), sets.clone())?;
+    for o in [&mut a, &mut b] {
+        o.set_parameters(&x0, &xr, &ut)?;
+    }
+    let v = random_sample_point(&a, 0.4, 123);
+    let fa = a.eval_f_g(&v, &mut g0)?;
+    let fb = b.eval_f_g(&v, &mut g1)?;
+    assert_eq!(fa, fb);
+    for (r, (x, y)) in g0.iter().zip(&g1).enumerate() {
+        // covariance rows 3..9 in TRI order: (0,0), (1,0), (1,1), (2,0), (2,1), (2,2)
+        let shift = if [3, 5, 8].contains(&r) { 0.25 } else { 0.0 };
+        assert!((y - x - shift).abs() < 1e-14, "row {r}: {x} vs {y}");
+    }
     // Bad saturation widths are errors naming the problem.
     let mut cfg = SampleOcpConfig::new(SampleKind::Gem, boxes());
     cfg.saturation = Some([0.5, 3.0, 0.5]);
