@@ -103,17 +103,19 @@ def _mc_mmd2(xs: F64, x_ref: F64, h: float) -> float:
     """Unbiased Monte Carlo MMD² of i.i.d. samples `xs (n, 3)` to the Dirac at x_ref: the pair
     term E k(x, x') over the pairs (j, j + s mod n), s = 1..SHIFTS (independent draws)."""
     inv = -1.0 / (2.0 * h * h)
+    cols = [np.ascontiguousarray(xs[:, a]) for a in range(3)]  # component-wise: fast
     pair = 0.0
     for s in range(1, SHIFTS + 1):
-        d = xs - np.roll(xs, s, axis=0)
-        pair += float(np.exp(inv * np.sum(d * d, axis=1)).mean())
-    kr = float(np.exp(inv * np.sum((xs - x_ref) ** 2, axis=1)).mean())
+        d2 = sum((c - np.roll(c, s)) ** 2 for c in cols)
+        pair += float(np.exp(inv * d2).mean())
+    dr = sum((c - x_ref[a]) ** 2 for a, c in enumerate(cols))
+    kr = float(np.exp(inv * dr).mean())
     return 1.0 + pair / SHIFTS - 2.0 * kr
 
 
 def _quad_mean(m: F64, d: F64) -> float:
-    """Mean over rows of dᵀ M d, d (n, 3)."""
-    return float(np.mean(np.einsum("ij,jk,ik->i", d, m, d)))
+    """Mean over rows of dᵀ M d, d (n, 3): tr(M E[d dᵀ])."""
+    return float(np.sum(m * (d.T @ d)) / d.shape[0])
 
 
 def _propagate(net: Any, x: F64, u: F64, w: F64) -> F64:
