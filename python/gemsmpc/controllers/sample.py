@@ -5,11 +5,16 @@ feedback K̃_i, feed-forward ũ_i; step 0: ũ_0 with the hard input box; global 
 
 Cold guess: ũ_i = u_trim, x̲_i the f̂ rollout under u_trim, L_i the Cholesky factor of the
 one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP, plus a small
-DPmax variance), a scale the moment constraints will not be far from, and K̃_i the gain
-template: the gains of one cold solve (from K̃ = 0) at the trim of (7 °CA, mean training
-IMEP), made at construction (`cold_gains="template"`, GEM-SMPC's default; "zero", PC-SMPC's
-default, keeps K̃_i = 0). The gains are in normalised units and nearly state-independent, and
-they are what a cold GEM solve spends most of its iterations on (docs/controllers.md).
+DPmax variance), a scale the moment constraints will not be far from, and K̃_i = 0
+(`cold_gains="zero"`) or the gain template: the gains of one cold solve (from K̃ = 0) at the
+trim of (7 °CA, mean training IMEP), made at construction (`cold_gains="template"`). "auto"
+is the measured best: zero for both with the default (sound) estimator, the template for
+GEM-SMPC with the paper's (docs/controllers.md, "Cold guess gains").
+
+The sample sets, the MMD pair term, the input saturation and the covariance jitter come from
+the configuration (`pce_estimator`, `input_saturation`, `covariance_jitter`; docs/method.md,
+"Expectations must be averages"); `check_last_plan` checks the last plan against a Monte
+Carlo evaluation of its policy (`gemsmpc.controllers.plan_check`).
 """
 
 from __future__ import annotations
@@ -227,10 +232,11 @@ class PCSMPC(_SampleController):
 class GEMSMPC(_SampleController):
     """GEM-SMPC: PCE propagation through f̂ and the decoder, MMD objective.
 
-    Warm start by reuse, not shift: each step has its own fixed draws, and the GEM optimum
-    adapts the gains to them (it leans on the signs of the PCE weights A[0, :]), so a plan
-    shifted onto the next step's draws is far from that step's optimum (measured: median 63
-    warm iterations shifted against 4 reused).
+    Warm start by reuse, not shift: each step has its own fixed nodes and the gains of a step
+    are fitted to them, so a plan shifted onto the next step's nodes is farther from that
+    step's optimum (measured, 60 closed-loop states: sound estimator median 12 warm
+    iterations shifted against 6 reused, before the objective scaling; with the paper's
+    estimator, which leans on the signs of its weights A[0, :], 63 against 4).
     """
 
     name = "gem"
