@@ -6,7 +6,9 @@
 Records one GEM-SMPC closed loop (the states of `gemsmpc bench`), then solves cold at
 `--states` of them for each controller with `cold_gains="zero"` and `"template"`, and
 prints JSON: construction time (the template solve included), the statistics of `gemsmpc
-bench` (seconds) with the p90 of the IPOPT iterations and the median objective. The models of
+bench` (seconds) with the p90 of the IPOPT iterations and the median objective, and per
+controller how many states' optima differ between the two starts by more than 1 %
+(relative; "template worse" / "template better"). The models of
 `--models` record the loop; `--compare DIR ...` adds the same cold and warm measurements for
 other model directories (e.g. other decoder activations) on the same states.
 """
@@ -49,13 +51,23 @@ def main() -> None:
     idx = np.unique(np.linspace(1, len(states) - 1, args.states).round().astype(int))
     out: dict[str, Any] = {"n_states": int(idx.size), "cold_gains": {}, "compare": {}}
     for name in args.controllers.split(","):
+        optima = {}
         for gains in ("zero", "template"):
             t0 = time.perf_counter()
             c = make_controller(name, models, ControllerConfig(cold_gains=gains))
             row = {"construct_ms": 1e3 * (time.perf_counter() - t0)}
-            row.update(_summary(B.time_cold(c, states, refs, idx)))
+            sols = B.time_cold(c, states, refs, idx)
+            optima[gains] = np.array([s.objective for s in sols])
+            row.update(_summary(sols))
             out["cold_gains"][f"{name}.{gains}"] = row
             print(name, gains, json.dumps(row), flush=True)
+        rel = (optima["template"] - optima["zero"]) / np.abs(optima["zero"])
+        diff = {
+            "template_worse": int(np.sum(rel > 0.01)),
+            "template_better": int(np.sum(rel < -0.01)),
+        }
+        out["cold_gains"][f"{name}.optima_differ_by_1pct"] = diff
+        print(name, "optima differing by > 1 %:", json.dumps(diff), flush=True)
     for d in args.compare:
         m = load_models(d)
         c = make_controller("gem", m, ControllerConfig())

@@ -9,8 +9,9 @@ variant (changes to the default `ControllerConfig`) solves cold at `--states` of
 and warm along the recorded trajectory (as `gemsmpc bench`), and prints the median and
 largest IPOPT iteration counts, failures, retries, the median wall time (noisy on a shared
 machine; the iterations are the robust figure) and the median optimum. Variants: the
-default; a monotone cold barrier (the former default); no objective scaling (GEM); jitter
-1e-6 and 0; the gain template (GEM); shifted warm starts (GEM).
+default; a monotone cold barrier (the former default; the only variant for NMPC and Gaussian
+SMPC); no objective scaling (GEM); jitter 1e-6 and 0; zero cold gains (GEM, whose default is
+the gain template); shifted warm starts (GEM).
 """
 
 from __future__ import annotations
@@ -30,10 +31,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "objective scale 1": {"ipopt": IpoptConfig(extra=(("obj_scaling_factor", 1.0),))},
     "jitter 1e-6": {"covariance_jitter": 1e-6},
     "jitter 0": {"covariance_jitter": 0.0},
-    "gain template": {"cold_gains": "template"},
+    "zero cold gains": {"cold_gains": "zero"},
     "shifted warm start": {"warm_start": "shift"},
 }
-ONLY_GEM = ("objective scale 1", "gain template", "shifted warm start")
+ONLY_GEM = ("objective scale 1", "zero cold gains", "shifted warm start")
+#: The variants that apply to the mean OCPs (NMPC, Gaussian SMPC).
+MEAN = ("default", "monotone cold barrier")
 
 
 def stats(sols: list[Any]) -> dict[str, Any]:
@@ -53,7 +56,7 @@ def main() -> None:
     p.add_argument("--models", required=True)
     p.add_argument("--states", type=int, default=30)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--controllers", default="gem,pc")
+    p.add_argument("--controllers", default="gem,pc,nmpc,gaussian")
     args = p.parse_args()
     models = load_models(args.models)
     gem = make_controller("gem", models, ControllerConfig())
@@ -63,7 +66,9 @@ def main() -> None:
     out: dict[str, Any] = {"states": int(idx.size)}
     for name in args.controllers.split(","):
         for label, changes in VARIANTS.items():
-            if label in ONLY_GEM and name != "gem":
+            if (label in ONLY_GEM and name != "gem") or (
+                name in ("nmpc", "gaussian") and label not in MEAN
+            ):
                 continue
             c = make_controller(name, models, ControllerConfig(**changes))
             cold = stats(B.time_cold(c, states, refs, idx))

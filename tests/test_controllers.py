@@ -200,19 +200,8 @@ def test_failure_falls_back_and_is_recorded(models):
     np.testing.assert_allclose(sol3.u0, np.clip(ok.u_plan[2], U_LO, U_HI))
 
 
-def test_cold_gains_auto_is_the_measured_best(models, rust):
-    """"auto": zero gains with the sound estimator (both sample controllers), the template for
-    GEM-SMPC with the paper's (docs/controllers.md, "Cold guess gains")."""
-    assert rust["gem"].cold_gains == "zero" and rust["pc"].cold_gains == "zero"
-    assert rust["gem"].template_solution is None
-    paper = ROOMY.with_(pce_estimator="paper", input_saturation=0.0, covariance_jitter=0.0)
-    assert make_controller("gem", models, paper).cold_gains == "template"
-    assert make_controller("pc", models, paper).cold_gains == "zero"
-
-
-def test_gem_cold_guess_starts_from_the_gain_template(models):
-    gem = make_controller("gem", models, ROOMY.with_(cold_gains="template"))
-    pc = make_controller("pc", models, ROOMY)
+def test_gem_cold_guess_starts_from_the_gain_template(models, rust):
+    gem, pc = rust["gem"], rust["pc"]
     assert gem.cold_gains == "template" and pc.cold_gains == "zero"
     assert gem.template_solution is not None and gem.template_solution.success
     assert pc.gain_template is None and pc.template_solution is None

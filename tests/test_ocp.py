@@ -187,10 +187,10 @@ def test_sound_sample_ocp_matches_casadi(models, kind: str, covariance: str) -> 
     fhat, dec = models
     sets = cubature_sets(3, 21)
     assert sets.pair_term == "product"
-    kw = settings(22, covariance) | {"saturation": np.array([0.5, 0.4, 0.6])}
+    kw = settings(22, covariance) | {"saturation": np.array([0.5, 0.4, 0.6]), "jitter": 0.01}
     o = ocp.sample_ocp(kind, fhat, dec, sets, **kw)
     ref = ocp_casadi.sample_nlp(kind, fhat, dec, sets, **kw)
-    assert o.pair_term == "product"
+    assert o.pair_term == "product" and o.jitter == 0.01
     np.testing.assert_array_equal(o.saturation, kw["saturation"])
     x0, xr, ut = np.array([0.2, -0.1, 0.3]), np.array([0.0, 0.2, -0.1]), np.array([0.1, 0, 0.2])
     o.set_parameters(x0, xr, ut)

@@ -122,7 +122,8 @@ class SampleOcp:
     inputs) or the half-widths δ (3,) of the C² saturation of the sample inputs of steps >= 1
     to the input box (finite box, ``0 < 2 δ_r <= u_hi_r − u_lo_r``); the input terms of the
     objective then go through the saturated samples (GEM: ``(Σ_j a_j s_j − u_trim)ᵀR(·)``, PC:
-    ``Σ_j a_j (s_j − u_trim)ᵀR(·)``).
+    ``Σ_j a_j (s_j − u_trim)ᵀR(·)``). ``jitter``: ε >= 0 added to the diagonal of the matched
+    covariance (``X̃ᵀX̃ + εI − LLᵀ``).
     Sparse values follow ``jac_sparsity()`` / ``hess_sparsity()`` (compressed-column order;
     Hessian: lower triangle, row >= col). Evaluations cache the last v and release the GIL.
     """
@@ -153,6 +154,7 @@ class SampleOcp:
         q_t: F64 | None = None,
         pair_term: str = "paper",
         saturation: F64 | None = None,
+        jitter: float = 0.0,
     ) -> None: ...
     @property
     def horizon(self) -> int: ...
@@ -164,6 +166,8 @@ class SampleOcp:
     def pair_term(self) -> str: ...
     @property
     def saturation(self) -> F64 | None: ...
+    @property
+    def jitter(self) -> float: ...
     def n_vars(self) -> int: ...
     def n_cons(self) -> int: ...
     def bounds(self) -> tuple[F64, F64, F64, F64]:

@@ -8,8 +8,8 @@ one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP, 
 DPmax variance), a scale the moment constraints will not be far from, and K̃_i = 0
 (`cold_gains="zero"`) or the gain template: the gains of one cold solve (from K̃ = 0) at the
 trim of (7 °CA, mean training IMEP), made at construction (`cold_gains="template"`). "auto"
-is the measured best: zero for both with the default (sound) estimator, the template for
-GEM-SMPC with the paper's (docs/controllers.md, "Cold guess gains").
+is the measured best: the template for GEM-SMPC, zero for PC-SMPC (docs/controllers.md,
+"Cold guess gains").
 
 The sample sets, the MMD pair term, the input saturation and the covariance jitter come from
 the configuration (`pce_estimator`, `input_saturation`, `covariance_jitter`; docs/method.md,
@@ -40,15 +40,9 @@ class _SampleController(OcpController):
         self.gain_template: dict[str, np.ndarray] | None = None
         self.template_solution: SolveResult | None = None
         cg = self.config.cold_gains
-        self.cold_gains: str = self._auto_cold_gains() if cg == "auto" else cg
+        self.cold_gains: str = self.default_cold_gains if cg == "auto" else cg
         if self.cold_gains == "template":
             self._make_gain_template()
-
-    def _auto_cold_gains(self) -> str:
-        """The measured best cold gains of this controller and estimator (docs/controllers.md,
-        "Cold guess gains"): `default_cold_gains` with the paper's estimator, "zero" with the
-        sound one (there the template led GEM-SMPC's cold solves into worse local optima)."""
-        return self.default_cold_gains if self.config.pce_estimator == "paper" else "zero"
 
     def _make_gain_template(self) -> None:
         """Solve once from K̃ = 0 at the trim of (7 °CA, mean training IMEP) and keep the
