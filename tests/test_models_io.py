@@ -109,7 +109,7 @@ def test_wrong_format_and_version(copy):
     with pytest.raises(ModelFileError, match="not a 'gemsmpc-models' file"):
         load_models(copy)
     _write_doc(copy, {**doc, "format_version": FORMAT_VERSION + 1})
-    with pytest.raises(ModelFileError, match="format_version 2 not supported"):
+    with pytest.raises(ModelFileError, match=f"format_version {FORMAT_VERSION + 1} not supported"):
         load_models(copy)
 
 

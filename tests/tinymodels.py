@@ -23,5 +23,6 @@ def tiny_models():
         seed=0,
         prediction=PredictionConfig(hidden=(32, 32), epochs=60, batch_size=256),
         wae=WaeConfig(epochs=8),
+        uncertainty="wae-paper",
     )
     return train_models(ds, cfg)

@@ -1,4 +1,5 @@
-"""`gemsmpc train`: fit f̂, the WAE and the Gaussian residual model, evaluate, write files."""
+"""`gemsmpc train`: fit f̂, the uncertainty model (``--uncertainty energy|wae|wae-paper|truth``)
+and the Gaussian residual model, evaluate, write files."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from typing import Any
 
 from gemsmpc.commands import int_at_least
 from gemsmpc.models.networks import ACTIVATIONS
+from gemsmpc.models.uncertainty import DEFAULT_KIND, REGISTRY
 from gemsmpc.models.wae import LATENT_MMD, WaeConfig
 
 EVALUATION_NAME = "evaluation.json"
@@ -20,10 +22,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "train",
         help="train the prediction and uncertainty models on a dataset",
         description=(
-            "Fit the normalisation, the prediction model f̂, the WAE uncertainty model and the "
-            "Gaussian residual model on the training split of DIR (written by `gemsmpc data`), "
-            "evaluate them against the test data and the virtual engine's true residual law, "
-            "and write models.json, weights.npz, evaluation.json and figures to --out."
+            "Fit the normalisation, the prediction model f̂, the uncertainty model (--uncertainty) "
+            "and the Gaussian residual model on the training split of DIR (written by `gemsmpc "
+            "data`), evaluate them against the test data and the virtual engine's true residual "
+            "law, and write models.json, weights.npz, evaluation.json and figures to --out."
         ),
     )
     p.add_argument("--data", type=Path, required=True, metavar="DIR", help="dataset directory")
@@ -33,21 +35,81 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="seed of training and evaluation (default 0)")
     p.add_argument("--epochs-fhat", type=int_at_least(1), default=None, metavar="N",
                    help="f̂ training epochs (default 120)")
-    p.add_argument("--epochs-wae", type=int_at_least(1), default=None, metavar="N",
-                   help="WAE training epochs (default 15, the paper's)")
+    p.add_argument("--uncertainty", choices=tuple(REGISTRY), default=None,
+                   help=f"uncertainty model (default {DEFAULT_KIND}): energy = energy-score "
+                        "generator; wae = WAE with the latent independent of the state (joint "
+                        "latent MMD, encoder Q(W|Y,X)); wae-paper = the literal paper WAE "
+                        "(marginal latent MMD, Q(W|Y)); truth = truth ceiling (virtual engine "
+                        "only), distilled from the engine's true r(x, w). Without it, "
+                        "--latent-mmd / --encoder-input select a WAE (joint or no --latent-mmd: "
+                        "wae; marginal: wae-paper)")
+    p.add_argument("--epochs-uncertainty", "--epochs-wae", dest="epochs_uncertainty",
+                   type=int_at_least(1), default=None, metavar="N",
+                   help="uncertainty-model training epochs (default: the type's: energy 400, "
+                        "wae / wae-paper 15 (the paper's), truth 300); --epochs-wae is the "
+                        "older name")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],
                    default=None,
-                   help=f"WAE decoder hidden activation (default {WaeConfig.decoder_activation})")
-    p.add_argument("--encoder-input", choices=("y", "yx"), default="y",
-                   help="WAE encoder Q(W|Y) (y, default: method-notes) or Q(W|Y,X) (yx)")
+                   help=f"decoder hidden activation (default {WaeConfig.decoder_activation})")
+    p.add_argument("--decoder-hidden", type=_widths, default=None, metavar="W,W,...",
+                   help="decoder hidden widths (default 30,30,30: the paper's 3 x 30)")
+    p.add_argument("--encoder-input", choices=("y", "yx"), default=None,
+                   help="WAE only: encoder Q(W|Y) (y; wae-paper default) or Q(W|Y,X) (yx; wae "
+                        "default)")
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,
-                   help="latent MMD on w alone (marginal, default: method-notes) or on the "
-                        "pairs (w, x) (joint)")
-    p.add_argument("--eval-samples", type=int_at_least(100), default=10_000, metavar="N",
-                   help="samples per conditional state in the evaluation (default 10000)")
+                   help="WAE only: latent MMD on w alone (marginal = wae-paper) or on the pairs "
+                        "(w, x) (joint = wae)")
+    p.add_argument("--eval-samples", type=int_at_least(100), default=100_000, metavar="N",
+                   help="samples per conditional state in the evaluation (default 100000)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        w = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be comma-separated integers, got {text!r}") from None
+    if not w or min(w) < 1:
+        raise argparse.ArgumentTypeError(f"widths must be >= 1, got {text!r}")
+    return w
+
+
+def uncertainty_config(args: argparse.Namespace) -> tuple[str, Any]:
+    """(type, configuration) of the uncertainty model from the flags; ValueError naming the
+    conflict for flags that do not belong to the type."""
+    from dataclasses import replace
+
+    from gemsmpc.models.uncertainty import get_type
+
+    wae_flags = [f for f, v in (("--latent-mmd", args.latent_mmd),
+                                ("--encoder-input", args.encoder_input)) if v is not None]
+    kind = args.uncertainty
+    if kind is None:
+        kind = (("wae-paper" if args.latent_mmd == "marginal" else "wae") if wae_flags
+                else DEFAULT_KIND)
+    utype = get_type(kind)
+    cfg = utype.default_config()
+    if utype.config_type is WaeConfig:
+        if args.latent_mmd is not None and args.latent_mmd != cfg.latent_mmd:
+            other = "wae" if args.latent_mmd == "joint" else "wae-paper"
+            raise ValueError(f"--uncertainty {kind} has --latent-mmd {cfg.latent_mmd}; "
+                             f"--latent-mmd {args.latent_mmd} is --uncertainty {other}")
+        if args.encoder_input is not None:
+            cfg = replace(cfg, encoder_conditioning=args.encoder_input == "yx")
+    elif wae_flags:
+        raise ValueError(f"{' and '.join(wae_flags)} only apply to --uncertainty wae|wae-paper, "
+                         f"not {kind}")
+    if args.epochs_uncertainty is not None:
+        cfg = replace(cfg, epochs=args.epochs_uncertainty)
+    if args.decoder_activation is not None:
+        cfg = replace(cfg, decoder_activation=args.decoder_activation)
+    if args.decoder_hidden is not None:
+        cfg = replace(cfg, decoder_hidden=args.decoder_hidden)
+    utype.check_config(cfg)
+    return kind, cfg
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -76,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
     from gemsmpc.models.training import TrainConfig, train_models
 
     t_start = time.perf_counter()
+    kind, ucfg = uncertainty_config(args)
     progress = not args.no_progress
     out: Path = args.out
     if out.exists() and not out.is_dir():
@@ -85,14 +148,8 @@ def run(args: argparse.Namespace) -> int:
     pcfg = PredictionConfig()
     if args.epochs_fhat is not None:
         pcfg = replace(pcfg, epochs=args.epochs_fhat)
-    wcfg = replace(WaeConfig(), encoder_conditioning=args.encoder_input == "yx")
-    if args.decoder_activation is not None:
-        wcfg = replace(wcfg, decoder_activation=args.decoder_activation)
-    if args.epochs_wae is not None:
-        wcfg = replace(wcfg, epochs=args.epochs_wae)
-    if args.latent_mmd is not None:
-        wcfg = replace(wcfg, latent_mmd=args.latent_mmd)
-    cfg = TrainConfig(seed=args.seed, prediction=pcfg, wae=wcfg)
+    cfg = TrainConfig(seed=args.seed, prediction=pcfg, uncertainty=kind,
+                      uncertainty_config=ucfg)
 
     t0 = time.perf_counter()
     models = train_models(ds, cfg, progress=progress)
@@ -110,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         "file": EVALUATION_NAME,
         "marginal_mmd2": {k: r["mmd2"] for k, r in s["marginal"]["models"].items()},
         "done_criterion": s["done_criterion"],
+        "fidelity_passed": {k: f["passed"] for k, f in s["fidelity"].items()},
+        "visit_weighted_energy": s["visit_weighted_energy"]["models"],
     }
     models.info["training"]["timings"]["evaluation_s"] = t_eval
     out.mkdir(parents=True, exist_ok=True)
@@ -131,7 +190,8 @@ def run(args: argparse.Namespace) -> int:
 
     print(format_table(s))
     tm = models.info["training"]["timings"]
-    print(f"timings: f̂ {tm['prediction_s']:.1f} s, WAE {tm['wae_s']:.1f} s, evaluation "
+    print(f"timings: f̂ {tm['prediction_s']:.1f} s, uncertainty ({kind}) "
+          f"{tm['uncertainty_s']:.1f} s, evaluation "
           f"{t_eval:.1f} s, figures {t_plots:.1f} s, total {s['timings']['total_s']:.1f} s")
     print(f"wrote    {json_path}, {out / 'weights.npz'}, {out / EVALUATION_NAME}")
     for f in figures:

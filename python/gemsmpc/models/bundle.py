@@ -9,7 +9,7 @@ from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
 from gemsmpc.models.networks import F64, MlpSpec
 from gemsmpc.models.normalisation import Normalisation
 from gemsmpc.models.prediction import PredictionModel
-from gemsmpc.models.wae import WaeModel
+from gemsmpc.models.uncertainty import UncertaintyModel
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,7 +37,8 @@ class OcpNetworks:
 
 @dataclass(frozen=True, eq=False)
 class Models:
-    """f̂, the WAE uncertainty model, the Gaussian residual model and their normalisation.
+    """f̂, the uncertainty model (any registered type, :mod:`gemsmpc.models.uncertainty`), the
+    Gaussian residual model and their normalisation.
 
     ``info`` holds the provenance written to ``models.json`` (seed, data SHA-256, training
     configuration, metrics, loss histories).
@@ -45,7 +46,7 @@ class Models:
 
     normalisation: Normalisation
     prediction: PredictionModel
-    uncertainty: WaeModel
+    uncertainty: UncertaintyModel
     gaussian: GaussianResidualModel
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -53,7 +54,7 @@ class Models:
         """The folded Rust networks and the Gaussian parameters for the OCP."""
         g: GaussianParameters = self.gaussian.normalised()
         fhat_spec = self.prediction.net
-        dec_spec = self.uncertainty.folded_decoder()
+        dec_spec = self.uncertainty.ocp_decoder()
         return OcpNetworks(
             fhat=fhat_spec.to_core(),
             decoder=dec_spec.to_core(),

@@ -25,13 +25,14 @@ every statistic. (c) both for the WAE and the Gaussian model.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from gemsmpc.models import fidelity
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.networks import F64
 from gemsmpc.models.normalisation import STATE_NAMES
@@ -39,6 +40,11 @@ from gemsmpc.models.training import DatasetLike, residuals, rmse_per_state, usab
 
 PAPER_POINTS = ((7.0, 3.0), (2.0, 2.2))
 GRID_POINTS = ((4.0, 2.6), (4.0, 3.4), (10.0, 2.6), (10.0, 3.4), (12.0, 3.9), (6.5, 2.5))
+#: The states evaluated by default: the paper's two, the earlier six, then the rest of the
+#: fidelity grid (35 states, :mod:`gemsmpc.models.fidelity`).
+ALL_POINTS = PAPER_POINTS + GRID_POINTS + tuple(
+    p for p in fidelity.grid_points() if not any(np.allclose(p, q)
+                                                   for q in PAPER_POINTS + GRID_POINTS))
 COMPONENTS = ("CA50", "IMEP")
 _BLOCK = 2048
 
@@ -47,13 +53,16 @@ _BLOCK = 2048
 class EvaluationConfig:
     """Sizes, kernel and states of the evaluation (see module docstring)."""
 
-    n_samples: int = 10_000
-    n_kernel: int = 4_000
+    n_samples: int = 100_000
+    n_kernel: int = 2_000
     n_perm_subsample: int = 1_000
     n_permutations: int = 200
     bandwidth: float = 1.0
     near_tolerance: tuple[float, float] = (0.5, 0.1)
-    points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
+    points: tuple[tuple[float, float], ...] = ALL_POINTS
+    #: conditional states with a permutation p-value (the others: None, to save time)
+    p_value_points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
+    n_figure_samples: int = 20_000
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -168,18 +177,27 @@ def mmd_permutation_test(
     return float(stat[0]), float(p)
 
 
+def law_stats(s: F64) -> dict[str, Any]:
+    """:func:`moments` and the lobe share P(r_CA50 > 5 °CA) of residual samples (n, 2)."""
+    return {**moments(s), "p_ca50_gt_5": fidelity.lobe_share(s)}
+
+
 def compare(truth: F64, model: F64, scale: F64, cfg: EvaluationConfig,
-            rng: np.random.Generator) -> dict[str, Any]:
-    """Statistics of model samples against truth samples (both (n, 2) physical)."""
+            rng: np.random.Generator, p_value: bool = True) -> dict[str, Any]:
+    """Statistics of model samples against truth samples (both (n, 2) physical);
+    ``p_value=False`` skips the permutation test (``mmd2_p_value`` None)."""
     truth = _as2("truth", truth)
     model = _as2("model", model)
     ts, ms = truth / scale, model / scale
     it = rng.permutation(ts.shape[0])
     im = rng.permutation(ms.shape[0])
     mmd, energy = kernel_and_energy(ts[it[:cfg.n_kernel]], ms[im[:cfg.n_kernel]], cfg.bandwidth)
-    _, p = mmd_permutation_test(ts[it[:cfg.n_perm_subsample]], ms[im[:cfg.n_perm_subsample]],
-                                cfg.bandwidth, cfg.n_permutations, rng)
-    mo = moments(model)
+    p = None
+    if p_value:
+        _, p = mmd_permutation_test(ts[it[:cfg.n_perm_subsample]],
+                                    ms[im[:cfg.n_perm_subsample]], cfg.bandwidth,
+                                    cfg.n_permutations, rng)
+    mo = law_stats(model)
     tm = moments(truth)
     return {
         **mo,
@@ -215,11 +233,15 @@ def evaluate_models(
     engine: Any = None,
     config: EvaluationConfig | None = None,
     progress: bool = False,
+    others: Mapping[str, Any] | None = None,
 ) -> Evaluation:
-    """Evaluate f̂, the WAE and the Gaussian model (see module docstring).
+    """Evaluate f̂, the uncertainty model and the Gaussian model (see module docstring).
 
-    ``engine`` needs ``f(x, u) -> (..., 3)`` and ``residual(x, w) -> (..., 2)`` (default: the
-    virtual engine). Deterministic for a fixed ``config.seed``.
+    Rows are keyed by the uncertainty model's type (``models.uncertainty.kind``: energy,
+    wae, wae-paper, truth), then ``others`` (further uncertainty models by name, e.g. of a
+    comparison), then ``gaussian``. ``engine`` needs ``f(x, u) -> (..., 3)`` and
+    ``residual(x, w) -> (..., 2)`` (default: the virtual engine). Deterministic for a fixed
+    ``config.seed``.
     """
     cfg = config or EvaluationConfig()
     eng = engine if engine is not None else _engine_default()
@@ -247,14 +269,19 @@ def evaluate_models(
                 "f gives D(f_CA50, f_IMEP), not E[D], so f̂ may undercut it there",
     }
 
+    unc: dict[str, Any] = {row_name(models.uncertainty.kind): models.uncertainty,
+                           **dict(others or {})}
+    names = list(unc)
+    if {"gaussian", "engine", "truth_resample", "truth"} & set(unc):
+        raise ValueError(f"uncertainty model names {names} clash with the fixed rows")
     gen: dict[str, Callable[[F64, np.random.Generator], F64]] = {
-        "wae": lambda xs, r: models.uncertainty.generate(xs, r),
+        **{k: (lambda xs, r, mdl=mdl: mdl.generate(xs, r)) for k, mdl in unc.items()},
         "gaussian": lambda xs, r: models.gaussian.generate(xs, r),
         "engine": lambda xs, r: np.asarray(
             eng.residual(xs[:, :2], r.standard_normal((len(xs), 2)))
         ),
     }
-    total = 3 + len(cfg.points) * 3
+    total = len(gen) + len(cfg.points) * (len(unc) + 2)
     bar = tqdm(total=total, desc="evaluation", unit="row", disable=not progress, leave=False)
     marginal_rows: dict[str, Any] = {}
     samples: dict[str, Any] = {"marginal": {"truth": y_te}, "conditional": []}
@@ -273,25 +300,31 @@ def evaluate_models(
         xs = np.broadcast_to(xc, (cfg.n_samples, 2))
         truth = np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2))))
         rows = {
-            "wae": models.uncertainty.sample(xc, cfg.n_samples, rng),
+            **{k: mdl.sample(xc, cfg.n_samples, rng) for k, mdl in unc.items()},
             "gaussian": models.gaussian.sample(xc, cfg.n_samples, rng),
             "truth_resample": np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2)))),
         }
         near = usable & np.all(np.abs(x[:, :2] - xc) <= tol, axis=1)
         entry: dict[str, Any] = {
             "state": xc.tolist(),
+            "on_grid": fidelity.on_grid(xc),
+            "core": fidelity.is_core(xc),
             "stress": float(np.asarray(eng.stress(xc))) if hasattr(eng, "stress") else None,
-            "truth": moments(truth),
+            "truth": law_stats(truth),
             "models": {},
             "n_data_near": int(near.sum()),
-            "data_near": moments(y_all[near]) if near.sum() >= 2 else None,
+            "data_near": law_stats(y_all[near]) if near.sum() >= 2 else None,
         }
+        with_p = any(np.allclose(xc, q) for q in cfg.p_value_points)
         for name, s in rows.items():
-            entry["models"][name] = compare(truth, s, scale, cfg, rng)
+            entry["models"][name] = compare(truth, s, scale, cfg, rng, p_value=with_p)
             bar.update()
         conditional.append(entry)
-        samples["conditional"].append({"state": xc, "truth": truth, **rows,
-                                       "data_near": y_all[near]})
+        if any(np.allclose(xc, q) for q in PAPER_POINTS):
+            k = cfg.n_figure_samples
+            samples["conditional"].append({"state": xc, "truth": truth[:k],
+                                           **{n: v[:k] for n, v in rows.items()},
+                                           "data_near": y_all[near]})
     bar.close()
 
     summary = {
@@ -301,9 +334,33 @@ def evaluate_models(
         "prediction": prediction,
         "marginal": marginal,
         "conditional": conditional,
+        "uncertainty_models": names,
+        "labels": {k: _label(k) for k in [*names, "gaussian"]},
+        "fidelity": {k: fidelity.check(conditional, k, ceiling=k.startswith(TRUTH_ROW))
+                     for k in names},
+        "visit_weighted_energy": fidelity.visit_weighted(conditional, [*names, "gaussian"]),
         "done_criterion": done_criterion(conditional),
     }
     return Evaluation(summary, samples)
+
+
+TRUTH_ROW = "truth-ceiling"
+
+
+def row_name(kind: str) -> str:
+    """Row key of an uncertainty type in the evaluation: the type name, except that the
+    truth ceiling is ``truth-ceiling`` (``truth`` is the engine's own law)."""
+    return TRUTH_ROW if kind == "truth" else kind
+
+
+def _label(name: str) -> str:
+    from gemsmpc.models.uncertainty import REGISTRY, label
+
+    if name == "gaussian":
+        return "Gaussian residual model"
+    if name.startswith(TRUTH_ROW):
+        return label("truth") + name[len(TRUTH_ROW):]
+    return label(name) if name in REGISTRY else name
 
 
 def done_criterion(conditional: list[dict[str, Any]], point: tuple[float, float] = (7.0, 3.0),
@@ -316,7 +373,7 @@ def done_criterion(conditional: list[dict[str, Any]], point: tuple[float, float]
     t_std = entry["truth"]["std"][0]
     t_corr = entry["truth"]["corr"]
     out: dict[str, Any] = {"point": list(point), "truth_ca50_std": t_std, "truth_corr": t_corr}
-    for name in ("wae", "gaussian"):
+    for name in [k for k in entry["models"] if k != "truth_resample"]:
         row = entry["models"][name]
         ratio = row["std"][0] / t_std
         out[name] = {
@@ -344,8 +401,9 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append(hdr)
 
     def row(case: str, name: str, r: dict[str, Any]) -> str:
-        extra = (f" {r['mmd2']:8.5f} {r['mmd2_p_value']:6.3f} {r['energy_distance']:7.4f}"
-                 if "mmd2" in r else "")
+        p = r.get("mmd2_p_value")
+        extra = (f" {r['mmd2']:8.5f} {p if p is not None else float('nan'):6.3f} "
+                 f"{r['energy_distance']:7.4f}" if "mmd2" in r else "")
         return (f"{case:22s} {name:15s} {r['mean'][0]:9.3f} {r['mean'][1]:7.4f} "
                 f"{r['std'][0]:8.3f} {r['std'][1]:6.4f} {r['skewness'][0]:9.2f} "
                 f"{r['skewness'][1]:6.2f} {r['kurtosis'][0]:9.2f} {r['kurtosis'][1]:6.2f} "
@@ -355,7 +413,10 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append(row("marginal", "test data", m["truth"]))
     for name, r in m["models"].items():
         lines.append(row("marginal", name, r))
+    pv = [tuple(q) for q in summary["config"].get("p_value_points", [])]
     for e in summary["conditional"]:
+        if pv and not any(np.allclose(e["state"], q) for q in pv):
+            continue  # the rest of the grid: in the fidelity table below
         case = f"({e['state'][0]:g}, {e['state'][1]:g}) b={e['stress']:.2f}" if e.get(
             "stress") is not None else f"({e['state'][0]:g}, {e['state'][1]:g})"
         lines.append(row(case, "truth r(x,w)", e["truth"]))
@@ -364,11 +425,51 @@ def format_table(summary: dict[str, Any]) -> str:
         if e.get("data_near"):
             lines.append(row(case, f"data near n={e['n_data_near']}", e["data_near"]))
     d = summary["done_criterion"]
-    for name in ("wae", "gaussian"):
+    for name in [k for k in d if isinstance(d[k], dict) and "passed" in d[k]]:
         if name in d:
             r = d[name]
             lines.append(f"done criterion at {tuple(d['point'])} [{name}]: CA50 std "
                          f"{r['ca50_std']:.3f} vs truth {d['truth_ca50_std']:.3f} "
                          f"({100 * r['ca50_std_rel_error']:+.1f} %), corr {r['corr']:.2f} vs "
                          f"{d['truth_corr']:.2f} -> {'PASS' if r['passed'] else 'FAIL'}")
+    if "fidelity" in summary:
+        lines.append(format_fidelity(summary))
+    return "\n".join(lines)
+
+
+def format_fidelity(summary: dict[str, Any]) -> str:
+    """The grid table (per state: truth and each uncertainty model's CA50 / IMEP std, CA50
+    skewness, lobe share, mean, energy distance) and the worst case of each target."""
+    names = [*summary["uncertainty_models"], "gaussian"]
+    lines = [f"conditional fidelity over the grid (vs the engine's r(x, w); std relative to "
+             f"the truth; '*' = core state): models {', '.join(names)}"]
+    lines.append(f"{'state':13s} {'model':14s} {'std CA50':>8s} {'IMEP':>7s} {'skew':>6s} "
+                 f"{'P(>5)':>7s} {'mean':>7s} {'energy':>7s}")
+    for e in summary["conditional"]:
+        if not e.get("on_grid"):
+            continue
+        t = e["truth"]
+        st = f"({e['state'][0]:g}, {e['state'][1]:g}){'*' if e.get('core') else ''}"
+        lines.append(f"{st:13s} {'truth':14s} {t['std'][0]:8.3f} {t['std'][1]:7.4f} "
+                     f"{t['skewness'][0]:+6.2f} {t['p_ca50_gt_5']:7.4f} {t['mean'][0]:+7.3f} "
+                     f"{e['models']['truth_resample']['energy_distance']:7.4f}")
+        for k in names:
+            r = e["models"][k]
+            lines.append(f"{'':13s} {k:14s} {100 * (r['std_ratio'][0] - 1):+7.1f}% "
+                         f"{100 * (r['std_ratio'][1] - 1):+6.1f}% "
+                         f"{r['skewness'][0] - t['skewness'][0]:+6.2f} "
+                         f"{r['p_ca50_gt_5']:7.4f} {r['mean'][0]:+7.3f} "
+                         f"{r['energy_distance']:7.4f}")
+    for k, f in summary["fidelity"].items():
+        parts = []
+        for key, v in f.items():
+            if isinstance(v, dict) and "worst" in v and v["worst"] is not None:
+                parts.append(f"{key} {v['worst']:.3f}/{v['limit']:g}"
+                             f"{'' if v['passed'] else '!'}")
+        lines.append(f"targets [{k}]: {'PASS' if f['passed'] else 'FAIL'}  " + ", ".join(parts))
+    vw = summary.get("visit_weighted_energy")
+    if vw:
+        lines.append("visit-weighted energy distance (" + vw["weights_provenance"] + "): "
+                     + ", ".join(f"{k} {v:.4f}" for k, v in vw["models"].items()
+                                 if v is not None))
     return "\n".join(lines)

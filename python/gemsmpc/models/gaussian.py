@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gemsmpc.models.networks import F64
+from gemsmpc.models.networks import F64, MlpSpec
 from gemsmpc.models.normalisation import Normalisation
 
 
@@ -103,6 +103,26 @@ class GaussianResidualModel:
             raise ValueError(f"sample: n must be >= 1, got {n}")
         w = np.random.default_rng(seed).standard_normal((int(n), 2))
         return self.decode(w, x)
+
+    # --- the UncertaintyModel protocol (gemsmpc.models.uncertainty), where it is natural ---
+
+    kind = "gaussian"
+    latent_dim = 2
+
+    def decode_n(self, w: F64, xn2: F64) -> F64:
+        """a_n + B_n x_n[:2] + C_n w in normalised state units (..., 2)."""
+        g = self.normalised()
+        w = np.asarray(w, dtype=np.float64)
+        xn2 = np.asarray(xn2, dtype=np.float64)
+        if w.shape[-1:] != (2,) or xn2.shape[-1:] != (2,):
+            raise ValueError(f"decode_n: need w (..., 2), x (..., 2), got {w.shape}, {xn2.shape}")
+        return g.a + xn2 @ g.B.T + w @ g.C.T
+
+    def ocp_decoder(self) -> MlpSpec:
+        """The model as a one-layer (affine) network with the OCP's decoder layout
+        [w (2), x_n[0:2] (2)] → y_n (2). (The Gaussian SMPC consumes (a, B, C) directly.)"""
+        g = self.normalised()
+        return MlpSpec((np.concatenate([g.C, g.B], axis=1),), (g.a,), ("identity",))
 
     def normalised(self) -> GaussianParameters:
         """(a_n, B_n, C_n) with y_n = a_n + B_n x_n[:2] + C_n w in normalised state units

@@ -1,18 +1,24 @@
 """Versioned model files: ``models.json`` (metadata) + ``weights.npz`` (all tensors, float64).
 
-Format ``gemsmpc-models``, version 1:
+Format ``gemsmpc-models``, version 2 (version 1 files still load, see below):
 
 - ``models.json``: ``format``, ``format_version``, ``gemsmpc_version``, ``created``,
   ``seed``, ``data`` (SHA-256 of the data set's parquet file, record counts, data metadata),
-  ``normalisation`` (x/u means and stds, physical units), ``networks`` (for each of
-  ``prediction``, ``encoder``, ``decoder``: layer sizes and activations), ``wae``
-  (config; the residual scaling lives in the weights), ``prediction`` (config),
-  ``gaussian`` (description), ``training`` (histories, timings), ``metrics``, and
-  ``weights`` (file name and its SHA-256).
+  ``normalisation`` (x/u means and stds, physical units), ``uncertainty`` (``type``: the
+  registered uncertainty-model type, :mod:`gemsmpc.models.uncertainty`; its label and the
+  OCP decoder's layout), ``networks`` (``prediction`` and the uncertainty model's networks,
+  e.g. ``decoder`` and for a WAE ``encoder``: layer sizes and activations), the uncertainty
+  type's own section (``energy`` / ``wae`` / ``truth``: its config; the residual scaling
+  lives in the weights), ``prediction`` (config), ``gaussian`` (description), ``training``
+  (histories, timings), ``metrics``, and ``weights`` (file name and its SHA-256).
 - ``weights.npz`` (no pickles): ``{net}.{i}.weight`` (out, in), ``{net}.{i}.bias`` (out,)
-  for net ∈ {prediction, encoder, decoder}; ``wae.residual_mean`` (2,),
-  ``wae.residual_std`` (2,) (normalised state units); ``gaussian.a`` (2,), ``gaussian.B``
+  for every network; the uncertainty type's arrays (``{section}.residual_mean``,
+  ``{section}.residual_std``, normalised state units); ``gaussian.a`` (2,), ``gaussian.B``
   (2, 2), ``gaussian.C`` (2, 2) (physical units).
+
+Version 1 (before the uncertainty types) is version 2 with a WAE and without the
+``uncertainty`` section; it loads as type ``wae-paper`` (marginal latent MMD) or ``wae``
+(joint), read from its WAE config. Any other version is refused with an error naming it.
 
 Both files are written atomically (temporary file in the same directory, fsync,
 ``os.replace``), weights first; the JSON records the weights' SHA-256, so a JSON that does
@@ -37,18 +43,31 @@ from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
 from gemsmpc.models.networks import F64, MlpSpec
 from gemsmpc.models.normalisation import Normalisation
 from gemsmpc.models.prediction import PredictionConfig, PredictionModel
-from gemsmpc.models.wae import WaeConfig, WaeModel
+from gemsmpc.models.uncertainty import (
+    OCP_DECODER_INPUT,
+    OCP_DECODER_OUTPUT,
+    UncertaintyType,
+    get_type,
+    kinds,
+)
 
 FORMAT = "gemsmpc-models"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Older versions that still load (version 1: a WAE without the ``uncertainty`` section).
+LEGACY_VERSIONS = (1,)
 JSON_NAME = "models.json"
 WEIGHTS_NAME = "weights.npz"
-NETS = ("prediction", "encoder", "decoder")
-# Keys save_models derives from the models themselves (not copied from Models.info).
+# Keys save_models derives from the models themselves (not copied from Models.info), and
+# the sections of every registered uncertainty type (:func:`generated_keys`).
 GENERATED = frozenset({
     "format", "format_version", "gemsmpc_version", "created", "seed", "data", "normalisation",
-    "networks", "prediction", "wae", "gaussian", "weights",
+    "networks", "prediction", "uncertainty", "gaussian", "weights",
 })
+
+
+def generated_keys() -> frozenset[str]:
+    """:data:`GENERATED` and every registered uncertainty type's JSON sections."""
+    return GENERATED | {sec for k in kinds() for sec in get_type(k).sections}
 
 
 class ModelFileError(ValueError):
@@ -103,14 +122,15 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    wae = models.uncertainty
+    unc = models.uncertainty
+    utype = get_type(unc.kind)
+    parts = utype.to_file(unc)
+    nets = {"prediction": models.prediction.net, **parts.networks}
     gp = models.gaussian.params
     arrays: dict[str, F64] = {}
-    arrays.update(_net_arrays("prediction", models.prediction.net))
-    arrays.update(_net_arrays("encoder", wae.encoder))
-    arrays.update(_net_arrays("decoder", wae.decoder))
-    arrays["wae.residual_mean"] = wae.residual_mean
-    arrays["wae.residual_std"] = wae.residual_std
+    for name, spec in nets.items():
+        arrays.update(_net_arrays(name, spec))
+    arrays.update(parts.arrays)
     arrays["gaussian.a"] = gp.a
     arrays["gaussian.B"] = gp.B
     arrays["gaussian.C"] = gp.C
@@ -126,28 +146,24 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
         "seed": info.pop("seed", None),
         "data": info.pop("data", {}),
         "normalisation": models.normalisation.to_dict(),
+        "uncertainty": {
+            "type": utype.name,
+            "label": utype.label,
+            "bench_only": utype.bench_only,
+            "ocp_decoder_input": OCP_DECODER_INPUT,
+            "ocp_decoder_output": OCP_DECODER_OUTPUT,
+            "networks": list(parts.networks),
+        },
         "networks": {
             name: {"sizes": spec.sizes, "activations": list(spec.activations)}
-            for name, spec in (
-                ("prediction", models.prediction.net),
-                ("encoder", wae.encoder),
-                ("decoder", wae.decoder),
-            )
+            for name, spec in nets.items()
         },
         "prediction": {
             "config": models.prediction.config.to_dict(),
             "input": "[x_n (3), u_n (3)]",
             "output": "x_{k+1,n} (3)",
         },
-        "wae": {
-            "config": wae.config.to_dict(),
-            "encoder_input": "[y_r (2), x_n[0:2] (2)]"
-            if wae.config.encoder_conditioning
-            else "[y_r (2)]",
-            "encoder_output": "[mean (n_w), log-variance (n_w)]",
-            "decoder_input": "[w (n_w), x_n[0:2] (2)]",
-            "decoder_output": "y_r (2); y_n = y_r * residual_std + residual_mean",
-        },
+        **parts.sections,
         "gaussian": {
             "model": "y = a + B x_c + C w, physical units, x_c = (CA50_k, IMEP_k)",
             "fit": "OLS for (a, B); C = chol(cov of OLS residuals, denominator n - 3)",
@@ -155,7 +171,8 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
         "weights": {"file": WEIGHTS_NAME, "sha256": _sha256(wbytes)},
     }
     # Provenance (training histories, metrics, ...) never overrides the generated keys.
-    doc.update({k: v for k, v in info.items() if k not in doc and k not in GENERATED})
+    generated = generated_keys()
+    doc.update({k: v for k, v in info.items() if k not in doc and k not in generated})
     jbytes = (json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
     _atomic_write(out / WEIGHTS_NAME, wbytes)
     _atomic_write(out / JSON_NAME, jbytes)
@@ -217,10 +234,12 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise ModelFileError(f"{JSON_NAME}: not a {FORMAT!r} file")
     version = doc.get("format_version")
-    if version != FORMAT_VERSION:
+    if version != FORMAT_VERSION and version not in LEGACY_VERSIONS:
         raise ModelFileError(
-            f"{JSON_NAME}: format_version {version!r} not supported (expected {FORMAT_VERSION})"
+            f"{JSON_NAME}: format_version {version!r} not supported (expected {FORMAT_VERSION}"
+            f"; version {', '.join(map(str, LEGACY_VERSIONS))} files also load)"
         )
+    utype = _uncertainty_type(doc, version)
     if not wpath.is_file():
         raise ModelFileError(f"{WEIGHTS_NAME} missing in {str(d)!r}")
     wbytes = wpath.read_bytes()
@@ -240,10 +259,15 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
         if not np.all(np.isfinite(a)):
             raise ModelFileError(f"{WEIGHTS_NAME}: {k} has non-finite values")
     nets_desc = _require(doc, "networks", "")
+    net_names = ("prediction", *utype.network_names)
     specs = {name: _load_net(name, _require(nets_desc, name, "networks."), arrays)
-             for name in NETS}
-    fixed = {"wae.residual_mean": (2,), "wae.residual_std": (2,), "gaussian.a": (2,),
-             "gaussian.B": (2, 2), "gaussian.C": (2, 2)}
+             for name in net_names}
+    extra_nets = sorted(set(nets_desc) - set(net_names)) if isinstance(nets_desc, dict) else []
+    if extra_nets:
+        raise ModelFileError(f"{JSON_NAME}: networks {extra_nets} do not belong to uncertainty "
+                             f"type {utype.name!r}")
+    fixed = {**utype.array_shapes(doc), "gaussian.a": (2,), "gaussian.B": (2, 2),
+             "gaussian.C": (2, 2)}
     for key, shape in fixed.items():
         if key not in arrays:
             raise ModelFileError(f"{WEIGHTS_NAME}: missing array {key!r}")
@@ -252,7 +276,7 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
                 f"{WEIGHTS_NAME}: {key} has shape {arrays[key].shape}, expected {shape}"
             )
     expected_keys = set(fixed) | {
-        f"{n}.{i}.{p}" for n in NETS for i in range(len(specs[n].weights))
+        f"{n}.{i}.{p}" for n in net_names for i in range(len(specs[n].weights))
         for p in ("weight", "bias")
     }
     extra = sorted(set(arrays) - expected_keys)
@@ -263,10 +287,13 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
         pcfg = PredictionConfig.from_dict(
             _require(_require(doc, "prediction", ""), "config", "prediction.")
         )
-        wcfg = WaeConfig.from_dict(_require(_require(doc, "wae", ""), "config", "wae."))
         prediction = PredictionModel(specs["prediction"], norm, pcfg)
-        wae = WaeModel(specs["encoder"], specs["decoder"], arrays["wae.residual_mean"],
-                       arrays["wae.residual_std"], norm, wcfg)
+        for sec in utype.sections:
+            _require(doc, sec, "")
+        unc = utype.from_file(doc, {n: specs[n] for n in utype.network_names}, arrays, norm)
+        if unc.kind != utype.name:
+            raise ModelFileError(f"{JSON_NAME}: uncertainty.type {utype.name!r} but its "
+                                 f"configuration is type {unc.kind!r}")
         gauss = GaussianResidualModel(
             GaussianParameters(arrays["gaussian.a"], arrays["gaussian.B"],
                                arrays["gaussian.C"]),
@@ -276,5 +303,29 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
         raise
     except (ValueError, TypeError) as exc:
         raise ModelFileError(f"{JSON_NAME}/{WEIGHTS_NAME} inconsistent: {exc}") from None
-    info = {k: v for k, v in doc.items() if k not in GENERATED or k in ("seed", "data")}
-    return Models(norm, prediction, wae, gauss, info)
+    generated = generated_keys()
+    info = {k: v for k, v in doc.items() if k not in generated or k in ("seed", "data")}
+    if version != FORMAT_VERSION:
+        info["loaded_from_format_version"] = version
+    return Models(norm, prediction, unc, gauss, info)
+
+
+def _uncertainty_type(doc: dict[str, Any], version: Any) -> UncertaintyType:
+    """The uncertainty type of a models.json (version 1: a WAE, read from its config)."""
+    if version == 1:
+        if "uncertainty" in doc:
+            raise ModelFileError(f"{JSON_NAME}: format_version 1 file with an 'uncertainty' "
+                                 f"section (that is format_version {FORMAT_VERSION})")
+        wcfg = _require(_require(doc, "wae", "format_version 1 file: "), "config",
+                        "format_version 1 file: wae.")
+        mmd = wcfg.get("latent_mmd", "marginal") if isinstance(wcfg, dict) else None
+        if mmd not in ("marginal", "joint"):
+            raise ModelFileError(f"{JSON_NAME}: format_version 1 file: wae.config.latent_mmd "
+                                 f"{mmd!r} not understood")
+        return get_type("wae" if mmd == "joint" else "wae-paper")
+    kind = _require(_require(doc, "uncertainty", ""), "type", "uncertainty.")
+    try:
+        return get_type(kind)
+    except ValueError:
+        raise ModelFileError(f"{JSON_NAME}: uncertainty.type {kind!r} unknown; this version "
+                             f"knows {list(kinds())}") from None

@@ -2,7 +2,7 @@
 
 Records used ("usable"): no misfire flag on x_{k+1}, IMEP_k ≥ 0.5 bar (x_k itself is not a
 misfired cycle, whose CA50 is meaningless) and all values finite. The normalisation, f̂,
-the WAE and the Gaussian model are fitted on the usable records of the training split;
+the uncertainty model and the Gaussian model are fitted on the usable records of the training split;
 metrics use the usable records of the test split.
 """
 
@@ -19,7 +19,8 @@ from gemsmpc.models.gaussian import GaussianResidualModel
 from gemsmpc.models.networks import F64, derive_seed
 from gemsmpc.models.normalisation import STATE_NAMES, Normalisation
 from gemsmpc.models.prediction import PredictionConfig, PredictionModel, train_prediction
-from gemsmpc.models.wae import WaeConfig, WaeModel, train_wae
+from gemsmpc.models.uncertainty import DEFAULT_KIND, TrainingData, get_type
+from gemsmpc.models.wae import WaeConfig
 
 MISFIRE_IMEP = 0.5  # bar; the virtual engine's misfire threshold
 
@@ -37,11 +38,37 @@ class DatasetLike(Protocol):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Seed and the per-model configurations."""
+    """Seed, the uncertainty-model type and the per-model configurations.
+
+    ``uncertainty``: a registered type (:mod:`gemsmpc.models.uncertainty`: ``energy``
+    (default), ``wae``, ``wae-paper``, ``truth``). ``uncertainty_config``: that type's
+    configuration, None = the type's default. ``wae`` (kept from before the types): a
+    WaeConfig other than the default is the configuration of a WAE type (it must match the
+    type's latent MMD) and is an error with any other type.
+    """
 
     seed: int = 0
     prediction: PredictionConfig = field(default_factory=PredictionConfig)
     wae: WaeConfig = field(default_factory=WaeConfig)
+    uncertainty: str = DEFAULT_KIND
+    uncertainty_config: Any = None
+
+    def __post_init__(self) -> None:
+        self.resolved_uncertainty_config()  # validates type and configuration
+
+    def resolved_uncertainty_config(self) -> Any:
+        """The configuration the uncertainty model is trained with (validated)."""
+        utype = get_type(self.uncertainty)
+        cfg = self.uncertainty_config
+        custom_wae = self.wae != WaeConfig()
+        if custom_wae and (utype.config_type is not WaeConfig or cfg is not None):
+            raise ValueError(f"TrainConfig.wae is set, but the uncertainty model is "
+                             f"{self.uncertainty!r}"
+                             + (" with its own uncertainty_config" if cfg is not None else ""))
+        if cfg is None:
+            cfg = self.wae if custom_wae else utype.default_config()
+        utype.check_config(cfg)
+        return cfg
 
 
 def usable_mask(ds: DatasetLike) -> np.ndarray:
@@ -86,9 +113,11 @@ def rmse_per_state(err: F64) -> dict[str, float]:
 
 
 def train_models(ds: DatasetLike, config: TrainConfig | None = None,
-                 progress: bool = False) -> Models:
-    """Fit normalisation, f̂, the WAE and the Gaussian model; returns :class:`Models` with
-    provenance, histories, timings and f̂ / residual metrics in ``info``."""
+                 progress: bool = False, engine: Any = None) -> Models:
+    """Fit normalisation, f̂, the uncertainty model of type ``config.uncertainty`` and the
+    Gaussian model; returns :class:`Models` with provenance, histories, timings and f̂ /
+    residual metrics in ``info``. ``engine`` (default: the virtual engine) is used only by
+    the truth ceiling."""
     cfg = config or TrainConfig()
     usable = usable_mask(ds)
     is_train = np.asarray(ds.is_train, dtype=bool)
@@ -110,12 +139,15 @@ def train_models(ds: DatasetLike, config: TrainConfig | None = None,
 
     y_tr = residuals(prediction, x[tr], u[tr], xn[tr])
     t0 = time.perf_counter()
-    enc, dec, r_mean, r_std, w_hist = train_wae(
-        norm.residual_to_n(y_tr), norm.x_to_n(x[tr, :2]), cfg.wae,
-        derive_seed(cfg.seed, "wae"), progress,
-    )
-    wae = WaeModel(enc, dec, r_mean, r_std, norm, cfg.wae)
-    timings["wae_s"] = time.perf_counter() - t0
+    utype = get_type(cfg.uncertainty)
+    ucfg = cfg.resolved_uncertainty_config()
+    data = TrainingData(norm.residual_to_n(y_tr), norm.x_to_n(x[tr, :2]), norm, engine)
+    # the WAE types keep the random stream of the WAE (same weights as before the types)
+    stream = "wae" if utype.config_type is WaeConfig else utype.name
+    unc, u_hist = utype.train(data, ucfg, derive_seed(cfg.seed, stream), progress)
+    timings["uncertainty_s"] = time.perf_counter() - t0
+    if utype.config_type is WaeConfig:
+        timings["wae_s"] = timings["uncertainty_s"]
 
     t0 = time.perf_counter()
     gauss = GaussianResidualModel.fit(x[tr, :2], y_tr, norm)
@@ -123,10 +155,13 @@ def train_models(ds: DatasetLike, config: TrainConfig | None = None,
 
     metrics: dict[str, Any] = {
         "prediction_train_rmse": rmse_per_state(xn[tr] - prediction.predict(x[tr], u[tr])),
-        "wae_final_mse": w_hist["epoch_mse"][-1],
-        "wae_final_mmd2": w_hist["epoch_mmd"][-1],
+        "uncertainty_type": utype.name,
+        "uncertainty_final_loss": {k: v[-1] for k, v in u_hist.items() if v},
         "residual_train_std": y_tr.std(0).tolist(),
     }
+    if utype.config_type is WaeConfig:
+        metrics["wae_final_mse"] = u_hist["epoch_mse"][-1]
+        metrics["wae_final_mmd2"] = u_hist["epoch_mmd"][-1]
     if te.any():
         metrics["prediction_test_rmse"] = rmse_per_state(
             xn[te] - prediction.predict(x[te], u[te])
@@ -146,9 +181,11 @@ def train_models(ds: DatasetLike, config: TrainConfig | None = None,
             "device": "cpu",
             "deterministic": "torch.use_deterministic_algorithms(True), seeded streams",
             "prediction_history": p_hist,
-            "wae_history": w_hist,
+            "uncertainty_type": utype.name,
+            "uncertainty_history": u_hist,
+            **({"wae_history": u_hist} if utype.config_type is WaeConfig else {}),
             "timings": timings,
         },
         "metrics": metrics,
     }
-    return Models(norm, prediction, wae, gauss, info)
+    return Models(norm, prediction, unc, gauss, info)

@@ -36,6 +36,7 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -51,6 +52,7 @@ from gemsmpc.models.networks import (
     deterministic_torch,
 )
 from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.uncertainty import FileParts, UncertaintyType, section_config
 
 LOGVAR_CLAMP = (-30.0, 10.0)
 LATENT_MMD = ("marginal", "joint")
@@ -166,6 +168,12 @@ class WaeModel:
     def latent_dim(self) -> int:
         return self.config.latent_dim
 
+    @property
+    def kind(self) -> str:
+        """Registered uncertainty type: ``wae`` (joint latent MMD: latent independent of the
+        state) or ``wae-paper`` (the literal marginal latent MMD)."""
+        return "wae" if self.config.latent_mmd == "joint" else "wae-paper"
+
     def _cond_n(self, x: F64) -> F64:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim == 0 or x.shape[-1] not in (2, 3):
@@ -221,6 +229,10 @@ class WaeModel:
         normalised state units (the residual scaling folded into the last layer)."""
         return self.decoder.fold_affine(out_scale=self.residual_std,
                                         out_shift=self.residual_mean)
+
+    def ocp_decoder(self) -> MlpSpec:
+        """The decoder in the OCP's layout (:class:`UncertaintyModel`): the folded decoder."""
+        return self.folded_decoder()
 
 
 def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
@@ -298,3 +310,74 @@ def train_wae(
             bar.set_postfix(mse=f"{hist['epoch_mse'][-1]:.4g}",
                             mmd=f"{hist['epoch_mmd'][-1]:.3g}")
     return MlpSpec.from_torch(enc), MlpSpec.from_torch(dec), r_mean, r_std, hist
+
+
+# --- registered uncertainty types: "wae" and "wae-paper" ------------------------------------
+
+WAE_SECTION = "wae"
+
+
+def wae_conditional_config() -> WaeConfig:
+    """The ``wae`` default: the paper's sizes and training, the latent made independent of
+    the state (joint MMD of (w, x) against (ε, x)) and the encoder Q(W | Y, X)."""
+    return WaeConfig(latent_mmd="joint", encoder_conditioning=True)
+
+
+def _check(kind: str) -> Callable[[Any], None]:
+    want = "joint" if kind == "wae" else "marginal"
+
+    def check(config: Any) -> None:
+        if not isinstance(config, WaeConfig):
+            raise ValueError(f"uncertainty type {kind!r} needs a WaeConfig, got "
+                             f"{type(config).__name__}")
+        if config.latent_mmd != want:
+            other = "wae-paper" if kind == "wae" else "wae"
+            raise ValueError(f"uncertainty type {kind!r} has latent_mmd={want!r}, got "
+                             f"{config.latent_mmd!r} (that is type {other!r})")
+
+    return check
+
+
+def _train(data: Any, config: WaeConfig, seed: int,
+           progress: bool = False) -> tuple[WaeModel, dict[str, list[float]]]:
+    enc, dec, r_mean, r_std, hist = train_wae(data.y_n, data.xc_n, config, seed, progress)
+    return WaeModel(enc, dec, r_mean, r_std, data.normalisation, config), hist
+
+
+def _to_file(model: WaeModel) -> FileParts:
+    return FileParts(
+        sections={WAE_SECTION: {
+            "config": model.config.to_dict(),
+            "encoder_input": "[y_r (2), x_n[0:2] (2)]"
+            if model.config.encoder_conditioning else "[y_r (2)]",
+            "encoder_output": "[mean (n_w), log-variance (n_w)]",
+            "decoder_input": "[w (n_w), x_n[0:2] (2)]",
+            "decoder_output": "y_r (2); y_n = y_r * residual_std + residual_mean",
+        }},
+        networks={"encoder": model.encoder, "decoder": model.decoder},
+        arrays={"wae.residual_mean": model.residual_mean,
+                "wae.residual_std": model.residual_std},
+    )
+
+
+def _from_file(doc: Any, networks: Any, arrays: Any, normalisation: Normalisation) -> WaeModel:
+    cfg = WaeConfig.from_dict(section_config(doc, WAE_SECTION))
+    return WaeModel(networks["encoder"], networks["decoder"], arrays["wae.residual_mean"],
+                    arrays["wae.residual_std"], normalisation, cfg)
+
+
+def _array_shapes(doc: Any) -> dict[str, tuple[int, ...]]:
+    return {"wae.residual_mean": (2,), "wae.residual_std": (2,)}
+
+
+def _wae_type(kind: str, label: str, default: Callable[[], WaeConfig]) -> UncertaintyType:
+    return UncertaintyType(
+        name=kind, label=label, config_type=WaeConfig, default_config=default,
+        check_config=_check(kind), train=_train, to_file=_to_file, from_file=_from_file,
+        network_names=("encoder", "decoder"), array_shapes=_array_shapes,
+        sections=(WAE_SECTION,),
+    )
+
+
+WAE = _wae_type("wae", "WAE (latent independent of the state)", wae_conditional_config)
+WAE_PAPER = _wae_type("wae-paper", "WAE, literal paper (marginal latent MMD)", WaeConfig)

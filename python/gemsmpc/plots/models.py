@@ -22,8 +22,28 @@ GRID_NAME = "models_conditional_grid.png"
 HISTORY_NAME = "models_training.png"
 _DPI = 110
 _LABELS = ("CA50 residual [°CA]", "IMEP residual [bar]")
-_COLORS = {"truth": "C0", "wae": "C1", "gaussian": "C2", "engine": "0.4"}
-_TITLES = {"truth": "test data", "wae": "WAE", "gaussian": "Gaussian", "engine": "engine r(x,w)"}
+FIDELITY_GRID_NAME = "models_fidelity_grid.png"
+VISIT_ENERGY_NAME = "models_visit_energy.png"
+_COLORS = {"truth": "C0", "wae": "C1", "gaussian": "C2", "engine": "0.4", "energy": "C3",
+           "wae-paper": "C4", "truth-ceiling": "C5"}
+_TITLES = {"truth": "test data", "wae": "WAE", "gaussian": "Gaussian", "engine": "engine r(x,w)",
+           "energy": "energy score", "wae-paper": "WAE (paper)"}
+_UNC = ("wae",)  # uncertainty-model sample keys when the caller does not name them
+_MAX_POINTS = 20_000  # scatter plots draw at most this many points per set
+
+
+def _title(k: str) -> str:
+    if k == "truth-ceiling":
+        return "truth ceiling (virtual engine only)"
+    return _TITLES.get(k, k)
+
+
+def _color(k: str, i: int = 0) -> str:
+    return _COLORS.get(k, f"C{(6 + i) % 10}")
+
+
+def _model_label(summary: dict[str, Any], k: str) -> str:
+    return summary.get("labels", {}).get(k, _title(k))
 
 
 def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
@@ -44,16 +64,18 @@ def _limits(*sets: np.ndarray, q: float = 0.002) -> list[tuple[float, float]]:
     return lims
 
 
-def plot_marginal_scatter(samples: dict[str, Any], path: str | os.PathLike[str]) -> Path:
-    """Marginal residuals: test data, WAE and Gaussian draws at the same test states."""
-    names = [k for k in ("truth", "wae", "gaussian", "engine") if k in samples]
+def plot_marginal_scatter(samples: dict[str, Any], path: str | os.PathLike[str],
+                          models: tuple[str, ...] = _UNC) -> Path:
+    """Marginal residuals: test data, uncertainty-model and Gaussian draws at the same test
+    states."""
+    names = [k for k in ("truth", *models, "gaussian", "engine") if k in samples]
     lims = _limits(*(samples[k] for k in names))
     fig = Figure(figsize=(4.2 * len(names), 4.2), layout="constrained")
     axes = fig.subplots(1, len(names), sharex=True, sharey=True)
-    for ax, k in zip(np.atleast_1d(axes), names, strict=True):
-        s = samples[k]
-        ax.scatter(s[:, 0], s[:, 1], s=2, alpha=0.25, color=_COLORS[k], rasterized=True)
-        ax.set_title(f"{_TITLES[k]} (n = {len(s)})")
+    for i, (ax, k) in enumerate(zip(np.atleast_1d(axes), names, strict=True)):
+        s = samples[k][:_MAX_POINTS]
+        ax.scatter(s[:, 0], s[:, 1], s=2, alpha=0.25, color=_color(k, i), rasterized=True)
+        ax.set_title(f"{_title(k)} (n = {len(s)})")
         ax.set_xlim(*lims[0])
         ax.set_ylim(*lims[1])
         ax.set_xlabel(_LABELS[0])
@@ -64,9 +86,9 @@ def plot_marginal_scatter(samples: dict[str, Any], path: str | os.PathLike[str])
 
 
 def plot_marginal_hist2d(samples: dict[str, Any], path: str | os.PathLike[str],
-                         bins: int = 40) -> Path:
+                         bins: int = 40, models: tuple[str, ...] = _UNC) -> Path:
     """2-D histogram heatmaps (the paper's 3-D histograms, readable), shared colour scale."""
-    names = [k for k in ("truth", "wae", "gaussian") if k in samples]
+    names = [k for k in ("truth", *models, "gaussian") if k in samples]
     lims = _limits(*(samples[k] for k in names))
     edges = [np.linspace(*lims[0], bins + 1), np.linspace(*lims[1], bins + 1)]
     hists = [np.histogram2d(samples[k][:, 0], samples[k][:, 1], bins=edges, density=True)[0]
@@ -78,7 +100,7 @@ def plot_marginal_hist2d(samples: dict[str, Any], path: str | os.PathLike[str],
     for ax, k, h in zip(np.atleast_1d(axes), names, hists, strict=True):
         im = ax.pcolormesh(edges[0], edges[1], h.T, norm=PowerNorm(0.5, 0.0, vmax),
                            cmap="viridis", rasterized=True)
-        ax.set_title(_TITLES[k])
+        ax.set_title(_title(k))
         ax.set_xlabel(_LABELS[0])
     np.atleast_1d(axes)[0].set_ylabel(_LABELS[1])
     if im is not None:
@@ -90,28 +112,31 @@ def plot_marginal_hist2d(samples: dict[str, Any], path: str | os.PathLike[str],
 
 def plot_conditional(cond: list[dict[str, Any]], path: str | os.PathLike[str],
                      points: tuple[tuple[float, float], ...] = ((7.0, 3.0), (2.0, 2.2)),
-                     tolerance: tuple[float, float] = (0.5, 0.1)) -> Path:
-    """Conditional residual laws at the paper's two states: truth r(x, w), WAE and Gaussian
-    draws (scatter), observed data near the state in red, and the CA50 / IMEP densities."""
+                     tolerance: tuple[float, float] = (0.5, 0.1),
+                     models: tuple[str, ...] = _UNC) -> Path:
+    """Conditional residual laws at the paper's two states: truth r(x, w), the uncertainty
+    models' and Gaussian draws (scatter), observed data near the state in red, and the
+    CA50 / IMEP densities."""
     entries = [e for p in points for e in cond if np.allclose(e["state"], p)]
     if not entries:
         raise ValueError("plot_conditional: none of the requested states was evaluated")
-    fig = Figure(figsize=(21, 4.2 * len(entries)), layout="constrained")
-    axes = np.atleast_2d(fig.subplots(len(entries), 5))
+    keys = ("truth", *models, "gaussian")
+    colors = ("0.4", *(_color(k, i) for i, k in enumerate(models)), "C2")
+    fig = Figure(figsize=(4.2 * (len(keys) + 2), 4.2 * len(entries)), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(entries), len(keys) + 2))
     for row, e in zip(axes, entries, strict=True):
         st = e["state"]
         near = e["data_near"]
-        lims = _limits(e["truth"], e["wae"], e["gaussian"])
-        for ax, k, color in zip(row[:3], ("truth", "wae", "gaussian"), ("0.4", "C1", "C2"),
-                                strict=True):
-            s = e[k]
+        lims = _limits(*(e[k] for k in keys))
+        for ax, k, color in zip(row[:len(keys)], keys, colors, strict=True):
+            s = e[k][:_MAX_POINTS]
             ax.scatter(s[:, 0], s[:, 1], s=2, alpha=0.15, color=color, rasterized=True)
             if len(near):
                 ax.scatter(near[:, 0], near[:, 1], s=9 if len(near) < 300 else 4, color="red",
                            alpha=0.8 if len(near) < 300 else 0.5,
                            label=f"data near (±{tolerance[0]:g} °CA, ±{tolerance[1]:g} bar), "
                                  f"n = {len(near)}")
-            name = "truth r(x, w)" if k == "truth" else _TITLES[k]
+            name = "truth r(x, w)" if k == "truth" else _title(k)
             ax.set_title(f"{name} at ({st[0]:g} °CA, {st[1]:g} bar)")
             ax.set_xlim(*lims[0])
             ax.set_ylim(*lims[1])
@@ -119,10 +144,10 @@ def plot_conditional(cond: list[dict[str, Any]], path: str | os.PathLike[str],
             ax.set_ylabel(_LABELS[1])
             ax.grid(alpha=0.3)
         row[0].legend(loc="upper right", fontsize=8)
-        for j, ax in enumerate(row[3:]):
+        for j, ax in enumerate(row[len(keys):]):
             bins = np.linspace(*lims[j], 60)
-            for k, color, lab in (("truth", "k", "truth"), ("wae", "C1", "WAE"),
-                                  ("gaussian", "C2", "Gaussian")):
+            for k, color in zip(keys, ("k", *colors[1:]), strict=True):
+                lab = "truth" if k == "truth" else _title(k)
                 ax.hist(e[k][:, j], bins=bins, density=True, histtype="step", color=color,
                         lw=1.6, label=f"{lab} (std {e[k][:, j].std():.3g})")
             if len(near) >= 5:
@@ -143,7 +168,10 @@ def plot_conditional_grid(summary: dict[str, Any], path: str | os.PathLike[str])
     xs = np.arange(len(cond))
     fig = Figure(figsize=(13, 3.8), layout="constrained")
     axes = fig.subplots(1, 3)
-    series = (("truth", "k", "o"), ("wae", "C1", "s"), ("gaussian", "C2", "^"))
+    series = (("truth", "k", "o"),
+              *((k, _color(k, i), "sDvP"[i % 4]) for i, k in enumerate(
+                  summary.get("uncertainty_models", _UNC))),
+              ("gaussian", "C2", "^"))
     for ax, (what, j, title) in zip(
         axes, (("std", 0, "CA50 std [°CA]"), ("std", 1, "IMEP std [bar]"),
                ("corr", None, "corr(CA50, IMEP)")), strict=True,
@@ -152,7 +180,7 @@ def plot_conditional_grid(summary: dict[str, Any], path: str | os.PathLike[str])
             vals = [(e["truth"] if k == "truth" else e["models"][k])[what] for e in cond]
             vals = [v[j] for v in vals] if j is not None else vals
             ax.plot(xs, vals, marker=marker, color=color, ls="none", ms=7,
-                    label={"truth": "truth r(x,w)", "wae": "WAE", "gaussian": "Gaussian"}[k])
+                    label="truth r(x,w)" if k == "truth" else _model_label(summary, k))
         ax.set_xticks(xs, labels, rotation=45, fontsize=8)
         ax.set_title(title)
         ax.grid(alpha=0.3)
@@ -163,25 +191,111 @@ def plot_conditional_grid(summary: dict[str, Any], path: str | os.PathLike[str])
 
 
 def plot_training(info: dict[str, Any], path: str | os.PathLike[str]) -> Path:
-    """Loss histories of f̂ and the WAE."""
+    """Loss histories of f̂ and the uncertainty model."""
     tr = info.get("training", {})
     ph = tr.get("prediction_history", {}).get("epoch_loss", [])
-    wh = tr.get("wae_history", {})
+    wh = tr.get("uncertainty_history", tr.get("wae_history", {}))
+    kind = tr.get("uncertainty_type", "wae-paper")
     fig = Figure(figsize=(11, 3.8), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2)
     ax1.semilogy(np.arange(1, len(ph) + 1), ph)
     ax1.set_title("f̂: training MSE (normalised units)")
     ax1.set_xlabel("epoch")
     ax1.grid(alpha=0.3)
-    for key, lab in (("epoch_loss", "loss"), ("epoch_mse", "MSE"), ("epoch_mmd", "MMD²")):
-        v = np.asarray(wh.get(key, []), dtype=np.float64)
-        if len(v):
-            ax2.plot(np.arange(1, len(v) + 1), v, marker="o", label=lab)
+    for key, v in wh.items():
+        v = np.asarray(v, dtype=np.float64)
+        if len(v) and np.any(v != 0):
+            ax2.plot(np.arange(1, len(v) + 1), v, marker="o" if len(v) < 40 else None,
+                     label=key.removeprefix("epoch_"))
     ax2.set_yscale("symlog", linthresh=1e-4)
-    ax2.set_title("WAE: loss = MSE + λ·MMD² (residual z-scores)")
+    titles = {"wae": "WAE: loss = MSE + λ·MMD²", "wae-paper": "WAE: loss = MSE + λ·MMD²",
+              "energy": "energy-score generator: energy score (+ mean penalty)",
+              "truth": "truth ceiling (virtual engine only): MSE to r(x, w)"}
+    ax2.set_title(titles.get(kind, kind) + " (residual z-scores)")
     ax2.set_xlabel("epoch")
     ax2.legend()
     ax2.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def _grid_entries(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    return [e for e in summary["conditional"] if e.get("on_grid")]
+
+
+def plot_fidelity_grid(summary: dict[str, Any], path: str | os.PathLike[str]) -> Path:
+    """CA50 std, IMEP std and the lobe share P(r_CA50 > 5 °CA) over the grid: truth r(x, w)
+    against each model, one panel per IMEP level, CA50 on the abscissa."""
+    grid = _grid_entries(summary)
+    if not grid:
+        raise ValueError("plot_fidelity_grid: no grid states were evaluated")
+    imeps = sorted({e["state"][1] for e in grid})
+    names = [*summary.get("uncertainty_models", _UNC), "gaussian"]
+    stats = (("CA50 std [°CA]", lambda r: r["std"][0]), ("IMEP std [bar]",
+                                                         lambda r: r["std"][1]),
+             ("P(r_CA50 > 5 °CA)", lambda r: r["p_ca50_gt_5"]))
+    fig = Figure(figsize=(3.3 * len(imeps), 3.0 * len(stats)), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(stats), len(imeps), sharex=True, sharey="row"))
+    for c, im in enumerate(imeps):
+        row = sorted((e for e in grid if e["state"][1] == im), key=lambda e: e["state"][0])
+        ca = [e["state"][0] for e in row]
+        for r, (lab, fn) in enumerate(stats):
+            ax = axes[r, c]
+            ax.plot(ca, [fn(e["truth"]) for e in row], "k-o", lw=2, ms=5, label="truth r(x,w)")
+            for i, k in enumerate(names):
+                ax.plot(ca, [fn(e["models"][k]) for e in row], marker="sDvP^"[i % 5], ls="--",
+                        color="C2" if k == "gaussian" else _color(k, i), ms=5,
+                        label=_model_label(summary, k))
+            if c == 0:
+                ax.set_ylabel(lab)
+            if r == 0:
+                ax.set_title(f"IMEP {im:g} bar")
+            if r == len(stats) - 1:
+                ax.set_xlabel("CA50 [°CA]")
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Conditional spread and lobe share over the grid: truth against each model")
+    return _save(fig, path)
+
+
+def plot_visit_energy(summary: dict[str, Any], path: str | os.PathLike[str]) -> Path:
+    """Energy distance to the truth averaged with the closed-loop state-visit frequencies
+    (bars, with the sampling floor), and the visit frequencies and per-state energy distance
+    of the first uncertainty model over the grid."""
+    vw = summary["visit_weighted_energy"]
+    names = [k for k, v in vw["models"].items() if v is not None]
+    vals = [vw["models"][k] for k in names]
+    fig = Figure(figsize=(13, 4.2), layout="constrained")
+    ax1, ax2, ax3 = fig.subplots(1, 3)
+    colors = ["0.6" if k == "truth_resample" else ("C2" if k == "gaussian" else _color(k, i))
+              for i, k in enumerate(names)]
+    ax1.bar(range(len(names)), vals, color=colors)
+    ax1.set_xticks(range(len(names)),
+                   ["sampling floor" if k == "truth_resample" else _model_label(summary, k)
+                    for k in names], rotation=25, ha="right", fontsize=8)
+    ax1.set_yscale("log")
+    ax1.set_ylabel("visit-weighted energy distance (scaled units)")
+    ax1.set_title("energy distance to r(x, w), weighted by visits")
+    ax1.grid(alpha=0.3, axis="y")
+    grid = _grid_entries(summary)
+    ca = sorted({e["state"][0] for e in grid})
+    im = sorted({e["state"][1] for e in grid})
+    wmap = np.full((len(im), len(ca)), np.nan)
+    emap = np.full((len(im), len(ca)), np.nan)
+    first = (summary.get("uncertainty_models") or ["gaussian"])[0]
+    for e in grid:
+        i, j = im.index(e["state"][1]), ca.index(e["state"][0])
+        wmap[i, j] = vw["weights"].get(f"({e['state'][0]:g}, {e['state'][1]:g})", np.nan)
+        emap[i, j] = e["models"][first]["energy_distance"]
+    for ax, m, title in ((ax2, wmap, "visit frequency"),
+                         (ax3, emap, f"energy distance: {_model_label(summary, first)}")):
+        imh = ax.imshow(m, origin="lower", aspect="auto", cmap="viridis")
+        ax.set_xticks(range(len(ca)), [f"{v:g}" for v in ca])
+        ax.set_yticks(range(len(im)), [f"{v:g}" for v in im])
+        ax.set_xlabel("CA50 [°CA]")
+        ax.set_ylabel("IMEP [bar]")
+        ax.set_title(title, fontsize=9)
+        fig.colorbar(imh, ax=ax)
+    fig.suptitle(f"Visit-weighted fidelity; weights: {vw['weights_provenance']}", fontsize=9)
     return _save(fig, path)
 
 
@@ -189,11 +303,17 @@ def plot_all(evaluation: Any, info: dict[str, Any], out_dir: str | os.PathLike[s
     """All model figures into ``out_dir``; returns their paths."""
     out = Path(out_dir)
     s = evaluation.samples
-    return [
-        plot_marginal_scatter(s["marginal"], out / MARGINAL_SCATTER_NAME),
-        plot_marginal_hist2d(s["marginal"], out / MARGINAL_HIST_NAME),
+    summary = evaluation.summary
+    models = tuple(summary.get("uncertainty_models", _UNC))
+    figs = [
+        plot_marginal_scatter(s["marginal"], out / MARGINAL_SCATTER_NAME, models=models),
+        plot_marginal_hist2d(s["marginal"], out / MARGINAL_HIST_NAME, models=models),
         plot_conditional(s["conditional"], out / CONDITIONAL_NAME,
-                         tolerance=tuple(evaluation.summary["config"]["near_tolerance"])),
-        plot_conditional_grid(evaluation.summary, out / GRID_NAME),
+                         tolerance=tuple(summary["config"]["near_tolerance"]), models=models),
+        plot_conditional_grid(summary, out / GRID_NAME),
         plot_training(info, out / HISTORY_NAME),
     ]
+    if any(e.get("on_grid") for e in summary["conditional"]):
+        figs.append(plot_fidelity_grid(summary, out / FIDELITY_GRID_NAME))
+        figs.append(plot_visit_energy(summary, out / VISIT_ENERGY_NAME))
+    return figs

@@ -1,0 +1,170 @@
+"""Conditional fidelity of the uncertainty models: the evaluation grid, the targets of
+issue 11, and the closed-loop visit weights.
+
+Grid: CA50 ∈ {2, 4, 6, 7, 8, 10, 12} °CA × IMEP ∈ {2.2, 2.6, 3.0, 3.4, 3.9} bar (35 states),
+the closed-loop operating region and its boundary. "Core" states: IMEP ≥ 2.6 bar and CA50
+in 4–10 °CA (where the closed loop operates and the data is dense).
+
+Targets (per model, every grid state; all against the engine's true r(x, w)):
+
+- CA50 std within 6 % of the truth at core states, within 10 % elsewhere;
+- IMEP std within 12 %;
+- CA50 skewness within 0.3 (absolute);
+- lobe share P(r_CA50 > 5 °CA) within a factor 1.25 where the truth's is ≥ 1 %;
+- |mean CA50 residual| ≤ 0.1 °CA (the truth's conditional mean is zero);
+- truth ceiling (virtual engine only): std (both components) within 3 %, lobe share within
+  10 % (where the truth's is ≥ 1 %).
+
+Visit weights (:data:`VISIT_WEIGHTS`): the share of closed-loop cycles whose state is
+nearest to each grid state (in normalised-like units: CA50 / 2 °CA, IMEP / 0.4 bar), from
+the NMPC closed loop on the study protocol (see :data:`VISIT_PROVENANCE`); they weigh the
+per-state energy distances into one number per model (:func:`visit_weighted`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.models.networks import F64
+
+GRID_CA50 = (2.0, 4.0, 6.0, 7.0, 8.0, 10.0, 12.0)
+GRID_IMEP = (2.2, 2.6, 3.0, 3.4, 3.9)
+LOBE_THRESHOLD = 5.0  # °CA
+NEAREST_SCALE = (2.0, 0.4)  # °CA, bar: the distance used to assign visits to grid states
+
+TARGETS: dict[str, float] = {
+    "ca50_std_core": 0.06,
+    "ca50_std_other": 0.10,
+    "imep_std": 0.12,
+    "ca50_skewness": 0.3,
+    "lobe_factor": 1.25,
+    "lobe_min_truth": 0.01,
+    "ca50_mean": 0.1,
+}
+CEILING_TARGETS: dict[str, float] = {"std": 0.03, "lobe": 0.10, "lobe_min_truth": 0.01}
+
+
+def grid_points() -> tuple[tuple[float, float], ...]:
+    """The 35 grid states (CA50, IMEP), IMEP-major."""
+    return tuple((c, i) for i in GRID_IMEP for c in GRID_CA50)
+
+
+def on_grid(state: Sequence[float]) -> bool:
+    return any(np.allclose(state, p) for p in grid_points())
+
+
+def is_core(state: Sequence[float]) -> bool:
+    """IMEP ≥ 2.6 bar and CA50 in [4, 10] °CA."""
+    return bool(state[1] >= 2.6 - 1e-12 and 4.0 - 1e-12 <= state[0] <= 10.0 + 1e-12)
+
+
+def lobe_share(samples: F64) -> float:
+    """P(r_CA50 > 5 °CA) of samples (n, 2) (physical)."""
+    return float(np.mean(np.asarray(samples)[:, 0] > LOBE_THRESHOLD))
+
+
+def _worst(items: list[tuple[float, list[float]]], limit: float, larger_is_worse: bool = True
+           ) -> dict[str, Any]:
+    if not items:
+        return {"worst": None, "state": None, "limit": limit, "passed": True, "n_states": 0}
+    vals = [v for v, _ in items]
+    j = int(np.argmax(vals)) if larger_is_worse else int(np.argmin(vals))
+    return {"worst": float(vals[j]), "state": list(items[j][1]), "limit": limit,
+            "passed": bool(max(vals) <= limit), "n_states": len(items)}
+
+
+def check(conditional: Sequence[Mapping[str, Any]], name: str, ceiling: bool = False
+          ) -> dict[str, Any]:
+    """Worst case of each target for model ``name`` over the grid states of the evaluation's
+    ``conditional`` entries (``truth`` and ``models[name]`` rows with ``std``, ``skewness``,
+    ``mean``, ``p_ca50_gt_5``). ``ceiling``: the truth-ceiling targets instead."""
+    grid = [e for e in conditional if on_grid(e["state"]) and name in e["models"]]
+    res: dict[str, Any] = {"model": name, "n_grid_states": len(grid)}
+    lobes = []
+    for e in grid:
+        t, g = e["truth"], e["models"][name]
+        if t["p_ca50_gt_5"] >= TARGETS["lobe_min_truth"]:
+            lobes.append((e["state"], t["p_ca50_gt_5"], g["p_ca50_gt_5"]))
+    if ceiling:
+        res["std"] = _worst([(max(abs(e["models"][name]["std"][j] / e["truth"]["std"][j] - 1)
+                                  for j in (0, 1)), e["state"]) for e in grid],
+                            CEILING_TARGETS["std"])
+        res["lobe"] = _worst([(abs(gl / tl - 1), s) for s, tl, gl in lobes],
+                             CEILING_TARGETS["lobe"])
+        keys = ("std", "lobe")
+    else:
+        def rel(e: Mapping[str, Any], j: int) -> float:
+            return abs(e["models"][name]["std"][j] / e["truth"]["std"][j] - 1)
+
+        res["ca50_std_core"] = _worst([(rel(e, 0), e["state"]) for e in grid
+                                       if is_core(e["state"])], TARGETS["ca50_std_core"])
+        res["ca50_std_other"] = _worst([(rel(e, 0), e["state"]) for e in grid
+                                        if not is_core(e["state"])], TARGETS["ca50_std_other"])
+        res["imep_std"] = _worst([(rel(e, 1), e["state"]) for e in grid], TARGETS["imep_std"])
+        res["ca50_skewness"] = _worst(
+            [(abs(e["models"][name]["skewness"][0] - e["truth"]["skewness"][0]), e["state"])
+             for e in grid], TARGETS["ca50_skewness"])
+        res["lobe_factor"] = _worst(
+            [(max(gl / tl, tl / gl) if gl > 0 else float("inf"), s) for s, tl, gl in lobes],
+            TARGETS["lobe_factor"])
+        res["ca50_mean"] = _worst([(abs(e["models"][name]["mean"][0]), e["state"])
+                                   for e in grid], TARGETS["ca50_mean"])
+        keys = ("ca50_std_core", "ca50_std_other", "imep_std", "ca50_skewness", "lobe_factor",
+                "ca50_mean")
+    res["passed"] = bool(grid) and all(res[k]["passed"] for k in keys)
+    res["targets"] = dict(CEILING_TARGETS if ceiling else TARGETS)
+    return res
+
+
+# --- closed-loop visit weights --------------------------------------------------------------
+
+#: Share of closed-loop cycles nearest to each grid state (same order as :func:`grid_points`).
+#: Measured by ``benches/grid_visits.py`` (see :data:`VISIT_PROVENANCE`).
+VISIT_WEIGHTS: tuple[float, ...] = ()
+VISIT_PROVENANCE = "not measured"
+
+
+def nearest_grid_counts(states: F64) -> F64:
+    """Visits per grid state: each state (n, 2|3) counted at its nearest grid state (distance
+    in units of :data:`NEAREST_SCALE`). Returns (35,) counts."""
+    s = np.asarray(states, dtype=np.float64)[:, :2]
+    s = s[np.all(np.isfinite(s), axis=1)]
+    g = np.asarray(grid_points())
+    d = (((s[:, None, :] - g[None]) / np.asarray(NEAREST_SCALE)) ** 2).sum(-1)
+    return np.bincount(np.argmin(d, axis=1), minlength=len(g)).astype(np.float64)
+
+
+def visit_weights() -> tuple[F64, str]:
+    """(weights (35,) summing to 1, provenance); uniform if none were measured."""
+    n = len(grid_points())
+    if len(VISIT_WEIGHTS) == n:
+        w = np.asarray(VISIT_WEIGHTS, dtype=np.float64)
+        return w / w.sum(), VISIT_PROVENANCE
+    return np.full(n, 1.0 / n), "uniform over the grid (no closed-loop visit weights stored)"
+
+
+def visit_weighted(conditional: Sequence[Mapping[str, Any]], names: Sequence[str],
+                   key: str = "energy_distance") -> dict[str, Any]:
+    """Σ_s π_s · row[key] over the grid states for each model name, plus the sampling floor
+    (``truth_resample``), with the weights π and their provenance."""
+    w, prov = visit_weights()
+    index = {tuple(np.round(p, 6)): i for i, p in enumerate(grid_points())}
+    out: dict[str, Any] = {"weights_provenance": prov, "statistic": key, "models": {}}
+    per_state: dict[str, list[float]] = {}
+    for e in conditional:
+        i = index.get(tuple(np.round(e["state"], 6)))
+        if i is None:
+            continue
+        for name in [*names, "truth_resample"]:
+            if name in e["models"]:
+                per_state.setdefault(name, [0.0, 0.0])
+                per_state[name][0] += w[i] * float(e["models"][name][key])
+                per_state[name][1] += w[i]
+    for name, (s, tot) in per_state.items():
+        out["models"][name] = s / tot if tot > 0 else None
+    out["weights"] = {f"({p[0]:g}, {p[1]:g})": float(wi) for p, wi in zip(grid_points(), w,
+                                                                          strict=True)}
+    return out

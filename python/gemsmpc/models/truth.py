@@ -1,0 +1,209 @@
+"""Truth ceiling (virtual engine only): a decoder distilled from the engine's true r(x, w).
+
+Not a model that could be learned from bench data: it regresses a decoder of the same size
+and interface as the learned generators (``[w (2), x_n[0:2]] → residual``, 3 × 30 SiLU by
+default) on the virtual engine's true residual r(x, w) for the *same* w (supervised, MSE on
+residual z-scores), so it is the ceiling of what any generator of this size can give the
+OCP. Labelled "truth ceiling (virtual engine only)" wherever it appears.
+
+Training pairs are drawn fresh every epoch: ``states_per_epoch`` conditioning states, a
+share ``uniform_share`` uniform over ``state_box`` (the closed-loop operating region and its
+boundary, with a margin) and the rest resampled from the usable training states; one
+w ~ N(0, I₂) per state; target r(x, w) from :meth:`gemsmpc.engine.VirtualEngine.residual`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from gemsmpc.models.energy import DTYPES
+from gemsmpc.models.networks import (
+    ACTIVATIONS,
+    F64,
+    MlpSpec,
+    build_mlp,
+    derive_seed,
+    deterministic_torch,
+)
+from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.uncertainty import (
+    DecoderModel,
+    TrainingData,
+    UncertaintyType,
+    decoder_array_shapes,
+    decoder_file_parts,
+    section_config,
+)
+
+SECTION = "truth"
+LABEL = "truth ceiling (virtual engine only)"
+
+
+@dataclass(frozen=True)
+class TruthConfig:
+    """Truth-ceiling distillation (see module docstring)."""
+
+    latent_dim: int = 2
+    decoder_hidden: tuple[int, ...] = (30, 30, 30)
+    decoder_activation: str = "silu"
+    epochs: int = 300
+    states_per_epoch: int = 40_000
+    batch_size: int = 2048
+    learning_rate: float = 1e-2
+    learning_rate_final: float = 1e-5
+    uniform_share: float = 0.5
+    state_box: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 13.0), (2.0, 4.2))
+    dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "decoder_hidden", tuple(int(h) for h in self.decoder_hidden))
+        box = tuple(tuple(float(v) for v in b) for b in self.state_box)
+        object.__setattr__(self, "state_box", box)
+        if self.decoder_activation not in ACTIVATIONS:
+            raise ValueError(f"TruthConfig.decoder_activation: {self.decoder_activation!r} "
+                             f"not in {ACTIVATIONS}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"TruthConfig.dtype: {self.dtype!r} not in {tuple(DTYPES)}")
+        if self.latent_dim != 2:
+            raise ValueError("TruthConfig.latent_dim must be 2 (the engine's w is 2-D)")
+        if (self.epochs < 1 or self.batch_size < 1 or self.states_per_epoch < 2
+                or not self.decoder_hidden or min(self.decoder_hidden) < 1):
+            raise ValueError("TruthConfig: epochs, batch_size, hidden widths >= 1 and "
+                             "states_per_epoch >= 2 needed")
+        if not (0.0 <= self.uniform_share <= 1.0):
+            raise ValueError("TruthConfig.uniform_share must be in [0, 1]")
+        if len(box) != 2 or any(len(b) != 2 or not b[0] < b[1] for b in box):
+            raise ValueError("TruthConfig.state_box must be ((CA50 lo, hi), (IMEP lo, hi))")
+        if not (self.learning_rate > 0 and self.learning_rate_final > 0):
+            raise ValueError("TruthConfig: learning rates must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["decoder_hidden"] = list(self.decoder_hidden)
+        d["state_box"] = [list(b) for b in self.state_box]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TruthConfig:
+        d = dict(d)
+        if "decoder_hidden" in d:
+            d["decoder_hidden"] = tuple(d["decoder_hidden"])
+        if "state_box" in d:
+            d["state_box"] = tuple(tuple(b) for b in d["state_box"])
+        return cls(**d)
+
+
+@dataclass(frozen=True, eq=False)
+class TruthCeilingModel(DecoderModel):
+    """The distilled truth ceiling (virtual engine only; see module docstring)."""
+
+    KIND = "truth"
+
+
+def _draw_states(rng: np.random.Generator, x_data: F64, n: int, cfg: TruthConfig) -> F64:
+    n_uni = int(round(cfg.uniform_share * n))
+    (c0, c1), (i0, i1) = cfg.state_box
+    uni = np.column_stack([rng.uniform(c0, c1, n_uni), rng.uniform(i0, i1, n_uni)])
+    dat = x_data[rng.integers(0, len(x_data), n - n_uni)]
+    return np.concatenate([uni, dat])
+
+
+def train_truth(data: TrainingData, config: TruthConfig, seed: int,
+                progress: bool = False) -> tuple[TruthCeilingModel, dict[str, list[float]]]:
+    """Distil the engine's r(x, w) into a decoder (see module docstring).
+
+    History key ``epoch_mse`` (residual z-score units)."""
+    engine = data.engine
+    if engine is None:
+        from gemsmpc.engine import VirtualEngine
+
+        engine = VirtualEngine()
+    norm = data.normalisation
+    x_data = norm.x_from_n(np.asarray(data.xc_n, dtype=np.float64))
+    if x_data.ndim != 2 or x_data.shape[1] != 2 or len(x_data) < 1:
+        raise ValueError(f"train_truth: need conditioning states (n, 2), got {x_data.shape}")
+    rng = np.random.default_rng(derive_seed(seed, "truth-states"))
+    # residual scaling from one large fixed draw of the training distribution of states
+    x0 = _draw_states(rng, x_data, 100_000, config)
+    y0 = norm.residual_to_n(np.asarray(engine.residual(x0, rng.standard_normal(x0.shape))))
+    r_mean, r_std = y0.mean(0), y0.std(0)
+    dt = DTYPES[config.dtype]
+    n = config.states_per_epoch
+    bs = min(config.batch_size, n)
+    steps = math.ceil(n / bs)
+    hist: dict[str, list[float]] = {"epoch_mse": []}
+    with deterministic_torch(seed) as gen:
+        dec = build_mlp([4, *config.decoder_hidden, 2], config.decoder_activation).to(dt)
+        opt = torch.optim.Adam(dec.parameters(), lr=config.learning_rate)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+            opt, T_max=config.epochs * steps, eta_min=config.learning_rate_final)
+        bar = tqdm(range(config.epochs), desc="truth ceiling (virtual engine only)",
+                   unit="ep", disable=not progress, leave=False)
+        for _ in bar:
+            xs = _draw_states(rng, x_data, n, config)
+            w = rng.standard_normal((n, 2))
+            y = (norm.residual_to_n(np.asarray(engine.residual(xs, w))) - r_mean) / r_std
+            inp = torch.from_numpy(np.concatenate([w, norm.x_to_n(xs)], 1)).to(dt)
+            tgt = torch.from_numpy(y).to(dt)
+            perm = torch.randperm(n, generator=gen)
+            total = 0.0
+            for i in range(steps):
+                idx = perm[i * bs:(i + 1) * bs]
+                loss = torch.mean((dec(inp[idx]) - tgt[idx]) ** 2)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                total += float(loss.detach())
+            hist["epoch_mse"].append(total / steps)
+            bar.set_postfix(mse=f"{hist['epoch_mse'][-1]:.4g}")
+    dec = dec.to(torch.float64)
+    return TruthCeilingModel(MlpSpec.from_torch(dec), r_mean, r_std, norm, config), hist
+
+
+def _check_config(config: Any) -> None:
+    if not isinstance(config, TruthConfig):
+        raise ValueError(f"uncertainty type 'truth' needs a TruthConfig, got "
+                         f"{type(config).__name__}")
+
+
+def _to_file(model: TruthCeilingModel):
+    return decoder_file_parts(model, SECTION, {
+        "label": LABEL,
+        "fit": "supervised regression (MSE) of the decoder on the virtual engine's true "
+               "r(x, w) for the same w; not learnable from bench data",
+    })
+
+
+def _from_file(doc: Mapping[str, Any], networks: Mapping[str, MlpSpec],
+               arrays: Mapping[str, F64], normalisation: Normalisation) -> TruthCeilingModel:
+    cfg = TruthConfig.from_dict(section_config(doc, SECTION))
+    dec = networks["decoder"]
+    if dec.n_in != cfg.latent_dim + 2 or dec.sizes[1:-1] != list(cfg.decoder_hidden):
+        raise ValueError(f"truth decoder sizes {dec.sizes} do not match the config "
+                         f"(hidden {list(cfg.decoder_hidden)})")
+    return TruthCeilingModel(dec, arrays[f"{SECTION}.residual_mean"],
+                             arrays[f"{SECTION}.residual_std"], normalisation, cfg)
+
+
+TRUTH = UncertaintyType(
+    name="truth",
+    label=LABEL,
+    config_type=TruthConfig,
+    default_config=TruthConfig,
+    check_config=_check_config,
+    train=train_truth,
+    to_file=_to_file,
+    from_file=_from_file,
+    network_names=("decoder",),
+    array_shapes=decoder_array_shapes(SECTION),
+    sections=(SECTION,),
+    bench_only=True,
+)

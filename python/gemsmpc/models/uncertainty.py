@@ -1,0 +1,296 @@
+"""The uncertainty-model interface: one home for every generator g(w, x) of the residual.
+
+An uncertainty model describes the conditional law of the residual y = x_{k+1} − f̂(x_k, u_k)
+on (CA50, IMEP) given the conditioning state x = (CA50_k, IMEP_k) as y = g(w, x),
+w ~ N(0, I_{n_w}). Everything that consumes one (the OCP, the evaluation, the figures, the
+model files) goes through :class:`UncertaintyModel`:
+
+- ``sample(x, n, seed)`` / ``generate(x, seed)`` / ``decode(w, x)``: draws in physical units;
+- ``ocp_decoder()``: the decoder as an :class:`MlpSpec` with the OCP's input layout
+  ``[w (n_w), x_n[0:2] (2)] → residual (2)`` in normalised state units
+  (y_n = y / x_std[:2]); the Rust OCP consumes ``ocp_decoder().to_core()`` unchanged;
+- ``kind``: the registry name written to ``models.json`` (``uncertainty.type``).
+
+Registered types (:data:`REGISTRY`; adding a type = one module defining an
+:class:`UncertaintyType` + one entry here):
+
+- ``energy``: energy-score generator (engression), :mod:`gemsmpc.models.energy`;
+- ``wae``: Wasserstein autoencoder with the latent made independent of the state (joint MMD
+  of (w, x), encoder Q(W | Y, X)), :mod:`gemsmpc.models.wae`;
+- ``wae-paper``: the literal paper WAE (marginal latent MMD, Q(W | Y));
+- ``truth``: truth ceiling (virtual engine only): a decoder of the same size distilled from
+  the engine's true r(x, w), :mod:`gemsmpc.models.truth`.
+
+The Gaussian residual model of Gaussian SMPC (:mod:`gemsmpc.models.gaussian`) also satisfies
+the protocol (its decoder is one affine layer) but is always fitted next to the uncertainty
+model and keeps its own file layout; it is not a registered type.
+
+Most types share :class:`DecoderModel`: a decoder network on residual z-scores
+y_r = (y_n − residual_mean) / residual_std, folded into the last layer on export.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from gemsmpc.models.networks import F64, MlpSpec
+from gemsmpc.models.normalisation import Normalisation
+
+#: type name → "module:attribute" of its :class:`UncertaintyType` (imported lazily).
+REGISTRY: dict[str, str] = {
+    "energy": "gemsmpc.models.energy:ENERGY",
+    "wae": "gemsmpc.models.wae:WAE",
+    "wae-paper": "gemsmpc.models.wae:WAE_PAPER",
+    "truth": "gemsmpc.models.truth:TRUTH",
+}
+DEFAULT_KIND = "energy"
+OCP_DECODER_INPUT = "[w (n_w), x_n[0:2] (2)]"
+OCP_DECODER_OUTPUT = "residual on (CA50, IMEP) in normalised state units (y / x_std[:2])"
+
+
+@runtime_checkable
+class UncertaintyModel(Protocol):
+    """What every uncertainty model gives (see module docstring)."""
+
+    normalisation: Normalisation
+
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def latent_dim(self) -> int: ...
+
+    def decode_n(self, w: F64, xn2: F64) -> F64: ...
+
+    def decode(self, w: F64, x: F64) -> F64: ...
+
+    def generate(self, x: F64, seed: int | np.random.Generator | None = None) -> F64: ...
+
+    def sample(self, x: F64, n: int,
+               seed: int | np.random.Generator | None = None) -> F64: ...
+
+    def ocp_decoder(self) -> MlpSpec: ...
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """What a type's trainer gets: the usable training records' residuals and states.
+
+    ``y_n`` (n, 2) residuals in normalised state units, ``xc_n`` (n, 2) normalised
+    conditioning states, ``normalisation``; ``engine`` (the virtual engine, or None) for the
+    truth ceiling only.
+    """
+
+    y_n: F64
+    xc_n: F64
+    normalisation: Normalisation
+    engine: Any = None
+
+
+@dataclass(frozen=True)
+class FileParts:
+    """A model's share of the files: top-level JSON sections (e.g. ``{"energy": {...}}``),
+    networks by name (``networks.{name}`` in the JSON, ``{name}.{i}.weight|bias`` in the
+    weights) and further float64 arrays by key."""
+
+    sections: dict[str, Any]
+    networks: dict[str, MlpSpec]
+    arrays: dict[str, F64] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class UncertaintyType:
+    """A registered uncertainty-model type.
+
+    - ``default_config()``: the type's configuration (a frozen dataclass with ``to_dict``,
+      ``from_dict``, ``epochs`` and ``decoder_activation``);
+    - ``check_config(config)``: raises ValueError if the configuration does not belong to
+      the type (e.g. a marginal latent MMD for ``wae``);
+    - ``train(data, config, seed, progress) → (model, history)``;
+    - ``to_file(model) → FileParts``; ``from_file(doc, networks, arrays, normalisation) →
+      model`` (ValueError on inconsistency); ``network_names`` and ``array_shapes(doc)``
+      name what ``from_file`` needs, so the loader can check the files before;
+    - ``sections``: the top-level JSON keys the type writes.
+    """
+
+    name: str
+    label: str
+    config_type: type
+    default_config: Callable[[], Any]
+    check_config: Callable[[Any], None]
+    train: Callable[..., tuple[Any, dict[str, list[float]]]]
+    to_file: Callable[[Any], FileParts]
+    from_file: Callable[..., Any]
+    network_names: tuple[str, ...]
+    array_shapes: Callable[[Mapping[str, Any]], dict[str, tuple[int, ...]]]
+    sections: tuple[str, ...]
+    bench_only: bool = False
+
+
+def kinds() -> tuple[str, ...]:
+    """The registered type names."""
+    return tuple(REGISTRY)
+
+
+def get_type(kind: str) -> UncertaintyType:
+    """The registered type ``kind`` (ValueError naming the known types otherwise)."""
+    if kind not in REGISTRY:
+        raise ValueError(f"unknown uncertainty type {kind!r}; expected one of {kinds()}")
+    mod, attr = REGISTRY[kind].split(":")
+    t = getattr(importlib.import_module(mod), attr)
+    if not isinstance(t, UncertaintyType) or t.name != kind:
+        raise RuntimeError(f"registry entry {kind!r} -> {REGISTRY[kind]} is not its type")
+    return t
+
+
+def label(kind: str) -> str:
+    """Human-readable label of a type (e.g. "truth ceiling (virtual engine only)")."""
+    return get_type(kind).label
+
+
+# --- the shared decoder model ---------------------------------------------------------------
+
+
+def as_residual_scaling(name: str, v: Any) -> F64:
+    a = np.array(v, dtype=np.float64)
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite (2,), got {a}")
+    a.setflags(write=False)
+    return a
+
+
+def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
+    lead = np.broadcast_shapes(w.shape[:-1], xn2.shape[:-1])
+    return (np.broadcast_to(w, lead + w.shape[-1:]), np.broadcast_to(xn2, lead + (2,)))
+
+
+class SamplerMixin:
+    """``decode`` / ``generate`` / ``sample`` from ``decode_n``, ``latent_dim`` and
+    ``normalisation`` (the physical-unit side of the protocol)."""
+
+    normalisation: Normalisation
+    latent_dim: int
+
+    def decode_n(self, w: F64, xn2: F64) -> F64:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _cond_n(self, x: F64) -> F64:
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim == 0 or x.shape[-1] not in (2, 3):
+            raise ValueError(f"conditioning state must be (..., 2) or (..., 3), got {x.shape}")
+        return self.normalisation.x_to_n(x[..., :2])
+
+    def decode(self, w: F64, x: F64) -> F64:
+        """Latent w (..., n_w) and physical states (..., 2|3) → physical residual (..., 2)."""
+        return self.normalisation.residual_from_n(self.decode_n(w, self._cond_n(x)))
+
+    def generate(self, x: F64, seed: int | np.random.Generator | None = None) -> F64:
+        """One residual draw per state: x (m, 2|3) physical → (m, 2) physical."""
+        x = np.asarray(x, dtype=np.float64)
+        rng = np.random.default_rng(seed)
+        w = rng.standard_normal(x.shape[:-1] + (self.latent_dim,))
+        return self.decode(w, x)
+
+    def sample(self, x: F64, n: int, seed: int | np.random.Generator | None = None) -> F64:
+        """n residual draws at one state x ((2,) or (3,), physical) → (n, 2) physical."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape not in ((2,), (3,)):
+            raise ValueError(f"sample: x must be (2,) or (3,), got {x.shape}")
+        if int(n) < 1:
+            raise ValueError(f"sample: n must be >= 1, got {n}")
+        rng = np.random.default_rng(seed)
+        w = rng.standard_normal((int(n), self.latent_dim))
+        return self.decode(w, np.broadcast_to(x, (int(n), x.shape[0])))
+
+
+@dataclass(frozen=True, eq=False)
+class DecoderModel(SamplerMixin):
+    """A decoder g(w, x) on residual z-scores: ``decoder`` maps [w (n_w), x_n[:2]] to
+    y_r, and y_n = y_r · residual_std + residual_mean (normalised state units).
+
+    Subclasses set ``KIND`` and carry their configuration in ``config``.
+    """
+
+    decoder: MlpSpec
+    residual_mean: F64
+    residual_std: F64
+    normalisation: Normalisation
+    config: Any = None
+
+    KIND = ""
+
+    def __post_init__(self) -> None:
+        if self.decoder.n_out != 2 or self.decoder.n_in < 3:
+            raise ValueError(f"{self.kind} decoder must map R^(n_w+2) → R^2, got "
+                             f"R^{self.decoder.n_in} → R^{self.decoder.n_out}")
+        if self.decoder.activations[-1] != "identity":
+            raise ValueError(f"{self.kind} decoder: the last layer must be linear")
+        for name in ("residual_mean", "residual_std"):
+            object.__setattr__(self, name, as_residual_scaling(
+                f"{self.kind} {name}", getattr(self, name)))
+        if not np.all(self.residual_std > 0):
+            raise ValueError(f"{self.kind} residual_std must be > 0, got {self.residual_std}")
+
+    @property
+    def kind(self) -> str:
+        return self.KIND
+
+    @property
+    def latent_dim(self) -> int:
+        return self.decoder.n_in - 2
+
+    def decode_n(self, w: F64, xn2: F64) -> F64:
+        """Latent w (..., n_w), normalised (CA50, IMEP) (..., 2) → residual (..., 2) in
+        normalised state units."""
+        w = np.asarray(w, dtype=np.float64)
+        xn2 = np.asarray(xn2, dtype=np.float64)
+        if w.shape[-1:] != (self.latent_dim,) or xn2.shape[-1:] != (2,):
+            raise ValueError(f"decode_n: need w (..., {self.latent_dim}), x (..., 2), got "
+                             f"{w.shape}, {xn2.shape}")
+        w, xn2 = _bcast(w, xn2)
+        out = self.decoder.forward(np.concatenate([w, xn2], axis=-1))
+        return out * self.residual_std + self.residual_mean
+
+    def ocp_decoder(self) -> MlpSpec:
+        """The decoder with the residual scaling folded into its last layer (OCP layout)."""
+        return self.decoder.fold_affine(out_scale=self.residual_std,
+                                        out_shift=self.residual_mean)
+
+
+def decoder_file_parts(model: DecoderModel, section: str, extra: dict[str, Any]) -> FileParts:
+    """The files of a :class:`DecoderModel`: JSON section ``section`` with its config and
+    ``extra``; network ``decoder``; arrays ``{section}.residual_mean|std``."""
+    return FileParts(
+        sections={section: {
+            "config": model.config.to_dict(),
+            "decoder_input": "[w (n_w), x_n[0:2] (2)]",
+            "decoder_output": "y_r (2); y_n = y_r * residual_std + residual_mean",
+            **extra,
+        }},
+        networks={"decoder": model.decoder},
+        arrays={f"{section}.residual_mean": model.residual_mean,
+                f"{section}.residual_std": model.residual_std},
+    )
+
+
+def decoder_array_shapes(section: str) -> Callable[[Mapping[str, Any]], dict[str, tuple[int]]]:
+    def shapes(doc: Mapping[str, Any]) -> dict[str, tuple[int]]:
+        return {f"{section}.residual_mean": (2,), f"{section}.residual_std": (2,)}
+
+    return shapes
+
+
+def section_config(doc: Mapping[str, Any], section: str) -> Mapping[str, Any]:
+    """``doc[section]["config"]`` (ValueError naming what is missing)."""
+    sec = doc.get(section)
+    if not isinstance(sec, Mapping):
+        raise ValueError(f"missing section {section!r}")
+    cfg = sec.get("config")
+    if not isinstance(cfg, Mapping):
+        raise ValueError(f"missing {section}.config")
+    return cfg
