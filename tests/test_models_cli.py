@@ -54,7 +54,7 @@ def test_writes_models_evaluation_and_figures(run_dir):
     ev = json.loads((out / "evaluation.json").read_text())
     assert ev["config"]["n_samples"] == 400
     assert [c["state"] for c in ev["conditional"]][:2] == [[7.0, 3.0], [2.0, 2.2]]
-    assert "wae" in ev["done_criterion"]
+    assert "energy" in ev["done_criterion"]  # the default uncertainty type
     assert ev["timings"]["total_s"] > 0
     doc = json.loads((out / "models.json").read_text())
     assert doc["metrics"]["evaluation"]["file"] == "evaluation.json"

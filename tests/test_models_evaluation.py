@@ -128,18 +128,18 @@ def test_evaluate_models_structure_and_determinism(tmp_path):
                            n_permutations=20, points=((7.0, 3.0), (2.0, 2.2), (5.0, 3.0)))
     ev = evaluate_models(m, ds, _GaussEngine(), cfg)
     s = ev.summary
-    assert set(s["marginal"]["models"]) == {"wae", "gaussian", "engine"}
+    assert set(s["marginal"]["models"]) == {"wae-paper", "gaussian", "engine"}
     assert len(s["conditional"]) == 3
     c0 = s["conditional"][0]
-    assert set(c0["models"]) == {"wae", "gaussian", "truth_resample"}
+    assert set(c0["models"]) == {"wae-paper", "gaussian", "truth_resample"}
     assert c0["truth"]["std"][0] == pytest.approx(1.5, rel=0.1)
     # a second draw of the truth is close to the truth in every statistic
     tr = c0["models"]["truth_resample"]
     assert abs(tr["mmd2"]) < 0.01 and tr["std_ratio"][0] == pytest.approx(1.0, abs=0.1)
     for key in ("mmd2", "mmd2_p_value", "energy_distance", "skewness", "kurtosis", "corr"):
-        assert key in c0["models"]["wae"]
+        assert key in c0["models"]["wae-paper"]
     assert s["prediction"]["noise_floor_rmse"]["CA50"] > 0
-    assert ev.samples["conditional"][0]["wae"].shape == (600, 2)
+    assert ev.samples["conditional"][0]["wae-paper"].shape == (600, 2)
     assert "done criterion" in format_table(s)
     again = evaluate_models(m, ds, _GaussEngine(), cfg).summary
     assert again == s

@@ -137,12 +137,12 @@ def mean_square_estimate(g: torch.Tensor) -> torch.Tensor:
 
 def state_weights(xc_n: F64, bin_width: float, alpha: float, cap: float) -> F64:
     """Record weights ∝ (records in the record's state cell)^(−alpha), cells of
-    ``bin_width`` normalised units in (CA50, IMEP), capped at ``cap`` × the mean; mean 1."""
+    ``bin_width`` normalised units in (CA50, IMEP), at most ``cap`` × the smallest weight;
+    normalised to mean 1."""
     cells = np.floor(np.asarray(xc_n) / bin_width).astype(np.int64)
     _, inv, cnt = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
     w = cnt[inv.ravel()].astype(np.float64) ** (-alpha)
-    w /= w.mean()
-    w = np.minimum(w, cap)
+    w = np.minimum(w, cap * w.min())
     return w / w.mean()
 
 

@@ -316,9 +316,11 @@ def _uncertainty_type(doc: dict[str, Any], version: Any) -> UncertaintyType:
         if "uncertainty" in doc:
             raise ModelFileError(f"{JSON_NAME}: format_version 1 file with an 'uncertainty' "
                                  f"section (that is format_version {FORMAT_VERSION})")
-        wcfg = _require(_require(doc, "wae", "format_version 1 file: "), "config",
-                        "format_version 1 file: wae.")
-        mmd = wcfg.get("latent_mmd", "marginal") if isinstance(wcfg, dict) else None
+        wcfg = doc.get("wae", {}).get("config") if isinstance(doc.get("wae"), dict) else None
+        if not isinstance(wcfg, dict):
+            raise ModelFileError(f"{JSON_NAME}: format_version 1 file: missing 'wae' section "
+                                 f"with its config (version 1 files hold a WAE)")
+        mmd = wcfg.get("latent_mmd", "marginal")
         if mmd not in ("marginal", "joint"):
             raise ModelFileError(f"{JSON_NAME}: format_version 1 file: wae.config.latent_mmd "
                                  f"{mmd!r} not understood")
