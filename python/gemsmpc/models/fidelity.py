@@ -123,8 +123,16 @@ def check(conditional: Sequence[Mapping[str, Any]], name: str, ceiling: bool = F
 
 #: Share of closed-loop cycles nearest to each grid state (same order as :func:`grid_points`).
 #: Measured by ``benches/grid_visits.py`` (see :data:`VISIT_PROVENANCE`).
-VISIT_WEIGHTS: tuple[float, ...] = ()
-VISIT_PROVENANCE = "not measured"
+VISIT_WEIGHTS: tuple[float, ...] = (
+    0.00233, 0.04250, 0.06200, 0.03333, 0.03183, 0.02567, 0.02483,
+    0.00583, 0.02117, 0.02617, 0.03050, 0.03500, 0.02217, 0.00483,
+    0.00300, 0.03433, 0.06767, 0.06800, 0.05567, 0.02617, 0.00417,
+    0.00117, 0.02467, 0.04417, 0.03400, 0.02350, 0.00367, 0.00083,
+    0.00133, 0.02850, 0.07167, 0.05383, 0.05983, 0.02333, 0.00233,
+)
+VISIT_PROVENANCE = ("NMPC closed loop, study protocol (50 runs x 120 cycles, study seed 0, "
+                    "IMEP 2.8/2.2/3.2/3.9 bar), f̂ of the 50,000-cycle data set (seed 0); fixed "
+                    "weights measured once (benches/grid_visits.py)")
 
 
 def nearest_grid_counts(states: F64) -> F64:
