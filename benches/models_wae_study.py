@@ -80,7 +80,7 @@ def main() -> None:
         return
     eng = VirtualEngine()
     ds = load_dataset(args.data)
-    base = train_models(ds, TrainConfig(wae=WaeConfig(epochs=1)))
+    base = train_models(ds, TrainConfig(wae=WaeConfig(epochs=1), uncertainty="wae-paper"))
     norm = base.normalisation
     tr = usable_mask(ds) & ds.is_train
     y = residuals(base.prediction, ds.x[tr], ds.u[tr], ds.x_next[tr])

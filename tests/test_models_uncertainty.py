@@ -16,11 +16,11 @@ from gemsmpc.models import (
     ModelFileError,
     TrainConfig,
     WaeConfig,
+    fidelity,
     load_models,
     save_models,
     train_models,
 )
-from gemsmpc.models import fidelity
 from gemsmpc.models.energy import (
     EnergyConfig,
     energy_score,

@@ -23,6 +23,8 @@ re-allocate the fit towards sparse states without biasing it.
   conditional mean is zero (the engine's E[r | x] = 0). The penalty is λ‖E_w g(w, x)‖²
   in normalised state units divided by s_r, estimated without bias from the same m draws:
   (‖Σ_j g_j‖² − Σ_j ‖g_j‖²) / (m (m − 1)) (so it does not also penalise the spread).
+- ``average_last``: the exported weights are the average of the end-of-epoch weights over
+  that last share of the epochs (stochastic weight averaging; 0 = the last weights).
 - Training in float32 (3× faster than float64 at these batch sizes on this CPU); the
   weights are exported as float64 and the exported network is the one evaluated.
 """
@@ -60,15 +62,16 @@ class EnergyConfig:
     latent_dim: int = 2
     decoder_hidden: tuple[int, ...] = (30, 30, 30)
     decoder_activation: str = "silu"
-    samples_per_state: int = 2
+    samples_per_state: int = 4
     epochs: int = 400
     batch_size: int = 2048
     learning_rate: float = 1e-2
     learning_rate_final: float = 1e-5
-    mean_penalty: float = 0.0
+    mean_penalty: float = 0.3
     state_balance: float = 0.0
     balance_bin: float = 0.25
     balance_cap: float = 10.0
+    average_last: float = 0.0
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -85,6 +88,8 @@ class EnergyConfig:
                              "and samples_per_state >= 2 needed")
         if not (self.learning_rate > 0 and self.learning_rate_final > 0):
             raise ValueError("EnergyConfig: learning rates must be > 0")
+        if not 0.0 <= self.average_last < 1.0:
+            raise ValueError("EnergyConfig.average_last must be in [0, 1)")
         if not (self.mean_penalty >= 0 and self.state_balance >= 0 and self.balance_bin > 0
                 and self.balance_cap >= 1):
             raise ValueError("EnergyConfig: mean_penalty, state_balance >= 0, balance_bin > 0, "
@@ -183,7 +188,10 @@ def train_energy(data: TrainingData, config: EnergyConfig, seed: int,
             opt, T_max=config.epochs * steps, eta_min=config.learning_rate_final)
         bar = tqdm(range(config.epochs), desc="energy-score generator", unit="ep",
                    disable=not progress, leave=False)
-        for _ in bar:
+        first_avg = config.epochs - int(round(config.average_last * config.epochs))
+        avg: list[torch.Tensor] | None = None
+        n_avg = 0
+        for epoch in bar:
             perm = torch.randperm(n, generator=gen)
             sums = [0.0, 0.0, 0.0]
             for i in range(steps):
@@ -210,7 +218,16 @@ def train_energy(data: TrainingData, config: EnergyConfig, seed: int,
             for key, s in zip(hist, sums, strict=True):
                 hist[key].append(s / steps)
             bar.set_postfix(es=f"{hist['epoch_energy'][-1]:.4f}")
+            if epoch >= first_avg and first_avg < config.epochs:
+                params = [p.detach().to(torch.float64) for p in dec.parameters()]
+                avg = params if avg is None else [a + p for a, p in zip(avg, params,
+                                                                        strict=True)]
+                n_avg += 1
     dec = dec.to(torch.float64)
+    if avg is not None and n_avg > 1:
+        with torch.no_grad():
+            for p, a in zip(dec.parameters(), avg, strict=True):
+                p.copy_(a / n_avg)
     model = EnergyModel(MlpSpec.from_torch(dec), r_mean, r_std, data.normalisation, config)
     return model, hist
 

@@ -112,6 +112,24 @@ def rmse_per_state(err: F64) -> dict[str, float]:
     return {name: float(v) for name, v in zip(STATE_NAMES, r, strict=True)}
 
 
+def train_uncertainty(ds: DatasetLike, prediction: PredictionModel, kind: str, config: Any,
+                      seed: int, progress: bool = False, engine: Any = None) -> tuple[Any, Any]:
+    """Train an uncertainty model of type ``kind`` with ``config`` on the residuals of
+    ``prediction`` (usable training records), with the random stream :func:`train_models`
+    uses for ``seed`` (so a set trained with one type can be compared with another type on
+    the same f̂). Returns (model, history)."""
+    utype = get_type(kind)
+    utype.check_config(config)
+    tr = usable_mask(ds) & np.asarray(ds.is_train, dtype=bool)
+    x, u, xn = (np.asarray(a, dtype=np.float64) for a in (ds.x, ds.u, ds.x_next))
+    norm = prediction.normalisation
+    y_tr = residuals(prediction, x[tr], u[tr], xn[tr])
+    data = TrainingData(norm.residual_to_n(y_tr), norm.x_to_n(x[tr, :2]), norm, engine)
+    # the WAE types keep the random stream of the WAE (same weights as before the types)
+    stream = "wae" if utype.config_type is WaeConfig else utype.name
+    return utype.train(data, config, derive_seed(seed, stream), progress)
+
+
 def train_models(ds: DatasetLike, config: TrainConfig | None = None,
                  progress: bool = False, engine: Any = None) -> Models:
     """Fit normalisation, f̂, the uncertainty model of type ``config.uncertainty`` and the
@@ -140,11 +158,9 @@ def train_models(ds: DatasetLike, config: TrainConfig | None = None,
     y_tr = residuals(prediction, x[tr], u[tr], xn[tr])
     t0 = time.perf_counter()
     utype = get_type(cfg.uncertainty)
-    ucfg = cfg.resolved_uncertainty_config()
-    data = TrainingData(norm.residual_to_n(y_tr), norm.x_to_n(x[tr, :2]), norm, engine)
-    # the WAE types keep the random stream of the WAE (same weights as before the types)
-    stream = "wae" if utype.config_type is WaeConfig else utype.name
-    unc, u_hist = utype.train(data, ucfg, derive_seed(cfg.seed, stream), progress)
+    unc, u_hist = train_uncertainty(ds, prediction, cfg.uncertainty,
+                                    cfg.resolved_uncertainty_config(), cfg.seed, progress,
+                                    engine)
     timings["uncertainty_s"] = time.perf_counter() - t0
     if utype.config_type is WaeConfig:
         timings["wae_s"] = timings["uncertainty_s"]
