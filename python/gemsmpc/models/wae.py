@@ -1,5 +1,13 @@
-"""The uncertainty model: a conditional Wasserstein autoencoder (paper eqs. w-loss-complete,
-objective_wasser; Setup section; method-notes Pipeline 4).
+"""The WAE uncertainty models: a conditional Wasserstein autoencoder (paper eqs.
+w-loss-complete, objective_wasser; Setup section; method-notes Pipeline 4).
+
+Two registered types (:mod:`gemsmpc.models.uncertainty`), one implementation; the type is
+the latent MMD of the configuration (:attr:`WaeModel.kind`):
+
+- ``wae``: the latent made independent of the state in training, as method-notes now reads
+  the paper (joint MMD of (w, x) against (ε, x); encoder Q(W | Y, X) by default);
+- ``wae-paper``: the paper's text, literally (marginal latent MMD, encoder Q(W | Y)): it
+  learns the marginal law (docs/models.md). ``WaeConfig()`` is this variant.
 
 Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (CA50_k, IMEP_k).
 
@@ -12,7 +20,8 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   then the reparameterised sampling layer w = mean + exp(½ logvar) ⊙ ε, ε ~ N(0, I).
   The paper writes Q(W | Y), but in its conditional setting (all laws conditioned on X) the
   encoder may need x to map the conditional law of y to one latent law; ``encoder_conditioning``
-  switches between Q(W | Y) (default: method-notes, binding) and Q(W | Y, X).
+  switches between Q(W | Y) (``WaeConfig`` default, the paper's text) and Q(W | Y, X) (the
+  ``wae`` type's default).
 - Decoder g(w, x): ``[w (2), x_n (2)] → 3 × 30 (SiLU by default) → y_r (2)``, deterministic.
   Smooth activation because the OCP differentiates the decoder twice (ReLU has a zero Hessian
   almost everywhere); see docs/models.md for the activation study.
@@ -20,12 +29,12 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam
   (learning rate 1e-3; the paper gives none).
 - ``latent_mmd``: which law the MMD matches to the prior.
-  ``"marginal"`` (default: the paper's text and method-notes, binding): the batch of
+  ``"marginal"`` (type ``wae-paper``, the paper's text; ``WaeConfig`` default): the batch of
   encoded w against N(0, I) draws, i.e. only the aggregate Q_w = P_w. Nothing then stops
   the code from depending on x (measured: the encoder keeps the marginal residual scale
   in w and the decoder largely ignores x, so conditional samples come out close to the
   marginal law).
-  ``"joint"`` (option): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
+  ``"joint"`` (type ``wae``): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
   k_w(w, w') · exp(−‖x − x'‖² / (2 σ_x²)), σ_x = ``state_bandwidth`` (0.5, normalised state
   units). That estimates the constraint of the paper's Theorem in its conditional form,
   Q(W | X = x) = P_w for every x (W ⟂ X, as the paper's remark assumes), so that fresh
