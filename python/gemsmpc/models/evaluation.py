@@ -103,36 +103,42 @@ def moments(s: F64) -> dict[str, Any]:
     return out
 
 
-def _pair_sums(a: F64, b: F64, bandwidth: float, same: bool) -> tuple[float, float]:
-    """(Σ k(a_i, b_j), Σ ‖a_i − b_j‖) over all pairs (blockwise; diagonal included)."""
+def _pair_sums(a: F64, b: F64, bandwidth: float, same: bool,
+               kernel: bool = True) -> tuple[float, float]:
+    """(Σ k(a_i, b_j), Σ ‖a_i − b_j‖) over all pairs, diagonal included (``same``: a is b,
+    each pair computed once). Exact distances (scipy), blockwise; ``kernel=False`` skips the
+    kernel sum (nan)."""
+    from scipy.spatial.distance import cdist, pdist
+
     g = -0.5 / bandwidth**2
-    bb = (b * b).sum(1)
-    ks = 0.0
+    if same:
+        d = pdist(a)
+        ks = 2.0 * float(np.exp(g * d * d).sum()) + a.shape[0] if kernel else float("nan")
+        return ks, 2.0 * float(d.sum())
+    ks = 0.0 if kernel else float("nan")
     ds = 0.0
     for i in range(0, a.shape[0], _BLOCK):
-        ai = a[i:i + _BLOCK]
-        d2 = (ai * ai).sum(1)[:, None] + bb[None, :] - 2.0 * ai @ b.T
-        np.maximum(d2, 0.0, out=d2)
-        if same:
-            # exact zeros on the diagonal (rounding in the expansion is not exactly 0)
-            r = np.arange(ai.shape[0])
-            d2[r, i + r] = 0.0
-        ks += float(np.exp(g * d2).sum())
-        ds += float(np.sqrt(d2).sum())
+        d = cdist(a[i:i + _BLOCK], b)
+        if kernel:
+            ks += float(np.exp(g * d * d).sum())
+        ds += float(d.sum())
     return ks, ds
 
 
-def kernel_and_energy(a: F64, b: F64, bandwidth: float) -> tuple[float, float]:
+def kernel_and_energy(a: F64, b: F64, bandwidth: float, kernel: bool = True,
+                      a_self: tuple[float, float] | None = None) -> tuple[float, float]:
     """(unbiased MMD², energy distance) of samples a (n, d), b (m, d), Gaussian kernel
-    width ``bandwidth`` (same units as the samples)."""
+    width ``bandwidth`` (same units as the samples). ``kernel=False``: MMD² is nan (energy
+    only, cheaper); ``a_self``: a's own pair sums (:func:`_pair_sums` of a with itself), when
+    a is compared with several b."""
     a = _as2("a", a)
     b = _as2("b", b)
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"samples of different dimension: {a.shape}, {b.shape}")
     n, m = a.shape[0], b.shape[0]
-    kaa, daa = _pair_sums(a, a, bandwidth, True)
-    kbb, dbb = _pair_sums(b, b, bandwidth, True)
-    kab, dab = _pair_sums(a, b, bandwidth, False)
+    kaa, daa = a_self if a_self is not None else _pair_sums(a, a, bandwidth, True, kernel)
+    kbb, dbb = _pair_sums(b, b, bandwidth, True, kernel)
+    kab, dab = _pair_sums(a, b, bandwidth, False, kernel)
     mmd2 = (kaa - n) / (n * (n - 1)) + (kbb - m) / (m * (m - 1)) - 2.0 * kab / (n * m)
     energy = 2.0 * dab / (n * m) - daa / (n * (n - 1)) - dbb / (m * (m - 1))
     return float(mmd2), float(energy)
@@ -182,27 +188,52 @@ def law_stats(s: F64) -> dict[str, Any]:
     return {**moments(s), "p_ca50_gt_5": fidelity.lobe_share(s)}
 
 
-def compare(truth: F64, model: F64, scale: F64, cfg: EvaluationConfig,
-            rng: np.random.Generator, p_value: bool = True) -> dict[str, Any]:
-    """Statistics of model samples against truth samples (both (n, 2) physical);
-    ``p_value=False`` skips the permutation test (``mmd2_p_value`` None)."""
+@dataclass
+class TruthSubsample:
+    """A truth sample's scaled random subsample and its own pair sums, shared by every row
+    compared with it (one state's truth): ``ts`` (n_kernel, 2), ``perm_ts`` (the
+    permutation-test subsample), ``self_sums``, ``std``."""
+
+    ts: F64
+    perm_ts: F64
+    self_sums: tuple[float, float]
+    kernel: bool
+    std: F64
+
+
+def truth_subsample(truth: F64, scale: F64, cfg: EvaluationConfig, rng: np.random.Generator,
+                    kernel: bool = True) -> TruthSubsample:
     truth = _as2("truth", truth)
-    model = _as2("model", model)
-    ts, ms = truth / scale, model / scale
+    ts = truth / scale
     it = rng.permutation(ts.shape[0])
+    sub = ts[it[:cfg.n_kernel]]
+    return TruthSubsample(sub, ts[it[:cfg.n_perm_subsample]],
+                          _pair_sums(sub, sub, cfg.bandwidth, True, kernel), kernel,
+                          np.asarray(moments(truth)["std"]))
+
+
+def compare(truth: F64 | TruthSubsample, model: F64, scale: F64, cfg: EvaluationConfig,
+            rng: np.random.Generator, p_value: bool = True) -> dict[str, Any]:
+    """Statistics of model samples against truth samples (both (n, 2) physical, or the
+    truth as a :class:`TruthSubsample`); ``p_value=False`` skips the permutation test
+    (``mmd2_p_value`` None). With a TruthSubsample made with ``kernel=False`` the MMD² is
+    None (energy distance only)."""
+    t = truth if isinstance(truth, TruthSubsample) else truth_subsample(truth, scale, cfg, rng)
+    model = _as2("model", model)
+    ms = model / scale
     im = rng.permutation(ms.shape[0])
-    mmd, energy = kernel_and_energy(ts[it[:cfg.n_kernel]], ms[im[:cfg.n_kernel]], cfg.bandwidth)
+    mmd, energy = kernel_and_energy(t.ts, ms[im[:cfg.n_kernel]], cfg.bandwidth, t.kernel,
+                                    t.self_sums)
     p = None
     if p_value:
-        _, p = mmd_permutation_test(ts[it[:cfg.n_perm_subsample]],
-                                    ms[im[:cfg.n_perm_subsample]], cfg.bandwidth,
+        _, p = mmd_permutation_test(t.perm_ts, ms[im[:cfg.n_perm_subsample]], cfg.bandwidth,
                                     cfg.n_permutations, rng)
     mo = law_stats(model)
-    tm = moments(truth)
+    tm = {"std": t.std}
     return {
         **mo,
         "n": int(model.shape[0]),
-        "mmd2": mmd,
+        "mmd2": mmd if t.kernel else None,
         "mmd2_p_value": p,
         "energy_distance": energy,
         "std_ratio": (np.array(mo["std"]) / np.array(tm["std"])).tolist(),
@@ -315,9 +346,11 @@ def evaluate_models(
             "n_data_near": int(near.sum()),
             "data_near": law_stats(y_all[near]) if near.sum() >= 2 else None,
         }
+        # MMD² and its p-value at the eight earlier states; the energy distance everywhere
         with_p = any(np.allclose(xc, q) for q in cfg.p_value_points)
+        tsub = truth_subsample(truth, scale, cfg, rng, kernel=with_p)
         for name, s in rows.items():
-            entry["models"][name] = compare(truth, s, scale, cfg, rng, p_value=with_p)
+            entry["models"][name] = compare(tsub, s, scale, cfg, rng, p_value=with_p)
             bar.update()
         conditional.append(entry)
         if any(np.allclose(xc, q) for q in PAPER_POINTS):
@@ -402,7 +435,9 @@ def format_table(summary: dict[str, Any]) -> str:
 
     def row(case: str, name: str, r: dict[str, Any]) -> str:
         p = r.get("mmd2_p_value")
-        extra = (f" {r['mmd2']:8.5f} {p if p is not None else float('nan'):6.3f} "
+        k = r.get("mmd2")
+        extra = (f" {k if k is not None else float('nan'):8.5f} "
+                 f"{p if p is not None else float('nan'):6.3f} "
                  f"{r['energy_distance']:7.4f}" if "mmd2" in r else "")
         return (f"{case:22s} {name:15s} {r['mean'][0]:9.3f} {r['mean'][1]:7.4f} "
                 f"{r['std'][0]:8.3f} {r['std'][1]:6.4f} {r['skewness'][0]:9.2f} "
