@@ -157,7 +157,8 @@ def visit_weights() -> tuple[F64, str]:
 def visit_weighted(conditional: Sequence[Mapping[str, Any]], names: Sequence[str],
                    key: str = "energy_distance") -> dict[str, Any]:
     """Σ_s π_s · row[key] over the grid states for each model name, plus the sampling floor
-    (``truth_resample``), with the weights π and their provenance."""
+    (``truth_resample``) and its standard error (``floor_se``, from the per-state floor
+    values), with the weights π and their provenance."""
     w, prov = visit_weights()
     index = {tuple(np.round(p, 6)): i for i, p in enumerate(grid_points())}
     out: dict[str, Any] = {"weights_provenance": prov, "statistic": key, "models": {}}
@@ -173,6 +174,13 @@ def visit_weighted(conditional: Sequence[Mapping[str, Any]], names: Sequence[str
                 per_state[name][1] += w[i]
     for name, (s, tot) in per_state.items():
         out["models"][name] = s / tot if tot > 0 else None
+    # the floor's standard error: Σ π_s² · (truth-resample value)², a sampling-noise scale
+    floor = [(w[index[tuple(np.round(e["state"], 6))]], float(e["models"]["truth_resample"][key]))
+             for e in conditional if tuple(np.round(e["state"], 6)) in index
+             and "truth_resample" in e["models"]]
+    if floor:
+        tot = sum(wi for wi, _ in floor)
+        out["floor_se"] = float(np.sqrt(sum((wi / tot) ** 2 * v * v for wi, v in floor)))
     out["weights"] = {f"({p[0]:g}, {p[1]:g})": float(wi) for p, wi in zip(grid_points(), w,
                                                                           strict=True)}
     return out

@@ -269,12 +269,18 @@ def plot_visit_energy(summary: dict[str, Any], path: str | os.PathLike[str]) -> 
     colors = ["0.6" if k == "truth_resample" else ("C2" if k == "gaussian" else _color(k, i))
               for i, k in enumerate(names)]
     ax1.bar(range(len(names)), vals, color=colors)
+    for i, v in enumerate(vals):
+        ax1.annotate(f"{v:.4f}", (i, v), ha="center", va="bottom", fontsize=7)
+    se = vw.get("floor_se")
+    if se:
+        ax1.axhline(2 * se, color="0.3", ls=":", lw=1, label=f"2 × floor s.e. ({2 * se:.4f})")
+        ax1.legend(fontsize=7)
     ax1.set_xticks(range(len(names)),
                    ["sampling floor" if k == "truth_resample" else _model_label(summary, k)
                     for k in names], rotation=25, ha="right", fontsize=8)
-    ax1.set_yscale("log")
+    ax1.set_yscale("symlog", linthresh=1e-4)
     ax1.set_ylabel("visit-weighted energy distance (scaled units)")
-    ax1.set_title("energy distance to r(x, w), weighted by visits")
+    ax1.set_title("energy distance to r(x, w), weighted by visits", fontsize=9)
     ax1.grid(alpha=0.3, axis="y")
     grid = _grid_entries(summary)
     ca = sorted({e["state"][0] for e in grid})
@@ -295,7 +301,10 @@ def plot_visit_energy(summary: dict[str, Any], path: str | os.PathLike[str]) -> 
         ax.set_ylabel("IMEP [bar]")
         ax.set_title(title, fontsize=9)
         fig.colorbar(imh, ax=ax)
-    fig.suptitle(f"Visit-weighted fidelity; weights: {vw['weights_provenance']}", fontsize=9)
+    import textwrap
+
+    fig.suptitle("\n".join(textwrap.wrap(f"Visit-weighted fidelity; weights: "
+                                          f"{vw['weights_provenance']}", 150)), fontsize=8)
     return _save(fig, path)
 
 
