@@ -13,15 +13,18 @@ from gemsmpc.cli import main
 from gemsmpc.models import load_models
 from gemsmpc.plots.models import (
     CONDITIONAL_NAME,
+    FIDELITY_GRID_NAME,
     GRID_NAME,
     HISTORY_NAME,
     MARGINAL_HIST_NAME,
     MARGINAL_SCATTER_NAME,
+    VISIT_ENERGY_NAME,
 )
 from matplotlib.image import imread
 from models_fixtures import write_tiny_dataset
 
-PNGS = (MARGINAL_SCATTER_NAME, MARGINAL_HIST_NAME, CONDITIONAL_NAME, GRID_NAME, HISTORY_NAME)
+PNGS = (MARGINAL_SCATTER_NAME, MARGINAL_HIST_NAME, CONDITIONAL_NAME, GRID_NAME, HISTORY_NAME,
+        FIDELITY_GRID_NAME, VISIT_ENERGY_NAME)
 
 
 def _run(argv: list[str]) -> tuple[int, str]:
