@@ -53,7 +53,7 @@ class TruthConfig:
     latent_dim: int = 2
     decoder_hidden: tuple[int, ...] = (30, 30, 30)
     decoder_activation: str = "silu"
-    epochs: int = 300
+    epochs: int = 600
     states_per_epoch: int = 40_000
     batch_size: int = 2048
     learning_rate: float = 1e-2
