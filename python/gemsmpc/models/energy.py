@@ -124,10 +124,8 @@ def energy_score(y: torch.Tensor, g: torch.Tensor,
         raise ValueError(f"energy_score: need g (m >= 2, n, d) and y (n, d), got "
                          f"{tuple(g.shape)}, {tuple(y.shape)}")
     fit = torch.linalg.vector_norm(g - y[None], dim=2).mean(0)
-    spread = torch.zeros_like(fit)
-    for j in range(m):
-        for k in range(j + 1, m):
-            spread = spread + torch.linalg.vector_norm(g[j] - g[k], dim=1)
+    j, k = torch.triu_indices(m, m, offset=1)
+    spread = torch.linalg.vector_norm(g[j] - g[k], dim=2).sum(0)
     per = fit - spread / (m * (m - 1))  # Σ_{j≠k} = 2 Σ_{j<k}, halved
     if weight is None:
         return per.mean()
