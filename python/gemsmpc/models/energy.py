@@ -72,6 +72,7 @@ class EnergyConfig:
     balance_bin: float = 0.25
     balance_cap: float = 10.0
     average_last: float = 0.0
+    beta: float = 1.0
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -88,6 +89,8 @@ class EnergyConfig:
                              "and samples_per_state >= 2 needed")
         if not (self.learning_rate > 0 and self.learning_rate_final > 0):
             raise ValueError("EnergyConfig: learning rates must be > 0")
+        if not 0.0 < self.beta < 2.0:
+            raise ValueError("EnergyConfig.beta must be in (0, 2) (strictly proper)")
         if not 0.0 <= self.average_last < 1.0:
             raise ValueError("EnergyConfig.average_last must be in [0, 1)")
         if not (self.mean_penalty >= 0 and self.state_balance >= 0 and self.balance_bin > 0
@@ -116,16 +119,21 @@ class EnergyModel(DecoderModel):
 
 
 def energy_score(y: torch.Tensor, g: torch.Tensor,
-                 weight: torch.Tensor | None = None) -> torch.Tensor:
+                 weight: torch.Tensor | None = None, beta: float = 1.0) -> torch.Tensor:
     """Mean (or ``weight``-weighted mean) energy score of draws g (m, n, d) for the
-    observations y (n, d), m ≥ 2: (1/m) Σ_j ‖g_j − y‖ − Σ_{j≠k} ‖g_j − g_k‖ / (2m(m−1))."""
+    observations y (n, d), m ≥ 2: (1/m) Σ_j ‖g_j − y‖^β − Σ_{j≠k} ‖g_j − g_k‖^β / (2m(m−1))
+    (strictly proper for 0 < β < 2; β = 1 by default)."""
     m = g.shape[0]
     if m < 2 or g.shape[1:] != y.shape:
         raise ValueError(f"energy_score: need g (m >= 2, n, d) and y (n, d), got "
                          f"{tuple(g.shape)}, {tuple(y.shape)}")
-    fit = torch.linalg.vector_norm(g - y[None], dim=2).mean(0)
     j, k = torch.triu_indices(m, m, offset=1)
-    spread = torch.linalg.vector_norm(g[j] - g[k], dim=2).sum(0)
+    if beta == 1.0:
+        fit = torch.linalg.vector_norm(g - y[None], dim=2).mean(0)
+        spread = torch.linalg.vector_norm(g[j] - g[k], dim=2).sum(0)
+    else:  # ‖·‖^β from the squared norm (no sqrt at 0)
+        fit = ((g - y[None]) ** 2).sum(2).clamp_min(1e-30).pow(0.5 * beta).mean(0)
+        spread = ((g[j] - g[k]) ** 2).sum(2).clamp_min(1e-30).pow(0.5 * beta).sum(0)
     per = fit - spread / (m * (m - 1))  # Σ_{j≠k} = 2 Σ_{j<k}, halved
     if weight is None:
         return per.mean()
@@ -199,7 +207,7 @@ def train_energy(data: TrainingData, config: EnergyConfig, seed: int,
                 wb = None if wt is None else wt[idx]
                 w = torch.randn((m, k, nw), generator=gen, dtype=dt)
                 g = dec(torch.cat([w.reshape(m * k, nw), xb.repeat(m, 1)], 1)).reshape(m, k, 2)
-                es = energy_score(yb, g, wb)
+                es = energy_score(yb, g, wb, config.beta)
                 loss = es
                 pen = torch.zeros((), dtype=dt)
                 if config.mean_penalty > 0:
