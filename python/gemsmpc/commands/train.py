@@ -45,7 +45,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "wae; marginal: wae-paper)")
     p.add_argument("--epochs-uncertainty", "--epochs-wae", dest="epochs_uncertainty",
                    type=int_at_least(1), default=None, metavar="N",
-                   help="uncertainty-model training epochs (default: the type's: energy 300, "
+                   help="uncertainty-model training epochs (default: the type's: energy 400, "
                         "wae / wae-paper 15 (the paper's), truth 600); --epochs-wae is the "
                         "older name")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],

@@ -62,8 +62,8 @@ class EnergyConfig:
     latent_dim: int = 2
     decoder_hidden: tuple[int, ...] = (30, 30, 30)
     decoder_activation: str = "silu"
-    samples_per_state: int = 8
-    epochs: int = 300
+    samples_per_state: int = 4
+    epochs: int = 400
     batch_size: int = 2048
     learning_rate: float = 1e-2
     learning_rate_final: float = 1e-5
