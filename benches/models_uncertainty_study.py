@@ -77,6 +77,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     ap.add_argument("--eval-samples", type=int, default=100_000)
+    ap.add_argument("--lobe-samples", type=int, default=1_000_000,
+                    help="draws for the lobe shares at states whose truth share is >= 0.5 %%")
     ap.add_argument("--energy", type=json.loads, default=None, metavar="JSON",
                     help="EnergyConfig field changes for the energy type, e.g. "
                          "'{\"epochs\": 600}'")
@@ -130,7 +132,8 @@ def main() -> None:
                                                           cfg_of(kind), seed, engine=eng)
             times[kind] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        ev = evaluate_models(base, ds, eng, EvaluationConfig(n_samples=a.eval_samples, seed=0),
+        ev = evaluate_models(base, ds, eng, EvaluationConfig(n_samples=a.eval_samples, seed=0,
+                                                          n_lobe_samples=a.lobe_samples),
                              others=others)
         times["evaluation"] = time.perf_counter() - t1
         s = ev.summary

@@ -353,3 +353,17 @@ def test_cli_trains_each_type(tmp_path):
         assert len(grid) == 35
         assert {"p_ca50_gt_5", "energy_distance", "skewness", "corr", "mean"} <= set(
             grid[0]["models"][row])
+
+
+def test_lobe_share_through_the_ocp_decoder_equals_the_sampler(saved):
+    from gemsmpc.models.evaluation import _lobe_model
+
+    _, m, _ = saved
+    xc = np.array([2.0, 2.2])
+    n = 250_000  # two chunks
+    got = _lobe_model(m.uncertainty, xc, n, np.random.default_rng(4), {})
+    rng = np.random.default_rng(4)
+    w = np.concatenate([rng.standard_normal((200_000, m.uncertainty.latent_dim)),
+                        rng.standard_normal((50_000, m.uncertainty.latent_dim))])
+    ref = fidelity.lobe_share(m.uncertainty.decode(w, np.broadcast_to(xc, (n, 2))))
+    assert got == ref

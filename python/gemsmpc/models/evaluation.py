@@ -63,6 +63,12 @@ class EvaluationConfig:
     #: conditional states with a permutation p-value (the others: None, to save time)
     p_value_points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
     n_figure_samples: int = 20_000
+    #: draws for the lobe shares P(r_CA50 > 5 °CA) at the states where the truth's share in
+    #: the moment samples is ≥ ``lobe_min_share`` (through the Rust OCP decoder, which equals
+    #: the sampler to 1e-12, ~15× faster than numpy); ≤ n_samples (default): the moment
+    #: samples (±3 % sampling error at a 1 % share; 10⁶ draws: ±1 %)
+    n_lobe_samples: int = 0
+    lobe_min_share: float = 0.005
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -325,6 +331,7 @@ def evaluate_models(
                 "truth_label": "test residuals y = x_{k+1} - f̂(x_k, u_k)"}
 
     conditional = []
+    cores: dict[int, Any] = {}
     tol = np.asarray(cfg.near_tolerance, dtype=np.float64)
     for point in cfg.points:
         xc = np.asarray(point, dtype=np.float64)
@@ -352,6 +359,18 @@ def evaluate_models(
         for name, s in rows.items():
             entry["models"][name] = compare(tsub, s, scale, cfg, rng, p_value=with_p)
             bar.update()
+        if (cfg.n_lobe_samples > cfg.n_samples
+                and entry["truth"]["p_ca50_gt_5"] >= cfg.lobe_min_share):
+            lobe = {"truth": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng),
+                    **{k: _lobe_model(mdl, xc, cfg.n_lobe_samples, rng, cores)
+                       for k, mdl in unc.items()},
+                    "gaussian": _lobe_model(models.gaussian, xc, cfg.n_lobe_samples, rng, cores),
+                    "truth_resample": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng)}
+            entry["truth"]["p_ca50_gt_5"] = lobe["truth"]
+            for k, v in lobe.items():
+                if k != "truth":
+                    entry["models"][k]["p_ca50_gt_5"] = v
+            entry["n_lobe_samples"] = cfg.n_lobe_samples
         conditional.append(entry)
         if any(np.allclose(xc, q) for q in PAPER_POINTS):
             k = cfg.n_figure_samples
@@ -375,6 +394,45 @@ def evaluate_models(
         "done_criterion": done_criterion(conditional),
     }
     return Evaluation(summary, samples)
+
+
+_LOBE_CHUNK = 200_000
+
+
+def _lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator) -> float:
+    hits = 0
+    for i in range(0, n, _LOBE_CHUNK):
+        k = min(_LOBE_CHUNK, n - i)
+        r = np.asarray(eng.residual(np.broadcast_to(xc, (k, 2)), rng.standard_normal((k, 2))))
+        hits += int(np.count_nonzero(r[:, 0] > fidelity.LOBE_THRESHOLD))
+    return hits / n
+
+
+def _lobe_model(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
+                cores: dict[int, Any]) -> float:
+    """Lobe share of ``n`` draws of an uncertainty model at xc, through its OCP decoder in
+    Rust when available (the same function as ``sample``, to 1e-12, ~8× faster)."""
+    norm = mdl.normalisation
+    if id(mdl) not in cores:
+        try:
+            cores[id(mdl)] = mdl.ocp_decoder().to_core()
+        except (ImportError, AttributeError):
+            cores[id(mdl)] = None
+    core = cores[id(mdl)]
+    xn = norm.x_to_n(np.asarray(xc, dtype=np.float64)[:2])
+    hits = 0
+    for i in range(0, n, _LOBE_CHUNK):
+        k = min(_LOBE_CHUNK, n - i)
+        w = rng.standard_normal((k, mdl.latent_dim))
+        if core is None:
+            y = mdl.decode(w, np.broadcast_to(xc, (k, 2)))
+        else:
+            inp = np.empty((k, mdl.latent_dim + 2))
+            inp[:, :-2] = w
+            inp[:, -2:] = xn
+            y = norm.residual_from_n(np.asarray(core.forward(inp)))
+        hits += int(np.count_nonzero(y[:, 0] > fidelity.LOBE_THRESHOLD))
+    return hits / n
 
 
 TRUTH_ROW = "truth-ceiling"
