@@ -11,7 +11,8 @@ same f̂ residuals with the stream `gemsmpc train --uncertainty K --seed S` uses
 (`train_uncertainty`), then one `evaluate_models` of all of them (evaluation seed 0, so
 every training seed is compared with the same truth draws). Writes
 `OUT/evaluation_seed{S}.json`, `OUT/fidelity.md` (worst case per target, type and seed, and
-the per-state table) and the grid figures of seed 0 with every type.
+the per-state table), the grid figures of seed 0 with every type and (`--save-models`) the
+model sets. Lobe shares from 10⁶ draws where the truth's is ≥ 0.5 % (`--lobe-samples`).
 """
 
 from __future__ import annotations
@@ -83,6 +84,8 @@ def main() -> None:
                     help="EnergyConfig field changes for the energy type, e.g. "
                          "'{\"epochs\": 600}'")
     ap.add_argument("--decoder-cost-only", action="store_true")
+    ap.add_argument("--save-models", action="store_true",
+                    help="write OUT/models_seed{S}_{type}/ (each with the seed's f̂)")
     a = ap.parse_args()
     cost = decoder_cost()
     print("\n".join(cost), flush=True)
@@ -131,6 +134,12 @@ def main() -> None:
             others[row_name(kind)], _ = train_uncertainty(ds, base.prediction, kind,
                                                           cfg_of(kind), seed, engine=eng)
             times[kind] = time.perf_counter() - t1
+        if a.save_models:
+            from gemsmpc.models import save_models
+
+            save_models(base, a.out / f"models_seed{seed}_{first}")
+            for name, mdl in others.items():
+                save_models(replace(base, uncertainty=mdl), a.out / f"models_seed{seed}_{name}")
         t1 = time.perf_counter()
         ev = evaluate_models(base, ds, eng, EvaluationConfig(n_samples=a.eval_samples, seed=0,
                                                           n_lobe_samples=a.lobe_samples),
