@@ -25,12 +25,13 @@ every statistic. (c) both for the WAE and the Gaussian model.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
+from gemsmpc.models import fidelity
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.networks import F64
 from gemsmpc.models.normalisation import STATE_NAMES
@@ -39,6 +40,11 @@ from gemsmpc.progress import progress_bar
 
 PAPER_POINTS = ((7.0, 3.0), (2.0, 2.2))
 GRID_POINTS = ((4.0, 2.6), (4.0, 3.4), (10.0, 2.6), (10.0, 3.4), (12.0, 3.9), (6.5, 2.5))
+#: The states evaluated by default: the paper's two, the earlier six, then the rest of the
+#: fidelity grid (35 states, :mod:`gemsmpc.models.fidelity`).
+ALL_POINTS = PAPER_POINTS + GRID_POINTS + tuple(
+    p for p in fidelity.grid_points() if not any(np.allclose(p, q)
+                                                   for q in PAPER_POINTS + GRID_POINTS))
 COMPONENTS = ("CA50", "IMEP")
 _BLOCK = 2048
 
@@ -47,13 +53,22 @@ _BLOCK = 2048
 class EvaluationConfig:
     """Sizes, kernel and states of the evaluation (see module docstring)."""
 
-    n_samples: int = 10_000
-    n_kernel: int = 4_000
+    n_samples: int = 100_000
+    n_kernel: int = 2_000
     n_perm_subsample: int = 1_000
     n_permutations: int = 200
     bandwidth: float = 1.0
     near_tolerance: tuple[float, float] = (0.5, 0.1)
-    points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
+    points: tuple[tuple[float, float], ...] = ALL_POINTS
+    #: conditional states with a permutation p-value (the others: None, to save time)
+    p_value_points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
+    n_figure_samples: int = 20_000
+    #: draws for the lobe shares P(r_CA50 > 5 °CA) at the states where the truth's share in
+    #: the moment samples is ≥ ``lobe_min_share`` (through the Rust OCP decoder, which equals
+    #: the sampler to 1e-12, ~15× faster than numpy); ≤ n_samples (default): the moment
+    #: samples (±3 % sampling error at a 1 % share; 10⁶ draws: ±1 %)
+    n_lobe_samples: int = 0
+    lobe_min_share: float = 0.005
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -94,36 +109,42 @@ def moments(s: F64) -> dict[str, Any]:
     return out
 
 
-def _pair_sums(a: F64, b: F64, bandwidth: float, same: bool) -> tuple[float, float]:
-    """(Σ k(a_i, b_j), Σ ‖a_i − b_j‖) over all pairs (blockwise; diagonal included)."""
+def _pair_sums(a: F64, b: F64, bandwidth: float, same: bool,
+               kernel: bool = True) -> tuple[float, float]:
+    """(Σ k(a_i, b_j), Σ ‖a_i − b_j‖) over all pairs, diagonal included (``same``: a is b,
+    each pair computed once). Exact distances (scipy), blockwise; ``kernel=False`` skips the
+    kernel sum (nan)."""
+    from scipy.spatial.distance import cdist, pdist
+
     g = -0.5 / bandwidth**2
-    bb = (b * b).sum(1)
-    ks = 0.0
+    if same:
+        d = pdist(a)
+        ks = 2.0 * float(np.exp(g * d * d).sum()) + a.shape[0] if kernel else float("nan")
+        return ks, 2.0 * float(d.sum())
+    ks = 0.0 if kernel else float("nan")
     ds = 0.0
     for i in range(0, a.shape[0], _BLOCK):
-        ai = a[i:i + _BLOCK]
-        d2 = (ai * ai).sum(1)[:, None] + bb[None, :] - 2.0 * ai @ b.T
-        np.maximum(d2, 0.0, out=d2)
-        if same:
-            # exact zeros on the diagonal (rounding in the expansion is not exactly 0)
-            r = np.arange(ai.shape[0])
-            d2[r, i + r] = 0.0
-        ks += float(np.exp(g * d2).sum())
-        ds += float(np.sqrt(d2).sum())
+        d = cdist(a[i:i + _BLOCK], b)
+        if kernel:
+            ks += float(np.exp(g * d * d).sum())
+        ds += float(d.sum())
     return ks, ds
 
 
-def kernel_and_energy(a: F64, b: F64, bandwidth: float) -> tuple[float, float]:
+def kernel_and_energy(a: F64, b: F64, bandwidth: float, kernel: bool = True,
+                      a_self: tuple[float, float] | None = None) -> tuple[float, float]:
     """(unbiased MMD², energy distance) of samples a (n, d), b (m, d), Gaussian kernel
-    width ``bandwidth`` (same units as the samples)."""
+    width ``bandwidth`` (same units as the samples). ``kernel=False``: MMD² is nan (energy
+    only, cheaper); ``a_self``: a's own pair sums (:func:`_pair_sums` of a with itself), when
+    a is compared with several b."""
     a = _as2("a", a)
     b = _as2("b", b)
     if a.shape[1] != b.shape[1]:
         raise ValueError(f"samples of different dimension: {a.shape}, {b.shape}")
     n, m = a.shape[0], b.shape[0]
-    kaa, daa = _pair_sums(a, a, bandwidth, True)
-    kbb, dbb = _pair_sums(b, b, bandwidth, True)
-    kab, dab = _pair_sums(a, b, bandwidth, False)
+    kaa, daa = a_self if a_self is not None else _pair_sums(a, a, bandwidth, True, kernel)
+    kbb, dbb = _pair_sums(b, b, bandwidth, True, kernel)
+    kab, dab = _pair_sums(a, b, bandwidth, False, kernel)
     mmd2 = (kaa - n) / (n * (n - 1)) + (kbb - m) / (m * (m - 1)) - 2.0 * kab / (n * m)
     energy = 2.0 * dab / (n * m) - daa / (n * (n - 1)) - dbb / (m * (m - 1))
     return float(mmd2), float(energy)
@@ -168,23 +189,57 @@ def mmd_permutation_test(
     return float(stat[0]), float(p)
 
 
-def compare(truth: F64, model: F64, scale: F64, cfg: EvaluationConfig,
-            rng: np.random.Generator) -> dict[str, Any]:
-    """Statistics of model samples against truth samples (both (n, 2) physical)."""
+def law_stats(s: F64) -> dict[str, Any]:
+    """:func:`moments` and the lobe share P(r_CA50 > 5 °CA) of residual samples (n, 2)."""
+    return {**moments(s), "p_ca50_gt_5": fidelity.lobe_share(s)}
+
+
+@dataclass
+class TruthSubsample:
+    """A truth sample's scaled random subsample and its own pair sums, shared by every row
+    compared with it (one state's truth): ``ts`` (n_kernel, 2), ``perm_ts`` (the
+    permutation-test subsample), ``self_sums``, ``std``."""
+
+    ts: F64
+    perm_ts: F64
+    self_sums: tuple[float, float]
+    kernel: bool
+    std: F64
+
+
+def truth_subsample(truth: F64, scale: F64, cfg: EvaluationConfig, rng: np.random.Generator,
+                    kernel: bool = True) -> TruthSubsample:
     truth = _as2("truth", truth)
-    model = _as2("model", model)
-    ts, ms = truth / scale, model / scale
+    ts = truth / scale
     it = rng.permutation(ts.shape[0])
+    sub = ts[it[:cfg.n_kernel]]
+    return TruthSubsample(sub, ts[it[:cfg.n_perm_subsample]],
+                          _pair_sums(sub, sub, cfg.bandwidth, True, kernel), kernel,
+                          np.asarray(moments(truth)["std"]))
+
+
+def compare(truth: F64 | TruthSubsample, model: F64, scale: F64, cfg: EvaluationConfig,
+            rng: np.random.Generator, p_value: bool = True) -> dict[str, Any]:
+    """Statistics of model samples against truth samples (both (n, 2) physical, or the
+    truth as a :class:`TruthSubsample`); ``p_value=False`` skips the permutation test
+    (``mmd2_p_value`` None). With a TruthSubsample made with ``kernel=False`` the MMD² is
+    None (energy distance only)."""
+    t = truth if isinstance(truth, TruthSubsample) else truth_subsample(truth, scale, cfg, rng)
+    model = _as2("model", model)
+    ms = model / scale
     im = rng.permutation(ms.shape[0])
-    mmd, energy = kernel_and_energy(ts[it[:cfg.n_kernel]], ms[im[:cfg.n_kernel]], cfg.bandwidth)
-    _, p = mmd_permutation_test(ts[it[:cfg.n_perm_subsample]], ms[im[:cfg.n_perm_subsample]],
-                                cfg.bandwidth, cfg.n_permutations, rng)
-    mo = moments(model)
-    tm = moments(truth)
+    mmd, energy = kernel_and_energy(t.ts, ms[im[:cfg.n_kernel]], cfg.bandwidth, t.kernel,
+                                    t.self_sums)
+    p = None
+    if p_value:
+        _, p = mmd_permutation_test(t.perm_ts, ms[im[:cfg.n_perm_subsample]], cfg.bandwidth,
+                                    cfg.n_permutations, rng)
+    mo = law_stats(model)
+    tm = {"std": t.std}
     return {
         **mo,
         "n": int(model.shape[0]),
-        "mmd2": mmd,
+        "mmd2": mmd if t.kernel else None,
         "mmd2_p_value": p,
         "energy_distance": energy,
         "std_ratio": (np.array(mo["std"]) / np.array(tm["std"])).tolist(),
@@ -215,11 +270,15 @@ def evaluate_models(
     engine: Any = None,
     config: EvaluationConfig | None = None,
     progress: bool = False,
+    others: Mapping[str, Any] | None = None,
 ) -> Evaluation:
-    """Evaluate f̂, the WAE and the Gaussian model (see module docstring).
+    """Evaluate f̂, the uncertainty model and the Gaussian model (see module docstring).
 
-    ``engine`` needs ``f(x, u) -> (..., 3)`` and ``residual(x, w) -> (..., 2)`` (default: the
-    virtual engine). Deterministic for a fixed ``config.seed``.
+    Rows are keyed by the uncertainty model's type (``models.uncertainty.kind``: energy,
+    wae, wae-paper, truth), then ``others`` (further uncertainty models by name, e.g. of a
+    comparison), then ``gaussian``. ``engine`` needs ``f(x, u) -> (..., 3)`` and
+    ``residual(x, w) -> (..., 2)`` (default: the virtual engine). Deterministic for a fixed
+    ``config.seed``.
     """
     cfg = config or EvaluationConfig()
     eng = engine if engine is not None else _engine_default()
@@ -247,14 +306,19 @@ def evaluate_models(
                 "f gives D(f_CA50, f_IMEP), not E[D], so f̂ may undercut it there",
     }
 
+    unc: dict[str, Any] = {row_name(models.uncertainty.kind): models.uncertainty,
+                           **dict(others or {})}
+    names = list(unc)
+    if {"gaussian", "engine", "truth_resample", "truth"} & set(unc):
+        raise ValueError(f"uncertainty model names {names} clash with the fixed rows")
     gen: dict[str, Callable[[F64, np.random.Generator], F64]] = {
-        "wae": lambda xs, r: models.uncertainty.generate(xs, r),
+        **{k: (lambda xs, r, mdl=mdl: mdl.generate(xs, r)) for k, mdl in unc.items()},
         "gaussian": lambda xs, r: models.gaussian.generate(xs, r),
         "engine": lambda xs, r: np.asarray(
             eng.residual(xs[:, :2], r.standard_normal((len(xs), 2)))
         ),
     }
-    total = 3 + len(cfg.points) * 3
+    total = len(gen) + len(cfg.points) * (len(unc) + 2)
     bar = progress_bar(enabled=progress, total=total, desc="evaluation", unit="row", leave=False)
     marginal_rows: dict[str, Any] = {}
     samples: dict[str, Any] = {"marginal": {"truth": y_te}, "conditional": []}
@@ -267,31 +331,52 @@ def evaluate_models(
                 "truth_label": "test residuals y = x_{k+1} - f̂(x_k, u_k)"}
 
     conditional = []
+    cores: dict[int, Any] = {}
     tol = np.asarray(cfg.near_tolerance, dtype=np.float64)
     for point in cfg.points:
         xc = np.asarray(point, dtype=np.float64)
         xs = np.broadcast_to(xc, (cfg.n_samples, 2))
         truth = np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2))))
         rows = {
-            "wae": models.uncertainty.sample(xc, cfg.n_samples, rng),
+            **{k: mdl.sample(xc, cfg.n_samples, rng) for k, mdl in unc.items()},
             "gaussian": models.gaussian.sample(xc, cfg.n_samples, rng),
             "truth_resample": np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2)))),
         }
         near = usable & np.all(np.abs(x[:, :2] - xc) <= tol, axis=1)
         entry: dict[str, Any] = {
             "state": xc.tolist(),
+            "on_grid": fidelity.on_grid(xc),
+            "core": fidelity.is_core(xc),
             "stress": float(np.asarray(eng.stress(xc))) if hasattr(eng, "stress") else None,
-            "truth": moments(truth),
+            "truth": law_stats(truth),
             "models": {},
             "n_data_near": int(near.sum()),
-            "data_near": moments(y_all[near]) if near.sum() >= 2 else None,
+            "data_near": law_stats(y_all[near]) if near.sum() >= 2 else None,
         }
+        # MMD² and its p-value at the eight earlier states; the energy distance everywhere
+        with_p = any(np.allclose(xc, q) for q in cfg.p_value_points)
+        tsub = truth_subsample(truth, scale, cfg, rng, kernel=with_p)
         for name, s in rows.items():
-            entry["models"][name] = compare(truth, s, scale, cfg, rng)
+            entry["models"][name] = compare(tsub, s, scale, cfg, rng, p_value=with_p)
             bar.update()
+        if (cfg.n_lobe_samples > cfg.n_samples
+                and entry["truth"]["p_ca50_gt_5"] >= cfg.lobe_min_share):
+            lobe = {"truth": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng),
+                    **{k: _lobe_model(mdl, xc, cfg.n_lobe_samples, rng, cores)
+                       for k, mdl in unc.items()},
+                    "gaussian": _lobe_model(models.gaussian, xc, cfg.n_lobe_samples, rng, cores),
+                    "truth_resample": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng)}
+            entry["truth"]["p_ca50_gt_5"] = lobe["truth"]
+            for k, v in lobe.items():
+                if k != "truth":
+                    entry["models"][k]["p_ca50_gt_5"] = v
+            entry["n_lobe_samples"] = cfg.n_lobe_samples
         conditional.append(entry)
-        samples["conditional"].append({"state": xc, "truth": truth, **rows,
-                                       "data_near": y_all[near]})
+        if any(np.allclose(xc, q) for q in PAPER_POINTS):
+            k = cfg.n_figure_samples
+            samples["conditional"].append({"state": xc, "truth": truth[:k],
+                                           **{n: v[:k] for n, v in rows.items()},
+                                           "data_near": y_all[near]})
     bar.close()
 
     summary = {
@@ -301,9 +386,72 @@ def evaluate_models(
         "prediction": prediction,
         "marginal": marginal,
         "conditional": conditional,
+        "uncertainty_models": names,
+        "labels": {k: _label(k) for k in [*names, "gaussian"]},
+        "fidelity": {k: fidelity.check(conditional, k, ceiling=k.startswith(TRUTH_ROW))
+                     for k in names},
+        "visit_weighted_energy": fidelity.visit_weighted(conditional, [*names, "gaussian"]),
         "done_criterion": done_criterion(conditional),
     }
     return Evaluation(summary, samples)
+
+
+_LOBE_CHUNK = 200_000
+
+
+def _lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator) -> float:
+    hits = 0
+    for i in range(0, n, _LOBE_CHUNK):
+        k = min(_LOBE_CHUNK, n - i)
+        r = np.asarray(eng.residual(np.broadcast_to(xc, (k, 2)), rng.standard_normal((k, 2))))
+        hits += int(np.count_nonzero(r[:, 0] > fidelity.LOBE_THRESHOLD))
+    return hits / n
+
+
+def _lobe_model(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
+                cores: dict[int, Any]) -> float:
+    """Lobe share of ``n`` draws of an uncertainty model at xc, through its OCP decoder in
+    Rust when available (the same function as ``sample``, to 1e-12, ~8× faster)."""
+    norm = mdl.normalisation
+    if id(mdl) not in cores:
+        try:
+            cores[id(mdl)] = mdl.ocp_decoder().to_core()
+        except (ImportError, AttributeError):
+            cores[id(mdl)] = None
+    core = cores[id(mdl)]
+    xn = norm.x_to_n(np.asarray(xc, dtype=np.float64)[:2])
+    hits = 0
+    for i in range(0, n, _LOBE_CHUNK):
+        k = min(_LOBE_CHUNK, n - i)
+        w = rng.standard_normal((k, mdl.latent_dim))
+        if core is None:
+            y = mdl.decode(w, np.broadcast_to(xc, (k, 2)))
+        else:
+            inp = np.empty((k, mdl.latent_dim + 2))
+            inp[:, :-2] = w
+            inp[:, -2:] = xn
+            y = norm.residual_from_n(np.asarray(core.forward(inp)))
+        hits += int(np.count_nonzero(y[:, 0] > fidelity.LOBE_THRESHOLD))
+    return hits / n
+
+
+TRUTH_ROW = "truth-ceiling"
+
+
+def row_name(kind: str) -> str:
+    """Row key of an uncertainty type in the evaluation: the type name, except that the
+    truth ceiling is ``truth-ceiling`` (``truth`` is the engine's own law)."""
+    return TRUTH_ROW if kind == "truth" else kind
+
+
+def _label(name: str) -> str:
+    from gemsmpc.models.uncertainty import REGISTRY, label
+
+    if name == "gaussian":
+        return "Gaussian residual model"
+    if name.startswith(TRUTH_ROW):
+        return label("truth") + name[len(TRUTH_ROW):]
+    return label(name) if name in REGISTRY else name
 
 
 def done_criterion(conditional: list[dict[str, Any]], point: tuple[float, float] = (7.0, 3.0),
@@ -316,7 +464,7 @@ def done_criterion(conditional: list[dict[str, Any]], point: tuple[float, float]
     t_std = entry["truth"]["std"][0]
     t_corr = entry["truth"]["corr"]
     out: dict[str, Any] = {"point": list(point), "truth_ca50_std": t_std, "truth_corr": t_corr}
-    for name in ("wae", "gaussian"):
+    for name in [k for k in entry["models"] if k != "truth_resample"]:
         row = entry["models"][name]
         ratio = row["std"][0] / t_std
         out[name] = {
@@ -344,8 +492,11 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append(hdr)
 
     def row(case: str, name: str, r: dict[str, Any]) -> str:
-        extra = (f" {r['mmd2']:8.5f} {r['mmd2_p_value']:6.3f} {r['energy_distance']:7.4f}"
-                 if "mmd2" in r else "")
+        p = r.get("mmd2_p_value")
+        k = r.get("mmd2")
+        extra = (f" {k if k is not None else float('nan'):8.5f} "
+                 f"{p if p is not None else float('nan'):6.3f} "
+                 f"{r['energy_distance']:7.4f}" if "mmd2" in r else "")
         return (f"{case:22s} {name:15s} {r['mean'][0]:9.3f} {r['mean'][1]:7.4f} "
                 f"{r['std'][0]:8.3f} {r['std'][1]:6.4f} {r['skewness'][0]:9.2f} "
                 f"{r['skewness'][1]:6.2f} {r['kurtosis'][0]:9.2f} {r['kurtosis'][1]:6.2f} "
@@ -355,7 +506,10 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append(row("marginal", "test data", m["truth"]))
     for name, r in m["models"].items():
         lines.append(row("marginal", name, r))
+    pv = [tuple(q) for q in summary["config"].get("p_value_points", [])]
     for e in summary["conditional"]:
+        if pv and not any(np.allclose(e["state"], q) for q in pv):
+            continue  # the rest of the grid: in the fidelity table below
         case = f"({e['state'][0]:g}, {e['state'][1]:g}) b={e['stress']:.2f}" if e.get(
             "stress") is not None else f"({e['state'][0]:g}, {e['state'][1]:g})"
         lines.append(row(case, "truth r(x,w)", e["truth"]))
@@ -364,11 +518,51 @@ def format_table(summary: dict[str, Any]) -> str:
         if e.get("data_near"):
             lines.append(row(case, f"data near n={e['n_data_near']}", e["data_near"]))
     d = summary["done_criterion"]
-    for name in ("wae", "gaussian"):
+    for name in [k for k in d if isinstance(d[k], dict) and "passed" in d[k]]:
         if name in d:
             r = d[name]
             lines.append(f"done criterion at {tuple(d['point'])} [{name}]: CA50 std "
                          f"{r['ca50_std']:.3f} vs truth {d['truth_ca50_std']:.3f} "
                          f"({100 * r['ca50_std_rel_error']:+.1f} %), corr {r['corr']:.2f} vs "
                          f"{d['truth_corr']:.2f} -> {'PASS' if r['passed'] else 'FAIL'}")
+    if "fidelity" in summary:
+        lines.append(format_fidelity(summary))
+    return "\n".join(lines)
+
+
+def format_fidelity(summary: dict[str, Any]) -> str:
+    """The grid table (per state: truth and each uncertainty model's CA50 / IMEP std, CA50
+    skewness, lobe share, mean, energy distance) and the worst case of each target."""
+    names = [*summary["uncertainty_models"], "gaussian"]
+    lines = [f"conditional fidelity over the grid (vs the engine's r(x, w); std relative to "
+             f"the truth; '*' = core state): models {', '.join(names)}"]
+    lines.append(f"{'state':13s} {'model':14s} {'std CA50':>8s} {'IMEP':>7s} {'skew':>6s} "
+                 f"{'P(>5)':>7s} {'mean':>7s} {'energy':>7s}")
+    for e in summary["conditional"]:
+        if not e.get("on_grid"):
+            continue
+        t = e["truth"]
+        st = f"({e['state'][0]:g}, {e['state'][1]:g}){'*' if e.get('core') else ''}"
+        lines.append(f"{st:13s} {'truth':14s} {t['std'][0]:8.3f} {t['std'][1]:7.4f} "
+                     f"{t['skewness'][0]:+6.2f} {t['p_ca50_gt_5']:7.4f} {t['mean'][0]:+7.3f} "
+                     f"{e['models']['truth_resample']['energy_distance']:7.4f}")
+        for k in names:
+            r = e["models"][k]
+            lines.append(f"{'':13s} {k:14s} {100 * (r['std_ratio'][0] - 1):+7.1f}% "
+                         f"{100 * (r['std_ratio'][1] - 1):+6.1f}% "
+                         f"{r['skewness'][0] - t['skewness'][0]:+6.2f} "
+                         f"{r['p_ca50_gt_5']:7.4f} {r['mean'][0]:+7.3f} "
+                         f"{r['energy_distance']:7.4f}")
+    for k, f in summary["fidelity"].items():
+        parts = []
+        for key, v in f.items():
+            if isinstance(v, dict) and "worst" in v and v["worst"] is not None:
+                parts.append(f"{key} {v['worst']:.3f}/{v['limit']:g}"
+                             f"{'' if v['passed'] else '!'}")
+        lines.append(f"targets [{k}]: {'PASS' if f['passed'] else 'FAIL'}  " + ", ".join(parts))
+    vw = summary.get("visit_weighted_energy")
+    if vw:
+        lines.append("visit-weighted energy distance (" + vw["weights_provenance"] + "): "
+                     + ", ".join(f"{k} {v:.4f}" for k, v in vw["models"].items()
+                                 if v is not None))
     return "\n".join(lines)
