@@ -132,15 +132,19 @@ def test_gaussian_fits_the_protocol(saved):
 
 
 def test_version_1_file_loads_as_wae(saved, tmp_path):
+    """A version-1 file (no `uncertainty` section) is a WAE: it loads as wae / wae-paper from
+    its WAE config; written from another type it is refused (it has no WAE section)."""
     kind, m, d = saved
-    if kind not in ("wae", "wae-paper"):
-        pytest.skip("format_version 1 files hold a WAE")
     v1 = tmp_path / "v1"
     shutil.copytree(d, v1)
     doc = json.loads((v1 / JSON_NAME).read_text())
     del doc["uncertainty"]
     doc["format_version"] = 1
     (v1 / JSON_NAME).write_text(json.dumps(doc))
+    if kind not in ("wae", "wae-paper"):
+        with pytest.raises(ModelFileError, match="version 1 files hold a WAE"):
+            load_models(v1)
+        return
     m1 = load_models(v1)
     assert m1.uncertainty.kind == kind and m1.info["loaded_from_format_version"] == 1
     np.testing.assert_array_equal(m1.uncertainty.sample(np.array([7.0, 3.0]), 30, seed=1),
