@@ -38,6 +38,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from gemsmpc.models.latent import LatentSampling
 from gemsmpc.models.networks import F64, MlpSpec
 from gemsmpc.models.normalisation import Normalisation
 
@@ -169,9 +170,10 @@ def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
     return (np.broadcast_to(w, lead + w.shape[-1:]), np.broadcast_to(xn2, lead + (2,)))
 
 
-class SamplerMixin:
-    """``decode`` / ``generate`` / ``sample`` from ``decode_n``, ``latent_dim`` and
-    ``normalisation`` (the physical-unit side of the protocol)."""
+class SamplerMixin(LatentSampling):
+    """``decode`` (and, from :class:`LatentSampling`, ``generate`` / ``sample``) from
+    ``decode_n``, ``latent_dim`` and ``normalisation`` (the physical-unit side of the
+    protocol)."""
 
     normalisation: Normalisation
     latent_dim: int
@@ -188,24 +190,6 @@ class SamplerMixin:
     def decode(self, w: F64, x: F64) -> F64:
         """Latent w (..., n_w) and physical states (..., 2|3) → physical residual (..., 2)."""
         return self.normalisation.residual_from_n(self.decode_n(w, self._cond_n(x)))
-
-    def generate(self, x: F64, seed: int | np.random.Generator | None = None) -> F64:
-        """One residual draw per state: x (m, 2|3) physical → (m, 2) physical."""
-        x = np.asarray(x, dtype=np.float64)
-        rng = np.random.default_rng(seed)
-        w = rng.standard_normal(x.shape[:-1] + (self.latent_dim,))
-        return self.decode(w, x)
-
-    def sample(self, x: F64, n: int, seed: int | np.random.Generator | None = None) -> F64:
-        """n residual draws at one state x ((2,) or (3,), physical) → (n, 2) physical."""
-        x = np.asarray(x, dtype=np.float64)
-        if x.shape not in ((2,), (3,)):
-            raise ValueError(f"sample: x must be (2,) or (3,), got {x.shape}")
-        if int(n) < 1:
-            raise ValueError(f"sample: n must be >= 1, got {n}")
-        rng = np.random.default_rng(seed)
-        w = rng.standard_normal((int(n), self.latent_dim))
-        return self.decode(w, np.broadcast_to(x, (int(n), x.shape[0])))
 
 
 @dataclass(frozen=True, eq=False)
