@@ -720,6 +720,18 @@ def test_progress_bar_helper(monkeypatch: pytest.MonkeyPatch) -> None:
     lines = buf.getvalue().splitlines()
     assert len(lines) >= 6 and all(ln.startswith("y: ") for ln in lines)
     assert "\r" not in buf.getvalue()
+    # postfix and description updates (a training loop's loss per epoch) wait for the
+    # interval too: tqdm would refresh at once on each
+    monkeypatch.delenv("GEMSMPC_PROGRESS_INTERVAL")
+    buf = io.StringIO()
+    with progress_bar(range(200), desc="z", file=buf) as bar:
+        for i in bar:
+            bar.set_postfix(mse=f"{1 / (i + 1):.4g}")
+            bar.set_postfix_str(f"step {i}")
+            bar.set_description(f"z{i % 2}")
+    lines = buf.getvalue().splitlines()
+    assert 1 <= len(lines) <= 3, lines
+    assert "200/200" in lines[-1]
     silent = io.StringIO()
     with progress_bar(total=3, file=silent, enabled=False) as bar:
         bar.update(3)

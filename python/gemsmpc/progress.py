@@ -99,4 +99,27 @@ def progress_bar(iterable: Any = None, *, enabled: bool = True, **kwargs: Any) -
     kwargs.setdefault("ascii", True)
     kwargs["dynamic_ncols"] = False
     kwargs["leave"] = True  # a log keeps its last line
-    return tqdm(iterable, file=_LineStream(stream), **kwargs)
+    return _log_bar_class()(iterable, file=_LineStream(stream), **kwargs)
+
+
+def _log_bar_class() -> type:
+    """tqdm whose postfix and description updates wait for the next interval: tqdm's
+    `set_postfix` / `set_postfix_str` / `set_description` refresh at once by default, which
+    would write a log line per training epoch whatever `mininterval` says."""
+    from tqdm import tqdm
+
+    class _LogBar(tqdm):  # type: ignore[misc]
+        def set_postfix(self, ordered_dict: Any = None, refresh: bool = False,
+                        **kwargs: Any) -> None:
+            super().set_postfix(ordered_dict, refresh=False, **kwargs)
+
+        def set_postfix_str(self, s: str = "", refresh: bool = False) -> None:
+            super().set_postfix_str(s, refresh=False)
+
+        def set_description(self, desc: str | None = None, refresh: bool = False) -> None:
+            super().set_description(desc, refresh=False)
+
+        def set_description_str(self, desc: str | None = None, refresh: bool = False) -> None:
+            super().set_description_str(desc, refresh=False)
+
+    return _LogBar
