@@ -12,6 +12,7 @@ mod error;
 mod mlp;
 mod ocp;
 mod pce;
+mod policy;
 
 pub use error::PyCoreErr;
 
@@ -22,5 +23,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     mlp::register(m)?;
     pce::register(m)?;
     ocp::register(m)?;
+    policy::register(m)?;
     Ok(())
 }

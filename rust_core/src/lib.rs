@@ -4,6 +4,7 @@
 //! - [`mlp`]: batched multilayer perceptrons with analytic first and second derivatives.
 //! - [`pce`]: Hermite polynomial chaos: multi-indices, basis, ridge projection.
 //! - [`model`]: the batched twice-differentiable map the OCP consumes ([`model::BatchModel`]).
+//! - [`policy`]: a learned approximate policy (ensemble MLP, saturated output, guard).
 //! - [`ocp`]: the NLPs of the four controllers with exact first and second derivatives.
 //!
 //! Every fallible function returns [`Result`]; nothing here panics on bad input.
@@ -14,6 +15,7 @@ pub mod mlp;
 pub mod model;
 pub mod ocp;
 pub mod pce;
+pub mod policy;
 mod vmath;
 
 pub use error::{Error, Result};

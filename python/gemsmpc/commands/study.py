@@ -115,6 +115,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int_at_least(0), default=0, help="study seed (0)")
     p.add_argument("--out", type=Path, required=True, help="study directory")
+    p.add_argument(
+        "--policy",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="policy directory of gem-policy (a `gemsmpc policy` output); its file's "
+        "SHA-256 enters the study settings",
+    )
     add_study_options(p)
     return p
 
@@ -131,7 +139,25 @@ def read_controller_config(path: Path | None) -> dict[str, Any]:
     return cfg
 
 
+def with_policy(config: dict[str, Any], controllers: tuple[str, ...],
+                policy: Path | None) -> dict[str, Any]:
+    """`config` with gem-policy's `policy` (absolute path) and `policy_sha256` from `--policy`."""
+    if policy is None:
+        return config
+    if "gem-policy" not in controllers:
+        raise ValueError("--policy is the policy of gem-policy: add gem-policy to --controllers")
+    from gemsmpc.policy.file import load_policy, policy_sha256
+
+    load_policy(policy)  # a clear error for a bad directory or file
+    own = {**config.get("gem-policy", {}), "policy": str(Path(policy).resolve()),
+           "policy_sha256": policy_sha256(policy)}
+    return {**config, "gem-policy": own}
+
+
 def settings_from_args(args: argparse.Namespace) -> StudySettings:
+    controllers = tuple(args.controllers)
+    config = with_policy(read_controller_config(args.controller_config), controllers,
+                         getattr(args, "policy", None))
     return StudySettings(
         controllers=tuple(args.controllers),
         runs=args.runs,
@@ -141,7 +167,7 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         imep_refs=tuple(args.imep_ref),
         segment=args.segment,
         start=args.start,
-        controller_config=read_controller_config(args.controller_config),
+        controller_config=config,
     )
 
 

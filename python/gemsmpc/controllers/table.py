@@ -47,6 +47,12 @@ def _check_oracle_options(options: dict[str, Any]) -> None:
         positive_number(options["weight_u"], "weight_u", allow_zero=True)
 
 
+def _policy() -> Any:
+    from gemsmpc.controllers import policy
+
+    return policy
+
+
 def _check_no_options(options: dict[str, Any]) -> None:
     if options:
         raise ValueError(f"takes no options, got {', '.join(sorted(options))}")
@@ -91,6 +97,11 @@ TABLE: dict[str, ControllerEntry] = {
                    "PCE sample propagation, expected quadratic cost"),
         _ocp_entry("gem", "GEM-SMPC", "#1f77b4", GEMSMPC,
                    "PCE sample propagation, MMD objective"),
+        ControllerEntry("gem-policy", "GEM-SMPC policy (learned)", "#17becf",
+                        lambda plant, models, opts: _policy().build(models, opts),
+                        help="learned approximation of GEM-SMPC (gemsmpc policy; "
+                        "study --policy DIR), guard hands over to exact GEM-SMPC",
+                        check=lambda opts: _policy().check_options(opts)),
         ControllerEntry("oracle", "ORACLE (knows f)", "#7f7f7f",
                         lambda plant, _m, opts: OracleController(plant, **opts),
                         needs_models=False,

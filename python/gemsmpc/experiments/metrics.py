@@ -246,6 +246,7 @@ def solve_statistics(
             "mean": float(np.mean(t)),
             "median": float(np.median(t)),
             "p95": float(np.percentile(t, 95)),
+            "p99": float(np.percentile(t, 99)),
             "max": float(np.max(t)),
             "share_within_cycle": float(np.mean(t <= CYCLE_TIME_S)),
         },

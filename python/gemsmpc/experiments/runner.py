@@ -344,3 +344,50 @@ def run_study(
                     if on_run is not None:
                         on_run(res["controller"], res["run"], path)
         return StudyResult(out, prep.resumed, computed, n_done)
+
+
+def map_tasks(
+    fn: Callable[[Any], Any], tasks: list[Any], workers: int = 1, scheduler: str | None = None
+) -> Iterator[Any]:
+    """`fn(task)` for every task on the study's executors, results in order of completion:
+    in this process (`workers=1`, no scheduler), a local spawn pool of `workers` processes
+    with one BLAS/OpenMP thread each, or a Dask cluster (`scheduler`). `fn` must be a
+    module-level function and the tasks picklable (other commands' work: `gemsmpc policy`)."""
+    if not tasks:
+        return
+    if scheduler is not None:
+        _check_scheduler(scheduler)
+        try:
+            from distributed import Client, as_completed
+        except ImportError as exc:
+            raise ValueError(DASK_MISSING) from exc
+        client = Client(scheduler, set_as_default=False, timeout="30s")
+        try:
+            futures = [client.submit(fn, t, pure=False) for t in tasks]
+            try:
+                for fut in as_completed(futures, loop=client.loop):
+                    yield fut.result()
+            finally:
+                client.cancel(futures)
+        finally:
+            client.close()
+        return
+    if workers <= 1 or len(tasks) == 1:
+        for t in tasks:
+            yield fn(t)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import as_completed as done
+
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(tasks)), mp_context=mp.get_context("spawn"),
+        initializer=_init_worker,
+    )
+    try:
+        with _single_threaded_children():
+            futs = [pool.submit(fn, t) for t in tasks]
+        for fut in done(futs):
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)

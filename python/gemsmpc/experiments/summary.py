@@ -60,6 +60,7 @@ def controller_arrays(table: pa.Table, cycles: int) -> dict[str, Any]:
             "fallback",
             "slack_active",
             "misfire",
+            "status",
         )
     }
     traj = Trajectories(
@@ -126,6 +127,7 @@ def summarize(
                 a["misfire"],
             )
         )
+        entry.update(guard_statistics(a["status"], a["solve_time_s"]))
         entry["per_segment"] = per_segment(a["traj"])
         out[c] = entry
 
@@ -174,6 +176,31 @@ def summarize(
     if write:
         atomic_write_json(study_dir / SUMMARY, _jsonable(summary), sort_keys=False)
     return summary
+
+
+def guard_statistics(status: np.ndarray, solve_time_s: np.ndarray) -> dict[str, Any]:
+    """`guard_fallbacks`: decisions a learned policy handed over (status "guard: ...",
+    `gemsmpc.controllers.policy`), 0 for the other controllers; for a policy controller
+    (a status "policy" or a guard row) also `solve_time_s_policy`: the time statistics of
+    the decisions the policy made itself (the guard's hand-overs excluded) [s]."""
+    st = np.asarray(status, dtype=object).ravel()
+    t = np.asarray(solve_time_s, dtype=np.float64).ravel()
+    guarded = np.array([str(v).startswith("guard:") for v in st], dtype=bool)
+    own = np.array([v == "policy" for v in st], dtype=bool)
+    out: dict[str, Any] = {"guard_fallbacks": int(guarded.sum())}
+    if own.any() or guarded.any():
+        tp = t[own]
+        out["solve_time_s_policy"] = {
+            "decisions": int(tp.size),
+            **({
+                "mean": float(np.mean(tp)),
+                "median": float(np.median(tp)),
+                "p95": float(np.percentile(tp, 95)),
+                "p99": float(np.percentile(tp, 99)),
+                "max": float(np.max(tp)),
+            } if tp.size else {}),
+        }
+    return out
 
 
 def per_segment(traj: Trajectories) -> list[dict[str, Any]]:

@@ -1,0 +1,158 @@
+"""`gem-policy`: the learned approximate GEM-SMPC policy as a study controller.
+
+Each decision is one call into the Rust policy (`gemsmpc._core.Policy.decide_into`, with
+arrays preallocated at construction): features (x_k, reference_k) → u_k in the input box
+(saturating output) and the guard's measurements. Inside the trained region the policy's
+input is applied (status ``"policy"``, 0 iterations). Outside (guard: distance to the
+nearest training state or ensemble disagreement above the file's thresholds) the decision
+is handed to the fallback, status ``"guard: ..."``:
+
+- ``fallback="exact"`` (default): exact GEM-SMPC, solved **cold** (`reset()` first: its warm
+  start would be the solution of some earlier, distant state), with the study's
+  `ControllerConfig`; its Solution's iterations, slacks and fallback are reported;
+- ``fallback="safe"``: the engine's safe input (195 °CA, 0.735 ms, 0.10 ms), no models needed.
+
+`guard_count` counts the hand-overs since construction; in a study they are the rows whose
+`status` starts with ``"guard:"`` (the summary's `guard_fallbacks`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.controllers.base import parse_reference
+from gemsmpc.controllers.config import ControllerConfig
+from gemsmpc.plant.engine import VirtualEngine
+from gemsmpc.policy.file import load_policy
+
+FALLBACKS = ("exact", "safe")
+GUARD_PREFIX = "guard:"
+_EMPTY = np.zeros(0)
+_EMPTY.setflags(write=False)
+
+
+@dataclass
+class PolicyDecision:
+    """One decision of the policy controller (a `gemsmpc.controllers.base.Decision`)."""
+
+    u0: np.ndarray  # (3,) physical input
+    status: str
+    success: bool
+    iterations: int
+    wall_time: float  # [s]
+    slacks: np.ndarray = field(default_factory=lambda: _EMPTY)
+    slack_active: bool = False
+    fallback: str | None = None
+    distance: float = float("nan")
+    disagreement: float = float("nan")
+
+
+class PolicyController:
+    """The policy of `policy_dir` (a `gemsmpc policy` output) with its guard (module doc).
+
+    `models`: the trained models (`gemsmpc.models.Models`), needed for ``fallback="exact"``;
+    `config`: the exact controller's `ControllerConfig` (None: defaults).
+    """
+
+    def __init__(
+        self,
+        policy_dir: str | Path,
+        models: Any = None,
+        config: ControllerConfig | None = None,
+        fallback: str = "exact",
+    ) -> None:
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback: must be one of {FALLBACKS}, got {fallback!r}")
+        self.policy = load_policy(policy_dir)
+        if self.policy.n_in != 5 or self.policy.n_u != 3:
+            raise ValueError(
+                f"policy {policy_dir}: maps {self.policy.n_in} -> {self.policy.n_u} values, "
+                "expected (x (3), reference (2)) -> u (3)"
+            )
+        self._core = self.policy.to_core()
+        self.fallback = fallback
+        self._exact: Any = None
+        if fallback == "exact":
+            if models is None:
+                raise ValueError("gem-policy with fallback 'exact' needs the trained models")
+            from gemsmpc.controllers.sample import GEMSMPC
+
+            self._exact = GEMSMPC(models, config)
+        self._safe = np.asarray(VirtualEngine.SAFE_INPUT, dtype=np.float64).copy()
+        self._f = np.empty(5)
+        self._u = np.empty(3)
+        self._g = np.empty(2)
+        self.guard_count = 0
+
+    def reset(self) -> None:
+        """A new run (the exact fallback forgets its warm start; the counter is kept)."""
+        if self._exact is not None:
+            self._exact.reset()
+
+    def solve(self, x: np.ndarray, reference: Any) -> PolicyDecision:
+        """u_k for the measured state x (3,) and the reference (CA50, IMEP) (2,) or IMEP."""
+        t0 = time.perf_counter()
+        f = self._f
+        f[:3] = x
+        if isinstance(reference, np.ndarray) and reference.shape == (2,):
+            f[3:] = reference
+        else:
+            f[3:] = parse_reference(reference)
+        inside = self._core.decide_into(f, self._u, self._g)
+        if inside:
+            return PolicyDecision(self._u.copy(), "policy", True, 0,
+                                  time.perf_counter() - t0, distance=float(self._g[0]),
+                                  disagreement=float(self._g[1]))
+        self.guard_count += 1
+        dist, dis = float(self._g[0]), float(self._g[1])
+        if self._exact is None:
+            return PolicyDecision(self._safe.copy(), f"{GUARD_PREFIX} safe input", True, 0,
+                                  time.perf_counter() - t0, distance=dist, disagreement=dis)
+        self._exact.reset()
+        sol = self._exact.solve(np.asarray(x, dtype=np.float64), f[3:].copy())
+        return PolicyDecision(
+            sol.u0, f"{GUARD_PREFIX} exact GEM-SMPC ({sol.status})", sol.success,
+            sol.iterations, time.perf_counter() - t0, sol.slacks, sol.slack_active,
+            sol.fallback, dist, dis,
+        )
+
+
+#: Options of `gem-policy` besides the exact controller's `ControllerConfig` fields.
+POLICY_OPTIONS = ("policy", "policy_sha256", "fallback")
+
+
+def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(policy options, ControllerConfig options) of a `gem-policy` option dict."""
+    own = {k: v for k, v in options.items() if k in POLICY_OPTIONS}
+    rest = {k: v for k, v in options.items() if k not in POLICY_OPTIONS}
+    return own, rest
+
+
+def check_options(options: dict[str, Any]) -> None:
+    """ValueError naming the problem: `policy` (a directory with a valid policy file) is
+    required, `policy_sha256` must match it, `fallback` in FALLBACKS; the rest are
+    `ControllerConfig` fields of the exact fallback."""
+    from gemsmpc.policy.file import policy_sha256
+
+    own, rest = split_options(options)
+    if "policy" not in own:
+        raise ValueError("needs the policy directory (gemsmpc study --policy DIR, or the "
+                         "option 'policy')")
+    load_policy(own["policy"])
+    if "policy_sha256" in own and own["policy_sha256"] != policy_sha256(own["policy"]):
+        raise ValueError(f"policy {own['policy']}: its file is not the one the study was "
+                         "started with (policy_sha256 differs)")
+    if own.get("fallback", "exact") not in FALLBACKS:
+        raise ValueError(f"fallback: must be one of {FALLBACKS}, got {own['fallback']!r}")
+    ControllerConfig().with_(**rest)
+
+
+def build(models: Any, options: dict[str, Any]) -> PolicyController:
+    own, rest = split_options(options)
+    config = ControllerConfig().with_(**rest) if rest else None
+    return PolicyController(own["policy"], models, config, own.get("fallback", "exact"))
