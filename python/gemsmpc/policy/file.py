@@ -131,8 +131,9 @@ class PolicyFile:
 def reference_decide(p: PolicyFile, features: F64) -> tuple[F64, F64, F64]:
     """The numpy reference of the policy for features (..., n_in) → (u (..., n_u),
     distance (...), disagreement (...)). Port these lines to a control unit."""
-    z = (np.asarray(features, dtype=np.float64) - p.feat_mean) / p.feat_scale
-    distance = np.sqrt(((z[..., None, :] - p.anchors) ** 2).sum(-1)).min(-1)
+    with np.errstate(over="ignore"):  # features near the float limit: z, distance = inf
+        z = (np.asarray(features, dtype=np.float64) - p.feat_mean) / p.feat_scale
+        distance = np.sqrt(((z[..., None, :] - p.anchors) ** 2).sum(-1)).min(-1)
     zc = np.clip(z, -Z_MAX, Z_MAX)
     us = np.stack([p.u_lo + (p.u_hi - p.u_lo) * logistic(m.forward(zc)) for m in p.members])
     u = np.clip(us.mean(0), p.u_lo, p.u_hi)
