@@ -28,7 +28,9 @@ fn with_out<R>(
     f: impl FnOnce(&mut [f64]) -> PyResult<R>,
 ) -> PyResult<R> {
     let arr = obj.cast::<PyArray1<f64>>().map_err(|_| {
-        value_error(format!("{what}: expected a writable float64 numpy array of shape ({len},)"))
+        value_error(format!(
+            "{what}: expected a writable float64 numpy array of shape ({len},)"
+        ))
     })?;
     if arr.len() != len || !arr.is_c_contiguous() {
         return Err(value_error(format!(
@@ -136,7 +138,12 @@ impl Policy {
         py: Python<'py>,
         features: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyTuple>> {
-        let f = f64_view(features, "features", &[None, Some(self.inner.n_in())], &["n", "n_in"])?;
+        let f = f64_view(
+            features,
+            "features",
+            &[None, Some(self.inner.n_in())],
+            &["n", "n_in"],
+        )?;
         let n = f.shape()[0];
         let fs = slice_of(&f, "features")?;
         let n_u = self.inner.n_u();

@@ -126,7 +126,11 @@ impl Policy {
             ("u_hi", &u_hi, n_u),
         ] {
             if v.len() != len {
-                return Err(Error::shape(what, format!("({len},)"), format!("({},)", v.len())));
+                return Err(Error::shape(
+                    what,
+                    format!("({len},)"),
+                    format!("({},)", v.len()),
+                ));
             }
             check_finite(what, v)?;
         }
@@ -239,8 +243,8 @@ impl Policy {
         s.z.resize(n_in, 0.0);
         s.y.resize(n_u, 0.0);
         s.u_members.resize(k * n_u, 0.0);
-        for i in 0..n_in {
-            s.z[i] = (features[i] - self.feat_mean[i]) / self.feat_scale[i];
+        for (i, zi) in s.z.iter_mut().enumerate() {
+            *zi = (features[i] - self.feat_mean[i]) / self.feat_scale[i];
         }
         let distance = self.nearest_distance(&s.z);
         // The networks see z clamped to ±Z_MAX (far outside any training region, where the
@@ -257,7 +261,7 @@ impl Policy {
         }
         let kf = k as f64;
         let mut disagreement = 0.0f64;
-        for j in 0..n_u {
+        for (j, uj) in u.iter_mut().enumerate() {
             let mut mean = 0.0;
             for m in 0..k {
                 mean += s.u_members[m * n_u + j];
@@ -271,7 +275,7 @@ impl Policy {
             let sd = (var / kf).sqrt() / (self.u_hi[j] - self.u_lo[j]);
             disagreement = disagreement.max(sd);
             // The mean of points of the box stays in the box up to rounding; clamp that away.
-            u[j] = mean.clamp(self.u_lo[j], self.u_hi[j]);
+            *uj = mean.clamp(self.u_lo[j], self.u_hi[j]);
         }
         if !u.iter().all(|v| v.is_finite()) {
             return Err(Error::Numerical(
@@ -304,7 +308,9 @@ impl Policy {
                 best[l] = if d2[l] < best[l] { d2[l] } else { best[l] };
             }
         }
-        best.iter().fold(f64::INFINITY, |m, &v| if v < m { v } else { m }).sqrt()
+        best.iter()
+            .fold(f64::INFINITY, |m, &v| if v < m { v } else { m })
+            .sqrt()
     }
 
     /// [`Policy::decide`] for `n` feature rows (row-major `(n, n_in)`): decisions `u`
@@ -354,9 +360,13 @@ mod tests {
     use super::*;
 
     fn net(seed: u64, n_in: usize, h: usize, n_u: usize) -> Mlp {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let mut r = move || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         };
         let w0: Vec<f64> = (0..h * n_in).map(|_| r()).collect();
@@ -417,7 +427,10 @@ mod tests {
     fn bad_arguments_are_errors() {
         let p = policy(2);
         let mut u = [0.0; 3];
-        assert!(matches!(p.decide(&[f64::NAN, 0.0], &mut u), Err(Error::NonFinite { .. })));
+        assert!(matches!(
+            p.decide(&[f64::NAN, 0.0], &mut u),
+            Err(Error::NonFinite { .. })
+        ));
         assert!(matches!(p.decide(&[0.0], &mut u), Err(Error::Shape { .. })));
         let bad_box = Policy::new(
             vec![net(1, 2, 4, 3)],
