@@ -285,6 +285,31 @@ def _timing_table(summary: dict[str, Any]) -> Table:
     return Table(header, rows)
 
 
+def _policy_blocks(summary: dict[str, Any]) -> list[Any]:
+    """Decision times of the learned policies without their guard's hand-overs (docs/policy.md);
+    nothing when the study has no policy controller."""
+    rows = []
+    for c, e in summary["controllers"].items():
+        tp = e.get("solve_time_s_policy")
+        if tp is None or not tp.get("decisions"):
+            continue
+        rows.append([
+            _name(c), str(tp["decisions"]), f"{1e6 * tp['median']:.1f}",
+            f"{1e6 * tp['p95']:.1f}", f"{1e6 * tp['p99']:.1f}", f"{1e6 * tp['max']:.0f}",
+            str(e["guard_fallbacks"]),
+        ])
+    if not rows:
+        return []
+    header = ["controller", "policy decisions", "median [µs]", "p95 [µs]", "p99 [µs]",
+              "max [µs]", "guard hand-overs"]
+    return [
+        Para("Learned policies: the time of the decisions the policy made itself; the guard's "
+             "hand-overs (to exact GEM-SMPC, solved cold) are counted separately and are in "
+             "the table above."),
+        Table(header, rows),
+    ]
+
+
 # -- the report ---------------------------------------------------------------------------------
 
 
@@ -413,6 +438,7 @@ def build_report(
             "the applied input was the controller's fallback."
         ),
         _timing_table(summary),
+        *_policy_blocks(summary),
         Heading("Figures"),
         Image(
             "ca50_trajectories.png",
