@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -140,15 +141,20 @@ def read_controller_config(path: Path | None) -> dict[str, Any]:
 
 
 def with_policy(config: dict[str, Any], controllers: tuple[str, ...],
-                policy: Path | None) -> dict[str, Any]:
+                policy: Path | None, models: Path | None = None) -> dict[str, Any]:
     """`config` with gem-policy's `policy` (absolute path) and `policy_sha256` from `--policy`."""
     if policy is None:
         return config
     if "gem-policy" not in controllers:
         raise ValueError("--policy is the policy of gem-policy: add gem-policy to --controllers")
+    from gemsmpc.models.io import models_hash
     from gemsmpc.policy.file import load_policy, policy_sha256
 
-    load_policy(policy)  # a clear error for a bad directory or file
+    pf = load_policy(policy)  # a clear error for a bad directory or file
+    if models is not None and pf.info.get("models_sha256") not in (None, models_hash(models)):
+        warnings.warn(f"--policy {policy} was trained on other models than --models {models} "
+                      "(models_sha256 differs): its exact fallback and the paired GEM-SMPC "
+                      "use --models", stacklevel=2)
     own = {**config.get("gem-policy", {}), "policy": str(Path(policy).resolve()),
            "policy_sha256": policy_sha256(policy)}
     return {**config, "gem-policy": own}
@@ -157,7 +163,7 @@ def with_policy(config: dict[str, Any], controllers: tuple[str, ...],
 def settings_from_args(args: argparse.Namespace) -> StudySettings:
     controllers = tuple(args.controllers)
     config = with_policy(read_controller_config(args.controller_config), controllers,
-                         getattr(args, "policy", None))
+                         getattr(args, "policy", None), getattr(args, "models", None))
     return StudySettings(
         controllers=tuple(args.controllers),
         runs=args.runs,

@@ -44,6 +44,7 @@ import numpy as np
 
 from gemsmpc.errors import GemsmpcError
 from gemsmpc.fileio import DirectoryLock, atomic_write, atomic_write_json
+from gemsmpc.limits import check_memory
 from gemsmpc.models.networks import F64, MlpSpec
 from gemsmpc.policy.file import JSON_NAME, PolicyFile, save_policy
 
@@ -290,6 +291,18 @@ def fit_policy(
                                info=info), info
 
 
+#: Bytes per labelled state (its arrays in the rollout files, the aggregate, the fit's
+#: float64 tensors and activations) and per pending rollout task (`policy_memory`).
+_BYTES_PER_STATE = 4000
+_BYTES_PER_TASK = 200_000
+
+
+def policy_memory(s: PolicySettings) -> float:
+    """Estimated peak memory [bytes] of `train_policy` (the dominant terms)."""
+    return (float(_BYTES_PER_STATE) * s.rounds * s.rollouts * s.cycles
+            + float(_BYTES_PER_TASK) * s.rollouts)
+
+
 # --- driver ----------------------------------------------------------------------------------
 
 @dataclass
@@ -337,6 +350,9 @@ def train_policy(
     from gemsmpc.progress import progress_bar
 
     t_start = time.perf_counter()
+    s0 = settings or PolicySettings()
+    check_memory(policy_memory(s0), f"a policy of {s0.rounds} rounds × {s0.rollouts} rollouts "
+                 f"× {s0.cycles} cycles", "reduce --rounds, --rollouts or --cycles")
     models_dir = Path(models_dir).resolve()
     load_models(models_dir)  # a clear error for bad models, before anything is written
     s = dataclasses.replace(settings or PolicySettings(), models_hash=models_hash(models_dir))
