@@ -223,6 +223,13 @@ def test_dagger_resumes_and_gem_policy_runs_in_a_study(tmp_path: Path):
     for a, b in zip(first.policy.members, again.policy.members, strict=True):
         for wa, wb in zip(a.weights, b.weights, strict=True):
             np.testing.assert_array_equal(wa, wb)
+    # an interrupted round: a lost rollout file is recomputed alone, to the same numbers
+    lost = tmp_path / "pol" / "rollouts" / "round_01" / "rollout_001.npz"
+    before = np.load(lost)["label"].copy()
+    lost.unlink()
+    third = train_policy(models, tmp_path / "pol", s, workers=1, progress=False)
+    assert third.computed == 1 and third.skipped == 3
+    np.testing.assert_array_equal(np.load(lost)["label"], before)
     with pytest.raises(ValueError, match="other settings"):
         train_policy(models, tmp_path / "pol", PolicySettings(rounds=3, rollouts=2, cycles=3),
                      workers=1, progress=False)
