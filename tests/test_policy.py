@@ -243,3 +243,20 @@ def test_dagger_resumes_and_gem_policy_runs_in_a_study(tmp_path: Path):
     t = e["solve_time_s_policy"]
     assert e["guard_fallbacks"] + t["decisions"] == 8
     assert "paired_difference_vs_gem" in e
+
+
+def test_map_tasks_runs_on_every_executor():
+    """The executors `gemsmpc policy` shares with the study: in process, a spawn pool, Dask."""
+    import math
+
+    from gemsmpc.experiments.runner import map_tasks
+
+    tasks = [1.0, 4.0, 9.0]
+    assert sorted(map_tasks(math.sqrt, tasks, workers=1)) == [1.0, 2.0, 3.0]
+    assert sorted(map_tasks(math.sqrt, tasks, workers=2)) == [1.0, 2.0, 3.0]
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        got = sorted(map_tasks(math.sqrt, tasks, scheduler=cluster.scheduler_address))
+    assert got == [1.0, 2.0, 3.0]
