@@ -90,3 +90,14 @@ def test_errors(tmp_path, capsys):
         main(["train", "--data", str(tmp_path), "--decoder-activation", "gelu"])
     with pytest.raises(SystemExit):
         main(["train", "--data", str(tmp_path), "--epochs-wae", "0"])
+
+
+def test_bad_variants_are_refused_before_the_data_is_read(tmp_path, capsys):
+    for text, msg in (("vae", "unknown uncertainty type 'vae'"),
+                      ("energy", "is the main uncertainty model")):
+        rc = main(["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o"),
+                   "--variants", text, "--no-progress"])
+        assert rc == 2
+        err = capsys.readouterr().err
+        assert msg in err and "missing" not in err
+    assert not (tmp_path / "o").exists()

@@ -63,6 +63,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,
                    help="WAE only: latent MMD on w alone (marginal = wae-paper) or on the pairs "
                         "(w, x) (joint = wae)")
+    p.add_argument("--variants", default=None, metavar="TYPE,TYPE",
+                   help="also train these uncertainty types (default configurations) on the "
+                        "same f̂ into OUT/variants/TYPE, for paired ablations (e.g. "
+                        "truth,wae-paper; the study's *-truth / *-paper controllers use them)")
     p.add_argument("--eval-samples", type=int_at_least(100), default=100_000, metavar="N",
                    help="samples per conditional state in the evaluation (default 100000)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
@@ -119,15 +123,22 @@ def uncertainty_config(args: argparse.Namespace) -> tuple[str, Any]:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from gemsmpc.models.evaluation import EvaluationConfig, evaluate_models, format_table
+    from gemsmpc.models.evaluation import (
+        EvaluationConfig,
+        evaluate_models,
+        format_table,
+        row_name,
+    )
     from gemsmpc.models.io import _jsonable, save_models
     from gemsmpc.models.prediction import PredictionConfig
     from gemsmpc.models.training import TrainConfig, train_models
+    from gemsmpc.models.variants import parse_variants, train_variants
     from gemsmpc.plant.dataset import load_dataset
     from gemsmpc.plant.engine import VirtualEngine
 
     t_start = time.perf_counter()
     kind, ucfg = uncertainty_config(args)
+    variant_kinds = parse_variants(args.variants, kind) if args.variants is not None else ()
     progress = not args.no_progress
     out: Path = args.out
     if out.exists() and not out.is_dir():
@@ -150,10 +161,17 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     models = train_models(ds, cfg, progress=progress)
     t_train = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if variant_kinds:
+        models = replace(models, variants=train_variants(ds, models, variant_kinds, args.seed,
+                                                         progress))
+    t_variants = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     ecfg = EvaluationConfig(n_samples=args.eval_samples, seed=args.seed)
-    evaluation = evaluate_models(models, ds, VirtualEngine(), ecfg, progress=progress)
+    evaluation = evaluate_models(models, ds, VirtualEngine(), ecfg, progress=progress,
+                                 others={row_name(k): m.uncertainty
+                                         for k, m in models.variants.items()})
     t_eval = time.perf_counter() - t0
 
     s = evaluation.summary
@@ -169,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     models.info["training"]["timings"]["evaluation_s"] = t_eval
     out.mkdir(parents=True, exist_ok=True)
     json_path = save_models(models, out)
-    s["timings"] = {"training_s": t_train, "evaluation_s": t_eval}
+    s["timings"] = {"training_s": t_train, "variants_s": t_variants, "evaluation_s": t_eval}
 
     t0 = time.perf_counter()
     figures = []
@@ -189,7 +207,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"timings: f̂ {tm['prediction_s']:.1f} s, uncertainty ({kind}) "
           f"{tm['uncertainty_s']:.1f} s, evaluation "
           f"{t_eval:.1f} s, figures {t_plots:.1f} s, total {s['timings']['total_s']:.1f} s")
+    if variant_kinds:
+        print(f"variants: {', '.join(variant_kinds)} on the same f̂ ({t_variants:.1f} s)")
     print(f"wrote    {json_path}, {out / 'weights.npz'}, {out / EVALUATION_NAME}")
+    for k in variant_kinds:
+        print(f"         {out / 'variants' / k}")
     for f in figures:
         print(f"         {f}")
     return 0

@@ -67,17 +67,24 @@ class ControllerEntry:
     ocp_class: type | None = None
     #: validates the options without building anything
     check: Checker = _check_no_options
+    #: the uncertainty-model type of the study's models this controller runs on: a variant
+    #: on the same f̂ (`gemsmpc.models.variants`, `gemsmpc train --variants`); None = the
+    #: models' own uncertainty model
+    variant: str | None = None
 
 
-def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str) -> ControllerEntry:
-    """The row of an OCP controller class: its options are `ControllerConfig` fields."""
+def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str,
+               variant: str | None = None) -> ControllerEntry:
+    """The row of an OCP controller class: its options are `ControllerConfig` fields; with
+    `variant`, it runs on that uncertainty-model variant of the models (an ablation row)."""
 
     def build(plant: Plant, models: Any, options: dict[str, Any]) -> Controller:
         config = ControllerConfig().with_(**options) if options else None
-        return cls(models, config)  # type: ignore[no-any-return]
+        return cls(models.variant(variant) if variant else models, config)  # type: ignore[no-any-return]
 
     return ControllerEntry(
-        name, label, colour, build, paper=True, help=help, ocp_class=cls, check=_check_ocp_options
+        name, label, colour, build, paper=variant is None, help=help, ocp_class=cls,
+        check=_check_ocp_options, variant=variant,
     )
 
 
@@ -91,6 +98,14 @@ TABLE: dict[str, ControllerEntry] = {
                    "PCE sample propagation, expected quadratic cost"),
         _ocp_entry("gem", "GEM-SMPC", "#1f77b4", GEMSMPC,
                    "PCE sample propagation, MMD objective"),
+        # ablation rows (issue 13): the same OCPs on the truth ceiling, a decoder distilled
+        # from the virtual engine's true residual law (bench only)
+        _ocp_entry("pc-truth", "PC-SMPC, truth ceiling", "#98df8a", PCSMPC,
+                   "PC-SMPC on the truth-ceiling decoder (virtual engine only)",
+                   variant="truth"),
+        _ocp_entry("gem-truth", "GEM-SMPC, truth ceiling", "#aec7e8", GEMSMPC,
+                   "GEM-SMPC on the truth-ceiling decoder (virtual engine only)",
+                   variant="truth"),
         ControllerEntry("oracle", "ORACLE (knows f)", "#7f7f7f",
                         lambda plant, _m, opts: OracleController(plant, **opts),
                         needs_models=False,
@@ -109,8 +124,12 @@ NAMES: tuple[str, ...] = tuple(TABLE)
 PAPER: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.paper)
 #: The controllers that need the trained models.
 MODEL: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.needs_models)
-#: The OCP controllers (`make_controller`, `gemsmpc bench`).
-OCP: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.ocp_class is not None)
+#: The OCP controllers on the models' own uncertainty model (`gemsmpc bench`; one per OCP).
+OCP: tuple[str, ...] = tuple(
+    n for n, e in TABLE.items() if e.ocp_class is not None and e.variant is None
+)
+#: The ablation rows: an OCP controller on an uncertainty-model variant of the models.
+ABLATION: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.variant is not None)
 
 
 def entry(name: str) -> ControllerEntry:
@@ -208,4 +227,4 @@ def make_controller(name: str, models: Any, config: ControllerConfig | None = No
     e = entry(name)
     if e.ocp_class is None:
         raise ValueError(f"make_controller: {name!r} is a baseline; use build_controller")
-    return e.ocp_class(models, config)
+    return e.ocp_class(models.variant(e.variant) if e.variant else models, config)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,6 +50,22 @@ class Models:
     uncertainty: UncertaintyModel
     gaussian: GaussianResidualModel
     info: dict[str, Any] = field(default_factory=dict)
+    #: other uncertainty models on the same f̂ ({type: Models}; :mod:`gemsmpc.models.variants`)
+    variants: Mapping[str, Models] = field(default_factory=dict)
+
+    def variant(self, kind: str) -> Models:
+        """The model set with uncertainty type `kind` on this f̂: this one if it is its type,
+        else the variant; ValueError saying how to train a missing one."""
+        if self.uncertainty.kind == kind:
+            return self
+        try:
+            return self.variants[kind]
+        except KeyError:
+            have = ", ".join(sorted(self.variants)) or "none"
+            raise ValueError(
+                f"the models have no {kind!r} variant (uncertainty {self.uncertainty.kind!r}; "
+                f"variants: {have}); train it with `gemsmpc train ... --variants {kind}`"
+            ) from None
 
     def ocp_networks(self) -> OcpNetworks:
         """The folded Rust networks and the Gaussian parameters for the OCP."""

@@ -60,6 +60,8 @@ FORMAT_VERSION = 2
 #: Older versions that still load (version 1: a WAE without the ``uncertainty`` section).
 LEGACY_VERSIONS = (1,)
 JSON_NAME = "models.json"
+#: Subfolder of the variants (:mod:`gemsmpc.models.variants`), one folder per type.
+VARIANTS_DIR = "variants"
 WEIGHTS_NAME = "weights.npz"
 # Keys save_models derives from the models themselves (not copied from Models.info), and
 # the sections of every registered uncertainty type (:func:`generated_keys`).
@@ -97,7 +99,8 @@ def _net_arrays(name: str, spec: MlpSpec) -> dict[str, F64]:
 
 
 def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
-    """Write ``models.json`` and ``weights.npz`` into ``out_dir`` (created if needed).
+    """Write ``models.json`` and ``weights.npz`` into ``out_dir`` (created if needed), and
+    each of ``models.variants`` into ``out_dir/variants/<type>/``.
 
     Returns the path of ``models.json``.
     """
@@ -159,6 +162,8 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
     jbytes = (json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
     atomic_write(out / WEIGHTS_NAME, wbytes)
     atomic_write(out / JSON_NAME, jbytes)
+    for kind, variant in models.variants.items():  # gemsmpc.models.variants
+        save_models(variant, out / VARIANTS_DIR / kind)
     return out / JSON_NAME
 
 
@@ -296,8 +301,9 @@ def _load_net(name: str, desc: Any, arrays: dict[str, F64]) -> MlpSpec:
         raise ModelFileError(f"network {name!r}: {exc}") from None
 
 
-def load_models(model_dir: str | os.PathLike[str]) -> Models:
-    """Load and validate a model directory written by :func:`save_models`.
+def load_models(model_dir: str | os.PathLike[str], variants: bool = True) -> Models:
+    """Load and validate a model directory written by :func:`save_models`, with the
+    variants under ``variants/`` (:mod:`gemsmpc.models.variants`; ``variants=False``: not).
 
     # Errors
     :class:`ModelFileError` (a ValueError) naming the problem: missing directory or file,
@@ -381,7 +387,14 @@ def load_models(model_dir: str | os.PathLike[str]) -> Models:
     info = {k: v for k, v in doc.items() if k not in generated or k in ("seed", "data")}
     if version != FORMAT_VERSION:
         info["loaded_from_format_version"] = version
-    return Models(norm, prediction, unc, gauss, info)
+    models = Models(norm, prediction, unc, gauss, info)
+    if variants:
+        from dataclasses import replace
+
+        from gemsmpc.models.variants import load_variants
+
+        models = replace(models, variants=load_variants(d, models))
+    return models
 
 
 def _uncertainty_type(doc: dict[str, Any], version: Any) -> UncertaintyType:

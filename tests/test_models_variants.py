@@ -1,0 +1,105 @@
+"""Model variants (gemsmpc.models.variants): other uncertainty models on the same f̂, saved
+under variants/, loaded with the models, checked to share f̂, and used by the ablation rows
+of the controller table."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from gemsmpc.controllers import table
+from gemsmpc.models import ModelFileError, load_models, models_hash, save_models, train_models
+from gemsmpc.models.variants import parse_variants, train_variants
+from models_fixtures import fast_type_config, tiny_dataset
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory):
+    d = tmp_path_factory.mktemp("variants")
+    ds = tiny_dataset(d / "data")
+    base = train_models(ds, fast_type_config("energy"))
+    small = fast_type_config("truth").uncertainty_config
+    variants = train_variants(ds, base, {"truth": small}, seed=0)
+    models = replace(base, variants=variants)
+    save_models(models, d / "models")
+    return ds, models, d / "models"
+
+
+def test_variants_are_saved_loaded_and_share_fhat(saved):
+    _, models, d = saved
+    assert (d / "variants" / "truth" / "models.json").is_file()
+    m = load_models(d)
+    assert m.uncertainty.kind == "energy" and set(m.variants) == {"truth"}
+    v = m.variant("truth")
+    assert v.uncertainty.kind == "truth" and m.variant("energy") is m
+    for a, b in zip(v.prediction.net.weights, m.prediction.net.weights, strict=True):
+        np.testing.assert_array_equal(a, b)
+    x = np.array([7.0, 3.0])
+    np.testing.assert_array_equal(v.uncertainty.sample(x, 20, seed=3),
+                                  models.variants["truth"].uncertainty.sample(x, 20, seed=3))
+    assert json.loads((d / "variants" / "truth" / "models.json").read_text())["variant_of"] == {
+        "uncertainty": "energy", "seed": 0}
+
+
+def test_missing_variant_names_the_training_command(saved):
+    _, models, _ = saved
+    with pytest.raises(ValueError, match=r"no 'wae-paper' variant .*--variants wae-paper"):
+        models.variant("wae-paper")
+
+
+def test_a_variant_with_another_fhat_is_refused(saved, tmp_path):
+    ds, models, d = saved
+    bad = tmp_path / "m"
+    shutil.copytree(d, bad)
+    other = train_models(ds, replace(fast_type_config("truth"), seed=5))
+    shutil.rmtree(bad / "variants" / "truth")
+    save_models(other, bad / "variants" / "truth")
+    with pytest.raises(ModelFileError, match="must share f̂"):
+        load_models(bad)
+
+
+def test_a_variant_folder_must_name_its_type(saved, tmp_path):
+    _, _, d = saved
+    bad = tmp_path / "m"
+    shutil.copytree(d, bad)
+    (bad / "variants" / "truth").rename(bad / "variants" / "wae")
+    with pytest.raises(ModelFileError, match="holds uncertainty type 'truth'"):
+        load_models(bad)
+
+
+def test_the_hash_covers_the_variants(saved, tmp_path):
+    _, _, d = saved
+    copy = tmp_path / "m"
+    shutil.copytree(d, copy)
+    h = models_hash(copy)
+    shutil.rmtree(copy / "variants")
+    assert models_hash(copy) != h
+
+
+def test_parse_variants_errors():
+    assert parse_variants("truth, wae-paper", "energy") == ("truth", "wae-paper")
+    for text, msg in (("vae", "unknown uncertainty type 'vae'"), ("energy", "main uncertainty"),
+                      ("truth,truth", "listed twice"), (" , ", "at least one")):
+        with pytest.raises(ValueError, match=msg):
+            parse_variants(text, "energy")
+
+
+def test_ablation_rows_run_on_their_variant(saved):
+    from gemsmpc.plant.interface import VirtualEnginePlant
+    from tinymodels import tiny_models
+
+    # wiring only: the tiny controller models (an f̂ that trims) with the saved truth decoder
+    base = tiny_models()
+    truth = saved[1].variants["truth"].uncertainty
+    models = replace(base, variants={"truth": replace(base, uncertainty=truth)})
+    plant = VirtualEnginePlant()
+    for name in ("pc-truth", "gem-truth"):
+        e = table.entry(name)
+        assert e.variant == "truth" and not e.paper
+        ctrl = table.build_controller(name, plant, models)
+        assert ctrl.models.uncertainty.kind == "truth"
+    with pytest.raises(ValueError, match="no 'truth' variant"):
+        table.build_controller("gem-truth", plant, replace(models, variants={}))
