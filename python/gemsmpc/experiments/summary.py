@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from gemsmpc.experiments.ablation import room_and_gain
 from gemsmpc.experiments.metrics import (
     RUN_METRICS,
     Trajectories,
@@ -171,6 +172,9 @@ def summarize(
         },
         "controllers": out,
     }
+    ablation = room_and_gain(arrays, _subset, counts_for, level, ci_key)
+    if ablation is not None:  # NMPC and a truth-ceiling row in the study
+        summary.update(ablation)
     if write:
         atomic_write_json(study_dir / SUMMARY, _jsonable(summary), sort_keys=False)
     return summary

@@ -1,0 +1,91 @@
+"""What each part buys: the room on the bench and the share of it each controller realises.
+
+For a metric where lower is better (CA50 variance, share CA50 ≥ 13):
+
+- ``room.<metric>`` = metric(NMPC) − min over the truth-ceiling rows (controllers of the
+  table on the ``truth`` variant, e.g. ``pc-truth``, ``gem-truth``) of their metric: how much
+  better than nominal control a controller gets with a perfect uncertainty model;
+- ``gain_realised.<controller>.<metric>`` = (metric(NMPC) − metric(controller)) / room.
+
+Both with paired BCa bootstrap CIs over the runs that every controller involved finished
+(the same resample counts for all of them: the runs saw the same plant noise). A replicate
+whose room is ≤ 0 gives no gain ratio and is left out of the ratio's interval (counted in
+``replicates_without_room``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.experiments.metrics import (
+    RUN_METRICS,
+    Trajectories,
+    bca_ci,
+    bootstrap_replicates,
+    jackknife_weights,
+)
+
+#: Metrics of the ablation (lower is better for both).
+ABLATION_METRICS = ("ca50_variance", "share_ca50_ge_13")
+#: The nominal controller the room is measured from.
+NOMINAL = "nmpc"
+#: The variant of the ceiling rows.
+CEILING_VARIANT = "truth"
+
+
+def ceiling_rows(controllers: list[str]) -> list[str]:
+    """The controllers of `controllers` that run on the truth-ceiling variant."""
+    from gemsmpc.controllers.table import TABLE
+
+    return [c for c in controllers if c in TABLE and TABLE[c].variant == CEILING_VARIANT]
+
+
+def room_and_gain(
+    arrays: dict[str, dict[str, Any]],
+    subset: Callable[[dict[str, Any], list[int]], Trajectories],
+    counts_for: Callable[[int], np.ndarray],
+    level: float,
+    ci_key: str,
+) -> dict[str, Any] | None:
+    """`{"room": ..., "gain_realised": ...}` from the per-controller arrays of a study
+    (`summary.controller_arrays`), or None without NMPC or without a truth-ceiling row."""
+    ceil = ceiling_rows(list(arrays))
+    if NOMINAL not in arrays or not ceil:
+        return None
+    others = [c for c in arrays if c != NOMINAL]
+    common = sorted(set.intersection(*(set(arrays[c]["runs"]) for c in [NOMINAL, *others])))
+    if len(common) < 2:
+        return None
+    counts = counts_for(len(common))
+    ones = np.ones((1, len(common)))
+    jw = jackknife_weights(len(common)) if len(common) >= 3 else None
+    traj = {c: subset(arrays[c], common) for c in [NOMINAL, *others]}
+    room: dict[str, Any] = {"runs": len(common), "nominal": NOMINAL, "ceiling_rows": ceil}
+    gain: dict[str, Any] = {c: {} for c in others}
+    for m in ABLATION_METRICS:
+        fn = RUN_METRICS[m]
+        point = {c: float(fn(t, ones)[0]) for c, t in traj.items()}
+        boot = {c: bootstrap_replicates(m, t, counts) for c, t in traj.items()}
+        jack = {c: fn(t, jw) for c, t in traj.items()} if jw is not None else None
+        best = min(ceil, key=lambda c: point[c])
+        r_point = point[NOMINAL] - point[best]
+        r_boot = boot[NOMINAL] - np.min([boot[c] for c in ceil], axis=0)
+        r_jack = (jack[NOMINAL] - np.min([jack[c] for c in ceil], axis=0)
+                  if jack is not None else None)
+        room[m] = {"value": r_point, ci_key: bca_ci(r_point, r_boot, r_jack, level),
+                   "best_ceiling_row": best}
+        for c in others:
+            g_point = (point[NOMINAL] - point[c]) / r_point if r_point > 0 else float("nan")
+            ok = r_boot > 0
+            g_boot = np.where(ok, (boot[NOMINAL] - boot[c]) / np.where(ok, r_boot, 1.0), np.nan)
+            g_jack = None
+            if jack is not None and r_jack is not None and np.all(r_jack > 0):
+                g_jack = (jack[NOMINAL] - jack[c]) / r_jack
+            ci = (bca_ci(g_point, g_boot, g_jack, level) if np.isfinite(g_point)
+                  else [float("nan"), float("nan")])
+            gain[c][m] = {"value": g_point, ci_key: ci,
+                          "replicates_without_room": int(np.count_nonzero(~ok))}
+    return {"room": room, "gain_realised": gain}
