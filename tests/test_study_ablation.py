@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from gemsmpc.experiments.ablation import ceiling_rows, room_and_gain
 from gemsmpc.experiments.metrics import Trajectories, bootstrap_counts, pooled_variance
 from gemsmpc.experiments.summary import _subset
@@ -70,3 +69,23 @@ def test_a_ceiling_worse_than_nmpc_gives_no_gain_ratio():
     assert out["room"]["ca50_variance"]["value"] < 0
     g = out["gain_realised"]["pc"]["ca50_variance"]
     assert np.isnan(g["value"]) and g["replicates_without_room"] == 400
+
+
+def test_report_ablation_table_and_tradeoff_figure(tmp_path):
+    from gemsmpc.report.document import _ablation_table
+    from gemsmpc.report.study_figures import plot_tradeoff
+
+    arrays = _arrays({"nmpc": 1.0, "pc-truth": 0.8, "pc": 0.9}, {"pc": 0.3})
+    abl = _room_gain(arrays)
+    ctrls = {c: {"ca50_variance": 4.0 - i, "rmse_imep": 0.02 * (i + 1),
+                 "share_ca50_ge_13": 0.01, "share_ca50_le_2": 0.002,
+                 "ci95": {"ca50_variance": [3.5 - i, 4.5 - i], "rmse_imep": [0.01, 0.1]}}
+             for i, c in enumerate(arrays)}
+    summary = {"controllers": ctrls, **abl}
+    t = _ablation_table(summary)
+    assert t is not None and t.rows[0][0].startswith("room")
+    assert [r[0] for r in t.rows[1:]] == [
+        f"share of the room realised: {n}" for n in ("PC-SMPC, truth ceiling", "PC-SMPC")]
+    assert _ablation_table({"controllers": ctrls}) is None
+    p = plot_tradeoff(summary, tmp_path / "t.png")
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

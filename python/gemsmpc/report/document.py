@@ -211,6 +211,24 @@ def _paired_table(summary: dict[str, Any]) -> Table | None:
     return Table(["difference"] + [_METRIC_LABELS[m][0] for m in metrics], rows)
 
 
+def _ablation_table(summary: dict[str, Any]) -> Table | None:
+    """room and gain_realised (gemsmpc.experiments.ablation), or None without them."""
+    room = summary.get("room")
+    if not room:
+        return None
+    metrics = [m for m in ("ca50_variance", "share_ca50_ge_13") if m in room]
+    header = ["", *[_METRIC_LABELS[m][0] for m in metrics]]
+    rows = [["room: NMPC − best truth-ceiling row"] + [
+        f"{_fmt(room[m]['value'], _METRIC_LABELS[m][1])} "
+        f"{_fmt_ci(room[m].get('ci95'), _METRIC_LABELS[m][1])} "
+        f"({_name(room[m]['best_ceiling_row'])})" for m in metrics]]
+    for c, g in summary.get("gain_realised", {}).items():
+        rows.append([f"share of the room realised: {_name(c)}"] + [
+            f"{_fmt(g[m]['value'], False)} {_fmt_ci(g[m].get('ci95'), False)}"
+            for m in metrics])
+    return Table(header, rows)
+
+
 def _segment_table(summary: dict[str, Any]) -> Table:
     header = [
         "controller",
@@ -343,6 +361,7 @@ def build_report(
         plot_ca50_trajectories,
         plot_mean_trajectories,
         plot_solve_times,
+        plot_tradeoff,
     )
 
     study_dir, out = Path(study_dir), Path(out_dir)
@@ -355,6 +374,7 @@ def build_report(
     plot_ca50_trajectories(arrays, out / "ca50_trajectories.png")
     plot_mean_trajectories(arrays, out / "mean_trajectories.png")
     plot_solve_times(arrays, out / "solve_times.png")
+    plot_tradeoff(summary, out / "tradeoff.png")
     mdir = models_dir if models_dir is not None else manifest.get("models_dir")
     model_figs = copy_model_figures(Path(mdir) if mdir else None, out)
 
@@ -401,6 +421,21 @@ def build_report(
             ),
             paired,
         ]
+    ablation = _ablation_table(summary)
+    if ablation is not None:
+        blocks += [
+            Heading("What each part buys: room and share realised"),
+            Para(
+                "Room: how much lower the metric is with a perfect uncertainty model (the "
+                "truth-ceiling rows: a decoder distilled from the virtual engine's true "
+                "residual law, bench only) than with nominal NMPC. Share realised: (NMPC − "
+                "controller) / room; 1 = all of it, above 1 = more than the ceiling rows "
+                "(possible: a more conservative plan trades IMEP tracking for variance), "
+                f"below 0 = worse than NMPC. {summary['room']['runs']} paired runs, 95 % BCa "
+                "CIs."
+            ),
+            ablation,
+        ]
     blocks += [
         Heading("Per IMEP step"),
         Para("The same metrics per reference segment (point estimates, no CIs)."),
@@ -424,6 +459,12 @@ def build_report(
             "Mean CA50 (top) and mean IMEP (bottom) of every controller against the reference.",
         ),
         Image("solve_times.png", "Solve-time histogram per controller."),
+        Image(
+            "tradeoff.png",
+            "Trade-offs: CA50 variance against IMEP RMSE, and share CA50 ≥ 13 against share "
+            "CA50 ≤ 2, one point per controller with its 95 % CI cross (the per-step table "
+            "above shows where the differences arise).",
+        ),
     ]
     if model_figs:
         blocks.append(Heading("Uncertainty model (from the models directory)"))

@@ -116,3 +116,30 @@ def plot_solve_times(arrays: Mapping[str, Mapping[str, Any]], path: Path) -> Pat
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def plot_tradeoff(summary: Mapping[str, Any], path: Path) -> Path:
+    """The trade-offs a control engineer weighs, one point per controller with its 95 % CI
+    cross: CA50 variance [°CA²] against IMEP RMSE [bar] (left), share CA50 ≥ 13 against
+    share CA50 ≤ 2 [%] (right). `summary` is a study's summary.json."""
+    ctrls = summary["controllers"]
+    fig = Figure(figsize=(10, 4.2))
+    pairs = (("rmse_imep", "ca50_variance", 1.0, "RMSE IMEP [bar]", "CA50 variance [°CA²]"),
+             ("share_ca50_le_2", "share_ca50_ge_13", 100.0, "share CA50 ≤ 2 [%]",
+              "share CA50 ≥ 13 [%]"))
+    for i, (mx, my, scale, xl, yl) in enumerate(pairs):
+        ax = fig.add_subplot(1, 2, i + 1)
+        for c, e in ctrls.items():
+            ci = e.get("ci95", {})
+            x, y = scale * e[mx], scale * e[my]
+            xe = [[x - scale * ci[mx][0]], [scale * ci[mx][1] - x]] if mx in ci else None
+            ye = [[y - scale * ci[my][0]], [scale * ci[my][1] - y]] if my in ci else None
+            ax.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", color=colour(c), capsize=3,
+                        label=label(c))
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.grid(alpha=0.3)
+    fig.axes[0].legend(fontsize=7, loc="best")
+    fig.suptitle("Trade-offs: lower-left is better (95 % CI crosses)")
+    fig.tight_layout()
+    return _save(fig, path)
