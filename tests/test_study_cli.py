@@ -113,13 +113,13 @@ def test_study_then_report_end_to_end(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     md = (rep / "report.md").read_text()
     html = (rep / "report.html").read_text()
-    for name in ("ca50_trajectories.png", "mean_trajectories.png", "solve_times.png"):
+    for name in ("ca50_trajectories.png", "mean_trajectories.png", "solve_times.png", "tradeoff.png"):
         assert (rep / name).stat().st_size > 5000
         assert f"]({name})" in md
     assert (rep / "models" / "figures" / "uncertainty_scatter.png").exists()
     assert "models/figures/uncertainty_scatter.png" in md
     assert "measured on the paper's engine" in md and "1.25 s" in md
-    assert html.count("data:image/png;base64,") == 4 and 'src="ca50' not in html
+    assert html.count("data:image/png;base64,") == 5 and 'src="ca50' not in html
     assert "ORACLE (knows f)" in md and "Paired differences" in md
 
 
