@@ -26,6 +26,9 @@ from gemsmpc.controllers.base import Controller
 from gemsmpc.controllers.baselines import OpenLoopController, OracleController
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.mean import NMPC, GaussianSMPC
+from gemsmpc.controllers.multistage import MultistageController
+from gemsmpc.controllers.multistage import build as build_multistage
+from gemsmpc.controllers.multistage import check_options as check_multistage_options
 from gemsmpc.controllers.sample import GEMSMPC, PCSMPC
 from gemsmpc.plant.interface import Plant
 
@@ -67,6 +70,9 @@ class ControllerEntry:
     ocp_class: type | None = None
     #: validates the options without building anything
     check: Checker = _check_no_options
+    #: a model controller that is no `OcpController` but is built by `make_controller` and
+    #: timed by `gemsmpc bench` on its own backend (the do-mpc multistage controller)
+    bench_class: type | None = None
 
 
 def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str) -> ControllerEntry:
@@ -91,6 +97,11 @@ TABLE: dict[str, ControllerEntry] = {
                    "PCE sample propagation, expected quadratic cost"),
         _ocp_entry("gem", "GEM-SMPC", "#1f77b4", GEMSMPC,
                    "PCE sample propagation, MMD objective"),
+        ControllerEntry("multistage", "do-mpc multi-stage NMPC", "#8c564b",
+                        lambda plant, models, opts: build_multistage(models, opts),
+                        help="external reference: do-mpc's robust multi-stage NMPC (scenario "
+                             "tree of the learned residual; optional extra 'multistage')",
+                        check=check_multistage_options, bench_class=MultistageController),
         ControllerEntry("oracle", "ORACLE (knows f)", "#7f7f7f",
                         lambda plant, _m, opts: OracleController(plant, **opts),
                         needs_models=False,
@@ -109,8 +120,12 @@ NAMES: tuple[str, ...] = tuple(TABLE)
 PAPER: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.paper)
 #: The controllers that need the trained models.
 MODEL: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.needs_models)
-#: The OCP controllers (`make_controller`, `gemsmpc bench`).
+#: The OCP controllers (the four on the Rust/CasADi NLPs).
 OCP: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.ocp_class is not None)
+#: The controllers `make_controller` builds and `gemsmpc bench` times (OCP + do-mpc).
+BENCH: tuple[str, ...] = tuple(
+    n for n, e in TABLE.items() if e.ocp_class is not None or e.bench_class is not None
+)
 
 
 def entry(name: str) -> ControllerEntry:
@@ -204,8 +219,11 @@ def build_controller(
 
 
 def make_controller(name: str, models: Any, config: ControllerConfig | None = None) -> Any:
-    """OCP controller `name` (a model controller) on `models` with a `ControllerConfig`."""
+    """Model controller `name` (an OCP controller or the multistage controller, `BENCH`) on
+    `models` with a `ControllerConfig` (the multistage controller: its default
+    `MultistageConfig`)."""
     e = entry(name)
-    if e.ocp_class is None:
+    cls = e.ocp_class or e.bench_class
+    if cls is None:
         raise ValueError(f"make_controller: {name!r} is a baseline; use build_controller")
-    return e.ocp_class(models, config)
+    return cls(models, config)
