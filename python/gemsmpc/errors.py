@@ -22,3 +22,9 @@ class ModelFileError(GemsmpcError):
 
 class StudyMismatchError(GemsmpcError):
     """The study directory holds a study with other settings."""
+
+
+class MissingExtraError(GemsmpcError, ImportError):
+    """An optional extra of the package is not installed (the message names the extra and
+    the command that installs it). Both an ImportError (what the Python API raises for a
+    missing package) and a GemsmpcError (the CLI prints one line, exit code 2)."""

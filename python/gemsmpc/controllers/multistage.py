@@ -63,6 +63,7 @@ from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import TerminalCost, terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
+from gemsmpc.errors import MissingExtraError
 
 EXTRA = "multistage"
 INSTALL_HINT = (
@@ -75,14 +76,15 @@ AfterRobust = Literal["mean", "hold"]
 
 
 def import_do_mpc() -> Any:
-    """The `do_mpc` module; ImportError naming the extra when it is not installed."""
+    """The `do_mpc` module; `MissingExtraError` (an ImportError) naming the extra when it is
+    not installed."""
     try:
         with warnings.catch_warnings():
-            # do-mpc announces at import that its optional OPC UA part is not installed
-            warnings.filterwarnings("ignore", message="The opcua feature is not available")
+            # do-mpc announces at import that its optional OPC UA and ONNX parts are missing
+            warnings.filterwarnings("ignore", message=r"The \w+ feature is not available")
             import do_mpc
     except ImportError as exc:
-        raise ImportError(f"{INSTALL_HINT} ({exc})") from None
+        raise MissingExtraError(f"{INSTALL_HINT} ({exc})") from None
     return do_mpc
 
 
