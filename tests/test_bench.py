@@ -43,7 +43,14 @@ def test_bench_quick_writes_the_documented_keys(model_dir, tmp_path, capsys):
             assert s["n"] == res["n_states"] == 4
             assert s["median_s"] <= s["p95_s"] <= s["max_s"]
         assert res["ocp_eval_us"][name] > 0
-    assert "median ms" in capsys.readouterr().out
+    # do-mpc's multistage controller, timed in the same run on its own backend
+    assert set(res["solve"]["multistage"]) == {"do-mpc"}
+    for start in ("cold", "warm"):
+        s = res["solve"]["multistage"]["do-mpc"][start]
+        assert s["n"] == 4 and s["failures"] == 0 and 0 < s["median_s"] <= s["max_s"]
+    assert res["construct_s"]["multistage"] > 0
+    table = capsys.readouterr().out
+    assert "median ms" in table and "multistage do-mpc" in table
 
 
 def test_bench_casadi_speedup_key(model_dir, tmp_path):

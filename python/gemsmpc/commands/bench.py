@@ -1,4 +1,5 @@
-"""`gemsmpc bench`: solve times of the four controllers on both backends (JSON + table)."""
+"""`gemsmpc bench`: solve times of the four controllers on both backends and of the do-mpc
+multistage controller on its own (JSON + table)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import sys
 from pathlib import Path
 
 from gemsmpc.commands import check_output_file
-from gemsmpc.controllers.table import OCP
+from gemsmpc.controllers.table import BENCH
 from gemsmpc.fileio import atomic_write_text
 
 
@@ -17,8 +18,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "bench",
         help="time the controllers' solves (cold/warm, rust/casadi)",
         description=(
-            "Solve-time benchmark: every controller on both backends, cold and warm-started, "
-            "over states recorded from a GEM-SMPC closed loop on the virtual engine."
+            "Solve-time benchmark: every controller on both backends (the do-mpc multistage "
+            "controller on its own), cold and warm-started, over states recorded from a "
+            "GEM-SMPC closed loop on the virtual engine."
         ),
     )
     p.add_argument("--models", required=True, type=Path, help="directory of trained models")
@@ -28,8 +30,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--seed", type=int, default=0, help="plant noise seed of the closed loop")
     p.add_argument(
         "--controllers",
-        default=",".join(OCP),
-        help=f"comma-separated subset of {','.join(OCP)}",
+        default=",".join(BENCH),
+        help=f"comma-separated subset of {','.join(BENCH)}",
     )
     p.add_argument("--backends", default="rust,casadi", help="comma-separated subset")
     p.add_argument(
@@ -45,9 +47,9 @@ def run(args: argparse.Namespace) -> int:
     from gemsmpc.models import load_models
 
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    bad = [c for c in names if c not in OCP]
+    bad = [c for c in names if c not in BENCH]
     if bad or not names:
-        raise ValueError(f"--controllers: unknown {bad}; choose from {', '.join(OCP)}")
+        raise ValueError(f"--controllers: unknown {bad}; choose from {', '.join(BENCH)}")
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     if not backends or any(b not in ("rust", "casadi") for b in backends):
         raise ValueError(f"--backends: choose from rust, casadi; got {args.backends!r}")

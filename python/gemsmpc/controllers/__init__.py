@@ -11,8 +11,10 @@ from __future__ import annotations
 from gemsmpc.controllers.base import Controller, Decision, OcpController, Plan, Solution
 from gemsmpc.controllers.config import ControllerConfig, IpoptConfig, PceStepConfig
 from gemsmpc.controllers.mean import NMPC, GaussianSMPC
+from gemsmpc.controllers.multistage import MultistageConfig, MultistageController
 from gemsmpc.controllers.sample import GEMSMPC, PCSMPC
 from gemsmpc.controllers.table import (
+    BENCH,
     NAMES,
     OCP,
     PAPER,
@@ -24,6 +26,8 @@ from gemsmpc.controllers.table import (
 
 __all__ = [
     "GEMSMPC",
+    "MultistageController",
+    "BENCH",
     "NAMES",
     "NMPC",
     "OCP",
@@ -36,6 +40,7 @@ __all__ = [
     "Decision",
     "GaussianSMPC",
     "IpoptConfig",
+    "MultistageConfig",
     "OcpController",
     "PceStepConfig",
     "Plan",

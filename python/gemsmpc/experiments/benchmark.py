@@ -1,4 +1,5 @@
-"""Solve-time benchmark of the four controllers on both backends (`gemsmpc bench`).
+"""Solve-time benchmark of the four controllers on both backends, and of do-mpc's multistage
+controller on its own (CasADi SX) backend, "do-mpc" (`gemsmpc bench`).
 
 States: run 0 of a study of GEM-SMPC (Rust backend) under the protocol (the study's
 simulator, start state, references and noise of `seed`). From its recorded states,
@@ -19,7 +20,10 @@ Reported per (controller, backend, cold|warm): median / p95 / max wall time of
 (IPOPT + CasADi), failures. `ocp_eval_us` is the median wall time of one full evaluation
 (`eval_all`: f, g, ∇f, Jacobian, Hessian) of the Rust NLP at the paper's sizes.
 `construct_s` is each controller's construction time, which for GEM-SMPC includes the
-one-off template solve behind its cold guesses (`gain_template`: its time and iterations).
+one-off template solve behind its cold guesses (`gain_template`: its time and iterations)
+and for the multistage controller do-mpc's setup (building the SX NLP and its derivatives).
+The multistage controller has no callbacks (`cb` is 0: its whole solve is IPOPT + CasADi),
+no Rust NLP (`ocp_eval_us`) and no warm-start variants (its warm start is do-mpc's).
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers import OCP, ControllerConfig, make_controller
+from gemsmpc.controllers import ControllerConfig, make_controller
 from gemsmpc.controllers.base import OcpController, Solution
+from gemsmpc.controllers.table import BENCH
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.plant.interface import initial_state, make_plant
@@ -149,7 +154,7 @@ def run_benchmark(
     models: Any,
     n_states: int = 60,
     seed: int = 0,
-    controllers: Sequence[str] = OCP,
+    controllers: Sequence[str] = BENCH,
     backends: Sequence[str] = ("rust", "casadi"),
     config: ControllerConfig | None = None,
     progress: Callable[[str], None] | None = None,
@@ -192,20 +197,17 @@ def run_benchmark(
                 "success": tmpl.success,
             }
         snaps, warm_rust = warm_chain(rust, states, refs_all, idx)
-        for backend in backends:
+        # a controller with its own backend (do-mpc's multistage) is timed on it alone
+        own = getattr(rust, "backends", None)
+        for backend in own if own is not None else backends:
             say(f"{name}: timing {backend} ...")
-            ctrl = (
-                rust
-                if backend == "rust"
-                else make_controller(name, models, cfg.with_(backend=backend))
-            )
+            first = backend == "rust" or own is not None
+            ctrl = rust if first else make_controller(name, models, cfg.with_(backend=backend))
             cold = time_cold(ctrl, states, refs_all, idx)
-            warm = (
-                warm_rust
-                if backend == "rust"
-                else time_warm_from(ctrl, snaps, states, refs_all, idx)
-            )
+            warm = warm_rust if first else time_warm_from(ctrl, snaps, states, refs_all, idx)
             out["solve"][name][backend] = {"cold": solve_stats(cold), "warm": solve_stats(warm)}
+        if own is not None:
+            continue  # no Rust NLP to evaluate, no warm-start variants (do-mpc's own rule)
         rust.reset()
         sol = rust.solve(states[idx[0]], refs_all[idx[0]], warm=False)
         last = rust.last_iterate()
