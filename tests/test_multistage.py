@@ -28,7 +28,8 @@ def models():
 
 @pytest.fixture(scope="module")
 def ctrl(models):
-    return MultistageController(models)
+    return MultistageController(models, multistage=MultistageConfig(
+        scenarios="gauss-hermite", after_robust="mean"))
 
 
 STATE = np.array([8.0, 3.1, 3.5])  # physical (CA50 °CA, IMEP bar, DPmax bar/°CA)

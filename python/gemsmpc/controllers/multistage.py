@@ -102,8 +102,9 @@ class MultistageConfig:
     common-subexpression elimination in the NLP's functions (halves the Hessian time).
     """
 
-    scenarios: ScenarioSet = "gauss-hermite"
-    after_robust: AfterRobust = "mean"
+    # defaults chosen by measurement (docs/controllers.md, benches/multistage_scenario_sets.py)
+    scenarios: ScenarioSet = "axes"
+    after_robust: AfterRobust = "hold"
     n_robust: int = 1
     cse: bool = True
 

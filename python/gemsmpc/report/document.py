@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from gemsmpc.checks import is_int
-from gemsmpc.controllers.table import label
+from gemsmpc.controllers.table import TABLE, label
 from gemsmpc.experiments.metrics import CYCLE_TIME_S
 from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
@@ -377,6 +377,15 @@ def build_report(
                 else "the engine's steady state under the safe input."
             )
         ),
+    ]
+    others = [c for c in summary["controllers"] if c in TABLE and not TABLE[c].paper]
+    if others:
+        blocks.append(Para(
+            "Not methods of the paper: "
+            + "; ".join(f"**{_name(c)}**: {TABLE[c].help}" for c in others)
+            + "."
+        ))
+    blocks += [
         Para(
             "Confidence intervals: 95 % BCa bootstrap over runs "
             f"({summary['study']['bootstrap']['resamples']} resamples, seeded). Paper columns "
