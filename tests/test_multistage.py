@@ -115,6 +115,19 @@ def test_solution_fields_and_warm_start(ctrl) -> None:
     assert np.all(cold.u0 >= lo) and np.all(cold.u0 <= hi)
 
 
+def test_cold_solve_forgets_earlier_solves(ctrl) -> None:
+    """A reused controller gives the answer of a fresh one after `reset()` (the study
+    reuses one controller per worker for many runs)."""
+    ctrl.reset()
+    first = ctrl.solve(STATE, 2.8)
+    ctrl.solve(STATE + [3.0, -0.4, 1.0], 3.2)
+    ctrl.solve(STATE + [-2.0, 0.5, -1.0], 2.2)
+    ctrl.reset()
+    again = ctrl.solve(STATE, 2.8)
+    np.testing.assert_array_equal(again.u0, first.u0)
+    assert again.iterations == first.iterations
+
+
 def test_options_are_checked() -> None:
     base, ms = split_options({"horizon": 3, "scenarios": "axes", "after_robust": "hold"})
     assert base.horizon == 3 and ms.scenarios == "axes" and ms.after_robust == "hold"
@@ -169,3 +182,11 @@ def test_closed_loop_smoke_through_the_study(models, tmp_path: Path) -> None:
     assert len(ms) == 4 and ms.success.all() and not ms.fallback.any()
     assert np.isfinite(ms[["ca50", "imep", "dpmax", "nvo", "tf", "tw"]].to_numpy()).all()
     assert (ms.solve_time_s > 0).all() and (ms.iterations > 0).all()
+    # the report carries it in its tables, labelled as do-mpc's method
+    from gemsmpc.report.document import build_report
+
+    md = build_report(tmp_path / "study", tmp_path / "report", n_boot=200).read_text()
+    for table in ("CA50 variance and constraint violations", "Mean tracking", "Solve times"):
+        section = md.split(table, 1)[1].split("\n#", 1)[0]
+        assert "do-mpc multi-stage NMPC" in section, table
+    assert "Not methods of the paper: **do-mpc multi-stage NMPC**" in md

@@ -418,6 +418,9 @@ class MultistageController:
 
         mpc = self.mpc
         if warm is None:
+            # nothing of an earlier solve may leak into a cold one (a reused controller must
+            # give the runs of a fresh one): zero the whole guess, slacks included
+            mpc.opt_x_num.master = ca.DM.zeros(mpc.n_opt_x)
             mpc.x0 = x_n
             mpc.u0 = trim.u_trim
             mpc.set_initial_guess()
