@@ -185,7 +185,7 @@ def run_benchmark(
     }
     for name in controllers:
         out["solve"][name] = {}
-        say(f"{name}: rust warm chain over the recorded trajectory ...")
+        say(f"{name}: warm chain over the recorded trajectory ...")
         t_build = time.perf_counter()
         rust = make_controller(name, models, cfg.with_(backend="rust"))
         out.setdefault("construct_s", {})[name] = time.perf_counter() - t_build
