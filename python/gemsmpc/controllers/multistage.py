@@ -99,7 +99,8 @@ class MultistageConfig:
     scenarios). `after_robust`: what the residual does after the robust horizon, "mean"
     (the quadrature mean at x_0) or "hold" (the branch's value, do-mpc's behaviour).
     `n_robust`: robust horizon (stages that branch); only 1 (module doc). `cse`: CasADi's
-    common-subexpression elimination in the NLP's functions (halves the Hessian time).
+    common-subexpression elimination in the NLP's oracle (halves the cold solve times,
+    docs/controllers.md).
     """
 
     # defaults chosen by measurement (docs/controllers.md, benches/multistage_scenario_sets.py)
