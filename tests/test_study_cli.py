@@ -113,7 +113,8 @@ def test_study_then_report_end_to_end(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     md = (rep / "report.md").read_text()
     html = (rep / "report.html").read_text()
-    for name in ("ca50_trajectories.png", "mean_trajectories.png", "solve_times.png", "tradeoff.png"):
+    for name in ("ca50_trajectories.png", "mean_trajectories.png", "solve_times.png",
+                 "tradeoff.png"):
         assert (rep / name).stat().st_size > 5000
         assert f"]({name})" in md
     assert (rep / "models" / "figures" / "uncertainty_scatter.png").exists()
