@@ -26,6 +26,9 @@ from gemsmpc.controllers.base import Controller
 from gemsmpc.controllers.baselines import OpenLoopController, OracleController
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.mean import NMPC, GaussianSMPC
+from gemsmpc.controllers.multistage import MultistageController
+from gemsmpc.controllers.multistage import build as build_multistage
+from gemsmpc.controllers.multistage import check_options as check_multistage_options
 from gemsmpc.controllers.sample import GEMSMPC, PCSMPC
 from gemsmpc.plant.interface import Plant
 
@@ -73,17 +76,27 @@ class ControllerEntry:
     ocp_class: type | None = None
     #: validates the options without building anything
     check: Checker = _check_no_options
+    #: the uncertainty-model type of the study's models this controller runs on: a variant
+    #: on the same f̂ (`gemsmpc.models.variants`, `gemsmpc train --variants`); None = the
+    #: models' own uncertainty model
+    variant: str | None = None
+    #: a model controller that is no `OcpController` but is built by `make_controller` and
+    #: timed by `gemsmpc bench` on its own backend (the do-mpc multistage controller)
+    bench_class: type | None = None
 
 
-def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str) -> ControllerEntry:
-    """The row of an OCP controller class: its options are `ControllerConfig` fields."""
+def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str,
+               variant: str | None = None) -> ControllerEntry:
+    """The row of an OCP controller class: its options are `ControllerConfig` fields; with
+    `variant`, it runs on that uncertainty-model variant of the models (an ablation row)."""
 
     def build(plant: Plant, models: Any, options: dict[str, Any]) -> Controller:
         config = ControllerConfig().with_(**options) if options else None
-        return cls(models, config)  # type: ignore[no-any-return]
+        return cls(models.variant(variant) if variant else models, config)  # type: ignore[no-any-return]
 
     return ControllerEntry(
-        name, label, colour, build, paper=True, help=help, ocp_class=cls, check=_check_ocp_options
+        name, label, colour, build, paper=variant is None, help=help, ocp_class=cls,
+        check=_check_ocp_options, variant=variant,
     )
 
 
@@ -97,6 +110,19 @@ TABLE: dict[str, ControllerEntry] = {
                    "PCE sample propagation, expected quadratic cost"),
         _ocp_entry("gem", "GEM-SMPC", "#1f77b4", GEMSMPC,
                    "PCE sample propagation, MMD objective"),
+        # ablation rows (issue 13): the same OCPs on the truth ceiling, a decoder distilled
+        # from the virtual engine's true residual law (bench only)
+        _ocp_entry("pc-truth", "PC-SMPC, truth ceiling", "#98df8a", PCSMPC,
+                   "PC-SMPC on the truth-ceiling decoder (virtual engine only)",
+                   variant="truth"),
+        _ocp_entry("gem-truth", "GEM-SMPC, truth ceiling", "#aec7e8", GEMSMPC,
+                   "GEM-SMPC on the truth-ceiling decoder (virtual engine only)",
+                   variant="truth"),
+        ControllerEntry("multistage", "do-mpc multi-stage NMPC", "#8c564b",
+                        lambda plant, models, opts: build_multistage(models, opts),
+                        help="external reference: do-mpc's robust multi-stage NMPC (scenario "
+                             "tree of the learned residual; optional extra 'multistage')",
+                        check=check_multistage_options, bench_class=MultistageController),
         ControllerEntry("gem-policy", "GEM-SMPC policy (learned)", "#17becf",
                         lambda plant, models, opts: _policy().build(models, opts),
                         help="learned approximation of GEM-SMPC (gemsmpc policy; "
@@ -120,8 +146,17 @@ NAMES: tuple[str, ...] = tuple(TABLE)
 PAPER: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.paper)
 #: The controllers that need the trained models.
 MODEL: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.needs_models)
-#: The OCP controllers (`make_controller`, `gemsmpc bench`).
-OCP: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.ocp_class is not None)
+#: The OCP controllers on the models' own uncertainty model (the four on the Rust/CasADi
+#: NLPs; one per OCP).
+OCP: tuple[str, ...] = tuple(
+    n for n, e in TABLE.items() if e.ocp_class is not None and e.variant is None
+)
+#: The ablation rows: an OCP controller on an uncertainty-model variant of the models.
+ABLATION: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.variant is not None)
+#: The controllers `make_controller` builds and `gemsmpc bench` times (OCP + do-mpc).
+BENCH: tuple[str, ...] = (
+    *OCP, *(n for n, e in TABLE.items() if e.bench_class is not None)
+)
 
 
 def entry(name: str) -> ControllerEntry:
@@ -215,8 +250,11 @@ def build_controller(
 
 
 def make_controller(name: str, models: Any, config: ControllerConfig | None = None) -> Any:
-    """OCP controller `name` (a model controller) on `models` with a `ControllerConfig`."""
+    """Model controller `name` (an OCP controller or the multistage controller, `BENCH`) on
+    `models` with a `ControllerConfig` (the multistage controller: its default
+    `MultistageConfig`)."""
     e = entry(name)
-    if e.ocp_class is None:
+    cls = e.ocp_class or e.bench_class
+    if cls is None:
         raise ValueError(f"make_controller: {name!r} is a baseline; use build_controller")
-    return e.ocp_class(models, config)
+    return cls(models.variant(e.variant) if e.variant else models, config)
