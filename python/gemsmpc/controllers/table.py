@@ -50,6 +50,12 @@ def _check_oracle_options(options: dict[str, Any]) -> None:
         positive_number(options["weight_u"], "weight_u", allow_zero=True)
 
 
+def _policy() -> Any:
+    from gemsmpc.controllers import policy
+
+    return policy
+
+
 def _check_no_options(options: dict[str, Any]) -> None:
     if options:
         raise ValueError(f"takes no options, got {', '.join(sorted(options))}")
@@ -117,6 +123,11 @@ TABLE: dict[str, ControllerEntry] = {
                         help="external reference: do-mpc's robust multi-stage NMPC (scenario "
                              "tree of the learned residual; optional extra 'multistage')",
                         check=check_multistage_options, bench_class=MultistageController),
+        ControllerEntry("gem-policy", "GEM-SMPC policy (learned)", "#17becf",
+                        lambda plant, models, opts: _policy().build(models, opts),
+                        help="learned approximation of GEM-SMPC (gemsmpc policy; "
+                        "study --policy DIR), guard hands over to exact GEM-SMPC",
+                        check=lambda opts: _policy().check_options(opts)),
         ControllerEntry("oracle", "ORACLE (knows f)", "#7f7f7f",
                         lambda plant, _m, opts: OracleController(plant, **opts),
                         needs_models=False,
