@@ -11,6 +11,7 @@ from gemsmpc.controllers import (
     PceStepConfig,
     make_controller,
 )
+from gemsmpc.experiments.benchmark import AGREEMENT_RTOL
 from gemsmpc.nlp.ipopt import RustNlpSolver
 from gemsmpc.nlp.ocp import tri_to_mat
 from gemsmpc.plant.engine import VirtualEngine
@@ -123,9 +124,9 @@ SMALL_PCE = ControllerConfig(
 TIGHT = ControllerConfig(ipopt=IpoptConfig(max_iter=1000, tol=1e-10))
 
 
-def _same(a, b):
+def _same(a, b, rel=1e-8):
     assert a.success and b.success, (a.status, b.status)
-    assert a.objective == pytest.approx(b.objective, rel=1e-8, abs=1e-10)
+    assert a.objective == pytest.approx(b.objective, rel=rel, abs=1e-10)
     assert np.all(np.abs(a.u0 - b.u0) <= 1e-7 * (U_HI - U_LO)), (a.u0, b.u0)
 
 
@@ -156,7 +157,10 @@ def test_rust_and_casadi_backends_reach_the_same_optimum(models, name):
             finally:
                 dst.warm_mode = mode
             assert s1.warm and s1.iterations <= 10, s1.iterations
-            _same(s0, s1)
+            # a warm start pushes the iterate off its bounds (IPOPT's bound push), so the
+            # objective is as close as the KKT tolerance makes it: the benchmark's agreement
+            # criterion (AGREEMENT_RTOL, 1e-6 relative; measured 3e-7 for GEM-SMPC)
+            _same(s0, s1, rel=AGREEMENT_RTOL)
 
 
 @pytest.mark.parametrize("name", ["pc", "gem"])

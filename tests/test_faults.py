@@ -39,6 +39,7 @@ from gemsmpc.experiments.storage import (
     run_path,
     study_lock,
 )
+from gemsmpc.experiments.summary import SUMMARY_VERSION
 from gemsmpc.fileio import LOCK_NAME, DirectoryLock, DirectoryLockedError, atomic_create
 from gemsmpc.limits import ResourceLimitError
 
@@ -582,12 +583,13 @@ def test_format_version_must_be_an_int(bad: object, tmp_path: Path, tiny_models:
     (s / MANIFEST).write_text(json.dumps(man))
 
     # summary: a summary_version that is not the integer is recomputed, not trusted
-    summary["study"]["summary_version"] = 2.0 if bad == 1.0 else True
+    summary["study"]["summary_version"] = float(SUMMARY_VERSION) if bad == 1.0 else True
     summary["controllers"]["oracle"]["ca50_variance"] = -1.0  # a marker
     (s / "summary.json").write_text(json.dumps(summary))
     fresh = _load_or_summarize(s, 50)
     assert fresh["controllers"]["oracle"]["ca50_variance"] > 0
-    assert json.loads((s / "summary.json").read_text())["study"]["summary_version"] == 2
+    stored = json.loads((s / "summary.json").read_text())
+    assert stored["study"]["summary_version"] == SUMMARY_VERSION
 
 
 # -- 7. controller options -------------------------------------------------------------------------
@@ -720,6 +722,18 @@ def test_progress_bar_helper(monkeypatch: pytest.MonkeyPatch) -> None:
     lines = buf.getvalue().splitlines()
     assert len(lines) >= 6 and all(ln.startswith("y: ") for ln in lines)
     assert "\r" not in buf.getvalue()
+    # postfix and description updates (a training loop's loss per epoch) wait for the
+    # interval too: tqdm would refresh at once on each
+    monkeypatch.delenv("GEMSMPC_PROGRESS_INTERVAL")
+    buf = io.StringIO()
+    with progress_bar(range(200), desc="z", file=buf) as bar:
+        for i in bar:
+            bar.set_postfix(mse=f"{1 / (i + 1):.4g}")
+            bar.set_postfix_str(f"step {i}")
+            bar.set_description(f"z{i % 2}")
+    lines = buf.getvalue().splitlines()
+    assert 1 <= len(lines) <= 3, lines
+    assert "200/200" in lines[-1]
     silent = io.StringIO()
     with progress_bar(total=3, file=silent, enabled=False) as bar:
         bar.update(3)

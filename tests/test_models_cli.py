@@ -13,15 +13,18 @@ from gemsmpc.cli import main
 from gemsmpc.models import load_models
 from gemsmpc.report.model_figures import (
     CONDITIONAL_NAME,
+    FIDELITY_GRID_NAME,
     GRID_NAME,
     HISTORY_NAME,
     MARGINAL_HIST_NAME,
     MARGINAL_SCATTER_NAME,
+    VISIT_ENERGY_NAME,
 )
 from matplotlib.image import imread
 from models_fixtures import write_tiny_dataset
 
-PNGS = (MARGINAL_SCATTER_NAME, MARGINAL_HIST_NAME, CONDITIONAL_NAME, GRID_NAME, HISTORY_NAME)
+PNGS = (MARGINAL_SCATTER_NAME, MARGINAL_HIST_NAME, CONDITIONAL_NAME, GRID_NAME, HISTORY_NAME,
+        FIDELITY_GRID_NAME, VISIT_ENERGY_NAME)
 
 
 def _run(argv: list[str]) -> tuple[int, str]:
@@ -54,7 +57,7 @@ def test_writes_models_evaluation_and_figures(run_dir):
     ev = json.loads((out / "evaluation.json").read_text())
     assert ev["config"]["n_samples"] == 400
     assert [c["state"] for c in ev["conditional"]][:2] == [[7.0, 3.0], [2.0, 2.2]]
-    assert "wae" in ev["done_criterion"]
+    assert "energy" in ev["done_criterion"]  # the default uncertainty type
     assert ev["timings"]["total_s"] > 0
     doc = json.loads((out / "models.json").read_text())
     assert doc["metrics"]["evaluation"]["file"] == "evaluation.json"
@@ -87,3 +90,14 @@ def test_errors(tmp_path, capsys):
         main(["train", "--data", str(tmp_path), "--decoder-activation", "gelu"])
     with pytest.raises(SystemExit):
         main(["train", "--data", str(tmp_path), "--epochs-wae", "0"])
+
+
+def test_bad_variants_are_refused_before_the_data_is_read(tmp_path, capsys):
+    for text, msg in (("vae", "unknown uncertainty type 'vae'"),
+                      ("energy", "is the main uncertainty model")):
+        rc = main(["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o"),
+                   "--variants", text, "--no-progress"])
+        assert rc == 2
+        err = capsys.readouterr().err
+        assert msg in err and "missing" not in err
+    assert not (tmp_path / "o").exists()

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from gemsmpc.experiments.ablation import room_and_gain
 from gemsmpc.experiments.metrics import (
     RUN_METRICS,
     Trajectories,
@@ -70,6 +71,7 @@ def controller_arrays(table: pa.Table, cycles: int) -> dict[str, Any]:
             "slack_active",
             "misfire",
             *PLAN_COLUMNS,
+            "status",
         )
         if c in table.column_names
     }
@@ -141,6 +143,7 @@ def summarize(
             check = plan_check_statistics(*(a[k] for k in PLAN_COLUMNS))
             if check is not None:
                 entry["plan_check"] = check
+        entry.update(guard_statistics(a["status"], a["solve_time_s"]))
         entry["per_segment"] = per_segment(a["traj"])
         out[c] = entry
 
@@ -186,9 +189,37 @@ def summarize(
         },
         "controllers": out,
     }
+    ablation = room_and_gain(arrays, _subset, counts_for, level, ci_key)
+    if ablation is not None:  # NMPC and a truth-ceiling row in the study
+        summary.update(ablation)
     if write:
         atomic_write_json(study_dir / SUMMARY, _jsonable(summary), sort_keys=False)
     return summary
+
+
+def guard_statistics(status: np.ndarray, solve_time_s: np.ndarray) -> dict[str, Any]:
+    """`guard_fallbacks`: decisions a learned policy handed over (status "guard: ...",
+    `gemsmpc.controllers.policy`), 0 for the other controllers; for a policy controller
+    (a status "policy" or a guard row) also `solve_time_s_policy`: the time statistics of
+    the decisions the policy made itself (the guard's hand-overs excluded) [s]."""
+    st = np.asarray(status, dtype=object).ravel()
+    t = np.asarray(solve_time_s, dtype=np.float64).ravel()
+    guarded = np.array([str(v).startswith("guard:") for v in st], dtype=bool)
+    own = np.array([v == "policy" for v in st], dtype=bool)
+    out: dict[str, Any] = {"guard_fallbacks": int(guarded.sum())}
+    if own.any() or guarded.any():
+        tp = t[own]
+        out["solve_time_s_policy"] = {
+            "decisions": int(tp.size),
+            **({
+                "mean": float(np.mean(tp)),
+                "median": float(np.median(tp)),
+                "p95": float(np.percentile(tp, 95)),
+                "p99": float(np.percentile(tp, 99)),
+                "max": float(np.max(tp)),
+            } if tp.size else {}),
+        }
+    return out
 
 
 def per_segment(traj: Trajectories) -> list[dict[str, Any]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -9,7 +10,7 @@ from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
 from gemsmpc.models.networks import F64, MlpSpec
 from gemsmpc.models.normalisation import Normalisation
 from gemsmpc.models.prediction import PredictionModel
-from gemsmpc.models.wae import WaeModel
+from gemsmpc.models.uncertainty import UncertaintyModel
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,7 +38,8 @@ class OcpNetworks:
 
 @dataclass(frozen=True, eq=False)
 class Models:
-    """f̂, the WAE uncertainty model, the Gaussian residual model and their normalisation.
+    """f̂, the uncertainty model (any registered type, :mod:`gemsmpc.models.uncertainty`), the
+    Gaussian residual model and their normalisation.
 
     ``info`` holds the provenance written to ``models.json`` (seed, data SHA-256, training
     configuration, metrics, loss histories).
@@ -45,15 +47,31 @@ class Models:
 
     normalisation: Normalisation
     prediction: PredictionModel
-    uncertainty: WaeModel
+    uncertainty: UncertaintyModel
     gaussian: GaussianResidualModel
     info: dict[str, Any] = field(default_factory=dict)
+    #: other uncertainty models on the same f̂ ({type: Models}; :mod:`gemsmpc.models.variants`)
+    variants: Mapping[str, Models] = field(default_factory=dict)
+
+    def variant(self, kind: str) -> Models:
+        """The model set with uncertainty type `kind` on this f̂: this one if it is its type,
+        else the variant; ValueError saying how to train a missing one."""
+        if self.uncertainty.kind == kind:
+            return self
+        try:
+            return self.variants[kind]
+        except KeyError:
+            have = ", ".join(sorted(self.variants)) or "none"
+            raise ValueError(
+                f"the models have no {kind!r} variant (uncertainty {self.uncertainty.kind!r}; "
+                f"variants: {have}); train it with `gemsmpc train ... --variants {kind}`"
+            ) from None
 
     def ocp_networks(self) -> OcpNetworks:
         """The folded Rust networks and the Gaussian parameters for the OCP."""
         g: GaussianParameters = self.gaussian.normalised()
         fhat_spec = self.prediction.net
-        dec_spec = self.uncertainty.folded_decoder()
+        dec_spec = self.uncertainty.ocp_decoder()
         return OcpNetworks(
             fhat=fhat_spec.to_core(),
             decoder=dec_spec.to_core(),

@@ -1,5 +1,13 @@
-"""The uncertainty model: a conditional Wasserstein autoencoder (paper eqs. w-loss-complete,
-objective_wasser; Setup section; docs/method.md, "Uncertainty model").
+"""The WAE uncertainty models: a conditional Wasserstein autoencoder (paper eqs.
+w-loss-complete, objective_wasser; Setup section; docs/method.md, "Uncertainty model").
+
+Two registered types (:mod:`gemsmpc.models.uncertainty`), one implementation; the type is
+the latent MMD of the configuration (:attr:`WaeModel.kind`):
+
+- ``wae``: the latent made independent of the state in training, as docs/method.md reads
+  the paper (joint MMD of (w, x) against (ε, x); encoder Q(W | Y, X) by default);
+- ``wae-paper``: the paper's text, literally (marginal latent MMD, encoder Q(W | Y)): it
+  learns the marginal law (docs/models.md). ``WaeConfig()`` is this variant.
 
 Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (CA50_k, IMEP_k).
 
@@ -12,7 +20,8 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   then the reparameterised sampling layer w = mean + exp(½ logvar) ⊙ ε, ε ~ N(0, I).
   The paper writes Q(W | Y), but in its conditional setting (all laws conditioned on X) the
   encoder may need x to map the conditional law of y to one latent law; ``encoder_conditioning``
-  switches between Q(W | Y) (default: the paper's text) and Q(W | Y, X).
+  switches between Q(W | Y) (``WaeConfig`` default, the paper's text) and Q(W | Y, X) (the
+  ``wae`` type's default).
 - Decoder g(w, x): ``[w (2), x_n (2)] → 3 × 30 (SiLU by default) → y_r (2)``, deterministic.
   Smooth activation because the OCP differentiates the decoder twice (ReLU has a zero Hessian
   almost everywhere); see docs/models.md for the activation study.
@@ -20,12 +29,12 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
   kernel k(a, b) = exp(−‖a − b‖² / (2σ²)), σ = 0.5, λ = 2.5, batch 320, 15 epochs, Adam
   (learning rate 1e-3; the paper gives none).
 - ``latent_mmd``: which law the MMD matches to the prior.
-  ``"marginal"`` (default: the paper's text, docs/method.md): the batch of
-  encoded w against N(0, I) draws, i.e. only the aggregate Q_w = P_w. Nothing then stops
-  the code from depending on x (measured: the encoder keeps the marginal residual scale
-  in w and the decoder largely ignores x, so conditional samples come out close to the
-  marginal law).
-  ``"joint"`` (option): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
+  ``"marginal"`` (type ``wae-paper``, the paper's text, docs/method.md; ``WaeConfig``
+  default): the batch of encoded w against N(0, I) draws, i.e. only the aggregate
+  Q_w = P_w. Nothing then stops the code from depending on x (measured: the encoder keeps
+  the marginal residual scale in w and the decoder largely ignores x, so conditional
+  samples come out close to the marginal law).
+  ``"joint"`` (type ``wae``): the pairs (w_i, x_i) against (ε_i, x_i) with the product kernel
   k_w(w, w') · exp(−‖x − x'‖² / (2 σ_x²)), σ_x = ``state_bandwidth`` (0.5, normalised state
   units). That estimates the constraint of the paper's Theorem in its conditional form,
   Q(W | X = x) = P_w for every x (W ⟂ X, as the paper's remark assumes), so that fresh
@@ -36,6 +45,7 @@ Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -51,6 +61,7 @@ from gemsmpc.models.networks import (
     deterministic_torch,
 )
 from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.uncertainty import FileParts, UncertaintyType, section_config
 from gemsmpc.progress import progress_bar
 
 LOGVAR_CLAMP = (-30.0, 10.0)
@@ -167,6 +178,12 @@ class WaeModel(LatentSampling):
     def latent_dim(self) -> int:
         return self.config.latent_dim
 
+    @property
+    def kind(self) -> str:
+        """Registered uncertainty type: ``wae`` (joint latent MMD: latent independent of the
+        state) or ``wae-paper`` (the literal marginal latent MMD)."""
+        return "wae" if self.config.latent_mmd == "joint" else "wae-paper"
+
     def _cond_n(self, x: F64) -> F64:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim == 0 or x.shape[-1] not in (2, 3):
@@ -204,6 +221,10 @@ class WaeModel(LatentSampling):
         normalised state units (the residual scaling folded into the last layer)."""
         return self.decoder.fold_affine(out_scale=self.residual_std,
                                         out_shift=self.residual_mean)
+
+    def ocp_decoder(self) -> MlpSpec:
+        """The decoder in the OCP's layout (:class:`UncertaintyModel`): the folded decoder."""
+        return self.folded_decoder()
 
 
 def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
@@ -283,3 +304,74 @@ def train_wae(
             bar.set_postfix(mse=f"{hist['epoch_mse'][-1]:.4g}",
                             mmd=f"{hist['epoch_mmd'][-1]:.3g}")
     return MlpSpec.from_torch(enc), MlpSpec.from_torch(dec), r_mean, r_std, hist
+
+
+# --- registered uncertainty types: "wae" and "wae-paper" ------------------------------------
+
+WAE_SECTION = "wae"
+
+
+def wae_conditional_config() -> WaeConfig:
+    """The ``wae`` default: the paper's sizes and training, the latent made independent of
+    the state (joint MMD of (w, x) against (ε, x)) and the encoder Q(W | Y, X)."""
+    return WaeConfig(latent_mmd="joint", encoder_conditioning=True)
+
+
+def _check(kind: str) -> Callable[[Any], None]:
+    want = "joint" if kind == "wae" else "marginal"
+
+    def check(config: Any) -> None:
+        if not isinstance(config, WaeConfig):
+            raise ValueError(f"uncertainty type {kind!r} needs a WaeConfig, got "
+                             f"{type(config).__name__}")
+        if config.latent_mmd != want:
+            other = "wae-paper" if kind == "wae" else "wae"
+            raise ValueError(f"uncertainty type {kind!r} has latent_mmd={want!r}, got "
+                             f"{config.latent_mmd!r} (that is type {other!r})")
+
+    return check
+
+
+def _train(data: Any, config: WaeConfig, seed: int,
+           progress: bool = False) -> tuple[WaeModel, dict[str, list[float]]]:
+    enc, dec, r_mean, r_std, hist = train_wae(data.y_n, data.xc_n, config, seed, progress)
+    return WaeModel(enc, dec, r_mean, r_std, data.normalisation, config), hist
+
+
+def _to_file(model: WaeModel) -> FileParts:
+    return FileParts(
+        sections={WAE_SECTION: {
+            "config": model.config.to_dict(),
+            "encoder_input": "[y_r (2), x_n[0:2] (2)]"
+            if model.config.encoder_conditioning else "[y_r (2)]",
+            "encoder_output": "[mean (n_w), log-variance (n_w)]",
+            "decoder_input": "[w (n_w), x_n[0:2] (2)]",
+            "decoder_output": "y_r (2); y_n = y_r * residual_std + residual_mean",
+        }},
+        networks={"encoder": model.encoder, "decoder": model.decoder},
+        arrays={"wae.residual_mean": model.residual_mean,
+                "wae.residual_std": model.residual_std},
+    )
+
+
+def _from_file(doc: Any, networks: Any, arrays: Any, normalisation: Normalisation) -> WaeModel:
+    cfg = WaeConfig.from_dict(section_config(doc, WAE_SECTION))
+    return WaeModel(networks["encoder"], networks["decoder"], arrays["wae.residual_mean"],
+                    arrays["wae.residual_std"], normalisation, cfg)
+
+
+def _array_shapes(doc: Any) -> dict[str, tuple[int, ...]]:
+    return {"wae.residual_mean": (2,), "wae.residual_std": (2,)}
+
+
+def _wae_type(kind: str, label: str, default: Callable[[], WaeConfig]) -> UncertaintyType:
+    return UncertaintyType(
+        name=kind, label=label, config_type=WaeConfig, default_config=default,
+        check_config=_check(kind), train=_train, to_file=_to_file, from_file=_from_file,
+        network_names=("encoder", "decoder"), array_shapes=_array_shapes,
+        sections=(WAE_SECTION,),
+    )
+
+
+WAE = _wae_type("wae", "WAE (latent independent of the state)", wae_conditional_config)
+WAE_PAPER = _wae_type("wae-paper", "WAE, literal paper (marginal latent MMD)", WaeConfig)

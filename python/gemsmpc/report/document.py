@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from gemsmpc.checks import is_int
-from gemsmpc.controllers.table import label
+from gemsmpc.controllers.table import TABLE, label
 from gemsmpc.experiments.metrics import CYCLE_TIME_S
 from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
@@ -213,6 +213,24 @@ def _paired_table(summary: dict[str, Any]) -> Table | None:
     return Table(["difference"] + [_METRIC_LABELS[m][0] for m in metrics], rows)
 
 
+def _ablation_table(summary: dict[str, Any]) -> Table | None:
+    """room and gain_realised (gemsmpc.experiments.ablation), or None without them."""
+    room = summary.get("room")
+    if not room:
+        return None
+    metrics = [m for m in ("ca50_variance", "share_ca50_ge_13") if m in room]
+    header = ["", *[_METRIC_LABELS[m][0] for m in metrics]]
+    rows = [["room: NMPC − best truth-ceiling row"] + [
+        f"{_fmt(room[m]['value'], _METRIC_LABELS[m][1])} "
+        f"{_fmt_ci(room[m].get('ci95'), _METRIC_LABELS[m][1])} "
+        f"({_name(room[m]['best_ceiling_row'])})" for m in metrics]]
+    for c, g in summary.get("gain_realised", {}).items():
+        rows.append([f"share of the room realised: {_name(c)}"] + [
+            f"{_fmt(g[m]['value'], False)} {_fmt_ci(g[m].get('ci95'), False)}"
+            for m in metrics])
+    return Table(header, rows)
+
+
 def _segment_table(summary: dict[str, Any]) -> Table:
     header = [
         "controller",
@@ -324,6 +342,29 @@ def _plan_check_table(summary: dict[str, Any]) -> Table | None:
             ]
         )
     return Table(header, rows) if rows else None
+def _policy_blocks(summary: dict[str, Any]) -> list[Any]:
+    """Decision times of the learned policies without their guard's hand-overs (docs/policy.md);
+    nothing when the study has no policy controller."""
+    rows = []
+    for c, e in summary["controllers"].items():
+        tp = e.get("solve_time_s_policy")
+        if tp is None or not tp.get("decisions"):
+            continue
+        rows.append([
+            _name(c), str(tp["decisions"]), f"{1e6 * tp['median']:.1f}",
+            f"{1e6 * tp['p95']:.1f}", f"{1e6 * tp['p99']:.1f}", f"{1e6 * tp['max']:.0f}",
+            str(e["guard_fallbacks"]),
+        ])
+    if not rows:
+        return []
+    header = ["controller", "policy decisions", "median [µs]", "p95 [µs]", "p99 [µs]",
+              "max [µs]", "guard hand-overs"]
+    return [
+        Para("Learned policies: the time of the decisions the policy made itself; the guard's "
+             "hand-overs (to exact GEM-SMPC, solved cold) are counted separately and are in "
+             "the table above."),
+        Table(header, rows),
+    ]
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -438,6 +479,7 @@ def build_report(
         plot_ca50_trajectories,
         plot_mean_trajectories,
         plot_solve_times,
+        plot_tradeoff,
     )
 
     study_dir, out = Path(study_dir), Path(out_dir)
@@ -450,6 +492,7 @@ def build_report(
     plot_ca50_trajectories(arrays, out / "ca50_trajectories.png")
     plot_mean_trajectories(arrays, out / "mean_trajectories.png")
     plot_solve_times(arrays, out / "solve_times.png")
+    plot_tradeoff(summary, out / "tradeoff.png")
     mdir = models_dir if models_dir is not None else manifest.get("models_dir")
     model_figs = copy_model_figures(Path(mdir) if mdir else None, out)
 
@@ -472,6 +515,15 @@ def build_report(
                 else "the engine's steady state under the safe input."
             )
         ),
+    ]
+    others = [c for c in summary["controllers"] if c in TABLE and not TABLE[c].paper]
+    if others:
+        blocks.append(Para(
+            "Not methods of the paper: "
+            + "; ".join(f"**{_name(c)}**: {TABLE[c].help}" for c in others)
+            + "."
+        ))
+    blocks += [
         Para(
             "Confidence intervals: 95 % BCa bootstrap over runs "
             f"({summary['study']['bootstrap']['resamples']} resamples, seeded). Paper columns "
@@ -496,6 +548,21 @@ def build_report(
             ),
             paired,
         ]
+    ablation = _ablation_table(summary)
+    if ablation is not None:
+        blocks += [
+            Heading("What each part buys: room and share realised"),
+            Para(
+                "Room: how much lower the metric is with a perfect uncertainty model (the "
+                "truth-ceiling rows: a decoder distilled from the virtual engine's true "
+                "residual law, bench only) than with nominal NMPC. Share realised: (NMPC − "
+                "controller) / room; 1 = all of it, above 1 = more than the ceiling rows "
+                "(possible: a more conservative plan trades IMEP tracking for variance), "
+                f"below 0 = worse than NMPC. {summary['room']['runs']} paired runs, 95 % BCa "
+                "CIs."
+            ),
+            ablation,
+        ]
     blocks += [
         Heading("Per IMEP step"),
         Para("The same metrics per reference segment (point estimates, no CIs)."),
@@ -508,6 +575,7 @@ def build_report(
             "the applied input was the controller's fallback."
         ),
         _timing_table(summary),
+        *_policy_blocks(summary),
     ]
     check = _plan_check_table(summary)
     if check is not None:
@@ -537,6 +605,12 @@ def build_report(
             "Mean CA50 (top) and mean IMEP (bottom) of every controller against the reference.",
         ),
         Image("solve_times.png", "Solve-time histogram per controller."),
+        Image(
+            "tradeoff.png",
+            "Trade-offs: CA50 variance against IMEP RMSE, and share CA50 ≥ 13 against share "
+            "CA50 ≤ 2, one point per controller with its 95 % CI cross (the per-step table "
+            "above shows where the differences arise).",
+        ),
     ]
     blocks += _predicted_distributions(study_dir, out, settings, mdir, tables)
     if model_figs:
