@@ -21,8 +21,8 @@ def saved(tmp_path_factory):
     d = tmp_path_factory.mktemp("variants")
     ds = tiny_dataset(d / "data")
     base = train_models(ds, fast_type_config("energy"))
-    small = fast_type_config("truth").uncertainty_config
-    variants = train_variants(ds, base, {"truth": small}, seed=0)
+    small = {k: fast_type_config(k).uncertainty_config for k in ("truth", "wae-paper")}
+    variants = train_variants(ds, base, small, seed=0)
     models = replace(base, variants=variants)
     save_models(models, d / "models")
     return ds, models, d / "models"
@@ -32,7 +32,7 @@ def test_variants_are_saved_loaded_and_share_fhat(saved):
     _, models, d = saved
     assert (d / "variants" / "truth" / "models.json").is_file()
     m = load_models(d)
-    assert m.uncertainty.kind == "energy" and set(m.variants) == {"truth"}
+    assert m.uncertainty.kind == "energy" and set(m.variants) == {"truth", "wae-paper"}
     v = m.variant("truth")
     assert v.uncertainty.kind == "truth" and m.variant("energy") is m
     for a, b in zip(v.prediction.net.weights, m.prediction.net.weights, strict=True):
@@ -46,8 +46,8 @@ def test_variants_are_saved_loaded_and_share_fhat(saved):
 
 def test_missing_variant_names_the_training_command(saved):
     _, models, _ = saved
-    with pytest.raises(ValueError, match=r"no 'wae-paper' variant .*--variants wae-paper"):
-        models.variant("wae-paper")
+    with pytest.raises(ValueError, match=r"no 'wae' variant .*--variants wae"):
+        models.variant("wae")
 
 
 def test_a_variant_with_another_fhat_is_refused(saved, tmp_path):
@@ -103,3 +103,33 @@ def test_ablation_rows_run_on_their_variant(saved):
         assert ctrl.models.uncertainty.kind == "truth"
     with pytest.raises(ValueError, match="no 'truth' variant"):
         table.build_controller("gem-truth", plant, replace(models, variants={}))
+
+
+def test_paper_rows_run_the_papers_formulation_on_the_literal_wae(saved):
+    from gemsmpc.plant.interface import VirtualEnginePlant
+    from tinymodels import tiny_models
+
+    # wiring only: the tiny controller models (an f̂ that trims) with the saved energy
+    # decoder as their own uncertainty model and the saved literal WAE as the variant
+    base = replace(tiny_models(), uncertainty=saved[1].uncertainty)
+    wae = saved[1].variants["wae-paper"].uncertainty
+    assert (base.uncertainty.kind, wae.kind) == ("energy", "wae-paper")
+    models = replace(base, variants={"wae-paper": replace(base, uncertainty=wae)})
+    plant = VirtualEnginePlant()
+    for name in ("pc-paper", "gem-paper"):
+        e = table.entry(name)
+        assert e.variant == "wae-paper" and e.ablation and not e.paper
+        assert name in table.ABLATION and name not in table.OCP
+        # the row's defining options win over "*"; the user's other options still apply
+        cfg = {"*": {"pce_estimator": "cubature", "mmd_bandwidth": 2.0}}
+        ctrl = table.build_controller(name, plant, models, cfg)
+        assert ctrl.models.uncertainty.kind == "wae-paper"
+        c = ctrl.config
+        assert (c.pce_estimator, c.input_saturation, c.covariance_jitter) == ("paper", 0.0, 0.0)
+        assert c.mmd_bandwidth == 2.0
+        # the same through make_controller (the benchmark's constructor)
+        assert table.make_controller(name, models).config.pce_estimator == "paper"
+    with pytest.raises(ValueError, match="gem-paper.*defined by pce_estimator = 'paper'"):
+        table.check_config({"gem-paper": {"pce_estimator": "cubature"}}, ["gem-paper"])
+    with pytest.raises(ValueError, match="no 'wae-paper' variant"):
+        table.build_controller("pc-paper", plant, replace(models, variants={}))

@@ -44,6 +44,17 @@ def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert summary["study"]["complete"]
     assert list(summary["controllers"]) == list(QUICK.controllers)
     assert (out / "report" / "report.html").exists()
+    # the ablation: every ablation row of the table, paired with NMPC, PC and GEM on the
+    # models' variants (trained by the job), room and share realised, its own report
+    assert set(QUICK.variants) >= {"truth", "wae-paper"}
+    for v in QUICK.variants:
+        assert (out / "models" / "variants" / v / "models.json").exists()
+    abl = json.loads((out / "ablation" / "study" / "summary.json").read_text())
+    assert list(abl["controllers"]) == list(QUICK.ablation_controllers)
+    assert {"pc-paper", "gem-paper", "pc-truth", "gem-truth"} <= set(abl["controllers"])
+    assert set(abl["room"]) >= {"ca50_variance", "share_ca50_ge_13"}
+    assert "gem-paper" in abl["gain_realised"]
+    assert "What each part buys" in (out / "ablation" / "report" / "report.md").read_text()
 
     before = _mtimes(out)
     second = _paper(out)  # everything complete: every stage skipped, nothing rewritten
@@ -52,7 +63,8 @@ def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert "[models] complete, skipped" in second.stderr
     after = _mtimes(out)
     for name, stamp in before.items():
-        if not name.startswith("study/summary") and not name.startswith("report/"):
+        if not any(name.startswith(p) for p in
+                   ("study/summary", "report/", "ablation/study/summary", "ablation/report/")):
             assert after[name] == stamp, name
 
     # a damaged stage output is detected and that stage runs again

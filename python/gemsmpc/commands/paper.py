@@ -1,10 +1,10 @@
-"""`gemsmpc paper`: the main job, data → models → closed-loop study → report.
+"""`gemsmpc paper`: the main job, data → models → closed-loop study → report → ablation.
 
-Each stage writes into its own folder of `--out` (`data/`, `models/`, `study/`, `report/`)
-and is skipped when its outputs are complete and valid, so an interrupted job resumes where
-it stopped (the study stage also resumes inside, run by run). `DIR/paper.json` holds the
-job's settings; another job into the same folder (e.g. `--quick` after a full job) is
-refused.
+Each stage writes into its own folder of `--out` (`data/`, `models/`, `study/`, `report/`,
+`ablation/{study,report}`) and is skipped when its outputs are complete and valid, so an
+interrupted job resumes where it stopped (the study stages also resume inside, run by run).
+`DIR/paper.json` holds the job's settings; another job into the same folder (e.g. `--quick`
+after a full job) is refused.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from typing import Any
 
 from gemsmpc.commands import int_at_least
 from gemsmpc.controllers.table import PAPER
+from gemsmpc.experiments import ablation
 from gemsmpc.experiments.protocol import StudySettings
 
 #: The protocol's defaults (runs, cycles, reference segment) are the study's.
@@ -43,6 +44,12 @@ class JobSettings:
     segment: int = _STUDY.segment
     study_seed: int = 0
     bootstrap: int = 2000
+    # The ablation (what each part buys, docs/method.md): NMPC, PC- and GEM-SMPC and every
+    # ablation row of the controller table on the model variants they need, paired on fewer
+    # runs than the main table (its CIs show it).
+    variants: tuple[str, ...] = ablation.model_variants()
+    ablation_controllers: tuple[str, ...] = ablation.study_controllers()
+    ablation_runs: int = 10
 
     def to_json(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
@@ -58,6 +65,7 @@ QUICK = JobSettings(
     cycles=16,
     segment=4,
     bootstrap=300,
+    ablation_runs=2,
 )
 
 
@@ -207,6 +215,8 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
         _say("[models] skipped: no data")
         return None
     argv = ["--data", str(out / "data"), "--out", str(folder), *job.train_options]
+    if job.variants:
+        argv += ["--variants", ",".join(job.variants)]
     return _command_stage(
         "models",
         "train",
@@ -221,19 +231,25 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
 
 
 def _stage_study(
-    out: Path, job: JobSettings, upstream: str | None, args: argparse.Namespace
+    out: Path,
+    job: JobSettings,
+    upstream: str | None,
+    args: argparse.Namespace,
+    stage: str = "study",
 ) -> str | None:
-
-    folder = out / "study"
+    """The main study (`stage` "study": the table's controllers, `job.runs`) or the ablation
+    ("ablation": `job.ablation_controllers`, `job.ablation_runs`) into its folder."""
+    main = stage == "study"
+    folder = out / "study" if main else out / "ablation" / "study"
     if upstream is None:
-        _say("[study] skipped: no trained models")
+        _say(f"[{stage}] skipped: no trained models")
         return None
     from gemsmpc.experiments.runner import run_study
     from gemsmpc.experiments.summary import summarize
 
     settings = StudySettings(
-        controllers=job.controllers,
-        runs=job.runs,
+        controllers=job.controllers if main else job.ablation_controllers,
+        runs=job.runs if main else job.ablation_runs,
         cycles=job.cycles,
         seed=job.study_seed,
         segment=job.segment,
@@ -241,8 +257,8 @@ def _stage_study(
     n = len(settings.controllers) * settings.runs
     where = f"Dask {args.scheduler}" if args.scheduler else f"{args.workers} workers"
     _say(
-        f"[study] {len(settings.controllers)} controllers × {job.runs} runs × {job.cycles} "
-        f"cycles ({n} runs, {where}) -> {folder}"
+        f"[{stage}] {len(settings.controllers)} controllers × {settings.runs} runs × "
+        f"{job.cycles} cycles ({n} runs, {where}) -> {folder}"
     )
     t0 = time.perf_counter()
     res = run_study(
@@ -255,20 +271,25 @@ def _stage_study(
     )
     summary = summarize(folder, n_boot=job.bootstrap)
     _say(
-        f"[study] {len(res.computed)} runs computed, {res.skipped} already finished, "
+        f"[{stage}] {len(res.computed)} runs computed, {res.skipped} already finished, "
         f"{time.perf_counter() - t0:.1f} s"
     )
     return _fingerprint(
-        "study",
+        stage,
         summary["study"]["settings_digest"],
         {c: e["runs"] for c, e in summary["controllers"].items()},
     )
 
 
-def _stage_report(out: Path, job: JobSettings, upstream: str | None) -> None:
-    folder = out / "report"
+def _stage_report(
+    out: Path, job: JobSettings, upstream: str | None, stage: str = "report"
+) -> None:
+    """The report of the main study (`stage` "report") or of the ablation ("ablation")."""
+    main = stage == "report"
+    folder = out / "report" if main else out / "ablation" / "report"
+    study = out / "study" if main else out / "ablation" / "study"
     if upstream is None:
-        _say("[report] skipped: no study")
+        _say(f"[{stage}] skipped: no study")
         return
     fp = _fingerprint("report", upstream, job.bootstrap)
     if (
@@ -276,14 +297,14 @@ def _stage_report(out: Path, job: JobSettings, upstream: str | None) -> None:
         and (folder / "report.md").exists()
         and (folder / "report.html").exists()
     ):
-        _say(f"[report] complete, skipped ({folder})")
+        _say(f"[{stage}] complete, skipped ({folder})")
         return
     from gemsmpc.report.document import build_report
 
     t0 = time.perf_counter()
-    path = build_report(out / "study", folder, models_dir=out / "models", n_boot=job.bootstrap)
+    path = build_report(study, folder, models_dir=out / "models", n_boot=job.bootstrap)
     _write_marker(folder, fp, time.perf_counter() - t0)
-    _say(f"[report] {path} and {path.with_suffix('.html')}")
+    _say(f"[{stage}] {path} and {path.with_suffix('.html')}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -296,5 +317,7 @@ def run(args: argparse.Namespace) -> int:
     fp_models = _stage_models(out, job, fp_data, progress)
     fp_study = _stage_study(out, job, fp_models, args)
     _stage_report(out, job, fp_study)
+    fp_ablation = _stage_study(out, job, fp_models, args, stage="ablation")
+    _stage_report(out, job, fp_ablation, stage="ablation")
     _say(f"[paper] finished in {time.perf_counter() - t0:.1f} s ({out})")
     return 0

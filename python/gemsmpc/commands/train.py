@@ -49,9 +49,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "wae; marginal: wae-paper)")
     p.add_argument("--epochs-uncertainty", "--epochs-wae", dest="epochs_uncertainty",
                    type=int_at_least(1), default=None, metavar="N",
-                   help="uncertainty-model training epochs (default: the type's: energy 400, "
-                        "wae / wae-paper 15 (the paper's), truth 600); --epochs-wae is the "
-                        "older name")
+                   help="uncertainty-model training epochs, of the variants too (default: "
+                        "the type's: energy 400, wae / wae-paper 15 (the paper's), truth 600); "
+                        "--epochs-wae is the older name")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],
                    default=None,
                    help=f"decoder hidden activation (default {WaeConfig.decoder_activation})")
@@ -163,7 +163,13 @@ def run(args: argparse.Namespace) -> int:
     t_train = time.perf_counter() - t0
     t0 = time.perf_counter()
     if variant_kinds:
-        models = replace(models, variants=train_variants(ds, models, variant_kinds, args.seed,
+        from gemsmpc.models.uncertainty import get_type
+
+        # --epochs-uncertainty sets the variants' epochs too (a short job trains all short)
+        chosen = {k: (None if args.epochs_uncertainty is None else
+                      replace(get_type(k).default_config(), epochs=args.epochs_uncertainty))
+                  for k in variant_kinds}
+        models = replace(models, variants=train_variants(ds, models, chosen, args.seed,
                                                          progress))
     t_variants = time.perf_counter() - t0
 

@@ -17,7 +17,7 @@ controller (of the study), and every option the controller would refuse.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -83,21 +83,39 @@ class ControllerEntry:
     #: a model controller that is no `OcpController` but is built by `make_controller` and
     #: timed by `gemsmpc bench` on its own backend (the do-mpc multistage controller)
     bench_class: type | None = None
+    #: the options that define an ablation row (e.g. the paper's estimator): applied over the
+    #: user's options; a user option that contradicts one of them is refused
+    fixed: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def ablation(self) -> bool:
+        """An ablation row: an OCP controller on a model variant or with defining options."""
+        return self.variant is not None or bool(self.fixed)
 
 
 def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str,
-               variant: str | None = None) -> ControllerEntry:
+               variant: str | None = None, **fixed: Any) -> ControllerEntry:
     """The row of an OCP controller class: its options are `ControllerConfig` fields; with
-    `variant`, it runs on that uncertainty-model variant of the models (an ablation row)."""
+    `variant`, it runs on that uncertainty-model variant of the models, with `fixed`, on
+    those options (an ablation row either way). `build` gets the options of `options_for`,
+    which already include `fixed`."""
 
     def build(plant: Plant, models: Any, options: dict[str, Any]) -> Controller:
         config = ControllerConfig().with_(**options) if options else None
         return cls(models.variant(variant) if variant else models, config)  # type: ignore[no-any-return]
 
+    ablation = variant is not None or bool(fixed)
     return ControllerEntry(
-        name, label, colour, build, paper=variant is None, help=help, ocp_class=cls,
-        check=_check_ocp_options, variant=variant,
+        name, label, colour, build, paper=not ablation, help=help, ocp_class=cls,
+        check=_check_ocp_options, variant=variant, fixed=dict(fixed),
     )
+
+
+#: The paper's formulation of the sample OCPs (docs/method.md): its estimator (random draws,
+#: ridge regression, the singleton MMD pair term), unsaturated sample inputs, no jitter.
+PAPER_FORMULATION: dict[str, Any] = {
+    "pce_estimator": "paper", "input_saturation": 0.0, "covariance_jitter": 0.0,
+}
 
 
 TABLE: dict[str, ControllerEntry] = {
@@ -118,6 +136,13 @@ TABLE: dict[str, ControllerEntry] = {
         _ocp_entry("gem-truth", "GEM-SMPC, truth ceiling", "#aec7e8", GEMSMPC,
                    "GEM-SMPC on the truth-ceiling decoder (virtual engine only)",
                    variant="truth"),
+        # the paper as written: its estimator and formulation on the literal WAE
+        _ocp_entry("pc-paper", "PC-SMPC, paper's formulation", "#bcbd22", PCSMPC,
+                   "PC-SMPC with the paper's estimator on the literal-paper WAE",
+                   variant="wae-paper", **PAPER_FORMULATION),
+        _ocp_entry("gem-paper", "GEM-SMPC, paper's formulation", "#dbdb8d", GEMSMPC,
+                   "GEM-SMPC with the paper's estimator on the literal-paper WAE",
+                   variant="wae-paper", **PAPER_FORMULATION),
         ControllerEntry("multistage", "do-mpc multi-stage NMPC", "#8c564b",
                         lambda plant, models, opts: build_multistage(models, opts),
                         help="external reference: do-mpc's robust multi-stage NMPC (scenario "
@@ -146,13 +171,14 @@ NAMES: tuple[str, ...] = tuple(TABLE)
 PAPER: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.paper)
 #: The controllers that need the trained models.
 MODEL: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.needs_models)
-#: The OCP controllers on the models' own uncertainty model (the four on the Rust/CasADi
-#: NLPs; one per OCP).
+#: The OCP controllers on the models' own uncertainty model with their defaults (the four
+#: on the Rust/CasADi NLPs; one per OCP).
 OCP: tuple[str, ...] = tuple(
-    n for n, e in TABLE.items() if e.ocp_class is not None and e.variant is None
+    n for n, e in TABLE.items() if e.ocp_class is not None and not e.ablation
 )
-#: The ablation rows: an OCP controller on an uncertainty-model variant of the models.
-ABLATION: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.variant is not None)
+#: The ablation rows: an OCP controller on an uncertainty-model variant of the models or
+#: with defining options (`ControllerEntry.fixed`).
+ABLATION: tuple[str, ...] = tuple(n for n, e in TABLE.items() if e.ablation)
 #: The controllers `make_controller` builds and `gemsmpc bench` times (OCP + do-mpc).
 BENCH: tuple[str, ...] = (
     *OCP, *(n for n, e in TABLE.items() if e.bench_class is not None)
@@ -180,10 +206,21 @@ def colour(name: str) -> str | None:
 
 
 def options_for(name: str, config: Mapping[str, Any]) -> dict[str, Any]:
-    """The options of controller `name` from a `{name or "*": {...}}` dict."""
-    if entry(name).needs_models:
-        return {**config.get("*", {}), **config.get(name, {})}
-    return dict(config.get(name, {}))
+    """The options of controller `name` from a `{name or "*": {...}}` dict, with the row's
+    defining options (`ControllerEntry.fixed`) over them.
+
+    # Errors
+    ValueError when `config[name]` sets a defining option of the row to another value ("*"
+    may: the row's own value wins, as the row is defined by it)."""
+    e = entry(name)
+    own = dict(config.get(name, {}))
+    for k, v in e.fixed.items():
+        if k in own and own[k] != v:
+            raise ValueError(f"controller {name!r} is defined by {k} = {v!r}; it cannot be "
+                             f"set to {own[k]!r} (use the row without the suffix)")
+    if e.needs_models:
+        return {**config.get("*", {}), **own, **e.fixed}
+    return own
 
 
 def check_config(config: Mapping[str, Any], controllers: Sequence[str] | None = None) -> None:
@@ -257,4 +294,6 @@ def make_controller(name: str, models: Any, config: ControllerConfig | None = No
     cls = e.ocp_class or e.bench_class
     if cls is None:
         raise ValueError(f"make_controller: {name!r} is a baseline; use build_controller")
+    if e.fixed:
+        config = (config or ControllerConfig()).with_(**e.fixed)
     return cls(models.variant(e.variant) if e.variant else models, config)

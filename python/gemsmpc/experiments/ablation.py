@@ -36,6 +36,21 @@ NOMINAL = "nmpc"
 CEILING_VARIANT = "truth"
 
 
+def study_controllers() -> tuple[str, ...]:
+    """The controllers of the ablation study (`gemsmpc paper`): NMPC, the sound PC- and
+    GEM-SMPC, then every ablation row of the controller table (`table.ABLATION`)."""
+    from gemsmpc.controllers.table import ABLATION
+
+    return (NOMINAL, "pc", "gem", *ABLATION)
+
+
+def model_variants() -> tuple[str, ...]:
+    """The uncertainty-model variants the ablation rows run on (`gemsmpc train --variants`)."""
+    from gemsmpc.controllers.table import ABLATION, TABLE
+
+    return tuple(dict.fromkeys(v for n in ABLATION if (v := TABLE[n].variant) is not None))
+
+
 def ceiling_rows(controllers: list[str]) -> list[str]:
     """The controllers of `controllers` that run on the truth-ceiling variant."""
     from gemsmpc.controllers.table import TABLE
