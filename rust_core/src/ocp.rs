@@ -52,9 +52,12 @@
 //!   [`SampleOcpConfig::pair_term`]: [`PairTerm::Paper`] `MMD²_i = 1 + Σ_j a_j χ_j`,
 //!   `χ_j = (1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)`; [`PairTerm::Product`]
 //!   `MMD²_i = 1 + Σ_j Σ_z a_j a_z k(x_j, x_z) − 2 Σ_j a_j k(x_ref, x_j)` (the rule of the
-//!   weights on the product measure; ≥ 0 for a ≥ 0). Gaussian kernel
-//!   `k(a,b) = exp(−‖a−b‖²/(2h²))` on all three states. The constant 1 = k(x_ref, x_ref) is
-//!   kept so that the value is the MMD² estimate.
+//!   weights on the product measure; ≥ 0 for a ≥ 0). The kernel k on all three states is
+//!   [`SampleOcpConfig::kernel`]: the paper's Gaussian `k(a,b) = exp(−‖a−b‖²/(2h²))` by
+//!   default, or the smoothed energy or Laplacian kernel ([`kernel`]); the formulas above are
+//!   the Gaussian's, for which `k(x_ref, x_ref) = k(x_j, x_j) = 1`; in general the constant 1
+//!   is φ(0) = k(x_ref, x_ref) and the product rule's diagonal is φ(0) too (module `mmd`). The
+//!   constant is kept so that the value is the MMD² estimate.
 //! - PC (paper eq. objective_ref on deviations):
 //!   `Σ_{i=0..N−1} [(E x_i − x_ref)ᵀQ(·) + Tr(Q Cov x_i) + (E u_i − u_trim)ᵀR(·) + Tr(R Cov u_i)]
 //!   + (E x_N − x_ref)ᵀQ_T(·) + Tr(Q_T Cov x_N)` with `E x₀ = x₀` (a constant term, kept),
@@ -98,8 +101,8 @@
 //!   six global slacks: `s_r` for state row r (upper and lower, every step), `s_{3+r}` for
 //!   input row r, penalised by `ρ Σ s` (ρ = 1e3 by default).
 //! - MMD: kernel on all three normalised states, bandwidth h = 2.5 by default; the constant
-//!   `k(x_ref, x_ref) = 1` is kept; the kernel matrix is computed once per step (both
-//!   triangles, K_jj = 1 excluded) and reused for value, gradient and Hessian.
+//!   `k(x_ref, x_ref)` is kept; the kernel matrix is computed once per step (both
+//!   triangles) and reused for value, gradient and Hessian.
 //! - Step 0: all samples share `f̂(x₀, ũ₀)` (one model evaluation); the decoder residuals of
 //!   step 0 depend on the parameter x₀ only and are computed in `set_parameters`.
 //! - PC objective keeps the constant `(x₀ − x_ref)ᵀQ(x₀ − x_ref)` so that the value is the
@@ -131,6 +134,7 @@
 #![allow(clippy::needless_range_loop)]
 
 mod eval;
+pub mod kernel;
 mod linalg;
 pub mod mean;
 mod mmd;
@@ -140,6 +144,7 @@ pub mod testing;
 #[cfg(test)]
 mod tests;
 
+pub use kernel::{MmdKernel, DEFAULT_KERNEL_SMOOTHING};
 pub use mean::{MeanOcp, MeanOcpConfig};
 pub use sample::{
     CovarianceMode, PairTerm, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets,

@@ -1,24 +1,35 @@
 //! The weighted MMD² of one sample set to the Dirac at x_ref and its first and second
-//! derivatives, with one of two pair terms ([`Samples::product`]):
+//! derivatives, with one of two pair terms ([`Samples::product`]) and one of the radial
+//! kernels of [`super::kernel`], `k(x, y) = φ(‖x − y‖²)`:
 //!
-//! - the paper's singleton form, `MMD² = 1 + c Σ_j a_j Σ_{z≠j} K_jz − 2 Σ_j a_j K^ref_j`,
+//! - the paper's singleton form, `MMD² = φ(0) + c Σ_j a_j Σ_{z≠j} K_jz − 2 Σ_j a_j K^ref_j`,
 //!   `c = 1/(n−1)` (each sample's pair term is the uniform average over the others, whatever
 //!   the weights);
-//! - the product rule, `MMD² = 1 + Σ_j Σ_z a_j a_z K_jz − 2 Σ_j a_j K^ref_j` (diagonal
-//!   included, `K_jj = 1`): the weights' rule applied to the product measure of (x, x'), the
-//!   consistent pair term for a cubature with weights a (and `‖Σ_j a_j φ(x_j) − φ(x_ref)‖²` in
-//!   feature space, so never negative when a ≥ 0).
+//! - the product rule, `MMD² = φ(0) + Σ_j Σ_z a_j a_z K_jz − 2 Σ_j a_j K^ref_j` (diagonal
+//!   included, `K_jj = φ(0)`): the weights' rule applied to the product measure of (x, x'),
+//!   the consistent pair term for a cubature with weights a (and `‖Σ_j a_j φ(x_j) −
+//!   φ(x_ref)‖²` in feature space for a positive definite kernel, so never negative when
+//!   a ≥ 0; for the conditionally positive definite energy kernel when also Σ a = 1).
 //!
-//! `K_jz = exp(−‖x_j − x_z‖²/(2h²))`, `K^ref_j = k(x_ref, x_j)`. Both pair terms are
-//! `Σ_{j<z} ω_jz K_jz` (+ a constant) with a symmetric pair weight, `ω_jz = c (a_j + a_z)`
-//! (paper) or `ω_jz = 2 a_j a_z` (product), which is all the derivatives need.
+//! `K_jz = k(x_j, x_z)`, `K^ref_j = k(x_ref, x_j)`; φ(0) = k(x_ref, x_ref) (1 for the Gaussian
+//! and Laplacian kernels, 0 for the energy kernel). Both pair terms are `Σ_{j<z} ω_jz K_jz`
+//! (+ a constant) with a symmetric pair weight, `ω_jz = c (a_j + a_z)` (paper) or
+//! `ω_jz = 2 a_j a_z` (product), which is all the derivatives need: with `d = x_j − x_z`,
+//! `∂K_jz/∂x_j = 2φ'(s) d` and `∂²K_jz/∂x_j² = 2φ'(s) I + 4φ''(s) d dᵀ` (`= −∂²K_jz/∂x_j∂x_z`).
+//!
+//! The Gaussian kernel (the default and the hot path) has its own loops below: all its
+//! derivatives are the kernel value times constants (`2φ' = −K/h²`, `4φ'' = K/h⁴`), so only
+//! K is stored. The other kernels go through the generic loops of `radial`, which also store
+//! `2φ'` and `4φ''` per pair (computed in the first-order pass and reused by the Hessian).
 //!
 //! Samples are component-major (`xs[a·n + j]`), so every loop runs contiguously over samples;
 //! the loops use the branch-free [`exp_neg`] and are compiled for AVX-512 and AVX2 as well as
 //! the baseline, chosen at run time. (libm calls neither vectorize nor mix well with faer's
 //! AVX-512 kernels, which leave the upper register halves dirty.)
 
+use super::kernel::{KernelSpec, MmdKernel};
 use crate::vmath::exp_neg;
+pub(crate) use radial::Derivs;
 
 /// Read-only inputs of one sample set.
 #[derive(Clone, Copy)]
@@ -31,8 +42,10 @@ pub(crate) struct Samples<'a> {
     pub a: &'a [f64],
     /// Reference x_ref.
     pub x_ref: [f64; 3],
-    /// Squared bandwidth h².
+    /// Squared bandwidth h² (the Gaussian loops; `kernel.h` squared).
     pub h2: f64,
+    /// The kernel and its parameters.
+    pub kernel: KernelSpec,
     /// The product-rule pair term (else the paper's singleton form).
     pub product: bool,
 }
@@ -88,22 +101,66 @@ macro_rules! multiversion {
     };
 }
 
+mod radial;
+#[cfg(test)]
+mod tests;
+
+/// Kernel matrix (n × n, both triangles), K^ref (n) and the MMD² value.
+pub(crate) fn kernel(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
+    match s.kernel.kind {
+        MmdKernel::Gaussian => gauss_kernel(s, kmat, kref),
+        _ => radial::kernel(s, kmat, kref),
+    }
+}
+
+/// ∂MMD²/∂x̄, component-major (3 × n), from the kernel values of [`kernel`]; for the
+/// non-Gaussian kernels also fills `dv` (2φ', 4φ'' per pair, sized by [`Derivs::new`] with n)
+/// for [`hessian`] at the same point.
+pub(crate) fn gradient(
+    s: Samples<'_>,
+    kmat: &[f64],
+    kref: &[f64],
+    dv: &mut Derivs,
+    out: &mut [f64],
+) {
+    match s.kernel.kind {
+        MmdKernel::Gaussian => gauss_gradient(s, kmat, kref, out),
+        _ => radial::gradient(s, kmat, kref, dv, out),
+    }
+}
+
+/// σ ∇²MMD² with respect to x̄ in component-major order, (3n × 3n) row-major: entry
+/// `[(a n + j), (b n + z)]`. Every entry is written (no clearing pass needed). Needs the
+/// [`gradient`] pass at the same point first (its `dv`, non-Gaussian kernels).
+pub(crate) fn hessian(
+    s: Samples<'_>,
+    kmat: &[f64],
+    kref: &[f64],
+    dv: &Derivs,
+    sigma: f64,
+    wm: &mut [f64],
+) {
+    match s.kernel.kind {
+        MmdKernel::Gaussian => gauss_hessian(s, kmat, kref, sigma, wm),
+        _ => radial::hessian(s, dv, sigma, wm),
+    }
+}
+
 multiversion!(
-    /// Kernel matrix (n × n, both triangles), K^ref (n) and the MMD² value.
-    pub(crate) fn kernel(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64
+    /// [`kernel`] for the Gaussian kernel.
+    fn gauss_kernel(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64
         => kernel_impl, kernel_avx512, kernel_avx2
 );
 
 multiversion!(
-    /// ∂MMD²/∂x̄, component-major (3 × n), from the kernel values of [`kernel`].
-    pub(crate) fn gradient(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64])
+    /// [`gradient`] for the Gaussian kernel.
+    fn gauss_gradient(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64])
         => gradient_impl, gradient_avx512, gradient_avx2
 );
 
 multiversion!(
-    /// σ ∇²MMD² with respect to x̄ in component-major order, (3n × 3n) row-major: entry
-    /// `[(a n + j), (b n + z)]`. Every entry is written (no clearing pass needed).
-    pub(crate) fn hessian(s: Samples<'_>, kmat: &[f64], kref: &[f64], sigma: f64, wm: &mut [f64])
+    /// [`hessian`] for the Gaussian kernel.
+    fn gauss_hessian(s: Samples<'_>, kmat: &[f64], kref: &[f64], sigma: f64, wm: &mut [f64])
         => hessian_impl, hessian_avx512, hessian_avx2
 );
 

@@ -31,6 +31,7 @@ mod tri;
 use std::sync::Arc;
 
 use super::eval::{check_v, ensure, EvalState, Level, Parameters, Problem};
+use super::kernel::{KernelSpec, MmdKernel, DEFAULT_KERNEL_SMOOTHING};
 use super::linalg::quad3;
 use super::{
     check_common, check_nonneg, check_prediction_model, paper_kappa, Bounds, Boxes, Slice,
@@ -46,7 +47,8 @@ use propagation::{Models, Stage};
 use saturation::Saturation;
 use tri::{add_gram_l_hessian, add_rows_times_sym, pce_moments};
 
-/// Default Gaussian kernel bandwidth h of the MMD (normalised units).
+/// Default bandwidth h of the MMD kernel (normalised units; its meaning per kernel in
+/// [`super::kernel`]).
 pub const DEFAULT_BANDWIDTH: f64 = 2.5;
 
 /// Default smoothing δ of the standard deviations in the chance constraints.
@@ -105,8 +107,16 @@ pub struct SampleOcpConfig {
     pub kappa_u: f64,
     /// Exact-penalty weight ρ of the slacks.
     pub rho: f64,
-    /// Gaussian kernel bandwidth h of the MMD (normalised units).
+    /// Bandwidth h of the MMD kernel (normalised units): the Gaussian's and the Laplacian's
+    /// length scale; for the energy kernel the scale of the objective, `MMD² = energy
+    /// distance / h` ([`super::kernel`]).
     pub bandwidth: f64,
+    /// The MMD kernel (GEM only; [`MmdKernel::Gaussian`], the paper's, by default).
+    pub kernel: MmdKernel,
+    /// Smoothing ε > 0 of the energy and Laplacian kernels as a fraction of h: the distance
+    /// is `sqrt(‖x − y‖² + δ²)` with `δ = ε h` (normalised units), so that the exact Hessian
+    /// exists where two samples (or a sample and x_ref) meet. Unused by the Gaussian.
+    pub kernel_smoothing: f64,
     /// δ in `σ_r = sqrt(‖L_r‖² + δ²)`.
     pub sigma_smoothing: f64,
     /// State weight Q (PC only).
@@ -134,7 +144,8 @@ impl SampleOcpConfig {
     /// Defaults (the paper's formulation): equality covariance, κ_x = κ_u = [`paper_kappa`]
     /// (ε = 0.95, κ ≈ 0.229), ρ = [`DEFAULT_RHO`], h = [`DEFAULT_BANDWIDTH`],
     /// δ = [`DEFAULT_SIGMA_SMOOTHING`], Q = Q_T = [`DEFAULT_Q`], R = [`DEFAULT_R`],
-    /// [`PairTerm::Paper`], no input saturation, no covariance jitter.
+    /// [`PairTerm::Paper`], the Gaussian kernel (ε = [`DEFAULT_KERNEL_SMOOTHING`] for the
+    /// others), no input saturation, no covariance jitter.
     pub fn new(kind: SampleKind, boxes: Boxes) -> Self {
         SampleOcpConfig {
             kind,
@@ -144,6 +155,8 @@ impl SampleOcpConfig {
             kappa_u: paper_kappa(),
             rho: DEFAULT_RHO,
             bandwidth: DEFAULT_BANDWIDTH,
+            kernel: MmdKernel::Gaussian,
+            kernel_smoothing: DEFAULT_KERNEL_SMOOTHING,
             sigma_smoothing: DEFAULT_SIGMA_SMOOTHING,
             q: DEFAULT_Q,
             r: DEFAULT_R,
@@ -167,6 +180,7 @@ impl SampleOcpConfig {
         check_nonneg("kappa_u", self.kappa_u)?;
         let pos = [
             ("bandwidth", self.bandwidth),
+            ("kernel_smoothing", self.kernel_smoothing),
             ("sigma_smoothing", self.sigma_smoothing),
         ];
         for (name, x) in pos {
@@ -179,6 +193,15 @@ impl SampleOcpConfig {
         check_nonneg("frobenius weight", self.frobenius_weight())?;
         check_nonneg("covariance jitter", self.jitter)?;
         self.input_saturation().map(|_| ())
+    }
+
+    /// The MMD kernel with its parameters: h = bandwidth, δ = ε h.
+    fn kernel_spec(&self) -> KernelSpec {
+        KernelSpec {
+            kind: self.kernel,
+            h: self.bandwidth,
+            delta: self.kernel_smoothing * self.bandwidth,
+        }
     }
 
     /// w_F of the Frobenius mode, 0 in equality mode (no penalty).
@@ -339,10 +362,11 @@ impl SampleOcp {
             .map(|(s, set)| Stage::new(set, s == 0, n_w, sat))
             .collect();
         let product = cfg.pair_term == PairTerm::Product;
+        let spec = cfg.kernel_spec();
         let kernels = match cfg.kind {
             SampleKind::Gem => stages
                 .iter()
-                .map(|st| Kernel::new(st.n, st.nb(), product))
+                .map(|st| Kernel::new(st.n, st.nb(), product, spec))
                 .collect(),
             SampleKind::Pc => Vec::new(),
         };

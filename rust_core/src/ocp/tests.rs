@@ -231,6 +231,97 @@ fn gem_frobenius_derivatives() -> R {
     check_nlp(&mut ocp, &v, 6, true)
 }
 
+/// The GEM NLP's exact derivatives with the energy and Laplacian kernels, both pair terms
+/// (the Gaussian's are checked above): central differences of values, gradients and the
+/// Lagrangian's second differences. A smoothing ε = 0.05 away from the default.
+#[test]
+fn gem_kernel_derivatives() -> R {
+    for (k, kernel) in [MmdKernel::Energy, MmdKernel::Laplacian]
+        .into_iter()
+        .enumerate()
+    {
+        for (p, pair) in [PairTerm::Paper, PairTerm::Product].into_iter().enumerate() {
+            let seed = 130 + 10 * (2 * k + p) as u64;
+            let mut ocp = sample_ocp(SampleKind::Gem, CovarianceMode::Equality, seed)?;
+            let mut cfg = ocp.config().clone();
+            cfg.kernel = kernel;
+            cfg.kernel_smoothing = 0.05;
+            cfg.pair_term = pair;
+            let (x0, xr, ut) = ocp.parameters();
+            let (f, g) = small_models(seed);
+            let sets = random_sample_sets(3, 5, 3, 7, 4, 2, seed + 3)?;
+            ocp = SampleOcp::new(cfg, f, g, sets)?;
+            ocp.set_parameters(&x0, &xr, &ut)?;
+            let v = random_sample_point(&ocp, 0.5, seed + 1);
+            eprintln!("{kernel:?} {pair:?}");
+            check_nlp(&mut ocp, &v, seed + 2, true)?;
+        }
+    }
+    Ok(())
+}
+
+/// The kernel reaches every stage with its parameters: the GEM objective with kernel k minus
+/// the Gaussian one is Σ_stages (MMD²_k − MMD²_gauss) of the stages' samples, evaluated here
+/// from the closed forms (h = 1.3, δ = ε h), product pair term and weights A[0, :].
+#[test]
+fn gem_kernel_value_matches_direct_formula() -> R {
+    let (f, g) = small_models(150);
+    let sets = random_sample_sets(3, 5, 3, 9, 4, 2, 151)?;
+    let (h, eps) = (1.3, 0.07);
+    let delta = eps * h;
+    let phi = |kernel: MmdKernel, s: f64| {
+        let r = (s + delta * delta).sqrt();
+        match kernel {
+            MmdKernel::Gaussian => (-s / (2.0 * h * h)).exp(),
+            MmdKernel::Energy => (delta - r) / h,
+            MmdKernel::Laplacian => (-(r - delta) / h).exp(),
+        }
+    };
+    let eval = |kernel: MmdKernel| -> crate::Result<(f64, Vec<Vec<f64>>)> {
+        let mut cfg = SampleOcpConfig::new(SampleKind::Gem, boxes());
+        cfg.bandwidth = h;
+        cfg.kernel = kernel;
+        cfg.kernel_smoothing = eps;
+        cfg.pair_term = PairTerm::Product;
+        let mut ocp = SampleOcp::new(cfg, f.clone(), g.clone(), sets.clone())?;
+        ocp.set_parameters(&[0.2, -0.1, 0.4], &[0.1, 0.0, 0.2], &[0.0, 0.1, -0.1])?;
+        let v = random_sample_point(&ocp, 0.4, 152);
+        let mut gv = vec![0.0; ocp.n_cons()];
+        Ok((ocp.eval_f_g(&v, &mut gv)?, ocp.samples(&v)?))
+    };
+    let xr = [0.1, 0.0, 0.2];
+    let (f_gauss, samples) = eval(MmdKernel::Gaussian)?;
+    let all: Vec<&SampleSet> = std::iter::once(&sets.step0).chain(&sets.steps).collect();
+    let mmd = |kernel: MmdKernel| {
+        let mut total = 0.0;
+        for (xs, set) in samples.iter().zip(&all) {
+            let n = set.n_draws;
+            let a = &set.projection[..n];
+            let x = |j: usize| &xs[3 * j..3 * j + 3];
+            let d2 = |p: &[f64], q: &[f64]| (0..3).map(|i| (p[i] - q[i]).powi(2)).sum::<f64>();
+            total += phi(kernel, 0.0);
+            for j in 0..n {
+                for z in 0..n {
+                    total += a[j] * a[z] * phi(kernel, d2(x(j), x(z)));
+                }
+                total -= 2.0 * a[j] * phi(kernel, d2(&xr, x(j)));
+            }
+        }
+        total
+    };
+    for kernel in [MmdKernel::Energy, MmdKernel::Laplacian] {
+        let (fk, sk) = eval(kernel)?;
+        assert_eq!(sk, samples, "the kernel does not change the samples");
+        let want = mmd(kernel) - mmd(MmdKernel::Gaussian);
+        assert!(
+            (fk - f_gauss - want).abs() <= 1e-12 * want.abs().max(1.0),
+            "{kernel:?}: {} vs {want}",
+            fk - f_gauss
+        );
+    }
+    Ok(())
+}
+
 #[test]
 fn pc_equality_derivatives() -> R {
     let mut ocp = sample_ocp(SampleKind::Pc, CovarianceMode::Equality, 7)?;

@@ -3,8 +3,11 @@
 //! expectation weights A[0, :].
 //!
 //! The kernel matrix of a stage is computed once per point in the values pass and reused
-//! for the gradient and the Hessian, which is why it lives here between the passes.
+//! for the gradient and the Hessian, which is why it lives here between the passes (with,
+//! for the non-Gaussian kernels, the kernel derivatives of the first-order pass, which the
+//! Hessian pass reuses).
 
+use super::super::kernel::{KernelSpec, MmdKernel};
 use super::super::linalg::gemm;
 use super::super::mmd;
 use super::propagation::Stage;
@@ -23,14 +26,24 @@ pub(super) struct Kernel {
     wm: Vec<f64>,
     /// wm 𝒥, (3n, nb).
     wj: Vec<f64>,
+    /// 2φ' and 4φ'' per pair (non-Gaussian kernels; empty for the Gaussian).
+    derivs: mmd::Derivs,
     /// The product-rule pair term (else the paper's).
     product: bool,
+    /// The kernel and its parameters.
+    kernel: KernelSpec,
 }
 
 impl Kernel {
     /// Buffers for a stage of n samples and a block of nb entries; `product` selects the
-    /// product-rule pair term.
-    pub fn new(n: usize, nb: usize, product: bool) -> Self {
+    /// product-rule pair term, `kernel` the MMD kernel (its h² must be the `h2` the passes
+    /// are given).
+    pub fn new(n: usize, nb: usize, product: bool, kernel: KernelSpec) -> Self {
+        let nd = if kernel.kind == MmdKernel::Gaussian {
+            0
+        } else {
+            n
+        };
         Kernel {
             kmat: vec![0.0; n * n],
             kref: vec![0.0; n],
@@ -38,14 +51,16 @@ impl Kernel {
             dmmd: vec![0.0; n * 3],
             wm: vec![0.0; 9 * n * n],
             wj: vec![0.0; 3 * n * nb],
+            derivs: mmd::Derivs::new(nd),
             product,
+            kernel,
         }
     }
 
     /// Values pass: the kernel matrix and the MMD² of the stage's samples.
     pub fn value(&mut self, st: &Stage, x_ref: [f64; 3], h2: f64) {
         self.mmd = mmd::kernel(
-            samples(st, x_ref, h2, self.product),
+            samples(st, x_ref, h2, self.product, self.kernel),
             &mut self.kmat,
             &mut self.kref,
         );
@@ -54,9 +69,10 @@ impl Kernel {
     /// First-order pass: adds ∂MMD²/∂x̄ to the sample adjoint `st.lam`.
     pub fn add_adjoint(&mut self, st: &mut Stage, x_ref: [f64; 3], h2: f64) {
         mmd::gradient(
-            samples(st, x_ref, h2, self.product),
+            samples(st, x_ref, h2, self.product, self.kernel),
             &self.kmat,
             &self.kref,
+            &mut self.derivs,
             &mut self.dmmd,
         );
         for (l, d) in st.lam.iter_mut().zip(&self.dmmd) {
@@ -87,9 +103,10 @@ impl Kernel {
         }
         let (n, nb) = (st.n, st.nb());
         mmd::hessian(
-            samples(st, x_ref, h2, self.product),
+            samples(st, x_ref, h2, self.product, self.kernel),
             &self.kmat,
             &self.kref,
+            &self.derivs,
             sigma,
             &mut self.wm,
         );
@@ -121,13 +138,20 @@ impl Kernel {
 }
 
 /// The read-only MMD inputs of a stage: its samples and expectation weights A[0, :].
-fn samples(st: &Stage, x_ref: [f64; 3], h2: f64, product: bool) -> mmd::Samples<'_> {
+fn samples(
+    st: &Stage,
+    x_ref: [f64; 3],
+    h2: f64,
+    product: bool,
+    kernel: KernelSpec,
+) -> mmd::Samples<'_> {
     mmd::Samples {
         n: st.n,
         xs: &st.xs,
         a: &st.a[..st.n],
         x_ref,
         h2,
+        kernel,
         product,
     }
 }
