@@ -12,9 +12,10 @@ use std::sync::Arc;
 use gemsmpc_core::model::BatchModel;
 use gemsmpc_core::ocp::{
     cantelli_kappa as core_cantelli_kappa, paper_kappa, Boxes, CovarianceMode, Evaluation,
-    MeanOcp as CoreMean, MeanOcpConfig, Nlp, PairTerm, SampleKind, SampleOcp as CoreSample,
-    SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity, DEFAULT_BANDWIDTH,
-    DEFAULT_FROBENIUS_WEIGHT, DEFAULT_RHO, DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
+    MeanOcp as CoreMean, MeanOcpConfig, MmdKernel, Nlp, PairTerm, SampleKind,
+    SampleOcp as CoreSample, SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity,
+    DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_KERNEL_SMOOTHING, DEFAULT_RHO,
+    DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
 };
 use numpy::{
     PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
@@ -315,7 +316,8 @@ nlp_pymethods!(PySampleOcp {
     #[pyo3(signature = (
         kind, fhat, decoder, z0, a0, z, a, x_lo, x_hi, u_lo, u_hi, *,
         kappa_x = paper_kappa(), kappa_u = paper_kappa(), rho = DEFAULT_RHO,
-        bandwidth = DEFAULT_BANDWIDTH, sigma_smoothing = DEFAULT_SIGMA_SMOOTHING,
+        bandwidth = DEFAULT_BANDWIDTH, kernel = "gaussian",
+        kernel_smoothing = DEFAULT_KERNEL_SMOOTHING, sigma_smoothing = DEFAULT_SIGMA_SMOOTHING,
         covariance = "equality", frobenius_weight = DEFAULT_FROBENIUS_WEIGHT, q = None,
         r = None, q_t = None, pair_term = "paper", saturation = None, jitter = 0.0
     ))]
@@ -336,6 +338,8 @@ nlp_pymethods!(PySampleOcp {
         kappa_u: f64,
         rho: f64,
         bandwidth: f64,
+        kernel: &str,
+        kernel_smoothing: f64,
         sigma_smoothing: f64,
         covariance: &str,
         frobenius_weight: f64,
@@ -371,6 +375,8 @@ nlp_pymethods!(PySampleOcp {
         cfg.kappa_u = kappa_u;
         cfg.rho = rho;
         cfg.bandwidth = bandwidth;
+        cfg.kernel = MmdKernel::from_name(kernel).map_err(PyCoreErr::from)?;
+        cfg.kernel_smoothing = kernel_smoothing;
         cfg.sigma_smoothing = sigma_smoothing;
         [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
         cfg.pair_term = match pair_term {
@@ -427,6 +433,24 @@ nlp_pymethods!(PySampleOcp {
             PairTerm::Paper => "paper",
             PairTerm::Product => "product",
         }
+    }
+
+    /// "gaussian", "energy" or "laplacian" (the MMD's kernel).
+    #[getter]
+    fn kernel(&self) -> &'static str {
+        self.inner.config().kernel.name()
+    }
+
+    /// The MMD kernel's bandwidth h (normalised units).
+    #[getter]
+    fn bandwidth(&self) -> f64 {
+        self.inner.config().bandwidth
+    }
+
+    /// The smoothing ε = δ/h of the energy and Laplacian kernels.
+    #[getter]
+    fn kernel_smoothing(&self) -> f64 {
+        self.inner.config().kernel_smoothing
     }
 
     /// The saturation half-widths δ (3,) of the sample inputs (normalised), or None.
@@ -612,6 +636,10 @@ fn cantelli_kappa(eps: f64) -> PyResult<f64> {
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PAPER_EPS", PAPER_EPS)?;
+    // The MMD kernels' names and default smoothing, from their one home in the core.
+    let names: Vec<&str> = MmdKernel::ALL.iter().map(|k| k.name()).collect();
+    m.add("MMD_KERNELS", pyo3::types::PyTuple::new(m.py(), names)?)?;
+    m.add("DEFAULT_KERNEL_SMOOTHING", DEFAULT_KERNEL_SMOOTHING)?;
     m.add_function(wrap_pyfunction!(cantelli_kappa, m)?)?;
     m.add_class::<PySampleOcp>()?;
     m.add_class::<PyMeanOcp>()?;

@@ -19,6 +19,7 @@ def test_config_defaults_are_the_papers():
     assert c.eps_x == c.eps_u == 0.95
     assert math.isclose(c.kappa_x, math.sqrt(0.05 / 0.95)) and abs(c.kappa_x - 0.2294157) < 1e-7
     assert c.mmd_bandwidth == 2.5
+    assert c.mmd_kernel == "gaussian" and c.mmd_smoothing == 0.2
     assert (c.pce0.n_draws, c.pce0.degree, c.pce0.lam) == (20, 3, 200.0)
     assert c.pce0.weights == (1.0, 0.3, 0.1, 0.03)
     assert (c.pce.n_draws, c.pce.degree, c.pce.lam) == (45, 2, 2000.0)
@@ -44,6 +45,10 @@ def test_config_defaults_are_the_papers():
         ({"R": (0.2, 0.0, 0.5)}, "R"),
         ({"Q": (1.0, 2.0)}, "Q"),
         ({"mmd_bandwidth": -2.5}, "mmd_bandwidth"),
+        ({"mmd_kernel": "rbf"}, "mmd_kernel"),
+        ({"mmd_kernel": "Gaussian"}, "mmd_kernel"),
+        ({"mmd_smoothing": 0.0}, "mmd_smoothing"),
+        ({"mmd_smoothing": float("nan")}, "mmd_smoothing"),
         ({"slack_penalty": 0.0}, "slack_penalty"),
         ({"covariance_mode": "diag"}, "covariance_mode"),
         ({"backend": "torch"}, "backend"),

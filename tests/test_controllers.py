@@ -163,6 +163,25 @@ def test_rust_and_casadi_backends_reach_the_same_optimum(models, name):
             _same(s0, s1, rel=AGREEMENT_RTOL)
 
 
+def test_backends_agree_for_another_mmd_kernel(models):
+    """GEM-SMPC with the energy kernel (φ(0) = 0, the constants differ from the Gaussian's):
+    the configuration reaches both NLPs and the Rust and CasADi backends reach the same cold
+    optimum from the same guess; the optimum differs from the Gaussian kernel's (the kernel
+    changes the objective). One kernel here (the CasADi controller's construction dominates
+    the time); every kernel and pair term agrees at the NLP level (tests/test_ocp.py)."""
+    kernel = "energy"
+    cfg = SMALL_PCE.with_(mmd_kernel=kernel, mmd_smoothing=0.05)
+    r = make_controller("gem", models, cfg)
+    c = make_controller("gem", models, cfg.with_(backend="casadi"))
+    nlp = r.rust_nlp()
+    assert (nlp.kernel, nlp.kernel_smoothing, nlp.bandwidth) == (kernel, 0.05, 2.5)
+    x, ref = CASES[1]
+    a = r.solve(x, ref, warm=False)
+    _same(a, c.solve(x, ref, warm=False))
+    g = make_controller("gem", models, SMALL_PCE).solve(x, ref, warm=False)
+    assert g.success and abs(g.objective - a.objective) > 1e-3 * abs(g.objective)
+
+
 @pytest.mark.parametrize("name", ["pc", "gem"])
 def test_warm_start_reduces_iterations_along_a_closed_loop(models, name):
     eng = VirtualEngine()

@@ -163,6 +163,77 @@ def test_sample_ocp_matches_casadi(models, kind: str, covariance: str) -> None:
         compare(o, ref, p, random_point(o, seed), seed)
 
 
+@pytest.mark.parametrize("kernel", ocp.MMD_KERNELS)
+@pytest.mark.parametrize("pair_term", ["paper", "product"])
+def test_every_mmd_kernel_matches_casadi(models, kernel: str, pair_term: str) -> None:
+    """The GEM NLP with each MMD kernel and pair term: the same values, gradient, Jacobian and
+    Hessian of the Lagrangian in Rust and in the CasADi reference, at a random point and at
+    one where a sample of step 1 sits on x_ref (where the unsmoothed energy and Laplacian
+    kernels would have no Hessian)."""
+    fhat, dec = models
+    sets = sample_sets(3, 6, 8, 71)
+    kw = settings(72, "equality") | {
+        "kernel": kernel,
+        "kernel_smoothing": 0.05,
+        "pair_term": pair_term,
+    }
+    o = ocp.sample_ocp("gem", fhat, dec, sets, **kw)
+    ref = ocp_casadi.sample_nlp("gem", fhat, dec, sets, **kw)
+    assert (o.kernel, o.bandwidth, o.kernel_smoothing) == (kernel, 1.3, 0.05)
+    assert o.pair_term == pair_term
+    x0, ut = np.array([0.2, -0.1, 0.3]), np.array([0.1, 0, 0.2])
+    v = random_point(o, 73)
+    o.set_parameters(x0, np.zeros(3), ut)
+    xr = o.samples(v)[0][2].copy()
+    o.set_parameters(x0, xr, ut)
+    p = ref.parameters(x0, xr, ut)
+    compare(o, ref, p, v, 74)
+    compare(o, ref, p, random_point(o, 75), 76)
+
+
+@pytest.mark.parametrize("kernel", ["energy", "laplacian"])
+def test_mmd_kernel_finite_differences(models, kernel: str) -> None:
+    fhat, dec = models
+    kw = settings(34, "equality") | {"kernel": kernel, "pair_term": "product"}
+    o = ocp.sample_ocp("gem", fhat, dec, sample_sets(3, 5, 7, 35), **kw)
+    o.set_parameters(np.array([0.1, 0.2, -0.1]), np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    fd_check(o, random_point(o, 36), 37)
+
+
+def test_mmd_kernel_names_and_smoothing_are_checked(models) -> None:
+    """An unknown kernel name or a smoothing <= 0 is a ValueError naming the argument, at the
+    binding (directly and through the typed constructor) and in the CasADi reference."""
+    fhat, dec = models
+    sets = sample_sets(2, 5, 7, 62)
+    box = {"x_box": X_BOX, "u_box": U_BOX}
+    for build in (ocp.sample_ocp, ocp_casadi.sample_nlp):
+        with pytest.raises(ValueError, match="kernel: expected .*'energy'.* got .rbf."):
+            build("gem", fhat, dec, sets, kernel="rbf", **box)  # type: ignore[arg-type]
+        for bad in (0.0, -0.1, np.inf):
+            with pytest.raises(ValueError, match="kernel_smoothing"):
+                build("gem", fhat, dec, sets, kernel="energy", kernel_smoothing=bad, **box)
+    z = [np.asarray(zi) for zi in sets.z]
+    a = [np.asarray(ai) for ai in sets.A]
+    args = ("gem", fhat, dec, sets.z0, sets.A0, z, a, *(X_BOX.T.copy()), *(U_BOX.T.copy()))
+    with pytest.raises(ValueError, match="kernel"):
+        SampleOcp(*args, kernel="Laplacian")
+    assert SampleOcp(*args).kernel == "gaussian"
+    with pytest.raises(ValueError, match="kernel"):
+        ocp.mmd_kernel_values("rbf", 1.0, 2.5)
+
+
+def test_mmd_kernel_values_closed_forms() -> None:
+    """The numpy twin of the core's kernels (used by the plan check) at a few distances."""
+    s = np.array([0.0, 0.3, 4.0])
+    h, eps = 2.0, 0.1
+    r = np.sqrt(s + (eps * h) ** 2)
+    np.testing.assert_allclose(ocp.mmd_kernel_values("gaussian", s, h, eps), np.exp(-s / 8))
+    np.testing.assert_allclose(ocp.mmd_kernel_values("energy", s, h, eps), (0.2 - r) / h)
+    lap = ocp.mmd_kernel_values("laplacian", s, h, eps)
+    np.testing.assert_allclose(lap, np.exp(-(r - 0.2) / h))
+    assert ocp.MMD_KERNELS == ("gaussian", "energy", "laplacian")
+
+
 def cubature_sets(horizon: int, seed: int) -> pce.SampleSets:
     """The default ("cubature") estimator's sets at small degrees (fast CasADi graphs)."""
     s = pce.PceSettings(degree0=1, weights0=(1.0, 0.3), degree=1, weights=(1.0, 0.3))

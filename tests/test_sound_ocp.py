@@ -58,6 +58,44 @@ def test_plan_objective_agrees_with_monte_carlo(sound, name):
             assert np.all(chk.ocp_terms >= 0.0)  # a squared norm with weights >= 0
 
 
+@pytest.mark.parametrize("kernel", ["energy", "laplacian"])
+def test_plan_check_agrees_for_the_other_mmd_kernels(models, kernel):
+    """The plan check evaluates the OCP's kernel: at cold optima of the sound GEM OCP with the
+    energy or Laplacian kernel (default smoothing), its OCP side is the Rust objective (slack
+    penalty excluded) and the objective agrees with 10,000 fresh draws as for the Gaussian
+    (10 % or 0.01; term by term too); the product-rule MMD² with weights >= 0 summing to one
+    is >= 0."""
+    c = make_controller("gem", models, ROOMY.with_(mmd_kernel=kernel))
+    assert c.rust_nlp().kernel == kernel
+    for k, (x, ref) in enumerate(CASES):
+        c.reset()
+        sol = c.solve(x, ref)
+        assert sol.success, sol.status
+        chk = c.check_last_plan(10_000, seed=k)
+        v = c._last_solve[0]
+        assert chk.ocp_objective == pytest.approx(sol.objective - _slack_penalty(c, v), abs=1e-10)
+        assert chk.agrees(0.10, 0.01), (chk.ocp_objective, chk.mc_objective)
+        np.testing.assert_allclose(chk.ocp_terms, chk.mc_terms, rtol=0.25, atol=0.01)
+        assert np.all(chk.ocp_terms >= 0.0)
+
+
+def test_sharp_kernels_are_underestimated_by_the_rule(models):
+    """Why the energy and Laplacian kernels are smoothed at δ = 0.2 h by default: nearly
+    unsmoothed (ε = 0.02, a cone at d = 0), their expectations are not what the sample sets'
+    low-degree rule integrates exactly, and the OCP's MMD² of steps >= 2 at its optimum lies
+    well below the Monte Carlo value of the same plan (measured 0.78 of it), so the check
+    does not confirm the objective; the same plan check with the default smoothing does
+    (test above)."""
+    c = make_controller("gem", models, ROOMY.with_(mmd_kernel="energy", mmd_smoothing=0.02))
+    x, ref = CASES[0]
+    sol = c.solve(x, ref)
+    assert sol.success
+    chk = c.check_last_plan(10_000, seed=0)
+    assert chk.ocp_terms[0] == pytest.approx(chk.mc_terms[0], rel=0.10)
+    assert chk.ocp_terms[1:].sum() < 0.85 * chk.mc_terms[1:].sum()
+    assert not chk.agrees(0.10, 0.01)
+
+
 def test_monte_carlo_check_is_deterministic_and_converges(sound):
     """Same seed, same numbers; the Monte Carlo value moves by little between seeds (its noise
     is far below the tolerance it is compared with)."""
@@ -153,6 +191,19 @@ def test_weighted_mmd_matches_the_rust_objective(sound):
     assert weighted_mmd2(xs, a, ref3, 2.5, "paper") == pytest.approx(paper)
     with pytest.raises(ValueError, match="pair_term"):
         weighted_mmd2(xs, a, ref3, 2.5, "u-statistic")
+    # the other kernels, with their constants φ(0) = k(x, x) (energy 0, Laplacian 1)
+    d2 = ((xs[:, None] - xs[None]) ** 2).sum(-1)
+    dr2 = ((xs - ref3) ** 2).sum(-1)
+    delta = 0.1 * 2.5
+    for kernel, phi in (
+        ("energy", lambda s: (delta - np.sqrt(s + delta**2)) / 2.5),
+        ("laplacian", lambda s: np.exp(-(np.sqrt(s + delta**2) - delta) / 2.5)),
+    ):
+        k, kr, p0 = phi(d2), phi(dr2), phi(0.0)
+        got = weighted_mmd2(xs, a, ref3, 2.5, "product", kernel, 0.1)
+        assert got == pytest.approx(p0 + a @ k @ a - 2 * a @ kr)
+        paper = p0 + sum(a[j] * (k[j].sum() - p0) / 6 for j in range(7)) - 2 * a @ kr
+        assert weighted_mmd2(xs, a, ref3, 2.5, "paper", kernel, 0.1) == pytest.approx(paper)
     with pytest.raises(ValueError, match="n_draws"):
         check_plan(c, v, x_n, trim.x_ref, trim.u_trim, n_draws=1)
 

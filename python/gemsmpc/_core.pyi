@@ -102,6 +102,12 @@ Layout = list[tuple[str, int, int]]
 PAPER_EPS: float
 """The paper's chance-constraint level eps of the state and input constraints (0.95)."""
 
+MMD_KERNELS: tuple[str, ...]
+"""The names of the MMD kernels of SampleOcp: ("gaussian", "energy", "laplacian")."""
+
+DEFAULT_KERNEL_SMOOTHING: float
+"""Default smoothing ε = δ/h of the energy and Laplacian MMD kernels (0.2)."""
+
 def cantelli_kappa(eps: float) -> float:
     """Cantelli factor sqrt((1 - eps) / eps) for a chance level eps in (0, 1]; ValueError
     otherwise. ``cantelli_kappa(PAPER_EPS)`` is the default of both factors of SampleOcp."""
@@ -118,7 +124,13 @@ class SampleOcp:
     (defaults diag(10, 10, 0.1), diag(0.2, 1, 0.5), diag(10, 10, 0.1)); q, q_t only for "pc".
     ``pair_term``: the MMD's pair term, "paper" (each sample's pair term the uniform average
     over the others) or "product" (``Σ_j Σ_z a_j a_z k(x_j, x_z)``, the rule of the weights
-    a = A[0, :] on the product measure). ``saturation``: None (the paper: unsaturated sample
+    a = A[0, :] on the product measure). ``kernel``: the MMD kernel on the normalised states,
+    radial in ``s = ‖x − y‖²``: "gaussian" (the paper's, ``exp(−s/(2h²))``, h = ``bandwidth``
+    its length scale), "energy" (``(δ − sqrt(s + δ²))/h``, the smoothed energy-distance
+    kernel: the MMD² is the energy distance over h) or "laplacian"
+    (``exp(−(sqrt(s + δ²) − δ)/h)``), with ``δ = kernel_smoothing · h`` (unused by the
+    Gaussian; > 0, default 0.2; docs/method.md, "The MMD kernel"). An unknown name is a
+    ValueError. ``saturation``: None (the paper: unsaturated sample
     inputs) or the half-widths δ (3,) of the C² saturation of the sample inputs of steps >= 1
     to the input box (finite box, ``0 < 2 δ_r <= u_hi_r − u_lo_r``); the input terms of the
     objective then go through the saturated samples (GEM: ``(Σ_j a_j s_j − u_trim)ᵀR(·)``, PC:
@@ -146,6 +158,8 @@ class SampleOcp:
         kappa_u: float = ...,  # cantelli_kappa(PAPER_EPS)
         rho: float = 1e3,
         bandwidth: float = 2.5,
+        kernel: str = "gaussian",
+        kernel_smoothing: float = 0.2,
         sigma_smoothing: float = 1e-6,
         covariance: str = "equality",
         frobenius_weight: float = 1e2,
@@ -164,6 +178,12 @@ class SampleOcp:
     def covariance(self) -> str: ...
     @property
     def pair_term(self) -> str: ...
+    @property
+    def kernel(self) -> str: ...
+    @property
+    def bandwidth(self) -> float: ...
+    @property
+    def kernel_smoothing(self) -> float: ...
     @property
     def saturation(self) -> F64 | None: ...
     @property

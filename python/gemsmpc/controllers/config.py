@@ -14,7 +14,7 @@ import numpy as np
 
 from gemsmpc.checks import positive_number
 from gemsmpc.nlp.ipopt import IpoptConfig
-from gemsmpc.nlp.ocp import kappa
+from gemsmpc.nlp.ocp import DEFAULT_KERNEL_SMOOTHING, MMD_KERNELS, kappa
 from gemsmpc.nlp.pce import ESTIMATORS
 from gemsmpc.plant.engine import VirtualEngine
 
@@ -122,6 +122,20 @@ class ControllerConfig:
     (primal-dual); False: primal guess only. `retry_cold`: when a warm-started solve fails,
     solve again from the cold guess before falling back.
     `u_nominal`: the physical input the trim rule stays closest to (see `trim.py`).
+    `mmd_kernel` (GEM-SMPC): the kernel k(x, y) = φ(‖x − y‖²) of the MMD objective on the
+    normalised states, one of `gemsmpc.nlp.ocp.MMD_KERNELS`: "gaussian" (default, the
+    paper's) `exp(−s/(2h²))`; "energy" `(δ − sqrt(s + δ²))/h`, the (smoothed) energy-distance
+    kernel; "laplacian" `exp(−(sqrt(s + δ²) − δ)/h)`. `mmd_bandwidth` h (normalised units,
+    default 2.5) means per kernel: the Gaussian's length scale (distances ≪ h count
+    quadratically, MMD² ≈ ‖mean − x_ref‖²/h² near the target); the Laplacian's length scale
+    (distances ≪ h count linearly); for the energy kernel, which has no length scale, the
+    unit of the objective: MMD² = energy distance / h (the Laplacian's short-distance form,
+    so h weighs tracking against the input cost as for the Laplacian). `mmd_smoothing` ε > 0
+    (default 0.2): δ = ε h (0.5 at the default h), the smoothing of the distance
+    `sqrt(s + δ²)` in the energy and Laplacian kernels (quadratic within about δ, linear
+    beyond), which gives them an exact Hessian where samples meet and keeps the sample
+    sets' rule accurate for them (smaller ε: the OCP underestimates their MMD², by 15–30 %
+    at ε = 0.02; unused by the Gaussian); docs/method.md, "The MMD kernel".
     `pce_estimator` (sample OCPs): the estimator of the sample sets, one of
     `gemsmpc.nlp.pce.ESTIMATORS`: "cubature" (default: positive cubature weights, every
     expectation an average) or "paper" (the paper's random draws and ridge regression, whose
@@ -149,6 +163,8 @@ class ControllerConfig:
     eps_x: float = 0.95
     eps_u: float = 0.95
     mmd_bandwidth: float = 2.5
+    mmd_kernel: Literal["gaussian", "energy", "laplacian"] = "gaussian"
+    mmd_smoothing: float = DEFAULT_KERNEL_SMOOTHING
     pce0: PceStepConfig = field(default_factory=_default_pce0)
     pce: PceStepConfig = field(default_factory=_default_pce)
     pce_seed: int = 20250101
@@ -187,6 +203,13 @@ class ControllerConfig:
             object.__setattr__(self, name, float(e))
         object.__setattr__(
             self, "mmd_bandwidth", positive_number(self.mmd_bandwidth, "mmd_bandwidth")
+        )
+        if self.mmd_kernel not in MMD_KERNELS:
+            raise ValueError(
+                f"mmd_kernel: one of {', '.join(map(repr, MMD_KERNELS))}, got {self.mmd_kernel!r}"
+            )
+        object.__setattr__(
+            self, "mmd_smoothing", positive_number(self.mmd_smoothing, "mmd_smoothing")
         )
         object.__setattr__(
             self, "slack_penalty", positive_number(self.slack_penalty, "slack_penalty")

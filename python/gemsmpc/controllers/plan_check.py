@@ -10,9 +10,10 @@ through f̂ and the decoder, with the inputs **as the plant applies them** (clip
 box), each step from the plan's own representation of its state (the OCP's propagation, stage
 by stage), and compares term by term:
 
-- GEM: MMD²_i of the samples of x_i to the Dirac at x_ref, i = 1..N (Monte Carlo: the
-  U-statistic, its pair term over n_draws·32 independent pairs (cyclic shifts), unbiased), and
-  the input terms `(E u_i − u_trim)ᵀR(·)`;
+- GEM: MMD²_i of the samples of x_i to the Dirac at x_ref, i = 1..N, with the OCP's kernel
+  (`mmd_kernel`, bandwidth and smoothing read from its NLP) (Monte Carlo: the U-statistic,
+  its pair term over n_draws·32 independent pairs (cyclic shifts), unbiased), and the input
+  terms `(E u_i − u_trim)ᵀR(·)`;
 - PC: the expected state costs `E (x_i − x_ref)ᵀQ(·)` (Q_T at i = N; the constant step-0 term
   included) and the expected input costs `E (u_i − u_trim)ᵀR(·)`.
 
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from gemsmpc.nlp.ocp import tri_to_mat
+from gemsmpc.nlp.ocp import DEFAULT_KERNEL_SMOOTHING, mmd_kernel_values, tri_to_mat
 
 __all__ = ["PlanCheck", "check_plan", "weighted_mmd2"]
 
@@ -81,36 +82,53 @@ class PlanCheck:
         return self.error <= max(rel * abs(self.mc_objective), atol)
 
 
-def weighted_mmd2(xs: F64, a: F64, x_ref: F64, h: float, pair_term: str) -> float:
+def weighted_mmd2(
+    xs: F64,
+    a: F64,
+    x_ref: F64,
+    h: float,
+    pair_term: str,
+    kernel: str = "gaussian",
+    smoothing: float = DEFAULT_KERNEL_SMOOTHING,
+) -> float:
     """The OCP's MMD² estimate of samples `xs (n, 3)` with weights `a (n,)` to the Dirac at
-    `x_ref (3,)`, Gaussian kernel of bandwidth `h`: pair term "product"
-    (Σ_j Σ_z a_j a_z k_jz) or "paper" (Σ_j a_j (1/(n−1)) Σ_{z≠j} k_jz) (the Rust core's
-    `mmd` module)."""
+    `x_ref (3,)`, kernel `kernel` of bandwidth `h` and smoothing ε = `smoothing`
+    (`gemsmpc.nlp.ocp.mmd_kernel_values`, φ(0) = k(x, x)): pair term "product"
+    (φ(0) + Σ_j Σ_z a_j a_z k_jz − 2 Σ_j a_j k(x_ref, x_j)) or "paper"
+    (Σ_j a_j (1/(n−1)) Σ_{z≠j} k_jz as the pair term) (the Rust core's `mmd` module)."""
     d = xs[:, None, :] - xs[None, :, :]
-    k = np.exp(-np.sum(d * d, axis=-1) / (2.0 * h * h))
-    kr = np.exp(-np.sum((xs - x_ref) ** 2, axis=1) / (2.0 * h * h))
+    k = mmd_kernel_values(kernel, np.sum(d * d, axis=-1), h, smoothing)
+    kr = mmd_kernel_values(kernel, np.sum((xs - x_ref) ** 2, axis=1), h, smoothing)
+    phi0 = float(mmd_kernel_values(kernel, 0.0, h, smoothing))
     n = xs.shape[0]
     if pair_term == "product":
         pair = float(a @ k @ a)
     elif pair_term == "paper":
-        pair = float(a @ (k.sum(axis=1) - 1.0)) / (n - 1)
+        pair = float(a @ (k.sum(axis=1) - phi0)) / (n - 1)
     else:
         raise ValueError(f"pair_term: expected 'product' or 'paper', got {pair_term!r}")
-    return 1.0 + pair - 2.0 * float(a @ kr)
+    return phi0 + pair - 2.0 * float(a @ kr)
 
 
-def _mc_mmd2(xs: F64, x_ref: F64, h: float) -> float:
-    """Unbiased Monte Carlo MMD² of i.i.d. samples `xs (n, 3)` to the Dirac at x_ref: the pair
-    term E k(x, x') over the pairs (j, j + s mod n), s = 1..SHIFTS (independent draws)."""
-    inv = -1.0 / (2.0 * h * h)
+def _mc_mmd2(
+    xs: F64,
+    x_ref: F64,
+    h: float,
+    kernel: str = "gaussian",
+    smoothing: float = DEFAULT_KERNEL_SMOOTHING,
+) -> float:
+    """Unbiased Monte Carlo MMD² of i.i.d. samples `xs (n, 3)` to the Dirac at x_ref, kernel
+    as in :func:`weighted_mmd2`: the pair term E k(x, x') over the pairs (j, j + s mod n),
+    s = 1..SHIFTS (independent draws)."""
     cols = [np.ascontiguousarray(xs[:, a]) for a in range(3)]  # component-wise: fast
     pair = 0.0
     for s in range(1, SHIFTS + 1):
         d2 = sum((c - np.roll(c, s)) ** 2 for c in cols)
-        pair += float(np.exp(inv * d2).mean())
+        pair += float(mmd_kernel_values(kernel, d2, h, smoothing).mean())
     dr = sum((c - x_ref[a]) ** 2 for a, c in enumerate(cols))
-    kr = float(np.exp(inv * dr).mean())
-    return 1.0 + pair / SHIFTS - 2.0 * kr
+    kr = float(mmd_kernel_values(kernel, dr, h, smoothing).mean())
+    phi0 = float(mmd_kernel_values(kernel, 0.0, h, smoothing))
+    return phi0 + pair / SHIFTS - 2.0 * kr
 
 
 def _quad_mean(m: F64, d: F64) -> float:
@@ -152,7 +170,8 @@ def check_plan(
     net = controller.networks
     n = controller.horizon
     r_m, q_m, qt_m = cfg.r(), cfg.q(), np.asarray(controller.terminal.QT)
-    h = float(cfg.mmd_bandwidth)
+    # The kernel the OCP evaluates (its NLP's settings; GEM only).
+    h, mmd_kernel, eps = float(nlp.bandwidth), str(nlp.kernel), float(nlp.kernel_smoothing)
     lo, hi = controller.u_lo_n, controller.u_hi_n
     sat = controller.saturation_widths() is not None
     weights = sets.expectation_weights
@@ -188,7 +207,7 @@ def check_plan(
     if kind == "gem":
         for i in range(1, n + 1):
             ocp_terms.append(weighted_mmd2(samples[i - 1], weights[i - 1], x_ref, h,
-                                           sets.pair_term))
+                                           sets.pair_term, mmd_kernel, eps))
     else:
         pc_const = float((x0 - x_ref) @ q_m @ (x0 - x_ref))
         for i in range(1, n):
@@ -222,7 +241,7 @@ def check_plan(
     for i in range(1, n + 1):
         xs = mc_x[i - 1]
         if kind == "gem":
-            mc_terms.append(_mc_mmd2(xs, x_ref, h))
+            mc_terms.append(_mc_mmd2(xs, x_ref, h, mmd_kernel, eps))
         else:
             mc_terms.append(_quad_mean(qt_m if i == n else q_m, xs - x_ref))
 

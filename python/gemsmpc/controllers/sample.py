@@ -12,7 +12,8 @@ is the measured best: the template for GEM-SMPC, zero for PC-SMPC (docs/controll
 "Cold guess gains").
 
 The sample sets, the MMD pair term, the input saturation and the covariance jitter come from
-the configuration (`pce_estimator`, `input_saturation`, `covariance_jitter`; docs/method.md,
+the configuration (`pce_estimator`, `input_saturation`, `covariance_jitter`; the MMD kernel
+from `mmd_kernel`, `mmd_bandwidth`, `mmd_smoothing`; docs/method.md,
 "Expectations must be averages"); `check_last_plan` checks the last plan against a Monte
 Carlo evaluation of its policy (`gemsmpc.controllers.plan_check`).
 """
@@ -115,6 +116,8 @@ class _SampleController(OcpController):
             "eps_u": c.eps_u,
             "rho": c.slack_penalty,
             "bandwidth": c.mmd_bandwidth,
+            "kernel": c.mmd_kernel,
+            "kernel_smoothing": c.mmd_smoothing,
             "covariance": c.covariance_mode,
             "frobenius_weight": c.frobenius_weight,
             "q": c.q(),

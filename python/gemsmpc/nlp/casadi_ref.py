@@ -21,7 +21,16 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc._core import Mlp
-from gemsmpc.nlp.ocp import TRI, SampleSetsLike, _box, kappa, pair_term_of
+from gemsmpc.nlp.ocp import (
+    DEFAULT_KERNEL_SMOOTHING,
+    MMD_KERNELS,
+    TRI,
+    MmdKernelName,
+    SampleSetsLike,
+    _box,
+    kappa,
+    pair_term_of,
+)
 from gemsmpc.nlp.ocp import _matrix as _checked_matrix
 
 __all__ = ["CasadiNlp", "mean_nlp", "mlp_sx", "sample_nlp"]
@@ -182,28 +191,52 @@ def _quad(m: F64, d: ca.SX) -> ca.SX:
     return ca.mtimes([d.T, ca.DM(m), d])
 
 
-def _kernel(a: ca.SX, b: ca.SX, h: float) -> ca.SX:
-    d = a - b
-    return ca.exp(-ca.dot(d, d) / (2 * h * h))
+@dataclass(frozen=True)
+class _Kernel:
+    """The MMD kernel k(a, b) = φ(‖a − b‖²): "gaussian" exp(−s/(2h²)), "energy" (δ − r)/h,
+    "laplacian" exp(−(r − δ)/h), r = sqrt(s + δ²), δ = smoothing · h (written out here
+    independently of the Rust core's `ocp::kernel`)."""
+
+    name: str
+    h: float
+    smoothing: float
+
+    def phi(self, s: ca.SX | float) -> ca.SX:
+        h, d = self.h, self.smoothing * self.h
+        if self.name == "gaussian":
+            return ca.exp(-s / (2 * h * h))
+        r = ca.sqrt(s + d * d)
+        return (d - r) / h if self.name == "energy" else ca.exp(-(r - d) / h)
+
+    def __call__(self, a: ca.SX, b: ca.SX) -> ca.SX:
+        e = a - b
+        return self.phi(ca.dot(e, e))
+
+    @property
+    def phi0(self) -> float:
+        """k(x, x) = φ(0): 1 (gaussian, laplacian) or 0 (energy)."""
+        return float(ca.DM(self.phi(0.0)))
 
 
-def _mmd(xs: list[ca.SX], a0: F64, x_ref: ca.SX, h: float, pair_term: str) -> ca.SX:
-    """"paper": 1 + Σ_j a0_j [(1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)] (paper eq.
-    MMD_obj); "product": 1 + Σ_j Σ_z a0_j a0_z k(x_j, x_z) − 2 Σ_j a0_j k(x_ref, x_j)."""
+def _mmd(xs: list[ca.SX], a0: F64, x_ref: ca.SX, k: _Kernel, pair_term: str) -> ca.SX:
+    """"paper": φ(0) + Σ_j a0_j [(1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)] (paper eq.
+    MMD_obj, φ(0) = 1 for the paper's Gaussian); "product": φ(0) + Σ_j Σ_z a0_j a0_z
+    k(x_j, x_z) − 2 Σ_j a0_j k(x_ref, x_j), with k(x_j, x_j) = φ(0)."""
     n = len(xs)
     km = [[None] * n for _ in range(n)]
     for j in range(n):
         for z in range(j + 1, n):
-            km[j][z] = km[z][j] = _kernel(xs[j], xs[z], h)
-    total = ca.SX(1.0)
+            km[j][z] = km[z][j] = k(xs[j], xs[z])
+    phi0 = k.phi0
+    total = ca.SX(phi0)
     for j in range(n):
         if pair_term == "product":
-            chi = float(a0[j]) + sum(
+            chi = float(a0[j]) * phi0 + sum(
                 (float(a0[z]) * km[j][z] for z in range(n) if z != j), ca.SX(0.0)
             )
         else:
             chi = sum((km[j][z] for z in range(n) if z != j), ca.SX(0.0)) / (n - 1)
-        chi = chi - 2 * _kernel(x_ref, xs[j], h)
+        chi = chi - 2 * k(x_ref, xs[j])
         total = total + float(a0[j]) * chi
     return total
 
@@ -250,6 +283,8 @@ def sample_nlp(
     eps_u: float = 0.95,
     rho: float = 1e3,
     bandwidth: float = 2.5,
+    kernel: MmdKernelName = "gaussian",
+    kernel_smoothing: float = DEFAULT_KERNEL_SMOOTHING,
     covariance: Literal["equality", "frobenius"] = "equality",
     frobenius_weight: float = 1e2,
     q: npt.ArrayLike | None = None,
@@ -261,7 +296,7 @@ def sample_nlp(
     jitter: float = 0.0,
 ) -> CasadiNlp:
     """GEM-SMPC / PC-SMPC as CasADi SX (same layout, constraints and objective as the Rust
-    ``SampleOcp``, including the pair term and the input saturation; see
+    ``SampleOcp``, including the pair term, the MMD kernel and the input saturation; see
     :func:`gemsmpc.nlp.ocp.sample_ocp`)."""
     if kind not in ("gem", "pc"):
         raise ValueError(f"kind: expected 'gem' or 'pc', got {kind!r}")
@@ -270,6 +305,13 @@ def sample_nlp(
     pair = pair_term_of(sample_sets) if pair_term is None else pair_term
     if pair not in ("paper", "product"):
         raise ValueError(f"pair_term: expected 'paper' or 'product', got {pair!r}")
+    if kernel not in MMD_KERNELS:
+        raise ValueError(
+            f"kernel: expected one of {', '.join(map(repr, MMD_KERNELS))}, got {kernel!r}"
+        )
+    if not (np.isfinite(kernel_smoothing) and kernel_smoothing > 0):
+        raise ValueError(f"kernel_smoothing must be finite and > 0, got {kernel_smoothing}")
+    mmd_kernel = _Kernel(kernel, float(bandwidth), float(kernel_smoothing))
     x_lo, x_hi = _box("x_box", x_box)
     u_lo, u_hi = _box("u_box", u_box)
     sat = None if saturation is None else np.asarray(saturation, dtype=np.float64).reshape(-1)
@@ -386,7 +428,7 @@ def sample_nlp(
                 f = f + ca.trace(ca.mtimes([ca.DM(rm), blk["K"], blk["K"].T]))
     if kind == "gem":
         for i in range(1, n + 1):
-            f = f + _mmd(samples[i - 1], projections[i - 1][0], x_ref, bandwidth, pair)
+            f = f + _mmd(samples[i - 1], projections[i - 1][0], x_ref, mmd_kernel, pair)
     else:
         mean, cov = _pce(projections[n - 1], samples[n - 1])
         f = f + _quad(qtm, mean - x_ref) + ca.trace(ca.mtimes(ca.DM(qtm), cov))

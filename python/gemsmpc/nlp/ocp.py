@@ -24,9 +24,12 @@ from gemsmpc import _core
 from gemsmpc._core import MeanOcp, Mlp, SampleOcp
 
 __all__ = [
+    "DEFAULT_KERNEL_SMOOTHING",
+    "MMD_KERNELS",
     "MeanOcp",
     "SampleOcp",
     "kappa",
+    "mmd_kernel_values",
     "mean_ocp",
     "pair_term_of",
     "sample_ocp",
@@ -36,6 +39,13 @@ __all__ = [
 
 F64 = npt.NDArray[np.float64]
 TRI = ((0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2))
+
+#: The MMD kernels of the GEM objective, by name (the Rust core's `ocp::kernel`, their one
+#: home; formulas in :func:`mmd_kernel_values` and docs/method.md, "The MMD kernel").
+MMD_KERNELS: tuple[str, ...] = tuple(_core.MMD_KERNELS)
+#: Default smoothing ε = δ/h of the energy and Laplacian kernels (δ = ε h).
+DEFAULT_KERNEL_SMOOTHING: float = float(_core.DEFAULT_KERNEL_SMOOTHING)
+MmdKernelName = Literal["gaussian", "energy", "laplacian"]
 
 
 class SampleSetsLike(Protocol):
@@ -96,6 +106,8 @@ def sample_ocp(
     eps_u: float = 0.95,
     rho: float = 1e3,
     bandwidth: float = 2.5,
+    kernel: MmdKernelName = "gaussian",
+    kernel_smoothing: float = DEFAULT_KERNEL_SMOOTHING,
     covariance: Literal["equality", "frobenius"] = "equality",
     frobenius_weight: float = 1e2,
     q: npt.ArrayLike | None = None,
@@ -110,7 +122,9 @@ def sample_ocp(
 
     The horizon is ``len(sample_sets.z) + 1``. Parameters start at zero: call
     ``set_parameters(x0, x_ref, u_trim)`` before evaluating. ``pair_term``: the MMD's pair
-    term, by default the one of the sets' estimator (:func:`pair_term_of`).
+    term, by default the one of the sets' estimator (:func:`pair_term_of`). ``kernel``: the
+    MMD kernel (:data:`MMD_KERNELS`; :func:`mmd_kernel_values`), ``bandwidth`` its h and
+    ``kernel_smoothing`` the ε of δ = ε h (energy, laplacian).
     ``saturation``: None (unsaturated sample inputs) or the half-widths δ (3,) of the smooth
     saturation of the sample inputs to ``u_box`` (normalised units; see the ``_core`` stub).
     ``jitter``: ε ≥ 0 added to the diagonal of the matched covariance (normalised variance).
@@ -135,6 +149,8 @@ def sample_ocp(
         kappa_u=kappa(eps_u),
         rho=float(rho),
         bandwidth=float(bandwidth),
+        kernel=kernel,
+        kernel_smoothing=float(kernel_smoothing),
         sigma_smoothing=float(sigma_smoothing),
         covariance=covariance,
         frobenius_weight=float(frobenius_weight),
@@ -145,6 +161,26 @@ def sample_ocp(
         saturation=None if saturation is None else _f64("saturation", saturation, (3,)),
         jitter=float(jitter),
     )
+
+
+def mmd_kernel_values(
+    kernel: str, s: npt.ArrayLike, h: float, smoothing: float = DEFAULT_KERNEL_SMOOTHING
+) -> F64:
+    """φ(s) of the MMD kernel ``kernel`` (one of :data:`MMD_KERNELS`) at squared distances
+    ``s = ‖x − y‖²`` (any shape, normalised units²), bandwidth ``h`` and smoothing
+    ``δ = smoothing · h``, with ``r = sqrt(s + δ²)``: "gaussian" ``exp(−s/(2h²))``, "energy"
+    ``(δ − r)/h``, "laplacian" ``exp(−(r − δ)/h)`` (numpy twin of the Rust core's
+    ``ocp::kernel``; ValueError for an unknown name)."""
+    s = np.asarray(s, dtype=np.float64)
+    if kernel == "gaussian":
+        return np.exp(s * (-0.5 / (h * h)))
+    d = smoothing * h
+    r = np.sqrt(s + d * d)
+    if kernel == "energy":
+        return (d - r) / h
+    if kernel == "laplacian":
+        return np.exp((d - r) / h)
+    raise ValueError(f"kernel: expected one of {', '.join(map(repr, MMD_KERNELS))}, got {kernel!r}")
 
 
 def pair_term_of(sample_sets: SampleSetsLike) -> str:

@@ -29,18 +29,25 @@
 //!   scale. Positive definite (Schoenberg: exp of minus a conditionally negative definite
 //!   function).
 //!
-//! Why δ = ε h with a small ε (default [`DEFAULT_KERNEL_SMOOTHING`] = 0.02, δ = 0.05 at the
-//! default h = 2.5): the smoothing changes a distance by at most δ (and by `δ²/(2r)` for
-//! r ≫ δ), while it bounds the kernels' curvature, `‖∇²_x k‖ ≤ 1/(δ h)` for both smoothed
-//! kernels, which IPOPT sees wherever two samples, or a sample and x_ref, come close. At the
-//! default models' optima the median distance between samples is ≈ 0.6 normalised units
-//! (5 % quantile ≈ 0.15), so δ = 0.05 moves typical distances by well under 1 %.
+//! The smoothing `δ = ε h` (default ε = [`DEFAULT_KERNEL_SMOOTHING`] = 0.2, δ = 0.5 at the
+//! default h = 2.5) makes both smoothed kernels pseudo-Huber in the distance: quadratic
+//! within about δ (`r ≈ δ + ‖d‖²/(2δ)`), linear beyond (`r ≈ ‖d‖`, changed by at most δ);
+//! it bounds their curvature, `‖∇²_x k‖ ≤ 1/(δ h)`, which IPOPT sees wherever two samples,
+//! or a sample and x_ref, come close. Why not smaller: the OCP estimates the kernel's
+//! expectations with the fixed rule of its sample sets (a cubature of low polynomial degree:
+//! at steps ≥ 2 a centre node with weight 0.29 and 42 nodes on one sphere), which is exact
+//! for smooth, nearly polynomial integrands, as the Gaussian with h ≫ the sample spread is,
+//! but not for a cone: the rule's E‖Z‖ of a 5-dimensional standard normal is 11 % low. With
+//! ε = 0.02 the OCP's MMD² at its optima was 15–30 % below a Monte Carlo evaluation of the
+//! same plan (default models, plan check); with ε = 0.2 within 4–12 %, with fewer IPOPT
+//! iterations (docs/method.md, "The MMD kernel", for the measurements). At the default models'
+//! optima the median distance between samples is ≈ 0.6 normalised units.
 
 use crate::vmath::exp_neg;
 use crate::{Error, Result};
 
 /// Default smoothing ε = δ/h of the energy and Laplacian kernels (module docs).
-pub const DEFAULT_KERNEL_SMOOTHING: f64 = 0.02;
+pub const DEFAULT_KERNEL_SMOOTHING: f64 = 0.2;
 
 /// Which kernel the MMD objective uses (module docs for the formulas).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
