@@ -134,8 +134,8 @@ class ControllerConfig:
     (default 0.2): δ = ε h (0.5 at the default h), the smoothing of the distance
     `sqrt(s + δ²)` in the energy and Laplacian kernels (quadratic within about δ, linear
     beyond), which gives them an exact Hessian where samples meet and keeps the sample
-    sets' rule accurate for them (smaller ε: the OCP underestimates their MMD², by 15–30 %
-    at ε = 0.02; unused by the Gaussian); docs/method.md, "The MMD kernel".
+    sets' rule accurate for them (smaller ε: the OCP underestimates their MMD², its
+    objective by 14–20 % at ε = 0.02; unused by the Gaussian); docs/method.md, "The MMD kernel".
     `pce_estimator` (sample OCPs): the estimator of the sample sets, one of
     `gemsmpc.nlp.pce.ESTIMATORS`: "cubature" (default: positive cubature weights, every
     expectation an average) or "paper" (the paper's random draws and ridge regression, whose

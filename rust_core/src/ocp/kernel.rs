@@ -25,23 +25,23 @@
 //!   `Σ a_j δ_{x_j} − δ_{x_ref}` then has total mass zero). φ(0) = 0.
 //! - [`MmdKernel::Laplacian`]: `φ(s) = exp(−(r − δ)/h)`, the Laplacian (exponential) kernel
 //!   `exp(−‖x − y‖/h)` with the distance smoothed as for the energy kernel and normalised to
-//!   φ(0) = 1 (the factor e^{δ/h} ≈ 1 changes the MMD² by that factor only); h is its length
-//!   scale. Positive definite (Schoenberg: exp of minus a conditionally negative definite
+//!   φ(0) = 1 (the factor e^{δ/h} only rescales the MMD²); h is its length scale. Positive definite (Schoenberg: exp of minus a conditionally negative definite
 //!   function).
 //!
 //! The smoothing `δ = ε h` (default ε = [`DEFAULT_KERNEL_SMOOTHING`] = 0.2, δ = 0.5 at the
 //! default h = 2.5) makes both smoothed kernels pseudo-Huber in the distance: quadratic
 //! within about δ (`r ≈ δ + ‖d‖²/(2δ)`), linear beyond (`r ≈ ‖d‖`, changed by at most δ);
-//! it bounds their curvature, `‖∇²_x k‖ ≤ 1/(δ h)`, which IPOPT sees wherever two samples,
-//! or a sample and x_ref, come close. Why not smaller: the OCP estimates the kernel's
+//! it bounds their curvature, `‖∇²_x k‖ ≤ 1/(δ h)` (for δ ≤ h), which IPOPT sees wherever
+//! two samples, or a sample and x_ref, come close. Why not smaller: the OCP estimates the kernel's
 //! expectations with the fixed rule of its sample sets (a cubature of low polynomial degree:
 //! at steps ≥ 2 a centre node with weight 0.29 and 42 nodes on one sphere), which is exact
 //! for smooth, nearly polynomial integrands, as the Gaussian with h ≫ the sample spread is,
 //! but not for a cone: the rule's E‖Z‖ of a 5-dimensional standard normal is 11 % low. With
-//! ε = 0.02 the OCP's MMD² at its optima was 15–30 % below a Monte Carlo evaluation of the
-//! same plan (default models, plan check); with ε = 0.2 within 4–12 %, with fewer IPOPT
-//! iterations (docs/method.md, "The MMD kernel", for the measurements). At the default models'
-//! optima the median distance between samples is ≈ 0.6 normalised units.
+//! ε = 0.02 the OCP's objective at its optima was 14–20 % below a Monte Carlo evaluation of
+//! the same plan (default models, plan check; steps ≥ 2 alone 28–31 %); with ε = 0.2 within
+//! 2–12 %, with fewer IPOPT iterations (docs/method.md, "The MMD kernel", for the
+//! measurements). At the default models' optima the median distance between samples is
+//! ≈ 0.6 normalised units.
 
 use crate::vmath::exp_neg;
 use crate::{Error, Result};
