@@ -96,11 +96,17 @@ def test_ablation_rows_run_on_their_variant(saved):
     truth = saved[1].variants["truth"].uncertainty
     models = replace(base, variants={"truth": replace(base, uncertainty=truth)})
     plant = VirtualEnginePlant()
-    for name in ("pc-truth", "gem-truth"):
+    for name in ("pc-truth", "gem-truth", "gem-energy-truth"):
         e = table.entry(name)
         assert e.variant == "truth" and not e.paper
         ctrl = table.build_controller(name, plant, models)
         assert ctrl.models.uncertainty.kind == "truth"
+        assert ctrl.config.mmd_kernel == ("energy" if "energy" in name else "gaussian")
+    # the energy-kernel row on the models' own uncertainty model
+    e = table.entry("gem-energy")
+    assert e.variant is None and e.ablation and "gem-energy" in table.ABLATION
+    ctrl = table.build_controller("gem-energy", plant, models)
+    assert ctrl.config.mmd_kernel == "energy" and ctrl.models is models
     with pytest.raises(ValueError, match="no 'truth' variant"):
         table.build_controller("gem-truth", plant, replace(models, variants={}))
 

@@ -136,6 +136,13 @@ TABLE: dict[str, ControllerEntry] = {
         _ocp_entry("gem-truth", "GEM-SMPC, truth ceiling", "#aec7e8", GEMSMPC,
                    "GEM-SMPC on the truth-ceiling decoder (virtual engine only)",
                    variant="truth"),
+        # the labelled extension: the sound OCP with the energy (distance) kernel in the MMD
+        _ocp_entry("gem-energy", "GEM-SMPC, energy kernel", "#9edae5", GEMSMPC,
+                   "GEM-SMPC with the energy-distance MMD kernel (labelled extension)",
+                   mmd_kernel="energy"),
+        _ocp_entry("gem-energy-truth", "GEM-SMPC, energy kernel, truth ceiling", "#c5b0d5",
+                   GEMSMPC, "GEM-SMPC with the energy-distance kernel on the truth-ceiling "
+                   "decoder (virtual engine only)", variant="truth", mmd_kernel="energy"),
         # the paper as written: its estimator and formulation on the literal WAE
         _ocp_entry("pc-paper", "PC-SMPC, paper's formulation", "#bcbd22", PCSMPC,
                    "PC-SMPC with the paper's estimator on the literal-paper WAE",
