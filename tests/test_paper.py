@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from gemsmpc.commands.paper import QUICK
+from gemsmpc.experiments.protocol import StudySettings
 
 
 def _paper(out: Path) -> subprocess.CompletedProcess[str]:
@@ -55,6 +56,12 @@ def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert set(abl["room"]) >= {"ca50_variance", "share_ca50_ge_13"}
     assert "gem-paper" in abl["gain_realised"]
     assert "What each part buys" in (out / "ablation" / "report" / "report.md").read_text()
+    # the plan check runs in the main study only
+    settings = {s: json.loads((out / s / "manifest.json").read_text())["settings"]
+                for s in ("study", "ablation/study")}
+    assert settings["study"]["plan_check_draws"] == StudySettings(("nmpc",)).plan_check_draws > 0
+    assert settings["ablation/study"]["plan_check_draws"] == 0
+    assert "plan_check" in summary["controllers"]["gem"]
 
     before = _mtimes(out)
     second = _paper(out)  # everything complete: every stage skipped, nothing rewritten

@@ -50,6 +50,7 @@ class JobSettings:
     variants: tuple[str, ...] = ablation.model_variants()
     ablation_controllers: tuple[str, ...] = ablation.study_controllers()
     ablation_runs: int = 10
+    ablation_plan_check_draws: int = 0
 
     def to_json(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
@@ -253,6 +254,9 @@ def _stage_study(
         cycles=job.cycles,
         seed=job.study_seed,
         segment=job.segment,
+        # the plan check (OCP objective vs Monte Carlo) runs in the main study; the ablation
+        # compares closed loops and runs without it (a third of a sample controller's run)
+        plan_check_draws=_STUDY.plan_check_draws if main else job.ablation_plan_check_draws,
     )
     n = len(settings.controllers) * settings.runs
     where = f"Dask {args.scheduler}" if args.scheduler else f"{args.workers} workers"
