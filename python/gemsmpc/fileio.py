@@ -21,6 +21,7 @@ import datetime as _dt
 import errno
 import hashlib
 import json
+import math
 import os
 import socket
 import tempfile
@@ -135,6 +136,21 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 def atomic_write_json(path: str | os.PathLike[str], obj: Any, sort_keys: bool = True) -> None:
     """`atomic_write` of `obj` as indented JSON with a final newline."""
     atomic_write(path, (json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n").encode())
+
+
+def jsonable(obj: Any) -> Any:
+    """`obj` with numpy arrays and scalars as Python lists and numbers (their `tolist()`),
+    dict keys as str and non-finite floats as None (JSON has no NaN): what
+    `json.dumps(..., allow_nan=False)` of a result file takes."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):  # numpy array or scalar, without importing numpy here
+        return jsonable(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def sha256_bytes(data: bytes) -> str:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from gemsmpc.commands import int_at_least
-from gemsmpc.fileio import atomic_write_text
+from gemsmpc.fileio import atomic_write_text, jsonable
 from gemsmpc.models.networks import ACTIVATIONS
 from gemsmpc.models.uncertainty import DEFAULT_KIND, REGISTRY
 from gemsmpc.models.wae import LATENT_MMD, WaeConfig
@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         format_table,
         row_name,
     )
-    from gemsmpc.models.io import _jsonable, save_models
+    from gemsmpc.models.io import save_models
     from gemsmpc.models.prediction import PredictionConfig
     from gemsmpc.models.training import TrainConfig, train_models
     from gemsmpc.models.variants import parse_variants, train_variants
@@ -206,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
     s["timings"]["total_s"] = time.perf_counter() - t_start
     s["models_file"] = str(json_path.name)
     atomic_write_text(out / EVALUATION_NAME,
-                       json.dumps(_jsonable(s), indent=2, allow_nan=False) + "\n")
+                       json.dumps(jsonable(s), indent=2, allow_nan=False) + "\n")
 
     print(format_table(s))
     tm = models.info["training"]["timings"]

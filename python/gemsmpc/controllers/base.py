@@ -40,7 +40,7 @@ import numpy as np
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.layout import as_layout, shift_index, slices
 from gemsmpc.controllers.model_fns import FhatFns
-from gemsmpc.controllers.terminal import TerminalCost, terminal_cost
+from gemsmpc.controllers.terminal import terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
 from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult, SxNlpSolver
 from gemsmpc.plant.engine import VirtualEngine
@@ -159,6 +159,30 @@ def parse_reference(reference: float | Sequence[float]) -> tuple[float, float]:
     return pair
 
 
+def init_model_parts(ctrl: Any, models: Any, config: ControllerConfig) -> None:
+    """What every controller on the models derives from them and its configuration, set on
+    `ctrl`: `models`, `norm`, the boxes in normalised units (`x_lo_n`, `x_hi_n`, `u_lo_n`,
+    `u_hi_n`, `x_box_n`, `u_box_n` (3, 2)) and physical (`u_lo`, `u_hi`), the OCP networks,
+    f̂ with its derivatives (`fhat`), the trim solver (`_trims`) and the terminal cost."""
+    ctrl.models = models
+    norm = ctrl.norm = models.normalisation
+    box_x, box_u = config.x_box(), config.u_box()
+    ctrl.x_lo_n, ctrl.x_hi_n = norm.x_to_n(box_x[:, 0]), norm.x_to_n(box_x[:, 1])
+    ctrl.u_lo_n, ctrl.u_hi_n = norm.u_to_n(box_u[:, 0]), norm.u_to_n(box_u[:, 1])
+    ctrl.u_lo, ctrl.u_hi = box_u[:, 0], box_u[:, 1]
+    ctrl.x_box_n = np.column_stack([ctrl.x_lo_n, ctrl.x_hi_n])
+    ctrl.u_box_n = np.column_stack([ctrl.u_lo_n, ctrl.u_hi_n])
+    ctrl.networks = models.ocp_networks()
+    fhat = ctrl.fhat = FhatFns(ctrl.networks.fhat_spec)
+    ctrl._trims = TrimSolver(
+        fhat.f, fhat.jac, norm.x_to_n, norm.u_to_n(np.asarray(config.u_nominal)),
+        ctrl.u_lo_n, ctrl.u_hi_n,
+    )
+    # mean operating point: the training means (the origin of the z-score coordinates)
+    a, b = fhat.jac_x_u(norm.x_to_n(norm.x_mean), norm.u_to_n(norm.u_mean))
+    ctrl.terminal = terminal_cost(a, b, config.q(), config.r())
+
+
 class OcpController(ABC):
     """Receding-horizon controller over one OCP. Subclasses define the OCP.
 
@@ -182,32 +206,7 @@ class OcpController(ABC):
         self.config = config if config is not None else ControllerConfig()
         ws = self.config.warm_start
         self.warm_mode: str = self.default_warm_start if ws == "auto" else ws
-        self.models = models
-        self.norm = models.normalisation
-        box_x = self.config.x_box()
-        box_u = self.config.u_box()
-        self.x_lo_n = self.norm.x_to_n(box_x[:, 0])
-        self.x_hi_n = self.norm.x_to_n(box_x[:, 1])
-        self.u_lo_n = self.norm.u_to_n(box_u[:, 0])
-        self.u_hi_n = self.norm.u_to_n(box_u[:, 1])
-        self.u_lo, self.u_hi = box_u[:, 0], box_u[:, 1]
-        self.x_box_n = np.column_stack([self.x_lo_n, self.x_hi_n])
-        self.u_box_n = np.column_stack([self.u_lo_n, self.u_hi_n])
-        self.networks = models.ocp_networks()
-        self.fhat = FhatFns(self.networks.fhat_spec)
-        self._trims = TrimSolver(
-            self.fhat.f,
-            self.fhat.jac,
-            self.norm.x_to_n,
-            self.norm.u_to_n(np.asarray(self.config.u_nominal)),
-            self.u_lo_n,
-            self.u_hi_n,
-        )
-        # mean operating point: the training means (the origin of the z-score coordinates)
-        a, b = self.fhat.jac_x_u(
-            self.norm.x_to_n(self.norm.x_mean), self.norm.u_to_n(self.norm.u_mean)
-        )
-        self.terminal: TerminalCost = terminal_cost(a, b, self.config.q(), self.config.r())
+        init_model_parts(self, models, self.config)
         self._warm: _WarmState | None = None
         self._last_good: _WarmState | None = None
         # (v, x_n, trim) of the last solve if it succeeded (plan checks), else None.

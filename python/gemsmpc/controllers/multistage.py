@@ -58,11 +58,14 @@ from typing import Any, Literal
 
 import numpy as np
 
-from gemsmpc.controllers.base import SLACK_ACTIVE_TOL, Solution, parse_reference
+from gemsmpc.controllers.base import (
+    SLACK_ACTIVE_TOL,
+    Solution,
+    init_model_parts,
+    parse_reference,
+)
 from gemsmpc.controllers.config import ControllerConfig
-from gemsmpc.controllers.model_fns import FhatFns
-from gemsmpc.controllers.terminal import TerminalCost, terminal_cost
-from gemsmpc.controllers.trim import Trim, TrimSolver
+from gemsmpc.controllers.trim import Trim
 from gemsmpc.errors import MissingExtraError
 
 EXTRA = "multistage"
@@ -215,27 +218,8 @@ class MultistageController:
         self._lock = threading.RLock()
         self.config = config if config is not None else ControllerConfig()
         self.ms = multistage if multistage is not None else MultistageConfig()
-        self.models = models
-        self.norm = models.normalisation
         self.uncertainty = models.uncertainty
-        box_x, box_u = self.config.x_box(), self.config.u_box()
-        self.x_lo_n, self.x_hi_n = self.norm.x_to_n(box_x[:, 0]), self.norm.x_to_n(box_x[:, 1])
-        self.u_lo_n, self.u_hi_n = self.norm.u_to_n(box_u[:, 0]), self.norm.u_to_n(box_u[:, 1])
-        self.u_lo, self.u_hi = box_u[:, 0], box_u[:, 1]
-        self.networks = models.ocp_networks()
-        self.fhat = FhatFns(self.networks.fhat_spec)
-        self._trims = TrimSolver(
-            self.fhat.f,
-            self.fhat.jac,
-            self.norm.x_to_n,
-            self.norm.u_to_n(np.asarray(self.config.u_nominal)),
-            self.u_lo_n,
-            self.u_hi_n,
-        )
-        a, b = self.fhat.jac_x_u(
-            self.norm.x_to_n(self.norm.x_mean), self.norm.u_to_n(self.norm.u_mean)
-        )
-        self.terminal: TerminalCost = terminal_cost(a, b, self.config.q(), self.config.r())
+        init_model_parts(self, models, self.config)
         n_w = int(self.uncertainty.latent_dim)
         self.w_points, self.w_weights = scenario_points(self.ms.scenarios, n_w)
         self.n_scenarios = int(self.w_weights.size)

@@ -125,54 +125,6 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _iter_in_process(tasks: list[RunTask]) -> Iterator[dict[str, Any]]:
-    for t in tasks:
-        yield compute_run(t)
-
-
-def _iter_pool(tasks: list[RunTask], workers: int) -> Iterator[dict[str, Any]]:
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_init_worker
-    )
-    try:
-        # The spawn pool starts its workers at submit, not at construction: the environment
-        # must hold until every task is submitted, or the workers get one thread per core.
-        with _single_threaded_children():
-            futures = [pool.submit(compute_run, t) for t in tasks]
-        for fut in as_completed(futures):
-            yield fut.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _iter_dask(tasks: list[RunTask], scheduler: str) -> Iterator[dict[str, Any]]:
-    try:
-        from distributed import Client, as_completed
-    except ImportError as exc:
-        raise ValueError(DASK_MISSING) from exc
-    client = Client(scheduler, set_as_default=False, timeout="30s")
-    try:
-        futures = [
-            client.submit(
-                compute_run,
-                t,
-                pure=False,
-                key=f"gemsmpc-run-{t.controller}-{t.run}-{StudySettings.from_json(t.settings).digest()[:12]}",
-            )
-            for t in tasks
-        ]
-        try:
-            for fut in as_completed(futures, loop=client.loop):
-                yield fut.result()
-        finally:
-            client.cancel(futures)
-    finally:
-        client.close()
-
-
 @dataclass
 class StudyResult:
     """What `run_study` did: the directory, whether it resumed, runs computed and skipped."""
@@ -327,12 +279,7 @@ def run_study(
         settings, tasks, n_done, out = prep.settings, prep.tasks, prep.n_done, prep.study_dir
         computed: list[tuple[str, int]] = []
         if tasks:
-            if scheduler:
-                results = _iter_dask(tasks, scheduler)
-            elif workers == 1 or len(tasks) == 1:
-                results = _iter_in_process(tasks)
-            else:
-                results = _iter_pool(tasks, min(workers, len(tasks)))
+            results = map_tasks(compute_run, tasks, workers, scheduler, key=_dask_key)
             total = n_done + len(tasks)
             with progress_bar(
                 total=total, initial=n_done, unit="run", desc="study", enabled=progress
@@ -346,16 +293,26 @@ def run_study(
         return StudyResult(out, prep.resumed, computed, n_done)
 
 
+def _dask_key(t: RunTask) -> str:
+    """A run's Dask key: readable in the dashboard, unique per settings."""
+    return f"gemsmpc-run-{t.controller}-{t.run}-{StudySettings.from_json(t.settings).digest()[:12]}"
+
+
 def map_tasks(
-    fn: Callable[[Any], Any], tasks: list[Any], workers: int = 1, scheduler: str | None = None
+    fn: Callable[[Any], Any],
+    tasks: list[Any],
+    workers: int = 1,
+    scheduler: str | None = None,
+    key: Callable[[Any], str] | None = None,
 ) -> Iterator[Any]:
     """`fn(task)` for every task on the study's executors, results in order of completion:
-    in this process (`workers=1`, no scheduler), a local spawn pool of `workers` processes
-    with one BLAS/OpenMP thread each, or a Dask cluster (`scheduler`). `fn` must be a
-    module-level function and the tasks picklable (other commands' work: `gemsmpc policy`)."""
+    in this process (`workers=1`, no scheduler, or a single task), a local spawn pool of
+    `workers` processes with one BLAS/OpenMP thread each, or a Dask cluster (`scheduler`;
+    `key(task)` names its future). `fn` must be a module-level function and the tasks
+    picklable (the study's runs; other commands' work: `gemsmpc policy`)."""
     if not tasks:
         return
-    if scheduler is not None:
+    if scheduler:
         _check_scheduler(scheduler)
         try:
             from distributed import Client, as_completed
@@ -363,7 +320,8 @@ def map_tasks(
             raise ValueError(DASK_MISSING) from exc
         client = Client(scheduler, set_as_default=False, timeout="30s")
         try:
-            futures = [client.submit(fn, t, pure=False) for t in tasks]
+            futures = [client.submit(fn, t, pure=False, **({} if key is None else {"key": key(t)}))
+                       for t in tasks]
             try:
                 for fut in as_completed(futures, loop=client.loop):
                     yield fut.result()
@@ -385,6 +343,8 @@ def map_tasks(
         initializer=_init_worker,
     )
     try:
+        # The spawn pool starts its workers at submit, not at construction: the environment
+        # must hold until every task is submitted, or the workers get one thread per core.
         with _single_threaded_children():
             futs = [pool.submit(fn, t) for t in tasks]
         for fut in done(futs):

@@ -28,7 +28,7 @@ from gemsmpc.experiments.metrics import (
 )
 from gemsmpc.experiments.protocol import StudySettings, check_study_memory
 from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
-from gemsmpc.fileio import atomic_write_json
+from gemsmpc.fileio import atomic_write_json, jsonable
 
 REFERENCE_CONTROLLER = "gem"
 #: The plan-check columns of the closed loop (absent in runs written before they existed).
@@ -193,7 +193,7 @@ def summarize(
     if ablation is not None:  # NMPC and a truth-ceiling row in the study
         summary.update(ablation)
     if write:
-        atomic_write_json(study_dir / SUMMARY, _jsonable(summary), sort_keys=False)
+        atomic_write_json(study_dir / SUMMARY, jsonable(summary), sort_keys=False)
     return summary
 
 
@@ -250,15 +250,3 @@ def _subset(a: dict[str, Any], runs: list[int]) -> Trajectories:
     pos = [a["runs"].index(r) for r in runs]
     t: Trajectories = a["traj"]
     return Trajectories(t.ca50[pos], t.imep[pos], t.ref_ca50, t.ref_imep)
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    return obj

@@ -40,14 +40,13 @@ import numpy as np
 import torch
 
 from gemsmpc.models.networks import ACTIVATIONS, F64, MlpSpec, build_mlp, deterministic_torch
-from gemsmpc.models.normalisation import Normalisation
 from gemsmpc.models.uncertainty import (
     DecoderModel,
     TrainingData,
     UncertaintyType,
     decoder_array_shapes,
     decoder_file_parts,
-    section_config,
+    decoder_from_file,
 )
 from gemsmpc.progress import progress_bar
 
@@ -250,17 +249,6 @@ def _to_file(model: EnergyModel):
     })
 
 
-def _from_file(doc: Mapping[str, Any], networks: Mapping[str, MlpSpec],
-               arrays: Mapping[str, F64], normalisation: Normalisation) -> EnergyModel:
-    cfg = EnergyConfig.from_dict(section_config(doc, SECTION))
-    dec = networks["decoder"]
-    if dec.n_in != cfg.latent_dim + 2 or dec.sizes[1:-1] != list(cfg.decoder_hidden):
-        raise ValueError(f"energy decoder sizes {dec.sizes} do not match the config "
-                         f"(latent {cfg.latent_dim}, hidden {list(cfg.decoder_hidden)})")
-    return EnergyModel(dec, arrays[f"{SECTION}.residual_mean"],
-                       arrays[f"{SECTION}.residual_std"], normalisation, cfg)
-
-
 ENERGY = UncertaintyType(
     name="energy",
     label="energy-score generator",
@@ -269,7 +257,7 @@ ENERGY = UncertaintyType(
     check_config=_check_config,
     train=train_energy,
     to_file=_to_file,
-    from_file=_from_file,
+    from_file=decoder_from_file(EnergyModel, EnergyConfig, SECTION),
     network_names=("decoder",),
     array_shapes=decoder_array_shapes(SECTION),
     sections=(SECTION,),

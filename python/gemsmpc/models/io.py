@@ -40,7 +40,7 @@ import numpy as np
 
 from gemsmpc.checks import check_format_version, is_int
 from gemsmpc.errors import ModelFileError
-from gemsmpc.fileio import atomic_write, sha256_bytes, tree_sha256
+from gemsmpc.fileio import atomic_write, jsonable, sha256_bytes, tree_sha256
 from gemsmpc.limits import check_memory
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
@@ -74,20 +74,6 @@ GENERATED = frozenset({
 def generated_keys() -> frozenset[str]:
     """:data:`GENERATED` and every registered uncertainty type's JSON sections."""
     return GENERATED | {sec for k in kinds() for sec in get_type(k).sections}
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 def _net_arrays(name: str, spec: MlpSpec) -> dict[str, F64]:
@@ -159,7 +145,7 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
     # Provenance (training histories, metrics, ...) never overrides the generated keys.
     generated = generated_keys()
     doc.update({k: v for k, v in info.items() if k not in doc and k not in generated})
-    jbytes = (json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
+    jbytes = (json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
     atomic_write(out / WEIGHTS_NAME, wbytes)
     atomic_write(out / JSON_NAME, jbytes)
     for kind, variant in models.variants.items():  # gemsmpc.models.variants

@@ -31,14 +31,13 @@ from gemsmpc.models.networks import (
     derive_seed,
     deterministic_torch,
 )
-from gemsmpc.models.normalisation import Normalisation
 from gemsmpc.models.uncertainty import (
     DecoderModel,
     TrainingData,
     UncertaintyType,
     decoder_array_shapes,
     decoder_file_parts,
-    section_config,
+    decoder_from_file,
 )
 from gemsmpc.progress import progress_bar
 
@@ -182,17 +181,6 @@ def _to_file(model: TruthCeilingModel):
     })
 
 
-def _from_file(doc: Mapping[str, Any], networks: Mapping[str, MlpSpec],
-               arrays: Mapping[str, F64], normalisation: Normalisation) -> TruthCeilingModel:
-    cfg = TruthConfig.from_dict(section_config(doc, SECTION))
-    dec = networks["decoder"]
-    if dec.n_in != cfg.latent_dim + 2 or dec.sizes[1:-1] != list(cfg.decoder_hidden):
-        raise ValueError(f"truth decoder sizes {dec.sizes} do not match the config "
-                         f"(hidden {list(cfg.decoder_hidden)})")
-    return TruthCeilingModel(dec, arrays[f"{SECTION}.residual_mean"],
-                             arrays[f"{SECTION}.residual_std"], normalisation, cfg)
-
-
 TRUTH = UncertaintyType(
     name="truth",
     label=LABEL,
@@ -201,7 +189,7 @@ TRUTH = UncertaintyType(
     check_config=_check_config,
     train=train_truth,
     to_file=_to_file,
-    from_file=_from_file,
+    from_file=decoder_from_file(TruthCeilingModel, TruthConfig, SECTION),
     network_names=("decoder",),
     array_shapes=decoder_array_shapes(SECTION),
     sections=(SECTION,),

@@ -170,6 +170,22 @@ def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
     return (np.broadcast_to(w, lead + w.shape[-1:]), np.broadcast_to(xn2, lead + (2,)))
 
 
+def decode_residual_n(decoder: MlpSpec, residual_mean: F64, residual_std: F64, w: F64,
+                      xn2: F64) -> F64:
+    """A residual decoder g(w, x) on z-scores: latent w (..., n_w) and normalised (CA50,
+    IMEP) (..., 2) → residual (..., 2) in normalised state units,
+    `g([w, x]) · residual_std + residual_mean` (every decoder type of this package)."""
+    n_w = decoder.n_in - 2
+    w = np.asarray(w, dtype=np.float64)
+    xn2 = np.asarray(xn2, dtype=np.float64)
+    if w.shape[-1:] != (n_w,) or xn2.shape[-1:] != (2,):
+        raise ValueError(f"decode_n: need w (..., {n_w}), x (..., 2), got "
+                         f"{w.shape}, {xn2.shape}")
+    w, xn2 = _bcast(w, xn2)
+    out = decoder.forward(np.concatenate([w, xn2], axis=-1))
+    return out * residual_std + residual_mean
+
+
 class SamplerMixin(LatentSampling):
     """``decode`` (and, from :class:`LatentSampling`, ``generate`` / ``sample``) from
     ``decode_n``, ``latent_dim`` and ``normalisation`` (the physical-unit side of the
@@ -231,14 +247,7 @@ class DecoderModel(SamplerMixin):
     def decode_n(self, w: F64, xn2: F64) -> F64:
         """Latent w (..., n_w), normalised (CA50, IMEP) (..., 2) → residual (..., 2) in
         normalised state units."""
-        w = np.asarray(w, dtype=np.float64)
-        xn2 = np.asarray(xn2, dtype=np.float64)
-        if w.shape[-1:] != (self.latent_dim,) or xn2.shape[-1:] != (2,):
-            raise ValueError(f"decode_n: need w (..., {self.latent_dim}), x (..., 2), got "
-                             f"{w.shape}, {xn2.shape}")
-        w, xn2 = _bcast(w, xn2)
-        out = self.decoder.forward(np.concatenate([w, xn2], axis=-1))
-        return out * self.residual_std + self.residual_mean
+        return decode_residual_n(self.decoder, self.residual_mean, self.residual_std, w, xn2)
 
     def ocp_decoder(self) -> MlpSpec:
         """The decoder with the residual scaling folded into its last layer (OCP layout)."""
@@ -267,6 +276,25 @@ def decoder_array_shapes(section: str) -> Callable[[Mapping[str, Any]], dict[str
         return {f"{section}.residual_mean": (2,), f"{section}.residual_std": (2,)}
 
     return shapes
+
+
+def decoder_from_file(cls: type[DecoderModel], config_type: type, section: str) -> Callable[
+        [Mapping[str, Any], Mapping[str, MlpSpec], Mapping[str, F64], Any], DecoderModel]:
+    """The `from_file` of a :class:`DecoderModel` type written by :func:`decoder_file_parts`:
+    the config of JSON section ``section`` (``config_type.from_dict``), the network
+    ``decoder`` checked against it, the arrays ``{section}.residual_mean|std``."""
+
+    def from_file(doc: Mapping[str, Any], networks: Mapping[str, MlpSpec],
+                  arrays: Mapping[str, F64], normalisation: Any) -> DecoderModel:
+        cfg = config_type.from_dict(section_config(doc, section))
+        dec = networks["decoder"]
+        if dec.n_in != cfg.latent_dim + 2 or dec.sizes[1:-1] != list(cfg.decoder_hidden):
+            raise ValueError(f"{cls.KIND} decoder sizes {dec.sizes} do not match the config "
+                             f"(latent {cfg.latent_dim}, hidden {list(cfg.decoder_hidden)})")
+        return cls(dec, arrays[f"{section}.residual_mean"], arrays[f"{section}.residual_std"],
+                   normalisation, cfg)
+
+    return from_file
 
 
 def section_config(doc: Mapping[str, Any], section: str) -> Mapping[str, Any]:

@@ -61,7 +61,12 @@ from gemsmpc.models.networks import (
     deterministic_torch,
 )
 from gemsmpc.models.normalisation import Normalisation
-from gemsmpc.models.uncertainty import FileParts, UncertaintyType, section_config
+from gemsmpc.models.uncertainty import (
+    FileParts,
+    UncertaintyType,
+    decode_residual_n,
+    section_config,
+)
 from gemsmpc.progress import progress_bar
 
 LOGVAR_CLAMP = (-30.0, 10.0)
@@ -193,14 +198,7 @@ class WaeModel(LatentSampling):
     def decode_n(self, w: F64, xn2: F64) -> F64:
         """Latent w (..., n_w), normalised (CA50, IMEP) (..., 2) → residual (..., 2) in
         normalised state units."""
-        w = np.asarray(w, dtype=np.float64)
-        xn2 = np.asarray(xn2, dtype=np.float64)
-        if w.shape[-1:] != (self.latent_dim,) or xn2.shape[-1:] != (2,):
-            raise ValueError(f"decode_n: need w (..., {self.latent_dim}), x (..., 2), got "
-                             f"{w.shape}, {xn2.shape}")
-        w, xn2 = _bcast(w, xn2)
-        out = self.decoder.forward(np.concatenate([w, xn2], axis=-1))
-        return out * self.residual_std + self.residual_mean
+        return decode_residual_n(self.decoder, self.residual_mean, self.residual_std, w, xn2)
 
     def decode(self, w: F64, x: F64) -> F64:
         """Latent w (..., n_w) and physical states (..., 2|3) → physical residual (..., 2)."""
@@ -225,11 +223,6 @@ class WaeModel(LatentSampling):
     def ocp_decoder(self) -> MlpSpec:
         """The decoder in the OCP's layout (:class:`UncertaintyModel`): the folded decoder."""
         return self.folded_decoder()
-
-
-def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
-    lead = np.broadcast_shapes(w.shape[:-1], xn2.shape[:-1])
-    return (np.broadcast_to(w, lead + w.shape[-1:]), np.broadcast_to(xn2, lead + (2,)))
 
 
 def train_wae(

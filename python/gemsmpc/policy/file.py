@@ -36,7 +36,7 @@ import numpy as np
 
 from gemsmpc.checks import check_format_version, is_int
 from gemsmpc.errors import ModelFileError
-from gemsmpc.fileio import atomic_write, sha256_bytes
+from gemsmpc.fileio import atomic_write, jsonable, sha256_bytes
 from gemsmpc.models.io import _check_headers, _load_net, _net_shapes, _npz_headers
 from gemsmpc.models.networks import F64, MlpSpec
 
@@ -141,20 +141,6 @@ def reference_decide(p: PolicyFile, features: F64) -> tuple[F64, F64, F64]:
     return u, distance, disagreement
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
-
-
 def save_policy(p: PolicyFile, out_dir: str | Path) -> Path:
     """Write ``policy.npz`` then ``policy.json`` (atomically) into `out_dir`; returns the
     JSON's path."""
@@ -193,7 +179,7 @@ def save_policy(p: PolicyFile, out_dir: str | Path) -> Path:
         **{k: v for k, v in p.info.items() if k != "guard"},
         "weights": {"file": WEIGHTS_NAME, "sha256": sha256_bytes(wbytes)},
     }
-    jbytes = (json.dumps(_jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
+    jbytes = (json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n").encode()
     atomic_write(out / WEIGHTS_NAME, wbytes)
     atomic_write(out / JSON_NAME, jbytes)
     return out / JSON_NAME
