@@ -8,7 +8,8 @@ Records one GEM-SMPC closed loop (the states of `gemsmpc bench`), then solves co
 prints JSON: construction time (the template solve included), the statistics of `gemsmpc
 bench` (seconds) with the p90 of the IPOPT iterations and the median objective, and per
 controller how many states' optima differ between the two starts by more than 1 %
-(relative; "template worse" / "template better"). The models of
+(relative; "template worse" / "template better"), and by more than 1e-4, and the median
+relative difference (template − zero). The models of
 `--models` record the loop; `--compare DIR ...` adds the same cold and warm measurements for
 other model directories (e.g. other decoder activations) on the same states.
 """
@@ -32,6 +33,7 @@ def _summary(sols: list[Any]) -> dict[str, Any]:
     return {
         **B.solve_stats(sols),
         "iterations_p90": float(np.percentile([s.iterations for s in sols], 90)),
+        "iterations_p95": float(np.percentile([s.iterations for s in sols], 95)),
         "objective_median": float(np.median([s.objective for s in sols])),
     }
 
@@ -65,6 +67,10 @@ def main() -> None:
         diff = {
             "template_worse": int(np.sum(rel > 0.01)),
             "template_better": int(np.sum(rel < -0.01)),
+            # the local optima of GEM-SMPC's NLP differ by ~1e-3 relative
+            "template_worse_by_1e-4": int(np.sum(rel > 1e-4)),
+            "template_better_by_1e-4": int(np.sum(rel < -1e-4)),
+            "median_relative_difference": float(np.median(rel)),
         }
         out["cold_gains"][f"{name}.optima_differ_by_1pct"] = diff
         print(name, "optima differing by > 1 %:", json.dumps(diff), flush=True)

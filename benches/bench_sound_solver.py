@@ -10,8 +10,9 @@ and warm along the recorded trajectory (as `gemsmpc bench`), and prints the medi
 largest IPOPT iteration counts, failures, retries, the median wall time (noisy on a shared
 machine; the iterations are the robust figure) and the median optimum. Variants: the
 default; a monotone cold barrier (the former default; the only variant for NMPC and Gaussian
-SMPC); no objective scaling (GEM); jitter 1e-6 and 0; zero cold gains (GEM, whose default is
-the gain template); shifted warm starts (GEM).
+SMPC); warm bound pushes of 1e-9 (the former default; every controller); no objective
+scaling (GEM); jitter 1e-6 and 0; the gain template as cold gains (GEM, the former default);
+shifted warm starts (GEM).
 """
 
 from __future__ import annotations
@@ -31,22 +32,25 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "objective scale 1": {"ipopt": IpoptConfig(extra=(("obj_scaling_factor", 1.0),))},
     "jitter 1e-6": {"covariance_jitter": 1e-6},
     "jitter 0": {"covariance_jitter": 0.0},
-    "zero cold gains": {"cold_gains": "zero"},
+    "warm bound push 1e-9": {"ipopt": IpoptConfig(warm_bound_push=1e-9)},
+    "template cold gains": {"cold_gains": "template"},
     "shifted warm start": {"warm_start": "shift"},
 }
-ONLY_GEM = ("objective scale 1", "zero cold gains", "shifted warm start")
+ONLY_GEM = ("objective scale 1", "template cold gains", "shifted warm start")
 #: The variants that apply to the mean OCPs (NMPC, Gaussian SMPC).
-MEAN = ("default", "monotone cold barrier")
+MEAN = ("default", "monotone cold barrier", "warm bound push 1e-9")
 
 
 def stats(sols: list[Any]) -> dict[str, Any]:
     it = np.array([s.iterations for s in sols])
     return {
         "iterations_median": float(np.median(it)),
+        "iterations_p95": float(np.percentile(it, 95)),
         "iterations_max": int(it.max()),
         "failures": int(sum(not s.success for s in sols)),
         "retried": int(sum(getattr(s, "retried", None) is not None for s in sols)),
         "wall_ms_median": 1e3 * float(np.median([s.wall_time for s in sols])),
+        "wall_ms_p95": 1e3 * float(np.percentile([s.wall_time for s in sols], 95)),
         "objective_median": float(np.median([s.objective for s in sols])),
     }
 
@@ -75,13 +79,15 @@ def main() -> None:
             _, warm_sols = B.warm_chain(c, states, refs, idx)
             row = {"cold": cold, "warm": stats(warm_sols)}
             out[f"{name}: {label}"] = row
+            w = row["warm"]
             print(
                 f"{name:<4} {label:<22} cold it {cold['iterations_median']:4.0f} "
-                f"(max {cold['iterations_max']:3d}, fail {cold['failures']}) "
-                f"{cold['wall_ms_median']:6.1f} ms | warm it "
-                f"{row['warm']['iterations_median']:3.0f} (max {row['warm']['iterations_max']:3d}, "
-                f"fail {row['warm']['failures']}, retried {row['warm']['retried']}) "
-                f"{row['warm']['wall_ms_median']:6.1f} ms | optimum {cold['objective_median']:.5g}",
+                f"(p95 {cold['iterations_p95']:3.0f}, max {cold['iterations_max']:3d}, "
+                f"fail {cold['failures']}) {cold['wall_ms_median']:6.1f} ms | warm it "
+                f"{w['iterations_median']:3.0f} (p95 {w['iterations_p95']:3.0f}, "
+                f"max {w['iterations_max']:3d}, fail {w['failures']}, "
+                f"retried {w['retried']}) {w['wall_ms_median']:6.1f} ms | "
+                f"optimum {cold['objective_median']:.5g} / warm {w['objective_median']:.5g}",
                 flush=True,
             )
     print(json.dumps(out, indent=2))

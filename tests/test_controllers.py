@@ -224,10 +224,13 @@ def test_failure_falls_back_and_is_recorded(models):
 
 
 def test_gem_cold_guess_starts_from_the_gain_template(models, rust):
-    gem, pc = rust["gem"], rust["pc"]
-    assert gem.cold_gains == "template" and pc.cold_gains == "zero"
+    # "auto" is zero gains for both sample controllers (the measured best); the template is
+    # an option, made at construction
+    assert rust["gem"].cold_gains == "zero" and rust["pc"].cold_gains == "zero"
+    assert rust["gem"].gain_template is None and rust["gem"].template_solution is None
+    gem = make_controller("gem", models, ROOMY.with_(cold_gains="template"))
+    assert gem.cold_gains == "template"
     assert gem.template_solution is not None and gem.template_solution.success
-    assert pc.gain_template is None and pc.template_solution is None
     x, ref = CASES[1]
     x_n = gem.norm.x_to_n(x)
     trim = gem.trim(7.0, ref)

@@ -154,7 +154,9 @@ class ControllerConfig:
     PCE once so that it satisfies the moment equalities (see `sample.py`).
     `cold_gains` (sample OCPs): the feedback gains K̃ of a cold guess, "template" (those of
     one solve at the mean operating point, made at construction) or "zero"; "auto" (default)
-    is each controller's measured best: "template" for GEM-SMPC, "zero" for PC-SMPC.
+    is each controller's measured best: "zero" for both with the energy-score default models
+    (docs/controllers.md, "Cold guess gains"; the template had been GEM-SMPC's best with the
+    earlier WAE models).
     """
 
     horizon: int = 4

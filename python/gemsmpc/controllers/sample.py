@@ -8,8 +8,9 @@ one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP, 
 DPmax variance), a scale the moment constraints will not be far from, and K̃_i = 0
 (`cold_gains="zero"`) or the gain template: the gains of one cold solve (from K̃ = 0) at the
 trim of (7 °CA, mean training IMEP), made at construction (`cold_gains="template"`). "auto"
-is the measured best: the template for GEM-SMPC, zero for PC-SMPC (docs/controllers.md,
-"Cold guess gains").
+is the measured best: zero for both controllers with the energy-score default models
+(docs/controllers.md, "Cold guess gains": the template led GEM-SMPC's cold solves at the
+2.8 bar reference through ~100 iterations to worse optima).
 
 The sample sets, the MMD pair term, the input saturation and the covariance jitter come from
 the configuration (`pce_estimator`, `input_saturation`, `covariance_jitter`; the MMD kernel
@@ -239,7 +240,6 @@ class GEMSMPC(_SampleController):
     name = "gem"
     kind = "gem"
     default_warm_start = "reuse"
-    default_cold_gains = "template"
 
     def objective_scale(self) -> float:
         """100 with the sound estimator: its MMD² objective is O(1e-2) at good plans (0.002

@@ -23,8 +23,9 @@ optimum, objective within 1e-6 relative (`AGREEMENT_RTOL`), and the largest rela
 difference. `ocp_eval_us` is the median wall time of one full evaluation
 (`eval_all`: f, g, ∇f, Jacobian, Hessian) of the Rust NLP at the paper's sizes.
 `construct_s` is each controller's construction time, which for GEM-SMPC includes the
-one-off template solve behind its cold guesses (`gain_template`: its time and iterations)
-and for the multistage controller do-mpc's setup (building the SX NLP and its derivatives).
+one-off template solve behind its cold guesses when `cold_gains="template"` (`gain_template`:
+its time and iterations) and for the multistage controller do-mpc's setup (building the SX NLP
+and its derivatives).
 The multistage controller has no callbacks (`cb` is 0: its whole solve is IPOPT + CasADi),
 no Rust NLP (`ocp_eval_us`) and no warm-start variants (its warm start is do-mpc's).
 """

@@ -58,12 +58,14 @@ class IpoptConfig:
     mu_strategy: Literal["adaptive", "monotone"] = "adaptive"
     linear_solver: str = "mumps"
     # warm start (primal-dual), measured on closed loops (docs/controllers.md): a monotone
-    # barrier from a small mu and tiny bound pushes keep the warm iterate where it was; the
-    # adaptive barrier drove mu to 1e-11 at once and jammed at bounds in some solves. A warm
-    # solve is capped at `warm_max_iter`; the controller then retries cold (`retry_cold`).
+    # barrier from a small mu and small bound pushes keep the warm iterate where it was; the
+    # adaptive barrier drove mu to 1e-11 at once and jammed at bounds in some solves; pushes
+    # of 1e-9 (the earlier default) let GEM-SMPC's warm iterates stick to bounds (seed-0
+    # chain: 853 -> 625 iterations with 1e-6, lower optima; PC, NMPC, Gaussian unchanged). A
+    # warm solve is capped at `warm_max_iter`; the controller then retries cold (`retry_cold`).
     warm_mu_init: float = 1e-6
     warm_mu_strategy: Literal["adaptive", "monotone"] = "monotone"
-    warm_bound_push: float = 1e-9
+    warm_bound_push: float = 1e-6
     warm_max_iter: int = 60
     warm_nlp_scaling: Literal["none", "gradient-based"] = "gradient-based"
     extra: tuple[tuple[str, Any], ...] = ()
