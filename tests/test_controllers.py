@@ -203,6 +203,41 @@ def test_warm_start_reduces_iterations_along_a_closed_loop(models, name):
     assert sum(it_w[1:]) < sum(it_c[1:]), (it_w, it_c)
 
 
+@pytest.mark.parametrize("name", ["nmpc", "pc", "gem"])
+def test_a_reference_change_moves_the_warm_plan_with_the_trim(models, name):
+    # the warm guess after a reference change: inputs moved by Δu_trim, predicted states
+    # (i >= 1) by Δx_ref, everything else as the previous plan (after its shift, if any);
+    # with warm_retarget=False the plan as it was
+    x = np.array([7.0, 2.8, 2.4])
+    for retarget in (True, False):
+        c = make_controller(name, models, ROOMY.with_(warm_retarget=retarget))
+        first = c.solve(x, 2.8)
+        assert first.success
+        prev = c.warm_state()
+        seen = []
+        real = c.solver.solve
+        c.solver.solve = lambda v0, *a, **k: (seen.append(np.array(v0)), real(v0, *a, **k))[1]
+        sol = c.solve(x, 3.2)
+        assert sol.success and seen
+        base = prev.v if c.warm_mode == "reuse" else c._shift(prev.v, prev.lam_g, prev.lam_x)[0]
+        old, new = c.trim(7.0, 2.8), c.trim(7.0, 3.2)
+        expect = np.array(base, copy=True)
+        if retarget:
+            for key, sl in c.vsl.items():
+                kind, _, step = key.rpartition("_")
+                if kind == "u":
+                    expect[sl] += new.u_trim - old.u_trim
+                elif kind in ("x", "xbar") and int(step) >= 1:
+                    expect[sl] += new.x_ref - old.x_ref
+        np.testing.assert_allclose(seen[0], expect, rtol=0, atol=1e-12)
+        # the same reference again: nothing moves
+        seen.clear()
+        prev = c.warm_state()
+        c.solve(x, 3.2)
+        base = prev.v if c.warm_mode == "reuse" else c._shift(prev.v, prev.lam_g, prev.lam_x)[0]
+        np.testing.assert_allclose(seen[0], base, rtol=0, atol=1e-12)
+
+
 def test_failure_falls_back_and_is_recorded(models):
     good = make_controller("nmpc", models)
     bad_cfg = ControllerConfig(ipopt=IpoptConfig(max_iter=1))

@@ -136,6 +136,11 @@ class Solution:
     sample_weights: tuple[np.ndarray, ...] = ()
 
 
+def _moved(a: Trim, b: Trim) -> bool:
+    """The trim changed (another reference): its state or input differ."""
+    return not (np.array_equal(a.x_ref, b.x_ref) and np.array_equal(a.u_trim, b.u_trim))
+
+
 @dataclass
 class _WarmState:
     v: np.ndarray
@@ -143,6 +148,7 @@ class _WarmState:
     lam_x: np.ndarray
     plan: Plan
     used: int = 1  # inputs of `plan` already applied
+    trim: Trim | None = None  # the trim of the reference the plan was made for
 
 
 def parse_reference(reference: float | Sequence[float]) -> tuple[float, float]:
@@ -280,6 +286,23 @@ class OcpController(ABC):
         """The previous solution moved one step back (by layout name)."""
         return v[self._vshift], lam_g[self._gshift], lam_x[self._vshift]
 
+    def _retarget(self, v: np.ndarray, old: Trim, new: Trim) -> np.ndarray:
+        """The warm plan carried over a reference change: every input u_i moved by
+        Δu_trim and every predicted state (mean) x_i / x̲_i, i ≥ 1, by Δx_ref (normalised),
+        i.e. the plan kept in deviations from the trim; gains K̃_i, covariance factors L_i,
+        slacks and multipliers as they were (`warm_retarget`, docs/controllers.md: warm
+        iterations at the reference changes of four closed loops 281 → 174 for GEM-SMPC)."""
+        du = new.u_trim - old.u_trim
+        dx = new.x_ref - old.x_ref
+        out = v.copy()
+        for name, sl in self.vsl.items():
+            kind, _, step = name.rpartition("_")
+            if kind == "u":
+                out[sl] += du
+            elif kind in ("x", "xbar") and step.isdigit() and int(step) >= 1:
+                out[sl] += dx
+        return out
+
     def trim(self, ca50: float, imep: float) -> Trim:
         """Trim of f̂ for the reference (physical CA50, IMEP), normalised, cached."""
         with self._lock:
@@ -381,6 +404,8 @@ class OcpController(ABC):
                     v0, lg0, lx0 = self._shift(w.v, w.lam_g, w.lam_x)
                 else:
                     v0, lg0, lx0 = w.v, w.lam_g, w.lam_x
+                if self.config.warm_retarget and w.trim is not None and _moved(w.trim, trim):
+                    v0 = self._retarget(v0, w.trim, trim)
                 if self.config.warm_dual:
                     res = self.solver.solve(v0, lg0, lx0, warm=True)
                 else:
@@ -425,7 +450,7 @@ class OcpController(ABC):
                 res.success, res.status = False, "DecodeFailed"
                 res.error = f"{type(exc).__name__}: {exc}"
         if res.success and plan is not None:
-            state = _WarmState(res.x.copy(), res.lam_g.copy(), res.lam_x.copy(), plan)
+            state = _WarmState(res.x.copy(), res.lam_g.copy(), res.lam_x.copy(), plan, trim=trim)
             self._warm = state
             self._last_good = state
             self._last_solve = (res.x.copy(), np.asarray(x_n).copy(), trim)

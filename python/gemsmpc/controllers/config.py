@@ -119,8 +119,10 @@ class ControllerConfig:
     primal guess; "none" solves cold every time; "auto" (default) is each controller's
     measured best: "reuse" for GEM-SMPC, "shift" for the others (docs/controllers.md).
     `warm_dual`: also pass the (shifted) multipliers and run IPOPT's warm-start instance
-    (primal-dual); False: primal guess only. `retry_cold`: when a warm-started solve fails,
-    solve again from the cold guess before falling back.
+    (primal-dual); False: primal guess only. `warm_retarget`: when the reference changed
+    since the plan that warm-starts a solve, move that plan with the trim (inputs by
+    Δu_trim, predicted states by Δx_ref; `OcpController._retarget`). `retry_cold`: when a
+    warm-started solve fails, solve again from the cold guess before falling back.
     `u_nominal`: the physical input the trim rule stays closest to (see `trim.py`).
     `mmd_kernel` (GEM-SMPC): the kernel k(x, y) = φ(‖x − y‖²) of the MMD objective on the
     normalised states, one of `gemsmpc.nlp.ocp.MMD_KERNELS`: "gaussian" (default, the
@@ -178,6 +180,7 @@ class ControllerConfig:
     backend: Literal["rust", "casadi"] = "rust"
     warm_start: Literal["auto", "shift", "reuse", "none"] = "auto"
     warm_dual: bool = True
+    warm_retarget: bool = True
     retry_cold: bool = True
     repair_guess: bool = True
     cold_gains: Literal["auto", "template", "zero"] = "auto"
@@ -238,7 +241,7 @@ class ControllerConfig:
             raise ValueError(f"cold_gains: 'auto', 'template' or 'zero', got {self.cold_gains!r}")
         if not isinstance(self.pce_seed, int | np.integer) or self.pce_seed < 0:
             raise ValueError(f"pce_seed: must be a non-negative integer, got {self.pce_seed!r}")
-        for name in ("warm_dual", "retry_cold", "repair_guess"):
+        for name in ("warm_dual", "warm_retarget", "retry_cold", "repair_guess"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         un = np.asarray(self.u_nominal, dtype=np.float64)
