@@ -203,6 +203,16 @@ def test_warm_start_reduces_iterations_along_a_closed_loop(models, name):
     assert sum(it_w[1:]) < sum(it_c[1:]), (it_w, it_c)
 
 
+def _recording(solve, seen):
+    """`solve` that first records the primal guess it is given."""
+
+    def wrapped(v0, *args, **kwargs):
+        seen.append(np.array(v0))
+        return solve(v0, *args, **kwargs)
+
+    return wrapped
+
+
 @pytest.mark.parametrize("name", ["nmpc", "pc", "gem"])
 def test_a_reference_change_moves_the_warm_plan_with_the_trim(models, name):
     # the warm guess after a reference change: inputs moved by Δu_trim, predicted states
@@ -214,9 +224,8 @@ def test_a_reference_change_moves_the_warm_plan_with_the_trim(models, name):
         first = c.solve(x, 2.8)
         assert first.success
         prev = c.warm_state()
-        seen = []
-        real = c.solver.solve
-        c.solver.solve = lambda v0, *a, **k: (seen.append(np.array(v0)), real(v0, *a, **k))[1]
+        seen: list[np.ndarray] = []
+        c.solver.solve = _recording(c.solver.solve, seen)
         sol = c.solve(x, 3.2)
         assert sol.success and seen
         base = prev.v if c.warm_mode == "reuse" else c._shift(prev.v, prev.lam_g, prev.lam_x)[0]
