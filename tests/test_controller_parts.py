@@ -252,3 +252,16 @@ def test_layout_shift_moves_every_step_one_back():
     np.testing.assert_array_equal(g, [6, 7, 8, 9, 10, 11, 6, 7, 8, 9, 10, 11])
     with pytest.raises(ValueError, match="cover"):
         shift_index(lay[:-1], 24)
+
+
+def test_layout_step_index_rows_per_entry():
+    from gemsmpc.controllers.layout import step_index
+
+    lay = [("u_0", 0, 3), ("x_1", 3, 3), ("u_1", 6, 3), ("xbar_2", 9, 3), ("x_0", 12, 3)]
+    lay += [("L_1", 15, 6), ("s", 21, 6)]
+    np.testing.assert_array_equal(step_index(lay, ("u",)), [[0, 1, 2], [6, 7, 8]])
+    np.testing.assert_array_equal(step_index(lay, ("x", "xbar"), min_step=1),
+                                  [[3, 4, 5], [9, 10, 11]])
+    assert step_index(lay, ("K",)).shape == (0, 0)
+    with pytest.raises(ValueError, match="length"):
+        step_index(lay, ("u", "L"))

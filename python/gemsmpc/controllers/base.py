@@ -38,7 +38,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from gemsmpc.controllers.config import ControllerConfig
-from gemsmpc.controllers.layout import as_layout, shift_index, slices
+from gemsmpc.controllers.layout import as_layout, shift_index, slices, step_index
 from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
@@ -225,6 +225,9 @@ class OcpController(ABC):
         nv, ng = int(self._nlp.n_vars()), int(self._nlp.n_cons())
         self._vshift = shift_index(self.var_layout, nv)
         self._gshift = shift_index(self.con_layout, ng) if ng else np.zeros(0, dtype=int)
+        # what `_retarget` moves: every input, and the predicted states (means) of steps >= 1
+        self._u_index = step_index(self.var_layout, ("u",))
+        self._x_index = step_index(self.var_layout, ("x", "xbar"), min_step=1)
         if self.config.backend == "rust":
             self.solver: Any = RustNlpSolver(self._nlp, *self.ipopt_options())
         else:
@@ -292,15 +295,9 @@ class OcpController(ABC):
         i.e. the plan kept in deviations from the trim; gains K̃_i, covariance factors L_i,
         slacks and multipliers as they were (`warm_retarget`, docs/controllers.md: warm
         iterations at the reference changes of four closed loops 281 → 174 for GEM-SMPC)."""
-        du = new.u_trim - old.u_trim
-        dx = new.x_ref - old.x_ref
         out = v.copy()
-        for name, sl in self.vsl.items():
-            kind, _, step = name.rpartition("_")
-            if kind == "u":
-                out[sl] += du
-            elif kind in ("x", "xbar") and step.isdigit() and int(step) >= 1:
-                out[sl] += dx
+        out[self._u_index] += new.u_trim - old.u_trim  # one row per step: (steps, 3)
+        out[self._x_index] += new.x_ref - old.x_ref
         return out
 
     def trim(self, ca50: float, imep: float) -> Trim:

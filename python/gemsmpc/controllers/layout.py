@@ -29,6 +29,20 @@ def slices(layout: Layout) -> dict[str, slice]:
     return {name: slice(s, s + n) for name, s, n in layout}
 
 
+def step_index(layout: Layout, kinds: Iterable[str], min_step: int = 0) -> np.ndarray:
+    """Indices (entries, length) into the vector: one row per `<kind>_<i>` entry with kind in
+    `kinds` and i >= `min_step`, in layout order; ValueError if their lengths differ."""
+    want = set(kinds)
+    rows = []
+    for name, start, length in layout:
+        m = _STEP.match(name)
+        if m and m.group(1) in want and int(m.group(2)) >= min_step:
+            rows.append(np.arange(start, start + length))
+    if len({r.size for r in rows}) > 1:
+        raise ValueError(f"layout: the entries of {sorted(want)} differ in length")
+    return np.array(rows, dtype=int) if rows else np.zeros((0, 0), dtype=int)
+
+
 def shift_index(layout: Layout, size: int) -> np.ndarray:
     """Index array `src` (size,) with shifted[k] = original[src[k]] (see module doc)."""
     src = np.arange(size)
