@@ -88,7 +88,7 @@ def test_parse_variants_errors():
 
 
 def test_ablation_rows_run_on_their_variant(saved):
-    from gemsmpc.plant.interface import VirtualEnginePlant
+    from gemsmpc.plant.engine_plant import VirtualEnginePlant
     from tinymodels import tiny_models
 
     # wiring only: the tiny controller models (an f̂ that trims) with the saved truth decoder
@@ -112,7 +112,7 @@ def test_ablation_rows_run_on_their_variant(saved):
 
 
 def test_paper_rows_run_the_papers_formulation_on_the_literal_wae(saved):
-    from gemsmpc.plant.interface import VirtualEnginePlant
+    from gemsmpc.plant.engine_plant import VirtualEnginePlant
     from tinymodels import tiny_models
 
     # wiring only: the tiny controller models (an f̂ that trims) with the saved energy

@@ -32,10 +32,10 @@ X_SCALE = np.array([2.0, 0.5, 1.0, 1.0, 0.5])
 
 
 def _box() -> tuple[np.ndarray, np.ndarray]:
-    from gemsmpc.plant.interface import make_plant
+    from gemsmpc.system import load_system
 
-    p = make_plant("virtual-engine")
-    return p.u_lower.copy(), p.u_upper.copy()
+    s = load_system("virtual-engine")
+    return s.u_low.copy(), s.u_high.copy()
 
 
 def random_policy(k: int = 3, seed: int = 0, scale: float = 1.0,

@@ -19,7 +19,9 @@ from gemsmpc.experiments import StudyMismatchError, StudySettings, load_study, r
 from gemsmpc.experiments.closed_loop import TIMING_COLUMNS
 from gemsmpc.experiments.storage import run_path
 from gemsmpc.experiments.summary import summarize
-from gemsmpc.plant.interface import VirtualEnginePlant, initial_state, make_plant
+from gemsmpc.plant.engine_plant import VirtualEnginePlant
+from gemsmpc.plant.interface import initial_state
+from gemsmpc.system import load_system
 
 BASELINES = ("oracle", "openloop")
 
@@ -69,13 +71,14 @@ def test_run_noise_depends_on_seed_and_run_only() -> None:
 
 
 def test_start_state_is_the_steady_state_of_the_first_reference() -> None:
-    plant = make_plant("virtual-engine")
-    x0, u = initial_state(plant, "trim", 7.0, 2.8)
+    system = load_system("virtual-engine")
+    plant = system.make_plant()
+    x0, u = initial_state(system, plant, "trim", 7.0, 2.8)
     np.testing.assert_allclose(x0[:2], [7.0, 2.8], atol=1e-4)
-    np.testing.assert_allclose(plant.f(x0, u), x0, atol=1e-6)
-    x_safe, u_safe = initial_state(plant, "safe", 7.0, 2.8)
-    np.testing.assert_array_equal(u_safe, plant.safe_input)
-    np.testing.assert_allclose(plant.f(x_safe, u_safe), x_safe, atol=1e-6)
+    np.testing.assert_allclose(plant.mean(x0, u), x0, atol=1e-6)
+    x_safe, u_safe = initial_state(system, plant, "safe", 7.0, 2.8)
+    np.testing.assert_array_equal(u_safe, system.safe_input)
+    np.testing.assert_allclose(plant.mean(x_safe, u_safe), x_safe, atol=1e-6)
 
 
 def test_paired_runs_share_the_noise_and_start(tmp_path: Path) -> None:
@@ -249,7 +252,8 @@ def test_a_failing_solve_is_recorded_and_the_previous_input_applied() -> None:
 
     plant = VirtualEnginePlant()
     st = _settings(runs=1, cycles=4, controllers=("oracle",))
-    cols = simulate_run(Flaky(), plant, st, 0, np.array([7.0, 2.8, 2.0]), plant.safe_input, "x")
+    safe = load_system("virtual-engine").safe_input
+    cols = simulate_run(Flaky(), plant, st, 0, np.array([7.0, 2.8, 2.0]), safe, "x")
     assert cols["success"].tolist() == [True, False, False, True]
     assert cols["fallback"].tolist() == [False, True, True, False]
     assert cols["status"][1].startswith("exception: ArithmeticError: boom")

@@ -34,6 +34,8 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from gemsmpc.commands import add_system_option
+
     parser = argparse.ArgumentParser(
         prog="gemsmpc",
         description="GEM-SMPC: generative stochastic MPC of a virtual HCCI engine.",
@@ -47,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMANDS:
         module = importlib.import_module(f"gemsmpc.commands.{name}")
         p = module.add_parser(sub)
+        add_system_option(p)
         # also accepted after the subcommand; SUPPRESS keeps the top-level value otherwise
         p.add_argument(
             "--debug", action="store_true", default=argparse.SUPPRESS, help="print tracebacks"
@@ -105,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     cmd = args.command
     try:
         with _one_line_warnings(cmd, debug):
+            from gemsmpc.commands import load_system_arg
+
+            load_system_arg(args)  # before any work: a bad --system leaves nothing behind
             return int(args._run(args) or 0)
     except KeyboardInterrupt:
         print("gemsmpc: interrupted", file=sys.stderr)

@@ -28,3 +28,8 @@ class MissingExtraError(GemsmpcError, ImportError):
     """An optional extra of the package is not installed (the message names the extra and
     the command that installs it). Both an ImportError (what the Python API raises for a
     missing package) and a GemsmpcError (the CLI prints one line, exit code 2)."""
+
+
+class SystemFileError(GemsmpcError):
+    """A system file (or a `System` built in Python) is invalid, or its plant cannot be
+    built; the message is one line, "FILE: KEY: problem"."""

@@ -38,3 +38,29 @@ def check_output_file(path: Path, option: str) -> None:
         raise ValueError(f"{option} {path}: {parent} is not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ValueError(f"{option} {path}: the directory {parent} is not writable")
+
+
+#: The `--system` of every subcommand when none is given.
+DEFAULT_SYSTEM = "virtual-engine"
+
+
+def add_system_option(parser: argparse.ArgumentParser) -> None:
+    """Add `--system NAME|FILE` (a shipped system's name or a TOML system file). argparse
+    keeps the text; `load_system_arg` replaces it with the loaded System after parsing, so a
+    bad file is one error line (exit code 2) rather than argparse's usage block."""
+    parser.add_argument(
+        "--system",
+        default=DEFAULT_SYSTEM,
+        metavar="NAME|FILE",
+        help=f"the controlled system: a shipped name or a system file (default {DEFAULT_SYSTEM})",
+    )
+
+
+def load_system_arg(args: argparse.Namespace) -> None:
+    """Replace `args.system` (text) by the loaded `gemsmpc.System`; SystemFileError (a
+    ValueError naming the file and the key: exit code 2) for a bad one."""
+    from gemsmpc.system import System, load_system
+
+    spec = getattr(args, "system", DEFAULT_SYSTEM)
+    if not isinstance(spec, System):
+        args.system = load_system(spec)

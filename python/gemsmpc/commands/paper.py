@@ -96,11 +96,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def invoke(name: str, argv: list[str]) -> None:
     """Run `gemsmpc <name> <argv>` in this process; raise RuntimeError if it fails."""
     from gemsmpc.cli import build_parser
+    from gemsmpc.commands import load_system_arg
 
     try:
         args = build_parser().parse_args([name, *argv])
     except SystemExit as exc:
         raise RuntimeError(f"gemsmpc {name} {' '.join(argv)}: bad arguments") from exc
+    load_system_arg(args)
     rc = int(args._run(args) or 0)
     if rc != 0:
         raise RuntimeError(f"gemsmpc {name} {' '.join(argv)} exited with {rc}")

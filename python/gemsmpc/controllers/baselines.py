@@ -24,7 +24,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
-from gemsmpc.plant.interface import Plant, trim_input
+from gemsmpc.plant.interface import Plant, require_mean, trim_input
+from gemsmpc.system import System, load_system
 
 F64 = npt.NDArray[np.float64]
 
@@ -50,10 +51,16 @@ class OracleController:
     error [bar]. Warm start: the previous solution.
     """
 
-    def __init__(self, plant: Plant, weight_u: float = 0.02) -> None:
+    def __init__(
+        self, plant: Plant, weight_u: float = 0.02, *, system: System | None = None
+    ) -> None:
+        # `system` (default: the virtual engine's) gives the box; the controller table does
+        # not pass one yet
+        self._system = load_system(system)
         self._plant = plant
-        self._lo = plant.u_lower.copy()
-        self._span = plant.u_upper - plant.u_lower
+        self._mean = require_mean(plant, self._system.plant, "the oracle")
+        self._lo = self._system.u_low.copy()
+        self._span = self._system.u_high - self._system.u_low
         self._weight_u = float(weight_u)
         self._trims: dict[tuple[float, float], F64] = {}
         self._z_prev: F64 | None = None
@@ -65,7 +72,7 @@ class OracleController:
     def _trim(self, reference: F64) -> F64:
         key = (float(reference[0]), float(reference[1]))
         if key not in self._trims:
-            self._trims[key] = trim_input(self._plant, key[0], key[1])
+            self._trims[key] = trim_input(self._system, self._plant, key[0], key[1])
         return self._trims[key]
 
     def solve(self, x: F64, reference: F64) -> BaselineSolution:
@@ -74,10 +81,10 @@ class OracleController:
         x = np.asarray(x, dtype=np.float64)
         reference = np.asarray(reference, dtype=np.float64)
         z_trim = (self._trim(reference) - self._lo) / self._span
-        plant, lo, span, wu = self._plant, self._lo, self._span, self._weight_u
+        mean, lo, span, wu = self._mean, self._lo, self._span, self._weight_u
 
         def residual(z: F64) -> F64:
-            fx = plant.f(x, lo + z * span)
+            fx = mean(x, lo + z * span)
             return np.concatenate(
                 ([fx[0] - reference[0], 10.0 * (fx[1] - reference[1])], wu * (z - z_trim))
             )
@@ -100,8 +107,10 @@ class OpenLoopController:
     Shows what the engine does on its own at the right mean input (labelled baseline).
     """
 
-    def __init__(self, plant: Plant) -> None:
+    def __init__(self, plant: Plant, *, system: System | None = None) -> None:
+        self._system = load_system(system)
         self._plant = plant
+        require_mean(plant, self._system.plant, "the open loop")
         self._trims: dict[tuple[float, float], F64] = {}
 
     def reset(self) -> None:
@@ -111,7 +120,7 @@ class OpenLoopController:
         t0 = time.perf_counter()
         key = (float(reference[0]), float(reference[1]))
         if key not in self._trims:
-            self._trims[key] = trim_input(self._plant, key[0], key[1])
+            self._trims[key] = trim_input(self._system, self._plant, key[0], key[1])
         return BaselineSolution(
             u0=self._trims[key].copy(),
             status="open loop",

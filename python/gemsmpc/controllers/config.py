@@ -16,21 +16,20 @@ from gemsmpc.checks import positive_number
 from gemsmpc.nlp.ipopt import IpoptConfig
 from gemsmpc.nlp.ocp import DEFAULT_KERNEL_SMOOTHING, MMD_KERNELS, kappa
 from gemsmpc.nlp.pce import ESTIMATORS
-from gemsmpc.plant.engine import VirtualEngine
+from gemsmpc.system import load_system
 
 Matrix = tuple[tuple[float, ...], ...]
 
-# The plant's boxes and safe input are the defaults (their home is the engine;
-# docs/virtual-engine.md, "Signals").
+# The plant's boxes and safe input are the defaults; their one home is the engine's system
+# file (systems/virtual-engine.toml, numbers of docs/virtual-engine.md, "Signals").
+_ENGINE = load_system("virtual-engine")
 STATE_BOX: tuple[tuple[float, float], ...] = tuple(
-    (float(lo), float(hi))
-    for lo, hi in zip(VirtualEngine.STATE_LOW, VirtualEngine.STATE_HIGH, strict=True)
+    (float(lo), float(hi)) for lo, hi in zip(_ENGINE.x_low, _ENGINE.x_high, strict=True)
 )
 INPUT_BOX: tuple[tuple[float, float], ...] = tuple(
-    (float(lo), float(hi))
-    for lo, hi in zip(VirtualEngine.INPUT_LOW, VirtualEngine.INPUT_HIGH, strict=True)
+    (float(lo), float(hi)) for lo, hi in zip(_ENGINE.u_low, _ENGINE.u_high, strict=True)
 )
-SAFE_INPUT: tuple[float, ...] = tuple(float(v) for v in VirtualEngine.SAFE_INPUT)
+SAFE_INPUT: tuple[float, ...] = tuple(float(v) for v in _ENGINE.safe_input)
 
 
 def _matrix(value: Any, n: int, name: str) -> Matrix:

@@ -43,7 +43,8 @@ from gemsmpc.controllers.base import OcpController, Solution
 from gemsmpc.controllers.table import BENCH
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
-from gemsmpc.plant.interface import initial_state, make_plant
+from gemsmpc.plant.interface import initial_state
+from gemsmpc.system import load_system
 
 # Warm-start variants of the ablation (Rust backend, on the same warm chain).
 WARM_VARIANTS: dict[str, dict[str, Any]] = {
@@ -87,11 +88,20 @@ def closed_loop(
     settings = StudySettings(
         controllers=("gem",), runs=1, cycles=cycles, seed=seed, plan_check_draws=0
     )
-    plant = make_plant(settings.plant)
-    x0, u0 = initial_state(plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
+    system = load_system(settings.plant)
+    plant = system.make_plant()
+    x0, u0 = initial_state(system, plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
     sols: list[Solution] = []
     cols = simulate_run(
-        controller, plant, settings, 0, x0, u0, "bench", on_solve=lambda _k, s: sols.append(s)
+        controller,
+        plant,
+        settings,
+        0,
+        x0,
+        u0,
+        "bench",
+        on_solve=lambda _k, s: sols.append(s),
+        system=system,
     )
     states = np.column_stack([cols["ca50_meas"], cols["imep_meas"], cols["dpmax_meas"]])
     return settings, states.astype(np.float64), sols

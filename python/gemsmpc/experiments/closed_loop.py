@@ -19,7 +19,8 @@ import numpy.typing as npt
 
 from gemsmpc.controllers.base import Controller
 from gemsmpc.experiments.protocol import StudySettings, plan_check_entropy, run_noise
-from gemsmpc.plant.interface import Plant
+from gemsmpc.plant.interface import Plant, plant_failed
+from gemsmpc.system import System, load_system
 
 F64 = npt.NDArray[np.float64]
 
@@ -74,6 +75,8 @@ def simulate_run(
     u_start: F64,
     controller_name: str,
     on_solve: Callable[[int, Any], None] | None = None,
+    *,
+    system: System | None = None,
 ) -> dict[str, npt.NDArray[Any]]:
     """Simulate run `run` of one controller; returns the columns of `COLUMNS` (length cycles).
 
@@ -83,7 +86,8 @@ def simulate_run(
     `on_solve(k, result)` sees each cycle's solve result (None when the solve raised).
     With `settings.plan_check_draws` > 0, a controller with `check_last_plan` (the sample
     controllers) has each successful plan checked (the `plan_*` columns); the check runs
-    after the solve's timing and draws from its own stream.
+    after the solve's timing and draws from its own stream. `system` (default: the system
+    `settings.plant` names) gives the input box and the failure rule (`plant_failed`).
     """
     n = settings.cycles
     ref = settings.reference()
@@ -91,9 +95,11 @@ def simulate_run(
     out: dict[str, npt.NDArray[Any]] = {
         k: np.empty(n, dtype=object if t == "str" else t) for k, t in COLUMNS.items()
     }
+    sys_ = load_system(settings.plant if system is None else system)
+    u_low, u_high = sys_.u_low, sys_.u_high
     controller.reset()
     x = np.asarray(x0, dtype=np.float64).copy()
-    u_prev = np.clip(np.asarray(u_start, dtype=np.float64), plant.u_lower, plant.u_upper)
+    u_prev = np.clip(np.asarray(u_start, dtype=np.float64), u_low, u_high)
     for k in range(n):
         t0 = time.perf_counter()
         try:
@@ -128,8 +134,9 @@ def simulate_run(
             if u_sol.shape != (3,) or not np.all(np.isfinite(u_sol)):
                 u_sol, success, fallback = None, False, True
                 status = f"non-finite or mis-shaped u0; {status}"
-        u = u_prev if u_sol is None else np.clip(u_sol, plant.u_lower, plant.u_upper)
-        x_next, misfire = plant.step(x, u, w[k])
+        u = u_prev if u_sol is None else np.clip(u_sol, u_low, u_high)
+        x_next = np.asarray(plant.step(x, u, w[k]), dtype=np.float64)
+        misfire = plant_failed(sys_, plant, x_next)
 
         out["controller"][k] = controller_name
         out["run"][k] = run

@@ -46,8 +46,9 @@ from gemsmpc.experiments.storage import (
 )
 from gemsmpc.fileio import DirectoryLock
 from gemsmpc.models.io import models_hash
-from gemsmpc.plant.interface import Plant, initial_state, make_plant
+from gemsmpc.plant.interface import Plant, initial_state
 from gemsmpc.progress import progress_bar
+from gemsmpc.system import load_system
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ def compute_run(task: RunTask) -> dict[str, Any]:
     key = (settings.digest(), task.controller)
     with _LOCK:
         if key not in _CACHE:
-            plant = make_plant(settings.plant)
+            plant = load_system(settings.plant).make_plant()
             ctrl = build_controller(
                 task.controller, plant, task.models_dir, settings.controller_config
             )
@@ -211,19 +212,22 @@ def prepare_study(
         raise ValueError("settings.models_hash does not match the models directory")
     if settings.models_hash != mhash:
         settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash})
-    plant = make_plant(settings.plant)
+    system = load_system(settings.plant)
+    plant = system.make_plant()
     digest = settings.digest()
     built: dict[tuple[str, str], tuple[Plant, Controller]] = {}
     for c in settings.controllers:
-        p = make_plant(settings.plant)
+        p = system.make_plant()
         try:
             ctrl = build_controller(c, p, models, settings.controller_config)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"controller {c!r} cannot be built: {exc}") from exc
         built[(digest, c)] = (p, ctrl)
-    x0, u_start = initial_state(plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
+    x0, u_start = initial_state(
+        system, plant, settings.start, settings.ca50_ref, settings.imep_refs[0]
+    )
     mdir = None if models_dir is None or not needs_models else str(Path(models_dir).resolve())
-    manifest = make_manifest(settings, plant.version, x0, u_start, mdir)
+    manifest = make_manifest(settings, system.version, x0, u_start, mdir)
     check_study_dir(out, manifest)  # read-only: a refused start writes nothing
 
     created = not out.exists()

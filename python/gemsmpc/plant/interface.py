@@ -1,125 +1,162 @@
-"""The plant of a closed-loop study, behind one small interface.
+"""The plant of a closed-loop study, behind one small protocol, and the helpers generic code
+calls on it.
 
-`Plant` is what the study needs from the engine: the step with explicit noise, the
-conditional-mean map f, steady states, the input box and the safe input. `make_plant(name)`
-builds it: "virtual-engine" is `gemsmpc.plant.engine.VirtualEngine` (the project's test bench
-and
-the plant of every study). The name is part of the study settings, so another plant can be
-added without touching the runner.
+`Plant` is all a study needs of a plant, of any dimensions: `step(x, u, w) -> x_next`. A
+user's class satisfies it without inheriting from anything of this package. Optional
+methods: `failed(x_next) -> bool` (a failure flag such as the engine's misfire; without it
+the system file's `[failure]` rule decides, see `plant_failed`), `mean(x, u)` (the
+conditional mean E[x_{k+1} | x_k, u_k], needed only by the labelled baselines that know the
+plant: the oracle, the open loop, the truth ceiling) and `steady_state(u)`.
+
+The plant's dimensions, names, boxes and safe input live in its `gemsmpc.system.System`
+(`system.make_plant()` builds the plant). `trim_input` and `initial_state` find the start
+of a study; they still speak of the engine's CA50 and IMEP (the experiments layer
+generalises them).
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
-from gemsmpc.plant.engine import VirtualEngine
+if TYPE_CHECKING:
+    from gemsmpc.system import System
 
 F64 = npt.NDArray[np.float64]
 
+__all__ = [
+    "Plant",
+    "has_mean",
+    "initial_state",
+    "make_plant",
+    "mean_refusal",
+    "plant_failed",
+    "require_mean",
+    "trim_input",
+]
 
+
+@runtime_checkable
 class Plant(Protocol):
-    """What a study needs from a plant (all physical units, float64)."""
+    """What a study needs of a plant (physical units, float64); users need not inherit.
 
-    name: str
-    version: str
-    u_lower: F64  # (3,) input box
-    u_upper: F64  # (3,)
-    safe_input: F64  # (3,)
+    Only `step` is required (so `isinstance(obj, Plant)` checks just that). Optional:
+    `failed(x_next) -> bool`, `mean(x, u) -> (n_x,)`, `steady_state(u) -> (n_x,)`.
+    """
 
-    def step(self, x: F64, u: F64, w: F64) -> tuple[F64, bool]:
-        """x_{k+1} (3,) and the misfire flag, from x_k (3,), u_k (3,), noise w_k (2,)."""
-        ...
-
-    def f(self, x: F64, u: F64) -> F64:
-        """Conditional mean E[x_{k+1} | x_k, u_k] (3,)."""
-        ...
-
-    def steady_state(self, u: F64) -> F64:
-        """Steady state (3,) of f under the constant input u."""
+    def step(self, x: F64, u: F64, w: F64) -> F64:
+        """x_{k+1} (n_x,) from x_k (n_x,), u_k (n_u,) and the noise w_k (noise_dim,),
+        a standard normal draw."""
         ...
 
 
-class VirtualEnginePlant:
-    """`gemsmpc.plant.engine.VirtualEngine` seen through `Plant`."""
-
-    name = "virtual-engine"
-
-    def __init__(self) -> None:
-        self._engine = VirtualEngine()
-        self.version = VirtualEngine.VERSION
-        self.u_lower = VirtualEngine.INPUT_LOW.copy()
-        self.u_upper = VirtualEngine.INPUT_HIGH.copy()
-        self.safe_input = VirtualEngine.SAFE_INPUT.copy()
-
-    def step(self, x: F64, u: F64, w: F64) -> tuple[F64, bool]:
-        x_next, misfire = self._engine.step(x, u, w)
-        return np.asarray(x_next, dtype=np.float64).reshape(3), bool(np.asarray(misfire))
-
-    def f(self, x: F64, u: F64) -> F64:
-        return np.asarray(self._engine.f(x, u), dtype=np.float64).reshape(3)
-
-    def steady_state(self, u: F64) -> F64:
-        return np.asarray(self._engine.steady_state(u), dtype=np.float64).reshape(3)
+def _method(plant: Any, name: str) -> Callable[..., Any] | None:
+    m = getattr(plant, name, None)
+    return m if callable(m) else None
 
 
-def make_plant(name: str) -> Plant:
-    """Build the plant called `name` (only "virtual-engine" so far)."""
-    if name == "virtual-engine":
-        return VirtualEnginePlant()
-    raise ValueError(f"plant: unknown plant {name!r} (known: 'virtual-engine')")
+def has_mean(plant: Any) -> bool:
+    """True if the plant offers its conditional mean `mean(x, u)`."""
+    return _method(plant, "mean") is not None
 
 
-def trim_input(plant: Plant, ca50: float, imep: float, tw: float | None = None) -> F64:
-    """Input (3,) whose steady state under the plant's true f has (CA50, IMEP) = (ca50, imep).
+def plant_failed(system: System, plant: Any, x_next: F64) -> bool:
+    """The failure flag of a step that gave `x_next` (n_x,): the plant's own `failed` if
+    it has one, else the system's `[failure]` rule, else False."""
+    failed = _method(plant, "failed")
+    if failed is not None:
+        return bool(failed(x_next))
+    if system.failure is not None:
+        return system.failure_of(x_next)
+    return False
+
+
+def mean_refusal(plant_name: str, needs: str = "the oracle/truth ceiling") -> str:
+    """The one-line refusal when something needs the plant's conditional mean."""
+    return f"{needs} needs the plant's mean(x, u); {plant_name} has none"
+
+
+def require_mean(
+    plant: Any, plant_name: str | None = None, needs: str = "the oracle/truth ceiling"
+) -> Callable[[F64, F64], F64]:
+    """The plant's `mean(x, u)`; ValueError (`mean_refusal`, one line) if it has none.
+    `plant_name` names it in the message (default: its class name)."""
+    mean = _method(plant, "mean")
+    if mean is None:
+        raise ValueError(mean_refusal(plant_name or type(plant).__name__, needs))
+    return mean
+
+
+def make_plant(name: str = "virtual-engine") -> Plant:
+    """The plant of the system `name` (a shipped system's name or a system file):
+    `load_system(name).make_plant()`, kept for callers that name a plant."""
+    from gemsmpc.system import load_system
+
+    return load_system(name).make_plant()
+
+
+def trim_input(
+    system: System, plant: Any, ca50: float, imep: float, tw: float | None = None
+) -> F64:
+    """Input (3,) whose steady state under the plant's true mean has (CA50, IMEP) =
+    (ca50, imep), within the system's input box.
 
     Two equations, three inputs: the ethanol duration is pulled weakly towards `tw` (default:
     the safe input's), so the solution is unique. Solved by bounded least squares on the
-    steady-state residual f(x*, u) − x* at x* = (ca50, imep, ·).
+    steady-state residual mean(x*, u) − x* at x* = (ca50, imep, ·).
 
     # Errors
-    ValueError if no input in the box reaches the target within 1e-6 (°CA, bar).
+    ValueError if the plant has no mean, or no input in the box reaches the target within
+    1e-6 (°CA, bar).
     """
-    lo, hi = plant.u_lower, plant.u_upper
+    mean = require_mean(plant, system.plant, "the trim input")
+    lo, hi = system.u_low, system.u_high
     span = hi - lo
-    tw0 = plant.safe_input[2] if tw is None else float(tw)
+    tw0 = system.safe_input[2] if tw is None else float(tw)
     target = np.array([ca50, imep])
 
     def residual(z: F64) -> F64:
         u = lo + z * span
         x = np.array([ca50, imep, 0.0])
-        fx = plant.f(x, u)
+        fx = mean(x, u)
         return np.array([fx[0] - ca50, (fx[1] - imep) * 10.0, 1e-3 * (u[2] - tw0) / span[2]])
 
-    z0 = np.clip((plant.safe_input - lo) / span, 0.0, 1.0)
+    z0 = np.clip((system.safe_input - lo) / span, 0.0, 1.0)
     sol = least_squares(residual, z0, bounds=(0.0, 1.0), xtol=1e-14, ftol=1e-14, gtol=1e-14)
     u = lo + sol.x * span
     x = np.array([ca50, imep, 0.0])
-    err = plant.f(x, u)[:2] - target
+    err = mean(x, u)[:2] - target
     if not np.all(np.abs(err) < 1e-6):
         raise ValueError(
             f"no input in the box holds CA50 = {ca50} °CA, IMEP = {imep} bar in steady state "
             f"(best residual {err})"
         )
-    return u
+    return np.asarray(u, dtype=np.float64)
 
 
-def initial_state(plant: Plant, policy: str, ca50: float, imep: float) -> tuple[F64, F64]:
+def initial_state(
+    system: System, plant: Any, policy: str, ca50: float, imep: float
+) -> tuple[F64, F64]:
     """(x0 (3,), u_start (3,)): the state every run starts from, and the input that holds it.
 
-    "trim": the plant's steady state under `trim_input(plant, ca50, imep)`;
-    "safe": the steady state under the plant's safe input.
+    "trim": the plant's steady state under `trim_input(system, plant, ca50, imep)`;
+    "safe": the steady state under the system's safe input.
     """
+    steady = _method(plant, "steady_state")
+    if steady is None:
+        raise ValueError(f"the start state needs the plant's steady_state(u); {system.plant} has none")
+    safe = np.array(system.safe_input, dtype=np.float64)
     if policy == "trim":
-        u = trim_input(plant, ca50, imep)
+        u = trim_input(system, plant, ca50, imep)
     elif policy == "safe":
-        return plant.steady_state(plant.safe_input.copy()), plant.safe_input.copy()
+        return np.asarray(steady(safe.copy()), dtype=np.float64), safe
     else:
         raise ValueError(f"start: unknown policy {policy!r}")
-    x0 = plant.steady_state(u)
+    x0 = np.asarray(steady(u), dtype=np.float64)
     # The steady-state search can land on another equilibrium (the engine has several).
     if not np.allclose(x0[:2], [ca50, imep], atol=1e-4):
         raise ValueError(

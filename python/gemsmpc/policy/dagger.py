@@ -166,16 +166,18 @@ def _exact(models_dir: str, config: dict[str, Any]) -> tuple[Any, Any]:
         from gemsmpc.controllers.config import ControllerConfig
         from gemsmpc.controllers.sample import GEMSMPC
         from gemsmpc.models import load_models
-        from gemsmpc.plant.interface import make_plant
+        from gemsmpc.system import load_system
 
         cfg = ControllerConfig().with_(**config) if config else None
-        _CACHE[key] = (make_plant("virtual-engine"), GEMSMPC(load_models(models_dir), cfg))
+        plant = load_system("virtual-engine").make_plant()
+        _CACHE[key] = (plant, GEMSMPC(load_models(models_dir), cfg))
     return _CACHE[key]  # type: ignore[no-any-return]
 
 
 def compute_rollout(task: RolloutTask) -> dict[str, Any]:
     """Worker side: one rollout, every visited state labelled by the exact controller."""
-    from gemsmpc.plant.interface import initial_state
+    from gemsmpc.plant.interface import initial_state, plant_failed
+    from gemsmpc.system import load_system
 
     s = PolicySettings(**{**task.settings, "imep_range": tuple(task.settings["imep_range"]),
                           "segment_range": tuple(task.settings["segment_range"]),
@@ -184,7 +186,8 @@ def compute_rollout(task: RolloutTask) -> dict[str, Any]:
         plant, exact = _exact(task.models_dir, s.controller_config)
         ref = rollout_reference(s, task.round, task.index)
         w = rollout_noise(s, task.round, task.index)
-        x, _u = initial_state(plant, "trim", float(ref[0, 0]), float(ref[0, 1]))
+        system = load_system("virtual-engine")
+        x, _u = initial_state(system, plant, "trim", float(ref[0, 0]), float(ref[0, 1]))
         core = task.policy.to_core() if task.policy is not None else None
         n = s.cycles
         out = {
@@ -207,13 +210,13 @@ def compute_rollout(task: RolloutTask) -> dict[str, Any]:
             if sol.success and sol.fallback is None:
                 out["label"][k] = sol.u0
             if core is None:
-                u = np.clip(sol.u0, plant.u_lower, plant.u_upper)
+                u = np.clip(sol.u0, system.u_low, system.u_high)
             else:
                 core.decide_into(f, ubuf, gbuf)
                 u = ubuf.copy()
             out["applied"][k] = u
-            x, misfire = plant.step(x, u, w[k])
-            out["misfire"][k] = misfire
+            x = np.asarray(plant.step(x, u, w[k]), dtype=np.float64)
+            out["misfire"][k] = plant_failed(system, plant, x)
     return {"round": task.round, "index": task.index, "arrays": out}
 
 
@@ -346,8 +349,8 @@ def train_policy(
     from gemsmpc.experiments.runner import map_tasks
     from gemsmpc.models import load_models
     from gemsmpc.models.io import models_hash
-    from gemsmpc.plant.interface import make_plant
     from gemsmpc.progress import progress_bar
+    from gemsmpc.system import load_system
 
     t_start = time.perf_counter()
     s0 = settings or PolicySettings()
@@ -360,8 +363,8 @@ def train_policy(
     if out.exists() and not out.is_dir():
         raise GemsmpcError(f"--out {out} is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    plant = make_plant("virtual-engine")
-    u_lo, u_hi = plant.u_lower.copy(), plant.u_upper.copy()
+    system = load_system("virtual-engine")
+    u_lo, u_hi = system.u_low.copy(), system.u_high.copy()
     with DirectoryLock(out, "policy directory"):
         spath = out / SETTINGS_NAME
         if spath.exists():

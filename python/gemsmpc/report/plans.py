@@ -21,7 +21,8 @@ from gemsmpc.controllers.base import Solution
 from gemsmpc.controllers.table import build_controller, entry
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings, plan_check_entropy
-from gemsmpc.plant.interface import initial_state, make_plant
+from gemsmpc.plant.interface import initial_state
+from gemsmpc.system import load_system
 
 F64 = npt.NDArray[np.float64]
 
@@ -60,8 +61,11 @@ def replay_plans(
     k = replay_cycle(settings) if cycle is None else int(cycle)
     short = dataclasses.replace(settings, cycles=k + 1, plan_check_draws=0)
     models = load_models(Path(models_dir))
-    plant = make_plant(settings.plant)
-    x0, u_start = initial_state(plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
+    system = load_system(settings.plant)
+    plant = system.make_plant()
+    x0, u_start = initial_state(
+        system, plant, settings.start, settings.ca50_ref, settings.imep_refs[0]
+    )
     out: dict[str, CyclePlan] = {}
     for name in settings.controllers:
         if not entry(name).needs_models:
@@ -77,7 +81,9 @@ def replay_plans(
                     seed = np.random.SeedSequence(plan_check_entropy(settings.seed, 0, j))
                     got["check"] = checker(CLOUD_DRAWS, seed, keep_draws=True)
 
-        cols = simulate_run(ctrl, plant, short, 0, x0, u_start, name, on_solve=on_solve)
+        cols = simulate_run(
+            ctrl, plant, short, 0, x0, u_start, name, on_solve=on_solve, system=system
+        )
         if "sol" not in got:
             continue
         state = np.array([cols["ca50_meas"][k], cols["imep_meas"][k], cols["dpmax_meas"][k]])
