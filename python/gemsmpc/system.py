@@ -291,7 +291,8 @@ class System:
     # -- validation --------------------------------------------------------------------------
 
     def __post_init__(self) -> None:
-        src = None if self.source is None else Path(self.source)
+        # absolute, so that a relative plant path does not depend on the working folder later
+        src = None if self.source is None else Path(self.source).absolute()
         c = _Checker(src)
         put = object.__setattr__
         put(self, "source", src)
@@ -324,8 +325,8 @@ class System:
                                  f"(already a {seen[s.name]})")
                 seen[s.name] = kind
         if not any(s.residual for s in states):
-            raise c.fail("state", "no state has residual = true (the learned residual must "
-                         "act on at least one state)")
+            raise c.fail("state.residual", "no state has residual = true (the learned "
+                         "residual must act on at least one state)")
         by_name = {s.name: s for s in states}
         put(self, "reference", self._reference(c, by_name))
 
@@ -708,7 +709,7 @@ class System:
     def from_file(cls, path: str | Path) -> System:
         """Read a system file (TOML); SystemFileError naming the file (and the key or the
         line) for a missing or unreadable file, a syntax error or any bad key."""
-        p = Path(path)
+        p = Path(path).absolute()
         try:
             data = p.read_bytes()
         except FileNotFoundError:

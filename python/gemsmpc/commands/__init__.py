@@ -57,10 +57,13 @@ def add_system_option(parser: argparse.ArgumentParser) -> None:
 
 
 def load_system_arg(args: argparse.Namespace) -> None:
-    """Replace `args.system` (text) by the loaded `gemsmpc.System`; SystemFileError (a
-    ValueError naming the file and the key: exit code 2) for a bad one."""
+    """Replace `args.system` (text) by the loaded `gemsmpc.System`, and check that its plant
+    can be built (`System.make_plant`), so a bad system fails before any work.
+    SystemFileError (a ValueError naming the file and the key: exit code 2) for a bad one."""
     from gemsmpc.system import System, load_system
 
     spec = getattr(args, "system", DEFAULT_SYSTEM)
     if not isinstance(spec, System):
-        args.system = load_system(spec)
+        system = load_system(spec)
+        system.make_plant()
+        args.system = system

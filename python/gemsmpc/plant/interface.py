@@ -148,7 +148,9 @@ def initial_state(
     """
     steady = _method(plant, "steady_state")
     if steady is None:
-        raise ValueError(f"the start state needs the plant's steady_state(u); {system.plant} has none")
+        raise ValueError(
+            f"the start state needs the plant's steady_state(u); {system.plant} has none"
+        )
     safe = np.array(system.safe_input, dtype=np.float64)
     if policy == "trim":
         u = trim_input(system, plant, ca50, imep)
