@@ -429,8 +429,8 @@ def test_bad_raw_file_cli(
 
 def test_missing_file_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     f, out = tmp_path / "missing.toml", tmp_path / "out"
-    rc, err = _cli(capsys, ["train", "--system", str(f), "--out", str(out)])
-    assert rc == 2 and err == f"gemsmpc train: error: {f}: no such system file\n"
+    rc, err = _cli(capsys, ["data", "--system", str(f), "--out", str(out)])
+    assert rc == 2 and err == f"gemsmpc data: error: {f}: no such system file\n"
     assert not out.exists()
 
 
