@@ -1,7 +1,7 @@
 """The closed-loop Monte Carlo study (paper: Evaluation Protocol, Results).
 
 - `protocol`: `StudySettings` (everything that decides the numbers), reference, run noise.
-- `plant`: the plant interface (`make_plant`), trim inputs and the start state.
+- `plant`: the plant protocol and its helpers, trim inputs and the start state.
 - `oracle`: the labelled ORACLE baseline (one-step inversion of the plant's true f).
 - `registry`: controllers by name, the models hash.
 - `closed_loop`: one run (`simulate_run`), the per-cycle record (`COLUMNS`).

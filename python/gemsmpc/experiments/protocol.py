@@ -43,7 +43,7 @@ class StudySettings:
     - `start`: "trim" = steady state of the true engine under the input that holds
       (ca50_ref, imep_refs[0]) in steady state (ethanol near its safe value); "safe" = steady
       state under the engine's safe input (195, 0.735, 0.10).
-    - `plant`: plant name (`gemsmpc.plant.interface.make_plant`).
+    - `plant`: the system's name or file (`gemsmpc.load_system`; its plant: `make_plant()`).
     - `models_hash`: sha256 of the models directory's content ("" if no model controller).
     - `controller_config`: JSON-able options of the controllers, `{name or "*": {...}}`
       (`gemsmpc.controllers.table`); every key must apply to a controller of the study and
