@@ -154,12 +154,130 @@ pub use sample::{
 use crate::model::BatchModel;
 use crate::{Error, Result};
 
-/// Number of states.
-pub const NX: usize = 3;
-/// Number of inputs.
-pub const NU: usize = 3;
-/// Number of slack variables (one per state row, then one per input row).
-pub const NS: usize = 6;
+/// The dimensions of a plant as the NLPs see them: n_x states, n_u inputs, and the state
+/// indices a learned residual acts on (sorted, unique, at least one). Validated once at
+/// construction; every size of both NLPs follows from it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Dims {
+    nx: usize,
+    nu: usize,
+    residual: Vec<usize>,
+}
+
+impl Dims {
+    /// Checked dimensions.
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] unless n_x ≥ 1, n_u ≥ 1 and `residual` is a non-empty,
+    /// strictly increasing list of state indices < n_x.
+    pub fn new(nx: usize, nu: usize, residual: Vec<usize>) -> Result<Self> {
+        if nx == 0 || nu == 0 {
+            return Err(Error::InvalidArgument(format!(
+                "dimensions: need n_x >= 1 and n_u >= 1, got n_x = {nx}, n_u = {nu}"
+            )));
+        }
+        if residual.is_empty() {
+            return Err(Error::InvalidArgument(
+                "residual: need at least one state index".into(),
+            ));
+        }
+        if let Some(&k) = residual.iter().find(|&&k| k >= nx) {
+            return Err(Error::InvalidArgument(format!(
+                "residual: state index {k} out of range for n_x = {nx}"
+            )));
+        }
+        if residual.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(Error::InvalidArgument(format!(
+                "residual: state indices must be sorted and unique, got {residual:?}"
+            )));
+        }
+        Ok(Dims { nx, nu, residual })
+    }
+
+    /// The paper's virtual engine: 3 states, 3 inputs, the residual on states 0 and 1
+    /// (CA50, IMEP).
+    pub fn engine() -> Self {
+        Dims {
+            nx: 3,
+            nu: 3,
+            residual: vec![0, 1],
+        }
+    }
+
+    /// Number of states n_x.
+    pub fn nx(&self) -> usize {
+        self.nx
+    }
+
+    /// Number of inputs n_u.
+    pub fn nu(&self) -> usize {
+        self.nu
+    }
+
+    /// The state indices of the residual (sorted, unique).
+    pub fn residual(&self) -> &[usize] {
+        &self.residual
+    }
+
+    /// Number of residual states n_r.
+    pub fn nr(&self) -> usize {
+        self.residual.len()
+    }
+
+    /// Number of slacks n_s = n_x + n_u (one per state row, then one per input row).
+    pub fn ns(&self) -> usize {
+        self.nx + self.nu
+    }
+
+    /// Entries of a lower triangle of an n_x × n_x matrix, n_x (n_x + 1) / 2.
+    pub fn ntri(&self) -> usize {
+        self.nx * (self.nx + 1) / 2
+    }
+
+    /// Length of a decision block of [`SampleOcp`] at steps i ≥ 1:
+    /// `n_x + n_x (n_x + 1)/2 + n_u n_x + n_u` (x̲, L, K̃, ũ).
+    pub fn nb(&self) -> usize {
+        self.nx + self.ntri() + self.nu * self.nx + self.nu
+    }
+
+    /// Rows of the box constraints of one step, `2 n_x + 2 n_u`.
+    pub fn box_rows(&self) -> usize {
+        2 * self.nx + 2 * self.nu
+    }
+
+    /// Checks that a vector has `n` entries, naming the formula `sym` of n in the message
+    /// (`x0: expected shape (2,) = (n_x,), got (3,)`).
+    ///
+    /// # Errors
+    /// [`Error::Shape`].
+    pub(crate) fn check_len(what: &str, got: usize, n: usize, sym: &str) -> Result<()> {
+        if got == n {
+            Ok(())
+        } else {
+            Err(Error::shape(
+                what,
+                format!("({n},) = ({sym},)"),
+                format!("({got},)"),
+            ))
+        }
+    }
+
+    /// Checks a row-major square matrix of side `n` (`sym`: its formula) given flat.
+    ///
+    /// # Errors
+    /// [`Error::Shape`].
+    pub(crate) fn check_square(what: &str, got: usize, n: usize, sym: &str) -> Result<()> {
+        if got == n * n {
+            Ok(())
+        } else {
+            Err(Error::shape(
+                what,
+                format!("({n}, {n}) = ({sym}, {sym}), {} values", n * n),
+                format!("{got} values"),
+            ))
+        }
+    }
+}
 
 /// A sparsity pattern in compressed-column order.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -315,34 +433,39 @@ pub trait Nlp: Send {
     ) -> Result<()>;
 }
 
-/// Box constraints in normalised units; entries may be infinite.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// Box constraints in normalised units; entries may be infinite. States n_x, inputs n_u.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Boxes {
-    /// State lower bounds.
-    pub x_lo: [f64; NX],
-    /// State upper bounds.
-    pub x_hi: [f64; NX],
-    /// Input lower bounds.
-    pub u_lo: [f64; NU],
-    /// Input upper bounds.
-    pub u_hi: [f64; NU],
+    /// State lower bounds (n_x).
+    pub x_lo: Vec<f64>,
+    /// State upper bounds (n_x).
+    pub x_hi: Vec<f64>,
+    /// Input lower bounds (n_u).
+    pub u_lo: Vec<f64>,
+    /// Input upper bounds (n_u).
+    pub u_hi: Vec<f64>,
 }
 
 impl Boxes {
-    /// No constraints at all.
-    pub fn unbounded() -> Self {
+    /// No constraints at all, for `dims`.
+    pub fn unbounded(dims: &Dims) -> Self {
         Boxes {
-            x_lo: [f64::NEG_INFINITY; NX],
-            x_hi: [f64::INFINITY; NX],
-            u_lo: [f64::NEG_INFINITY; NU],
-            u_hi: [f64::INFINITY; NU],
+            x_lo: vec![f64::NEG_INFINITY; dims.nx()],
+            x_hi: vec![f64::INFINITY; dims.nx()],
+            u_lo: vec![f64::NEG_INFINITY; dims.nu()],
+            u_hi: vec![f64::INFINITY; dims.nu()],
         }
     }
 
-    fn validate(&self) -> Result<()> {
-        let pairs = [("x", &self.x_lo, &self.x_hi), ("u", &self.u_lo, &self.u_hi)];
-        for (name, lo, hi) in pairs {
-            for r in 0..3 {
+    fn validate(&self, dims: &Dims) -> Result<()> {
+        let pairs = [
+            ("x", &self.x_lo, &self.x_hi, dims.nx(), "n_x"),
+            ("u", &self.u_lo, &self.u_hi, dims.nu(), "n_u"),
+        ];
+        for (name, lo, hi, n, sym) in pairs {
+            Dims::check_len(&format!("{name}_lo"), lo.len(), n, sym)?;
+            Dims::check_len(&format!("{name}_hi"), hi.len(), n, sym)?;
+            for r in 0..n {
                 if lo[r].is_nan() || hi[r].is_nan() || lo[r] > hi[r] {
                     return Err(Error::InvalidArgument(format!(
                         "box on {name}[{r}]: need lo <= hi, got [{}, {}]",
@@ -360,12 +483,22 @@ impl Boxes {
 /// With the convention of [`cantelli_kappa`] this gives κ = sqrt(0.05/0.95) ≈ 0.229.
 pub const PAPER_EPS: f64 = 0.95;
 
-/// Default state weight Q and terminal weight Q_T of both NLPs: diag(10, 10, 0.1), 3×3
-/// row-major, normalised units.
-pub const DEFAULT_Q: [f64; 9] = [10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 0.1];
+/// The paper's state weight Q and terminal weight Q_T for the engine's dimensions
+/// ([`Dims::engine`]): diag(10, 10, 0.1), 3×3 row-major, normalised units.
+pub const DEFAULT_Q: &[f64] = &[10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 0.1];
 
-/// Default input weight R of both NLPs: diag(0.2, 1, 0.5), 3×3 row-major, normalised units.
-pub const DEFAULT_R: [f64; 9] = [0.2, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5];
+/// The paper's input weight R for the engine's dimensions: diag(0.2, 1, 0.5), 3×3 row-major,
+/// normalised units.
+pub const DEFAULT_R: &[f64] = &[0.2, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5];
+
+/// The n × n identity, row-major: the default weight for dimensions other than the paper's.
+pub fn identity(n: usize) -> Vec<f64> {
+    let mut m = vec![0.0; n * n];
+    for k in 0..n {
+        m[k * (n + 1)] = 1.0;
+    }
+    m
+}
 
 /// Default exact-penalty weight ρ of the slacks of both NLPs.
 pub const DEFAULT_RHO: f64 = 1e3;
@@ -394,13 +527,15 @@ fn kappa_of(eps: f64) -> f64 {
     ((1.0 - eps) / eps).sqrt()
 }
 
-/// Checks that a 3×3 row-major matrix is finite and symmetric.
-fn check_sym3(what: &str, m: &[f64; 9]) -> Result<()> {
+/// Checks that an n×n row-major matrix (`sym`: the formula of n) has the right size and is
+/// finite and symmetric.
+fn check_sym(what: &str, m: &[f64], n: usize, sym: &str) -> Result<()> {
+    Dims::check_square(what, m.len(), n, sym)?;
     crate::error::check_finite(what, m)?;
     let scale = m.iter().fold(0.0f64, |a, x| a.max(x.abs())).max(1e-300);
-    for a in 0..3 {
+    for a in 0..n {
         for b in 0..a {
-            if (m[3 * a + b] - m[3 * b + a]).abs() > 1e-12 * scale {
+            if (m[n * a + b] - m[n * b + a]).abs() > 1e-12 * scale {
                 return Err(Error::InvalidArgument(format!("{what} must be symmetric")));
             }
         }
@@ -408,13 +543,21 @@ fn check_sym3(what: &str, m: &[f64; 9]) -> Result<()> {
     Ok(())
 }
 
-/// Checks the settings both NLPs share: the boxes, ρ ≥ 0 and symmetric Q, R, Q_T.
-fn check_common(boxes: &Boxes, rho: f64, q: &[f64; 9], r: &[f64; 9], q_t: &[f64; 9]) -> Result<()> {
-    boxes.validate()?;
+/// Checks the settings both NLPs share: the boxes, ρ ≥ 0 and symmetric Q, R, Q_T of the
+/// sizes of `dims`.
+fn check_common(
+    dims: &Dims,
+    boxes: &Boxes,
+    rho: f64,
+    q: &[f64],
+    r: &[f64],
+    q_t: &[f64],
+) -> Result<()> {
+    boxes.validate(dims)?;
     check_nonneg("rho", rho)?;
-    check_sym3("Q", q)?;
-    check_sym3("R", r)?;
-    check_sym3("Q_T", q_t)
+    check_sym("Q", q, dims.nx(), "n_x")?;
+    check_sym("R", r, dims.nu(), "n_u")?;
+    check_sym("Q_T", q_t, dims.nx(), "n_x")
 }
 
 /// `x` finite and ≥ 0, or an error naming it.
@@ -428,36 +571,36 @@ fn check_nonneg(what: &str, x: f64) -> Result<()> {
     }
 }
 
-/// The prediction model f̂ must map R⁶ → R³.
-fn check_prediction_model(fhat: &dyn BatchModel) -> Result<()> {
-    if fhat.n_in() == NX + NU && fhat.n_out() == NX {
+/// The prediction model f̂ must map R^{n_x + n_u} → R^{n_x}.
+fn check_prediction_model(dims: &Dims, fhat: &dyn BatchModel) -> Result<()> {
+    let (nx, nu) = (dims.nx(), dims.nu());
+    if fhat.n_in() == nx + nu && fhat.n_out() == nx {
         Ok(())
     } else {
         Err(Error::shape(
             "prediction model (n_in, n_out)",
-            "(6, 3)",
+            format!("({}, {nx}) = (n_x + n_u, n_x)", nx + nu),
             format!("({}, {})", fhat.n_in(), fhat.n_out()),
         ))
     }
 }
 
-/// Rows of the box constraints of one step, in this order: state upper, state lower, input
-/// upper, input lower (3 each). Both NLPs write them as `±x_r + b_r − s_r ≤ bound` with a
-/// backoff b (fixed in [`MeanOcp`], `κ σ_r` in [`SampleOcp`]) and shared slacks s.
-const BOX_ROWS: usize = 12;
-
-/// Names of the four groups of [`BOX_ROWS`], in order.
+/// Names of the four groups of the box rows of one step, in order: state upper, state lower
+/// (n_x each), input upper, input lower (n_u each). Both NLPs write them as
+/// `±x_r + b_r − s_r ≤ bound` with a backoff b (fixed in [`MeanOcp`], `κ σ_r` in
+/// [`SampleOcp`]) and shared slacks s; [`Dims::box_rows`] rows in all.
 const BOX_NAMES: [&str; 4] = ["x_hi", "x_lo", "u_hi", "u_lo"];
 
-/// Bounds both NLPs share: v free except the hard box on u₀ (the first 3 entries) and the
-/// slacks ≥ 0 (the last [`NS`]); g unbounded. The caller adds the rest.
-fn base_bounds(n_v: usize, n_g: usize, boxes: &Boxes) -> Bounds {
+/// Bounds both NLPs share: v free except the hard box on u₀ (the first n_u entries) and the
+/// slacks ≥ 0 (the last n_s); g unbounded. The caller adds the rest.
+fn base_bounds(dims: &Dims, n_v: usize, n_g: usize, boxes: &Boxes) -> Bounds {
     let inf = f64::INFINITY;
+    let nu = dims.nu();
     let mut lbx = vec![-inf; n_v];
     let mut ubx = vec![inf; n_v];
-    lbx[..3].copy_from_slice(&boxes.u_lo);
-    ubx[..3].copy_from_slice(&boxes.u_hi);
-    lbx[n_v - NS..].fill(0.0);
+    lbx[..nu].copy_from_slice(&boxes.u_lo);
+    ubx[..nu].copy_from_slice(&boxes.u_hi);
+    lbx[n_v - dims.ns()..].fill(0.0);
     Bounds {
         lbx,
         ubx,
@@ -472,21 +615,25 @@ fn set_equalities(b: &mut Bounds, r0: usize, n: usize) {
     b.ubg[r0..r0 + n].fill(0.0);
 }
 
-/// Upper bounds of the [`BOX_ROWS`] rows of one step starting at `row`.
-fn set_box_rows(b: &mut Bounds, row: usize, boxes: &Boxes) {
-    for r in 0..3 {
+/// Upper bounds of the box rows of one step starting at `row`.
+fn set_box_rows(dims: &Dims, b: &mut Bounds, row: usize, boxes: &Boxes) {
+    let (nx, nu) = (dims.nx(), dims.nu());
+    for r in 0..nx {
         b.ubg[row + r] = boxes.x_hi[r];
-        b.ubg[row + 3 + r] = -boxes.x_lo[r];
-        b.ubg[row + 6 + r] = boxes.u_hi[r];
-        b.ubg[row + 9 + r] = -boxes.u_lo[r];
+        b.ubg[row + nx + r] = -boxes.x_lo[r];
+    }
+    for r in 0..nu {
+        b.ubg[row + 2 * nx + r] = boxes.u_hi[r];
+        b.ubg[row + 2 * nx + nu + r] = -boxes.u_lo[r];
     }
 }
 
-/// Appends the [`BOX_ROWS`] slices of step i starting at `row`; returns the next row.
-fn box_layout(out: &mut Vec<Slice>, i: usize, mut row: usize) -> usize {
-    for name in BOX_NAMES {
-        out.push((format!("{name}_{i}"), row, 3));
-        row += 3;
+/// Appends the box-row slices of step i starting at `row`; returns the next row.
+fn box_layout(dims: &Dims, out: &mut Vec<Slice>, i: usize, mut row: usize) -> usize {
+    let lens = [dims.nx(), dims.nx(), dims.nu(), dims.nu()];
+    for (name, len) in BOX_NAMES.iter().zip(lens) {
+        out.push((format!("{name}_{i}"), row, len));
+        row += len;
     }
     row
 }

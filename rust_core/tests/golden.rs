@@ -230,8 +230,8 @@ fn mean_cases(rec: &mut Recorder) -> Result<()> {
         cfg.r = sym(&mut rng, 1.0);
         cfg.q_t = sym(&mut rng, 3.0);
         let a = rng.normals(6, 0.3);
-        cfg.residual_a = [a[0], a[1]];
-        cfg.residual_b = [a[2], a[3], a[4], a[5]];
+        cfg.residual_a = vec![a[0], a[1]];
+        cfg.residual_b = vec![a[2], a[3], a[4], a[5]];
         let mut ocp = MeanOcp::new(cfg, f)?;
         let p = rng.normals(9 + 12 * (horizon - 1), 0.5);
         ocp.set_parameters(&p[0..3], &p[3..6], &p[6..9], &p[9..])?;
@@ -240,7 +240,7 @@ fn mean_cases(rec: &mut Recorder) -> Result<()> {
         let tag = format!("mean/{name}");
         rec.nlp(&tag, &mut ocp, &v1, &v2, 44)?;
         // The residual setter invalidates the cache.
-        ocp.set_residual([0.1, -0.2], [0.3, 0.0, -0.1, 0.2])?;
+        ocp.set_residual(&[0.1, -0.2], &[0.3, 0.0, -0.1, 0.2])?;
         let mut out = Evaluation::new(&ocp);
         ocp.eval_all(&v1, 1.0, &vec![0.3; ocp.n_cons()], &mut out)?;
         rec.float(format!("{tag}/residual/f"), &[out.f]);

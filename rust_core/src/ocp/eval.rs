@@ -6,7 +6,7 @@
 //! [`Nlp`] from the blanket impl here. Why a cache: an IPOPT iteration asks for f, g, ∇f, J
 //! and ∇²L at the same v in separate callbacks, and all of them share the model evaluations.
 
-use super::{Bounds, Evaluation, Nlp, Slice, Sparsity, NX};
+use super::{Bounds, Dims, Evaluation, Nlp, Slice, Sparsity};
 use crate::error::check_finite;
 use crate::{Error, Result};
 
@@ -110,33 +110,46 @@ impl EvalState {
     }
 }
 
-/// The parameters of one solve (normalised): measured state x₀, reference x_ref and trim
-/// input u_trim.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+/// The parameters of one solve (normalised): measured state x₀ (n_x), reference x_ref (n_x)
+/// and trim input u_trim (n_u).
+#[derive(Clone, Debug, Default, PartialEq)]
 pub(crate) struct Parameters {
     /// Measured state x₀.
-    pub x0: [f64; NX],
+    pub x0: Vec<f64>,
     /// Reference state x_ref.
-    pub x_ref: [f64; NX],
+    pub x_ref: Vec<f64>,
     /// Trim input u_trim.
-    pub u_trim: [f64; NX],
+    pub u_trim: Vec<f64>,
 }
 
 impl Parameters {
-    /// Checked parameters (3 finite values each).
+    /// Zeros of the sizes of `dims`.
+    pub fn zeros(dims: &Dims) -> Self {
+        Parameters {
+            x0: vec![0.0; dims.nx()],
+            x_ref: vec![0.0; dims.nx()],
+            u_trim: vec![0.0; dims.nu()],
+        }
+    }
+
+    /// Checked parameters (finite, n_x, n_x and n_u values).
     ///
     /// # Errors
-    /// Shape or non-finite errors naming the argument.
-    pub fn new(x0: &[f64], x_ref: &[f64], u_trim: &[f64]) -> Result<Self> {
-        for (what, x) in [("x0", x0), ("x_ref", x_ref), ("u_trim", u_trim)] {
-            check_len(what, x.len(), 3)?;
+    /// Shape or non-finite errors naming the argument and the dimension.
+    pub fn new(dims: &Dims, x0: &[f64], x_ref: &[f64], u_trim: &[f64]) -> Result<Self> {
+        let (nx, nu) = (dims.nx(), dims.nu());
+        for (what, x, n, sym) in [
+            ("x0", x0, nx, "n_x"),
+            ("x_ref", x_ref, nx, "n_x"),
+            ("u_trim", u_trim, nu, "n_u"),
+        ] {
+            Dims::check_len(what, x.len(), n, sym)?;
             check_finite(what, x)?;
         }
-        let arr = |x: &[f64]| [x[0], x[1], x[2]];
         Ok(Parameters {
-            x0: arr(x0),
-            x_ref: arr(x_ref),
-            u_trim: arr(u_trim),
+            x0: x0.to_vec(),
+            x_ref: x_ref.to_vec(),
+            u_trim: u_trim.to_vec(),
         })
     }
 }

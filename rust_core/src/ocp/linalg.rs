@@ -55,34 +55,45 @@ pub(crate) fn gemv_t(y: &mut [f64], a: &[f64], m: usize, n: usize, x: &[f64], al
     }
 }
 
-/// Symmetric 3×3 matrix from lower-triangle multipliers `(00, 10, 11, 20, 21, 22)` such that
-/// `Σ_{a≥b} μ_ab M_ab = ½ tr(S M)` for every symmetric M: `S_aa = 2 μ_aa`, `S_ab = μ_ab`.
-pub(crate) fn sym_from_tri_multipliers(mu: &[f64]) -> [f64; 9] {
-    [
-        2.0 * mu[0],
-        mu[1],
-        mu[3],
-        mu[1],
-        2.0 * mu[2],
-        mu[4],
-        mu[3],
-        mu[4],
-        2.0 * mu[5],
-    ]
-}
-
-/// `(y − r)ᵀ M (y − r)` for a 3×3 row-major M, adding its gradient `2 M (y − r)` to `grad`.
-pub(crate) fn quad3(m: &[f64; 9], y: &[f64], r: &[f64], grad: Option<&mut [f64]>) -> f64 {
-    let d = [y[0] - r[0], y[1] - r[1], y[2] - r[2]];
-    let md = [
-        m[0] * d[0] + m[1] * d[1] + m[2] * d[2],
-        m[3] * d[0] + m[4] * d[1] + m[5] * d[2],
-        m[6] * d[0] + m[7] * d[1] + m[8] * d[2],
-    ];
-    if let Some(g) = grad {
-        for k in 0..3 {
-            g[k] += 2.0 * md[k];
+/// `dst += s · S` with S the symmetric n×n matrix (row-major) from lower-triangle multipliers
+/// `μ` (rows of the triangle in order: 00, 10, 11, 20, …) such that `Σ_{a≥b} μ_ab M_ab =
+/// ½ tr(S M)` for every symmetric M: `S_aa = 2 μ_aa`, `S_ab = μ_ab`.
+pub(crate) fn add_sym_from_tri_multipliers(dst: &mut [f64], mu: &[f64], n: usize, s: f64) {
+    let mut t = 0;
+    for a in 0..n {
+        for b in 0..=a {
+            if a == b {
+                dst[n * a + a] += s * (2.0 * mu[t]);
+            } else {
+                dst[n * a + b] += s * mu[t];
+                dst[n * b + a] += s * mu[t];
+            }
+            t += 1;
         }
     }
-    d[0] * md[0] + d[1] * md[1] + d[2] * md[2]
+}
+
+/// `Σ_k f(k)` for k = 0..n (n ≥ 1), summed left to right from the first term (the order of
+/// the written-out sums this replaces, bit for bit).
+#[inline(always)]
+pub(crate) fn sum_first(n: usize, f: impl Fn(usize) -> f64) -> f64 {
+    let mut s = f(0);
+    for k in 1..n {
+        s += f(k);
+    }
+    s
+}
+
+/// `(y − r)ᵀ M (y − r)` for an n×n row-major M (n = `y.len()`), adding its gradient
+/// `2 M (y − r)` to `grad`.
+pub(crate) fn quad(m: &[f64], y: &[f64], r: &[f64], grad: Option<&mut [f64]>) -> f64 {
+    let n = y.len();
+    let d = |k: usize| y[k] - r[k];
+    let md = |a: usize| sum_first(n, |b| m[n * a + b] * d(b));
+    if let Some(g) = grad {
+        for k in 0..n {
+            g[k] += 2.0 * md(k);
+        }
+    }
+    sum_first(n, |k| d(k) * md(k))
 }

@@ -36,12 +36,14 @@ pub(crate) use radial::Derivs;
 pub(crate) struct Samples<'a> {
     /// Number of samples n ≥ 2.
     pub n: usize,
-    /// Component-major samples, 3 × n.
+    /// Dimension d ≥ 1 of a sample (the states n_x).
+    pub d: usize,
+    /// Component-major samples, d × n.
     pub xs: &'a [f64],
     /// PCE mean weights A[0, :], n.
     pub a: &'a [f64],
-    /// Reference x_ref.
-    pub x_ref: [f64; 3],
+    /// Reference x_ref (d).
+    pub x_ref: &'a [f64],
     /// Squared bandwidth h² (the Gaussian loops; `kernel.h` squared).
     pub h2: f64,
     /// The kernel and its parameters.
@@ -113,7 +115,7 @@ pub(crate) fn kernel(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 
     }
 }
 
-/// ∂MMD²/∂x̄, component-major (3 × n), from the kernel values of [`kernel`]; for the
+/// ∂MMD²/∂x̄, component-major (d × n), from the kernel values of [`kernel`]; for the
 /// non-Gaussian kernels also fills `dv` (2φ', 4φ'' per pair, sized by [`Derivs::new`] with n)
 /// for [`hessian`] at the same point.
 pub(crate) fn gradient(
@@ -129,7 +131,7 @@ pub(crate) fn gradient(
     }
 }
 
-/// σ ∇²MMD² with respect to x̄ in component-major order, (3n × 3n) row-major: entry
+/// σ ∇²MMD² with respect to x̄ in component-major order, (dn × dn) row-major: entry
 /// `[(a n + j), (b n + z)]`. Every entry is written (no clearing pass needed). Needs the
 /// [`gradient`] pass at the same point first (its `dv`, non-Gaussian kernels).
 pub(crate) fn hessian(
@@ -171,36 +173,56 @@ fn hsum(acc: &[f64; L]) -> f64 {
     ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]))
 }
 
-/// One kernel row: `row[z] = exp(inv ‖p − x_z‖²)`; returns Σ_z row[z]. Eight-lane chunks so
-/// that the loop vectorizes (one sequential accumulator would not).
+/// `row[z] = ‖p − x_z‖²` for the component-major samples `xs` (d × n, d = `p.len()`, n =
+/// `row.len()`), one contiguous pass per component. The sum of squares runs over the
+/// components in order, `(d₀² + d₁²) + d₂² + …`, as a written-out sum would.
 #[inline(always)]
-fn kernel_row(p: [f64; 3], x: [&[f64]; 3], inv: f64, row: &mut [f64]) -> f64 {
+fn sq_dist_row(p: &[f64], xs: &[f64], row: &mut [f64]) {
     let n = row.len();
-    let (x0, x1, x2) = (&x[0][..n], &x[1][..n], &x[2][..n]);
+    let x0 = &xs[..n];
+    for (r, &x) in row.iter_mut().zip(x0) {
+        let d = p[0] - x;
+        *r = d * d;
+    }
+    for (k, &pk) in p.iter().enumerate().skip(1) {
+        let xk = &xs[k * n..(k + 1) * n];
+        for (r, &x) in row.iter_mut().zip(xk) {
+            let d = pk - x;
+            *r += d * d;
+        }
+    }
+}
+
+/// One kernel row: `row[z] = exp(inv ‖p − x_z‖²)`; returns Σ_z row[z]. The squared distances
+/// first ([`sq_dist_row`]), then the exponentials in eight-lane chunks so that the loop
+/// vectorizes (one sequential accumulator would not).
+#[inline(always)]
+fn kernel_row(p: &[f64], xs: &[f64], inv: f64, row: &mut [f64]) -> f64 {
+    sq_dist_row(p, xs, row);
     let mut acc = [0.0f64; L];
     let mut rc = row.chunks_exact_mut(L);
-    let chunks = x0
-        .chunks_exact(L)
-        .zip(x1.chunks_exact(L))
-        .zip(x2.chunks_exact(L));
-    for (r, ((c0, c1), c2)) in (&mut rc).zip(chunks) {
+    for r in &mut rc {
         for l in 0..L {
-            let (d0, d1, d2) = (p[0] - c0[l], p[1] - c1[l], p[2] - c2[l]);
-            let k = exp_neg(inv * (d0 * d0 + d1 * d1 + d2 * d2));
+            let k = exp_neg(inv * r[l]);
             r[l] = k;
             acc[l] += k;
         }
     }
-    let full = n / L * L;
     let mut sum = hsum(&acc);
-    for (z, r) in rc.into_remainder().iter_mut().enumerate() {
-        let z = full + z;
-        let (d0, d1, d2) = (p[0] - x0[z], p[1] - x1[z], p[2] - x2[z]);
-        let k = exp_neg(inv * (d0 * d0 + d1 * d1 + d2 * d2));
+    for r in rc.into_remainder() {
+        let k = exp_neg(inv * *r);
         *r = k;
         sum += k;
     }
     sum
+}
+
+/// Sample j of the component-major samples `xs` (d × n) into `p` (d).
+#[inline(always)]
+fn sample_into(xs: &[f64], n: usize, j: usize, p: &mut [f64]) {
+    for (k, pk) in p.iter_mut().enumerate() {
+        *pk = xs[k * n + j];
+    }
 }
 
 /// `Σ_z ω(aj, a_z) K_z (p − x_z)` over one kernel row (ω of [`omega`]).
@@ -284,6 +306,11 @@ fn hessian_row<const P: bool>(
     lane_sum(row)
 }
 
+/// The component pairs (a, b) with a ≤ b < d, row by row.
+fn upper_pairs(d: usize) -> Vec<(usize, usize)> {
+    (0..d).flat_map(|a| (a..d).map(move |b| (a, b))).collect()
+}
+
 #[inline(always)]
 fn kernel_impl(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
     if s.product {
@@ -296,14 +323,15 @@ fn kernel_impl(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
 #[inline(always)]
 fn kernel_gen<const P: bool>(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
     let n = s.n;
-    let (x0, rest) = s.xs[..3 * n].split_at(n);
-    let (x1, x2) = rest.split_at(n);
+    let xs = &s.xs[..s.d * n];
     let inv = -0.5 / s.h2;
     let c = pair_factor(&s);
     let mut pair = 0.0;
+    let mut p = vec![0.0; s.d];
     for j in 0..n {
         let row = &mut kmat[j * n..(j + 1) * n];
-        let sum = kernel_row([x0[j], x1[j], x2[j]], [x0, x1, x2], inv, row);
+        sample_into(xs, n, j, &mut p);
+        let sum = kernel_row(&p, xs, inv, row);
         if P {
             // Σ_z a_z K_jz, the diagonal K_jj = 1 included (a node of the product rule).
             pair += s.a[j] * lane_dot(&s.a[..n], row);
@@ -312,7 +340,7 @@ fn kernel_gen<const P: bool>(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64])
             pair += s.a[j] * (sum - 1.0);
         }
     }
-    kernel_row(s.x_ref, [x0, x1, x2], inv, &mut kref[..n]);
+    kernel_row(s.x_ref, xs, inv, &mut kref[..n]);
     let refs: f64 = s.a[..n].iter().zip(&kref[..n]).map(|(a, k)| a * k).sum();
     1.0 + c * pair - 2.0 * refs
 }
@@ -329,13 +357,13 @@ fn gradient_impl(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64]) {
 #[inline(always)]
 fn gradient_gen<const P: bool>(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: &mut [f64]) {
     let n = s.n;
-    let xs = &s.xs[..3 * n];
+    let xs = &s.xs[..s.d * n];
     let c = pair_factor(&s);
     let ih2 = 1.0 / s.h2;
     for j in 0..n {
         let row = &kmat[j * n..(j + 1) * n];
         let aj = s.a[j];
-        for o in 0..3 {
+        for o in 0..s.d {
             let xo = &xs[o * n..(o + 1) * n];
             let p = xo[j];
             let acc = weighted_diff_sum::<P>(aj, s.a, row, p, xo);
@@ -362,17 +390,18 @@ fn hessian_gen<const P: bool>(
     wm: &mut [f64],
 ) {
     let n = s.n;
-    let n3 = 3 * n;
-    let xs = &s.xs[..3 * n];
+    let n3 = s.d * n;
+    let xs = &s.xs[..n3];
     // Paper: σ/(n−1) as before (the same arithmetic, bit for bit).
     let c = if P { sigma } else { sigma / (n as f64 - 1.0) };
     let (ih2, ih4) = (1.0 / s.h2, 1.0 / (s.h2 * s.h2));
-    const PAIRS: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
+    // The pairs (a, b), a ≤ b, of the upper triangle; (b, a) is the copy.
+    let pairs = upper_pairs(s.d);
     for j in 0..n {
         let krow = &kmat[j * n..(j + 1) * n];
         let aj = s.a[j];
         let wref = -2.0 * sigma * aj * kref[j];
-        for &(a, b) in &PAIRS {
+        for &(a, b) in &pairs {
             let (xa, xb) = (&xs[a * n..(a + 1) * n], &xs[b * n..(b + 1) * n]);
             let (pa, pb) = (xa[j], xb[j]);
             let id = if a == b { ih2 } else { 0.0 };

@@ -13,7 +13,7 @@
 //!   through the saturated sample inputs (with a saturation);
 //! - `moments`: the mean and covariance matching; `chance`: the Cantelli constraints
 //!   and their slacks;
-//! - `tri`: the 3×3 algebra of L, LLᵀ and the PCE moments.
+//! - `tri`: the small dense algebra of L, LLᵀ and the PCE moments.
 //!
 //! The input cost `(ũ_i − u_trim)ᵀR(·)` (without a saturation) and the slack penalty ρ Σ s are
 //! shared by both objectives and written here.
@@ -32,16 +32,16 @@ use std::sync::Arc;
 
 use super::eval::{check_v, ensure, EvalState, Level, Parameters, Problem};
 use super::kernel::{KernelSpec, MmdKernel, DEFAULT_KERNEL_SMOOTHING};
-use super::linalg::quad3;
+use super::linalg::quad;
 use super::{
-    check_common, check_nonneg, check_prediction_model, paper_kappa, Bounds, Boxes, Slice,
-    DEFAULT_Q, DEFAULT_R, DEFAULT_RHO, NS, NX,
+    check_common, check_nonneg, check_prediction_model, identity, paper_kappa, Bounds, Boxes,
+    Dims, Slice, DEFAULT_Q, DEFAULT_R, DEFAULT_RHO,
 };
 use crate::error::check_finite;
 use crate::model::BatchModel;
 use crate::{Error, Result};
 use gem::Kernel;
-use layout::{block_len, block_off, Layout, NB, UO};
+use layout::Layout;
 use moments::Step;
 use propagation::{Models, Stage};
 use saturation::Saturation;
@@ -92,9 +92,12 @@ pub enum PairTerm {
     Product,
 }
 
-/// Settings of a [`SampleOcp`]. All matrices are 3×3 row-major and symmetric.
+/// Settings of a [`SampleOcp`]. All matrices are row-major and symmetric: Q, Q_T
+/// n_x × n_x, R n_u × n_u.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SampleOcpConfig {
+    /// The plant's dimensions (states, inputs, residual states).
+    pub dims: Dims,
     /// Objective.
     pub kind: SampleKind,
     /// Covariance match mode.
@@ -119,35 +122,47 @@ pub struct SampleOcpConfig {
     pub kernel_smoothing: f64,
     /// δ in `σ_r = sqrt(‖L_r‖² + δ²)`.
     pub sigma_smoothing: f64,
-    /// State weight Q (PC only).
-    pub q: [f64; 9],
-    /// Input weight R (both kinds).
-    pub r: [f64; 9],
-    /// Terminal weight Q_T (PC only).
-    pub q_t: [f64; 9],
+    /// State weight Q (PC only; n_x × n_x).
+    pub q: Vec<f64>,
+    /// Input weight R (both kinds; n_u × n_u).
+    pub r: Vec<f64>,
+    /// Terminal weight Q_T (PC only; n_x × n_x).
+    pub q_t: Vec<f64>,
     /// The MMD's pair term (GEM only).
     pub pair_term: PairTerm,
     /// ε ≥ 0 added to the diagonal of the matched covariance, `X̃ᵀX̃ + εI = LLᵀ` (normalised
-    /// variance). Why: without a residual on DPmax the state of step 1 has an exactly
-    /// singular covariance under an estimator whose rows p ≥ 1 annihilate constants (the
-    /// cubature's), which pins the last row of L₁ at zero, where the constraint's gradient
+    /// variance). Why: a state without a residual (the engine's DPmax) has at step 1 an
+    /// exactly singular covariance under an estimator whose rows p ≥ 1 annihilate constants
+    /// (the cubature's), which pins its row of L₁ at zero, where the constraint's gradient
     /// vanishes (LICQ fails); ε > 0 keeps L₁ regular. 0 in the paper's formulation.
     pub jitter: f64,
     /// Smooth saturation of the sample inputs of steps ≥ 1 to the input box: the transition
-    /// half-width δ_r of each input (normalised units, `0 < 2δ_r ≤ u_hi,r − u_lo,r`, finite
-    /// box), or None (the paper: unsaturated sample inputs). With a saturation the input
-    /// terms of the objective are taken through the saturated samples (module `inputs`).
-    pub saturation: Option<[f64; 3]>,
+    /// half-width δ_r of each input (n_u; normalised units, `0 < 2δ_r ≤ u_hi,r − u_lo,r`,
+    /// finite box), or None (the paper: unsaturated sample inputs). With a saturation the
+    /// input terms of the objective are taken through the saturated samples (module `inputs`).
+    pub saturation: Option<Vec<f64>>,
 }
 
 impl SampleOcpConfig {
-    /// Defaults (the paper's formulation): equality covariance, κ_x = κ_u = [`paper_kappa`]
-    /// (ε = 0.95, κ ≈ 0.229), ρ = [`DEFAULT_RHO`], h = [`DEFAULT_BANDWIDTH`],
-    /// δ = [`DEFAULT_SIGMA_SMOOTHING`], Q = Q_T = [`DEFAULT_Q`], R = [`DEFAULT_R`],
-    /// [`PairTerm::Paper`], the Gaussian kernel (ε = [`DEFAULT_KERNEL_SMOOTHING`] for the
-    /// others), no input saturation, no covariance jitter.
+    /// The paper's formulation for the engine ([`Dims::engine`]): [`SampleOcpConfig::with_dims`]
+    /// with Q = Q_T = [`DEFAULT_Q`], R = [`DEFAULT_R`].
     pub fn new(kind: SampleKind, boxes: Boxes) -> Self {
+        let mut cfg = Self::with_dims(kind, Dims::engine(), boxes);
+        cfg.q = DEFAULT_Q.to_vec();
+        cfg.r = DEFAULT_R.to_vec();
+        cfg.q_t = DEFAULT_Q.to_vec();
+        cfg
+    }
+
+    /// Defaults for any dimensions: equality covariance, κ_x = κ_u = [`paper_kappa`]
+    /// (ε = 0.95, κ ≈ 0.229), ρ = [`DEFAULT_RHO`], h = [`DEFAULT_BANDWIDTH`],
+    /// δ = [`DEFAULT_SIGMA_SMOOTHING`], Q = Q_T = I, R = I, [`PairTerm::Paper`], the Gaussian
+    /// kernel (ε = [`DEFAULT_KERNEL_SMOOTHING`] for the others), no input saturation, no
+    /// covariance jitter.
+    pub fn with_dims(kind: SampleKind, dims: Dims, boxes: Boxes) -> Self {
+        let (nx, nu) = (dims.nx(), dims.nu());
         SampleOcpConfig {
+            dims,
             kind,
             covariance: CovarianceMode::Equality,
             boxes,
@@ -158,9 +173,9 @@ impl SampleOcpConfig {
             kernel: MmdKernel::Gaussian,
             kernel_smoothing: DEFAULT_KERNEL_SMOOTHING,
             sigma_smoothing: DEFAULT_SIGMA_SMOOTHING,
-            q: DEFAULT_Q,
-            r: DEFAULT_R,
-            q_t: DEFAULT_Q,
+            q: identity(nx),
+            r: identity(nu),
+            q_t: identity(nx),
             pair_term: PairTerm::Paper,
             saturation: None,
             jitter: 0.0,
@@ -170,12 +185,16 @@ impl SampleOcpConfig {
     /// The saturation of the sample inputs, if configured.
     fn input_saturation(&self) -> Result<Option<Saturation>> {
         self.saturation
-            .map(|d| Saturation::new(self.boxes.u_lo, self.boxes.u_hi, d))
+            .as_ref()
+            .map(|d| {
+                Dims::check_len("saturation", d.len(), self.dims.nu(), "n_u")?;
+                Saturation::new(&self.boxes.u_lo, &self.boxes.u_hi, d)
+            })
             .transpose()
     }
 
     fn validate(&self) -> Result<()> {
-        check_common(&self.boxes, self.rho, &self.q, &self.r, &self.q_t)?;
+        check_common(&self.dims, &self.boxes, self.rho, &self.q, &self.r, &self.q_t)?;
         check_nonneg("kappa_x", self.kappa_x)?;
         check_nonneg("kappa_u", self.kappa_u)?;
         let pos = [
@@ -217,7 +236,7 @@ impl SampleOcpConfig {
 #[derive(Clone, Debug, PartialEq)]
 pub struct SampleSet {
     /// Draws, (n_draws, dim) row-major: at step 0 `w` (dim = n_w), at steps i ≥ 1 `(ξ, w)`
-    /// (dim = 3 + n_w).
+    /// (dim = n_x + n_w).
     pub draws: Vec<f64>,
     /// Number of draws n.
     pub n_draws: usize,
@@ -288,9 +307,9 @@ pub struct SampleSets {
 /// # use std::sync::Arc;
 /// # use gemsmpc_core::ocp::*;
 /// # fn f(fhat: Arc<dyn gemsmpc_core::model::BatchModel>, dec: Arc<dyn gemsmpc_core::model::BatchModel>, sets: SampleSets) -> gemsmpc_core::Result<()> {
-/// let cfg = SampleOcpConfig::new(SampleKind::Gem, Boxes::unbounded());
+/// let cfg = SampleOcpConfig::new(SampleKind::Gem, Boxes::unbounded(&Dims::engine()));
 /// let mut ocp = SampleOcp::new(cfg, fhat, dec, sets)?;
-/// ocp.set_parameters(&[0.0; 3], &[0.0; 3], &[0.0; 3])?;
+/// ocp.set_parameters(&[0.0; 3], &[0.0; 3], &[0.0; 3])?; // x₀, x_ref (n_x), u_trim (n_u)
 /// let v = vec![0.1; ocp.n_vars()];
 /// let mut out = Evaluation::new(&ocp);
 /// ocp.eval_all(&v, 1.0, &vec![0.0; ocp.n_cons()], &mut out)?;
@@ -298,10 +317,12 @@ pub struct SampleSets {
 /// ```
 pub struct SampleOcp {
     cfg: SampleOcpConfig,
-    /// Prediction model f̂: R⁶ → R³.
+    /// Prediction model f̂: R^{n_x + n_u} → R^{n_x}.
     fhat: Arc<dyn BatchModel>,
-    /// Decoder g: R^{n_w+2} → R².
+    /// Decoder g: R^{n_w + n_r} → R^{n_r}.
     dec: Arc<dyn BatchModel>,
+    /// Latent dimension n_w = decoder inputs − n_r (≥ 1), computed once in `new`.
+    n_w: usize,
     params: Parameters,
     lay: Layout,
     /// Per stage s = 0..N−1: the propagation from step s to s+1.
@@ -314,8 +335,10 @@ pub struct SampleOcp {
 }
 
 impl SampleOcp {
-    /// Builds the NLP. `fhat`: R⁶ → R³; `dec`: R^{n_w+2} → R²; the horizon is
-    /// `sets.steps.len() + 1`. Parameters start at zero (call [`SampleOcp::set_parameters`]).
+    /// Builds the NLP for the dimensions `cfg.dims`. `fhat`: R^{n_x + n_u} → R^{n_x};
+    /// `dec`: R^{n_w + n_r} → R^{n_r} with n_w ≥ 1 (input `[w, x_res]`); the horizon is
+    /// `sets.steps.len() + 1`, the draws have n_w columns at step 0 and n_x + n_w after.
+    /// Parameters start at zero (call [`SampleOcp::set_parameters`]).
     ///
     /// # Errors
     /// [`Error::Shape`] on model or sample-set dimension mismatches, [`Error::InvalidArgument`]
@@ -327,56 +350,56 @@ impl SampleOcp {
         sets: SampleSets,
     ) -> Result<Self> {
         cfg.validate()?;
-        check_prediction_model(&*fhat)?;
-        if dec.n_out() != 2 || dec.n_in() < 3 {
-            return Err(Error::shape(
-                "decoder (n_in, n_out)",
-                "(n_w + 2, 2)",
-                format!("({}, {})", dec.n_in(), dec.n_out()),
-            ));
-        }
-        // The latent dimension is the decoder's input width minus (x₀, x₁).
-        let n_w = dec.n_in() - 2;
+        let dims = cfg.dims.clone();
+        check_prediction_model(&dims, &*fhat)?;
+        let (nx, nr) = (dims.nx(), dims.nr());
+        let n_w = decoder_latent_dim(&dims, &*dec)?;
         if sets.step0.dim != n_w {
             return Err(Error::shape(
-                "step-0 draws columns (n_w)",
-                format!("{n_w}"),
+                "step-0 draws columns",
+                format!("{n_w} = n_w"),
                 format!("{}", sets.step0.dim),
             ));
         }
         for (i, st) in sets.steps.iter().enumerate() {
-            if st.dim != NX + n_w {
+            if st.dim != nx + n_w {
                 return Err(Error::shape(
                     format!("step-{} draws columns (xi, w)", i + 1),
-                    format!("{}", NX + n_w),
+                    format!("{} = n_x + n_w", nx + n_w),
                     format!("{}", st.dim),
                 ));
             }
         }
+        debug_assert_eq!(dec.n_out(), nr);
         let horizon = sets.steps.len() + 1;
-        let (lay, jac, hess) = Layout::new(horizon, cfg.covariance == CovarianceMode::Equality);
+        let eq = cfg.covariance == CovarianceMode::Equality;
+        let (lay, jac, hess) = Layout::new(&dims, horizon, eq);
+        let bk = lay.b;
         let sat = cfg.input_saturation()?;
         let all = std::iter::once(&sets.step0).chain(sets.steps.iter());
         let stages: Vec<Stage> = all
             .enumerate()
-            .map(|(s, set)| Stage::new(set, s == 0, n_w, sat))
+            .map(|(s, set)| Stage::new(set, s == 0, n_w, sat.clone(), bk, dims.residual()))
             .collect();
         let product = cfg.pair_term == PairTerm::Product;
         let spec = cfg.kernel_spec();
         let kernels = match cfg.kind {
             SampleKind::Gem => stages
                 .iter()
-                .map(|st| Kernel::new(st.n, st.nb(), product, spec))
+                .map(|st| Kernel::new(st.n, nx, st.nb(), product, spec))
                 .collect(),
             SampleKind::Pc => Vec::new(),
         };
-        let steps = (1..horizon).map(|i| Step::new(block_len(i - 1))).collect();
+        let steps = (1..horizon)
+            .map(|i| Step::new(bk, bk.block_len(i - 1)))
+            .collect();
         let out = EvalState::new(lay.n_vars(), lay.n_cons(), jac, hess);
         let mut ocp = SampleOcp {
+            params: Parameters::zeros(&dims),
             cfg,
             fhat,
             dec,
-            params: Parameters::default(),
+            n_w,
             lay,
             stages,
             kernels,
@@ -385,6 +408,16 @@ impl SampleOcp {
         };
         ocp.stages[0].set_decoder_residuals(&*ocp.dec, &ocp.params.x0)?;
         Ok(ocp)
+    }
+
+    /// The dimensions.
+    pub fn dims(&self) -> &Dims {
+        &self.cfg.dims
+    }
+
+    /// The latent dimension n_w of the decoder (its inputs minus n_r).
+    pub fn n_w(&self) -> usize {
+        self.n_w
     }
 
     /// Horizon N.
@@ -398,35 +431,35 @@ impl SampleOcp {
     }
 
     /// Sets the parameters of the next solve: measured state x₀, reference x_ref and trim input
-    /// u_trim (normalised, 3 each). Invalidates the cache.
+    /// u_trim (normalised; n_x, n_x and n_u values). Invalidates the cache.
     ///
     /// # Errors
     /// Shape / non-finite errors, decoder errors.
     pub fn set_parameters(&mut self, x0: &[f64], x_ref: &[f64], u_trim: &[f64]) -> Result<()> {
-        self.params = Parameters::new(x0, x_ref, u_trim)?;
+        self.params = Parameters::new(&self.cfg.dims, x0, x_ref, u_trim)?;
         self.out.invalidate();
         self.stages[0].set_decoder_residuals(&*self.dec, &self.params.x0)
     }
 
     /// Current parameters (x₀, x_ref, u_trim).
-    pub fn parameters(&self) -> ([f64; 3], [f64; 3], [f64; 3]) {
+    pub fn parameters(&self) -> (&[f64], &[f64], &[f64]) {
         let p = &self.params;
-        (p.x0, p.x_ref, p.u_trim)
+        (&p.x0, &p.x_ref, &p.u_trim)
     }
 
-    /// PCE mean (3) and covariance (3×3 row-major, `X̃ᵀX̃`) of the state at step N, the
+    /// PCE mean (n_x) and covariance (n_x × n_x row-major, `X̃ᵀX̃`) of the state at step N, the
     /// moments the PC objective uses, at v.
     ///
     /// # Errors
     /// As [`Nlp::eval_f_g`](super::Nlp::eval_f_g).
-    pub fn terminal_moments(&mut self, v: &[f64]) -> Result<([f64; 3], [f64; 9])> {
+    pub fn terminal_moments(&mut self, v: &[f64]) -> Result<(Vec<f64>, Vec<f64>)> {
         check_v(self, v)?;
         ensure(self, v, Level::Values)?;
         let st = &self.stages[self.lay.horizon - 1];
-        Ok(pce_moments(&st.xhat, st.p))
+        Ok(pce_moments(&st.xhat, st.p, st.b.nx))
     }
 
-    /// The propagated samples at v: for each stage s = 0..N−1 the samples x̄_{s+1}, (n_s × 3)
+    /// The propagated samples at v: for each stage s = 0..N−1 the samples x̄_{s+1}, (n_s × n_x)
     /// row-major.
     ///
     /// # Errors
@@ -438,19 +471,20 @@ impl SampleOcp {
     }
 
     /// The inputs the samples are propagated with at v: for each stage s = 1..N−1 the
-    /// (n_s × 3) row-major sample inputs `K̃_s ξ⁽ʲ⁾ + ũ_s`, saturated if a saturation is set.
+    /// (n_s × n_u) row-major sample inputs `K̃_s ξ⁽ʲ⁾ + ũ_s`, saturated if a saturation is set.
     ///
     /// # Errors
     /// As [`Nlp::eval_f_g`](super::Nlp::eval_f_g).
     pub fn sample_inputs(&mut self, v: &[f64]) -> Result<Vec<Vec<f64>>> {
         check_v(self, v)?;
         ensure(self, v, Level::Values)?;
+        let (nx, nxu) = (self.lay.b.nx, self.lay.b.nxu());
         Ok(self.stages[1..]
             .iter()
             .map(|st| {
                 st.xin
-                    .chunks_exact(6)
-                    .flat_map(|r| r[3..6].to_vec())
+                    .chunks_exact(nxu)
+                    .flat_map(|r| r[nx..nxu].to_vec())
                     .collect()
             })
             .collect())
@@ -474,10 +508,12 @@ impl SampleOcp {
     fn assemble_values(&mut self, v: &[f64]) {
         let (gem, sat) = (self.gem(), self.saturating());
         let (cfg, p, lay) = (&self.cfg, &self.params, &self.lay);
+        let bk = lay.b;
+        let (nb, nu, ns, uo) = (bk.nb, bk.nu, bk.ns, bk.uo());
         let sl = lay.slack_off();
         let mut f = 0.0;
         // Terms on the step-0 input (and the constant state cost of PC).
-        f += quad3(&cfg.r, &v[0..3], &p.u_trim, None);
+        f += quad(&cfg.r, &v[0..nu], &p.u_trim, None);
         if !gem {
             f += pc::initial_cost(cfg, p);
         }
@@ -489,25 +525,39 @@ impl SampleOcp {
             f += pc::terminal_cost(cfg, p, &self.stages[lay.horizon - 1]);
         }
         for i in 1..lay.horizon {
-            let o = block_off(i);
-            let blk = &v[o..o + NB];
+            let o = bk.block_off(i);
+            let blk = &v[o..o + nb];
             let r0 = lay.step_row(i);
             let g = &mut self.out.g[r0..r0 + lay.rows_per_step()];
             let st = &self.stages[i - 1];
             let llt = self.steps[i - 1].values(st, blk, cfg.covariance, cfg.jitter, g, &mut f);
-            chance::values(cfg, blk, &v[sl..sl + NS], &mut g[lay.box_row()..]);
+            chance::values(cfg, &bk, blk, &v[sl..sl + ns], &mut g[lay.box_row()..]);
             if sat {
                 f += inputs::value(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i]);
             } else {
-                f += quad3(&cfg.r, &blk[UO..UO + 3], &p.u_trim, None);
+                f += quad(&cfg.r, &blk[uo..uo + nu], &p.u_trim, None);
             }
             if !gem {
-                pc::add_stage_cost(cfg, p, blk, &llt, !sat, &mut f);
+                pc::add_stage_cost(cfg, &bk, p, blk, &llt, !sat, &mut f);
             }
         }
-        f += cfg.rho * v[sl..sl + NS].iter().sum::<f64>();
+        f += cfg.rho * v[sl..sl + ns].iter().sum::<f64>();
         self.out.f = f;
     }
+}
+
+/// The latent dimension n_w of a decoder for `dims`: it must map R^{n_w + n_r} → R^{n_r}
+/// with n_w ≥ 1.
+fn decoder_latent_dim(dims: &Dims, dec: &dyn BatchModel) -> Result<usize> {
+    let nr = dims.nr();
+    if dec.n_out() != nr || dec.n_in() <= nr {
+        return Err(Error::shape(
+            "decoder (n_in, n_out)",
+            format!("(n_w + {nr}, {nr}) = (n_w + n_r, n_r) with n_w >= 1"),
+            format!("({}, {})", dec.n_in(), dec.n_out()),
+        ));
+    }
+    Ok(dec.n_in() - nr)
 }
 
 impl Problem for SampleOcp {
@@ -539,10 +589,12 @@ impl Problem for SampleOcp {
             fhat: &*self.fhat,
             dec: &*self.dec,
         };
-        let (x0, x_ref, h2) = (self.params.x0, self.params.x_ref, self.h2());
+        let h2 = self.h2();
+        let (x0, x_ref) = (&self.params.x0, &self.params.x_ref);
+        let bk = self.lay.b;
         for (s, st) in self.stages.iter_mut().enumerate() {
-            let off = block_off(s);
-            st.propagate(m, &x0, &v[off..off + block_len(s)], with_jac)?;
+            let off = bk.block_off(s);
+            st.propagate(m, x0, &v[off..off + bk.block_len(s)], with_jac)?;
             if let Some(k) = self.kernels.get_mut(s) {
                 // The kernel matrix once per point, reused by the derivative passes.
                 k.value(st, x_ref, h2);
@@ -556,6 +608,8 @@ impl Problem for SampleOcp {
         let (gem, h2, sat) = (self.gem(), self.h2(), self.saturating());
         let pc = !gem;
         let (cfg, p, lay) = (&self.cfg, &self.params, &self.lay);
+        let bk = lay.b;
+        let (nb, nu, uo) = (bk.nb, bk.nu, bk.uo());
         let cov = cfg.covariance;
         let nh = lay.horizon;
         let grad = &mut self.out.grad;
@@ -577,9 +631,9 @@ impl Problem for SampleOcp {
             }
             st.adjoint_from_psi();
             if gem {
-                self.kernels[s].add_adjoint(st, p.x_ref, h2);
+                self.kernels[s].add_adjoint(st, &p.x_ref, h2);
             }
-            let bo = block_off(s);
+            let bo = bk.block_off(s);
             st.add_gradient(&mut grad[bo..bo + st.nb()]);
             if !last {
                 let mut grp = lay.group(jloc, s + 1);
@@ -587,30 +641,30 @@ impl Problem for SampleOcp {
             }
         }
         // Direct terms: inputs, moments of the blocks, chance constraints, slacks.
-        quad3(&cfg.r, &v[0..3], &p.u_trim, Some(&mut grad[0..3]));
+        quad(&cfg.r, &v[0..nu], &p.u_trim, Some(&mut grad[0..nu]));
         for i in 1..nh {
-            let o = block_off(i);
-            let blk = &v[o..o + NB];
+            let o = bk.block_off(i);
+            let blk = &v[o..o + nb];
             let mut grp = lay.group(jloc, i);
-            let g = &mut grad[o..o + NB];
+            let g = &mut grad[o..o + nb];
             self.steps[i - 1].direct_jacobian(blk, cov, &mut grp, g);
-            chance::jacobian(cfg, blk, &mut grp, lay.box_row());
+            chance::jacobian(cfg, &bk, blk, &mut grp, lay.box_row());
             if sat {
                 inputs::gradient(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i], g);
             } else {
-                quad3(
+                quad(
                     &cfg.r,
-                    &blk[UO..UO + 3],
+                    &blk[uo..uo + nu],
                     &p.u_trim,
-                    Some(&mut g[UO..UO + 3]),
+                    Some(&mut g[uo..uo + nu]),
                 );
             }
             if pc {
-                pc::add_stage_gradient(cfg, p, blk, !sat, g);
+                pc::add_stage_gradient(cfg, &bk, p, blk, !sat, g);
             }
         }
         let sl = lay.slack_off();
-        grad[sl..sl + NS].fill(cfg.rho);
+        grad[sl..sl + bk.ns].fill(cfg.rho);
     }
 
     fn second_order(&mut self, v: &[f64], sigma: f64, lambda: &[f64]) -> Result<()> {
@@ -621,11 +675,16 @@ impl Problem for SampleOcp {
             dec: &*self.dec,
         };
         let (cfg, p, lay) = (&self.cfg, &self.params, &self.lay);
+        let bk = lay.b;
+        let (nx, nu, nb, uo) = (bk.nx, bk.nu, bk.nb, bk.uo());
         let cov = cfg.covariance;
         let nh = lay.horizon;
         let m = lay.rows_per_step();
         let hloc = &mut self.out.hess.local;
         hloc.fill(0.0);
+        // The quadratic forms (n_x × n_x) on row 0 and rows ≥ 1 of X̂, per stage.
+        let mut s0 = vec![0.0; nx * nx];
+        let mut srest = vec![0.0; nx * nx];
         // Through the samples: the adjoint on X̂ of σ f + λᵀ g (multipliers of the next
         // step's rows and the objective's terms on this stage) with its quadratic forms, the
         // models' curvature, the Gauss–Newton-exact terms and the MMD's sample Hessian.
@@ -634,8 +693,8 @@ impl Problem for SampleOcp {
             let last = s + 1 == nh;
             let hoff = lay.hess_diag[s];
             st.psi.fill(0.0);
-            let mut s0 = [0.0; 9];
-            let mut srest = [0.0; 9];
+            s0.fill(0.0);
+            srest.fill(0.0);
             if !last {
                 let r0 = s * m;
                 self.steps[s].adjoint(st, cov, sigma, &lambda[r0..r0 + m], &mut srest);
@@ -643,53 +702,54 @@ impl Problem for SampleOcp {
             if pc && last {
                 pc::terminal_second_order(cfg, p, st, sigma, &mut s0, &mut srest);
             }
-            add_rows_times_sym(&mut st.psi, &st.xhat, st.p, &srest);
+            add_rows_times_sym(&mut st.psi, &st.xhat, st.p, &srest, nx);
             st.adjoint_from_psi();
             if gem {
                 self.kernels[s].add_scaled_adjoint(st, sigma);
             }
-            let nb = st.nb();
-            let hb = &mut hloc[hoff..hoff + nb * nb];
+            let nbs = st.nb();
+            let hb = &mut hloc[hoff..hoff + nbs * nbs];
             st.add_model_hessian(models, hb)?;
             if !last || pc {
                 st.add_pce_quadratic(hb, &s0, &srest);
             }
             if gem {
-                self.kernels[s].add_hessian(st, p.x_ref, h2, sigma, hb);
+                self.kernels[s].add_hessian(st, &p.x_ref, h2, sigma, hb);
             }
             if let (CovarianceMode::Frobenius { weight }, false) = (cov, last) {
                 self.steps[s].add_penalty_gauss_newton(s, lay, weight, sigma, hloc);
             }
         }
         // Direct terms: inputs, chance constraints, the terms quadratic in L, PC costs.
-        for (h, r) in hloc[..9].iter_mut().zip(&cfg.r) {
+        for (h, r) in hloc[..nu * nu].iter_mut().zip(&cfg.r) {
             *h += 2.0 * sigma * r;
         }
+        let mut sl = vec![0.0; nx * nx];
         for i in 1..nh {
-            let o = block_off(i);
-            let blk = &v[o..o + NB];
+            let o = bk.block_off(i);
+            let blk = &v[o..o + nb];
             let hoff = lay.hess_diag[i];
-            let hb = &mut hloc[hoff..hoff + NB * NB];
+            let hb = &mut hloc[hoff..hoff + nb * nb];
             let r0 = lay.step_row(i);
             let lam = &lambda[r0..r0 + m];
-            chance::hessian(cfg, blk, &lam[lay.box_row()..], hb);
-            let mut sl = [0.0; 9];
+            chance::hessian(cfg, &bk, blk, &lam[lay.box_row()..], hb);
+            sl.fill(0.0);
             self.steps[i - 1].add_gram_form(cov, sigma, lam, &mut sl);
             if pc {
                 pc::add_gram_form(cfg, sigma, &mut sl);
             }
-            add_gram_l_hessian(hb, &sl);
+            add_gram_l_hessian(&bk, hb, &sl);
             if sat {
                 inputs::hessian(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i], sigma, hb);
             } else {
-                for a in 0..3 {
-                    for b in 0..3 {
-                        hb[NB * (UO + a) + UO + b] += 2.0 * sigma * cfg.r[3 * a + b];
+                for a in 0..nu {
+                    for b in 0..nu {
+                        hb[nb * (uo + a) + uo + b] += 2.0 * sigma * cfg.r[nu * a + b];
                     }
                 }
             }
             if pc {
-                pc::add_stage_hessian(cfg, sigma, !sat, hb);
+                pc::add_stage_hessian(cfg, &bk, sigma, !sat, hb);
             }
         }
         Ok(())

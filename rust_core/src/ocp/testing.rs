@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use super::sample::{SampleOcp, SampleSet, SampleSets};
-use super::{Boxes, Nlp};
+use super::{Boxes, Dims, Nlp};
 use crate::error::check_rows;
 use crate::mlp::{Activation, Mlp};
 use crate::model::BatchModel;
@@ -233,20 +233,39 @@ impl BatchModel for TanhMlp {
 /// points are mostly inside.
 pub fn test_boxes() -> Boxes {
     Boxes {
-        x_lo: [-1.0, -1.5, f64::NEG_INFINITY],
-        x_hi: [1.0, 1.5, 2.0],
-        u_lo: [-2.0, -2.0, -2.0],
-        u_hi: [2.0, 2.0, 2.0],
+        x_lo: vec![-1.0, -1.5, f64::NEG_INFINITY],
+        x_hi: vec![1.0, 1.5, 2.0],
+        u_lo: vec![-2.0, -2.0, -2.0],
+        u_hi: vec![2.0, 2.0, 2.0],
+    }
+}
+
+/// Boxes in the manner of [`test_boxes`] for any dimensions: states within ±(1 + 0.5 r) with
+/// the last lower bound infinite, inputs within ±2.
+pub fn test_boxes_for(dims: &Dims) -> Boxes {
+    let (nx, nu) = (dims.nx(), dims.nu());
+    let mut x_lo: Vec<f64> = (0..nx).map(|r| -1.0 - 0.5 * r as f64).collect();
+    x_lo[nx - 1] = f64::NEG_INFINITY;
+    Boxes {
+        x_lo,
+        x_hi: (0..nx).map(|r| 1.0 + 0.5 * r as f64).collect(),
+        u_lo: vec![-2.0; nu],
+        u_hi: vec![2.0; nu],
     }
 }
 
 /// A random symmetric 3×3 matrix (row-major): `A + Aᵀ + diag·I`, A with N(0, 0.3²) entries.
-pub fn random_sym(rng: &mut Rng, diag: f64) -> [f64; 9] {
-    let a = rng.normals(9, 0.3);
-    let mut m = [0.0; 9];
-    for r in 0..3 {
-        for c in 0..3 {
-            m[3 * r + c] = a[3 * r + c] + a[3 * c + r] + if r == c { diag } else { 0.0 };
+pub fn random_sym(rng: &mut Rng, diag: f64) -> Vec<f64> {
+    random_sym_n(rng, 3, diag)
+}
+
+/// A random symmetric n×n matrix (row-major): `A + Aᵀ + diag·I`, A with N(0, 0.3²) entries.
+pub fn random_sym_n(rng: &mut Rng, n: usize, diag: f64) -> Vec<f64> {
+    let a = rng.normals(n * n, 0.3);
+    let mut m = vec![0.0; n * n];
+    for r in 0..n {
+        for c in 0..n {
+            m[n * r + c] = a[n * r + c] + a[n * c + r] + if r == c { diag } else { 0.0 };
         }
     }
     m
@@ -266,6 +285,24 @@ pub fn random_sample_sets(
     n_w: usize,
     seed: u64,
 ) -> Result<SampleSets> {
+    random_sample_sets_nx(3, horizon, n0, p0, n, p, n_w, seed)
+}
+
+/// [`random_sample_sets`] for `nx` states: the draws of steps ≥ 1 are (ξ (nx), w (n_w)).
+///
+/// # Errors
+/// As [`SampleSet::new`].
+#[allow(clippy::too_many_arguments)]
+pub fn random_sample_sets_nx(
+    nx: usize,
+    horizon: usize,
+    n0: usize,
+    p0: usize,
+    n: usize,
+    p: usize,
+    n_w: usize,
+    seed: u64,
+) -> Result<SampleSets> {
     let mut rng = Rng::new(seed);
     let mut make = |nd: usize, np: usize, dim: usize, what: &str| {
         let draws = rng.normals(nd * dim, 1.0);
@@ -277,7 +314,7 @@ pub fn random_sample_sets(
     };
     let step0 = make(n0, p0, n_w, "step 0")?;
     let steps = (1..horizon)
-        .map(|_| make(n, p, 3 + n_w, "step"))
+        .map(|_| make(n, p, nx + n_w, "step"))
         .collect::<Result<Vec<_>>>()?;
     Ok(SampleSets { step0, steps })
 }
@@ -329,7 +366,8 @@ pub fn random_sample_point(ocp: &SampleOcp, scale: f64, seed: u64) -> Vec<f64> {
     let mut v = rng.normals(ocp.n_vars(), scale);
     for (name, start, len) in ocp.var_layout() {
         if name.starts_with("L_") {
-            for d in [0, 2, 5] {
+            for a in 0..ocp.dims().nx() {
+                let d = a * (a + 1) / 2 + a;
                 v[start + d] = v[start + d].abs() + 0.1;
             }
         } else if name == "s" {

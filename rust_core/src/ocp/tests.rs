@@ -37,8 +37,8 @@ fn mean_ocp(seed: u64) -> crate::Result<MeanOcp> {
     cfg.r = sym(&mut rng, 1.0);
     cfg.q_t = sym(&mut rng, 3.0);
     let a = rng.normals(6, 0.3);
-    cfg.residual_a = [a[0], a[1]];
-    cfg.residual_b = [a[2], a[3], a[4], a[5]];
+    cfg.residual_a = vec![a[0], a[1]];
+    cfg.residual_b = vec![a[2], a[3], a[4], a[5]];
     let mut ocp = MeanOcp::new(cfg, f)?;
     let p = rng.normals(9 + 36, 0.5);
     ocp.set_parameters(&p[0..3], &p[3..6], &p[6..9], &p[9..])?;
@@ -248,6 +248,7 @@ fn gem_kernel_derivatives() -> R {
             cfg.kernel_smoothing = 0.05;
             cfg.pair_term = pair;
             let (x0, xr, ut) = ocp.parameters();
+            let (x0, xr, ut) = (x0.to_vec(), xr.to_vec(), ut.to_vec());
             let (f, g) = small_models(seed);
             let sets = random_sample_sets(3, 5, 3, 7, 4, 2, seed + 3)?;
             ocp = SampleOcp::new(cfg, f, g, sets)?;
@@ -471,7 +472,7 @@ fn parameters_invalidate_the_cache() -> R {
 /// so the step-(i+1) PCE covariance is (Σ_{p≥1} A_p·1)² f̂ f̂ᵀ-like and the mean A_0·1 x̄.
 #[test]
 fn gem_value_matches_direct_formula() -> R {
-    let ocp_cfg = SampleOcpConfig::new(SampleKind::Gem, Boxes::unbounded());
+    let ocp_cfg = SampleOcpConfig::new(SampleKind::Gem, Boxes::unbounded(&Dims::engine()));
     let (f, g) = small_models(60);
     let sets = random_sample_sets(2, 4, 2, 5, 3, 2, 61)?;
     let mut ocp = SampleOcp::new(ocp_cfg.clone(), f.clone(), g.clone(), sets.clone())?;
@@ -536,7 +537,7 @@ fn gem_value_matches_direct_formula() -> R {
             vec![y[0] + rr[0], y[1] + rr[1], y[2]]
         })
         .collect();
-    let quad = |m: &[f64; 9], d: &[f64]| {
+    let quad = |m: &[f64], d: &[f64]| {
         (0..3)
             .map(|a| (0..3).map(|b| d[a] * m[3 * a + b] * d[b]).sum::<f64>())
             .sum::<f64>()
@@ -674,13 +675,13 @@ fn real_mlp_models() -> R {
 /// the test box [−2, 2] of every input).
 fn sound(cfg: &mut SampleOcpConfig) {
     cfg.pair_term = PairTerm::Product;
-    cfg.saturation = Some([0.5, 0.4, 0.6]);
+    cfg.saturation = Some(vec![0.5, 0.4, 0.6]);
 }
 
 /// Share of the sample inputs of `ocp` at v in the saturation's transitions and beyond (so
 /// that a check at v exercises the saturation): (in a transition, clipped).
 fn saturation_shares(ocp: &mut SampleOcp, v: &[f64]) -> crate::Result<(f64, f64)> {
-    let d = ocp.config().saturation.unwrap_or([0.0; 3]);
+    let d = ocp.config().saturation.clone().unwrap_or(vec![0.0; 3]);
     let (lo, hi) = (boxes().u_lo, boxes().u_hi);
     let (mut trans, mut clip, mut n) = (0usize, 0usize, 0usize);
     for st in ocp.sample_inputs(v)? {
@@ -764,7 +765,7 @@ fn sound_value_matches_direct_formula() -> R {
     let xr = [0.1, 0.0, 0.2];
     let ut = [0.0, 0.1, -0.1];
     let delta = [0.5, 0.4, 0.6];
-    let sat = sample::saturation::Saturation::new(boxes().u_lo, boxes().u_hi, delta)?;
+    let sat = sample::saturation::Saturation::new(&boxes().u_lo, &boxes().u_hi, &delta)?;
     for kind in [SampleKind::Gem, SampleKind::Pc] {
         let mut cfg = SampleOcpConfig::new(kind, boxes());
         sound(&mut cfg);
@@ -790,7 +791,7 @@ fn sound_value_matches_direct_formula() -> R {
             }
             m
         };
-        let quad = |m: &[f64; 9], y: &[f64], r: &[f64]| {
+        let quad = |m: &[f64], y: &[f64], r: &[f64]| {
             (0..3)
                 .map(|a| {
                     (0..3)
@@ -916,11 +917,11 @@ fn sound_value_matches_direct_formula() -> R {
     }
     // Bad saturation widths are errors naming the problem.
     let mut cfg = SampleOcpConfig::new(SampleKind::Gem, boxes());
-    cfg.saturation = Some([0.5, 3.0, 0.5]);
+    cfg.saturation = Some(vec![0.5, 3.0, 0.5]);
     let err = SampleOcp::new(cfg, f.clone(), g.clone(), sets.clone()).err();
     assert!(matches!(err, Some(crate::Error::InvalidArgument(m)) if m.contains("input 1")));
-    let mut cfg = SampleOcpConfig::new(SampleKind::Gem, Boxes::unbounded());
-    cfg.saturation = Some([0.5; 3]);
+    let mut cfg = SampleOcpConfig::new(SampleKind::Gem, Boxes::unbounded(&Dims::engine()));
+    cfg.saturation = Some(vec![0.5; 3]);
     assert!(SampleOcp::new(cfg, f, g, sets).is_err());
     Ok(())
 }

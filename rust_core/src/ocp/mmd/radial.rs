@@ -8,7 +8,10 @@
 //! are branch-free and vectorize (sqrt and division are vector instructions).
 
 use super::super::kernel::{Energy, Gaussian, Laplacian, MmdKernel, Radial};
-use super::{hsum, lane_dot, lane_sum, omega, pair_factor, weighted_diff_sum, Samples, L};
+use super::{
+    hsum, lane_dot, lane_sum, omega, pair_factor, sample_into, sq_dist_row, upper_pairs,
+    weighted_diff_sum, Samples, L,
+};
 
 /// `2φ'` and `4φ''` of every pair and of the reference (first-order pass → Hessian pass).
 pub(crate) struct Derivs {
@@ -88,62 +91,45 @@ fn hessian_impl(s: Samples<'_>, dv: &Derivs, sigma: f64, wm: &mut [f64]) {
     dispatch!(s, hessian_gen(s, dv, sigma, wm))
 }
 
-/// `‖p − x_z‖²`.
+/// One kernel row: `row[z] = φ(‖p − x_z‖²)`; returns Σ_z row[z] (eight lanes), from the
+/// component-major samples `xs`.
 #[inline(always)]
-fn dist2(p: [f64; 3], x0: f64, x1: f64, x2: f64) -> f64 {
-    let (d0, d1, d2) = (p[0] - x0, p[1] - x1, p[2] - x2);
-    d0 * d0 + d1 * d1 + d2 * d2
-}
-
-/// One kernel row: `row[z] = φ(‖p − x_z‖²)`; returns Σ_z row[z] (eight lanes).
-#[inline(always)]
-fn kernel_row<K: Radial>(k: K, p: [f64; 3], x: [&[f64]; 3], row: &mut [f64]) -> f64 {
-    let n = row.len();
-    let (x0, x1, x2) = (&x[0][..n], &x[1][..n], &x[2][..n]);
+fn kernel_row<K: Radial>(k: K, p: &[f64], xs: &[f64], row: &mut [f64]) -> f64 {
+    sq_dist_row(p, xs, row);
     let mut acc = [0.0f64; L];
     let mut rc = row.chunks_exact_mut(L);
-    let chunks = x0
-        .chunks_exact(L)
-        .zip(x1.chunks_exact(L))
-        .zip(x2.chunks_exact(L));
-    for (r, ((c0, c1), c2)) in (&mut rc).zip(chunks) {
+    for r in &mut rc {
         for l in 0..L {
-            let v = k.phi(dist2(p, c0[l], c1[l], c2[l]));
+            let v = k.phi(r[l]);
             r[l] = v;
             acc[l] += v;
         }
     }
-    let full = n / L * L;
     let mut sum = hsum(&acc);
-    for (z, r) in rc.into_remainder().iter_mut().enumerate() {
-        let z = full + z;
-        let v = k.phi(dist2(p, x0[z], x1[z], x2[z]));
+    for r in rc.into_remainder() {
+        let v = k.phi(*r);
         *r = v;
         sum += v;
     }
     sum
 }
 
-/// One row of derivatives: `(d1[z], d2[z]) = (2φ', 4φ'')(‖p − x_z‖²)` given `phi[z]`.
+/// One row of derivatives: `(d1[z], d2[z]) = (2φ', 4φ'')(‖p − x_z‖²)` given `phi[z]`
+/// (n = `phi.len()`; the squared distances pass through `d1`).
 #[inline(always)]
 fn derivs_row<K: Radial>(
     k: K,
-    p: [f64; 3],
-    x: [&[f64]; 3],
+    p: &[f64],
+    xs: &[f64],
     phi: &[f64],
     d1: &mut [f64],
     d2: &mut [f64],
 ) {
     let n = phi.len();
-    let (x0, x1, x2, d1, d2) = (
-        &x[0][..n],
-        &x[1][..n],
-        &x[2][..n],
-        &mut d1[..n],
-        &mut d2[..n],
-    );
+    let (d1, d2) = (&mut d1[..n], &mut d2[..n]);
+    sq_dist_row(p, xs, d1);
     for z in 0..n {
-        let (a, b) = k.derivs(dist2(p, x0[z], x1[z], x2[z]), phi[z]);
+        let (a, b) = k.derivs(d1[z], phi[z]);
         d1[z] = a;
         d2[z] = b;
     }
@@ -157,14 +143,15 @@ fn kernel_gen<K: Radial, const P: bool>(
     kref: &mut [f64],
 ) -> f64 {
     let n = s.n;
-    let (x0, rest) = s.xs[..3 * n].split_at(n);
-    let (x1, x2) = rest.split_at(n);
+    let xs = &s.xs[..s.d * n];
     let phi0 = k.phi(0.0);
     let c = pair_factor(&s);
     let mut pair = 0.0;
+    let mut p = vec![0.0; s.d];
     for j in 0..n {
         let row = &mut kmat[j * n..(j + 1) * n];
-        let sum = kernel_row(k, [x0[j], x1[j], x2[j]], [x0, x1, x2], row);
+        sample_into(xs, n, j, &mut p);
+        let sum = kernel_row(k, &p, xs, row);
         if P {
             // Σ_z a_z K_jz, the diagonal K_jj = φ(0) included.
             pair += s.a[j] * lane_dot(&s.a[..n], row);
@@ -173,7 +160,7 @@ fn kernel_gen<K: Radial, const P: bool>(
             pair += s.a[j] * (sum - phi0);
         }
     }
-    kernel_row(k, s.x_ref, [x0, x1, x2], &mut kref[..n]);
+    kernel_row(k, s.x_ref, xs, &mut kref[..n]);
     let refs: f64 = s.a[..n].iter().zip(&kref[..n]).map(|(a, k)| a * k).sum();
     phi0 + c * pair - 2.0 * refs
 }
@@ -188,15 +175,15 @@ fn gradient_gen<K: Radial, const P: bool>(
     out: &mut [f64],
 ) {
     let n = s.n;
-    let xs = &s.xs[..3 * n];
-    let x = [&xs[..n], &xs[n..2 * n], &xs[2 * n..]];
+    let xs = &s.xs[..s.d * n];
+    let mut p = vec![0.0; s.d];
     for j in 0..n {
         let r = j * n..(j + 1) * n;
-        let p = [x[0][j], x[1][j], x[2][j]];
+        sample_into(xs, n, j, &mut p);
         derivs_row(
             k,
-            p,
-            x,
+            &p,
+            xs,
             &kmat[r.clone()],
             &mut dv.d1[r.clone()],
             &mut dv.d2[r],
@@ -205,13 +192,13 @@ fn gradient_gen<K: Radial, const P: bool>(
         dv.d1[j * n + j] = 0.0;
         dv.d2[j * n + j] = 0.0;
     }
-    derivs_row(k, s.x_ref, x, &kref[..n], &mut dv.d1ref, &mut dv.d2ref);
+    derivs_row(k, s.x_ref, xs, &kref[..n], &mut dv.d1ref, &mut dv.d2ref);
     let c = pair_factor(&s);
     for j in 0..n {
         let row = &dv.d1[j * n..(j + 1) * n];
         let aj = s.a[j];
-        for o in 0..3 {
-            let xo = x[o];
+        for o in 0..s.d {
+            let xo = &xs[o * n..(o + 1) * n];
             let p = xo[j];
             // Σ_z ω_jz 2φ'(s_jz) (x_j − x_z) − 2 a_j 2φ'(s_ref) (x_j − x_ref).
             let acc = weighted_diff_sum::<P>(aj, s.a, row, p, xo);
@@ -255,10 +242,10 @@ fn hessian_gen<K: Radial, const P: bool>(
     wm: &mut [f64],
 ) {
     let n = s.n;
-    let n3 = 3 * n;
-    let xs = &s.xs[..3 * n];
+    let n3 = s.d * n;
+    let xs = &s.xs[..n3];
     let c = sigma * pair_factor(&s);
-    const PAIRS: [(usize, usize); 6] = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)];
+    let pairs = upper_pairs(s.d);
     for j in 0..n {
         let (d1, d2) = (&dv.d1[j * n..(j + 1) * n], &dv.d2[j * n..(j + 1) * n]);
         let aj = s.a[j];
@@ -266,7 +253,7 @@ fn hessian_gen<K: Radial, const P: bool>(
             -2.0 * sigma * aj * dv.d1ref[j],
             -2.0 * sigma * aj * dv.d2ref[j],
         );
-        for &(a, b) in &PAIRS {
+        for &(a, b) in &pairs {
             let (xa, xb) = (&xs[a * n..(a + 1) * n], &xs[b * n..(b + 1) * n]);
             let (pa, pb) = (xa[j], xb[j]);
             let id = if a == b { 1.0 } else { 0.0 };

@@ -49,9 +49,10 @@ impl Set {
     fn samples<'a>(&'a self, xs: &'a [f64], kernel: KernelSpec, product: bool) -> Samples<'a> {
         Samples {
             n: self.n,
+            d: 3,
             xs,
             a: &self.a,
-            x_ref: self.x_ref,
+            x_ref: &self.x_ref,
             h2: kernel.h * kernel.h,
             kernel,
             product,

@@ -20,11 +20,11 @@ pub(super) struct Kernel {
     kref: Vec<f64>,
     /// The stage's MMD² estimate.
     pub mmd: f64,
-    /// ∂MMD²/∂x̄, component-major (3 × n); also used by the second-order pass.
+    /// ∂MMD²/∂x̄, component-major (n_x × n); also used by the second-order pass.
     dmmd: Vec<f64>,
-    /// ∂²MMD²/∂x̄² (times σ), (3n, 3n).
+    /// ∂²MMD²/∂x̄² (times σ), (n_x n, n_x n).
     wm: Vec<f64>,
-    /// wm 𝒥, (3n, nb).
+    /// wm 𝒥, (n_x n, nb).
     wj: Vec<f64>,
     /// 2φ' and 4φ'' per pair (non-Gaussian kernels; empty for the Gaussian).
     derivs: mmd::Derivs,
@@ -35,10 +35,11 @@ pub(super) struct Kernel {
 }
 
 impl Kernel {
-    /// Buffers for a stage of n samples and a block of nb entries; `product` selects the
+    /// Buffers for a stage of n samples of n_x states and a block of nb entries; `product`
+    /// selects the
     /// product-rule pair term, `kernel` the MMD kernel (its h² must be the `h2` the passes
     /// are given).
-    pub fn new(n: usize, nb: usize, product: bool, kernel: KernelSpec) -> Self {
+    pub fn new(n: usize, nx: usize, nb: usize, product: bool, kernel: KernelSpec) -> Self {
         let nd = if kernel.kind == MmdKernel::Gaussian {
             0
         } else {
@@ -48,9 +49,9 @@ impl Kernel {
             kmat: vec![0.0; n * n],
             kref: vec![0.0; n],
             mmd: 0.0,
-            dmmd: vec![0.0; n * 3],
-            wm: vec![0.0; 9 * n * n],
-            wj: vec![0.0; 3 * n * nb],
+            dmmd: vec![0.0; n * nx],
+            wm: vec![0.0; nx * nx * n * n],
+            wj: vec![0.0; nx * n * nb],
             derivs: mmd::Derivs::new(nd),
             product,
             kernel,
@@ -58,7 +59,7 @@ impl Kernel {
     }
 
     /// Values pass: the kernel matrix and the MMD² of the stage's samples.
-    pub fn value(&mut self, st: &Stage, x_ref: [f64; 3], h2: f64) {
+    pub fn value(&mut self, st: &Stage, x_ref: &[f64], h2: f64) {
         self.mmd = mmd::kernel(
             samples(st, x_ref, h2, self.product, self.kernel),
             &mut self.kmat,
@@ -67,7 +68,7 @@ impl Kernel {
     }
 
     /// First-order pass: adds ∂MMD²/∂x̄ to the sample adjoint `st.lam`.
-    pub fn add_adjoint(&mut self, st: &mut Stage, x_ref: [f64; 3], h2: f64) {
+    pub fn add_adjoint(&mut self, st: &mut Stage, x_ref: &[f64], h2: f64) {
         mmd::gradient(
             samples(st, x_ref, h2, self.product, self.kernel),
             &self.kmat,
@@ -93,7 +94,7 @@ impl Kernel {
     pub fn add_hessian(
         &mut self,
         st: &Stage,
-        x_ref: [f64; 3],
+        x_ref: &[f64],
         h2: f64,
         sigma: f64,
         hb: &mut [f64],
@@ -101,7 +102,7 @@ impl Kernel {
         if sigma == 0.0 {
             return;
         }
-        let (n, nb) = (st.n, st.nb());
+        let (n, nb) = (st.b.nx * st.n, st.nb());
         mmd::hessian(
             samples(st, x_ref, h2, self.product, self.kernel),
             &self.kmat,
@@ -112,9 +113,9 @@ impl Kernel {
         );
         gemm(
             &mut self.wj,
-            3 * n,
+            n,
             nb,
-            3 * n,
+            n,
             false,
             1.0,
             &self.wm,
@@ -126,7 +127,7 @@ impl Kernel {
             hb,
             nb,
             nb,
-            3 * n,
+            n,
             true,
             1.0,
             &st.jcal,
@@ -138,15 +139,16 @@ impl Kernel {
 }
 
 /// The read-only MMD inputs of a stage: its samples and expectation weights A[0, :].
-fn samples(
-    st: &Stage,
-    x_ref: [f64; 3],
+fn samples<'a>(
+    st: &'a Stage,
+    x_ref: &'a [f64],
     h2: f64,
     product: bool,
     kernel: KernelSpec,
-) -> mmd::Samples<'_> {
+) -> mmd::Samples<'a> {
     mmd::Samples {
         n: st.n,
+        d: st.b.nx,
         xs: &st.xs,
         a: &st.a[..st.n],
         x_ref,

@@ -4,7 +4,7 @@
 //!
 //! At a stage s ≥ 1 the applied input of sample j is `s_j = sat(ũ + K̃ ξ_j)`, linear in the
 //! block before the saturation: `∂u_jo/∂θ_oc = ζ_jc` for the block entries θ_oc of input o
-//! (`θ_o0 = ũ_o`, `θ_oc = K̃_{o,c−1}`; [`uidx`]).
+//! (`θ_o0 = ũ_o`, `θ_oc = K̃_{o,c−1}`, c = 1..=n_x; [`uidx`]).
 //!
 //! - GEM: `(ū − u_trim)ᵀ R (ū − u_trim)` with the expected applied input `ū = Σ_j a_j s_j`
 //!   (the paper's `‖E[u_i] − u_trim‖²_R`).
@@ -14,24 +14,24 @@
 //! Without saturation and with a rule exact for quadratics in ξ both reduce to the unsaturated
 //! forms; they are used only with a saturation (the paper's formulation keeps its own).
 
-use super::super::linalg::quad3;
-use super::layout::{KO, NB, UO};
+use super::super::linalg::{quad, sum_first};
+use super::layout::Blk;
 use super::propagation::Stage;
 use super::SampleKind;
 
-/// Block index of θ_oc: ũ_o for c = 0, K̃_{o,c−1} for c = 1..3.
-const fn uidx(o: usize, c: usize) -> usize {
+/// Block index of θ_oc: ũ_o for c = 0, K̃_{o,c−1} for c = 1..=n_x.
+fn uidx(b: &Blk, o: usize, c: usize) -> usize {
     if c == 0 {
-        UO + o
+        b.uo() + o
     } else {
-        KO + 3 * o + c - 1
+        b.kidx(o, c - 1)
     }
 }
 
-/// The applied input of sample j (the f̂ input columns 3..6).
-fn applied(st: &Stage, j: usize) -> [f64; 3] {
-    let x = &st.xin[6 * j + 3..6 * j + 6];
-    [x[0], x[1], x[2]]
+/// The applied input of sample j (the f̂ input columns n_x..n_x + n_u).
+fn applied(st: &Stage, j: usize) -> &[f64] {
+    let (nx, nxu) = (st.b.nx, st.b.nxu());
+    &st.xin[nxu * j + nx..nxu * (j + 1)]
 }
 
 /// The stage's weights a (row 0 of its projection).
@@ -40,66 +40,62 @@ fn weights(st: &Stage) -> &[f64] {
 }
 
 /// The expected applied input ū = Σ_j a_j s_j.
-fn mean_input(st: &Stage) -> [f64; 3] {
-    let mut m = [0.0; 3];
+fn mean_input(st: &Stage) -> Vec<f64> {
+    let mut m = vec![0.0; st.b.nu];
     for (j, &aj) in weights(st).iter().enumerate() {
         let s = applied(st, j);
-        for o in 0..3 {
+        for o in 0..st.b.nu {
             m[o] += aj * s[o];
         }
     }
     m
 }
 
-/// `R d` for symmetric R (3×3 row-major).
-fn r_times(r: &[f64; 9], d: &[f64; 3]) -> [f64; 3] {
-    [0, 1, 2].map(|o| r[3 * o] * d[0] + r[3 * o + 1] * d[1] + r[3 * o + 2] * d[2])
+/// `R (y − r)` for symmetric R (n × n row-major).
+fn r_times_diff(r: &[f64], y: &[f64], t: &[f64]) -> Vec<f64> {
+    let n = y.len();
+    (0..n)
+        .map(|o| sum_first(n, |c| r[n * o + c] * (y[c] - t[c])))
+        .collect()
 }
 
 /// The input term's value at stage `st` (block of the stage).
-pub(super) fn value(kind: SampleKind, r: &[f64; 9], u_trim: &[f64; 3], st: &Stage) -> f64 {
+pub(super) fn value(kind: SampleKind, r: &[f64], u_trim: &[f64], st: &Stage) -> f64 {
     match kind {
-        SampleKind::Gem => quad3(r, &mean_input(st), u_trim, None),
+        SampleKind::Gem => quad(r, &mean_input(st), u_trim, None),
         SampleKind::Pc => weights(st)
             .iter()
             .enumerate()
-            .map(|(j, &aj)| aj * quad3(r, &applied(st, j), u_trim, None))
+            .map(|(j, &aj)| aj * quad(r, applied(st, j), u_trim, None))
             .sum(),
     }
 }
 
 /// `g +=` the input term's gradient in the block (g: the block's slice of ∇f).
-pub(super) fn gradient(
-    kind: SampleKind,
-    r: &[f64; 9],
-    u_trim: &[f64; 3],
-    st: &Stage,
-    g: &mut [f64],
-) {
+pub(super) fn gradient(kind: SampleKind, r: &[f64], u_trim: &[f64], st: &Stage, g: &mut [f64]) {
     let a = weights(st);
+    let (nu, nz, b) = (st.b.nu, st.b.nz(), st.b);
     match kind {
         SampleKind::Gem => {
-            let m = mean_input(st);
-            let rd = r_times(r, &[0, 1, 2].map(|o| m[o] - u_trim[o]));
+            let rd = r_times_diff(r, &mean_input(st), u_trim);
             for (j, &aj) in a.iter().enumerate() {
-                let zt = &st.zeta[4 * j..4 * j + 4];
-                for o in 0..3 {
-                    let w = 2.0 * rd[o] * aj * st.sd1[3 * j + o];
-                    for c in 0..4 {
-                        g[uidx(o, c)] += w * zt[c];
+                let zt = &st.zeta[nz * j..nz * (j + 1)];
+                for o in 0..nu {
+                    let w = 2.0 * rd[o] * aj * st.sd1[nu * j + o];
+                    for c in 0..nz {
+                        g[uidx(&b, o, c)] += w * zt[c];
                     }
                 }
             }
         }
         SampleKind::Pc => {
             for (j, &aj) in a.iter().enumerate() {
-                let s = applied(st, j);
-                let re = r_times(r, &[0, 1, 2].map(|o| s[o] - u_trim[o]));
-                let zt = &st.zeta[4 * j..4 * j + 4];
-                for o in 0..3 {
-                    let w = 2.0 * aj * re[o] * st.sd1[3 * j + o];
-                    for c in 0..4 {
-                        g[uidx(o, c)] += w * zt[c];
+                let re = r_times_diff(r, applied(st, j), u_trim);
+                let zt = &st.zeta[nz * j..nz * (j + 1)];
+                for o in 0..nu {
+                    let w = 2.0 * aj * re[o] * st.sd1[nu * j + o];
+                    for c in 0..nz {
+                        g[uidx(&b, o, c)] += w * zt[c];
                     }
                 }
             }
@@ -107,11 +103,11 @@ pub(super) fn gradient(
     }
 }
 
-/// `hb += σ ∇²` of the input term in the block (hb: NB × NB row-major).
+/// `hb += σ ∇²` of the input term in the block (hb: nb × nb row-major).
 pub(super) fn hessian(
     kind: SampleKind,
-    r: &[f64; 9],
-    u_trim: &[f64; 3],
+    r: &[f64],
+    u_trim: &[f64],
     st: &Stage,
     sigma: f64,
     hb: &mut [f64],
@@ -120,33 +116,35 @@ pub(super) fn hessian(
         return;
     }
     let a = weights(st);
+    let (nu, nz, b, nb) = (st.b.nu, st.b.nz(), st.b, st.b.nb);
+    let nzz = nz * nz;
     // Per input o: the curvature weights Σ_j c_jo ζ_j ζ_jᵀ (c_jo: the sat'' terms) and, for
     // the Gauss–Newton part, GEM's G[o] = ∂ū_o/∂θ_o· or PC's per-sample products.
-    let mut curv = [[0.0f64; 16]; 3];
+    let mut curv = vec![0.0f64; nu * nzz];
     match kind {
         SampleKind::Gem => {
-            let m = mean_input(st);
-            let rd = r_times(r, &[0, 1, 2].map(|o| m[o] - u_trim[o]));
-            let mut gm = [[0.0f64; 4]; 3];
+            let rd = r_times_diff(r, &mean_input(st), u_trim);
+            let mut gm = vec![0.0f64; nu * nz];
             for (j, &aj) in a.iter().enumerate() {
-                let zt = &st.zeta[4 * j..4 * j + 4];
-                for o in 0..3 {
-                    let d1 = aj * st.sd1[3 * j + o];
-                    let d2 = 2.0 * rd[o] * aj * st.sd2[3 * j + o];
-                    for c in 0..4 {
-                        gm[o][c] += d1 * zt[c];
-                        for c2 in 0..4 {
-                            curv[o][4 * c + c2] += d2 * zt[c] * zt[c2];
+                let zt = &st.zeta[nz * j..nz * (j + 1)];
+                for o in 0..nu {
+                    let d1 = aj * st.sd1[nu * j + o];
+                    let d2 = 2.0 * rd[o] * aj * st.sd2[nu * j + o];
+                    for c in 0..nz {
+                        gm[nz * o + c] += d1 * zt[c];
+                        for c2 in 0..nz {
+                            curv[nzz * o + nz * c + c2] += d2 * zt[c] * zt[c2];
                         }
                     }
                 }
             }
-            for o in 0..3 {
-                for o2 in 0..3 {
-                    let w = 2.0 * sigma * r[3 * o + o2];
-                    for c in 0..4 {
-                        for c2 in 0..4 {
-                            hb[NB * uidx(o, c) + uidx(o2, c2)] += w * gm[o][c] * gm[o2][c2];
+            for o in 0..nu {
+                for o2 in 0..nu {
+                    let w = 2.0 * sigma * r[nu * o + o2];
+                    for c in 0..nz {
+                        for c2 in 0..nz {
+                            hb[nb * uidx(&b, o, c) + uidx(&b, o2, c2)] +=
+                                w * gm[nz * o + c] * gm[nz * o2 + c2];
                         }
                     }
                 }
@@ -154,36 +152,35 @@ pub(super) fn hessian(
         }
         SampleKind::Pc => {
             for (j, &aj) in a.iter().enumerate() {
-                let s = applied(st, j);
-                let re = r_times(r, &[0, 1, 2].map(|o| s[o] - u_trim[o]));
-                let zt = &st.zeta[4 * j..4 * j + 4];
-                let d1 = &st.sd1[3 * j..3 * j + 3];
-                for o in 0..3 {
-                    let d2 = 2.0 * aj * re[o] * st.sd2[3 * j + o];
-                    for o2 in 0..3 {
-                        let w = 2.0 * sigma * aj * r[3 * o + o2] * d1[o] * d1[o2];
+                let re = r_times_diff(r, applied(st, j), u_trim);
+                let zt = &st.zeta[nz * j..nz * (j + 1)];
+                let d1 = &st.sd1[nu * j..nu * (j + 1)];
+                for o in 0..nu {
+                    let d2 = 2.0 * aj * re[o] * st.sd2[nu * j + o];
+                    for o2 in 0..nu {
+                        let w = 2.0 * sigma * aj * r[nu * o + o2] * d1[o] * d1[o2];
                         if w == 0.0 {
                             continue;
                         }
-                        for c in 0..4 {
-                            for c2 in 0..4 {
-                                hb[NB * uidx(o, c) + uidx(o2, c2)] += w * zt[c] * zt[c2];
+                        for c in 0..nz {
+                            for c2 in 0..nz {
+                                hb[nb * uidx(&b, o, c) + uidx(&b, o2, c2)] += w * zt[c] * zt[c2];
                             }
                         }
                     }
-                    for c in 0..4 {
-                        for c2 in 0..4 {
-                            curv[o][4 * c + c2] += d2 * zt[c] * zt[c2];
+                    for c in 0..nz {
+                        for c2 in 0..nz {
+                            curv[nzz * o + nz * c + c2] += d2 * zt[c] * zt[c2];
                         }
                     }
                 }
             }
         }
     }
-    for o in 0..3 {
-        for c in 0..4 {
-            for c2 in 0..4 {
-                hb[NB * uidx(o, c) + uidx(o, c2)] += sigma * curv[o][4 * c + c2];
+    for o in 0..nu {
+        for c in 0..nz {
+            for c2 in 0..nz {
+                hb[nb * uidx(&b, o, c) + uidx(&b, o, c2)] += sigma * curv[nzz * o + nz * c + c2];
             }
         }
     }

@@ -1,36 +1,46 @@
 //! Moment matching (paper eqs. mean_constraint, covariance_constraint): the PCE mean and
 //! covariance of the samples of stage i−1 must equal x̲_i and L_iL_iᵀ.
 //!
-//! The mean always enters as 3 equality rows. The covariance match `C = X̃ᵀX̃ = LLᵀ` enters
-//! either as the 6 lower-triangle equality rows of `E = C − LLᵀ` or, in Frobenius mode, as the
-//! penalty `w_F ‖E‖²_F` on the objective (the full 3×3 norm: off-diagonal entries count twice).
+//! The mean always enters as n_x equality rows. The covariance match `C = X̃ᵀX̃ = LLᵀ` enters
+//! either as the n_x (n_x + 1)/2 lower-triangle equality rows of `E = C − LLᵀ` or, in
+//! Frobenius mode, as the penalty `w_F ‖E‖²_F` on the objective (the full n_x × n_x norm:
+//! off-diagonal entries count twice).
 //! Its Hessian is Gauss–Newton plus the exact curvature of LLᵀ; the curvature of C through
 //! the samples is carried by the PCE adjoint like every other term on X̂.
 
-use super::super::linalg::sym_from_tri_multipliers;
-use super::layout::{block_len, Group, Layout, LO, NB, TRI, XM};
+use super::super::linalg::add_sym_from_tri_multipliers;
+use super::layout::{Blk, Group, Layout};
 use super::propagation::Stage;
-use super::tri::{add9, add_rows_times_sym, gram_l, jac_llt, pce_moments, scale9, sym_times_l};
+use super::tri::{add_rows_times_sym, add_scaled, gram_l, jac_llt, pce_moments, scale, sym_times_l};
 use super::CovarianceMode;
 
 /// Per constrained step i = 1..N−1: the covariance pieces shared by the passes.
 #[derive(Clone)]
 pub(super) struct Step {
-    /// E = X̃ᵀX̃ − LLᵀ (full 3×3) at the cached point.
-    pub e: [f64; 9],
-    /// ∂C_t/∂(block i−1) for the lower-triangle pairs t, (6, nb_{i−1}).
+    /// The block arithmetic.
+    b: Blk,
+    /// The lower-triangle pairs (a, b) in storage order.
+    tri: Vec<(usize, usize)>,
+    /// E = X̃ᵀX̃ − LLᵀ (n_x × n_x) at the cached point.
+    pub e: Vec<f64>,
+    /// ∂C_t/∂(block i−1) for the lower-triangle pairs t, (nt, nb_{i−1}).
     jc: Vec<f64>,
-    /// ∂(LLᵀ)_t/∂L_e, (6, 6).
-    jl: [f64; 36],
+    /// ∂(LLᵀ)_t/∂L_e, (nt, nt).
+    jl: Vec<f64>,
+    /// Scratch of `sample_jacobian`: Σ_p X̃_pb Z_p[a] per (a, b), (n_x², nb_{i−1}).
+    t3: Vec<f64>,
 }
 
 impl Step {
     /// Zeroed, for a previous block of `nbp` entries.
-    pub fn new(nbp: usize) -> Self {
+    pub fn new(b: Blk, nbp: usize) -> Self {
         Step {
-            e: [0.0; 9],
-            jc: vec![0.0; 6 * nbp],
-            jl: [0.0; 36],
+            b,
+            tri: b.tri(),
+            e: vec![0.0; b.nx * b.nx],
+            jc: vec![0.0; b.nt * nbp],
+            jl: vec![0.0; b.nt * b.nt],
+            t3: vec![0.0; b.nx * b.nx * nbp],
         }
     }
 
@@ -46,24 +56,25 @@ impl Step {
         jitter: f64,
         g: &mut [f64],
         f: &mut f64,
-    ) -> [f64; 9] {
-        let (mean, mut cmat) = pce_moments(&st.xhat, st.p);
+    ) -> Vec<f64> {
+        let (nx, lo, nt) = (self.b.nx, self.b.lo(), self.b.nt);
+        let (mean, mut cmat) = pce_moments(&st.xhat, st.p, nx);
         if jitter != 0.0 {
-            for a in 0..3 {
-                cmat[4 * a] += jitter;
+            for a in 0..nx {
+                cmat[(nx + 1) * a] += jitter;
             }
         }
-        let llt = gram_l(&blk[LO..LO + 6]);
-        for k in 0..9 {
+        let llt = gram_l(&blk[lo..lo + nt], nx);
+        for k in 0..nx * nx {
             self.e[k] = cmat[k] - llt[k];
         }
-        for a in 0..3 {
-            g[a] = mean[a] - blk[XM + a];
+        for a in 0..nx {
+            g[a] = mean[a] - blk[Blk::XM + a];
         }
         match cov {
             CovarianceMode::Equality => {
-                for (t, &(a, b)) in TRI.iter().enumerate() {
-                    g[3 + t] = self.e[3 * a + b];
+                for (t, &(a, b)) in self.tri.iter().enumerate() {
+                    g[nx + t] = self.e[nx * a + b];
                 }
             }
             CovarianceMode::Frobenius { weight } => {
@@ -75,40 +86,41 @@ impl Step {
 
     /// First order, Frobenius mode: adds `∂(w_F ‖E‖²)/∂X̂` to the PCE adjoint of stage i−1.
     pub fn add_penalty_adjoint(&self, st: &mut Stage, wf: f64) {
-        let sf = scale9(&self.e, 4.0 * wf);
-        add_rows_times_sym(&mut st.psi, &st.xhat, st.p, &sf);
+        let sf = scale(&self.e, 4.0 * wf);
+        add_rows_times_sym(&mut st.psi, &st.xhat, st.p, &sf, self.b.nx);
     }
 
     /// First order, the columns of block i−1 in the step's Jacobian group: the mean rows are
     /// row 0 of Z, ∂C is built from Z and X̃.
     pub fn sample_jacobian(&mut self, st: &Stage, cov: CovarianceMode, grp: &mut Group<'_>) {
-        let (p, nb) = (st.p, st.nb());
+        let (p, nb, nx) = (st.p, st.nb(), self.b.nx);
         let (loc, ncl) = (&mut *grp.loc, grp.ncl);
-        for a in 0..3 {
+        for a in 0..nx {
             loc[a * ncl..a * ncl + nb].copy_from_slice(&st.z[a * p * nb..(a * p + 1) * nb]);
         }
         // ∂C_ab = Σ_{p≥1} X̃_pb Z_p[a] + X̃_pa Z_p[b].
-        let mut t3 = [0.0f64; 9 * NB];
+        let t3 = &mut self.t3;
+        t3.fill(0.0);
         for pp in 1..p {
-            for a in 0..3 {
+            for a in 0..nx {
                 let zr = &st.z[(a * p + pp) * nb..(a * p + pp + 1) * nb];
-                for b in 0..3 {
-                    let x = st.xhat[3 * pp + b];
-                    let tr = &mut t3[(3 * a + b) * nb..(3 * a + b + 1) * nb];
+                for b in 0..nx {
+                    let x = st.xhat[nx * pp + b];
+                    let tr = &mut t3[(nx * a + b) * nb..(nx * a + b + 1) * nb];
                     for (t, zv) in tr.iter_mut().zip(zr) {
                         *t += x * zv;
                     }
                 }
             }
         }
-        for (t, &(a, b)) in TRI.iter().enumerate() {
+        for (t, &(a, b)) in self.tri.iter().enumerate() {
             for k in 0..nb {
-                self.jc[t * nb + k] = t3[(3 * a + b) * nb + k] + t3[(3 * b + a) * nb + k];
+                self.jc[t * nb + k] = t3[(nx * a + b) * nb + k] + t3[(nx * b + a) * nb + k];
             }
         }
         if cov == CovarianceMode::Equality {
-            for t in 0..6 {
-                loc[(3 + t) * ncl..(3 + t) * ncl + nb]
+            for t in 0..self.b.nt {
+                loc[(nx + t) * ncl..(nx + t) * ncl + nb]
                     .copy_from_slice(&self.jc[t * nb..(t + 1) * nb]);
             }
         }
@@ -124,25 +136,26 @@ impl Step {
         grp: &mut Group<'_>,
         grad: &mut [f64],
     ) {
+        let (nx, lo, nt) = (self.b.nx, self.b.lo(), self.b.nt);
         let (loc, ncl, nbp) = (&mut *grp.loc, grp.ncl, grp.nbp);
-        let l6 = &blk[LO..LO + 6];
-        self.jl = jac_llt(l6);
-        for a in 0..3 {
-            loc[a * ncl + nbp + XM + a] = -1.0;
+        let l = &blk[lo..lo + nt];
+        self.jl = jac_llt(&self.b, l);
+        for a in 0..nx {
+            loc[a * ncl + nbp + Blk::XM + a] = -1.0;
         }
         match cov {
             CovarianceMode::Equality => {
-                for t in 0..6 {
-                    for e in 0..6 {
-                        loc[(3 + t) * ncl + nbp + LO + e] = -self.jl[6 * t + e];
+                for t in 0..nt {
+                    for e in 0..nt {
+                        loc[(nx + t) * ncl + nbp + lo + e] = -self.jl[nt * t + e];
                     }
                 }
             }
             CovarianceMode::Frobenius { weight } => {
                 // ∂/∂L of w‖C − LLᵀ‖² = −4w E L.
-                let el = sym_times_l(&scale9(&self.e, -4.0 * weight), l6);
-                for e in 0..6 {
-                    grad[LO + e] += el[e];
+                let el = sym_times_l(&scale(&self.e, -4.0 * weight), l, nx);
+                for e in 0..nt {
+                    grad[lo + e] += el[e];
                 }
             }
         }
@@ -157,15 +170,17 @@ impl Step {
         cov: CovarianceMode,
         sigma: f64,
         lambda: &[f64],
-        srest: &mut [f64; 9],
+        srest: &mut [f64],
     ) {
-        st.psi[..3].copy_from_slice(&lambda[..3]);
+        let (nx, nt) = (self.b.nx, self.b.nt);
+        st.psi[..nx].copy_from_slice(&lambda[..nx]);
         match cov {
             CovarianceMode::Equality => {
-                let sc = sym_from_tri_multipliers(&lambda[3..9]);
-                add9(srest, &sc, 1.0);
+                add_sym_from_tri_multipliers(srest, &lambda[nx..nx + nt], nx, 1.0);
             }
-            CovarianceMode::Frobenius { weight } => add9(srest, &self.e, 4.0 * weight * sigma),
+            CovarianceMode::Frobenius { weight } => {
+                add_scaled(srest, &self.e, 4.0 * weight * sigma)
+            }
         }
     }
 
@@ -183,12 +198,13 @@ impl Step {
         if sigma == 0.0 {
             return;
         }
-        let nb = block_len(s);
+        let (lo, nt, nbi) = (self.b.lo(), self.b.nt, self.b.nb);
+        let nb = self.b.block_len(s);
         let (prev_off, hb_off, cross_off) =
             (lay.hess_diag[s], lay.hess_diag[s + 1], lay.hess_cross[s]);
         {
             let hb = &mut hloc[prev_off..prev_off + nb * nb];
-            for (t, &(a, b)) in TRI.iter().enumerate() {
+            for (t, &(a, b)) in self.tri.iter().enumerate() {
                 let gam = sigma * wf * if a == b { 2.0 } else { 4.0 };
                 let jc = &self.jc[t * nb..(t + 1) * nb];
                 for k in 0..nb {
@@ -198,16 +214,16 @@ impl Step {
                 }
             }
         }
-        for (t, &(a, b)) in TRI.iter().enumerate() {
+        for (t, &(a, b)) in self.tri.iter().enumerate() {
             let gam = sigma * wf * if a == b { 2.0 } else { 4.0 };
-            let jl = &self.jl[6 * t..6 * t + 6];
+            let jl = &self.jl[nt * t..nt * (t + 1)];
             let jc = &self.jc[t * nb..(t + 1) * nb];
-            for e in 0..6 {
-                for e2 in 0..6 {
-                    hloc[hb_off + NB * (LO + e) + LO + e2] += gam * jl[e] * jl[e2];
+            for e in 0..nt {
+                for e2 in 0..nt {
+                    hloc[hb_off + nbi * (lo + e) + lo + e2] += gam * jl[e] * jl[e2];
                 }
                 for k in 0..nb {
-                    hloc[cross_off + nb * (LO + e) + k] -= gam * jl[e] * jc[k];
+                    hloc[cross_off + nb * (lo + e) + k] -= gam * jl[e] * jc[k];
                 }
             }
         }
@@ -215,18 +231,13 @@ impl Step {
 
     /// Second order: the form S of the direct curvature `½ tr(S LLᵀ)` of the step's terms in
     /// L (multipliers of the covariance rows, or the penalty's −4 w_F σ E), added to `sl`.
-    pub fn add_gram_form(
-        &self,
-        cov: CovarianceMode,
-        sigma: f64,
-        lambda: &[f64],
-        sl: &mut [f64; 9],
-    ) {
+    pub fn add_gram_form(&self, cov: CovarianceMode, sigma: f64, lambda: &[f64], sl: &mut [f64]) {
+        let (nx, nt) = (self.b.nx, self.b.nt);
         match cov {
             CovarianceMode::Equality => {
-                add9(sl, &sym_from_tri_multipliers(&lambda[3..9]), -1.0);
+                add_sym_from_tri_multipliers(sl, &lambda[nx..nx + nt], nx, -1.0);
             }
-            CovarianceMode::Frobenius { weight } => add9(sl, &self.e, -4.0 * weight * sigma),
+            CovarianceMode::Frobenius { weight } => add_scaled(sl, &self.e, -4.0 * weight * sigma),
         }
     }
 }

@@ -15,22 +15,30 @@
 
 use crate::{Error, Result};
 
-/// The saturation of the three inputs.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The saturation of the n_u inputs.
+#[derive(Clone, Debug, PartialEq)]
 pub(crate) struct Saturation {
-    lo: [f64; 3],
-    hi: [f64; 3],
-    delta: [f64; 3],
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    delta: Vec<f64>,
 }
 
 impl Saturation {
-    /// Box `[lo, hi]` per input and half-widths δ.
+    /// Box `[lo, hi]` per input and half-widths δ (n_u each, n_u = `lo.len()`).
     ///
     /// # Errors
-    /// [`Error::InvalidArgument`] naming the input unless the box is finite and
-    /// `0 < 2δ ≤ hi − lo`.
-    pub fn new(lo: [f64; 3], hi: [f64; 3], delta: [f64; 3]) -> Result<Self> {
-        for r in 0..3 {
+    /// [`Error::Shape`] on a δ of the wrong length, [`Error::InvalidArgument`] naming the
+    /// input unless the box is finite and `0 < 2δ ≤ hi − lo`.
+    pub fn new(lo: &[f64], hi: &[f64], delta: &[f64]) -> Result<Self> {
+        let nu = lo.len();
+        if delta.len() != nu || hi.len() != nu {
+            return Err(Error::shape(
+                "saturation",
+                format!("({nu},) = (n_u,)"),
+                format!("({},)", delta.len()),
+            ));
+        }
+        for r in 0..nu {
             let (l, h, d) = (lo[r], hi[r], delta[r]);
             if !(l.is_finite() && h.is_finite()) {
                 return Err(Error::InvalidArgument(format!(
@@ -45,7 +53,11 @@ impl Saturation {
                 )));
             }
         }
-        Ok(Saturation { lo, hi, delta })
+        Ok(Saturation {
+            lo: lo.to_vec(),
+            hi: hi.to_vec(),
+            delta: delta.to_vec(),
+        })
     }
 
     /// `(sat(u), sat'(u), sat''(u))` of input r.
@@ -83,7 +95,7 @@ mod tests {
     use super::*;
 
     fn sat() -> Saturation {
-        Saturation::new([-1.0, 0.0, -3.0], [2.0, 0.5, 3.0], [0.2, 0.25, 0.05]).unwrap()
+        Saturation::new(&[-1.0, 0.0, -3.0], &[2.0, 0.5, 3.0], &[0.2, 0.25, 0.05]).unwrap()
     }
 
     #[test]
@@ -141,10 +153,10 @@ mod tests {
     #[test]
     fn bad_settings_are_errors() {
         let inf = f64::INFINITY;
-        assert!(Saturation::new([0.0; 3], [1.0, 1.0, inf], [0.1; 3]).is_err());
-        assert!(Saturation::new([0.0; 3], [1.0; 3], [0.1, 0.0, 0.1]).is_err());
-        assert!(Saturation::new([0.0; 3], [1.0; 3], [0.1, 0.6, 0.1]).is_err());
-        assert!(Saturation::new([0.0; 3], [1.0; 3], [0.1, f64::NAN, 0.1]).is_err());
-        assert!(Saturation::new([0.0; 3], [1.0; 3], [0.5; 3]).is_ok());
+        assert!(Saturation::new(&[0.0; 3], &[1.0, 1.0, inf], &[0.1; 3]).is_err());
+        assert!(Saturation::new(&[0.0; 3], &[1.0; 3], &[0.1, 0.0, 0.1]).is_err());
+        assert!(Saturation::new(&[0.0; 3], &[1.0; 3], &[0.1, 0.6, 0.1]).is_err());
+        assert!(Saturation::new(&[0.0; 3], &[1.0; 3], &[0.1, f64::NAN, 0.1]).is_err());
+        assert!(Saturation::new(&[0.0; 3], &[1.0; 3], &[0.5; 3]).is_ok());
     }
 }

@@ -1,121 +1,138 @@
-//! 3×3 algebra of the sample NLP: the lower-triangular factor L (6 entries, row by row, see
-//! [`TRI`]), Gram matrices LLᵀ and K̃K̃ᵀ, PCE moments and small symmetric products. All full
-//! matrices are 3×3 row-major.
+//! Small dense algebra of the sample NLP: the lower-triangular factor L (n_x (n_x + 1)/2
+//! entries, row by row, see [`Blk::tri`]), Gram matrices LLᵀ and K̃K̃ᵀ, PCE moments and small
+//! symmetric products. All full matrices are row-major; n is n_x unless said otherwise. The
+//! sums run in the order of the written-out 3×3 formulas they generalise (bit for bit).
 
-use super::layout::{lidx, LO, NB, TRI};
+use super::layout::Blk;
 
-/// Mean `X̂[0]` and covariance X̃ᵀX̃ (full 3×3) of PCE coefficients X̂ (p × 3): with an
+/// Mean `X̂[0]` (n) and covariance X̃ᵀX̃ (n × n) of PCE coefficients X̂ (p × n): with an
 /// orthonormal basis the mean is the first coefficient and the covariance the Gram matrix of
 /// the others.
-pub(super) fn pce_moments(xhat: &[f64], p: usize) -> ([f64; 3], [f64; 9]) {
-    let mean = [xhat[0], xhat[1], xhat[2]];
-    let mut c = [0.0; 9];
+pub(super) fn pce_moments(xhat: &[f64], p: usize, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let mean = xhat[..n].to_vec();
+    let mut c = vec![0.0; n * n];
     for pp in 1..p {
-        let x = &xhat[3 * pp..3 * pp + 3];
-        for a in 0..3 {
-            for b in 0..3 {
-                c[3 * a + b] += x[a] * x[b];
+        let x = &xhat[n * pp..n * pp + n];
+        for a in 0..n {
+            for b in 0..n {
+                c[n * a + b] += x[a] * x[b];
             }
         }
     }
     (mean, c)
 }
 
-/// `Σ_ab M_ab N_ab` = tr(M N) for symmetric M, N.
-pub(super) fn trace_prod(m: &[f64; 9], n: &[f64; 9]) -> f64 {
+/// `Σ_ab M_ab N_ab` = tr(M N) for symmetric M, N of the same size.
+pub(super) fn trace_prod(m: &[f64], n: &[f64]) -> f64 {
     m.iter().zip(n).map(|(a, b)| a * b).sum()
 }
 
-/// L Lᵀ (full 3×3) from the 6 lower-triangle entries.
-pub(super) fn gram_l(l6: &[f64]) -> [f64; 9] {
-    gram_k(&unpack_l(l6))
+/// L Lᵀ (n × n) from the lower-triangle entries.
+pub(super) fn gram_l(l: &[f64], n: usize) -> Vec<f64> {
+    gram_k(&unpack_l(l, n), n, n)
 }
 
-/// K Kᵀ (full 3×3) from a row-major 3×3 K.
-pub(super) fn gram_k(k9: &[f64]) -> [f64; 9] {
-    let mut g = [0.0; 9];
-    for a in 0..3 {
-        for b in 0..3 {
-            g[3 * a + b] = (0..3).map(|c| k9[3 * a + c] * k9[3 * b + c]).sum();
+/// K Kᵀ (rows × rows) from a row-major K (rows × cols).
+pub(super) fn gram_k(k: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+    let mut g = vec![0.0; rows * rows];
+    for a in 0..rows {
+        for b in 0..rows {
+            g[rows * a + b] = (0..cols).map(|c| k[cols * a + c] * k[cols * b + c]).sum();
         }
     }
     g
 }
 
-/// The full 3×3 L from its 6 lower-triangle entries.
-fn unpack_l(l6: &[f64]) -> [f64; 9] {
-    [l6[0], 0.0, 0.0, l6[1], l6[2], 0.0, l6[3], l6[4], l6[5]]
+/// The full n × n L from its lower-triangle entries.
+fn unpack_l(l: &[f64], n: usize) -> Vec<f64> {
+    let mut full = vec![0.0; n * n];
+    let mut t = 0;
+    for a in 0..n {
+        for c in 0..=a {
+            full[n * a + c] = l[t];
+            t += 1;
+        }
+    }
+    full
 }
 
 /// ‖row r of L‖² (the variance of x_r, as Cov x = LLᵀ).
-pub(super) fn row_norm2_l(l6: &[f64], r: usize) -> f64 {
-    (0..=r).map(|c| l6[r * (r + 1) / 2 + c].powi(2)).sum()
+pub(super) fn row_norm2_l(l: &[f64], r: usize) -> f64 {
+    (0..=r).map(|c| l[r * (r + 1) / 2 + c].powi(2)).sum()
 }
 
-/// (S L) restricted to the lower triangle, 6 entries: the gradient of ½ tr(S LLᵀ).
-pub(super) fn sym_times_l(s: &[f64; 9], l6: &[f64]) -> [f64; 6] {
-    let l = unpack_l(l6);
-    let mut out = [0.0; 6];
-    for (t, &(a, c)) in TRI.iter().enumerate() {
-        out[t] = (0..3).map(|b| s[3 * a + b] * l[3 * b + c]).sum();
-    }
-    out
-}
-
-/// S K (3×3 row-major): the gradient of ½ tr(S KKᵀ).
-pub(super) fn sym_times_full(s: &[f64; 9], k9: &[f64]) -> [f64; 9] {
-    let mut out = [0.0; 9];
-    for a in 0..3 {
-        for c in 0..3 {
-            out[3 * a + c] = (0..3).map(|b| s[3 * a + b] * k9[3 * b + c]).sum();
+/// (S L) restricted to the lower triangle: the gradient of ½ tr(S LLᵀ).
+pub(super) fn sym_times_l(s: &[f64], l: &[f64], n: usize) -> Vec<f64> {
+    let full = unpack_l(l, n);
+    let mut out = Vec::with_capacity(n * (n + 1) / 2);
+    for a in 0..n {
+        for c in 0..=a {
+            out.push((0..n).map(|b| s[n * a + b] * full[n * b + c]).sum());
         }
     }
     out
 }
 
-/// ∂(LLᵀ)_t/∂L_e (6 × 6, row-major) for the lower-triangle pairs t and entries e.
-pub(super) fn jac_llt(l6: &[f64]) -> [f64; 36] {
-    let mut j = [0.0; 36];
-    for (t, &(a, b)) in TRI.iter().enumerate() {
+/// S K (rows × cols) for S (rows × rows) and K (rows × cols): the gradient of ½ tr(S KKᵀ).
+pub(super) fn sym_times_full(s: &[f64], k: &[f64], rows: usize, cols: usize) -> Vec<f64> {
+    let mut out = vec![0.0; rows * cols];
+    for a in 0..rows {
+        for c in 0..cols {
+            out[cols * a + c] = (0..rows).map(|b| s[rows * a + b] * k[cols * b + c]).sum();
+        }
+    }
+    out
+}
+
+/// ∂(LLᵀ)_t/∂L_e (nt × nt, row-major) for the lower-triangle pairs t and entries e.
+pub(super) fn jac_llt(bk: &Blk, l: &[f64]) -> Vec<f64> {
+    let (nt, lo) = (bk.nt, bk.lo());
+    let mut j = vec![0.0; nt * nt];
+    for (t, (a, b)) in bk.tri().into_iter().enumerate() {
         for c in 0..=b {
-            j[6 * t + lidx(a, c) - LO] += l6[lidx(b, c) - LO];
-            j[6 * t + lidx(b, c) - LO] += l6[lidx(a, c) - LO];
+            j[nt * t + bk.lidx(a, c) - lo] += l[bk.lidx(b, c) - lo];
+            j[nt * t + bk.lidx(b, c) - lo] += l[bk.lidx(a, c) - lo];
         }
     }
     j
 }
 
 /// s M.
-pub(super) fn scale9(m: &[f64; 9], s: f64) -> [f64; 9] {
-    m.map(|x| s * x)
+pub(super) fn scale(m: &[f64], s: f64) -> Vec<f64> {
+    m.iter().map(|x| s * x).collect()
 }
 
 /// dst += s M.
-pub(super) fn add9(dst: &mut [f64; 9], m: &[f64; 9], s: f64) {
+pub(super) fn add_scaled(dst: &mut [f64], m: &[f64], s: f64) {
     for (d, x) in dst.iter_mut().zip(m) {
         *d += s * x;
     }
 }
 
-/// ψ_p += X̂_p S for the rows p ≥ 1 of the PCE coefficients X̂ (p × 3): the adjoint of a
+/// ψ_p += X̂_p S for the rows p ≥ 1 of the PCE coefficients X̂ (p × n): the adjoint of a
 /// term ½ tr(S X̃ᵀX̃) on the coefficients.
-pub(super) fn add_rows_times_sym(psi: &mut [f64], xhat: &[f64], p: usize, s: &[f64; 9]) {
+pub(super) fn add_rows_times_sym(psi: &mut [f64], xhat: &[f64], p: usize, s: &[f64], n: usize) {
     for pp in 1..p {
-        let x = [xhat[3 * pp], xhat[3 * pp + 1], xhat[3 * pp + 2]];
-        for b in 0..3 {
-            psi[3 * pp + b] += x[0] * s[b] + x[1] * s[3 + b] + x[2] * s[6 + b];
+        let x = &xhat[n * pp..n * (pp + 1)];
+        for b in 0..n {
+            let mut t = x[0] * s[b];
+            for a in 1..n {
+                t += x[a] * s[n * a + b];
+            }
+            psi[n * pp + b] += t;
         }
     }
 }
 
-/// `hb += ∇²_L ½ tr(S LLᵀ)` on the L entries of a block (hb: NB × NB row-major): the entry
+/// `hb += ∇²_L ½ tr(S LLᵀ)` on the L entries of a block (hb: nb × nb row-major): the entry
 /// δ_cc' S_ab at (L_ac, L_bc'). All terms of the objective and constraints quadratic in LLᵀ
 /// add their S first, so that this runs once per block.
-pub(super) fn add_gram_l_hessian(hb: &mut [f64], s: &[f64; 9]) {
-    for a in 0..3 {
-        for b in 0..3 {
+pub(super) fn add_gram_l_hessian(bk: &Blk, hb: &mut [f64], s: &[f64]) {
+    let (n, nb) = (bk.nx, bk.nb);
+    for a in 0..n {
+        for b in 0..n {
             for c in 0..=a.min(b) {
-                hb[NB * lidx(a, c) + lidx(b, c)] += s[3 * a + b];
+                hb[nb * bk.lidx(a, c) + bk.lidx(b, c)] += s[n * a + b];
             }
         }
     }
