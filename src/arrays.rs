@@ -107,18 +107,6 @@ pub fn vec_of(
     Ok(slice_of(&v, what)?.to_vec())
 }
 
-/// A float64 C-contiguous array of the fixed shape `expected` (N values) as an array.
-pub fn array_of<const N: usize>(
-    obj: &Bound<'_, PyAny>,
-    what: &str,
-    expected: &[usize],
-) -> PyResult<[f64; N]> {
-    let dims: Vec<Option<usize>> = expected.iter().map(|&d| Some(d)).collect();
-    let v = vec_of(obj, what, &dims)?;
-    v.try_into()
-        .map_err(|_| value_error(format!("{what}: expected {N} values")))
-}
-
 /// A new `(rows, cols)` numpy array owning `v` (row-major).
 pub fn to_2d<T: numpy::Element>(
     py: Python<'_>,

@@ -120,7 +120,7 @@ fn engine_steady_state<'py>(
     require_stable: bool,
 ) -> PyCoreResult<Bound<'py, PyArray1<f64>>> {
     let s = contiguous("u", &u)?;
-    let u: [f64; 3] = s
+    let u: engine::Vec3 = s
         .try_into()
         .map_err(|_| Error::shape("u", "(3,)", format!("({},)", s.len())))?;
     let x = py.detach(|| {

@@ -11,11 +11,11 @@ use std::sync::Arc;
 
 use gemsmpc_core::model::BatchModel;
 use gemsmpc_core::ocp::{
-    cantelli_kappa as core_cantelli_kappa, paper_kappa, Boxes, CovarianceMode, Evaluation,
-    MeanOcp as CoreMean, MeanOcpConfig, MmdKernel, Nlp, PairTerm, SampleKind,
-    SampleOcp as CoreSample, SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity,
-    DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_KERNEL_SMOOTHING, DEFAULT_RHO,
-    DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
+    cantelli_kappa as core_cantelli_kappa, decoder_latent_dim, identity, paper_kappa, Boxes,
+    CovarianceMode, Dims, Evaluation, MeanOcp as CoreMean, MeanOcpConfig, MmdKernel, Nlp, PairTerm,
+    SampleKind, SampleOcp as CoreSample, SampleOcpConfig, SampleSet, SampleSets, Slice, Sparsity,
+    DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_KERNEL_SMOOTHING, DEFAULT_Q, DEFAULT_R,
+    DEFAULT_RHO, DEFAULT_SIGMA_SMOOTHING, PAPER_EPS,
 };
 use numpy::{
     PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
@@ -23,54 +23,123 @@ use numpy::{
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PySlice};
 
-use crate::arrays::{array_of, f64_view, slice_of, value_error, vec_of};
+use crate::arrays::{f64_view, slice_of, value_error, vec_of};
 use crate::error::PyCoreErr;
 use crate::mlp::Mlp;
 
-/// The parameters `(x0, x_ref, u_trim)` of `set_parameters`, (3,) each.
-fn params3(
+/// A float64 vector of the system dimension `n` (named `sym`, e.g. "n_x"), or a ValueError
+/// naming both: `x0: expected shape (2,) = (n_x,), got (3,)`.
+fn dim_vec(obj: &Bound<'_, PyAny>, what: &str, n: usize, sym: &str) -> PyResult<Vec<f64>> {
+    let v = f64_view(obj, what, &[None], &[sym])?;
+    let got = v.shape()[0];
+    if got != n {
+        return Err(value_error(format!(
+            "{what}: expected shape ({n},) = ({sym},), got ({got},)"
+        )));
+    }
+    Ok(slice_of(&v, what)?.to_vec())
+}
+
+/// A float64 (n, n) matrix of the system dimension `n` (named `sym`), row-major.
+fn dim_mat(obj: &Bound<'_, PyAny>, what: &str, n: usize, sym: &str) -> PyResult<Vec<f64>> {
+    let v = f64_view(obj, what, &[None, None], &[sym, sym])?;
+    let (r, c) = (v.shape()[0], v.shape()[1]);
+    if (r, c) != (n, n) {
+        return Err(value_error(format!(
+            "{what}: expected shape ({n}, {n}) = ({sym}, {sym}), got ({r}, {c})"
+        )));
+    }
+    Ok(slice_of(&v, what)?.to_vec())
+}
+
+/// The parameters `(x0, x_ref, u_trim)` of `set_parameters`: (n_x,), (n_x,), (n_u,).
+fn params(
+    dims: &Dims,
     x0: &Bound<'_, PyAny>,
     x_ref: &Bound<'_, PyAny>,
     u_trim: &Bound<'_, PyAny>,
-) -> PyResult<[[f64; 3]; 3]> {
+) -> PyResult<[Vec<f64>; 3]> {
     Ok([
-        array_of(x0, "x0", &[3])?,
-        array_of(x_ref, "x_ref", &[3])?,
-        array_of(u_trim, "u_trim", &[3])?,
+        dim_vec(x0, "x0", dims.nx(), "n_x")?,
+        dim_vec(x_ref, "x_ref", dims.nx(), "n_x")?,
+        dim_vec(u_trim, "u_trim", dims.nu(), "n_u")?,
     ])
 }
 
-/// A (3, 3) weight, row-major, or `default` if not given.
-fn mat3(obj: Option<&Bound<'_, PyAny>>, what: &str, default: [f64; 9]) -> PyResult<[f64; 9]> {
-    obj.map_or(Ok(default), |o| array_of(o, what, &[3, 3]))
-}
-
-/// The weights (Q, R, Q_T), (3, 3) each, or the `defaults` where not given.
+/// The weights (Q (n_x, n_x), R (n_u, n_u), Q_T (n_x, n_x)), or the defaults where not
+/// given: the paper's diag(10, 10, 0.1) and diag(0.2, 1, 0.5) for the paper's dimensions
+/// (n_x, n_u) = (3, 3), identities otherwise.
 fn weights(
+    dims: &Dims,
     q: Option<&Bound<'_, PyAny>>,
     r: Option<&Bound<'_, PyAny>>,
     q_t: Option<&Bound<'_, PyAny>>,
-    defaults: [[f64; 9]; 3],
-) -> PyResult<[[f64; 9]; 3]> {
+) -> PyResult<[Vec<f64>; 3]> {
+    let (nx, nu) = (dims.nx(), dims.nu());
+    let paper = (nx, nu) == (3, 3);
+    let dq = || {
+        if paper {
+            DEFAULT_Q.to_vec()
+        } else {
+            identity(nx)
+        }
+    };
+    let dr = || {
+        if paper {
+            DEFAULT_R.to_vec()
+        } else {
+            identity(nu)
+        }
+    };
     Ok([
-        mat3(q, "q", defaults[0])?,
-        mat3(r, "r", defaults[1])?,
-        mat3(q_t, "q_t", defaults[2])?,
+        q.map_or_else(|| Ok(dq()), |o| dim_mat(o, "q", nx, "n_x"))?,
+        r.map_or_else(|| Ok(dr()), |o| dim_mat(o, "r", nu, "n_u"))?,
+        q_t.map_or_else(|| Ok(dq()), |o| dim_mat(o, "q_t", nx, "n_x"))?,
     ])
 }
 
 fn boxes(
+    dims: &Dims,
     x_lo: &Bound<'_, PyAny>,
     x_hi: &Bound<'_, PyAny>,
     u_lo: &Bound<'_, PyAny>,
     u_hi: &Bound<'_, PyAny>,
 ) -> PyResult<Boxes> {
+    let (nx, nu) = (dims.nx(), dims.nu());
     Ok(Boxes {
-        x_lo: array_of(x_lo, "x_lo", &[3])?,
-        x_hi: array_of(x_hi, "x_hi", &[3])?,
-        u_lo: array_of(u_lo, "u_lo", &[3])?,
-        u_hi: array_of(u_hi, "u_hi", &[3])?,
+        x_lo: dim_vec(x_lo, "x_lo", nx, "n_x")?,
+        x_hi: dim_vec(x_hi, "x_hi", nx, "n_x")?,
+        u_lo: dim_vec(u_lo, "u_lo", nu, "n_u")?,
+        u_hi: dim_vec(u_hi, "u_hi", nu, "n_u")?,
     })
+}
+
+/// The plant's (n_x, n_u) from the prediction model f̂: R^{n_x + n_u} → R^{n_x}.
+fn plant_dims(fhat: &dyn BatchModel) -> PyResult<(usize, usize)> {
+    let (ni, no) = (fhat.n_in(), fhat.n_out());
+    if no == 0 || ni <= no {
+        return Err(value_error(format!(
+            "fhat: expected (n_in, n_out) = (n_x + n_u, n_x) with n_u >= 1, got ({ni}, {no})"
+        )));
+    }
+    Ok((no, ni - no))
+}
+
+/// Checked dimensions from f̂ and the residual's state indices.
+fn make_dims(fhat: &dyn BatchModel, residual: Vec<usize>) -> PyResult<Dims> {
+    let (nx, nu) = plant_dims(fhat)?;
+    Ok(Dims::new(nx, nu, residual).map_err(PyCoreErr::from)?)
+}
+
+/// The dimensions as a dict: nx, nu, residual (tuple), n_r and n_w (None if not applicable).
+fn dims_dict<'py>(py: Python<'py>, d: &Dims, n_w: Option<usize>) -> PyResult<Bound<'py, PyDict>> {
+    let out = PyDict::new(py);
+    out.set_item("nx", d.nx())?;
+    out.set_item("nu", d.nu())?;
+    out.set_item("residual", pyo3::types::PyTuple::new(py, d.residual())?)?;
+    out.set_item("n_r", d.nr())?;
+    out.set_item("n_w", n_w)?;
+    Ok(out)
 }
 
 fn sample_set(
@@ -319,7 +388,8 @@ nlp_pymethods!(PySampleOcp {
         bandwidth = DEFAULT_BANDWIDTH, kernel = "gaussian",
         kernel_smoothing = DEFAULT_KERNEL_SMOOTHING, sigma_smoothing = DEFAULT_SIGMA_SMOOTHING,
         covariance = "equality", frobenius_weight = DEFAULT_FROBENIUS_WEIGHT, q = None,
-        r = None, q_t = None, pair_term = "paper", saturation = None, jitter = 0.0
+        r = None, q_t = None, pair_term = "paper", saturation = None, jitter = 0.0,
+        residual = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -349,7 +419,12 @@ nlp_pymethods!(PySampleOcp {
         pair_term: &str,
         saturation: Option<&Bound<'_, PyAny>>,
         jitter: f64,
+        residual: Option<Vec<usize>>,
     ) -> PyResult<Self> {
+        let (fm, dm) = (as_model(&fhat), as_model(&decoder));
+        let residual = residual.unwrap_or_else(|| (0..dm.n_out()).collect());
+        let dims = make_dims(&*fm, residual)?;
+        let n_w = decoder_latent_dim(&dims, &*dm).map_err(PyCoreErr::from)?;
         let kind = match kind {
             "gem" => SampleKind::Gem,
             "pc" => SampleKind::Pc,
@@ -359,7 +434,8 @@ nlp_pymethods!(PySampleOcp {
                 )))
             }
         };
-        let mut cfg = SampleOcpConfig::new(kind, boxes(x_lo, x_hi, u_lo, u_hi)?);
+        let bx = boxes(&dims, x_lo, x_hi, u_lo, u_hi)?;
+        let mut cfg = SampleOcpConfig::with_dims(kind, dims.clone(), bx);
         cfg.covariance = match covariance {
             "equality" => CovarianceMode::Equality,
             "frobenius" => CovarianceMode::Frobenius {
@@ -378,7 +454,7 @@ nlp_pymethods!(PySampleOcp {
         cfg.kernel = MmdKernel::from_name(kernel).map_err(PyCoreErr::from)?;
         cfg.kernel_smoothing = kernel_smoothing;
         cfg.sigma_smoothing = sigma_smoothing;
-        [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
+        [cfg.q, cfg.r, cfg.q_t] = weights(&dims, q, r, q_t)?;
         cfg.pair_term = match pair_term {
             "paper" => PairTerm::Paper,
             "product" => PairTerm::Product,
@@ -389,10 +465,9 @@ nlp_pymethods!(PySampleOcp {
             }
         };
         cfg.saturation = saturation
-            .map(|o| array_of(o, "saturation", &[3]))
+            .map(|o| dim_vec(o, "saturation", dims.nu(), "n_u"))
             .transpose()?;
         cfg.jitter = jitter;
-        let n_w = decoder.inner().n_in().saturating_sub(2);
         if z.len() != a.len() {
             return Err(value_error(format!(
                 "z and a: one projection per step, got {} draw sets and {} projections",
@@ -405,16 +480,19 @@ nlp_pymethods!(PySampleOcp {
             .iter()
             .zip(&a)
             .enumerate()
-            .map(|(i, (zi, ai))| sample_set(zi, ai, &format!("step {}", i + 1), 3 + n_w))
+            .map(|(i, (zi, ai))| {
+                sample_set(zi, ai, &format!("step {}", i + 1), dims.nx() + n_w)
+            })
             .collect::<PyResult<Vec<_>>>()?;
-        let inner = CoreSample::new(
-            cfg,
-            as_model(&fhat),
-            as_model(&decoder),
-            SampleSets { step0, steps },
-        )
-        .map_err(PyCoreErr::from)?;
+        let inner = CoreSample::new(cfg, fm, dm, SampleSets { step0, steps })
+            .map_err(PyCoreErr::from)?;
         Ok(PySampleOcp { inner })
+    }
+
+    /// The dimensions: {"nx", "nu", "residual", "n_r", "n_w"}.
+    #[getter]
+    fn dims<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        dims_dict(py, self.inner.dims(), Some(self.inner.n_w()))
     }
 
     /// "gem" or "pc".
@@ -453,13 +531,14 @@ nlp_pymethods!(PySampleOcp {
         self.inner.config().kernel_smoothing
     }
 
-    /// The saturation half-widths δ (3,) of the sample inputs (normalised), or None.
+    /// The saturation half-widths δ (n_u,) of the sample inputs (normalised), or None.
     #[getter]
     fn saturation<'py>(&self, py: Python<'py>) -> Option<Arr<'py>> {
         self.inner
             .config()
             .saturation
-            .map(|d| PyArray1::from_slice(py, &d))
+            .as_ref()
+            .map(|d| PyArray1::from_slice(py, d))
     }
 
     /// ε added to the diagonal of the matched covariance.
@@ -483,7 +562,7 @@ nlp_pymethods!(PySampleOcp {
         x_ref: &Bound<'_, PyAny>,
         u_trim: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
-        let [a, b, c] = params3(x0, x_ref, u_trim)?;
+        let [a, b, c] = params(self.inner.dims(), x0, x_ref, u_trim)?;
         let inner = &mut self.inner;
         x0.py()
             .detach(|| inner.set_parameters(&a, &b, &c))
@@ -494,9 +573,9 @@ nlp_pymethods!(PySampleOcp {
     fn parameters<'py>(&self, py: Python<'py>) -> (Arr<'py>, Arr<'py>, Arr<'py>) {
         let (a, b, c) = self.inner.parameters();
         (
-            PyArray1::from_slice(py, &a),
-            PyArray1::from_slice(py, &b),
-            PyArray1::from_slice(py, &c),
+            PyArray1::from_slice(py, a),
+            PyArray1::from_slice(py, b),
+            PyArray1::from_slice(py, c),
         )
     }
 
@@ -511,7 +590,8 @@ nlp_pymethods!(PySampleOcp {
         let (m, c) = py
             .detach(|| inner.terminal_moments(vs))
             .map_err(PyCoreErr::from)?;
-        let cov = PyArray1::from_slice(py, &c).reshape([3, 3])?;
+        let nx = self.inner.dims().nx();
+        let cov = PyArray1::from_slice(py, &c).reshape([nx, nx])?;
         Ok((PyArray1::from_slice(py, &m), cov))
     }
 
@@ -524,7 +604,7 @@ nlp_pymethods!(PySampleOcp {
         let vs = slice_of(&vv, "v")?;
         let inner = &mut self.inner;
         let all = py.detach(|| inner.samples(vs)).map_err(PyCoreErr::from)?;
-        rows_of_three(py, all)
+        rows_of(py, all, self.inner.dims().nx())
     }
 
     fn sample_inputs<'py>(
@@ -538,19 +618,20 @@ nlp_pymethods!(PySampleOcp {
         let all = py
             .detach(|| inner.sample_inputs(vs))
             .map_err(PyCoreErr::from)?;
-        rows_of_three(py, all)
+        rows_of(py, all, self.inner.dims().nu())
     }
 });
 
-/// Flat row-major (n, 3) buffers as (n, 3) arrays.
-fn rows_of_three<'py>(
+/// Flat row-major (n, cols) buffers as (n, cols) arrays.
+fn rows_of<'py>(
     py: Python<'py>,
     all: Vec<Vec<f64>>,
+    cols: usize,
 ) -> PyResult<Vec<Bound<'py, PyArray2<f64>>>> {
     all.into_iter()
         .map(|s| {
-            let n = s.len() / 3;
-            PyArray1::from_vec(py, s).reshape([n, 3])
+            let n = s.len() / cols;
+            PyArray1::from_vec(py, s).reshape([n, cols])
         })
         .collect()
 }
@@ -565,7 +646,7 @@ nlp_pymethods!(PyMeanOcp {
     #[new]
     #[pyo3(signature = (
         fhat, horizon, x_lo, x_hi, u_lo, u_hi, *, rho = DEFAULT_RHO, q = None, r = None,
-        q_t = None, residual_a = None, residual_b = None
+        q_t = None, residual_a = None, residual_b = None, residual = None
     ))]
     #[allow(clippy::too_many_arguments)]
     fn py_new(
@@ -581,17 +662,32 @@ nlp_pymethods!(PyMeanOcp {
         q_t: Option<&Bound<'_, PyAny>>,
         residual_a: Option<&Bound<'_, PyAny>>,
         residual_b: Option<&Bound<'_, PyAny>>,
+        residual: Option<Vec<usize>>,
     ) -> PyResult<Self> {
-        let mut cfg = MeanOcpConfig::new(horizon, boxes(x_lo, x_hi, u_lo, u_hi)?);
+        let fm = as_model(&fhat);
+        let (nx, _) = plant_dims(&*fm)?;
+        // Default residual states: as many as a (or B) has, else every state (a zero
+        // residual mean then, whichever the states).
+        let a = residual_a
+            .map(|o| f64_view(o, "residual_a", &[None], &["n_r"]).map(|v| v.shape()[0]))
+            .transpose()?;
+        let b = residual_b
+            .map(|o| f64_view(o, "residual_b", &[None, None], &["n_r", "n_r"]).map(|v| v.shape()[0]))
+            .transpose()?;
+        let residual = residual.unwrap_or_else(|| (0..a.or(b).unwrap_or(nx)).collect());
+        let dims = make_dims(&*fm, residual)?;
+        let bx = boxes(&dims, x_lo, x_hi, u_lo, u_hi)?;
+        let mut cfg = MeanOcpConfig::with_dims(dims.clone(), horizon, bx);
         cfg.rho = rho;
-        [cfg.q, cfg.r, cfg.q_t] = weights(q, r, q_t, [cfg.q, cfg.r, cfg.q_t])?;
+        [cfg.q, cfg.r, cfg.q_t] = weights(&dims, q, r, q_t)?;
+        let nr = dims.nr();
         if let Some(a) = residual_a {
-            cfg.residual_a = array_of(a, "residual_a", &[2])?;
+            cfg.residual_a = dim_vec(a, "residual_a", nr, "n_r")?;
         }
         if let Some(b) = residual_b {
-            cfg.residual_b = array_of(b, "residual_b", &[2, 2])?;
+            cfg.residual_b = dim_mat(b, "residual_b", nr, "n_r")?;
         }
-        let inner = CoreMean::new(cfg, as_model(&fhat)).map_err(PyCoreErr::from)?;
+        let inner = CoreMean::new(cfg, fm).map_err(PyCoreErr::from)?;
         Ok(PyMeanOcp { inner })
     }
 
@@ -603,20 +699,21 @@ nlp_pymethods!(PyMeanOcp {
         u_trim: &Bound<'_, PyAny>,
         backoffs: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<()> {
-        let [a, b, c] = params3(x0, x_ref, u_trim)?;
+        let [a, b, c] = params(self.inner.dims(), x0, x_ref, u_trim)?;
         let nb = self.inner.horizon() - 1;
+        let rows = self.inner.dims().box_rows();
         let bo = match backoffs {
-            None => vec![0.0; 12 * nb],
+            None => vec![0.0; rows * nb],
             Some(o) => {
-                // (N−1, 12) or flat (12 (N−1),).
+                // (N−1, 2 n_x + 2 n_u) or flat ((2 n_x + 2 n_u) (N−1),).
                 let shape = o
                     .cast::<PyUntypedArray>()
                     .map(|a| a.shape().len())
                     .unwrap_or(2);
                 if shape == 1 {
-                    vec_of(o, "backoffs", &[Some(12 * nb)])?
+                    vec_of(o, "backoffs", &[Some(rows * nb)])?
                 } else {
-                    vec_of(o, "backoffs", &[Some(nb), Some(12)])?
+                    vec_of(o, "backoffs", &[Some(nb), Some(rows)])?
                 }
             }
         };
@@ -624,6 +721,12 @@ nlp_pymethods!(PyMeanOcp {
             .set_parameters(&a, &b, &c, &bo)
             .map_err(PyCoreErr::from)?;
         Ok(())
+    }
+
+    /// The dimensions: {"nx", "nu", "residual", "n_r", "n_w": None}.
+    #[getter]
+    fn dims<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        dims_dict(py, self.inner.dims(), None)
     }
 });
 

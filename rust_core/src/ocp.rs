@@ -143,12 +143,14 @@ pub mod sample;
 pub mod testing;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_dims;
 
 pub use kernel::{MmdKernel, DEFAULT_KERNEL_SMOOTHING};
 pub use mean::{MeanOcp, MeanOcpConfig};
 pub use sample::{
-    CovarianceMode, PairTerm, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets,
-    DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_SIGMA_SMOOTHING,
+    decoder_latent_dim, CovarianceMode, PairTerm, SampleKind, SampleOcp, SampleOcpConfig,
+    SampleSet, SampleSets, DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_SIGMA_SMOOTHING,
 };
 
 use crate::model::BatchModel;

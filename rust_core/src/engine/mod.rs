@@ -26,6 +26,10 @@ pub use residual::{centring, centring_exact, residual, stress, Centring, CENTRIN
 use crate::error::{check_finite, check_rows};
 use crate::{Error, Result};
 
+/// One engine state (CA50, IMEP, DPmax) or input (NVO, t_gasoline, t_ethanol): the engine has
+/// three of each.
+pub type Vec3 = [f64; 3];
+
 /// Version of the engine equations; stored with every data set.
 pub const VERSION: &str = "1.0.0";
 /// Lower corner of the input box (NVO °CA, t_f ms, t_w ms).

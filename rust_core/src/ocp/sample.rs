@@ -34,8 +34,8 @@ use super::eval::{check_v, ensure, EvalState, Level, Parameters, Problem};
 use super::kernel::{KernelSpec, MmdKernel, DEFAULT_KERNEL_SMOOTHING};
 use super::linalg::quad;
 use super::{
-    check_common, check_nonneg, check_prediction_model, identity, paper_kappa, Bounds, Boxes,
-    Dims, Slice, DEFAULT_Q, DEFAULT_R, DEFAULT_RHO,
+    check_common, check_nonneg, check_prediction_model, identity, paper_kappa, Bounds, Boxes, Dims,
+    Slice, DEFAULT_Q, DEFAULT_R, DEFAULT_RHO,
 };
 use crate::error::check_finite;
 use crate::model::BatchModel;
@@ -194,7 +194,14 @@ impl SampleOcpConfig {
     }
 
     fn validate(&self) -> Result<()> {
-        check_common(&self.dims, &self.boxes, self.rho, &self.q, &self.r, &self.q_t)?;
+        check_common(
+            &self.dims,
+            &self.boxes,
+            self.rho,
+            &self.q,
+            &self.r,
+            &self.q_t,
+        )?;
         check_nonneg("kappa_x", self.kappa_x)?;
         check_nonneg("kappa_u", self.kappa_u)?;
         let pos = [
@@ -547,8 +554,11 @@ impl SampleOcp {
 }
 
 /// The latent dimension n_w of a decoder for `dims`: it must map R^{n_w + n_r} → R^{n_r}
-/// with n_w ≥ 1.
-fn decoder_latent_dim(dims: &Dims, dec: &dyn BatchModel) -> Result<usize> {
+/// with n_w ≥ 1 (its input is `[w, x_res]`). The one place n_w is derived.
+///
+/// # Errors
+/// [`Error::Shape`] naming n_w and n_r otherwise.
+pub fn decoder_latent_dim(dims: &Dims, dec: &dyn BatchModel) -> Result<usize> {
     let nr = dims.nr();
     if dec.n_out() != nr || dec.n_in() <= nr {
         return Err(Error::shape(

@@ -57,7 +57,7 @@ fn dense_sym_from_lower(sp: &Sparsity, vals: &[f64]) -> Vec<f64> {
 }
 
 /// Full FD verification of one NLP at v.
-fn check_nlp(nlp: &mut dyn Nlp, v: &[f64], seed: u64, second_differences: bool) -> R {
+pub(super) fn check_nlp(nlp: &mut dyn Nlp, v: &[f64], seed: u64, second_differences: bool) -> R {
     let (nv, ng) = (nlp.n_vars(), nlp.n_cons());
     let mut rng = Rng::new(seed);
     let sigma = 0.5 + rng.uniform();

@@ -117,14 +117,7 @@ fn kernel_row<K: Radial>(k: K, p: &[f64], xs: &[f64], row: &mut [f64]) -> f64 {
 /// One row of derivatives: `(d1[z], d2[z]) = (2φ', 4φ'')(‖p − x_z‖²)` given `phi[z]`
 /// (n = `phi.len()`; the squared distances pass through `d1`).
 #[inline(always)]
-fn derivs_row<K: Radial>(
-    k: K,
-    p: &[f64],
-    xs: &[f64],
-    phi: &[f64],
-    d1: &mut [f64],
-    d2: &mut [f64],
-) {
+fn derivs_row<K: Radial>(k: K, p: &[f64], xs: &[f64], phi: &[f64], d1: &mut [f64], d2: &mut [f64]) {
     let n = phi.len();
     let (d1, d2) = (&mut d1[..n], &mut d2[..n]);
     sq_dist_row(p, xs, d1);

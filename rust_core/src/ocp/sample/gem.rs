@@ -91,14 +91,7 @@ impl Kernel {
 
     /// Second-order pass, part 2: `hb += σ 𝒥ᵀ (∂²MMD²/∂x̄²) 𝒥` (hb: nb × nb); the sample
     /// Hessian is built once from the kernel matrix and mapped with two GEMMs.
-    pub fn add_hessian(
-        &mut self,
-        st: &Stage,
-        x_ref: &[f64],
-        h2: f64,
-        sigma: f64,
-        hb: &mut [f64],
-    ) {
+    pub fn add_hessian(&mut self, st: &Stage, x_ref: &[f64], h2: f64, sigma: f64, hb: &mut [f64]) {
         if sigma == 0.0 {
             return;
         }
@@ -123,18 +116,7 @@ impl Kernel {
             &st.jcal,
             false,
         );
-        gemm(
-            hb,
-            nb,
-            nb,
-            n,
-            true,
-            1.0,
-            &st.jcal,
-            true,
-            &self.wj,
-            false,
-        );
+        gemm(hb, nb, nb, n, true, 1.0, &st.jcal, true, &self.wj, false);
     }
 }
 

@@ -10,8 +10,8 @@
 //! the columns (block i−1, block i, s).
 
 use super::super::eval::Assembly;
-use super::super::{base_bounds, box_layout, set_box_rows, set_equalities, Bounds, Boxes, Slice};
 use super::super::Dims;
+use super::super::{base_bounds, box_layout, set_box_rows, set_equalities, Bounds, Boxes, Slice};
 
 /// The index arithmetic of one decision block and its pieces, from the dimensions: a block of
 /// steps i ≥ 1 is `[x̲ (n_x), L (n_x (n_x + 1)/2, rows of the triangle in order), K̃ (n_u × n_x

@@ -11,7 +11,9 @@
 use super::super::linalg::add_sym_from_tri_multipliers;
 use super::layout::{Blk, Group, Layout};
 use super::propagation::Stage;
-use super::tri::{add_rows_times_sym, add_scaled, gram_l, jac_llt, pce_moments, scale, sym_times_l};
+use super::tri::{
+    add_rows_times_sym, add_scaled, gram_l, jac_llt, pce_moments, scale, sym_times_l,
+};
 use super::CovarianceMode;
 
 /// Per constrained step i = 1..N−1: the covariance pieces shared by the passes.

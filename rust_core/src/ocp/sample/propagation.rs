@@ -412,7 +412,14 @@ impl Stage {
 
     /// `grad += 𝒥ᵀ lam`: the block gradient of whatever `lam` is the sample adjoint of.
     pub fn add_gradient(&self, grad: &mut [f64]) {
-        gemv_t(grad, &self.jcal, self.b.nx * self.n, self.nb(), &self.lam, 1.0);
+        gemv_t(
+            grad,
+            &self.jcal,
+            self.b.nx * self.n,
+            self.nb(),
+            &self.lam,
+            1.0,
+        );
     }
 
     /// `hb += ∂²(lamᵀ x̄)/∂(block)²` through the models (hb: nb × nb row-major).
@@ -526,6 +533,17 @@ impl Stage {
                 }
             }
         }
-        gemm(hb, nb, nb, nx * p, true, 1.0, &self.z, true, &self.sz, false);
+        gemm(
+            hb,
+            nb,
+            nb,
+            nx * p,
+            true,
+            1.0,
+            &self.z,
+            true,
+            &self.sz,
+            false,
+        );
     }
 }
