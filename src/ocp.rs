@@ -106,11 +106,20 @@ fn boxes(
     u_hi: &Bound<'_, PyAny>,
 ) -> PyResult<Boxes> {
     let (nx, nu) = (dims.nx(), dims.nu());
+    // The boxes are the first place where the dimensions read from f̂ meet the caller's:
+    // say where they come from (a wrong f̂ shows up here).
+    let origin = |e: PyErr| {
+        value_error(format!(
+            "{} (n_x = {nx}, n_u = {nu} from the prediction model fhat: {} -> {nx})",
+            e.value(x_lo.py()),
+            nx + nu
+        ))
+    };
     Ok(Boxes {
-        x_lo: dim_vec(x_lo, "x_lo", nx, "n_x")?,
-        x_hi: dim_vec(x_hi, "x_hi", nx, "n_x")?,
-        u_lo: dim_vec(u_lo, "u_lo", nu, "n_u")?,
-        u_hi: dim_vec(u_hi, "u_hi", nu, "n_u")?,
+        x_lo: dim_vec(x_lo, "x_lo", nx, "n_x").map_err(origin)?,
+        x_hi: dim_vec(x_hi, "x_hi", nx, "n_x").map_err(origin)?,
+        u_lo: dim_vec(u_lo, "u_lo", nu, "n_u").map_err(origin)?,
+        u_hi: dim_vec(u_hi, "u_hi", nu, "n_u").map_err(origin)?,
     })
 }
 

@@ -4,6 +4,9 @@ All arrays are float64 numpy arrays, C-contiguous; shapes are given per function
 Shape, range and NaN errors raise ValueError; numerical failures ArithmeticError.
 """
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
@@ -115,13 +118,24 @@ def cantelli_kappa(eps: float) -> float:
 class SampleOcp:
     """GEM-SMPC (kind "gem") / PC-SMPC (kind "pc") NLP with exact derivatives (normalised units).
 
-    Decision vector ``v = [u_0 (3); for i = 1..N-1: xbar_i (3), L_i (6: L00 L10 L11 L20 L21
-    L22), K_i (9, row-major), u_i (3); s (6)]``, ``n_vars = 3 + 21 (N-1) + 6``; N = len(z) + 1.
-    Constraints per step i = 1..N-1: mean (3, = 0), covariance (6 lower-triangle entries of
-    X̃ᵀX̃ − LLᵀ, = 0; equality mode only), x_hi (3), x_lo (3), u_hi (3), u_lo (3) (<= bound).
-    Sample sets: ``z0 (n0, n_w)``, ``a0 (P0, n0)``; per step ``z[i-1] (n, 3 + n_w)`` with columns
-    (xi, w), ``a[i-1] (P, n)``. Boxes (3,) each, may be ±inf. ``q, r, q_t`` (3, 3) symmetric
-    (defaults diag(10, 10, 0.1), diag(0.2, 1, 0.5), diag(10, 10, 0.1)); q, q_t only for "pc".
+    Dimensions: n_x = ``fhat.n_out``, n_u = ``fhat.n_in − n_x`` (f̂: [x, u] -> x); ``residual``:
+    the sorted, unique state indices the decoder's residual acts on (default
+    ``range(decoder.n_out)``), n_r = len(residual); the decoder maps [w (n_w), x_residual (n_r)]
+    -> n_r with n_w = ``decoder.n_in − n_r`` >= 1. One sample of the next state is
+    ``fhat(x, u) + E_res g(w, x_res)``. The engine: n_x = n_u = 3, residual (0, 1), n_w = 2.
+    Decision vector ``v = [u_0 (n_u); for i = 1..N-1: xbar_i (n_x), L_i (n_x(n_x+1)/2, rows of
+    the triangle: L00 L10 L11 L20 ...), K_i (n_u n_x, row-major), u_i (n_u); s (n_x + n_u)]``,
+    ``n_vars = n_u + nb (N-1) + n_x + n_u`` with ``nb = n_x + n_x(n_x+1)/2 + n_u n_x + n_u``
+    (21 for the engine); N = len(z) + 1.
+    Constraints per step i = 1..N-1: mean (n_x, = 0), covariance (n_x(n_x+1)/2 lower-triangle
+    entries of X̃ᵀX̃ − LLᵀ, = 0; equality mode only), x_hi (n_x), x_lo (n_x), u_hi (n_u), u_lo
+    (n_u) (<= bound).
+    Sample sets: ``z0 (n0, n_w)``, ``a0 (P0, n0)``; per step ``z[i-1] (n, n_x + n_w)`` with
+    columns (xi, w), ``a[i-1] (P, n)``. Boxes x_lo, x_hi (n_x,), u_lo, u_hi (n_u,), may be ±inf.
+    ``q, q_t`` (n_x, n_x), ``r`` (n_u, n_u) symmetric (defaults for n_x = n_u = 3 the paper's
+    diag(10, 10, 0.1), diag(0.2, 1, 0.5), diag(10, 10, 0.1), identities otherwise); q, q_t only
+    for "pc". A shape that does not fit is a ValueError naming the dimension (``x0: expected
+    shape (2,) = (n_x,), got (3,)``).
     ``pair_term``: the MMD's pair term, "paper" (each sample's pair term the uniform average
     over the others) or "product" (``Σ_j Σ_z a_j a_z k(x_j, x_z)``, the rule of the weights
     a = A[0, :] on the product measure). ``kernel``: the MMD kernel on the normalised states,
@@ -131,7 +145,7 @@ class SampleOcp:
     (``exp(−(sqrt(s + δ²) − δ)/h)``), with ``δ = kernel_smoothing · h`` (unused by the
     Gaussian; > 0, default 0.2; docs/method.md, "The MMD kernel"). An unknown name is a
     ValueError. ``saturation``: None (the paper: unsaturated sample
-    inputs) or the half-widths δ (3,) of the C² saturation of the sample inputs of steps >= 1
+    inputs) or the half-widths δ (n_u,) of the C² saturation of the sample inputs of steps >= 1
     to the input box (finite box, ``0 < 2 δ_r <= u_hi_r − u_lo_r``); the input terms of the
     objective then go through the saturated samples (GEM: ``(Σ_j a_j s_j − u_trim)ᵀR(·)``, PC:
     ``Σ_j a_j (s_j − u_trim)ᵀR(·)``). ``jitter``: ε >= 0 added to the diagonal of the matched
@@ -169,9 +183,13 @@ class SampleOcp:
         pair_term: str = "paper",
         saturation: F64 | None = None,
         jitter: float = 0.0,
+        residual: Sequence[int] | None = None,
     ) -> None: ...
     @property
     def horizon(self) -> int: ...
+    @property
+    def dims(self) -> dict[str, Any]:
+        """{"nx": n_x, "nu": n_u, "residual": tuple of state indices, "n_r": n_r, "n_w": n_w}."""
     @property
     def kind(self) -> str: ...
     @property
@@ -203,7 +221,7 @@ class SampleOcp:
     def con_layout(self) -> Layout:
         """[(name, start, length)] of g ("mean_1", "cov_1", "x_hi_1", ...)."""
     def set_parameters(self, x0: F64, x_ref: F64, u_trim: F64) -> None:
-        """Measured state, reference and trim input (3,) each; invalidates the cache."""
+        """Measured state (n_x,), reference (n_x,) and trim input (n_u,); invalidates the cache."""
     def parameters(self) -> tuple[F64, F64, F64]: ...
     def eval_f_g(self, v: F64) -> tuple[float, F64]:
         """(f, g (n_cons,))."""
@@ -214,20 +232,27 @@ class SampleOcp:
     def eval_all(self, v: F64, sigma: float, lam: F64) -> tuple[float, F64, F64, F64, F64]:
         """(f, g, grad, jacobian values, hessian values) in one pass."""
     def terminal_moments(self, v: F64) -> tuple[F64, F64]:
-        """PCE mean (3,) and covariance (3, 3) of the state at step N."""
+        """PCE mean (n_x,) and covariance (n_x, n_x) of the state at step N."""
     def samples(self, v: F64) -> list[F64]:
-        """Propagated samples of x_1..x_N, each (n_s, 3)."""
+        """Propagated samples of x_1..x_N, each (n_s, n_x)."""
     def sample_inputs(self, v: F64) -> list[F64]:
-        """The inputs the samples of steps 1..N-1 are propagated with, each (n_s, 3):
+        """The inputs the samples of steps 1..N-1 are propagated with, each (n_s, n_u):
         ``K_i xi_j + u_i``, saturated if ``saturation`` is set."""
 
 class MeanOcp:
     """Mean-only NLP of NMPC and Gaussian SMPC (normalised units), multiple shooting.
 
-    ``v = [u_0 (3); for i = 1..N-1: x_i (3), u_i (3); x_N (3); s (6)]``, ``n_vars = 6N + 6``.
-    Constraints: dyn_0 (3), then per step i = 1..N-1: dyn_i (3) ``x_{i+1} − F(x_i, u_i) = 0``,
-    x_hi, x_lo, u_hi, u_lo (3 each) ``±x_{i,r} + backoff − s_r <= ±bound``;
-    ``F(x, u) = fhat(x, u) + [a + B x_01; 0]``. ``n_cons = 3 + 15 (N-1)``.
+    Dimensions: n_x = ``fhat.n_out``, n_u = ``fhat.n_in − n_x``; ``residual``: the sorted,
+    unique state indices of the residual mean (default ``range(len(residual_a))``, else the size
+    of ``residual_b``, else all states; the engine passes (2,) and (2, 2): states 0, 1).
+    ``v = [u_0 (n_u); for i = 1..N-1: x_i (n_x), u_i (n_u); x_N (n_x); s (n_x + n_u)]``,
+    ``n_vars = n_u + (n_x + n_u)(N-1) + n_x + n_x + n_u`` (6N + 6 for the engine).
+    Constraints: dyn_0 (n_x), then per step i = 1..N-1: dyn_i (n_x)
+    ``x_{i+1} − F(x_i, u_i) = 0``, x_hi, x_lo (n_x each), u_hi, u_lo (n_u each)
+    ``±x_{i,r} + backoff − s_r <= ±bound``; ``F(x, u) = fhat(x, u) + E_res (a + B x_res)``
+    with a (n_r,) = ``residual_a``, B (n_r, n_r) = ``residual_b`` (zeros by default).
+    ``n_cons = n_x + (3 n_x + 2 n_u)(N-1)`` (3 + 15 (N-1) for the engine). Boxes, weights and
+    parameters as for SampleOcp; shape errors are ValueErrors naming the dimension.
     """
 
     def __init__(
@@ -245,9 +270,13 @@ class MeanOcp:
         q_t: F64 | None = None,
         residual_a: F64 | None = None,
         residual_b: F64 | None = None,
+        residual: Sequence[int] | None = None,
     ) -> None: ...
     @property
     def horizon(self) -> int: ...
+    @property
+    def dims(self) -> dict[str, Any]:
+        """{"nx": n_x, "nu": n_u, "residual": tuple of state indices, "n_r": n_r, "n_w": None}."""
     def n_vars(self) -> int: ...
     def n_cons(self) -> int: ...
     def bounds(self) -> tuple[F64, F64, F64, F64]: ...
@@ -258,8 +287,8 @@ class MeanOcp:
     def var_layout(self) -> Layout: ...
     def con_layout(self) -> Layout: ...
     def set_parameters(self, x0: F64, x_ref: F64, u_trim: F64, backoffs: F64 | None = None) -> None:
-        """x0, x_ref, u_trim (3,); backoffs (N-1, 12) (or flat), per step
-        [x_hi (3), x_lo (3), u_hi (3), u_lo (3)], default zeros."""
+        """x0, x_ref (n_x,), u_trim (n_u,); backoffs (N-1, 2 n_x + 2 n_u) (or flat), per step
+        [x_hi (n_x), x_lo (n_x), u_hi (n_u), u_lo (n_u)], default zeros."""
     def eval_f_g(self, v: F64) -> tuple[float, F64]: ...
     def eval_grad_jac(self, v: F64) -> tuple[F64, F64]: ...
     def eval_hess(self, v: F64, sigma: float, lam: F64) -> F64: ...

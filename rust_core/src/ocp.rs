@@ -9,33 +9,46 @@
 //!   residual mean and fixed backoffs.
 //!
 //! All quantities are in **normalised units** (the Python side maps physical ↔ normalised).
-//! Models enter only through [`BatchModel`]:
-//! f̂: R⁶ → R³, input `[x (3), u (3)]`; decoder g: R^{n_w+2} → R², input
-//! `[w (n_w), x₀, x₁]`, output the residual on (CA50, IMEP). One sample of the next state is
-//! `f̂(x, u) + [g(w, x₀₁); 0]`.
+//!
+//! # Dimensions
+//!
+//! Both NLPs take the plant's dimensions at run time from a [`Dims`]: n_x states, n_u inputs
+//! and the n_r state indices `res` (sorted, unique) a learned residual acts on; slacks
+//! `n_s = n_x + n_u`; a triangle has `n_t = n_x (n_x + 1)/2` entries. The paper's virtual
+//! engine ([`Dims::engine`]) has n_x = n_u = 3 and `res = (0, 1)` (CA50, IMEP), so n_r = 2,
+//! n_s = 6, n_t = 6. Models enter only through [`BatchModel`]: f̂: R^{n_x + n_u} → R^{n_x},
+//! input `[x, u]`; decoder g: R^{n_w + n_r} → R^{n_r}, input `[w (n_w), x_res]`, output the
+//! residual on the residual states, with n_w = decoder inputs − n_r ≥ 1 (2 in the paper;
+//! [`decoder_latent_dim`]). One sample of the next state is `f̂(x, u) + E_res g(w, x_res)`,
+//! with `E_res` (n_x × n_r) scattering the residual into the states `res`. Every size below
+//! follows from these; every shape error names the dimension.
 //!
 //! # SampleOcp: decision vector
 //!
-//! `v = [ũ₀ (3); for i = 1..N−1: x̲_i (3), L_i (6), K̃_i (9), ũ_i (3); s (6)]`,
-//! `n_v = 3 + 21 (N−1) + 6`. `L_i` is lower triangular, stored row-major by rows of the triangle
-//! (L00, L10, L11, L20, L21, L22); `K̃_i` is 3×3 row-major. The horizon N is the number of
-//! sample sets: one for step 0 plus one per step i = 1..N−1.
+//! `v = [ũ₀ (n_u); for i = 1..N−1: x̲_i (n_x), L_i (n_t), K̃_i (n_u n_x), ũ_i (n_u); s (n_s)]`,
+//! `n_v = n_u + n_b (N−1) + n_s` with the block length `n_b = n_x + n_t + n_u n_x + n_u`
+//! (21 for the engine). `L_i` is lower triangular, stored row-major by rows of the triangle
+//! (L00, L10, L11, L20, …); `K̃_i` is n_u × n_x row-major (it maps ξ ∈ R^{n_x} to the input).
+//! The horizon N is the number of sample sets: one for step 0 plus one per step i = 1..N−1;
+//! the draws have n_w columns at step 0 and n_x + n_w (ξ, w) after.
 //!
-//! Samples: step 0, `x̄₁⁽ʲ⁾ = f̂(x₀, ũ₀) + [g(w₀⁽ʲ⁾, x₀,₀₁); 0]` (the decoder part is a constant of
-//! the parameters, computed in `set_parameters`); step i ≥ 1, `x⁽ʲ⁾ = L_i ξ⁽ʲ⁾ + x̲_i`,
-//! `u⁽ʲ⁾ = K̃_i ξ⁽ʲ⁾ + ũ_i`, `x̄_{i+1}⁽ʲ⁾ = f̂(x⁽ʲ⁾, u⁽ʲ⁾) + [g(w⁽ʲ⁾, x⁽ʲ⁾₀₁); 0]`. PCE
-//! coefficients `X̂_{i+1} = A_i x̄_{i+1}` (P×3); mean `X̂[0]`, `X̃ = X̂[1..]`, covariance `X̃ᵀX̃`.
+//! Samples: step 0, `x̄₁⁽ʲ⁾ = f̂(x₀, ũ₀) + E_res g(w₀⁽ʲ⁾, x₀,res)` (the decoder part is a constant
+//! of the parameters, computed in `set_parameters`); step i ≥ 1, `x⁽ʲ⁾ = L_i ξ⁽ʲ⁾ + x̲_i`,
+//! `u⁽ʲ⁾ = K̃_i ξ⁽ʲ⁾ + ũ_i`, `x̄_{i+1}⁽ʲ⁾ = f̂(x⁽ʲ⁾, u⁽ʲ⁾) + E_res g(w⁽ʲ⁾, x⁽ʲ⁾_res)`. PCE
+//! coefficients `X̂_{i+1} = A_i x̄_{i+1}` (P × n_x); mean `X̂[0]`, `X̃ = X̂[1..]`, covariance
+//! `X̃ᵀX̃`.
 //!
-//! Constraints, grouped per step i = 1..N−1 (rows per step: 21 with
-//! [`CovarianceMode::Equality`], 15 with [`CovarianceMode::Frobenius`]), in this order:
+//! Constraints, grouped per step i = 1..N−1 (rows per step: `n_x + n_t + 2 n_x + 2 n_u` with
+//! [`CovarianceMode::Equality`], `3 n_x + 2 n_u` with [`CovarianceMode::Frobenius`]; 21 and
+//! 15 for the engine), in this order:
 //!
-//! 1. mean (3): `A_{i−1}[0,:] x̄_i − x̲_i = 0`;
-//! 2. covariance (6, equality mode only): `(X̃ᵀX̃ + εI − L_i L_iᵀ)_ab = 0` for (a,b) in
-//!    (0,0), (1,0), (1,1), (2,0), (2,1), (2,2);
-//! 3. state upper (3): `x̲_{i,r} + κ_x σ_r − s_r ≤ x_hi_r`;
-//! 4. state lower (3): `−x̲_{i,r} + κ_x σ_r − s_r ≤ −x_lo_r`;
-//! 5. input upper (3): `ũ_{i,r} + κ_u τ_r − s_{3+r} ≤ u_hi_r`;
-//! 6. input lower (3): `−ũ_{i,r} + κ_u τ_r − s_{3+r} ≤ −u_lo_r`;
+//! 1. mean (n_x): `A_{i−1}[0,:] x̄_i − x̲_i = 0`;
+//! 2. covariance (n_t, equality mode only): `(X̃ᵀX̃ + εI − L_i L_iᵀ)_ab = 0` for the
+//!    lower-triangle pairs (a, b) in storage order (0,0), (1,0), (1,1), (2,0), …;
+//! 3. state upper (n_x): `x̲_{i,r} + κ_x σ_r − s_r ≤ x_hi_r`;
+//! 4. state lower (n_x): `−x̲_{i,r} + κ_x σ_r − s_r ≤ −x_lo_r`;
+//! 5. input upper (n_u): `ũ_{i,r} + κ_u τ_r − s_{n_x+r} ≤ u_hi_r`;
+//! 6. input lower (n_u): `−ũ_{i,r} + κ_u τ_r − s_{n_x+r} ≤ −u_lo_r`;
 //!
 //! with `σ_r = sqrt(Σ_c L_{i,rc}² + δ²)`, `τ_r = sqrt(Σ_c K̃_{i,rc}² + δ²)`. Since
 //! `Cov x = L Lᵀ`, the standard deviation of `x_r` is the norm of **row** r of L; the paper's
@@ -52,7 +65,7 @@
 //!   [`SampleOcpConfig::pair_term`]: [`PairTerm::Paper`] `MMD²_i = 1 + Σ_j a_j χ_j`,
 //!   `χ_j = (1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)`; [`PairTerm::Product`]
 //!   `MMD²_i = 1 + Σ_j Σ_z a_j a_z k(x_j, x_z) − 2 Σ_j a_j k(x_ref, x_j)` (the rule of the
-//!   weights on the product measure; ≥ 0 for a ≥ 0). The kernel k on all three states is
+//!   weights on the product measure; ≥ 0 for a ≥ 0). The kernel k on all n_x states is
 //!   [`SampleOcpConfig::kernel`]: the paper's Gaussian `k(a,b) = exp(−‖a−b‖²/(2h²))` by
 //!   default, or the smoothed energy or Laplacian kernel ([`kernel`]); the formulas above are
 //!   the Gaussian's, for which `k(x_ref, x_ref) = k(x_j, x_j) = 1`; in general the constant 1
@@ -63,7 +76,7 @@
 //!   + (E x_N − x_ref)ᵀQ_T(·) + Tr(Q_T Cov x_N)` with `E x₀ = x₀` (a constant term, kept),
 //!   `Cov x₀ = Cov u₀ = 0`, `E x_i = x̲_i`, `Cov x_i = L_iL_iᵀ`, `E u_i = ũ_i`,
 //!   `Cov u_i = K̃_iK̃_iᵀ`, and `E x_N`, `Cov x_N` the PCE moments of the last propagation.
-//! - Frobenius mode adds `w_F Σ_{i=1..N−1} ‖X̃_iᵀX̃_i + εI − L_iL_iᵀ‖²_F` (full 3×3 norm) instead
+//! - Frobenius mode adds `w_F Σ_{i=1..N−1} ‖X̃_iᵀX̃_i + εI − L_iL_iᵀ‖²_F` (full n_x × n_x norm) instead
 //!   of the covariance equalities.
 //!
 //! Input saturation ([`SampleOcpConfig::saturation`], off by default): the sample inputs of
@@ -76,11 +89,14 @@
 //!
 //! # MeanOcp: decision vector
 //!
-//! `v = [u₀ (3); for i = 1..N−1: x_i (3), u_i (3); x_N (3); s (6)]`, `n_v = 6N + 6`.
-//! Constraints: dynamics of step 0 `x₁ − F(x₀, u₀) = 0` (3 rows), then per step i = 1..N−1:
-//! dynamics `x_{i+1} − F(x_i, u_i) = 0` (3), state upper `x_{i,r} + b − s_r ≤ x_hi_r` (3), state
-//! lower `−x_{i,r} + b − s_r ≤ −x_lo_r` (3), input upper (3), input lower (3), where the b are
-//! the backoffs and `F(x, u) = f̂(x, u) + [a + B x₀₁; 0]`. `n_g = 3 + 15 (N−1)`.
+//! `v = [u₀ (n_u); for i = 1..N−1: x_i (n_x), u_i (n_u); x_N (n_x); s (n_s)]`,
+//! `n_v = n_u + (n_x + n_u)(N−1) + n_x + n_s` (6N + 6 for the engine).
+//! Constraints: dynamics of step 0 `x₁ − F(x₀, u₀) = 0` (n_x rows), then per step
+//! i = 1..N−1: dynamics `x_{i+1} − F(x_i, u_i) = 0` (n_x), state upper
+//! `x_{i,r} + b − s_r ≤ x_hi_r` (n_x), state lower `−x_{i,r} + b − s_r ≤ −x_lo_r` (n_x), input
+//! upper (n_u), input lower (n_u), where the b are the backoffs and
+//! `F(x, u) = f̂(x, u) + E_res (a + B x_res)` with a (n_r) and B (n_r × n_r) the linear
+//! residual mean. `n_g = n_x + (3 n_x + 2 n_u)(N−1)` (3 + 15 (N−1) for the engine).
 //!
 //! # Sparse formats
 //!
@@ -95,19 +111,20 @@
 //! # Decisions (where the paper and `docs/method.md` leave room)
 //!
 //! - Covariance match: equality constraints by default; the Frobenius alternative uses the
-//!   full 3×3 norm (off-diagonal entries count twice), weight chosen by the caller (the Python
+//!   full n_x × n_x norm (off-diagonal entries count twice), weight chosen by the caller (the Python
 //!   constructors default to 1e2).
 //! - Cantelli constraints use row norms of L and K̃ (see above) with smoothing δ; they share
-//!   six global slacks: `s_r` for state row r (upper and lower, every step), `s_{3+r}` for
-//!   input row r, penalised by `ρ Σ s` (ρ = 1e3 by default).
-//! - MMD: kernel on all three normalised states, bandwidth h = 2.5 by default; the constant
+//!   n_s = n_x + n_u global slacks: `s_r` for state row r (upper and lower, every step),
+//!   `s_{n_x+r}` for input row r, penalised by `ρ Σ s` (ρ = 1e3 by default).
+//! - MMD: kernel on all n_x normalised states, bandwidth h = 2.5 by default; the constant
 //!   `k(x_ref, x_ref)` is kept; the kernel matrix is computed once per step (both
 //!   triangles) and reused for value, gradient and Hessian.
 //! - Step 0: all samples share `f̂(x₀, ũ₀)` (one model evaluation); the decoder residuals of
 //!   step 0 depend on the parameter x₀ only and are computed in `set_parameters`.
 //! - PC objective keeps the constant `(x₀ − x_ref)ᵀQ(x₀ − x_ref)` so that the value is the
 //!   paper's expected cost; `Cov u₀ = 0`.
-//! - The latent dimension n_w is the decoder's input width minus 2 (2 in the paper).
+//! - The latent dimension n_w is the decoder's input width minus n_r, computed once at
+//!   construction (2 in the paper, whose decoder takes `[w, x₀, x₁]`).
 //! - MeanOcp backoffs enter the constraint values (the bounds stay fixed between solves).
 //! - Evaluations cache the last v (values, then first derivatives); `set_parameters`
 //!   invalidates the cache. The Hessian at a cached point reuses the sample Jacobians.
@@ -115,14 +132,23 @@
 //! # Cost
 //!
 //! The sample Jacobians are affine-structured: at step i ≥ 1 the model input of sample j is
-//! `Θ ζ_j` with `ζ_j = (1, ξ_j)` and `Θ` (6×4) holding (x̲, L, ũ, K̃), so the Jacobian of sample j
-//! with respect to the block is `D_j ⊗ ζ_jᵀ` with `D_j` the 3×6 model Jacobian, and the model
-//! second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM. The MMD sample Hessian is built
+//! `Θ ζ_j` with `ζ_j = (1, ξ_j)` and `Θ` ((n_x + n_u) × (1 + n_x), 6×4 for the engine) holding
+//! (x̲, L, ũ, K̃), so the Jacobian of sample j with respect to the block is `D_j ⊗ ζ_jᵀ` with
+//! `D_j` the n_x × (n_x + n_u) model Jacobian, and the model second-order term is
+//! `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM ((n_x + n_u)² × (1 + n_x)² × n). The MMD sample Hessian is built
 //! once per step from the kernel matrix and mapped with two GEMMs. Sample-space vectors are
 //! stored component-major (`[a·n + j]`) so that the kernel, gradient and sample-Hessian loops
 //! run contiguously over samples; they are compiled for AVX-512 / AVX2 and chosen at run time,
 //! with a branch-free `exp` (libm calls neither vectorize nor mix well with faer's AVX-512
-//! kernels).
+//! kernels). The kernel rows take the squared distances in one contiguous pass per state
+//! component, so the dimension is a run-time loop bound outside the vectorised loops.
+//!
+//! Per step and sample the work grows as follows with the dimensions: the networks'
+//! Jacobians and contracted Hessians with their input width n_x + n_u (and n_w + n_r), the
+//! sample Jacobian 𝒥 with n_x n_b, the MMD sample Hessian with n_x² n per sample, the
+//! Gauss–Newton products `Zᵀ S Z` with n_x P n_b². The sizes and sums are run-time loops
+//! over the dimensions; the order of every floating-point sum is that of the written-out
+//! engine formulas, so the engine's numbers are bit for bit those of the fixed-size code.
 //!
 //! Measured at the paper's sizes (N = 4, 20 + 3×45 samples, f̂ 6→32→32→3, decoder
 //! 4→30→30→30→2, `cargo bench -p gemsmpc-core --bench ocp`, shared 2-core Xeon): eval_all

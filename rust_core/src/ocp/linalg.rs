@@ -1,5 +1,6 @@
 //! Small dense kernels on row-major slices (faer's GEMM for the large products) and the
-//! 3×3 quadratic form both NLPs use for their costs.
+//! quadratic form both NLPs use for their costs (any size; sums in the order of the written-out
+//! 3×3 formulas they replaced, bit for bit).
 
 use faer::{Accum, MatMut, MatRef, Par};
 

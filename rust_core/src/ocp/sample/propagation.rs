@@ -7,9 +7,9 @@
 //! Why the Jacobians are cheap: at stage s ≥ 1 the model input of sample j is `Θ ζ_j` with
 //! `ζ_j = (1, ξ_j)` and Θ ((n_x + n_u) × (1 + n_x)) holding (x̲, L, ũ, K̃) (see
 //! [`Blk::entry`]), so `∂x̄_j/∂(block) = D_j ⊗ ζ_jᵀ` with `D_j` the n_x × (n_x + n_u) model
-//! Jacobian, and the models'
-//! second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM. Sample-space vectors are stored
-//! component-major (`[o·n + j]`) so that the loops over samples are contiguous.
+//! Jacobian, and the models' second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM.
+//! Sample-space vectors are stored component-major (`[o·n + j]`) so that the loops over
+//! samples are contiguous.
 //!
 //! With an input saturation ([`Saturation`]) the f̂ input of sample j at a stage s ≥ 1 is
 //! `[Θ_x ζ_j, sat(Θ_u ζ_j)]`: the chain rule scales the input columns of `D_j` by `sat'` and
