@@ -174,9 +174,7 @@ def test_sample_ocp_derivatives(dims: tuple, kind: str, covariance: str) -> None
 def test_sample_ocp_saturated_derivatives(dims: tuple) -> None:
     nx, nu, _ = dims
     for kind in ["gem", "pc"]:
-        ocp = sample_ocp(
-            kind, dims, 2, 21 + nx, saturation=np.full(nu, 0.4), pair_term="product"
-        )
+        ocp = sample_ocp(kind, dims, 2, 21 + nx, saturation=np.full(nu, 0.4), pair_term="product")
         v = point(ocp, 8)
         for name, start, length in ocp.var_layout():
             if name.startswith("K_") or (name.startswith("u_") and name != "u_0"):
