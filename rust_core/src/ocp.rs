@@ -9,33 +9,46 @@
 //!   residual mean and fixed backoffs.
 //!
 //! All quantities are in **normalised units** (the Python side maps physical ↔ normalised).
-//! Models enter only through [`BatchModel`]:
-//! f̂: R⁶ → R³, input `[x (3), u (3)]`; decoder g: R^{n_w+2} → R², input
-//! `[w (n_w), x₀, x₁]`, output the residual on (CA50, IMEP). One sample of the next state is
-//! `f̂(x, u) + [g(w, x₀₁); 0]`.
+//!
+//! # Dimensions
+//!
+//! Both NLPs take the plant's dimensions at run time from a [`Dims`]: n_x states, n_u inputs
+//! and the n_r state indices `res` (sorted, unique) a learned residual acts on; slacks
+//! `n_s = n_x + n_u`; a triangle has `n_t = n_x (n_x + 1)/2` entries. The paper's virtual
+//! engine ([`Dims::engine`]) has n_x = n_u = 3 and `res = (0, 1)` (CA50, IMEP), so n_r = 2,
+//! n_s = 6, n_t = 6. Models enter only through [`BatchModel`]: f̂: R^{n_x + n_u} → R^{n_x},
+//! input `[x, u]`; decoder g: R^{n_w + n_r} → R^{n_r}, input `[w (n_w), x_res]`, output the
+//! residual on the residual states, with n_w = decoder inputs − n_r ≥ 1 (2 in the paper;
+//! [`decoder_latent_dim`]). One sample of the next state is `f̂(x, u) + E_res g(w, x_res)`,
+//! with `E_res` (n_x × n_r) scattering the residual into the states `res`. Every size below
+//! follows from these; every shape error names the dimension.
 //!
 //! # SampleOcp: decision vector
 //!
-//! `v = [ũ₀ (3); for i = 1..N−1: x̲_i (3), L_i (6), K̃_i (9), ũ_i (3); s (6)]`,
-//! `n_v = 3 + 21 (N−1) + 6`. `L_i` is lower triangular, stored row-major by rows of the triangle
-//! (L00, L10, L11, L20, L21, L22); `K̃_i` is 3×3 row-major. The horizon N is the number of
-//! sample sets: one for step 0 plus one per step i = 1..N−1.
+//! `v = [ũ₀ (n_u); for i = 1..N−1: x̲_i (n_x), L_i (n_t), K̃_i (n_u n_x), ũ_i (n_u); s (n_s)]`,
+//! `n_v = n_u + n_b (N−1) + n_s` with the block length `n_b = n_x + n_t + n_u n_x + n_u`
+//! (21 for the engine). `L_i` is lower triangular, stored row-major by rows of the triangle
+//! (L00, L10, L11, L20, …); `K̃_i` is n_u × n_x row-major (it maps ξ ∈ R^{n_x} to the input).
+//! The horizon N is the number of sample sets: one for step 0 plus one per step i = 1..N−1;
+//! the draws have n_w columns at step 0 and n_x + n_w (ξ, w) after.
 //!
-//! Samples: step 0, `x̄₁⁽ʲ⁾ = f̂(x₀, ũ₀) + [g(w₀⁽ʲ⁾, x₀,₀₁); 0]` (the decoder part is a constant of
-//! the parameters, computed in `set_parameters`); step i ≥ 1, `x⁽ʲ⁾ = L_i ξ⁽ʲ⁾ + x̲_i`,
-//! `u⁽ʲ⁾ = K̃_i ξ⁽ʲ⁾ + ũ_i`, `x̄_{i+1}⁽ʲ⁾ = f̂(x⁽ʲ⁾, u⁽ʲ⁾) + [g(w⁽ʲ⁾, x⁽ʲ⁾₀₁); 0]`. PCE
-//! coefficients `X̂_{i+1} = A_i x̄_{i+1}` (P×3); mean `X̂[0]`, `X̃ = X̂[1..]`, covariance `X̃ᵀX̃`.
+//! Samples: step 0, `x̄₁⁽ʲ⁾ = f̂(x₀, ũ₀) + E_res g(w₀⁽ʲ⁾, x₀,res)` (the decoder part is a constant
+//! of the parameters, computed in `set_parameters`); step i ≥ 1, `x⁽ʲ⁾ = L_i ξ⁽ʲ⁾ + x̲_i`,
+//! `u⁽ʲ⁾ = K̃_i ξ⁽ʲ⁾ + ũ_i`, `x̄_{i+1}⁽ʲ⁾ = f̂(x⁽ʲ⁾, u⁽ʲ⁾) + E_res g(w⁽ʲ⁾, x⁽ʲ⁾_res)`. PCE
+//! coefficients `X̂_{i+1} = A_i x̄_{i+1}` (P × n_x); mean `X̂[0]`, `X̃ = X̂[1..]`, covariance
+//! `X̃ᵀX̃`.
 //!
-//! Constraints, grouped per step i = 1..N−1 (rows per step: 21 with
-//! [`CovarianceMode::Equality`], 15 with [`CovarianceMode::Frobenius`]), in this order:
+//! Constraints, grouped per step i = 1..N−1 (rows per step: `n_x + n_t + 2 n_x + 2 n_u` with
+//! [`CovarianceMode::Equality`], `3 n_x + 2 n_u` with [`CovarianceMode::Frobenius`]; 21 and
+//! 15 for the engine), in this order:
 //!
-//! 1. mean (3): `A_{i−1}[0,:] x̄_i − x̲_i = 0`;
-//! 2. covariance (6, equality mode only): `(X̃ᵀX̃ + εI − L_i L_iᵀ)_ab = 0` for (a,b) in
-//!    (0,0), (1,0), (1,1), (2,0), (2,1), (2,2);
-//! 3. state upper (3): `x̲_{i,r} + κ_x σ_r − s_r ≤ x_hi_r`;
-//! 4. state lower (3): `−x̲_{i,r} + κ_x σ_r − s_r ≤ −x_lo_r`;
-//! 5. input upper (3): `ũ_{i,r} + κ_u τ_r − s_{3+r} ≤ u_hi_r`;
-//! 6. input lower (3): `−ũ_{i,r} + κ_u τ_r − s_{3+r} ≤ −u_lo_r`;
+//! 1. mean (n_x): `A_{i−1}[0,:] x̄_i − x̲_i = 0`;
+//! 2. covariance (n_t, equality mode only): `(X̃ᵀX̃ + εI − L_i L_iᵀ)_ab = 0` for the
+//!    lower-triangle pairs (a, b) in storage order (0,0), (1,0), (1,1), (2,0), …;
+//! 3. state upper (n_x): `x̲_{i,r} + κ_x σ_r − s_r ≤ x_hi_r`;
+//! 4. state lower (n_x): `−x̲_{i,r} + κ_x σ_r − s_r ≤ −x_lo_r`;
+//! 5. input upper (n_u): `ũ_{i,r} + κ_u τ_r − s_{n_x+r} ≤ u_hi_r`;
+//! 6. input lower (n_u): `−ũ_{i,r} + κ_u τ_r − s_{n_x+r} ≤ −u_lo_r`;
 //!
 //! with `σ_r = sqrt(Σ_c L_{i,rc}² + δ²)`, `τ_r = sqrt(Σ_c K̃_{i,rc}² + δ²)`. Since
 //! `Cov x = L Lᵀ`, the standard deviation of `x_r` is the norm of **row** r of L; the paper's
@@ -52,7 +65,7 @@
 //!   [`SampleOcpConfig::pair_term`]: [`PairTerm::Paper`] `MMD²_i = 1 + Σ_j a_j χ_j`,
 //!   `χ_j = (1/(n−1)) Σ_{z≠j} k(x_j, x_z) − 2 k(x_ref, x_j)`; [`PairTerm::Product`]
 //!   `MMD²_i = 1 + Σ_j Σ_z a_j a_z k(x_j, x_z) − 2 Σ_j a_j k(x_ref, x_j)` (the rule of the
-//!   weights on the product measure; ≥ 0 for a ≥ 0). The kernel k on all three states is
+//!   weights on the product measure; ≥ 0 for a ≥ 0). The kernel k on all n_x states is
 //!   [`SampleOcpConfig::kernel`]: the paper's Gaussian `k(a,b) = exp(−‖a−b‖²/(2h²))` by
 //!   default, or the smoothed energy or Laplacian kernel ([`kernel`]); the formulas above are
 //!   the Gaussian's, for which `k(x_ref, x_ref) = k(x_j, x_j) = 1`; in general the constant 1
@@ -63,7 +76,7 @@
 //!   + (E x_N − x_ref)ᵀQ_T(·) + Tr(Q_T Cov x_N)` with `E x₀ = x₀` (a constant term, kept),
 //!   `Cov x₀ = Cov u₀ = 0`, `E x_i = x̲_i`, `Cov x_i = L_iL_iᵀ`, `E u_i = ũ_i`,
 //!   `Cov u_i = K̃_iK̃_iᵀ`, and `E x_N`, `Cov x_N` the PCE moments of the last propagation.
-//! - Frobenius mode adds `w_F Σ_{i=1..N−1} ‖X̃_iᵀX̃_i + εI − L_iL_iᵀ‖²_F` (full 3×3 norm) instead
+//! - Frobenius mode adds `w_F Σ_{i=1..N−1} ‖X̃_iᵀX̃_i + εI − L_iL_iᵀ‖²_F` (full n_x × n_x norm) instead
 //!   of the covariance equalities.
 //!
 //! Input saturation ([`SampleOcpConfig::saturation`], off by default): the sample inputs of
@@ -76,11 +89,14 @@
 //!
 //! # MeanOcp: decision vector
 //!
-//! `v = [u₀ (3); for i = 1..N−1: x_i (3), u_i (3); x_N (3); s (6)]`, `n_v = 6N + 6`.
-//! Constraints: dynamics of step 0 `x₁ − F(x₀, u₀) = 0` (3 rows), then per step i = 1..N−1:
-//! dynamics `x_{i+1} − F(x_i, u_i) = 0` (3), state upper `x_{i,r} + b − s_r ≤ x_hi_r` (3), state
-//! lower `−x_{i,r} + b − s_r ≤ −x_lo_r` (3), input upper (3), input lower (3), where the b are
-//! the backoffs and `F(x, u) = f̂(x, u) + [a + B x₀₁; 0]`. `n_g = 3 + 15 (N−1)`.
+//! `v = [u₀ (n_u); for i = 1..N−1: x_i (n_x), u_i (n_u); x_N (n_x); s (n_s)]`,
+//! `n_v = n_u + (n_x + n_u)(N−1) + n_x + n_s` (6N + 6 for the engine).
+//! Constraints: dynamics of step 0 `x₁ − F(x₀, u₀) = 0` (n_x rows), then per step
+//! i = 1..N−1: dynamics `x_{i+1} − F(x_i, u_i) = 0` (n_x), state upper
+//! `x_{i,r} + b − s_r ≤ x_hi_r` (n_x), state lower `−x_{i,r} + b − s_r ≤ −x_lo_r` (n_x), input
+//! upper (n_u), input lower (n_u), where the b are the backoffs and
+//! `F(x, u) = f̂(x, u) + E_res (a + B x_res)` with a (n_r) and B (n_r × n_r) the linear
+//! residual mean. `n_g = n_x + (3 n_x + 2 n_u)(N−1)` (3 + 15 (N−1) for the engine).
 //!
 //! # Sparse formats
 //!
@@ -95,19 +111,20 @@
 //! # Decisions (where the paper and `docs/method.md` leave room)
 //!
 //! - Covariance match: equality constraints by default; the Frobenius alternative uses the
-//!   full 3×3 norm (off-diagonal entries count twice), weight chosen by the caller (the Python
+//!   full n_x × n_x norm (off-diagonal entries count twice), weight chosen by the caller (the Python
 //!   constructors default to 1e2).
 //! - Cantelli constraints use row norms of L and K̃ (see above) with smoothing δ; they share
-//!   six global slacks: `s_r` for state row r (upper and lower, every step), `s_{3+r}` for
-//!   input row r, penalised by `ρ Σ s` (ρ = 1e3 by default).
-//! - MMD: kernel on all three normalised states, bandwidth h = 2.5 by default; the constant
+//!   n_s = n_x + n_u global slacks: `s_r` for state row r (upper and lower, every step),
+//!   `s_{n_x+r}` for input row r, penalised by `ρ Σ s` (ρ = 1e3 by default).
+//! - MMD: kernel on all n_x normalised states, bandwidth h = 2.5 by default; the constant
 //!   `k(x_ref, x_ref)` is kept; the kernel matrix is computed once per step (both
 //!   triangles) and reused for value, gradient and Hessian.
 //! - Step 0: all samples share `f̂(x₀, ũ₀)` (one model evaluation); the decoder residuals of
 //!   step 0 depend on the parameter x₀ only and are computed in `set_parameters`.
 //! - PC objective keeps the constant `(x₀ − x_ref)ᵀQ(x₀ − x_ref)` so that the value is the
 //!   paper's expected cost; `Cov u₀ = 0`.
-//! - The latent dimension n_w is the decoder's input width minus 2 (2 in the paper).
+//! - The latent dimension n_w is the decoder's input width minus n_r, computed once at
+//!   construction (2 in the paper, whose decoder takes `[w, x₀, x₁]`).
 //! - MeanOcp backoffs enter the constraint values (the bounds stay fixed between solves).
 //! - Evaluations cache the last v (values, then first derivatives); `set_parameters`
 //!   invalidates the cache. The Hessian at a cached point reuses the sample Jacobians.
@@ -115,14 +132,23 @@
 //! # Cost
 //!
 //! The sample Jacobians are affine-structured: at step i ≥ 1 the model input of sample j is
-//! `Θ ζ_j` with `ζ_j = (1, ξ_j)` and `Θ` (6×4) holding (x̲, L, ũ, K̃), so the Jacobian of sample j
-//! with respect to the block is `D_j ⊗ ζ_jᵀ` with `D_j` the 3×6 model Jacobian, and the model
-//! second-order term is `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM. The MMD sample Hessian is built
+//! `Θ ζ_j` with `ζ_j = (1, ξ_j)` and `Θ` ((n_x + n_u) × (1 + n_x), 6×4 for the engine) holding
+//! (x̲, L, ũ, K̃), so the Jacobian of sample j with respect to the block is `D_j ⊗ ζ_jᵀ` with
+//! `D_j` the n_x × (n_x + n_u) model Jacobian, and the model second-order term is
+//! `Σ_j H_j ⊗ ζ_jζ_jᵀ`, one small GEMM ((n_x + n_u)² × (1 + n_x)² × n). The MMD sample Hessian is built
 //! once per step from the kernel matrix and mapped with two GEMMs. Sample-space vectors are
 //! stored component-major (`[a·n + j]`) so that the kernel, gradient and sample-Hessian loops
 //! run contiguously over samples; they are compiled for AVX-512 / AVX2 and chosen at run time,
 //! with a branch-free `exp` (libm calls neither vectorize nor mix well with faer's AVX-512
-//! kernels).
+//! kernels). The kernel rows take the squared distances in one contiguous pass per state
+//! component, so the dimension is a run-time loop bound outside the vectorised loops.
+//!
+//! Per step and sample the work grows as follows with the dimensions: the networks'
+//! Jacobians and contracted Hessians with their input width n_x + n_u (and n_w + n_r), the
+//! sample Jacobian 𝒥 with n_x n_b, the MMD sample Hessian with n_x² n per sample, the
+//! Gauss–Newton products `Zᵀ S Z` with n_x P n_b². The sizes and sums are run-time loops
+//! over the dimensions; the order of every floating-point sum is that of the written-out
+//! engine formulas, so the engine's numbers are bit for bit those of the fixed-size code.
 //!
 //! Measured at the paper's sizes (N = 4, 20 + 3×45 samples, f̂ 6→32→32→3, decoder
 //! 4→30→30→30→2, `cargo bench -p gemsmpc-core --bench ocp`, shared 2-core Xeon): eval_all
@@ -143,23 +169,143 @@ pub mod sample;
 pub mod testing;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_dims;
 
 pub use kernel::{MmdKernel, DEFAULT_KERNEL_SMOOTHING};
 pub use mean::{MeanOcp, MeanOcpConfig};
 pub use sample::{
-    CovarianceMode, PairTerm, SampleKind, SampleOcp, SampleOcpConfig, SampleSet, SampleSets,
-    DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_SIGMA_SMOOTHING,
+    decoder_latent_dim, CovarianceMode, PairTerm, SampleKind, SampleOcp, SampleOcpConfig,
+    SampleSet, SampleSets, DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_SIGMA_SMOOTHING,
 };
 
 use crate::model::BatchModel;
 use crate::{Error, Result};
 
-/// Number of states.
-pub const NX: usize = 3;
-/// Number of inputs.
-pub const NU: usize = 3;
-/// Number of slack variables (one per state row, then one per input row).
-pub const NS: usize = 6;
+/// The dimensions of a plant as the NLPs see them: n_x states, n_u inputs, and the state
+/// indices a learned residual acts on (sorted, unique, at least one). Validated once at
+/// construction; every size of both NLPs follows from it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Dims {
+    nx: usize,
+    nu: usize,
+    residual: Vec<usize>,
+}
+
+impl Dims {
+    /// Checked dimensions.
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] unless n_x ≥ 1, n_u ≥ 1 and `residual` is a non-empty,
+    /// strictly increasing list of state indices < n_x.
+    pub fn new(nx: usize, nu: usize, residual: Vec<usize>) -> Result<Self> {
+        if nx == 0 || nu == 0 {
+            return Err(Error::InvalidArgument(format!(
+                "dimensions: need n_x >= 1 and n_u >= 1, got n_x = {nx}, n_u = {nu}"
+            )));
+        }
+        if residual.is_empty() {
+            return Err(Error::InvalidArgument(
+                "residual: need at least one state index".into(),
+            ));
+        }
+        if let Some(&k) = residual.iter().find(|&&k| k >= nx) {
+            return Err(Error::InvalidArgument(format!(
+                "residual: state index {k} out of range for n_x = {nx}"
+            )));
+        }
+        if residual.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(Error::InvalidArgument(format!(
+                "residual: state indices must be sorted and unique, got {residual:?}"
+            )));
+        }
+        Ok(Dims { nx, nu, residual })
+    }
+
+    /// The paper's virtual engine: 3 states, 3 inputs, the residual on states 0 and 1
+    /// (CA50, IMEP).
+    pub fn engine() -> Self {
+        Dims {
+            nx: 3,
+            nu: 3,
+            residual: vec![0, 1],
+        }
+    }
+
+    /// Number of states n_x.
+    pub fn nx(&self) -> usize {
+        self.nx
+    }
+
+    /// Number of inputs n_u.
+    pub fn nu(&self) -> usize {
+        self.nu
+    }
+
+    /// The state indices of the residual (sorted, unique).
+    pub fn residual(&self) -> &[usize] {
+        &self.residual
+    }
+
+    /// Number of residual states n_r.
+    pub fn nr(&self) -> usize {
+        self.residual.len()
+    }
+
+    /// Number of slacks n_s = n_x + n_u (one per state row, then one per input row).
+    pub fn ns(&self) -> usize {
+        self.nx + self.nu
+    }
+
+    /// Entries of a lower triangle of an n_x × n_x matrix, n_x (n_x + 1) / 2.
+    pub fn ntri(&self) -> usize {
+        self.nx * (self.nx + 1) / 2
+    }
+
+    /// Length of a decision block of [`SampleOcp`] at steps i ≥ 1:
+    /// `n_x + n_x (n_x + 1)/2 + n_u n_x + n_u` (x̲, L, K̃, ũ).
+    pub fn nb(&self) -> usize {
+        self.nx + self.ntri() + self.nu * self.nx + self.nu
+    }
+
+    /// Rows of the box constraints of one step, `2 n_x + 2 n_u`.
+    pub fn box_rows(&self) -> usize {
+        2 * self.nx + 2 * self.nu
+    }
+
+    /// Checks that a vector has `n` entries, naming the formula `sym` of n in the message
+    /// (`x0: expected shape (2,) = (n_x,), got (3,)`).
+    ///
+    /// # Errors
+    /// [`Error::Shape`].
+    pub(crate) fn check_len(what: &str, got: usize, n: usize, sym: &str) -> Result<()> {
+        if got == n {
+            Ok(())
+        } else {
+            Err(Error::shape(
+                what,
+                format!("({n},) = ({sym},)"),
+                format!("({got},)"),
+            ))
+        }
+    }
+
+    /// Checks a row-major square matrix of side `n` (`sym`: its formula) given flat.
+    ///
+    /// # Errors
+    /// [`Error::Shape`].
+    pub(crate) fn check_square(what: &str, got: usize, n: usize, sym: &str) -> Result<()> {
+        if got == n * n {
+            Ok(())
+        } else {
+            Err(Error::shape(
+                what,
+                format!("({n}, {n}) = ({sym}, {sym}), {} values", n * n),
+                format!("{got} values"),
+            ))
+        }
+    }
+}
 
 /// A sparsity pattern in compressed-column order.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -315,34 +461,39 @@ pub trait Nlp: Send {
     ) -> Result<()>;
 }
 
-/// Box constraints in normalised units; entries may be infinite.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// Box constraints in normalised units; entries may be infinite. States n_x, inputs n_u.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Boxes {
-    /// State lower bounds.
-    pub x_lo: [f64; NX],
-    /// State upper bounds.
-    pub x_hi: [f64; NX],
-    /// Input lower bounds.
-    pub u_lo: [f64; NU],
-    /// Input upper bounds.
-    pub u_hi: [f64; NU],
+    /// State lower bounds (n_x).
+    pub x_lo: Vec<f64>,
+    /// State upper bounds (n_x).
+    pub x_hi: Vec<f64>,
+    /// Input lower bounds (n_u).
+    pub u_lo: Vec<f64>,
+    /// Input upper bounds (n_u).
+    pub u_hi: Vec<f64>,
 }
 
 impl Boxes {
-    /// No constraints at all.
-    pub fn unbounded() -> Self {
+    /// No constraints at all, for `dims`.
+    pub fn unbounded(dims: &Dims) -> Self {
         Boxes {
-            x_lo: [f64::NEG_INFINITY; NX],
-            x_hi: [f64::INFINITY; NX],
-            u_lo: [f64::NEG_INFINITY; NU],
-            u_hi: [f64::INFINITY; NU],
+            x_lo: vec![f64::NEG_INFINITY; dims.nx()],
+            x_hi: vec![f64::INFINITY; dims.nx()],
+            u_lo: vec![f64::NEG_INFINITY; dims.nu()],
+            u_hi: vec![f64::INFINITY; dims.nu()],
         }
     }
 
-    fn validate(&self) -> Result<()> {
-        let pairs = [("x", &self.x_lo, &self.x_hi), ("u", &self.u_lo, &self.u_hi)];
-        for (name, lo, hi) in pairs {
-            for r in 0..3 {
+    fn validate(&self, dims: &Dims) -> Result<()> {
+        let pairs = [
+            ("x", &self.x_lo, &self.x_hi, dims.nx(), "n_x"),
+            ("u", &self.u_lo, &self.u_hi, dims.nu(), "n_u"),
+        ];
+        for (name, lo, hi, n, sym) in pairs {
+            Dims::check_len(&format!("{name}_lo"), lo.len(), n, sym)?;
+            Dims::check_len(&format!("{name}_hi"), hi.len(), n, sym)?;
+            for r in 0..n {
                 if lo[r].is_nan() || hi[r].is_nan() || lo[r] > hi[r] {
                     return Err(Error::InvalidArgument(format!(
                         "box on {name}[{r}]: need lo <= hi, got [{}, {}]",
@@ -360,12 +511,22 @@ impl Boxes {
 /// With the convention of [`cantelli_kappa`] this gives κ = sqrt(0.05/0.95) ≈ 0.229.
 pub const PAPER_EPS: f64 = 0.95;
 
-/// Default state weight Q and terminal weight Q_T of both NLPs: diag(10, 10, 0.1), 3×3
-/// row-major, normalised units.
-pub const DEFAULT_Q: [f64; 9] = [10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 0.1];
+/// The paper's state weight Q and terminal weight Q_T for the engine's dimensions
+/// ([`Dims::engine`]): diag(10, 10, 0.1), 3×3 row-major, normalised units.
+pub const DEFAULT_Q: &[f64] = &[10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 0.1];
 
-/// Default input weight R of both NLPs: diag(0.2, 1, 0.5), 3×3 row-major, normalised units.
-pub const DEFAULT_R: [f64; 9] = [0.2, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5];
+/// The paper's input weight R for the engine's dimensions: diag(0.2, 1, 0.5), 3×3 row-major,
+/// normalised units.
+pub const DEFAULT_R: &[f64] = &[0.2, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5];
+
+/// The n × n identity, row-major: the default weight for dimensions other than the paper's.
+pub fn identity(n: usize) -> Vec<f64> {
+    let mut m = vec![0.0; n * n];
+    for k in 0..n {
+        m[k * (n + 1)] = 1.0;
+    }
+    m
+}
 
 /// Default exact-penalty weight ρ of the slacks of both NLPs.
 pub const DEFAULT_RHO: f64 = 1e3;
@@ -394,13 +555,15 @@ fn kappa_of(eps: f64) -> f64 {
     ((1.0 - eps) / eps).sqrt()
 }
 
-/// Checks that a 3×3 row-major matrix is finite and symmetric.
-fn check_sym3(what: &str, m: &[f64; 9]) -> Result<()> {
+/// Checks that an n×n row-major matrix (`sym`: the formula of n) has the right size and is
+/// finite and symmetric.
+fn check_sym(what: &str, m: &[f64], n: usize, sym: &str) -> Result<()> {
+    Dims::check_square(what, m.len(), n, sym)?;
     crate::error::check_finite(what, m)?;
     let scale = m.iter().fold(0.0f64, |a, x| a.max(x.abs())).max(1e-300);
-    for a in 0..3 {
+    for a in 0..n {
         for b in 0..a {
-            if (m[3 * a + b] - m[3 * b + a]).abs() > 1e-12 * scale {
+            if (m[n * a + b] - m[n * b + a]).abs() > 1e-12 * scale {
                 return Err(Error::InvalidArgument(format!("{what} must be symmetric")));
             }
         }
@@ -408,13 +571,21 @@ fn check_sym3(what: &str, m: &[f64; 9]) -> Result<()> {
     Ok(())
 }
 
-/// Checks the settings both NLPs share: the boxes, ρ ≥ 0 and symmetric Q, R, Q_T.
-fn check_common(boxes: &Boxes, rho: f64, q: &[f64; 9], r: &[f64; 9], q_t: &[f64; 9]) -> Result<()> {
-    boxes.validate()?;
+/// Checks the settings both NLPs share: the boxes, ρ ≥ 0 and symmetric Q, R, Q_T of the
+/// sizes of `dims`.
+fn check_common(
+    dims: &Dims,
+    boxes: &Boxes,
+    rho: f64,
+    q: &[f64],
+    r: &[f64],
+    q_t: &[f64],
+) -> Result<()> {
+    boxes.validate(dims)?;
     check_nonneg("rho", rho)?;
-    check_sym3("Q", q)?;
-    check_sym3("R", r)?;
-    check_sym3("Q_T", q_t)
+    check_sym("Q", q, dims.nx(), "n_x")?;
+    check_sym("R", r, dims.nu(), "n_u")?;
+    check_sym("Q_T", q_t, dims.nx(), "n_x")
 }
 
 /// `x` finite and ≥ 0, or an error naming it.
@@ -428,36 +599,36 @@ fn check_nonneg(what: &str, x: f64) -> Result<()> {
     }
 }
 
-/// The prediction model f̂ must map R⁶ → R³.
-fn check_prediction_model(fhat: &dyn BatchModel) -> Result<()> {
-    if fhat.n_in() == NX + NU && fhat.n_out() == NX {
+/// The prediction model f̂ must map R^{n_x + n_u} → R^{n_x}.
+fn check_prediction_model(dims: &Dims, fhat: &dyn BatchModel) -> Result<()> {
+    let (nx, nu) = (dims.nx(), dims.nu());
+    if fhat.n_in() == nx + nu && fhat.n_out() == nx {
         Ok(())
     } else {
         Err(Error::shape(
             "prediction model (n_in, n_out)",
-            "(6, 3)",
+            format!("({}, {nx}) = (n_x + n_u, n_x)", nx + nu),
             format!("({}, {})", fhat.n_in(), fhat.n_out()),
         ))
     }
 }
 
-/// Rows of the box constraints of one step, in this order: state upper, state lower, input
-/// upper, input lower (3 each). Both NLPs write them as `±x_r + b_r − s_r ≤ bound` with a
-/// backoff b (fixed in [`MeanOcp`], `κ σ_r` in [`SampleOcp`]) and shared slacks s.
-const BOX_ROWS: usize = 12;
-
-/// Names of the four groups of [`BOX_ROWS`], in order.
+/// Names of the four groups of the box rows of one step, in order: state upper, state lower
+/// (n_x each), input upper, input lower (n_u each). Both NLPs write them as
+/// `±x_r + b_r − s_r ≤ bound` with a backoff b (fixed in [`MeanOcp`], `κ σ_r` in
+/// [`SampleOcp`]) and shared slacks s; [`Dims::box_rows`] rows in all.
 const BOX_NAMES: [&str; 4] = ["x_hi", "x_lo", "u_hi", "u_lo"];
 
-/// Bounds both NLPs share: v free except the hard box on u₀ (the first 3 entries) and the
-/// slacks ≥ 0 (the last [`NS`]); g unbounded. The caller adds the rest.
-fn base_bounds(n_v: usize, n_g: usize, boxes: &Boxes) -> Bounds {
+/// Bounds both NLPs share: v free except the hard box on u₀ (the first n_u entries) and the
+/// slacks ≥ 0 (the last n_s); g unbounded. The caller adds the rest.
+fn base_bounds(dims: &Dims, n_v: usize, n_g: usize, boxes: &Boxes) -> Bounds {
     let inf = f64::INFINITY;
+    let nu = dims.nu();
     let mut lbx = vec![-inf; n_v];
     let mut ubx = vec![inf; n_v];
-    lbx[..3].copy_from_slice(&boxes.u_lo);
-    ubx[..3].copy_from_slice(&boxes.u_hi);
-    lbx[n_v - NS..].fill(0.0);
+    lbx[..nu].copy_from_slice(&boxes.u_lo);
+    ubx[..nu].copy_from_slice(&boxes.u_hi);
+    lbx[n_v - dims.ns()..].fill(0.0);
     Bounds {
         lbx,
         ubx,
@@ -472,21 +643,25 @@ fn set_equalities(b: &mut Bounds, r0: usize, n: usize) {
     b.ubg[r0..r0 + n].fill(0.0);
 }
 
-/// Upper bounds of the [`BOX_ROWS`] rows of one step starting at `row`.
-fn set_box_rows(b: &mut Bounds, row: usize, boxes: &Boxes) {
-    for r in 0..3 {
+/// Upper bounds of the box rows of one step starting at `row`.
+fn set_box_rows(dims: &Dims, b: &mut Bounds, row: usize, boxes: &Boxes) {
+    let (nx, nu) = (dims.nx(), dims.nu());
+    for r in 0..nx {
         b.ubg[row + r] = boxes.x_hi[r];
-        b.ubg[row + 3 + r] = -boxes.x_lo[r];
-        b.ubg[row + 6 + r] = boxes.u_hi[r];
-        b.ubg[row + 9 + r] = -boxes.u_lo[r];
+        b.ubg[row + nx + r] = -boxes.x_lo[r];
+    }
+    for r in 0..nu {
+        b.ubg[row + 2 * nx + r] = boxes.u_hi[r];
+        b.ubg[row + 2 * nx + nu + r] = -boxes.u_lo[r];
     }
 }
 
-/// Appends the [`BOX_ROWS`] slices of step i starting at `row`; returns the next row.
-fn box_layout(out: &mut Vec<Slice>, i: usize, mut row: usize) -> usize {
-    for name in BOX_NAMES {
-        out.push((format!("{name}_{i}"), row, 3));
-        row += 3;
+/// Appends the box-row slices of step i starting at `row`; returns the next row.
+fn box_layout(dims: &Dims, out: &mut Vec<Slice>, i: usize, mut row: usize) -> usize {
+    let lens = [dims.nx(), dims.nx(), dims.nu(), dims.nu()];
+    for (name, len) in BOX_NAMES.iter().zip(lens) {
+        out.push((format!("{name}_{i}"), row, len));
+        row += len;
     }
     row
 }
