@@ -5,17 +5,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gemsmpc.plant.campaign import (
-    DPMAX_LIMIT,
-    HOLD_MAX,
-    HOLD_MIN,
-    SAFETY_CYCLES,
     operating_point_counts,
     run_campaign,
     split_sizes,
 )
 from gemsmpc.plant.engine import VirtualEngine
+from gemsmpc.system import load_system
 
 N = 3000
+# The engine's campaign design, from its system file ([campaign]).
+_DESIGN = load_system(None).campaign
+HOLD_MIN, HOLD_MAX, SAFETY_CYCLES = _DESIGN.hold_min, _DESIGN.hold_max, _DESIGN.safety_cycles
+(_DPMAX_TRIGGER,) = _DESIGN.triggers
+DPMAX_LIMIT = _DPMAX_TRIGGER.above
+
+
+def test_engine_design_is_the_bench_rule():
+    # the numbers of docs/virtual-engine.md, "Excitation experiment"
+    assert (HOLD_MIN, HOLD_MAX, SAFETY_CYCLES) == (5, 30, 5)
+    assert (_DPMAX_TRIGGER.state, _DPMAX_TRIGGER.below, DPMAX_LIMIT) == ("dpmax", None, 8.0)
 
 
 @pytest.fixture(scope="module")

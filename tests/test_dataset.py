@@ -81,7 +81,7 @@ def test_round_trip(camp, written):
     assert m["settings"]["state_high"] == [13.0, 4.5, 5.0]
     assert m["file_sha256"] == sha256_file(written / "campaign.parquet")
     assert [op["ca50"] for op in m["operating_point_counts"]] == [7.0, 2.0]
-    assert "gemsmpc_version" in m and m["schema_version"] == 1
+    assert "gemsmpc_version" in m and m["schema_version"] == 2
     # no temp files left behind by the atomic writer
     assert sorted(p.name for p in written.iterdir()) == ["campaign.parquet", "metadata.json"]
 
@@ -114,7 +114,7 @@ def test_pandas_and_polars_read_it(camp, written):
     df = pd.read_parquet(written / "campaign.parquet")
     assert list(df.columns) == list(COLUMNS)
     assert df["misfire"].dtype == bool and df["cycle"].dtype == np.int64
-    assert np.array_equal(df[["nvo", "fuel", "eth"]].to_numpy(), camp.u)
+    assert np.array_equal(df[["nvo", "tf", "tw"]].to_numpy(), camp.u)
     assert (df["split"] == "train").sum() == 800
     pf = pl.read_parquet(written / "campaign.parquet")
     assert pf.columns == list(COLUMNS)
@@ -175,8 +175,8 @@ def test_invalid_metadata_json(copy):
 
 
 def test_missing_column(copy):
-    _rewrite(copy, lambda t: t.drop_columns(["eth"]))
-    with pytest.raises(DatasetError, match="missing column 'eth'"):
+    _rewrite(copy, lambda t: t.drop_columns(["tw"]))
+    with pytest.raises(DatasetError, match="missing column 'tw'"):
         load_dataset(copy)
 
 
@@ -232,13 +232,13 @@ def test_nan_in_data(copy):
 
 def test_null_in_data(copy):
     def edit(t: pa.Table) -> pa.Table:
-        v = t.column("fuel").to_pylist()
+        v = t.column("tf").to_pylist()
         v[3] = None
-        i = t.schema.get_field_index("fuel")
-        return t.set_column(i, "fuel", pa.array(v, pa.float64()))
+        i = t.schema.get_field_index("tf")
+        return t.set_column(i, "tf", pa.array(v, pa.float64()))
 
     _rewrite(copy, edit)
-    with pytest.raises(DatasetError, match="column 'fuel' has 1 null"):
+    with pytest.raises(DatasetError, match="column 'tf' has 1 null"):
         load_dataset(copy)
 
 

@@ -36,6 +36,7 @@ from gemsmpc.plant.interface import Plant
 F64 = npt.NDArray[np.float64]
 
 __all__ = [
+    "CampaignSpec",
     "Dims",
     "FailureSpec",
     "InputSpec",
@@ -45,6 +46,7 @@ __all__ = [
     "StateSpec",
     "System",
     "SystemFileError",
+    "TriggerSpec",
     "load_system",
     "shipped_systems",
 ]
@@ -136,6 +138,38 @@ class MetricSpec:
     kind: str
     state: str
     threshold: float
+
+
+# --- the excitation campaign's design (the [campaign] table) -----------------------------------
+
+
+@dataclass(frozen=True)
+class TriggerSpec:
+    """A safety-filter trigger of the excitation campaign: the outcome x_{k+1} has state
+    `state` below `below` or above `above` (strict; at least one given; below < above)."""
+
+    state: str
+    below: float | None = None
+    above: float | None = None
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """The design of the excitation campaign (`gemsmpc data`, docs/data.md).
+
+    APRBS hold lengths drawn from the integers `hold_min`..`hold_max` (inclusive) [cycles];
+    `safety_cycles` records at the safe input after a trigger (the failure flag or one of
+    `triggers`); the coverage counts of the records whose x_k lies within
+    `operating_tolerance` (one half-width per state of `operating_states`, in its unit) of
+    each row of `operating_points` (one value per state of `operating_states`)."""
+
+    hold_min: int = 5
+    hold_max: int = 30
+    safety_cycles: int = 5
+    triggers: tuple[TriggerSpec, ...] = ()
+    operating_states: tuple[str, ...] = ()
+    operating_tolerance: tuple[float, ...] = ()
+    operating_points: tuple[tuple[float, ...], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -286,6 +320,7 @@ class System:
     solver: Mapping[str, Any] = field(default_factory=dict)
     failure: FailureSpec | None = None
     metrics: tuple[MetricSpec, ...] = ()
+    campaign: CampaignSpec = field(default_factory=CampaignSpec)
     source: Path | None = None
 
     # -- validation --------------------------------------------------------------------------
@@ -352,6 +387,7 @@ class System:
 
         put(self, "failure", self._failure(c, by_name, seen))
         put(self, "metrics", self._metrics(c, by_name, seen))
+        put(self, "campaign", self._campaign(c, by_name))
 
         # the arrays of the properties, made once (read-only)
         put(self, "_x_low", _frozen([s.low for s in states]))
@@ -507,6 +543,80 @@ class System:
                                   threshold=c.number(m.threshold, f"{k}.threshold")))
         return tuple(out)
 
+    def _campaign(self, c: _Checker, by_name: dict[str, StateSpec]) -> CampaignSpec:
+        cp = self.campaign
+        if not isinstance(cp, CampaignSpec):
+            raise c.fail("campaign", f"expected a CampaignSpec, got {_show(cp)}")
+        hold_min = c.integer(cp.hold_min, "campaign.hold_min", 1)
+        hold_max = c.integer(cp.hold_max, "campaign.hold_max", 1)
+        if hold_max < hold_min:
+            raise c.fail("campaign.hold_max", f"{hold_max} is below hold_min {hold_min}")
+        safety = c.integer(cp.safety_cycles, "campaign.safety_cycles", 1)
+
+        def names(value: Any, key: str) -> tuple[str, ...]:
+            if not isinstance(value, list | tuple):
+                raise c.fail(key, f"expected a list of state names, got {_show(value)}")
+            out = tuple(c.string(v, f"{key}[{i}]") for i, v in enumerate(value))
+            for i, v in enumerate(out):
+                if v not in by_name:
+                    raise c.fail(f"{key}[{i}]", f"{v!r} is not a state (states: "
+                                 f"{', '.join(by_name)})")
+            return out
+
+        if not isinstance(cp.triggers, list | tuple):
+            raise c.fail("campaign.triggers", f"expected a list of triggers, got "
+                         f"{_show(cp.triggers)}")
+        triggers: list[TriggerSpec] = []
+        for i, t in enumerate(cp.triggers):
+            k = f"campaign.triggers[{i}]"
+            if not isinstance(t, TriggerSpec):
+                raise c.fail(k, f"expected a TriggerSpec, got {_show(t)}")
+            state = c.string(t.state, f"{k}.state")
+            if state not in by_name:
+                raise c.fail(f"{k}.state", f"{state!r} is not a state (states: "
+                             f"{', '.join(by_name)})")
+            if any(o.state == state for o in triggers):
+                raise c.fail(f"{k}.state", f"a second trigger on {state!r} (give below and "
+                             "above in one trigger)")
+            below = None if t.below is None else c.number(t.below, f"{k}.below")
+            above = None if t.above is None else c.number(t.above, f"{k}.above")
+            if below is None and above is None:
+                raise c.fail(k, "give below or above (the rule on the next state)")
+            if below is not None and above is not None and not below < above:
+                raise c.fail(f"{k}.above", f"{above} is not above below {below}")
+            triggers.append(TriggerSpec(state=state, below=below, above=above))
+
+        states = names(cp.operating_states, "campaign.operating_states")
+        if len(set(states)) != len(states):
+            raise c.fail("campaign.operating_states", f"a state is listed twice in "
+                         f"{list(states)}")
+        tol = cp.operating_tolerance
+        if not isinstance(tol, list | tuple) or len(tol) != len(states):
+            n = len(tol) if isinstance(tol, list | tuple) else _show(tol)
+            raise c.fail("campaign.operating_tolerance", f"expected {len(states)} numbers "
+                         f"(one per operating state), got {n}")
+        tols = tuple(c.number(v, f"campaign.operating_tolerance[{i}]") for i, v in enumerate(tol))
+        for i, v in enumerate(tols):
+            if v <= 0.0:
+                raise c.fail(f"campaign.operating_tolerance[{i}]", f"must be positive, got {v}")
+        pts = cp.operating_points
+        if not isinstance(pts, list | tuple):
+            raise c.fail("campaign.operating_points", f"expected a list of points, got "
+                         f"{_show(pts)}")
+        if bool(states) != bool(pts):
+            raise c.fail("campaign.operating_points", "give operating_points together with "
+                         "operating_states and operating_tolerance")
+        points = []
+        for i, row in enumerate(pts):
+            k = f"campaign.operating_points[{i}]"
+            if not isinstance(row, list | tuple) or len(row) != len(states):
+                raise c.fail(k, f"expected {len(states)} values ({', '.join(states)}), got "
+                             f"{_show(row)}")
+            points.append(tuple(c.number(v, f"{k}[{j}]") for j, v in enumerate(row)))
+        return CampaignSpec(hold_min=hold_min, hold_max=hold_max, safety_cycles=safety,
+                            triggers=tuple(triggers), operating_states=states,
+                            operating_tolerance=tols, operating_points=tuple(points))
+
     # -- derived -----------------------------------------------------------------------------
 
     @property
@@ -629,6 +739,17 @@ class System:
                             "threshold": m.threshold} for m in self.metrics]
         if self.solver:
             d["solver"] = dict(self.solver)
+        cp = self.campaign
+        if cp != CampaignSpec():  # absent from a file that has no [campaign] table
+            d["campaign"] = {
+                "hold_min": cp.hold_min, "hold_max": cp.hold_max,
+                "safety_cycles": cp.safety_cycles,
+                "triggers": [_drop_none({"state": t.state, "below": t.below, "above": t.above})
+                             for t in cp.triggers],
+                "operating_states": list(cp.operating_states),
+                "operating_tolerance": list(cp.operating_tolerance),
+                "operating_points": [list(p) for p in cp.operating_points],
+            }
         return d
 
     def digest(self) -> str:
@@ -694,6 +815,19 @@ class System:
                                  ()))
             for i, m in enumerate(_array_of_tables(c, top.get("metric", []), "metric"))
         )
+        campaign = CampaignSpec()
+        if "campaign" in top:
+            cp = _table(c, top["campaign"], "campaign", (), _CAMPAIGN_KEYS)
+            trig = cp.get("triggers", [])
+            if not isinstance(trig, list):
+                raise c.fail("campaign.triggers", f"expected a list of {{state, below|above}} "
+                             f"tables, got {_show(trig)}")
+            cp["triggers"] = tuple(
+                TriggerSpec(**_table(c, t, f"campaign.triggers[{i}]", ("state",),
+                                     ("below", "above")))
+                for i, t in enumerate(trig)
+            )
+            campaign = CampaignSpec(**cp)
         solver = top.get("solver", {})
         if not isinstance(solver, Mapping):
             raise c.fail("solver", f"expected a table of options, got {_show(solver)}")
@@ -702,7 +836,7 @@ class System:
         return cls(
             **scalars, states=tuple(states), inputs=tuple(inputs), reference=reference,
             q=w["q"], r=w["r"], q_t=w.get("q_t"), solver=dict(solver), failure=failure,
-            metrics=metrics, source=src,
+            metrics=metrics, campaign=campaign, source=src,
         )
 
     @classmethod
@@ -837,7 +971,9 @@ def _import_file(file: Path, bad: Any) -> Any:
 _TOP_REQUIRED = ("name", "version", "plant", "noise_dim", "state", "input", "reference",
                  "weights")
 _TOP_OPTIONAL = ("horizon", "latent_dim", "chance_eps", "normalisation", "failure", "metric",
-                 "solver")
+                 "solver", "campaign")
+_CAMPAIGN_KEYS = ("hold_min", "hold_max", "safety_cycles", "triggers", "operating_states",
+                  "operating_tolerance", "operating_points")
 _STATE_REQUIRED = ("name", "unit", "low", "high")
 _STATE_OPTIONAL = ("residual", "label", "chance_eps")
 _INPUT_REQUIRED = ("name", "unit", "low", "high", "safe")
@@ -892,6 +1028,8 @@ def _toml_value(v: Any) -> str:
         return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, Mapping):  # an inline table (the campaign's triggers)
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise ValueError(f"TOML: cannot write a {type(v).__name__}")
 
 

@@ -9,21 +9,22 @@ from pathlib import Path
 from typing import Any
 
 from gemsmpc.commands import int_at_least
-from gemsmpc.plant.campaign import DPMAX_LIMIT, MIN_CYCLES, SAFETY_CYCLES
+from gemsmpc.plant.campaign import MIN_CYCLES
 
 # Settings that change the data: an existing dataset with other values is not overwritten
 # without --force.
 _SETTING_KEYS = ("seed", "n_cycles", "engine_version", "schema_version")
-_FILTER_KEYS = ("safety_cycles", "dpmax_limit")
+_FILTER_KEYS = ("safety_cycles", "triggers")
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "data",
-        help="run the excitation campaign on the virtual engine and write the dataset",
+        help="run the excitation campaign on the system's plant and write the dataset",
         description=(
-            "Run the APRBS excitation campaign (with safety filter) on the virtual HCCI engine, "
-            "write DIR/campaign.parquet + DIR/metadata.json and the data figures (PNG)."
+            "Run the APRBS excitation campaign (with safety filter) on the plant of --system "
+            "(default: the virtual HCCI engine), write DIR/campaign.parquet + "
+            "DIR/metadata.json and the data figures (PNG)."
         ),
     )
     p.add_argument(
@@ -72,6 +73,9 @@ def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | Non
         meta = read_metadata(out)
         have = {k: meta.get(k) for k in _SETTING_KEYS}
         have.update({k: meta.get("settings", {}).get(k) for k in _FILTER_KEYS})
+        rec = meta.get("system")
+        have["system"] = (f"{rec.get('name')} (digest {str(rec.get('digest'))[:12]})"
+                          if isinstance(rec, dict) else None)
     except DatasetError as exc:
         if force:
             return f"replaced an unreadable dataset ({exc})"
@@ -92,24 +96,32 @@ def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | Non
 
 
 def run(args: argparse.Namespace) -> int:
-    from gemsmpc.plant.campaign import run_campaign
+    from gemsmpc.plant.campaign import failure_count_key, failure_name, run_campaign
     from gemsmpc.plant.dataset import SCHEMA_VERSION, load_dataset, update_generation, write_dataset
-    from gemsmpc.plant.engine import VirtualEngine
+    from gemsmpc.report.data_figures import unit_text
+    from gemsmpc.system import load_system
 
     t_start = time.perf_counter()
-    engine = VirtualEngine()
+    system = load_system(getattr(args, "system", None))
+    plant = system.make_plant()
     out: Path = args.out
+    cp = system.campaign
     wanted = {
         "seed": args.seed,
         "n_cycles": args.cycles,
-        "engine_version": str(engine.VERSION),
+        "engine_version": system.version,
         "schema_version": SCHEMA_VERSION,
-        "safety_cycles": SAFETY_CYCLES,
-        "dpmax_limit": DPMAX_LIMIT,
+        "safety_cycles": cp.safety_cycles,
+        "triggers": [{k: v for k, v in (("state", t.state), ("below", t.below),
+                                        ("above", t.above)) if v is not None}
+                     for t in cp.triggers],
+        "system": f"{system.name} (digest {system.digest()[:12]})",
     }
     note = _check_existing(out, wanted, args.force)
 
-    campaign = run_campaign(args.cycles, args.seed, progress=not args.no_progress, engine=engine)
+    campaign = run_campaign(
+        args.cycles, args.seed, progress=not args.no_progress, system=system, plant=plant
+    )
     t_write = time.perf_counter()
     meta = write_dataset(campaign, out)
     t_written = time.perf_counter()
@@ -124,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         from gemsmpc.report.data_figures import plot_all
 
-        pngs = plot_all(load_dataset(out), out, engine=engine)
+        pngs = plot_all(load_dataset(out, system=system), out, plant=plant)
     t_end = time.perf_counter()
     timing = {
         "campaign_s": round(campaign.wall_time_s, 3),
@@ -136,21 +148,30 @@ def run(args: argparse.Namespace) -> int:
 
     c = meta["counts"]
     sp = meta["split"]
+    fname = failure_name(system)
+    fcount = failure_count_key(system)
+    labels = dict(zip(system.state_names, system.state_labels, strict=True))
+    units = dict(zip(system.state_names, system.state_units, strict=True))
+    triggers = " / ".join(
+        [f"{c[fname + '_triggers']} {fname}"]
+        + [f"{c[t.state + '_triggers']} {labels[t.state]}" for t in cp.triggers]
+    )
     lines = [
         f"gemsmpc data: {campaign.n_cycles} cycles, seed {campaign.seed}, "
-        f"engine {campaign.engine_version}",
+        f"system {system.name} {system.version}",
         f"  wall time     {timing['total_s']:.2f} s (campaign {timing['campaign_s']:.2f} s, "
         f"write {timing['write_s']:.2f} s, plots {timing['plots_s']:.2f} s)",
-        f"  misfires      {c['misfires']}",
+        f"  {fcount:<13} {c[fcount]}",
         f"  safety        {c['safety_interventions']} interventions "
-        f"({c['misfire_triggers']} misfire / {c['dpmax_triggers']} DPmax triggers), "
-        f"{c['safety_records']} records at u_safe",
+        f"({triggers} triggers), {c['safety_records']} records at u_safe",
         f"  split         {sp['n_train']} train / {sp['n_test']} test (time-ordered)",
     ]
     for op in meta["operating_point_counts"]:
+        where = ", ".join(f"{op[s]:g} {unit_text(units[s])}".rstrip()
+                          for s in cp.operating_states)
+        tol = "/".join(f"±{op['tol_' + s]:g}" for s in cp.operating_states)
         lines.append(
-            f"  near ({op['ca50']:g} °CA, {op['imep']:g} bar) "
-            f"±{op['tol_ca50']:g}/±{op['tol_imep']:g}: {op['count']} records "
+            f"  near ({where}) {tol}: {op['count']} records "
             f"({op['train']} train, {op['test']} test)"
         )
     lines.append(f"  wrote         {out / 'campaign.parquet'}, {out / 'metadata.json'}")

@@ -1,29 +1,34 @@
-"""The excitation campaign: training data from the virtual HCCI engine.
+"""The excitation campaign: training data from any system's plant.
 
-Imitates a bench campaign (docs/virtual-engine.md, "Excitation experiment"): consecutive-cycle
-records (x_k, u_k, x_{k+1}) under APRBS excitation with a bench-style safety filter.
+Imitates a bench campaign (docs/data.md; for the virtual engine docs/virtual-engine.md,
+"Excitation experiment"): consecutive-cycle records (x_k, u_k, x_{k+1}) under APRBS excitation
+with a bench-style safety filter. The design (hold lengths, safety cycles, triggers, the
+operating points of the coverage counts) is the system's `[campaign]` table
+(`gemsmpc.system.CampaignSpec`; defaults: holds 5..30, 5 safety cycles, no triggers).
 
 APRBS
-    Each input j holds a level drawn uniformly from its box [INPUT_LOW_j, INPUT_HIGH_j] for a
-    hold length drawn uniformly from the integers 5..30 (inclusive); the three inputs switch
-    independently.
+    Each input j holds a level drawn uniformly from its box [u_low_j, u_high_j] for a hold
+    length drawn uniformly from the integers hold_min..hold_max (inclusive); the inputs
+    switch independently.
 
 Safety filter (the rule chosen here)
-    A cycle *triggers* the filter when its outcome x_{k+1} is a misfire (IMEP < 0.5 bar, the
-    engine's flag) or has DPmax > ``dpmax_limit`` (8 bar/°CA). Then the next ``safety_cycles``
-    (5) records apply exactly u_safe = SAFE_INPUT = (195, 0.735, 0.1) and carry
-    ``safety=True``. A trigger during a safety period restarts the count, so the filter stays
-    on until the engine has run ``safety_cycles`` cycles at u_safe without a new trigger.
-    When the filter releases, the APRBS restarts: every input draws a fresh level and a fresh
-    hold length (the interrupted segments are discarded). The triggering record itself keeps
+    A cycle *triggers* the filter when its outcome x_{k+1} has the failure flag
+    (`gemsmpc.plant.interface.plant_failed`: the plant's own `failed`, else the system's
+    `[failure]` rule; the engine's misfire, IMEP < 0.5 bar) or meets one of the system's
+    triggers (the engine: DPmax > 8 bar/°CA). Then the next ``safety_cycles`` records apply
+    exactly the system's safe input and carry ``safety=True``. A trigger during a safety
+    period restarts the count, so the filter stays on until the plant has run
+    ``safety_cycles`` cycles at the safe input without a new trigger. When the filter
+    releases, the APRBS restarts: every input draws a fresh level and a fresh hold length
+    (the interrupted segments are discarded). The triggering record itself keeps
     ``safety=False`` (its input was the APRBS input). One *intervention* is one such period.
-    Five cycles: at u_safe the engine is back near its steady state two to three cycles after
-    a misfire or a DPmax excursion, so five leaves margin without wasting bench time.
+    (The engine's five cycles: at the safe input it is back near its steady state two to
+    three cycles after a misfire or a DPmax excursion, so five leave margin.)
 
 Randomness
     One ``numpy.random.default_rng(seed)`` draws, in this order and all upfront: the plant
-    noise w (n, 2) ~ N(0, I_2), then the APRBS levels (m, 3), then the hold lengths (m, 3).
-    The noise of cycle k is therefore independent of the filter's activity.
+    noise w (n, noise_dim) ~ N(0, I), then the APRBS levels (m, n_u), then the hold lengths
+    (m, n_u). The noise of cycle k is therefore independent of the filter's activity.
 
 Split
     Time-ordered, no shuffling: the first floor(0.8 n) records are the training set, the rest
@@ -34,29 +39,31 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+
+if TYPE_CHECKING:
+    from gemsmpc.system import System, TriggerSpec
 
 F64 = npt.NDArray[np.float64]
 Bool = npt.NDArray[np.bool_]
 I64 = npt.NDArray[np.int64]
 
-#: Inclusive bounds of the APRBS hold length [cycles].
+#: Default inclusive bounds of the APRBS hold length [cycles] (a system without a
+#: `[campaign]` table; `gemsmpc.system.CampaignSpec`).
 HOLD_MIN = 5
 HOLD_MAX = 30
-#: Default safety-filter settings (see module docstring).
+#: Default number of records at the safe input after a trigger.
 SAFETY_CYCLES = 5
-DPMAX_LIMIT = 8.0
 #: Share of the (time-ordered) records used for training.
 TRAIN_FRACTION = 0.8
-#: The paper's operating points (CA50 [°CA], IMEP [bar]) and the half-widths of the box
-#: counted around them.
-OPERATING_POINTS: tuple[tuple[float, float], ...] = ((7.0, 3.0), (2.0, 2.2))
-OPERATING_POINT_TOL: tuple[float, float] = (0.5, 0.1)
 #: Smallest campaign for which both splits are non-empty.
 MIN_CYCLES = 5
+#: Name of the failure column and count of a system without a `[failure]` rule.
+FAILED_NAME = "failed"
+FAILED_COUNT = "failures"
 
 
 def split_sizes(n_cycles: int) -> tuple[int, int]:
@@ -65,24 +72,39 @@ def split_sizes(n_cycles: int) -> tuple[int, int]:
     return n_train, n_cycles - n_train
 
 
+def failure_name(system: System) -> str:
+    """The failure flag's data column: the system's `[failure]` name, else "failed"."""
+    return system.failure.name if system.failure is not None else FAILED_NAME
+
+
+def failure_count_key(system: System) -> str:
+    """The campaign count of failures: the failure's `count_metric`, else "failures"."""
+    return system.failure.count_metric if system.failure is not None else FAILED_COUNT
+
+
 @dataclass(frozen=True, eq=False)
 class Records:
     """The record arrays of an excitation campaign (n records, time-ordered), as run
     (:class:`Campaign`) or as loaded (:class:`gemsmpc.plant.dataset.Dataset`).
 
-    ``x``, ``u``, ``x_next`` (n, 3) float64 in physical units (x = (CA50 °CA, IMEP bar,
-    DPmax bar/°CA), u = (NVO °CA, fuel ms, ethanol ms), u the input actually applied);
-    ``misfire``, ``safety``, ``is_train`` (n,) bool; ``cycle`` (n,) int64. ``misfire[k]`` flags
-    x_{k+1}; ``safety[k]`` says the filter set u_k.
+    ``x``, ``x_next`` (n, n_x) and ``u`` (n, n_u) float64 in the system's physical units
+    (u the input actually applied); ``failed``, ``safety``, ``is_train`` (n,) bool;
+    ``cycle`` (n,) int64. ``failed[k]`` is the failure flag of x_{k+1} (the engine's
+    misfire; `misfire` is its old name); ``safety[k]`` says the filter set u_k.
     """
 
     x: F64
     u: F64
     x_next: F64
-    misfire: Bool
+    failed: Bool
     safety: Bool
     is_train: Bool
     cycle: I64
+
+    @property
+    def misfire(self) -> Bool:
+        """The failure flag `failed` under its old name (the engine's misfire)."""
+        return self.failed
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
@@ -90,13 +112,16 @@ class Records:
 
 @dataclass(frozen=True)
 class Campaign(Records):
-    """The records of one excitation campaign (see :class:`Records`) with how they were made."""
+    """The records of one excitation campaign (see :class:`Records`) with how they were made:
+    the seed, the plant's version (`engine_version`, the system's version; the key keeps its
+    old name), the settings and counts (as in metadata.json), the wall time and the system."""
 
     seed: int
     engine_version: str
     settings: dict[str, Any] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     wall_time_s: float = 0.0
+    system: Any = None
 
     @property
     def n_cycles(self) -> int:
@@ -106,33 +131,40 @@ class Campaign(Records):
         return self.n_cycles
 
 
-def operating_point_counts(x: F64, is_train: Bool) -> list[dict[str, Any]]:
-    """Records whose state x_k lies within ±0.5 °CA and ±0.1 bar of each paper operating point.
+def operating_point_counts(x: F64, is_train: Bool, system: Any = None) -> list[dict[str, Any]]:
+    """Records whose state x_k lies within the tolerances of each of the system's operating
+    points (`[campaign]` operating_points; the engine: ±0.5 °CA and ±0.1 bar of (7 °CA,
+    3 bar) and (2 °CA, 2.2 bar)).
 
-    ``x`` (n, 3), ``is_train`` (n,). Returns one dict per point with the point, the
-    tolerances and the counts (all, train, test).
+    ``x`` (n, n_x), ``is_train`` (n,). Returns one dict per point: the value of each
+    operating state under its name, the tolerance under "tol_" + name, and the counts
+    (count, train, test). An empty list for a system without operating points.
     """
+    from gemsmpc.system import load_system
+
+    sys_ = load_system(system)
+    cp = sys_.campaign
+    x = np.asarray(x)
+    is_train = np.asarray(is_train, dtype=np.bool_)
+    _check_shape("x", x, (x.shape[0], sys_.dims.n_x), "(n, n_x)", sys_)
+    idx = [sys_.state_index(name) for name in cp.operating_states]
     out = []
-    for ca50, imep in OPERATING_POINTS:
-        near = (np.abs(x[:, 0] - ca50) <= OPERATING_POINT_TOL[0]) & (
-            np.abs(x[:, 1] - imep) <= OPERATING_POINT_TOL[1]
-        )
-        out.append(
-            {
-                "ca50": ca50,
-                "imep": imep,
-                "tol_ca50": OPERATING_POINT_TOL[0],
-                "tol_imep": OPERATING_POINT_TOL[1],
-                "count": int(near.sum()),
-                "train": int((near & is_train).sum()),
-                "test": int((near & ~is_train).sum()),
-            }
-        )
+    for point in cp.operating_points:
+        near = np.ones(x.shape[0], dtype=np.bool_)
+        for i, (j, v) in enumerate(zip(idx, point, strict=True)):
+            hit = np.abs(x[:, j] - v) <= cp.operating_tolerance[i]
+            near = hit if i == 0 else near & hit
+        row: dict[str, Any] = {n: v for n, v in zip(cp.operating_states, point, strict=True)}
+        row.update({f"tol_{n}": t for n, t in zip(cp.operating_states, cp.operating_tolerance,
+                                                    strict=True)})
+        row.update({"count": int(near.sum()), "train": int((near & is_train).sum()),
+                    "test": int((near & ~is_train).sum())})
+        out.append(row)
     return out
 
 
 #: Peak memory per record of a campaign, its dataset file and figures [bytes]: measured
-#: ~570 (`gemsmpc data`, 20k vs 220k cycles), with margin.
+#: ~570 (`gemsmpc data` on the engine, 20k vs 220k cycles), with margin.
 BYTES_PER_CYCLE = 640
 
 
@@ -147,10 +179,65 @@ def check_campaign_memory(n_cycles: int, safety_cycles: int = SAFETY_CYCLES) -> 
     )
 
 
-def _default_engine() -> Any:
-    from gemsmpc.plant.engine import VirtualEngine
+def _check_shape(name: str, a: np.ndarray, shape: tuple[int, ...], form: str, system: Any
+                 ) -> None:
+    if a.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape} = {form} of system "
+                         f"{system.name!r}, got {a.shape}")
 
-    return VirtualEngine()
+
+def _triggers(system: System, triggers: Any, limits: dict[str, Any]) -> tuple[TriggerSpec, ...]:
+    """The safety triggers: `triggers` (TriggerSpecs) or the system's, with the thresholds
+    of `<state>_limit=value` keyword arguments (a one-sided trigger on that state)."""
+    from gemsmpc.system import CampaignSpec, System, TriggerSpec
+
+    if triggers is None:
+        out = list(system.campaign.triggers)
+    else:
+        if not isinstance(triggers, list | tuple) or not all(
+            isinstance(t, TriggerSpec) for t in triggers
+        ):
+            raise ValueError(f"triggers must be a list of TriggerSpec, got {triggers!r}")
+        out = list(triggers)
+    for key, value in limits.items():
+        state = key[: -len("_limit")] if key.endswith("_limit") else ""
+        pos = [i for i, t in enumerate(out) if t.state == state]
+        if not pos:
+            have = ", ".join(f"{t.state}_limit" for t in out) or "none"
+            raise TypeError(f"run_campaign() got an unexpected keyword argument {key!r} "
+                            f"(the trigger limits of system {system.name!r}: {have})")
+        t = out[pos[0]]
+        if (t.below is None) == (t.above is None):
+            raise ValueError(f"{key}: the trigger on {state!r} has two bounds; pass triggers=")
+        if isinstance(value, bool) or not isinstance(value, int | float | np.integer |
+                                                     np.floating):
+            raise ValueError(f"{key} must be a number, got {value!r}")
+        v = float(value)
+        if not np.isfinite(v):
+            raise ValueError(f"{key} must be a finite number, got {v}")
+        out[pos[0]] = TriggerSpec(state=state, below=v if t.below is not None else None,
+                                  above=v if t.above is not None else None)
+    # validated as the system validates its own (known states, one per state, below < above)
+    spec = CampaignSpec(triggers=tuple(out))
+    d = system.to_dict()
+    d["campaign"] = {"triggers": [{k: v for k, v in
+                                   (("state", t.state), ("below", t.below), ("above", t.above))
+                                   if v is not None} for t in spec.triggers]}
+    try:
+        return System.from_dict(d).campaign.triggers
+    except ValueError as exc:
+        raise ValueError(f"triggers: {str(exc).split(': ', 1)[-1]}") from None
+
+
+def _legacy_limit_check(limits: dict[str, Any]) -> None:
+    # a limit must be positive: a non-positive one would trigger at (almost) every cycle
+    for key, value in limits.items():
+        if isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+            value, bool
+        ):
+            v = float(value)
+            if not np.isfinite(v) or v <= 0.0:
+                raise ValueError(f"{key} must be a positive finite number, got {v}")
 
 
 def run_campaign(
@@ -158,59 +245,81 @@ def run_campaign(
     seed: int = 0,
     progress: bool = True,
     *,
-    safety_cycles: int = SAFETY_CYCLES,
-    dpmax_limit: float = DPMAX_LIMIT,
+    system: Any = None,
+    plant: Any = None,
+    safety_cycles: int | None = None,
+    triggers: Any = None,
     engine: Any = None,
+    **limits: Any,
 ) -> Campaign:
-    """Run the excitation campaign on the virtual engine.
+    """Run the excitation campaign (module doc) on a system's plant.
 
-    ``n_cycles`` records (≥ 5), reproducible from ``seed`` (≥ 0). ``engine`` defaults to
-    ``gemsmpc.plant.engine.VirtualEngine()``. ``progress`` shows a progress bar on stderr
-    (`gemsmpc.progress`).
+    ``n_cycles`` records (≥ 5), reproducible from ``seed`` (≥ 0). ``system``: a
+    `gemsmpc.System`, a shipped name or a system file (None: the virtual engine);
+    ``plant`` defaults to ``system.make_plant()``. ``safety_cycles`` and ``triggers``
+    (TriggerSpecs) default to the system's `[campaign]` table; ``<state>_limit=value``
+    replaces the threshold of the system's one-sided trigger on that state (the engine's
+    ``dpmax_limit``, positive). ``engine`` (old form): a `VirtualEngine`-like object whose
+    ``step(x, u, w)`` returns (x_next, misfire), for the virtual-engine system. ``progress``
+    shows a progress bar on stderr (`gemsmpc.progress`).
 
-    Raises ValueError for bad arguments, ResourceLimitError (`gemsmpc.limits`) if the
-    campaign cannot fit in memory, and RuntimeError if the engine returns non-finite
-    values.
+    Raises ValueError for bad arguments (a wrong shape names the system's dimension),
+    ResourceLimitError (`gemsmpc.limits`) if the campaign cannot fit in memory, and
+    RuntimeError if the plant returns non-finite values.
     """
+    from gemsmpc.plant.interface import plant_failed
+    from gemsmpc.system import load_system
+
     n_cycles = _check_int("n_cycles", n_cycles, MIN_CYCLES)
     seed = _check_int("seed", seed, 0)
-    safety_cycles = _check_int("safety_cycles", safety_cycles, 1)
+    sys_ = load_system(system)
+    cp = sys_.campaign
+    safety_cycles = _check_int(
+        "safety_cycles", cp.safety_cycles if safety_cycles is None else safety_cycles, 1
+    )
+    _legacy_limit_check(limits)
+    trig = _triggers(sys_, triggers, limits)
     check_campaign_memory(n_cycles, safety_cycles)
-    dpmax_limit = float(dpmax_limit)
-    if not np.isfinite(dpmax_limit) or dpmax_limit <= 0.0:
-        raise ValueError(f"dpmax_limit must be a positive finite number, got {dpmax_limit}")
-    eng = _default_engine() if engine is None else engine
+    if engine is not None and plant is not None:
+        raise ValueError("give plant or engine (its old name), not both")
+    d = sys_.dims
+    n_x, n_u = d.n_x, d.n_u
 
-    lo = np.asarray(eng.INPUT_LOW, dtype=np.float64)
-    hi = np.asarray(eng.INPUT_HIGH, dtype=np.float64)
-    u_safe = np.asarray(eng.SAFE_INPUT, dtype=np.float64)
+    lo = np.asarray(sys_.u_low, dtype=np.float64)
+    hi = np.asarray(sys_.u_high, dtype=np.float64)
+    u_safe = np.array(sys_.safe_input, dtype=np.float64)
+    step, start, version = _stepper(sys_, plant, engine, plant_failed)
 
     t0 = time.perf_counter()
     n = n_cycles
     rng = np.random.default_rng(seed)
-    w = rng.standard_normal((n, 2))
-    # Upper bound on the segments any input can need: full segments last >= HOLD_MIN cycles,
+    w = rng.standard_normal((n, d.noise_dim))
+    # Upper bound on the segments any input can need: full segments last >= hold_min cycles,
     # and each intervention (>= safety_cycles records, then >= 1 APRBS record) truncates one.
-    m = n // HOLD_MIN + n // (safety_cycles + 1) + 3
-    levels = rng.uniform(lo, hi, size=(m, 3))
-    holds = rng.integers(HOLD_MIN, HOLD_MAX + 1, size=(m, 3))
+    m = n // cp.hold_min + n // (safety_cycles + 1) + 3
+    levels = rng.uniform(lo, hi, size=(m, n_u))
+    holds = rng.integers(cp.hold_min, cp.hold_max + 1, size=(m, n_u))
 
-    xs = np.empty((n + 1, 3), dtype=np.float64)
-    us = np.empty((n, 3), dtype=np.float64)
-    misfire = np.zeros(n, dtype=np.bool_)
+    xs = np.empty((n + 1, n_x), dtype=np.float64)
+    us = np.empty((n, n_u), dtype=np.float64)
+    failed = np.zeros(n, dtype=np.bool_)
     safety = np.zeros(n, dtype=np.bool_)
-    xs[0] = np.asarray(eng.steady_state(u_safe), dtype=np.float64)
+    x0 = np.asarray(start(u_safe.copy()), dtype=np.float64)
+    _check_shape("the start state", x0, (n_x,), "(n_x,)", sys_)
+    xs[0] = x0
 
     # Plain Python scalars in the loop: numpy call overhead per cycle would dominate.
     lv = levels.tolist()
     hd = holds.tolist()
-    seg = [-1, -1, -1]
-    left = [0, 0, 0]
-    cur = [0.0, 0.0, 0.0]
+    inputs = range(n_u)
+    seg = [-1] * n_u
+    left = [0] * n_u
+    cur = [0.0] * n_u
     safe_row = u_safe.tolist()
     safe_left = 0
-    interventions = misfire_triggers = dpmax_triggers = 0
-    step = _fast_step(eng)
+    interventions = failure_triggers = 0
+    rules = [(sys_.state_index(t.state), t.below, t.above) for t in trig]
+    trigger_counts = [0] * len(rules)
 
     from gemsmpc.progress import progress_bar
 
@@ -224,9 +333,9 @@ def run_campaign(
                 safety[k] = True
                 safe_left -= 1
                 if safe_left == 0:
-                    left = [0, 0, 0]  # APRBS restarts with fresh segments
+                    left = [0] * n_u  # APRBS restarts with fresh segments
             else:
-                for j in range(3):
+                for j in inputs:
                     if left[j] == 0:
                         s = seg[j] + 1
                         seg[j] = s
@@ -234,20 +343,18 @@ def run_campaign(
                         left[j] = hd[s][j]
                     left[j] -= 1
                 us[k] = cur
-            if step is None:
-                x_next, mis = eng.step(xs[k], us[k], w[k])
-                xs[k + 1] = x_next
-            else:
-                x_next, mis = step(xs[k : k + 1], us[k : k + 1], w[k : k + 1])
-                xs[k + 1] = x_next[0]
-            is_mis = bool(mis)
-            too_hard = float(xs[k + 1, 2]) > dpmax_limit
-            if is_mis or too_hard:
-                misfire[k] = is_mis
+            is_fail = step(xs, us, w, k)
+            hit = False
+            for i, (j, below, above) in enumerate(rules):
+                v = float(xs[k + 1, j])
+                if (below is not None and v < below) or (above is not None and v > above):
+                    trigger_counts[i] += 1
+                    hit = True
+            if is_fail or hit:
+                failed[k] = is_fail
                 if safe_left == 0:
                     interventions += 1
-                misfire_triggers += is_mis
-                dpmax_triggers += too_hard
+                failure_triggers += is_fail
                 safe_left = safety_cycles
             if (k + 1) % chunk == 0:
                 bar.update(chunk)
@@ -256,45 +363,115 @@ def run_campaign(
 
     if not np.all(np.isfinite(xs)):
         bad = int(np.argmin(np.all(np.isfinite(xs), axis=1)))
-        raise RuntimeError(f"engine returned a non-finite state at cycle {bad}")
+        raise RuntimeError(f"the plant of system {sys_.name!r} returned a non-finite state "
+                           f"at cycle {bad}")
 
     n_train, n_test = split_sizes(n)
     is_train = np.zeros(n, dtype=np.bool_)
     is_train[:n_train] = True
     counts = {
-        "misfires": int(misfire.sum()),
+        failure_count_key(sys_): int(failed.sum()),
         "safety_interventions": interventions,
         "safety_records": int(safety.sum()),
-        "misfire_triggers": int(misfire_triggers),
-        "dpmax_triggers": int(dpmax_triggers),
+        f"{failure_name(sys_)}_triggers": int(failure_triggers),
     }
-    settings = {
-        "aprbs_hold_min": HOLD_MIN,
-        "aprbs_hold_max": HOLD_MAX,
+    counts.update({f"{t.state}_triggers": int(c) for t, c in zip(trig, trigger_counts,
+                                                                   strict=True)})
+    settings: dict[str, Any] = {
+        "aprbs_hold_min": cp.hold_min,
+        "aprbs_hold_max": cp.hold_max,
         "safety_cycles": safety_cycles,
-        "dpmax_limit": dpmax_limit,
+        "triggers": [{k: v for k, v in (("state", t.state), ("below", t.below),
+                                        ("above", t.above)) if v is not None} for t in trig],
+    }
+    # a one-sided trigger's threshold also as "<state>_limit" (the engine's dpmax_limit)
+    settings.update({f"{t.state}_limit": t.above if t.below is None else t.below
+                     for t in trig if (t.below is None) != (t.above is None)})
+    settings.update({
         "safe_input": u_safe.tolist(),
         "input_low": lo.tolist(),
         "input_high": hi.tolist(),
-        "state_low": [float(v) for v in eng.STATE_LOW],
-        "state_high": [float(v) for v in eng.STATE_HIGH],
-        "state_names": list(eng.STATE_NAMES),
-        "input_names": list(eng.INPUT_NAMES),
-    }
+        "state_low": [float(v) for v in sys_.x_low],
+        "state_high": [float(v) for v in sys_.x_high],
+        "state_names": list(sys_.state_names),
+        "input_names": list(sys_.input_names),
+    })
     return Campaign(
         cycle=np.arange(n, dtype=np.int64),
         x=xs[:-1].copy(),
         u=us,
         x_next=xs[1:].copy(),
-        misfire=misfire,
+        failed=failed,
         safety=safety,
         is_train=is_train,
         seed=seed,
-        engine_version=str(eng.VERSION),
+        engine_version=version,
         settings=settings,
         counts=counts,
         wall_time_s=wall,
+        system=sys_,
     )
+
+
+def _stepper(system: System, plant: Any, engine: Any, plant_failed: Any) -> tuple[Any, Any, str]:
+    """(step, start, version): `step(xs, us, w, k)` writes xs[k + 1] from xs[k], us[k], w[k]
+    and returns the failure flag; `start(u_safe)` is the first state; `version` the
+    plant's."""
+    n_x = system.dims.n_x
+    if engine is not None:
+        # the old form: an engine object whose step returns (x_next, misfire)
+        fast = _fast_step(engine)
+        if fast is None:
+            def step(xs: F64, us: F64, w: F64, k: int) -> bool:
+                x_next, mis = engine.step(xs[k], us[k], w[k])
+                xs[k + 1] = x_next
+                return bool(mis)
+        else:
+            step = _fast_rows(fast)
+        return step, engine.steady_state, str(getattr(engine, "VERSION", system.version))
+
+    p = system.make_plant() if plant is None else plant
+    if not callable(getattr(p, "step", None)):
+        raise ValueError(f"plant: {type(p).__name__} has no step(x, u, w) method")
+    fast = _fast_step(getattr(p, "_engine", None)) if _is_stock_engine_plant(p) else None
+    if fast is not None:
+        step = _fast_rows(fast)
+    else:
+        def step(xs: F64, us: F64, w: F64, k: int) -> bool:
+            x_next = np.asarray(p.step(xs[k].copy(), us[k].copy(), w[k].copy()),
+                                dtype=np.float64)
+            if x_next.shape != (n_x,):
+                _check_shape("plant.step(x, u, w)", x_next, (n_x,), "(n_x,)", system)
+            xs[k + 1] = x_next
+            return plant_failed(system, p, xs[k + 1])
+
+    steady = getattr(p, "steady_state", None)
+    if callable(steady):
+        start = steady
+    else:
+        centre = (np.asarray(system.x_low) + np.asarray(system.x_high)) / 2.0
+
+        def start(u: F64) -> F64:  # no steady state known: the centre of the state box
+            return centre
+
+    return step, start, system.version
+
+
+def _fast_rows(fast: Any) -> Any:
+    def step(xs: F64, us: F64, w: F64, k: int) -> bool:
+        x_next, mis = fast(xs[k : k + 1], us[k : k + 1], w[k : k + 1])
+        xs[k + 1] = x_next[0]
+        return bool(mis)
+
+    return step
+
+
+def _is_stock_engine_plant(p: Any) -> bool:
+    try:
+        from gemsmpc.plant.engine_plant import VirtualEnginePlant
+    except ImportError:
+        return False
+    return type(p) is VirtualEnginePlant
 
 
 def _fast_step(eng: Any) -> Any:
@@ -303,7 +480,8 @@ def _fast_step(eng: Any) -> Any:
     `VirtualEngine.step` validates and broadcasts its arguments (~90 µs a call); the campaign
     passes (1, 3)/(1, 2) C-contiguous float64 rows that are valid by construction, so it
     calls the binding directly (~4 µs). Any other engine object (a subclass included) goes
-    through its own `step`. The tests check that both paths give identical records.
+    through its own `step`. The tests check that both paths give identical records. (The one
+    plant-specific shortcut of this module: a speed-up, not a different computation.)
     """
     try:
         from gemsmpc import _core

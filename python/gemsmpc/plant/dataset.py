@@ -3,18 +3,23 @@
 A dataset is a directory with two files:
 
 ``campaign.parquet``
-    Apache Parquet (zstd), one row per record, time-ordered, columns (in this order)::
+    Apache Parquet (zstd), one row per record, time-ordered, columns (in this order), named
+    from the system (`dataset_columns`)::
 
         cycle                       int64    cycle index k
-        ca50, imep, dpmax           float64  x_k      (°CA, bar, bar/°CA)
-        nvo, fuel, eth              float64  u_k      (°CA, ms, ms), the input applied
-        ca50_next, imep_next,
-        dpmax_next                  float64  x_{k+1}
-        misfire                     bool     x_{k+1} is a misfire (IMEP < 0.5 bar)
+        <state> per state           float64  x_k, the system's units
+        <input> per input           float64  u_k, the input applied
+        <state>_next per state      float64  x_{k+1}
+        <failure name>              bool     the failure flag of x_{k+1} ("failed" for a
+                                             system without a [failure] rule)
         safety                      bool     the safety filter set u_k
         split                       string   "train" | "test"
 
-    The schema metadata key ``gemsmpc`` holds the campaign metadata as JSON.
+    The virtual engine's columns: cycle, ca50, imep, dpmax, nvo, tf, tw, ca50_next,
+    imep_next, dpmax_next, misfire, safety, split (schema version 1 named the inputs
+    nvo, fuel, eth; such a dataset is refused, to be regenerated). The schema metadata key
+    ``gemsmpc`` holds the campaign metadata as JSON, including ``system`` (name, version,
+    digest and the full `System.to_dict()` of the system the data was made for).
 
 ``metadata.json``
     The same metadata plus what cannot live inside the file it describes: ``file_sha256``
@@ -45,43 +50,125 @@ import pyarrow.parquet as pq
 from gemsmpc.checks import is_int
 from gemsmpc.errors import DatasetError
 from gemsmpc.fileio import atomic_write, fsync_dir, sha256_file
-from gemsmpc.plant.campaign import Campaign, Records, operating_point_counts
+from gemsmpc.plant.campaign import (
+    Campaign,
+    Records,
+    failure_name,
+    operating_point_counts,
+)
 
 F64 = npt.NDArray[np.float64]
 Bool = npt.NDArray[np.bool_]
 I64 = npt.NDArray[np.int64]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 FORMAT_NAME = "gemsmpc.campaign"
 PARQUET_NAME = "campaign.parquet"
 METADATA_NAME = "metadata.json"
 METADATA_KEY = b"gemsmpc"
 
-STATE_COLUMNS = ("ca50", "imep", "dpmax")
-INPUT_COLUMNS = ("nvo", "fuel", "eth")
-NEXT_COLUMNS = ("ca50_next", "imep_next", "dpmax_next")
-FLOAT_COLUMNS = STATE_COLUMNS + INPUT_COLUMNS + NEXT_COLUMNS
-SCHEMA = pa.schema(
-    [pa.field("cycle", pa.int64(), nullable=False)]
-    + [pa.field(c, pa.float64(), nullable=False) for c in FLOAT_COLUMNS]
-    + [
-        pa.field("misfire", pa.bool_(), nullable=False),
-        pa.field("safety", pa.bool_(), nullable=False),
-        pa.field("split", pa.string(), nullable=False),
-    ]
-)
-COLUMNS = tuple(SCHEMA.names)
+#: Columns of every dataset besides the system's (their names are reserved).
+RESERVED_COLUMNS = ("cycle", "safety", "split")
 # metadata.json-only keys: they describe the file, so the file cannot contain them.
 _FILE_ONLY_KEYS = ("file_sha256", "file_bytes", "generation")
 
 
+@dataclass(frozen=True)
+class DatasetColumns:
+    """The column names of a system's dataset: `states` (x_k), `inputs` (u_k), `next`
+    (x_{k+1}), `failed` (the failure flag), and `all` (every column in file order)."""
+
+    states: tuple[str, ...]
+    inputs: tuple[str, ...]
+    next: tuple[str, ...]
+    failed: str
+
+    @property
+    def floats(self) -> tuple[str, ...]:
+        return self.states + self.inputs + self.next
+
+    @property
+    def all(self) -> tuple[str, ...]:
+        return ("cycle", *self.floats, self.failed, "safety", "split")
+
+
+def dataset_columns(system: Any = None) -> DatasetColumns:
+    """The dataset columns of `system` (None: the virtual engine); DatasetError (one line)
+    if two of them would share a name (e.g. a state named "safety", or "a_next" beside a
+    state "a")."""
+    from gemsmpc.system import load_system
+
+    sys_ = load_system(system)
+    cols = DatasetColumns(
+        states=tuple(sys_.state_names),
+        inputs=tuple(sys_.input_names),
+        next=tuple(f"{n}_next" for n in sys_.state_names),
+        failed=failure_name(sys_),
+    )
+    seen: set[str] = set()
+    for name in cols.all:
+        if name in seen:
+            raise DatasetError(f"system {sys_.name!r} cannot be stored: two dataset columns "
+                               f"are named {name!r} (reserved: {', '.join(RESERVED_COLUMNS)}, "
+                               "<state>_next and the failure name)")
+        seen.add(name)
+    return cols
+
+
+def dataset_schema(system: Any = None) -> pa.Schema:
+    """The parquet schema (no metadata) of `system`'s dataset (None: the virtual engine)."""
+    cols = dataset_columns(system)
+    return pa.schema(
+        [pa.field("cycle", pa.int64(), nullable=False)]
+        + [pa.field(c, pa.float64(), nullable=False) for c in cols.floats]
+        + [
+            pa.field(cols.failed, pa.bool_(), nullable=False),
+            pa.field("safety", pa.bool_(), nullable=False),
+            pa.field("split", pa.string(), nullable=False),
+        ]
+    )
+
+
+def __getattr__(name: str) -> Any:
+    """The old module constants, for the virtual engine (the default system): COLUMNS,
+    SCHEMA, STATE_COLUMNS, INPUT_COLUMNS, NEXT_COLUMNS, FLOAT_COLUMNS."""
+    if name in ("COLUMNS", "SCHEMA", "STATE_COLUMNS", "INPUT_COLUMNS", "NEXT_COLUMNS",
+                "FLOAT_COLUMNS"):
+        cols = dataset_columns(None)
+        return {
+            "COLUMNS": cols.all, "SCHEMA": dataset_schema(None), "STATE_COLUMNS": cols.states,
+            "INPUT_COLUMNS": cols.inputs, "NEXT_COLUMNS": cols.next, "FLOAT_COLUMNS": cols.floats,
+        }[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def failure_rule_mask(system: Any, x: F64) -> Bool:
+    """(n,) bool: the system's `[failure]` rule holds on the states x (n, n_x) (all False
+    without a rule): the same strict comparisons as `System.failure_of`."""
+    from gemsmpc.system import load_system
+
+    sys_ = load_system(system)
+    x = np.asarray(x, dtype=np.float64)
+    out = np.zeros(x.shape[0], dtype=np.bool_)
+    f = sys_.failure
+    if f is None:
+        return out
+    v = x[:, sys_.state_index(f.state)]
+    if f.below is not None:
+        out |= v < f.below
+    if f.above is not None:
+        out |= v > f.above
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class Dataset(Records):
-    """A loaded campaign (n records, the arrays of :class:`Records`, read-only) and its
-    ``metadata`` as in metadata.json (a subset from `train`/`test`/`subset` keeps the
-    campaign's metadata)."""
+    """A loaded campaign (n records, the arrays of :class:`Records`, read-only), its
+    ``metadata`` as in metadata.json and the ``system`` it was made for (a subset from
+    `train`/`test`/`subset` keeps the campaign's metadata and system)."""
 
     metadata: dict[str, Any]
+    system: Any = None
 
     @property
     def n(self) -> int:
@@ -96,11 +183,12 @@ class Dataset(Records):
             self.x[mask],
             self.u[mask],
             self.x_next[mask],
-            self.misfire[mask],
+            self.failed[mask],
             self.safety[mask],
             self.is_train[mask],
             self.cycle[mask],
             self.metadata,
+            self.system,
         )
 
     def train(self) -> Dataset:
@@ -112,48 +200,61 @@ class Dataset(Records):
         return self.subset(~self.is_train)
 
     def valid_mask(self) -> Bool:
-        """(n,) bool: records fit for model fitting, i.e. neither x_k nor x_{k+1} misfired.
-
-        A misfire state (IMEP < 0.5 bar, CA50 meaningless) must not enter a regression, neither
-        as target nor as conditioning state (docs/virtual-engine.md, "Pitfalls").
-        """
-        return ~self.misfire & (self.x[:, 1] >= 0.5)
+        """(n,) bool: records fit for model fitting: x_{k+1} is not flagged failed and x_k
+        does not meet the system's failure rule (the engine: neither x_k nor x_{k+1} a
+        misfire; a misfire state must not enter a regression, neither as target nor as
+        conditioning state, docs/virtual-engine.md, "Pitfalls")."""
+        return ~self.failed & ~failure_rule_mask(self.system, self.x)
 
 
 def _make(
     x: F64,
     u: F64,
     x_next: F64,
-    misfire: Bool,
+    failed: Bool,
     safety: Bool,
     is_train: Bool,
     cycle: I64,
     metadata: dict[str, Any],
+    system: Any = None,
 ) -> Dataset:
-    arrays = [np.ascontiguousarray(a) for a in (x, u, x_next, misfire, safety, is_train, cycle)]
+    arrays = [np.ascontiguousarray(a) for a in (x, u, x_next, failed, safety, is_train, cycle)]
     for a in arrays:
         a.setflags(write=False)
-    return Dataset(*arrays, metadata=metadata)
+    return Dataset(*arrays, metadata=metadata, system=system)
 
 
 # --- writing --------------------------------------------------------------------------------
 
 
 def data_digest(
-    cycle: I64, x: F64, u: F64, x_next: F64, misfire: Bool, safety: Bool, is_train: Bool
+    cycle: I64, x: F64, u: F64, x_next: F64, failed: Bool, safety: Bool, is_train: Bool
 ) -> str:
-    """SHA-256 (hex) over the column values in `COLUMNS` order, canonical bytes.
+    """SHA-256 (hex) over the column values in file column order, canonical bytes.
 
-    int64/float64 as little-endian, bools and the split (train = 1) as one byte each.
+    int64/float64 as little-endian, column by column, bools and the split (train = 1) as
+    one byte each.
     """
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(cycle, dtype="<i8").tobytes())
     for block in (x, u, x_next):
-        for j in range(3):
+        for j in range(block.shape[1]):
             h.update(np.ascontiguousarray(block[:, j], dtype="<f8").tobytes())
-    for flag in (misfire, safety, is_train):
+    for flag in (failed, safety, is_train):
         h.update(np.ascontiguousarray(flag, dtype=np.uint8).tobytes())
     return h.hexdigest()
+
+
+def system_record(system: Any) -> dict[str, Any]:
+    """The metadata's record of a system: name, version, digest and `to_dict()`."""
+    return {"name": system.name, "version": system.version, "digest": system.digest(),
+            "to_dict": system.to_dict()}
+
+
+def _campaign_system(campaign: Campaign) -> Any:
+    from gemsmpc.system import load_system
+
+    return load_system(getattr(campaign, "system", None))
 
 
 def campaign_metadata(campaign: Campaign) -> dict[str, Any]:
@@ -161,10 +262,12 @@ def campaign_metadata(campaign: Campaign) -> dict[str, Any]:
     the file itself)."""
     from gemsmpc import __version__
 
+    sys_ = _campaign_system(campaign)
     n_train = int(campaign.is_train.sum())
     return {
         "format": FORMAT_NAME,
         "schema_version": SCHEMA_VERSION,
+        "system": system_record(sys_),
         "seed": int(campaign.seed),
         "n_cycles": campaign.n_cycles,
         "engine_version": campaign.engine_version,
@@ -176,54 +279,57 @@ def campaign_metadata(campaign: Campaign) -> dict[str, Any]:
             "n_train": n_train,
             "n_test": campaign.n_cycles - n_train,
         },
-        "operating_point_counts": operating_point_counts(campaign.x, campaign.is_train),
+        "operating_point_counts": operating_point_counts(campaign.x, campaign.is_train, sys_),
         "data_sha256": data_digest(
             campaign.cycle,
             campaign.x,
             campaign.u,
             campaign.x_next,
-            campaign.misfire,
+            campaign.failed,
             campaign.safety,
             campaign.is_train,
         ),
     }
 
 
-def _table(campaign: Campaign, meta: Mapping[str, Any]) -> pa.Table:
+def _table(campaign: Campaign, meta: Mapping[str, Any], system: Any) -> pa.Table:
+    c = dataset_columns(system)
     cols: dict[str, Any] = {"cycle": pa.array(campaign.cycle, pa.int64())}
     for block, names in (
-        (campaign.x, STATE_COLUMNS),
-        (campaign.u, INPUT_COLUMNS),
-        (campaign.x_next, NEXT_COLUMNS),
+        (campaign.x, c.states),
+        (campaign.u, c.inputs),
+        (campaign.x_next, c.next),
     ):
         for j, name in enumerate(names):
             cols[name] = pa.array(np.ascontiguousarray(block[:, j]), pa.float64())
-    cols["misfire"] = pa.array(campaign.misfire, pa.bool_())
+    cols[c.failed] = pa.array(campaign.failed, pa.bool_())
     cols["safety"] = pa.array(campaign.safety, pa.bool_())
     cols["split"] = pa.array(np.where(campaign.is_train, "train", "test"), pa.string())
-    schema = SCHEMA.with_metadata({METADATA_KEY: json.dumps(meta, sort_keys=True).encode()})
+    schema = dataset_schema(system).with_metadata(
+        {METADATA_KEY: json.dumps(meta, sort_keys=True).encode()}
+    )
     return pa.Table.from_pydict(cols, schema=schema)
 
 
-def _check_campaign(campaign: Campaign) -> None:
+def _check_campaign(campaign: Campaign, system: Any) -> None:
     n = campaign.n_cycles
+    d = system.dims
     shapes = {
-        "x": (campaign.x, (n, 3)),
-        "u": (campaign.u, (n, 3)),
-        "x_next": (campaign.x_next, (n, 3)),
-        "misfire": (campaign.misfire, (n,)),
-        "safety": (campaign.safety, (n,)),
-        "is_train": (campaign.is_train, (n,)),
+        "x": (campaign.x, (n, d.n_x), "(n, n_x)"),
+        "u": (campaign.u, (n, d.n_u), "(n, n_u)"),
+        "x_next": (campaign.x_next, (n, d.n_x), "(n, n_x)"),
+        "failed": (campaign.failed, (n,), "(n,)"),
+        "safety": (campaign.safety, (n,), "(n,)"),
+        "is_train": (campaign.is_train, (n,), "(n,)"),
     }
-    for name, (arr, shape) in shapes.items():
+    for name, (arr, shape, form) in shapes.items():
         if arr.shape != shape:
-            raise DatasetError(f"campaign.{name} has shape {arr.shape}, expected {shape}")
+            raise DatasetError(f"campaign.{name}: expected shape {shape} = {form} of system "
+                               f"{system.name!r}, got {arr.shape}")
     for name in ("x", "u", "x_next"):
         bad = ~np.isfinite(getattr(campaign, name))
         if bad.any():
             raise DatasetError(f"campaign.{name} contains {int(bad.sum())} NaN/inf values")
-
-
 
 
 def write_dataset(
@@ -234,14 +340,18 @@ def write_dataset(
 ) -> dict[str, Any]:
     """Write ``campaign`` to ``directory`` (created if needed); returns the metadata.json dict.
 
-    ``generation`` (optional, JSON-serialisable) is stored under metadata.json "generation"
-    with the campaign wall time and a UTC timestamp. Overwrites an existing dataset.
+    The columns are named from the campaign's system (`Campaign.system`; None: the virtual
+    engine). ``generation`` (optional, JSON-serialisable) is stored under metadata.json
+    "generation" with the campaign wall time and a UTC timestamp. Overwrites an existing
+    dataset.
     """
-    _check_campaign(campaign)
+    sys_ = _campaign_system(campaign)
+    _check_campaign(campaign, sys_)
+    dataset_columns(sys_)  # refuses a system whose column names clash, before writing
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     meta = campaign_metadata(campaign)
-    table = _table(campaign, meta)
+    table = _table(campaign, meta, sys_)
     parquet_path = out / PARQUET_NAME
     atomic_write(parquet_path, lambda fh: pq.write_table(table, fh, compression="zstd"))
     full = dict(meta)
@@ -296,28 +406,37 @@ def _check_dir(directory: str | os.PathLike[str]) -> Path:
     return d
 
 
-def load_dataset(directory: str | os.PathLike[str]) -> Dataset:
+def load_dataset(directory: str | os.PathLike[str], system: Any = None) -> Dataset:
     """Load and validate the dataset in ``directory``.
 
-    Checks, in order: the directory and both files exist; the parquet file is readable
-    (not truncated/corrupt); the schema (every column present, with its type, nothing
-    extra); the metadata (schema version, agreement of parquet and metadata.json, the
-    file's SHA-256); row and split counts; no nulls, NaN or inf; split values and order;
-    the data digest. Every failure raises `DatasetError` naming the problem.
+    ``system`` (a `gemsmpc.System`, a shipped name or a system file; None: the one recorded
+    in the metadata): the system the data must have been made for. The dataset's `system`
+    is that System (else the recorded one, rebuilt from its `to_dict()`, without a source).
+
+    Checks, in order: the directory and both files exist; the metadata's format and schema
+    version (an older version: regenerate the data); the recorded system (and that it is
+    ``system``); the parquet file is readable (not truncated/corrupt); the schema (the
+    system's columns, each with its type, nothing extra); the agreement of parquet and
+    metadata.json metadata, the file's SHA-256; row and split counts; no nulls, NaN or inf;
+    split values and order; the data digest. Every failure raises `DatasetError` (one line)
+    naming the problem.
     """
     d = _check_dir(directory)
     ppath = d / PARQUET_NAME
     if not ppath.is_file():
         raise DatasetError(f"missing file {PARQUET_NAME} in dataset directory {d}")
     meta = read_metadata(d)
+    _check_version(meta, METADATA_NAME, d)
+    sys_ = _recorded_system(meta, d, system)
+    cols = dataset_columns(sys_)
 
     try:
         table = pq.read_table(ppath)
     except (pa.ArrowException, OSError) as exc:
         raise DatasetError(f"{ppath} is truncated or corrupt and cannot be read: {exc}") from exc
 
-    _check_schema(table.schema, ppath)
-    _check_metadata(table.schema, meta, ppath)
+    _check_schema(table.schema, ppath, dataset_schema(sys_))
+    _check_metadata(table.schema, meta, ppath, d)
 
     digest = sha256_file(ppath)
     if digest != meta.get("file_sha256"):
@@ -332,21 +451,21 @@ def load_dataset(directory: str | os.PathLike[str]) -> Dataset:
             f"{meta.get('n_cycles')!r}"
         )
 
-    for name in COLUMNS:
+    for name in cols.all:
         nulls = table.column(name).null_count
         if nulls:
             raise DatasetError(f"column {name!r} has {nulls} null values")
-    cols = {name: table.column(name).to_numpy() for name in COLUMNS}
-    for name in FLOAT_COLUMNS:
-        bad = ~np.isfinite(cols[name])
+    data = {name: table.column(name).to_numpy() for name in cols.all}
+    for name in cols.floats:
+        bad = ~np.isfinite(data[name])
         if bad.any():
             first = int(np.argmax(bad))
             raise DatasetError(
                 f"column {name!r} contains {int(bad.sum())} NaN/inf values "
-                f"(first at row {first}, cycle {int(cols['cycle'][first])})"
+                f"(first at row {first}, cycle {int(data['cycle'][first])})"
             )
 
-    split = cols["split"]
+    split = data["split"]
     is_train = split == "train"
     other = ~is_train & (split != "test")
     if other.any():
@@ -363,26 +482,73 @@ def load_dataset(directory: str | os.PathLike[str]) -> Dataset:
         )
     if not np.all(is_train[:n_train]):
         raise DatasetError("split is not time-ordered: a test record precedes a train record")
-    cycle = cols["cycle"].astype(np.int64, copy=False)
+    cycle = data["cycle"].astype(np.int64, copy=False)
     if n > 1 and np.any(np.diff(cycle) <= 0):
         raise DatasetError("column 'cycle' is not strictly increasing")
 
-    x = np.column_stack([cols[c] for c in STATE_COLUMNS]).astype(np.float64, copy=False)
-    u = np.column_stack([cols[c] for c in INPUT_COLUMNS]).astype(np.float64, copy=False)
-    xn = np.column_stack([cols[c] for c in NEXT_COLUMNS]).astype(np.float64, copy=False)
-    misfire = cols["misfire"].astype(np.bool_, copy=False)
-    safety = cols["safety"].astype(np.bool_, copy=False)
-    got = data_digest(cycle, x, u, xn, misfire, safety, is_train)
+    def block(names: tuple[str, ...]) -> F64:
+        return np.column_stack([data[c] for c in names]).reshape(n, len(names)).astype(
+            np.float64, copy=False
+        )
+
+    x, u, xn = block(cols.states), block(cols.inputs), block(cols.next)
+    failed = data[cols.failed].astype(np.bool_, copy=False)
+    safety = data["safety"].astype(np.bool_, copy=False)
+    got = data_digest(cycle, x, u, xn, failed, safety, is_train)
     if got != meta.get("data_sha256"):
         raise DatasetError(
             f"data digest mismatch: the values in {ppath} hash to {got}, metadata records "
             f"{meta.get('data_sha256')!r}"
         )
-    return _make(x, u, xn, misfire, safety, is_train, cycle, meta)
+    return _make(x, u, xn, failed, safety, is_train, cycle, meta, sys_)
 
 
-def _check_schema(schema: pa.Schema, path: Path) -> None:
-    for fld in SCHEMA:
+def _check_version(m: Mapping[str, Any], source: str, d: Path) -> None:
+    if m.get("format") != FORMAT_NAME:
+        raise DatasetError(f"{source}: format is {m.get('format')!r}, expected {FORMAT_NAME!r}")
+    v = m.get("schema_version")
+    if is_int(v) and 1 <= v < SCHEMA_VERSION:
+        raise DatasetError(
+            f"{source}: schema_version is {v!r}, an older gemsmpc's format (this gemsmpc "
+            f"reads version {SCHEMA_VERSION}); regenerate the dataset {d} with `gemsmpc data`"
+        )
+    if not is_int(v) or v != SCHEMA_VERSION:
+        raise DatasetError(
+            f"{source}: schema_version is {v!r}, this gemsmpc reads version {SCHEMA_VERSION}"
+        )
+
+
+def _recorded_system(meta: Mapping[str, Any], d: Path, wanted: Any) -> Any:
+    """The system of the metadata (checked against its digest) or `wanted` if it is that
+    system; DatasetError (one line) otherwise."""
+    from gemsmpc.system import System, load_system
+
+    rec = meta.get("system")
+    if not isinstance(rec, Mapping) or not all(
+        k in rec for k in ("name", "version", "digest", "to_dict")
+    ):
+        raise DatasetError(f"{METADATA_NAME}: 'system' must record name, version, digest and "
+                           f"to_dict, got {_short(rec)}")
+    try:
+        recorded = System.from_dict(rec["to_dict"])
+    except ValueError as exc:
+        raise DatasetError(f"{METADATA_NAME}: the recorded system is invalid: {exc}") from None
+    if recorded.digest() != rec["digest"] or recorded.name != rec["name"]:
+        raise DatasetError(f"{METADATA_NAME}: the recorded system does not match its digest "
+                           f"{str(rec['digest'])[:12]!r} (metadata modified or damaged)")
+    if wanted is None:
+        return recorded
+    sys_ = load_system(wanted)
+    if sys_.digest() != recorded.digest():
+        raise DatasetError(
+            f"{d} was made for system {recorded.name} (digest {recorded.digest()[:12]}), not "
+            f"{sys_.name} (digest {sys_.digest()[:12]})"
+        )
+    return sys_
+
+
+def _check_schema(schema: pa.Schema, path: Path, expected: pa.Schema) -> None:
+    for fld in expected:
         idx = schema.get_field_index(fld.name)
         if idx < 0:
             raise DatasetError(f"wrong schema in {path}: missing column {fld.name!r}")
@@ -391,12 +557,12 @@ def _check_schema(schema: pa.Schema, path: Path) -> None:
             raise DatasetError(
                 f"wrong schema in {path}: column {fld.name!r} has type {got}, expected {fld.type}"
             )
-    extra = [name for name in schema.names if name not in COLUMNS]
+    extra = [name for name in schema.names if name not in expected.names]
     if extra:
         raise DatasetError(f"wrong schema in {path}: unexpected columns {extra}")
 
 
-def _check_metadata(schema: pa.Schema, meta: dict[str, Any], path: Path) -> None:
+def _check_metadata(schema: pa.Schema, meta: dict[str, Any], path: Path, d: Path) -> None:
     raw = (schema.metadata or {}).get(METADATA_KEY)
     if raw is None:
         raise DatasetError(f"{path} carries no gemsmpc metadata in its parquet schema")
@@ -404,14 +570,9 @@ def _check_metadata(schema: pa.Schema, meta: dict[str, Any], path: Path) -> None
         inner = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DatasetError(f"the parquet schema metadata of {path} is not valid JSON") from exc
-    for source, m in (("metadata.json", meta), (PARQUET_NAME, inner)):
-        if m.get("format") != FORMAT_NAME:
-            raise DatasetError(f"{source}: format is {m.get('format')!r}, expected {FORMAT_NAME!r}")
-        if not is_int(m.get("schema_version")) or m.get("schema_version") != SCHEMA_VERSION:
-            raise DatasetError(
-                f"{source}: schema_version is {m.get('schema_version')!r}, this gemsmpc "
-                f"reads version {SCHEMA_VERSION}"
-            )
+    if not isinstance(inner, dict):
+        raise DatasetError(f"the parquet schema metadata of {path} is not a JSON object")
+    _check_version(inner, PARQUET_NAME, d)
     keys = sorted(set(inner) | (set(meta) - set(_FILE_ONLY_KEYS)))
     for key in keys:
         if inner.get(key) != meta.get(key):

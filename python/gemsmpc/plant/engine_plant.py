@@ -30,8 +30,19 @@ class VirtualEnginePlant:
         return np.asarray(x_next, dtype=np.float64).reshape(3)
 
     def mean(self, x: F64, u: F64) -> F64:
-        """Conditional mean E[x_{k+1} | x, u] = f(x, u) (3,)."""
-        return np.asarray(self._engine.f(x, u), dtype=np.float64).reshape(3)
+        """Conditional mean E[x_{k+1} | x, u] = f(x, u): (3,) for x (3,), u (3,); leading
+        dimensions broadcast ((m, 3) for rows (m, 3))."""
+        return np.asarray(self._engine.f(x, u), dtype=np.float64)
+
+    def residual(self, x: F64, w: F64) -> F64:
+        """The residual r(x, w) on the residual states (CA50, IMEP), (..., 2), for
+        x (..., 3) and w (..., 2) (the data figures' reference clouds)."""
+        return np.asarray(self._engine.residual(x, w), dtype=np.float64)
+
+    def stress(self, x: F64) -> F64:
+        """The engine's stress b(x) in [0, 1], (...) for x (..., 3) (colours the data
+        figures' residuals)."""
+        return np.asarray(self._engine.stress(x), dtype=np.float64)
 
     def steady_state(self, u: F64) -> F64:
         """Steady state (3,) of f under the constant input u (3,)."""
