@@ -1,5 +1,6 @@
 """`gemsmpc train`: fit f̂, the uncertainty model (``--uncertainty energy|wae|wae-paper|truth``)
-and the Gaussian residual model, evaluate, write files."""
+and the Gaussian residual model of the system (``--system``, default the virtual engine),
+evaluate, write files."""
 
 from __future__ import annotations
 
@@ -27,9 +28,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="train the prediction and uncertainty models on a dataset",
         description=(
             "Fit the normalisation, the prediction model f̂, the uncertainty model (--uncertainty) "
-            "and the Gaussian residual model on the training split of DIR (written by `gemsmpc "
-            "data`), evaluate them against the test data and the virtual engine's true residual "
-            "law, and write models.json, weights.npz, evaluation.json and figures to --out."
+            "and the Gaussian residual model of the system (--system) on the training split of "
+            "DIR (written by `gemsmpc data`), evaluate them against the test data and, for a "
+            "plant with a true residual law (the virtual engine), against that law, and write "
+            "models.json, weights.npz, evaluation.json and figures to --out."
         ),
     )
     p.add_argument("--data", type=Path, required=True, metavar="DIR", help="dataset directory")
@@ -85,9 +87,17 @@ def _widths(text: str) -> tuple[int, ...]:
     return w
 
 
+def _system(args: argparse.Namespace) -> Any:
+    from gemsmpc.system import load_system
+
+    return load_system(getattr(args, "system", None))
+
+
 def uncertainty_config(args: argparse.Namespace) -> tuple[str, Any]:
-    """(type, configuration) of the uncertainty model from the flags; ValueError naming the
-    conflict for flags that do not belong to the type."""
+    """(type, configuration) of the uncertainty model from the flags, with the latent
+    dimension of the system (``args.system``; none: the virtual engine); ValueError naming
+    the conflict for flags that do not belong to the type, and (one line) for the truth
+    ceiling of a system whose plant has no true residual law."""
     from dataclasses import replace
 
     from gemsmpc.models.uncertainty import get_type
@@ -99,7 +109,12 @@ def uncertainty_config(args: argparse.Namespace) -> tuple[str, Any]:
         kind = (("wae-paper" if args.latent_mmd == "marginal" else "wae") if wae_flags
                 else DEFAULT_KIND)
     utype = get_type(kind)
-    cfg = utype.default_config()
+    system = _system(args)
+    if kind == "truth":
+        from gemsmpc.models.truth import truth_law
+
+        truth_law(system)  # refused (one line) for a plant without a true residual law
+    cfg = replace(utype.default_config(), latent_dim=system.dims.n_w)
     if utype.config_type is WaeConfig:
         if args.latent_mmd is not None and args.latent_mmd != cfg.latent_mmd:
             other = "wae" if args.latent_mmd == "joint" else "wae-paper"
@@ -121,6 +136,41 @@ def uncertainty_config(args: argparse.Namespace) -> tuple[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from gemsmpc.plant.dataset import load_dataset
+
+    t_start = time.perf_counter()
+    check_args(args)
+    ds = load_dataset(args.data)
+    return train_dataset(ds, args, t_start)
+
+
+def check_args(args: argparse.Namespace) -> tuple[str, Any, tuple[str, ...]]:
+    """Everything about the flags that can fail before the data is read: (type,
+    configuration, variant types)."""
+    from gemsmpc.limits import check_memory
+    from gemsmpc.models.variants import parse_variants
+
+    kind, ucfg = uncertainty_config(args)
+    variant_kinds = parse_variants(args.variants, kind) if args.variants is not None else ()
+    if "truth" in variant_kinds:
+        from gemsmpc.models.truth import truth_law
+
+        truth_law(_system(args))  # one line for a plant without a true residual law
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+    check_memory(
+        float(args.eval_samples) * BYTES_PER_EVAL_SAMPLE,
+        f"an evaluation with {args.eval_samples} samples per state (--eval-samples)",
+        "choose fewer samples",
+    )
+    return kind, ucfg, variant_kinds
+
+
+def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = None) -> int:
+    """Train, evaluate and write the files of `gemsmpc train` for the data set ``ds`` (any
+    object with the arrays of :class:`gemsmpc.models.training.DatasetLike`) and the parsed
+    flags ``args`` (``args.system``: the System; its data must be that system's)."""
     from dataclasses import replace
 
     from gemsmpc.models.evaluation import (
@@ -132,25 +182,13 @@ def run(args: argparse.Namespace) -> int:
     from gemsmpc.models.io import save_models
     from gemsmpc.models.prediction import PredictionConfig
     from gemsmpc.models.training import TrainConfig, train_models
-    from gemsmpc.models.variants import parse_variants, train_variants
-    from gemsmpc.plant.dataset import load_dataset
-    from gemsmpc.plant.engine import VirtualEngine
+    from gemsmpc.models.variants import train_variants
 
-    t_start = time.perf_counter()
-    kind, ucfg = uncertainty_config(args)
-    variant_kinds = parse_variants(args.variants, kind) if args.variants is not None else ()
+    t_start = time.perf_counter() if t_start is None else t_start
+    kind, ucfg, variant_kinds = check_args(args)
+    system = _system(args)
     progress = not args.no_progress
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a directory")
-    from gemsmpc.limits import check_memory
-
-    check_memory(
-        float(args.eval_samples) * BYTES_PER_EVAL_SAMPLE,
-        f"an evaluation with {args.eval_samples} samples per state (--eval-samples)",
-        "choose fewer samples",
-    )
-    ds = load_dataset(args.data)
 
     pcfg = PredictionConfig()
     if args.epochs_fhat is not None:
@@ -159,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
                       uncertainty_config=ucfg)
 
     t0 = time.perf_counter()
-    models = train_models(ds, cfg, progress=progress)
+    models = train_models(ds, cfg, progress=progress, system=system)
     t_train = time.perf_counter() - t0
     t0 = time.perf_counter()
     if variant_kinds:
@@ -167,7 +205,8 @@ def run(args: argparse.Namespace) -> int:
 
         # --epochs-uncertainty sets the variants' epochs too (a short job trains all short)
         chosen = {k: (None if args.epochs_uncertainty is None else
-                      replace(get_type(k).default_config(), epochs=args.epochs_uncertainty))
+                      replace(get_type(k).default_config(), epochs=args.epochs_uncertainty,
+                              latent_dim=system.dims.n_w))
                   for k in variant_kinds}
         models = replace(models, variants=train_variants(ds, models, chosen, args.seed,
                                                          progress))
@@ -175,21 +214,26 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     ecfg = EvaluationConfig(n_samples=args.eval_samples, seed=args.seed)
-    evaluation = evaluate_models(models, ds, VirtualEngine(), ecfg, progress=progress,
+    evaluation = evaluate_models(models, ds, None, ecfg, progress=progress,
                                  others={row_name(k): m.uncertainty
                                          for k, m in models.variants.items()})
     t_eval = time.perf_counter() - t0
 
     s = evaluation.summary
-    models.info["metrics"]["prediction_noise_floor_rmse"] = s["prediction"]["noise_floor_rmse"]
-    models.info["metrics"]["prediction_model_error_rmse"] = s["prediction"]["model_error_rmse"]
-    models.info["metrics"]["evaluation"] = {
+    metrics = models.info["metrics"]
+    if "noise_floor_rmse" in s["prediction"]:
+        metrics["prediction_noise_floor_rmse"] = s["prediction"]["noise_floor_rmse"]
+        metrics["prediction_model_error_rmse"] = s["prediction"]["model_error_rmse"]
+    metrics["evaluation"] = {
         "file": EVALUATION_NAME,
         "marginal_mmd2": {k: r["mmd2"] for k, r in s["marginal"]["models"].items()},
-        "done_criterion": s["done_criterion"],
-        "fidelity_passed": {k: f["passed"] for k, f in s["fidelity"].items()},
-        "visit_weighted_energy": s["visit_weighted_energy"]["models"],
     }
+    if "done_criterion" in s:  # the true law's protocol (the virtual engine)
+        metrics["evaluation"].update({
+            "done_criterion": s["done_criterion"],
+            "fidelity_passed": {k: f["passed"] for k, f in s["fidelity"].items()},
+            "visit_weighted_energy": s["visit_weighted_energy"]["models"],
+        })
     models.info["training"]["timings"]["evaluation_s"] = t_eval
     out.mkdir(parents=True, exist_ok=True)
     json_path = save_models(models, out)
@@ -200,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_plots:
         from gemsmpc.report.model_figures import plot_all
 
-        figures = plot_all(evaluation, models.info, out)
+        figures = plot_all(evaluation, models.info, out, system=system)
     t_plots = time.perf_counter() - t0
     s["timings"]["plots_s"] = t_plots
     s["timings"]["total_s"] = time.perf_counter() - t_start

@@ -1,8 +1,9 @@
 """Energy-score generator (engression; Shen & Meinshausen, JRSS-B 2024): the default
 uncertainty model.
 
-g(w, x), w ~ N(0, I₂), is trained directly on the (x, y) pairs with the energy score, a
-strictly proper scoring rule for the conditional law of y given x (no encoder):
+g(w, x), w ~ N(0, I_{n_w}) (n_w: the system's latent dimension), is trained directly on the
+(x, y) pairs with the energy score, a strictly proper scoring rule for the conditional law
+of y given x (no encoder):
 
     ES(g; x, y) = E‖g(w, x) − y‖ − ½ E‖g(w, x) − g(w', x)‖,
 
@@ -147,7 +148,7 @@ def mean_square_estimate(g: torch.Tensor) -> torch.Tensor:
 
 def state_weights(xc_n: F64, bin_width: float, alpha: float, cap: float) -> F64:
     """Record weights ∝ (records in the record's state cell)^(−alpha), cells of
-    ``bin_width`` normalised units in (CA50, IMEP), at most ``cap`` × the smallest weight;
+    ``bin_width`` normalised units in the residual states, at most ``cap`` × the smallest weight;
     normalised to mean 1."""
     cells = np.floor(np.asarray(xc_n) / bin_width).astype(np.int64)
     _, inv, cnt = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
@@ -165,9 +166,10 @@ def train_energy(data: TrainingData, config: EnergyConfig, seed: int,
     y_n = np.asarray(data.y_n, dtype=np.float64)
     xc_n = np.asarray(data.xc_n, dtype=np.float64)
     n = y_n.shape[0]
-    if y_n.shape != (n, 2) or xc_n.shape != (n, 2) or n < 2:
-        raise ValueError(f"train_energy: need y (n, 2), x (n, 2), got {y_n.shape}, "
-                         f"{xc_n.shape}")
+    n_r = data.normalisation.n_r
+    if y_n.shape != (n, n_r) or xc_n.shape != (n, n_r) or n < 2:
+        raise ValueError(f"train_energy: need y (n, {n_r}), x (n, {n_r}) (n_r = {n_r}), got "
+                         f"{y_n.shape}, {xc_n.shape}")
     if not (np.all(np.isfinite(y_n)) and np.all(np.isfinite(xc_n))):
         raise ValueError("train_energy: non-finite training data")
     r_mean, r_std = y_n.mean(0), y_n.std(0)
@@ -187,7 +189,8 @@ def train_energy(data: TrainingData, config: EnergyConfig, seed: int,
     hist: dict[str, list[float]] = {"epoch_loss": [], "epoch_energy": [],
                                     "epoch_mean_penalty": []}
     with deterministic_torch(seed) as gen:
-        dec = build_mlp([nw + 2, *config.decoder_hidden, 2], config.decoder_activation).to(dt)
+        dec = build_mlp([nw + n_r, *config.decoder_hidden, n_r],
+                        config.decoder_activation).to(dt)
         opt = torch.optim.Adam(dec.parameters(), lr=config.learning_rate)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(
             opt, T_max=config.epochs * steps, eta_min=config.learning_rate_final)
@@ -205,7 +208,8 @@ def train_energy(data: TrainingData, config: EnergyConfig, seed: int,
                 yb, xb = yr[idx], xc[idx]
                 wb = None if wt is None else wt[idx]
                 w = torch.randn((m, k, nw), generator=gen, dtype=dt)
-                g = dec(torch.cat([w.reshape(m * k, nw), xb.repeat(m, 1)], 1)).reshape(m, k, 2)
+                g = dec(torch.cat([w.reshape(m * k, nw), xb.repeat(m, 1)], 1)).reshape(m, k,
+                                                                                     n_r)
                 es = energy_score(yb, g, wb, config.beta)
                 loss = es
                 pen = torch.zeros((), dtype=dt)

@@ -1,10 +1,13 @@
-"""Evaluation of the residual models against data and against the engine's TRUE law.
+"""Evaluation of the residual models against data and, for a plant that provides its true
+residual law (:func:`gemsmpc.models.truth.truth_law`: the virtual engine), against that law.
 
-Residual samples are compared in *scaled units*: each component divided by the training
-residual std (physical, (CA50, IMEP)), so both components weigh alike. Statistics:
+Everything is indexed and labelled from the models' System: f̂'s errors per state (keyed by
+the state labels), the residual statistics per residual state (the ``scale`` keyed by their
+labels). Residual samples are compared in *scaled units*: each component divided by the
+training residual std (physical), so the components weigh alike. Statistics:
 
-- moments per component (mean, std, skewness, excess kurtosis) and the CA50–IMEP correlation,
-  on all samples (10,000 per set by default);
+- moments per component (mean, std, skewness, excess kurtosis) and, for n_r ≥ 2, the
+  correlation of the first two components, on all samples (10,000 per set by default);
 - MMD² (unbiased U-statistic), Gaussian kernel k(a, b) = exp(−‖a − b‖² / (2 h²)) with a fixed
   bandwidth h = 1 scaled unit (fixed rather than median-heuristic so that rows are
   comparable), on a random subsample of ``n_kernel`` (4,000) per set (the full 10k × 10k
@@ -15,12 +18,19 @@ residual std (physical, (CA50, IMEP)), so both components weigh alike. Statistic
 - energy distance 2 E‖X − Y‖ − E‖X − X'‖ − E‖Y − Y'‖ (Székely's squared form, U-statistics
   for the within-set terms) on the same ``n_kernel`` subsample.
 
-Cases: (a) marginal — one model draw at each usable test state vs the test residuals
-(y = x_{k+1} − f̂); the engine's true law at the same states (``engine`` row) shows what a
-perfect uncertainty model would score, given f̂'s error. (b) conditional — at fixed states,
-``n_samples`` model draws vs ``n_samples`` draws of the engine's r(x, w) with fresh
-w ~ N(0, I); ``truth_resample`` (a second independent truth draw) is the sampling floor of
-every statistic. (c) both for the WAE and the Gaussian model.
+Cases: (a) marginal (every system) — one model draw at each usable test state vs the test
+residuals (y = x_{k+1} − f̂); with a true law, that law at the same states (``engine`` row)
+shows what a perfect uncertainty model would score, given f̂'s error. (b) conditional (true
+law only) — at fixed states, ``n_samples`` model draws vs ``n_samples`` draws of the true
+r(x, w) with fresh w ~ N(0, I_{noise_dim}); ``truth_resample`` (a second independent truth
+draw) is the sampling floor of every statistic; the engine's fidelity grid and targets
+(:mod:`gemsmpc.models.fidelity`), the lobe share and the done criterion. (c) both for the
+uncertainty model and the Gaussian model. The f̂ noise floor uses the true law's f, else the
+plant's ``mean(x, u)`` if it has one.
+
+The fixed conditional states (``EvaluationConfig.points``), the fidelity grid and its targets
+are the virtual engine's (the only plant with a true residual law); they live in
+:mod:`gemsmpc.models.fidelity`.
 """
 
 from __future__ import annotations
@@ -33,19 +43,26 @@ import numpy as np
 
 from gemsmpc.models import fidelity
 from gemsmpc.models.bundle import Models
+from gemsmpc.models.fidelity import (
+    ALL_POINTS,
+    GRID_POINTS,
+    PAPER_POINTS,
+    done_criterion,
+    format_fidelity,
+)
 from gemsmpc.models.networks import F64
-from gemsmpc.models.normalisation import STATE_NAMES
-from gemsmpc.models.training import DatasetLike, residuals, rmse_per_state, usable_mask
+from gemsmpc.models.normalisation import take_residual
+from gemsmpc.models.training import (
+    DatasetLike,
+    data_arrays,
+    residuals,
+    rmse_per_state,
+    usable_mask,
+)
 from gemsmpc.progress import progress_bar
 
-PAPER_POINTS = ((7.0, 3.0), (2.0, 2.2))
-GRID_POINTS = ((4.0, 2.6), (4.0, 3.4), (10.0, 2.6), (10.0, 3.4), (12.0, 3.9), (6.5, 2.5))
-#: The states evaluated by default: the paper's two, the earlier six, then the rest of the
-#: fidelity grid (35 states, :mod:`gemsmpc.models.fidelity`).
-ALL_POINTS = PAPER_POINTS + GRID_POINTS + tuple(
-    p for p in fidelity.grid_points() if not any(np.allclose(p, q)
-                                                   for q in PAPER_POINTS + GRID_POINTS))
-COMPONENTS = ("CA50", "IMEP")
+__all__ = ["ALL_POINTS", "GRID_POINTS", "PAPER_POINTS", "Evaluation", "EvaluationConfig",
+           "done_criterion", "evaluate_models", "format_fidelity", "format_table"]
 _BLOCK = 2048
 
 
@@ -189,9 +206,12 @@ def mmd_permutation_test(
     return float(stat[0]), float(p)
 
 
-def law_stats(s: F64) -> dict[str, Any]:
-    """:func:`moments` and the lobe share P(r_CA50 > 5 °CA) of residual samples (n, 2)."""
-    return {**moments(s), "p_ca50_gt_5": fidelity.lobe_share(s)}
+def law_stats(s: F64, lobe: bool = True) -> dict[str, Any]:
+    """:func:`moments` of residual samples (n, n_r) and (``lobe``, the engine's) the lobe
+    share :func:`gemsmpc.models.fidelity.lobe_share`."""
+    if not lobe:
+        return moments(s)
+    return {**moments(s), fidelity.LOBE_KEY: fidelity.lobe_share(s)}
 
 
 @dataclass
@@ -219,11 +239,11 @@ def truth_subsample(truth: F64, scale: F64, cfg: EvaluationConfig, rng: np.rando
 
 
 def compare(truth: F64 | TruthSubsample, model: F64, scale: F64, cfg: EvaluationConfig,
-            rng: np.random.Generator, p_value: bool = True) -> dict[str, Any]:
-    """Statistics of model samples against truth samples (both (n, 2) physical, or the
+            rng: np.random.Generator, p_value: bool = True, lobe: bool = True) -> dict[str, Any]:
+    """Statistics of model samples against truth samples (both (n, n_r) physical, or the
     truth as a :class:`TruthSubsample`); ``p_value=False`` skips the permutation test
     (``mmd2_p_value`` None). With a TruthSubsample made with ``kernel=False`` the MMD² is
-    None (energy distance only)."""
+    None (energy distance only). ``lobe``: with the engine's lobe share."""
     t = truth if isinstance(truth, TruthSubsample) else truth_subsample(truth, scale, cfg, rng)
     model = _as2("model", model)
     ms = model / scale
@@ -234,7 +254,7 @@ def compare(truth: F64 | TruthSubsample, model: F64, scale: F64, cfg: Evaluation
     if p_value:
         _, p = mmd_permutation_test(t.perm_ts, ms[im[:cfg.n_perm_subsample]], cfg.bandwidth,
                                     cfg.n_permutations, rng)
-    mo = law_stats(model)
+    mo = law_stats(model, lobe)
     tm = {"std": t.std}
     return {
         **mo,
@@ -258,10 +278,29 @@ class Evaluation:
     samples: dict[str, Any] = field(default_factory=dict)
 
 
-def _engine_default() -> Any:
-    from gemsmpc.plant.engine import VirtualEngine
+def true_law(system: Any) -> Any:
+    """The system's true residual law (:func:`gemsmpc.models.truth.truth_law`), or None if
+    its plant has none."""
+    from gemsmpc.models.truth import has_truth_law
 
-    return VirtualEngine()
+    plant = system.make_plant()
+    return plant.residual_law() if has_truth_law(plant) else None
+
+
+def _plant_mean(system: Any) -> Any:
+    """A vectorised f(x (m, n_x), u (m, n_u)) -> (m, n_x) from the plant's mean(x, u), or
+    None if the plant has no mean."""
+    from gemsmpc.plant.interface import has_mean
+
+    plant = system.make_plant()
+    if not has_mean(plant):
+        return None
+
+    def f(x: F64, u: F64) -> F64:
+        return np.array([np.asarray(plant.mean(xi.copy(), ui.copy()), dtype=np.float64)
+                         for xi, ui in zip(x, u, strict=True)]).reshape(x.shape)
+
+    return f
 
 
 def evaluate_models(
@@ -272,39 +311,49 @@ def evaluate_models(
     progress: bool = False,
     others: Mapping[str, Any] | None = None,
 ) -> Evaluation:
-    """Evaluate f̂, the uncertainty model and the Gaussian model (see module docstring).
+    """Evaluate f̂, the uncertainty model and the Gaussian model of ``models.system`` (see
+    module docstring).
 
     Rows are keyed by the uncertainty model's type (``models.uncertainty.kind``: energy,
     wae, wae-paper, truth), then ``others`` (further uncertainty models by name, e.g. of a
-    comparison), then ``gaussian``. ``engine`` needs ``f(x, u) -> (..., 3)`` and
-    ``residual(x, w) -> (..., 2)`` (default: the virtual engine). Deterministic for a fixed
-    ``config.seed``.
+    comparison), then ``gaussian``. ``engine``: the true residual law, with ``f(x, u) ->
+    (..., n_x)`` and ``residual(x (..., n_r), w (..., noise_dim)) -> (..., n_r)`` (default:
+    the system's plant's, if it has one; without one only f̂'s errors and the marginal case
+    are evaluated). Deterministic for a fixed ``config.seed``.
     """
     cfg = config or EvaluationConfig()
-    eng = engine if engine is not None else _engine_default()
+    system = models.system
+    dims = system.dims
+    res_labels = [system.state_labels[i] for i in dims.residual]
+    eng = engine if engine is not None else true_law(system)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0xE7A1]))
-    usable = usable_mask(ds)
+    usable = usable_mask(ds, system)
     is_train = np.asarray(ds.is_train, dtype=bool)
-    x, u, xn = (np.asarray(a, dtype=np.float64) for a in (ds.x, ds.u, ds.x_next))
+    x, u, xn = data_arrays(ds, system)
     tr, te = usable & is_train, usable & ~is_train
     if te.sum() < 2:
         raise ValueError("evaluation needs usable test records")
     pred = models.prediction
-    y_all = np.full((x.shape[0], 2), np.nan)
+    y_all = np.full((x.shape[0], dims.n_r), np.nan)
     y_all[usable] = residuals(pred, x[usable], u[usable], xn[usable])
     scale = y_all[tr].std(0)
     y_te = y_all[te]
 
-    fx = np.asarray(eng.f(x[te], u[te]))
     fhat = pred.predict(x[te], u[te])
-    prediction = {
+    prediction: dict[str, Any] = {
         "n_test": int(te.sum()),
-        "test_rmse": rmse_per_state(xn[te] - fhat),
-        "noise_floor_rmse": rmse_per_state(xn[te] - fx),
-        "model_error_rmse": rmse_per_state(fhat - fx),
-        "note": "noise floor = RMSE of the engine's own f on the same records; for DPmax "
-                "f gives D(f_CA50, f_IMEP), not E[D], so f̂ may undercut it there",
+        "test_rmse": rmse_per_state(xn[te] - fhat, system),
     }
+    mean_f = eng.f if eng is not None else _plant_mean(system)
+    if mean_f is not None:
+        fx = np.asarray(mean_f(x[te], u[te]))
+        prediction["noise_floor_rmse"] = rmse_per_state(xn[te] - fx, system)
+        prediction["model_error_rmse"] = rmse_per_state(fhat - fx, system)
+        prediction["note"] = (fidelity.NOISE_FLOOR_NOTE if eng is not None else
+                              "noise floor = RMSE of the plant's own mean(x, u) on the same "
+                              "records")
+    with_lobe = eng is not None
+    n_noise = dims.noise_dim
 
     unc: dict[str, Any] = {row_name(models.uncertainty.kind): models.uncertainty,
                            **dict(others or {})}
@@ -314,18 +363,21 @@ def evaluate_models(
     gen: dict[str, Callable[[F64, np.random.Generator], F64]] = {
         **{k: (lambda xs, r, mdl=mdl: mdl.generate(xs, r)) for k, mdl in unc.items()},
         "gaussian": lambda xs, r: models.gaussian.generate(xs, r),
-        "engine": lambda xs, r: np.asarray(
-            eng.residual(xs[:, :2], r.standard_normal((len(xs), 2)))
-        ),
     }
-    total = len(gen) + len(cfg.points) * (len(unc) + 2)
+    if eng is not None:
+        gen["engine"] = lambda xs, r: np.asarray(
+            eng.residual(take_residual(xs, dims.residual), r.standard_normal((len(xs),
+                                                                              n_noise)))
+        )
+    points = cfg.points if eng is not None else ()
+    total = len(gen) + len(points) * (len(unc) + 2)
     bar = progress_bar(enabled=progress, total=total, desc="evaluation", unit="row", leave=False)
     marginal_rows: dict[str, Any] = {}
     samples: dict[str, Any] = {"marginal": {"truth": y_te}, "conditional": []}
     for name, g in gen.items():
         s = g(x[te], rng)
         samples["marginal"][name] = s
-        marginal_rows[name] = compare(y_te, s, scale, cfg, rng)
+        marginal_rows[name] = compare(y_te, s, scale, cfg, rng, lobe=with_lobe)
         bar.update()
     marginal = {"n_states": int(te.sum()), "truth": moments(y_te), "models": marginal_rows,
                 "truth_label": "test residuals y = x_{k+1} - f̂(x_k, u_k)"}
@@ -333,16 +385,20 @@ def evaluate_models(
     conditional = []
     cores: dict[int, Any] = {}
     tol = np.asarray(cfg.near_tolerance, dtype=np.float64)
-    for point in cfg.points:
+    for point in points:
         xc = np.asarray(point, dtype=np.float64)
-        xs = np.broadcast_to(xc, (cfg.n_samples, 2))
-        truth = np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2))))
+        if xc.shape != (dims.n_r,):
+            raise ValueError(f"evaluation state {list(point)}: expected {dims.n_r} values "
+                             f"(n_r = {dims.n_r}: {', '.join(res_labels)})")
+        xs = np.broadcast_to(xc, (cfg.n_samples, dims.n_r))
+        truth = np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, n_noise))))
         rows = {
             **{k: mdl.sample(xc, cfg.n_samples, rng) for k, mdl in unc.items()},
             "gaussian": models.gaussian.sample(xc, cfg.n_samples, rng),
-            "truth_resample": np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, 2)))),
+            "truth_resample": np.asarray(eng.residual(
+                xs, rng.standard_normal((cfg.n_samples, n_noise)))),
         }
-        near = usable & np.all(np.abs(x[:, :2] - xc) <= tol, axis=1)
+        near = usable & np.all(np.abs(take_residual(x, dims.residual) - xc) <= tol, axis=1)
         entry: dict[str, Any] = {
             "state": xc.tolist(),
             "on_grid": fidelity.on_grid(xc),
@@ -360,16 +416,17 @@ def evaluate_models(
             entry["models"][name] = compare(tsub, s, scale, cfg, rng, p_value=with_p)
             bar.update()
         if (cfg.n_lobe_samples > cfg.n_samples
-                and entry["truth"]["p_ca50_gt_5"] >= cfg.lobe_min_share):
-            lobe = {"truth": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng),
+                and entry["truth"][fidelity.LOBE_KEY] >= cfg.lobe_min_share):
+            lobe = {"truth": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng, n_noise),
                     **{k: _lobe_model(mdl, xc, cfg.n_lobe_samples, rng, cores)
                        for k, mdl in unc.items()},
                     "gaussian": _lobe_model(models.gaussian, xc, cfg.n_lobe_samples, rng, cores),
-                    "truth_resample": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng)}
-            entry["truth"]["p_ca50_gt_5"] = lobe["truth"]
+                    "truth_resample": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng,
+                                                   n_noise)}
+            entry["truth"][fidelity.LOBE_KEY] = lobe["truth"]
             for k, v in lobe.items():
                 if k != "truth":
-                    entry["models"][k]["p_ca50_gt_5"] = v
+                    entry["models"][k][fidelity.LOBE_KEY] = v
             entry["n_lobe_samples"] = cfg.n_lobe_samples
         conditional.append(entry)
         if any(np.allclose(xc, q) for q in PAPER_POINTS):
@@ -379,31 +436,44 @@ def evaluate_models(
                                            "data_near": y_all[near]})
     bar.close()
 
-    summary = {
+    units = ", ".join(system.state_units[i] for i in dims.residual)
+    summary: dict[str, Any] = {
         "config": {**asdict(cfg), "points": [list(p) for p in cfg.points]},
-        "units": "moments in physical units (degCA, bar); MMD2 / energy in scaled units",
-        "scale": dict(zip(COMPONENTS, scale.tolist(), strict=True)),
+        "units": f"moments in physical units ({units}); MMD2 / energy in scaled units",
+        "scale": dict(zip(res_labels, scale.tolist(), strict=True)),
         "prediction": prediction,
         "marginal": marginal,
         "conditional": conditional,
         "uncertainty_models": names,
         "labels": {k: _label(k) for k in [*names, "gaussian"]},
-        "fidelity": {k: fidelity.check(conditional, k, ceiling=k.startswith(TRUTH_ROW))
-                     for k in names},
-        "visit_weighted_energy": fidelity.visit_weighted(conditional, [*names, "gaussian"]),
-        "done_criterion": done_criterion(conditional),
     }
+    if eng is not None:
+        # the true law's fidelity protocol (the engine's grid and targets)
+        summary["fidelity"] = {k: fidelity.check(conditional, k,
+                                                 ceiling=k.startswith(TRUTH_ROW))
+                               for k in names}
+        summary["visit_weighted_energy"] = fidelity.visit_weighted(conditional,
+                                                                   [*names, "gaussian"])
+        summary["done_criterion"] = done_criterion(conditional)
+    summary["system"] = {"name": system.name, "version": system.version,
+                         "digest": system.digest()}
+    summary["residual_states"] = [system.state_names[i] for i in dims.residual]
+    summary["residual_labels"] = res_labels
+    summary["true_law"] = eng is not None
     return Evaluation(summary, samples)
 
 
 _LOBE_CHUNK = 200_000
 
 
-def _lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator) -> float:
+def _lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator,
+                 noise_dim: int = 2) -> float:
+    """Lobe share of ``n`` draws of the true law at xc (the engine's noise is 2-D)."""
     hits = 0
     for i in range(0, n, _LOBE_CHUNK):
         k = min(_LOBE_CHUNK, n - i)
-        r = np.asarray(eng.residual(np.broadcast_to(xc, (k, 2)), rng.standard_normal((k, 2))))
+        r = np.asarray(eng.residual(np.broadcast_to(xc, (k, len(xc))),
+                                    rng.standard_normal((k, noise_dim))))
         hits += int(np.count_nonzero(r[:, 0] > fidelity.LOBE_THRESHOLD))
     return hits / n
 
@@ -419,17 +489,19 @@ def _lobe_model(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
         except (ImportError, AttributeError):
             cores[id(mdl)] = None
     core = cores[id(mdl)]
-    xn = norm.x_to_n(np.asarray(xc, dtype=np.float64)[:2])
+    xc = np.asarray(xc, dtype=np.float64)
+    n_r = norm.n_r
+    xn = norm.x_to_n(xc if xc.shape == (n_r,) else take_residual(xc, norm.residual))
     hits = 0
     for i in range(0, n, _LOBE_CHUNK):
         k = min(_LOBE_CHUNK, n - i)
         w = rng.standard_normal((k, mdl.latent_dim))
         if core is None:
-            y = mdl.decode(w, np.broadcast_to(xc, (k, 2)))
+            y = mdl.decode(w, np.broadcast_to(xc, (k, xc.shape[-1])))
         else:
-            inp = np.empty((k, mdl.latent_dim + 2))
-            inp[:, :-2] = w
-            inp[:, -2:] = xn
+            inp = np.empty((k, mdl.latent_dim + n_r))
+            inp[:, :-n_r] = w
+            inp[:, -n_r:] = xn
             y = norm.residual_from_n(np.asarray(core.forward(inp)))
         hits += int(np.count_nonzero(y[:, 0] > fidelity.LOBE_THRESHOLD))
     return hits / n
@@ -454,41 +526,33 @@ def _label(name: str) -> str:
     return label(name) if name in REGISTRY else name
 
 
-def done_criterion(conditional: list[dict[str, Any]], point: tuple[float, float] = (7.0, 3.0),
-                   rel_tol: float = 0.2) -> dict[str, Any]:
-    """At ``point``: generated CA50 std within ``rel_tol`` of the truth's, and the CA50–IMEP
-    correlation of the truth's sign, for each model."""
-    entry = next((e for e in conditional if np.allclose(e["state"], point)), None)
-    if entry is None:
-        return {"point": list(point), "available": False}
-    t_std = entry["truth"]["std"][0]
-    t_corr = entry["truth"]["corr"]
-    out: dict[str, Any] = {"point": list(point), "truth_ca50_std": t_std, "truth_corr": t_corr}
-    for name in [k for k in entry["models"] if k != "truth_resample"]:
-        row = entry["models"][name]
-        ratio = row["std"][0] / t_std
-        out[name] = {
-            "ca50_std": row["std"][0],
-            "ca50_std_rel_error": ratio - 1.0,
-            "corr": row["corr"],
-            "std_within_tolerance": bool(abs(ratio - 1.0) <= rel_tol),
-            "corr_sign_matches": bool(np.sign(row["corr"]) == np.sign(t_corr)),
-        }
-        out[name]["passed"] = out[name]["std_within_tolerance"] and out[name]["corr_sign_matches"]
-    return out
-
-
 def format_table(summary: dict[str, Any]) -> str:
-    """A plain-text table of the main rows (marginal and the conditional points)."""
+    """A plain-text table of the main rows (marginal and the conditional points), labelled
+    from the summary's residual states (the keys of ``scale``)."""
     lines = []
     p = summary["prediction"]
-    lines.append("f̂ test RMSE vs noise floor (engine f) and model error |f̂ − f|:")
-    for s in STATE_NAMES:
-        lines.append(f"  {s:6s} f̂ {p['test_rmse'][s]:.4f}  floor {p['noise_floor_rmse'][s]:.4f}"
-                     f"  |f̂−f| {p['model_error_rmse'][s]:.4f}")
-    hdr = (f"{'case':22s} {'model':15s} {'mean CA50':>9s} {'IMEP':>7s} {'std CA50':>8s} "
-           f"{'IMEP':>6s} {'skew CA50':>9s} {'IMEP':>6s} {'kurt CA50':>9s} {'IMEP':>6s} "
-           f"{'corr':>6s} {'MMD2':>8s} {'p':>6s} {'energy':>7s}")
+    labels = list(summary["scale"])
+    if "noise_floor_rmse" in p:
+        lines.append("f̂ test RMSE vs noise floor (engine f) and model error |f̂ − f|:"
+                     if summary.get("true_law", True) else
+                     "f̂ test RMSE vs noise floor (plant mean) and model error |f̂ − f|:")
+        for s in p["test_rmse"]:
+            lines.append(f"  {s:6s} f̂ {p['test_rmse'][s]:.4f}  floor "
+                         f"{p['noise_floor_rmse'][s]:.4f}  |f̂−f| {p['model_error_rmse'][s]:.4f}")
+    else:
+        lines.append("f̂ test RMSE (the plant has no mean: no noise floor):")
+        for s in p["test_rmse"]:
+            lines.append(f"  {s:6s} f̂ {p['test_rmse'][s]:.4f}")
+    # columns per statistic: (first component, further components) widths and formats
+    stats = (("mean", 9, 7, ".3f", ".4f"), ("std", 8, 6, ".3f", ".4f"),
+             ("skew", 9, 6, ".2f", ".2f"), ("kurt", 9, 6, ".2f", ".2f"))
+    keys = {"mean": "mean", "std": "std", "skew": "skewness", "kurt": "kurtosis"}
+    corr = len(labels) >= 2
+    hdr = f"{'case':22s} {'model':15s}"
+    for name, w0, w1, _, _ in stats:
+        for j, lab in enumerate(labels):
+            hdr += f" {f'{name} {lab}' if j == 0 else lab:>{w0 if j == 0 else w1}s}"
+    hdr += (f" {'corr':>6s}" if corr else "") + f" {'MMD2':>8s} {'p':>6s} {'energy':>7s}"
     lines.append(hdr)
 
     def row(case: str, name: str, r: dict[str, Any]) -> str:
@@ -497,10 +561,11 @@ def format_table(summary: dict[str, Any]) -> str:
         extra = (f" {k if k is not None else float('nan'):8.5f} "
                  f"{p if p is not None else float('nan'):6.3f} "
                  f"{r['energy_distance']:7.4f}" if "mmd2" in r else "")
-        return (f"{case:22s} {name:15s} {r['mean'][0]:9.3f} {r['mean'][1]:7.4f} "
-                f"{r['std'][0]:8.3f} {r['std'][1]:6.4f} {r['skewness'][0]:9.2f} "
-                f"{r['skewness'][1]:6.2f} {r['kurtosis'][0]:9.2f} {r['kurtosis'][1]:6.2f} "
-                f"{r['corr']:6.2f}" + extra)
+        text = f"{case:22s} {name:15s}"
+        for stat, w0, w1, f0, f1 in stats:
+            for j, v in enumerate(r[keys[stat]]):
+                text += f" {v:{w0 if j == 0 else w1}{f0 if j == 0 else f1}}"
+        return text + (f" {r['corr']:6.2f}" if corr else "") + extra
 
     m = summary["marginal"]
     lines.append(row("marginal", "test data", m["truth"]))
@@ -510,59 +575,15 @@ def format_table(summary: dict[str, Any]) -> str:
     for e in summary["conditional"]:
         if pv and not any(np.allclose(e["state"], q) for q in pv):
             continue  # the rest of the grid: in the fidelity table below
-        case = f"({e['state'][0]:g}, {e['state'][1]:g}) b={e['stress']:.2f}" if e.get(
-            "stress") is not None else f"({e['state'][0]:g}, {e['state'][1]:g})"
+        st = ", ".join(f"{v:g}" for v in e["state"])
+        case = f"({st}) b={e['stress']:.2f}" if e.get("stress") is not None else f"({st})"
         lines.append(row(case, "truth r(x,w)", e["truth"]))
         for name, r in e["models"].items():
             lines.append(row(case, name, r))
         if e.get("data_near"):
             lines.append(row(case, f"data near n={e['n_data_near']}", e["data_near"]))
-    d = summary["done_criterion"]
-    for name in [k for k in d if isinstance(d[k], dict) and "passed" in d[k]]:
-        if name in d:
-            r = d[name]
-            lines.append(f"done criterion at {tuple(d['point'])} [{name}]: CA50 std "
-                         f"{r['ca50_std']:.3f} vs truth {d['truth_ca50_std']:.3f} "
-                         f"({100 * r['ca50_std_rel_error']:+.1f} %), corr {r['corr']:.2f} vs "
-                         f"{d['truth_corr']:.2f} -> {'PASS' if r['passed'] else 'FAIL'}")
+    if "done_criterion" in summary:
+        lines.extend(fidelity.format_done_criterion(summary["done_criterion"]))
     if "fidelity" in summary:
         lines.append(format_fidelity(summary))
-    return "\n".join(lines)
-
-
-def format_fidelity(summary: dict[str, Any]) -> str:
-    """The grid table (per state: truth and each uncertainty model's CA50 / IMEP std, CA50
-    skewness, lobe share, mean, energy distance) and the worst case of each target."""
-    names = [*summary["uncertainty_models"], "gaussian"]
-    lines = [f"conditional fidelity over the grid (vs the engine's r(x, w); std relative to "
-             f"the truth; '*' = core state): models {', '.join(names)}"]
-    lines.append(f"{'state':13s} {'model':14s} {'std CA50':>8s} {'IMEP':>7s} {'skew':>6s} "
-                 f"{'P(>5)':>7s} {'mean':>7s} {'energy':>7s}")
-    for e in summary["conditional"]:
-        if not e.get("on_grid"):
-            continue
-        t = e["truth"]
-        st = f"({e['state'][0]:g}, {e['state'][1]:g}){'*' if e.get('core') else ''}"
-        lines.append(f"{st:13s} {'truth':14s} {t['std'][0]:8.3f} {t['std'][1]:7.4f} "
-                     f"{t['skewness'][0]:+6.2f} {t['p_ca50_gt_5']:7.4f} {t['mean'][0]:+7.3f} "
-                     f"{e['models']['truth_resample']['energy_distance']:7.4f}")
-        for k in names:
-            r = e["models"][k]
-            lines.append(f"{'':13s} {k:14s} {100 * (r['std_ratio'][0] - 1):+7.1f}% "
-                         f"{100 * (r['std_ratio'][1] - 1):+6.1f}% "
-                         f"{r['skewness'][0] - t['skewness'][0]:+6.2f} "
-                         f"{r['p_ca50_gt_5']:7.4f} {r['mean'][0]:+7.3f} "
-                         f"{r['energy_distance']:7.4f}")
-    for k, f in summary["fidelity"].items():
-        parts = []
-        for key, v in f.items():
-            if isinstance(v, dict) and "worst" in v and v["worst"] is not None:
-                parts.append(f"{key} {v['worst']:.3f}/{v['limit']:g}"
-                             f"{'' if v['passed'] else '!'}")
-        lines.append(f"targets [{k}]: {'PASS' if f['passed'] else 'FAIL'}  " + ", ".join(parts))
-    vw = summary.get("visit_weighted_energy")
-    if vw:
-        lines.append("visit-weighted energy distance (" + vw["weights_provenance"] + "): "
-                     + ", ".join(f"{k} {v:.4f}" for k, v in vw["models"].items()
-                                 if v is not None))
     return "\n".join(lines)

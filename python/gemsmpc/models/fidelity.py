@@ -1,5 +1,11 @@
-"""Conditional fidelity of the uncertainty models: the evaluation grid, the targets of
-issue 11, and the closed-loop visit weights.
+"""Conditional fidelity of the uncertainty models against the virtual engine's true
+residual law: the evaluation states, the grid, the targets of issue 11, the lobe share, the
+done criterion and the closed-loop visit weights.
+
+This is the engine's module of the models layer: every number here is the engine's (its
+operating region in (CA50 °CA, IMEP bar)). :mod:`gemsmpc.models.evaluation` uses it only
+when the plant provides its true residual law (:func:`gemsmpc.models.truth.truth_law`),
+which of the shipped systems only the virtual engine does.
 
 Grid: CA50 ∈ {2, 4, 6, 7, 8, 10, 12} °CA × IMEP ∈ {2.2, 2.6, 3.0, 3.4, 3.9} bar (35 states),
 the closed-loop operating region and its boundary. "Core" states: IMEP ≥ 2.6 bar and CA50
@@ -30,6 +36,14 @@ import numpy as np
 
 from gemsmpc.models.networks import F64
 
+#: The paper's two conditional states and the six earlier ones (CA50 °CA, IMEP bar).
+PAPER_POINTS = ((7.0, 3.0), (2.0, 2.2))
+GRID_POINTS = ((4.0, 2.6), (4.0, 3.4), (10.0, 2.6), (10.0, 3.4), (12.0, 3.9), (6.5, 2.5))
+#: Summary key of the lobe share P(r_CA50 > 5 °CA).
+LOBE_KEY = "p_ca50_gt_5"
+#: The note on f̂'s noise floor against the engine's own f.
+NOISE_FLOOR_NOTE = ("noise floor = RMSE of the engine's own f on the same records; for DPmax "
+                    "f gives D(f_CA50, f_IMEP), not E[D], so f̂ may undercut it there")
 GRID_CA50 = (2.0, 4.0, 6.0, 7.0, 8.0, 10.0, 12.0)
 GRID_IMEP = (2.2, 2.6, 3.0, 3.4, 3.9)
 LOBE_THRESHOLD = 5.0  # °CA
@@ -50,6 +64,12 @@ CEILING_TARGETS: dict[str, float] = {"std": 0.03, "lobe": 0.10, "lobe_min_truth"
 def grid_points() -> tuple[tuple[float, float], ...]:
     """The 35 grid states (CA50, IMEP), IMEP-major."""
     return tuple((c, i) for i in GRID_IMEP for c in GRID_CA50)
+
+
+#: The states evaluated by default: the paper's two, the earlier six, then the rest of the
+#: grid (35 states).
+ALL_POINTS = PAPER_POINTS + GRID_POINTS + tuple(
+    p for p in grid_points() if not any(np.allclose(p, q) for q in PAPER_POINTS + GRID_POINTS))
 
 
 def on_grid(state: Sequence[float]) -> bool:
@@ -86,8 +106,8 @@ def check(conditional: Sequence[Mapping[str, Any]], name: str, ceiling: bool = F
     lobes = []
     for e in grid:
         t, g = e["truth"], e["models"][name]
-        if t["p_ca50_gt_5"] >= TARGETS["lobe_min_truth"]:
-            lobes.append((e["state"], t["p_ca50_gt_5"], g["p_ca50_gt_5"]))
+        if t[LOBE_KEY] >= TARGETS["lobe_min_truth"]:
+            lobes.append((e["state"], t[LOBE_KEY], g[LOBE_KEY]))
     if ceiling:
         res["std"] = _worst([(max(abs(e["models"][name]["std"][j] / e["truth"]["std"][j] - 1)
                                   for j in (0, 1)), e["state"]) for e in grid],
@@ -184,3 +204,80 @@ def visit_weighted(conditional: Sequence[Mapping[str, Any]], names: Sequence[str
     out["weights"] = {f"({p[0]:g}, {p[1]:g})": float(wi) for p, wi in zip(grid_points(), w,
                                                                           strict=True)}
     return out
+
+
+# --- the engine's done criterion and grid table (moved from gemsmpc.models.evaluation) -----
+
+
+def done_criterion(conditional: list[dict[str, Any]], point: tuple[float, float] = (7.0, 3.0),
+                   rel_tol: float = 0.2) -> dict[str, Any]:
+    """At ``point``: generated CA50 std within ``rel_tol`` of the truth's, and the CA50–IMEP
+    correlation of the truth's sign, for each model."""
+    entry = next((e for e in conditional if np.allclose(e["state"], point)), None)
+    if entry is None:
+        return {"point": list(point), "available": False}
+    t_std = entry["truth"]["std"][0]
+    t_corr = entry["truth"]["corr"]
+    out: dict[str, Any] = {"point": list(point), "truth_ca50_std": t_std, "truth_corr": t_corr}
+    for name in [k for k in entry["models"] if k != "truth_resample"]:
+        row = entry["models"][name]
+        ratio = row["std"][0] / t_std
+        out[name] = {
+            "ca50_std": row["std"][0],
+            "ca50_std_rel_error": ratio - 1.0,
+            "corr": row["corr"],
+            "std_within_tolerance": bool(abs(ratio - 1.0) <= rel_tol),
+            "corr_sign_matches": bool(np.sign(row["corr"]) == np.sign(t_corr)),
+        }
+        out[name]["passed"] = out[name]["std_within_tolerance"] and out[name]["corr_sign_matches"]
+    return out
+
+
+def format_done_criterion(d: Mapping[str, Any]) -> list[str]:
+    """The done-criterion lines of :func:`done_criterion`'s result."""
+    lines = []
+    for name in [k for k in d if isinstance(d[k], dict) and "passed" in d[k]]:
+        r = d[name]
+        lines.append(f"done criterion at {tuple(d['point'])} [{name}]: CA50 std "
+                     f"{r['ca50_std']:.3f} vs truth {d['truth_ca50_std']:.3f} "
+                     f"({100 * r['ca50_std_rel_error']:+.1f} %), corr {r['corr']:.2f} vs "
+                     f"{d['truth_corr']:.2f} -> {'PASS' if r['passed'] else 'FAIL'}")
+    return lines
+
+
+def format_fidelity(summary: dict[str, Any]) -> str:
+    """The grid table (per state: truth and each uncertainty model's CA50 / IMEP std, CA50
+    skewness, lobe share, mean, energy distance) and the worst case of each target."""
+    names = [*summary["uncertainty_models"], "gaussian"]
+    lines = [f"conditional fidelity over the grid (vs the engine's r(x, w); std relative to "
+             f"the truth; '*' = core state): models {', '.join(names)}"]
+    lines.append(f"{'state':13s} {'model':14s} {'std CA50':>8s} {'IMEP':>7s} {'skew':>6s} "
+                 f"{'P(>5)':>7s} {'mean':>7s} {'energy':>7s}")
+    for e in summary["conditional"]:
+        if not e.get("on_grid"):
+            continue
+        t = e["truth"]
+        st = f"({e['state'][0]:g}, {e['state'][1]:g}){'*' if e.get('core') else ''}"
+        lines.append(f"{st:13s} {'truth':14s} {t['std'][0]:8.3f} {t['std'][1]:7.4f} "
+                     f"{t['skewness'][0]:+6.2f} {t[LOBE_KEY]:7.4f} {t['mean'][0]:+7.3f} "
+                     f"{e['models']['truth_resample']['energy_distance']:7.4f}")
+        for k in names:
+            r = e["models"][k]
+            lines.append(f"{'':13s} {k:14s} {100 * (r['std_ratio'][0] - 1):+7.1f}% "
+                         f"{100 * (r['std_ratio'][1] - 1):+6.1f}% "
+                         f"{r['skewness'][0] - t['skewness'][0]:+6.2f} "
+                         f"{r[LOBE_KEY]:7.4f} {r['mean'][0]:+7.3f} "
+                         f"{r['energy_distance']:7.4f}")
+    for k, f in summary["fidelity"].items():
+        parts = []
+        for key, v in f.items():
+            if isinstance(v, dict) and "worst" in v and v["worst"] is not None:
+                parts.append(f"{key} {v['worst']:.3f}/{v['limit']:g}"
+                             f"{'' if v['passed'] else '!'}")
+        lines.append(f"targets [{k}]: {'PASS' if f['passed'] else 'FAIL'}  " + ", ".join(parts))
+    vw = summary.get("visit_weighted_energy")
+    if vw:
+        lines.append("visit-weighted energy distance (" + vw["weights_provenance"] + "): "
+                     + ", ".join(f"{k} {v:.4f}" for k, v in vw["models"].items()
+                                 if v is not None))
+    return "\n".join(lines)

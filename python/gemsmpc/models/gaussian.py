@@ -1,12 +1,14 @@
 """The Gaussian (linear) residual model of the Gaussian SMPC baseline.
 
-    y ≈ a + B x_c + C w,   w ~ N(0, I₂),   x_c = (CA50_k, IMEP_k)
+    y ≈ a + B x_c + C w,   w ~ N(0, I_{n_r}),   x_c = x_k[residual]
 
-fitted on the same training residuals as the WAE: (a, B) by ordinary least squares of y on
+on the system's n_r residual states (virtual engine: x_c = (CA50_k, IMEP_k)), fitted on the
+same training residuals as the uncertainty model: (a, B) by ordinary least squares of y on
 [1, x_c]; C is the lower Cholesky factor of the covariance of the least-squares residuals
-(denominator n − 3, the unbiased estimate for 3 fitted coefficients per component), so
-C Cᵀ = Cov(y − a − B x_c) and the model is homoscedastic: only the mean moves with the state.
-Stored in physical units (a °CA / bar, B per unit of x_c, C °CA / bar);
+(denominator n − (1 + n_r), the unbiased estimate for 1 + n_r fitted coefficients per
+component), so C Cᵀ = Cov(y − a − B x_c) and the model is homoscedastic: only the mean moves
+with the state. Its latent w has the dimension n_r of the residual (C is square), whatever
+the system's latent dimension of the learned uncertainty model. Stored in physical units;
 :meth:`GaussianResidualModel.normalised` gives the OCP's normalised-unit version.
 """
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from gemsmpc.models.latent import LatentSampling
 from gemsmpc.models.networks import F64, MlpSpec
-from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.normalisation import Normalisation, residual_index
 
 
 def _arr(name: str, v: F64, shape: tuple[int, ...]) -> F64:
@@ -33,18 +35,26 @@ def _arr(name: str, v: F64, shape: tuple[int, ...]) -> F64:
 
 @dataclass(frozen=True, eq=False)
 class GaussianParameters:
-    """(a (2,), B (2, 2), C (2, 2) lower triangular) of y = a + B x + C w."""
+    """(a (n_r,), B (n_r, n_r), C (n_r, n_r) lower triangular) of y = a + B x + C w."""
 
     a: F64
     B: F64
     C: F64
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "a", _arr("a", self.a, (2,)))
-        object.__setattr__(self, "B", _arr("B", self.B, (2, 2)))
-        object.__setattr__(self, "C", _arr("C", self.C, (2, 2)))
-        if self.C[0, 1] != 0.0:
+        a = np.asarray(self.a)
+        n_r = a.shape[0] if a.ndim == 1 and a.shape[0] >= 1 else 0
+        if n_r == 0:
+            raise ValueError(f"Gaussian model a: expected shape (n_r,), got {a.shape}")
+        object.__setattr__(self, "a", _arr("a", self.a, (n_r,)))
+        object.__setattr__(self, "B", _arr("B", self.B, (n_r, n_r)))
+        object.__setattr__(self, "C", _arr("C", self.C, (n_r, n_r)))
+        if np.any(np.triu(self.C, 1) != 0.0):
             raise ValueError("Gaussian model C must be lower triangular")
+
+    @property
+    def n_r(self) -> int:
+        return int(self.a.shape[0])
 
 
 @dataclass(frozen=True, eq=False)
@@ -53,21 +63,26 @@ class GaussianResidualModel(LatentSampling):
 
     params: GaussianParameters
     normalisation: Normalisation
-    latent_dim = 2  # w ~ N(0, I₂) (a class constant, not a field)
+
+    def __post_init__(self) -> None:
+        if self.params.n_r != self.normalisation.n_r:
+            raise ValueError(f"Gaussian model of {self.params.n_r} residual states, the "
+                             f"normalisation has n_r = {self.normalisation.n_r}")
 
     @classmethod
     def fit(cls, x_cond: F64, y: F64, normalisation: Normalisation) -> GaussianResidualModel:
-        """Least squares on physical x_cond (n, 2) and residuals y (n, 2)."""
+        """Least squares on physical x_cond (n, n_r) and residuals y (n, n_r)."""
         x_cond = np.asarray(x_cond, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         n = x_cond.shape[0]
-        if x_cond.shape != (n, 2) or y.shape != (n, 2) or n < 4:
-            raise ValueError(f"Gaussian fit: need x (n, 2), y (n, 2), n >= 4; got "
-                             f"{x_cond.shape}, {y.shape}")
+        n_r = normalisation.n_r
+        if x_cond.shape != (n, n_r) or y.shape != (n, n_r) or n < n_r + 2:
+            raise ValueError(f"Gaussian fit: need x (n, {n_r}), y (n, {n_r}) (n_r = {n_r}), "
+                             f"n >= {n_r + 2}; got {x_cond.shape}, {y.shape}")
         design = np.column_stack([np.ones(n), x_cond])
         coef, *_ = np.linalg.lstsq(design, y, rcond=None)
         resid = y - design @ coef
-        cov = resid.T @ resid / (n - 3)
+        cov = resid.T @ resid / (n - (1 + n_r))
         try:
             chol = np.linalg.cholesky(cov)
         except np.linalg.LinAlgError as exc:
@@ -76,45 +91,62 @@ class GaussianResidualModel(LatentSampling):
         chol = np.tril(chol)
         return cls(GaussianParameters(coef[0], coef[1:].T, chol), normalisation)
 
-    def mean(self, x: F64) -> F64:
-        """Conditional mean a + B x_c at physical states (..., 2|3) → (..., 2)."""
+    def _cond(self, x: F64) -> F64:
+        """The residual states (..., n_r) of physical states (..., n_x) or (..., n_r)."""
+        norm = self.normalisation
         x = np.asarray(x, dtype=np.float64)
-        if x.ndim == 0 or x.shape[-1] not in (2, 3):
-            raise ValueError(f"state must be (..., 2) or (..., 3), got {x.shape}")
-        return self.params.a + x[..., :2] @ self.params.B.T
+        dims = tuple(dict.fromkeys((norm.n_x, norm.n_r)))
+        if x.ndim == 0 or x.shape[-1] not in dims:
+            raise ValueError(f"state must be (..., {norm.n_x}) = (..., n_x) or "
+                             f"(..., {norm.n_r}) = (..., n_r), got {x.shape}")
+        if x.shape[-1] == norm.n_x and norm.n_x != norm.n_r:
+            return x[..., residual_index(norm.residual)]  # type: ignore[arg-type]
+        return x
+
+    def mean(self, x: F64) -> F64:
+        """Conditional mean a + B x_c at physical states (..., n_x|n_r) → (..., n_r)."""
+        return self.params.a + self._cond(x) @ self.params.B.T
 
     def decode(self, w: F64, x: F64) -> F64:
-        """a + B x_c + C w for w (..., 2) and physical states (..., 2|3) → (..., 2)."""
+        """a + B x_c + C w for w (..., n_r) and physical states (..., n_x|n_r) → (..., n_r)."""
         w = np.asarray(w, dtype=np.float64)
-        if w.shape[-1:] != (2,):
-            raise ValueError(f"w must be (..., 2), got {w.shape}")
+        if w.shape[-1:] != (self.latent_dim,):
+            raise ValueError(f"w must be (..., {self.latent_dim}), got {w.shape}")
         return self.mean(x) + w @ self.params.C.T
 
     # --- the UncertaintyModel protocol (gemsmpc.models.uncertainty), where it is natural ---
 
     kind = "gaussian"
-    latent_dim = 2
 
-    def decode_n(self, w: F64, xn2: F64) -> F64:
-        """a_n + B_n x_n[:2] + C_n w in normalised state units (..., 2)."""
+    @property
+    def latent_dim(self) -> int:
+        """w ~ N(0, I_{n_r}): the latent dimension is the residual's."""
+        return self.params.n_r
+
+    def decode_n(self, w: F64, xr_n: F64) -> F64:
+        """a_n + B_n x_n[residual] + C_n w in normalised state units (..., n_r)."""
         g = self.normalised()
+        n_r = self.params.n_r
         w = np.asarray(w, dtype=np.float64)
-        xn2 = np.asarray(xn2, dtype=np.float64)
-        if w.shape[-1:] != (2,) or xn2.shape[-1:] != (2,):
-            raise ValueError(f"decode_n: need w (..., 2), x (..., 2), got {w.shape}, {xn2.shape}")
-        return g.a + xn2 @ g.B.T + w @ g.C.T
+        xr_n = np.asarray(xr_n, dtype=np.float64)
+        if w.shape[-1:] != (n_r,) or xr_n.shape[-1:] != (n_r,):
+            raise ValueError(f"decode_n: need w (..., {n_r}), x (..., {n_r}), got {w.shape}, "
+                             f"{xr_n.shape}")
+        return g.a + xr_n @ g.B.T + w @ g.C.T
 
     def ocp_decoder(self) -> MlpSpec:
         """The model as a one-layer (affine) network with the OCP's decoder layout
-        [w (2), x_n[0:2] (2)] → y_n (2). (The Gaussian SMPC consumes (a, B, C) directly.)"""
+        [w (n_r), x_n[residual] (n_r)] → y_n (n_r). (The Gaussian SMPC consumes (a, B, C)
+        directly.)"""
         g = self.normalised()
         return MlpSpec((np.concatenate([g.C, g.B], axis=1),), (g.a,), ("identity",))
 
     def normalised(self) -> GaussianParameters:
-        """(a_n, B_n, C_n) with y_n = a_n + B_n x_n[:2] + C_n w in normalised state units
-        (y_n = y / x_std[:2], x_n = (x − x_mean) / x_std)."""
-        s = self.normalisation.x_std[:2]
-        m = self.normalisation.x_mean[:2]
+        """(a_n, B_n, C_n) with y_n = a_n + B_n x_n[residual] + C_n w in normalised state units
+        (y_n = y / x_std[residual], x_n = (x − x_mean) / x_std)."""
+        idx = residual_index(self.normalisation.residual)  # type: ignore[arg-type]
+        s = self.normalisation.x_std[idx]
+        m = self.normalisation.x_mean[idx]
         p = self.params
         return GaussianParameters(
             (p.a + p.B @ m) / s,

@@ -3,8 +3,11 @@
 Format ``gemsmpc-models``, version 2 (version 1 files still load, see below):
 
 - ``models.json``: ``format``, ``format_version``, ``gemsmpc_version``, ``created``,
-  ``seed``, ``data`` (SHA-256 of the data set's parquet file, record counts, data metadata),
-  ``normalisation`` (x/u means and stds, physical units), ``uncertainty`` (``type``: the
+  ``system`` (the System the models were trained for: ``name``, ``version``, ``digest``,
+  ``source`` (the file it was read from, informative) and ``definition``, its ``to_dict()``;
+  a file without it holds the virtual engine's models), ``seed``, ``data`` (SHA-256 of the
+  data set's parquet file, record counts, data metadata), ``normalisation`` (x/u means and
+  stds, physical units, the residual state indices), ``uncertainty`` (``type``: the
   registered uncertainty-model type, :mod:`gemsmpc.models.uncertainty`; its label and the
   OCP decoder's layout), ``networks`` (``prediction`` and the uncertainty model's networks,
   e.g. ``decoder`` and for a WAE ``encoder``: layer sizes and activations), the uncertainty
@@ -13,8 +16,8 @@ Format ``gemsmpc-models``, version 2 (version 1 files still load, see below):
   (histories, timings), ``metrics``, and ``weights`` (file name and its SHA-256).
 - ``weights.npz`` (no pickles): ``{net}.{i}.weight`` (out, in), ``{net}.{i}.bias`` (out,)
   for every network; the uncertainty type's arrays (``{section}.residual_mean``,
-  ``{section}.residual_std``, normalised state units); ``gaussian.a`` (2,), ``gaussian.B``
-  (2, 2), ``gaussian.C`` (2, 2) (physical units).
+  ``{section}.residual_std``, (n_r,), normalised state units); ``gaussian.a`` (n_r,),
+  ``gaussian.B`` (n_r, n_r), ``gaussian.C`` (n_r, n_r) (physical units).
 
 Version 1 (before the uncertainty types) is version 2 with a WAE and without the
 ``uncertainty`` section; it loads as type ``wae-paper`` (marginal latent MMD) or ``wae``
@@ -34,7 +37,7 @@ import math
 import os
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -45,15 +48,19 @@ from gemsmpc.limits import check_memory
 from gemsmpc.models.bundle import Models
 from gemsmpc.models.gaussian import GaussianParameters, GaussianResidualModel
 from gemsmpc.models.networks import F64, MlpSpec
-from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.normalisation import Normalisation, engine_system, resolve_system
 from gemsmpc.models.prediction import PredictionConfig, PredictionModel
 from gemsmpc.models.uncertainty import (
-    OCP_DECODER_INPUT,
-    OCP_DECODER_OUTPUT,
     UncertaintyType,
+    doc_n_r,
     get_type,
     kinds,
+    ocp_decoder_input,
+    ocp_decoder_output,
 )
+
+if TYPE_CHECKING:
+    from gemsmpc.system import System
 
 FORMAT = "gemsmpc-models"
 FORMAT_VERSION = 2
@@ -67,7 +74,7 @@ WEIGHTS_NAME = "weights.npz"
 # the sections of every registered uncertainty type (:func:`generated_keys`).
 GENERATED = frozenset({
     "format", "format_version", "gemsmpc_version", "created", "seed", "data", "normalisation",
-    "networks", "prediction", "uncertainty", "gaussian", "weights",
+    "networks", "prediction", "uncertainty", "gaussian", "weights", "system",
 })
 
 
@@ -94,6 +101,9 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    system = resolve_system(models.system)
+    d = system.dims
+    res_labels = ", ".join(f"{system.state_labels[i]}_k" for i in d.residual)
     unc = models.uncertainty
     utype = get_type(unc.kind)
     parts = utype.to_file(unc)
@@ -115,15 +125,16 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
         "format_version": FORMAT_VERSION,
         "gemsmpc_version": __version__,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "system": system_record(system),
         "seed": info.pop("seed", None),
         "data": info.pop("data", {}),
-        "normalisation": models.normalisation.to_dict(),
+        "normalisation": models.normalisation.to_dict(system),
         "uncertainty": {
             "type": utype.name,
             "label": utype.label,
             "bench_only": utype.bench_only,
-            "ocp_decoder_input": OCP_DECODER_INPUT,
-            "ocp_decoder_output": OCP_DECODER_OUTPUT,
+            "ocp_decoder_input": ocp_decoder_input(d.residual),
+            "ocp_decoder_output": ocp_decoder_output(system),
             "networks": list(parts.networks),
         },
         "networks": {
@@ -132,13 +143,14 @@ def save_models(models: Models, out_dir: str | os.PathLike[str]) -> Path:
         },
         "prediction": {
             "config": models.prediction.config.to_dict(),
-            "input": "[x_n (3), u_n (3)]",
-            "output": "x_{k+1,n} (3)",
+            "input": f"[x_n ({d.n_x}), u_n ({d.n_u})]",
+            "output": f"x_{{k+1,n}} ({d.n_x})",
         },
         **parts.sections,
         "gaussian": {
-            "model": "y = a + B x_c + C w, physical units, x_c = (CA50_k, IMEP_k)",
-            "fit": "OLS for (a, B); C = chol(cov of OLS residuals, denominator n - 3)",
+            "model": f"y = a + B x_c + C w, physical units, x_c = ({res_labels})",
+            "fit": f"OLS for (a, B); C = chol(cov of OLS residuals, denominator n - "
+                   f"{1 + d.n_r})",
         },
         "weights": {"file": WEIGHTS_NAME, "sha256": sha256_bytes(wbytes)},
     }
@@ -181,12 +193,50 @@ def _net_shapes(name: str, desc: Any) -> dict[str, tuple[int, ...]]:
     return out
 
 
-#: The Gaussian residual model's arrays (every file); the uncertainty type adds its own.
-GAUSSIAN_SHAPES: dict[str, tuple[int, ...]] = {
-    "gaussian.a": (2,),
-    "gaussian.B": (2, 2),
-    "gaussian.C": (2, 2),
-}
+def gaussian_shapes(n_r: int) -> dict[str, tuple[int, ...]]:
+    """The Gaussian residual model's arrays (every file); the uncertainty type adds its own."""
+    return {"gaussian.a": (n_r,), "gaussian.B": (n_r, n_r), "gaussian.C": (n_r, n_r)}
+
+
+def system_record(system: System) -> dict[str, Any]:
+    """The ``system`` section of models.json."""
+    return {"name": system.name, "version": system.version, "digest": system.digest(),
+            "source": None if system.source is None else str(system.source),
+            "definition": system.to_dict()}
+
+
+def _system_of(doc: dict[str, Any], model_dir: Path, wanted: Any) -> System:
+    """The System of a models.json (its ``system`` section; none: the virtual engine),
+    checked against ``wanted`` (None: any) — ModelFileError, one line, otherwise."""
+    from gemsmpc.errors import SystemFileError
+    from gemsmpc.system import System
+
+    want = None if wanted is None else resolve_system(wanted)
+    rec = doc.get("system")
+    if rec is None:
+        have = engine_system()
+    else:
+        if not isinstance(rec, dict) or not isinstance(rec.get("definition"), dict):
+            raise ModelFileError(f"{JSON_NAME}: 'system' must hold the system's 'definition'")
+        src = rec.get("source")
+        try:
+            have = System.from_dict(rec["definition"],
+                                    source=src if isinstance(src, str) else None)
+        except SystemFileError as exc:
+            raise ModelFileError(f"{JSON_NAME}: system: {exc}") from None
+        if rec.get("digest") != have.digest():
+            raise ModelFileError(f"{JSON_NAME}: system.digest does not match its definition "
+                                 f"(edited or corrupt)")
+        eng = engine_system()
+        if have == eng:
+            have = eng  # the shipped engine (its own source)
+        elif want is not None and want == have:
+            have = want  # the caller's (its source resolves a relative plant path)
+    if want is not None and want != have:
+        raise ModelFileError(f"{model_dir} holds models of system {have.name!r} (digest "
+                             f"{have.digest()[:12]}), not of {want.name!r} (digest "
+                             f"{want.digest()[:12]})")
+    return have
 _F64 = np.dtype("<f8")
 
 
@@ -287,9 +337,13 @@ def _load_net(name: str, desc: Any, arrays: dict[str, F64]) -> MlpSpec:
         raise ModelFileError(f"network {name!r}: {exc}") from None
 
 
-def load_models(model_dir: str | os.PathLike[str], variants: bool = True) -> Models:
+def load_models(model_dir: str | os.PathLike[str], variants: bool = True,
+                system: Any = None) -> Models:
     """Load and validate a model directory written by :func:`save_models`, with the
     variants under ``variants/`` (:mod:`gemsmpc.models.variants`; ``variants=False``: not).
+    ``system`` (a System, a shipped name or a file; None: any): the system the models must
+    belong to — another system's models are refused (ModelFileError, one line). A
+    models.json without a ``system`` section holds the virtual engine's models.
 
     # Errors
     :class:`ModelFileError` (a ValueError) naming the problem: missing directory or file,
@@ -314,6 +368,7 @@ def load_models(model_dir: str | os.PathLike[str], variants: bool = True) -> Mod
     if not (is_int(version) and version in LEGACY_VERSIONS):
         check_format_version(version, FORMAT_VERSION, JSON_NAME, ModelFileError)
     utype = _uncertainty_type(doc, version)
+    the_system = _system_of(doc, d, system)
     if not wpath.is_file():
         raise ModelFileError(f"{WEIGHTS_NAME} missing in {str(d)!r}")
     wbytes = wpath.read_bytes()
@@ -330,7 +385,7 @@ def load_models(model_dir: str | os.PathLike[str], variants: bool = True) -> Mod
     if extra_nets:
         raise ModelFileError(f"{JSON_NAME}: networks {extra_nets} do not belong to uncertainty "
                              f"type {utype.name!r}")
-    fixed = {**utype.array_shapes(doc), **GAUSSIAN_SHAPES}
+    fixed = {**utype.array_shapes(doc), **gaussian_shapes(doc_n_r(doc))}
     expected: dict[str, tuple[int, ...]] = {}
     for name in net_names:
         expected.update(_net_shapes(name, _require(nets_desc, name, "networks.")))
@@ -373,14 +428,41 @@ def load_models(model_dir: str | os.PathLike[str], variants: bool = True) -> Mod
     info = {k: v for k, v in doc.items() if k not in generated or k in ("seed", "data")}
     if version != FORMAT_VERSION:
         info["loaded_from_format_version"] = version
-    models = Models(norm, prediction, unc, gauss, info)
+    try:
+        models = Models(norm, prediction, unc, gauss, info, system=the_system)
+    except ValueError as exc:
+        raise ModelFileError(f"{JSON_NAME}: {exc}") from None
     if variants:
         from dataclasses import replace
 
-        from gemsmpc.models.variants import load_variants
-
         models = replace(models, variants=load_variants(d, models))
     return models
+
+
+def load_variants(models_dir: Path, base: Models) -> dict[str, Models]:
+    """The variants under `models_dir/variants/` (none: {}), each loaded with `load_models`
+    and checked to share f̂, the normalisation and the system with `base`
+    (`ModelFileError` otherwise)."""
+    root = models_dir / VARIANTS_DIR
+    if not root.exists():
+        return {}
+    if not root.is_dir():
+        raise ModelFileError(f"{root} is not a directory (it is where the variants live)")
+    out: dict[str, Models] = {}
+    for sub in sorted(p for p in root.iterdir() if not p.name.startswith(".")):
+        m = load_models(sub, variants=False, system=base.system)
+        if m.uncertainty.kind != sub.name:
+            raise ModelFileError(f"variant folder {sub}: holds uncertainty type "
+                                 f"{m.uncertainty.kind!r}, the folder says {sub.name!r}")
+        mine = (*m.prediction.net.weights, *m.prediction.net.biases)
+        theirs = (*base.prediction.net.weights, *base.prediction.net.biases)
+        same = len(mine) == len(theirs) and all(
+            np.array_equal(a, b) for a, b in zip(mine, theirs, strict=True))
+        if not same or m.normalisation != base.normalisation:
+            raise ModelFileError(f"variant {sub}: its f̂ or normalisation differs from the "
+                                 f"models in {models_dir} (variants must share f̂)")
+        out[sub.name] = m
+    return out
 
 
 def _uncertainty_type(doc: dict[str, Any], version: Any) -> UncertaintyType:

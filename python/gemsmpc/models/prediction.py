@@ -1,6 +1,6 @@
 """The prediction model f̂: x_{k+1} ≈ f̂(x_k, u_k), a tanh MLP identified from the data.
 
-The network maps ``[x_n (3), u_n (3)] → x_{k+1,n} (3)`` in the normalised coordinates of
+The network maps ``[x_n (n_x), u_n (n_u)] → x_{k+1,n} (n_x)`` in the normalised coordinates of
 :class:`~gemsmpc.models.normalisation.Normalisation` (exactly the map the OCP evaluates).
 Trained by MSE on the usable training records with Adam and a cosine learning-rate decay,
 in float64 (cheap at this size; the exported Rust net then equals the trained net to
@@ -63,32 +63,39 @@ class PredictionConfig:
 
 @dataclass(frozen=True, eq=False)
 class PredictionModel:
-    """f̂ with its normalisation; ``net`` works in normalised units (R⁶ → R³)."""
+    """f̂ with its normalisation; ``net`` works in normalised units (R^(n_x+n_u) → R^n_x)."""
 
     net: MlpSpec
     normalisation: Normalisation
     config: PredictionConfig = field(default_factory=PredictionConfig)
 
     def __post_init__(self) -> None:
-        if self.net.n_in != 6 or self.net.n_out != 3:
-            raise ValueError(f"f̂ net must map R^6 → R^3, got R^{self.net.n_in} → "
-                             f"R^{self.net.n_out}")
+        n_x, n_u = self.normalisation.n_x, self.normalisation.n_u
+        if self.net.n_in != n_x + n_u or self.net.n_out != n_x:
+            raise ValueError(f"f̂ net must map R^{n_x + n_u} → R^{n_x} (n_x = {n_x}, n_u = "
+                             f"{n_u}), got R^{self.net.n_in} → R^{self.net.n_out}")
+
+    def _check(self, what: str, x: F64, u: F64) -> None:
+        n_x, n_u = self.normalisation.n_x, self.normalisation.n_u
+        if x.shape[-1:] != (n_x,) or u.shape[-1:] != (n_u,):
+            raise ValueError(f"{what}: need x (..., {n_x}) = (..., n_x), u (..., {n_u}) = "
+                             f"(..., n_u), got {x.shape}, {u.shape}")
 
     def predict_n(self, xn: F64, un: F64) -> F64:
-        """Normalised (..., 3), (..., 3) → normalised next state (..., 3)."""
+        """Normalised (..., n_x), (..., n_u) → normalised next state (..., n_x)."""
         xn = np.asarray(xn, dtype=np.float64)
         un = np.asarray(un, dtype=np.float64)
-        if xn.shape[-1:] != (3,) or un.shape[-1:] != (3,):
-            raise ValueError(f"predict_n: need (..., 3) arrays, got {xn.shape}, {un.shape}")
-        xn, un = np.broadcast_arrays(xn, un)
+        self._check("predict_n", xn, un)
+        lead = np.broadcast_shapes(xn.shape[:-1], un.shape[:-1])
+        xn = np.broadcast_to(xn, lead + xn.shape[-1:])
+        un = np.broadcast_to(un, lead + un.shape[-1:])
         return self.net.forward(np.concatenate([xn, un], axis=-1))
 
     def predict(self, x: F64, u: F64) -> F64:
-        """Physical states (..., 3) and inputs (..., 3) → predicted next state (..., 3)."""
+        """Physical states (..., n_x) and inputs (..., n_u) → predicted next state (..., n_x)."""
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
-        if x.shape[-1:] != (3,) or u.shape[-1:] != (3,):
-            raise ValueError(f"predict: need x (..., 3), u (..., 3), got {x.shape}, {u.shape}")
+        self._check("predict", x, u)
         n = self.normalisation
         return n.x_from_n(self.predict_n(n.x_to_n(x), n.u_to_n(u)))
 
@@ -107,15 +114,19 @@ def train_prediction(
     seed: int,
     progress: bool = False,
 ) -> tuple[MlpSpec, dict[str, list[float]]]:
-    """Fit f̂ on normalised arrays (n, 3) each; returns the net and the loss history.
+    """Fit f̂ on normalised arrays xn (n, n_x), un (n, n_u), xnext_n (n, n_x); returns the
+    net and the loss history.
 
     History: ``{"epoch_loss": [...]}``, the mean training MSE (normalised units) per epoch.
     """
     arrs = [np.asarray(a, dtype=np.float64) for a in (xn, un, xnext_n)]
     n = arrs[0].shape[0]
-    if any(a.shape != (n, 3) for a in arrs) or n < 2:
-        raise ValueError(f"train_prediction: need three (n, 3) arrays, got "
-                         f"{[a.shape for a in arrs]}")
+    n_x = arrs[0].shape[-1] if arrs[0].ndim == 2 else 0
+    n_u = arrs[1].shape[-1] if arrs[1].ndim == 2 else 0
+    if (min(n_x, n_u) < 1 or arrs[1].shape != (n, n_u) or arrs[2].shape != (n, n_x)
+            or n < 2):
+        raise ValueError(f"train_prediction: need xn (n, n_x), un (n, n_u), xnext_n "
+                         f"(n, n_x), got {[a.shape for a in arrs]}")
     if not all(np.all(np.isfinite(a)) for a in arrs):
         raise ValueError("train_prediction: non-finite training data")
     inp = torch.from_numpy(np.concatenate(arrs[:2], axis=1))
@@ -125,7 +136,7 @@ def train_prediction(
     total = steps_per_epoch * config.epochs
     history: list[float] = []
     with deterministic_torch(seed) as gen:
-        net = build_mlp([6, *config.hidden, 3], config.activation)
+        net = build_mlp([n_x + n_u, *config.hidden, n_x], config.activation)
         opt = torch.optim.Adam(
             net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
         )

@@ -1,15 +1,21 @@
 """Truth ceiling (virtual engine only): a decoder distilled from the engine's true r(x, w).
 
+Only for a plant that provides its true residual law (:func:`truth_law`: the plant's
+``residual_law()``, an object with ``residual(x, w)`` and ``f(x, u)``; of the shipped systems
+only the virtual engine has one); any other system's ``truth`` is refused with one line.
+
 Not a model that could be learned from bench data: it regresses a decoder of the same size
-and interface as the learned generators (``[w (2), x_n[0:2]] → residual``, 3 × 30 SiLU by
-default) on the virtual engine's true residual r(x, w) for the *same* w (supervised, MSE on
+and interface as the learned generators (``[w (n_w), x_n[residual]] → residual``, 3 × 30
+SiLU by default) on the virtual engine's true residual r(x, w) for the *same* w (supervised, MSE on
 residual z-scores), so it is the ceiling of what any generator of this size can give the
 OCP. Labelled "truth ceiling (virtual engine only)" wherever it appears.
 
 Training pairs are drawn fresh every epoch: ``states_per_epoch`` conditioning states, a
-share ``uniform_share`` uniform over ``state_box`` (the closed-loop operating region and its
-boundary, with a margin) and the rest resampled from the usable training states; one
-w ~ N(0, I₂) per state; target r(x, w) from :meth:`gemsmpc.plant.engine.VirtualEngine.residual`.
+share ``uniform_share`` uniform over ``state_box`` (one interval per residual state: the
+engine's closed-loop operating region and its boundary, with a margin) and the rest
+resampled from the usable training states; one w ~ N(0, I_{n_w}) per state;
+target r(x, w) from the law's ``residual`` (the engine's
+:meth:`gemsmpc.plant.engine.VirtualEngine.residual`).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -41,15 +47,52 @@ from gemsmpc.models.uncertainty import (
 )
 from gemsmpc.progress import progress_bar
 
+if TYPE_CHECKING:
+    from gemsmpc.system import System
+
 SECTION = "truth"
 LABEL = "truth ceiling (virtual engine only)"
+
+
+def has_truth_law(plant: Any) -> bool:
+    """True if the plant provides its true residual law (a callable ``residual_law``)."""
+    return callable(getattr(plant, "residual_law", None))
+
+
+def truth_refusal(system: System) -> str:
+    """The one-line refusal of the truth ceiling for a system without a true residual law."""
+    return (f"uncertainty type 'truth' (the truth ceiling) needs the plant's true residual "
+            f"law (a residual_law() method); system {system.name!r} (plant {system.plant}) "
+            f"has none: only the virtual engine provides it")
+
+
+def truth_law(system: System | None = None, plant: Any = None) -> Any:
+    """The true residual law of the system's plant (``plant`` or ``system.make_plant()``):
+    ``plant.residual_law()``, an object with ``residual(x (..., n_x|n_r), w (..., n_w)) ->
+    (..., n_r)`` and ``f(x, u) -> (..., n_x)`` (virtual engine: its
+    :class:`~gemsmpc.plant.engine.VirtualEngine`). ValueError (:func:`truth_refusal`, one
+    line) if the plant has none."""
+    from gemsmpc.models.normalisation import resolve_system
+
+    s = resolve_system(system)
+    p = plant if plant is not None else s.make_plant()
+    if not has_truth_law(p):
+        raise ValueError(truth_refusal(s))
+    return p.residual_law()
+
+
+def system_has_truth_law(system: System | None = None) -> bool:
+    """True if the system's plant provides its true residual law."""
+    from gemsmpc.models.normalisation import resolve_system
+
+    return has_truth_law(resolve_system(system).make_plant())
 
 
 @dataclass(frozen=True)
 class TruthConfig:
     """Truth-ceiling distillation (see module docstring)."""
 
-    latent_dim: int = 2
+    latent_dim: int = 2  # the virtual engine's w is 2-D
     decoder_hidden: tuple[int, ...] = (30, 30, 30)
     decoder_activation: str = "silu"
     epochs: int = 600
@@ -58,7 +101,8 @@ class TruthConfig:
     learning_rate: float = 1e-2
     learning_rate_final: float = 1e-5
     uniform_share: float = 0.5
-    state_box: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 13.0), (2.0, 4.2))
+    #: one (low, high) per residual state; the default is the virtual engine's (CA50, IMEP)
+    state_box: tuple[tuple[float, float], ...] = ((1.0, 13.0), (2.0, 4.2))
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -70,16 +114,16 @@ class TruthConfig:
                              f"not in {ACTIVATIONS}")
         if self.dtype not in DTYPES:
             raise ValueError(f"TruthConfig.dtype: {self.dtype!r} not in {tuple(DTYPES)}")
-        if self.latent_dim != 2:
-            raise ValueError("TruthConfig.latent_dim must be 2 (the engine's w is 2-D)")
+        if self.latent_dim < 1:
+            raise ValueError("TruthConfig.latent_dim must be >= 1")
         if (self.epochs < 1 or self.batch_size < 1 or self.states_per_epoch < 2
                 or not self.decoder_hidden or min(self.decoder_hidden) < 1):
             raise ValueError("TruthConfig: epochs, batch_size, hidden widths >= 1 and "
                              "states_per_epoch >= 2 needed")
         if not (0.0 <= self.uniform_share <= 1.0):
             raise ValueError("TruthConfig.uniform_share must be in [0, 1]")
-        if len(box) != 2 or any(len(b) != 2 or not b[0] < b[1] for b in box):
-            raise ValueError("TruthConfig.state_box must be ((CA50 lo, hi), (IMEP lo, hi))")
+        if not box or any(len(b) != 2 or not b[0] < b[1] for b in box):
+            raise ValueError("TruthConfig.state_box must be one (low, high) per residual state")
         if not (self.learning_rate > 0 and self.learning_rate_final > 0):
             raise ValueError("TruthConfig: learning rates must be > 0")
 
@@ -108,15 +152,15 @@ class TruthCeilingModel(DecoderModel):
 
 def _draw_states(rng: np.random.Generator, x_data: F64, n: int, cfg: TruthConfig) -> F64:
     n_uni = int(round(cfg.uniform_share * n))
-    (c0, c1), (i0, i1) = cfg.state_box
-    uni = np.column_stack([rng.uniform(c0, c1, n_uni), rng.uniform(i0, i1, n_uni)])
+    uni = np.column_stack([rng.uniform(lo, hi, n_uni) for lo, hi in cfg.state_box])
     dat = x_data[rng.integers(0, len(x_data), n - n_uni)]
     return np.concatenate([uni, dat])
 
 
 def train_truth(data: TrainingData, config: TruthConfig, seed: int,
                 progress: bool = False) -> tuple[TruthCeilingModel, dict[str, list[float]]]:
-    """Distil the engine's r(x, w) into a decoder (see module docstring).
+    """Distil the true r(x, w) (``data.engine``; None: the virtual engine's) into a decoder
+    (see module docstring).
 
     History key ``epoch_mse`` (residual z-score units)."""
     engine = data.engine
@@ -125,13 +169,19 @@ def train_truth(data: TrainingData, config: TruthConfig, seed: int,
 
         engine = VirtualEngine()
     norm = data.normalisation
+    n_r, nw = norm.n_r, config.latent_dim
     x_data = norm.x_from_n(np.asarray(data.xc_n, dtype=np.float64))
-    if x_data.ndim != 2 or x_data.shape[1] != 2 or len(x_data) < 1:
-        raise ValueError(f"train_truth: need conditioning states (n, 2), got {x_data.shape}")
+    if x_data.ndim != 2 or x_data.shape[1] != n_r or len(x_data) < 1:
+        raise ValueError(f"train_truth: need conditioning states (n, {n_r}) = (n, n_r), got "
+                         f"{x_data.shape}")
+    if len(config.state_box) != n_r:
+        raise ValueError(f"TruthConfig.state_box has {len(config.state_box)} intervals, the "
+                         f"system has n_r = {n_r} residual states")
     rng = np.random.default_rng(derive_seed(seed, "truth-states"))
     # residual scaling from one large fixed draw of the training distribution of states
     x0 = _draw_states(rng, x_data, 100_000, config)
-    y0 = norm.residual_to_n(np.asarray(engine.residual(x0, rng.standard_normal(x0.shape))))
+    y0 = norm.residual_to_n(np.asarray(engine.residual(
+        x0, rng.standard_normal(x0.shape[:-1] + (nw,)))))
     r_mean, r_std = y0.mean(0), y0.std(0)
     dt = DTYPES[config.dtype]
     n = config.states_per_epoch
@@ -139,7 +189,8 @@ def train_truth(data: TrainingData, config: TruthConfig, seed: int,
     steps = math.ceil(n / bs)
     hist: dict[str, list[float]] = {"epoch_mse": []}
     with deterministic_torch(seed) as gen:
-        dec = build_mlp([4, *config.decoder_hidden, 2], config.decoder_activation).to(dt)
+        dec = build_mlp([nw + n_r, *config.decoder_hidden, n_r],
+                        config.decoder_activation).to(dt)
         opt = torch.optim.Adam(dec.parameters(), lr=config.learning_rate)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(
             opt, T_max=config.epochs * steps, eta_min=config.learning_rate_final)
@@ -147,7 +198,7 @@ def train_truth(data: TrainingData, config: TruthConfig, seed: int,
                            desc="truth ceiling (virtual engine only)", unit="ep", leave=False)
         for _ in bar:
             xs = _draw_states(rng, x_data, n, config)
-            w = rng.standard_normal((n, 2))
+            w = rng.standard_normal((n, nw))
             y = (norm.residual_to_n(np.asarray(engine.residual(xs, w))) - r_mean) / r_std
             inp = torch.from_numpy(np.concatenate([w, norm.x_to_n(xs)], 1)).to(dt)
             tgt = torch.from_numpy(y).to(dt)

@@ -1,14 +1,16 @@
 """The uncertainty-model interface: one home for every generator g(w, x) of the residual.
 
-An uncertainty model describes the conditional law of the residual y = x_{k+1} − f̂(x_k, u_k)
-on (CA50, IMEP) given the conditioning state x = (CA50_k, IMEP_k) as y = g(w, x),
-w ~ N(0, I_{n_w}). Everything that consumes one (the OCP, the evaluation, the figures, the
-model files) goes through :class:`UncertaintyModel`:
+An uncertainty model describes the conditional law of the residual
+y = x_{k+1}[residual] − f̂(x_k, u_k)[residual] on the system's n_r residual states given the
+conditioning state x = x_k[residual] as y = g(w, x), w ~ N(0, I_{n_w}); n_w is the system's
+latent dimension (``system.dims.n_w``, system key ``latent_dim``), recorded in the trained
+model's configuration (``config.latent_dim``). Everything that consumes one (the OCP, the
+evaluation, the figures, the model files) goes through :class:`UncertaintyModel`:
 
 - ``sample(x, n, seed)`` / ``generate(x, seed)`` / ``decode(w, x)``: draws in physical units;
 - ``ocp_decoder()``: the decoder as an :class:`MlpSpec` with the OCP's input layout
-  ``[w (n_w), x_n[0:2] (2)] → residual (2)`` in normalised state units
-  (y_n = y / x_std[:2]); the Rust OCP consumes ``ocp_decoder().to_core()`` unchanged;
+  ``[w (n_w), x_n[residual] (n_r)] → residual (n_r)`` in normalised state units
+  (y_n = y / x_std[residual]); the Rust OCP consumes ``ocp_decoder().to_core()`` unchanged;
 - ``kind``: the registry name written to ``models.json`` (``uncertainty.type``).
 
 Registered types (:data:`REGISTRY`; adding a type = one module defining an
@@ -19,7 +21,8 @@ Registered types (:data:`REGISTRY`; adding a type = one module defining an
   of (w, x), encoder Q(W | Y, X)), :mod:`gemsmpc.models.wae`;
 - ``wae-paper``: the literal paper WAE (marginal latent MMD, Q(W | Y));
 - ``truth``: truth ceiling (virtual engine only): a decoder of the same size distilled from
-  the engine's true r(x, w), :mod:`gemsmpc.models.truth`.
+  the engine's true r(x, w), :mod:`gemsmpc.models.truth`; refused for a system whose plant
+  has no true residual law (:func:`gemsmpc.models.truth.truth_law`).
 
 The Gaussian residual model of Gaussian SMPC (:mod:`gemsmpc.models.gaussian`) also satisfies
 the protocol (its decoder is one affine layer) but is always fitted next to the uncertainty
@@ -40,7 +43,7 @@ import numpy as np
 
 from gemsmpc.models.latent import LatentSampling
 from gemsmpc.models.networks import F64, MlpSpec
-from gemsmpc.models.normalisation import Normalisation
+from gemsmpc.models.normalisation import Normalisation, index_text, take_residual
 
 #: type name → "module:attribute" of its :class:`UncertaintyType` (imported lazily).
 REGISTRY: dict[str, str] = {
@@ -50,8 +53,32 @@ REGISTRY: dict[str, str] = {
     "truth": "gemsmpc.models.truth:TRUTH",
 }
 DEFAULT_KIND = "energy"
-OCP_DECODER_INPUT = "[w (n_w), x_n[0:2] (2)]"
-OCP_DECODER_OUTPUT = "residual on (CA50, IMEP) in normalised state units (y / x_std[:2])"
+
+
+def ocp_decoder_input(residual: tuple[int, ...]) -> str:
+    """The OCP decoder's input layout as text (engine: "[w (n_w), x_n[0:2] (2)]")."""
+    return f"[w (n_w), x_n[{index_text(residual)}] ({len(residual)})]"
+
+
+def ocp_decoder_output(system: Any) -> str:
+    """The OCP decoder's output as text (engine: "residual on (CA50, IMEP) in normalised
+    state units (y / x_std[:2])")."""
+    r = system.dims.residual
+    names = ", ".join(system.state_labels[i] for i in r)
+    return (f"residual on ({names}) in normalised state units "
+            f"(y / x_std[{index_text(r, start=False)}])")
+
+
+def doc_n_r(doc: Mapping[str, Any]) -> int:
+    """n_r of a models.json: its normalisation's ``residual`` (files before the systems:
+    the virtual engine's)."""
+    norm = doc.get("normalisation") if isinstance(doc, Mapping) else None
+    res = norm.get("residual") if isinstance(norm, Mapping) else None
+    if isinstance(res, list) and res:
+        return len(res)
+    from gemsmpc.models.normalisation import engine_system
+
+    return engine_system().dims.n_r
 
 
 @runtime_checkable
@@ -66,7 +93,7 @@ class UncertaintyModel(Protocol):
     @property
     def latent_dim(self) -> int: ...
 
-    def decode_n(self, w: F64, xn2: F64) -> F64: ...
+    def decode_n(self, w: F64, xr_n: F64) -> F64: ...
 
     def decode(self, w: F64, x: F64) -> F64: ...
 
@@ -82,9 +109,10 @@ class UncertaintyModel(Protocol):
 class TrainingData:
     """What a type's trainer gets: the usable training records' residuals and states.
 
-    ``y_n`` (n, 2) residuals in normalised state units, ``xc_n`` (n, 2) normalised
-    conditioning states, ``normalisation``; ``engine`` (the virtual engine, or None) for the
-    truth ceiling only.
+    ``y_n`` (n, n_r) residuals in normalised state units, ``xc_n`` (n, n_r) normalised
+    conditioning states (the residual states), ``normalisation``; ``engine`` (the plant's
+    true residual law, :func:`gemsmpc.models.truth.truth_law`, or None) for the truth
+    ceiling only.
     """
 
     y_n: F64
@@ -157,33 +185,41 @@ def label(kind: str) -> str:
 # --- the shared decoder model ---------------------------------------------------------------
 
 
-def as_residual_scaling(name: str, v: Any) -> F64:
+def as_residual_scaling(name: str, v: Any, n_r: int) -> F64:
     a = np.array(v, dtype=np.float64)
-    if a.shape != (2,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite (2,), got {a}")
+    if a.shape != (n_r,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite ({n_r},) = (n_r,), got {a}")
     a.setflags(write=False)
     return a
 
 
-def _bcast(w: F64, xn2: F64) -> tuple[F64, F64]:
-    lead = np.broadcast_shapes(w.shape[:-1], xn2.shape[:-1])
-    return (np.broadcast_to(w, lead + w.shape[-1:]), np.broadcast_to(xn2, lead + (2,)))
+def _bcast(w: F64, xr: F64) -> tuple[F64, F64]:
+    lead = np.broadcast_shapes(w.shape[:-1], xr.shape[:-1])
+    return (np.broadcast_to(w, lead + w.shape[-1:]), np.broadcast_to(xr, lead + xr.shape[-1:]))
 
 
 def decode_residual_n(decoder: MlpSpec, residual_mean: F64, residual_std: F64, w: F64,
-                      xn2: F64) -> F64:
-    """A residual decoder g(w, x) on z-scores: latent w (..., n_w) and normalised (CA50,
-    IMEP) (..., 2) → residual (..., 2) in normalised state units,
+                      xr_n: F64, n_w: int) -> F64:
+    """A residual decoder g(w, x) on z-scores: latent w (..., n_w) and the normalised
+    residual states (..., n_r) → residual (..., n_r) in normalised state units,
     `g([w, x]) · residual_std + residual_mean` (every decoder type of this package)."""
-    n_w = decoder.n_in - 2
+    n_r = residual_mean.shape[-1]
     w = np.asarray(w, dtype=np.float64)
-    xn2 = np.asarray(xn2, dtype=np.float64)
-    if w.shape[-1:] != (n_w,) or xn2.shape[-1:] != (2,):
-        raise ValueError(f"decode_n: need w (..., {n_w}), x (..., 2), got "
-                         f"{w.shape}, {xn2.shape}")
-    w, xn2 = _bcast(w, xn2)
-    out = decoder.forward(np.concatenate([w, xn2], axis=-1))
+    xr_n = np.asarray(xr_n, dtype=np.float64)
+    if w.shape[-1:] != (n_w,) or xr_n.shape[-1:] != (n_r,):
+        raise ValueError(f"decode_n: need w (..., {n_w}) = (..., n_w), x (..., {n_r}) = "
+                         f"(..., n_r), got {w.shape}, {xr_n.shape}")
+    w, xr_n = _bcast(w, xr_n)
+    out = decoder.forward(np.concatenate([w, xr_n], axis=-1))
     return out * residual_std + residual_mean
+
+
+def check_decoder(kind: str, decoder: MlpSpec, n_w: int, n_r: int) -> None:
+    """The decoder maps R^(n_w + n_r) → R^n_r (ValueError naming the dimensions)."""
+    if (decoder.n_in, decoder.n_out) != (n_w + n_r, n_r):
+        raise ValueError(f"{kind} decoder must map R^{n_w + n_r} → R^{n_r} (n_w = {n_w} "
+                         f"latent + n_r = {n_r} residual states), got R^{decoder.n_in} → "
+                         f"R^{decoder.n_out}")
 
 
 class SamplerMixin(LatentSampling):
@@ -194,24 +230,38 @@ class SamplerMixin(LatentSampling):
     normalisation: Normalisation
     latent_dim: int
 
-    def decode_n(self, w: F64, xn2: F64) -> F64:  # pragma: no cover - abstract
+    def decode_n(self, w: F64, xr_n: F64) -> F64:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _cond_n(self, x: F64) -> F64:
-        x = np.asarray(x, dtype=np.float64)
-        if x.ndim == 0 or x.shape[-1] not in (2, 3):
-            raise ValueError(f"conditioning state must be (..., 2) or (..., 3), got {x.shape}")
-        return self.normalisation.x_to_n(x[..., :2])
+        """Normalised residual states (..., n_r) of physical states (..., n_x) or of the
+        residual states themselves (..., n_r)."""
+        return cond_n(self.normalisation, x)
 
     def decode(self, w: F64, x: F64) -> F64:
-        """Latent w (..., n_w) and physical states (..., 2|3) → physical residual (..., 2)."""
+        """Latent w (..., n_w) and physical states (..., n_x|n_r) → physical residual
+        (..., n_r)."""
         return self.normalisation.residual_from_n(self.decode_n(w, self._cond_n(x)))
+
+
+def cond_n(norm: Normalisation, x: F64) -> F64:
+    """The normalised conditioning (residual) states (..., n_r) of physical states x
+    (..., n_x) or (..., n_r)."""
+    x = np.asarray(x, dtype=np.float64)
+    dims = tuple(dict.fromkeys((norm.n_x, norm.n_r)))
+    if x.ndim == 0 or x.shape[-1] not in dims:
+        raise ValueError(f"conditioning state must be (..., {norm.n_x}) = (..., n_x) or "
+                         f"(..., {norm.n_r}) = (..., n_r), got {x.shape}")
+    if x.shape[-1] == norm.n_x:
+        x = take_residual(x, norm.residual)  # type: ignore[arg-type]
+    return norm.x_to_n(x)
 
 
 @dataclass(frozen=True, eq=False)
 class DecoderModel(SamplerMixin):
-    """A decoder g(w, x) on residual z-scores: ``decoder`` maps [w (n_w), x_n[:2]] to
-    y_r, and y_n = y_r · residual_std + residual_mean (normalised state units).
+    """A decoder g(w, x) on residual z-scores: ``decoder`` maps [w (n_w), x_n[residual]
+    (n_r)] to y_r (n_r), and y_n = y_r · residual_std + residual_mean (normalised state
+    units). n_w is ``config.latent_dim``.
 
     Subclasses set ``KIND`` and carry their configuration in ``config``.
     """
@@ -225,14 +275,15 @@ class DecoderModel(SamplerMixin):
     KIND = ""
 
     def __post_init__(self) -> None:
-        if self.decoder.n_out != 2 or self.decoder.n_in < 3:
-            raise ValueError(f"{self.kind} decoder must map R^(n_w+2) → R^2, got "
-                             f"R^{self.decoder.n_in} → R^{self.decoder.n_out}")
+        if self.config is None or not hasattr(self.config, "latent_dim"):
+            raise ValueError(f"{self.kind} model needs its configuration (with latent_dim)")
+        n_r = self.normalisation.n_r
+        check_decoder(self.kind, self.decoder, int(self.config.latent_dim), n_r)
         if self.decoder.activations[-1] != "identity":
             raise ValueError(f"{self.kind} decoder: the last layer must be linear")
         for name in ("residual_mean", "residual_std"):
             object.__setattr__(self, name, as_residual_scaling(
-                f"{self.kind} {name}", getattr(self, name)))
+                f"{self.kind} {name}", getattr(self, name), n_r))
         if not np.all(self.residual_std > 0):
             raise ValueError(f"{self.kind} residual_std must be > 0, got {self.residual_std}")
 
@@ -242,12 +293,13 @@ class DecoderModel(SamplerMixin):
 
     @property
     def latent_dim(self) -> int:
-        return self.decoder.n_in - 2
+        return int(self.config.latent_dim)
 
-    def decode_n(self, w: F64, xn2: F64) -> F64:
-        """Latent w (..., n_w), normalised (CA50, IMEP) (..., 2) → residual (..., 2) in
-        normalised state units."""
-        return decode_residual_n(self.decoder, self.residual_mean, self.residual_std, w, xn2)
+    def decode_n(self, w: F64, xr_n: F64) -> F64:
+        """Latent w (..., n_w), normalised residual states (..., n_r) → residual (..., n_r)
+        in normalised state units."""
+        return decode_residual_n(self.decoder, self.residual_mean, self.residual_std, w, xr_n,
+                                 self.latent_dim)
 
     def ocp_decoder(self) -> MlpSpec:
         """The decoder with the residual scaling folded into its last layer (OCP layout)."""
@@ -261,8 +313,9 @@ def decoder_file_parts(model: DecoderModel, section: str, extra: dict[str, Any])
     return FileParts(
         sections={section: {
             "config": model.config.to_dict(),
-            "decoder_input": "[w (n_w), x_n[0:2] (2)]",
-            "decoder_output": "y_r (2); y_n = y_r * residual_std + residual_mean",
+            "decoder_input": ocp_decoder_input(model.normalisation.residual),
+            "decoder_output": f"y_r ({model.normalisation.n_r}); y_n = y_r * residual_std + "
+                              "residual_mean",
             **extra,
         }},
         networks={"decoder": model.decoder},
@@ -273,7 +326,8 @@ def decoder_file_parts(model: DecoderModel, section: str, extra: dict[str, Any])
 
 def decoder_array_shapes(section: str) -> Callable[[Mapping[str, Any]], dict[str, tuple[int]]]:
     def shapes(doc: Mapping[str, Any]) -> dict[str, tuple[int]]:
-        return {f"{section}.residual_mean": (2,), f"{section}.residual_std": (2,)}
+        n_r = doc_n_r(doc)
+        return {f"{section}.residual_mean": (n_r,), f"{section}.residual_std": (n_r,)}
 
     return shapes
 
@@ -288,7 +342,8 @@ def decoder_from_file(cls: type[DecoderModel], config_type: type, section: str) 
                   arrays: Mapping[str, F64], normalisation: Any) -> DecoderModel:
         cfg = config_type.from_dict(section_config(doc, section))
         dec = networks["decoder"]
-        if dec.n_in != cfg.latent_dim + 2 or dec.sizes[1:-1] != list(cfg.decoder_hidden):
+        if (dec.n_in != cfg.latent_dim + normalisation.n_r
+                or dec.sizes[1:-1] != list(cfg.decoder_hidden)):
             raise ValueError(f"{cls.KIND} decoder sizes {dec.sizes} do not match the config "
                              f"(latent {cfg.latent_dim}, hidden {list(cfg.decoder_hidden)})")
         return cls(dec, arrays[f"{section}.residual_mean"], arrays[f"{section}.residual_std"],

@@ -19,14 +19,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from gemsmpc.models.bundle import Models
-from gemsmpc.models.io import VARIANTS_DIR, load_models
+
+# The files of the variants live in gemsmpc.models.io (save_models writes them, load_models
+# reads them with load_variants); this module imports io, never the reverse.
+from gemsmpc.models.io import VARIANTS_DIR, load_variants
+from gemsmpc.models.training import check_latent_dim, train_uncertainty, truth_law_for
 from gemsmpc.models.uncertainty import get_type, kinds
+
+__all__ = ["VARIANTS_DIR", "load_variants", "parse_variants", "train_variants"]
 
 
 def parse_variants(text: str, main_kind: str) -> tuple[str, ...]:
@@ -49,45 +52,28 @@ def parse_variants(text: str, main_kind: str) -> tuple[str, ...]:
 def train_variants(ds: Any, base: Models, variant_kinds: Sequence[str] | Mapping[str, Any],
                    seed: int, progress: bool = False, engine: Any = None) -> dict[str, Models]:
     """Each type of `variant_kinds` trained on the residuals of `base`'s f̂ with seed `seed`
-    (a sequence of types: their default configurations; a mapping: {type: config or None});
-    returns {type: Models} sharing everything else with `base`."""
-    from gemsmpc.models.training import train_uncertainty
-
+    (a sequence of types: their default configurations, with the system's latent dimension;
+    a mapping: {type: config or None}); returns {type: Models} sharing everything else (the
+    system too) with `base`. Every configuration (and the truth ceiling's true residual law)
+    is checked before any training."""
+    system = base.system
     configs = (dict(variant_kinds) if isinstance(variant_kinds, Mapping)
                else dict.fromkeys(variant_kinds))
-    out: dict[str, Models] = {}
+    resolved: dict[str, Any] = {}
     for kind, given in configs.items():
-        cfg = get_type(kind).default_config() if given is None else given
-        unc, history = train_uncertainty(ds, base.prediction, kind, cfg, seed, progress, engine)
+        t = get_type(kind)
+        cfg = (replace(t.default_config(), latent_dim=system.dims.n_w)  # type: ignore[union-attr]
+               if given is None else given)
+        t.check_config(cfg)
+        check_latent_dim(kind, cfg, system)  # type: ignore[arg-type]
+        truth_law_for(kind, system, engine)  # type: ignore[arg-type]
+        resolved[kind] = cfg
+    out: dict[str, Models] = {}
+    for kind, cfg in resolved.items():
+        unc, history = train_uncertainty(ds, base.prediction, kind, cfg, seed, progress, engine,
+                                         system)
         info = {k: v for k, v in base.info.items() if k not in ("metrics", "training")}
         info["variant_of"] = {"uncertainty": base.uncertainty.kind, "seed": seed}
         info["training"] = {"uncertainty_history": history}
         out[kind] = replace(base, uncertainty=unc, info=info, variants={})
-    return out
-
-
-def load_variants(models_dir: Path, base: Models) -> dict[str, Models]:
-    """The variants under `models_dir/variants/` (none: {}), each loaded with `load_models`
-    and checked to share f̂ and the normalisation with `base` (`ModelFileError` otherwise)."""
-    from gemsmpc.errors import ModelFileError
-
-    root = models_dir / VARIANTS_DIR
-    if not root.exists():
-        return {}
-    if not root.is_dir():
-        raise ModelFileError(f"{root} is not a directory (it is where the variants live)")
-    out: dict[str, Models] = {}
-    for sub in sorted(p for p in root.iterdir() if not p.name.startswith(".")):
-        m = load_models(sub, variants=False)
-        if m.uncertainty.kind != sub.name:
-            raise ModelFileError(f"variant folder {sub}: holds uncertainty type "
-                                 f"{m.uncertainty.kind!r}, the folder says {sub.name!r}")
-        mine = (*m.prediction.net.weights, *m.prediction.net.biases)
-        theirs = (*base.prediction.net.weights, *base.prediction.net.biases)
-        same = len(mine) == len(theirs) and all(
-            np.array_equal(a, b) for a, b in zip(mine, theirs, strict=True))
-        if not same or m.normalisation.to_dict() != base.normalisation.to_dict():
-            raise ModelFileError(f"variant {sub}: its f̂ or normalisation differs from the "
-                                 f"models in {models_dir} (variants must share f̂)")
-        out[sub.name] = m
     return out

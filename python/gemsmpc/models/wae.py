@@ -9,7 +9,9 @@ the latent MMD of the configuration (:attr:`WaeModel.kind`):
 - ``wae-paper``: the paper's text, literally (marginal latent MMD, encoder Q(W | Y)): it
   learns the marginal law (docs/models.md). ``WaeConfig()`` is this variant.
 
-Residual y = x_{k+1} − f̂(x_k, u_k) on (CA50, IMEP), conditioning state x = (CA50_k, IMEP_k).
+Residual y = x_{k+1} − f̂(x_k, u_k) on the system's n_r residual states, conditioning state
+x = x_k[residual]; latent dimension n_w = ``config.latent_dim`` (the system's ``latent_dim``).
+Sizes below are the virtual engine's (n_r = n_w = 2).
 
 - Residual scaling: the network works on residual z-scores y_r = (y_n − m_r) / s_r, where
   y_n is the residual in normalised state units (y / x_std[:2]) and (m_r, s_r) are its
@@ -64,7 +66,12 @@ from gemsmpc.models.normalisation import Normalisation
 from gemsmpc.models.uncertainty import (
     FileParts,
     UncertaintyType,
+    as_residual_scaling,
+    check_decoder,
+    cond_n,
     decode_residual_n,
+    doc_n_r,
+    ocp_decoder_input,
     section_config,
 )
 from gemsmpc.progress import progress_bar
@@ -152,7 +159,7 @@ def mmd2_gaussian(
 
 @dataclass(frozen=True, eq=False)
 class WaeModel(LatentSampling):
-    """Trained WAE. ``decoder``: [w, x_n[:2]] → residual z-score; see module docstring."""
+    """Trained WAE. ``decoder``: [w, x_n[residual]] → residual z-score; see module docstring."""
 
     encoder: MlpSpec
     decoder: MlpSpec
@@ -163,19 +170,15 @@ class WaeModel(LatentSampling):
 
     def __post_init__(self) -> None:
         nw = self.config.latent_dim
-        n_enc_in = 4 if self.config.encoder_conditioning else 2
+        n_r = self.normalisation.n_r
+        n_enc_in = 2 * n_r if self.config.encoder_conditioning else n_r
         if (self.encoder.n_in, self.encoder.n_out) != (n_enc_in, 2 * nw):
-            raise ValueError(f"WAE encoder must map R^{n_enc_in} → R^{2 * nw}, got "
-                             f"R^{self.encoder.n_in} → R^{self.encoder.n_out}")
-        if (self.decoder.n_in, self.decoder.n_out) != (nw + 2, 2):
-            raise ValueError(f"WAE decoder must map R^{nw + 2} → R^2, got "
-                             f"R^{self.decoder.n_in} → R^{self.decoder.n_out}")
+            raise ValueError(f"WAE encoder must map R^{n_enc_in} → R^{2 * nw} (n_r = {n_r}, "
+                             f"n_w = {nw}), got R^{self.encoder.n_in} → R^{self.encoder.n_out}")
+        check_decoder("WAE", self.decoder, nw, n_r)
         for name in ("residual_mean", "residual_std"):
-            v = np.array(getattr(self, name), dtype=np.float64)
-            if v.shape != (2,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"WAE {name} must be finite (2,), got {v}")
-            v.setflags(write=False)
-            object.__setattr__(self, name, v)
+            object.__setattr__(self, name, as_residual_scaling(
+                f"WAE {name}", getattr(self, name), n_r))
         if not np.all(self.residual_std > 0):
             raise ValueError(f"WAE residual_std must be > 0, got {self.residual_std}")
 
@@ -190,23 +193,22 @@ class WaeModel(LatentSampling):
         return "wae" if self.config.latent_mmd == "joint" else "wae-paper"
 
     def _cond_n(self, x: F64) -> F64:
-        x = np.asarray(x, dtype=np.float64)
-        if x.ndim == 0 or x.shape[-1] not in (2, 3):
-            raise ValueError(f"conditioning state must be (..., 2) or (..., 3), got {x.shape}")
-        return self.normalisation.x_to_n(x[..., :2])
+        return cond_n(self.normalisation, x)
 
-    def decode_n(self, w: F64, xn2: F64) -> F64:
-        """Latent w (..., n_w), normalised (CA50, IMEP) (..., 2) → residual (..., 2) in
-        normalised state units."""
-        return decode_residual_n(self.decoder, self.residual_mean, self.residual_std, w, xn2)
+    def decode_n(self, w: F64, xr_n: F64) -> F64:
+        """Latent w (..., n_w), normalised residual states (..., n_r) → residual (..., n_r)
+        in normalised state units."""
+        return decode_residual_n(self.decoder, self.residual_mean, self.residual_std, w, xr_n,
+                                 self.latent_dim)
 
     def decode(self, w: F64, x: F64) -> F64:
-        """Latent w (..., n_w) and physical states (..., 2|3) → physical residual (..., 2)."""
+        """Latent w (..., n_w) and physical states (..., n_x|n_r) → physical residual
+        (..., n_r)."""
         return self.normalisation.residual_from_n(self.decode_n(w, self._cond_n(x)))
 
     def encode(self, y: F64, x: F64) -> tuple[F64, F64]:
-        """Encoder mean and log-variance (..., n_w) of physical residuals y (..., 2) at
-        physical states x (..., 2|3)."""
+        """Encoder mean and log-variance (..., n_w) of physical residuals y (..., n_r) at
+        physical states x (..., n_x|n_r)."""
         yn = self.normalisation.residual_to_n(np.asarray(y, dtype=np.float64))
         yr = (yn - self.residual_mean) / self.residual_std
         inp = np.concatenate([yr, self._cond_n(x)], axis=-1) if (
@@ -215,8 +217,8 @@ class WaeModel(LatentSampling):
         return out[..., : self.latent_dim], out[..., self.latent_dim:]
 
     def folded_decoder(self) -> MlpSpec:
-        """Decoder R^{n_w+2} → R² with input [w, x_n[:2]] and output the residual in
-        normalised state units (the residual scaling folded into the last layer)."""
+        """Decoder R^{n_w+n_r} → R^{n_r} with input [w, x_n[residual]] and output the residual
+        in normalised state units (the residual scaling folded into the last layer)."""
         return self.decoder.fold_affine(out_scale=self.residual_std,
                                         out_shift=self.residual_mean)
 
@@ -232,17 +234,19 @@ def train_wae(
     seed: int,
     progress: bool = False,
 ) -> tuple[MlpSpec, MlpSpec, F64, F64, dict[str, list[float]]]:
-    """Train the WAE on residuals y_n (n, 2) (normalised state units) at normalised
-    conditioning states xc_n (n, 2).
+    """Train the WAE on residuals y_n (n, n_r) (normalised state units) at normalised
+    conditioning states xc_n (n, n_r).
 
-    Returns (encoder, decoder, residual_mean (2,), residual_std (2,), history) with history
+    Returns (encoder, decoder, residual_mean (n_r,), residual_std (n_r,), history) with history
     keys ``epoch_loss, epoch_mse, epoch_mmd`` (per-epoch means over batches).
     """
     y_n = np.asarray(y_n, dtype=np.float64)
     xc_n = np.asarray(xc_n, dtype=np.float64)
     n = y_n.shape[0]
-    if y_n.shape != (n, 2) or xc_n.shape != (n, 2) or n < 2:
-        raise ValueError(f"train_wae: need y (n, 2), x (n, 2), got {y_n.shape}, {xc_n.shape}")
+    n_r = y_n.shape[-1] if y_n.ndim == 2 else 0
+    if n_r < 1 or y_n.shape != (n, n_r) or xc_n.shape != (n, n_r) or n < 2:
+        raise ValueError(f"train_wae: need y (n, n_r), x (n, n_r), got {y_n.shape}, "
+                         f"{xc_n.shape}")
     if not (np.all(np.isfinite(y_n)) and np.all(np.isfinite(xc_n))):
         raise ValueError("train_wae: non-finite training data")
     r_mean = y_n.mean(0)
@@ -252,13 +256,13 @@ def train_wae(
     yr = torch.from_numpy((y_n - r_mean) / r_std)
     xc = torch.from_numpy(xc_n.copy())
     nw = config.latent_dim
-    n_enc_in = 4 if config.encoder_conditioning else 2
+    n_enc_in = 2 * n_r if config.encoder_conditioning else n_r
     bs = min(config.batch_size, n)
     steps = math.ceil(n / bs)
     hist: dict[str, list[float]] = {"epoch_loss": [], "epoch_mse": [], "epoch_mmd": []}
     with deterministic_torch(seed) as gen:
         enc = build_mlp([n_enc_in, *config.encoder_hidden, 2 * nw], config.encoder_activation)
-        dec = build_mlp([nw + 2, *config.decoder_hidden, 2], config.decoder_activation)
+        dec = build_mlp([nw + n_r, *config.decoder_hidden, n_r], config.decoder_activation)
         opt = torch.optim.Adam([*enc.parameters(), *dec.parameters()], lr=config.learning_rate)
         bar = progress_bar(
             range(config.epochs), enabled=progress, desc="WAE (uncertainty)", unit="ep",
@@ -332,14 +336,17 @@ def _train(data: Any, config: WaeConfig, seed: int,
 
 
 def _to_file(model: WaeModel) -> FileParts:
+    res = model.normalisation.residual
+    n_r = len(res)
+    cond = ocp_decoder_input(res).removeprefix("[w (n_w), ")
     return FileParts(
         sections={WAE_SECTION: {
             "config": model.config.to_dict(),
-            "encoder_input": "[y_r (2), x_n[0:2] (2)]"
-            if model.config.encoder_conditioning else "[y_r (2)]",
+            "encoder_input": f"[y_r ({n_r}), {cond}"
+            if model.config.encoder_conditioning else f"[y_r ({n_r})]",
             "encoder_output": "[mean (n_w), log-variance (n_w)]",
-            "decoder_input": "[w (n_w), x_n[0:2] (2)]",
-            "decoder_output": "y_r (2); y_n = y_r * residual_std + residual_mean",
+            "decoder_input": ocp_decoder_input(res),
+            "decoder_output": f"y_r ({n_r}); y_n = y_r * residual_std + residual_mean",
         }},
         networks={"encoder": model.encoder, "decoder": model.decoder},
         arrays={"wae.residual_mean": model.residual_mean,
@@ -354,7 +361,8 @@ def _from_file(doc: Any, networks: Any, arrays: Any, normalisation: Normalisatio
 
 
 def _array_shapes(doc: Any) -> dict[str, tuple[int, ...]]:
-    return {"wae.residual_mean": (2,), "wae.residual_std": (2,)}
+    n_r = doc_n_r(doc)
+    return {"wae.residual_mean": (n_r,), "wae.residual_std": (n_r,)}
 
 
 def _wae_type(kind: str, label: str, default: Callable[[], WaeConfig]) -> UncertaintyType:

@@ -33,6 +33,12 @@ class VirtualEnginePlant:
         """Conditional mean E[x_{k+1} | x, u] = f(x, u) (3,)."""
         return np.asarray(self._engine.f(x, u), dtype=np.float64).reshape(3)
 
+    def residual_law(self) -> VirtualEngine:
+        """The engine's true residual law (its `residual(x, w)` and `f(x, u)`): what the
+        truth ceiling and the evaluation against the truth need
+        (`gemsmpc.models.truth.truth_law`)."""
+        return self._engine
+
     def steady_state(self, u: F64) -> F64:
         """Steady state (3,) of f under the constant input u (3,)."""
         return np.asarray(self._engine.steady_state(u), dtype=np.float64).reshape(3)
