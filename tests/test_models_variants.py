@@ -96,17 +96,24 @@ def test_ablation_rows_run_on_their_variant(saved):
     truth = saved[1].variants["truth"].uncertainty
     models = replace(base, variants={"truth": replace(base, uncertainty=truth)})
     plant = VirtualEnginePlant()
-    for name in ("pc-truth", "gem-truth", "gem-energy-truth"):
+    for name in ("pc-truth", "gem-truth", "gem-energy-kernel-truth"):
         e = table.entry(name)
         assert e.variant == "truth" and not e.paper
         ctrl = table.build_controller(name, plant, models)
         assert ctrl.models.uncertainty.kind == "truth"
         assert ctrl.config.mmd_kernel == ("energy" if "energy" in name else "gaussian")
     # the energy-kernel row on the models' own uncertainty model
-    e = table.entry("gem-energy")
-    assert e.variant is None and e.ablation and "gem-energy" in table.ABLATION
-    ctrl = table.build_controller("gem-energy", plant, models)
+    e = table.entry("gem-energy-kernel")
+    assert e.variant is None and e.ablation and "gem-energy-kernel" in table.ABLATION
+    ctrl = table.build_controller("gem-energy-kernel", plant, models)
     assert ctrl.config.mmd_kernel == "energy" and ctrl.models is models
+    # the rows' old names (before `energy` was also an uncertainty model) are aliases for one
+    # release, with a warning
+    for old, new in (("gem-energy", "gem-energy-kernel"),
+                     ("gem-energy-truth", "gem-energy-kernel-truth")):
+        with pytest.warns(FutureWarning, match=f"{old!r} is deprecated, use {new!r}"):
+            assert table.entry(old) is table.entry(new)
+        assert old not in table.NAMES and old not in table.ABLATION
     with pytest.raises(ValueError, match="no 'truth' variant"):
         table.build_controller("gem-truth", plant, replace(models, variants={}))
 

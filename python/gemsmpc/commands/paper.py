@@ -314,6 +314,14 @@ def _stage_report(
 
 
 def run(args: argparse.Namespace) -> int:
+    from gemsmpc.experiments.start import is_shipped_engine
+    from gemsmpc.system import load_system
+
+    system = load_system(getattr(args, "system", None))
+    if not is_shipped_engine(system):
+        # the job reproduces the paper: the engine's data, models, protocol and ablation
+        raise ValueError(f"paper: the paper's job runs on the virtual engine; for system "
+                         f"{system.name!r} run data, train, study and report with --system")
     job = QUICK if args.quick else FULL
     out: Path = args.out
     _check_job(out, job, args.quick)

@@ -15,17 +15,80 @@ from gemsmpc.experiments.protocol import START_POLICIES, StudySettings
 
 
 def controller_list(text: str) -> tuple[str, ...]:
+    """Controller names (a deprecated alias: its row's name, with a warning)."""
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     if not names:
         raise argparse.ArgumentTypeError("give at least one controller")
+    out = []
     for n in names:
         try:
-            table.entry(n)
+            out.append(table.entry(n).name)
         except ValueError as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None
-    if len(set(names)) != len(names):
+    if len(set(out)) != len(out):
         raise argparse.ArgumentTypeError(f"duplicate controller in {text!r}")
-    return names
+    return tuple(out)
+
+
+def _values(text: str, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{what}: expected comma-separated numbers, got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"{what}: give at least one value")
+    return values
+
+
+def _cycle(text: str, what: str) -> int:
+    try:
+        c = int(text.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: the first cycle must be an integer, got "
+                                         f"{text.strip()!r}") from None
+    if c < 0:
+        raise argparse.ArgumentTypeError(f"{what}: the first cycle must be >= 0, got {c}")
+    return c
+
+
+def reference_rows(text: str) -> tuple[tuple[int, tuple[float, ...]], ...]:
+    """`--reference "0:7,2.8;30:7,2.2"`: rows CYCLE:V1,V2,... (one value per tracked state)
+    separated by semicolons."""
+    rows = []
+    for i, part in enumerate(p for p in text.split(";") if p.strip()):
+        cycle, sep, values = part.partition(":")
+        if not sep:
+            raise argparse.ArgumentTypeError(
+                f"row {i}: expected CYCLE:V1,V2,... (e.g. 0:7,2.8;30:7,2.2), got {part.strip()!r}"
+            )
+        rows.append((_cycle(cycle, f"row {i}"), _values(values, f"row {i}")))
+    if not rows:
+        raise argparse.ArgumentTypeError("give at least one row CYCLE:V1,V2,...")
+    return tuple(rows)
+
+
+def reference_step(text: str) -> tuple[int, tuple[float, ...]]:
+    """`--step CYCLE=V1,V2`: one row of the reference schedule."""
+    cycle, sep, values = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected CYCLE=V1,V2,... (e.g. 30=7,2.2), got {text!r}")
+    return _cycle(cycle, "step"), _values(values, "step")
+
+
+def start_value(text: str) -> str | tuple[float, ...]:
+    """`--start`: trim, safe or comma-separated state values."""
+    if text in START_POLICIES:
+        return text
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"invalid choice: {text!r} (choose from {', '.join(START_POLICIES)}, or give the "
+            "start state's values, comma-separated)"
+        ) from None
+    return values
 
 
 def float_list(text: str) -> tuple[float, ...]:
@@ -44,27 +107,49 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
     """The protocol options shared by `study` and `paper`."""
     d = StudySettings(controllers=table.PAPER)
     p.add_argument(
-        "--ca50-ref", type=float, default=d.ca50_ref, help=f"CA50 reference [°CA] ({d.ca50_ref})"
+        "--reference",
+        type=reference_rows,
+        default=None,
+        metavar="ROWS",
+        help="reference schedule of the system's tracked states: rows CYCLE:V1,V2,... "
+        "separated by ';', each held until the next (default: the system file's "
+        "[reference] schedule; the virtual engine: "
+        + ";".join(f"{c}:{','.join(f'{v:g}' for v in vals)}" for c, vals in d.schedule)
+        + ")",
+    )
+    p.add_argument(
+        "--step",
+        type=reference_step,
+        action="append",
+        default=None,
+        metavar="CYCLE=V1,V2",
+        help="one row of the reference schedule (repeat the option; instead of --reference)",
+    )
+    p.add_argument(
+        "--ca50-ref", type=float, default=None,
+        help=f"deprecated, virtual engine only: CA50 reference [°CA] ({d.ca50_ref})",
     )
     p.add_argument(
         "--imep-ref",
         type=float_list,
-        default=d.imep_refs,
-        help="IMEP references [bar], each held for --segment cycles "
-        f"({','.join(map(str, d.imep_refs))})",
+        default=None,
+        help="deprecated, virtual engine only: IMEP references [bar], each held for "
+        f"--segment cycles ({','.join(map(str, d.imep_refs))})",
     )
     p.add_argument(
         "--segment",
         type=int_at_least(1),
-        default=d.segment,
-        help=f"cycles per IMEP step ({d.segment})",
+        default=None,
+        help=f"deprecated, virtual engine only: cycles per IMEP step ({d.segment})",
     )
     p.add_argument(
         "--start",
-        choices=START_POLICIES,
-        default="trim",
-        help="start state: trim = engine steady state holding the first reference; "
-        "safe = steady state under the safe input (trim)",
+        type=start_value,
+        default=None,
+        metavar="trim|safe|X1,X2,...",
+        help="start state: trim = the plant's steady state holding the first reference; "
+        "safe = its steady state under the safe input; or the state's values (default: the "
+        "system file's [reference] start; the virtual engine: trim)",
     )
     p.add_argument(
         "--controller-config",
@@ -101,9 +186,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
         "study",
         help="closed-loop Monte Carlo study of the controllers",
-        description="Closed-loop Monte Carlo study on the virtual engine: R paired runs per "
-        "controller (run r has the same plant noise for every controller), one Parquet file "
-        "per (controller, run) written as it finishes; rerun the same command to resume.",
+        description="Closed-loop Monte Carlo study on the system (--system; default the "
+        "virtual engine): R paired runs per controller (run r has the same plant noise for "
+        "every controller), one Parquet file per (controller, run) written as it finishes; "
+        "rerun the same command to resume.",
     )
     p.add_argument("--models", type=Path, default=None, help="trained models directory")
     p.add_argument(
@@ -167,7 +253,45 @@ def with_policy(config: dict[str, Any], controllers: tuple[str, ...],
     return {**config, "gem-policy": own}
 
 
+def reference_from_args(args: argparse.Namespace, system: Any) -> dict[str, Any]:
+    """The reference keywords of `StudySettings` from --reference / --step or the
+    deprecated --ca50-ref / --imep-ref / --segment (the virtual engine only).
+
+    # Errors
+    ValueError (one line) for two forms at once, or the deprecated options with another
+    system.
+    """
+    from gemsmpc.experiments.start import is_shipped_engine
+
+    legacy = {k: v for k, v in (("ca50_ref", getattr(args, "ca50_ref", None)),
+                                ("imep_refs", getattr(args, "imep_ref", None)),
+                                ("segment", getattr(args, "segment", None))) if v is not None}
+    rows, steps = getattr(args, "reference", None), getattr(args, "step", None)
+    given = [o for o, v in (("--reference", rows), ("--step", steps),
+                            ("--ca50-ref/--imep-ref/--segment", legacy or None)) if v]
+    if len(given) > 1:
+        raise ValueError(f"{' and '.join(given)}: give the reference in one form")
+    if legacy:
+        if not is_shipped_engine(system):
+            raise ValueError(
+                "--ca50-ref, --imep-ref, --segment: deprecated options of the virtual engine; "
+                f"for system {system.name!r} give --reference or --step (tracked: "
+                f"{', '.join(system.reference.tracked)})"
+            )
+        if "imep_refs" in legacy:
+            legacy["imep_refs"] = tuple(legacy["imep_refs"])
+        return legacy
+    if steps:
+        return {"schedule": tuple(sorted(steps, key=lambda r: r[0]))}
+    if rows:
+        return {"schedule": rows}
+    return {}
+
+
 def settings_from_args(args: argparse.Namespace) -> StudySettings:
+    from gemsmpc.system import load_system
+
+    system = load_system(getattr(args, "system", None))
     controllers = tuple(args.controllers)
     config = with_policy(read_controller_config(args.controller_config), controllers,
                          getattr(args, "policy", None), getattr(args, "models", None))
@@ -176,12 +300,11 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         runs=args.runs,
         cycles=args.cycles,
         seed=args.seed,
-        ca50_ref=args.ca50_ref,
-        imep_refs=tuple(args.imep_ref),
-        segment=args.segment,
         start=args.start,
         controller_config=config,
         plan_check_draws=args.plan_check_draws,
+        system=system,
+        **reference_from_args(args, system),
     )
 
 
@@ -206,22 +329,40 @@ def run(args: argparse.Namespace) -> int:
         f"{res.skipped} already finished"
     )
     summary = summarize(res.study_dir, n_boot=args.bootstrap)
-    print(format_summary(summary))
+    print(format_summary(summary, settings.system))
     return 0
 
 
-def format_summary(summary: dict[str, Any]) -> str:
-    """Short text table of a summary (one line per controller)."""
-    lines = [
-        f"{'controller':<10} {'runs':>4} {'var CA50':>9} {'>=13':>7} {'<=2':>7} "
-        f"{'RMSE CA50':>9} {'RMSE IMEP':>9} {'t mean [ms]':>11} {'fail':>5}"
-    ]
+def format_summary(summary: dict[str, Any], system: Any = None) -> str:
+    """Short text table of a summary (one line per controller): the variance of the first
+    tracked state, the declared share metrics, the RMSE of every tracked state (labels of
+    `system`, default the virtual engine)."""
+    from gemsmpc.system import load_system
+
+    system = load_system(system)
+    tracked = system.reference.tracked
+    labels = dict(zip(system.state_names, system.state_labels, strict=True))
+    cols: list[tuple[str, str, bool]] = [(f"var {labels[tracked[0]]}", f"{tracked[0]}_variance",
+                                          False)]
+    for m in system.metrics:
+        op = ">=" if m.kind == "share_ge" else "<="
+        who = "" if m.state == tracked[0] else labels[m.state] + " "
+        cols.append((f"{who}{op}{m.threshold:g}", m.name, True))
+    cols += [(f"RMSE {labels[t]}", f"rmse_{t}", False) for t in tracked]
+
+    def cell(head: str, value: Any, share: bool) -> str:
+        w = max(len(head), 7 if share else 9)
+        if value is None:
+            return f"{'—':>{w}}"
+        return f"{100 * value:>{w - 1}.2f}%" if share else f"{value:>{w}.4f}"
+
+    head = " ".join(f"{h:>{max(len(h), 7 if sh else 9)}}" for h, _, sh in cols)
+    lines = [f"{'controller':<10} {'runs':>4} {head} {'t mean [ms]':>11} {'fail':>5}"]
     checks = []
     for name, m in summary["controllers"].items():
+        row = " ".join(cell(h, m.get(k), sh) for h, k, sh in cols)
         lines.append(
-            f"{name:<10} {m['runs']:>4} {m['ca50_variance']:>9.4f} "
-            f"{100 * m['share_ca50_ge_13']:>6.2f}% {100 * m['share_ca50_le_2']:>6.2f}% "
-            f"{m['rmse_ca50']:>9.4f} {m['rmse_imep']:>9.4f} "
+            f"{name:<10} {m['runs']:>4} {row} "
             f"{1e3 * m['solve_time_s']['mean']:>11.2f} {m['failures']:>5}"
         )
         c = m.get("plan_check")

@@ -137,10 +137,11 @@ TABLE: dict[str, ControllerEntry] = {
                    "GEM-SMPC on the truth-ceiling decoder (virtual engine only)",
                    variant="truth"),
         # the labelled extension: the sound OCP with the energy (distance) kernel in the MMD
-        _ocp_entry("gem-energy", "GEM-SMPC, energy kernel", "#9edae5", GEMSMPC,
+        # (named for the kernel: `energy` is also an uncertainty-model type)
+        _ocp_entry("gem-energy-kernel", "GEM-SMPC, energy kernel", "#9edae5", GEMSMPC,
                    "GEM-SMPC with the energy-distance MMD kernel (labelled extension)",
                    mmd_kernel="energy"),
-        _ocp_entry("gem-energy-truth", "GEM-SMPC, energy kernel, truth ceiling", "#c5b0d5",
+        _ocp_entry("gem-energy-kernel-truth", "GEM-SMPC, energy kernel, truth ceiling", "#c5b0d5",
                    GEMSMPC, "GEM-SMPC with the energy-distance kernel on the truth-ceiling "
                    "decoder (virtual engine only)", variant="truth", mmd_kernel="energy"),
         # the paper as written: its estimator and formulation on the literal WAE
@@ -192,8 +193,23 @@ BENCH: tuple[str, ...] = (
 )
 
 
+#: Deprecated names of rows (kept for one release): old name -> the row's name.
+ALIASES: dict[str, str] = {
+    "gem-energy": "gem-energy-kernel",
+    "gem-energy-truth": "gem-energy-kernel-truth",
+}
+
+
 def entry(name: str) -> ControllerEntry:
-    """The table row of `name`; ValueError naming the known controllers otherwise."""
+    """The table row of `name` (a deprecated alias of `ALIASES`: its row, with a
+    FutureWarning); ValueError naming the known controllers otherwise."""
+    if name in ALIASES:
+        import warnings
+
+        warnings.warn(f"controller {name!r} is deprecated, use {ALIASES[name]!r} (the energy "
+                      "kernel, not the energy uncertainty model)", FutureWarning,
+                      stacklevel=2)
+        name = ALIASES[name]
     try:
         return TABLE[name]
     except KeyError:

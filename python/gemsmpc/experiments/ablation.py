@@ -1,6 +1,8 @@
 """What each part buys: the room on the bench and the share of it each controller realises.
 
-For a metric where lower is better (CA50 variance, share CA50 ≥ 13):
+For a metric where lower is better (`ablation_metrics`: the variance of the first tracked
+state and the system's declared `share_ge` metrics of that state; the virtual engine: CA50
+variance, share CA50 ≥ 13):
 
 - ``room.<metric>`` = metric(NMPC) − min over the truth-ceiling rows (controllers of the
   table on the ``truth`` variant, e.g. ``pc-truth``, ``gem-truth``) of their metric: how much
@@ -11,6 +13,10 @@ Both with paired BCa bootstrap CIs over the runs that every controller involved 
 (the same resample counts for all of them: the runs saw the same plant noise). A replicate
 whose room is ≤ 0 gives no gain ratio and is left out of the ratio's interval (counted in
 ``replicates_without_room``).
+
+The truth-ceiling rows run on a decoder distilled from the plant's true residual law, and the
+labelled baselines (oracle, open loop) invert the plant's true mean: `check_plant_rows`
+refuses them, with one line, for a plant without `mean(x, u)`.
 """
 
 from __future__ import annotations
@@ -21,15 +27,18 @@ from typing import Any
 import numpy as np
 
 from gemsmpc.experiments.metrics import (
-    RUN_METRICS,
     Trajectories,
     bca_ci,
     bootstrap_replicates,
     jackknife_weights,
+    run_metric_functions,
 )
+from gemsmpc.plant.interface import has_mean, mean_refusal
+from gemsmpc.system import System, load_system
 
-#: Metrics of the ablation (lower is better for both).
-ABLATION_METRICS = ("ca50_variance", "share_ca50_ge_13")
+#: The labelled baselines that use the plant's true mean (`OracleController`,
+#: `OpenLoopController`).
+PLANT_MEAN_BASELINES = ("oracle", "openloop")
 #: The nominal controller the room is measured from.
 NOMINAL = "nmpc"
 #: The variant of the ceiling rows.
@@ -51,6 +60,38 @@ def model_variants() -> tuple[str, ...]:
     return tuple(dict.fromkeys(v for n in ABLATION if (v := TABLE[n].variant) is not None))
 
 
+def ablation_metrics(system: System | None = None) -> tuple[str, ...]:
+    """The metrics of the ablation (lower is better for each): the variance of the first
+    tracked state, then the declared `share_ge` metrics of that state (the virtual engine:
+    `ca50_variance`, `share_ca50_ge_13`)."""
+    system = load_system(system)
+    first = system.reference.tracked[0]
+    shares = [m.name for m in system.metrics if m.kind == "share_ge" and m.state == first]
+    return (f"{first}_variance", *shares)
+
+
+def needs_plant_mean(name: str) -> bool:
+    """Whether controller `name` uses the plant's true mean: a labelled baseline that knows
+    the plant, or a truth-ceiling row."""
+    from gemsmpc.controllers.table import TABLE
+
+    e = TABLE.get(name)
+    return name in PLANT_MEAN_BASELINES or (e is not None and e.variant == CEILING_VARIANT)
+
+
+def check_plant_rows(system: System, plant: object, controllers: list[str] | tuple[str, ...]
+                     ) -> None:
+    """ValueError (one line, `mean_refusal`) if a controller of `controllers` needs the
+    plant's true mean (`needs_plant_mean`) and the plant has none."""
+    if has_mean(plant):
+        return
+    rows = [c for c in controllers if needs_plant_mean(c)]
+    if rows:
+        raise ValueError(mean_refusal(f"the plant {system.plant!r} of system {system.name!r}",
+                                      f"the controller(s) {', '.join(rows)} (oracle, open loop "
+                                      "or truth ceiling)"))
+
+
 def ceiling_rows(controllers: list[str]) -> list[str]:
     """The controllers of `controllers` that run on the truth-ceiling variant."""
     from gemsmpc.controllers.table import TABLE
@@ -64,9 +105,13 @@ def room_and_gain(
     counts_for: Callable[[int], np.ndarray],
     level: float,
     ci_key: str,
+    system: System | None = None,
 ) -> dict[str, Any] | None:
     """`{"room": ..., "gain_realised": ...}` from the per-controller arrays of a study
-    (`summary.controller_arrays`), or None without NMPC or without a truth-ceiling row."""
+    (`summary.controller_arrays`) of `system` (default: the virtual engine), or None
+    without NMPC or without a truth-ceiling row."""
+    system = load_system(system)
+    functions = run_metric_functions(system)
     ceil = ceiling_rows(list(arrays))
     if NOMINAL not in arrays or not ceil:
         return None
@@ -80,10 +125,10 @@ def room_and_gain(
     traj = {c: subset(arrays[c], common) for c in [NOMINAL, *others]}
     room: dict[str, Any] = {"runs": len(common), "nominal": NOMINAL, "ceiling_rows": ceil}
     gain: dict[str, Any] = {c: {} for c in others}
-    for m in ABLATION_METRICS:
-        fn = RUN_METRICS[m]
+    for m in ablation_metrics(system):
+        fn = functions[m]
         point = {c: float(fn(t, ones)[0]) for c, t in traj.items()}
-        boot = {c: bootstrap_replicates(m, t, counts) for c, t in traj.items()}
+        boot = {c: bootstrap_replicates(m, t, counts, system) for c, t in traj.items()}
         jack = {c: fn(t, jw) for c, t in traj.items()} if jw is not None else None
         best = min(ceil, key=lambda c: point[c])
         r_point = point[NOMINAL] - point[best]
@@ -104,3 +149,10 @@ def room_and_gain(
             gain[c][m] = {"value": g_point, ci_key: ci,
                           "replicates_without_room": int(np.count_nonzero(~ok))}
     return {"room": room, "gain_realised": gain}
+
+
+def __getattr__(name: str) -> Any:
+    # `ABLATION_METRICS`: the virtual engine's, for callers from before systems existed
+    if name == "ABLATION_METRICS":
+        return ablation_metrics(None)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,10 +1,12 @@
 """One closed-loop run: receding horizon, common random numbers, one record per cycle.
 
-Cycle k: the controller sees the measured state x_k (the previous cycle's combustion) and
-the reference r_k, returns u0; u0 (clipped to the box) is applied, and the plant gives
-x_{k+1} = f(x_k, u_k) + r(x_k, w_k) with run r's noise w_k. Row k of the record holds
-x_k (`*_meas`), r_k, u_k and the outcome x_{k+1} (`ca50`, `imep`, `dpmax`): the metrics
-compare the outcome of cycle k with the reference of cycle k.
+Cycle k: the controller sees the measured state x_k (the previous cycle's outcome) and the
+reference r_k, returns u0; u0 (clipped to the box) is applied, and the plant gives x_{k+1}
+from x_k, u_k and run r's noise w_k. Row k of the record holds x_k (`<state>_meas`), r_k
+(`ref_<tracked state>`), u_k (the input names) and the outcome x_{k+1} (the state names):
+the metrics compare the outcome of cycle k with the reference of cycle k.
+
+The columns come from the system (`run_columns`); for the virtual engine they are `COLUMNS`.
 """
 
 from __future__ import annotations
@@ -24,25 +26,15 @@ from gemsmpc.system import System, load_system
 
 F64 = npt.NDArray[np.float64]
 
-#: Per-cycle columns of a run record, in file order, with their numpy dtype.
-COLUMNS: dict[str, str] = {
-    "controller": "str",
-    "run": "int32",
-    "cycle": "int32",
-    "ca50_meas": "float64",  # x_k [°CA], what the controller saw
-    "imep_meas": "float64",  # [bar]
-    "dpmax_meas": "float64",  # [bar/°CA]
-    "ref_ca50": "float64",  # r_k [°CA]
-    "ref_imep": "float64",  # [bar]
-    "nvo": "float64",  # applied u_k [°CA]
-    "tf": "float64",  # [ms]
-    "tw": "float64",  # [ms]
-    "ca50": "float64",  # outcome x_{k+1} [°CA]
-    "imep": "float64",  # [bar]
-    "dpmax": "float64",  # [bar/°CA]
-    "misfire": "bool",  # the plant's misfire flag for this cycle
-    "w1": "float64",  # the noise draw w_k (common to all controllers)
-    "w2": "float64",
+#: The column of the failure flag of a system without a `[failure]` rule (always False
+#: unless its plant has `failed`).
+FAILED_COLUMN = "failed"
+
+#: The columns before the system's own: the record's key.
+KEY_COLUMNS: dict[str, str] = {"controller": "str", "run": "int32", "cycle": "int32"}
+
+#: The solver columns after the system's own, in file order, with their numpy dtype.
+SOLVER_COLUMNS: dict[str, str] = {
     "solve_time_s": "float64",  # wall time of controller.solve, measured by the study
     "solver_time_s": "float64",  # the controller's own wall_time_s (NaN if not reported)
     "iterations": "int32",  # solver iterations (-1 if not reported)
@@ -66,6 +58,52 @@ COLUMNS: dict[str, str] = {
 TIMING_COLUMNS: tuple[str, ...] = ("solve_time_s", "solver_time_s")
 
 
+def failure_column(system: System) -> str:
+    """The name of the failure flag's column: the `[failure]` name, else `FAILED_COLUMN`."""
+    return system.failure.name if system.failure is not None else FAILED_COLUMN
+
+
+def noise_columns(system: System) -> tuple[str, ...]:
+    """`w1`..`w<noise_dim>`: the noise draw w_k (common to all controllers)."""
+    return tuple(f"w{i + 1}" for i in range(system.noise_dim))
+
+
+def run_columns(system: System | None = None) -> dict[str, str]:
+    """Per-cycle columns of a run record of `system` (default: the virtual engine), in file
+    order, with their numpy dtype: controller, run, cycle; `<state>_meas` per state (x_k,
+    what the controller saw); `ref_<tracked>` per tracked state (r_k); the inputs (the
+    applied u_k); the states (the outcome x_{k+1}); the failure flag; `w1`..`w<noise_dim>`;
+    then `SOLVER_COLUMNS`. Units: the system's.
+
+    # Errors
+    ValueError (one line) if a name of the system collides with another column.
+    """
+    system = load_system(system)
+    cols: dict[str, str] = dict(KEY_COLUMNS)
+    names = [
+        *(f"{s}_meas" for s in system.state_names),
+        *(f"ref_{t}" for t in system.reference.tracked),
+        *system.input_names,
+        *system.state_names,
+    ]
+    kinds = ["float64"] * len(names) + ["bool"] + ["float64"] * system.noise_dim
+    names += [failure_column(system), *noise_columns(system)]
+    for name, kind in [*zip(names, kinds, strict=True), *SOLVER_COLUMNS.items()]:
+        if name in cols:
+            raise ValueError(f"system {system.name!r}: the run-file column {name!r} occurs "
+                             "twice (a state, input or failure name collides with another "
+                             "column; rename it in the system file)")
+        cols[name] = kind
+    return cols
+
+
+def __getattr__(name: str) -> Any:
+    # `COLUMNS`: the virtual engine's columns, for callers from before systems existed
+    if name == "COLUMNS":
+        return run_columns(None)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def simulate_run(
     controller: Controller,
     plant: Plant,
@@ -78,7 +116,8 @@ def simulate_run(
     *,
     system: System | None = None,
 ) -> dict[str, npt.NDArray[Any]]:
-    """Simulate run `run` of one controller; returns the columns of `COLUMNS` (length cycles).
+    """Simulate run `run` of one controller; returns the columns of `run_columns(system)`
+    (length cycles).
 
     The controller is `reset()` first, so a reused controller gives the same run as a fresh
     one. A solve that raises, or returns a non-finite u0, applies the previous input (the
@@ -86,20 +125,34 @@ def simulate_run(
     `on_solve(k, result)` sees each cycle's solve result (None when the solve raised).
     With `settings.plan_check_draws` > 0, a controller with `check_last_plan` (the sample
     controllers) has each successful plan checked (the `plan_*` columns); the check runs
-    after the solve's timing and draws from its own stream. `system` (default: the system
-    `settings.plant` names) gives the input box and the failure rule (`plant_failed`).
+    after the solve's timing and draws from its own stream. `system` (default: the
+    settings' system) gives the columns, the input box and the failure rule
+    (`plant_failed`); x0 (n_x,), u_start (n_u,) in its units.
     """
+    sys_ = settings.system if system is None else load_system(system)
+    d = sys_.dims
     n = settings.cycles
     ref = settings.reference()
-    w = run_noise(settings.seed, run, n)
+    w = run_noise(settings.seed, run, n, sys_.noise_dim)
     out: dict[str, npt.NDArray[Any]] = {
-        k: np.empty(n, dtype=object if t == "str" else t) for k, t in COLUMNS.items()
+        k: np.empty(n, dtype=object if t == "str" else t) for k, t in run_columns(sys_).items()
     }
-    sys_ = load_system(settings.plant if system is None else system)
+    meas = [out[f"{s}_meas"] for s in sys_.state_names]
+    refs = [out[f"ref_{t}"] for t in sys_.reference.tracked]
+    inputs = [out[u] for u in sys_.input_names]
+    outcome = [out[s] for s in sys_.state_names]
+    noise = [out[c] for c in noise_columns(sys_)]
+    failed_col = out[failure_column(sys_)]
     u_low, u_high = sys_.u_low, sys_.u_high
     controller.reset()
     x = np.asarray(x0, dtype=np.float64).copy()
+    if x.shape != (d.n_x,):
+        raise ValueError(f"x0: expected shape ({d.n_x},) = (n_x,) of system {sys_.name!r}, "
+                         f"got {x.shape}")
     u_prev = np.clip(np.asarray(u_start, dtype=np.float64), u_low, u_high)
+    if u_prev.shape != (d.n_u,):
+        raise ValueError(f"u_start: expected shape ({d.n_u},) = (n_u,) of system "
+                         f"{sys_.name!r}, got {u_prev.shape}")
     for k in range(n):
         t0 = time.perf_counter()
         try:
@@ -131,22 +184,30 @@ def simulate_run(
             solver_t = float(sol.wall_time)
             slack = np.asarray(sol.slacks, dtype=float)
             slack_max = float(np.max(np.abs(slack))) if slack.size else 0.0
-            if u_sol.shape != (3,) or not np.all(np.isfinite(u_sol)):
+            if u_sol.shape != (d.n_u,) or not np.all(np.isfinite(u_sol)):
                 u_sol, success, fallback = None, False, True
                 status = f"non-finite or mis-shaped u0; {status}"
         u = u_prev if u_sol is None else np.clip(u_sol, u_low, u_high)
         x_next = np.asarray(plant.step(x, u, w[k]), dtype=np.float64)
-        misfire = plant_failed(sys_, plant, x_next)
+        if x_next.shape != (d.n_x,):
+            raise ValueError(f"plant.step returned shape {x_next.shape}, expected "
+                             f"({d.n_x},) = (n_x,) of system {sys_.name!r}")
+        failed = plant_failed(sys_, plant, x_next)
 
         out["controller"][k] = controller_name
         out["run"][k] = run
         out["cycle"][k] = k
-        out["ca50_meas"][k], out["imep_meas"][k], out["dpmax_meas"][k] = x
-        out["ref_ca50"][k], out["ref_imep"][k] = ref[k]
-        out["nvo"][k], out["tf"][k], out["tw"][k] = u
-        out["ca50"][k], out["imep"][k], out["dpmax"][k] = x_next
-        out["misfire"][k] = misfire
-        out["w1"][k], out["w2"][k] = w[k]
+        for col, v in zip(meas, x, strict=True):
+            col[k] = v
+        for col, v in zip(refs, ref[k], strict=True):
+            col[k] = v
+        for col, v in zip(inputs, u, strict=True):
+            col[k] = v
+        for col, v in zip(outcome, x_next, strict=True):
+            col[k] = v
+        failed_col[k] = failed
+        for col, v in zip(noise, w[k], strict=True):
+            col[k] = v
         out["solve_time_s"][k] = dt
         out["solver_time_s"][k] = solver_t
         out["iterations"][k] = iters

@@ -7,50 +7,122 @@ estimate is C = ones((1, R)); a bootstrap resample over runs is a row of multino
 So the point estimate and its bootstrap use the same formula, and pairing two controllers is
 using the same C for both.
 
-Definitions (all over the pooled run × cycle values unless said otherwise):
-- `ca50_variance`: sample variance (ddof = 1) of all R·K CA50 values about their grand mean.
-- `ca50_variance_across_runs`: mean over cycles of the across-run variance (ddof = 1) at each
-  cycle (the spread between runs only, without the mean trajectory's movement).
-- `share_ca50_ge_13`, `share_ca50_le_2`: fraction (0–1) of values with CA50 ≥ 13 / ≤ 2 °CA.
-- `rmse_ca50`, `rmse_imep`: RMSE over cycles of the run-mean trajectory against the reference.
+The metrics of a system (`run_metric_functions`; all over the pooled run × cycle values
+unless said otherwise), for every tracked state t, then the system's declared metrics, then
+per state:
+- `<t>_variance`: sample variance (ddof = 1) of all R·K values of t about their grand mean.
+- `<t>_variance_across_runs`: mean over cycles of the across-run variance (ddof = 1) at
+  each cycle (the spread between runs only, without the mean trajectory's movement).
+- declared metrics (`[[metric]]` of the system file): `share_ge` / `share_le`, the fraction
+  (0–1) of values of their state ≥ / ≤ their threshold (the virtual engine:
+  `share_ca50_ge_13`, `share_ca50_le_2`).
+- `rmse_<t>`: RMSE over cycles of the run-mean trajectory of t against its reference.
+- `violation_<state>`: the fraction of values of every state outside its constraint box
+  (the chance constraints of the OCPs bound this share per state).
+A metric is computed when the trajectories hold its state (and, for the RMSE, its
+reference).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from gemsmpc.system import System, load_system
+
 F64 = npt.NDArray[np.float64]
 
-CA50_UPPER = 13.0  # °CA, the CA50 box (docs/virtual-engine.md)
-CA50_LOWER = 2.0
-CYCLE_TIME_S = 0.08  # one engine cycle at 1,500 rpm: the real-time budget of a solve
+#: One engine cycle at 1,500 rpm: the real-time budget of a solve on the virtual engine
+#: (`solve_statistics`' `share_within_cycle`; a system file has no sampling time).
+CYCLE_TIME_S = 0.08
 
 
-@dataclass(frozen=True)
 class Trajectories:
-    """One controller's outcome trajectories: ca50, imep (R, K); references (K,)."""
+    """One controller's outcome trajectories: per state name (R, K) arrays, per tracked
+    state its reference (K,) (physical units).
 
-    ca50: F64
-    imep: F64
-    ref_ca50: F64
-    ref_imep: F64
+    `Trajectories(states={name: (R, K)}, refs={tracked name: (K,)})`; the old form
+    `Trajectories(y_1, y_2, ref_1, ref_2)` (or by keyword) takes the virtual engine's two
+    tracked states (CA50, IMEP). Attributes: `t.<state>` is `states[<state>]`,
+    `t.ref_<state>` is `refs[<state>]`.
+    """
 
-    def __post_init__(self) -> None:
-        if self.ca50.ndim != 2 or self.ca50.shape != self.imep.shape:
+    __slots__ = ("refs", "states")
+
+    def __init__(
+        self,
+        *legacy: F64,
+        states: Mapping[str, F64] | None = None,
+        refs: Mapping[str, F64] | None = None,
+        **legacy_named: F64,
+    ) -> None:
+        if legacy or legacy_named:
+            if states is not None or refs is not None:
+                raise TypeError("Trajectories: give states/refs or the old four arrays")
+            tracked = load_system(None).reference.tracked
+            names = [*tracked, *(f"ref_{t}" for t in tracked)]
+            if len(legacy) > len(names):
+                raise TypeError(f"Trajectories: at most {len(names)} arrays ({', '.join(names)})")
+            given = dict(zip(names, legacy, strict=False))
+            for k, v in legacy_named.items():
+                if k not in names or k in given:
+                    raise TypeError(f"Trajectories: unexpected or repeated argument {k!r}")
+                given[k] = v
+            missing = [n for n in names if n not in given]
+            if missing:
+                raise TypeError(f"Trajectories: missing {', '.join(missing)}")
+            states = {t: given[t] for t in tracked}
+            refs = {t: given[f"ref_{t}"] for t in tracked}
+        if not states:
+            raise ValueError("trajectories need at least one state")
+        st = {k: np.asarray(v) for k, v in states.items()}
+        rf = {k: np.asarray(v) for k, v in (refs or {}).items()}
+        shapes = {v.shape for v in st.values()}
+        first = next(iter(st.values()))
+        if first.ndim != 2 or len(shapes) != 1:
             raise ValueError(
-                f"ca50 and imep must be (runs, cycles) of one shape, got {self.ca50.shape} "
-                f"and {self.imep.shape}"
+                f"{', '.join(st)} must be (runs, cycles) of one shape, got "
+                f"{' and '.join(str(v.shape) for v in st.values())}"
             )
-        k = self.ca50.shape[1]
-        if self.ref_ca50.shape != (k,) or self.ref_imep.shape != (k,):
-            raise ValueError(f"references must be ({k},), got {self.ref_ca50.shape}")
-        if self.ca50.shape[0] < 1 or k < 1:
+        k = first.shape[1]
+        for name, r in rf.items():
+            if r.shape != (k,):
+                raise ValueError(f"references must be ({k},), got {r.shape} for {name}")
+        if first.shape[0] < 1 or k < 1:
             raise ValueError("trajectories need at least one run and one cycle")
+        object.__setattr__(self, "states", st)
+        object.__setattr__(self, "refs", rf)
+
+    def __getattr__(self, name: str) -> F64:
+        states = object.__getattribute__(self, "states")
+        if name in states:
+            return states[name]  # type: ignore[no-any-return]
+        refs = object.__getattribute__(self, "refs")
+        if name.startswith("ref_") and name[4:] in refs:
+            return refs[name[4:]]  # type: ignore[no-any-return]
+        raise AttributeError(f"Trajectories has no state or reference {name!r} (states: "
+                             f"{', '.join(states)}; references: {', '.join(refs)})")
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("Trajectories is read-only")
+
+    @property
+    def n_runs(self) -> int:
+        return int(next(iter(self.states.values())).shape[0])
+
+    @property
+    def n_cycles(self) -> int:
+        return int(next(iter(self.states.values())).shape[1])
+
+    def subset(self, rows: list[int] | slice, cycles: slice | None = None) -> Trajectories:
+        """The trajectories of runs `rows` (and cycles `cycles`)."""
+        c = slice(None) if cycles is None else cycles
+        return Trajectories(states={k: v[rows][:, c] for k, v in self.states.items()},
+                            refs={k: v[c] for k, v in self.refs.items()})
 
 
 def _weights(c: npt.ArrayLike, n_runs: int) -> F64:
@@ -102,6 +174,13 @@ def share_le(y: F64, threshold: float, c: npt.ArrayLike | None = None) -> F64:
     return (c @ np.sum(y <= threshold, axis=1)) / (c.sum(axis=1) * k)
 
 
+def share_outside(y: F64, low: float, high: float, c: npt.ArrayLike | None = None) -> F64:
+    """(B,) fraction of run × cycle values outside [low, high] (strictly; weighted runs)."""
+    r, k = y.shape
+    c = _weights(np.ones(r) if c is None else c, r)
+    return (c @ np.sum((y < low) | (y > high), axis=1)) / (c.sum(axis=1) * k)
+
+
 def rmse_of_mean(y: F64, ref: F64, c: npt.ArrayLike | None = None) -> F64:
     """(B,) RMSE over cycles of the (weighted) run-mean trajectory against ref (K,)."""
     r, _ = y.shape
@@ -110,15 +189,89 @@ def rmse_of_mean(y: F64, ref: F64, c: npt.ArrayLike | None = None) -> F64:
     return np.sqrt(np.mean((mean - ref[None, :]) ** 2, axis=1))
 
 
-#: The run metrics of the summary: name -> f(trajectories, C (B, R)) -> (B,).
-RUN_METRICS: dict[str, Callable[[Trajectories, F64], F64]] = {
-    "ca50_variance": lambda t, c: pooled_variance(t.ca50, c),
-    "ca50_variance_across_runs": lambda t, c: across_run_variance(t.ca50, c),
-    "share_ca50_ge_13": lambda t, c: share_ge(t.ca50, CA50_UPPER, c),
-    "share_ca50_le_2": lambda t, c: share_le(t.ca50, CA50_LOWER, c),
-    "rmse_ca50": lambda t, c: rmse_of_mean(t.ca50, t.ref_ca50, c),
-    "rmse_imep": lambda t, c: rmse_of_mean(t.imep, t.ref_imep, c),
-}
+MetricFn = Callable[[Trajectories, F64], F64]
+
+
+@dataclass(frozen=True)
+class RunMetric:
+    """One run metric: `name`, `kind` (variance, across_runs, share_ge, share_le, rmse,
+    violation), the `state` it reads, its threshold or box, and `fn(traj, C (B, R)) -> (B,)`."""
+
+    name: str
+    kind: str
+    state: str
+    fn: MetricFn
+    low: float = float("nan")
+    high: float = float("nan")
+
+
+def _variance(s: str) -> MetricFn:
+    return lambda t, c: pooled_variance(t.states[s], c)
+
+
+def _across(s: str) -> MetricFn:
+    return lambda t, c: across_run_variance(t.states[s], c)
+
+
+def _share(kind: str, s: str, threshold: float) -> MetricFn:
+    if kind == "share_ge":
+        return lambda t, c: share_ge(t.states[s], threshold, c)
+    return lambda t, c: share_le(t.states[s], threshold, c)
+
+
+def _rmse(s: str) -> MetricFn:
+    return lambda t, c: rmse_of_mean(t.states[s], t.refs[s], c)
+
+
+def _violation(s: str, low: float, high: float) -> MetricFn:
+    return lambda t, c: share_outside(t.states[s], low, high, c)
+
+
+def run_metric_list(system: System | None = None) -> list[RunMetric]:
+    """The run metrics of `system` (default: the virtual engine), in summary order (module
+    doc)."""
+    system = load_system(system)
+    out: list[RunMetric] = []
+    tracked = system.reference.tracked
+    for t in tracked:
+        out.append(RunMetric(f"{t}_variance", "variance", t, _variance(t)))
+        out.append(RunMetric(f"{t}_variance_across_runs", "across_runs", t, _across(t)))
+    for m in system.metrics:
+        out.append(RunMetric(m.name, m.kind, m.state, _share(m.kind, m.state, m.threshold),
+                             low=m.threshold, high=m.threshold))
+    for t in tracked:
+        out.append(RunMetric(f"rmse_{t}", "rmse", t, _rmse(t)))
+    for s in system.states:
+        out.append(RunMetric(f"violation_{s.name}", "violation", s.name,
+                             _violation(s.name, s.low, s.high), low=s.low, high=s.high))
+    names = [m.name for m in out]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"system {system.name!r}: the metric name(s) {', '.join(dup)} occur "
+                         "twice (a declared metric collides with a metric of the study)")
+    return out
+
+
+def run_metric_functions(system: System | None = None) -> dict[str, MetricFn]:
+    """name -> f(trajectories, C (B, R)) -> (B,) of every run metric of `system`."""
+    return {m.name: m.fn for m in run_metric_list(system)}
+
+
+def _applicable(metrics: list[RunMetric], traj: Trajectories) -> list[RunMetric]:
+    return [m for m in metrics
+            if m.state in traj.states and (m.kind != "rmse" or m.state in traj.refs)]
+
+
+def __getattr__(name: str) -> Any:
+    # the virtual engine's metric functions and CA50 box, for callers from before systems
+    if name == "RUN_METRICS":
+        return run_metric_functions(None)
+    if name in ("CA50_UPPER", "CA50_LOWER"):
+        from gemsmpc.plant.engine import VirtualEngine
+
+        return float((VirtualEngine.STATE_HIGH if name == "CA50_UPPER"
+                      else VirtualEngine.STATE_LOW)[0])
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def bootstrap_counts(n_runs: int, n_boot: int, seed: int) -> F64:
@@ -185,8 +338,11 @@ def rmse_resampling_excess(y: F64) -> float:
     return float(np.mean(np.var(y, axis=0)) / y.shape[0])
 
 
-def bootstrap_replicates(name: str, traj: Trajectories, counts: F64) -> F64:
-    """(B,) bootstrap replicates of metric `name` for resample counts (B, R).
+def bootstrap_replicates(
+    name: str, traj: Trajectories, counts: F64, system: System | None = None
+) -> F64:
+    """(B,) bootstrap replicates of metric `name` (of `system`, default the virtual engine)
+    for resample counts (B, R).
 
     The across-run variance is rescaled by R/(R − 1) (the bootstrap expectation of a
     ddof = 1 variance of R resampled runs is (R − 1)/R of it). For the RMSE metrics each
@@ -196,35 +352,44 @@ def bootstrap_replicates(name: str, traj: Trajectories, counts: F64) -> F64:
     runs gives in expectation (noise floor included, as in the paper's definition); it is
     conservative when that floor dominates.
     """
-    rep = RUN_METRICS[name](traj, counts)
-    if name == "ca50_variance_across_runs":
+    metric = {m.name: m for m in run_metric_list(system)}.get(name)
+    if metric is None:
+        raise ValueError(f"unknown metric {name!r}")
+    return _replicates(metric, traj, counts)
+
+
+def _replicates(metric: RunMetric, traj: Trajectories, counts: F64) -> F64:
+    rep = metric.fn(traj, counts)
+    if metric.kind == "across_runs":
         # E*[s*²] = (R − 1)/R · s² for the ddof = 1 variance of R resampled runs.
-        r = traj.ca50.shape[0]
+        r = traj.n_runs
         rep = rep * r / (r - 1.0) if r > 1 else rep
-    if name in _RMSE_SIGNAL:
-        excess = rmse_resampling_excess(getattr(traj, _RMSE_SIGNAL[name]))
+    if metric.kind == "rmse":
+        excess = rmse_resampling_excess(traj.states[metric.state])
         rep = np.sqrt(np.maximum(0.0, rep * rep - excess))
     return rep
 
 
-_RMSE_SIGNAL = {"rmse_ca50": "ca50", "rmse_imep": "imep"}
-
-
 def run_metrics(
-    traj: Trajectories, counts: F64 | None = None, level: float = 0.95
+    traj: Trajectories,
+    counts: F64 | None = None,
+    level: float = 0.95,
+    system: System | None = None,
 ) -> tuple[dict[str, float], dict[str, list[float]], dict[str, F64]]:
-    """(point estimates, BCa CIs, bootstrap replicates) of every `RUN_METRICS` entry."""
-    r = traj.ca50.shape[0]
+    """(point estimates, BCa CIs, bootstrap replicates) of every run metric of `system`
+    (default: the virtual engine) whose state the trajectories hold."""
+    metrics = _applicable(run_metric_list(system), traj)
+    r = traj.n_runs
     ones = np.ones((1, r))
-    point = {name: float(fn(traj, ones)[0]) for name, fn in RUN_METRICS.items()}
+    point = {m.name: float(m.fn(traj, ones)[0]) for m in metrics}
     if counts is None:
         return point, {}, {}
     jw = jackknife_weights(r) if r >= 3 else None
     boot, ci = {}, {}
-    for name, fn in RUN_METRICS.items():
-        boot[name] = bootstrap_replicates(name, traj, counts)
-        jack = fn(traj, jw) if jw is not None else None
-        ci[name] = bca_ci(point[name], boot[name], jack, level)
+    for m in metrics:
+        boot[m.name] = _replicates(m, traj, counts)
+        jack = m.fn(traj, jw) if jw is not None else None
+        ci[m.name] = bca_ci(point[m.name], boot[m.name], jack, level)
     return point, ci, boot
 
 
@@ -234,22 +399,32 @@ def solve_statistics(
     success: npt.NDArray[np.bool_],
     fallback: npt.NDArray[np.bool_],
     slack_active: npt.NDArray[np.bool_],
-    misfire: npt.NDArray[np.bool_],
+    failed: npt.NDArray[np.bool_],
+    *,
+    count_key: str | None = None,
+    cycle_time_s: float | None = CYCLE_TIME_S,
 ) -> dict[str, Any]:
-    """Solver and plant counts over all solves (any shapes; flattened)."""
+    """Solver and plant counts over all solves (any shapes; flattened). `failed`: the
+    plant's failure flag per cycle, counted under `count_key` (default: the virtual
+    engine's `misfires`); `cycle_time_s`: the real-time budget of a solve [s] for
+    `share_within_cycle` (None: not computed)."""
+    if count_key is None:
+        count_key = failure_count_key(None)
     t = np.asarray(solve_time_s, dtype=np.float64).ravel()
     it = np.asarray(iterations).ravel()
     it = it[it >= 0]
+    times: dict[str, float] = {
+        "mean": float(np.mean(t)),
+        "median": float(np.median(t)),
+        "p95": float(np.percentile(t, 95)),
+        "p99": float(np.percentile(t, 99)),
+        "max": float(np.max(t)),
+    }
+    if cycle_time_s is not None:
+        times["share_within_cycle"] = float(np.mean(t <= cycle_time_s))
     return {
         "solves": int(t.size),
-        "solve_time_s": {
-            "mean": float(np.mean(t)),
-            "median": float(np.median(t)),
-            "p95": float(np.percentile(t, 95)),
-            "p99": float(np.percentile(t, 99)),
-            "max": float(np.max(t)),
-            "share_within_cycle": float(np.mean(t <= CYCLE_TIME_S)),
-        },
+        "solve_time_s": times,
         "iterations": {
             "mean": float(np.mean(it)) if it.size else None,
             "median": float(np.median(it)) if it.size else None,
@@ -257,8 +432,30 @@ def solve_statistics(
         "failures": int(np.sum(~np.asarray(success, dtype=bool))),
         "fallbacks": int(np.sum(np.asarray(fallback, dtype=bool))),
         "slack_active_share": float(np.mean(np.asarray(slack_active, dtype=bool))),
-        "misfires": int(np.sum(np.asarray(misfire, dtype=bool))),
+        count_key: int(np.sum(np.asarray(failed, dtype=bool))),
     }
+
+
+#: Keys of a controller's summary entry besides the run metrics (a failure count must not
+#: take one of them).
+SUMMARY_KEYS = ("runs", "cycles", "solves", "solve_time_s", "iterations", "failures",
+                "fallbacks", "slack_active_share", "plan_check", "guard_fallbacks",
+                "solve_time_s_policy", "per_segment")
+
+
+def failure_count_key(system: System | None = None) -> str:
+    """The summary key of the failure count of `system`: its `failure.count_metric` (the
+    virtual engine: `misfires`), else `failed_cycles`.
+
+    # Errors
+    ValueError (one line) if it collides with another key of a summary entry."""
+    system = load_system(system)
+    key = system.failure.count_metric if system.failure is not None else "failed_cycles"
+    taken = {*SUMMARY_KEYS, *(m.name for m in run_metric_list(system))}
+    if key in taken:
+        raise ValueError(f"system {system.name!r}: failure.count_metric {key!r} collides with "
+                         "another key of the study summary; choose another name")
+    return key
 
 
 #: The plan check's tolerances (docs/controllers.md): the OCP's objective within a relative

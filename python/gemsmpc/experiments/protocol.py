@@ -7,7 +7,6 @@ count, order of completion) enters the numbers.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -19,15 +18,22 @@ import numpy.typing as npt
 from gemsmpc.checks import is_int
 from gemsmpc.controllers import table
 from gemsmpc.controllers.base import SLACK_ACTIVE_TOL
-from gemsmpc.plant.engine import VirtualEngine
+from gemsmpc.system import ReferenceSpec, System, load_system
 
 F64 = npt.NDArray[np.float64]
 
-#: Start policies (see `StudySettings.start`).
+#: Start policies (see `StudySettings.start`; besides explicit state values).
 START_POLICIES: tuple[str, ...] = ("trim", "safe")
 
-#: Version of the per-run file layout and of the manifest format.
-FORMAT_VERSION = 1
+#: Version of the per-run file layout and of the manifest format (2: the settings carry the
+#: system and its reference schedule; the manifest the system's definition).
+FORMAT_VERSION = 2
+
+#: A reference schedule: rows (first cycle, one value per tracked state).
+Schedule = tuple[tuple[int, tuple[float, ...]], ...]
+
+#: The deprecated reference fields of the shipped virtual engine.
+_LEGACY = ("ca50_ref", "imep_refs", "segment")
 
 
 @dataclass(frozen=True)
@@ -35,15 +41,26 @@ class StudySettings:
     """Every setting that decides the numbers of a closed-loop study.
 
     - `controllers`: names from the controller table (`gemsmpc.controllers.table`), in
-      report order.
-    - `runs`, `cycles`: Monte Carlo runs per controller, engine cycles per run.
+      report order (a deprecated alias of a row is replaced by its name, with a warning).
+    - `runs`, `cycles`: Monte Carlo runs per controller, cycles (plant steps) per run.
     - `seed`: study seed; run r's plant noise depends on (seed, r) only (`run_noise`).
-    - `ca50_ref` [°CA]; `imep_refs` [bar] held for `segment` cycles each, the last one held
-      to the end (paper: 7; 2.8/2.2/3.2/3.9; 30).
-    - `start`: "trim" = steady state of the true engine under the input that holds
-      (ca50_ref, imep_refs[0]) in steady state (ethanol near its safe value); "safe" = steady
-      state under the engine's safe input (195, 0.735, 0.10).
-    - `plant`: plant name (`gemsmpc.plant.interface.make_plant`).
+    - `system`: the controlled system (`gemsmpc.system.System`, or a shipped system's name
+      or a system file; None: the virtual engine). After construction it is the `System`;
+      the settings' JSON records its name and `system_digest` (given: it must match).
+    - `schedule`: the schedule of the tracked states' reference, rows (first cycle, one
+      value per tracked state in the system's units), first cycle 0, strictly increasing,
+      each value in its state's box, each row held until the next (the last to the end).
+      None: the system's `reference.schedule`.
+    - `start`: "trim" = the plant's steady state under the input that holds the first
+      reference in steady state; "safe" = the steady state under the system's safe input;
+      or explicit state values (n_x). None: the system's `reference.start`
+      (`gemsmpc.experiments.start`).
+    - `ca50_ref` [°CA], `imep_refs` [bar], `segment`: deprecated, the virtual engine only:
+      the CA50 set point and the IMEP steps held for `segment` cycles each (the engine's
+      schedule as it was given before systems existed). Given, they make the `schedule`;
+      afterwards they describe it when it has that form (else None); `reference()` is the
+      profile per cycle.
+    - `plant`: deprecated alias of the system's name.
     - `models_hash`: sha256 of the models directory's content ("" if no model controller).
     - `controller_config`: JSON-able options of the controllers, `{name or "*": {...}}`
       (`gemsmpc.controllers.table`); every key must apply to a controller of the study and
@@ -59,74 +76,276 @@ class StudySettings:
     runs: int = 50
     cycles: int = 120
     seed: int = 0
-    ca50_ref: float = VirtualEngine.CA50_SET_POINT
-    imep_refs: tuple[float, ...] = VirtualEngine.IMEP_REFERENCES
-    segment: int = VirtualEngine.REFERENCE_SEGMENT
-    start: str = "trim"
-    plant: str = "virtual-engine"
+    ca50_ref: float | None = None
+    imep_refs: tuple[float, ...] | None = None
+    segment: int | None = None
+    start: str | tuple[float, ...] | None = None
+    plant: str | None = None
     models_hash: str = ""
     controller_config: dict[str, Any] = field(default_factory=dict)
     slack_tol: float = SLACK_ACTIVE_TOL
     plan_check_draws: int = 10_000
+    system: Any = None
+    system_digest: str = ""
+    schedule: Any = None
 
     def __post_init__(self) -> None:
+        put = object.__setattr__
+        system = self._resolve_system()
+        put(self, "system", system)
+        put(self, "plant", system.name)
+        digest = system.digest()
+        if self.system_digest and self.system_digest != digest:
+            raise ValueError(
+                f"system_digest: the settings were made for system {system.name!r} with "
+                f"digest {self.system_digest[:12]}..., the system given has {digest[:12]}..."
+            )
+        put(self, "system_digest", digest)
         if not self.controllers:
             raise ValueError("controllers: give at least one controller")
+        names = []
         for name in self.controllers:
             try:
-                table.entry(name)
+                names.append(table.entry(name).name)  # an alias: its row's name
             except ValueError as exc:
                 raise ValueError(f"controllers: {exc}") from None
-        if len(set(self.controllers)) != len(self.controllers):
+        if len(set(names)) != len(names):
             raise ValueError(f"controllers: duplicate names in {list(self.controllers)}")
+        put(self, "controllers", tuple(names))
+        config = self.controller_config
+        if isinstance(config, dict):
+            config = {k if k == "*" or k not in table.ALIASES else table.entry(k).name: v
+                      for k, v in config.items()}
+            put(self, "controller_config", config)
         pcd = self.plan_check_draws
         if not isinstance(pcd, int) or isinstance(pcd, bool) or pcd < 0 or pcd == 1:
             raise ValueError(f"plan_check_draws: 0 (off) or an integer >= 2, got {pcd!r}")
-        for key in ("runs", "cycles", "segment"):
+        for key in ("runs", "cycles"):
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{key}: must be a positive integer, got {value!r}")
         if not is_int(self.seed) or self.seed < 0:
             raise ValueError(f"seed: must be a non-negative integer, got {self.seed!r}")
-        if not self.imep_refs:
-            raise ValueError("imep_refs: give at least one IMEP reference")
-        values = (self.ca50_ref, *self.imep_refs, self.slack_tol)
-        if not all(np.isfinite(v) for v in values):
+        if not np.isfinite(self.slack_tol):
             raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
-        if self.start not in START_POLICIES:
-            raise ValueError(f"start: must be one of {START_POLICIES}, got {self.start!r}")
+        schedule = self._schedule(system)
+        put(self, "schedule", schedule)
+        for key, value in zip(_LEGACY, _legacy_form(system, schedule, self), strict=True):
+            put(self, key, value)
+        put(self, "start", _check_start(system, system.reference.start
+                                        if self.start is None else self.start))
         # every key applies to a controller of this study, every option is valid for it
         table.check_config(self.controller_config, self.controllers)
 
+    def _resolve_system(self) -> System:
+        spec = self.system
+        if spec is None:
+            spec = self.plant
+        system = load_system(spec)
+        if self.plant is not None and self.plant != system.name:
+            raise ValueError(f"plant: {self.plant!r} is not the name of the system "
+                             f"{system.name!r} (plant is a deprecated alias of it)")
+        return system
+
+    def _schedule(self, system: System) -> Schedule:
+        from gemsmpc.experiments.start import is_shipped_engine
+
+        legacy = {k: getattr(self, k) for k in _LEGACY if getattr(self, k) is not None}
+        given = None if self.schedule is None else parse_schedule(self.schedule, system)
+        if not legacy:
+            return given if given is not None else system.reference.schedule
+        if not is_shipped_engine(system):
+            raise ValueError(
+                f"{', '.join(legacy)}: deprecated reference fields of the virtual engine; "
+                f"system {system.name!r} takes a schedule (rows: first cycle, "
+                f"{', '.join(system.reference.tracked)})"
+            )
+        base = _legacy_form(system, system.reference.schedule, None)
+        ca50 = legacy.get("ca50_ref", base[0])
+        steps = legacy.get("imep_refs", base[1])
+        segment = legacy.get("segment", base[2])
+        if not isinstance(segment, int) or isinstance(segment, bool) or segment < 1:
+            raise ValueError(f"segment: must be a positive integer, got {segment!r}")
+        if not steps:
+            raise ValueError("imep_refs: give at least one IMEP reference")
+        if not all(np.isfinite(v) for v in (ca50, *steps)):
+            raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
+        rows = tuple((i * segment, (float(ca50), float(v))) for i, v in enumerate(steps))
+        made = parse_schedule(rows, system)
+        if given is not None and given != made:
+            raise ValueError(f"schedule {_show_schedule(given)} and the deprecated "
+                             f"{', '.join(legacy)} ({_show_schedule(made)}) disagree: give one")
+        return made
+
     # -- derived ------------------------------------------------------------------------------
 
+    def reference_spec(self) -> ReferenceSpec:
+        """The study's reference as a `ReferenceSpec` (its tracked states, schedule, start)."""
+        return ReferenceSpec(tracked=self.system.reference.tracked, schedule=self.schedule,
+                             start=self.start)
+
     def reference(self) -> F64:
-        """(cycles, 2) reference per cycle: column 0 CA50 [°CA], column 1 IMEP [bar]."""
-        k = np.arange(self.cycles)
-        seg = np.minimum(k // self.segment, len(self.imep_refs) - 1)
-        ref = np.empty((self.cycles, 2))
-        ref[:, 0] = self.ca50_ref
-        ref[:, 1] = np.asarray(self.imep_refs, dtype=np.float64)[seg]
-        return ref
+        """(cycles, n_tracked) reference per cycle, one column per tracked state in the
+        system's order and units (the virtual engine: CA50 [°CA], IMEP [bar])."""
+        return self.reference_spec().profile(self.cycles)
+
+    def segments(self) -> list[tuple[int, int]]:
+        """[first, last] cycles of each reference segment of the study (rows of the schedule
+        that start before `cycles`; the last one to the end)."""
+        firsts = [c for c, _ in self.schedule if c < self.cycles]
+        return [(a, b - 1) for a, b in zip(firsts, [*firsts[1:], self.cycles], strict=True)]
 
     def to_json(self) -> dict[str, Any]:
         """JSON-able dict (the manifest's `settings`)."""
-        d = dataclasses.asdict(self)
-        d["controllers"] = list(self.controllers)
-        d["imep_refs"] = list(self.imep_refs)
-        return d
+        return {
+            "controllers": list(self.controllers),
+            "runs": self.runs,
+            "cycles": self.cycles,
+            "seed": self.seed,
+            "system": self.system.name,
+            "system_digest": self.system_digest,
+            "schedule": [[c, *v] for c, v in self.schedule],
+            "start": self.start if isinstance(self.start, str) else list(self.start),
+            "models_hash": self.models_hash,
+            "controller_config": self.controller_config,
+            "slack_tol": self.slack_tol,
+            "plan_check_draws": self.plan_check_draws,
+        }
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> StudySettings:
+    def from_json(cls, d: dict[str, Any], system: System | None = None) -> StudySettings:
+        """The settings of `to_json()`. `system`: the System they were made for (needed
+        when it is not a shipped system; its name and digest must match).
+
+        # Errors
+        ValueError for unknown keys, another system, a bad value.
+        """
         d = dict(d)
-        d["controllers"] = tuple(d["controllers"])
-        d["imep_refs"] = tuple(float(v) for v in d["imep_refs"])
-        return cls(**d)
+        unknown = sorted(set(d) - _JSON_KEYS)
+        if unknown:
+            raise ValueError(f"settings: unknown key(s) {', '.join(unknown)}")
+        name = d.pop("system", None)
+        if system is None:
+            from gemsmpc.system import shipped_systems
+
+            if name is not None and name not in shipped_systems():
+                raise ValueError(f"settings of system {name!r}: not a shipped system; pass "
+                                 "its System (e.g. from the study manifest)")
+            system = load_system(name)
+        elif name is not None and name != system.name:
+            raise ValueError(f"settings of system {name!r}, not of {system.name!r}")
+        if "controllers" in d:
+            d["controllers"] = tuple(d["controllers"])
+        if isinstance(d.get("start"), list):
+            d["start"] = tuple(d["start"])
+        return cls(**d, system=system)
 
     def digest(self) -> str:
         """sha256 of the canonical JSON: equal digests mean equal numbers."""
-        text = json.dumps(self.to_json(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(text.encode()).hexdigest()
+        return json_digest(self.to_json())
+
+
+_JSON_KEYS = frozenset(("controllers", "runs", "cycles", "seed", "system", "system_digest",
+                        "schedule", "start", "models_hash", "controller_config", "slack_tol",
+                        "plan_check_draws"))
+
+
+def json_digest(settings_json: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of a settings dict (`StudySettings.digest`)."""
+    text = json.dumps(settings_json, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def parse_schedule(rows: Any, system: System) -> Schedule:
+    """A reference schedule for `system` from rows (first cycle, values) or [first cycle,
+    value, ...]; ValueError (one line, naming the row) unless the first cycles are integers
+    starting at 0 and strictly increasing and every row has one finite value per tracked
+    state inside its box."""
+    tracked = system.reference.tracked
+    n = len(tracked)
+    if not isinstance(rows, list | tuple) or not rows:
+        raise ValueError(f"reference: give at least one row (first cycle, "
+                         f"{', '.join(tracked)})")
+    out: list[tuple[int, tuple[float, ...]]] = []
+    for i, row in enumerate(rows):
+        where = f"reference row {i}"
+        if not isinstance(row, list | tuple) or not row:
+            raise ValueError(f"{where}: expected (first cycle, {', '.join(tracked)}), got "
+                             f"{row!r}")
+        if len(row) == 2 and isinstance(row[1], list | tuple):
+            first, values = row[0], tuple(row[1])
+        else:
+            first, values = row[0], tuple(row[1:])
+        if not is_int(first) and not (isinstance(first, np.integer)):
+            raise ValueError(f"{where}: the first cycle must be an integer, got {first!r}")
+        first = int(first)
+        if i == 0 and first != 0:
+            raise ValueError(f"{where}: the schedule must start at cycle 0, got {first}")
+        if i > 0 and first <= out[-1][0]:
+            raise ValueError(f"{where}: first cycles must increase strictly ({first} after "
+                             f"{out[-1][0]})")
+        if len(values) != n:
+            raise ValueError(f"{where}: {len(values)} values for the {n} tracked state(s) "
+                             f"({', '.join(tracked)}) of system {system.name!r}")
+        vals = []
+        for t, v in zip(tracked, values, strict=True):
+            if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+                raise ValueError(f"{where}: {t}: expected a number, got {v!r}")
+            v = float(v)
+            spec = system.states[system.state_index(t)]
+            if not np.isfinite(v) or not spec.low <= v <= spec.high:
+                raise ValueError(f"{where}: reference {v:g} of {t!r} is outside its box "
+                                 f"[{spec.low:g}, {spec.high:g}] {spec.unit}".rstrip())
+            vals.append(v)
+        out.append((first, tuple(vals)))
+    return tuple(out)
+
+
+def _show_schedule(rows: Schedule) -> str:
+    return ";".join(f"{c}:{','.join(f'{v:g}' for v in vals)}" for c, vals in rows)
+
+
+def _check_start(system: System, start: Any) -> str | tuple[float, ...]:
+    if isinstance(start, str):
+        if start not in START_POLICIES:
+            raise ValueError(f"start: must be one of {START_POLICIES} or {system.dims.n_x} "
+                             f"state values, got {start!r}")
+        return start
+    if not isinstance(start, list | tuple | np.ndarray):
+        raise ValueError(f"start: expected 'trim', 'safe' or state values, got {start!r}")
+    values = tuple(float(v) for v in start)
+    if len(values) != system.dims.n_x:
+        raise ValueError(f"start: {len(values)} values for the {system.dims.n_x} states "
+                         f"({', '.join(system.state_names)}) of system {system.name!r}")
+    for v, s in zip(values, system.states, strict=True):
+        if not np.isfinite(v) or not s.low <= v <= s.high:
+            raise ValueError(f"start: {v:g} of {s.name!r} is outside its box "
+                             f"[{s.low:g}, {s.high:g}]")
+    return values
+
+
+def _legacy_form(
+    system: System, schedule: Schedule, settings: StudySettings | None
+) -> tuple[Any, Any, Any]:
+    """(ca50_ref, imep_refs, segment) describing `schedule` of the shipped virtual engine
+    (a constant first tracked value, steps of the second at every `segment` cycles), or
+    (None, None, None) for another system or a schedule of another form. With `settings`,
+    the values the caller gave are kept (a one-row schedule has no segment of its own)."""
+    from gemsmpc.experiments.start import is_shipped_engine
+
+    if not is_shipped_engine(system):
+        return None, None, None
+    firsts = [c for c, _ in schedule]
+    first_values = {v[0] for _, v in schedule}
+    seg = firsts[1] - firsts[0] if len(firsts) > 1 else None
+    if settings is not None and settings.segment is not None:
+        seg = settings.segment
+    regular = seg is not None and firsts == [i * seg for i in range(len(firsts))]
+    if len(first_values) != 1 or not (regular or len(firsts) == 1):
+        return None, None, None
+    if seg is None:  # one row, no segment given: the engine's own
+        seg = _legacy_form(system, system.reference.schedule, None)[2]
+    return schedule[0][1][0], tuple(v[1] for _, v in schedule), seg
 
 
 # Memory of a study, per unit (bytes; `check_study_memory`): a pending task (its settings
@@ -177,11 +396,14 @@ def plan_check_entropy(seed: int, run: int, cycle: int) -> list[int]:
     return [int(seed), int(run), int(cycle), 0x9C4EC]
 
 
-def run_noise(seed: int, run: int, cycles: int) -> F64:
-    """(cycles, 2) standard-normal plant noise w_k of run `run`.
+def run_noise(seed: int, run: int, cycles: int, noise_dim: int | None = None) -> F64:
+    """(cycles, noise_dim) standard-normal plant noise w_k of run `run` (`noise_dim`
+    default: the virtual engine's, 2).
 
     The same for every controller (common random numbers: paired comparisons) and a prefix
     of the sequence for a longer run, so cycle k's draw never depends on `cycles`.
     """
+    if noise_dim is None:
+        noise_dim = load_system(None).noise_dim
     rng = np.random.default_rng(np.random.SeedSequence(run_seed_entropy(seed, run)))
-    return rng.standard_normal((cycles, 2))
+    return rng.standard_normal((cycles, noise_dim))

@@ -34,8 +34,10 @@ import numpy as np
 
 from gemsmpc.controllers.base import Controller
 from gemsmpc.controllers.table import build_controller, entry
+from gemsmpc.experiments.ablation import check_plant_rows
 from gemsmpc.experiments.closed_loop import simulate_run
-from gemsmpc.experiments.protocol import StudySettings, check_study_memory
+from gemsmpc.experiments.protocol import StudySettings, check_study_memory, json_digest
+from gemsmpc.experiments.start import start_state
 from gemsmpc.experiments.storage import (
     check_study_dir,
     finished_runs,
@@ -46,9 +48,9 @@ from gemsmpc.experiments.storage import (
 )
 from gemsmpc.fileio import DirectoryLock
 from gemsmpc.models.io import models_hash
-from gemsmpc.plant.interface import Plant, initial_state
+from gemsmpc.plant.interface import Plant
 from gemsmpc.progress import progress_bar
-from gemsmpc.system import load_system
+from gemsmpc.system import System
 
 
 @dataclass(frozen=True)
@@ -59,8 +61,11 @@ class RunTask:
     controller: str
     run: int
     models_dir: str | None
-    x0: tuple[float, float, float]
-    u_start: tuple[float, float, float]
+    x0: tuple[float, ...]  # (n_x,)
+    u_start: tuple[float, ...]  # (n_u,)
+    #: the study's system (pickled as its definition and source file); None: the one the
+    #: settings name (a shipped system)
+    system: System | None = None
 
 
 #: The message when `--scheduler` is used without Dask installed.
@@ -76,11 +81,11 @@ _LOCK = threading.Lock()
 
 def compute_run(task: RunTask) -> dict[str, Any]:
     """Worker side: simulate one run with this process's (cached) controller."""
-    settings = StudySettings.from_json(task.settings)
+    settings = StudySettings.from_json(task.settings, system=task.system)
     key = (settings.digest(), task.controller)
     with _LOCK:
         if key not in _CACHE:
-            plant = load_system(settings.plant).make_plant()
+            plant = settings.system.make_plant()
             ctrl = build_controller(
                 task.controller, plant, task.models_dir, settings.controller_config
             )
@@ -212,8 +217,9 @@ def prepare_study(
         raise ValueError("settings.models_hash does not match the models directory")
     if settings.models_hash != mhash:
         settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash})
-    system = load_system(settings.plant)
+    system = settings.system
     plant = system.make_plant()
+    check_plant_rows(system, plant, settings.controllers)
     digest = settings.digest()
     built: dict[tuple[str, str], tuple[Plant, Controller]] = {}
     for c in settings.controllers:
@@ -223,9 +229,7 @@ def prepare_study(
         except (TypeError, ValueError) as exc:
             raise ValueError(f"controller {c!r} cannot be built: {exc}") from exc
         built[(digest, c)] = (p, ctrl)
-    x0, u_start = initial_state(
-        system, plant, settings.start, settings.ca50_ref, settings.imep_refs[0]
-    )
+    x0, u_start = start_state(system, plant, settings.start, settings.reference()[0])
     mdir = None if models_dir is None or not needs_models else str(Path(models_dir).resolve())
     manifest = make_manifest(settings, system.version, x0, u_start, mdir)
     check_study_dir(out, manifest)  # read-only: a refused start writes nothing
@@ -251,7 +255,7 @@ def prepare_study(
                 _CACHE.setdefault(key, value)
     # Run-major order: an interrupted study holds complete, paired runs of every controller.
     tasks = [
-        RunTask(settings.to_json(), c, r, mdir, tuple(x0), tuple(u_start))  # type: ignore[arg-type]
+        RunTask(settings.to_json(), c, r, mdir, tuple(x0), tuple(u_start), system)
         for r in range(settings.runs)
         for c in settings.controllers
         if (c, r) not in done
@@ -299,7 +303,7 @@ def run_study(
 
 def _dask_key(t: RunTask) -> str:
     """A run's Dask key: readable in the dashboard, unique per settings."""
-    return f"gemsmpc-run-{t.controller}-{t.run}-{StudySettings.from_json(t.settings).digest()[:12]}"
+    return f"gemsmpc-run-{t.controller}-{t.run}-{json_digest(t.settings)[:12]}"
 
 
 def map_tasks(

@@ -2,8 +2,10 @@
 
 Layout of a study directory:
 
-    manifest.json                       settings, their digest, seeds, plant and model hash
-    runs/<controller>/run_<r>.parquet   one file per (controller, run), COLUMNS of closed_loop
+    manifest.json                       settings, their digest, seeds, the system (its whole
+                                        definition), model hash
+    runs/<controller>/run_<r>.parquet   one file per (controller, run), the system's columns
+                                        (`closed_loop.run_columns`)
     summary.json                        the metrics (written after the last run)
 
 A run file appears by `os.replace` of a fsync'ed temporary file in the same directory, so a
@@ -34,7 +36,7 @@ import pyarrow.parquet as pq
 
 from gemsmpc.checks import check_format_version
 from gemsmpc.errors import StudyMismatchError
-from gemsmpc.experiments.closed_loop import COLUMNS
+from gemsmpc.experiments.closed_loop import run_columns
 from gemsmpc.experiments.protocol import FORMAT_VERSION, StudySettings, run_seed_entropy
 from gemsmpc.fileio import (
     LOCK_NAME,
@@ -55,7 +57,18 @@ _ARROW_TYPES: dict[str, pa.DataType] = {
     "float64": pa.float64(),
     "bool": pa.bool_(),
 }
-SCHEMA = pa.schema([(name, _ARROW_TYPES[t]) for name, t in COLUMNS.items()])
+
+
+def run_schema(system: Any = None) -> pa.Schema:
+    """The Arrow schema of a run file of `system` (default: the virtual engine)."""
+    return pa.schema([(name, _ARROW_TYPES[t]) for name, t in run_columns(system).items()])
+
+
+def __getattr__(name: str) -> Any:
+    # `SCHEMA`: the virtual engine's run-file schema, for callers from before systems existed
+    if name == "SCHEMA":
+        return run_schema(None)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 #: Another process holds the study directory (`.pid`, `.host`: the holder).
@@ -82,15 +95,27 @@ def make_manifest(
     u_start: npt.NDArray[np.float64],
     models_dir: str | None,
 ) -> dict[str, Any]:
-    """The manifest of a study (`compared` keys decide whether a restart may resume)."""
+    """The manifest of a study (`compared` keys decide whether a restart may resume). It
+    holds the system's whole definition (`system`: name, version, digest, `definition` =
+    `System.to_dict()`, `source` = the file it was read from), so that the study can be read
+    without the system file."""
     from gemsmpc import __version__
 
+    system = settings.system
     return {
         "format_version": FORMAT_VERSION,
         "settings": settings.to_json(),
         "settings_digest": settings.digest(),
         "plant_version": plant_version,
-        "noise": "run r: numpy default_rng(SeedSequence([seed, r])).standard_normal((cycles, 2))",
+        "system": {
+            "name": system.name,
+            "version": system.version,
+            "digest": system.digest(),
+            "definition": system.to_dict(),
+            "source": None if system.source is None else str(system.source),
+        },
+        "noise": "run r: numpy default_rng(SeedSequence([seed, r])).standard_normal((cycles, "
+        f"{system.noise_dim}))",
         "run_seed_entropy": {str(r): run_seed_entropy(settings.seed, r) for r in range(3)},
         "x0": [float(v) for v in x0],
         "u_start": [float(v) for v in u_start],
@@ -101,6 +126,42 @@ def make_manifest(
 
 
 _COMPARED = ("format_version", "settings", "plant_version")
+
+
+def manifest_system(manifest: dict[str, Any], where: str = "manifest") -> Any:
+    """The `System` a study manifest records (its definition; `source` kept so that a
+    plant file relative to the system file is found).
+
+    # Errors
+    StudyMismatchError (one line) if the record is missing or invalid, or its digest does
+    not match the definition.
+    """
+    from gemsmpc.system import System, SystemFileError
+
+    rec = manifest.get("system")
+    if not isinstance(rec, dict) or not isinstance(rec.get("definition"), dict):
+        raise StudyMismatchError(f"{where}: no system definition")
+    src = rec.get("source")
+    try:
+        system = System.from_dict(rec["definition"], source=src if isinstance(src, str) else None)
+    except SystemFileError as exc:
+        raise StudyMismatchError(f"{where}: invalid system definition ({exc})") from None
+    if rec.get("digest") != system.digest():
+        raise StudyMismatchError(f"{where}: the system's digest does not match its definition")
+    return system
+
+
+def manifest_settings(manifest: dict[str, Any], where: str = "manifest") -> StudySettings:
+    """The `StudySettings` of a study manifest, with the system it records.
+
+    # Errors
+    StudyMismatchError (one line) for an invalid system record or settings.
+    """
+    system = manifest_system(manifest, where)
+    try:
+        return StudySettings.from_json(manifest["settings"], system=system)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise StudyMismatchError(f"{where}: invalid settings ({exc})") from exc
 
 
 def _settings_diff(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
@@ -227,10 +288,17 @@ def read_manifest(study_dir: Path) -> dict[str, Any]:
 def write_run(
     study_dir: Path, settings: StudySettings, controller: str, run: int, columns: dict[str, Any]
 ) -> Path:
-    """Write one run's record atomically; returns its path."""
+    """Write one run's record (the columns of `run_columns(settings.system)`) atomically;
+    returns its path."""
+    kinds = run_columns(settings.system)
+    schema = run_schema(settings.system)
+    missing = [n for n in schema.names if n not in columns]
+    if missing:
+        raise ValueError(f"run record of {controller!r} run {run}: missing column(s) "
+                         f"{', '.join(missing)} of system {settings.system.name!r}")
     arrays = [
-        pa.array(list(columns[n]) if COLUMNS[n] == "str" else columns[n], type=f.type)
-        for n, f in zip(SCHEMA.names, SCHEMA, strict=True)
+        pa.array(list(columns[n]) if kinds[n] == "str" else columns[n], type=f.type)
+        for n, f in zip(schema.names, schema, strict=True)
     ]
     meta = {
         "settings_digest": settings.digest(),
@@ -238,7 +306,7 @@ def write_run(
         "run": run,
         "noise_seed_entropy": run_seed_entropy(settings.seed, run),
     }
-    table = pa.Table.from_arrays(arrays, schema=SCHEMA.with_metadata({_META_KEY: json.dumps(meta)}))
+    table = pa.Table.from_arrays(arrays, schema=schema.with_metadata({_META_KEY: json.dumps(meta)}))
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink, compression="zstd")
     path = run_path(study_dir, controller, run)
@@ -315,10 +383,7 @@ def load_runs(study_dir: Path, controllers: Iterable[str] | None = None) -> dict
     """
     study_dir = Path(study_dir)
     manifest = read_manifest(study_dir)
-    try:
-        settings = StudySettings.from_json(manifest["settings"])
-    except (TypeError, ValueError, KeyError) as exc:
-        raise StudyMismatchError(f"{study_dir}/{MANIFEST}: invalid settings ({exc})") from exc
+    settings = manifest_settings(manifest, f"{study_dir}/{MANIFEST}")
     names = list(settings.controllers) if controllers is None else list(controllers)
     strays = stray_files(study_dir, settings)
     if strays:

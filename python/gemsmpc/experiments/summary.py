@@ -15,20 +15,25 @@ import numpy as np
 import pyarrow as pa
 
 from gemsmpc.experiments.ablation import room_and_gain
+from gemsmpc.experiments.closed_loop import failure_column
 from gemsmpc.experiments.metrics import (
-    RUN_METRICS,
+    CYCLE_TIME_S,
     Trajectories,
     bca_ci,
     bootstrap_counts,
     bootstrap_replicates,
+    failure_count_key,
     jackknife_weights,
     plan_check_statistics,
+    run_metric_functions,
     run_metrics,
     solve_statistics,
 )
-from gemsmpc.experiments.protocol import StudySettings, check_study_memory
-from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
+from gemsmpc.experiments.protocol import check_study_memory
+from gemsmpc.experiments.start import is_shipped_engine
+from gemsmpc.experiments.storage import SUMMARY, load_runs, manifest_settings, read_manifest
 from gemsmpc.fileio import atomic_write_json, jsonable
+from gemsmpc.system import System, load_system
 
 REFERENCE_CONTROLLER = "gem"
 #: The plan-check columns of the closed loop (absent in runs written before they existed).
@@ -54,34 +59,42 @@ def _grid(table: pa.Table, column: str, runs: list[int], cycles: int) -> np.ndar
     return out
 
 
-def controller_arrays(table: pa.Table, cycles: int) -> dict[str, Any]:
-    """Per-run grids (R, K) of one controller's table; keys: runs, traj, and solve columns."""
+def controller_arrays(
+    table: pa.Table, cycles: int, system: System | None = None
+) -> dict[str, Any]:
+    """Per-run grids (R, K) of one controller's table of `system` (default: the virtual
+    engine); keys: runs, traj (every state, the tracked states' references), the solve
+    columns and `failed` (the system's failure column)."""
+    system = load_system(system)
     runs = sorted(set(table.column("run").to_pylist()))
+    states = system.state_names
+    refs = [f"ref_{t}" for t in system.reference.tracked]
+    fail = failure_column(system)
     g = {
         c: _grid(table, c, runs, cycles)
         for c in (
-            "ca50",
-            "imep",
-            "ref_ca50",
-            "ref_imep",
+            *states,
+            *refs,
             "solve_time_s",
             "iterations",
             "success",
             "fallback",
             "slack_active",
-            "misfire",
+            fail,
             *PLAN_COLUMNS,
             "status",
         )
         if c in table.column_names
     }
+    missing = [c for c in (*states, *refs, fail) if c not in g]
+    if missing:
+        raise ValueError(f"run table: missing column(s) {', '.join(missing)} of system "
+                         f"{system.name!r}")
     traj = Trajectories(
-        ca50=g["ca50"].astype(np.float64),
-        imep=g["imep"].astype(np.float64),
-        ref_ca50=g["ref_ca50"][0].astype(np.float64),
-        ref_imep=g["ref_imep"][0].astype(np.float64),
+        states={s: g[s].astype(np.float64) for s in states},
+        refs={t: g[f"ref_{t}"][0].astype(np.float64) for t in system.reference.tracked},
     )
-    return {"runs": runs, "traj": traj, **g}
+    return {"runs": runs, "traj": traj, **g, "failed": g[fail]}
 
 
 def summarize(
@@ -104,13 +117,17 @@ def summarize(
     study_dir = Path(study_dir)
     manifest = read_manifest(study_dir)
     s = manifest["settings"]
-    settings = StudySettings.from_json(s)
+    settings = manifest_settings(manifest, str(study_dir / "manifest.json"))
+    system = settings.system
     check_study_memory(settings, n_boot)
     cycles, seed = settings.cycles, settings.seed
+    count_key = failure_count_key(system)
+    budget = CYCLE_TIME_S if is_shipped_engine(system) else None
+    functions = run_metric_functions(system)
     tables = load_runs(study_dir)
     if not tables:
         raise ValueError(f"{study_dir} holds no finished runs to summarise")
-    arrays = {c: controller_arrays(t, cycles) for c, t in tables.items()}
+    arrays = {c: controller_arrays(t, cycles, system) for c, t in tables.items()}
     if reference is None:
         reference = (
             REFERENCE_CONTROLLER
@@ -127,7 +144,7 @@ def summarize(
     ci_key = f"ci{round(level * 100)}"
     out: dict[str, Any] = {}
     for c, a in arrays.items():
-        point, ci, _ = run_metrics(a["traj"], counts_for(len(a["runs"])), level)
+        point, ci, _ = run_metrics(a["traj"], counts_for(len(a["runs"])), level, system)
         entry: dict[str, Any] = {"runs": len(a["runs"]), "cycles": cycles, **point, ci_key: ci}
         entry.update(
             solve_statistics(
@@ -136,7 +153,9 @@ def summarize(
                 a["success"],
                 a["fallback"],
                 a["slack_active"],
-                a["misfire"],
+                a["failed"],
+                count_key=count_key,
+                cycle_time_s=budget,
             )
         )
         if all(k in a for k in PLAN_COLUMNS):
@@ -144,7 +163,7 @@ def summarize(
             if check is not None:
                 entry["plan_check"] = check
         entry.update(guard_statistics(a["status"], a["solve_time_s"]))
-        entry["per_segment"] = per_segment(a["traj"])
+        entry["per_segment"] = per_segment(a["traj"], system)
         out[c] = entry
 
     ref = arrays.get(reference)
@@ -160,10 +179,10 @@ def summarize(
             ones = np.ones((1, len(common)))
             jw = jackknife_weights(len(common)) if len(common) >= 3 else None
             diff = {}
-            for name, fn in RUN_METRICS.items():
+            for name, fn in functions.items():
                 d_point = float(fn(ta, ones)[0] - fn(tr, ones)[0])
-                d_boot = bootstrap_replicates(name, ta, counts) - bootstrap_replicates(
-                    name, tr, counts
+                d_boot = bootstrap_replicates(name, ta, counts, system) - bootstrap_replicates(
+                    name, tr, counts, system
                 )
                 d_jack = fn(ta, jw) - fn(tr, jw) if jw is not None else None
                 diff[name] = {"mean": d_point, ci_key: bca_ci(d_point, d_boot, d_jack, level)}
@@ -176,6 +195,8 @@ def summarize(
             "settings": s,
             "settings_digest": manifest["settings_digest"],
             "plant_version": manifest.get("plant_version"),
+            "system": {"name": system.name, "version": system.version,
+                       "digest": system.digest()},
             "paired_reference": reference,
             "complete": all(
                 len(arrays.get(c, {"runs": []})["runs"]) == expected for c in s["controllers"]
@@ -189,7 +210,7 @@ def summarize(
         },
         "controllers": out,
     }
-    ablation = room_and_gain(arrays, _subset, counts_for, level, ci_key)
+    ablation = room_and_gain(arrays, _subset, counts_for, level, ci_key, system)
     if ablation is not None:  # NMPC and a truth-ceiling row in the study
         summary.update(ablation)
     if write:
@@ -222,24 +243,23 @@ def guard_statistics(status: np.ndarray, solve_time_s: np.ndarray) -> dict[str, 
     return out
 
 
-def per_segment(traj: Trajectories) -> list[dict[str, Any]]:
-    """Point metrics per reference segment (maximal runs of cycles with one reference)."""
-    ref = np.stack([traj.ref_ca50, traj.ref_imep], axis=1)
+def per_segment(traj: Trajectories, system: System | None = None) -> list[dict[str, Any]]:
+    """Point metrics per reference segment (maximal runs of cycles with one reference):
+    cycles [first, last], `ref_<t>` and `mean_<t>` of every tracked state t, then the run
+    metrics of `system` (default: the virtual engine) on the segment."""
+    tracked = list(traj.refs)
+    ref = np.stack([traj.refs[t] for t in tracked], axis=1)
     change = np.flatnonzero(np.any(np.diff(ref, axis=0) != 0, axis=1)) + 1
     bounds = [0, *change.tolist(), ref.shape[0]]
     out = []
     for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-        t = Trajectories(
-            traj.ca50[:, lo:hi], traj.imep[:, lo:hi], traj.ref_ca50[lo:hi], traj.ref_imep[lo:hi]
-        )
-        point, _, _ = run_metrics(t)
+        t = traj.subset(slice(None), slice(lo, hi))
+        point, _, _ = run_metrics(t, system=system)
         out.append(
             {
                 "cycles": [lo, hi - 1],
-                "ref_ca50": float(traj.ref_ca50[lo]),
-                "ref_imep": float(traj.ref_imep[lo]),
-                "mean_ca50": float(np.mean(t.ca50)),
-                "mean_imep": float(np.mean(t.imep)),
+                **{f"ref_{n}": float(traj.refs[n][lo]) for n in tracked},
+                **{f"mean_{n}": float(np.mean(t.states[n])) for n in tracked},
                 **point,
             }
         )
@@ -249,4 +269,4 @@ def per_segment(traj: Trajectories) -> list[dict[str, Any]]:
 def _subset(a: dict[str, Any], runs: list[int]) -> Trajectories:
     pos = [a["runs"].index(r) for r in runs]
     t: Trajectories = a["traj"]
-    return Trajectories(t.ca50[pos], t.imep[pos], t.ref_ca50, t.ref_imep)
+    return t.subset(pos)

@@ -3,7 +3,9 @@
 `build_report(study_dir, out_dir)` writes `report.md` (images relative), `report.html`
 (self-contained: images embedded as base64) and the PNG figures into `out_dir`, and copies
 the uncertainty-model figures of the models directory (if any) into `out_dir/models/`.
-The paper's numbers are quoted as "measured on the paper's engine": context, not targets.
+Every table and figure is labelled from the study's system (its state labels and units,
+its declared metrics, its failure count). For the virtual engine the paper's numbers are
+quoted as "measured on the paper's engine": context, not targets.
 """
 
 from __future__ import annotations
@@ -20,10 +22,20 @@ import numpy as np
 
 from gemsmpc.checks import is_int
 from gemsmpc.controllers.table import TABLE, label
-from gemsmpc.experiments.metrics import CYCLE_TIME_S
-from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
+from gemsmpc.experiments.ablation import ablation_metrics
+from gemsmpc.experiments.metrics import CYCLE_TIME_S, failure_count_key
+from gemsmpc.experiments.start import is_shipped_engine
+from gemsmpc.experiments.storage import SUMMARY, load_runs, manifest_settings, read_manifest
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
 from gemsmpc.fileio import atomic_write
+from gemsmpc.report.study_figures import (
+    display_unit,
+    metric_label,
+    state_label,
+    state_unit,
+    trajectory_state,
+)
+from gemsmpc.system import System, load_system
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
 PAPER_TABLE: dict[str, dict[str, float]] = {
@@ -59,13 +71,14 @@ PAPER_TABLE: dict[str, dict[str, float]] = {
 PAPER_GEM_SOLVE_TIME_S = 1.25
 PAPER_LABEL = "measured on the paper's engine"
 
-_METRIC_LABELS = {
-    "ca50_variance": ("CA50 variance [°CA²]", False),
-    "share_ca50_ge_13": ("share CA50 ≥ 13", True),
-    "share_ca50_le_2": ("share CA50 ≤ 2", True),
-    "rmse_ca50": ("RMSE CA50 [°CA]", False),
-    "rmse_imep": ("RMSE IMEP [bar]", False),
-}
+
+def report_metrics(system: System) -> list[str]:
+    """The metrics of the report's main tables: the variance of the first tracked state,
+    the declared metrics, the RMSE of every tracked state (the virtual engine: the paper's
+    five)."""
+    tracked = system.reference.tracked
+    return [f"{tracked[0]}_variance", *(m.name for m in system.metrics),
+            *(f"rmse_{t}" for t in tracked)]
 
 
 # -- a tiny document model rendered to Markdown and to HTML -------------------------------------
@@ -175,29 +188,35 @@ def _name(c: str) -> str:
     return label(c)
 
 
-def _metric_table(summary: dict[str, Any], metrics: list[str]) -> Table:
+def _metric_table(
+    summary: dict[str, Any], metrics: list[str], system: System | None = None,
+    paper: bool = True,
+) -> Table:
+    """Ours with its 95 % CI per metric, beside the paper's value with `paper`."""
+    system = load_system(system)
     header = ["controller"]
     for m in metrics:
-        label = _METRIC_LABELS[m][0]
-        header += [f"{label}: ours", "95 % CI", f"{label}: paper"]
+        lab = metric_label(system, m)[0]
+        header += [f"{lab}: ours", "95 % CI"] + ([f"{lab}: paper"] if paper else [])
     rows = []
     for c, entry in summary["controllers"].items():
         row = [_name(c)]
         for m in metrics:
-            share = _METRIC_LABELS[m][1]
-            paper = PAPER_TABLE.get(c, {}).get(m)
+            share = metric_label(system, m)[1]
             row += [
-                _fmt(entry[m], share),
+                _fmt(entry.get(m), share),
                 _fmt_ci(entry.get("ci95", {}).get(m), share),
-                _fmt(paper, share),
             ]
+            if paper:
+                row.append(_fmt(PAPER_TABLE.get(c, {}).get(m), share))
         rows.append(row)
     return Table(header, rows)
 
 
-def _paired_table(summary: dict[str, Any]) -> Table | None:
+def _paired_table(summary: dict[str, Any], system: System | None = None) -> Table | None:
+    system = load_system(system)
     rows = []
-    metrics = list(_METRIC_LABELS)
+    metrics = report_metrics(system)
     ref = summary["study"].get("paired_reference", "gem")
     for c, entry in summary["controllers"].items():
         d = entry.get(f"paired_difference_vs_{ref}")
@@ -205,24 +224,26 @@ def _paired_table(summary: dict[str, Any]) -> Table | None:
             continue
         row = [f"{_name(c)} − {_name(ref)} ({d['runs']} paired runs)"]
         for m in metrics:
-            share = _METRIC_LABELS[m][1]
+            share = metric_label(system, m)[1]
             row.append(f"{_fmt(d[m]['mean'], share)} {_fmt_ci(d[m].get('ci95'), share)}")
         rows.append(row)
     if not rows:
         return None
-    return Table(["difference"] + [_METRIC_LABELS[m][0] for m in metrics], rows)
+    return Table(["difference"] + [metric_label(system, m)[0] for m in metrics], rows)
 
 
-def _ablation_table(summary: dict[str, Any]) -> Table | None:
+def _ablation_table(summary: dict[str, Any], system: System | None = None) -> Table | None:
     """room and gain_realised (gemsmpc.experiments.ablation), or None without them."""
+    system = load_system(system)
     room = summary.get("room")
     if not room:
         return None
-    metrics = [m for m in ("ca50_variance", "share_ca50_ge_13") if m in room]
-    header = ["", *[_METRIC_LABELS[m][0] for m in metrics]]
+    metrics = [m for m in ablation_metrics(system) if m in room]
+    lab = {m: metric_label(system, m) for m in metrics}
+    header = ["", *[lab[m][0] for m in metrics]]
     rows = [["room: NMPC − best truth-ceiling row"] + [
-        f"{_fmt(room[m]['value'], _METRIC_LABELS[m][1])} "
-        f"{_fmt_ci(room[m].get('ci95'), _METRIC_LABELS[m][1])} "
+        f"{_fmt(room[m]['value'], lab[m][1])} "
+        f"{_fmt_ci(room[m].get('ci95'), lab[m][1])} "
         f"({_name(room[m]['best_ceiling_row'])})" for m in metrics]]
     for c, g in summary.get("gain_realised", {}).items():
         rows.append([f"share of the room realised: {_name(c)}"] + [
@@ -231,77 +252,87 @@ def _ablation_table(summary: dict[str, Any]) -> Table | None:
     return Table(header, rows)
 
 
-def _segment_table(summary: dict[str, Any]) -> Table:
-    header = [
-        "controller",
-        "cycles",
-        "IMEP ref [bar]",
-        "mean CA50",
-        "CA50 variance",
-        "share ≥ 13",
-        "share ≤ 2",
-        "RMSE CA50",
-        "mean IMEP",
-        "RMSE IMEP",
-    ]
+def varying_tracked(system: System, summary: dict[str, Any]) -> list[str]:
+    """The tracked states whose reference changes over the study's segments (all of them
+    constant: the first tracked state)."""
+    tracked = list(system.reference.tracked)
+    segs = [seg for e in summary["controllers"].values() for seg in e.get("per_segment", [])]
+    out = [t for t in tracked if len({seg.get(f"ref_{t}") for seg in segs}) > 1]
+    return out or tracked[:1]
+
+
+def _segment_table(summary: dict[str, Any], system: System | None = None) -> Table:
+    """Per reference segment: the references that change, then for the first tracked state
+    its mean, variance, the declared metrics and its RMSE, then mean and RMSE of the other
+    tracked states (the engine: IMEP ref; CA50 mean, variance, shares ≥ 13 / ≤ 2, RMSE;
+    IMEP mean, RMSE)."""
+    system = load_system(system)
+    tracked = list(system.reference.tracked)
+    t0, others = tracked[0], tracked[1:]
+    varying = varying_tracked(system, summary)
+    header = ["controller", "cycles"]
+    header += [f"{state_label(system, t)} ref" + (f" [{state_unit(system, t)}]"
+               if state_unit(system, t) else "") for t in varying]
+    lab0 = state_label(system, t0)
+    header += [f"mean {lab0}", f"{lab0} variance"]
+    for m in system.metrics:
+        op = "≥" if m.kind == "share_ge" else "≤"
+        who = "" if m.state == t0 else f"{state_label(system, m.state)} "
+        header.append(f"share {who}{op} {m.threshold:g}")
+    header.append(f"RMSE {lab0}")
+    for t in others:
+        header += [f"mean {state_label(system, t)}", f"RMSE {state_label(system, t)}"]
     rows = []
     for c, e in summary["controllers"].items():
         for seg in e.get("per_segment", []):
-            rows.append(
-                [
-                    _name(c),
-                    f"{seg['cycles'][0]}–{seg['cycles'][1]}",
-                    f"{seg['ref_imep']:g}",
-                    f"{seg['mean_ca50']:.3f}",
-                    f"{seg['ca50_variance']:.3f}",
-                    _fmt(seg["share_ca50_ge_13"], True),
-                    _fmt(seg["share_ca50_le_2"], True),
-                    f"{seg['rmse_ca50']:.4f}",
-                    f"{seg['mean_imep']:.4f}",
-                    f"{seg['rmse_imep']:.4f}",
-                ]
-            )
+            row = [_name(c), f"{seg['cycles'][0]}–{seg['cycles'][1]}"]
+            row += [f"{seg[f'ref_{t}']:g}" for t in varying]
+            row += [f"{seg[f'mean_{t0}']:.3f}", f"{seg[f'{t0}_variance']:.3f}"]
+            row += [_fmt(seg.get(m.name), True) for m in system.metrics]
+            row.append(f"{seg[f'rmse_{t0}']:.4f}")
+            for t in others:
+                row += [f"{seg[f'mean_{t}']:.4f}", f"{seg[f'rmse_{t}']:.4f}"]
+            rows.append(row)
     return Table(header, rows)
 
 
-def _timing_table(summary: dict[str, Any]) -> Table:
-    header = [
-        "controller",
-        "mean [ms]",
-        "median [ms]",
-        "p95 [ms]",
-        "max [ms]",
-        f"≤ {1e3 * CYCLE_TIME_S:.0f} ms",
-        "paper's GEM-SMPC 1.25 s / mean",
-        "iterations mean / median",
-        "failures",
-        "fallbacks",
-        "slack active",
-        "misfires",
-        "solves",
-    ]
+def _timing_table(summary: dict[str, Any], system: System | None = None) -> Table:
+    """Solve times and counts; for the virtual engine also the share within one engine
+    cycle and the factor to the paper's GEM-SMPC mean."""
+    system = load_system(system)
+    engine = is_shipped_engine(system)
+    count = failure_count_key(system)
+    header = ["controller", "mean [ms]", "median [ms]", "p95 [ms]", "max [ms]"]
+    if engine:
+        header += [f"≤ {1e3 * CYCLE_TIME_S:.0f} ms", "paper's GEM-SMPC 1.25 s / mean"]
+    header += ["iterations mean / median", "failures", "fallbacks", "slack active", count,
+               "solves"]
     rows = []
     for c, e in summary["controllers"].items():
         t = e["solve_time_s"]
         it = e["iterations"]
         its = "—" if it["mean"] is None else f"{it['mean']:.1f} / {it['median']:.0f}"
-        rows.append(
-            [
-                _name(c),
-                f"{1e3 * t['mean']:.2f}",
-                f"{1e3 * t['median']:.2f}",
-                f"{1e3 * t['p95']:.2f}",
-                f"{1e3 * t['max']:.1f}",
+        row = [
+            _name(c),
+            f"{1e3 * t['mean']:.2f}",
+            f"{1e3 * t['median']:.2f}",
+            f"{1e3 * t['p95']:.2f}",
+            f"{1e3 * t['max']:.1f}",
+        ]
+        if engine:
+            row += [
                 f"{100 * t['share_within_cycle']:.1f} %",
                 f"{PAPER_GEM_SOLVE_TIME_S / t['mean']:.0f}× faster" if t["mean"] > 0 else "—",
-                its,
-                str(e["failures"]),
-                str(e["fallbacks"]),
-                f"{100 * e['slack_active_share']:.2f} %",
-                str(e["misfires"]),
-                str(e["solves"]),
             ]
-        )
+        row += [
+            its,
+            str(e["failures"]),
+            str(e["fallbacks"]),
+            f"{100 * e['slack_active_share']:.2f} %",
+            str(e.get(count, "—")),
+            str(e["solves"]),
+        ]
+        rows.append(row)
     return Table(header, rows)
 
 
@@ -398,18 +429,17 @@ def _load_or_summarize(study_dir: Path, n_boot: int) -> dict[str, Any]:
 def _predicted_distributions(
     study_dir: Path,
     out: Path,
-    settings: dict[str, Any],
+    st: Any,
     models_dir: str | Path | None,
     tables: dict[str, Any],
 ) -> list[Block]:
     """The figure of predicted distributions at one cycle of run 0 (replayed with the models;
-    `gemsmpc.report.plans`), or a note why there is none."""
+    `gemsmpc.report.plans`), or a note why there is none. `st`: the study's StudySettings."""
     from gemsmpc.controllers.table import entry
-    from gemsmpc.experiments.protocol import StudySettings
     from gemsmpc.report.plans import replay_cycle, replay_plans
     from gemsmpc.report.study_figures import plot_predicted_distributions
 
-    st = StudySettings.from_json(settings)
+    system = st.system
     head = Heading("Predicted distributions (one cycle)")
     if not any(n in tables and entry(n).needs_models for n in st.controllers):
         return []  # baselines only: nothing is planned
@@ -417,17 +447,17 @@ def _predicted_distributions(
         return [head, Para("No models directory with models.json: the plans cannot be replayed.")]
     recorded = {}
     for name, t in tables.items():
-        grid = controller_arrays(t, st.cycles)
+        grid = controller_arrays(t, st.cycles, system)
         if 0 in grid["runs"]:
             run = t.filter(t.column("run").to_numpy() == 0).sort_by("cycle")
             recorded[name] = np.column_stack(
-                [run.column(c).to_numpy() for c in ("ca50_meas", "imep_meas", "dpmax_meas")]
+                [run.column(f"{s}_meas").to_numpy() for s in system.state_names]
             )
     k = replay_cycle(st)
     plans = replay_plans(st, models_dir, recorded, k)
     if not plans:
         return []
-    plot_predicted_distributions(plans, k, out / "predicted_distributions.png")
+    plot_predicted_distributions(plans, k, out / "predicted_distributions.png", system)
     same = [n for n, p in plans.items() if p.state_matches]
     note = (
         "the replayed state equals the recorded one for every controller"
@@ -462,6 +492,42 @@ def copy_model_figures(models_dir: Path | None, out_dir: Path) -> list[Path]:
     return copied
 
 
+def _reference_text(system: System, st: Any) -> str:
+    """The reference of the study in words (the engine: "CA50 reference 7 °CA; IMEP
+    reference 2.8, 2.2, 3.2, 3.9 bar, each for 30 cycles")."""
+    rows = [(c, v) for c, v in st.schedule if c < st.cycles]
+    firsts = [c for c, _ in rows]
+    seg = firsts[1] - firsts[0] if len(firsts) > 1 else None
+    regular = seg is not None and firsts == [i * seg for i in range(len(firsts))]
+    parts = []
+    for j, t in enumerate(system.reference.tracked):
+        values = [v[j] for _, v in rows]
+        unit = state_unit(system, t)
+        lab = f"{state_label(system, t)} reference"
+        if len(set(values)) == 1:
+            parts.append(f"{lab} {values[0]:g} {unit}".rstrip())
+            continue
+        text = f"{lab} {', '.join(f'{v:g}' for v in values)} {unit}".rstrip()
+        if regular:
+            text += f", each for {seg} cycles"
+        else:
+            text += f", from cycles {', '.join(map(str, firsts))}"
+        parts.append(text)
+    return "; ".join(parts)
+
+
+def _start_text(system: System, start: Any) -> str:
+    if start == "trim":
+        return "the plant's steady state under the trim input of the first reference."
+    if start == "safe":
+        return "the plant's steady state under the safe input."
+    shown = ", ".join(
+        f"{state_label(system, n)} = {v:g} {display_unit(u)}".rstrip()
+        for n, v, u in zip(system.state_names, start, system.state_units, strict=True)
+    )
+    return f"the state {shown}."
+
+
 def build_report(
     study_dir: str | Path,
     out_dir: str | Path,
@@ -470,50 +536,51 @@ def build_report(
 ) -> Path:
     """Write report.md, report.html and the figures into out_dir; returns report.md's path.
 
-    `models_dir` defaults to the one recorded in the study manifest.
+    `models_dir` defaults to the one recorded in the study manifest. The tables and figures
+    are labelled from the study's system (recorded in its manifest).
 
     # Errors
     FileNotFoundError if study_dir is not a study; ValueError if it has no finished run.
     """
     from gemsmpc.report.study_figures import (
-        plot_ca50_trajectories,
         plot_mean_trajectories,
         plot_solve_times,
+        plot_state_trajectories,
         plot_tradeoff,
     )
 
     study_dir, out = Path(study_dir), Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(study_dir)
+    st = manifest_settings(manifest, str(study_dir / "manifest.json"))
+    system = st.system
+    engine = is_shipped_engine(system)
+    out.mkdir(parents=True, exist_ok=True)
     settings = manifest["settings"]
     summary = _load_or_summarize(study_dir, n_boot)
     tables = load_runs(study_dir)
-    arrays = {c: controller_arrays(t, int(settings["cycles"])) for c, t in tables.items()}
-    plot_ca50_trajectories(arrays, out / "ca50_trajectories.png")
-    plot_mean_trajectories(arrays, out / "mean_trajectories.png")
-    plot_solve_times(arrays, out / "solve_times.png")
-    plot_tradeoff(summary, out / "tradeoff.png")
+    arrays = {c: controller_arrays(t, st.cycles, system) for c, t in tables.items()}
+    first = trajectory_state(system)
+    traj_png = f"{first}_trajectories.png"
+    plot_state_trajectories(arrays, out / traj_png, system)
+    plot_mean_trajectories(arrays, out / "mean_trajectories.png", system)
+    plot_solve_times(arrays, out / "solve_times.png", system)
+    plot_tradeoff(summary, out / "tradeoff.png", system)
     mdir = models_dir if models_dir is not None else manifest.get("models_dir")
     model_figs = copy_model_figures(Path(mdir) if mdir else None, out)
 
     runs = {c: e["runs"] for c, e in summary["controllers"].items()}
     complete = summary["study"]["complete"]
-    refs = ", ".join(f"{v:g}" for v in settings["imep_refs"])
+    tracked = system.reference.tracked
+    lab0 = state_label(system, first)
     blocks: list[Block] = [
-        Heading("GEM-SMPC closed-loop study", 1),
+        Heading("GEM-SMPC closed-loop study" + ("" if engine else f": {system.name}"), 1),
         Para(
-            f"Plant: `{settings['plant']}` (version {manifest.get('plant_version')}). "
-            f"{settings['cycles']} cycles per run; CA50 reference {settings['ca50_ref']:g} °CA; "
-            f"IMEP reference {refs} bar, each for {settings['segment']} cycles. Runs per "
+            f"System: `{system.name}` (version {system.version}). "
+            f"{st.cycles} cycles per run; {_reference_text(system, st)}. Runs per "
             f"controller: {', '.join(f'{_name(c)} {n}' for c, n in runs.items())} of "
-            f"{settings['runs']}{'' if complete else ' (study incomplete: partial results)'}. "
-            f"Study seed {settings['seed']}; run r's plant noise is the same for every "
-            "controller (paired comparison). Start: "
-            + (
-                "the engine's steady state under the trim input of the first reference."
-                if settings["start"] == "trim"
-                else "the engine's steady state under the safe input."
-            )
+            f"{st.runs}{'' if complete else ' (study incomplete: partial results)'}. "
+            f"Study seed {st.seed}; run r's plant noise is the same for every "
+            "controller (paired comparison). Start: " + _start_text(system, st.start)
         ),
     ]
     others = [c for c in summary["controllers"] if c in TABLE and not TABLE[c].paper]
@@ -523,21 +590,25 @@ def build_report(
             + "; ".join(f"**{_name(c)}**: {TABLE[c].help}" for c in others)
             + "."
         ))
+    ci_text = ("Confidence intervals: 95 % BCa bootstrap over runs "
+               f"({summary['study']['bootstrap']['resamples']} resamples, seeded).")
+    if engine:
+        ci_text += (
+            f" Paper columns are **{PAPER_LABEL}** (its data-driven plant and hardware): "
+            "context, not targets; the virtual engine is another plant, so only the ranking "
+            "and orders of magnitude are comparable."
+        )
+    declared = [m.name for m in system.metrics]
     blocks += [
-        Para(
-            "Confidence intervals: 95 % BCa bootstrap over runs "
-            f"({summary['study']['bootstrap']['resamples']} resamples, seeded). Paper columns "
-            f"are **{PAPER_LABEL}** (its data-driven plant and hardware): context, not targets; "
-            "the virtual engine is another plant, so only the ranking and orders of magnitude "
-            "are comparable."
-        ),
-        Heading("CA50 variance and constraint violations (paper: Table teble:variance)"),
-        _metric_table(summary, ["ca50_variance", "share_ca50_ge_13", "share_ca50_le_2"]),
-        Heading("Mean tracking (paper: Table teble:mean)"),
+        Para(ci_text),
+        Heading(f"{lab0} variance and constraint violations"
+                + (" (paper: Table teble:variance)" if engine else "")),
+        _metric_table(summary, [f"{first}_variance", *declared], system, paper=engine),
+        Heading("Mean tracking" + (" (paper: Table teble:mean)" if engine else "")),
         Para("RMSE over cycles of the run-mean trajectory against the reference."),
-        _metric_table(summary, ["rmse_ca50", "rmse_imep"]),
+        _metric_table(summary, [f"rmse_{t}" for t in tracked], system, paper=engine),
     ]
-    paired = _paired_table(summary)
+    paired = _paired_table(summary, system)
     if paired is not None:
         blocks += [
             Heading(f"Paired differences to {_name(summary['study']['paired_reference'])}"),
@@ -548,33 +619,39 @@ def build_report(
             ),
             paired,
         ]
-    ablation = _ablation_table(summary)
+    ablation = _ablation_table(summary, system)
     if ablation is not None:
         blocks += [
             Heading("What each part buys: room and share realised"),
             Para(
                 "Room: how much lower the metric is with a perfect uncertainty model (the "
-                "truth-ceiling rows: a decoder distilled from the virtual engine's true "
-                "residual law, bench only) than with nominal NMPC. Share realised: (NMPC − "
+                "truth-ceiling rows: a decoder distilled from the plant's true residual "
+                "law, bench only) than with nominal NMPC. Share realised: (NMPC − "
                 "controller) / room; 1 = all of it, above 1 = more than the ceiling rows "
-                "(possible: a more conservative plan trades IMEP tracking for variance), "
+                "(possible: a more conservative plan trades tracking for variance), "
                 f"below 0 = worse than NMPC. {summary['room']['runs']} paired runs, 95 % BCa "
                 "CIs."
             ),
             ablation,
         ]
+    varying = varying_tracked(system, summary)
+    step = state_label(system, varying[0]) if len(varying) == 1 else "reference"
+    timing = ("Wall time of one `controller.solve` call on this machine")
+    if engine:
+        timing += (f"; the paper reports {PAPER_GEM_SOLVE_TIME_S} s per GEM-SMPC solve on "
+                   "its hardware; one engine cycle at 1,500 rpm lasts 80 ms")
+    timing += (". Failures: IPOPT did not report success; fallbacks: the applied input was "
+               "the controller's fallback.")
+    if system.failure is not None:
+        timing += (f" {failure_count_key(system)}: cycles with the plant's "
+                   f"{system.failure.name} flag.")
     blocks += [
-        Heading("Per IMEP step"),
+        Heading(f"Per {step} step"),
         Para("The same metrics per reference segment (point estimates, no CIs)."),
-        _segment_table(summary),
+        _segment_table(summary, system),
         Heading("Solve times"),
-        Para(
-            f"Wall time of one `controller.solve` call on this machine; the paper reports "
-            f"{PAPER_GEM_SOLVE_TIME_S} s per GEM-SMPC solve on its hardware; one engine cycle "
-            "at 1,500 rpm lasts 80 ms. Failures: IPOPT did not report success; fallbacks: "
-            "the applied input was the controller's fallback."
-        ),
-        _timing_table(summary),
+        Para(timing),
+        _timing_table(summary, system),
         *_policy_blocks(summary),
     ]
     check = _plan_check_table(summary)
@@ -593,32 +670,57 @@ def build_report(
             ),
             check,
         ]
+    spec = system.states[system.state_index(first)]
+    unit0 = state_unit(system, first)
+    shares = [metric_label(system, m)[0] for m in declared]
     blocks += [
         Heading("Figures"),
         Image(
-            "ca50_trajectories.png",
-            "CA50 over the cycles per controller: mean (bold), 5–95 % band across runs, set "
-            "point (dashed), constraint box [2, 13] °CA (dotted); vertical lines: IMEP steps.",
+            traj_png,
+            f"{lab0} over the cycles per controller: mean (bold), 5–95 % band across runs, set "
+            f"point (dashed), constraint box [{spec.low:g}, {spec.high:g}] {unit0} (dotted); "
+            f"vertical lines: {step} steps.".replace("  ", " "),
         ),
         Image(
             "mean_trajectories.png",
-            "Mean CA50 (top) and mean IMEP (bottom) of every controller against the reference.",
+            "Mean "
+            + " and mean ".join(
+                f"{state_label(system, t)} ({pos})"
+                for t, pos in zip(tracked, _positions(len(tracked)), strict=True)
+            )
+            + " of every controller against the reference.",
         ),
         Image("solve_times.png", "Solve-time histogram per controller."),
         Image(
             "tradeoff.png",
-            "Trade-offs: CA50 variance against IMEP RMSE, and share CA50 ≥ 13 against share "
-            "CA50 ≤ 2, one point per controller with its 95 % CI cross (the per-step table "
-            "above shows where the differences arise).",
+            _tradeoff_caption(system, shares),
         ),
     ]
-    blocks += _predicted_distributions(study_dir, out, settings, mdir, tables)
+    blocks += _predicted_distributions(study_dir, out, st, mdir, tables)
     if model_figs:
         blocks.append(Heading("Uncertainty model (from the models directory)"))
         blocks += [
             Image(p.relative_to(out).as_posix(), p.stem.replace("_", " ")) for p in model_figs
         ]
     md = render_markdown(blocks)
+    title = "GEM-SMPC study" + ("" if engine else f": {system.name}")
     atomic_write(out / "report.md", md.encode())
-    atomic_write(out / "report.html", render_html(blocks, out, "GEM-SMPC study").encode())
+    atomic_write(out / "report.html", render_html(blocks, out, title).encode())
     return out / "report.md"
+
+
+def _positions(n: int) -> list[str]:
+    if n == 1:
+        return ["top"]
+    if n == 2:
+        return ["top", "bottom"]
+    return [f"row {i + 1}" for i in range(n)]
+
+
+def _tradeoff_caption(system: System, shares: list[str]) -> str:
+    from gemsmpc.report.study_figures import tradeoff_pairs
+
+    parts = [f"{metric_label(system, y)[0].split(' [')[0]} against "
+             f"{metric_label(system, x)[0].split(' [')[0]}" for x, y in tradeoff_pairs(system)]
+    return ("Trade-offs: " + ", and ".join(parts) + ", one point per controller with its "
+            "95 % CI cross (the per-step table above shows where the differences arise).")

@@ -21,8 +21,7 @@ from gemsmpc.controllers.base import Solution
 from gemsmpc.controllers.table import build_controller, entry
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings, plan_check_entropy
-from gemsmpc.plant.interface import initial_state
-from gemsmpc.system import load_system
+from gemsmpc.experiments.start import start_state
 
 F64 = npt.NDArray[np.float64]
 
@@ -33,7 +32,7 @@ CLOUD_DRAWS = 2000
 @dataclass
 class CyclePlan:
     """One controller's plan at the replayed cycle: its `Solution` (physical units), the
-    Monte Carlo samples of x_1..x_N under the same policy (physical, (CLOUD_DRAWS, 3) each;
+    Monte Carlo samples of x_1..x_N under the same policy (physical, (CLOUD_DRAWS, n_x) each;
     empty for NMPC and Gaussian SMPC), and whether the replay met the recorded state."""
 
     solution: Solution
@@ -42,9 +41,17 @@ class CyclePlan:
 
 
 def replay_cycle(settings: StudySettings) -> int:
-    """The cycle the figure shows: the middle of the second reference segment (the low-load
-    step of the protocol), or the last cycle of a shorter study."""
-    return min(settings.cycles - 1, settings.segment + settings.segment // 2)
+    """The cycle the figure shows: the middle of the second reference segment (the
+    engine's protocol: its low-load step), or of the first when the study has one, or the
+    last cycle of a shorter study."""
+    if settings.segment is not None:  # the engine's schedule of IMEP steps
+        return min(settings.cycles - 1, settings.segment + settings.segment // 2)
+    segments = settings.segments()
+    lo, hi = segments[1] if len(segments) > 1 else segments[0]
+    if len(segments) > 1 and hi == settings.cycles - 1:
+        # the last segment runs to the end: its length is that of the one before
+        hi = min(hi, lo + (segments[0][1] - segments[0][0]))
+    return min(settings.cycles - 1, lo + (hi - lo + 1) // 2)
 
 
 def replay_plans(
@@ -54,18 +61,16 @@ def replay_plans(
     cycle: int | None = None,
 ) -> dict[str, CyclePlan]:
     """The plans of cycle `cycle` (default `replay_cycle`) of run 0, per model controller of
-    the study. `recorded[name]` (cycles, 3): the recorded measured states of run 0, to check
+    the study. `recorded[name]` (cycles, n_x): the recorded measured states of run 0, to check
     the replay against (a mismatch is reported in `state_matches`, not an error)."""
     from gemsmpc.models import load_models
 
     k = replay_cycle(settings) if cycle is None else int(cycle)
     short = dataclasses.replace(settings, cycles=k + 1, plan_check_draws=0)
     models = load_models(Path(models_dir))
-    system = load_system(settings.plant)
+    system = settings.system
     plant = system.make_plant()
-    x0, u_start = initial_state(
-        system, plant, settings.start, settings.ca50_ref, settings.imep_refs[0]
-    )
+    x0, u_start = start_state(system, plant, settings.start, settings.reference()[0])
     out: dict[str, CyclePlan] = {}
     for name in settings.controllers:
         if not entry(name).needs_models:
@@ -86,7 +91,7 @@ def replay_plans(
         )
         if "sol" not in got:
             continue
-        state = np.array([cols["ca50_meas"][k], cols["imep_meas"][k], cols["dpmax_meas"][k]])
+        state = np.array([cols[f"{s}_meas"][k] for s in system.state_names])
         rec = None if recorded is None else recorded.get(name)
         matches = bool(rec is not None and np.array_equal(np.asarray(rec)[k], state))
         check = got.get("check")
