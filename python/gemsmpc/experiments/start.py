@@ -46,8 +46,9 @@ def trim_steady_state(system: System, plant: Any, reference: F64) -> tuple[F64, 
     input as that allows.
 
     Solved by bounded least squares over the inputs and the untracked states (each scaled
-    to its box): the steady-state residual (mean(x, u) − x) / box width of every state, and
-    a weak pull 1e-3 · (u − u_safe) / input span.
+    to its box): the steady-state residual (mean(x, u) − x) / box width of every state with
+    a weak pull 1e-3 · (u − u_safe) / input span (it picks one of many solutions), then the
+    residual alone from there (the pull must not move the steady state).
 
     # Errors
     ValueError (one line) if the plant has no `mean`, or no input in the box and no state in
@@ -71,13 +72,17 @@ def trim_steady_state(system: System, plant: Any, reference: F64) -> tuple[F64, 
         x[free] = x_lo[free] + z[d.n_u:] * x_span[free]
         return x, u
 
-    def residual(z: F64) -> F64:
+    def gap_of(z: F64) -> F64:
         x, u = unpack(z)
-        gap = (np.asarray(mean(x, u), dtype=np.float64) - x) / x_span
-        return np.concatenate((gap, 1e-3 * (z[: d.n_u] - z_safe)))
+        return (np.asarray(mean(x, u), dtype=np.float64) - x) / x_span
 
+    def pulled(z: F64) -> F64:
+        return np.concatenate((gap_of(z), 1e-3 * (z[: d.n_u] - z_safe)))
+
+    tol = {"xtol": 1e-14, "ftol": 1e-14, "gtol": 1e-14}
     z0 = np.concatenate((np.clip(z_safe, 0.0, 1.0), np.full(len(free), 0.5)))
-    sol = least_squares(residual, z0, bounds=(0.0, 1.0), xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    sol = least_squares(pulled, z0, bounds=(0.0, 1.0), **tol)
+    sol = least_squares(gap_of, sol.x, bounds=(0.0, 1.0), **tol)
     x, u = unpack(sol.x)
     gap = (np.asarray(mean(x, u), dtype=np.float64) - x) / x_span
     if not np.all(np.abs(gap) < TRIM_TOL):
@@ -111,6 +116,8 @@ def start_state(
     if start == "trim" and is_shipped_engine(system):
         # the engine's own trim (its numbers: the start of every engine study so far)
         return initial_state(system, plant, "trim", float(ref[0]), float(ref[1]))
+    if start == "trim":
+        require_mean(plant, system.plant, "the trim start")
     steady = getattr(plant, "steady_state", None)
     if not callable(steady):
         raise ValueError(f"start {start!r} needs the plant's steady_state(u); {system.plant} "

@@ -685,7 +685,7 @@ def build_report(
             "mean_trajectories.png",
             "Mean "
             + " and mean ".join(
-                f"{state_label(system, t)} ({pos})"
+                f"{state_label(system, t)}{pos}"
                 for t, pos in zip(tracked, _positions(len(tracked)), strict=True)
             )
             + " of every controller against the reference.",
@@ -710,11 +710,12 @@ def build_report(
 
 
 def _positions(n: int) -> list[str]:
+    """Where each tracked state's panel is in the figure of mean trajectories."""
     if n == 1:
-        return ["top"]
+        return [""]
     if n == 2:
-        return ["top", "bottom"]
-    return [f"row {i + 1}" for i in range(n)]
+        return [" (top)", " (bottom)"]
+    return [f" (row {i + 1})" for i in range(n)]
 
 
 def _tradeoff_caption(system: System, shares: list[str]) -> str:
