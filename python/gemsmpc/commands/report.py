@@ -14,7 +14,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "report",
         help="report of a closed-loop study (report.md, report.html, PNG figures)",
         description="Write report.md, a self-contained report.html and the PNG figures of a "
-        "study directory (finished runs; partial studies are labelled as such).",
+        "study directory (finished runs; partial studies are labelled as such), labelled from "
+        "the study's system (recorded in its manifest; --system is not used).",
     )
     p.add_argument("--study", type=Path, required=True, help="study directory")
     p.add_argument("--out", type=Path, required=True, help="report directory")

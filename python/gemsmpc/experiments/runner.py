@@ -186,10 +186,11 @@ def prepare_study(
 
     Everything is checked before anything is written, so a refused start leaves the folder
     as it was (not even created): the settings (`StudySettings` checks itself, including the
-    controller options), the models (loaded, for any model controller), every controller
-    (built once here with its options; with `keep_controllers` the in-process executor
-    reuses them), the plant and
-    its start state, the study directory (`check_study_dir`). Then the directory is created
+    controller options), the models (loaded, for any model controller), the plant of the
+    settings' system and the rows that need its true mean (`ablation.check_plant_rows`),
+    every controller (built once here with its options; with `keep_controllers` the
+    in-process executor reuses them), the start state (`start.start_state`), the study
+    directory (`check_study_dir`). Then the directory is created
     and locked (`study_lock`, held until `close()`), leftover temporary files are removed,
     the manifest is created and the finished runs are checked.
 
