@@ -643,7 +643,8 @@ def build_report(
     timing += (". Failures: IPOPT did not report success; fallbacks: the applied input was "
                "the controller's fallback.")
     if system.failure is not None:
-        timing += (f" {failure_count_key(system)}: cycles with the plant's "
+        key = failure_count_key(system)
+        timing += (f" {key[:1].upper()}{key[1:]}: cycles with the plant's "
                    f"{system.failure.name} flag.")
     blocks += [
         Heading(f"Per {step} step"),
