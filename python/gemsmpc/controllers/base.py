@@ -43,16 +43,15 @@ from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
 from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult, SxNlpSolver
-from gemsmpc.plant.engine import VirtualEngine
+from gemsmpc.system import System, load_system
 
-DEFAULT_CA50_REF = VirtualEngine.CA50_SET_POINT
 SLACK_ACTIVE_TOL = 1e-6
 
 
 class Decision(Protocol):
     """What the closed loop reads of one solve (every controller's result has these).
 
-    `u0` (3,) physical input to apply; `wall_time` [s] the controller's own figure;
+    `u0` (n_u,) physical input to apply; `wall_time` [s] the controller's own figure;
     `slacks` (n_s,) normalised slack values; `fallback` names the fallback rule when the
     applied input is not the solver's optimum (None otherwise).
     """
@@ -68,8 +67,8 @@ class Decision(Protocol):
 
 
 class Controller(Protocol):
-    """The interface of every controller of a study: `solve(x (3,), reference (2,))`
-    returns a `Decision`; `reset()` forgets the warm start (a new run)."""
+    """The interface of every controller of a study: `solve(x (n_x,), reference
+    (n_tracked,))` returns a `Decision`; `reset()` forgets the warm start (a new run)."""
 
     def solve(self, x: np.ndarray, reference: Any) -> Decision: ...
 
@@ -78,8 +77,9 @@ class Controller(Protocol):
 
 @dataclass
 class Plan:
-    """A decoded OCP solution in normalised units: inputs u (N, 3), state means (N+1, 3)
-    (row 0 is the measured state), state covariances (N+1, 3, 3), slacks (n_s,); for the
+    """A decoded OCP solution in normalised units: inputs u (N, n_u), state means
+    (N+1, n_x) (row 0 is the measured state), state covariances (N+1, n_x, n_x), slacks
+    (n_s,) = (n_x + n_u,); for the
     sample OCPs the predicted samples (see `Solution`), empty tuples otherwise."""
 
     u: np.ndarray
@@ -96,7 +96,8 @@ class Solution:
     """One controller solve, physical units.
 
     `u0` is the input to apply (clipped to the input box; the fallback input on failure);
-    `u_plan` (N, 3) the planned mean inputs; `x_mean` (N+1, 3) and `x_cov` (N+1, 3, 3) the
+    `u_plan` (N, n_u) the planned mean inputs; `x_mean` (N+1, n_x) and `x_cov`
+    (N+1, n_x, n_x) the
     predicted state means and covariances (row 0: the measured state, zero covariance);
     `slacks` the slack values (normalised units) and `slack_active` whether any exceeds 1e-6.
     `warm`: the solve started from the previous solution; `retried`: the status of a failed
@@ -104,10 +105,10 @@ class Solution:
 
     The distribution the sample OCPs (PC-SMPC, GEM-SMPC) plan for, physical units (empty
     tuples for NMPC, Gaussian SMPC and after a failure without a previous plan):
-    `x_samples[i-1]` (n_i, 3) the predicted samples of the state at step i = 1..N (the OCP's
+    `x_samples[i-1]` (n_i, n_x) the predicted samples of the state at step i = 1..N (the OCP's
     propagation x̄_i through f̂ and the decoder), `sample_weights[i-1]` (n_i,) their
     expectation weights (every expectation of the OCP at step i is this weighted average;
-    ≥ 0 and summing to 1 with the default estimator), `u_samples[i-1]` (n_i', 3) the inputs
+    ≥ 0 and summing to 1 with the default estimator), `u_samples[i-1]` (n_i', n_u) the inputs
     the samples of step i = 1..N−1 are propagated with (saturated to the input box by
     default), so `x_samples[i]` is the propagation of `u_samples[i-1]`.
     """
@@ -129,8 +130,8 @@ class Solution:
     fallback: str | None = None
     error: str | None = None
     retried: str | None = None
-    x_ref: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    u_trim: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    x_ref: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    u_trim: np.ndarray = field(default_factory=lambda: np.zeros(0))
     x_samples: tuple[np.ndarray, ...] = ()
     u_samples: tuple[np.ndarray, ...] = ()
     sample_weights: tuple[np.ndarray, ...] = ()
@@ -151,26 +152,116 @@ class _WarmState:
     trim: Trim | None = None  # the trim of the reference the plan was made for
 
 
-def parse_reference(reference: float | Sequence[float]) -> tuple[float, float]:
-    """(CA50_ref, IMEP_ref) from an IMEP reference or a pair; CA50 defaults to 7 °CA."""
-    if np.ndim(reference) == 0:
-        pair = (DEFAULT_CA50_REF, float(reference))  # type: ignore[arg-type]
-    else:
-        r = np.asarray(reference, dtype=np.float64).ravel()
-        if r.shape != (2,):
-            raise ValueError(f"reference: expected IMEP_ref or (CA50_ref, IMEP_ref), got {r}")
-        pair = (float(r[0]), float(r[1]))
-    if not all(np.isfinite(pair)):
-        raise ValueError(f"reference: must be finite, got {pair}")
-    return pair
+class ReferenceParser:
+    """The reference of a system's tracked states from what callers pass (one home).
+
+    `parser(reference)` -> tuple (n_tracked,) of physical values: a sequence with one value
+    per tracked state, in the system's order (`system.reference.tracked`); or one number,
+    accepted when exactly one tracked state varies over the system's reference schedule
+    (n_tracked == 1 included): the number is that state's value, the others take their
+    (constant) scheduled values. For the engine, tracked (CA50, IMEP) with CA50 at 7 °CA
+    throughout, a number is the IMEP reference. ValueError (one line, naming the tracked
+    states and the system) otherwise.
+    """
+
+    def __init__(self, system: System) -> None:
+        self.system = system
+        ref = system.reference
+        self.tracked = tuple(ref.tracked)
+        self.n = len(self.tracked)
+        values = np.array([v for _, v in ref.schedule], dtype=np.float64).reshape(-1, self.n)
+        varying = [j for j in range(self.n) if np.any(values[:, j] != values[0, j])]
+        if self.n == 1:
+            varying = [0]
+        self._scalar_at = varying[0] if len(varying) == 1 else None
+        self._held = tuple(float(v) for v in values[0])
+
+    def __call__(self, reference: Any) -> tuple[float, ...]:
+        if np.ndim(reference) == 0:
+            at = self._scalar_at
+            if at is None:
+                raise ValueError(
+                    f"reference: one number given, but system {self.system.name!r} tracks "
+                    f"{self.n} states ({', '.join(self.tracked)}) that vary together; give "
+                    f"{self.n} values"
+                )
+            vals = list(self._held)
+            vals[at] = float(reference)
+            out = tuple(vals)
+        else:
+            r = np.asarray(reference, dtype=np.float64).ravel()
+            if r.shape != (self.n,):
+                one = (f" or one value of {self.tracked[self._scalar_at]}"
+                       if self._scalar_at is not None else "")
+                raise ValueError(
+                    f"reference: expected shape ({self.n},) = (n_tracked,) of system "
+                    f"{self.system.name!r} ({', '.join(self.tracked)}){one}, got {r.shape}"
+                )
+            out = tuple(float(v) for v in r)
+        if not all(np.isfinite(out)):
+            raise ValueError(f"reference: must be finite, got {out}")
+        return out
+
+
+def parse_reference(reference: Any, system: System | None = None) -> tuple[float, ...]:
+    """The tracked states' reference of `system` (default: the virtual engine) from a
+    sequence or one number (`ReferenceParser`)."""
+    return ReferenceParser(load_system(system))(reference)
+
+
+def system_of(models: Any) -> System:
+    """The System the models were trained for (`models.system`; the virtual engine for
+    models that do not record one)."""
+    return getattr(models, "system", None) or load_system(None)
+
+
+def check_state(x: Any, system: System) -> np.ndarray:
+    """The measured state as a float64 (n_x,) array; ValueError naming the system's
+    dimension for a wrong shape, or for non-finite values."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    n_x = len(system.states)
+    if x.shape != (n_x,):
+        raise ValueError(f"x: expected shape ({n_x},) = (n_x,) of system {system.name!r}, "
+                         f"got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"x: expected {n_x} finite values, got {x}")
+    return x
+
+
+def check_config_dims(config: ControllerConfig, system: System) -> None:
+    """ValueError unless the configuration's boxes (and so its weights and nominal input)
+    have the system's n_x and n_u."""
+    d = system.dims
+    if (config.n_x, config.n_u) != (d.n_x, d.n_u):
+        raise ValueError(
+            f"controller config: its state box has {config.n_x} rows and its input box "
+            f"{config.n_u}, but system {system.name!r} has n_x = {d.n_x}, n_u = {d.n_u} "
+            "(make it with ControllerConfig.for_system(system))"
+        )
+
+
+def check_network_dims(networks: Any, system: System) -> None:
+    """ValueError unless f̂ maps n_x + n_u -> n_x of the system (the seam's check)."""
+    d = system.dims
+    n_in, n_out = int(networks.fhat.n_in), int(networks.fhat.n_out)
+    if (n_in, n_out) != (d.n_x + d.n_u, d.n_x):
+        raise ValueError(
+            f"models: f̂ maps R^{n_in} -> R^{n_out}, but system {system.name!r} needs "
+            f"R^{d.n_x + d.n_u} -> R^{d.n_x} (n_x + n_u -> n_x)"
+        )
 
 
 def init_model_parts(ctrl: Any, models: Any, config: ControllerConfig) -> None:
     """What every controller on the models derives from them and its configuration, set on
-    `ctrl`: `models`, `norm`, the boxes in normalised units (`x_lo_n`, `x_hi_n`, `u_lo_n`,
-    `u_hi_n`, `x_box_n`, `u_box_n` (3, 2)) and physical (`u_lo`, `u_hi`), the OCP networks,
-    f̂ with its derivatives (`fhat`), the trim solver (`_trims`) and the terminal cost."""
+    `ctrl`: `models`, `system` (`system_of(models)`), `norm`, the boxes in normalised units
+    (`x_lo_n`, `x_hi_n`, `u_lo_n`, `u_hi_n`, `x_box_n` (n_x, 2), `u_box_n` (n_u, 2)) and
+    physical (`u_lo`, `u_hi`), the OCP networks, f̂ with its derivatives (`fhat`), the
+    reference parser (`_reference`), the trim solver (`_trims`) and the terminal cost."""
     ctrl.models = models
+    system = ctrl.system = system_of(models)
+    check_config_dims(config, system)
+    d = system.dims
+    ctrl.n_x, ctrl.n_u = d.n_x, d.n_u
     norm = ctrl.norm = models.normalisation
     box_x, box_u = config.x_box(), config.u_box()
     ctrl.x_lo_n, ctrl.x_hi_n = norm.x_to_n(box_x[:, 0]), norm.x_to_n(box_x[:, 1])
@@ -179,14 +270,18 @@ def init_model_parts(ctrl: Any, models: Any, config: ControllerConfig) -> None:
     ctrl.x_box_n = np.column_stack([ctrl.x_lo_n, ctrl.x_hi_n])
     ctrl.u_box_n = np.column_stack([ctrl.u_lo_n, ctrl.u_hi_n])
     ctrl.networks = models.ocp_networks()
-    fhat = ctrl.fhat = FhatFns(ctrl.networks.fhat_spec)
+    check_network_dims(ctrl.networks, system)
+    fhat = ctrl.fhat = FhatFns(ctrl.networks.fhat_spec, d.n_x, d.n_u)
+    ctrl._reference = ReferenceParser(system)
     ctrl._trims = TrimSolver(
         fhat.f, fhat.jac, norm.x_to_n, norm.u_to_n(np.asarray(config.u_nominal)),
-        ctrl.u_lo_n, ctrl.u_hi_n,
+        ctrl.u_lo_n, ctrl.u_hi_n, tracked=d.tracked, n_x=d.n_x,
+        names=[system.states[t].label or system.states[t].name for t in d.tracked],
+        units=[system.states[t].unit for t in d.tracked],
     )
     # mean operating point: the training means (the origin of the z-score coordinates)
     a, b = fhat.jac_x_u(norm.x_to_n(norm.x_mean), norm.u_to_n(norm.u_mean))
-    ctrl.terminal = terminal_cost(a, b, config.q(), config.r())
+    ctrl.terminal = terminal_cost(a, b, config.q_t(), config.r())
 
 
 class OcpController(ABC):
@@ -209,7 +304,9 @@ class OcpController(ABC):
     def __init__(self, models: Any, config: ControllerConfig | None = None) -> None:
         # Serialises every public method (see the module doc, "Threads").
         self._lock = threading.RLock()
-        self.config = config if config is not None else ControllerConfig()
+        self.config = (
+            config if config is not None else ControllerConfig.for_system(system_of(models))
+        )
         ws = self.config.warm_start
         self.warm_mode: str = self.default_warm_start if ws == "auto" else ws
         init_model_parts(self, models, self.config)
@@ -296,19 +393,21 @@ class OcpController(ABC):
         slacks and multipliers as they were (`warm_retarget`, docs/controllers.md: warm
         iterations at the reference changes of four closed loops 281 → 174 for GEM-SMPC)."""
         out = v.copy()
-        out[self._u_index] += new.u_trim - old.u_trim  # one row per step: (steps, 3)
+        out[self._u_index] += new.u_trim - old.u_trim  # one row per step: (steps, n_u)
         out[self._x_index] += new.x_ref - old.x_ref
         return out
 
-    def trim(self, ca50: float, imep: float) -> Trim:
-        """Trim of f̂ for the reference (physical CA50, IMEP), normalised, cached."""
+    def trim(self, *reference: float) -> Trim:
+        """Trim of f̂ for the reference (physical values of the tracked states, as
+        arguments or one sequence, e.g. `trim(7.0, 2.8)` for the engine's CA50 and IMEP),
+        normalised, cached."""
         with self._lock:
-            return self._trims(ca50, imep)
+            return self._trims(*reference)
 
-    def trim_physical(self, ca50: float, imep: float) -> tuple[np.ndarray, np.ndarray]:
+    def trim_physical(self, *reference: float) -> tuple[np.ndarray, np.ndarray]:
         """(x_ref, u_trim) of the reference in physical units."""
         with self._lock:
-            t = self.trim(ca50, imep)
+            t = self.trim(*reference)
             return self.norm.x_from_n(t.x_ref), self.norm.u_from_n(t.u_trim)
 
     def rust_nlp(self) -> Any:
@@ -316,7 +415,8 @@ class OcpController(ABC):
         return self._nlp
 
     def rollout(self, x_n: np.ndarray, u_n: np.ndarray) -> np.ndarray:
-        """Mean prediction (len(u)+1, 3) of this controller's model from x_n under inputs u_n."""
+        """Mean prediction (len(u)+1, n_x) of this controller's model from x_n under inputs
+        u_n."""
         with self._lock:
             xs = [np.asarray(x_n, dtype=np.float64)]
             for u in np.atleast_2d(u_n):
@@ -365,9 +465,11 @@ class OcpController(ABC):
     def solve(
         self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None = None
     ) -> Solution:
-        """One receding-horizon step at the measured physical state x (3,).
+        """One receding-horizon step at the measured physical state x (n_x,).
 
-        `reference`: IMEP_ref [bar] or (CA50_ref [°CA], IMEP_ref [bar]). `warm=False` forces a
+        `reference`: the tracked states' physical values (n_tracked,), or one number when
+        one tracked state varies (`ReferenceParser`; the engine: IMEP_ref [bar] or
+        (CA50_ref [°CA], IMEP_ref [bar])). `warm=False` forces a
         cold start (benchmarks); by default the previous solution warm-starts this one.
         Raises ValueError only for a malformed state or reference; solver failures are
         returned as flagged Solutions with the fallback input. Thread-safe: concurrent calls
@@ -381,11 +483,8 @@ class OcpController(ABC):
         self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None
     ) -> Solution:
         t0 = time.perf_counter()
-        x = np.asarray(x, dtype=np.float64).ravel()
-        if x.shape != (3,) or not np.all(np.isfinite(x)):
-            raise ValueError(f"x: expected 3 finite values, got {x}")
-        ca50_ref, imep_ref = parse_reference(reference)
-        trim = self.trim(ca50_ref, imep_ref)
+        x = check_state(x, self.system)
+        trim = self._trims(*self._reference(reference))
         x_n = self.norm.x_to_n(x)
         use_warm = self._warm is not None and self.warm_mode != "none"
         if warm is not None:
@@ -468,11 +567,12 @@ class OcpController(ABC):
         u0 = np.clip(self.norm.u_from_n(u0_n), self.u_lo, self.u_hi)
         n = self.horizon
         if plan is None:
+            nx = self.n_x
             plan = Plan(
                 u=np.tile(trim.u_trim, (n, 1)),
-                x_mean=np.vstack([x_n, np.full((n, 3), np.nan)]),
-                x_cov=np.full((n + 1, 3, 3), np.nan),
-                slacks=np.full(6, np.nan),
+                x_mean=np.vstack([x_n, np.full((n, nx), np.nan)]),
+                x_cov=np.full((n + 1, nx, nx), np.nan),
+                slacks=np.full(nx + self.n_u, np.nan),
             )
         std = self.norm.x_std
         x_cov = plan.x_cov * std[None, :, None] * std[None, None, :]

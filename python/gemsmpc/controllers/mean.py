@@ -2,11 +2,12 @@
 
 - NMPC: f̂ alone (no residual model), quadratic objective on the nominal trajectory, the box
   constraints softened by the global slacks (zero backoffs).
-- Gaussian SMPC: mean dynamics f̂(x, u) + [a + B x₀₁; 0] with the linear-Gaussian residual
-  model; covariances propagated by linearising f̂ along the previous plan (shifted; the cold
-  guess on the first solve), see `gaussian.py`; state backoffs κ_x σ in the Cantelli
-  constraints. The covariance is fixed during a solve, so Tr(Q Σ) is a constant and the
-  quadratic objective on the means is the paper's objective_ref up to that constant.
+- Gaussian SMPC: mean dynamics f̂(x, u) + E (a + B x_r) with the linear-Gaussian residual
+  model on the residual states r (E embeds them into the state; the engine: CA50, IMEP);
+  covariances propagated by linearising f̂ along the previous plan (shifted; the cold guess
+  on the first solve), see `gaussian.py`; state backoffs κ_x σ in the Cantelli constraints.
+  The covariance is fixed during a solve, so Tr(Q Σ) is a constant and the quadratic
+  objective on the means is the paper's objective_ref up to that constant.
 """
 
 from __future__ import annotations
@@ -15,62 +16,68 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers.base import OcpController, Plan
+from gemsmpc.controllers.base import OcpController, Plan, system_of
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.gaussian import propagate_covariance, state_backoffs
 from gemsmpc.controllers.trim import Trim
+from gemsmpc.nlp.ocp import OcpOptions
 
 
 class _MeanController(OcpController):
     uses_residual = False
 
     def __init__(self, models: Any, config: Any = None) -> None:
-        self._res_a = np.zeros(2)
-        self._res_b = np.zeros((2, 2))
-        self._res_c = np.zeros((2, 2))
+        system = system_of(models)
+        d = system.dims
+        self._res_idx = np.array(d.residual, dtype=np.intp)
+        self._res_a = np.zeros(d.n_r)
+        self._res_b = np.zeros((d.n_r, d.n_r))
+        self._res_c = np.zeros((d.n_r, d.n_w))
         if self.uses_residual:
             g = models.gaussian.normalised()
             self._res_a = np.asarray(g.a, dtype=np.float64)
             self._res_b = np.asarray(g.B, dtype=np.float64)
             self._res_c = np.asarray(g.C, dtype=np.float64)
-        n = (config if config is not None else ControllerConfig()).horizon
-        self._backoffs = np.zeros((max(n - 1, 0), 12))
-        self._cov = np.zeros((n + 1, 3, 3))
+        n = (config if config is not None else ControllerConfig.for_system(system)).horizon
+        self._backoffs = np.zeros((max(n - 1, 0), 2 * d.n_x + 2 * d.n_u))
+        self._cov = np.zeros((n + 1, d.n_x, d.n_x))
         super().__init__(models, config)
 
     # --- model ---------------------------------------------------------------------------------
     def _mean_step(self, x_n: np.ndarray, u_n: np.ndarray) -> np.ndarray:
         y = self.fhat.step(x_n, u_n)
-        y[:2] += self._res_a + self._res_b @ x_n[:2]
+        r = self._res_idx
+        y[r] += self._res_a + self._res_b @ x_n[r]
         return y
 
-    def _ocp_kwargs(self) -> dict[str, Any]:
-        kw: dict[str, Any] = {
-            "x_box": self.x_box_n,
-            "u_box": self.u_box_n,
-            "rho": self.config.slack_penalty,
-            "q": self.config.q(),
-            "r": self.config.r(),
-            "q_t": self.terminal.QT,
-        }
-        if self.uses_residual:
-            kw["residual_a"] = self._res_a
-            kw["residual_b"] = self._res_b
-        return kw
+    def ocp_options(self) -> OcpOptions:
+        """The options of this controller's NLP (the same for both backends)."""
+        res = self.uses_residual
+        return OcpOptions(
+            x_box=self.x_box_n,
+            u_box=self.u_box_n,
+            rho=self.config.slack_penalty,
+            q=self.config.q(),
+            r=self.config.r(),
+            q_t=self.terminal.QT,
+            residual=self.system.dims.residual if res else None,
+            residual_a=self._res_a if res else None,
+            residual_b=self._res_b if res else None,
+        )
 
     def _make_rust_nlp(self) -> Any:
         from gemsmpc.nlp import ocp as ocp_mod
 
-        return ocp_mod.mean_ocp(self.networks.fhat, self.horizon, **self._ocp_kwargs())
+        return ocp_mod.mean_ocp(self.networks.fhat, self.horizon, self.ocp_options())
 
     def _make_casadi_nlp(self) -> Any:
         from gemsmpc.nlp import casadi_ref as ocp_casadi
 
-        return ocp_casadi.mean_nlp(self.networks.fhat, self.horizon, **self._ocp_kwargs())
+        return ocp_casadi.mean_nlp(self.networks.fhat, self.horizon, self.ocp_options())
 
     # --- layout --------------------------------------------------------------------------------
     def _unpack(self, v: np.ndarray, x_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Inputs (N, 3) and states (N+1, 3) (row 0 = x_n) of a decision vector."""
+        """Inputs (N, n_u) and states (N+1, n_x) (row 0 = x_n) of a decision vector."""
         n = self.horizon
         u = np.array([v[self.vsl[f"u_{i}"]] for i in range(n)])
         x = np.array([x_n] + [v[self.vsl[f"x_{i}"]] for i in range(1, n + 1)])
@@ -96,10 +103,10 @@ class _MeanController(OcpController):
 
     def _cold_guess(self, x_n: np.ndarray, trim: Trim) -> np.ndarray:
         u = np.tile(trim.u_trim, (self.horizon, 1))
-        return self._pack(u, self.rollout(x_n, u), np.zeros(6))
+        return self._pack(u, self.rollout(x_n, u), np.zeros(self.n_x + self.n_u))
 
     def _covariances(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.zeros((self.horizon + 1, 3, 3))
+        return np.zeros((self.horizon + 1, self.n_x, self.n_x))
 
     def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan:
         u, x = self._unpack(v, x_n)
@@ -124,7 +131,7 @@ class GaussianSMPC(_MeanController):
 
     def _linearised_covariances(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         jac = np.array([self.fhat.jac_x_u(x[i], u[i])[0] for i in range(self.horizon)])
-        return propagate_covariance(jac, self._res_b, self._res_c)
+        return propagate_covariance(jac, self._res_b, self._res_c, self.system.dims.residual)
 
     def _before_solve(self, x_n: np.ndarray, trim: Trim, warm: bool) -> None:
         # linearise along the plan the solver starts from
@@ -136,7 +143,7 @@ class GaussianSMPC(_MeanController):
             x = self.rollout(x_n, u)
         self._cov = self._linearised_covariances(x, u)
         b = state_backoffs(self._cov, self.config.kappa_x)
-        n = self.horizon
-        self._backoffs = np.zeros((n - 1, 12))
-        self._backoffs[:, 0:3] = b[1:n]
-        self._backoffs[:, 3:6] = b[1:n]
+        n, nx = self.horizon, self.n_x
+        self._backoffs = np.zeros((n - 1, 2 * nx + 2 * self.n_u))
+        self._backoffs[:, 0:nx] = b[1:n]
+        self._backoffs[:, nx : 2 * nx] = b[1:n]

@@ -12,12 +12,15 @@ import numpy as np
 
 
 class FhatFns:
-    """f̂ on z = [x_n, u_n] (6,) → x_n' (3,): `f(z)`, `jac(z)` (3, 6), `jac_x_u(x_n, u_n)`."""
+    """f̂ on z = [x_n, u_n] (n_x + n_u,) → x_n' (n_x,): `f(z)`, `jac(z)` (n_x, n_x + n_u),
+    `jac_x_u(x_n, u_n)`."""
 
-    def __init__(self, spec: Any) -> None:
-        if spec.n_in != 6 or spec.n_out != 3:
-            raise ValueError(f"f̂ must map R^6 → R^3, got R^{spec.n_in} → R^{spec.n_out}")
+    def __init__(self, spec: Any, n_x: int = 3, n_u: int = 3) -> None:
+        if spec.n_in != n_x + n_u or spec.n_out != n_x:
+            raise ValueError(f"f̂ must map R^{n_x + n_u} → R^{n_x} (n_x + n_u → n_x), got "
+                             f"R^{spec.n_in} → R^{spec.n_out}")
         self.spec = spec
+        self.n_x = n_x
 
     def f(self, z: np.ndarray) -> np.ndarray:
         return self.spec.value_jacobian(z)[0]
@@ -30,4 +33,4 @@ class FhatFns:
 
     def jac_x_u(self, x_n: np.ndarray, u_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         j = self.jac(np.concatenate([x_n, u_n]))
-        return j[:, :3], j[:, 3:]
+        return j[:, : self.n_x], j[:, self.n_x :]

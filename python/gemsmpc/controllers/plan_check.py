@@ -2,7 +2,7 @@
 same plan (docs/method.md, "Expectations must be averages"; docs/controllers.md).
 
 The plan of a sample OCP (PC-SMPC, GEM-SMPC) is a feedback policy per step: the state of step
-i = 1..N−1 is represented as x = x̲_i + L_i ξ, ξ ~ N(0, I₃), and the input is
+i = 1..N−1 is represented as x = x̲_i + L_i ξ, ξ ~ N(0, I_{n_x}), and the input is
 u = ũ_i + K̃_i ξ; step 0 applies ũ₀. The OCP estimates every expectation of its objective
 from its fixed sample set (rule nodes and weights). :func:`check_plan` evaluates the same plan
 with `n_draws` fresh draws of (ξ, w) per step (w ~ N(0, I) the decoder's latent), propagated
@@ -47,10 +47,10 @@ class PlanCheck:
     cost (PC); `ocp_inputs`, `mc_inputs` (N,): the input terms of steps 0..N−1; `ocp_objective`
     and `mc_objective` their sums (plus PC's constant step-0 state cost), the slack penalty
     excluded. `u_out_share`: share of the OCP's sample inputs ũ_i + K̃_i ξ_j (its own nodes,
-    steps 1..N−1, all three inputs) outside the input box, i.e. inputs the plant would clip;
+    steps 1..N−1, every input) outside the input box, i.e. inputs the plant would clip;
     `mc_u_out_share`: the same share under the policy (the Monte Carlo draws).
     `min_weight`: the smallest expectation weight of the OCP's sample sets. `mc_samples`:
-    with `keep_draws`, the Monte Carlo samples of x_1..x_N, (n_draws, 3) each, normalised;
+    with `keep_draws`, the Monte Carlo samples of x_1..x_N, (n_draws, n_x) each, normalised;
     empty otherwise.
     """
 
@@ -91,8 +91,8 @@ def weighted_mmd2(
     kernel: str = "gaussian",
     smoothing: float = DEFAULT_KERNEL_SMOOTHING,
 ) -> float:
-    """The OCP's MMD² estimate of samples `xs (n, 3)` with weights `a (n,)` to the Dirac at
-    `x_ref (3,)`, kernel `kernel` of bandwidth `h` and smoothing ε = `smoothing`
+    """The OCP's MMD² estimate of samples `xs (n, n_x)` with weights `a (n,)` to the Dirac at
+    `x_ref (n_x,)`, kernel `kernel` of bandwidth `h` and smoothing ε = `smoothing`
     (`gemsmpc.nlp.ocp.mmd_kernel_values`, φ(0) = k(x, x)): pair term "product"
     (φ(0) + Σ_j Σ_z a_j a_z k_jz − 2 Σ_j a_j k(x_ref, x_j)) or "paper"
     (Σ_j a_j (1/(n−1)) Σ_{z≠j} k_jz as the pair term) (the Rust core's `mmd` module)."""
@@ -117,10 +117,10 @@ def _mc_mmd2(
     kernel: str = "gaussian",
     smoothing: float = DEFAULT_KERNEL_SMOOTHING,
 ) -> float:
-    """Unbiased Monte Carlo MMD² of i.i.d. samples `xs (n, 3)` to the Dirac at x_ref, kernel
+    """Unbiased Monte Carlo MMD² of i.i.d. samples `xs (n, n_x)` to the Dirac at x_ref, kernel
     as in :func:`weighted_mmd2`: the pair term E k(x, x') over the pairs (j, j + s mod n),
     s = 1..SHIFTS (independent draws)."""
-    cols = [np.ascontiguousarray(xs[:, a]) for a in range(3)]  # component-wise: fast
+    cols = [np.ascontiguousarray(xs[:, a]) for a in range(xs.shape[1])]  # component-wise: fast
     pair = 0.0
     for s in range(1, SHIFTS + 1):
         d2 = sum((c - np.roll(c, s)) ** 2 for c in cols)
@@ -132,15 +132,17 @@ def _mc_mmd2(
 
 
 def _quad_mean(m: F64, d: F64) -> float:
-    """Mean over rows of dᵀ M d, d (n, 3): tr(M E[d dᵀ])."""
+    """Mean over rows of dᵀ M d, d (n, k): tr(M E[d dᵀ])."""
     return float(np.sum(m * (d.T @ d)) / d.shape[0])
 
 
-def _propagate(net: Any, x: F64, u: F64, w: F64) -> F64:
-    """f̂(x, u) + [g(w, x_01); 0] for rows of x (n, 3), u (n, 3), w (n, n_w)."""
+def _propagate(net: Any, x: F64, u: F64, w: F64, residual: Any = (0, 1)) -> F64:
+    """f̂(x, u) + E g(w, x_r) for rows of x (n, n_x), u (n, n_u), w (n, n_w); the decoder's
+    residual acts on the states r = `residual` (the engine: 0, 1)."""
     y = np.asarray(net.fhat.forward(np.ascontiguousarray(np.column_stack([x, u]))))
-    r = np.asarray(net.decoder.forward(np.ascontiguousarray(np.column_stack([w, x[:, :2]]))))
-    y[:, :2] += r
+    res = list(residual)
+    r = np.asarray(net.decoder.forward(np.ascontiguousarray(np.column_stack([w, x[:, res]]))))
+    y[:, res] += r
     return y
 
 
@@ -155,7 +157,7 @@ def check_plan(
     keep_draws: bool = False,
 ) -> PlanCheck:
     """The plan `v` (normalised NLP vector) of a sample controller (`PCSMPC` / `GEMSMPC`) at
-    the parameters `x0`, `x_ref`, `u_trim` (normalised, (3,) each) against `n_draws` fresh
+    the parameters `x0`, `x_ref` (n_x,), `u_trim` (n_u,) (normalised) against `n_draws` fresh
     draws per step (module doc). Deterministic in `seed`. The controller's Rust NLP must hold
     the same parameters (as after its solve). `keep_draws` returns the Monte Carlo samples
     of the states too (`PlanCheck.mc_samples`)."""
@@ -175,7 +177,9 @@ def check_plan(
     lo, hi = controller.u_lo_n, controller.u_hi_n
     sat = controller.saturation_widths() is not None
     weights = sets.expectation_weights
-    n_w = int(net.decoder.n_in) - 2
+    n_w = controller.n_w
+    n_x, n_u = controller.n_x, controller.n_u
+    residual = controller.system.dims.residual
     rng = np.random.default_rng(seed)
 
     # --- the OCP's own estimates, from its samples -------------------------------------------
@@ -186,9 +190,9 @@ def check_plan(
     ocp_terms = []
     raw_out = []
     for i in range(1, n):
-        k_m = v[vsl[f"K_{i}"]].reshape(3, 3)
+        k_m = v[vsl[f"K_{i}"]].reshape(n_u, n_x)
         ut = v[vsl[f"u_{i}"]]
-        xi = np.asarray(sets.z[i - 1])[:, :3]
+        xi = np.asarray(sets.z[i - 1])[:, :n_x]
         raw = xi @ k_m.T + ut
         raw_out.append((raw < lo) | (raw > hi))
         a = weights[i]
@@ -223,13 +227,13 @@ def check_plan(
     mc_in = [ocp_in[0]]
     mc_out = []
     w = rng.standard_normal((n_draws, n_w))
-    x1 = _propagate(net, np.tile(x0, (n_draws, 1)), np.tile(u0, (n_draws, 1)), w)
+    x1 = _propagate(net, np.tile(x0, (n_draws, 1)), np.tile(u0, (n_draws, 1)), w, residual)
     mc_x = [x1]
     for i in range(1, n):
-        xi = rng.standard_normal((n_draws, 3))
+        xi = rng.standard_normal((n_draws, n_x))
         w = rng.standard_normal((n_draws, n_w))
         x = v[vsl[f"xbar_{i}"]] + xi @ tri_to_mat(v[vsl[f"L_{i}"]]).T
-        raw = v[vsl[f"u_{i}"]] + xi @ v[vsl[f"K_{i}"]].reshape(3, 3).T
+        raw = v[vsl[f"u_{i}"]] + xi @ v[vsl[f"K_{i}"]].reshape(n_u, n_x).T
         mc_out.append((raw < lo) | (raw > hi))
         u = np.clip(raw, lo, hi)
         if kind == "gem":
@@ -237,7 +241,7 @@ def check_plan(
             mc_in.append(float(d @ r_m @ d))
         else:
             mc_in.append(_quad_mean(r_m, u - u_trim))
-        mc_x.append(_propagate(net, x, u, w))
+        mc_x.append(_propagate(net, x, u, w, residual))
     for i in range(1, n + 1):
         xs = mc_x[i - 1]
         if kind == "gem":

@@ -4,10 +4,12 @@ Decision variables per step i ≥ 1: mean x̲_i, Cholesky factor L_i (row-major 
 feedback K̃_i, feed-forward ũ_i; step 0: ũ_0 with the hard input box; global slacks s.
 
 Cold guess: ũ_i = u_trim, x̲_i the f̂ rollout under u_trim, L_i the Cholesky factor of the
-one-step residual covariance of the linear-Gaussian model (C Cᵀ on CA50/IMEP, plus a small
-DPmax variance), a scale the moment constraints will not be far from, and K̃_i = 0
-(`cold_gains="zero"`) or the gain template: the gains of one cold solve (from K̃ = 0) at the
-trim of (7 °CA, mean training IMEP), made at construction (`cold_gains="template"`). "auto"
+one-step residual covariance of the linear-Gaussian model (C Cᵀ on the residual states, plus
+a small variance on the others), a scale the moment constraints will not be far from, and
+K̃_i = 0 (`cold_gains="zero"`) or the gain template: the gains of one cold solve (from K̃ = 0)
+at the trim of the training means of the tracked states (the engine: a CA50 held at its
+scheduled value, the mean training IMEP; `template_reference`), made at construction
+(`cold_gains="template"`). "auto"
 is the measured best: zero for both controllers with the energy-score default models
 (docs/controllers.md, "Cold guess gains": the template led GEM-SMPC's cold solves at the
 2.8 bar reference through ~100 iterations to worse optima).
@@ -25,12 +27,15 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers.base import DEFAULT_CA50_REF, OcpController, Plan
+from gemsmpc.controllers.base import OcpController, Plan
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.plan_check import PlanCheck, check_plan
 from gemsmpc.controllers.trim import Trim
 from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult
-from gemsmpc.nlp.ocp import mat_to_tri, tri_to_mat
+from gemsmpc.nlp.ocp import OcpOptions, mat_to_tri, tri_to_mat
+
+#: Variance (normalised) of the cold guess's L on the states without a residual.
+FREE_STATE_VARIANCE = 0.05
 
 
 class _SampleController(OcpController):
@@ -46,14 +51,26 @@ class _SampleController(OcpController):
         if self.cold_gains == "template":
             self._make_gain_template()
 
+    def template_reference(self) -> tuple[float, ...]:
+        """The reference of the gain template (physical): each tracked state at its mean
+        in the training data, except the states the system's schedule holds constant, which
+        keep their scheduled value (the engine: CA50 at 7 °CA, the mean training IMEP)."""
+        sched = np.array([v for _, v in self.system.reference.schedule], dtype=np.float64)
+        out = []
+        for j, t in enumerate(self.system.dims.tracked):
+            col = sched[:, j]
+            held = len(self.system.dims.tracked) > 1 and np.all(col == col[0])
+            out.append(float(col[0]) if held else float(self.norm.x_mean[t]))
+        return tuple(out)
+
     def _make_gain_template(self) -> None:
-        """Solve once from K̃ = 0 at the trim of (7 °CA, mean training IMEP) and keep the
-        gains K̃_i (normalised) for later cold guesses; always on the Rust NLP, so both
-        backends start cold from the same guess. A failed solve leaves K̃ = 0."""
+        """Solve once from K̃ = 0 at the trim of `template_reference` and keep the gains K̃_i
+        (normalised) for later cold guesses; always on the Rust NLP, so both backends start
+        cold from the same guess. A failed solve leaves K̃ = 0."""
         solver = self.solver
         if self.config.backend != "rust":
             solver = RustNlpSolver(self._nlp, *self.ipopt_options())
-        trim = self.trim(DEFAULT_CA50_REF, float(self.norm.x_mean[1]))
+        trim = self.trim(*self.template_reference())
         solver.set_parameters(self._params(trim.x_ref, trim))
         res = solver.solve(self._cold_guess(trim.x_ref, trim), warm=False)
         if res.success:
@@ -81,10 +98,9 @@ class _SampleController(OcpController):
         from gemsmpc.nlp.pce import PceSettings, build_sample_sets
 
         c = self.config
-        n_w = int(self.networks.decoder.n_in) - 2
         settings = PceSettings(
-            n_w=n_w,
-            n_xi=3,
+            n_w=self.n_w,
+            n_xi=self.n_x,
             n_draws0=c.pce0.n_draws,
             degree0=c.pce0.degree,
             lam0=c.pce0.lam,
@@ -97,56 +113,76 @@ class _SampleController(OcpController):
         )
         return build_sample_sets(settings, horizon=self.horizon, seed=c.pce_seed)
 
+    @property
+    def n_w(self) -> int:
+        """The latent dimension of the uncertainty model (its one home: the system's
+        `dims.n_w`, which the trained decoder must match; checked at construction)."""
+        return int(self.system.dims.n_w)
+
+    def _check_decoder(self) -> None:
+        d = self.system.dims
+        n_in, n_out = int(self.networks.decoder.n_in), int(self.networks.decoder.n_out)
+        if (n_in, n_out) != (d.n_w + d.n_r, d.n_r):
+            raise ValueError(
+                f"models: the decoder maps R^{n_in} -> R^{n_out}, but system "
+                f"{self.system.name!r} needs R^{d.n_w + d.n_r} -> R^{d.n_r} "
+                f"([w (n_w = {d.n_w}), x[residual] (n_r = {d.n_r})] -> n_r)"
+            )
+
     def saturation_widths(self) -> np.ndarray | None:
-        """The saturation half-widths δ (3,) of the sample inputs, normalised units (a fraction
+        """The saturation half-widths δ (n_u,) of the sample inputs, normalised units (a fraction
         `input_saturation` of each input's normalised box width), or None when off."""
         frac = self.config.input_saturation
         if frac == 0.0:
             return None
         return frac * (self.u_hi_n - self.u_lo_n)
 
-    def _ocp_args(self) -> tuple[tuple[Any, ...], dict[str, Any]]:
+    def ocp_options(self) -> OcpOptions:
+        """The options of this controller's NLP (the same for both backends)."""
         c = self.config
         if not hasattr(self, "_sets"):
+            self._check_decoder()
             self._sets = self._sample_sets()
-        args = (self.kind, self.networks.fhat, self.networks.decoder, self._sets)
-        kw: dict[str, Any] = {
-            "x_box": self.x_box_n,
-            "u_box": self.u_box_n,
-            "eps_x": c.eps_x,
-            "eps_u": c.eps_u,
-            "rho": c.slack_penalty,
-            "bandwidth": c.mmd_bandwidth,
-            "kernel": c.mmd_kernel,
-            "kernel_smoothing": c.mmd_smoothing,
-            "covariance": c.covariance_mode,
-            "frobenius_weight": c.frobenius_weight,
-            "q": c.q(),
-            "r": c.r(),
-            "q_t": self.terminal.QT,
-            "pair_term": self._sets.pair_term,
-            "saturation": self.saturation_widths(),
-            "jitter": c.covariance_jitter,
-        }
-        return args, kw
+        return OcpOptions(
+            x_box=self.x_box_n,
+            u_box=self.u_box_n,
+            eps_x=c.eps_x,
+            eps_u=c.eps_u,
+            rho=c.slack_penalty,
+            bandwidth=c.mmd_bandwidth,
+            kernel=c.mmd_kernel,
+            kernel_smoothing=c.mmd_smoothing,
+            covariance=c.covariance_mode,
+            frobenius_weight=c.frobenius_weight,
+            q=c.q(),
+            r=c.r(),
+            q_t=self.terminal.QT,
+            pair_term=self._sets.pair_term,  # type: ignore[arg-type]
+            saturation=self.saturation_widths(),
+            jitter=c.covariance_jitter,
+            residual=self.system.dims.residual,
+        )
 
     def _make_rust_nlp(self) -> Any:
         from gemsmpc.nlp import ocp as ocp_mod
 
-        args, kw = self._ocp_args()
-        return ocp_mod.sample_ocp(*args, **kw)
+        o = self.ocp_options()
+        return ocp_mod.sample_ocp(self.kind, self.networks.fhat, self.networks.decoder,
+                                  self._sets, o)
 
     def _make_casadi_nlp(self) -> Any:
         from gemsmpc.nlp import casadi_ref as ocp_casadi
 
-        args, kw = self._ocp_args()
-        return ocp_casadi.sample_nlp(*args, **kw)
+        o = self.ocp_options()
+        return ocp_casadi.sample_nlp(self.kind, self.networks.fhat, self.networks.decoder,
+                                     self._sets, o)
 
     def _l_guess(self) -> np.ndarray:
         g = self.models.gaussian.normalised()
         c = np.asarray(g.C, dtype=np.float64)
-        cov = np.diag([0.0, 0.0, 0.05])
-        cov[:2, :2] += c @ c.T
+        res = list(self.system.dims.residual)
+        cov = np.diag([0.0 if k in res else FREE_STATE_VARIANCE for k in range(self.n_x)])
+        cov[np.ix_(res, res)] += c @ c.T
         return mat_to_tri(np.linalg.cholesky(cov))
 
     def _params(self, x_n: np.ndarray, trim: Trim) -> dict[str, Any]:
@@ -178,10 +214,11 @@ class _SampleController(OcpController):
         for i in range(1, self.horizon):
             xs = self._nlp.samples(v)[i - 1]
             coef = projections[i - 1] @ xs
-            cov = coef[1:].T @ coef[1:] + self.config.covariance_jitter * np.eye(3)
+            eye = np.eye(self.n_x)
+            cov = coef[1:].T @ coef[1:] + self.config.covariance_jitter * eye
             v[self.vsl[f"xbar_{i}"]] = coef[0]
             try:
-                lm = np.linalg.cholesky(cov + 1e-10 * np.eye(3))
+                lm = np.linalg.cholesky(cov + 1e-10 * eye)
             except np.linalg.LinAlgError:
                 lm = np.diag(np.sqrt(np.maximum(np.diag(cov), 1e-10)))
             v[self.vsl[f"L_{i}"]] = mat_to_tri(lm)
@@ -194,14 +231,14 @@ class _SampleController(OcpController):
         return (self._repair(v1) if self.config.repair_guess else v1), lg, lx
 
     def _last_moments(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """PCE mean (3,) and covariance (3, 3) of the state at step N."""
+        """PCE mean (n_x,) and covariance (n_x, n_x) of the state at step N."""
         return self._nlp.terminal_moments(v)
 
     def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan:
         n = self.horizon
         u = np.array([v[self.vsl[f"u_{i}"]] for i in range(n)])
         xm = [x_n]
-        cov = [np.zeros((3, 3))]
+        cov = [np.zeros((self.n_x, self.n_x))]
         for i in range(1, n):
             xm.append(v[self.vsl[f"xbar_{i}"]].copy())
             lm = tri_to_mat(v[self.vsl[f"L_{i}"]])

@@ -7,14 +7,15 @@ independent reference for tests and the basis of a ``casadi`` backend.
 (parameters), expressions ``f`` and ``g``, and the bounds. The networks are rebuilt
 symbolically from the weights of the :class:`gemsmpc._core.Mlp` objects.
 
-Parameters ``p``: ``[x0 (3), x_ref (3), u_trim (3)]`` for the sample NLP, followed by the
-backoffs ``(N-1, 12)`` row-major for the mean NLP (see :meth:`CasadiNlp.parameters`).
+Parameters ``p``: ``[x0 (n_x), x_ref (n_x), u_trim (n_u)]`` for the sample NLP, followed by
+the backoffs ``(N-1, 2 n_x + 2 n_u)`` row-major for the mean NLP (see
+:meth:`CasadiNlp.parameters`). The dimensions come from the networks, as for the Rust NLPs.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -22,16 +23,18 @@ import numpy.typing as npt
 
 from gemsmpc._core import Mlp
 from gemsmpc.nlp.ocp import (
-    DEFAULT_KERNEL_SMOOTHING,
     MMD_KERNELS,
-    TRI,
-    MmdKernelName,
+    OcpDims,
+    OcpOptions,
     SampleSetsLike,
-    _box,
+    checked_arrays,
     kappa,
+    mean_dims,
+    ocp_options,
     pair_term_of,
+    sample_dims,
+    tri_index,
 )
-from gemsmpc.nlp.ocp import _matrix as _checked_matrix
 
 __all__ = ["CasadiNlp", "mean_nlp", "mlp_sx", "sample_nlp"]
 
@@ -122,18 +125,30 @@ def mlp_sx(mlp: Mlp, x: ca.SX) -> ca.SX:
     return a
 
 
-def _matrix(name: str, m: npt.ArrayLike | None, default: F64) -> F64:
-    """The (3, 3) weight, checked as for the Rust NLP; `default` is the Rust core's."""
-    a = _checked_matrix(name, m)
-    return default if a is None else a
+def _weights(a: dict[str, Any], d: OcpDims) -> tuple[F64, F64, F64]:
+    """(q, r, q_t), checked as for the Rust NLP; where not given the Rust core's defaults:
+    the paper's diag(10, 10, 0.1), diag(0.2, 1, 0.5) at (n_x, n_u) = (3, 3), identities
+    otherwise."""
+    paper = (d.n_x, d.n_u) == (3, 3)
+    dq = Q_DEFAULT if paper else np.eye(d.n_x)
+    dr = R_DEFAULT if paper else np.eye(d.n_u)
+    pick = [a[k] if a[k] is not None else dflt for k, dflt in (("q", dq), ("r", dr), ("q_t", dq))]
+    return pick[0], pick[1], pick[2]
 
 
 def _x_bounds(nv: int, u_lo: F64, u_hi: F64) -> tuple[F64, F64]:
     """Bounds of v: u_0 in its box, everything else free (callers add their own)."""
     lbx = np.full(nv, -np.inf)
     ubx = np.full(nv, np.inf)
-    lbx[0:3], ubx[0:3] = u_lo, u_hi
+    n_u = u_lo.size
+    lbx[0:n_u], ubx[0:n_u] = u_lo, u_hi
     return lbx, ubx
+
+
+def _embed(res: ca.SX, residual: tuple[int, ...], n_x: int) -> ca.SX:
+    """The residual (n_r × 1) on the states `residual` of an n_x column (zeros elsewhere)."""
+    at = {k: j for j, k in enumerate(residual)}
+    return ca.vertcat(*[res[at[k]] if k in at else 0 for k in range(n_x)])
 
 
 @dataclass
@@ -264,9 +279,9 @@ def _saturate(u: ca.SX, lo: float, hi: float, d: float) -> ca.SX:
 
 
 def _pce(a: F64, xs: list[ca.SX]) -> tuple[ca.SX, ca.SX]:
-    """Mean (3 × 1) and covariance X̃ᵀX̃ (3 × 3) of the samples through projection A."""
-    xbar = ca.horzcat(*xs).T  # n × 3
-    xhat = ca.mtimes(ca.DM(a), xbar)  # P × 3
+    """Mean (n_x × 1) and covariance X̃ᵀX̃ (n_x × n_x) of the samples through projection A."""
+    xbar = ca.horzcat(*xs).T  # n × n_x
+    xhat = ca.mtimes(ca.DM(a), xbar)  # P × n_x
     xt = xhat[1:, :]
     return xhat[0, :].T, ca.mtimes(xt.T, xt)
 
@@ -276,91 +291,82 @@ def sample_nlp(
     fhat: Mlp,
     decoder: Mlp,
     sample_sets: SampleSetsLike,
-    *,
-    x_box: npt.ArrayLike,
-    u_box: npt.ArrayLike,
-    eps_x: float = 0.95,
-    eps_u: float = 0.95,
-    rho: float = 1e3,
-    bandwidth: float = 2.5,
-    kernel: MmdKernelName = "gaussian",
-    kernel_smoothing: float = DEFAULT_KERNEL_SMOOTHING,
-    covariance: Literal["equality", "frobenius"] = "equality",
-    frobenius_weight: float = 1e2,
-    q: npt.ArrayLike | None = None,
-    r: npt.ArrayLike | None = None,
-    q_t: npt.ArrayLike | None = None,
-    sigma_smoothing: float = 1e-6,
-    pair_term: Literal["paper", "product"] | None = None,
-    saturation: npt.ArrayLike | None = None,
-    jitter: float = 0.0,
+    options: OcpOptions | None = None,
+    **keywords: Any,
 ) -> CasadiNlp:
     """GEM-SMPC / PC-SMPC as CasADi SX (same layout, constraints and objective as the Rust
-    ``SampleOcp``, including the pair term, the MMD kernel and the input saturation; see
-    :func:`gemsmpc.nlp.ocp.sample_ocp`)."""
+    ``SampleOcp``, including the pair term, the MMD kernel and the input saturation; the same
+    options and dimensions, see :func:`gemsmpc.nlp.ocp.sample_ocp`)."""
+    o = ocp_options(options, keywords)
     if kind not in ("gem", "pc"):
         raise ValueError(f"kind: expected 'gem' or 'pc', got {kind!r}")
+    covariance = o.covariance
     if covariance not in ("equality", "frobenius"):
         raise ValueError(f"covariance: expected 'equality' or 'frobenius', got {covariance!r}")
-    pair = pair_term_of(sample_sets) if pair_term is None else pair_term
+    pair = pair_term_of(sample_sets) if o.pair_term is None else o.pair_term
     if pair not in ("paper", "product"):
         raise ValueError(f"pair_term: expected 'paper' or 'product', got {pair!r}")
-    if kernel not in MMD_KERNELS:
+    if o.kernel not in MMD_KERNELS:
         raise ValueError(
-            f"kernel: expected one of {', '.join(map(repr, MMD_KERNELS))}, got {kernel!r}"
+            f"kernel: expected one of {', '.join(map(repr, MMD_KERNELS))}, got {o.kernel!r}"
         )
-    if not (np.isfinite(kernel_smoothing) and kernel_smoothing > 0):
-        raise ValueError(f"kernel_smoothing must be finite and > 0, got {kernel_smoothing}")
-    mmd_kernel = _Kernel(kernel, float(bandwidth), float(kernel_smoothing))
-    x_lo, x_hi = _box("x_box", x_box)
-    u_lo, u_hi = _box("u_box", u_box)
-    sat = None if saturation is None else np.asarray(saturation, dtype=np.float64).reshape(-1)
+    if not (np.isfinite(o.kernel_smoothing) and o.kernel_smoothing > 0):
+        raise ValueError(f"kernel_smoothing must be finite and > 0, got {o.kernel_smoothing}")
+    d = sample_dims(fhat, decoder, o.residual)
+    nx, nu, nt, res_idx = d.n_x, d.n_u, d.n_tri, d.residual
+    tri = tri_index(nx)
+    mmd_kernel = _Kernel(o.kernel, float(o.bandwidth), float(o.kernel_smoothing))
+    arrays = checked_arrays(o, d)
+    x_lo, x_hi, u_lo, u_hi = (arrays[k] for k in ("x_lo", "x_hi", "u_lo", "u_hi"))
+    sat = arrays["saturation"]
     if sat is not None:
         width = u_hi - u_lo
-        if sat.shape != (3,) or not np.all(np.isfinite(width)) or not np.all(
-            (sat > 0) & (2 * sat <= width)
-        ):
+        if not np.all(np.isfinite(width)) or not np.all((sat > 0) & (2 * sat <= width)):
             raise ValueError(
-                f"saturation: need 3 half-widths with 0 < 2 delta <= hi - lo of a finite "
+                f"saturation: need {nu} half-widths with 0 < 2 delta <= hi - lo of a finite "
                 f"input box, got {sat} for widths {width}"
             )
-    qm, rm = _matrix("q", q, Q_DEFAULT), _matrix("r", r, R_DEFAULT)
-    qtm = _matrix("q_t", q_t, Q_DEFAULT)
-    kx, ku = kappa(eps_x), kappa(eps_u)
-    d2 = sigma_smoothing**2
+    qm, rm, qtm = _weights(arrays, d)
+    kx, ku = kappa(o.eps_x), kappa(o.eps_u)
+    d2 = o.sigma_smoothing**2
+    jitter, frobenius_weight, rho = o.jitter, o.frobenius_weight, o.rho
     z0 = np.asarray(sample_sets.z0, dtype=np.float64)
     a0 = np.asarray(sample_sets.A0, dtype=np.float64)
     zs = [np.asarray(z, dtype=np.float64) for z in sample_sets.z]
     As = [np.asarray(a, dtype=np.float64) for a in sample_sets.A]
     n = len(zs) + 1
-    nv = 3 + 21 * (n - 1) + 6
+    # a block of steps i >= 1: [xbar (n_x), L (n_tri), K (n_u n_x, row-major), u (n_u)]
+    nb = nx + nt + nu * nx + nu
+    ns = nx + nu
+    lo_, ko, uo = nx, nx + nt, nx + nt + nu * nx
+    nv = nu + nb * (n - 1) + ns
     v = ca.SX.sym("v", nv)
-    p = ca.SX.sym("p", 9)
-    x0, x_ref, u_trim = p[0:3], p[3:6], p[6:9]
+    p = ca.SX.sym("p", 2 * nx + nu)
+    x0, x_ref, u_trim = p[0:nx], p[nx : 2 * nx], p[2 * nx : 2 * nx + nu]
 
-    layout: Layout = [("u_0", 0, 3)]
+    layout: Layout = [("u_0", 0, nu)]
     blocks = []
     for i in range(1, n):
-        o = 3 + 21 * (i - 1)
-        layout += [(f"xbar_{i}", o, 3), (f"L_{i}", o + 3, 6), (f"K_{i}", o + 9, 9)]
-        layout += [(f"u_{i}", o + 18, 3)]
-        lm = ca.SX.zeros(3, 3)
-        for k, (a, b) in enumerate(TRI):
-            lm[a, b] = v[o + 3 + k]
-        km = ca.reshape(v[o + 9 : o + 18], 3, 3).T  # row-major
-        blocks.append({"xm": v[o : o + 3], "L": lm, "K": km, "u": v[o + 18 : o + 21]})
-    so = 3 + 21 * (n - 1)
-    layout.append(("s", so, 6))
-    s = v[so : so + 6]
-    u0 = v[0:3]
+        o_ = nu + nb * (i - 1)
+        layout += [(f"xbar_{i}", o_, nx), (f"L_{i}", o_ + lo_, nt), (f"K_{i}", o_ + ko, nu * nx)]
+        layout += [(f"u_{i}", o_ + uo, nu)]
+        lm = ca.SX.zeros(nx, nx)
+        for k, (a, b) in enumerate(tri):
+            lm[a, b] = v[o_ + lo_ + k]
+        km = ca.reshape(v[o_ + ko : o_ + uo], nx, nu).T  # row-major
+        blocks.append({"xm": v[o_ : o_ + nx], "L": lm, "K": km, "u": v[o_ + uo : o_ + nb]})
+    so = nu + nb * (n - 1)
+    layout.append(("s", so, ns))
+    s = v[so : so + ns]
+    u0 = v[0:nu]
 
     # Propagation: samples of x_1 .. x_N.
     y0 = mlp_sx(fhat, ca.vertcat(x0, u0))
     samples: list[list[ca.SX]] = []
     cur = []
     for j in range(z0.shape[0]):
-        res = mlp_sx(decoder, ca.vertcat(ca.DM(z0[j]), x0[0], x0[1]))
-        cur.append(y0 + ca.vertcat(res, 0))
+        res = mlp_sx(decoder, ca.vertcat(ca.DM(z0[j]), *[x0[k] for k in res_idx]))
+        cur.append(y0 + _embed(res, res_idx, nx))
     samples.append(cur)
     # The inputs the samples of steps 1..N-1 are propagated with (saturated if asked).
     sample_u: list[list[ca.SX]] = []
@@ -369,15 +375,15 @@ def sample_nlp(
         cur = []
         us = []
         for row in zs[i - 1]:
-            xi, w = ca.DM(row[:3]), ca.DM(row[3:])
+            xi, w = ca.DM(row[:nx]), ca.DM(row[nx:])
             x = ca.mtimes(blk["L"], xi) + blk["xm"]
             u = ca.mtimes(blk["K"], xi) + blk["u"]
             if sat is not None:
-                parts = [_saturate(u[r], u_lo[r], u_hi[r], sat[r]) for r in range(3)]
+                parts = [_saturate(u[r], u_lo[r], u_hi[r], sat[r]) for r in range(nu)]
                 u = ca.vertcat(*parts)
             us.append(u)
-            res = mlp_sx(decoder, ca.vertcat(w, x[0], x[1]))
-            cur.append(mlp_sx(fhat, ca.vertcat(x, u)) + ca.vertcat(res, 0))
+            res = mlp_sx(decoder, ca.vertcat(w, *[x[k] for k in res_idx]))
+            cur.append(mlp_sx(fhat, ca.vertcat(x, u)) + _embed(res, res_idx, nx))
         samples.append(cur)
         sample_u.append(us)
     projections = [a0, *As]
@@ -391,21 +397,21 @@ def sample_nlp(
         blk = blocks[i - 1]
         mean, cov = _pce(projections[i - 1], samples[i - 1])
         if jitter:
-            cov = cov + float(jitter) * ca.SX.eye(3)
+            cov = cov + float(jitter) * ca.SX.eye(nx)
         llt = ca.mtimes(blk["L"], blk["L"].T)
-        cons.add_zero(f"mean_{i}", mean - blk["xm"], 3)
+        cons.add_zero(f"mean_{i}", mean - blk["xm"], nx)
         if covariance == "equality":
-            cons.add_zero(f"cov_{i}", ca.vertcat(*[cov[a, b] - llt[a, b] for a, b in TRI]), 6)
+            cons.add_zero(f"cov_{i}", ca.vertcat(*[cov[a, b] - llt[a, b] for a, b in tri]), nt)
         else:
             e = cov - llt
             f = f + frobenius_weight * ca.sum1(ca.sum2(e * e))
-        sig = [ca.sqrt(ca.sumsqr(blk["L"][rr, :]) + d2) for rr in range(3)]
-        tau = [ca.sqrt(ca.sumsqr(blk["K"][rr, :]) + d2) for rr in range(3)]
+        sig = [ca.sqrt(ca.sumsqr(blk["L"][rr, :]) + d2) for rr in range(nx)]
+        tau = [ca.sqrt(ca.sumsqr(blk["K"][rr, :]) + d2) for rr in range(nu)]
         rows = [
-            ("x_hi", [blk["xm"][rr] + kx * sig[rr] - s[rr] for rr in range(3)], x_hi),
-            ("x_lo", [-blk["xm"][rr] + kx * sig[rr] - s[rr] for rr in range(3)], -x_lo),
-            ("u_hi", [blk["u"][rr] + ku * tau[rr] - s[3 + rr] for rr in range(3)], u_hi),
-            ("u_lo", [-blk["u"][rr] + ku * tau[rr] - s[3 + rr] for rr in range(3)], -u_lo),
+            ("x_hi", [blk["xm"][rr] + kx * sig[rr] - s[rr] for rr in range(nx)], x_hi),
+            ("x_lo", [-blk["xm"][rr] + kx * sig[rr] - s[rr] for rr in range(nx)], -x_lo),
+            ("u_hi", [blk["u"][rr] + ku * tau[rr] - s[nx + rr] for rr in range(nu)], u_hi),
+            ("u_lo", [-blk["u"][rr] + ku * tau[rr] - s[nx + rr] for rr in range(nu)], -u_lo),
         ]
         cons.add_upper(i, rows)
         if sat is None:
@@ -415,7 +421,7 @@ def sample_nlp(
             a = projections[i][0]
             us = sample_u[i - 1]
             if kind == "gem":
-                ubar = sum((float(a[j]) * us[j] for j in range(len(us))), ca.SX.zeros(3))
+                ubar = sum((float(a[j]) * us[j] for j in range(len(us))), ca.SX.zeros(nu))
                 f = f + _quad(rm, ubar - u_trim)
             else:
                 f = f + sum(
@@ -434,75 +440,81 @@ def sample_nlp(
         f = f + _quad(qtm, mean - x_ref) + ca.trace(ca.mtimes(ca.DM(qtm), cov))
 
     lbx, ubx = _x_bounds(nv, u_lo, u_hi)
+    diag = [lo_ + a * (a + 1) // 2 + a for a in range(nx)]  # L's diagonal, >= 0
     for i in range(1, n):
-        o = 3 + 21 * (i - 1) + 3
-        lbx[[o, o + 2, o + 5]] = 0.0
-    lbx[so : so + 6] = 0.0
+        o_ = nu + nb * (i - 1)
+        lbx[[o_ + k for k in diag]] = 0.0
+    lbx[so : so + ns] = 0.0
     return cons.nlp(v, p, f, (lbx, ubx), layout, n)
 
 
 def mean_nlp(
     fhat: Mlp,
     horizon: int,
-    *,
-    x_box: npt.ArrayLike,
-    u_box: npt.ArrayLike,
-    rho: float = 1e3,
-    q: npt.ArrayLike | None = None,
-    r: npt.ArrayLike | None = None,
-    q_t: npt.ArrayLike | None = None,
-    residual_a: npt.ArrayLike | None = None,
-    residual_b: npt.ArrayLike | None = None,
+    options: OcpOptions | None = None,
+    **keywords: Any,
 ) -> CasadiNlp:
-    """NMPC / Gaussian SMPC mean NLP as CasADi SX (same layout as the Rust ``MeanOcp``)."""
+    """NMPC / Gaussian SMPC mean NLP as CasADi SX (same layout, options and dimensions as the
+    Rust ``MeanOcp``, see :func:`gemsmpc.nlp.ocp.mean_ocp`)."""
+    o = ocp_options(options, keywords)
     n = int(horizon)
     if n < 1:
         raise ValueError(f"horizon: must be >= 1, got {horizon}")
-    x_lo, x_hi = _box("x_box", x_box)
-    u_lo, u_hi = _box("u_box", u_box)
-    qm, rm = _matrix("q", q, Q_DEFAULT), _matrix("r", r, R_DEFAULT)
-    qtm = _matrix("q_t", q_t, Q_DEFAULT)
-    ra = np.zeros(2) if residual_a is None else np.asarray(residual_a, dtype=np.float64)
-    rb = np.zeros((2, 2)) if residual_b is None else np.asarray(residual_b, dtype=np.float64)
-    nv = 6 * n + 6
-    nb = 12 * (n - 1)
+    d = mean_dims(fhat, o)
+    nx, nu, nr, res_idx = d.n_x, d.n_u, d.n_r, d.residual
+    arrays = checked_arrays(o, d)
+    x_lo, x_hi, u_lo, u_hi = (arrays[k] for k in ("x_lo", "x_hi", "u_lo", "u_hi"))
+    qm, rm, qtm = _weights(arrays, d)
+    ra = np.zeros(nr) if o.residual_a is None else np.asarray(o.residual_a, dtype=np.float64)
+    rb = np.zeros((nr, nr)) if o.residual_b is None else np.asarray(o.residual_b,
+                                                                   dtype=np.float64)
+    if ra.shape != (nr,) or rb.shape != (nr, nr):
+        raise ValueError(f"residual_a, residual_b: expected ({nr},), ({nr}, {nr}) = (n_r,), "
+                         f"(n_r, n_r), got {ra.shape}, {rb.shape}")
+    rho = o.rho
+    step = nx + nu
+    ns = nx + nu
+    nrow = 2 * nx + 2 * nu
+    nv = nu + step * (n - 1) + nx + ns
+    nb = nrow * (n - 1)
     v = ca.SX.sym("v", nv)
-    p = ca.SX.sym("p", 9 + nb)
-    x0, x_ref, u_trim = p[0:3], p[3:6], p[6:9]
-    bo = p[9:]
+    p = ca.SX.sym("p", 2 * nx + nu + nb)
+    x0, x_ref, u_trim = p[0:nx], p[nx : 2 * nx], p[2 * nx : 2 * nx + nu]
+    bo = p[2 * nx + nu :]
 
     def x_at(i: int) -> ca.SX:
-        return x0 if i == 0 else v[3 + 6 * (i - 1) : 6 + 6 * (i - 1)]
+        return x0 if i == 0 else v[nu + step * (i - 1) : nu + step * (i - 1) + nx]
 
     def u_at(i: int) -> ca.SX:
-        return v[0:3] if i == 0 else v[6 + 6 * (i - 1) : 9 + 6 * (i - 1)]
+        return v[0:nu] if i == 0 else v[nu + step * (i - 1) + nx : nu + step * i]
 
     def dyn(x: ca.SX, u: ca.SX) -> ca.SX:
-        res = ca.DM(ra) + ca.mtimes(ca.DM(rb), x[0:2])
-        return mlp_sx(fhat, ca.vertcat(x, u)) + ca.vertcat(res, 0)
+        res = ca.DM(ra) + ca.mtimes(ca.DM(rb), ca.vertcat(*[x[k] for k in res_idx]))
+        return mlp_sx(fhat, ca.vertcat(x, u)) + _embed(res, res_idx, nx)
 
-    layout: Layout = [("u_0", 0, 3)]
+    layout: Layout = [("u_0", 0, nu)]
     for i in range(1, n):
-        layout += [(f"x_{i}", 3 + 6 * (i - 1), 3), (f"u_{i}", 6 + 6 * (i - 1), 3)]
-    layout += [(f"x_{n}", 3 + 6 * (n - 1), 3), ("s", 6 * n, 6)]
-    s = v[6 * n : 6 * n + 6]
+        layout += [(f"x_{i}", nu + step * (i - 1), nx), (f"u_{i}", nu + step * (i - 1) + nx, nu)]
+    so = nu + step * (n - 1) + nx
+    layout += [(f"x_{n}", nu + step * (n - 1), nx), ("s", so, ns)]
+    s = v[so : so + ns]
     cons = _Constraints()
     f = rho * ca.sum1(s) + _quad(qm, x0 - x_ref)
     for i in range(n):
         x, u = x_at(i), u_at(i)
-        cons.add_zero(f"dyn_{i}", x_at(i + 1) - dyn(x, u), 3)
+        cons.add_zero(f"dyn_{i}", x_at(i + 1) - dyn(x, u), nx)
         f = f + _quad(rm, u - u_trim)
         if i > 0:
             f = f + _quad(qm, x - x_ref)
-            b = bo[12 * (i - 1) : 12 * i]
+            b = bo[nrow * (i - 1) : nrow * i]
             rows = [
-                ("x_hi", [x[k] + b[k] - s[k] for k in range(3)], x_hi),
-                ("x_lo", [-x[k] + b[3 + k] - s[k] for k in range(3)], -x_lo),
-                ("u_hi", [u[k] + b[6 + k] - s[3 + k] for k in range(3)], u_hi),
-                ("u_lo", [-u[k] + b[9 + k] - s[3 + k] for k in range(3)], -u_lo),
+                ("x_hi", [x[k] + b[k] - s[k] for k in range(nx)], x_hi),
+                ("x_lo", [-x[k] + b[nx + k] - s[k] for k in range(nx)], -x_lo),
+                ("u_hi", [u[k] + b[2 * nx + k] - s[nx + k] for k in range(nu)], u_hi),
+                ("u_lo", [-u[k] + b[2 * nx + nu + k] - s[nx + k] for k in range(nu)], -u_lo),
             ]
             cons.add_upper(i, rows)
     f = f + _quad(qtm, x_at(n) - x_ref)
     lbx, ubx = _x_bounds(nv, u_lo, u_hi)
-    lbx[6 * n :] = 0.0
+    lbx[so:] = 0.0
     return cons.nlp(v, p, f, (lbx, ubx), layout, n, n_backoffs=nb)

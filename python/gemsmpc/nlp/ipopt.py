@@ -36,6 +36,7 @@ import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from dataclasses import fields as dataclass_fields
 from typing import Any, Literal
 
 import casadi as ca
@@ -101,6 +102,18 @@ class IpoptConfig:
         for name in ("extra", "warm_extra"):
             if isinstance(getattr(self, name), dict):
                 object.__setattr__(self, name, tuple(getattr(self, name).items()))
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, Any]) -> IpoptConfig:
+        """The defaults with IPOPT options by name (a system file's `[solver]` table): an
+        option that is a field of this class sets it (`max_iter`, `tol`, ...; validated),
+        any other IPOPT option goes to `extra` (every solve) in the given order."""
+        if not isinstance(options, Mapping):
+            raise ValueError(f"solver options: expected a table of options, got {options!r}")
+        names = {f.name for f in dataclass_fields(cls)} - {"extra", "warm_extra"}
+        own = {k: v for k, v in options.items() if k in names}
+        extra = tuple((str(k), v) for k, v in options.items() if k not in names)
+        return cls(**own, extra=extra)
 
     def cold(self) -> dict[str, Any]:
         """Options of the cold-start IPOPT instance."""
