@@ -203,11 +203,11 @@ def test_dagger_resumes_and_gem_policy_runs_in_a_study(tmp_path: Path):
     """End to end on the tiny test models: DAgger (2 rounds × 2 rollouts × 3 cycles), a
     rerun that computes nothing and refits to the same policy, then a study of gem and
     gem-policy on the same runs."""
+    from gemsmpc.experiments.dagger import PolicySettings, train_policy
     from gemsmpc.experiments.protocol import StudySettings
     from gemsmpc.experiments.runner import run_study
     from gemsmpc.experiments.summary import summarize
     from gemsmpc.models.io import save_models
-    from gemsmpc.policy.dagger import PolicySettings, train_policy
     from gemsmpc.policy.file import policy_sha256
     from tinymodels import tiny_models
 

@@ -20,7 +20,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         description=(
             "Solve-time benchmark: every controller on both backends (the do-mpc multistage "
             "controller on its own), cold and warm-started, over states recorded from a "
-            "GEM-SMPC closed loop on the virtual engine."
+            "GEM-SMPC closed loop on the models' system (--system: the virtual engine by "
+            "default; the models must have been trained for it)."
         ),
     )
     p.add_argument("--models", required=True, type=Path, help="directory of trained models")
@@ -52,6 +53,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def run(args: argparse.Namespace) -> int:
+    from gemsmpc.commands import load_system_arg
     from gemsmpc.commands.study import read_controller_config
     from gemsmpc.experiments.benchmark import format_table, run_benchmark
     from gemsmpc.models import load_models
@@ -69,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.models.is_dir():
         raise FileNotFoundError(f"--models: no such directory: {args.models}")
     per = read_controller_config(args.controller_config)
+    load_system_arg(args)
     check_output_file(args.out, "--out")  # before the benchmark, not after it
     models = load_models(args.models)
     result = run_benchmark(
@@ -80,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         progress=lambda s: print(s, file=sys.stderr),
         ablation=not (args.quick or args.no_ablation),
         controller_config=per,
+        system=args.system if getattr(args, "system", None) is not None else None,
     )
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(format_table(result))

@@ -11,7 +11,7 @@ from gemsmpc.commands import int_at_least
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    from gemsmpc.policy.dagger import PolicySettings
+    from gemsmpc.experiments.dagger import PolicySettings
 
     d = PolicySettings()
     p: argparse.ArgumentParser = subparsers.add_parser(
@@ -46,7 +46,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gemsmpc.policy.dagger import PolicySettings, train_policy
+    from gemsmpc.experiments.dagger import PolicySettings, train_policy
 
     settings = PolicySettings(rounds=args.rounds, rollouts=args.rollouts, cycles=args.cycles,
                               members=args.members, steps=args.steps, seed=args.seed)

@@ -61,8 +61,9 @@ import numpy as np
 from gemsmpc.controllers.base import (
     SLACK_ACTIVE_TOL,
     Solution,
+    check_state,
     init_model_parts,
-    parse_reference,
+    system_of,
 )
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.trim import Trim
@@ -132,14 +133,17 @@ class MultistageConfig:
 MULTISTAGE_FIELDS = frozenset(f.name for f in fields(MultistageConfig))
 
 
-def split_options(options: dict[str, Any]) -> tuple[ControllerConfig, MultistageConfig]:
+def split_options(
+    options: dict[str, Any], system: Any = None
+) -> tuple[ControllerConfig, MultistageConfig]:
     """The controller options of the table (`--controller-config`) split into the shared
-    `ControllerConfig` fields and the `MultistageConfig` fields; ValueError naming a bad one
-    (an unknown key names the fields of both)."""
+    `ControllerConfig` fields (over the defaults of `system`, default the virtual engine) and
+    the `MultistageConfig` fields; ValueError naming a bad one (an unknown key names the
+    fields of both)."""
     own = {k: v for k, v in options.items() if k in MULTISTAGE_FIELDS}
     rest = {k: v for k, v in options.items() if k not in MULTISTAGE_FIELDS}
     try:
-        base = ControllerConfig().with_(**rest)
+        base = ControllerConfig.for_system(system).with_(**rest)
     except ValueError as exc:
         if "unknown configuration field" in str(exc):
             raise ValueError(
@@ -200,7 +204,7 @@ class MultistageController:
     `models`: a `gemsmpc.models.Models` (f̂ and the uncertainty model; the truth-ceiling
     models give the truth-ceiling variant); `config`: the shared `ControllerConfig` (horizon,
     Q, R, boxes, slack penalty, trim rule, IPOPT options, warm start); `multistage`: the
-    `MultistageConfig`. `solve(x (3,) physical, reference)` returns a `Solution` like the
+    `MultistageConfig`. `solve(x (n_x,) physical, reference)` returns a `Solution` like the
     OCP controllers (plan and moments are the quadrature-weighted mean and covariance over
     the scenarios). ImportError naming the extra without do-mpc.
     """
@@ -216,11 +220,20 @@ class MultistageController:
     ) -> None:
         do_mpc = import_do_mpc()
         self._lock = threading.RLock()
-        self.config = config if config is not None else ControllerConfig()
+        self.config = (
+            config if config is not None else ControllerConfig.for_system(system_of(models))
+        )
         self.ms = multistage if multistage is not None else MultistageConfig()
         self.uncertainty = models.uncertainty
         init_model_parts(self, models, self.config)
-        n_w = int(self.uncertainty.latent_dim)
+        self._res_idx = np.array(self.system.dims.residual, dtype=np.intp)
+        n_w = int(self.system.dims.n_w)
+        if int(self.uncertainty.latent_dim) != n_w:
+            raise ValueError(
+                f"models: the uncertainty model's latent dimension is "
+                f"{int(self.uncertainty.latent_dim)}, but system {self.system.name!r} has "
+                f"n_w = {n_w} (latent_dim)"
+            )
         self.w_points, self.w_weights = scenario_points(self.ms.scenarios, n_w)
         self.n_scenarios = int(self.w_weights.size)
         self._warm: _Warm | None = None
@@ -239,15 +252,17 @@ class MultistageController:
         from gemsmpc.nlp.casadi_ref import mlp_sx
 
         c, n, ns = self.config, self.config.horizon, self.n_scenarios
+        nx, nu, nr = self.n_x, self.n_u, self.system.dims.n_r
+        at = {k: j for j, k in enumerate(self.system.dims.residual)}
         model = do_mpc.model.Model("discrete", "SX")
-        model.set_variable("_x", "x", shape=(3, 1))
-        model.set_variable("_u", "u", shape=(3, 1))
-        model.set_variable("_p", "r", shape=(2, 1))
+        model.set_variable("_x", "x", shape=(nx, 1))
+        model.set_variable("_u", "u", shape=(nu, 1))
+        model.set_variable("_p", "r", shape=(nr, 1))
         model.set_variable("_p", "omega")
-        model.set_variable("_tvp", "x_ref", shape=(3, 1))
-        model.set_variable("_tvp", "u_trim", shape=(3, 1))
+        model.set_variable("_tvp", "x_ref", shape=(nx, 1))
+        model.set_variable("_tvp", "u_trim", shape=(nu, 1))
         model.set_variable("_tvp", "hold")
-        model.set_variable("_tvp", "r_mean", shape=(2, 1))
+        model.set_variable("_tvp", "r_mean", shape=(nr, 1))
         model.set_variable("_tvp", "boxed")
 
         def next_state() -> Any:
@@ -255,7 +270,8 @@ class MultistageController:
             x, u = model.x["x"], model.u["u"]
             hold = model.tvp["hold"]
             res = hold * model.p["r"] + (1 - hold) * model.tvp["r_mean"]
-            return mlp_sx(self.networks.fhat, ca.vertcat(x, u)) + ca.vertcat(res, 0)
+            full = ca.vertcat(*[res[at[k]] if k in at else 0 for k in range(nx)])
+            return mlp_sx(self.networks.fhat, ca.vertcat(x, u)) + full
 
         model.set_rhs("x", next_state())
         model.setup()
@@ -279,7 +295,7 @@ class MultistageController:
         lterm = scale * (quad(c.q(), x - x_ref) + quad(c.r(), u - u_trim))
         mterm = scale * quad(self.terminal.QT, x - x_ref)
         mpc.set_objective(lterm=lterm, mterm=mterm)
-        mpc.set_rterm(u=np.zeros(3))  # no move penalty (PC-SMPC has none)
+        mpc.set_rterm(u=np.zeros(nu))  # no move penalty (PC-SMPC has none)
         mpc.bounds["lower", "_u", "u"] = self.u_lo_n
         mpc.bounds["upper", "_u", "u"] = self.u_hi_n
         rho = float(c.slack_penalty)
@@ -305,8 +321,8 @@ class MultistageController:
             self._tvp_template["_tvp", k, "boxed"] = 1.0 if k < n - 1 else 0.0
 
     def _solution_index(self) -> dict[str, np.ndarray]:
-        """Positions in do-mpc's decision vector: "x" (N+1, S, 3) (every scenario at stage 0
-        is the one root node), "u" (N, S, 3) (likewise), "eps" (S, 2, 3) (x_hi, x_lo)."""
+        """Positions in do-mpc's decision vector: "x" (N+1, S, n_x) (every scenario at stage
+        0 is the one root node), "u" (N, S, n_u) (likewise), "eps" (S, 2, n_x) (x_hi, x_lo)."""
         import casadi as ca
 
         mpc, n, ns = self.mpc, self.horizon, self.n_scenarios
@@ -329,19 +345,23 @@ class MultistageController:
 
     # --- scenarios ------------------------------------------------------------------------------
     def scenarios(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Residual scenarios at the physical state x (3,) or (2,): (S, 2) in normalised
-        state units, r_j = g(w_j, x) of the uncertainty model, and their weights (S,)."""
+        """Residual scenarios at the physical state x (n_x,), or its residual states (n_r,):
+        (S, n_r) in normalised state units, r_j = g(w_j, x_r) of the uncertainty model, and
+        their weights (S,)."""
         x = np.asarray(x, dtype=np.float64)
-        xn2 = self.norm.x_to_n(np.concatenate([x[:2], [0.0]]))[:2]
-        return self._scenarios_n(xn2), self.w_weights.copy()
+        res = list(self.system.dims.residual)
+        full = np.zeros(self.n_x)
+        full[res] = x[res] if x.shape == (self.n_x,) else x
+        return self._scenarios_n(self.norm.x_to_n(full)[res]), self.w_weights.copy()
 
     def _scenarios_n(self, xn2: np.ndarray) -> np.ndarray:
         return np.asarray(self.uncertainty.decode_n(self.w_points, xn2), dtype=np.float64)
 
-    def trim(self, ca50: float, imep: float) -> Trim:
-        """Trim of f̂ for the reference (physical CA50, IMEP), normalised, cached."""
+    def trim(self, *reference: float) -> Trim:
+        """Trim of f̂ for the reference (physical values of the tracked states), normalised,
+        cached."""
         with self._lock:
-            return self._trims(ca50, imep)
+            return self._trims(*reference)
 
     def predict(self, x_n: np.ndarray, u_n: np.ndarray, scenario: int, stage: int = 0) -> Any:
         """x_{k+1} of the do-mpc model (normalised) at x_n, u_n for `scenario`'s residual
@@ -354,8 +374,8 @@ class MultistageController:
 
     def set_scenarios(self, x_n: np.ndarray, trim: Trim) -> np.ndarray:
         """Write the scenario and reference parameters of a solve at the normalised state
-        x_n; returns the residual scenarios (S, 2)."""
-        r = self._scenarios_n(x_n[:2])
+        x_n; returns the residual scenarios (S, n_r)."""
+        r = self._scenarios_n(x_n[self._res_idx])
         for j in range(self.n_scenarios):
             self._p_template["_p", j, "r"] = r[j]
             self._p_template["_p", j, "omega"] = float(self.w_weights[j])
@@ -392,7 +412,7 @@ class MultistageController:
     def solve(
         self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None = None
     ) -> Solution:
-        """One receding-horizon step at the measured physical state x (3,) (see
+        """One receding-horizon step at the measured physical state x (n_x,) (see
         `OcpController.solve`: same arguments, same failure rule, never raises for solver
         failures)."""
         with self._lock:
@@ -436,11 +456,8 @@ class MultistageController:
         self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None
     ) -> Solution:
         t0 = time.perf_counter()
-        x = np.asarray(x, dtype=np.float64).ravel()
-        if x.shape != (3,) or not np.all(np.isfinite(x)):
-            raise ValueError(f"x: expected 3 finite values, got {x}")
-        ca50_ref, imep_ref = parse_reference(reference)
-        trim = self.trim(ca50_ref, imep_ref)
+        x = check_state(x, self.system)
+        trim = self._trims(*self._reference(reference))
         x_n = self.norm.x_to_n(x)
         use_warm = self._warm is not None and self.config.warm_start != "none"
         if warm is not None:
@@ -467,19 +484,20 @@ class MultistageController:
         return float(self._f_fun(mpc.opt_x_num.master, mpc.opt_p_num.master))
 
     def _decode(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(u (N, 3), x mean (N+1, 3), x cov (N+1, 3, 3), slacks (6,)), normalised, from
+        """(u (N, n_u), x mean (N+1, n_x), x cov (N+1, n_x, n_x), slacks (n_x + n_u,)),
+        normalised, from
         do-mpc's solution: quadrature-weighted over the scenarios."""
         ix = self._index
         sol = np.asarray(self.mpc.opt_x_num.master.full()).ravel()
         w = self.w_weights
-        xs = sol[ix["x"]]  # (N+1, S, 3)
-        us = sol[ix["u"]]  # (N, S, 3)
+        xs = sol[ix["x"]]  # (N+1, S, n_x)
+        us = sol[ix["u"]]  # (N, S, n_u)
         x_mean = np.einsum("s,ksi->ki", w, xs)
         d = xs - x_mean[:, None, :]
         x_cov = np.einsum("s,ksi,ksj->kij", w, d, d)
         u_plan = np.einsum("s,ksi->ki", w, us)
-        eps = sol[ix["eps"]]  # (S, 2, 3)
-        slacks = np.concatenate([eps.max(axis=(0, 1)), np.zeros(3)])
+        eps = sol[ix["eps"]]  # (S, 2, n_x)
+        slacks = np.concatenate([eps.max(axis=(0, 1)), np.zeros(self.n_u)])
         return u_plan, x_mean, x_cov, slacks
 
     def _finish(
@@ -527,9 +545,9 @@ class MultistageController:
                 fallback = "trim input"
                 self._last_good = None
                 u_plan = np.tile(trim.u_trim, (n, 1))
-            x_mean = np.vstack([x_n, np.full((n, 3), np.nan)])
-            x_cov = np.full((n + 1, 3, 3), np.nan)
-            slacks = np.full(6, np.nan)
+            x_mean = np.vstack([x_n, np.full((n, self.n_x), np.nan)])
+            x_cov = np.full((n + 1, self.n_x, self.n_x), np.nan)
+            slacks = np.full(self.n_x + self.n_u, np.nan)
         std = self.norm.x_std
         u0 = np.clip(self.norm.u_from_n(u0_n), self.u_lo, self.u_hi)
         return Solution(
@@ -556,12 +574,12 @@ class MultistageController:
 
 
 def build(models: Any, options: dict[str, Any]) -> MultistageController:
-    """The controller from the table's options (`split_options`)."""
-    base, ms = split_options(options)
+    """The controller from the table's options (`split_options`) on the models' system."""
+    base, ms = split_options(options, system_of(models))
     return MultistageController(models, base, ms)
 
 
-def check_options(options: dict[str, Any]) -> None:
+def check_options(options: dict[str, Any], system: Any = None) -> None:
     """ValueError naming the first bad option (nothing built, do-mpc not needed)."""
-    split_options(options)
+    split_options(options, system)
 

@@ -1,7 +1,8 @@
 """`gem-policy`: the learned approximate GEM-SMPC policy as a study controller.
 
 Each decision is one call into the Rust policy (`gemsmpc._core.Policy.decide_into`, with
-arrays preallocated at construction): features (x_k, reference_k) → u_k in the input box
+arrays preallocated at construction): features (x_k (n_x), reference_k (n_tracked)) → u_k
+(n_u) in the input box
 (saturating output) and the guard's measurements. Inside the trained region the policy's
 input is applied (status ``"policy"``, 0 iterations). Outside (guard: distance to the
 nearest training state or ensemble disagreement above the file's thresholds) the decision
@@ -10,7 +11,8 @@ is handed to the fallback, status ``"guard: ..."``:
 - ``fallback="exact"`` (default): exact GEM-SMPC, solved **cold** (`reset()` first: its warm
   start would be the solution of some earlier, distant state), with the study's
   `ControllerConfig`; its Solution's iterations, slacks and fallback are reported;
-- ``fallback="safe"``: the engine's safe input (195 °CA, 0.735 ms, 0.10 ms), no models needed.
+- ``fallback="safe"``: the system's safe input (the engine's: 195 °CA, 0.735 ms, 0.10 ms), no
+  models needed.
 
 `guard_count` counts the hand-overs since construction; in a study they are the rows whose
 `status` starts with ``"guard:"`` (the summary's `guard_fallbacks`).
@@ -25,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.controllers.base import parse_reference
+from gemsmpc.controllers.base import ReferenceParser, system_of
 from gemsmpc.controllers.config import ControllerConfig
-from gemsmpc.plant.engine import VirtualEngine
 from gemsmpc.policy.file import load_policy
+from gemsmpc.system import System, load_system
 
 FALLBACKS = ("exact", "safe")
 GUARD_PREFIX = "guard:"
@@ -40,7 +42,7 @@ _EMPTY.setflags(write=False)
 class PolicyDecision:
     """One decision of the policy controller (a `gemsmpc.controllers.base.Decision`)."""
 
-    u0: np.ndarray  # (3,) physical input
+    u0: np.ndarray  # (n_u,) physical input
     status: str
     success: bool
     iterations: int
@@ -56,7 +58,8 @@ class PolicyController:
     """The policy of `policy_dir` (a `gemsmpc policy` output) with its guard (module doc).
 
     `models`: the trained models (`gemsmpc.models.Models`), needed for ``fallback="exact"``;
-    `config`: the exact controller's `ControllerConfig` (None: defaults).
+    `config`: the exact controller's `ControllerConfig` (None: the system's defaults);
+    `system`: the controlled system (default: the models' system, else the virtual engine).
     """
 
     def __init__(
@@ -65,14 +68,21 @@ class PolicyController:
         models: Any = None,
         config: ControllerConfig | None = None,
         fallback: str = "exact",
+        *,
+        system: System | None = None,
     ) -> None:
         if fallback not in FALLBACKS:
             raise ValueError(f"fallback: must be one of {FALLBACKS}, got {fallback!r}")
+        sysm = system_of(models) if system is None and models is not None else load_system(system)
+        self.system = sysm
+        d = sysm.dims
+        n_t = len(d.tracked)
         self.policy = load_policy(policy_dir)
-        if self.policy.n_in != 5 or self.policy.n_u != 3:
+        if self.policy.n_in != d.n_x + n_t or self.policy.n_u != d.n_u:
             raise ValueError(
                 f"policy {policy_dir}: maps {self.policy.n_in} -> {self.policy.n_u} values, "
-                "expected (x (3), reference (2)) -> u (3)"
+                f"expected (x ({d.n_x}), reference ({n_t})) -> u ({d.n_u}) of system "
+                f"{sysm.name!r}"
             )
         self._core = self.policy.to_core()
         self.fallback = fallback
@@ -83,9 +93,11 @@ class PolicyController:
             from gemsmpc.controllers.sample import GEMSMPC
 
             self._exact = GEMSMPC(models, config)
-        self._safe = np.asarray(VirtualEngine.SAFE_INPUT, dtype=np.float64).copy()
-        self._f = np.empty(5)
-        self._u = np.empty(3)
+        self._safe = np.array(sysm.safe_input, dtype=np.float64)
+        self._n_x, self._n_t = d.n_x, n_t
+        self._reference = ReferenceParser(sysm)
+        self._f = np.empty(d.n_x + n_t)
+        self._u = np.empty(d.n_u)
         self._g = np.empty(2)
         self.guard_count = 0
 
@@ -95,14 +107,16 @@ class PolicyController:
             self._exact.reset()
 
     def solve(self, x: np.ndarray, reference: Any) -> PolicyDecision:
-        """u_k for the measured state x (3,) and the reference (CA50, IMEP) (2,) or IMEP."""
+        """u_k for the measured state x (n_x,) and the reference (n_tracked,) (or one number,
+        `ReferenceParser`; the engine: (CA50, IMEP) or IMEP)."""
         t0 = time.perf_counter()
         f = self._f
-        f[:3] = x
-        if isinstance(reference, np.ndarray) and reference.shape == (2,):
-            f[3:] = reference
+        nx = self._n_x
+        f[:nx] = x
+        if isinstance(reference, np.ndarray) and reference.shape == (self._n_t,):
+            f[nx:] = reference
         else:
-            f[3:] = parse_reference(reference)
+            f[nx:] = self._reference(reference)
         inside = self._core.decide_into(f, self._u, self._g)
         if inside:
             return PolicyDecision(self._u.copy(), "policy", True, 0,
@@ -114,7 +128,7 @@ class PolicyController:
             return PolicyDecision(self._safe.copy(), f"{GUARD_PREFIX} safe input", True, 0,
                                   time.perf_counter() - t0, distance=dist, disagreement=dis)
         self._exact.reset()
-        sol = self._exact.solve(np.asarray(x, dtype=np.float64), f[3:].copy())
+        sol = self._exact.solve(np.asarray(x, dtype=np.float64), f[nx:].copy())
         return PolicyDecision(
             sol.u0, f"{GUARD_PREFIX} exact GEM-SMPC ({sol.status})", sol.success,
             sol.iterations, time.perf_counter() - t0, sol.slacks, sol.slack_active,
@@ -133,7 +147,7 @@ def split_options(options: dict[str, Any]) -> tuple[dict[str, Any], dict[str, An
     return own, rest
 
 
-def check_options(options: dict[str, Any]) -> None:
+def check_options(options: dict[str, Any], system: Any = None) -> None:
     """ValueError naming the problem: `policy` (a directory with a valid policy file) is
     required, `policy_sha256` must match it, `fallback` in FALLBACKS; the rest are
     `ControllerConfig` fields of the exact fallback."""
@@ -149,10 +163,10 @@ def check_options(options: dict[str, Any]) -> None:
                          "started with (policy_sha256 differs)")
     if own.get("fallback", "exact") not in FALLBACKS:
         raise ValueError(f"fallback: must be one of {FALLBACKS}, got {own['fallback']!r}")
-    ControllerConfig().with_(**rest)
+    ControllerConfig.for_system(system).with_(**rest)
 
 
 def build(models: Any, options: dict[str, Any]) -> PolicyController:
     own, rest = split_options(options)
-    config = ControllerConfig().with_(**rest) if rest else None
+    config = ControllerConfig.for_system(system_of(models)).with_(**rest) if rest else None
     return PolicyController(own["policy"], models, config, own.get("fallback", "exact"))

@@ -8,7 +8,8 @@ default set) reads this table.
 
 Controller options (`--controller-config`, `StudySettings.controller_config`) are a dict
 `{name or "*": {option: value}}`. For the model controllers the options are
-`ControllerConfig` fields (nested ones as dicts, e.g. `{"ipopt": {"max_iter": 100}}`) and
+`ControllerConfig` options over the system's defaults (`ControllerConfig.for_system`; flat
+names or groups, nested ones as dicts, e.g. `{"ipopt": {"max_iter": 100}}`) and
 `"*"` applies to all of them; a baseline takes its own keyword arguments (`oracle`:
 `weight_u`; `openloop`: none). `check_config` refuses, naming the key, a key that names no
 controller (of the study), and every option the controller would refuse.
@@ -22,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from gemsmpc.checks import positive_number
-from gemsmpc.controllers.base import Controller
+from gemsmpc.controllers.base import Controller, system_of
 from gemsmpc.controllers.baselines import OpenLoopController, OracleController
 from gemsmpc.controllers.config import ControllerConfig
 from gemsmpc.controllers.mean import NMPC, GaussianSMPC
@@ -31,18 +32,19 @@ from gemsmpc.controllers.multistage import build as build_multistage
 from gemsmpc.controllers.multistage import check_options as check_multistage_options
 from gemsmpc.controllers.sample import GEMSMPC, PCSMPC
 from gemsmpc.plant.interface import Plant
+from gemsmpc.system import System, load_system
 
-#: build(plant, models or None, options) -> controller
-Builder = Callable[[Plant, Any, dict[str, Any]], Controller]
-#: check(options): ValueError naming the first bad option (nothing built)
-Checker = Callable[[dict[str, Any]], None]
-
-
-def _check_ocp_options(options: dict[str, Any]) -> None:
-    ControllerConfig().with_(**options)
+#: build(system, plant, models or None, options) -> controller
+Builder = Callable[[System, Plant, Any, dict[str, Any]], Controller]
+#: check(options, system): ValueError naming the first bad option (nothing built)
+Checker = Callable[[dict[str, Any], System], None]
 
 
-def _check_oracle_options(options: dict[str, Any]) -> None:
+def _check_ocp_options(options: dict[str, Any], system: System) -> None:
+    ControllerConfig.for_system(system).with_(**options)
+
+
+def _check_oracle_options(options: dict[str, Any], system: System) -> None:
     bad = sorted(set(options) - {"weight_u"})
     if bad:
         raise ValueError(f"unknown option(s) {', '.join(bad)} (known: weight_u)")
@@ -56,7 +58,7 @@ def _policy() -> Any:
     return policy
 
 
-def _check_no_options(options: dict[str, Any]) -> None:
+def _check_no_options(options: dict[str, Any], system: System) -> None:
     if options:
         raise ValueError(f"takes no options, got {', '.join(sorted(options))}")
 
@@ -100,9 +102,10 @@ def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str,
     those options (an ablation row either way). `build` gets the options of `options_for`,
     which already include `fixed`."""
 
-    def build(plant: Plant, models: Any, options: dict[str, Any]) -> Controller:
-        config = ControllerConfig().with_(**options) if options else None
-        return cls(models.variant(variant) if variant else models, config)  # type: ignore[no-any-return]
+    def build(system: System, plant: Plant, models: Any, options: dict[str, Any]) -> Controller:
+        m = models.variant(variant) if variant else models
+        config = ControllerConfig.for_system(system_of(m)).with_(**options) if options else None
+        return cls(m, config)  # type: ignore[no-any-return]
 
     ablation = variant is not None or bool(fixed)
     return ControllerEntry(
@@ -151,22 +154,22 @@ TABLE: dict[str, ControllerEntry] = {
                    "GEM-SMPC with the paper's estimator on the literal-paper WAE",
                    variant="wae-paper", **PAPER_FORMULATION),
         ControllerEntry("multistage", "do-mpc multi-stage NMPC", "#8c564b",
-                        lambda plant, models, opts: build_multistage(models, opts),
+                        lambda system, plant, models, opts: build_multistage(models, opts),
                         help="external reference: do-mpc's robust multi-stage NMPC (scenario "
                              "tree of the learned residual; optional extra 'multistage')",
                         check=check_multistage_options, bench_class=MultistageController),
         ControllerEntry("gem-policy", "GEM-SMPC policy (learned)", "#17becf",
-                        lambda plant, models, opts: _policy().build(models, opts),
+                        lambda system, plant, models, opts: _policy().build(models, opts),
                         help="learned approximation of GEM-SMPC (gemsmpc policy; "
                         "study --policy DIR), guard hands over to exact GEM-SMPC",
-                        check=lambda opts: _policy().check_options(opts)),
+                        check=lambda opts, system: _policy().check_options(opts, system)),
         ControllerEntry("oracle", "ORACLE (knows f)", "#7f7f7f",
-                        lambda plant, _m, opts: OracleController(plant, **opts),
+                        lambda system, plant, _m, opts: OracleController(system, plant, **opts),
                         needs_models=False,
                         help="labelled baseline: inverts the engine's true f",
                         check=_check_oracle_options),
         ControllerEntry("openloop", "OPEN LOOP (true trim)", "#9467bd",
-                        lambda plant, _m, _opts: OpenLoopController(plant),
+                        lambda system, plant, _m, _opts: OpenLoopController(system, plant),
                         needs_models=False,
                         help="labelled baseline: the true trim input, no feedback"),
     )
@@ -230,15 +233,20 @@ def options_for(name: str, config: Mapping[str, Any]) -> dict[str, Any]:
     return own
 
 
-def check_config(config: Mapping[str, Any], controllers: Sequence[str] | None = None) -> None:
+def check_config(
+    config: Mapping[str, Any],
+    controllers: Sequence[str] | None = None,
+    system: System | str | None = None,
+) -> None:
     """ValueError, naming the key, unless `config` is a valid `{name or "*": {options}}`.
 
     Every key must be "*" or a controller name, and every value an object. With the study's
     `controllers` given, every key must also apply to one of them (a name in the list; "*"
     only with a model controller in it), so that no option is silently ignored; and the
     options each of them gets (`options_for`) must be valid for it (`ControllerEntry.check`,
-    which builds nothing).
+    which builds nothing), over the defaults of `system` (default: the virtual engine).
     """
+    sysm = load_system(system)
     if not isinstance(config, Mapping):
         raise ValueError(f"controller config: expected an object {{controller: {{...}}}}, got "
                          f"{type(config).__name__}")
@@ -268,16 +276,22 @@ def check_config(config: Mapping[str, Any], controllers: Sequence[str] | None = 
                 )
     for name in names:
         try:
-            entry(name).check(options_for(name, config))
+            entry(name).check(options_for(name, config), sysm)
         except ValueError as exc:
             raise ValueError(f"controller config of {name!r}: {exc}") from None
 
 
 def build_controller(
-    name: str, plant: Plant, models: Any, config: Mapping[str, Any] | None = None
+    name: str,
+    plant: Plant,
+    models: Any,
+    config: Mapping[str, Any] | None = None,
+    *,
+    system: System | str | None = None,
 ) -> Controller:
     """Controller `name` on `plant` with `models` (a `gemsmpc.models.Models`, a models
-    directory, or None for a baseline) and the options of `config` for it.
+    directory, or None for a baseline) and the options of `config` for it. `system`: the
+    controlled system (default: the models' system, else the virtual engine).
 
     # Errors
     ValueError for an unknown name, a model controller without models, bad options.
@@ -290,7 +304,11 @@ def build_controller(
             from gemsmpc.models import load_models
 
             models = load_models(Path(models))
-    return e.build(plant, models, options_for(name, config or {}))
+    if system is None:
+        sysm = system_of(models) if models is not None else load_system(None)
+    else:
+        sysm = load_system(system)
+    return e.build(sysm, plant, models, options_for(name, config or {}))
 
 
 def make_controller(name: str, models: Any, config: ControllerConfig | None = None) -> Any:
@@ -301,6 +319,7 @@ def make_controller(name: str, models: Any, config: ControllerConfig | None = No
     cls = e.ocp_class or e.bench_class
     if cls is None:
         raise ValueError(f"make_controller: {name!r} is a baseline; use build_controller")
+    m = models.variant(e.variant) if e.variant else models
     if e.fixed:
-        config = (config or ControllerConfig()).with_(**e.fixed)
-    return cls(models.variant(e.variant) if e.variant else models, config)
+        config = (config or ControllerConfig.for_system(system_of(m))).with_(**e.fixed)
+    return cls(m, config)

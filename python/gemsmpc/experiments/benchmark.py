@@ -2,7 +2,8 @@
 controller on its own (CasADi SX) backend, "do-mpc" (`gemsmpc bench`).
 
 States: run 0 of a study of GEM-SMPC (Rust backend) under the protocol (the study's
-simulator, start state, references and noise of `seed`). From its recorded states,
+simulator, start state, references and noise of `seed`) on the models' system (its state
+names give the recorded columns, its reference the references). From its recorded states,
 `n_states` indices are taken evenly spaced (index ≥ 1); every controller and backend solves
 the same set:
 
@@ -39,12 +40,12 @@ from typing import Any
 import numpy as np
 
 from gemsmpc.controllers import ControllerConfig, make_controller, table
-from gemsmpc.controllers.base import OcpController, Solution
+from gemsmpc.controllers.base import OcpController, Solution, system_of
 from gemsmpc.controllers.table import BENCH
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.plant.interface import initial_state
-from gemsmpc.system import load_system
+from gemsmpc.system import System, load_system
 
 # Warm-start variants of the ablation (Rust backend, on the same warm chain).
 WARM_VARIANTS: dict[str, dict[str, Any]] = {
@@ -79,18 +80,19 @@ def cold_agreement(a: Sequence[Solution], b: Sequence[Solution]) -> dict[str, An
 
 
 def closed_loop(
-    controller: OcpController, seed: int = 0, cycles: int = 120
+    controller: OcpController, seed: int = 0, cycles: int = 120, system: System | None = None
 ) -> tuple[StudySettings, np.ndarray, list[Solution]]:
     """Run 0 of a study of `controller` under the protocol (the study's simulator, start
-    state and noise for `seed`); returns the settings, the measured states x_k (cycles, 3)
-    and the solutions."""
+    state and noise for `seed`) on `system` (default: the controller's); returns the
+    settings, the measured states x_k (cycles, n_x) and the solutions."""
     # Plan checks off: the loop only records states (and its solve times).
     settings = StudySettings(
         controllers=("gem",), runs=1, cycles=cycles, seed=seed, plan_check_draws=0
     )
-    system = load_system(settings.plant)
+    if system is None:
+        system = getattr(controller, "system", None) or load_system(settings.plant)
     plant = system.make_plant()
-    x0, u0 = initial_state(system, plant, settings.start, settings.ca50_ref, settings.imep_refs[0])
+    x0, u0 = initial_state(system, plant, settings.start, *settings.reference()[0])
     sols: list[Solution] = []
     cols = simulate_run(
         controller,
@@ -103,7 +105,7 @@ def closed_loop(
         on_solve=lambda _k, s: sols.append(s),
         system=system,
     )
-    states = np.column_stack([cols["ca50_meas"], cols["imep_meas"], cols["dpmax_meas"]])
+    states = np.column_stack([cols[f"{name}_meas"] for name in system.state_names])
     return settings, states.astype(np.float64), sols
 
 
@@ -201,17 +203,24 @@ def run_benchmark(
     progress: Callable[[str], None] | None = None,
     ablation: bool = False,
     controller_config: Mapping[str, Any] | None = None,
+    system: System | str | None = None,
 ) -> dict[str, Any]:
     """The whole benchmark; returns the JSON-ready dict (keys in the module doc).
 
-    `config`: the controllers' configuration (default `ControllerConfig()`);
-    `controller_config`: changes to it per controller, `{name or "*": {field: value}}` (the
-    study's `--controller-config` format), e.g. `{"*": {"pce_estimator": "paper"}}`."""
+    `config`: the controllers' configuration (default: the system's,
+    `ControllerConfig.for_system`); `controller_config`: changes to it per controller,
+    `{name or "*": {field: value}}` (the study's `--controller-config` format), e.g.
+    `{"*": {"pce_estimator": "paper"}}`. `system`: the controlled system (default: the
+    models'); ValueError if the models were trained for another one."""
     say = progress or (lambda s: None)
-    base = config or ControllerConfig()
+    sysm = system_of(models)
+    if system is not None and load_system(system) != sysm:
+        raise ValueError(f"the models were trained for system {sysm.name!r}, not "
+                         f"{load_system(system).name!r}")
+    base = config or ControllerConfig.for_system(sysm)
     per = dict(controller_config or {})
     if per:  # the recording loop is GEM-SMPC's, so its options apply too
-        table.check_config(per, list(dict.fromkeys([*controllers, "gem"])))
+        table.check_config(per, list(dict.fromkeys([*controllers, "gem"])), sysm)
 
     def cfg_for(name: str) -> ControllerConfig:
         if table.entry(name).ocp_class is None:  # do-mpc's multistage: its own defaults
@@ -224,7 +233,7 @@ def run_benchmark(
 
     say("recording the closed loop (GEM-SMPC, rust) ...")
     gem = make_controller("gem", models, cfg_for("gem").with_(backend="rust"))
-    settings, states, sols = closed_loop(gem, seed=seed)
+    settings, states, sols = closed_loop(gem, seed=seed, system=sysm)
     refs_all = settings.reference()
     n_states = max(1, min(n_states, len(states) - 1))
     idx = np.unique(np.linspace(1, len(states) - 1, n_states).round().astype(int))
@@ -234,8 +243,10 @@ def run_benchmark(
         "closed_loop": {
             "cycles": len(sols),
             "failures": int(sum(not s.success for s in sols)),
-            "ca50_mean": float(states[:, 0].mean()),
-            "ca50_var": float(states[:, 0].var()),
+            **{k: v for t in sysm.dims.tracked for k, v in (
+                (f"{sysm.state_names[t]}_mean", float(states[:, t].mean())),
+                (f"{sysm.state_names[t]}_var", float(states[:, t].var())),
+            )},
         },
         "solve": {},
         "speedup_casadi_over_rust": {},

@@ -1,6 +1,7 @@
 """A learned approximate GEM-SMPC policy (`docs/policy.md`): the policy file and its numpy
-reference (`gemsmpc.policy.file`), DAgger training (`gemsmpc.policy.dagger`); the study
-controller is `gemsmpc.controllers.policy` (`gem-policy`)."""
+reference (`gemsmpc.policy.file`). The DAgger training job that makes it runs closed loops,
+so it lives with the experiments (`gemsmpc.experiments.dagger`); the study controller is
+`gemsmpc.controllers.policy` (`gem-policy`)."""
 
 from gemsmpc.policy.file import (
     PolicyFile,

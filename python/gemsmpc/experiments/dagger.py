@@ -168,9 +168,11 @@ def _exact(models_dir: str, config: dict[str, Any]) -> tuple[Any, Any]:
         from gemsmpc.models import load_models
         from gemsmpc.system import load_system
 
-        cfg = ControllerConfig().with_(**config) if config else None
-        plant = load_system("virtual-engine").make_plant()
-        _CACHE[key] = (plant, GEMSMPC(load_models(models_dir), cfg))
+        models = load_models(models_dir)
+        system = getattr(models, "system", None) or load_system(None)
+        cfg = ControllerConfig.for_system(system).with_(**config) if config else None
+        plant = system.make_plant()
+        _CACHE[key] = (plant, GEMSMPC(models, cfg))
     return _CACHE[key]  # type: ignore[no-any-return]
 
 
