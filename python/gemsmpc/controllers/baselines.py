@@ -69,8 +69,9 @@ def true_trim_input(system: System, plant: Any, reference: Any, needs: str) -> F
     states at `reference`, near the safe input. For two tracked states 0, 1 of three states
     and three inputs (the engine's shape) `gemsmpc.plant.interface.trim_input`; otherwise
     bounded least squares over (inputs in the box, free states) on the steady-state residual
-    mean(x*, u) − x* (x*[tracked] = reference), with a weak pull (1e-3 per box width) of the
-    inputs to the safe input.
+    mean(x*, u) − x* (x*[tracked] = reference, rows per state box width), with a weak pull
+    (1e-3 per input box width) of the inputs to the safe input, then polished on the
+    steady-state residual alone.
 
     # Errors
     ValueError if the plant has no mean, or no input reaches the target within 1e-6."""
@@ -104,6 +105,14 @@ def true_trim_input(system: System, plant: Any, reference: Any, needs: str) -> F
     bounds = (np.concatenate([np.zeros(d.n_u), system.x_low[free]]),
               np.concatenate([np.ones(d.n_u), system.x_high[free]]))
     sol = least_squares(residual, y0, bounds=bounds, xtol=1e-14, ftol=1e-14, gtol=1e-14)
+
+    def steady(y: F64) -> F64:
+        x = state(y)
+        return (np.asarray(mean(x, lo + y[: d.n_u] * span), dtype=np.float64) - x) / xs
+
+    # polish on the equations alone: the pull selects among the steady states; where they
+    # are isolated (as many unknowns as equations) it must not move the solution off them
+    sol = least_squares(steady, sol.x, bounds=bounds, xtol=1e-15, ftol=1e-15, gtol=1e-15)
     x = state(sol.x)
     u = lo + sol.x[: d.n_u] * span
     err = np.asarray(mean(x, u), dtype=np.float64) - x

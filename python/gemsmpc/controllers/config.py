@@ -475,13 +475,14 @@ class ControllerConfig:
         if not changes:
             return self
         per: dict[str, dict[str, Any]] = {g: {} for g in GROUPS}
+        grouped: dict[str, dict[str, Any]] = {g: {} for g in GROUPS}
         whole: dict[str, Any] = {}
         horizon = changes.pop("horizon", self.horizon)
         bad = []
         for k, v in changes.items():
             if k in GROUPS:
                 if isinstance(v, dict):
-                    per[k].update(v)
+                    grouped[k].update(v)
                 else:
                     whole[k] = v
             elif k in FLAT:
@@ -495,6 +496,8 @@ class ControllerConfig:
         groups = {}
         for g in GROUPS:
             cur = whole.get(g, getattr(self, g))
+            if grouped[g]:  # by group: unknown names are named by their path, e.g. cost.x
+                cur = replace_nested(cur, grouped[g], f"{g}.")
             groups[g] = replace_nested(cur, per[g], "") if per[g] else cur
         return ControllerConfig(horizon, **groups)
 
