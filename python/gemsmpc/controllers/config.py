@@ -20,8 +20,9 @@ from gemsmpc.system import load_system
 
 Matrix = tuple[tuple[float, ...], ...]
 
-# The plant's boxes and safe input are the defaults; their one home is the engine's system
-# file (systems/virtual-engine.toml, numbers of docs/virtual-engine.md, "Signals").
+# `ControllerConfig()` holds the engine's defaults (boxes, safe input, weights, horizon,
+# chance level); their one home is its system file (systems/virtual-engine.toml, numbers of
+# docs/virtual-engine.md, "Signals"); other systems: `ControllerConfig.for_system`.
 _ENGINE = load_system("virtual-engine")
 STATE_BOX: tuple[tuple[float, float], ...] = tuple(
     (float(lo), float(hi)) for lo, hi in zip(_ENGINE.x_low, _ENGINE.x_high, strict=True)
@@ -30,6 +31,8 @@ INPUT_BOX: tuple[tuple[float, float], ...] = tuple(
     (float(lo), float(hi)) for lo, hi in zip(_ENGINE.u_low, _ENGINE.u_high, strict=True)
 )
 SAFE_INPUT: tuple[float, ...] = tuple(float(v) for v in _ENGINE.safe_input)
+_ENGINE_Q: Matrix = tuple(tuple(float(v) for v in row) for row in _ENGINE.q)
+_ENGINE_R: Matrix = tuple(tuple(float(v) for v in row) for row in _ENGINE.r)
 
 
 def _matrix(value: Any, n: int, name: str) -> Matrix:
@@ -134,8 +137,8 @@ class CostOptions:
     `mmd_smoothing` ε; see `ControllerConfig`), the slack penalty ρ and the Frobenius weight
     of the relaxed covariance match."""
 
-    Q: Any = (10.0, 10.0, 0.1)
-    R: Any = (0.2, 1.0, 0.5)
+    Q: Any = _ENGINE_Q
+    R: Any = _ENGINE_R
     Q_T: Any = None
     mmd_bandwidth: float = 2.5
     mmd_kernel: Literal["gaussian", "energy", "laplacian"] = "gaussian"
@@ -171,8 +174,8 @@ class ConstraintOptions:
 
     state_box: Any = STATE_BOX
     input_box: Any = INPUT_BOX
-    eps_x: float = 0.95
-    eps_u: float = 0.95
+    eps_x: float = _ENGINE.chance_eps
+    eps_u: float = _ENGINE.chance_eps
     u_nominal: Any = SAFE_INPUT
 
     def __post_init__(self) -> None:
@@ -353,7 +356,7 @@ class ControllerConfig:
 
     def __init__(
         self,
-        horizon: int = 4,
+        horizon: int = _ENGINE.horizon,
         cost: CostOptions | None = None,
         constraints: ConstraintOptions | None = None,
         propagation: PropagationOptions | None = None,

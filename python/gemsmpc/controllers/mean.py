@@ -29,7 +29,12 @@ class _MeanController(OcpController):
     def __init__(self, models: Any, config: Any = None) -> None:
         system = system_of(models)
         d = system.dims
-        self._res_idx = np.array(d.residual, dtype=np.intp)
+        # a slice when the residual states are contiguous (the engine's 0, 1): views, no
+        # fancy-index copies on the per-step path
+        res = d.residual
+        contiguous = res == tuple(range(res[0], res[0] + len(res)))
+        self._res_idx: Any = (slice(res[0], res[0] + len(res)) if contiguous
+                              else np.array(res, dtype=np.intp))
         self._res_a = np.zeros(d.n_r)
         self._res_b = np.zeros((d.n_r, d.n_r))
         self._res_c = np.zeros((d.n_r, d.n_w))

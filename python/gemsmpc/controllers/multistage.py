@@ -194,7 +194,7 @@ class _Warm:
     x: np.ndarray  # do-mpc's opt_x_num
     lam_x: np.ndarray
     lam_g: np.ndarray
-    u_plan: np.ndarray  # (N, 3) normalised, quadrature-weighted mean input per stage
+    u_plan: np.ndarray  # (N, n_u) normalised, quadrature-weighted mean input per stage
     used: int = 1
 
 
