@@ -16,9 +16,20 @@ mod policy;
 
 pub use error::PyCoreErr;
 
+/// The build of the core's run-time dispatched kernels in this process: `"avx512"`,
+/// `"avx2"` or `"portable"` (the CPU's best, capped by the environment variable
+/// `GEMSMPC_SIMD`).
+#[pyfunction]
+fn simd_level() -> &'static str {
+    gemsmpc_core::simd::level().name()
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // A GEMSMPC_SIMD value the core would ignore is refused at import, naming the value.
+    gemsmpc_core::simd::requested().map_err(pyo3::exceptions::PyValueError::new_err)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(simd_level, m)?)?;
     engine::register(m)?;
     mlp::register(m)?;
     pce::register(m)?;

@@ -7,6 +7,7 @@ import json
 import pytest
 from gemsmpc.cli import main
 from gemsmpc.models import save_models
+from gemsmpc.platform import describe
 from tinymodels import tiny_models
 
 
@@ -51,6 +52,9 @@ def test_bench_quick_writes_the_documented_keys(model_dir, tmp_path, capsys):
     assert res["construct_s"]["multistage"] > 0
     table = capsys.readouterr().out
     assert "median ms" in table and "multistage do-mpc" in table
+    # the machine beside the timings
+    assert res["platform"]["cpu"] and res["platform"]["versions"]["numpy"]
+    assert f"platform: {describe(res['platform'])}" in table
 
 
 def test_bench_casadi_speedup_key(model_dir, tmp_path):

@@ -124,9 +124,23 @@ SMALL_PCE = ControllerConfig(
 TIGHT = ControllerConfig(ipopt=IpoptConfig(max_iter=1000, tol=1e-10))
 
 
-def _same(a, b, rel=1e-8):
+SLACK_PENALTY = ControllerConfig().slack_penalty  # ρ of every config of this file
+
+
+def _same(a, b, rel=1e-8, penalty=SLACK_PENALTY):
+    """The same optimum, reached by two computations (backends, or a cold and a warm solve).
+
+    The objective holds ρ Σ s (ρ = `penalty`, the configs' slack penalty). Inactive slacks sit
+    inside IPOPT's relaxed bound band (s ≥ −1e-8), where their place depends on the iterate
+    path, which the two backends' different rounding of the derivatives changes: measured
+    1.8e-12 apart, hence objectives 1.8e-9 apart (3e-8 relative) with the libraries forced to
+    their baseline kernels. So the slacks are held to 1e-10 (a hundredth of the band) and
+    ρ Σ |Δs| is allowed on top of the objective's relative tolerance."""
     assert a.success and b.success, (a.status, b.status)
-    assert a.objective == pytest.approx(b.objective, rel=rel, abs=1e-10)
+    ds = np.abs(np.asarray(a.slacks, dtype=float) - np.asarray(b.slacks, dtype=float))
+    assert np.all(ds <= 1e-10), ds
+    assert abs(a.objective - b.objective) <= rel * abs(b.objective) + 1e-10 + penalty * ds.sum(), (
+        a.objective, b.objective)
     assert np.all(np.abs(a.u0 - b.u0) <= 1e-7 * (U_HI - U_LO)), (a.u0, b.u0)
 
 

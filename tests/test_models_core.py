@@ -246,6 +246,9 @@ def test_gaussian_fit_recovers_known_model():
     np.testing.assert_allclose(g.params.B, b, atol=0.005)
     np.testing.assert_allclose(g.params.C, c, atol=0.01)
     assert g.params.C[0, 1] == 0.0
+    # C order whatever the fit's layout (B comes from a transposed view), as a loaded model
+    # holds it: both then take the same BLAS kernel (test_models_io::test_round_trip)
+    assert all(getattr(g.params, k).flags.c_contiguous for k in "aBC")
     # the normalised parameters describe the same model
     gn = g.normalised()
     w = rng.standard_normal((10, 2))

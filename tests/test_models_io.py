@@ -71,6 +71,13 @@ def test_round_trip(saved):
     xs = np.array([7.0, 3.0])
     np.testing.assert_array_equal(m2.uncertainty.sample(xs, 100, seed=4),
                                   m.uncertainty.sample(xs, 100, seed=4))
+    # Bitwise: the file stores (a, B, C) exactly and both models hold them in C order, so
+    # sampling runs the same numpy/BLAS path on the same numbers. (The fit's B was once a
+    # transposed view: the two layouts took different BLAS kernels, one ulp apart on AVX2.)
+    for k in ("a", "B", "C"):
+        p, p2 = getattr(m.gaussian.params, k), getattr(m2.gaussian.params, k)
+        np.testing.assert_array_equal(p2, p)
+        assert p.flags.c_contiguous and p2.flags.c_contiguous, k
     np.testing.assert_array_equal(m2.gaussian.sample(xs, 100, seed=4),
                                   m.gaussian.sample(xs, 100, seed=4))
     assert m2.uncertainty.config == m.uncertainty.config

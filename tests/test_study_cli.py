@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 from gemsmpc.cli import main
+from gemsmpc.platform import describe
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
@@ -81,6 +82,9 @@ def test_study_then_report_end_to_end(tmp_path: Path) -> None:
     assert list(summary["controllers"]) == ["oracle", "openloop"]  # the order asked for
     manifest = json.loads((study / "manifest.json").read_text())
     assert manifest["settings"]["runs"] == 3 and manifest["x0"][1] == pytest.approx(2.8, abs=1e-4)
+    # the machine beside the digest, not in the settings the digest covers
+    assert manifest["platform"]["cpu"] and manifest["platform"]["isa"]
+    assert "platform" not in manifest["settings"]
 
     again = _cli(*args)  # resume: nothing to do, same numbers
     assert again.returncode == 0 and "0 runs computed, 6 already finished" in again.stdout
@@ -122,6 +126,7 @@ def test_study_then_report_end_to_end(tmp_path: Path) -> None:
     assert "measured on the paper's engine" in md and "1.25 s" in md
     assert html.count("data:image/png;base64,") == 5 and 'src="ca50' not in html
     assert "ORACLE (knows f)" in md and "Paired differences" in md
+    assert f"Computed on: {describe(manifest['platform'])}" in md
 
 
 def test_report_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -9,6 +9,12 @@ import numpy.typing as npt
 
 __version__: str
 
+def simd_level() -> str:
+    """The build of the core's run-time dispatched kernels (the MLP, the MMD loops) in this
+    process: "avx512", "avx2" or "portable" — the CPU's best, capped by the environment
+    variable GEMSMPC_SIMD (native | avx512 | avx2 | portable; any other value makes the
+    import fail with a ValueError naming it)."""
+
 F64 = npt.NDArray[np.float64]
 
 # --- engine -------------------------------------------------------------------------------

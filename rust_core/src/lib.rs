@@ -6,6 +6,7 @@
 //! - [`model`]: the batched twice-differentiable map the OCP consumes ([`model::BatchModel`]).
 //! - [`policy`]: a learned approximate policy (ensemble MLP, saturated output, guard).
 //! - [`ocp`]: the NLPs of the four controllers with exact first and second derivatives.
+//! - [`simd`]: the instruction-set level of the run-time dispatched kernels (`GEMSMPC_SIMD`).
 //!
 //! Every fallible function returns [`Result`]; nothing here panics on bad input.
 
@@ -16,6 +17,7 @@ pub mod model;
 pub mod ocp;
 pub mod pce;
 pub mod policy;
+pub mod simd;
 mod vmath;
 
 pub use error::{Error, Result};

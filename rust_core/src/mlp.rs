@@ -505,20 +505,25 @@ impl Mlp {
         r
     }
 
-    /// Dispatches to the best build of the kernel for this CPU.
+    /// Dispatches to the best build of the kernel for this CPU, capped by `GEMSMPC_SIMD`
+    /// ([`crate::simd`]).
     fn eval_chunk(&self, ws: &mut MlpWorkspace, c: Chunk<'_>) {
         #[cfg(target_arch = "x86_64")]
         {
-            use std::arch::is_x86_feature_detected as has;
-            if has!("avx512f") && has!("avx512dq") && has!("avx2") && has!("fma") {
-                // SAFETY: the enabled features are available (checked just above).
-                unsafe { self.eval_chunk_avx512(ws, c) };
-                return;
-            }
-            if has!("avx2") && has!("fma") {
-                // SAFETY: as above.
-                unsafe { self.eval_chunk_avx2(ws, c) };
-                return;
+            use crate::simd::SimdLevel;
+            match crate::simd::level() {
+                SimdLevel::Avx512 => {
+                    // SAFETY: level() is at most the detected level, and Avx512 is detected
+                    // only with avx512f, avx512dq, avx2 and fma available.
+                    unsafe { self.eval_chunk_avx512(ws, c) };
+                    return;
+                }
+                SimdLevel::Avx2 => {
+                    // SAFETY: as above (Avx2 needs avx2 and fma).
+                    unsafe { self.eval_chunk_avx2(ws, c) };
+                    return;
+                }
+                SimdLevel::Portable => {}
             }
         }
         self.eval_chunk_impl::<NATIVE_FMA, 4>(ws, c);

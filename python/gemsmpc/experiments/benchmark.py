@@ -28,6 +28,8 @@ its time and iterations) and for the multistage controller do-mpc's setup (build
 and its derivatives).
 The multistage controller has no callbacks (`cb` is 0: its whole solve is IPOPT + CasADi),
 no Rust NLP (`ocp_eval_us`) and no warm-start variants (its warm start is do-mpc's).
+`platform`: the machine and the kernels the timings were taken on
+(`gemsmpc.platform.platform_info`).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from gemsmpc.controllers.table import BENCH
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.plant.interface import initial_state, make_plant
+from gemsmpc.platform import describe, platform_info
 
 # Warm-start variants of the ablation (Rust backend, on the same warm chain).
 WARM_VARIANTS: dict[str, dict[str, Any]] = {
@@ -233,6 +236,7 @@ def run_benchmark(
         "warm_variants": {},
         "cold_agreement": {},
         "controller_config": per,
+        "platform": platform_info(),
     }
     for name in controllers:
         cfg = cfg_for(name)
@@ -322,4 +326,5 @@ def format_table(result: dict[str, Any]) -> str:
                 f"p95 {1e3 * st['p95_s']:7.2f} ms iterations {st['iterations_median']:.0f} "
                 f"(max {st['iterations_max']}) failures {st['failures']}"
             )
+    lines.append(f"platform: {describe(result.get('platform'))}")
     return "\n".join(lines)

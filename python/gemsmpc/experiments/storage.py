@@ -2,7 +2,8 @@
 
 Layout of a study directory:
 
-    manifest.json                       settings, their digest, seeds, plant and model hash
+    manifest.json                       settings, their digest, seeds, plant and model hash,
+                                        the machine that created it (`platform`)
     runs/<controller>/run_<r>.parquet   one file per (controller, run), COLUMNS of closed_loop
     summary.json                        the metrics (written after the last run)
 
@@ -44,6 +45,7 @@ from gemsmpc.fileio import (
     atomic_create,
     atomic_write,
 )
+from gemsmpc.platform import platform_info
 
 MANIFEST = "manifest.json"
 SUMMARY = "summary.json"
@@ -96,6 +98,9 @@ def make_manifest(
         "u_start": [float(v) for v in u_start],
         "models_dir": None if models_dir is None else str(Path(models_dir).resolve()),
         "package_version": __version__,
+        # beside the digest, not in the settings: the same settings give the same numbers
+        # only on the same packages and instruction set (gemsmpc.platform)
+        "platform": platform_info(),
         "created_unix": time.time(),
     }
 

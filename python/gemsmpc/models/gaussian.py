@@ -22,7 +22,10 @@ from gemsmpc.models.normalisation import Normalisation
 
 
 def _arr(name: str, v: F64, shape: tuple[int, ...]) -> F64:
-    a = np.array(v, dtype=np.float64)
+    # C order whatever the source (the fit's B is a transposed view): numpy's products then
+    # take the same BLAS kernel for a trained and a loaded model, whose results can differ
+    # in the last bit between the two layouts (measured: one ulp of the mean on AVX2).
+    a = np.array(v, dtype=np.float64, order="C")
     if a.shape != shape:
         raise ValueError(f"Gaussian model {name}: expected shape {shape}, got {a.shape}")
     if not np.all(np.isfinite(a)):

@@ -24,6 +24,7 @@ from gemsmpc.experiments.metrics import CYCLE_TIME_S
 from gemsmpc.experiments.storage import SUMMARY, load_runs, read_manifest
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
 from gemsmpc.fileio import atomic_write
+from gemsmpc.platform import describe
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
 PAPER_TABLE: dict[str, dict[str, float]] = {
@@ -514,6 +515,12 @@ def build_report(
                 if settings["start"] == "trim"
                 else "the engine's steady state under the safe input."
             )
+        ),
+        Para(
+            f"Computed on: {describe(manifest.get('platform'))} (the machine that created the "
+            f"study; settings digest `{manifest['settings_digest'][:12]}`). Solve times hold "
+            "for that machine; the last bits of every number hold for the same installed "
+            "packages on the same instruction set."
         ),
     ]
     others = [c for c in summary["controllers"] if c in TABLE and not TABLE[c].paper]

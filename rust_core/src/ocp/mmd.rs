@@ -77,13 +77,13 @@ macro_rules! multiversion {
         $vis fn $name($($arg: $ty),*) $(-> $ret)? {
             #[cfg(target_arch = "x86_64")]
             {
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU supports AVX-512F (checked on the line above).
-                    return unsafe { $v512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU supports AVX2 (checked on the line above).
-                    return unsafe { $v2($($arg),*) };
+                // The detected level capped by GEMSMPC_SIMD (crate::simd).
+                match crate::simd::level() {
+                    // SAFETY: level() is at most the detected level; Avx512 implies AVX-512F.
+                    crate::simd::SimdLevel::Avx512 => return unsafe { $v512($($arg),*) },
+                    // SAFETY: as above; Avx2 implies AVX2.
+                    crate::simd::SimdLevel::Avx2 => return unsafe { $v2($($arg),*) },
+                    crate::simd::SimdLevel::Portable => {}
                 }
             }
             $imp($($arg),*)
