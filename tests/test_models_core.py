@@ -116,6 +116,10 @@ def test_mlpspec_validation():
         MlpSpec((w, np.ones((1, 4))), (np.ones(2), np.ones(1)), ("tanh", "identity"))
     with pytest.raises(ValueError, match="non-finite"):
         MlpSpec((w * np.nan,), (np.ones(2),), ("tanh",))
+    # a transposed view is held in C order, as a loaded network's weights are
+    wt = np.arange(6.0).reshape(3, 2).T
+    spec = MlpSpec((wt,), (np.ones(2),), ("tanh",))
+    assert spec.weights[0].flags.c_contiguous and np.array_equal(spec.weights[0], wt)
 
 
 def test_mmd2_gaussian_torch_matches_definition():

@@ -105,8 +105,10 @@ class MlpSpec:
     activations: tuple[str, ...]
 
     def __post_init__(self) -> None:
-        ws = tuple(np.array(w, dtype=np.float64) for w in self.weights)
-        bs = tuple(np.array(b, dtype=np.float64) for b in self.biases)
+        # C order whatever the source, as a loaded network holds them: numpy's products take
+        # the same BLAS kernel for a built and a loaded network (see GaussianParameters)
+        ws = tuple(np.array(w, dtype=np.float64, order="C") for w in self.weights)
+        bs = tuple(np.array(b, dtype=np.float64, order="C") for b in self.biases)
         acts = tuple(str(a) for a in self.activations)
         if not ws or not (len(ws) == len(bs) == len(acts)):
             raise ValueError(
