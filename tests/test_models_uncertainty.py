@@ -369,5 +369,9 @@ def test_lobe_share_through_the_ocp_decoder_equals_the_sampler(saved):
     rng = np.random.default_rng(4)
     w = np.concatenate([rng.standard_normal((200_000, m.uncertainty.latent_dim)),
                         rng.standard_normal((50_000, m.uncertainty.latent_dim))])
-    ref = fidelity.lobe_share(m.uncertainty.decode(w, np.broadcast_to(xc, (n, 2))))
-    assert got == ref
+    y = m.uncertainty.decode(w, np.broadcast_to(xc, (n, 2)))
+    ref = fidelity.lobe_share(y)
+    # Two computations (the Rust decoder, numpy's decode) agreeing to 1e-12: the counts can
+    # differ only by draws that close to the threshold (almost surely none): exact otherwise.
+    near = np.count_nonzero(np.abs(y[:, 0] - fidelity.LOBE_THRESHOLD) <= 1e-9)
+    assert abs(got - ref) * n <= near, (got, ref, near)
