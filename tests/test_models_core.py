@@ -116,6 +116,10 @@ def test_mlpspec_validation():
         MlpSpec((w, np.ones((1, 4))), (np.ones(2), np.ones(1)), ("tanh", "identity"))
     with pytest.raises(ValueError, match="non-finite"):
         MlpSpec((w * np.nan,), (np.ones(2),), ("tanh",))
+    # a transposed view is held in C order, as a loaded network's weights are
+    wt = np.arange(6.0).reshape(3, 2).T
+    spec = MlpSpec((wt,), (np.ones(2),), ("tanh",))
+    assert spec.weights[0].flags.c_contiguous and np.array_equal(spec.weights[0], wt)
 
 
 def test_mmd2_gaussian_torch_matches_definition():
@@ -246,6 +250,9 @@ def test_gaussian_fit_recovers_known_model():
     np.testing.assert_allclose(g.params.B, b, atol=0.005)
     np.testing.assert_allclose(g.params.C, c, atol=0.01)
     assert g.params.C[0, 1] == 0.0
+    # C order whatever the fit's layout (B comes from a transposed view), as a loaded model
+    # holds it: both then take the same BLAS kernel (test_models_io::test_round_trip)
+    assert all(getattr(g.params, k).flags.c_contiguous for k in "aBC")
     # the normalised parameters describe the same model
     gn = g.normalised()
     w = rng.standard_normal((10, 2))

@@ -35,6 +35,7 @@ from gemsmpc.report.study_figures import (
     state_unit,
     trajectory_state,
 )
+from gemsmpc.platform import describe
 from gemsmpc.system import System, load_system
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
@@ -581,6 +582,12 @@ def build_report(
             f"{st.runs}{'' if complete else ' (study incomplete: partial results)'}. "
             f"Study seed {st.seed}; run r's plant noise is the same for every "
             "controller (paired comparison). Start: " + _start_text(system, st.start)
+        ),
+        Para(
+            f"Computed on: {describe(manifest.get('platform'))} (the machine that created the "
+            f"study; settings digest `{manifest['settings_digest'][:12]}`). Solve times hold "
+            "for that machine; the last bits of every number hold for the same installed "
+            "packages on the same instruction set."
         ),
     ]
     others = [c for c in summary["controllers"] if c in TABLE and not TABLE[c].paper]
