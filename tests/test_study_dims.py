@@ -246,7 +246,7 @@ def tank_controllers(monkeypatch: pytest.MonkeyPatch) -> tuple[str, ...]:
     for name, gain in (("tank-p", -0.05), ("tank-hold", 0.0)):
         entry = table.ControllerEntry(
             name, f"P control (gain {gain:g})", "#333333",
-            lambda plant, _m, _o, gain=gain: _TankP(gain), needs_models=False,
+            lambda _s, _p, _m, _o, gain=gain: _TankP(gain), needs_models=False,
             help="the test's proportional controller of the tank")
         monkeypatch.setitem(table.TABLE, name, entry)
     return ("tank-p", "tank-hold")

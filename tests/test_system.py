@@ -199,7 +199,7 @@ def test_engine_file_agrees_with_the_engine_and_the_defaults() -> None:
     # the core's DEFAULT_Q / DEFAULT_R (not exported by the binding: read from its source)
     src = (ROOT / "rust_core" / "src" / "ocp.rs").read_text()
     for const, mat in (("DEFAULT_Q", s.q), ("DEFAULT_R", s.r)):
-        m = re.search(rf"pub const {const}: \[f64; 9\] = \[([^\]]*)\];", src)
+        m = re.search(rf"pub const {const}: &\[f64\] = &\[([^\]]*)\];", src)
         assert m is not None, const
         core = np.array([float(v) for v in m.group(1).split(",")]).reshape(3, 3)
         np.testing.assert_array_equal(mat, core)
