@@ -46,7 +46,7 @@ from gemsmpc.controllers.base import OcpController, Solution, system_of
 from gemsmpc.controllers.table import BENCH
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
-from gemsmpc.plant.interface import initial_state
+from gemsmpc.experiments.start import start_state
 from gemsmpc.system import System, load_system
 from gemsmpc.platform import describe, platform_info
 
@@ -88,14 +88,16 @@ def closed_loop(
     """Run 0 of a study of `controller` under the protocol (the study's simulator, start
     state and noise for `seed`) on `system` (default: the controller's); returns the
     settings, the measured states x_k (cycles, n_x) and the solutions."""
-    # Plan checks off: the loop only records states (and its solve times).
-    settings = StudySettings(
-        controllers=("gem",), runs=1, cycles=cycles, seed=seed, plan_check_draws=0
-    )
     if system is None:
-        system = getattr(controller, "system", None) or load_system(settings.plant)
+        system = getattr(controller, "system", None) or load_system(None)
+    # Plan checks off: the loop only records states (and its solve times). The system's
+    # reference schedule and start (the engine's start is its own trim, `start_state`).
+    settings = StudySettings(
+        controllers=("gem",), runs=1, cycles=cycles, seed=seed, plan_check_draws=0,
+        system=system,
+    )
     plant = system.make_plant()
-    x0, u0 = initial_state(system, plant, settings.start, *settings.reference()[0])
+    x0, u0 = start_state(system, plant, settings.start, settings.reference()[0])
     sols: list[Solution] = []
     cols = simulate_run(
         controller,

@@ -217,7 +217,8 @@ def prepare_study(
     if settings.models_hash and settings.models_hash != mhash:
         raise ValueError("settings.models_hash does not match the models directory")
     if settings.models_hash != mhash:
-        settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash})
+        settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash},
+                                            system=settings.system)
     system = settings.system
     plant = system.make_plant()
     check_plant_rows(system, plant, settings.controllers)
