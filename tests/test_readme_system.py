@@ -1,0 +1,212 @@
+"""The README's walkthrough "Your own system", run literally: its files are written into a
+fresh folder and its shell commands run there, each through the in-process
+`gemsmpc.cli.main` with the command's own argv (shlex), options untouched. Then the outcomes
+are checked: the data set loads for the walkthrough's system, the models record it, the
+study's summary holds NMPC, Gaussian, PC- and GEM-SMPC with finite metrics named from the
+system's states, and the report is labelled with the system's names."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import re
+import shlex
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from gemsmpc.cli import main
+from gemsmpc.models import load_models
+from gemsmpc.plant.dataset import load_dataset
+from gemsmpc.system import load_system
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+HEADING = "## Your own system"
+CONTROLLERS = ("nmpc", "gaussian", "pc", "gem")
+
+
+def readme_section(text: str | None = None) -> str:
+    """The README's section under HEADING, up to the next second-level heading."""
+    text = README.read_text() if text is None else text
+    start = text.index(HEADING + "\n")
+    end = text.find("\n## ", start + len(HEADING))
+    return text[start: end if end >= 0 else len(text)]
+
+
+_FILE = re.compile(r"<!-- file: (\S+) -->\n```[a-z]*\n(.*?)^```", re.S | re.M)
+_RUN = re.compile(r"<!-- run -->\n```bash\n(.*?)^```", re.S | re.M)
+
+
+def section_files(section: str) -> dict[str, str]:
+    """{file name: text} of the blocks marked `<!-- file: NAME -->`."""
+    return {name: body for name, body in _FILE.findall(section)}
+
+
+def section_commands(section: str) -> list[list[str]]:
+    """The argv of every `gemsmpc` command of the blocks marked `<!-- run -->` (a line
+    ending in a backslash continues on the next), without the program name."""
+    cmds = []
+    for block in _RUN.findall(section):
+        for line in block.replace("\\\n", " ").splitlines():
+            if not line.strip() or line.lstrip().startswith("#"):
+                continue
+            argv = shlex.split(line, comments=True)
+            assert argv[0] == "gemsmpc", line
+            cmds.append(argv[1:])
+    return cmds
+
+
+@contextlib.contextmanager
+def _cwd(path: Path) -> Iterator[None]:
+    old = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(old)
+
+
+def run_cli(argv: list[str], cwd: Path) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with _cwd(cwd), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(list(argv))
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def walkthrough(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The README walkthrough, run once in an empty folder; {folder, files, commands,
+    results: [(argv, rc, stdout, stderr)]}. It stops at the first command that fails."""
+    section = readme_section()
+    files = section_files(section)
+    cmds = section_commands(section)
+    root = tmp_path_factory.mktemp("readme")
+    for name, body in files.items():
+        (root / name).write_text(body)
+    results = []
+    for argv in cmds:
+        rc, out, err = run_cli(argv, root)
+        results.append((argv, rc, out, err))
+        if rc != 0:
+            break
+    return {"root": root, "files": files, "commands": cmds, "results": results}
+
+
+def _opt(argv: list[str], name: str) -> str:
+    return argv[argv.index(name) + 1]
+
+
+def _command(w: dict[str, Any], name: str) -> list[str]:
+    (argv,) = [c for c in w["commands"] if c[0] == name]
+    return argv
+
+
+# -- the section itself -------------------------------------------------------------------------
+
+
+def test_the_section_has_a_plant_a_system_file_and_the_four_stages() -> None:
+    section = readme_section()
+    files = section_files(section)
+    assert set(files) == {"my_tank.py", "my_tank.toml"}
+    # the plant needs nothing of gemsmpc
+    assert "gemsmpc" not in files["my_tank.py"]
+    assert [c[0] for c in section_commands(section)][:4] == ["data", "train", "study",
+                                                             "report"]
+    for c in section_commands(section):
+        if c[0] != "report":  # the report reads the system from the study's manifest
+            assert _opt(c, "--system") == "my_tank.toml", c
+    study = [c for c in section_commands(section) if c[0] == "study"][0]
+    assert _opt(study, "--controllers") == ",".join(CONTROLLERS)
+    assert "docs/systems.md" in section
+
+
+def test_the_extraction_of_marked_blocks() -> None:
+    text = ("# x\n## Your own system\n<!-- file: a.py -->\n```python\nprint(1)\n```\n"
+            "```bash\ngemsmpc ignored\n```\n<!-- run -->\n```bash\ngemsmpc data --out 'a b' \\\n"
+            "  --seed 1  # comment\n\ngemsmpc report --study s\n```\n## Next\n"
+            "<!-- file: b.py -->\n```python\n```\n")
+    s = readme_section(text)
+    assert section_files(s) == {"a.py": "print(1)\n"}
+    assert section_commands(s) == [["data", "--out", "a b", "--seed", "1"],
+                                   ["report", "--study", "s"]]
+
+
+# -- the walkthrough, run ---------------------------------------------------------------------
+
+
+def test_every_command_of_the_walkthrough_exits_0(walkthrough: dict[str, Any]) -> None:
+    assert len(walkthrough["results"]) == len(walkthrough["commands"])
+    for argv, rc, _out, err in walkthrough["results"]:
+        assert rc == 0, (argv, err)
+        assert "Traceback" not in err, (argv, err)
+
+
+def test_the_data_set_loads_for_the_walkthroughs_system(walkthrough: dict[str, Any]) -> None:
+    root = walkthrough["root"]
+    argv = _command(walkthrough, "data")
+    system = load_system(root / "my_tank.toml")
+    assert system.name == "my-tank" and system.dims.n_x == 2 and system.dims.n_u == 1
+    ds = load_dataset(root / _opt(argv, "--out"), system=system)
+    n = int(_opt(argv, "--cycles"))
+    assert ds.x.shape == (n, 2) and ds.u.shape == (n, 1) and ds.x_next.shape == (n, 2)
+    assert np.all(np.isfinite(ds.x)) and np.all((ds.u >= 0.2) & (ds.u <= 0.8))
+    assert ds.metadata["system"]["name"] == "my-tank"
+    # the campaign excites the tank: both inputs' extremes and a range of temperatures
+    assert np.ptp(ds.u[:, 0]) > 0.4 and np.ptp(ds.x[:, 1]) > 3.0
+
+
+def test_the_models_record_the_walkthroughs_system(walkthrough: dict[str, Any]) -> None:
+    root = walkthrough["root"]
+    out = root / _opt(_command(walkthrough, "train"), "--out")
+    doc = json.loads((out / "models.json").read_text())
+    assert doc["system"]["name"] == "my-tank"
+    m = load_models(out, system=root / "my_tank.toml")
+    assert m.uncertainty.latent_dim == 1 and m.uncertainty.decoder.sizes == [2, 16, 16, 1]
+    with pytest.raises(ValueError, match="my-tank"):
+        load_models(out, system="virtual-engine")
+
+
+def test_the_study_summary_has_the_four_controllers_with_the_systems_metrics(
+    walkthrough: dict[str, Any]
+) -> None:
+    root = walkthrough["root"]
+    argv = _command(walkthrough, "study")
+    summary = json.loads((root / _opt(argv, "--out") / "summary.json").read_text())
+    assert summary["study"]["system"]["name"] == "my-tank" and summary["study"]["complete"]
+    runs, cycles = int(_opt(argv, "--runs")), int(_opt(argv, "--cycles"))
+    assert set(summary["controllers"]) == set(CONTROLLERS)
+    for c in CONTROLLERS:
+        e = summary["controllers"][c]
+        assert (e["runs"], e["cycles"]) == (runs, cycles)
+        for key in ("T_variance", "T_variance_across_runs", "rmse_T", "violation_h",
+                    "violation_T"):
+            assert math.isfinite(e[key]), (c, key, e[key])
+        assert e["overflows"] == 0 and e["fallbacks"] == 0, (c, e["overflows"], e["fallbacks"])
+        assert "ca50_variance" not in e and "misfires" not in e
+        assert [s["ref_T"] for s in e["per_segment"]] == [344.0, 346.0]
+        # the controllers track: the run-mean temperature is within 1.5 K of the reference
+        # on the tiny models (2 runs, models trained for a few seconds)
+        assert e["rmse_T"] < 1.5, (c, e["rmse_T"])
+    for c in ("pc", "gem"):
+        assert summary["controllers"][c]["plan_check"]["cycles"] == runs * cycles
+
+
+def test_the_report_is_labelled_with_the_systems_names(walkthrough: dict[str, Any]) -> None:
+    root = walkthrough["root"]
+    rep = root / _opt(_command(walkthrough, "report"), "--out")
+    md = (rep / "report.md").read_text()
+    for text in ("System: `my-tank` (version 1)", "T reference 344, 346 K", "T variance [K²]",
+                 "RMSE T [K]", "| overflows |", "NMPC", "Gaussian SMPC", "PC-SMPC", "GEM-SMPC"):
+        assert text in md, text
+    for engine_word in ("CA50", "IMEP", "misfire", "°CA"):
+        assert engine_word not in md, engine_word
+    for name in ("T_trajectories.png", "mean_trajectories.png", "solve_times.png",
+                 "tradeoff.png", "predicted_distributions.png"):
+        assert (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    html = (rep / "report.html").read_text()
+    assert "<title>GEM-SMPC study: my-tank" in html
