@@ -17,8 +17,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p: argparse.ArgumentParser = subparsers.add_parser(
         "policy",
         help="learn an approximate GEM-SMPC policy (DAgger imitation of the exact controller)",
-        description="DAgger: roll out the current policy on the virtual engine (protocol and "
-        "randomised references), label every visited state with exact GEM-SMPC's input, "
+        description="DAgger: roll out the current policy on the plant of the models' system "
+        "(--system: the virtual engine by default; the models must have been trained for it; "
+        "protocol and randomised references), label every visited state with exact "
+        "GEM-SMPC's input, "
         "refit, repeat. Writes policy.json + policy.npz and training.json into --out; rerun "
         "the same command to resume (finished rollouts are kept). docs/policy.md.",
     )
@@ -51,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     settings = PolicySettings(rounds=args.rounds, rollouts=args.rollouts, cycles=args.cycles,
                               members=args.members, steps=args.steps, seed=args.seed)
     res = train_policy(args.models, args.out, settings, workers=args.workers,
-                       scheduler=args.scheduler, progress=not args.no_progress)
+                       scheduler=args.scheduler, progress=not args.no_progress,
+                       system=getattr(args, "system", None))
     r = res.report
     t = r["exact_solve_time_s"]
     g = res.policy

@@ -1,7 +1,7 @@
 """`gemsmpc policy`: learn u_k = π(x_k, reference_k) from exact GEM-SMPC by DAgger.
 
 Rounds r = 0, ..., R−1, each of `rollouts` closed-loop rollouts of `cycles` cycles on the
-virtual engine (the study's plant):
+plant of the models' system (the study's plant; the virtual engine's numbers below):
 
 - round 0 applies the exact controller's own input (its trajectory: behavioural cloning);
   round r ≥ 1 applies the policy fitted after round r − 1 (without its guard), so the data
@@ -17,7 +17,12 @@ virtual engine (the study's plant):
   cycles), CA50 reference `ca50_ref`; the start state is the engine's steady state under
   the true trim input of the first reference (the study's `start="trim"`); its noise is
   `default_rng(SeedSequence([seed, 0x9014, r, j]))`, a stream disjoint from the study's
-  (entropy [seed, run]), so the study is a held-out evaluation;
+  (entropy [seed, run]), so the study is a held-out evaluation. Another system: the even
+  rollouts follow its `[reference]` schedule, the odd ones a randomised step profile of
+  every tracked state (levels uniform between the smallest and the largest value of its
+  schedule, holds uniform in `segment_range`; `ca50_ref` and `imep_range` are the engine's
+  only); the start is the system's `reference.start` for the rollout's first reference
+  (`gemsmpc.experiments.start.start_state`), the noise has its `noise_dim`;
 - after each round the policy is refitted from scratch on all labels so far (`fit_policy`).
 
 Work is parallel over processes (`gemsmpc.experiments.runner.map_tasks`: the study's local
@@ -133,10 +138,16 @@ class RolloutTask:
     policy: PolicyFile | None
 
 
-def rollout_reference(s: PolicySettings, rnd: int, index: int) -> F64:
-    """(cycles, 2) references of rollout `index` of round `rnd` (module doc)."""
+def rollout_reference(s: PolicySettings, rnd: int, index: int, system: Any = None) -> F64:
+    """(cycles, n_tracked) references of rollout `index` of round `rnd` on `system`
+    (default: the virtual engine; module doc)."""
     from gemsmpc.experiments.protocol import StudySettings
+    from gemsmpc.experiments.start import is_shipped_engine
+    from gemsmpc.system import load_system
 
+    system = load_system(system)
+    if not is_shipped_engine(system):
+        return _system_reference(s, rnd, index, system)
     if index % 2 == 0:
         return StudySettings(controllers=("gem",), cycles=s.cycles, ca50_ref=s.ca50_ref).reference()
     rng = np.random.default_rng(np.random.SeedSequence([s.seed, 0x9015, rnd, index]))
@@ -150,17 +161,36 @@ def rollout_reference(s: PolicySettings, rnd: int, index: int) -> F64:
     return ref
 
 
-def rollout_noise(s: PolicySettings, rnd: int, index: int) -> F64:
-    """(cycles, 2) plant noise of a training rollout (a stream disjoint from the study's)."""
+def _system_reference(s: PolicySettings, rnd: int, index: int, system: Any) -> F64:
+    """The references of a rollout on a system other than the engine (module doc)."""
+    from gemsmpc.experiments.protocol import StudySettings
+
+    if index % 2 == 0:
+        return StudySettings(controllers=("gem",), cycles=s.cycles, system=system).reference()
+    values = np.array([row[1:] for row in system.reference.schedule], dtype=np.float64)
+    lo, hi = values.min(axis=0), values.max(axis=0)
+    rng = np.random.default_rng(np.random.SeedSequence([s.seed, 0x9015, rnd, index]))
+    ref = np.empty((s.cycles, lo.size))
+    k = 0
+    while k < s.cycles:
+        n = int(rng.integers(s.segment_range[0], s.segment_range[1] + 1))
+        ref[k:k + n] = rng.uniform(lo, hi)
+        k += n
+    return ref
+
+
+def rollout_noise(s: PolicySettings, rnd: int, index: int, noise_dim: int = 2) -> F64:
+    """(cycles, noise_dim) plant noise of a training rollout (a stream disjoint from the
+    study's; the engine's noise_dim is 2)."""
     rng = np.random.default_rng(np.random.SeedSequence([s.seed, 0x9014, rnd, index]))
-    return rng.standard_normal((s.cycles, 2))
+    return rng.standard_normal((s.cycles, noise_dim))
 
 
 _CACHE: dict[str, Any] = {}
 _LOCK = threading.Lock()
 
 
-def _exact(models_dir: str, config: dict[str, Any]) -> tuple[Any, Any]:
+def _exact(models_dir: str, config: dict[str, Any]) -> tuple[Any, Any, Any]:
     key = json.dumps([models_dir, config], sort_keys=True)
     if key not in _CACHE:
         from gemsmpc.controllers.config import ControllerConfig
@@ -172,34 +202,37 @@ def _exact(models_dir: str, config: dict[str, Any]) -> tuple[Any, Any]:
         system = getattr(models, "system", None) or load_system(None)
         cfg = ControllerConfig.for_system(system).with_(**config) if config else None
         plant = system.make_plant()
-        _CACHE[key] = (plant, GEMSMPC(models, cfg))
+        _CACHE[key] = (plant, GEMSMPC(models, cfg), system)
     return _CACHE[key]  # type: ignore[no-any-return]
 
 
 def compute_rollout(task: RolloutTask) -> dict[str, Any]:
     """Worker side: one rollout, every visited state labelled by the exact controller."""
-    from gemsmpc.plant.interface import initial_state, plant_failed
-    from gemsmpc.system import load_system
+    from gemsmpc.experiments.start import start_state
+    from gemsmpc.plant.interface import plant_failed
 
     s = PolicySettings(**{**task.settings, "imep_range": tuple(task.settings["imep_range"]),
                           "segment_range": tuple(task.settings["segment_range"]),
                           "hidden": tuple(task.settings["hidden"])})
     with _LOCK:
-        plant, exact = _exact(task.models_dir, s.controller_config)
-        ref = rollout_reference(s, task.round, task.index)
-        w = rollout_noise(s, task.round, task.index)
-        system = load_system("virtual-engine")
-        x, _u = initial_state(system, plant, "trim", float(ref[0, 0]), float(ref[0, 1]))
+        plant, exact, system = _exact(task.models_dir, s.controller_config)
+        ref = rollout_reference(s, task.round, task.index, system)
+        w = rollout_noise(s, task.round, task.index, system.noise_dim)
+        # the engine: its own trim at (CA50, IMEP) of the first reference, as before
+        x, _u = start_state(system, plant, system.reference.start, ref[0])
         core = task.policy.to_core() if task.policy is not None else None
         n = s.cycles
+        d = system.dims
+        n_f = d.n_x + len(d.tracked)
         out = {
-            "features": np.empty((n, 5)), "label": np.full((n, 3), np.nan),
-            "applied": np.empty((n, 3)), "solve_time_s": np.empty(n),
+            "features": np.empty((n, n_f)), "label": np.full((n, d.n_u), np.nan),
+            "applied": np.empty((n, d.n_u)), "solve_time_s": np.empty(n),
             "iterations": np.empty(n), "warm": np.zeros(n), "success": np.zeros(n),
+            # the system's failure flag (the engine's misfire; the name of the files' key)
             "misfire": np.zeros(n),
         }
         exact.reset()
-        ubuf, gbuf = np.empty(3), np.empty(2)
+        ubuf, gbuf = np.empty(d.n_u), np.empty(2)
         for k in range(n):
             f = np.concatenate([x, ref[k]])
             t0 = time.perf_counter()
@@ -230,12 +263,27 @@ def _normalisation(f: F64) -> tuple[F64, F64]:
     return mean, np.where(std > 1e-9, std, 1.0)
 
 
+def policy_names(system: Any = None) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(features, outputs) names of a policy of `system` (default the engine: the policy
+    file's `FEATURES`, `OUTPUTS`): every state, then the reference of every tracked state,
+    then every input, each with its unit."""
+    from gemsmpc.system import load_system
+
+    system = load_system(system)
+    feats = [f"{n} [{u}]" for n, u in zip(system.state_names, system.state_units, strict=True)]
+    feats += [f"ref_{system.state_names[t]} [{system.state_units[t]}]"
+              for t in system.dims.tracked]
+    outs = [f"{n} [{u}]" for n, u in zip(system.input_names, system.input_units, strict=True)]
+    return tuple(feats), tuple(outs)
+
+
 def fit_policy(
     features: F64, labels: F64, s: PolicySettings, u_lo: F64, u_hi: F64, rnd: int,
-    progress: Any = None,
+    progress: Any = None, system: Any = None,
 ) -> tuple[PolicyFile, dict[str, Any]]:
-    """Fit the ensemble on (features (n, 5), labels (n, 3)) and set the guard (module doc of
-    `gemsmpc.policy.file`); deterministic given the data, settings and round."""
+    """Fit the ensemble on (features (n, n_x + n_tracked), labels (n, n_u)) of `system`
+    (default: the engine, 5 and 3) and set the guard (module doc of `gemsmpc.policy.file`);
+    deterministic given the data, settings and round."""
     import torch
 
     from gemsmpc.models.networks import build_mlp, deterministic_torch
@@ -251,7 +299,7 @@ def fit_policy(
     target = np.clip((labels - u_lo) / span, 0.0, 1.0)
     members = []
     losses = []
-    sizes = [5, *s.hidden, 3]
+    sizes = [features.shape[1], *s.hidden, labels.shape[1]]
     zt = torch.from_numpy(z[tr])
     tt = torch.from_numpy(target[tr])
     zv = torch.from_numpy(z[val])
@@ -276,7 +324,9 @@ def fit_policy(
             progress.update(1)
     k_anchor = min(s.anchors, tr.size)
     anchors = z[rng.choice(tr, size=k_anchor, replace=False)]
-    p = PolicyFile(tuple(members), mean, scale, u_lo, u_hi, anchors, math.inf, math.inf)
+    names, outputs = policy_names(system)
+    p = PolicyFile(tuple(members), mean, scale, u_lo, u_hi, anchors, math.inf, math.inf,
+                   features=names, outputs=outputs)
     _u, dist, dis = p.to_core().decide_batch(np.ascontiguousarray(features[val]))
     q = s.guard_quantile
     max_distance = float(np.quantile(dist, q))
@@ -345,9 +395,14 @@ def train_policy(
     workers: int = 1,
     scheduler: str | None = None,
     progress: bool = True,
+    system: Any = None,
 ) -> PolicyResult:
     """Run DAgger (module doc) into `out_dir`; write ``policy.json`` + ``policy.npz`` and
-    ``training.json`` (labels, exact solves and their times, fit losses, wall times)."""
+    ``training.json`` (labels, exact solves and their times, fit losses, wall times).
+    The plant is the models' system; `system` (a System, name or file; None: any), if
+    given, must be it (ValueError otherwise, before anything is written)."""
+    from gemsmpc.controllers.base import system_of
+    from gemsmpc.experiments.metrics import failure_count_key
     from gemsmpc.experiments.runner import map_tasks
     from gemsmpc.models import load_models
     from gemsmpc.models.io import models_hash
@@ -359,14 +414,17 @@ def train_policy(
     check_memory(policy_memory(s0), f"a policy of {s0.rounds} rounds × {s0.rollouts} rollouts "
                  f"× {s0.cycles} cycles", "reduce --rounds, --rollouts or --cycles")
     models_dir = Path(models_dir).resolve()
-    load_models(models_dir)  # a clear error for bad models, before anything is written
+    # a clear error for bad models, or another system's, before anything is written
+    sysm = system_of(load_models(models_dir))
+    if system is not None and load_system(system) != sysm:
+        raise ValueError(f"the models were trained for system {sysm.name!r}, not "
+                         f"{load_system(system).name!r} (--system)")
     s = dataclasses.replace(settings or PolicySettings(), models_hash=models_hash(models_dir))
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise GemsmpcError(f"--out {out} is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    system = load_system("virtual-engine")
-    u_lo, u_hi = system.u_low.copy(), system.u_high.copy()
+    u_lo, u_hi = sysm.u_low.copy(), sysm.u_high.copy()
     with DirectoryLock(out, "policy directory"):
         spath = out / SETTINGS_NAME
         if spath.exists():
@@ -407,7 +465,7 @@ def train_policy(
                 t0 = time.perf_counter()
                 bar.set_postfix_str(f"round {rnd}: fitting")
                 policy, _info = fit_policy(np.concatenate(feats), np.concatenate(labels), s,
-                                           u_lo, u_hi, rnd)
+                                           u_lo, u_hi, rnd, system=sysm)
                 round_times.append({"round": rnd, "rollouts_s": t_roll,
                                     "fit_s": time.perf_counter() - t0})
         finally:
@@ -429,8 +487,9 @@ def train_policy(
                 if warm.any() else None,
                 "cold_solves": int(np.sum(~warm)),
             },
-            "misfires_in_rollouts": {str(r): int(st["misfire"][st["round"] == r].sum())
-                                     for r in range(s.rounds)},
+            # the system's failure count per round (the engine: misfires_in_rollouts)
+            f"{failure_count_key(sysm)}_in_rollouts": {
+                str(r): int(st["misfire"][st["round"] == r].sum()) for r in range(s.rounds)},
             "rounds": round_times,
             "computed_rollouts": computed,
             "skipped_rollouts": skipped,
@@ -446,4 +505,4 @@ def train_policy(
 
 
 __all__ = ["JSON_NAME", "PolicySettings", "PolicyResult", "train_policy", "fit_policy",
-           "compute_rollout", "rollout_reference", "rollout_noise"]
+           "compute_rollout", "rollout_reference", "rollout_noise", "policy_names"]
