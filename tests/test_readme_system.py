@@ -175,7 +175,7 @@ def test_the_study_summary_has_the_four_controllers_with_the_systems_metrics(
     walkthrough: dict[str, Any]
 ) -> None:
     root = walkthrough["root"]
-    argv = _command(walkthrough, "study")
+    argv = _command_study(walkthrough)
     summary = json.loads((root / _opt(argv, "--out") / "summary.json").read_text())
     assert summary["study"]["system"]["name"] == "my-tank" and summary["study"]["complete"]
     runs, cycles = int(_opt(argv, "--runs")), int(_opt(argv, "--cycles"))
@@ -210,3 +210,141 @@ def test_the_report_is_labelled_with_the_systems_names(walkthrough: dict[str, An
         assert (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     html = (rep / "report.html").read_text()
     assert "<title>GEM-SMPC study: my-tank" in html
+
+
+# -- the learned policy, in the walkthrough ------------------------------------------------------
+
+
+def test_the_policy_learns_on_the_tank_and_runs_in_a_study(walkthrough: dict[str, Any]) -> None:
+    root = walkthrough["root"]
+    argv = _command(walkthrough, "policy")
+    pol = root / _opt(argv, "--out")
+    doc = json.loads((pol / "policy.json").read_text())
+    assert doc["features"] == ["h [m]", "T [K]", "ref_T [K]"]
+    assert doc["outputs"] == ["F [m3/min]"]
+    assert doc["network"]["sizes"][0] == 3 and doc["network"]["sizes"][-1] == 1
+    rounds, rollouts, cycles = (int(_opt(argv, k)) for k in ("--rounds", "--rollouts",
+                                                            "--cycles"))
+    training = json.loads((pol / "training.json").read_text())
+    assert training["exact_solves"] == rounds * rollouts * cycles
+    assert training["exact_solves_failed"] == 0
+    assert training["overflows_in_rollouts"] == {str(r): 0 for r in range(rounds)}
+    assert "misfires_in_rollouts" not in training
+    from gemsmpc.policy import load_policy
+
+    p = load_policy(pol)
+    # the policy's inputs are in the tank's box, also far outside the training region
+    u, dist, _ = p.to_core().decide_batch(np.array([[1.2, 344.0, 344.0], [0.1, 300.0, 350.0]]))
+    assert np.all((u >= 0.2) & (u <= 0.8)) and dist[1] > dist[0]
+    # the study of the policy, paired with exact GEM-SMPC on the same runs
+    sargv = [c for c in walkthrough["commands"] if c[0] == "study" and "gem-policy" in
+             _opt(c, "--controllers")][0]
+    summary = json.loads((root / _opt(sargv, "--out") / "summary.json").read_text())
+    runs, cycles = int(_opt(sargv, "--runs")), int(_opt(sargv, "--cycles"))
+    assert set(summary["controllers"]) == {"gem", "gem-policy"}
+    e = summary["controllers"]["gem-policy"]
+    assert e["guard_fallbacks"] + e["solve_time_s_policy"]["decisions"] == runs * cycles
+    assert e["solve_time_s_policy"]["decisions"] > 0  # the policy decides, not only the guard
+    assert math.isfinite(e["rmse_T"]) and math.isfinite(e["T_variance"])
+    assert e["fallbacks"] == 0 and e["overflows"] == 0
+    assert "paired_difference_vs_gem" in e
+    # the imitation tracks about as well as the exact controller on these runs
+    assert abs(e["rmse_T"] - summary["controllers"]["gem"]["rmse_T"]) < 0.5
+
+
+def test_the_policy_refuses_the_models_of_another_system(
+    walkthrough: dict[str, Any], tmp_path: Path
+) -> None:
+    models = walkthrough["root"] / _opt(_command(walkthrough, "train"), "--out")
+    rc, _out, err = run_cli(["policy", "--models", str(models), "--out", str(tmp_path / "p"),
+                             "--workers", "1", "--no-progress"], tmp_path)
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "the models were trained for system 'my-tank', not 'virtual-engine'" in err
+    assert not (tmp_path / "p").exists()
+
+
+# -- the benchmark and the two backends on the tank ----------------------------------------------
+
+#: Fewer PCE draws than the defaults (20 and 45): the CasADi reference builds its exact
+#: Hessian symbolically, seconds per sample NLP at the default sizes (as tests/test_controllers).
+SMALL_PCE = {"pce0": {"n_draws": 6, "degree": 2, "lam": 200.0, "weights": [1.0, 0.3, 0.1]},
+             "pce": {"n_draws": 8, "degree": 1, "lam": 2000.0, "weights": [1.0, 0.3]}}
+
+
+def test_bench_runs_on_the_tank_with_both_backends(
+    walkthrough: dict[str, Any], tmp_path: Path
+) -> None:
+    root = walkthrough["root"]
+    models = root / _opt(_command(walkthrough, "train"), "--out")
+    (tmp_path / "small.json").write_text(json.dumps({"*": SMALL_PCE}))
+    out = tmp_path / "bench.json"
+    rc, text, err = run_cli(["bench", "--system", str(root / "my_tank.toml"), "--models",
+                             str(models), "--out", str(out), "--quick", "--states", "3",
+                             "--controllers", ",".join(CONTROLLERS), "--controller-config",
+                             str(tmp_path / "small.json")], tmp_path)
+    assert rc == 0, err
+    res = json.loads(out.read_text())
+    assert res["n_states"] == 3 and res["closed_loop"]["failures"] == 0
+    assert set(res["closed_loop"]) == {"cycles", "failures", "T_mean", "T_var"}
+    # the recorded GEM-SMPC loop tracks the tank's schedule (344 K, then 346 K)
+    assert 343.0 < res["closed_loop"]["T_mean"] < 347.0
+    for name in CONTROLLERS:
+        for backend in ("rust", "casadi"):
+            for start in ("cold", "warm"):
+                s = res["solve"][name][backend][start]
+                assert s["n"] == 3 and s["failures"] == 0, (name, backend, start)
+        # the benchmark's criterion: objectives within 1e-6 relative at every state
+        assert res["cold_agreement"][name]["share_within"] == 1.0, res["cold_agreement"][name]
+    assert "cold rust vs casadi gem: same optimum" in text
+
+
+def test_both_backends_reach_the_same_optima_on_the_tank(walkthrough: dict[str, Any]) -> None:
+    """NMPC, PC- and GEM-SMPC on the walkthrough's trained tank models, cold from the same
+    guess at states of its GEM-SMPC study (on the reference and just after its step, where
+    the cost is large): the Rust NLP and the CasADi reference (its own symbolic derivatives)
+    under the same IPOPT options reach the same optimum.
+
+    Tolerance: the two backends evaluate the same functions with differently rounded
+    arithmetic, so IPOPT's iterates differ by rounding amplified along the iterations;
+    at tol 1e-10 the optima of a nondegenerate local minimum agree far below it. Measured on
+    these models: objectives within 2e-13 relative, u0 within 2e-16 m³/min, slacks
+    identical. Held to 1e-8 relative on the objective and 1e-7 of the input span on u0
+    (tests/test_controllers.py's `_same`), and 1e-10 on the slacks (inactive slacks sit in
+    IPOPT's relaxed bound band, where their place depends on the iterate path)."""
+    from gemsmpc.controllers import ControllerConfig, make_controller
+    from gemsmpc.experiments import load_study
+
+    root = walkthrough["root"]
+    system = load_system(root / "my_tank.toml")
+    models = load_models(root / _opt(_command(walkthrough, "train"), "--out"), system=system)
+    sargv = _command_study(walkthrough)
+    df = load_study(root / _opt(sargv, "--out"))
+    d = df[(df.controller == "gem") & (df.run == 0)].sort_values("cycle")
+    cycles = [2, 15, 16]  # on 344 K; the first cycle of the 346 K step; one after it
+    xs = d[["h_meas", "T_meas"]].to_numpy()[cycles]
+    refs = d[["ref_T"]].to_numpy()[cycles]
+    assert refs[:, 0].tolist() == [344.0, 346.0, 346.0]
+    span = system.u_high - system.u_low
+    cfg = ControllerConfig.for_system(system).with_(ipopt={"tol": 1e-10, "max_iter": 1000},
+                                                    **SMALL_PCE)
+    for name in ("nmpc", "pc", "gem"):
+        rust = make_controller(name, models, cfg)
+        ref = make_controller(name, models, cfg.with_(backend="casadi"))
+        for x, r in zip(xs, refs, strict=True):
+            rust.reset()
+            ref.reset()
+            a = rust.solve(x, r, warm=False)
+            b = ref.solve(x, r, warm=False)
+            assert a.success and b.success, (name, x, a.status, b.status)
+            ds = np.abs(np.asarray(a.slacks) - np.asarray(b.slacks))
+            assert np.all(ds <= 1e-10), (name, ds)
+            assert abs(a.objective - b.objective) <= 1e-8 * abs(b.objective) + 1e-10 + (
+                cfg.slack_penalty * ds.sum()), (name, a.objective, b.objective)
+            assert np.all(np.abs(a.u0 - b.u0) <= 1e-7 * span), (name, a.u0, b.u0)
+
+
+def _command_study(w: dict[str, Any]) -> list[str]:
+    """The walkthrough's study of the four controllers."""
+    (argv,) = [c for c in w["commands"] if c[0] == "study"
+               and _opt(c, "--controllers") == ",".join(CONTROLLERS)]
+    return argv
