@@ -260,3 +260,42 @@ def test_map_tasks_runs_on_every_executor():
                                   dashboard_address=None) as cluster:
         got = sorted(map_tasks(math.sqrt, tasks, scheduler=cluster.scheduler_address))
     assert got == [1.0, 2.0, 3.0]
+
+
+def test_dagger_references_noise_and_names_of_another_system():
+    """The tank (tests/plants/tank.toml: 2 states, T tracked, 1 input, noise_dim 1): the even
+    rollouts follow its schedule, the odd ones random steps of T within the schedule's
+    range; its noise dimension; features and outputs from its names and units. The engine's
+    are unchanged (its references and the policy file's FEATURES, OUTPUTS)."""
+    from gemsmpc.experiments.dagger import (
+        PolicySettings,
+        policy_names,
+        rollout_noise,
+        rollout_reference,
+    )
+    from gemsmpc.experiments.protocol import StudySettings
+    from gemsmpc.policy.file import FEATURES, OUTPUTS
+    from gemsmpc.system import load_system
+
+    tank = load_system(Path(__file__).parent / "plants" / "tank.toml")
+    s = PolicySettings(cycles=60, segment_range=(5, 9))
+    even = rollout_reference(s, 1, 2, tank)
+    np.testing.assert_array_equal(even[:, 0], [340.0] * 20 + [345.0] * 40)
+    odd = rollout_reference(s, 1, 3, tank)
+    assert odd.shape == (60, 1) and np.all((odd >= 340.0) & (odd <= 345.0))
+    levels = np.flatnonzero(np.diff(odd[:, 0])) + 1
+    holds = np.diff(np.concatenate([[0], levels]))
+    assert len(levels) >= 5 and np.all((holds >= 5) & (holds <= 9))
+    np.testing.assert_array_equal(odd, rollout_reference(s, 1, 3, tank))  # seeded
+    assert not np.array_equal(odd, rollout_reference(s, 2, 3, tank))
+    assert rollout_noise(s, 1, 3, tank.noise_dim).shape == (60, 1)
+    assert rollout_noise(s, 1, 3).shape == (60, 2)  # the engine's
+    assert policy_names(tank) == (("h [m]", "T [K]", "ref_T [K]"), ("F [m3/min]",))
+    # the engine: as before
+    assert policy_names(None) == (FEATURES, OUTPUTS)
+    engine = rollout_reference(s, 0, 0)
+    np.testing.assert_array_equal(
+        engine, StudySettings(controllers=("gem",), cycles=60, ca50_ref=7.0).reference())
+    np.testing.assert_array_equal(rollout_reference(s, 1, 3),
+                                  rollout_reference(s, 1, 3, load_system(None)))
+    assert rollout_reference(s, 1, 3).shape == (60, 2)

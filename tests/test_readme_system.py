@@ -348,3 +348,17 @@ def _command_study(w: dict[str, Any]) -> list[str]:
     (argv,) = [c for c in w["commands"] if c[0] == "study"
                and _opt(c, "--controllers") == ",".join(CONTROLLERS)]
     return argv
+
+
+def test_a_study_refuses_the_models_of_another_system(
+    walkthrough: dict[str, Any], tmp_path: Path
+) -> None:
+    """The tank's models in a study of the virtual engine: one line, exit code 2, nothing
+    written (they used to run, every solve an exception on the engine's states)."""
+    models = walkthrough["root"] / _opt(_command(walkthrough, "train"), "--out")
+    rc, _out, err = run_cli(["study", "--models", str(models), "--controllers", "nmpc",
+                             "--runs", "1", "--cycles", "3", "--workers", "1",
+                             "--no-progress", "--out", str(tmp_path / "s")], tmp_path)
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert "holds models of system 'my-tank'" in err and "not of 'virtual-engine'" in err
+    assert not (tmp_path / "s").exists()

@@ -213,7 +213,8 @@ def prepare_study(
         mhash = models_hash(models_dir)  # FileNotFoundError names a missing directory
         from gemsmpc.models import load_models
 
-        models = load_models(Path(models_dir))
+        # another system's models are refused (one line), not run on this system's plant
+        models = load_models(Path(models_dir), system=settings.system)
     if settings.models_hash and settings.models_hash != mhash:
         raise ValueError("settings.models_hash does not match the models directory")
     if settings.models_hash != mhash:
