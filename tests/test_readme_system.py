@@ -362,3 +362,27 @@ def test_a_study_refuses_the_models_of_another_system(
     assert rc == 2 and len(err.splitlines()) == 1, err
     assert "holds models of system 'my-tank'" in err and "not of 'virtual-engine'" in err
     assert not (tmp_path / "s").exists()
+
+
+def test_the_labelled_baselines_run_on_the_walkthroughs_system(
+    walkthrough: dict[str, Any], tmp_path: Path
+) -> None:
+    """oracle and openloop need no models: the study builds them for its system (they were
+    built for the virtual engine, and every solve of a tank study raised on the reference's
+    shape)."""
+    root = walkthrough["root"]
+    out = tmp_path / "s"
+    rc, _text, err = run_cli(["study", "--system", str(root / "my_tank.toml"), "--controllers",
+                              "oracle,openloop", "--runs", "1", "--cycles", "20", "--workers",
+                              "1", "--bootstrap", "50", "--no-progress", "--out", str(out)],
+                             tmp_path)
+    assert rc == 0, err
+    from gemsmpc.experiments import load_study
+
+    df = load_study(out)
+    assert df.success.all() and not df.fallback.any(), df.status.unique()
+    assert not any(s.startswith("exception") for s in df.status), df.status.unique()
+    assert set(df[df.controller == "openloop"].status) == {"open loop"}
+    # open loop applies the true trim input of 344 K, then of 346 K (more inflow cools)
+    ol = df[df.controller == "openloop"].sort_values("cycle").F.to_numpy()
+    assert np.all(ol[:15] == ol[0]) and np.all(ol[15:] == ol[15]) and ol[15] < ol[0]

@@ -87,7 +87,8 @@ def compute_run(task: RunTask) -> dict[str, Any]:
         if key not in _CACHE:
             plant = settings.system.make_plant()
             ctrl = build_controller(
-                task.controller, plant, task.models_dir, settings.controller_config
+                task.controller, plant, task.models_dir, settings.controller_config,
+                system=settings.system,
             )
             _CACHE[key] = (plant, ctrl)
         plant, ctrl = _CACHE[key]
@@ -228,7 +229,9 @@ def prepare_study(
     for c in settings.controllers:
         p = system.make_plant()
         try:
-            ctrl = build_controller(c, p, models, settings.controller_config)
+            # the settings' system: a baseline has no models to take it from
+            ctrl = build_controller(c, p, models, settings.controller_config,
+                                    system=system)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"controller {c!r} cannot be built: {exc}") from exc
         built[(digest, c)] = (p, ctrl)
