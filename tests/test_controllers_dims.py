@@ -174,6 +174,30 @@ def test_trim_solver_names_the_reference_in_the_systems_units(tank) -> None:
         ts(1.0, 2.0)
 
 
+def test_trim_solver_caches_a_failure() -> None:
+    """An unreachable reference raises the same TrimError again without a new search (a
+    study holds a reference for many cycles; the search took about a second per cycle)."""
+    M, N, c, f, jac = _linear(2, 1, 1)
+    calls = []
+
+    def counted(z):
+        calls.append(1)
+        return f(z)
+
+    ts = TrimSolver(counted, jac, lambda x: x, np.zeros(1), -1e-3 * np.ones(1),
+                    1e-3 * np.ones(1), tracked=(1,), n_x=2, names=["T"], units=["K"])
+    with pytest.raises(TrimError) as first:
+        ts(50.0)
+    n = len(calls)
+    assert n > 0
+    with pytest.raises(TrimError) as again:
+        ts(50.0)
+    assert str(again.value) == str(first.value) and len(calls) == n
+    # a reachable reference (the steady state at u = 0) still solves
+    t_ss = np.linalg.solve(np.eye(2) - M, c)[1]
+    np.testing.assert_allclose(ts(t_ss).x_ref[1], t_ss)
+
+
 # --- Gaussian SMPC's covariance -----------------------------------------------------------------
 
 

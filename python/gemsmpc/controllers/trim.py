@@ -161,7 +161,10 @@ def solve_trim(
 
 class TrimSolver:
     """Cached `trim_point` per reference (physical values of the tracked states, rounded to
-    1e-9); its TrimError names the reference in physical units.
+    1e-9); its TrimError names the reference in physical units. A failure is cached too
+    (the trim is deterministic): an unreachable reference held for many cycles raises at
+    once from the second cycle on, instead of repeating the failing search (about a second
+    per cycle on the test tank).
 
     `tracked`, `n_x`: the tracked state indices and the number of states (default: two
     tracked states 0, 1 of three); `names`, `units`: the tracked states' labels and units
@@ -189,6 +192,7 @@ class TrimSolver:
         self._names = tuple(names) if names is not None else tuple(f"x[{t}]" for t in tracked)
         self._units = tuple(units) if units is not None else ("",) * len(self._tracked)
         self._cache: dict[tuple[float, ...], Trim] = {}
+        self._failed: dict[tuple[float, ...], str] = {}
 
     def __call__(self, *reference: float) -> Trim:
         """The trim of the reference: one physical value per tracked state (as arguments,
@@ -196,6 +200,8 @@ class TrimSolver:
         if len(reference) == 1 and np.ndim(reference[0]) == 1:
             reference = tuple(reference[0])
         key = tuple(round(float(r), 9) for r in reference)
+        if key in self._failed:
+            raise TrimError(self._failed[key])
         hit = self._cache.get(key)
         if hit is None:
             x = np.zeros(self._n_x)
@@ -213,11 +219,13 @@ class TrimSolver:
                     f"{n} = {float(r):.4g}" + (f" {u}" if u else "")
                     for n, r, u in zip(self._names, reference, self._units, strict=True)
                 )
-                raise TrimError(
+                msg = (
                     f"trim: no steady state of the model with {ref} inside the input box (a "
                     "reference outside what the models learned to hold in steady state: "
                     "choose one inside the training data's range, or retrain on data that "
                     "covers it)"
-                ) from None
+                )
+                self._failed[key] = msg
+                raise TrimError(msg) from None
             self._cache[key] = hit
         return hit
