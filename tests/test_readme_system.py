@@ -198,10 +198,14 @@ def test_the_study_summary_has_the_four_controllers_with_the_systems_metrics(
 
 def test_the_report_is_labelled_with_the_systems_names(walkthrough: dict[str, Any]) -> None:
     root = walkthrough["root"]
-    rep = root / _opt(_command(walkthrough, "report"), "--out")
+    study = _opt(_command_study(walkthrough), "--out")
+    (argv,) = [c for c in walkthrough["commands"] if c[0] == "report"
+               and _opt(c, "--study") == study]
+    rep = root / _opt(argv, "--out")
     md = (rep / "report.md").read_text()
-    for text in ("System: `my-tank` (version 1)", "T reference 344, 346 K", "T variance [K²]",
-                 "RMSE T [K]", "| overflows |", "NMPC", "Gaussian SMPC", "PC-SMPC", "GEM-SMPC"):
+    for text in ("System: `my-tank` (version 1)", "T reference 344, 346 K, each for 15 cycles",
+                 "T variance [K²]", "RMSE T [K]", "| overflows |", "NMPC", "Gaussian SMPC",
+                 "PC-SMPC", "GEM-SMPC"):
         assert text in md, text
     for engine_word in ("CA50", "IMEP", "misfire", "°CA"):
         assert engine_word not in md, engine_word
@@ -250,6 +254,15 @@ def test_the_policy_learns_on_the_tank_and_runs_in_a_study(walkthrough: dict[str
     assert "paired_difference_vs_gem" in e
     # the imitation tracks about as well as the exact controller on these runs
     assert abs(e["rmse_T"] - summary["controllers"]["gem"]["rmse_T"]) < 0.5
+    # its report: the policy labelled, the predicted distributions of the controller that
+    # plans (GEM-SMPC; a policy's decision predicts nothing)
+    rargv = [c for c in walkthrough["commands"] if c[0] == "report"
+             and _opt(c, "--study") == _opt(sargv, "--out")][0]
+    rep = root / _opt(rargv, "--out")
+    md = (rep / "report.md").read_text()
+    assert "GEM-SMPC policy (learned)" in md and "guard hand-overs" in md
+    assert "System: `my-tank` (version 1)" in md
+    assert (rep / "predicted_distributions.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_the_policy_refuses_the_models_of_another_system(

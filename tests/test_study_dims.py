@@ -315,7 +315,7 @@ def test_tank_study_and_report_through_the_cli(
     for name in ("T_trajectories.png", "mean_trajectories.png", "solve_times.png",
                  "tradeoff.png"):
         assert (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in md
-    for text in ("System: `tank` (version 1)", "T reference 340, 345 K, each for 20 cycles",
+    for text in ("System: `tank` (version 1)", "T reference 340, 345 K, from cycles 0, 20",
                  "T variance [K²]", "RMSE T [K]", "share T ≥ 350", "| overflows |",
                  "## Per T step", "| T ref [K] |", "constraint box [280, 360] K",
                  "steady state under the safe input"):

@@ -28,6 +28,7 @@ from gemsmpc.experiments.start import is_shipped_engine
 from gemsmpc.experiments.storage import SUMMARY, load_runs, manifest_settings, read_manifest
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
 from gemsmpc.fileio import atomic_write
+from gemsmpc.platform import describe
 from gemsmpc.report.study_figures import (
     display_unit,
     metric_label,
@@ -35,7 +36,6 @@ from gemsmpc.report.study_figures import (
     state_unit,
     trajectory_state,
 )
-from gemsmpc.platform import describe
 from gemsmpc.system import System, load_system
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
@@ -499,7 +499,10 @@ def _reference_text(system: System, st: Any) -> str:
     rows = [(c, v) for c, v in st.schedule if c < st.cycles]
     firsts = [c for c, _ in rows]
     seg = firsts[1] - firsts[0] if len(firsts) > 1 else None
-    regular = seg is not None and firsts == [i * seg for i in range(len(firsts))]
+    # "each for N cycles" only when it is true of every row, the last one included (it
+    # holds to the end of the run)
+    regular = (seg is not None and firsts == [i * seg for i in range(len(firsts))]
+               and st.cycles - firsts[-1] == seg)
     parts = []
     for j, t in enumerate(system.reference.tracked):
         values = [v[j] for _, v in rows]

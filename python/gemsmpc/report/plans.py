@@ -61,8 +61,10 @@ def replay_plans(
     cycle: int | None = None,
 ) -> dict[str, CyclePlan]:
     """The plans of cycle `cycle` (default `replay_cycle`) of run 0, per model controller of
-    the study. `recorded[name]` (cycles, n_x): the recorded measured states of run 0, to check
-    the replay against (a mismatch is reported in `state_matches`, not an error)."""
+    the study that plans (not a learned policy, `gem-policy`: its decisions hold no
+    predicted trajectory). `recorded[name]` (cycles, n_x): the recorded measured states of
+    run 0, to check the replay against (a mismatch is reported in `state_matches`, not an
+    error)."""
     from gemsmpc.models import load_models
 
     k = replay_cycle(settings) if cycle is None else int(cycle)
@@ -90,8 +92,8 @@ def replay_plans(
         cols = simulate_run(
             ctrl, plant, short, 0, x0, u_start, name, on_solve=on_solve, system=system
         )
-        if "sol" not in got:
-            continue
+        if "sol" not in got or getattr(got["sol"], "x_mean", None) is None:
+            continue  # no plan: a learned policy's decision predicts nothing
         state = np.array([cols[f"{s}_meas"][k] for s in system.state_names])
         rec = None if recorded is None else recorded.get(name)
         matches = bool(rec is not None and np.array_equal(np.asarray(rec)[k], state))
