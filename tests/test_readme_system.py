@@ -3,7 +3,13 @@ fresh folder and its shell commands run there, each through the in-process
 `gemsmpc.cli.main` with the command's own argv (shlex), options untouched. Then the outcomes
 are checked: the data set loads for the walkthrough's system, the models record it, the
 study's summary holds NMPC, Gaussian, PC- and GEM-SMPC with finite metrics named from the
-system's states, and the report is labelled with the system's names."""
+system's states, the report is labelled with the system's names, and the learned policy
+(DAgger on the tank) runs in a study paired with exact GEM-SMPC.
+
+On the same trained tank (the end to end of issue 20, item 5): `gemsmpc bench --system` on
+both backends, the Rust and CasADi optima of NMPC, PC- and GEM-SMPC at states of the
+walkthrough's study, the labelled baselines in a tank study, and the one-line refusals of
+another system's models (study, policy)."""
 
 from __future__ import annotations
 
