@@ -10,6 +10,7 @@ import pytest
 import torch
 from gemsmpc._core import Mlp
 from gemsmpc.models import MlpSpec
+from gemsmpc.models.networks import ExactSoftplus
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torch import nn
@@ -19,7 +20,10 @@ ACT_LAYERS = {
     "identity": nn.Identity,
     "relu": nn.ReLU,
     "tanh": nn.Tanh,
-    "softplus": nn.Softplus,
+    # the kernels compute softplus(z) = log(1 + e^z) for every z; torch's nn.Softplus returns z
+    # above its threshold 20 (off by log1p(e^-z) <= 2.1e-9 there), so the reference is the
+    # package's exact form (nn.Softplus itself is accepted by from_torch: test_from_torch_*)
+    "softplus": ExactSoftplus,
     "silu": nn.SiLU,
 }
 

@@ -47,8 +47,8 @@ from gemsmpc.controllers.table import BENCH
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.plant.interface import initial_state
-from gemsmpc.system import System, load_system
 from gemsmpc.platform import describe, platform_info
+from gemsmpc.system import System, load_system
 
 # Warm-start variants of the ablation (Rust backend, on the same warm chain).
 WARM_VARIANTS: dict[str, dict[str, Any]] = {

@@ -28,6 +28,7 @@ from gemsmpc.experiments.start import is_shipped_engine
 from gemsmpc.experiments.storage import SUMMARY, load_runs, manifest_settings, read_manifest
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
 from gemsmpc.fileio import atomic_write
+from gemsmpc.platform import describe
 from gemsmpc.report.study_figures import (
     display_unit,
     metric_label,
@@ -35,7 +36,6 @@ from gemsmpc.report.study_figures import (
     state_unit,
     trajectory_state,
 )
-from gemsmpc.platform import describe
 from gemsmpc.system import System, load_system
 
 #: The paper's Tables teble:variance and teble:mean (its engine, its hardware).

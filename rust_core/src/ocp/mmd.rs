@@ -44,12 +44,19 @@ pub(crate) struct Samples<'a> {
     pub a: &'a [f64],
     /// Reference x_ref (d).
     pub x_ref: &'a [f64],
-    /// Squared bandwidth h² (the Gaussian loops; `kernel.h` squared).
-    pub h2: f64,
     /// The kernel and its parameters.
     pub kernel: KernelSpec,
     /// The product-rule pair term (else the paper's singleton form).
     pub product: bool,
+}
+
+impl Samples<'_> {
+    /// h² of the kernel's bandwidth (the Gaussian loops): the one home of the bandwidth is
+    /// `kernel.h`.
+    #[inline(always)]
+    fn h2(&self) -> f64 {
+        self.kernel.h * self.kernel.h
+    }
 }
 
 /// The pair weight ω_jz without its constant factor: `a_j + a_z` (paper; the factor c is
@@ -324,7 +331,7 @@ fn kernel_impl(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
 fn kernel_gen<const P: bool>(s: Samples<'_>, kmat: &mut [f64], kref: &mut [f64]) -> f64 {
     let n = s.n;
     let xs = &s.xs[..s.d * n];
-    let inv = -0.5 / s.h2;
+    let inv = -0.5 / s.h2();
     let c = pair_factor(&s);
     let mut pair = 0.0;
     let mut p = vec![0.0; s.d];
@@ -359,7 +366,7 @@ fn gradient_gen<const P: bool>(s: Samples<'_>, kmat: &[f64], kref: &[f64], out: 
     let n = s.n;
     let xs = &s.xs[..s.d * n];
     let c = pair_factor(&s);
-    let ih2 = 1.0 / s.h2;
+    let ih2 = 1.0 / s.h2();
     for j in 0..n {
         let row = &kmat[j * n..(j + 1) * n];
         let aj = s.a[j];
@@ -394,7 +401,8 @@ fn hessian_gen<const P: bool>(
     let xs = &s.xs[..n3];
     // Paper: σ/(n−1) as before (the same arithmetic, bit for bit).
     let c = if P { sigma } else { sigma / (n as f64 - 1.0) };
-    let (ih2, ih4) = (1.0 / s.h2, 1.0 / (s.h2 * s.h2));
+    let h2 = s.h2();
+    let (ih2, ih4) = (1.0 / h2, 1.0 / (h2 * h2));
     // The pairs (a, b), a ≤ b, of the upper triangle; (b, a) is the copy.
     let pairs = upper_pairs(s.d);
     for j in 0..n {

@@ -506,11 +506,6 @@ impl SampleOcp {
         self.cfg.saturation.is_some()
     }
 
-    /// h² of the MMD kernel.
-    fn h2(&self) -> f64 {
-        self.cfg.bandwidth * self.cfg.bandwidth
-    }
-
     /// f and g from the propagated samples (values pass, after the stages).
     fn assemble_values(&mut self, v: &[f64]) {
         let (gem, sat) = (self.gem(), self.saturating());
@@ -599,7 +594,6 @@ impl Problem for SampleOcp {
             fhat: &*self.fhat,
             dec: &*self.dec,
         };
-        let h2 = self.h2();
         let (x0, x_ref) = (&self.params.x0, &self.params.x_ref);
         let bk = self.lay.b;
         for (s, st) in self.stages.iter_mut().enumerate() {
@@ -607,7 +601,7 @@ impl Problem for SampleOcp {
             st.propagate(m, x0, &v[off..off + bk.block_len(s)], with_jac)?;
             if let Some(k) = self.kernels.get_mut(s) {
                 // The kernel matrix once per point, reused by the derivative passes.
-                k.value(st, x_ref, h2);
+                k.value(st, x_ref);
             }
         }
         self.assemble_values(v);
@@ -615,7 +609,7 @@ impl Problem for SampleOcp {
     }
 
     fn first_order(&mut self, v: &[f64]) {
-        let (gem, h2, sat) = (self.gem(), self.h2(), self.saturating());
+        let (gem, sat) = (self.gem(), self.saturating());
         let pc = !gem;
         let (cfg, p, lay) = (&self.cfg, &self.params, &self.lay);
         let bk = lay.b;
@@ -641,7 +635,7 @@ impl Problem for SampleOcp {
             }
             st.adjoint_from_psi();
             if gem {
-                self.kernels[s].add_adjoint(st, &p.x_ref, h2);
+                self.kernels[s].add_adjoint(st, &p.x_ref);
             }
             let bo = bk.block_off(s);
             st.add_gradient(&mut grad[bo..bo + st.nb()]);
@@ -678,7 +672,7 @@ impl Problem for SampleOcp {
     }
 
     fn second_order(&mut self, v: &[f64], sigma: f64, lambda: &[f64]) -> Result<()> {
-        let (gem, h2, sat) = (self.gem(), self.h2(), self.saturating());
+        let (gem, sat) = (self.gem(), self.saturating());
         let pc = !gem;
         let models = Models {
             fhat: &*self.fhat,
@@ -724,7 +718,7 @@ impl Problem for SampleOcp {
                 st.add_pce_quadratic(hb, &s0, &srest);
             }
             if gem {
-                self.kernels[s].add_hessian(st, &p.x_ref, h2, sigma, hb);
+                self.kernels[s].add_hessian(st, &p.x_ref, sigma, hb);
             }
             if let (CovarianceMode::Frobenius { weight }, false) = (cov, last) {
                 self.steps[s].add_penalty_gauss_newton(s, lay, weight, sigma, hloc);

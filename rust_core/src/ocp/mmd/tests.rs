@@ -53,7 +53,6 @@ impl Set {
             xs,
             a: &self.a,
             x_ref: &self.x_ref,
-            h2: kernel.h * kernel.h,
             kernel,
             product,
         }

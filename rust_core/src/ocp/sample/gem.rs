@@ -37,8 +37,7 @@ pub(super) struct Kernel {
 impl Kernel {
     /// Buffers for a stage of n samples of n_x states and a block of nb entries; `product`
     /// selects the
-    /// product-rule pair term, `kernel` the MMD kernel (its h² must be the `h2` the passes
-    /// are given).
+    /// product-rule pair term, `kernel` the MMD kernel and its bandwidth.
     pub fn new(n: usize, nx: usize, nb: usize, product: bool, kernel: KernelSpec) -> Self {
         let nd = if kernel.kind == MmdKernel::Gaussian {
             0
@@ -59,18 +58,18 @@ impl Kernel {
     }
 
     /// Values pass: the kernel matrix and the MMD² of the stage's samples.
-    pub fn value(&mut self, st: &Stage, x_ref: &[f64], h2: f64) {
+    pub fn value(&mut self, st: &Stage, x_ref: &[f64]) {
         self.mmd = mmd::kernel(
-            samples(st, x_ref, h2, self.product, self.kernel),
+            samples(st, x_ref, self.product, self.kernel),
             &mut self.kmat,
             &mut self.kref,
         );
     }
 
     /// First-order pass: adds ∂MMD²/∂x̄ to the sample adjoint `st.lam`.
-    pub fn add_adjoint(&mut self, st: &mut Stage, x_ref: &[f64], h2: f64) {
+    pub fn add_adjoint(&mut self, st: &mut Stage, x_ref: &[f64]) {
         mmd::gradient(
-            samples(st, x_ref, h2, self.product, self.kernel),
+            samples(st, x_ref, self.product, self.kernel),
             &self.kmat,
             &self.kref,
             &mut self.derivs,
@@ -91,13 +90,13 @@ impl Kernel {
 
     /// Second-order pass, part 2: `hb += σ 𝒥ᵀ (∂²MMD²/∂x̄²) 𝒥` (hb: nb × nb); the sample
     /// Hessian is built once from the kernel matrix and mapped with two GEMMs.
-    pub fn add_hessian(&mut self, st: &Stage, x_ref: &[f64], h2: f64, sigma: f64, hb: &mut [f64]) {
+    pub fn add_hessian(&mut self, st: &Stage, x_ref: &[f64], sigma: f64, hb: &mut [f64]) {
         if sigma == 0.0 {
             return;
         }
         let (n, nb) = (st.b.nx * st.n, st.nb());
         mmd::hessian(
-            samples(st, x_ref, h2, self.product, self.kernel),
+            samples(st, x_ref, self.product, self.kernel),
             &self.kmat,
             &self.kref,
             &self.derivs,
@@ -124,7 +123,6 @@ impl Kernel {
 fn samples<'a>(
     st: &'a Stage,
     x_ref: &'a [f64],
-    h2: f64,
     product: bool,
     kernel: KernelSpec,
 ) -> mmd::Samples<'a> {
@@ -134,7 +132,6 @@ fn samples<'a>(
         xs: &st.xs,
         a: &st.a[..st.n],
         x_ref,
-        h2,
         kernel,
         product,
     }
