@@ -1,9 +1,9 @@
-"""Closed-loop visit frequencies of the fidelity grid (gemsmpc.models.fidelity.VISIT_WEIGHTS).
+"""Closed-loop visit frequencies of the fidelity grid (models.engine_fidelity.VISIT_WEIGHTS).
 
 Reads the run files of a study (`gemsmpc study --controllers nmpc ...`), counts every cycle's
 measured state (ca50_meas, imep_meas: the conditioning state of that cycle's residual) at
 its nearest grid state (distance in units of fidelity.NEAREST_SCALE) and prints the shares
-in the grid's order, ready to paste into fidelity.py.
+in the grid's order, ready to paste into engine_fidelity.py.
 
     python benches/grid_visits.py --study results/study_visits --controller nmpc
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
-from gemsmpc.models import fidelity
+from gemsmpc.models import engine_fidelity as fidelity
 
 
 def main() -> None:

@@ -106,7 +106,7 @@ def main() -> None:
     from gemsmpc.models.uncertainty import get_type
     from gemsmpc.plant.dataset import load_dataset
     from gemsmpc.plant.engine import VirtualEngine
-    from gemsmpc.report.model_figures import plot_fidelity_grid, plot_visit_energy
+    from gemsmpc.report.engine_figures import plot_fidelity_grid, plot_visit_energy
 
     a.out.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(a.data)
@@ -114,7 +114,7 @@ def main() -> None:
     first, rest = a.kinds[0], a.kinds[1:]
     md = ["# Uncertainty-model fidelity study", "",
           f"data {a.data}, seeds {a.seeds}, {a.eval_samples} draws per state; worst case over "
-          f"the 35 grid states (value, state); targets in gemsmpc.models.fidelity", ""]
+          f"the 35 grid states (value, state); targets in gemsmpc.models.engine_fidelity", ""]
     summaries: dict[int, Any] = {}
     for seed in a.seeds:
         def cfg_of(kind: str) -> Any:

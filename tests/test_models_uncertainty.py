@@ -15,11 +15,11 @@ from gemsmpc.models import (
     ModelFileError,
     TrainConfig,
     WaeConfig,
-    fidelity,
     load_models,
     save_models,
     train_models,
 )
+from gemsmpc.models import engine_fidelity as fidelity
 from gemsmpc.models.energy import (
     EnergyConfig,
     energy_score,

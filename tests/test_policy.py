@@ -260,3 +260,36 @@ def test_map_tasks_runs_on_every_executor():
                                   dashboard_address=None) as cluster:
         got = sorted(map_tasks(math.sqrt, tasks, scheduler=cluster.scheduler_address))
     assert got == [1.0, 2.0, 3.0]
+
+
+def test_rollout_references_from_the_system() -> None:
+    """DAgger's rollout references: the system's schedule (even rollouts), randomised steps
+    of the varying tracked state inside its widened schedule range, the others held (odd)."""
+    from gemsmpc.experiments.dagger import (
+        PolicySettings,
+        rollout_noise,
+        rollout_reference,
+        step_ranges,
+    )
+    from gemsmpc.experiments.protocol import StudySettings
+    from gemsmpc.system import load_system
+
+    engine = load_system(None)
+    tank = load_system(str(Path(__file__).parent / "plants" / "tank.toml"))
+    s = PolicySettings(cycles=90, segment_range=(5, 10))
+    assert step_ranges(s, engine) == {1: (2.2 - 0.085, 3.9 + 0.085)}  # IMEP varies, CA50 not
+    even = rollout_reference(s, 0, 0, engine)
+    np.testing.assert_array_equal(
+        even, StudySettings(controllers=("gem",), cycles=90, system=engine).reference())
+    odd = rollout_reference(s, 0, 1, engine)
+    assert odd.shape == (90, 2) and np.all(odd[:, 0] == 7.0)
+    assert np.all((odd[:, 1] >= 2.115) & (odd[:, 1] <= 3.985)) and np.unique(odd[:, 1]).size > 5
+    np.testing.assert_array_equal(odd, rollout_reference(s, 0, 1, engine))  # seeded
+    t = rollout_reference(s, 1, 3, tank)
+    lo, hi = step_ranges(s, tank)[0]
+    assert t.shape == (90, 1) and lo == pytest.approx(339.75) and hi == pytest.approx(345.25)
+    assert np.all((t >= lo) & (t <= hi))
+    assert rollout_noise(s, 0, 1, tank.noise_dim).shape == (90, 1)
+    assert step_ranges(PolicySettings(step_range=(341.0, 346.0)), tank) == {0: (341.0, 346.0)}
+    with pytest.raises(ValueError, match="step_range: need finite low < high"):
+        PolicySettings(step_range=(3.0, 2.0))

@@ -165,7 +165,6 @@ def test_refusals_without_mean() -> None:
 
 def test_engine_file_agrees_with_the_engine_and_the_defaults() -> None:
     from gemsmpc.controllers.config import INPUT_BOX, SAFE_INPUT, STATE_BOX, ControllerConfig
-    from gemsmpc.experiments import metrics
     from gemsmpc.experiments.closed_loop import COLUMNS
     from gemsmpc.experiments.protocol import StudySettings
     from gemsmpc.plant.engine import VirtualEngine
@@ -214,8 +213,8 @@ def test_engine_file_agrees_with_the_engine_and_the_defaults() -> None:
         "misfire", "imep", VirtualEngine.MISFIRE_IMEP, None)
     assert s.failure.count_metric == "misfires" and "misfire" in COLUMNS
     got = {(m.name, m.kind, m.state, m.threshold) for m in s.metrics}
-    assert got == {("share_ca50_ge_13", "share_ge", "ca50", metrics.CA50_UPPER),
-                   ("share_ca50_le_2", "share_le", "ca50", metrics.CA50_LOWER)}
+    assert got == {("share_ca50_ge_13", "share_ge", "ca50", float(VirtualEngine.STATE_HIGH[0])),
+                   ("share_ca50_le_2", "share_le", "ca50", float(VirtualEngine.STATE_LOW[0]))}
 
 
 def test_engine_plant_and_failure_rule_match_the_engine() -> None:

@@ -1,7 +1,7 @@
 """`gemsmpc policy`: learn u_k = π(x_k, reference_k) from exact GEM-SMPC by DAgger.
 
 Rounds r = 0, ..., R−1, each of `rollouts` closed-loop rollouts of `cycles` cycles on the
-virtual engine (the study's plant):
+plant of the models' system (the study's plant):
 
 - round 0 applies the exact controller's own input (its trajectory: behavioural cloning);
   round r ≥ 1 applies the policy fitted after round r − 1 (without its guard), so the data
@@ -12,10 +12,13 @@ virtual engine (the study's plant):
   of the same rollout (exactly as in the study: cheap, ≈ 5 iterations), cold with the gain
   template at cycle 0 (`reset()` per rollout). Labels whose solve failed (a fallback input)
   are dropped and counted;
-- rollout j of a round uses the study protocol's references (even j) or a randomised IMEP
-  step profile (odd j: levels uniform in `imep_range`, holds uniform in `segment_range`
-  cycles), CA50 reference `ca50_ref`; the start state is the engine's steady state under
-  the true trim input of the first reference (the study's `start="trim"`); its noise is
+- rollout j of a round uses the system's reference schedule (even j) or a randomised step
+  profile (odd j: holds uniform in `segment_range` cycles; each tracked state that varies
+  over the schedule takes levels uniform in its range, `step_range` or by default the
+  schedule's range widened by 5 % of its span on each side; the others keep their
+  scheduled value); the start state is the system's study start (`[reference] start`; the
+  virtual engine: its steady state under the true trim input of the first reference); its
+  noise (cycles, noise_dim) is
   `default_rng(SeedSequence([seed, 0x9014, r, j]))`, a stream disjoint from the study's
   (entropy [seed, run]), so the study is a held-out evaluation;
 - after each round the policy is refitted from scratch on all labels so far (`fit_policy`).
@@ -38,7 +41,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -47,6 +50,9 @@ from gemsmpc.fileio import DirectoryLock, atomic_write, atomic_write_json
 from gemsmpc.limits import check_memory
 from gemsmpc.models.networks import F64, MlpSpec
 from gemsmpc.policy.file import JSON_NAME, PolicyFile, save_policy
+
+if TYPE_CHECKING:
+    from gemsmpc.system import System
 
 SETTINGS_NAME = "policy_settings.json"
 ROLLOUTS = "rollouts"
@@ -58,7 +64,8 @@ class PolicySettings:
     """Everything that decides the policy (its digest tags the directory).
 
     DAgger: `rounds` (round 0 = exact rollouts), `rollouts` per round, `cycles` per rollout,
-    `seed`; references: `ca50_ref` [°CA], `imep_range` [bar], `segment_range` [cycles];
+    `seed`; references: `step_range` (the randomised levels of the varying tracked state,
+    its unit; None: the schedule's range widened, module doc), `segment_range` [cycles];
     network: `members` (ensemble size K), `hidden` widths, `activation`; fit: `steps`
     full-batch Adam steps at learning rate `lr` (cosine decay to lr/100), `validation` share
     held out for the guard; guard: `anchors` (stored training states), `guard_quantile`
@@ -71,8 +78,7 @@ class PolicySettings:
     rollouts: int = 8
     cycles: int = 120
     seed: int = 0
-    ca50_ref: float = 7.0
-    imep_range: tuple[float, float] = (2.1, 4.0)
+    step_range: tuple[float, float] | None = None
     segment_range: tuple[int, int] = (15, 45)
     members: int = 4
     hidden: tuple[int, ...] = (32, 32)
@@ -94,9 +100,10 @@ class PolicySettings:
             raise ValueError(f"validation: must be in (0, 1), got {self.validation}")
         if not (0.5 <= self.guard_quantile <= 1.0):
             raise ValueError(f"guard_quantile: must be in [0.5, 1], got {self.guard_quantile}")
-        lo, hi = self.imep_range
-        if not (0 < lo < hi):
-            raise ValueError(f"imep_range: need 0 < low < high, got {self.imep_range}")
+        if self.step_range is not None:
+            lo, hi = self.step_range
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"step_range: need finite low < high, got {self.step_range}")
         a, b = self.segment_range
         if not (1 <= a <= b):
             raise ValueError(f"segment_range: need 1 <= low <= high, got {self.segment_range}")
@@ -110,7 +117,7 @@ class PolicySettings:
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        d["imep_range"] = list(self.imep_range)
+        d["step_range"] = None if self.step_range is None else list(self.step_range)
         d["segment_range"] = list(self.segment_range)
         d["hidden"] = list(self.hidden)
         return d
@@ -133,27 +140,58 @@ class RolloutTask:
     policy: PolicyFile | None
 
 
-def rollout_reference(s: PolicySettings, rnd: int, index: int) -> F64:
-    """(cycles, 2) references of rollout `index` of round `rnd` (module doc)."""
+def step_ranges(s: PolicySettings, system: System) -> dict[int, tuple[float, float]]:
+    """tracked column -> (low, high) of the randomised levels, for every tracked state that
+    varies over the system's schedule (module doc); ValueError when `step_range` is given
+    but not exactly one tracked state varies."""
+    values = np.array([v for _c, v in system.reference.schedule], dtype=np.float64)
+    varying = [i for i in range(values.shape[1]) if np.ptp(values[:, i]) > 0]
+    if s.step_range is not None:
+        if len(varying) != 1:
+            names = ", ".join(system.reference.tracked)
+            raise ValueError(f"step_range: one range for one varying tracked state; system "
+                             f"{system.name!r} varies {len(varying)} of ({names})")
+        return {varying[0]: (float(s.step_range[0]), float(s.step_range[1]))}
+    out = {}
+    for i in varying:
+        lo, hi = float(values[:, i].min()), float(values[:, i].max())
+        pad = 0.05 * (hi - lo)
+        out[i] = (lo - pad, hi + pad)
+    return out
+
+
+def rollout_reference(s: PolicySettings, rnd: int, index: int, system: System) -> F64:
+    """(cycles, n_tracked) references of rollout `index` of round `rnd` (module doc)."""
     from gemsmpc.experiments.protocol import StudySettings
 
+    base = StudySettings(controllers=("gem",), cycles=s.cycles, system=system).reference()
     if index % 2 == 0:
-        return StudySettings(controllers=("gem",), cycles=s.cycles, ca50_ref=s.ca50_ref).reference()
+        return base
     rng = np.random.default_rng(np.random.SeedSequence([s.seed, 0x9015, rnd, index]))
-    ref = np.empty((s.cycles, 2))
-    ref[:, 0] = s.ca50_ref
+    ranges = step_ranges(s, system)
+    ref = np.array(base[:1].repeat(s.cycles, axis=0))  # the non-varying states held
     k = 0
     while k < s.cycles:
         n = int(rng.integers(s.segment_range[0], s.segment_range[1] + 1))
-        ref[k:k + n, 1] = rng.uniform(*s.imep_range)
+        for i, (lo, hi) in ranges.items():
+            ref[k:k + n, i] = rng.uniform(lo, hi)
         k += n
     return ref
 
 
-def rollout_noise(s: PolicySettings, rnd: int, index: int) -> F64:
-    """(cycles, 2) plant noise of a training rollout (a stream disjoint from the study's)."""
+def rollout_noise(s: PolicySettings, rnd: int, index: int, noise_dim: int) -> F64:
+    """(cycles, noise_dim) plant noise of a training rollout (a stream disjoint from the
+    study's)."""
     rng = np.random.default_rng(np.random.SeedSequence([s.seed, 0x9014, rnd, index]))
-    return rng.standard_normal((s.cycles, 2))
+    return rng.standard_normal((s.cycles, noise_dim))
+
+
+def settings_from_json(d: dict[str, Any]) -> PolicySettings:
+    """The settings of `PolicySettings.to_json` (lists back to tuples)."""
+    rng = d.get("step_range")
+    return PolicySettings(**{**d, "step_range": None if rng is None else tuple(rng),
+                             "segment_range": tuple(d["segment_range"]),
+                             "hidden": tuple(d["hidden"])})
 
 
 _CACHE: dict[str, Any] = {}
@@ -172,34 +210,32 @@ def _exact(models_dir: str, config: dict[str, Any]) -> tuple[Any, Any]:
         system = getattr(models, "system", None) or load_system(None)
         cfg = ControllerConfig.for_system(system).with_(**config) if config else None
         plant = system.make_plant()
-        _CACHE[key] = (plant, GEMSMPC(models, cfg))
+        _CACHE[key] = (system, plant, GEMSMPC(models, cfg))
     return _CACHE[key]  # type: ignore[no-any-return]
 
 
 def compute_rollout(task: RolloutTask) -> dict[str, Any]:
     """Worker side: one rollout, every visited state labelled by the exact controller."""
-    from gemsmpc.plant.interface import initial_state, plant_failed
-    from gemsmpc.system import load_system
+    from gemsmpc.experiments.start import start_state
+    from gemsmpc.plant.interface import plant_failed
 
-    s = PolicySettings(**{**task.settings, "imep_range": tuple(task.settings["imep_range"]),
-                          "segment_range": tuple(task.settings["segment_range"]),
-                          "hidden": tuple(task.settings["hidden"])})
+    s = settings_from_json(task.settings)
     with _LOCK:
-        plant, exact = _exact(task.models_dir, s.controller_config)
-        ref = rollout_reference(s, task.round, task.index)
-        w = rollout_noise(s, task.round, task.index)
-        system = load_system("virtual-engine")
-        x, _u = initial_state(system, plant, "trim", float(ref[0, 0]), float(ref[0, 1]))
+        system, plant, exact = _exact(task.models_dir, s.controller_config)
+        ref = rollout_reference(s, task.round, task.index, system)
+        w = rollout_noise(s, task.round, task.index, system.noise_dim)
+        x, _u = start_state(system, plant, system.reference.start, ref[0])
         core = task.policy.to_core() if task.policy is not None else None
-        n = s.cycles
+        n, d = s.cycles, system.dims
+        n_t = len(d.tracked)
         out = {
-            "features": np.empty((n, 5)), "label": np.full((n, 3), np.nan),
-            "applied": np.empty((n, 3)), "solve_time_s": np.empty(n),
+            "features": np.empty((n, d.n_x + n_t)), "label": np.full((n, d.n_u), np.nan),
+            "applied": np.empty((n, d.n_u)), "solve_time_s": np.empty(n),
             "iterations": np.empty(n), "warm": np.zeros(n), "success": np.zeros(n),
-            "misfire": np.zeros(n),
+            "failed": np.zeros(n),
         }
         exact.reset()
-        ubuf, gbuf = np.empty(3), np.empty(2)
+        ubuf, gbuf = np.empty(d.n_u), np.empty(2)
         for k in range(n):
             f = np.concatenate([x, ref[k]])
             t0 = time.perf_counter()
@@ -218,7 +254,7 @@ def compute_rollout(task: RolloutTask) -> dict[str, Any]:
                 u = ubuf.copy()
             out["applied"][k] = u
             x = np.asarray(plant.step(x, u, w[k]), dtype=np.float64)
-            out["misfire"][k] = plant_failed(system, plant, x)
+            out["failed"][k] = plant_failed(system, plant, x)
     return {"round": task.round, "index": task.index, "arrays": out}
 
 
@@ -234,8 +270,8 @@ def fit_policy(
     features: F64, labels: F64, s: PolicySettings, u_lo: F64, u_hi: F64, rnd: int,
     progress: Any = None,
 ) -> tuple[PolicyFile, dict[str, Any]]:
-    """Fit the ensemble on (features (n, 5), labels (n, 3)) and set the guard (module doc of
-    `gemsmpc.policy.file`); deterministic given the data, settings and round."""
+    """Fit the ensemble on (features (n, n_x + n_tracked), labels (n, n_u)) and set the guard
+    (module doc of `gemsmpc.policy.file`); deterministic given the data, settings and round."""
     import torch
 
     from gemsmpc.models.networks import build_mlp, deterministic_torch
@@ -251,7 +287,7 @@ def fit_policy(
     target = np.clip((labels - u_lo) / span, 0.0, 1.0)
     members = []
     losses = []
-    sizes = [5, *s.hidden, 3]
+    sizes = [features.shape[1], *s.hidden, labels.shape[1]]
     zt = torch.from_numpy(z[tr])
     tt = torch.from_numpy(target[tr])
     zv = torch.from_numpy(z[val])
@@ -359,13 +395,15 @@ def train_policy(
     check_memory(policy_memory(s0), f"a policy of {s0.rounds} rounds × {s0.rollouts} rollouts "
                  f"× {s0.cycles} cycles", "reduce --rounds, --rollouts or --cycles")
     models_dir = Path(models_dir).resolve()
-    load_models(models_dir)  # a clear error for bad models, before anything is written
+    # a clear error for bad models (or a step_range the system cannot take), before anything
+    # is written
+    system = getattr(load_models(models_dir), "system", None) or load_system(None)
     s = dataclasses.replace(settings or PolicySettings(), models_hash=models_hash(models_dir))
+    step_ranges(s, system)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise GemsmpcError(f"--out {out} is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    system = load_system("virtual-engine")
     u_lo, u_hi = system.u_low.copy(), system.u_high.copy()
     with DirectoryLock(out, "policy directory"):
         spath = out / SETTINGS_NAME
@@ -429,7 +467,8 @@ def train_policy(
                 if warm.any() else None,
                 "cold_solves": int(np.sum(~warm)),
             },
-            "misfires_in_rollouts": {str(r): int(st["misfire"][st["round"] == r].sum())
+            # the system's failure flag (the virtual engine: misfire) per round
+            "failures_in_rollouts": {str(r): int(st["failed"][st["round"] == r].sum())
                                      for r in range(s.rounds)},
             "rounds": round_times,
             "computed_rollouts": computed,
@@ -446,4 +485,5 @@ def train_policy(
 
 
 __all__ = ["JSON_NAME", "PolicySettings", "PolicyResult", "train_policy", "fit_policy",
-           "compute_rollout", "rollout_reference", "rollout_noise"]
+           "compute_rollout", "rollout_reference", "rollout_noise", "settings_from_json",
+           "step_ranges"]

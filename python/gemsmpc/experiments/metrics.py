@@ -263,14 +263,9 @@ def _applicable(metrics: list[RunMetric], traj: Trajectories) -> list[RunMetric]
 
 
 def __getattr__(name: str) -> Any:
-    # the virtual engine's metric functions and CA50 box, for callers from before systems
+    # the virtual engine's metric functions, for callers from before systems
     if name == "RUN_METRICS":
         return run_metric_functions(None)
-    if name in ("CA50_UPPER", "CA50_LOWER"):
-        from gemsmpc.plant.engine import VirtualEngine
-
-        return float((VirtualEngine.STATE_HIGH if name == "CA50_UPPER"
-                      else VirtualEngine.STATE_LOW)[0])
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

@@ -167,7 +167,7 @@ class StudySettings:
         if not isinstance(segment, int) or isinstance(segment, bool) or segment < 1:
             raise ValueError(f"segment: must be a positive integer, got {segment!r}")
         if not steps:
-            raise ValueError("imep_refs: give at least one IMEP reference")
+            raise ValueError("imep_refs: give at least one reference")
         if not all(np.isfinite(v) for v in (ca50, *steps)):
             raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
         rows = tuple((i * segment, (float(ca50), float(v))) for i, v in enumerate(steps))

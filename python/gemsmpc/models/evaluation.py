@@ -24,13 +24,13 @@ shows what a perfect uncertainty model would score, given f̂'s error. (b) condi
 law only) — at fixed states, ``n_samples`` model draws vs ``n_samples`` draws of the true
 r(x, w) with fresh w ~ N(0, I_{noise_dim}); ``truth_resample`` (a second independent truth
 draw) is the sampling floor of every statistic; the engine's fidelity grid and targets
-(:mod:`gemsmpc.models.fidelity`), the lobe share and the done criterion. (c) both for the
+(:mod:`gemsmpc.models.engine_fidelity`), the lobe share and the done criterion. (c) both for the
 uncertainty model and the Gaussian model. The f̂ noise floor uses the true law's f, else the
 plant's ``mean(x, u)`` if it has one.
 
 The fixed conditional states (``EvaluationConfig.points``), the fidelity grid and its targets
 are the virtual engine's (the only plant with a true residual law); they live in
-:mod:`gemsmpc.models.fidelity`.
+:mod:`gemsmpc.models.engine_fidelity`.
 """
 
 from __future__ import annotations
@@ -41,9 +41,9 @@ from typing import Any
 
 import numpy as np
 
-from gemsmpc.models import fidelity
+from gemsmpc.models import engine_fidelity as fidelity
 from gemsmpc.models.bundle import Models
-from gemsmpc.models.fidelity import (
+from gemsmpc.models.engine_fidelity import (
     ALL_POINTS,
     GRID_POINTS,
     PAPER_POINTS,
@@ -208,7 +208,7 @@ def mmd_permutation_test(
 
 def law_stats(s: F64, lobe: bool = True) -> dict[str, Any]:
     """:func:`moments` of residual samples (n, n_r) and (``lobe``, the engine's) the lobe
-    share :func:`gemsmpc.models.fidelity.lobe_share`."""
+    share :func:`gemsmpc.models.engine_fidelity.lobe_share`."""
     if not lobe:
         return moments(s)
     return {**moments(s), fidelity.LOBE_KEY: fidelity.lobe_share(s)}
