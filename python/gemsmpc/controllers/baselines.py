@@ -11,8 +11,8 @@ plant's own f (which no real controller may see) one cycle ahead: it picks the i
 the box that puts the tracked states of E[x_{k+1} | x_k, u] on the reference, with a weak
 pull towards the true trim input of that reference (the engine: three inputs, two targets).
 It has no model error and no
-horizon, so it shows what the noise alone leaves (docs/virtual-engine.md quotes var(CA50)
-≈ 4.6–5.0 °CA², IMEP RMSE ≈ 0.13 bar for it), and it is fast: the tests of the study
+horizon, so it shows what the noise alone leaves (docs/virtual-engine.md quotes var(ca50)
+≈ 4.6–5.0 °CA², imep RMSE ≈ 0.13 bar for it), and it is fast: the tests of the study
 machinery run on it. Its interface is the controllers' (`solve`, `reset`).
 """
 
@@ -57,8 +57,8 @@ def _system_and_plant(first: Any, plant: Any, system: Any) -> tuple[System, Any]
 
 def decade_weights(system: System) -> F64:
     """The default weights of the tracked states' errors: powers of ten that bring each
-    tracked state's box width into the decade of the first one's (the engine: CA50 [°CA] 1,
-    IMEP [bar] 10)."""
+    tracked state's box width into the decade of the first one's (the engine: ca50 [°CA] 1,
+    imep [bar] 10)."""
     tr = system.dims.tracked
     width = system.x_high - system.x_low
     return np.array([10.0 ** round(float(np.log10(width[tr[0]] / width[t]))) for t in tr])
@@ -128,8 +128,8 @@ class OracleController:
 
     `OracleController(system, plant, weight_u=0.02, weights=None)` (also the earlier form
     `OracleController(plant, weight_u, system=...)`): `weights` (n_tracked,) weigh the
-    tracked states' errors (default `decade_weights`: the engine's CA50 error [°CA] and 10×
-    the IMEP error [bar]), `weight_u` weighs ‖(u − u_trim)/box span‖ against them. Warm
+    tracked states' errors (default `decade_weights`: the engine's ca50 error [°CA] and 10×
+    the imep error [bar]), `weight_u` weighs ‖(u − u_trim)/box span‖ against them. Warm
     start: the previous solution. The plant must have `mean(x, u)` (ValueError otherwise).
     """
 

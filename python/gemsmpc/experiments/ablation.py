@@ -1,8 +1,8 @@
 """What each part buys: the room on the bench and the share of it each controller realises.
 
 For a metric where lower is better (`ablation_metrics`: the variance of the first tracked
-state and the system's declared `share_ge` metrics of that state; the virtual engine: CA50
-variance, share CA50 ≥ 13):
+state and the system's declared `share_ge` metrics of that state; the virtual engine: ca50
+variance, share ca50 ≥ 13):
 
 - ``room.<metric>`` = metric(NMPC) − min over the truth-ceiling rows (controllers of the
   table on the ``truth`` variant, e.g. ``pc-truth``, ``gem-truth``) of their metric: how much

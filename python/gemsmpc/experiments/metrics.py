@@ -47,7 +47,7 @@ class Trajectories:
 
     `Trajectories(states={name: (R, K)}, refs={tracked name: (K,)})`; the old form
     `Trajectories(y_1, y_2, ref_1, ref_2)` (or by keyword) takes the virtual engine's two
-    tracked states (CA50, IMEP). Attributes: `t.<state>` is `states[<state>]`,
+    tracked states (ca50, imep). Attributes: `t.<state>` is `states[<state>]`,
     `t.ref_<state>` is `refs[<state>]`.
     """
 

@@ -56,7 +56,7 @@ class StudySettings:
       or explicit state values (n_x). None: the system's `reference.start`
       (`gemsmpc.experiments.start`).
     - `ca50_ref` [°CA], `imep_refs` [bar], `segment`: deprecated, the virtual engine only:
-      the CA50 set point and the IMEP steps held for `segment` cycles each (the engine's
+      the ca50 set point and the imep steps held for `segment` cycles each (the engine's
       schedule as it was given before systems existed). Given, they make the `schedule`;
       afterwards they describe it when it has that form (else None); `reference()` is the
       profile per cycle.
@@ -186,7 +186,7 @@ class StudySettings:
 
     def reference(self) -> F64:
         """(cycles, n_tracked) reference per cycle, one column per tracked state in the
-        system's order and units (the virtual engine: CA50 [°CA], IMEP [bar])."""
+        system's order and units (the virtual engine: ca50 [°CA], imep [bar])."""
         return self.reference_spec().profile(self.cycles)
 
     def segments(self) -> list[tuple[int, int]]:

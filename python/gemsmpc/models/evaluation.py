@@ -80,7 +80,7 @@ class EvaluationConfig:
     #: conditional states with a permutation p-value (the others: None, to save time)
     p_value_points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
     n_figure_samples: int = 20_000
-    #: draws for the lobe shares P(r_CA50 > 5 °CA) at the states where the truth's share in
+    #: draws for the lobe shares P(r_ca50 > 5 °CA) at the states where the truth's share in
     #: the moment samples is ≥ ``lobe_min_share`` (through the Rust OCP decoder, which equals
     #: the sampler to 1e-12, ~15× faster than numpy); ≤ n_samples (default): the moment
     #: samples (±3 % sampling error at a 1 % share; 10⁶ draws: ±1 %)

@@ -2,7 +2,7 @@
 for any System (``system=None``: the virtual engine).
 
 Records used ("usable"): no failure flag on x_{k+1} (engine: misfire), the system's failure
-rule false on x_k itself (engine: IMEP_k ≥ 0.5 bar; a misfired cycle's CA50 is meaningless)
+rule false on x_k itself (engine: imep_k ≥ 0.5 bar; a misfired cycle's ca50 is meaningless)
 and all values finite. The normalisation, f̂, the uncertainty model and the Gaussian model
 are fitted on the usable records of the training split; metrics use the usable records of
 the test split.
@@ -169,7 +169,7 @@ def usable_mask(ds: Any, system: System | None = None) -> np.ndarray:
 
 
 def selection_text(system: System) -> str:
-    """The record selection in words (engine: "no misfire flag, IMEP_k >= 0.5 bar, finite")."""
+    """The record selection in words (engine: "no misfire flag, imep_k >= 0.5 bar, finite")."""
     f = system.failure
     if f is None:
         return "finite"
@@ -210,7 +210,7 @@ def data_provenance(ds: DatasetLike) -> dict[str, Any]:
 
 def rmse_per_state(err: F64, system: System | None = None) -> dict[str, float]:
     """Root mean square of err (n, n_x) per state, keyed by the system's state labels
-    (engine: CA50, IMEP, DPmax)."""
+    (engine: ca50, imep, dpmax)."""
     labels = resolve_system(system).state_labels
     r = np.sqrt(np.mean(np.asarray(err) ** 2, axis=0))
     return {name: float(v) for name, v in zip(labels, r, strict=True)}

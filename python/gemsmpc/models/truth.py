@@ -101,7 +101,7 @@ class TruthConfig:
     learning_rate: float = 1e-2
     learning_rate_final: float = 1e-5
     uniform_share: float = 0.5
-    #: one (low, high) per residual state; the default is the virtual engine's (CA50, IMEP)
+    #: one (low, high) per residual state; the default is the virtual engine's (ca50, imep)
     state_box: tuple[tuple[float, float], ...] = ((1.0, 13.0), (2.0, 4.2))
     dtype: str = "float32"
 

@@ -61,7 +61,7 @@ def ocp_decoder_input(residual: tuple[int, ...]) -> str:
 
 
 def ocp_decoder_output(system: Any) -> str:
-    """The OCP decoder's output as text (engine: "residual on (CA50, IMEP) in normalised
+    """The OCP decoder's output as text (engine: "residual on (ca50, imep) in normalised
     state units (y / x_std[:2])")."""
     r = system.dims.residual
     names = ", ".join(system.state_labels[i] for i in r)

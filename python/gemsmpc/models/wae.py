@@ -15,8 +15,8 @@ Sizes below are the virtual engine's (n_r = n_w = 2).
 
 - Residual scaling: the network works on residual z-scores y_r = (y_n − m_r) / s_r, where
   y_n is the residual in normalised state units (y / x_std[:2]) and (m_r, s_r) are its
-  training mean and std per component. This puts CA50 and IMEP on equal footing in the MSE
-  (in state units the IMEP residual is ~5× smaller). The affine map is folded into the
+  training mean and std per component. This puts ca50 and imep on equal footing in the MSE
+  (in state units the imep residual is ~5× smaller). The affine map is folded into the
   decoder's last layer on export (:meth:`WaeModel.folded_decoder`).
 - Encoder Q(W | Y, X): ``[y_r (2), x_n (2)] → 3 × 30 ReLU → (mean (2), log-variance (2))``,
   then the reparameterised sampling layer w = mean + exp(½ logvar) ⊙ ε, ε ~ N(0, I).

@@ -265,8 +265,8 @@ def varying_tracked(system: System, summary: dict[str, Any]) -> list[str]:
 def _segment_table(summary: dict[str, Any], system: System | None = None) -> Table:
     """Per reference segment: the references that change, then for the first tracked state
     its mean, variance, the declared metrics and its RMSE, then mean and RMSE of the other
-    tracked states (the engine: IMEP ref; CA50 mean, variance, shares ≥ 13 / ≤ 2, RMSE;
-    IMEP mean, RMSE)."""
+    tracked states (the engine: imep ref; ca50 mean, variance, shares ≥ 13 / ≤ 2, RMSE;
+    imep mean, RMSE)."""
     system = load_system(system)
     tracked = list(system.reference.tracked)
     t0, others = tracked[0], tracked[1:]
@@ -494,7 +494,7 @@ def copy_model_figures(models_dir: Path | None, out_dir: Path) -> list[Path]:
 
 
 def _reference_text(system: System, st: Any) -> str:
-    """The reference of the study in words (the engine: "CA50 reference 7 °CA; IMEP
+    """The reference of the study in words (the engine: "ca50 reference 7 °CA; imep
     reference 2.8, 2.2, 3.2, 3.9 bar, each for 30 cycles")."""
     rows = [(c, v) for c, v in st.schedule if c < st.cycles]
     firsts = [c for c, _ in rows]

@@ -43,8 +43,8 @@ def _unit(u: str) -> str:
 
 
 def residual_axis_labels(system: Any = None) -> tuple[str, ...]:
-    """"<label> residual [<unit>]" of each residual state (engine: "CA50 residual [°CA]",
-    "IMEP residual [bar]")."""
+    """"<label> residual [<unit>]" of each residual state, label and unit from the system
+    file (`[[state]] label`, `unit`)."""
     from gemsmpc.system import load_system
 
     s = load_system(system)

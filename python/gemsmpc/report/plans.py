@@ -44,7 +44,7 @@ def replay_cycle(settings: StudySettings) -> int:
     """The cycle the figure shows: the middle of the second reference segment (the
     engine's protocol: its low-load step), or of the first when the study has one, or the
     last cycle of a shorter study."""
-    if settings.segment is not None:  # the engine's schedule of IMEP steps
+    if settings.segment is not None:  # the engine's schedule of imep steps
         return min(settings.cycles - 1, settings.segment + settings.segment // 2)
     segments = settings.segments()
     lo, hi = segments[1] if len(segments) > 1 else segments[0]

@@ -55,8 +55,9 @@ def axis_label(text: str, unit: str) -> str:
 
 
 def metric_label(system: System, name: str) -> tuple[str, bool]:
-    """(label with unit, is a share) of a summary metric of `system` (e.g. the engine's
-    "CA50 variance [°CA²]", "share CA50 ≥ 13", "RMSE IMEP [bar]")."""
+    """(label with unit, is a share) of a summary metric of `system` ("<label> variance
+    [<unit>²]", "share <label> ≥ <threshold>", "RMSE <label> [<unit>]", labels and units from
+    the system file)."""
     for m in system.metrics:
         if m.name == name:
             op = "≥" if m.kind == "share_ge" else "≤"
@@ -91,7 +92,7 @@ def plot_state_trajectories(
 ) -> Path:
     """One panel per controller: the mean outcome of `state` (default: the first tracked
     state) (bold), 5–95 % band across runs, its reference if tracked, its constraint box
-    (the paper's Fig. exp:ca50 for the engine's CA50)."""
+    (the paper's Fig. exp:ca50 for the engine's ca50)."""
     system = load_system(system)
     state = trajectory_state(system) if state is None else state
     spec = system.states[system.state_index(state)]
@@ -128,7 +129,7 @@ def plot_state_trajectories(
 def plot_mean_trajectories(
     arrays: Mapping[str, Mapping[str, Any]], path: Path, system: System | None = None
 ) -> Path:
-    """The mean outcome of every tracked state (one row each; the engine: CA50, IMEP) of
+    """The mean outcome of every tracked state (one row each; the engine: ca50, imep) of
     every controller against the reference (the paper's Fig. exp:mean)."""
     system = load_system(system)
     tracked = system.reference.tracked
@@ -190,7 +191,7 @@ def plot_solve_times(
 
 def plotted_pair(system: System) -> tuple[int, ...]:
     """The state indices of the predicted-distribution figure: the first two states that
-    are tracked or carry the residual, in state order (the engine: CA50, IMEP), completed
+    are tracked or carry the residual, in state order (the engine: ca50, imep), completed
     by the next states (one index for a one-state system)."""
     d = system.dims
     first = [i for i in range(d.n_x) if i in d.tracked or i in d.residual]
@@ -203,8 +204,8 @@ def plot_predicted_distributions(
 ) -> Path:
     """The distributions the controllers plan for at one cycle (the paper's figure of
     predicted distributions): one row per controller, one column per predicted step
-    i = 1..N, the two states of `plotted_pair` against each other (the engine: CA50 against
-    IMEP; a one-state system: the state against 0). Sample controllers: the OCP's predicted
+    i = 1..N, the two states of `plotted_pair` against each other (the engine: ca50 against
+    imep; a one-state system: the state against 0). Sample controllers: the OCP's predicted
     samples (marker area ∝ expectation weight) and a Monte Carlo cloud of the same policy
     (grey); every controller: the predicted mean (×) and its 2σ ellipse; the reference (★).
 
@@ -269,8 +270,8 @@ def plot_predicted_distributions(
 
 def tradeoff_pairs(system: System) -> list[tuple[str, str]]:
     """The (x, y) metric pairs of the trade-off figure: the RMSE of the last tracked state
-    against the variance of the first (the engine: IMEP RMSE, CA50 variance); then the
-    second declared metric against the first (the engine: share CA50 ≤ 2, share CA50 ≥ 13),
+    against the variance of the first (the engine: imep RMSE, ca50 variance); then the
+    second declared metric against the first (the engine: share ca50 ≤ 2, share ca50 ≥ 13),
     or, with one declared metric, the first tracked state's box violations against it."""
     tracked = system.reference.tracked
     pairs = [(f"rmse_{tracked[-1]}", f"{tracked[0]}_variance")]
@@ -284,8 +285,8 @@ def tradeoff_pairs(system: System) -> list[tuple[str, str]]:
 
 def plot_tradeoff(summary: Mapping[str, Any], path: Path, system: System | None = None) -> Path:
     """The trade-offs a control engineer weighs, one point per controller with its 95 % CI
-    cross (`tradeoff_pairs`; the engine: CA50 variance [°CA²] against IMEP RMSE [bar] (left),
-    share CA50 ≥ 13 against share CA50 ≤ 2 [%] (right)). `summary` is a study's
+    cross (`tradeoff_pairs`; the engine: ca50 variance [°CA²] against imep RMSE [bar] (left),
+    share ca50 ≥ 13 against share ca50 ≤ 2 [%] (right)). `summary` is a study's
     summary.json."""
     system = load_system(system)
     ctrls = summary["controllers"]
