@@ -9,6 +9,7 @@ import hashlib
 import io
 import json
 import shutil
+import types
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from gemsmpc.plant.campaign import operating_point_counts, run_campaign
 from gemsmpc.plant.dataset import (
     DatasetError,
     campaign_metadata,
+    data_digest,
     dataset_columns,
     load_dataset,
     write_dataset,
@@ -36,6 +38,8 @@ PNGS = ("data_timeseries.png", "data_histograms.png", "data_residuals.png")
 # safety, is_train (one byte each), computed by running `run_campaign(2000, seed=3,
 # progress=False)` with the previously installed gemsmpc (its own interpreter, no source
 # tree on the path); its counts, data_sha256 and operating-point counts from the same run.
+# Its arrays are stored in LANDED_FILE (x_0, u, x_next and the flags: x is x_0 then
+# x_next[:-1]); the file reproduces both digests bit for bit.
 LANDED_ARRAYS_SHA256 = "94b96400ec75573c240005a7aaecf2108ecf715c962f60034367f1c84a38ea14"
 LANDED_COUNTS = {"misfires": 36, "safety_interventions": 98, "safety_records": 527,
                  "misfire_triggers": 36, "dpmax_triggers": 94}
@@ -46,6 +50,21 @@ LANDED_OPERATING_POINTS = [
     {"ca50": 2.0, "imep": 2.2, "tol_ca50": 0.5, "tol_imep": 0.1, "count": 4, "train": 4,
      "test": 0},
 ]
+LANDED_FILE = Path(__file__).resolve().parent / "data" / "engine_campaign_seed3.npz"
+# The records of this machine against the landed ones: the states within LANDED_RTOL of
+# each state's largest recorded magnitude, not bitwise. The engine's exp, log, pow and
+# expm1 are the C library's, which is not correctly rounded and differs between builds:
+# glibc picks an FMA or a non-FMA variant by the CPU, so a CPU without FMA (x86-64 before
+# AVX2) computes other last bits. Measured with glibc 2.36's non-FMA variants
+# (GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA): the arrays' sha256 changes, 28 of the
+# 6,000 x_next values differ, by at most 1.8e-15 of their state's largest magnitude;
+# injecting +-2 ulps into every state of every step (a coarser libm, carried through the
+# cycle-to-cycle recursion) moves the records by at most 1.7e-14 of it (6 seeds). 1e-13
+# leaves a factor 6 over that. The inputs, flags and counts stay exact: the inputs are the
+# seeded draws and the safe input (no libm), and every flag, trigger and operating-point
+# count is a comparison with a threshold that no recorded state comes near (nearest 1.5e-4,
+# checked in test_the_stored_landed_records_reproduce_the_landed_digests).
+LANDED_RTOL = 1e-13
 
 
 def _arrays_sha256(c) -> str:
@@ -80,6 +99,47 @@ class Wrapped:
 # --- the engine: the same draws, the same records ------------------------------------------
 
 
+def _landed() -> types.SimpleNamespace:
+    """The landed campaign's arrays (LANDED_FILE) with a Campaign's array fields."""
+    with np.load(LANDED_FILE) as f:
+        d = {k: f[k] for k in f.files}
+    return types.SimpleNamespace(
+        cycle=np.arange(len(d["u"]), dtype=np.int64),
+        x=np.vstack([d["x0"][None, :], d["x_next"][:-1]]), u=d["u"], x_next=d["x_next"],
+        failed=d["failed"], safety=d["safety"], is_train=d["is_train"])
+
+
+def _digest_args(c) -> tuple:
+    return c.cycle, c.x, c.u, c.x_next, c.failed, c.safety, c.is_train
+
+
+def test_the_stored_landed_records_reproduce_the_landed_digests():
+    landed = _landed()
+    # bitwise: the file stores the landed arrays exactly (a file round trip)
+    assert _arrays_sha256(landed) == LANDED_ARRAYS_SHA256
+    assert data_digest(*_digest_args(landed)) == LANDED_DATA_SHA256
+    eng = load_system(None)
+    assert operating_point_counts(landed.x, landed.is_train, eng) == LANDED_OPERATING_POINTS
+    assert int(landed.failed.sum()) == LANDED_COUNTS["misfires"]
+    assert int(landed.safety.sum()) == LANDED_COUNTS["safety_records"]
+    assert int((landed.x_next[:, 2] > 8.0).sum()) == LANDED_COUNTS["dpmax_triggers"]
+    # every decision threshold is far from the recorded states (compared with LANDED_RTOL of
+    # their magnitudes, <= 8e-12): within that tolerance the flags and counts cannot change
+    ca50, imep = eng.state_index("ca50"), eng.state_index("imep")
+    dpmax = eng.state_index("dpmax")
+    margins = [np.abs(landed.x_next[:, dpmax] - 8.0).min(),
+               np.abs(landed.x_next[:, imep] - VirtualEngine.MISFIRE_IMEP).min()]
+    for op in LANDED_OPERATING_POINTS:
+        for j, name in ((ca50, "ca50"), (imep, "imep")):
+            margins.append(np.abs(np.abs(landed.x[:, j] - op[name]) - op[f"tol_{name}"]).min())
+    assert min(margins) > 1e-6, margins
+
+
+@pytest.fixture(scope="module")
+def engine_campaign():
+    return run_campaign(2000, seed=3, progress=False)
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [
@@ -90,12 +150,25 @@ class Wrapped:
     ],
     ids=["default", "system", "engine-object", "generic-plant-path"],
 )
-def test_engine_records_are_bit_identical_to_the_landed_code(kwargs):
+def test_engine_records_are_the_landed_code(kwargs, engine_campaign):
     c = run_campaign(2000, seed=3, progress=False, **kwargs)
-    assert _arrays_sha256(c) == LANDED_ARRAYS_SHA256
+    # bitwise between the entries: each runs the Rust engine_step on the same records in
+    # this process (the generic path through plant.step, the others the direct binding)
+    for name in ("cycle", "x", "u", "x_next", "failed", "safety", "is_train"):
+        assert np.array_equal(getattr(c, name), getattr(engine_campaign, name)), name
+    # against the landed records: the states to LANDED_RTOL (another C library rounds the
+    # engine's exp/log/pow otherwise), the rest exactly (see LANDED_RTOL)
+    landed = _landed()
+    for name in ("x", "x_next"):
+        got, want = getattr(c, name), getattr(landed, name)
+        err = np.abs(got - want).max(axis=0)
+        scale = np.abs(want).max(axis=0)
+        assert np.all(err <= LANDED_RTOL * scale), (name, err, scale)
+    for name in ("cycle", "u", "failed", "safety", "is_train"):
+        assert np.array_equal(getattr(c, name), getattr(landed, name)), name
     assert c.counts == LANDED_COUNTS
     meta = campaign_metadata(c)
-    assert meta["data_sha256"] == LANDED_DATA_SHA256
+    assert meta["data_sha256"] == data_digest(*_digest_args(c))  # the digest of these records
     assert meta["operating_point_counts"] == LANDED_OPERATING_POINTS
     assert c.misfire is c.failed  # the old name
 
