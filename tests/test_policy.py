@@ -277,7 +277,12 @@ def test_rollout_references_from_the_system() -> None:
     engine = load_system(None)
     tank = load_system(str(Path(__file__).parent / "plants" / "tank.toml"))
     s = PolicySettings(cycles=90, segment_range=(5, 10))
-    assert step_ranges(s, engine) == {1: (2.2 - 0.085, 3.9 + 0.085)}  # IMEP varies, CA50 not
+    r = step_ranges(s, engine)
+    assert list(r) == [1]  # IMEP varies, CA50 not
+    # The package pads the schedule's range by 0.05 (hi - lo), written out here as 0.085: two
+    # roundings of one number (the pads are an ulp apart; the bounds happen to round alike),
+    # so the bounds to a few ulps of their magnitude.
+    assert r[1] == pytest.approx((2.2 - 0.085, 3.9 + 0.085), rel=4 * np.finfo(float).eps, abs=0)
     even = rollout_reference(s, 0, 0, engine)
     np.testing.assert_array_equal(
         even, StudySettings(controllers=("gem",), cycles=90, system=engine).reference())
