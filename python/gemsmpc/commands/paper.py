@@ -1,5 +1,11 @@
 """`gemsmpc paper`: the main job, data → models → closed-loop study → report → ablation.
 
+On the virtual engine (the default) it is the paper's job. `--system FILE` runs the same
+stages on any system (`for_system`): its campaign, its models (the truth-ceiling variant
+only for a plant with a true residual law), the paper's four controllers (and the oracle
+when the plant has a mean) on the system's reference schedule, and the ablation's rows the
+plant supports.
+
 Each stage writes into its own folder of `--out` (`data/`, `models/`, `study/`, `report/`,
 `ablation/{study,report}`) and is skipped when its outputs are complete and valid, so an
 interrupted job resumes where it stopped (the study stages also resume inside, run by run).
@@ -10,6 +16,7 @@ after a full job) is refused.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import sys
@@ -51,9 +58,19 @@ class JobSettings:
     ablation_controllers: tuple[str, ...] = ablation.study_controllers()
     ablation_runs: int = 10
     ablation_plan_check_draws: int = 0
+    #: `--system` of another system than the engine (its file or name), forwarded to every
+    #: stage; None: the virtual engine (then absent from paper.json, as before systems)
+    system: str | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
+        if d["system"] is None:
+            del d["system"]
+        return d
+
+    def system_argv(self) -> list[str]:
+        """`--system` for the stages' commands (none for the engine)."""
+        return [] if self.system is None else ["--system", self.system]
 
 
 FULL = JobSettings()
@@ -68,6 +85,38 @@ QUICK = JobSettings(
     bootstrap=300,
     ablation_runs=2,
 )
+
+
+def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
+    """`job` for another system than the engine: its schedule (no engine segment; the study
+    at least 30 cycles past the schedule's last step, `--quick` 10), the oracle only for a
+    plant with a mean, the truth-ceiling variant and rows only for a plant with a true
+    residual law, the other ablation rows only where the plant has what they need."""
+    from gemsmpc.controllers.table import TABLE
+    from gemsmpc.experiments.ablation import CEILING_VARIANT, needs_plant_mean
+    from gemsmpc.plant.interface import has_mean
+
+    mean = has_mean(plant)
+    law = callable(getattr(plant, "residual_law", None))
+    last = max(c for c, _v in system.reference.schedule)
+    tail = 10 if job is QUICK else 30
+
+    def keep(name: str) -> bool:
+        if needs_plant_mean(name) and not mean:
+            return False
+        e = TABLE.get(name)
+        return law or e is None or e.variant != CEILING_VARIANT
+
+    source = str(system.source) if system.source is not None else system.name
+    return dataclasses.replace(
+        job,
+        controllers=tuple(c for c in job.controllers if keep(c)),
+        ablation_controllers=tuple(c for c in job.ablation_controllers if keep(c)),
+        variants=tuple(v for v in job.variants if law or v != CEILING_VARIANT),
+        cycles=max(job.cycles, last + tail),
+        segment=None,
+        system=source,
+    )
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -198,7 +247,8 @@ def _command_stage(
 
 def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
     folder = out / "data"
-    argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder)]
+    argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder),
+            *job.system_argv()]
     return _command_stage(
         "data",
         "data",
@@ -217,7 +267,8 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
     if upstream is None:
         _say("[models] skipped: no data")
         return None
-    argv = ["--data", str(out / "data"), "--out", str(folder), *job.train_options]
+    argv = ["--data", str(out / "data"), "--out", str(folder), *job.train_options,
+            *job.system_argv()]
     if job.variants:
         argv += ["--variants", ",".join(job.variants)]
     return _command_stage(
@@ -250,7 +301,10 @@ def _stage_study(
     from gemsmpc.experiments.runner import run_study
     from gemsmpc.experiments.summary import summarize
 
+    from gemsmpc.system import load_system
+
     settings = StudySettings(
+        system=load_system(job.system),
         controllers=job.controllers if main else job.ablation_controllers,
         runs=job.runs if main else job.ablation_runs,
         cycles=job.cycles,
@@ -318,11 +372,9 @@ def run(args: argparse.Namespace) -> int:
     from gemsmpc.system import load_system
 
     system = load_system(getattr(args, "system", None))
-    if not is_shipped_engine(system):
-        # the job reproduces the paper: the engine's data, models, protocol and ablation
-        raise ValueError(f"paper: the paper's job runs on the virtual engine; for system "
-                         f"{system.name!r} run data, train, study and report with --system")
     job = QUICK if args.quick else FULL
+    if not is_shipped_engine(system):
+        job = for_system(job, system, system.make_plant())
     out: Path = args.out
     _check_job(out, job, args.quick)
     t0 = time.perf_counter()

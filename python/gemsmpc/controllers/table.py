@@ -324,6 +324,9 @@ def build_controller(
         sysm = system_of(models) if models is not None else load_system(None)
     else:
         sysm = load_system(system)
+        if e.needs_models and system_of(models).digest() != sysm.digest():
+            raise ValueError(f"controller {name!r}: the models are of system "
+                             f"{system_of(models).name!r}, the plant of {sysm.name!r}")
     return e.build(sysm, plant, models, options_for(name, config or {}))
 
 

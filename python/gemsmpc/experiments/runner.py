@@ -87,7 +87,8 @@ def compute_run(task: RunTask) -> dict[str, Any]:
         if key not in _CACHE:
             plant = settings.system.make_plant()
             ctrl = build_controller(
-                task.controller, plant, task.models_dir, settings.controller_config
+                task.controller, plant, task.models_dir, settings.controller_config,
+                system=settings.system,
             )
             _CACHE[key] = (plant, ctrl)
         plant, ctrl = _CACHE[key]
@@ -213,11 +214,12 @@ def prepare_study(
         mhash = models_hash(models_dir)  # FileNotFoundError names a missing directory
         from gemsmpc.models import load_models
 
-        models = load_models(Path(models_dir))
+        models = load_models(Path(models_dir), system=settings.system)
     if settings.models_hash and settings.models_hash != mhash:
         raise ValueError("settings.models_hash does not match the models directory")
     if settings.models_hash != mhash:
-        settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash})
+        settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash},
+                                          system=settings.system)
     system = settings.system
     plant = system.make_plant()
     check_plant_rows(system, plant, settings.controllers)
@@ -226,7 +228,7 @@ def prepare_study(
     for c in settings.controllers:
         p = system.make_plant()
         try:
-            ctrl = build_controller(c, p, models, settings.controller_config)
+            ctrl = build_controller(c, p, models, settings.controller_config, system=system)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"controller {c!r} cannot be built: {exc}") from exc
         built[(digest, c)] = (p, ctrl)

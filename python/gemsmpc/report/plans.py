@@ -75,7 +75,8 @@ def replay_plans(
     for name in settings.controllers:
         if not entry(name).needs_models:
             continue
-        ctrl: Any = build_controller(name, plant, models, settings.controller_config)
+        ctrl: Any = build_controller(name, plant, models, settings.controller_config,
+                                     system=system)
         got: dict[str, Any] = {}
 
         def on_solve(j: int, sol: Any, got: dict[str, Any] = got, ctrl: Any = ctrl) -> None:
