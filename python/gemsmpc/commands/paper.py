@@ -300,7 +300,6 @@ def _stage_study(
         return None
     from gemsmpc.experiments.runner import run_study
     from gemsmpc.experiments.summary import summarize
-
     from gemsmpc.system import load_system
 
     settings = StudySettings(
