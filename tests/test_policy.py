@@ -262,40 +262,39 @@ def test_map_tasks_runs_on_every_executor():
     assert got == [1.0, 2.0, 3.0]
 
 
-def test_dagger_references_noise_and_names_of_another_system():
-    """The tank (tests/plants/tank.toml: 2 states, T tracked, 1 input, noise_dim 1): the even
-    rollouts follow its schedule, the odd ones random steps of T within the schedule's
-    range; its noise dimension; features and outputs from its names and units. The engine's
-    are unchanged (its references and the policy file's FEATURES, OUTPUTS)."""
+def test_rollout_references_from_the_system() -> None:
+    """DAgger's rollout references: the system's schedule (even rollouts), randomised steps
+    of the varying tracked state inside its widened schedule range, the others held (odd)."""
     from gemsmpc.experiments.dagger import (
         PolicySettings,
-        policy_names,
         rollout_noise,
         rollout_reference,
+        step_ranges,
     )
     from gemsmpc.experiments.protocol import StudySettings
-    from gemsmpc.policy.file import FEATURES, OUTPUTS
     from gemsmpc.system import load_system
 
-    tank = load_system(Path(__file__).parent / "plants" / "tank.toml")
-    s = PolicySettings(cycles=60, segment_range=(5, 9))
-    even = rollout_reference(s, 1, 2, tank)
-    np.testing.assert_array_equal(even[:, 0], [340.0] * 20 + [345.0] * 40)
-    odd = rollout_reference(s, 1, 3, tank)
-    assert odd.shape == (60, 1) and np.all((odd >= 340.0) & (odd <= 345.0))
-    levels = np.flatnonzero(np.diff(odd[:, 0])) + 1
-    holds = np.diff(np.concatenate([[0], levels]))
-    assert len(levels) >= 5 and np.all((holds >= 5) & (holds <= 9))
-    np.testing.assert_array_equal(odd, rollout_reference(s, 1, 3, tank))  # seeded
-    assert not np.array_equal(odd, rollout_reference(s, 2, 3, tank))
-    assert rollout_noise(s, 1, 3, tank.noise_dim).shape == (60, 1)
-    assert rollout_noise(s, 1, 3).shape == (60, 2)  # the engine's
-    assert policy_names(tank) == (("h [m]", "T [K]", "ref_T [K]"), ("F [m3/min]",))
-    # the engine: as before
-    assert policy_names(None) == (FEATURES, OUTPUTS)
-    engine = rollout_reference(s, 0, 0)
+    engine = load_system(None)
+    tank = load_system(str(Path(__file__).parent / "plants" / "tank.toml"))
+    s = PolicySettings(cycles=90, segment_range=(5, 10))
+    r = step_ranges(s, engine)
+    assert list(r) == [1]  # IMEP varies, CA50 not
+    # The package pads the schedule's range by 0.05 (hi - lo), written out here as 0.085: two
+    # roundings of one number (the pads are an ulp apart; the bounds happen to round alike),
+    # so the bounds to a few ulps of their magnitude.
+    assert r[1] == pytest.approx((2.2 - 0.085, 3.9 + 0.085), rel=4 * np.finfo(float).eps, abs=0)
+    even = rollout_reference(s, 0, 0, engine)
     np.testing.assert_array_equal(
-        engine, StudySettings(controllers=("gem",), cycles=60, ca50_ref=7.0).reference())
-    np.testing.assert_array_equal(rollout_reference(s, 1, 3),
-                                  rollout_reference(s, 1, 3, load_system(None)))
-    assert rollout_reference(s, 1, 3).shape == (60, 2)
+        even, StudySettings(controllers=("gem",), cycles=90, system=engine).reference())
+    odd = rollout_reference(s, 0, 1, engine)
+    assert odd.shape == (90, 2) and np.all(odd[:, 0] == 7.0)
+    assert np.all((odd[:, 1] >= 2.115) & (odd[:, 1] <= 3.985)) and np.unique(odd[:, 1]).size > 5
+    np.testing.assert_array_equal(odd, rollout_reference(s, 0, 1, engine))  # seeded
+    t = rollout_reference(s, 1, 3, tank)
+    lo, hi = step_ranges(s, tank)[0]
+    assert t.shape == (90, 1) and lo == pytest.approx(339.75) and hi == pytest.approx(345.25)
+    assert np.all((t >= lo) & (t <= hi))
+    assert rollout_noise(s, 0, 1, tank.noise_dim).shape == (90, 1)
+    assert step_ranges(PolicySettings(step_range=(341.0, 346.0)), tank) == {0: (341.0, 346.0)}
+    with pytest.raises(ValueError, match="step_range: need finite low < high"):
+        PolicySettings(step_range=(3.0, 2.0))

@@ -238,8 +238,7 @@ def test_the_policy_learns_on_the_tank_and_runs_in_a_study(walkthrough: dict[str
     training = json.loads((pol / "training.json").read_text())
     assert training["exact_solves"] == rounds * rollouts * cycles
     assert training["exact_solves_failed"] == 0
-    assert training["overflows_in_rollouts"] == {str(r): 0 for r in range(rounds)}
-    assert "misfires_in_rollouts" not in training
+    assert training["failures_in_rollouts"] == {str(r): 0 for r in range(rounds)}
     from gemsmpc.policy import load_policy
 
     p = load_policy(pol)

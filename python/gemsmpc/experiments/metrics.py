@@ -47,7 +47,7 @@ class Trajectories:
 
     `Trajectories(states={name: (R, K)}, refs={tracked name: (K,)})`; the old form
     `Trajectories(y_1, y_2, ref_1, ref_2)` (or by keyword) takes the virtual engine's two
-    tracked states (CA50, IMEP). Attributes: `t.<state>` is `states[<state>]`,
+    tracked states (ca50, imep). Attributes: `t.<state>` is `states[<state>]`,
     `t.ref_<state>` is `refs[<state>]`.
     """
 
@@ -263,14 +263,9 @@ def _applicable(metrics: list[RunMetric], traj: Trajectories) -> list[RunMetric]
 
 
 def __getattr__(name: str) -> Any:
-    # the virtual engine's metric functions and CA50 box, for callers from before systems
+    # the virtual engine's metric functions, for callers from before systems
     if name == "RUN_METRICS":
         return run_metric_functions(None)
-    if name in ("CA50_UPPER", "CA50_LOWER"):
-        from gemsmpc.plant.engine import VirtualEngine
-
-        return float((VirtualEngine.STATE_HIGH if name == "CA50_UPPER"
-                      else VirtualEngine.STATE_LOW)[0])
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

@@ -56,7 +56,7 @@ class StudySettings:
       or explicit state values (n_x). None: the system's `reference.start`
       (`gemsmpc.experiments.start`).
     - `ca50_ref` [°CA], `imep_refs` [bar], `segment`: deprecated, the virtual engine only:
-      the CA50 set point and the IMEP steps held for `segment` cycles each (the engine's
+      the ca50 set point and the imep steps held for `segment` cycles each (the engine's
       schedule as it was given before systems existed). Given, they make the `schedule`;
       afterwards they describe it when it has that form (else None); `reference()` is the
       profile per cycle.
@@ -167,7 +167,7 @@ class StudySettings:
         if not isinstance(segment, int) or isinstance(segment, bool) or segment < 1:
             raise ValueError(f"segment: must be a positive integer, got {segment!r}")
         if not steps:
-            raise ValueError("imep_refs: give at least one IMEP reference")
+            raise ValueError("imep_refs: give at least one reference")
         if not all(np.isfinite(v) for v in (ca50, *steps)):
             raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
         rows = tuple((i * segment, (float(ca50), float(v))) for i, v in enumerate(steps))
@@ -186,7 +186,7 @@ class StudySettings:
 
     def reference(self) -> F64:
         """(cycles, n_tracked) reference per cycle, one column per tracked state in the
-        system's order and units (the virtual engine: CA50 [°CA], IMEP [bar])."""
+        system's order and units (the virtual engine: ca50 [°CA], imep [bar])."""
         return self.reference_spec().profile(self.cycles)
 
     def segments(self) -> list[tuple[int, int]]:

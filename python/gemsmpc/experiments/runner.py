@@ -214,13 +214,12 @@ def prepare_study(
         mhash = models_hash(models_dir)  # FileNotFoundError names a missing directory
         from gemsmpc.models import load_models
 
-        # another system's models are refused (one line), not run on this system's plant
         models = load_models(Path(models_dir), system=settings.system)
     if settings.models_hash and settings.models_hash != mhash:
         raise ValueError("settings.models_hash does not match the models directory")
     if settings.models_hash != mhash:
         settings = StudySettings.from_json({**settings.to_json(), "models_hash": mhash},
-                                            system=settings.system)
+                                          system=settings.system)
     system = settings.system
     plant = system.make_plant()
     check_plant_rows(system, plant, settings.controllers)
@@ -229,9 +228,7 @@ def prepare_study(
     for c in settings.controllers:
         p = system.make_plant()
         try:
-            # the settings' system: a baseline has no models to take it from
-            ctrl = build_controller(c, p, models, settings.controller_config,
-                                    system=system)
+            ctrl = build_controller(c, p, models, settings.controller_config, system=system)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"controller {c!r} cannot be built: {exc}") from exc
         built[(digest, c)] = (p, ctrl)
