@@ -298,3 +298,26 @@ def test_rollout_references_from_the_system() -> None:
     assert step_ranges(PolicySettings(step_range=(341.0, 346.0)), tank) == {0: (341.0, 346.0)}
     with pytest.raises(ValueError, match="step_range: need finite low < high"):
         PolicySettings(step_range=(3.0, 2.0))
+
+
+def test_the_policy_of_another_system_is_named_from_it() -> None:
+    """Features and outputs of a policy of the tank (2 states, T tracked, 1 input) are its
+    names and units; the engine's are the policy file's FEATURES, OUTPUTS. A fit at the
+    tank's dimensions builds its policy file (with the engine's default names it was
+    refused: 5 names for a network of 3 inputs)."""
+    from gemsmpc.experiments.dagger import PolicySettings, fit_policy, policy_names
+    from gemsmpc.policy.file import FEATURES, OUTPUTS
+    from gemsmpc.system import load_system
+
+    tank = load_system(Path(__file__).parent / "plants" / "tank.toml")
+    assert policy_names(tank) == (("h [m]", "T [K]", "ref_T [K]"), ("F [m3/min]",))
+    assert policy_names(None) == (FEATURES, OUTPUTS)
+    rng = np.random.default_rng(0)
+    feats = np.column_stack([rng.uniform(0.5, 2.0, 40), rng.uniform(340, 346, 40),
+                             rng.uniform(340, 346, 40)])
+    labels = rng.uniform(0.2, 0.8, (40, 1))
+    s = PolicySettings(members=1, steps=2, hidden=(4,), anchors=8)
+    p, _ = fit_policy(feats, labels, s, tank.u_low, tank.u_high, 0, system=tank)
+    assert (p.n_in, p.n_u) == (3, 1) and p.features == policy_names(tank)[0]
+    with pytest.raises(ValueError, match="features/outputs names do not match"):
+        fit_policy(feats, labels, s, tank.u_low, tank.u_high, 0)  # the engine's names
