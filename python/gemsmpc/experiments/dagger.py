@@ -111,9 +111,9 @@ class PolicySettings:
             raise ValueError(f"hidden: positive widths, got {self.hidden}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr: must be positive, got {self.lr}")
-        from gemsmpc.controllers.config import ControllerConfig
-
-        ControllerConfig().with_(**self.controller_config)
+        if not isinstance(self.controller_config, dict):
+            raise ValueError(f"controller_config: a dict of ControllerConfig options, got "
+                             f"{type(self.controller_config).__name__}")
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -425,6 +425,10 @@ def train_policy(
                          f"{load_system(wanted).name!r} (--system)")
     s = dataclasses.replace(settings or PolicySettings(), models_hash=models_hash(models_dir))
     step_ranges(s, system)
+    from gemsmpc.controllers.config import ControllerConfig
+
+    # the exact controller's options, checked against the models' system's configuration
+    ControllerConfig.for_system(system).with_(**s.controller_config)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise GemsmpcError(f"--out {out} is not a directory")
