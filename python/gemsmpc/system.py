@@ -706,6 +706,21 @@ class System:
         v = float(np.asarray(x_next, dtype=np.float64).reshape(-1)[self.state_index(f.state)])
         return bool((f.below is not None and v < f.below) or (f.above is not None and v > f.above))
 
+    def failure_mask(self, x: Any) -> np.ndarray:
+        """(n,) bool: the `[failure]` rule on the states x (n, n_x) (all False without a
+        rule); the vectorised `failure_of`, the same strict comparisons."""
+        x = np.asarray(x, dtype=np.float64)
+        out = np.zeros(x.shape[0], dtype=np.bool_)
+        f = self.failure
+        if f is None:
+            return out
+        v = x[:, self.state_index(f.state)]
+        if f.below is not None:
+            out |= v < f.below
+        if f.above is not None:
+            out |= v > f.above
+        return out
+
     # -- identity ----------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:

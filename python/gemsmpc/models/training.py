@@ -139,21 +139,6 @@ def data_arrays(ds: Any, system: System | None = None) -> tuple[F64, F64, F64]:
     return x, u, xn
 
 
-def failure_rule_mask(x: F64, system: System) -> np.ndarray:
-    """(n,) bool: the system's ``[failure]`` rule on the states x (n, n_x) (False without a
-    rule); vectorised :meth:`gemsmpc.system.System.failure_of`."""
-    f = system.failure
-    out = np.zeros(x.shape[0], dtype=bool)
-    if f is None:
-        return out
-    v = x[:, system.state_index(f.state)]
-    if f.below is not None:
-        out |= v < f.below
-    if f.above is not None:
-        out |= v > f.above
-    return out
-
-
 def usable_mask(ds: Any, system: System | None = None) -> np.ndarray:
     """Records usable for modelling (see module docstring), (n,) bool: finite, no failure
     flag on x_{k+1}, and the system's failure rule false on x_k."""
@@ -165,7 +150,7 @@ def usable_mask(ds: Any, system: System | None = None) -> np.ndarray:
         raise ValueError(f"data set failure flag / is_train must be ({n},) bool, got "
                          f"{failed.shape}, {np.asarray(ds.is_train).shape}")
     finite = np.isfinite(x).all(1) & np.isfinite(u).all(1) & np.isfinite(xn).all(1)
-    return finite & ~failed & ~failure_rule_mask(x, s)
+    return finite & ~failed & ~s.failure_mask(x)
 
 
 def selection_text(system: System) -> str:

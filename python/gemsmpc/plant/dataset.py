@@ -143,22 +143,11 @@ def __getattr__(name: str) -> Any:
 
 
 def failure_rule_mask(system: Any, x: F64) -> Bool:
-    """(n,) bool: the system's `[failure]` rule holds on the states x (n, n_x) (all False
-    without a rule): the same strict comparisons as `System.failure_of`."""
+    """(n,) bool: the system's `[failure]` rule on the states x (n, n_x)
+    (`System.failure_mask`; `system` a System, a shipped name or a file)."""
     from gemsmpc.system import load_system
 
-    sys_ = load_system(system)
-    x = np.asarray(x, dtype=np.float64)
-    out = np.zeros(x.shape[0], dtype=np.bool_)
-    f = sys_.failure
-    if f is None:
-        return out
-    v = x[:, sys_.state_index(f.state)]
-    if f.below is not None:
-        out |= v < f.below
-    if f.above is not None:
-        out |= v > f.above
-    return out
+    return load_system(system).failure_mask(x)
 
 
 @dataclass(frozen=True, eq=False)
