@@ -112,11 +112,31 @@ pub(super) fn hessian(
     sigma: f64,
     hb: &mut [f64],
 ) {
+    // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
+    // the same code for every other size.
+    if st.b.is_small() {
+        hessian_b(Blk::SMALL, kind, r, u_trim, st, sigma, hb)
+    } else {
+        let b = st.b;
+        hessian_b(b, kind, r, u_trim, st, sigma, hb)
+    }
+}
+
+#[inline(always)]
+fn hessian_b(
+    b: Blk,
+    kind: SampleKind,
+    r: &[f64],
+    u_trim: &[f64],
+    st: &Stage,
+    sigma: f64,
+    hb: &mut [f64],
+) {
     if sigma == 0.0 {
         return;
     }
     let a = weights(st);
-    let (nu, nz, b, nb) = (st.b.nu, st.b.nz(), st.b, st.b.nb);
+    let (nu, nz, nb) = (b.nu, b.nz(), b.nb);
     let nzz = nz * nz;
     // Per input o: the curvature weights Σ_j c_jo ζ_j ζ_jᵀ (c_jo: the sat'' terms) and, for
     // the Gauss–Newton part, GEM's G[o] = ∂ū_o/∂θ_o· or PC's per-sample products.

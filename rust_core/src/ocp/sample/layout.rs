@@ -44,6 +44,23 @@ impl Blk {
     /// Offset of x̲ in a block.
     pub const XM: usize = 0;
 
+    /// The block at n_x = n_u = 3 (the virtual engine's size). The hottest stage loops are
+    /// compiled twice: once with these bounds as constants (unrolled and vectorised, as
+    /// before the dimensions were runtime values) and once for any size; `is_small` picks.
+    pub const SMALL: Blk = Blk {
+        nx: 3,
+        nu: 3,
+        nt: 6,
+        nb: 21,
+        ns: 6,
+    };
+
+    /// Whether this block has the dimensions of [`Blk::SMALL`].
+    #[inline(always)]
+    pub fn is_small(&self) -> bool {
+        self.nx == 3 && self.nu == 3
+    }
+
     /// Offset of L in a block.
     pub fn lo(&self) -> usize {
         self.nx

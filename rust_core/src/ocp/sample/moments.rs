@@ -95,7 +95,20 @@ impl Step {
     /// First order, the columns of block i−1 in the step's Jacobian group: the mean rows are
     /// row 0 of Z, ∂C is built from Z and X̃.
     pub fn sample_jacobian(&mut self, st: &Stage, cov: CovarianceMode, grp: &mut Group<'_>) {
-        let (p, nb, nx) = (st.p, st.nb(), self.b.nx);
+        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
+        // the same code for every other size.
+        if self.b.is_small() {
+            self.sample_jacobian_b(Blk::SMALL, st, cov, grp)
+        } else {
+            let b = self.b;
+            self.sample_jacobian_b(b, st, cov, grp)
+        }
+    }
+
+    #[inline(always)]
+    fn sample_jacobian_b(&mut self, b: Blk, st: &Stage, cov: CovarianceMode, grp: &mut Group<'_>) {
+        let nb = if st.first { b.nu } else { b.nb };
+        let (p, nx) = (st.p, b.nx);
         let (loc, ncl) = (&mut *grp.loc, grp.ncl);
         for a in 0..nx {
             loc[a * ncl..a * ncl + nb].copy_from_slice(&st.z[a * p * nb..(a * p + 1) * nb]);
@@ -121,7 +134,7 @@ impl Step {
             }
         }
         if cov == CovarianceMode::Equality {
-            for t in 0..self.b.nt {
+            for t in 0..b.nt {
                 loc[(nx + t) * ncl..(nx + t) * ncl + nb]
                     .copy_from_slice(&self.jc[t * nb..(t + 1) * nb]);
             }

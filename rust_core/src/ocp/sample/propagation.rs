@@ -241,8 +241,27 @@ impl Stage {
         blk: &[f64],
         with_jac: bool,
     ) -> Result<()> {
+        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
+        // the same code for every other size.
+        if self.b.is_small() {
+            self.propagate_b(Blk::SMALL, m, x0, blk, with_jac)
+        } else {
+            let b = self.b;
+            self.propagate_b(b, m, x0, blk, with_jac)
+        }
+    }
+
+    #[inline(always)]
+    fn propagate_b(
+        &mut self,
+        b: Blk,
+        m: Models<'_>,
+        x0: &[f64],
+        blk: &[f64],
+        with_jac: bool,
+    ) -> Result<()> {
         let (n, n_w, gin) = (self.n, self.n_w, self.gin());
-        let (nx, nu, nxu, nz) = (self.b.nx, self.b.nu, self.b.nxu(), self.b.nz());
+        let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
         let nr = self.res.len();
         if self.first {
             self.xin[..nx].copy_from_slice(x0);
@@ -327,8 +346,21 @@ impl Stage {
     /// (Z is needed when an adjoint on X̂ follows: constraints of the next step or the PC
     /// terminal cost).
     pub fn sample_jacobians(&mut self, with_z: bool) {
-        let (n, p, nb, n_w, gin) = (self.n, self.p, self.nb(), self.n_w, self.gin());
-        let (nx, nu, nxu, nz) = (self.b.nx, self.b.nu, self.b.nxu(), self.b.nz());
+        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
+        // the same code for every other size.
+        if self.b.is_small() {
+            self.sample_jacobians_b(Blk::SMALL, with_z)
+        } else {
+            let b = self.b;
+            self.sample_jacobians_b(b, with_z)
+        }
+    }
+
+    #[inline(always)]
+    fn sample_jacobians_b(&mut self, b: Blk, with_z: bool) {
+        let nb = if self.first { b.nu } else { b.nb };
+        let (n, p, n_w, gin) = (self.n, self.p, self.n_w, self.gin());
+        let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
         let (nr, fjn) = (self.res.len(), nx * nxu);
         if self.first {
             // All samples share ∂f̂/∂ũ₀.
@@ -395,7 +427,19 @@ impl Stage {
 
     /// The sample adjoint `lam = Aᵀ Ψ` (component-major) from the PCE adjoint `psi`.
     pub fn adjoint_from_psi(&mut self) {
-        let (n, p, nx) = (self.n, self.p, self.b.nx);
+        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
+        // the same code for every other size.
+        if self.b.is_small() {
+            self.adjoint_from_psi_b(Blk::SMALL)
+        } else {
+            let b = self.b;
+            self.adjoint_from_psi_b(b)
+        }
+    }
+
+    #[inline(always)]
+    fn adjoint_from_psi_b(&mut self, b: Blk) {
+        let (n, p, nx) = (self.n, self.p, b.nx);
         self.lam.fill(0.0);
         for pp in 0..p {
             let arow = &self.a[pp * n..(pp + 1) * n];
@@ -427,8 +471,20 @@ impl Stage {
     /// # Errors
     /// Model errors.
     pub fn add_model_hessian(&mut self, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
+        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
+        // the same code for every other size.
+        if self.b.is_small() {
+            self.add_model_hessian_b(Blk::SMALL, m, hb)
+        } else {
+            let b = self.b;
+            self.add_model_hessian_b(b, m, hb)
+        }
+    }
+
+    #[inline(always)]
+    fn add_model_hessian_b(&mut self, b: Blk, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
         let (n, n_w, gin) = (self.n, self.n_w, self.gin());
-        let (nx, nu, nxu, nz) = (self.b.nx, self.b.nu, self.b.nxu(), self.b.nz());
+        let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
         let nr = self.res.len();
         if self.first {
             // One f̂ evaluation: the multipliers of all samples add up.
@@ -467,7 +523,7 @@ impl Stage {
             }
         }
         if self.sat.is_some() {
-            self.saturate_model_hessian();
+            self.saturate_model_hessian_b(b);
         }
         // T[(r,r'),(c,c')] = Σ_j H_j[r,r'] ζ_jc ζ_jc'.
         let nzz = nz * nz;
@@ -483,7 +539,7 @@ impl Stage {
             &self.zz,
             false,
         );
-        let nb = self.b.nb;
+        let nb = b.nb;
         for (k, &(r, c)) in self.entry.iter().enumerate() {
             for (k2, &(r2, c2)) in self.entry.iter().enumerate() {
                 hb[nb * k + k2] += self.tz[nzz * (nxu * r + r2) + nz * c + c2];
@@ -495,8 +551,9 @@ impl Stage {
     /// The chain rule of the saturation on the per-sample Hessians `hf` (of the adjoint-weighted
     /// model outputs with respect to `[x, sat(u)]`): `H ← S H S` with `S = diag(1 (n_x), sat')`,
     /// plus `sat''_c · Σ_o lam_o ∂f̂_o/∂u_c` on the diagonal of the input block.
-    fn saturate_model_hessian(&mut self) {
-        let (nx, nu, nxu) = (self.b.nx, self.b.nu, self.b.nxu());
+    #[inline(always)]
+    fn saturate_model_hessian_b(&mut self, b: Blk) {
+        let (nx, nu, nxu) = (b.nx, b.nu, b.nxu());
         for j in 0..self.n {
             let d1 = &self.sd1[nu * j..nu * (j + 1)];
             let d = |a: usize| if a < nx { 1.0 } else { d1[a - nx] };
@@ -519,10 +576,23 @@ impl Stage {
     /// Gauss–Newton-exact part of terms quadratic in the PCE coefficients (the Z must be
     /// current). Skipped when both forms are zero.
     pub fn add_pce_quadratic(&mut self, hb: &mut [f64], s0: &[f64], srest: &[f64]) {
+        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
+        // the same code for every other size.
+        if self.b.is_small() {
+            self.add_pce_quadratic_b(Blk::SMALL, hb, s0, srest)
+        } else {
+            let b = self.b;
+            self.add_pce_quadratic_b(b, hb, s0, srest)
+        }
+    }
+
+    #[inline(always)]
+    fn add_pce_quadratic_b(&mut self, b: Blk, hb: &mut [f64], s0: &[f64], srest: &[f64]) {
         if srest.iter().all(|&x| x == 0.0) && s0.iter().all(|&x| x == 0.0) {
             return;
         }
-        let (p, nb, nx) = (self.p, self.nb(), self.b.nx);
+        let nb = if self.first { b.nu } else { b.nb };
+        let (p, nx) = (self.p, b.nx);
         for pp in 0..p {
             let sm = if pp == 0 { s0 } else { srest };
             for a in 0..nx {
