@@ -435,8 +435,9 @@ def test_missing_file_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 
 def test_bad_system_subprocess(tmp_path: Path) -> None:
     # the real entry point once (its imports cost seconds; the cases above run `main`)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(ROOT / "python"), os.environ.get("PYTHONPATH", "")])}
+    # the interpreter's own gemsmpc (the installed package; the source tree holds no
+    # compiled core on a fresh clone)
+    env = dict(os.environ)
     syntax = _raw_file(tmp_path, 'name = "x"\n[state\n')
     for f, want in ((syntax, "TOML syntax error: .*line 2"),):
         out = tmp_path / "out"
