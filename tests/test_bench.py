@@ -10,6 +10,11 @@ from gemsmpc.models import save_models
 from gemsmpc.platform import describe
 from tinymodels import tiny_models
 
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
+
 
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory):

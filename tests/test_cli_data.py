@@ -13,6 +13,11 @@ from gemsmpc.cli import main
 from gemsmpc.plant.dataset import load_dataset
 from matplotlib.image import imread
 
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
+
 PNGS = ("data_timeseries.png", "data_histograms.png", "data_residuals.png")
 
 

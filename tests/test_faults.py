@@ -43,6 +43,11 @@ from gemsmpc.experiments.summary import SUMMARY_VERSION
 from gemsmpc.fileio import LOCK_NAME, DirectoryLock, DirectoryLockedError, atomic_create
 from gemsmpc.limits import ResourceLimitError
 
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
+
 #: Where the gemsmpc under test was imported from (site-packages after `pip install`, or a
 #: source tree on PYTHONPATH): subprocesses must import the same one.
 PACKAGE_PARENT = Path(gemsmpc.__file__).resolve().parents[1]

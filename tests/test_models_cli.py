@@ -23,6 +23,11 @@ from gemsmpc.report.model_figures import (
 from matplotlib.image import imread
 from models_fixtures import write_tiny_dataset
 
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
+
 PNGS = (MARGINAL_SCATTER_NAME, MARGINAL_HIST_NAME, CONDITIONAL_NAME, GRID_NAME, HISTORY_NAME,
         FIDELITY_GRID_NAME, VISIT_ENERGY_NAME)
 

@@ -109,7 +109,10 @@ def test_solution_fields_and_warm_start(ctrl) -> None:
     np.testing.assert_allclose(warm.u0, cold.u0, rtol=1e-5)
     assert cold.u_plan.shape == (4, 3) and cold.x_mean.shape == (5, 3)
     np.testing.assert_allclose(cold.x_mean[0], STATE, atol=1e-9)
-    assert cold.x_cov.shape == (5, 3, 3) and np.all(cold.x_cov[0] == 0)
+    # step 0 is the measured state in every scenario: its spread is zero up to the rounding of
+    # the weighted mean (Σ w_s x_0 with Σ w_s = 1 to an ulp), whose square is O(1e-32); seen
+    # 4.8e-32 with OpenBLAS's Prescott kernels, exactly 0 with Haswell's
+    assert cold.x_cov.shape == (5, 3, 3) and np.abs(cold.x_cov[0]).max() <= 1e-26
     assert np.all(np.diagonal(cold.x_cov[1], axis1=0, axis2=1)[:2] > 0)  # the scenarios spread
     lo, hi = ctrl.u_lo, ctrl.u_hi
     assert np.all(cold.u0 >= lo) and np.all(cold.u0 <= hi)

@@ -4,8 +4,14 @@ import subprocess
 import sys
 
 import gemsmpc
+import pytest
 from gemsmpc import _core
 from gemsmpc.cli import build_parser
+
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
 
 
 def test_extension_version_matches_package() -> None:

@@ -7,8 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from gemsmpc.commands.paper import QUICK
 from gemsmpc.experiments.protocol import StudySettings
+
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
 
 
 def _paper(out: Path) -> subprocess.CompletedProcess[str]:

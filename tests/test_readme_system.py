@@ -31,6 +31,11 @@ from gemsmpc.models import load_models
 from gemsmpc.plant.dataset import load_dataset
 from gemsmpc.system import load_system
 
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
+
 README = Path(__file__).resolve().parent.parent / "README.md"
 HEADING = "## Your own system"
 CONTROLLERS = ("nmpc", "gaussian", "pc", "gem")

@@ -11,6 +11,11 @@ import pytest
 from gemsmpc.cli import main
 from gemsmpc.platform import describe
 
+# an end-to-end job of the command line: run once, not in the test command's second pass
+# with other kernel sets (`-m "not pipeline"`: its exact assertions are same-path ones,
+# resume and file round trips; the numerics it drives are tested across kernels elsewhere)
+pytestmark = pytest.mark.pipeline
+
 
 def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
