@@ -31,7 +31,7 @@ def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
         (["--seed", "-1"], "--seed: must be >= 0, got -1"),
         (["--controllers", "nmpc,foo"], "unknown controller 'foo'"),
         (["--controllers", "gem,gem"], "duplicate controller"),
-        (["--imep-ref", "2.8,abc"], "--imep-ref: expected comma-separated numbers"),
+        (["--segment", "0"], "--segment: must be >= 1, got 0"),
         (["--workers", "0"], "--workers: must be >= 1, got 0"),
         (["--start", "cold"], "--start: invalid choice"),
     ],

@@ -65,8 +65,7 @@ SETTINGS = StudySettings(
     controllers=("nmpc", "gaussian", "pc", "gem"),
     runs=2,
     cycles=8,
-    segment=4,
-    imep_refs=(2.8, 3.2),
+    schedule=((0, (7.0, 2.8)), (4, (7.0, 3.2))),
     seed=1,
 )
 

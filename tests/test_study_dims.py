@@ -55,7 +55,7 @@ def test_tank_settings_take_the_system_its_schedule_and_start(tank: System) -> N
     st = StudySettings(controllers=("oracle",), runs=2, cycles=30, system=tank)
     assert st.system is tank and st.plant == "tank" and st.system_digest == tank.digest()
     assert st.schedule == ((0, (340.0,)), (20, (345.0,))) and st.start == "safe"
-    assert (st.ca50_ref, st.imep_refs, st.segment) == (None, None, None)  # engine-only fields
+    assert st.segment is None
     ref = st.reference()
     assert ref.shape == (30, 1)
     np.testing.assert_array_equal(ref[:, 0], [340.0] * 20 + [345.0] * 10)
@@ -89,9 +89,8 @@ def test_tank_settings_take_the_system_its_schedule_and_start(tank: System) -> N
         ({"start": "cold"}, "start: must be one of ('trim', 'safe') or 2 state values"),
         ({"start": (1.0,)}, "start: 1 values for the 2 states (h, T) of system 'tank'"),
         ({"start": (9.0, 300.0)}, "start: 9 of 'h' is outside its box"),
-        ({"segment": 3}, "segment: deprecated reference fields of the virtual engine; system "
-                         "'tank' takes a schedule"),
-        ({"imep_refs": (2.8,)}, "imep_refs: deprecated"),
+        ({"segment": 0}, "segment: must be a positive integer, got 0"),
+        ({"segment": True}, "segment: must be a positive integer, got True"),
         ({"plant": "virtual-engine"}, "plant: 'virtual-engine' is not the name of the system"),
     ],
 )
@@ -101,18 +100,19 @@ def test_bad_tank_settings_are_one_line_errors(tank: System, kw: dict, message: 
     assert message in str(exc.value) and "\n" not in str(exc.value)
 
 
-def test_engine_settings_keep_the_deprecated_fields_as_another_form_of_the_schedule() -> None:
+def test_segment_re_spaces_the_rows_of_any_schedule(tank: System) -> None:
     engine = load_system(None)
-    assert is_shipped_engine(engine) and not is_shipped_engine(load_system(str(TANK)))
-    legacy = StudySettings(controllers=("oracle",), segment=4, imep_refs=(2.8, 3.2))
-    assert legacy.schedule == ((0, (7.0, 2.8)), (4, (7.0, 3.2)))
-    same = StudySettings(controllers=("oracle",), schedule=[[0, 7.0, 2.8], [4, 7.0, 3.2]])
-    assert same == legacy and same.digest() == legacy.digest()
-    assert (same.ca50_ref, same.imep_refs, same.segment) == (7.0, (2.8, 3.2), 4)
-    uneven = StudySettings(controllers=("oracle",), schedule=[[0, 7.0, 2.8], [5, 8.0, 3.0]])
-    assert (uneven.ca50_ref, uneven.imep_refs, uneven.segment) == (None, None, None)
-    with pytest.raises(ValueError, match="disagree: give one"):
-        StudySettings(controllers=("oracle",), segment=4, schedule=[[0, 7.0, 2.8]])
+    assert is_shipped_engine(engine) and not is_shipped_engine(tank)
+    short = StudySettings(controllers=("oracle",), segment=4)  # the system's schedule
+    assert short.schedule == tuple((4 * i, v) for i, (_, v) in enumerate(
+        engine.reference.schedule))
+    same = StudySettings(controllers=("oracle",), schedule=[[c, *v] for c, v in short.schedule])
+    assert same.schedule == short.schedule and same.digest() == short.digest()
+    given = StudySettings(controllers=("oracle",), segment=3,
+                          schedule=[[0, 7.0, 2.8], [50, 8.0, 3.0]])
+    assert given.schedule == ((0, (7.0, 2.8)), (3, (8.0, 3.0)))
+    t = StudySettings(controllers=("oracle",), system=tank, segment=5)
+    assert t.schedule == ((0, (340.0,)), (5, (345.0,))) and t.segments()[0] == (0, 4)
 
 
 def test_an_old_ablation_row_name_is_replaced_by_its_new_name_with_a_warning() -> None:
@@ -326,15 +326,11 @@ def test_tank_study_and_report_through_the_cli(
     assert html.count("data:image/png;base64,") == 4 and "<title>GEM-SMPC study: tank" in html
 
 
-def test_engine_options_and_reference_forms_of_the_cli(
+def test_reference_forms_of_the_cli(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = str(tmp_path / "s")
     base = ["study", "--controllers", "oracle", "--runs", "1", "--cycles", "3", "--out", out]
-    assert main([*base, "--system", str(TANK), "--segment", "3"]) == 2
-    err = capsys.readouterr().err
-    assert "--ca50-ref, --imep-ref, --segment: deprecated options of the virtual engine" in err
-    assert "system 'tank' give --reference or --step" in err and len(err.splitlines()) == 1
     assert main([*base, "--reference", "0:7,2.8", "--step", "3=7,2.2"]) == 2
     assert "--reference and --step: give the reference in one form" in capsys.readouterr().err
     assert main([*base, "--system", str(TANK), "--reference", "0:340;2:400"]) == 2
@@ -357,7 +353,9 @@ def test_engine_options_and_reference_forms_of_the_cli(
 
     a = settings("--reference", "0:7,2.8;4:7,3.2")
     b = settings("--step", "4=7,3.2", "--step", "0=7,2.8")  # any order
-    c = settings("--imep-ref", "2.8,3.2", "--segment", "4")  # the deprecated form
+    c = settings("--reference", "0:7,2.8;50:7,3.2", "--segment", "4")  # rows re-spaced
     assert a.digest() == b.digest() == c.digest() and a.start == "trim"
+    assert settings("--system", str(TANK), "--segment", "3").schedule == (
+        (0, (340.0,)), (3, (345.0,)))
     t = settings("--system", str(TANK), "--step", "0=330", "--start", "1.0,330")
     assert t.schedule == ((0, (330.0,)),) and t.start == (1.0, 330.0)

@@ -204,7 +204,7 @@ def test_engine_file_agrees_with_the_engine_and_the_defaults() -> None:
         np.testing.assert_array_equal(mat, core)
     # the study protocol: 7 degCA; 2.8/2.2/3.2/3.9 bar, 30 cycles each
     st = StudySettings(controllers=("oracle",), cycles=150)
-    assert (st.ca50_ref, st.imep_refs, st.segment) == (7.0, (2.8, 2.2, 3.2, 3.9), 30)
+    assert st.schedule == ((0, (7.0, 2.8)), (30, (7.0, 2.2)), (60, (7.0, 3.2)), (90, (7.0, 3.9)))
     np.testing.assert_array_equal(s.reference.profile(st.cycles), st.reference())
     assert s.reference.start == st.start == "trim"
     # the failure flag and the declared metrics

@@ -88,7 +88,7 @@ QUICK = JobSettings(
 
 
 def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
-    """`job` for another system than the engine: its schedule (no engine segment; the study
+    """`job` for another system than the engine: its schedule (its own first cycles; the study
     at least 30 cycles past the schedule's last step, `--quick` 10), the oracle only for a
     plant with a mean, the truth-ceiling variant and rows only for a plant with a true
     residual law, the other ablation rows only where the plant has what they need."""

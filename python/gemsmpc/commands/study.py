@@ -91,18 +91,6 @@ def start_value(text: str) -> str | tuple[float, ...]:
     return values
 
 
-def float_list(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected comma-separated numbers, got {text!r}"
-        ) from None
-    if not values:
-        raise argparse.ArgumentTypeError("give at least one value")
-    return values
-
-
 def add_study_options(p: argparse.ArgumentParser) -> None:
     """The protocol options shared by `study` and `paper`."""
     d = StudySettings(controllers=table.PAPER)
@@ -126,21 +114,11 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
         help="one row of the reference schedule (repeat the option; instead of --reference)",
     )
     p.add_argument(
-        "--ca50-ref", type=float, default=None,
-        help=f"deprecated, virtual engine only: CA50 reference [°CA] ({d.ca50_ref})",
-    )
-    p.add_argument(
-        "--imep-ref",
-        type=float_list,
-        default=None,
-        help="deprecated, virtual engine only: IMEP references [bar], each held for "
-        f"--segment cycles ({','.join(map(str, d.imep_refs))})",
-    )
-    p.add_argument(
         "--segment",
         type=int_at_least(1),
         default=None,
-        help=f"deprecated, virtual engine only: cycles per IMEP step ({d.segment})",
+        help="cycles per row of the reference schedule: row i starts at cycle i*SEGMENT "
+        "(default: the rows' own first cycles)",
     )
     p.add_argument(
         "--start",
@@ -254,38 +232,22 @@ def with_policy(config: dict[str, Any], controllers: tuple[str, ...],
 
 
 def reference_from_args(args: argparse.Namespace, system: Any) -> dict[str, Any]:
-    """The reference keywords of `StudySettings` from --reference / --step or the
-    deprecated --ca50-ref / --imep-ref / --segment (the virtual engine only).
+    """The reference keywords of `StudySettings` from --reference / --step and --segment.
 
     # Errors
-    ValueError (one line) for two forms at once, or the deprecated options with another
-    system.
+    ValueError (one line) for --reference and --step at once.
     """
-    from gemsmpc.experiments.start import is_shipped_engine
-
-    legacy = {k: v for k, v in (("ca50_ref", getattr(args, "ca50_ref", None)),
-                                ("imep_refs", getattr(args, "imep_ref", None)),
-                                ("segment", getattr(args, "segment", None))) if v is not None}
     rows, steps = getattr(args, "reference", None), getattr(args, "step", None)
-    given = [o for o, v in (("--reference", rows), ("--step", steps),
-                            ("--ca50-ref/--imep-ref/--segment", legacy or None)) if v]
-    if len(given) > 1:
-        raise ValueError(f"{' and '.join(given)}: give the reference in one form")
-    if legacy:
-        if not is_shipped_engine(system):
-            raise ValueError(
-                "--ca50-ref, --imep-ref, --segment: deprecated options of the virtual engine; "
-                f"for system {system.name!r} give --reference or --step (tracked: "
-                f"{', '.join(system.reference.tracked)})"
-            )
-        if "imep_refs" in legacy:
-            legacy["imep_refs"] = tuple(legacy["imep_refs"])
-        return legacy
+    if rows and steps:
+        raise ValueError("--reference and --step: give the reference in one form")
+    out: dict[str, Any] = {}
     if steps:
-        return {"schedule": tuple(sorted(steps, key=lambda r: r[0]))}
-    if rows:
-        return {"schedule": rows}
-    return {}
+        out["schedule"] = tuple(sorted(steps, key=lambda r: r[0]))
+    elif rows:
+        out["schedule"] = rows
+    if getattr(args, "segment", None) is not None:
+        out["segment"] = args.segment
+    return out
 
 
 def settings_from_args(args: argparse.Namespace) -> StudySettings:

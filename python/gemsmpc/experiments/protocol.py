@@ -32,10 +32,6 @@ FORMAT_VERSION = 2
 #: A reference schedule: rows (first cycle, one value per tracked state).
 Schedule = tuple[tuple[int, tuple[float, ...]], ...]
 
-#: The deprecated reference fields of the shipped virtual engine.
-_LEGACY = ("ca50_ref", "imep_refs", "segment")
-
-
 @dataclass(frozen=True)
 class StudySettings:
     """Every setting that decides the numbers of a closed-loop study.
@@ -55,11 +51,10 @@ class StudySettings:
       reference in steady state; "safe" = the steady state under the system's safe input;
       or explicit state values (n_x). None: the system's `reference.start`
       (`gemsmpc.experiments.start`).
-    - `ca50_ref` [°CA], `imep_refs` [bar], `segment`: deprecated, the virtual engine only:
-      the ca50 set point and the imep steps held for `segment` cycles each (the engine's
-      schedule as it was given before systems existed). Given, they make the `schedule`;
-      afterwards they describe it when it has that form (else None); `reference()` is the
-      profile per cycle.
+    - `segment`: cycles per row of the schedule (given or the system's): given, row i
+      starts at cycle i·segment (a short study runs every row of a long schedule, e.g. the
+      main job's 4 cycles per row). None: the rows keep their first cycles. `reference()` is
+      the profile per cycle.
     - `plant`: deprecated alias of the system's name.
     - `models_hash`: sha256 of the models directory's content ("" if no model controller).
     - `controller_config`: JSON-able options of the controllers, `{name or "*": {...}}`
@@ -76,8 +71,6 @@ class StudySettings:
     runs: int = 50
     cycles: int = 120
     seed: int = 0
-    ca50_ref: float | None = None
-    imep_refs: tuple[float, ...] | None = None
     segment: int | None = None
     start: str | tuple[float, ...] | None = None
     plant: str | None = None
@@ -127,11 +120,8 @@ class StudySettings:
         if not is_int(self.seed) or self.seed < 0:
             raise ValueError(f"seed: must be a non-negative integer, got {self.seed!r}")
         if not np.isfinite(self.slack_tol):
-            raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
-        schedule = self._schedule(system)
-        put(self, "schedule", schedule)
-        for key, value in zip(_LEGACY, _legacy_form(system, schedule, self), strict=True):
-            put(self, key, value)
+            raise ValueError(f"slack_tol: must be finite, got {self.slack_tol!r}")
+        put(self, "schedule", self._schedule(system))
         put(self, "start", _check_start(system, system.reference.start
                                         if self.start is None else self.start))
         # every key applies to a controller of this study, every option is valid for it
@@ -148,34 +138,14 @@ class StudySettings:
         return system
 
     def _schedule(self, system: System) -> Schedule:
-        from gemsmpc.experiments.start import is_shipped_engine
-
-        legacy = {k: getattr(self, k) for k in _LEGACY if getattr(self, k) is not None}
-        given = None if self.schedule is None else parse_schedule(self.schedule, system)
-        if not legacy:
-            return given if given is not None else system.reference.schedule
-        if not is_shipped_engine(system):
-            raise ValueError(
-                f"{', '.join(legacy)}: deprecated reference fields of the virtual engine; "
-                f"system {system.name!r} takes a schedule (rows: first cycle, "
-                f"{', '.join(system.reference.tracked)})"
-            )
-        base = _legacy_form(system, system.reference.schedule, None)
-        ca50 = legacy.get("ca50_ref", base[0])
-        steps = legacy.get("imep_refs", base[1])
-        segment = legacy.get("segment", base[2])
-        if not isinstance(segment, int) or isinstance(segment, bool) or segment < 1:
-            raise ValueError(f"segment: must be a positive integer, got {segment!r}")
-        if not steps:
-            raise ValueError("imep_refs: give at least one reference")
-        if not all(np.isfinite(v) for v in (ca50, *steps)):
-            raise ValueError("ca50_ref, imep_refs and slack_tol must be finite")
-        rows = tuple((i * segment, (float(ca50), float(v))) for i, v in enumerate(steps))
-        made = parse_schedule(rows, system)
-        if given is not None and given != made:
-            raise ValueError(f"schedule {_show_schedule(given)} and the deprecated "
-                             f"{', '.join(legacy)} ({_show_schedule(made)}) disagree: give one")
-        return made
+        rows = system.reference.schedule if self.schedule is None else \
+            parse_schedule(self.schedule, system)
+        seg = self.segment
+        if seg is None:
+            return rows
+        if not is_int(seg) or seg < 1:
+            raise ValueError(f"segment: must be a positive integer, got {seg!r}")
+        return tuple((i * int(seg), values) for i, (_, values) in enumerate(rows))
 
     # -- derived ------------------------------------------------------------------------------
 
@@ -186,7 +156,7 @@ class StudySettings:
 
     def reference(self) -> F64:
         """(cycles, n_tracked) reference per cycle, one column per tracked state in the
-        system's order and units (the virtual engine: ca50 [°CA], imep [bar])."""
+        system's order and units."""
         return self.reference_spec().profile(self.cycles)
 
     def segments(self) -> list[tuple[int, int]]:
@@ -322,30 +292,6 @@ def _check_start(system: System, start: Any) -> str | tuple[float, ...]:
             raise ValueError(f"start: {v:g} of {s.name!r} is outside its box "
                              f"[{s.low:g}, {s.high:g}]")
     return values
-
-
-def _legacy_form(
-    system: System, schedule: Schedule, settings: StudySettings | None
-) -> tuple[Any, Any, Any]:
-    """(ca50_ref, imep_refs, segment) describing `schedule` of the shipped virtual engine
-    (a constant first tracked value, steps of the second at every `segment` cycles), or
-    (None, None, None) for another system or a schedule of another form. With `settings`,
-    the values the caller gave are kept (a one-row schedule has no segment of its own)."""
-    from gemsmpc.experiments.start import is_shipped_engine
-
-    if not is_shipped_engine(system):
-        return None, None, None
-    firsts = [c for c, _ in schedule]
-    first_values = {v[0] for _, v in schedule}
-    seg = firsts[1] - firsts[0] if len(firsts) > 1 else None
-    if settings is not None and settings.segment is not None:
-        seg = settings.segment
-    regular = seg is not None and firsts == [i * seg for i in range(len(firsts))]
-    if len(first_values) != 1 or not (regular or len(firsts) == 1):
-        return None, None, None
-    if seg is None:  # one row, no segment given: the engine's own
-        seg = _legacy_form(system, system.reference.schedule, None)[2]
-    return schedule[0][1][0], tuple(v[1] for _, v in schedule), seg
 
 
 # Memory of a study, per unit (bytes; `check_study_memory`): a pending task (its settings

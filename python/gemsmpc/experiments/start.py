@@ -34,9 +34,8 @@ TRIM_TOL = 1e-6
 
 
 def is_shipped_engine(system: System) -> bool:
-    """True if `system` is the shipped virtual engine (equal definition). Its studies keep
-    the engine's own trim and its deprecated reference options (--ca50-ref, --imep-ref,
-    --segment); its report quotes the paper's numbers."""
+    """True if `system` is the shipped virtual engine (equal definition): its studies keep
+    the engine's own trim, its report quotes the paper's numbers."""
     return bool(system == load_system(None))
 
 

@@ -41,11 +41,8 @@ class CyclePlan:
 
 
 def replay_cycle(settings: StudySettings) -> int:
-    """The cycle the figure shows: the middle of the second reference segment (the
-    engine's protocol: its low-load step), or of the first when the study has one, or the
-    last cycle of a shorter study."""
-    if settings.segment is not None:  # the engine's schedule of imep steps
-        return min(settings.cycles - 1, settings.segment + settings.segment // 2)
+    """The cycle the figure shows: the middle of the second reference segment, or of the
+    first when the study has one, or the last cycle of a shorter study."""
     segments = settings.segments()
     lo, hi = segments[1] if len(segments) > 1 else segments[0]
     if len(segments) > 1 and hi == settings.cycles - 1:
