@@ -147,10 +147,11 @@ def test_usable_mask_applies_the_systems_failure_rule():
     m2 = usable_mask(ds2, s)
     assert not m2[:5].any() and not m2[10:13].any()
     np.testing.assert_array_equal(m2[13:], m[13:])
-    # an old-style data set with `misfire` is read the same way
+    # a data set without the failure flag: one clear error
     old = types.SimpleNamespace(x=x, u=ds.u, x_next=ds.x_next, misfire=failed,
                                 is_train=ds.is_train)
-    np.testing.assert_array_equal(usable_mask(old, s), m2)
+    with pytest.raises(ValueError, match="data set has no failure flag 'failed'"):
+        usable_mask(old, s)
     # a data set of another system's dimensions: one clear error naming the system
     eng = types.SimpleNamespace(x=np.zeros((4, 3)), u=np.zeros((4, 3)),
                                 x_next=np.zeros((4, 3)), failed=np.zeros(4, bool),

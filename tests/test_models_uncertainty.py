@@ -60,7 +60,7 @@ def test_registry():
         t = get_type(k)
         assert t.name == k
         t.check_config(t.default_config())
-    assert get_type("truth").bench_only and "virtual engine only" in get_type("truth").label
+    assert get_type("truth").bench_only and "simulated plants only" in get_type("truth").label
     with pytest.raises(ValueError, match="unknown uncertainty type 'vae'.*energy"):
         get_type("vae")
     with pytest.raises(ValueError, match="latent_mmd='joint'.*'wae-paper'"):
@@ -350,7 +350,7 @@ def test_cli_trains_each_type(tmp_path):
         ev = json.loads((out / "evaluation.json").read_text())
         row = "truth-ceiling" if kind == "truth" else kind
         assert ev["uncertainty_models"] == [row]
-        assert ev["labels"][row].startswith("truth ceiling (virtual engine only)"
+        assert ev["labels"][row].startswith("truth ceiling (simulated plants only)"
                                             if kind == "truth" else "WAE")
         assert row in ev["fidelity"] and row in ev["visit_weighted_energy"]["models"]
         grid = [e for e in ev["conditional"] if e["on_grid"]]

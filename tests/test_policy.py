@@ -302,16 +302,17 @@ def test_rollout_references_from_the_system() -> None:
 
 def test_the_policy_of_another_system_is_named_from_it() -> None:
     """Features and outputs of a policy of the tank (2 states, T tracked, 1 input) are its
-    names and units; the engine's are the policy file's FEATURES, OUTPUTS. A fit at the
+    names and units, as the engine's are its own. A fit at the
     tank's dimensions builds its policy file (with the engine's default names it was
     refused: 5 names for a network of 3 inputs)."""
     from gemsmpc.experiments.dagger import PolicySettings, fit_policy, policy_names
-    from gemsmpc.policy.file import FEATURES, OUTPUTS
     from gemsmpc.system import load_system
 
     tank = load_system(Path(__file__).parent / "plants" / "tank.toml")
     assert policy_names(tank) == (("h [m]", "T [K]", "ref_T [K]"), ("F [m3/min]",))
-    assert policy_names(None) == (FEATURES, OUTPUTS)
+    assert policy_names(None) == (
+        ("ca50 [degCA]", "imep [bar]", "dpmax [bar/degCA]", "ref_ca50 [degCA]", "ref_imep [bar]"),
+        ("nvo [degCA]", "tf [ms]", "tw [ms]"))
     rng = np.random.default_rng(0)
     feats = np.column_stack([rng.uniform(0.5, 2.0, 40), rng.uniform(340, 346, 40),
                              rng.uniform(340, 346, 40)])

@@ -17,7 +17,7 @@ from gemsmpc.plant.campaign import run_campaign
 def tiny_models():
     c = run_campaign(n_cycles=12000, seed=0, progress=False)
     ds = types.SimpleNamespace(
-        x=c.x, u=c.u, x_next=c.x_next, misfire=c.misfire, is_train=c.is_train, metadata={}
+        x=c.x, u=c.u, x_next=c.x_next, failed=c.failed, is_train=c.is_train, metadata={}
     )
     cfg = TrainConfig(
         seed=0,

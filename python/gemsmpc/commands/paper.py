@@ -75,7 +75,7 @@ class JobSettings:
 
 FULL = JobSettings()
 #: `--quick`: a small end-to-end run (about a minute): small data, short training, 2 runs of
-#: 16 cycles (4 IMEP steps of 4 cycles each).
+#: 16 cycles (the schedule's rows 4 cycles each).
 QUICK = JobSettings(
     data_cycles=5_000,
     train_options=("--epochs-fhat", "4", "--epochs-wae", "3", "--eval-samples", "300"),

@@ -159,8 +159,7 @@ class ReferenceParser:
     per tracked state, in the system's order (`system.reference.tracked`); or one number,
     accepted when exactly one tracked state varies over the system's reference schedule
     (n_tracked == 1 included): the number is that state's value, the others take their
-    (constant) scheduled values. For the engine, tracked (ca50, imep) with ca50 at 7 °CA
-    throughout, a number is the imep reference. ValueError (one line, naming the tracked
+    (constant) scheduled values. ValueError (one line, naming the tracked
     states and the system) otherwise.
     """
 
@@ -399,8 +398,8 @@ class OcpController(ABC):
 
     def trim(self, *reference: float) -> Trim:
         """Trim of f̂ for the reference (physical values of the tracked states, as
-        arguments or one sequence, e.g. `trim(7.0, 2.8)` for the engine's ca50 and imep),
-        normalised, cached."""
+        arguments or one sequence, e.g. `trim(7.0, 2.8)` for two tracked states), normalised,
+        cached."""
         with self._lock:
             return self._trims(*reference)
 
@@ -468,8 +467,7 @@ class OcpController(ABC):
         """One receding-horizon step at the measured physical state x (n_x,).
 
         `reference`: the tracked states' physical values (n_tracked,), or one number when
-        one tracked state varies (`ReferenceParser`; the engine: imep_ref [bar] or
-        (ca50_ref [°CA], imep_ref [bar])). `warm=False` forces a
+        one tracked state varies (`ReferenceParser`). `warm=False` forces a
         cold start (benchmarks); by default the previous solution warm-starts this one.
         Raises ValueError only for a malformed state or reference; solver failures are
         returned as flagged Solutions with the fallback input. Thread-safe: concurrent calls

@@ -9,11 +9,10 @@ ORACLE details:
 Not a method of the paper and not one of the four compared controllers. It inverts the
 plant's own f (which no real controller may see) one cycle ahead: it picks the input u in
 the box that puts the tracked states of E[x_{k+1} | x_k, u] on the reference, with a weak
-pull towards the true trim input of that reference (the engine: three inputs, two targets).
-It has no model error and no
-horizon, so it shows what the noise alone leaves (docs/virtual-engine.md quotes var(ca50)
-≈ 4.6–5.0 °CA², imep RMSE ≈ 0.13 bar for it), and it is fast: the tests of the study
-machinery run on it. Its interface is the controllers' (`solve`, `reset`).
+pull towards the true trim input of that reference (more inputs than tracked states leave
+a choice). It has no model error and no horizon, so it shows what the noise alone leaves
+(docs/virtual-engine.md quotes the shipped engine's figures for it), and it is fast: the
+tests of the study machinery run on it. Its interface is the controllers' (`solve`, `reset`).
 """
 
 from __future__ import annotations
@@ -57,8 +56,8 @@ def _system_and_plant(first: Any, plant: Any, system: Any) -> tuple[System, Any]
 
 def decade_weights(system: System) -> F64:
     """The default weights of the tracked states' errors: powers of ten that bring each
-    tracked state's box width into the decade of the first one's (the engine: ca50 [°CA] 1,
-    imep [bar] 10)."""
+    tracked state's box width into the decade of the first one's (a first state of box width
+    11 and a second of width 2.5: weights 1 and 10)."""
     tr = system.dims.tracked
     width = system.x_high - system.x_low
     return np.array([10.0 ** round(float(np.log10(width[tr[0]] / width[t]))) for t in tr])
@@ -128,9 +127,9 @@ class OracleController:
 
     `OracleController(system, plant, weight_u=0.02, weights=None)` (also the earlier form
     `OracleController(plant, weight_u, system=...)`): `weights` (n_tracked,) weigh the
-    tracked states' errors (default `decade_weights`: the engine's ca50 error [°CA] and 10×
-    the imep error [bar]), `weight_u` weighs ‖(u − u_trim)/box span‖ against them. Warm
-    start: the previous solution. The plant must have `mean(x, u)` (ValueError otherwise).
+    tracked states' errors (default `decade_weights`), `weight_u` weighs
+    ‖(u − u_trim)/box span‖ against them. Warm start: the previous solution. The plant must
+    have `mean(x, u)` (ValueError otherwise).
     """
 
     def __init__(

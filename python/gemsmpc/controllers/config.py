@@ -335,7 +335,7 @@ class ControllerConfig:
     0.05), or 0: unsaturated sample inputs.
     `covariance_jitter` (sample OCPs): ε ≥ 0 (normalised variance, default 1e-4) added to the
     diagonal of the covariance the moment equalities match, X̃ᵀX̃ + εI = LLᵀ: a state
-    without a residual (the engine's dpmax) has no spread at step 1, an exactly singular
+    without a residual has no spread at step 1, an exactly singular
     covariance under the cubature estimator, which would pin a row of L₁ at zero where the
     equality's gradient vanishes. The paper's formulation is
     `pce_estimator="paper", input_saturation=0, covariance_jitter=0`.

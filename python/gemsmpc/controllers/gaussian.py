@@ -1,7 +1,7 @@
 """Linear-Gaussian covariance propagation of Gaussian SMPC (normalised units).
 
-The residual model is y ≈ a + B x_r + C w on the residual states r (n_r of them; the engine:
-ca50, imep), w ~ N(0, I_{n_w}). Linearising f̂ along a plan (x_i, u_i) with open-loop inputs
+The residual model is y ≈ a + B x_r + C w on the residual states r (n_r of them),
+w ~ N(0, I_{n_w}). Linearising f̂ along a plan (x_i, u_i) with open-loop inputs
 (the MeanOcp plan has no feedback term),
 
     x_{i+1} ≈ F(x_i, u_i) + E C w_i,   Ã_i = ∂f̂/∂x(x_i, u_i) + E B S,

@@ -3,7 +3,7 @@
 - NMPC: f̂ alone (no residual model), quadratic objective on the nominal trajectory, the box
   constraints softened by the global slacks (zero backoffs).
 - Gaussian SMPC: mean dynamics f̂(x, u) + E (a + B x_r) with the linear-Gaussian residual
-  model on the residual states r (E embeds them into the state; the engine: ca50, imep);
+  model on the residual states r (E embeds them into the state);
   covariances propagated by linearising f̂ along the previous plan (shifted; the cold guess
   on the first solve), see `gaussian.py`; state backoffs κ_x σ in the Cantelli constraints.
   The covariance is fixed during a solve, so Tr(Q Σ) is a constant and the quadratic

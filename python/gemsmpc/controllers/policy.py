@@ -108,7 +108,7 @@ class PolicyController:
 
     def solve(self, x: np.ndarray, reference: Any) -> PolicyDecision:
         """u_k for the measured state x (n_x,) and the reference (n_tracked,) (or one number,
-        `ReferenceParser`; the engine: (ca50, imep) or imep)."""
+        `ReferenceParser`)."""
         t0 = time.perf_counter()
         f = self._f
         nx = self._n_x

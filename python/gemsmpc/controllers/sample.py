@@ -7,8 +7,8 @@ Cold guess: ũ_i = u_trim, x̲_i the f̂ rollout under u_trim, L_i the Cholesky 
 one-step residual covariance of the linear-Gaussian model (C Cᵀ on the residual states, plus
 a small variance on the others), a scale the moment constraints will not be far from, and
 K̃_i = 0 (`cold_gains="zero"`) or the gain template: the gains of one cold solve (from K̃ = 0)
-at the trim of the training means of the tracked states (the engine: a ca50 held at its
-scheduled value, the mean training imep; `template_reference`), made at construction
+at the trim of the training means of the tracked states (`template_reference`), made at
+construction
 (`cold_gains="template"`). "auto"
 is the measured best: zero for both controllers with the energy-score default models
 (docs/controllers.md, "Cold guess gains": the template led GEM-SMPC's cold solves at the
@@ -54,7 +54,7 @@ class _SampleController(OcpController):
     def template_reference(self) -> tuple[float, ...]:
         """The reference of the gain template (physical): each tracked state at its mean
         in the training data, except the states the system's schedule holds constant, which
-        keep their scheduled value (the engine: ca50 at 7 °CA, the mean training imep)."""
+        keep their scheduled value."""
         sched = np.array([v for _, v in self.system.reference.schedule], dtype=np.float64)
         out = []
         for j, t in enumerate(self.system.dims.tracked):

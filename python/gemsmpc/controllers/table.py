@@ -132,12 +132,12 @@ TABLE: dict[str, ControllerEntry] = {
         _ocp_entry("gem", "GEM-SMPC", "#1f77b4", GEMSMPC,
                    "PCE sample propagation, MMD objective"),
         # ablation rows (issue 13): the same OCPs on the truth ceiling, a decoder distilled
-        # from the virtual engine's true residual law (bench only)
+        # from the plant's true residual law (simulated plants only)
         _ocp_entry("pc-truth", "PC-SMPC, truth ceiling", "#98df8a", PCSMPC,
-                   "PC-SMPC on the truth-ceiling decoder (virtual engine only)",
+                   "PC-SMPC on the truth-ceiling decoder (simulated plants only)",
                    variant="truth"),
         _ocp_entry("gem-truth", "GEM-SMPC, truth ceiling", "#aec7e8", GEMSMPC,
-                   "GEM-SMPC on the truth-ceiling decoder (virtual engine only)",
+                   "GEM-SMPC on the truth-ceiling decoder (simulated plants only)",
                    variant="truth"),
         # the labelled extension: the sound OCP with the energy (distance) kernel in the MMD
         # (named for the kernel: `energy` is also an uncertainty-model type)
@@ -146,7 +146,7 @@ TABLE: dict[str, ControllerEntry] = {
                    mmd_kernel="energy"),
         _ocp_entry("gem-energy-kernel-truth", "GEM-SMPC, energy kernel, truth ceiling", "#c5b0d5",
                    GEMSMPC, "GEM-SMPC with the energy-distance kernel on the truth-ceiling "
-                   "decoder (virtual engine only)", variant="truth", mmd_kernel="energy"),
+                   "decoder (simulated plants only)", variant="truth", mmd_kernel="energy"),
         # the paper as written: its estimator and formulation on the literal WAE
         _ocp_entry("pc-paper", "PC-SMPC, paper's formulation", "#bcbd22", PCSMPC,
                    "PC-SMPC with the paper's estimator on the literal-paper WAE",

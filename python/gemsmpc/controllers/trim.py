@@ -1,8 +1,8 @@
 """Trim (steady state) of the prediction model f̂ for a reference of the tracked states.
 
 f̂(x, u) = x fixes n_x equations in n_x + n_u unknowns; the reference fixes the tracked states
-x_T, leaving the free states x_F and the n_u inputs: for the engine (tracked ca50 and imep,
-free dpmax, three inputs) one degree of freedom too many. The rule used here (all in
+x_T, leaving the free states x_F and the n_u inputs: n_u − n_T degrees of freedom too many
+when there are more inputs than tracked states. The rule used here (all in
 normalised coordinates):
 
     minimise ‖u_n − u_nom,n‖²  over y = (x_F,n, u_n)

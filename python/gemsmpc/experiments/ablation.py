@@ -1,8 +1,7 @@
 """What each part buys: the room on the bench and the share of it each controller realises.
 
 For a metric where lower is better (`ablation_metrics`: the variance of the first tracked
-state and the system's declared `share_ge` metrics of that state; the virtual engine: ca50
-variance, share ca50 ≥ 13):
+state and the system's declared `share_ge` metrics of that state):
 
 - ``room.<metric>`` = metric(NMPC) − min over the truth-ceiling rows (controllers of the
   table on the ``truth`` variant, e.g. ``pc-truth``, ``gem-truth``) of their metric: how much
@@ -62,8 +61,8 @@ def model_variants() -> tuple[str, ...]:
 
 def ablation_metrics(system: System | None = None) -> tuple[str, ...]:
     """The metrics of the ablation (lower is better for each): the variance of the first
-    tracked state, then the declared `share_ge` metrics of that state (the virtual engine:
-    `ca50_variance`, `share_ca50_ge_13`)."""
+    tracked state, then the declared `share_ge` metrics of that state (e.g. `h_variance`,
+    `share_h_ge_4`)."""
     system = load_system(system)
     first = system.reference.tracked[0]
     shares = [m.name for m in system.metrics if m.kind == "share_ge" and m.state == first]
@@ -152,7 +151,7 @@ def room_and_gain(
 
 
 def __getattr__(name: str) -> Any:
-    # `ABLATION_METRICS`: the virtual engine's, for callers from before systems existed
+    # `ABLATION_METRICS`: the default system's, for callers from before systems existed
     if name == "ABLATION_METRICS":
         return ablation_metrics(None)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -6,7 +6,7 @@ from x_k, u_k and run r's noise w_k. Row k of the record holds x_k (`<state>_mea
 (`ref_<tracked state>`), u_k (the input names) and the outcome x_{k+1} (the state names):
 the metrics compare the outcome of cycle k with the reference of cycle k.
 
-The columns come from the system (`run_columns`); for the virtual engine they are `COLUMNS`.
+The columns come from the system (`run_columns`); `COLUMNS` are the default system's.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def noise_columns(system: System) -> tuple[str, ...]:
 
 
 def run_columns(system: System | None = None) -> dict[str, str]:
-    """Per-cycle columns of a run record of `system` (default: the virtual engine), in file
+    """Per-cycle columns of a run record of `system` (default: the default system), in file
     order, with their numpy dtype: controller, run, cycle; `<state>_meas` per state (x_k,
     what the controller saw); `ref_<tracked>` per tracked state (r_k); the inputs (the
     applied u_k); the states (the outcome x_{k+1}); the failure flag; `w1`..`w<noise_dim>`;
@@ -98,7 +98,7 @@ def run_columns(system: System | None = None) -> dict[str, str]:
 
 
 def __getattr__(name: str) -> Any:
-    # `COLUMNS`: the virtual engine's columns, for callers from before systems existed
+    # `COLUMNS`: the default system's columns, for callers from before systems existed
     if name == "COLUMNS":
         return run_columns(None)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -16,8 +16,7 @@ plant of the models' system (the study's plant):
   profile (odd j: holds uniform in `segment_range` cycles; each tracked state that varies
   over the schedule takes levels uniform in its range, `step_range` or by default the
   schedule's range widened by 5 % of its span on each side; the others keep their
-  scheduled value); the start state is the system's study start (`[reference] start`; the
-  virtual engine: its steady state under the true trim input of the first reference); its
+  scheduled value); the start state is the system's study start (`[reference] start`); its
   noise (cycles, noise_dim) is
   `default_rng(SeedSequence([seed, 0x9014, r, j]))`, a stream disjoint from the study's
   (entropy [seed, run]), so the study is a held-out evaluation;
@@ -267,8 +266,8 @@ def _normalisation(f: F64) -> tuple[F64, F64]:
 
 
 def policy_names(system: Any = None) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """(features, outputs) names of a policy of `system` (default the virtual engine: the
-    policy file's `FEATURES`, `OUTPUTS`): every state, then the reference of every tracked
+    """(features, outputs) names of a policy of `system` (default: the default system):
+    every state, then the reference of every tracked
     state, then every input, each with its unit."""
     from gemsmpc.system import load_system
 
@@ -496,7 +495,7 @@ def train_policy(
                 if warm.any() else None,
                 "cold_solves": int(np.sum(~warm)),
             },
-            # the system's failure flag (the virtual engine: misfire) per round
+            # the system's failure flag per round
             "failures_in_rollouts": {str(r): int(st["failed"][st["round"] == r].sum())
                                      for r in range(s.rounds)},
             "rounds": round_times,

@@ -14,8 +14,7 @@ per state:
 - `<t>_variance_across_runs`: mean over cycles of the across-run variance (ddof = 1) at
   each cycle (the spread between runs only, without the mean trajectory's movement).
 - declared metrics (`[[metric]]` of the system file): `share_ge` / `share_le`, the fraction
-  (0–1) of values of their state ≥ / ≤ their threshold (the virtual engine:
-  `share_ca50_ge_13`, `share_ca50_le_2`).
+  (0–1) of values of their state ≥ / ≤ their threshold (`share_<state>_ge_<threshold>`).
 - `rmse_<t>`: RMSE over cycles of the run-mean trajectory of t against its reference.
 - `violation_<state>`: the fraction of values of every state outside its constraint box
   (the chance constraints of the OCPs bound this share per state).
@@ -36,8 +35,8 @@ from gemsmpc.system import System, load_system
 
 F64 = npt.NDArray[np.float64]
 
-#: One engine cycle at 1,500 rpm: the real-time budget of a solve on the virtual engine
-#: (`solve_statistics`' `share_within_cycle`; a system file has no sampling time).
+#: The default real-time budget of a solve [s] (`solve_statistics`' `share_within_cycle`;
+#: a system file has no sampling time): one cycle of the shipped engine at 1,500 rpm.
 CYCLE_TIME_S = 0.08
 
 
@@ -46,8 +45,8 @@ class Trajectories:
     state its reference (K,) (physical units).
 
     `Trajectories(states={name: (R, K)}, refs={tracked name: (K,)})`; the old form
-    `Trajectories(y_1, y_2, ref_1, ref_2)` (or by keyword) takes the virtual engine's two
-    tracked states (ca50, imep). Attributes: `t.<state>` is `states[<state>]`,
+    `Trajectories(y_1, ..., ref_1, ...)` (or by keyword) takes the default system's tracked
+    states and their references, in order. Attributes: `t.<state>` is `states[<state>]`,
     `t.ref_<state>` is `refs[<state>]`.
     """
 
@@ -263,7 +262,7 @@ def _applicable(metrics: list[RunMetric], traj: Trajectories) -> list[RunMetric]
 
 
 def __getattr__(name: str) -> Any:
-    # the virtual engine's metric functions, for callers from before systems
+    # the default system's metric functions, for callers from before systems
     if name == "RUN_METRICS":
         return run_metric_functions(None)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -400,8 +399,8 @@ def solve_statistics(
     cycle_time_s: float | None = CYCLE_TIME_S,
 ) -> dict[str, Any]:
     """Solver and plant counts over all solves (any shapes; flattened). `failed`: the
-    plant's failure flag per cycle, counted under `count_key` (default: the virtual
-    engine's `misfires`); `cycle_time_s`: the real-time budget of a solve [s] for
+    plant's failure flag per cycle, counted under `count_key` (default: the default
+    system's `failure_count_key`); `cycle_time_s`: the real-time budget of a solve [s] for
     `share_within_cycle` (None: not computed)."""
     if count_key is None:
         count_key = failure_count_key(None)
@@ -439,8 +438,8 @@ SUMMARY_KEYS = ("runs", "cycles", "solves", "solve_time_s", "iterations", "failu
 
 
 def failure_count_key(system: System | None = None) -> str:
-    """The summary key of the failure count of `system`: its `failure.count_metric` (the
-    virtual engine: `misfires`), else `failed_cycles`.
+    """The summary key of the failure count of `system`: its `failure.count_metric`, else
+    `failed_cycles`.
 
     # Errors
     ValueError (one line) if it collides with another key of a summary entry."""

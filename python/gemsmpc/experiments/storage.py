@@ -67,7 +67,7 @@ def run_schema(system: Any = None) -> pa.Schema:
 
 
 def __getattr__(name: str) -> Any:
-    # `SCHEMA`: the virtual engine's run-file schema, for callers from before systems existed
+    # `SCHEMA`: the default system's run-file schema, for callers from before systems existed
     if name == "SCHEMA":
         return run_schema(None)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -18,8 +18,8 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True, eq=False)
 class OcpNetworks:
-    """What the Rust OCP consumes, everything in normalised units (virtual engine: n_x = n_u
-    = 3, residual (0, 1), n_r = n_w = 2).
+    """What the Rust OCP consumes, everything in normalised units (n_x states, n_u inputs,
+    n_r residual states, n_w latent dimensions).
 
     - ``fhat``: ``_core.Mlp`` R^(n_x+n_u) → R^n_x, input [x_n (n_x), u_n (n_u)] → next x_n.
     - ``decoder``: ``_core.Mlp`` R^(n_w+n_r) → R^n_r, input [w (n_w), x_n[residual] (n_r)] →

@@ -18,7 +18,7 @@ Targets (per model, every grid state; all against the engine's true r(x, w)):
 - CA50 skewness within 0.3 (absolute);
 - lobe share P(r_CA50 > 5 °CA) within a factor 1.25 where the truth's is ≥ 1 %;
 - |mean CA50 residual| ≤ 0.1 °CA (the truth's conditional mean is zero);
-- truth ceiling (virtual engine only): std (both components) within 3 %, lobe share within
+- truth ceiling (simulated plants only): std (both components) within 3 %, lobe share within
   10 % (where the truth's is ≥ 1 %).
 
 Visit weights (:data:`VISIT_WEIGHTS`): the share of closed-loop cycles whose state is

@@ -1,5 +1,5 @@
 """Evaluation of the residual models against data and, for a plant that provides its true
-residual law (:func:`gemsmpc.models.truth.truth_law`: the virtual engine), against that law.
+residual law (:func:`gemsmpc.models.truth.truth_law`), against that law.
 
 Everything is indexed and labelled from the models' System: f̂'s errors per state (keyed by
 the state labels), the residual statistics per residual state (the ``scale`` keyed by their
@@ -29,8 +29,8 @@ uncertainty model and the Gaussian model. The f̂ noise floor uses the true law'
 plant's ``mean(x, u)`` if it has one.
 
 The fixed conditional states (``EvaluationConfig.points``), the fidelity grid and its targets
-are the virtual engine's (the only plant with a true residual law); they live in
-:mod:`gemsmpc.models.engine_fidelity`.
+are the shipped engine's (of the shipped systems the only plant with a true residual law);
+they live in :mod:`gemsmpc.models.engine_fidelity`.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ class EvaluationConfig:
     #: conditional states with a permutation p-value (the others: None, to save time)
     p_value_points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
     n_figure_samples: int = 20_000
-    #: draws for the lobe shares P(r_ca50 > 5 °CA) at the states where the truth's share in
+    #: draws for the lobe shares (`engine_fidelity`) at the states where the truth's share in
     #: the moment samples is ≥ ``lobe_min_share`` (through the Rust OCP decoder, which equals
     #: the sampler to 1e-12, ~15× faster than numpy); ≤ n_samples (default): the moment
     #: samples (±3 % sampling error at a 1 % share; 10⁶ draws: ±1 %)

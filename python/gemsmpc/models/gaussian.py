@@ -2,7 +2,7 @@
 
     y ≈ a + B x_c + C w,   w ~ N(0, I_{n_r}),   x_c = x_k[residual]
 
-on the system's n_r residual states (virtual engine: x_c = (ca50_k, imep_k)), fitted on the
+on the system's n_r residual states, fitted on the
 same training residuals as the uncertainty model: (a, B) by ordinary least squares of y on
 [1, x_c]; C is the lower Cholesky factor of the covariance of the least-squares residuals
 (denominator n − (1 + n_r), the unbiased estimate for 1 + n_r fitted coefficients per

@@ -1,11 +1,10 @@
 """Training of the whole model set from a data set (Pipeline steps 2–4 and the Gaussian fit)
 for any System (``system=None``: the virtual engine).
 
-Records used ("usable"): no failure flag on x_{k+1} (engine: misfire), the system's failure
-rule false on x_k itself (engine: imep_k ≥ 0.5 bar; a misfired cycle's ca50 is meaningless)
-and all values finite. The normalisation, f̂, the uncertainty model and the Gaussian model
-are fitted on the usable records of the training split; metrics use the usable records of
-the test split.
+Records used ("usable"): no failure flag on x_{k+1}, the system's failure rule false on x_k
+itself (the other states of a failed cycle may be meaningless) and all values finite. The
+normalisation, f̂, the uncertainty model and the Gaussian model are fitted on the usable
+records of the training split; metrics use the usable records of the test split.
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ if TYPE_CHECKING:
 class DatasetLike(Protocol):
     """What training needs of :class:`gemsmpc.plant.dataset.Dataset` (duck typed): x (n, n_x),
     u (n, n_u), x_next (n, n_x), the failure flag ``failed`` (n,) bool (older data sets:
-    ``misfire``), is_train (n,) bool, metadata."""
+    ``failed``), is_train (n,) bool, metadata."""
 
     x: F64
     u: F64
@@ -45,11 +44,10 @@ class DatasetLike(Protocol):
 
 
 def failed_flags(ds: Any) -> np.ndarray:
-    """The data set's failure flag (n,) bool: ``failed``, else ``misfire`` (older data sets)."""
-    for name in ("failed", "misfire"):
-        if hasattr(ds, name):
-            return np.asarray(getattr(ds, name), dtype=bool)
-    raise ValueError("data set has no failure flag (neither 'failed' nor 'misfire')")
+    """The data set's failure flag ``failed`` (n,) bool."""
+    if not hasattr(ds, "failed"):
+        raise ValueError("data set has no failure flag 'failed'")
+    return np.asarray(ds.failed, dtype=bool)
 
 
 def check_data_system(ds: Any, system: System) -> None:
@@ -154,7 +152,7 @@ def usable_mask(ds: Any, system: System | None = None) -> np.ndarray:
 
 
 def selection_text(system: System) -> str:
-    """The record selection in words (engine: "no misfire flag, imep_k >= 0.5 bar, finite")."""
+    """The record selection in words (e.g. "no overflow flag, h_k <= 2.9 m, finite")."""
     f = system.failure
     if f is None:
         return "finite"
@@ -194,8 +192,7 @@ def data_provenance(ds: DatasetLike) -> dict[str, Any]:
 
 
 def rmse_per_state(err: F64, system: System | None = None) -> dict[str, float]:
-    """Root mean square of err (n, n_x) per state, keyed by the system's state labels
-    (engine: ca50, imep, dpmax)."""
+    """Root mean square of err (n, n_x) per state, keyed by the system's state labels."""
     labels = resolve_system(system).state_labels
     r = np.sqrt(np.mean(np.asarray(err) ** 2, axis=0))
     return {name: float(v) for name, v in zip(labels, r, strict=True)}

@@ -1,4 +1,4 @@
-"""Truth ceiling (virtual engine only): a decoder distilled from the engine's true r(x, w).
+"""Truth ceiling: a decoder distilled from the plant's true residual law r(x, w).
 
 Only for a plant that provides its true residual law (:func:`truth_law`: the plant's
 ``residual_law()``, an object with ``residual(x, w)`` and ``f(x, u)``; of the shipped systems
@@ -6,20 +6,21 @@ only the virtual engine has one); any other system's ``truth`` is refused with o
 
 Not a model that could be learned from bench data: it regresses a decoder of the same size
 and interface as the learned generators (``[w (n_w), x_n[residual]] → residual``, 3 × 30
-SiLU by default) on the virtual engine's true residual r(x, w) for the *same* w (supervised, MSE on
+SiLU by default) on the plant's true residual r(x, w) for the *same* w (supervised, MSE on
 residual z-scores), so it is the ceiling of what any generator of this size can give the
-OCP. Labelled "truth ceiling (virtual engine only)" wherever it appears.
+OCP. Labelled `LABEL` wherever it appears.
 
 Training pairs are drawn fresh every epoch: ``states_per_epoch`` conditioning states, a
-share ``uniform_share`` uniform over ``state_box`` (one interval per residual state: the
-engine's closed-loop operating region and its boundary, with a margin) and the rest
-resampled from the usable training states; one w ~ N(0, I_{n_w}) per state;
-target r(x, w) from the law's ``residual`` (the engine's
-:meth:`gemsmpc.plant.engine.VirtualEngine.residual`).
+share ``uniform_share`` uniform over ``state_box`` (one interval per residual state; None:
+the law's ``TRUTH_STATE_BOX`` if it declares one, its plant's closed-loop operating region
+and boundary with a margin, else the range of the usable training states) and the rest
+resampled from the usable training states; one w ~ N(0, I_{n_w}) per state; target r(x, w)
+from the law's ``residual``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
@@ -51,7 +52,7 @@ if TYPE_CHECKING:
     from gemsmpc.system import System
 
 SECTION = "truth"
-LABEL = "truth ceiling (virtual engine only)"
+LABEL = "truth ceiling (simulated plants only)"
 
 
 def has_truth_law(plant: Any) -> bool:
@@ -63,14 +64,13 @@ def truth_refusal(system: System) -> str:
     """The one-line refusal of the truth ceiling for a system without a true residual law."""
     return (f"uncertainty type 'truth' (the truth ceiling) needs the plant's true residual "
             f"law (a residual_law() method); system {system.name!r} (plant {system.plant}) "
-            f"has none: only the virtual engine provides it")
+            f"has none")
 
 
 def truth_law(system: System | None = None, plant: Any = None) -> Any:
     """The true residual law of the system's plant (``plant`` or ``system.make_plant()``):
     ``plant.residual_law()``, an object with ``residual(x (..., n_x|n_r), w (..., n_w)) ->
-    (..., n_r)`` and ``f(x, u) -> (..., n_x)`` (virtual engine: its
-    :class:`~gemsmpc.plant.engine.VirtualEngine`). ValueError (:func:`truth_refusal`, one
+    (..., n_r)`` and ``f(x, u) -> (..., n_x)``. ValueError (:func:`truth_refusal`, one
     line) if the plant has none."""
     from gemsmpc.models.normalisation import resolve_system
 
@@ -92,7 +92,7 @@ def system_has_truth_law(system: System | None = None) -> bool:
 class TruthConfig:
     """Truth-ceiling distillation (see module docstring)."""
 
-    latent_dim: int = 2  # the virtual engine's w is 2-D
+    latent_dim: int = 2  # n_w; training takes the system's latent_dim
     decoder_hidden: tuple[int, ...] = (30, 30, 30)
     decoder_activation: str = "silu"
     epochs: int = 600
@@ -101,13 +101,14 @@ class TruthConfig:
     learning_rate: float = 1e-2
     learning_rate_final: float = 1e-5
     uniform_share: float = 0.5
-    #: one (low, high) per residual state; the default is the virtual engine's (ca50, imep)
-    state_box: tuple[tuple[float, float], ...] = ((1.0, 13.0), (2.0, 4.2))
+    #: one (low, high) per residual state [physical]; None: the law's or the data's (module doc)
+    state_box: tuple[tuple[float, float], ...] | None = None
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "decoder_hidden", tuple(int(h) for h in self.decoder_hidden))
-        box = tuple(tuple(float(v) for v in b) for b in self.state_box)
+        box = None if self.state_box is None else tuple(
+            tuple(float(v) for v in b) for b in self.state_box)
         object.__setattr__(self, "state_box", box)
         if self.decoder_activation not in ACTIVATIONS:
             raise ValueError(f"TruthConfig.decoder_activation: {self.decoder_activation!r} "
@@ -122,7 +123,7 @@ class TruthConfig:
                              "states_per_epoch >= 2 needed")
         if not (0.0 <= self.uniform_share <= 1.0):
             raise ValueError("TruthConfig.uniform_share must be in [0, 1]")
-        if not box or any(len(b) != 2 or not b[0] < b[1] for b in box):
+        if box is not None and (not box or any(len(b) != 2 or not b[0] < b[1] for b in box)):
             raise ValueError("TruthConfig.state_box must be one (low, high) per residual state")
         if not (self.learning_rate > 0 and self.learning_rate_final > 0):
             raise ValueError("TruthConfig: learning rates must be > 0")
@@ -130,7 +131,7 @@ class TruthConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["decoder_hidden"] = list(self.decoder_hidden)
-        d["state_box"] = [list(b) for b in self.state_box]
+        d["state_box"] = None if self.state_box is None else [list(b) for b in self.state_box]
         return d
 
     @classmethod
@@ -138,14 +139,14 @@ class TruthConfig:
         d = dict(d)
         if "decoder_hidden" in d:
             d["decoder_hidden"] = tuple(d["decoder_hidden"])
-        if "state_box" in d:
+        if d.get("state_box") is not None:
             d["state_box"] = tuple(tuple(b) for b in d["state_box"])
         return cls(**d)
 
 
 @dataclass(frozen=True, eq=False)
 class TruthCeilingModel(DecoderModel):
-    """The distilled truth ceiling (virtual engine only; see module docstring)."""
+    """The distilled truth ceiling (see module docstring)."""
 
     KIND = "truth"
 
@@ -159,21 +160,22 @@ def _draw_states(rng: np.random.Generator, x_data: F64, n: int, cfg: TruthConfig
 
 def train_truth(data: TrainingData, config: TruthConfig, seed: int,
                 progress: bool = False) -> tuple[TruthCeilingModel, dict[str, list[float]]]:
-    """Distil the true r(x, w) (``data.engine``; None: the virtual engine's) into a decoder
-    (see module docstring).
+    """Distil the true r(x, w) (``data.engine``; None: the default system's law, `truth_law`)
+    into a decoder (see module docstring).
 
     History key ``epoch_mse`` (residual z-score units)."""
-    engine = data.engine
-    if engine is None:
-        from gemsmpc.plant.engine import VirtualEngine
-
-        engine = VirtualEngine()
+    engine = data.engine if data.engine is not None else truth_law(None)
     norm = data.normalisation
     n_r, nw = norm.n_r, config.latent_dim
     x_data = norm.x_from_n(np.asarray(data.xc_n, dtype=np.float64))
     if x_data.ndim != 2 or x_data.shape[1] != n_r or len(x_data) < 1:
         raise ValueError(f"train_truth: need conditioning states (n, {n_r}) = (n, n_r), got "
                          f"{x_data.shape}")
+    if config.state_box is None:
+        box = getattr(engine, "TRUTH_STATE_BOX", None)
+        if box is None:
+            box = tuple(zip(x_data.min(0), x_data.max(0), strict=True))
+        config = dataclasses.replace(config, state_box=box)
     if len(config.state_box) != n_r:
         raise ValueError(f"TruthConfig.state_box has {len(config.state_box)} intervals, the "
                          f"system has n_r = {n_r} residual states")
@@ -195,7 +197,7 @@ def train_truth(data: TrainingData, config: TruthConfig, seed: int,
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(
             opt, T_max=config.epochs * steps, eta_min=config.learning_rate_final)
         bar = progress_bar(range(config.epochs), enabled=progress,
-                           desc="truth ceiling (virtual engine only)", unit="ep", leave=False)
+                           desc="truth ceiling", unit="ep", leave=False)
         for _ in bar:
             xs = _draw_states(rng, x_data, n, config)
             w = rng.standard_normal((n, nw))
@@ -227,8 +229,8 @@ def _check_config(config: Any) -> None:
 def _to_file(model: TruthCeilingModel):
     return decoder_file_parts(model, SECTION, {
         "label": LABEL,
-        "fit": "supervised regression (MSE) of the decoder on the virtual engine's true "
-               "r(x, w) for the same w; not learnable from bench data",
+        "fit": "supervised regression (MSE) of the decoder on the plant's true r(x, w) for "
+               "the same w; not learnable from bench data",
     })
 
 

@@ -20,8 +20,8 @@ Registered types (:data:`REGISTRY`; adding a type = one module defining an
 - ``wae``: Wasserstein autoencoder with the latent made independent of the state (joint MMD
   of (w, x), encoder Q(W | Y, X)), :mod:`gemsmpc.models.wae`;
 - ``wae-paper``: the literal paper WAE (marginal latent MMD, Q(W | Y));
-- ``truth``: truth ceiling (virtual engine only): a decoder of the same size distilled from
-  the engine's true r(x, w), :mod:`gemsmpc.models.truth`; refused for a system whose plant
+- ``truth``: truth ceiling (simulated plants only): a decoder of the same size distilled from
+  the plant's true r(x, w), :mod:`gemsmpc.models.truth`; refused for a system whose plant
   has no true residual law (:func:`gemsmpc.models.truth.truth_law`).
 
 The Gaussian residual model of Gaussian SMPC (:mod:`gemsmpc.models.gaussian`) also satisfies
@@ -61,8 +61,8 @@ def ocp_decoder_input(residual: tuple[int, ...]) -> str:
 
 
 def ocp_decoder_output(system: Any) -> str:
-    """The OCP decoder's output as text (engine: "residual on (ca50, imep) in normalised
-    state units (y / x_std[:2])")."""
+    """The OCP decoder's output as text (e.g. "residual on (h, T) in normalised state units
+    (y / x_std[:2])")."""
     r = system.dims.residual
     names = ", ".join(system.state_labels[i] for i in r)
     return (f"residual on ({names}) in normalised state units "
@@ -178,7 +178,7 @@ def get_type(kind: str) -> UncertaintyType:
 
 
 def label(kind: str) -> str:
-    """Human-readable label of a type (e.g. "truth ceiling (virtual engine only)")."""
+    """Human-readable label of a type (e.g. "truth ceiling (simulated plants only)")."""
     return get_type(kind).label
 
 

@@ -11,13 +11,13 @@ the latent MMD of the configuration (:attr:`WaeModel.kind`):
 
 Residual y = x_{k+1} − f̂(x_k, u_k) on the system's n_r residual states, conditioning state
 x = x_k[residual]; latent dimension n_w = ``config.latent_dim`` (the system's ``latent_dim``).
-Sizes below are the virtual engine's (n_r = n_w = 2).
+Sizes below are for n_r = n_w = 2.
 
 - Residual scaling: the network works on residual z-scores y_r = (y_n − m_r) / s_r, where
   y_n is the residual in normalised state units (y / x_std[:2]) and (m_r, s_r) are its
-  training mean and std per component. This puts ca50 and imep on equal footing in the MSE
-  (in state units the imep residual is ~5× smaller). The affine map is folded into the
-  decoder's last layer on export (:meth:`WaeModel.folded_decoder`).
+  training mean and std per component. This puts the residual states on equal footing in the
+  MSE (in state units one may be several times smaller than another). The affine map is
+  folded into the decoder's last layer on export (:meth:`WaeModel.folded_decoder`).
 - Encoder Q(W | Y, X): ``[y_r (2), x_n (2)] → 3 × 30 ReLU → (mean (2), log-variance (2))``,
   then the reparameterised sampling layer w = mean + exp(½ logvar) ⊙ ε, ε ~ N(0, I).
   The paper writes Q(W | Y), but in its conditional setting (all laws conditioned on X) the

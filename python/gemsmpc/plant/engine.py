@@ -92,6 +92,9 @@ class VirtualEngine:
     STATE_LOW: F64 = _const(_core.ENGINE_STATE_LOW)
     STATE_HIGH: F64 = _const(_core.ENGINE_STATE_HIGH)
     SAFE_INPUT: F64 = _const(_core.ENGINE_SAFE_INPUT)
+    #: Where the truth ceiling (`gemsmpc.models.truth`) draws its uniform conditioning states
+    #: (CA50 °CA, IMEP bar): the closed-loop operating region and its boundary, with a margin.
+    TRUTH_STATE_BOX: tuple[tuple[float, float], ...] = ((1.0, 13.0), (2.0, 4.2))
     MISFIRE_IMEP: float = _core.ENGINE_MISFIRE_IMEP
     # The bench's operating protocol (from the Rust core's engine constants; the study and
     # the controllers read them here): CA50 set point [°CA], the IMEP reference steps [bar],

@@ -44,10 +44,6 @@ FORMAT = "gemsmpc-policy"
 FORMAT_VERSION = 1
 JSON_NAME = "policy.json"
 WEIGHTS_NAME = "policy.npz"
-#: The features of the GEM-SMPC policy, physical units (x_k, then the reference of cycle k).
-FEATURES = ("ca50 [degCA]", "imep [bar]", "dpmax [bar/degCA]", "ref_ca50 [degCA]",
-            "ref_imep [bar]")
-OUTPUTS = ("nvo [degCA]", "tf [ms]", "tw [ms]")
 #: The networks see the normalised features clipped to ±Z_MAX (as `gemsmpc_core::policy`).
 Z_MAX = 1e6
 
@@ -72,8 +68,10 @@ class PolicyFile:
     anchors: F64
     max_distance: float
     max_disagreement: float
-    features: tuple[str, ...] = FEATURES
-    outputs: tuple[str, ...] = OUTPUTS
+    #: names with units (`gemsmpc.experiments.dagger.policy_names`: x_k, then the reference
+    #: of cycle k; the inputs); empty: ``feature_<i>``, ``output_<j>``
+    features: tuple[str, ...] = ()
+    outputs: tuple[str, ...] = ()
     info: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -106,6 +104,10 @@ class PolicyFile:
             if not v >= 0:
                 raise ValueError(f"policy: {name} must be >= 0, got {v}")
             object.__setattr__(self, name, v)
+        if not self.features:
+            object.__setattr__(self, "features", tuple(f"feature_{i}" for i in range(n_in)))
+        if not self.outputs:
+            object.__setattr__(self, "outputs", tuple(f"output_{j}" for j in range(n_u)))
         if len(self.features) != n_in or len(self.outputs) != n_u:
             raise ValueError("policy: features/outputs names do not match the network")
 

@@ -73,8 +73,8 @@ def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
 
 def _state_range(ds: Dataset, j: int, low: float, high: float) -> tuple[float, float]:
     """Plot range of state j: its box and the 0.1–99.9 % range of the records fit for
-    training, padded by a tenth (a failed record's state, e.g. a misfire's ca50, is
-    meaningless and is clipped to this range)."""
+    training, padded by a tenth (the other states of a failed record may be meaningless;
+    they are clipped to this range)."""
     y = ds.x[ds.valid_mask(), j]
     lo, hi = low, high
     if y.size:

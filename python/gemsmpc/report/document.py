@@ -4,8 +4,9 @@
 (self-contained: images embedded as base64) and the PNG figures into `out_dir`, and copies
 the uncertainty-model figures of the models directory (if any) into `out_dir/models/`.
 Every table and figure is labelled from the study's system (its state labels and units,
-its declared metrics, its failure count). For the virtual engine the paper's numbers are
-quoted as "measured on the paper's engine": context, not targets.
+its declared metrics, its failure count). For the shipped engine the paper's numbers
+(`gemsmpc.report.engine_paper`) are quoted as "measured on the paper's engine": context, not
+targets.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from gemsmpc.experiments.storage import SUMMARY, load_runs, manifest_settings, r
 from gemsmpc.experiments.summary import SUMMARY_VERSION, controller_arrays, summarize
 from gemsmpc.fileio import atomic_write
 from gemsmpc.platform import describe
+from gemsmpc.report.engine_paper import PAPER_GEM_SOLVE_TIME_S, PAPER_LABEL, PAPER_TABLE
 from gemsmpc.report.study_figures import (
     display_unit,
     metric_label,
@@ -38,45 +40,10 @@ from gemsmpc.report.study_figures import (
 )
 from gemsmpc.system import System, load_system
 
-#: The paper's Tables teble:variance and teble:mean (its engine, its hardware).
-PAPER_TABLE: dict[str, dict[str, float]] = {
-    "nmpc": {
-        "ca50_variance": 5.6541,
-        "share_ca50_ge_13": 0.0217,
-        "share_ca50_le_2": 0.00017,
-        "rmse_ca50": 1.1410,
-        "rmse_imep": 0.0933,
-    },
-    "gaussian": {
-        "ca50_variance": 5.1725,
-        "share_ca50_ge_13": 0.0102,
-        "share_ca50_le_2": 0.0032,
-        "rmse_ca50": 0.9141,
-        "rmse_imep": 0.0788,
-    },
-    "pc": {
-        "ca50_variance": 5.2215,
-        "share_ca50_ge_13": 0.00017,
-        "share_ca50_le_2": 0.0068,
-        "rmse_ca50": 0.5632,
-        "rmse_imep": 0.0964,
-    },
-    "gem": {
-        "ca50_variance": 3.7025,
-        "share_ca50_ge_13": 0.001,
-        "share_ca50_le_2": 0.0042,
-        "rmse_ca50": 0.3738,
-        "rmse_imep": 0.0580,
-    },
-}
-PAPER_GEM_SOLVE_TIME_S = 1.25
-PAPER_LABEL = "measured on the paper's engine"
-
 
 def report_metrics(system: System) -> list[str]:
     """The metrics of the report's main tables: the variance of the first tracked state,
-    the declared metrics, the RMSE of every tracked state (the virtual engine: the paper's
-    five)."""
+    the declared metrics, the RMSE of every tracked state."""
     tracked = system.reference.tracked
     return [f"{tracked[0]}_variance", *(m.name for m in system.metrics),
             *(f"rmse_{t}" for t in tracked)]
@@ -265,8 +232,7 @@ def varying_tracked(system: System, summary: dict[str, Any]) -> list[str]:
 def _segment_table(summary: dict[str, Any], system: System | None = None) -> Table:
     """Per reference segment: the references that change, then for the first tracked state
     its mean, variance, the declared metrics and its RMSE, then mean and RMSE of the other
-    tracked states (the engine: imep ref; ca50 mean, variance, shares ≥ 13 / ≤ 2, RMSE;
-    imep mean, RMSE)."""
+    tracked states."""
     system = load_system(system)
     tracked = list(system.reference.tracked)
     t0, others = tracked[0], tracked[1:]
@@ -298,8 +264,8 @@ def _segment_table(summary: dict[str, Any], system: System | None = None) -> Tab
 
 
 def _timing_table(summary: dict[str, Any], system: System | None = None) -> Table:
-    """Solve times and counts; for the virtual engine also the share within one engine
-    cycle and the factor to the paper's GEM-SMPC mean."""
+    """Solve times and counts; for the shipped engine also the share within one of its
+    cycles and the factor to the paper's GEM-SMPC mean."""
     system = load_system(system)
     engine = is_shipped_engine(system)
     count = failure_count_key(system)
@@ -494,8 +460,8 @@ def copy_model_figures(models_dir: Path | None, out_dir: Path) -> list[Path]:
 
 
 def _reference_text(system: System, st: Any) -> str:
-    """The reference of the study in words (the engine: "ca50 reference 7 °CA; imep
-    reference 2.8, 2.2, 3.2, 3.9 bar, each for 30 cycles")."""
+    """The reference of the study in words (e.g. "T reference 340, 345 K, each for 20
+    cycles")."""
     rows = [(c, v) for c, v in st.schedule if c < st.cycles]
     firsts = [c for c, _ in rows]
     seg = firsts[1] - firsts[0] if len(firsts) > 1 else None

@@ -68,7 +68,7 @@ def _residual_names(system: Any) -> tuple[tuple[str, ...], tuple[str, ...], tupl
 
 def _title(k: str) -> str:
     if k == "truth-ceiling":
-        return "truth ceiling (virtual engine only)"
+        return "truth ceiling (simulated plants only)"
     return _TITLES.get(k, k)
 
 
@@ -278,7 +278,7 @@ def plot_training(info: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     ax2.set_yscale("symlog", linthresh=1e-4)
     titles = {"wae": "WAE: loss = MSE + λ·MMD²", "wae-paper": "WAE: loss = MSE + λ·MMD²",
               "energy": "energy-score generator: energy score (+ mean penalty)",
-              "truth": "truth ceiling (virtual engine only): MSE to r(x, w)"}
+              "truth": "truth ceiling (simulated plants only): MSE to r(x, w)"}
     ax2.set_title(titles.get(kind, kind) + " (residual z-scores)")
     ax2.set_xlabel("epoch")
     ax2.legend()

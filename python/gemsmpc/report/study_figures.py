@@ -1,9 +1,9 @@
-"""Figures of the closed-loop study (the paper's Figs. exp:ca50 and exp:mean, solve times),
+"""Figures of the closed-loop study (the paper's trajectory and mean figures, solve times),
 labelled from the system's state labels and units.
 
 Inputs are the per-controller grids of `gemsmpc.experiments.summary.controller_arrays`
 ((R, K) arrays, physical units). Rendering uses `matplotlib.figure.Figure` with the Agg
-canvas: no pyplot state, no display. `system` defaults to the virtual engine everywhere.
+canvas: no pyplot state, no display. `system` defaults to the default system everywhere.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def plot_state_trajectories(
 ) -> Path:
     """One panel per controller: the mean outcome of `state` (default: the first tracked
     state) (bold), 5–95 % band across runs, its reference if tracked, its constraint box
-    (the paper's Fig. exp:ca50 for the engine's ca50)."""
+    (the paper's trajectory figure for its first tracked state)."""
     system = load_system(system)
     state = trajectory_state(system) if state is None else state
     spec = system.states[system.state_index(state)]
@@ -129,7 +129,7 @@ def plot_state_trajectories(
 def plot_mean_trajectories(
     arrays: Mapping[str, Mapping[str, Any]], path: Path, system: System | None = None
 ) -> Path:
-    """The mean outcome of every tracked state (one row each; the engine: ca50, imep) of
+    """The mean outcome of every tracked state (one row each) of
     every controller against the reference (the paper's Fig. exp:mean)."""
     system = load_system(system)
     tracked = system.reference.tracked
@@ -191,7 +191,7 @@ def plot_solve_times(
 
 def plotted_pair(system: System) -> tuple[int, ...]:
     """The state indices of the predicted-distribution figure: the first two states that
-    are tracked or carry the residual, in state order (the engine: ca50, imep), completed
+    are tracked or carry the residual, in state order, completed
     by the next states (one index for a one-state system)."""
     d = system.dims
     first = [i for i in range(d.n_x) if i in d.tracked or i in d.residual]
@@ -204,8 +204,8 @@ def plot_predicted_distributions(
 ) -> Path:
     """The distributions the controllers plan for at one cycle (the paper's figure of
     predicted distributions): one row per controller, one column per predicted step
-    i = 1..N, the two states of `plotted_pair` against each other (the engine: ca50 against
-    imep; a one-state system: the state against 0). Sample controllers: the OCP's predicted
+    i = 1..N, the two states of `plotted_pair` against each other (a one-state system: the
+    state against 0). Sample controllers: the OCP's predicted
     samples (marker area ∝ expectation weight) and a Monte Carlo cloud of the same policy
     (grey); every controller: the predicted mean (×) and its 2σ ellipse; the reference (★).
 
@@ -270,8 +270,7 @@ def plot_predicted_distributions(
 
 def tradeoff_pairs(system: System) -> list[tuple[str, str]]:
     """The (x, y) metric pairs of the trade-off figure: the RMSE of the last tracked state
-    against the variance of the first (the engine: imep RMSE, ca50 variance); then the
-    second declared metric against the first (the engine: share ca50 ≤ 2, share ca50 ≥ 13),
+    against the variance of the first; then the second declared metric against the first,
     or, with one declared metric, the first tracked state's box violations against it."""
     tracked = system.reference.tracked
     pairs = [(f"rmse_{tracked[-1]}", f"{tracked[0]}_variance")]
@@ -285,8 +284,7 @@ def tradeoff_pairs(system: System) -> list[tuple[str, str]]:
 
 def plot_tradeoff(summary: Mapping[str, Any], path: Path, system: System | None = None) -> Path:
     """The trade-offs a control engineer weighs, one point per controller with its 95 % CI
-    cross (`tradeoff_pairs`; the engine: ca50 variance [°CA²] against imep RMSE [bar] (left),
-    share ca50 ≥ 13 against share ca50 ≤ 2 [%] (right)). `summary` is a study's
+    cross (`tradeoff_pairs`, one panel each). `summary` is a study's
     summary.json."""
     system = load_system(system)
     ctrls = summary["controllers"]
