@@ -744,7 +744,7 @@ impl Problem for SampleOcp {
             }
             add_gram_l_hessian(&bk, hb, &sl);
             if sat {
-                inputs::hessian(cfg.kind, &cfg.r, &p.u_trim, &self.stages[i], sigma, hb);
+                inputs::hessian(cfg.kind, &cfg.r, &p.u_trim, &mut self.stages[i], sigma, hb);
             } else {
                 for a in 0..nu {
                     for b in 0..nu {

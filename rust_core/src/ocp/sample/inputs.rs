@@ -108,20 +108,42 @@ pub(super) fn hessian(
     kind: SampleKind,
     r: &[f64],
     u_trim: &[f64],
-    st: &Stage,
+    st: &mut Stage,
     sigma: f64,
     hb: &mut [f64],
 ) {
     // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
     // the same code for every other size.
+    if sigma == 0.0 {
+        return;
+    }
+    // The workspaces leave the stage for the call, which reads the stage (no allocation).
+    let mut curv = std::mem::take(&mut st.in_curv);
+    let mut gm = std::mem::take(&mut st.in_gm);
+    curv.fill(0.0);
+    gm.fill(0.0);
     if st.b.is_small() {
-        hessian_b(Blk::SMALL, kind, r, u_trim, st, sigma, hb)
+        hessian_b(
+            Blk::SMALL,
+            kind,
+            r,
+            u_trim,
+            st,
+            sigma,
+            hb,
+            &mut curv,
+            &mut gm,
+        )
     } else {
         let b = st.b;
-        hessian_b(b, kind, r, u_trim, st, sigma, hb)
+        hessian_b(b, kind, r, u_trim, st, sigma, hb, &mut curv, &mut gm)
     }
+    st.in_curv = curv;
+    st.in_gm = gm;
 }
 
+// The arguments of `hessian` plus its two workspaces: a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn hessian_b(
     b: Blk,
@@ -131,20 +153,18 @@ fn hessian_b(
     st: &Stage,
     sigma: f64,
     hb: &mut [f64],
+    curv: &mut [f64],
+    gm: &mut [f64],
 ) {
-    if sigma == 0.0 {
-        return;
-    }
     let a = weights(st);
     let (nu, nz, nb) = (b.nu, b.nz(), b.nb);
     let nzz = nz * nz;
     // Per input o: the curvature weights Σ_j c_jo ζ_j ζ_jᵀ (c_jo: the sat'' terms) and, for
-    // the Gauss–Newton part, GEM's G[o] = ∂ū_o/∂θ_o· or PC's per-sample products.
-    let mut curv = vec![0.0f64; nu * nzz];
+    // the Gauss–Newton part, GEM's G[o] = ∂ū_o/∂θ_o· or PC's per-sample products
+    // (`curv`, `gm`: zeroed workspaces of (n_u, nz²) and (n_u, nz)).
     match kind {
         SampleKind::Gem => {
             let rd = r_times_diff(r, &mean_input(st), u_trim);
-            let mut gm = vec![0.0f64; nu * nz];
             for (j, &aj) in a.iter().enumerate() {
                 let zt = &st.zeta[nz * j..nz * (j + 1)];
                 for o in 0..nu {

@@ -116,6 +116,11 @@ pub(super) struct Stage {
     sz: Vec<f64>,
     /// T[(r, r'), (c, c')] = Σ_j H_j[r, r'] ζ_jc ζ_jc', (nxu², nz²).
     tz: Vec<f64>,
+    /// Workspace of the input term's Hessian (`inputs::hessian`): the curvature weights
+    /// per input, (n_u, nz²).
+    pub in_curv: Vec<f64>,
+    /// See `in_curv`: GEM's G[o] = ∂ū_o/∂θ_o·, (n_u, nz).
+    pub in_gm: Vec<f64>,
 }
 
 impl Stage {
@@ -197,6 +202,8 @@ impl Stage {
             hg: vec![0.0; n * gin * gin],
             sz: vec![0.0; p * nx * nb],
             tz: vec![0.0; nxu * nxu * nz * nz],
+            in_curv: vec![0.0; nu * nz * nz],
+            in_gm: vec![0.0; nu * nz],
         }
     }
 
