@@ -13,11 +13,13 @@ from typing import TYPE_CHECKING, Any
 from gemsmpc._core import __version__
 
 if TYPE_CHECKING:
+    from gemsmpc.controllers.loop import Decision, load_controller
     from gemsmpc.errors import SystemFileError
     from gemsmpc.plant.interface import Plant
     from gemsmpc.system import System, load_system
 
-__all__ = ["Plant", "System", "SystemFileError", "__version__", "load_system"]
+__all__ = ["Decision", "Plant", "System", "SystemFileError", "__version__", "load_controller",
+           "load_system"]
 
 # Imported on first use: `import gemsmpc` stays cheap (the CLI's --version, the workers).
 _LAZY = {
@@ -25,6 +27,8 @@ _LAZY = {
     "load_system": "gemsmpc.system",
     "SystemFileError": "gemsmpc.errors",
     "Plant": "gemsmpc.plant.interface",
+    "load_controller": "gemsmpc.controllers.loop",
+    "Decision": "gemsmpc.controllers.loop",
 }
 
 

@@ -28,6 +28,7 @@ loop its own controller, or `reset()`/`restore_warm_state` around the solves.
 from __future__ import annotations
 
 import copy
+import math
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -42,7 +43,7 @@ from gemsmpc.controllers.layout import as_layout, shift_index, slices, step_inde
 from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
-from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult, SxNlpSolver
+from gemsmpc.nlp.ipopt import DEADLINE_STATUS, RustNlpSolver, SolveResult, SxNlpSolver
 from gemsmpc.system import System, load_system
 
 SLACK_ACTIVE_TOL = 1e-6
@@ -135,6 +136,16 @@ class Solution:
     x_samples: tuple[np.ndarray, ...] = ()
     u_samples: tuple[np.ndarray, ...] = ()
     sample_weights: tuple[np.ndarray, ...] = ()
+
+
+def check_deadline(deadline_s: Any) -> float:
+    """`deadline_s` as a positive finite float [s]; ValueError (one line) otherwise."""
+    if isinstance(deadline_s, bool) or not isinstance(deadline_s, int | float | np.floating):
+        raise ValueError(f"deadline_s: expected a number of seconds, got {deadline_s!r}")
+    d = float(deadline_s)
+    if not (math.isfinite(d) and d > 0):
+        raise ValueError(f"deadline_s: must be a positive finite number of seconds, got {d!r}")
+    return d
 
 
 def _moved(a: Trim, b: Trim) -> bool:
@@ -462,7 +473,11 @@ class OcpController(ABC):
             return None if w is None else (w.v.copy(), w.lam_g.copy())
 
     def solve(
-        self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None = None
+        self,
+        x: np.ndarray,
+        reference: float | Sequence[float],
+        warm: bool | None = None,
+        deadline_s: float | None = None,
     ) -> Solution:
         """One receding-horizon step at the measured physical state x (n_x,).
 
@@ -473,14 +488,24 @@ class OcpController(ABC):
         returned as flagged Solutions with the fallback input. Thread-safe: concurrent calls
         on one controller run one after the other (module doc, "Threads"); `wall_time`
         counts from the moment the call holds the controller.
+
+        `deadline_s` [s] (> 0): IPOPT stops at the end of its first iteration past this time
+        from the call's start (status `DEADLINE_STATUS`, the fallback input, no cold retry);
+        the next solve warm-starts from the iterate it reached. None: no deadline (the
+        solver instances without the deadline's callback: numbers as before).
         """
         with self._lock:
-            return self._solve(x, reference, warm)
+            return self._solve(x, reference, warm, deadline_s)
 
     def _solve(
-        self, x: np.ndarray, reference: float | Sequence[float], warm: bool | None
+        self,
+        x: np.ndarray,
+        reference: float | Sequence[float],
+        warm: bool | None,
+        deadline_s: float | None = None,
     ) -> Solution:
         t0 = time.perf_counter()
+        deadline = None if deadline_s is None else t0 + check_deadline(deadline_s)
         x = check_state(x, self.system)
         trim = self._trims(*self._reference(reference))
         x_n = self.norm.x_to_n(x)
@@ -501,19 +526,22 @@ class OcpController(ABC):
                 if self.config.warm_retarget and w.trim is not None and _moved(w.trim, trim):
                     v0 = self._retarget(v0, w.trim, trim)
                 if self.config.warm_dual:
-                    res = self.solver.solve(v0, lg0, lx0, warm=True)
+                    res = self.solver.solve(v0, lg0, lx0, warm=True, deadline=deadline)
                 else:
-                    res = self.solver.solve(v0, warm=False)
-                if not res.success and self.config.retry_cold:
+                    res = self.solver.solve(v0, warm=False, deadline=deadline)
+                if (not res.success and self.config.retry_cold
+                        and res.status != DEADLINE_STATUS):
                     first = res
-                    res = self.solver.solve(self._cold_guess(x_n, trim), warm=False)
+                    res = self.solver.solve(self._cold_guess(x_n, trim), warm=False,
+                                            deadline=deadline)
                     res.iterations += first.iterations
                     res.wall_time += first.wall_time
                     res.callback_time += first.callback_time
                     res.warm = True
                     retried = first.status
             else:
-                res = self.solver.solve(self._cold_guess(x_n, trim), warm=False)
+                res = self.solver.solve(self._cold_guess(x_n, trim), warm=False,
+                                        deadline=deadline)
         except Exception as exc:  # a hook failed: flag, never raise
             res = SolveResult(
                 x=np.full(1, np.nan),
@@ -534,6 +562,21 @@ class OcpController(ABC):
         return sol
 
     # --- internals -----------------------------------------------------------------------------
+    def _iterate_state(self, res: SolveResult, x_n: np.ndarray, trim: Trim) -> _WarmState | None:
+        """The warm start after a solve stopped at its deadline: the iterate IPOPT reached
+        (its plan decoded), so the next cycle goes on from there; None after other failures
+        (the next solve starts cold) or when the iterate is not finite."""
+        if res.status != DEADLINE_STATUS or res.iterations == 0:
+            return None
+        if not (np.all(np.isfinite(res.x)) and np.all(np.isfinite(res.lam_g))
+                and np.all(np.isfinite(res.lam_x))):
+            return None
+        try:
+            plan = self._decode(res.x, x_n)
+        except Exception:  # an iterate that does not decode: start cold
+            return None
+        return _WarmState(res.x.copy(), res.lam_g.copy(), res.lam_x.copy(), plan, trim=trim)
+
     def _finish(self, res: SolveResult, x_n: np.ndarray, trim: Trim, t0: float) -> Solution:
         fallback = None
         plan = None
@@ -550,7 +593,7 @@ class OcpController(ABC):
             self._last_solve = (res.x.copy(), np.asarray(x_n).copy(), trim)
             u0_n = plan.u[0]
         else:
-            self._warm = None
+            self._warm = self._iterate_state(res, x_n, trim)
             self._last_solve = None
             good = self._last_good
             if good is not None and good.used < good.plan.u.shape[0]:

@@ -45,6 +45,10 @@ import numpy as np
 from gemsmpc.checks import positive_number
 
 SUCCESS_STATUSES = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
+#: The status of a solve stopped at its deadline (`solve(deadline=...)`): IPOPT's
+#: User_Requested_Stop from the iteration callback, or no iteration at all when the deadline
+#: had passed before the solve began.
+DEADLINE_STATUS = "Deadline_Reached"
 
 @dataclass(frozen=True)
 class IpoptConfig:
@@ -408,6 +412,45 @@ def _prefixed(opts: Mapping[str, Any]) -> dict[str, Any]:
     return {k if k.startswith("ipopt.") else f"ipopt.{k}": v for k, v in opts.items()}
 
 
+class _StopAt(ca.Callback):
+    """IPOPT's iteration callback of the deadline instances: returns 1 (IPOPT stops with
+    User_Requested_Stop) once `time.perf_counter()` has reached `deadline`. It sees the
+    iterate only to satisfy CasADi's signature; it never changes it. IPOPT calls it once per
+    iteration, so a solve overruns its deadline by at most the rest of one iteration."""
+
+    def __init__(self, name: str, nx: int, ng: int) -> None:
+        ca.Callback.__init__(self)
+        self._nx, self._ng = nx, ng
+        self.deadline: float | None = None
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> Any:
+        n = ca.nlpsol_out(i)
+        if n == "f":
+            return ca.Sparsity.scalar()
+        if n in ("x", "lam_x"):
+            return ca.Sparsity.dense(self._nx)
+        if n in ("g", "lam_g"):
+            return ca.Sparsity.dense(self._ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg: Any) -> list[int]:
+        d = self.deadline
+        return [int(d is not None and time.perf_counter() >= d)]
+
+
 class _TwoInstanceSolver:
     """What both backends share: a cold and a warm IPOPT instance on one problem, and the
     `solve` around them. A backend sets `n_vars`, `n_cons`, `set_parameters` and `_bounds`;
@@ -426,6 +469,10 @@ class _TwoInstanceSolver:
         warm_options: Mapping[str, Any] | None,
     ) -> None:
         self.ipopt_options, self.warm_options = _options(ipopt_options, warm_options)
+        # the deadline instances (`solve(deadline=...)`) are made on first use: a solver that
+        # never gets a deadline pays nothing for them
+        self._spec = (prefix, dict(problem), dict(nlpsol_options))
+        self._deadline_pair: tuple[Any, Any, _StopAt] | None = None
         self._cold = ca.nlpsol(
             f"{prefix}_ipopt_cold",
             "ipopt",
@@ -438,6 +485,25 @@ class _TwoInstanceSolver:
             dict(problem),
             {**nlpsol_options, **_prefixed(self.warm_options)},
         )
+
+    def prepare_deadline(self) -> None:
+        """Make the deadline instances now (else the first solve with a deadline makes
+        them, on its own time)."""
+        with self._lock:
+            self._deadline_instances()
+
+    def _deadline_instances(self) -> tuple[Any, Any, _StopAt]:
+        """(cold, warm, stop): the two instances with the deadline's iteration callback."""
+        if self._deadline_pair is None:
+            prefix, problem, opts = self._spec
+            stop = _StopAt(f"{prefix}_deadline", self.n_vars, self.n_cons)
+            opts = {**opts, "iteration_callback": stop}
+            cold = ca.nlpsol(f"{prefix}_ipopt_cold_dl", "ipopt", problem,
+                             {**opts, **_prefixed(self.ipopt_options)})
+            warm = ca.nlpsol(f"{prefix}_ipopt_warm_dl", "ipopt", problem,
+                             {**opts, **_prefixed(self.warm_options)})
+            self._deadline_pair = (cold, warm, stop)
+        return self._deadline_pair
 
     def set_parameters(self, params: Any) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -471,15 +537,19 @@ class _TwoInstanceSolver:
         lam_x0: np.ndarray | None = None,
         params: Any = None,
         warm: bool | None = None,
+        deadline: float | None = None,
     ) -> SolveResult:
         """Solve from `x0_guess` (default: zero clipped to the bounds).
 
         With both multipliers given (and `warm` not False) the warm instance runs a primal-dual
-        warm start; otherwise the cold instance starts from `x0_guess` alone. Never raises.
-        Thread-safe (calls on one solver are serialised).
+        warm start; otherwise the cold instance starts from `x0_guess` alone. `deadline`: a
+        `time.perf_counter()` time; IPOPT stops at its first iteration end past it (status
+        `DEADLINE_STATUS`, `x`/`lam_g`/`lam_x` the last iterate; iterates up to the stop are
+        those of a solve without a deadline). Never raises. Thread-safe (calls on one
+        solver are serialised).
         """
         with self._lock:
-            return self._solve(x0_guess, lam_g0, lam_x0, params, warm)
+            return self._solve(x0_guess, lam_g0, lam_x0, params, warm, deadline)
 
     def _solve(
         self,
@@ -488,6 +558,7 @@ class _TwoInstanceSolver:
         lam_x0: np.ndarray | None,
         params: Any,
         warm: bool | None,
+        deadline: float | None = None,
     ) -> SolveResult:
         nx, ng = self.n_vars, self.n_cons
         t0 = time.perf_counter()
@@ -511,7 +582,14 @@ class _TwoInstanceSolver:
                     raise ValueError("warm start needs lam_g0 and lam_x0")
                 args["lam_g0"] = np.asarray(lam_g0, dtype=np.float64).ravel()
                 args["lam_x0"] = np.asarray(lam_x0, dtype=np.float64).ravel()
-            solver = self._warm if use_warm else self._cold
+            if deadline is None:
+                solver = self._warm if use_warm else self._cold
+            else:
+                cold, warm_i, stop = self._deadline_instances()
+                solver = warm_i if use_warm else cold
+                stop.deadline = deadline
+            if deadline is not None and time.perf_counter() >= deadline:
+                return self._too_late(x0, args, use_warm, t0)
             out = solver(**args)
             stats = solver.stats()
         except Exception as exc:  # anything from CasADi/IPOPT/the NLP: flagged, not raised
@@ -534,6 +612,8 @@ class _TwoInstanceSolver:
             )
         wall = time.perf_counter() - t0
         status = str(stats.get("return_status", "Unknown"))
+        if deadline is not None and status == "User_Requested_Stop":
+            status = DEADLINE_STATUS
         x = np.asarray(out["x"], dtype=np.float64).ravel()
         f, g = self._final_fg(out, x)
         callback_time, calls = self._callback_stats(stats)
@@ -552,6 +632,20 @@ class _TwoInstanceSolver:
             calls=calls,
             warm=use_warm,
             error=None if success else self._error(status),
+        )
+
+
+    def _too_late(self, x0: np.ndarray, args: Mapping[str, Any], use_warm: bool,
+                  t0: float) -> SolveResult:
+        """The result of a solve whose deadline passed before IPOPT began: the start."""
+        ng = self.n_cons
+        return SolveResult(
+            x=x0.copy(), f=math.nan, g=np.full(ng, np.nan),
+            lam_g=np.asarray(args.get("lam_g0", np.zeros(ng)), dtype=np.float64).copy(),
+            lam_x=np.asarray(args.get("lam_x0", np.zeros(self.n_vars)), dtype=np.float64).copy(),
+            success=False, status=DEADLINE_STATUS, iterations=0,
+            wall_time=time.perf_counter() - t0, callback_time=0.0, warm=use_warm,
+            error="the deadline had passed before the solve began",
         )
 
 

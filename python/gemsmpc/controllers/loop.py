@@ -1,0 +1,197 @@
+"""The controller in the user's own loop: `load_controller` and its `Decision`.
+
+A test bench calls the controller once per cycle with the measured state and the reference,
+under a hard deadline (80 ms per cycle of an engine at 1,500 rpm). `LoopController.solve`
+returns within the deadline plus `DEADLINE_MARGIN_S` (measured: docs/controllers.md, "In
+your own loop"): IPOPT stops at the end of its first iteration past the deadline
+(`gemsmpc.nlp.ipopt.DEADLINE_STATUS`), and the input is then the fallback chain
+
+1. the learned policy (`policy=`, a `gemsmpc policy` directory), if its guard accepts the
+   state (inside the region of its training data, its members agree);
+2. else the next input of the last successful plan (while it has one);
+3. else the system's safe input;
+
+and the `Decision` says which (`fallback`). The next solve warm-starts from the iterate the
+solver had reached. Any other solver failure takes the same chain.
+
+Usage::
+
+    ctrl = gemsmpc.load_controller("gem", "my_tank/models")
+    for k in range(cycles):
+        d = ctrl.solve(x, reference, deadline_s=0.02)
+        x = bench.apply(d.u)
+"""
+
+from __future__ import annotations
+
+import inspect
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gemsmpc.controllers.base import ReferenceParser, check_deadline, check_state
+from gemsmpc.nlp.ipopt import DEADLINE_STATUS
+
+#: What a solve with a deadline may take beyond it [s]: the end of IPOPT's iteration in
+#: progress at the deadline (a GEM-SMPC iteration on the shipped engine: ~1-3 ms), the
+#: decoding of the plan and the fallback. Measured over 10,000 decisions
+#: (`benches/deadline_loop.py`); the tests check it on every decision they make.
+DEADLINE_MARGIN_S = 0.010
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One decision of a `LoopController`.
+
+    `u` (n_u,): the input to apply, physical units, inside the input box; `status`: the
+    solver's status (`DEADLINE_STATUS` when it was stopped at the deadline); `wall_time_s`:
+    the time the call took [s]; `iterations`: IPOPT iterations; `fallback`: None when `u`
+    is the solver's optimum, else the rule that gave it ("learned policy", "previous plan,
+    input i", "safe input"); `solution`: the controller's own result (its plan and
+    predictions; `gemsmpc.controllers.base.Solution` for the OCP controllers)."""
+
+    u: np.ndarray
+    status: str
+    wall_time_s: float
+    iterations: int
+    fallback: str | None
+    solution: Any = None
+
+    @property
+    def deadline_hit(self) -> bool:
+        """The solver was stopped at the deadline."""
+        return self.status == DEADLINE_STATUS
+
+
+class LoopController:
+    """A controller of the table for a user's loop (module doc); made by `load_controller`."""
+
+    def __init__(self, name: str, controller: Any, system: Any, policy: Any = None) -> None:
+        self.name = name
+        self.controller = controller
+        self.system = system
+        self._policy = policy
+        self._reference = ReferenceParser(system)
+        self._safe = np.asarray(system.safe_input, dtype=np.float64)
+        self._u_lo = np.asarray(system.u_low, dtype=np.float64)
+        self._u_hi = np.asarray(system.u_high, dtype=np.float64)
+        params = inspect.signature(controller.solve).parameters
+        self.supports_deadline = "deadline_s" in params
+        solver = getattr(controller, "solver", None)
+        if self.supports_deadline and hasattr(solver, "prepare_deadline"):
+            solver.prepare_deadline()  # not on the first decision's time
+
+    def reset(self) -> None:
+        """A new run: forget the warm start and the last plan."""
+        self.controller.reset()
+
+    def solve(self, x: Any, reference: Any, deadline_s: float | None = None) -> Decision:
+        """The input for the measured state x (n_x,, physical) and the reference of the
+        tracked states (n_tracked,, or one number when one tracked state varies), within
+        `deadline_s` [s] plus `DEADLINE_MARGIN_S` when given (module doc).
+
+        # Errors
+        ValueError (one line) for a malformed state, reference or deadline, or a deadline
+        for a controller that cannot be stopped (the baselines, the multistage controller).
+        """
+        t0 = time.perf_counter()
+        x = check_state(x, self.system)
+        ref = self._reference(reference)
+        if deadline_s is not None:
+            deadline_s = check_deadline(deadline_s)
+            if not self.supports_deadline:
+                raise ValueError(f"controller {self.name!r} takes no deadline (only the OCP "
+                                 "controllers can be stopped); call it without deadline_s")
+            sol = self.controller.solve(x, ref, deadline_s=deadline_s)
+        else:
+            sol = self.controller.solve(x, ref)
+        u = np.asarray(sol.u0, dtype=np.float64)
+        fallback = None
+        if not sol.success:
+            u, fallback = self._fallback(x, ref, sol)
+        return Decision(u=np.clip(u, self._u_lo, self._u_hi), status=str(sol.status),
+                        wall_time_s=time.perf_counter() - t0,
+                        iterations=int(sol.iterations), fallback=fallback, solution=sol)
+
+    def _fallback(self, x: np.ndarray, ref: tuple[float, ...], sol: Any) -> tuple[Any, str]:
+        if self._policy is not None:
+            feats = np.concatenate([x, np.asarray(ref, dtype=np.float64)])
+            u = np.empty(len(self._safe))
+            inside, _distance, _disagreement = self._policy.decide(feats, u)
+            if inside:
+                return u, "learned policy"
+        own = getattr(sol, "fallback", None)
+        if own is not None and own.startswith("previous plan"):
+            return sol.u0, own
+        return self._safe.copy(), "safe input"
+
+
+class _Policy:
+    """The learned policy's Rust evaluation with its guard (`gemsmpc.policy.file`)."""
+
+    def __init__(self, policy_dir: str | Path, system: Any) -> None:
+        from gemsmpc.policy.file import load_policy
+
+        p = load_policy(policy_dir)
+        d = system.dims
+        n_t = len(d.tracked)
+        if p.n_in != d.n_x + n_t or p.n_u != d.n_u:
+            raise ValueError(f"policy {policy_dir}: maps {p.n_in} -> {p.n_u} values, expected "
+                             f"(x ({d.n_x}), reference ({n_t})) -> u ({d.n_u}) of system "
+                             f"{system.name!r}")
+        self._core = p.to_core()
+        self._g = np.empty(2)
+
+    def decide(self, features: np.ndarray, u: np.ndarray) -> tuple[bool, float, float]:
+        """(inside the guard, distance, disagreement); `u` (n_u,) receives the input."""
+        inside = self._core.decide_into(np.ascontiguousarray(features), u, self._g)
+        return bool(inside), float(self._g[0]), float(self._g[1])
+
+
+def load_controller(
+    name: str,
+    models_dir: str | Path | None,
+    system: Any = None,
+    options: dict[str, Any] | None = None,
+    *,
+    policy: str | Path | None = None,
+) -> LoopController:
+    """Controller `name` of the table (`gemsmpc.controllers.table`: "gem", "pc", "nmpc",
+    ...) on the models of `models_dir`, for the user's loop (module doc).
+
+    `system`: the controlled system (a `System`, a shipped name or a system file; None: the
+    models' system); `options`: the controller's options (`ControllerConfig` fields and
+    the table's options, as in a study's controller config); `policy`: a `gemsmpc policy`
+    directory, the first fallback past the deadline.
+
+    # Errors
+    ValueError (one line) for an unknown controller, bad options, models of another system,
+    a controller that needs the plant's true law (the oracle: not for a real plant), a
+    policy of other dimensions. FileNotFoundError / `ModelFileError` for a bad models
+    directory.
+    """
+    from gemsmpc.controllers.table import build_controller, entry
+    from gemsmpc.experiments.ablation import needs_plant_mean
+    from gemsmpc.system import load_system
+
+    e = entry(name)
+    if needs_plant_mean(e.name):
+        raise ValueError(f"controller {e.name!r} needs the plant's true mean (a benchmark "
+                         "baseline): it cannot run on a real plant")
+    models = None
+    if e.needs_models:
+        if models_dir is None:
+            raise ValueError(f"controller {e.name!r} needs the trained models (models_dir)")
+        from gemsmpc.models import load_models
+
+        models = load_models(Path(models_dir))
+    if options is not None and not isinstance(options, dict):
+        raise ValueError(f"options: expected a dict of controller options, got "
+                         f"{type(options).__name__}")
+    ctrl = build_controller(e.name, None, models, {e.name: dict(options or {})}, system=system)
+    sysm = ctrl.system if getattr(ctrl, "system", None) is not None else load_system(system)
+    pol = None if policy is None else _Policy(policy, sysm)
+    return LoopController(e.name, ctrl, sysm, pol)
