@@ -12,7 +12,9 @@ your own loop"): IPOPT stops at the end of its first iteration past the deadline
 3. else the system's safe input;
 
 and the `Decision` says which (`fallback`). The next solve warm-starts from the iterate the
-solver had reached. Any other solver failure takes the same chain.
+solver had reached. Any other solver failure takes the same chain. The deadline covers the
+solver; a reference met for the first time also costs its trim (`LoopController.prepare`
+solves the trims in advance; `load_controller` does so for the system's schedule).
 
 Usage::
 
@@ -83,6 +85,18 @@ class LoopController:
         solver = getattr(controller, "solver", None)
         if self.supports_deadline and hasattr(solver, "prepare_deadline"):
             solver.prepare_deadline()  # not on the first decision's time
+        self.prepare([v for _, v in system.reference.schedule])
+
+    def prepare(self, references: Any) -> None:
+        """Solve and cache the trims of `references` (each: the tracked states' values, or
+        one number as in `solve`) now: the first decision for a reference otherwise solves
+        its trim (10-30 ms for the shipped engine's models) on that decision's time, before
+        the deadline can act. `load_controller` prepares the system's schedule."""
+        trim = getattr(self.controller, "trim", None)
+        if trim is None:
+            return
+        for r in references:
+            trim(*self._reference(r))
 
     def reset(self) -> None:
         """A new run: forget the warm start and the last plan."""
@@ -170,8 +184,7 @@ def load_controller(
     # Errors
     ValueError (one line) for an unknown controller, bad options, models of another system,
     a controller that needs the plant's true law (the oracle: not for a real plant), a
-    policy of other dimensions. FileNotFoundError / `ModelFileError` for a bad models
-    directory.
+    policy of other dimensions; `ModelFileError` (a ValueError) for a bad models directory.
     """
     from gemsmpc.controllers.table import build_controller, entry
     from gemsmpc.experiments.ablation import needs_plant_mean
