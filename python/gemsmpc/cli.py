@@ -21,7 +21,8 @@ from contextlib import contextmanager
 from typing import Any
 
 # Each entry is a module in `gemsmpc.commands` with `add_parser(subparsers)` and `run(args)`.
-COMMANDS: list[str] = ["data", "train", "bench", "policy", "study", "report", "paper"]
+COMMANDS: list[str] = ["data", "train", "bench", "policy", "export", "study", "report",
+                       "paper"]
 #: Environment variable that turns on tracebacks (any value but "", "0", "false", "no").
 DEBUG_ENV = "GEMSMPC_DEBUG"
 _MAX_MESSAGE = 600

@@ -32,8 +32,14 @@ IR_VERSION = 8  # the IR of opset 18; onnxruntime >= 1.14 loads it
 def onnx_model(p: PolicyFile, n_x: int, provenance: str = "") -> Any:
     """The `onnx.ModelProto` of policy `p` whose first `n_x` features are the state x, the
     rest the reference (module doc); checked by `onnx.checker.check_model`."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    try:
+        import onnx
+        from onnx import TensorProto, helper, numpy_helper
+    except ImportError as exc:
+        from gemsmpc.errors import MissingExtraError
+
+        raise MissingExtraError(f"--format onnx needs the onnx package: pip install "
+                                f"'gemsmpc[export]' ({exc})") from None
 
     if not (0 <= n_x <= p.n_in):
         raise ValueError(f"export: n_x = {n_x} must be in [0, {p.n_in}] (the policy's features)")
