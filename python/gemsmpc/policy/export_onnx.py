@@ -10,8 +10,9 @@ the K members run as one batched MatMul per layer on weights stacked (K, in, out
 logistic is the Rust one, where(y ≥ 0, 1/(1+e), e/(1+e)) with e = exp(−|y|); the distance is
 the broadcast (N, n_anchors, n_in) difference, squared, summed, min, sqrt.
 
-Unlike the C file and the Rust core, a graph cannot refuse an input: NaN/inf features give
-NaN in ``u`` and ``inside`` False; check the inputs before (the Rust core refuses them).
+Unlike the C file and the Rust core, a graph cannot refuse an input: a NaN feature gives NaN
+in ``u``, ±inf is clipped like a huge value; ``inside`` is False for both. Check the inputs
+before (the Rust core refuses them).
 """
 
 from __future__ import annotations
