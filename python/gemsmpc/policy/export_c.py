@@ -44,6 +44,8 @@ INSIDE, HANDED_OVER, BAD_INPUT, NUMERICAL = 1, 0, -1, -2
 #: The Rust vmath kernels clamp exp's argument here (`EXP_CLAMP`); the C silu mirrors it.
 EXP_CLAMP = 708.0
 _PER_LINE = 4
+#: Anchors per lane of the distance loop (`LANE` of rust_core/src/policy.rs).
+LANE = 8
 
 
 def c_double(v: float) -> str:
@@ -68,16 +70,28 @@ def _array(name: str, values: np.ndarray, comment: str) -> str:
     return f"/* {comment} */\nstatic const double {name}[{flat.size}] = {{\n    {body}\n}};\n"
 
 
+def _anchors_by_coordinate(anchors: np.ndarray) -> str:
+    """The anchors as the Rust core stores them for its distance loop: by coordinate,
+    (n_in, n_padded) row-major, padded with +inf to whole lanes of `LANE` anchors."""
+    n_a, n_in = anchors.shape
+    n_pad = -(-n_a // LANE) * LANE
+    t = np.full((n_in, n_pad), np.inf)
+    t[:, :n_a] = anchors.T
+    return _array("gp_anchors_t", t, f"guard anchors (normalised features) by coordinate: "
+                  f"({n_in}, {n_pad}) row-major, anchor a of coordinate i at [i * {n_pad} + a], "
+                  f"{n_a} anchors padded with +inf to lanes of {LANE}")
+
+
 def _comment_text(text: str) -> str:
     """`text` safe inside a C block comment (no ``*/``, one line)."""
     return " ".join(str(text).replace("*/", "* /").split())
 
 
 _ACT_C = {
-    "tanh": "tanh(s)",
-    "relu": "(s > 0.0 ? s : 0.0)",
-    "softplus": "gp_softplus(s)",
-    "silu": "gp_silu(s)",
+    "tanh": "tanh(t)",
+    "relu": "(t > 0.0 ? t : 0.0)",
+    "softplus": "gp_softplus(t)",
+    "silu": "gp_silu(t)",
 }
 
 
@@ -104,17 +118,23 @@ def _activation_helpers(used: set[str]) -> str:
 
 
 def _layer_function(i: int, din: int, dout: int, act: str) -> str:
-    value = "s" if act == "identity" else _ACT_C[act]
+    value = "t" if act == "identity" else _ACT_C[act]
     return (
-        f"/* layer {i}: {din} -> {dout}, {act}; w row-major ({dout}, {din}) */\n"
-        f"static void gp_layer{i}(const double w[], const double b[], const double in[],\n"
+        f"/* layer {i}: {din} -> {dout}, {act}. wt: the weight transposed, ({din}, {dout})\n"
+        f"   row-major (wt[k * {dout} + j] = W[j][k]), so the loop over the outputs j is\n"
+        f"   contiguous (vectorisable); each output's sum runs over k in order from 0.0. */\n"
+        f"static void gp_layer{i}(const double wt[], const double b[], const double in[],\n"
         f"                       double out[])\n{{\n"
+        f"    double s[{dout}];\n"
         f"    int j, k;\n"
+        f"    for (j = 0; j < {dout}; ++j) s[j] = 0.0;\n"
+        f"    for (k = 0; k < {din}; ++k) {{\n"
+        f"        const double *r = wt + k * {dout};\n"
+        f"        double v = in[k];\n"
+        f"        for (j = 0; j < {dout}; ++j) s[j] += r[j] * v;\n"
+        f"    }}\n"
         f"    for (j = 0; j < {dout}; ++j) {{\n"
-        f"        const double *r = w + j * {din};\n"
-        f"        double s = 0.0;\n"
-        f"        for (k = 0; k < {din}; ++k) s += r[k] * in[k];\n"
-        f"        s = b[j] + s;\n"
+        f"        double t = b[j] + s[j];\n"
         f"        out[j] = {value};\n"
         f"    }}\n}}\n"
     )
@@ -207,7 +227,8 @@ int gemsmpc_policy_guard(const double x[], const double ref[], double u[], doubl
         " * -ffp-contract=off) for the guard's distance to equal the Rust core's bit for bit. */\n",
         f'#include <math.h>\n#include <stddef.h>\n#include "{header_name}"\n',
         f"#define GP_NIN {n_in}\n#define GP_NU {n_u}\n#define GP_K {k}\n"
-        f"#define GP_NA {p.anchors.shape[0]}\n#define GP_WIDTH {width}\n"
+        f"#define GP_NPAD {-(-p.anchors.shape[0] // LANE) * LANE}\n#define GP_LANE {LANE}\n"
+        f"#define GP_WIDTH {width}\n"
         f"#define GP_Z_MAX {c_double(Z_MAX)}\n#define GP_EXP_CLAMP {c_double(EXP_CLAMP)}\n"
         f"#define GP_MAX_DISTANCE {c_double(p.max_distance)}\n"
         f"#define GP_MAX_DISAGREEMENT {c_double(p.max_disagreement)}\n",
@@ -215,12 +236,12 @@ int gemsmpc_policy_guard(const double x[], const double ref[], double u[], doubl
         _array("gp_feat_scale", p.feat_scale, "feature normalisation: scale (n_in), > 0"),
         _array("gp_u_lo", p.u_lo, "input box: lower bounds (n_u)"),
         _array("gp_u_hi", p.u_hi, "input box: upper bounds (n_u)"),
-        _array("gp_anchors", p.anchors, f"guard anchors, normalised features, row-major "
-               f"({p.anchors.shape[0]}, {n_in})"),
+        _anchors_by_coordinate(p.anchors),
     ]
     for m, mem in enumerate(p.members):
         for i, (w, b) in enumerate(zip(mem.weights, mem.biases, strict=True)):
-            parts.append(_array(f"gp_w{m}_{i}", w, f"member {m}, layer {i}: weight {w.shape}"))
+            parts.append(_array(f"gp_w{m}_{i}", w.T, f"member {m}, layer {i}: weight "
+                                f"{w.shape} transposed, ({w.shape[1]}, {w.shape[0]}) row-major"))
             parts.append(_array(f"gp_b{m}_{i}", b, f"member {m}, layer {i}: bias {b.shape}"))
     parts.append(_activation_helpers(set(acts)))
     for i in range(n_layers):
@@ -265,23 +286,30 @@ int gemsmpc_policy_guard(const double x[], const double ref[], double u[], doubl
     double f[GP_NIN], z[GP_NIN], zc[GP_NIN];
     {bufs}double y[GP_NU];
     double um[GP_K][GP_NU], uo[GP_NU];
-    double best = HUGE_VAL, distance, disagreement = 0.0;
-    int i, j, a, m;
+    double lane_best[GP_LANE], best = HUGE_VAL, distance, disagreement = 0.0;
+    int i, j, a, l, m;
     if ({null_x}u == NULL{null_ref}) return GEMSMPC_POLICY_BAD_INPUT;
 {copy_x}{fill}    for (i = 0; i < GP_NIN; ++i) {{
         if (!isfinite(f[i])) return GEMSMPC_POLICY_BAD_INPUT;
     }}
     for (i = 0; i < GP_NIN; ++i) z[i] = (f[i] - gp_feat_mean[i]) / gp_feat_scale[i];
-    /* guard: distance to the nearest anchor (the sum in feature order, as the Rust core) */
-    for (a = 0; a < GP_NA; ++a) {{
-        const double *r = gp_anchors + a * GP_NIN;
-        double d2 = 0.0;
+    /* guard: distance to the nearest anchor, in lanes of GP_LANE anchors as the Rust core
+       (each anchor's sum in feature order from 0.0: the same roundings) */
+    for (l = 0; l < GP_LANE; ++l) lane_best[l] = HUGE_VAL;
+    for (a = 0; a < GP_NPAD; a += GP_LANE) {{
+        double d2[GP_LANE];
+        for (l = 0; l < GP_LANE; ++l) d2[l] = 0.0;
         for (i = 0; i < GP_NIN; ++i) {{
-            double d = z[i] - r[i];
-            d2 += d * d;
+            const double *col = gp_anchors_t + i * GP_NPAD + a;
+            double zi = z[i];
+            for (l = 0; l < GP_LANE; ++l) {{
+                double d = zi - col[l];
+                d2[l] += d * d;
+            }}
         }}
-        if (d2 < best) best = d2;
+        for (l = 0; l < GP_LANE; ++l) lane_best[l] = d2[l] < lane_best[l] ? d2[l] : lane_best[l];
     }}
+    for (l = 0; l < GP_LANE; ++l) best = lane_best[l] < best ? lane_best[l] : best;
     distance = sqrt(best);
     /* the networks see z clamped to +-Z_MAX (finite outputs for any finite feature) */
     for (i = 0; i < GP_NIN; ++i) {{
