@@ -164,6 +164,7 @@ def test_c_and_onnx_agree_with_rust_on_the_engine_policy(
     onnx.checker.check_model(onnx.load(str(tmp_path / "pol.onnx")), full_check=True)
     uo, io, do, ao = _onnx_run(tmp_path / "pol.onnx", f, 3)
     assert uo.dtype == np.float64 and io.dtype == np.bool_ and io.shape == (N_STATES,)
+    assert np.all(np.isfinite(uo))  # every finite state gets a decision, as in Rust
     np.testing.assert_allclose(uo, u, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(io, inside)
     np.testing.assert_allclose(do, d, rtol=1e-12, atol=1e-12)
@@ -277,6 +278,29 @@ def test_tank_dimensions_and_every_activation(tmp_path: Path, hidden: tuple[int,
     np.testing.assert_array_equal(gc[:, 0], d)
     (tmp_path / "tank.onnx").write_bytes(onnx_model(p, n_x).SerializeToString())
     uo, io, _, _ = _onnx_run(tmp_path / "tank.onnx", f, n_x)
+    np.testing.assert_allclose(uo, u, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(io, inside)
+
+
+def test_no_reference_features(tmp_path: Path) -> None:
+    """n_ref = 0 (every feature is the state): the C function takes ref = NULL, the ONNX
+    model has the input x alone."""
+    tank = load_system(TANK)
+    p = _random_policy(3, 1, (5,), "tanh", 2, 3, tank.u_low, tank.u_high)
+    f = _random_states(p, tank, 300, 2)
+    u, _, _, inside = _rust(p, f)
+    write_c(p, 3, tmp_path / "p.c")
+    assert "#define GEMSMPC_POLICY_NREF 0" in (tmp_path / "p.h").read_text()
+    cp = CPolicy(tmp_path / "p.c", 3, 1)
+    out = np.empty(1)
+    for i in range(0, 300, 37):
+        x = np.ascontiguousarray(f[i])
+        rc = cp.lib.gemsmpc_policy(x.ctypes.data_as(_D), None, out.ctypes.data_as(_D))
+        assert rc == int(inside[i]) and abs(out[0] - u[i, 0]) <= 1e-12
+    write_onnx(p, 3, tmp_path / "p.onnx")
+    sess = ort.InferenceSession(str(tmp_path / "p.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["x"]
+    uo, io, _, _ = _onnx_run(tmp_path / "p.onnx", f, 3)
     np.testing.assert_allclose(uo, u, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(io, inside)
 
