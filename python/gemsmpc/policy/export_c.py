@@ -9,9 +9,11 @@ printed with ``%.17g``, so it reads back bit-exactly) and mirrors the Rust core
 1. features f = (x (n_x), ref (n_ref)); any NaN/inf → return `GEMSMPC_POLICY_BAD_INPUT`
    (−1) with u untouched (the Rust core refuses non-finite features);
 2. z = (f − feat_mean)/feat_scale; distance = sqrt(min over anchors Σ_i (z_i − a_i)²), the
-   sum in feature order from 0.0, as the Rust loop (so the distance is bit-identical when the
-   compiler does not contract ``a*b + c`` into FMAs: gcc's default with ``-std=c99``);
-3. each member network on clip(z, ±Z_MAX): affine layers ``s = b_j + Σ_k W_jk a_k`` and the
+   anchors stored by coordinate in lanes of 8 padded with +inf and each sum in feature order
+   from 0.0, as the Rust loop (so the distance is bit-identical when the compiler does not
+   contract ``a*b + c`` into FMAs: gcc's default with ``-std=c99``);
+3. each member network on clip(z, ±Z_MAX): affine layers ``s = b_j + Σ_k W_jk a_k`` (the
+   weights stored transposed, so the loop over the outputs j is contiguous) and the
    hidden activations (identity, relu, tanh, softplus = max(z, 0) + log1p(e^{−|z|}),
    silu = z · 1/(1 + e^{−z}) with the exponent clamped to ±708 as the Rust kernels), then
    u_mj = lo_j + (hi_j − lo_j)·logistic(y_mj) with the Rust logistic (no overflow);
