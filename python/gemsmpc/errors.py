@@ -33,3 +33,9 @@ class MissingExtraError(GemsmpcError, ImportError):
 class SystemFileError(GemsmpcError):
     """A system file (or a `System` built in Python) is invalid, or its plant cannot be
     built; the message is one line, "FILE: KEY: problem"."""
+
+
+class LogFileError(GemsmpcError):
+    """A log file given to `gemsmpc import` cannot be turned into a dataset (unreadable,
+    a missing or duplicate column, a bad value, too few records...); the message is one
+    line, "FILE: problem", naming the row and the column where there is one."""

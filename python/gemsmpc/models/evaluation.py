@@ -53,6 +53,7 @@ from gemsmpc.models.engine_fidelity import (
 from gemsmpc.models.networks import F64
 from gemsmpc.models.normalisation import take_residual
 from gemsmpc.models.training import (
+    MIN_TEST_RECORDS,
     DatasetLike,
     data_arrays,
     residuals,
@@ -331,8 +332,9 @@ def evaluate_models(
     is_train = np.asarray(ds.is_train, dtype=bool)
     x, u, xn = data_arrays(ds, system)
     tr, te = usable & is_train, usable & ~is_train
-    if te.sum() < 2:
-        raise ValueError("evaluation needs usable test records")
+    if te.sum() < MIN_TEST_RECORDS:
+        raise ValueError(f"evaluation needs at least {MIN_TEST_RECORDS} usable test records, "
+                         f"got {int(te.sum())}")
     pred = models.prediction
     y_all = np.full((x.shape[0], dims.n_r), np.nan)
     y_all[usable] = residuals(pred, x[usable], u[usable], xn[usable])

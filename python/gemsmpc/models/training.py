@@ -31,6 +31,13 @@ from gemsmpc.models.wae import WaeConfig
 if TYPE_CHECKING:
     from gemsmpc.system import System
 
+#: Fewest usable training records `train_models` fits on (normalisation, f̂ and the
+#: uncertainty model need a spread of records; below this the fit is refused), and the fewest
+#: usable test records the evaluation needs (`evaluate_models`). `gemsmpc import` refuses logs
+#: that give fewer, before anything is written.
+MIN_TRAIN_RECORDS = 10
+MIN_TEST_RECORDS = 2
+
 
 class DatasetLike(Protocol):
     """What training needs of :class:`gemsmpc.plant.dataset.Dataset` (duck typed): x (n, n_x),
@@ -253,8 +260,9 @@ def train_models(ds: DatasetLike, config: TrainConfig | None = None,
     is_train = np.asarray(ds.is_train, dtype=bool)
     tr = usable & is_train
     te = usable & ~is_train
-    if tr.sum() < 10:
-        raise ValueError(f"only {int(tr.sum())} usable training records")
+    if tr.sum() < MIN_TRAIN_RECORDS:
+        raise ValueError(f"only {int(tr.sum())} usable training records (at least "
+                         f"{MIN_TRAIN_RECORDS} needed)")
     x, u, xn = data_arrays(ds, s)
     norm = Normalisation.fit(x[tr], u[tr], s.dims.residual)
     timings: dict[str, float] = {}

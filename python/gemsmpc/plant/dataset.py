@@ -281,7 +281,7 @@ def campaign_metadata(campaign: Campaign) -> dict[str, Any]:
     }
 
 
-def _table(campaign: Campaign, meta: Mapping[str, Any], system: Any) -> pa.Table:
+def _table(campaign: Records, meta: Mapping[str, Any], system: Any) -> pa.Table:
     c = dataset_columns(system)
     cols: dict[str, Any] = {"cycle": pa.array(campaign.cycle, pa.int64())}
     for block, names in (
@@ -300,8 +300,8 @@ def _table(campaign: Campaign, meta: Mapping[str, Any], system: Any) -> pa.Table
     return pa.Table.from_pydict(cols, schema=schema)
 
 
-def _check_campaign(campaign: Campaign, system: Any) -> None:
-    n = campaign.n_cycles
+def _check_campaign(campaign: Records, system: Any) -> None:
+    n = len(campaign)
     d = system.dims
     shapes = {
         "x": (campaign.x, (n, d.n_x), "(n, n_x)"),
@@ -337,20 +337,40 @@ def write_dataset(
     sys_ = _campaign_system(campaign)
     _check_campaign(campaign, sys_)
     dataset_columns(sys_)  # refuses a system whose column names clash, before writing
+    gen = {"campaign_wall_time_s": round(float(campaign.wall_time_s), 4)}
+    gen.update(dict(generation or {}))
+    return write_records(campaign, sys_, campaign_metadata(campaign), directory, generation=gen)
+
+
+def write_records(
+    records: Records,
+    system: Any,
+    meta: Mapping[str, Any],
+    directory: str | os.PathLike[str],
+    *,
+    generation: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write ``records`` of ``system`` with the metadata ``meta`` (what the parquet file
+    carries: at least format, schema_version, system, n_cycles, split and data_sha256, see
+    `campaign_metadata`) to ``directory`` (created if needed); returns the metadata.json dict
+    (``meta`` plus file_sha256, file_bytes and ``generation`` with a UTC timestamp).
+
+    The one writer of the format: the campaign (`write_dataset`) and imported logs
+    (`gemsmpc.plant.logs`) both go through it, so `load_dataset` reads either.
+    """
+    _check_campaign(records, system)
+    dataset_columns(system)
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    meta = campaign_metadata(campaign)
-    table = _table(campaign, meta, sys_)
+    table = _table(records, meta, system)
     parquet_path = out / PARQUET_NAME
     atomic_write(parquet_path, lambda fh: pq.write_table(table, fh, compression="zstd"))
     full = dict(meta)
     full["file_sha256"] = sha256_file(parquet_path)
     full["file_bytes"] = parquet_path.stat().st_size
-    gen = {
-        "campaign_wall_time_s": round(float(campaign.wall_time_s), 4),
-        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-    }
+    gen: dict[str, Any] = {}
     gen.update(dict(generation or {}))
+    gen.setdefault("created_utc", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
     full["generation"] = gen
     text = json.dumps(full, indent=2, sort_keys=True) + "\n"
     atomic_write(out / METADATA_NAME, lambda fh: fh.write(text.encode()))

@@ -407,3 +407,91 @@ def plot_all(
     else:
         (d / RESIDUALS_NAME).unlink(missing_ok=True)
     return out
+
+
+def plot_coverage(ds: Any, report: dict[str, Any], path: str | os.PathLike[str], *,
+                  system: Any = None) -> Path:
+    """The coverage report's figure (`gemsmpc.plant.coverage`): one histogram per state
+    (records fit for model fitting) and per input (all records) on the report's bins over the
+    system's box (dashed: the box; bins below the covered count light), the reference
+    points' values marked on their states (red: thin), and, for points on two or more states,
+    the records on the first two of them with each neighbourhood drawn and its count.
+    Written atomically (rendered in memory, then `atomic_write`)."""
+    import io
+
+    from matplotlib.patches import Rectangle
+
+    from gemsmpc.fileio import atomic_write
+    from gemsmpc.plant.coverage import COVERED_BIN_RECORDS
+    from gemsmpc.system import load_system
+
+    sys_ = load_system(system if system is not None else getattr(ds, "system", None))
+    x = np.asarray(ds.x, dtype=np.float64)
+    u = np.asarray(ds.u, dtype=np.float64)
+    valid = ~np.asarray(ds.failed, dtype=np.bool_) & ~sys_.failure_mask(x)
+    n_x, n_u = sys_.dims.n_x, sys_.dims.n_u
+    points = report["points"]
+    pair = next((p["states"][:2] for p in points if len(p["states"]) >= 2), None)
+    ncol = max(n_x, n_u)
+    fig = Figure(figsize=(3.6 * ncol + (5.0 if pair else 0.0), 6.5), layout="constrained")
+    grid = fig.add_gridspec(2, ncol + (2 if pair else 0))
+
+    def panel(ax: Any, values: F64, entry: dict[str, Any], label: str, unit: str) -> None:
+        lo, hi = entry["low"], entry["high"]
+        counts = np.asarray(entry["bin_counts"])
+        edges = np.linspace(lo, hi, counts.size + 1)
+        colors = ["C0" if c >= COVERED_BIN_RECORDS else "#c6dbef" for c in counts]
+        ax.bar(edges[:-1], counts, width=np.diff(edges), align="edge", color=colors, lw=0)
+        ax.axvline(lo, ls="--", lw=0.8, color="0.3")
+        ax.axvline(hi, ls="--", lw=0.8, color="0.3")
+        out = entry["share_below"] + entry["share_above"]
+        ax.set_title(f"{axis_label(label, unit)}\ncovered {entry['covered_share']:.0%}, "
+                     f"outside box {out:.1%}", fontsize=9)
+        ax.set_xlim(lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo))
+
+    for j, name in enumerate(sys_.state_names):
+        ax = fig.add_subplot(grid[0, j])
+        panel(ax, x[valid, j], report["box"]["states"][name], sys_.state_labels[j],
+              sys_.state_units[j])
+        for p in points:
+            if name in p["states"]:
+                v = p["values"][p["states"].index(name)]
+                ax.axvline(v, lw=1.2, color="red" if p["thin"] else "green", alpha=0.8)
+        if j == 0:
+            ax.set_ylabel("records (states fit for fitting)")
+    for j, name in enumerate(sys_.input_names):
+        ax = fig.add_subplot(grid[1, j])
+        panel(ax, u[:, j], report["box"]["inputs"][name], sys_.input_labels[j],
+              sys_.input_units[j])
+        if j == 0:
+            ax.set_ylabel("records")
+    if pair:
+        a, b = (sys_.state_index(s) for s in pair)
+        ax = fig.add_subplot(grid[:, ncol:])
+        def padded(j: int) -> tuple[float, float]:
+            lo, hi = float(sys_.x_low[j]), float(sys_.x_high[j])
+            return lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo)
+
+        ax.hist2d(x[valid, a], x[valid, b], bins=80, range=[padded(a), padded(b)],
+                  cmap="Greys", cmin=1)
+        for p in points:
+            if p["states"][:2] != pair:
+                continue
+            (va, vb), (ha, hb) = p["values"][:2], p["half_width"][:2]
+            color = "red" if p["thin"] else "green"
+            ax.add_patch(Rectangle((va - ha, vb - hb), 2 * ha, 2 * hb, fill=False,
+                                   edgecolor=color, lw=1.5))
+            ax.annotate(str(p["records"]), (va + ha, vb + hb), color=color, fontsize=8)
+        ax.set_xlabel(axis_label(sys_.state_labels[a], sys_.state_units[a]))
+        ax.set_ylabel(axis_label(sys_.state_labels[b], sys_.state_units[b]))
+        ax.set_title("records near each reference point (red: thin)", fontsize=9)
+    fig.suptitle(f"Coverage of {report['n_records']} records: box bins with >= "
+                 f"{COVERED_BIN_RECORDS} records dark; reference points green, thin ones red")
+    buf = io.BytesIO()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
+    fig.savefig(buf, format="png", dpi=_DPI)
+    out = Path(path)
+    atomic_write(out, buf.getvalue())
+    return out
