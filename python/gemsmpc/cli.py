@@ -20,8 +20,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-# Each entry is a module in `gemsmpc.commands` with `add_parser(subparsers)` and `run(args)`.
-COMMANDS: list[str] = ["data", "train", "bench", "policy", "study", "report", "paper"]
+# Each entry is a subcommand, a module in `gemsmpc.commands` with `add_parser(subparsers)` and
+# `run(args)`, of the same name unless `_MODULES` names it (`import` is a Python keyword).
+COMMANDS: list[str] = ["data", "import", "train", "bench", "policy", "study", "report", "paper"]
+_MODULES = {"import": "import_logs"}
 #: Environment variable that turns on tracebacks (any value but "", "0", "false", "no").
 DEBUG_ENV = "GEMSMPC_DEBUG"
 _MAX_MESSAGE = 600
@@ -47,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        module = importlib.import_module(f"gemsmpc.commands.{name}")
+        module = importlib.import_module(f"gemsmpc.commands.{_MODULES.get(name, name)}")
         p = module.add_parser(sub)
         add_system_option(p)
         # also accepted after the subcommand; SUPPRESS keeps the top-level value otherwise
