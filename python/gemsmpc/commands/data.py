@@ -97,6 +97,7 @@ def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | Non
 
 def run(args: argparse.Namespace) -> int:
     from gemsmpc.plant.campaign import failure_count_key, failure_name, run_campaign
+    from gemsmpc.plant.coverage import brief_line, write_coverage
     from gemsmpc.plant.dataset import SCHEMA_VERSION, load_dataset, update_generation, write_dataset
     from gemsmpc.report.data_figures import unit_text
     from gemsmpc.system import load_system
@@ -127,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
     t_written = time.perf_counter()
 
     pngs: list[Path] = []
+    ds = load_dataset(out, system=system)
     if args.no_plots:
         from gemsmpc.report import data_figures as plots
 
@@ -136,15 +138,19 @@ def run(args: argparse.Namespace) -> int:
     else:
         from gemsmpc.report.data_figures import plot_all
 
-        pngs = plot_all(load_dataset(out, system=system), out, plant=plant)
+        pngs = plot_all(ds, out, plant=plant)
+    t_plots = time.perf_counter()
+    report, cov_files = write_coverage(ds, out, plots=not args.no_plots, system=system)
     t_end = time.perf_counter()
     timing = {
         "campaign_s": round(campaign.wall_time_s, 3),
         "write_s": round(t_written - t_write, 3),
-        "plots_s": round(t_end - t_written, 3),
+        "plots_s": round(t_plots - t_written, 3),
+        "coverage_s": round(t_end - t_plots, 3),
         "total_s": round(t_end - t_start, 3),
     }
-    update_generation(out, command="gemsmpc data", timing=timing, plots=[p.name for p in pngs])
+    update_generation(out, command="gemsmpc data", timing=timing, plots=[p.name for p in pngs],
+                      coverage=[p.name for p in cov_files])
 
     c = meta["counts"]
     sp = meta["split"]
@@ -174,10 +180,13 @@ def run(args: argparse.Namespace) -> int:
             f"  near ({where}) {tol}: {op['count']} records "
             f"({op['train']} train, {op['test']} test)"
         )
+    lines.append(f"  coverage      {brief_line(report)}")
     lines.append(f"  wrote         {out / 'campaign.parquet'}, {out / 'metadata.json'}")
-    for p in pngs:
+    for p in (*pngs, *cov_files):
         lines.append(f"                {p}")
     if note:
         lines.append(f"  note          {note}")
     print("\n".join(lines), file=sys.stdout)
+    for w in report["warnings"]:
+        print(f"gemsmpc data: warning: {w}", file=sys.stderr)
     return 0

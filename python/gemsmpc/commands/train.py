@@ -141,7 +141,19 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     check_args(args)
     ds = load_dataset(args.data)
+    warn_thin_coverage(ds)
     return train_dataset(ds, args, t_start)
+
+
+def warn_thin_coverage(ds: Any) -> None:
+    """Print the coverage report's warnings (`gemsmpc.plant.coverage`: a reference point of
+    the protocol where the data is thin) on stderr, as `gemsmpc data` / `import` do."""
+    import sys
+
+    from gemsmpc.plant.coverage import coverage_report
+
+    for w in coverage_report(ds)["warnings"]:
+        print(f"gemsmpc train: warning: {w}", file=sys.stderr)
 
 
 def check_args(args: argparse.Namespace) -> tuple[str, Any, tuple[str, ...]]:

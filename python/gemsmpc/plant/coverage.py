@@ -241,6 +241,16 @@ def summary_lines(report: dict[str, Any], system: Any) -> list[str]:
     return lines
 
 
+def brief_line(report: dict[str, Any]) -> str:
+    """One line: the points, how many are thin, the smallest box coverage."""
+    thin = sum(p["thin"] for p in report["points"])
+    cov = [(e["covered_share"], n) for g in ("states", "inputs")
+           for n, e in report["box"][g].items()]
+    low, name = min(cov) if cov else (1.0, "-")
+    return (f"{len(report['points'])} reference point(s), {thin} thin (< {THIN_RECORDS} "
+            f"records near); box bins covered >= {low:.0%} ({name} least)")
+
+
 def write_coverage(ds: Any, directory: str | os.PathLike[str], *, plots: bool = True,
                    system: Any = None) -> tuple[dict[str, Any], list[Path]]:
     """Write the coverage report of ``ds`` (JSON, `COVERAGE_NAME`) and, with ``plots``, its

@@ -164,8 +164,8 @@ def _wanted(system: Any, spec: ImportSpec) -> dict[str, str]:
         if col in out:
             raise ValueError(f"column {col!r} is given for both {out[col]} and {desc}")
         out[col] = desc
-    for col, desc in ((spec.cycle, "the cycle column (--cycle)"),
-                      (spec.failed, "the failure column (--failed)")):
+    for col, desc in ((spec.cycle, "the cycle column, --cycle"),
+                      (spec.failed, "the failure column, --failed")):
         if col is None:
             continue
         if col in out:
@@ -383,7 +383,7 @@ def import_logs(path: str | Path, system: Any, spec: ImportSpec | None = None) -
         if (frac | big).any():
             i = _first(frac | big)
             raise _fail(p, f"{t.where(i)}, column {spec.cycle!r} (the cycle column): "
-                           f"{cyc_f[i]!r} is not an integer cycle number")
+                           f"{float(cyc_f[i])!r} is not an integer cycle number")
         cycle = np.where(bad_cyc, 0, cyc_f).astype(np.int64)
     else:
         cycle = np.arange(n_rows, dtype=np.int64)  # a dropped row leaves a gap
@@ -397,8 +397,8 @@ def import_logs(path: str | Path, system: Any, spec: ImportSpec | None = None) -
         i = _first(invalid)
         cols = [(col_of[n], xs[i, j]) for j, n in enumerate(system.state_names)]
         cols += [(col_of[n], us[i, j]) for j, n in enumerate(system.input_names)]
-        bad = [f"column {c!r} is {v!r}" if not np.isnan(v) else f"column {c!r} is empty/NaN"
-               for c, v in cols if not np.isfinite(v)]
+        bad = [f"column {c!r} is {float(v)!r}" if not np.isnan(v) else
+               f"column {c!r} is empty/NaN" for c, v in cols if not np.isfinite(v)]
         if not bad:
             bad = [f"column {spec.cycle or spec.failed!r} is empty/NaN"]
         raise _fail(p, f"{t.where(i)}: {bad[0]} ({n_invalid} row(s) with NaN, inf or an "
