@@ -51,6 +51,22 @@ def test_writes_dataset_and_summary(run_dir):
     assert f"near (2 °CA, 2.2 bar) ±0.5/±0.1: {ops[1]['count']} records" in text
 
 
+def test_writes_the_coverage_report(run_dir):
+    out, text = run_dir
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["generation"]["coverage"] == ["coverage.json", "coverage.png"]
+    cov = json.loads((out / "coverage.json").read_text())
+    assert cov["n_records"] == 2000 and cov["data_sha256"] == meta["data_sha256"]
+    # the reference schedule's four points, then the campaign's two
+    assert len(cov["points"]) == 6
+    ops = {tuple(p["values"]): p["records"] for p in cov["points"]}
+    for o in meta["operating_point_counts"]:  # the campaign's counts, the same rule
+        assert ops[(o["ca50"], o["imep"])] == o["count"]
+    thin = sum(p["thin"] for p in cov["points"])
+    assert f"coverage      6 reference point(s), {thin} thin (< 200 records near)" in text
+    assert imread(out / "coverage.png").shape[1] > 1000
+
+
 @pytest.mark.parametrize("name", PNGS)
 def test_pngs_are_real_figures(run_dir, name):
     out, _ = run_dir
@@ -104,6 +120,7 @@ def test_same_settings_regenerate_identically(tmp_path, capsys):
     assert "identical settings" in capsys.readouterr().out
     assert (out / "campaign.parquet").read_bytes() == first  # deterministic file bytes
     assert not any((out / p).exists() for p in PNGS)
+    assert (out / "coverage.json").is_file() and not (out / "coverage.png").exists()
 
 
 def test_force_overwrites(tmp_path, capsys):
