@@ -140,6 +140,7 @@ def operating_point_counts(x: F64, is_train: Bool, system: Any = None) -> list[d
     operating state under its name, the tolerance under "tol_" + name, and the counts
     (count, train, test). An empty list for a system without operating points.
     """
+    from gemsmpc.plant.coverage import ReferencePoint, near_mask
     from gemsmpc.system import load_system
 
     sys_ = load_system(system)
@@ -147,13 +148,12 @@ def operating_point_counts(x: F64, is_train: Bool, system: Any = None) -> list[d
     x = np.asarray(x)
     is_train = np.asarray(is_train, dtype=np.bool_)
     _check_shape("x", x, (x.shape[0], sys_.dims.n_x), "(n, n_x)", sys_)
-    idx = [sys_.state_index(name) for name in cp.operating_states]
     out = []
     for point in cp.operating_points:
-        near = np.ones(x.shape[0], dtype=np.bool_)
-        for i, (j, v) in enumerate(zip(idx, point, strict=True)):
-            hit = np.abs(x[:, j] - v) <= cp.operating_tolerance[i]
-            near = hit if i == 0 else near & hit
+        # the coverage report's rule (one home): x_k within every tolerance, inclusive
+        near = near_mask(sys_, x, ReferencePoint(states=cp.operating_states, values=point,
+                                                 half_width=cp.operating_tolerance,
+                                                 sources=("operating_point",)))
         row: dict[str, Any] = {n: v for n, v in zip(cp.operating_states, point, strict=True)}
         row.update({f"tol_{n}": t for n, t in zip(cp.operating_states, cp.operating_tolerance,
                                                     strict=True)})
