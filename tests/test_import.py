@@ -383,3 +383,30 @@ def test_a_failed_write_leaves_nothing(tmp_path, monkeypatch):
     src = write_csv(tmp_path / "logs.csv", _columns())
     assert _import(src, tmp_path / "a" / "b" / "data")[0] == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["logs.csv"]
+
+
+def test_the_engines_campaign_as_logs_imports_to_the_same_records(tmp_path):
+    """A campaign of the virtual engine written out as a log (one row per cycle, inputs
+    under other names, a misfire column) imports to the campaign's own records."""
+    from gemsmpc.plant.campaign import operating_point_counts, run_campaign
+
+    engine = load_system("virtual-engine")
+    c = run_campaign(600, 3, progress=False, system=engine)
+    x = np.vstack([c.x, c.x_next[-1:]])
+    u = np.vstack([c.u, c.u[-1:]])
+    misfire = np.concatenate([[False], c.failed])  # the flag of each row's own state
+    cols = {"cycle": list(range(601)), "NVO_degCA": u[:, 0].tolist(), "tf": u[:, 1].tolist(),
+            "tw": u[:, 2].tolist(), "imep": x[:, 1].tolist(), "ca50": x[:, 0].tolist(),
+            "dpmax": x[:, 2].tolist(), "misfire": misfire.tolist()}
+    src = write_parquet(tmp_path / "bench.parquet", cols)
+    out = tmp_path / "data"
+    rc, text = _run(["import", "--from", str(src), "--out", str(out), "--map", "nvo=NVO_degCA",
+                     "--cycle", "cycle", "--failed", "misfire", "--no-plots"])
+    assert rc == 0
+    ds = load_dataset(out, system=engine)
+    for name in ("x", "u", "x_next", "failed", "is_train", "cycle"):
+        assert np.array_equal(getattr(ds, name), getattr(c, name)), name
+    meta = ds.metadata
+    assert meta["operating_point_counts"] == operating_point_counts(c.x, c.is_train, engine)
+    assert meta["counts"]["misfires"] == int(c.failed.sum())
+    assert "near (2 °CA, 2.2 bar) ±0.5 °CA/±0.1 bar" in text
