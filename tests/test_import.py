@@ -410,3 +410,25 @@ def test_the_engines_campaign_as_logs_imports_to_the_same_records(tmp_path):
     assert meta["operating_point_counts"] == operating_point_counts(c.x, c.is_train, engine)
     assert meta["counts"]["misfires"] == int(c.failed.sum())
     assert "near (2 °CA, 2.2 bar) ±0.5 °CA/±0.1 bar" in text
+
+
+def test_figures_with_plots(tmp_path, capsys):
+    src = write_csv(tmp_path / "logs.csv", _columns())
+    out = tmp_path / "data"
+    rc, text = _run(["import", "--system", str(TANK_FILE), "--from", str(src), "--out",
+                     str(out)])
+    assert rc == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "campaign.parquet", "coverage.json", "coverage.png", "data_histograms.png",
+        "data_timeseries.png", "metadata.json"]
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["generation"]["coverage"] == ["coverage.json", "coverage.png"]
+    assert sorted(meta["generation"]["plots"]) == ["data_histograms.png", "data_timeseries.png"]
+    from matplotlib.image import imread
+
+    assert imread(out / "coverage.png").shape[1] >= 1000
+    # the thin references of the protocol, one warning line each (159 records in all)
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(e.startswith("gemsmpc import: warning: a reference of the "
+                                              "protocol, T = (34") for e in err)
+    assert "near (340 K) ±4 K:" in text

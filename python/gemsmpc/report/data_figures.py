@@ -433,7 +433,8 @@ def plot_coverage(ds: Any, report: dict[str, Any], path: str | os.PathLike[str],
     points = report["points"]
     pair = next((p["states"][:2] for p in points if len(p["states"]) >= 2), None)
     ncol = max(n_x, n_u)
-    fig = Figure(figsize=(3.6 * ncol + (5.0 if pair else 0.0), 6.5), layout="constrained")
+    fig = Figure(figsize=(max(10.0, 3.6 * ncol + (5.0 if pair else 0.0)), 6.5),
+                 layout="constrained")
     grid = fig.add_gridspec(2, ncol + (2 if pair else 0))
 
     def panel(ax: Any, values: F64, entry: dict[str, Any], label: str, unit: str) -> None:
@@ -485,8 +486,8 @@ def plot_coverage(ds: Any, report: dict[str, Any], path: str | os.PathLike[str],
         ax.set_xlabel(axis_label(sys_.state_labels[a], sys_.state_units[a]))
         ax.set_ylabel(axis_label(sys_.state_labels[b], sys_.state_units[b]))
         ax.set_title("records near each reference point (red: thin)", fontsize=9)
-    fig.suptitle(f"Coverage of {report['n_records']} records: box bins with >= "
-                 f"{COVERED_BIN_RECORDS} records dark; reference points green, thin ones red")
+    fig.suptitle(f"Coverage of {report['n_records']} records: bins with >= "
+                 f"{COVERED_BIN_RECORDS} records dark; reference points green, thin red")
     buf = io.BytesIO()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
