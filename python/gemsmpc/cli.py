@@ -20,9 +20,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-# Each entry is a module in `gemsmpc.commands` with `add_parser(subparsers)` and `run(args)`.
-COMMANDS: list[str] = ["data", "train", "bench", "policy", "export", "study", "report",
+# Each entry is a subcommand, a module in `gemsmpc.commands` with `add_parser(subparsers)` and
+# `run(args)`, of the same name unless `_MODULES` names it (`import` is a Python keyword).
+COMMANDS: list[str] = ["data", "import", "train", "bench", "policy", "export", "study", "report",
                        "paper"]
+_MODULES = {"import": "import_logs"}
 #: Environment variable that turns on tracebacks (any value but "", "0", "false", "no").
 DEBUG_ENV = "GEMSMPC_DEBUG"
 _MAX_MESSAGE = 600
@@ -48,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        module = importlib.import_module(f"gemsmpc.commands.{name}")
+        module = importlib.import_module(f"gemsmpc.commands.{_MODULES.get(name, name)}")
         p = module.add_parser(sub)
         add_system_option(p)
         # also accepted after the subcommand; SUPPRESS keeps the top-level value otherwise
