@@ -26,6 +26,7 @@ share it.
 
 from __future__ import annotations
 
+import math
 from types import ModuleType
 from typing import Any
 
@@ -34,7 +35,7 @@ import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
-__all__ = ["rhs", "integrate"]
+__all__ = ["CSTRConstantPlant", "CSTRPlant", "ResidualLaw", "integrate", "mean_next", "parameters", "rhs"]
 
 # --- Parameters, each as in do-mpc's examples/CSTR/template_model.py (commit above) ---
 K0_AB = 1.287e12  # K0_ab [1/h]
@@ -73,6 +74,7 @@ def rhs(x: Any, u: Any, alpha: Any = 1.0, beta: Any = 1.0, xp: ModuleType = np) 
     numpy (default): x (..., 4), u (..., 2), alpha, beta scalars or (...) arrays; returns
     (..., 4) (leading dimensions broadcast). CasADi (``xp=casadi``): x, u column vectors
     (SX/MX/DM) of 4 and 2 entries, alpha, beta scalars or symbols; returns a 4×1 vertcat.
+    ``xp=math``: x, u sequences of floats; returns a 4-tuple of floats.
     """
     ca, cb, tr, tk = _parts(x, 4, xp)
     f, qdot = _parts(u, 2, xp)
@@ -90,10 +92,16 @@ def rhs(x: Any, u: Any, alpha: Any = 1.0, beta: Any = 1.0, xp: ModuleType = np) 
     d_tk = (qdot + K_W * A_R * (tr - tk)) / (M_K * CP_K)
     if xp is np:
         return np.stack(np.broadcast_arrays(d_ca, d_cb, d_tr, d_tk), axis=-1)
-    return xp.vertcat(d_ca, d_cb, d_tr, d_tk)
+    if hasattr(xp, "vertcat"):  # CasADi
+        return xp.vertcat(d_ca, d_cb, d_tr, d_tk)
+    return (d_ca, d_cb, d_tr, d_tk)  # xp=math on floats (the fast scalar step)
 
 
-SUBSTEPS = 20  # RK4 substeps per sampling period (checked against CVODES in the tests)
+#: RK4 substeps per sampling period. Against CVODES (abstol 1e-14, reltol 1e-13) on 1,000
+#: random steps with states in their boxes (T_R in [50, 145]), inputs in theirs and
+#: alpha, beta of the noise law, the largest relative error per state was 1.0e-8 with 40,
+#: 4.2e-9 with 50, 2.6e-10 with 100 substeps (tests/test_cstr.py asserts 1e-8).
+SUBSTEPS = 50
 
 
 def integrate(
@@ -112,6 +120,9 @@ def integrate(
     alpha = np.asarray(alpha, dtype=np.float64)
     beta = np.asarray(beta, dtype=np.float64)
     h = dt / substeps
+    if x.shape == (4,) and u.shape == (2,) and alpha.ndim == 0 and beta.ndim == 0:
+        return np.array(_integrate_floats(x.tolist(), u.tolist(), float(alpha), float(beta),
+                                          h, substeps))
     for _ in range(substeps):
         k1 = rhs(x, u, alpha, beta)
         k2 = rhs(x + 0.5 * h * k1, u, alpha, beta)
@@ -119,3 +130,185 @@ def integrate(
         k4 = rhs(x + h * k3, u, alpha, beta)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
+
+
+def _integrate_floats(
+    x: list[float], u: list[float], alpha: float, beta: float, h: float, substeps: int
+) -> list[float]:
+    """`integrate` of one state on Python floats (the same RK4 on `rhs`, xp=math; about 10
+    times faster than numpy on (4,) arrays: the campaign steps one record at a time)."""
+    for _ in range(substeps):
+        k1 = rhs(x, u, alpha, beta, xp=math)
+        k2 = rhs([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], u, alpha, beta, xp=math)
+        k3 = rhs([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], u, alpha, beta, xp=math)
+        k4 = rhs([a + h * b for a, b in zip(x, k3, strict=True)], u, alpha, beta, xp=math)
+        x = [a + (h / 6.0) * (p + 2.0 * q + 2.0 * r + s)
+             for a, p, q, r, s in zip(x, k1, k2, k3, k4, strict=True)]
+    return x
+
+
+# --- this project's reading of the uncertainty (issue 22; fixed before any controller ran) ---
+#: alpha = 1 + ALPHA_SD w_1, beta = 1 + BETA_SD w_2, w ~ N(0, I_2): do-mpc's scenario values
+#: alpha in {1, 1.05, 0.95}, beta in {1, 1.1, 0.9} (template_mpc.py) are the mean and ±1 sd.
+ALPHA_SD = 0.05
+BETA_SD = 0.1
+#: Gauss-Hermite nodes per noise dimension of `mean` (11 x 11 = 121 integrations). At do-mpc's
+#: x0 and u = (20, -3000) the relative difference to 15 x 15 nodes was at most 1.3e-8 (C_a;
+#: 9 x 9: 1.7e-7, 5 x 5: 1.5e-5), i.e. below 3e-7 of the residual's standard deviation.
+#: More nodes reach |w| > 6, where alpha < 0.7 makes 2A -> D stiff for the RK4 step.
+QUADRATURE_NODES = 11
+#: Inputs of the do-mpc protocol: the start x0 and its reference (examples/CSTR/main.py).
+X0_DOMPC = (0.8, 0.5, 134.14, 130.0)
+
+
+def parameters(w: Any) -> tuple[F64, F64]:
+    """(alpha, beta) of the noise w (..., 2), standard normal (the law above)."""
+    w = np.asarray(w, dtype=np.float64)
+    return 1.0 + ALPHA_SD * w[..., 0], 1.0 + BETA_SD * w[..., 1]
+
+
+def _nodes(n: int) -> tuple[F64, F64]:
+    """(n*n, 2) Gauss-Hermite nodes of N(0, I_2) and their (n*n,) weights (sum 1)."""
+    z, wt = np.polynomial.hermite_e.hermegauss(n)
+    wt = wt / wt.sum()
+    zz = np.stack(np.meshgrid(z, z, indexing="ij"), axis=-1).reshape(-1, 2)
+    return zz, np.outer(wt, wt).reshape(-1)
+
+
+def mean_next(x: Any, u: Any, nodes: int = QUADRATURE_NODES) -> F64:
+    """E[x_{k+1} | x, u] over w ~ N(0, I_2) by nodes × nodes Gauss-Hermite quadrature,
+    (..., 4) for x (..., 4), u (..., 2). Not the nominal step: alpha sits in an exponent,
+    so E[Φ(x, u; alpha, beta)] ≠ Φ(x, u; 1, 1)."""
+    x = np.asarray(x, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    zz, wt = _nodes(nodes)
+    a, b = parameters(zz)
+    shape = (*lead, len(wt))
+    xs = np.broadcast_to(np.expand_dims(np.broadcast_to(x, (*lead, 4)), -2), (*shape, 4))
+    us = np.broadcast_to(np.expand_dims(np.broadcast_to(u, (*lead, 2)), -2), (*shape, 2))
+    out = integrate(xs, us, np.broadcast_to(a, shape), np.broadcast_to(b, shape))
+    return np.asarray(np.einsum("...nj,n->...j", out, wt))
+
+
+def _steady(x0: F64, u: F64, fn: Any) -> F64:
+    from scipy.optimize import root
+
+    scale = np.array([1.0, 1.0, 100.0, 100.0])
+    sol = root(lambda z: (fn(z * scale) - z * scale) / scale, x0 / scale, method="hybr",
+               options={"xtol": 1e-13})
+    x = sol.x * scale
+    if not sol.success or not np.all(np.abs(fn(x) - x) <= 1e-9 * scale):
+        raise ValueError(f"no steady state of the CSTR found under u = {u.tolist()} "
+                         f"({sol.message})")
+    return np.asarray(x)
+
+
+def _checked_step(x: F64, u: F64, alpha: float, beta: float) -> F64:
+    """One plant step (4,); with 10x the substeps if the RK4 step is not finite (alpha far
+    below 1, |w_1| > 6, makes 2A -> D stiff)."""
+    out = np.asarray(integrate(x, u, alpha, beta), dtype=np.float64).reshape(4)
+    if not np.all(np.isfinite(out)):
+        out = np.asarray(integrate(x, u, alpha, beta, substeps=10 * SUBSTEPS)).reshape(4)
+    return out
+
+
+class ResidualLaw:
+    """The CSTR's true one-step law as the truth ceiling reads it (`gemsmpc.models.truth`):
+    `f(x, u)` the conditional mean (`mean_next`), `residual(x, w, u)` = Φ(x, u; alpha(w),
+    beta(w)) − f(x, u) on all four states (..., 4).
+
+    The package's residual models are conditioned on the state only (docs/method.md, 3.);
+    the CSTR's residual also depends on u (mostly through F over the step). `residual`
+    without u takes `u = reference_input` (the steady input of the do-mpc reference,
+    `CSTRPlant.REFERENCE_INPUT`): the truth ceiling is then the best state-conditioned
+    decoder at that input, not the exact law at every input (docs/cstr.md measures the gap).
+    """
+
+    #: The truth ceiling's sampling box of the residual states: the state boxes, T_R up to
+    #: 145 °C (the closed loop crosses the soft limit 140).
+    TRUTH_STATE_BOX: tuple[tuple[float, float], ...] = (
+        (0.1, 2.0), (0.1, 2.0), (50.0, 145.0), (50.0, 140.0))
+
+    def __init__(self, reference_input: Any) -> None:
+        self.reference_input = np.asarray(reference_input, dtype=np.float64)
+
+    def f(self, x: Any, u: Any) -> F64:
+        return mean_next(x, u)
+
+    def residual(self, x: Any, w: Any, u: Any = None) -> F64:
+        x = np.asarray(x, dtype=np.float64)
+        u = self.reference_input if u is None else np.asarray(u, dtype=np.float64)
+        a, b = parameters(w)
+        return np.asarray(integrate(x, u, a, b) - mean_next(x, u))
+
+
+class CSTRPlant:
+    """The CSTR as a `gemsmpc.Plant` (system ``cstr``): x (4,) = (C_a, C_b, T_R, T_K),
+    u (2,) = (F, Q_dot), w (2,) standard normal, drawn afresh every step: alpha =
+    1 + 0.05 w_1, beta = 1 + 0.1 w_2 (i.i.d. per step); one step is T_STEP = 0.005 h.
+
+    No `failed`: the CSTR has no failure flag (T_R > 140 °C is a chance constraint, counted
+    by the metrics)."""
+
+    #: The input the truth law's state-only residual is taken at (`ResidualLaw`): the safe
+    #: input of systems/cstr.toml, F at its lower bound 5 1/h and the Q_dot whose mean-dynamics
+    #: steady state holds C_b = 0.6 mol/l (T_R = 123.1 °C there).
+    REFERENCE_INPUT: tuple[float, float] = (5.0, -3301.4)
+
+    def step(self, x: F64, u: F64, w: F64) -> F64:
+        """x_{k+1} (4,) = Φ(x, u; alpha(w), beta(w)) over one sampling period."""
+        a, b = parameters(w)
+        return _checked_step(x, u, float(a), float(b))
+
+    def mean(self, x: F64, u: F64) -> F64:
+        """E[x_{k+1} | x, u] (4,) by Gauss-Hermite quadrature (`mean_next`); leading
+        dimensions broadcast."""
+        return mean_next(x, u)
+
+    def nominal(self, x: F64, u: F64) -> F64:
+        """Φ(x, u; 1, 1): the step at do-mpc's nominal parameters (not the mean)."""
+        return np.asarray(integrate(x, u, 1.0, 1.0))
+
+    def steady_state(self, u: F64) -> F64:
+        """A steady state x* = mean(x*, u) (4,) of the *mean* dynamics under the constant u:
+        the one reached from do-mpc's x0 by the nominal dynamics (settled over 10 h),
+        then refined on the mean map."""
+        u = np.asarray(u, dtype=np.float64).reshape(2)
+        x = np.array(X0_DOMPC)
+        for _ in range(200):
+            x = integrate(x, u, 1.0, 1.0, dt=0.05, substeps=25)
+        return _steady(x, u, lambda z: mean_next(z, u))
+
+    def residual_law(self) -> ResidualLaw:
+        """The true one-step law for the truth ceiling (`ResidualLaw`)."""
+        return ResidualLaw(self.REFERENCE_INPUT)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class CSTRConstantPlant(CSTRPlant):
+    """The CSTR with alpha, beta constant through each run (system ``cstr-constant``): do-mpc's
+    own assumption, on which its multi-stage design is at home.
+
+    The study calls `begin_run(w)` at the start of every closed-loop run with a standard
+    normal draw of the run's own stream (the same for every controller); alpha, beta are then
+    the law above of that w, held for the whole run, and `step` ignores its w. Before the
+    first `begin_run` (e.g. in the excitation campaign, one long run) the first step's w
+    fixes them. Marginally over runs a step has the law of `CSTRPlant`'s, so `mean` and the
+    truth law are the same."""
+
+    def __init__(self) -> None:
+        self.params: tuple[float, float] | None = None
+
+    def begin_run(self, w: F64) -> None:
+        a, b = parameters(np.asarray(w, dtype=np.float64).reshape(2))
+        self.params = (float(a), float(b))
+
+    def step(self, x: F64, u: F64, w: F64) -> F64:
+        if self.params is None:
+            self.begin_run(w)
+        assert self.params is not None
+        a, b = self.params
+        return _checked_step(x, u, a, b)
