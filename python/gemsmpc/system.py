@@ -53,8 +53,13 @@ __all__ = [
 
 #: Folder of the shipped system files (inside the package, so in the wheel).
 SYSTEMS_DIR = Path(__file__).resolve().parent / "systems"
-#: Kinds of declared metrics: the share of outcomes of a state >= / <= a threshold.
-METRIC_KINDS: tuple[str, ...] = ("share_ge", "share_le")
+#: Kinds of declared metrics (`MetricSpec`): the share of outcomes of a state >= / <= a
+#: threshold, the mean and the per-run largest excess of a state over a threshold, and the
+#: input effort (the only kind without a state and a threshold).
+METRIC_KINDS: tuple[str, ...] = ("share_ge", "share_le", "mean_excess", "max_excess",
+                                 "input_effort")
+#: The declared metric kinds that read a state and a threshold.
+STATE_METRIC_KINDS: tuple[str, ...] = ("share_ge", "share_le", "mean_excess", "max_excess")
 #: Normalisations of the learned models' signals.
 NORMALISATIONS: tuple[str, ...] = ("zscore",)
 #: Start policies of the reference (besides explicit state values).
@@ -131,13 +136,16 @@ class FailureSpec:
 
 @dataclass(frozen=True)
 class MetricSpec:
-    """A declared metric: the share of outcomes of `state` >= (`share_ge`) or <=
-    (`share_le`) `threshold`."""
+    """A declared metric (docs/systems.md; computed in `gemsmpc.experiments.metrics`):
+    `share_ge` / `share_le` the share of outcomes of `state` >= / <= `threshold`;
+    `mean_excess` the mean over all outcomes of max(0, state − threshold); `max_excess` the
+    largest such excess of a run, averaged over runs; `input_effort` the mean over steps
+    of Σ_j ((u_j,k − u_j,k−1) / span_j)² (no `state`, no `threshold`)."""
 
     name: str
     kind: str
-    state: str
-    threshold: float
+    state: str = ""
+    threshold: float | None = None
 
 
 # --- the excitation campaign's design (the [campaign] table) -----------------------------------
@@ -535,6 +543,17 @@ class System:
             if kind not in METRIC_KINDS:
                 raise c.fail(f"{k}.kind", f"must be one of {', '.join(METRIC_KINDS)}, got "
                              f"{kind!r}")
+            if kind not in STATE_METRIC_KINDS:
+                for key, given in (("state", m.state != ""), ("threshold", m.threshold is not None)):
+                    if given:
+                        raise c.fail(f"{k}.{key}", f"a metric of kind {kind!r} takes no {key}")
+                out.append(MetricSpec(name=name, kind=kind))
+                continue
+            if m.state == "":
+                raise c.fail(f"{k}.state", f"missing key (a {kind} metric needs a state)")
+            if m.threshold is None:
+                raise c.fail(f"{k}.threshold", f"missing key (a {kind} metric needs a "
+                             "threshold)")
             state = c.string(m.state, f"{k}.state")
             if state not in by_name:
                 raise c.fail(f"{k}.state", f"{state!r} is not a state (states: "
@@ -750,8 +769,8 @@ class System:
             d["failure"] = _drop_none({"name": f.name, "state": f.state, "below": f.below,
                                        "above": f.above, "count_metric": f.count_metric})
         if self.metrics:
-            d["metric"] = [{"name": m.name, "kind": m.kind, "state": m.state,
-                            "threshold": m.threshold} for m in self.metrics]
+            d["metric"] = [_drop_none({"name": m.name, "kind": m.kind, "state": m.state or None,
+                                       "threshold": m.threshold}) for m in self.metrics]
         if self.solver:
             d["solver"] = dict(self.solver)
         cp = self.campaign
@@ -826,8 +845,7 @@ class System:
             failure = FailureSpec(**_table(c, top["failure"], "failure", ("name", "state"),
                                             ("below", "above", "count_metric")))
         metrics = tuple(
-            MetricSpec(**_table(c, m, f"metric[{i}]", ("name", "kind", "state", "threshold"),
-                                 ()))
+            MetricSpec(**_table(c, m, f"metric[{i}]", ("name", "kind"), ("state", "threshold")))
             for i, m in enumerate(_array_of_tables(c, top.get("metric", []), "metric"))
         )
         campaign = CampaignSpec()

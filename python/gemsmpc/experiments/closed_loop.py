@@ -20,7 +20,12 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc.controllers.base import Controller
-from gemsmpc.experiments.protocol import StudySettings, plan_check_entropy, run_noise
+from gemsmpc.experiments.protocol import (
+    StudySettings,
+    plan_check_entropy,
+    run_draw,
+    run_noise,
+)
 from gemsmpc.plant.interface import Plant, plant_failed
 from gemsmpc.system import System, load_system
 
@@ -127,7 +132,9 @@ def simulate_run(
     controllers) has each successful plan checked (the `plan_*` columns); the check runs
     after the solve's timing and draws from its own stream. `system` (default: the
     settings' system) gives the columns, the input box and the failure rule
-    (`plant_failed`); x0 (n_x,), u_start (n_u,) in its units.
+    (`plant_failed`); x0 (n_x,), u_start (n_u,) in its units. A plant with a
+    `begin_run(w)` method gets the run's own draw `run_draw(seed, run, noise_dim)` before the
+    first cycle (a plant whose parameters are drawn once per run holds them from it).
     """
     sys_ = settings.system if system is None else load_system(system)
     d = sys_.dims
@@ -145,6 +152,9 @@ def simulate_run(
     failed_col = out[failure_column(sys_)]
     u_low, u_high = sys_.u_low, sys_.u_high
     controller.reset()
+    begin_run = getattr(plant, "begin_run", None)
+    if callable(begin_run):
+        begin_run(run_draw(settings.seed, run, sys_.noise_dim))
     x = np.asarray(x0, dtype=np.float64).copy()
     if x.shape != (d.n_x,):
         raise ValueError(f"x0: expected shape ({d.n_x},) = (n_x,) of system {sys_.name!r}, "

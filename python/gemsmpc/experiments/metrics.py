@@ -14,7 +14,15 @@ per state:
 - `<t>_variance_across_runs`: mean over cycles of the across-run variance (ddof = 1) at
   each cycle (the spread between runs only, without the mean trajectory's movement).
 - declared metrics (`[[metric]]` of the system file): `share_ge` / `share_le`, the fraction
-  (0–1) of values of their state ≥ / ≤ their threshold (`share_<state>_ge_<threshold>`).
+  (0–1) of values of their state ≥ / ≤ their threshold (`share_<state>_ge_<threshold>`);
+  `mean_excess`, the mean of max(0, y − threshold) over all values (the time-average
+  excess, 0 for a run that never crosses); `max_excess`, the mean over runs of each run's
+  largest excess max_k max(0, y_k − threshold) (the expected worst excess of one run);
+  `input_effort`, the mean over runs and steps k = 1..K−1 of
+  Σ_j ((u_j,k − u_j,k−1) / span_j)² (input moves in units of the input box; the first
+  cycle has no predecessor in the trajectories and is left out; NaN for K = 1). All three
+  are linear in the run weights, like the shares: their bootstrap replicates need no
+  correction.
 - `rmse_<t>`: RMSE over cycles of the run-mean trajectory of t against its reference.
 - `violation_<state>`: the fraction of values of every state outside its constraint box
   (the chance constraints of the OCPs bound this share per state).
@@ -42,21 +50,24 @@ CYCLE_TIME_S = 0.08
 
 class Trajectories:
     """One controller's outcome trajectories: per state name (R, K) arrays, per tracked
-    state its reference (K,) (physical units).
+    state its reference (K,), optionally per input name the applied inputs (R, K)
+    (physical units; the `input_effort` metric needs them).
 
-    `Trajectories(states={name: (R, K)}, refs={tracked name: (K,)})`; the old form
+    `Trajectories(states={name: (R, K)}, refs={tracked name: (K,)}, inputs={name: (R, K)})`;
+    the old form
     `Trajectories(y_1, ..., ref_1, ...)` (or by keyword) takes the default system's tracked
     states and their references, in order. Attributes: `t.<state>` is `states[<state>]`,
     `t.ref_<state>` is `refs[<state>]`.
     """
 
-    __slots__ = ("refs", "states")
+    __slots__ = ("inputs", "refs", "states")
 
     def __init__(
         self,
         *legacy: F64,
         states: Mapping[str, F64] | None = None,
         refs: Mapping[str, F64] | None = None,
+        inputs: Mapping[str, F64] | None = None,
         **legacy_named: F64,
     ) -> None:
         if legacy or legacy_named:
@@ -93,8 +104,14 @@ class Trajectories:
                 raise ValueError(f"references must be ({k},), got {r.shape} for {name}")
         if first.shape[0] < 1 or k < 1:
             raise ValueError("trajectories need at least one run and one cycle")
+        ins = {k_: np.asarray(v) for k_, v in (inputs or {}).items()}
+        for name, v in ins.items():
+            if v.shape != first.shape:
+                raise ValueError(f"inputs must be {first.shape} like the states, got "
+                                 f"{v.shape} for {name}")
         object.__setattr__(self, "states", st)
         object.__setattr__(self, "refs", rf)
+        object.__setattr__(self, "inputs", ins)
 
     def __getattr__(self, name: str) -> F64:
         states = object.__getattribute__(self, "states")
@@ -121,7 +138,8 @@ class Trajectories:
         """The trajectories of runs `rows` (and cycles `cycles`)."""
         c = slice(None) if cycles is None else cycles
         return Trajectories(states={k: v[rows][:, c] for k, v in self.states.items()},
-                            refs={k: v[c] for k, v in self.refs.items()})
+                            refs={k: v[c] for k, v in self.refs.items()},
+                            inputs={k: v[rows][:, c] for k, v in self.inputs.items()})
 
 
 def _weights(c: npt.ArrayLike, n_runs: int) -> F64:
@@ -180,6 +198,32 @@ def share_outside(y: F64, low: float, high: float, c: npt.ArrayLike | None = Non
     return (c @ np.sum((y < low) | (y > high), axis=1)) / (c.sum(axis=1) * k)
 
 
+def mean_excess(y: F64, threshold: float, c: npt.ArrayLike | None = None) -> F64:
+    """(B,) mean of max(0, y − threshold) over all run × cycle values (weighted runs)."""
+    r, k = y.shape
+    c = _weights(np.ones(r) if c is None else c, r)
+    return (c @ np.sum(np.maximum(0.0, y - threshold), axis=1)) / (c.sum(axis=1) * k)
+
+
+def max_excess(y: F64, threshold: float, c: npt.ArrayLike | None = None) -> F64:
+    """(B,) weighted mean over runs of each run's largest excess max_k max(0, y − threshold)."""
+    r, _ = y.shape
+    c = _weights(np.ones(r) if c is None else c, r)
+    return (c @ np.max(np.maximum(0.0, y - threshold), axis=1)) / c.sum(axis=1)
+
+
+def input_effort(u: list[F64], span: list[float], c: npt.ArrayLike | None = None) -> F64:
+    """(B,) mean over runs and steps k = 1..K−1 of Σ_j ((u_j,k − u_j,k−1) / span_j)² for
+    the inputs u (each (R, K)) with box spans `span` (weighted runs; NaN for K = 1)."""
+    r, k = u[0].shape
+    c = _weights(np.ones(r) if c is None else c, r)
+    if k < 2:
+        return np.full(c.shape[0], np.nan)
+    per_run = sum(np.sum((np.diff(uj, axis=1) / sj) ** 2, axis=1)
+                  for uj, sj in zip(u, span, strict=True))
+    return (c @ per_run) / (c.sum(axis=1) * (k - 1))
+
+
 def rmse_of_mean(y: F64, ref: F64, c: npt.ArrayLike | None = None) -> F64:
     """(B,) RMSE over cycles of the (weighted) run-mean trajectory against ref (K,)."""
     r, _ = y.shape
@@ -193,8 +237,10 @@ MetricFn = Callable[[Trajectories, F64], F64]
 
 @dataclass(frozen=True)
 class RunMetric:
-    """One run metric: `name`, `kind` (variance, across_runs, share_ge, share_le, rmse,
-    violation), the `state` it reads, its threshold or box, and `fn(traj, C (B, R)) -> (B,)`."""
+    """One run metric: `name`, `kind` (variance, across_runs, share_ge, share_le,
+    mean_excess, max_excess, input_effort, rmse, violation), the `state` it reads ("" for
+    input_effort, which reads `inputs`), its threshold or box, and
+    `fn(traj, C (B, R)) -> (B,)`."""
 
     name: str
     kind: str
@@ -202,6 +248,7 @@ class RunMetric:
     fn: MetricFn
     low: float = float("nan")
     high: float = float("nan")
+    inputs: tuple[str, ...] = ()
 
 
 def _variance(s: str) -> MetricFn:
@@ -213,9 +260,13 @@ def _across(s: str) -> MetricFn:
 
 
 def _share(kind: str, s: str, threshold: float) -> MetricFn:
-    if kind == "share_ge":
-        return lambda t, c: share_ge(t.states[s], threshold, c)
-    return lambda t, c: share_le(t.states[s], threshold, c)
+    fn = {"share_ge": share_ge, "share_le": share_le, "mean_excess": mean_excess,
+          "max_excess": max_excess}[kind]
+    return lambda t, c: fn(t.states[s], threshold, c)
+
+
+def _effort(names: tuple[str, ...], span: list[float]) -> MetricFn:
+    return lambda t, c: input_effort([t.inputs[n] for n in names], span, c)
 
 
 def _rmse(s: str) -> MetricFn:
@@ -236,6 +287,12 @@ def run_metric_list(system: System | None = None) -> list[RunMetric]:
         out.append(RunMetric(f"{t}_variance", "variance", t, _variance(t)))
         out.append(RunMetric(f"{t}_variance_across_runs", "across_runs", t, _across(t)))
     for m in system.metrics:
+        if m.kind == "input_effort":
+            names = tuple(u.name for u in system.inputs)
+            span = [u.high - u.low for u in system.inputs]
+            out.append(RunMetric(m.name, m.kind, "", _effort(names, span), inputs=names))
+            continue
+        assert m.threshold is not None
         out.append(RunMetric(m.name, m.kind, m.state, _share(m.kind, m.state, m.threshold),
                              low=m.threshold, high=m.threshold))
     for t in tracked:
@@ -257,8 +314,12 @@ def run_metric_functions(system: System | None = None) -> dict[str, MetricFn]:
 
 
 def _applicable(metrics: list[RunMetric], traj: Trajectories) -> list[RunMetric]:
-    return [m for m in metrics
-            if m.state in traj.states and (m.kind != "rmse" or m.state in traj.refs)]
+    def holds(m: RunMetric) -> bool:
+        if m.kind == "input_effort":
+            return all(n in traj.inputs for n in m.inputs)
+        return m.state in traj.states and (m.kind != "rmse" or m.state in traj.refs)
+
+    return [m for m in metrics if holds(m)]
 
 
 def __getattr__(name: str) -> Any:

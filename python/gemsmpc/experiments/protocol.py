@@ -342,6 +342,14 @@ def plan_check_entropy(seed: int, run: int, cycle: int) -> list[int]:
     return [int(seed), int(run), int(cycle), 0x9C4EC]
 
 
+def run_draw(seed: int, run: int, noise_dim: int) -> F64:
+    """(noise_dim,) standard-normal draw of run `run` held through the run: what a plant's
+    optional `begin_run(w)` receives at the start of each closed-loop run (a stream of its
+    own, never touching `run_noise`; the same for every controller)."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(run), 0xC0257]))
+    return rng.standard_normal(int(noise_dim))
+
+
 def run_noise(seed: int, run: int, cycles: int, noise_dim: int | None = None) -> F64:
     """(cycles, noise_dim) standard-normal plant noise w_k of run `run` (`noise_dim`
     default: the virtual engine's, 2).

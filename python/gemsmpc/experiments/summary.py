@@ -74,6 +74,7 @@ def controller_arrays(
         c: _grid(table, c, runs, cycles)
         for c in (
             *states,
+            *system.input_names,
             *refs,
             "solve_time_s",
             "iterations",
@@ -93,6 +94,7 @@ def controller_arrays(
     traj = Trajectories(
         states={s: g[s].astype(np.float64) for s in states},
         refs={t: g[f"ref_{t}"][0].astype(np.float64) for t in system.reference.tracked},
+        inputs={u: g[u].astype(np.float64) for u in system.input_names if u in g},
     )
     return {"runs": runs, "traj": traj, **g, "failed": g[fail]}
 

@@ -295,9 +295,10 @@ class CSTRConstantPlant(CSTRPlant):
     The study calls `begin_run(w)` at the start of every closed-loop run with a standard
     normal draw of the run's own stream (the same for every controller); alpha, beta are then
     the law above of that w, held for the whole run, and `step` ignores its w. Before the
-    first `begin_run` (e.g. in the excitation campaign, one long run) the first step's w
-    fixes them. Marginally over runs a step has the law of `CSTRPlant`'s, so `mean` and the
-    truth law are the same."""
+    first `begin_run` (the excitation campaign, `make_plant`'s probe) every step draws its
+    own alpha, beta from its w, as `CSTRPlant`: the campaign's data have the law of
+    ``cstr``'s. Marginally over runs a step has `CSTRPlant`'s law, so `mean` and the truth
+    law are the same."""
 
     def __init__(self) -> None:
         self.params: tuple[float, float] | None = None
@@ -308,7 +309,6 @@ class CSTRConstantPlant(CSTRPlant):
 
     def step(self, x: F64, u: F64, w: F64) -> F64:
         if self.params is None:
-            self.begin_run(w)
-        assert self.params is not None
+            return super().step(x, u, w)
         a, b = self.params
         return _checked_step(x, u, a, b)

@@ -6,7 +6,10 @@ user's class satisfies it without inheriting from anything of this package. Opti
 methods: `failed(x_next) -> bool` (a failure flag such as the engine's misfire; without it
 the system file's `[failure]` rule decides, see `plant_failed`), `mean(x, u)` (the
 conditional mean E[x_{k+1} | x_k, u_k], needed only by the labelled baselines that know the
-plant: the oracle, the open loop, the truth ceiling) and `steady_state(u)`.
+plant: the oracle, the open loop, the truth ceiling), `steady_state(u)` and `begin_run(w)` (called
+by the closed loop before each run with a standard normal (noise_dim,) draw of the run's own
+stream, `gemsmpc.experiments.protocol.run_draw`: a plant whose parameters are constant
+through a run draws them from it).
 
 The plant's dimensions, names, boxes and safe input live in its `gemsmpc.system.System`
 (`system.make_plant()` builds the plant). `trim_input` and `initial_state` find the start
