@@ -27,7 +27,7 @@ share it.
 from __future__ import annotations
 
 import math
-from types import ModuleType
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -61,14 +61,14 @@ KELVIN = 273.15  # °C -> K, as in do-mpc's rate laws
 T_STEP = 0.005  # sampling period [h] (do-mpc's t_step)
 
 
-def _parts(v: Any, n: int, xp: ModuleType) -> list[Any]:
+def _parts(v: Any, n: int, xp: Any) -> list[Any]:
     if xp is np:
         a = np.asarray(v, dtype=np.float64)
         return [a[..., i] for i in range(n)]
     return [v[i] for i in range(n)]
 
 
-def rhs(x: Any, u: Any, alpha: Any = 1.0, beta: Any = 1.0, xp: ModuleType = np) -> Any:
+def rhs(x: Any, u: Any, alpha: Any = 1.0, beta: Any = 1.0, xp: Any = np) -> Any:
     """dx/dt [per hour] of the CSTR at x = (C_a, C_b, T_R, T_K), u = (F, Q_dot).
 
     numpy (default): x (..., 4), u (..., 2), alpha, beta scalars or (...) arrays; returns
@@ -123,6 +123,13 @@ def integrate(
     if x.shape == (4,) and u.shape == (2,) and alpha.ndim == 0 and beta.ndim == 0:
         return np.array(_integrate_floats(x.tolist(), u.tolist(), float(alpha), float(beta),
                                           h, substeps))
+    # the same RK4 on the states' component arrays (rhs with a namespace of numpy's exp that
+    # returns components: no stacking per evaluation)
+    lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1], alpha.shape, beta.shape)
+    xs = [np.broadcast_to(x[..., i], lead).copy() for i in range(4)]
+    us = [np.broadcast_to(u[..., i], lead) for i in range(2)]
+    xs = _integrate_floats(xs, us, alpha, beta, h, substeps, _COMPONENTS)
+    return np.stack(xs, axis=-1)
     for _ in range(substeps):
         k1 = rhs(x, u, alpha, beta)
         k2 = rhs(x + 0.5 * h * k1, u, alpha, beta)
@@ -132,16 +139,22 @@ def integrate(
     return x
 
 
+#: numpy's exp for `rhs` on component arrays (no vertcat: rhs returns the components)
+_COMPONENTS = SimpleNamespace(exp=np.exp)
+
+
 def _integrate_floats(
-    x: list[float], u: list[float], alpha: float, beta: float, h: float, substeps: int
-) -> list[float]:
-    """`integrate` of one state on Python floats (the same RK4 on `rhs`, xp=math; about 10
-    times faster than numpy on (4,) arrays: the campaign steps one record at a time)."""
+    x: list[Any], u: list[Any], alpha: Any, beta: Any, h: float, substeps: int,
+    xp: Any = math,
+) -> list[Any]:
+    """The RK4 of `integrate` on components: Python floats (xp=math; about 10 times faster
+    than numpy on (4,) arrays: the campaign steps one record at a time) or arrays of one
+    shape (xp=_COMPONENTS)."""
     for _ in range(substeps):
-        k1 = rhs(x, u, alpha, beta, xp=math)
-        k2 = rhs([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], u, alpha, beta, xp=math)
-        k3 = rhs([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], u, alpha, beta, xp=math)
-        k4 = rhs([a + h * b for a, b in zip(x, k3, strict=True)], u, alpha, beta, xp=math)
+        k1 = rhs(x, u, alpha, beta, xp=xp)
+        k2 = rhs([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)], u, alpha, beta, xp=xp)
+        k3 = rhs([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)], u, alpha, beta, xp=xp)
+        k4 = rhs([a + h * b for a, b in zip(x, k3, strict=True)], u, alpha, beta, xp=xp)
         x = [a + (h / 6.0) * (p + 2.0 * q + 2.0 * r + s)
              for a, p, q, r, s in zip(x, k1, k2, k3, k4, strict=True)]
     return x
