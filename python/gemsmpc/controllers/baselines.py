@@ -67,8 +67,9 @@ def true_trim_input(system: System, plant: Any, reference: Any, needs: str) -> F
     """The input (n_u,) whose steady state under the plant's true mean holds the tracked
     states at `reference`, near the safe input. For two tracked states 0, 1 of three states
     and three inputs (the engine's shape) `gemsmpc.plant.interface.trim_input`; otherwise
-    bounded least squares over (inputs in the box, free states) on the steady-state residual
-    mean(x*, u) − x* (x*[tracked] = reference, rows per state box width), with a weak pull
+    bounded least squares over (inputs in the box, free states, from the plant's steady state
+    under the safe input if it has `steady_state`, else the box centre) on the steady-state
+    residual mean(x*, u) − x* (x*[tracked] = reference, rows per state box width), with a weak pull
     (1e-3 per input box width) of the inputs to the safe input, then polished on the
     steady-state residual alone.
 
@@ -99,7 +100,14 @@ def true_trim_input(system: System, plant: Any, reference: Any, needs: str) -> F
         fx = np.asarray(mean(x, lo + y[: d.n_u] * span), dtype=np.float64)
         return np.concatenate([(fx - x) / xs, 1e-3 * (y[: d.n_u] - z_safe)])
 
+    # free states start at the steady state under the safe input when the plant has one
+    # (the box centre can lie in another basin: the CSTR's T_R = 95 there), else the centre
     x_mid = 0.5 * (system.x_low + system.x_high)
+    steady = getattr(plant, "steady_state", None)
+    if callable(steady):
+        x_s = np.asarray(steady(system.safe_input.copy()), dtype=np.float64).reshape(-1)
+        if x_s.shape == (d.n_x,) and np.all(np.isfinite(x_s)):
+            x_mid = np.clip(x_s, system.x_low, system.x_high)
     y0 = np.concatenate([z_safe, x_mid[free]])
     bounds = (np.concatenate([np.zeros(d.n_u), system.x_low[free]]),
               np.concatenate([np.ones(d.n_u), system.x_high[free]]))
