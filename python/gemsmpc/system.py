@@ -544,7 +544,8 @@ class System:
                 raise c.fail(f"{k}.kind", f"must be one of {', '.join(METRIC_KINDS)}, got "
                              f"{kind!r}")
             if kind not in STATE_METRIC_KINDS:
-                for key, given in (("state", m.state != ""), ("threshold", m.threshold is not None)):
+                given_keys = (("state", m.state != ""), ("threshold", m.threshold is not None))
+                for key, given in given_keys:
                     if given:
                         raise c.fail(f"{k}.{key}", f"a metric of kind {kind!r} takes no {key}")
                 out.append(MetricSpec(name=name, kind=kind))

@@ -35,7 +35,15 @@ import numpy.typing as npt
 
 F64 = npt.NDArray[np.float64]
 
-__all__ = ["CSTRConstantPlant", "CSTRPlant", "ResidualLaw", "integrate", "mean_next", "parameters", "rhs"]
+__all__ = [
+    "CSTRConstantPlant",
+    "CSTRPlant",
+    "ResidualLaw",
+    "integrate",
+    "mean_next",
+    "parameters",
+    "rhs",
+]
 
 # --- Parameters, each as in do-mpc's examples/CSTR/template_model.py (commit above) ---
 K0_AB = 1.287e12  # K0_ab [1/h]
