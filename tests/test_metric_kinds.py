@@ -119,3 +119,13 @@ def test_metrics_round_trip_through_the_file(tmp_path) -> None:
     p = s.to_file(tmp_path / "c.toml")
     assert System.from_file(p) == s
     assert "threshold" not in s.to_dict()["metric"][2]
+
+
+def test_labels_of_the_new_kinds() -> None:
+    from gemsmpc.report.study_figures import metric_label
+
+    s = load_system("cstr")
+    assert metric_label(s, "mean_excess_tr_140") == ("mean excess T_R over 140 [degC]", False)
+    assert metric_label(s, "max_excess_tr_140") == (
+        "largest excess T_R over 140 per run [degC]", False)
+    assert metric_label(s, "input_effort") == ("input effort [(input box)²]", False)

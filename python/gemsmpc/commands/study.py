@@ -307,8 +307,15 @@ def format_summary(summary: dict[str, Any], system: Any = None) -> str:
     cols: list[tuple[str, str, bool]] = [(f"var {labels[tracked[0]]}", f"{tracked[0]}_variance",
                                           False)]
     for m in system.metrics:
-        op = ">=" if m.kind == "share_ge" else "<="
+        if m.kind == "input_effort":
+            cols.append(("effort", m.name, False))
+            continue
         who = "" if m.state == tracked[0] else labels[m.state] + " "
+        if m.kind in ("mean_excess", "max_excess"):
+            what = "exc" if m.kind == "mean_excess" else "maxexc"
+            cols.append((f"{who}{what}>{m.threshold:g}", m.name, False))
+            continue
+        op = ">=" if m.kind == "share_ge" else "<="
         cols.append((f"{who}{op}{m.threshold:g}", m.name, True))
     cols += [(f"RMSE {labels[t]}", f"rmse_{t}", False) for t in tracked]
 

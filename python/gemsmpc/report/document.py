@@ -242,7 +242,11 @@ def _segment_table(summary: dict[str, Any], system: System | None = None) -> Tab
                if state_unit(system, t) else "") for t in varying]
     lab0 = state_label(system, t0)
     header += [f"mean {lab0}", f"{lab0} variance"]
+    shares = {m.name: m.kind in ("share_ge", "share_le") for m in system.metrics}
     for m in system.metrics:
+        if not shares[m.name]:
+            header.append(metric_label(system, m.name)[0])
+            continue
         op = "≥" if m.kind == "share_ge" else "≤"
         who = "" if m.state == t0 else f"{state_label(system, m.state)} "
         header.append(f"share {who}{op} {m.threshold:g}")
@@ -255,7 +259,7 @@ def _segment_table(summary: dict[str, Any], system: System | None = None) -> Tab
             row = [_name(c), f"{seg['cycles'][0]}–{seg['cycles'][1]}"]
             row += [f"{seg[f'ref_{t}']:g}" for t in varying]
             row += [f"{seg[f'mean_{t0}']:.3f}", f"{seg[f'{t0}_variance']:.3f}"]
-            row += [_fmt(seg.get(m.name), True) for m in system.metrics]
+            row += [_fmt(seg.get(m.name), shares[m.name]) for m in system.metrics]
             row.append(f"{seg[f'rmse_{t0}']:.4f}")
             for t in others:
                 row += [f"{seg[f'mean_{t}']:.4f}", f"{seg[f'rmse_{t}']:.4f}"]

@@ -59,9 +59,17 @@ def metric_label(system: System, name: str) -> tuple[str, bool]:
     [<unit>²]", "share <label> ≥ <threshold>", "RMSE <label> [<unit>]", labels and units from
     the system file)."""
     for m in system.metrics:
-        if m.name == name:
-            op = "≥" if m.kind == "share_ge" else "≤"
-            return f"share {state_label(system, m.state)} {op} {m.threshold:g}", True
+        if m.name != name:
+            continue
+        if m.kind == "input_effort":
+            return "input effort [(input box)²]", False
+        lab, unit = state_label(system, m.state), state_unit(system, m.state)
+        if m.kind == "mean_excess":
+            return axis_label(f"mean excess {lab} over {m.threshold:g}", unit), False
+        if m.kind == "max_excess":
+            return axis_label(f"largest excess {lab} over {m.threshold:g} per run", unit), False
+        op = "≥" if m.kind == "share_ge" else "≤"
+        return f"share {lab} {op} {m.threshold:g}", True
     for s in system.state_names:
         lab = state_label(system, s)
         if name == f"{s}_variance":
