@@ -125,7 +125,7 @@ def test_labels_of_the_new_kinds() -> None:
     from gemsmpc.report.study_figures import metric_label
 
     s = load_system("cstr")
-    assert metric_label(s, "mean_excess_tr_140") == ("mean excess T_R over 140 [degC]", False)
+    assert metric_label(s, "mean_excess_tr_140") == ("mean excess T_R over 140 [°C]", False)
     assert metric_label(s, "max_excess_tr_140") == (
-        "largest excess T_R over 140 per run [degC]", False)
+        "largest excess T_R over 140 per run [°C]", False)
     assert metric_label(s, "input_effort") == ("input effort [(input box)²]", False)
