@@ -119,7 +119,8 @@ def test_systems_load_by_name_and_the_safe_input_holds_the_reference() -> None:
     c = load_system("cstr-constant")
     assert c.to_dict() | {"name": "cstr", "plant": s.plant} == s.to_dict()
     names = [m.name for m in s.metrics]
-    assert names == ["mean_excess_tr_140", "max_excess_tr_140", "input_effort"]
+    assert names == ["share_tr_ge_140", "mean_excess_tr_140", "max_excess_tr_140",
+                     "input_effort"]
 
 
 class _Hold:
@@ -175,3 +176,13 @@ def test_a_short_campaign_runs_and_its_data_load(tmp_path: Path) -> None:
     assert meta["system"]["name"] == "cstr"
     ds = load_dataset(out, system="cstr")
     assert ds.system.name == "cstr" and len(ds) == 500
+
+
+def test_the_oracles_trim_holds_the_reference() -> None:
+    from gemsmpc.controllers.baselines import true_trim_input
+
+    s = load_system("cstr")
+    plant = s.make_plant()
+    u = true_trim_input(s, plant, (0.6,), "the oracle")
+    # the safe input holds C_b = 0.6 (the file's rule), so the weak pull picks it
+    np.testing.assert_allclose(u, s.safe_input, rtol=1e-4)

@@ -118,7 +118,7 @@ def test_metrics_round_trip_through_the_file(tmp_path) -> None:
     s = load_system("cstr")
     p = s.to_file(tmp_path / "c.toml")
     assert System.from_file(p) == s
-    assert "threshold" not in s.to_dict()["metric"][2]
+    assert "threshold" not in s.to_dict()["metric"][3]
 
 
 def test_labels_of_the_new_kinds() -> None:
