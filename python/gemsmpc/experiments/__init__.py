@@ -1,7 +1,8 @@
 """The closed-loop Monte Carlo study of any system (paper: Evaluation Protocol, Results).
 
 - `protocol`: `StudySettings` (everything that decides the numbers: the system, its
-  reference schedule, the start), `run_noise`, the memory estimate.
+  reference schedule, the start), `run_noise`, `run_draw` (a run's own draw for a plant's
+  `begin_run`), the memory estimate.
 - `start`: the start state of a study (trim, safe or given) for any system.
 - `closed_loop`: one run (`simulate_run`), the per-cycle record of a system (`run_columns`).
 - `storage`: study directory, manifest (with the system's definition), atomic per-run
@@ -17,7 +18,7 @@ The plant protocol and the plant helpers live in `gemsmpc.plant.interface`, the 
 (the labelled baselines that know the plant among them) in `gemsmpc.controllers`.
 """
 
-from gemsmpc.experiments.protocol import StudySettings, run_noise
+from gemsmpc.experiments.protocol import StudySettings, run_draw, run_noise
 from gemsmpc.experiments.runner import StudyResult, run_study
 from gemsmpc.experiments.storage import StudyMismatchError, load_runs, load_study
 from gemsmpc.experiments.summary import summarize
@@ -28,6 +29,7 @@ __all__ = [
     "StudySettings",
     "load_runs",
     "load_study",
+    "run_draw",
     "run_noise",
     "run_study",
     "summarize",
