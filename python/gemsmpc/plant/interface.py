@@ -6,7 +6,9 @@ user's class satisfies it without inheriting from anything of this package. Opti
 methods: `failed(x_next) -> bool` (a failure flag such as the engine's misfire; without it
 the system file's `[failure]` rule decides, see `plant_failed`), `mean(x, u)` (the
 conditional mean E[x_{k+1} | x_k, u_k], needed only by the labelled baselines that know the
-plant: the oracle, the open loop, the truth ceiling) and `steady_state(u)`.
+plant: the oracle, the open loop, the truth ceiling), `steady_state(u)` and `ode()` (the
+plant's ODE description, a `gemsmpc.plant.ode.OdeModel`, needed only by the rows that know
+the plant's model structure: the do-mpc peers on the ODE model).
 
 The plant's dimensions, names, boxes and safe input live in its `gemsmpc.system.System`
 (`system.make_plant()` builds the plant). `trim_input` and `initial_state` find the start
@@ -31,11 +33,14 @@ F64 = npt.NDArray[np.float64]
 __all__ = [
     "Plant",
     "has_mean",
+    "has_ode",
     "initial_state",
     "make_plant",
     "mean_refusal",
+    "ode_refusal",
     "plant_failed",
     "require_mean",
+    "require_ode",
     "trim_input",
 ]
 
@@ -45,7 +50,8 @@ class Plant(Protocol):
     """What a study needs of a plant (physical units, float64); users need not inherit.
 
     Only `step` is required (so `isinstance(obj, Plant)` checks just that). Optional:
-    `failed(x_next) -> bool`, `mean(x, u) -> (n_x,)`, `steady_state(u) -> (n_x,)`.
+    `failed(x_next) -> bool`, `mean(x, u) -> (n_x,)`, `steady_state(u) -> (n_x,)`,
+    `ode() -> gemsmpc.plant.ode.OdeModel`.
     """
 
     def step(self, x: F64, u: F64, w: F64) -> F64:
@@ -62,6 +68,28 @@ def _method(plant: Any, name: str) -> Callable[..., Any] | None:
 def has_mean(plant: Any) -> bool:
     """True if the plant offers its conditional mean `mean(x, u)`."""
     return _method(plant, "mean") is not None
+
+
+def has_ode(plant: Any) -> bool:
+    """True if the plant offers its ODE description `ode()`."""
+    return _method(plant, "ode") is not None
+
+
+def ode_refusal(plant_name: str, needs: str = "the ODE-model controllers") -> str:
+    """The one-line refusal when something needs the plant's ODE description."""
+    return f"{needs} need(s) the plant's ode() (its ODE model); {plant_name} has none"
+
+
+def require_ode(plant: Any, system: System, needs: str = "the ODE-model controllers") -> Any:
+    """The plant's checked ODE description (`gemsmpc.plant.ode.check_ode` against `system`);
+    ValueError (one line, `ode_refusal`) if it has none."""
+    from gemsmpc.plant.ode import check_ode
+
+    ode = _method(plant, "ode")
+    if ode is None:
+        raise ValueError(ode_refusal(f"the plant {system.plant!r} of system {system.name!r}",
+                                     needs))
+    return check_ode(ode(), system)
 
 
 def plant_failed(system: System, plant: Any, x_next: F64) -> bool:
