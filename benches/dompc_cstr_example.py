@@ -89,11 +89,12 @@ def main() -> None:
     for k in range(a.steps):
         print(k, ref[k], ms[k], nom[k])
     d = np.abs(ms - ref)
-    print("largest |row - example|: F %.3e 1/h, Q_dot %.3e kW; relative %.3e" % (
-        d[:, 0].max(), d[:, 1].max(), (d / np.maximum(np.abs(ref), 1e-12)).max()))
+    rel = (d / np.maximum(np.abs(ref), 1e-12)).max()
+    print(f"largest |row - example|: F {d[:, 0].max():.3e} 1/h, Q_dot {d[:, 1].max():.3e} kW; "
+          f"relative {rel:.3e}")
     d = np.abs(nom - ref)
-    print("nominal vs example (should differ): F %.3e, Q_dot %.3e" % (d[:, 0].max(),
-                                                                     d[:, 1].max()))
+    print(f"nominal vs example (should differ): F {d[:, 0].max():.3e}, "
+          f"Q_dot {d[:, 1].max():.3e}")
 
 
 if __name__ == "__main__":

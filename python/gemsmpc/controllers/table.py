@@ -11,8 +11,9 @@ Controller options (`--controller-config`, `StudySettings.controller_config`) ar
 `ControllerConfig` options over the system's defaults (`ControllerConfig.for_system`; flat
 names or groups, nested ones as dicts, e.g. `{"ipopt": {"max_iter": 100}}`) and
 `"*"` applies to all of them; a baseline takes its own keyword arguments (`oracle`:
-`weight_u`; `openloop`: none). `check_config` refuses, naming the key, a key that names no
-controller (of the study), and every option the controller would refuse.
+`weight_u`; `openloop`: none; the do-mpc ODE rows: `n_horizon`, `n_robust`, `ipopt`).
+`check_config` refuses, naming the key, a key that names no controller (of the study), and
+every option the controller would refuse.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from gemsmpc.checks import positive_number
 from gemsmpc.controllers.base import Controller, system_of
 from gemsmpc.controllers.baselines import OpenLoopController, OracleController
 from gemsmpc.controllers.config import ControllerConfig
+from gemsmpc.controllers.dompc_ode import build as build_dompc_ode
+from gemsmpc.controllers.dompc_ode import check_options as check_dompc_ode_options
 from gemsmpc.controllers.mean import NMPC, GaussianSMPC
 from gemsmpc.controllers.multistage import MultistageController
 from gemsmpc.controllers.multistage import build as build_multistage
@@ -88,6 +91,9 @@ class ControllerEntry:
     #: the options that define an ablation row (e.g. the paper's estimator): applied over the
     #: user's options; a user option that contradicts one of them is refused
     fixed: Mapping[str, Any] = field(default_factory=dict)
+    #: a labelled row built on the plant's ODE model (`Plant.ode()`, `gemsmpc.plant.ode`):
+    #: refused with one line for a plant without it (`ablation.check_plant_rows`)
+    needs_ode: bool = False
 
     @property
     def ablation(self) -> bool:
@@ -159,6 +165,26 @@ TABLE: dict[str, ControllerEntry] = {
                         help="external reference: do-mpc's robust multi-stage NMPC (scenario "
                              "tree of the learned residual; optional extra 'multistage')",
                         check=check_multistage_options, bench_class=MultistageController),
+        # the do-mpc peers on their home ground (issue 22): do-mpc's NMPC on the plant's
+        # published ODE model and example setup (controllers/dompc_ode.py); they know the true
+        # model structure and the example's parameter scenarios, no models needed
+        ControllerEntry("dompc-ms-ode", "do-mpc multi-stage NMPC, ODE model", "#c49c94",
+                        lambda system, plant, _m, opts: build_dompc_ode(system, plant, opts,
+                                                                        robust=True),
+                        needs_models=False, needs_ode=True,
+                        help="labelled peer: do-mpc's multi-stage NMPC on the plant's "
+                             "published ODE model with the example's parameter scenarios, "
+                             "objective and settings (plants with ode(); optional extra "
+                             "'multistage')",
+                        check=lambda opts, system: check_dompc_ode_options(opts, True)),
+        ControllerEntry("dompc-nominal-ode", "do-mpc nominal NMPC, ODE model", "#e377c2",
+                        lambda system, plant, _m, opts: build_dompc_ode(system, plant, opts,
+                                                                        robust=False),
+                        needs_models=False, needs_ode=True,
+                        help="labelled peer: do-mpc's nominal NMPC on the plant's published "
+                             "ODE model (parameters nominal), the example's objective and "
+                             "settings (plants with ode(); optional extra 'multistage')",
+                        check=lambda opts, system: check_dompc_ode_options(opts, False)),
         ControllerEntry("gem-policy", "GEM-SMPC policy (learned)", "#17becf",
                         lambda system, plant, models, opts: _policy().build(models, opts),
                         help="learned approximation of GEM-SMPC (gemsmpc policy; "

@@ -15,7 +15,8 @@ whose room is ≤ 0 gives no gain ratio and is left out of the ratio's interval 
 
 The truth-ceiling rows run on a decoder distilled from the plant's true residual law, and the
 labelled baselines (oracle, open loop) invert the plant's true mean: `check_plant_rows`
-refuses them, with one line, for a plant without `mean(x, u)`.
+refuses them, with one line, for a plant without `mean(x, u)`, and the do-mpc rows on the
+plant's ODE model (`ControllerEntry.needs_ode`) for a plant without `ode()`.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from gemsmpc.experiments.metrics import (
     jackknife_weights,
     run_metric_functions,
 )
-from gemsmpc.plant.interface import has_mean, mean_refusal
+from gemsmpc.plant.interface import has_mean, has_ode, mean_refusal, ode_refusal
 from gemsmpc.system import System, load_system
 
 #: The labelled baselines that use the plant's true mean (`OracleController`,
@@ -78,10 +79,24 @@ def needs_plant_mean(name: str) -> bool:
     return name in PLANT_MEAN_BASELINES or (e is not None and e.variant == CEILING_VARIANT)
 
 
+def needs_plant_ode(name: str) -> bool:
+    """Whether controller `name` is built on the plant's ODE model (`Plant.ode()`)."""
+    from gemsmpc.controllers.table import TABLE
+
+    e = TABLE.get(name)
+    return e is not None and e.needs_ode
+
+
 def check_plant_rows(system: System, plant: object, controllers: list[str] | tuple[str, ...]
                      ) -> None:
     """ValueError (one line, `mean_refusal`) if a controller of `controllers` needs the
-    plant's true mean (`needs_plant_mean`) and the plant has none."""
+    plant's true mean (`needs_plant_mean`) and the plant has none; likewise (`ode_refusal`)
+    for the rows built on the plant's ODE model (`needs_plant_ode`) and a plant without
+    `ode()`."""
+    ode_rows = [c for c in controllers if needs_plant_ode(c)]
+    if ode_rows and not has_ode(plant):
+        raise ValueError(ode_refusal(f"the plant {system.plant!r} of system {system.name!r}",
+                                     f"the controller(s) {', '.join(ode_rows)}"))
     if has_mean(plant):
         return
     rows = [c for c in controllers if needs_plant_mean(c)]

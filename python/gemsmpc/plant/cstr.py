@@ -270,6 +270,14 @@ class CSTRPlant:
         """Φ(x, u; 1, 1): the step at do-mpc's nominal parameters (not the mean)."""
         return np.asarray(integrate(x, u, 1.0, 1.0))
 
+    def ode(self) -> Any:
+        """The ODE description for the rows that know the model (`gemsmpc.plant.ode`): this
+        module's `rhs`, alpha and beta with do-mpc's scenario values, T_STEP and do-mpc's
+        published MPC setup of the example (`gemsmpc.plant.cstr_mpc`)."""
+        from gemsmpc.plant.cstr_mpc import ode_model
+
+        return ode_model()
+
     def steady_state(self, u: F64) -> F64:
         """A steady state x* = mean(x*, u) (4,) of the *mean* dynamics under the constant u:
         the one reached from do-mpc's x0 by the nominal dynamics (settled over 10 h),
