@@ -59,7 +59,8 @@ FAILED_SOLVE = "do-mpc's input after a failed solve"
 class DompcSolution:
     """One solve of a do-mpc ODE row (a `gemsmpc.controllers.base.Decision`). `slacks`: the
     soft bounds' slacks (largest over the scenarios), each divided by its state's box
-    width; `solver_time`: IPOPT's own wall time [s]."""
+    width; `solver_time`: the wall time of do-mpc's `make_step` [s] (IPOPT and do-mpc's
+    bookkeeping; `wall_time` adds the reference's parameters and the slacks' read-out)."""
 
     u0: np.ndarray
     status: str
@@ -70,7 +71,6 @@ class DompcSolution:
     slack_active: bool = False
     fallback: str | None = None
     solver_time: float = float("nan")
-    objective: float = float("nan")
 
 
 def check_options(options: dict[str, Any], robust: bool) -> None:
@@ -248,10 +248,12 @@ class DompcOdeController:
             mpc.set_initial_guess()
             mpc.flags["initial_run"] = False
             self._fresh = False
+        t_step = time.perf_counter()
         try:
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
                 u0 = np.asarray(mpc.make_step(x0), dtype=np.float64).reshape(-1)
+            t_step = time.perf_counter() - t_step
         finally:
             mpc.reset_history()
         stats = mpc.solver_stats
@@ -266,9 +268,7 @@ class DompcOdeController:
             slacks=slacks,
             slack_active=bool(np.max(slacks, initial=0.0) > SLACK_ACTIVE_TOL),
             fallback=None if ok else FAILED_SOLVE,
-            solver_time=float(stats.get("t_wall_total", float("nan"))),
-            objective=float(np.asarray(mpc.solver_stats.get("f", np.nan)).ravel()[0])
-            if "f" in stats else float("nan"),
+            solver_time=t_step,
         )
 
     def _slack_index(self) -> np.ndarray:
