@@ -266,3 +266,12 @@ def test_study_of_the_test_reactor_without_models(tmp_path: Path) -> None:
                               "dompc-ms-ode,dompc-nominal-ode", "--runs", "2", "--cycles", "3"],
                              tmp_path / "s")
     _check_study(summary, tables, 2, 3)
+
+
+def test_study_of_the_shipped_cstr_without_models(tmp_path: Path) -> None:
+    """The issue's command: `gemsmpc study --system cstr --controllers
+    dompc-ms-ode,dompc-nominal-ode` without --models (here 2 runs x 4 cycles)."""
+    summary, tables = _study(["study", "--system", "cstr", "--controllers",
+                              "dompc-ms-ode,dompc-nominal-ode", "--runs", "2", "--cycles", "4"],
+                             tmp_path / "s")
+    _check_study(summary, tables, 2, 4)

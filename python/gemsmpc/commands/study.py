@@ -307,6 +307,10 @@ def format_summary(summary: dict[str, Any], system: Any = None) -> str:
     cols: list[tuple[str, str, bool]] = [(f"var {labels[tracked[0]]}", f"{tracked[0]}_variance",
                                           False)]
     for m in system.metrics:
+        if m.kind not in ("share_ge", "share_le"):
+            # a metric that is no share (e.g. an excess or the input effort): its name, a number
+            cols.append((m.name, m.name, False))
+            continue
         op = ">=" if m.kind == "share_ge" else "<="
         who = "" if m.state == tracked[0] else labels[m.state] + " "
         cols.append((f"{who}{op}{m.threshold:g}", m.name, True))
