@@ -2,9 +2,10 @@
 
 A test bench calls the controller once per cycle with the measured state and the reference,
 under a hard deadline (80 ms per cycle of an engine at 1,500 rpm). `LoopController.solve`
-returns within the deadline plus `DEADLINE_MARGIN_S` (measured: docs/controllers.md, "In
-your own loop"): IPOPT stops at the end of its first iteration past the deadline
-(`gemsmpc.nlp.ipopt.DEADLINE_STATUS`), and the input is then the fallback chain
+returns within the deadline plus `DEADLINE_MARGIN_S` while its process has a core
+(measured: docs/controllers.md, "In your own loop"): IPOPT stops at the end of its first
+iteration past the deadline (`gemsmpc.nlp.ipopt.DEADLINE_STATUS`), and the input is then
+the fallback chain
 
 1. the learned policy (`policy=`, a `gemsmpc policy` directory), if its guard accepts the
    state (inside the region of its training data, its members agree);
@@ -37,10 +38,12 @@ import numpy as np
 from gemsmpc.controllers.base import ReferenceParser, check_deadline, check_state
 from gemsmpc.nlp.ipopt import DEADLINE_STATUS
 
-#: What a solve with a deadline may take beyond it [s]: the end of IPOPT's iteration in
-#: progress at the deadline (a GEM-SMPC iteration on the shipped engine: ~1-3 ms), the
-#: decoding of the plan and the fallback. Measured over 10,000 decisions
-#: (`benches/deadline_loop.py`); the tests check it on every decision they make.
+#: What a solve with a deadline may take beyond it [s] while its process runs: the end of
+#: IPOPT's iteration in progress at the deadline (a GEM-SMPC iteration on the shipped
+#: engine: ~1.8 ms quiet, 2-6 ms under load), the decoding of the plan and the fallback.
+#: A process stopped from outside is late by the time it is stopped: on this project's
+#: shared 2-core VM 0.3-1.3 % of 10,080 decisions overran it (`benches/deadline_loop.py`,
+#: docs/controllers.md, "In your own loop").
 DEADLINE_MARGIN_S = 0.010
 
 
