@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import inspect
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,6 +47,8 @@ from gemsmpc.nlp.ipopt import DEADLINE_STATUS
 #: shared 2-core VM 0.3-1.3 % of 10,080 decisions overran it (`benches/deadline_loop.py`,
 #: docs/controllers.md, "In your own loop").
 DEADLINE_MARGIN_S = 0.010
+#: Of the margin, what the fallback chain may take after the wait for the solver [s].
+_RESERVE_S = 0.002
 
 
 @dataclass(frozen=True)
@@ -56,7 +60,8 @@ class Decision:
     the time the call took [s]; `iterations`: IPOPT iterations; `fallback`: None when `u`
     is the solver's optimum, else the rule that gave it ("learned policy", "previous plan,
     input i", "safe input"); `solution`: the controller's own result (its plan and
-    predictions; `gemsmpc.controllers.base.Solution` for the OCP controllers)."""
+    predictions; `gemsmpc.controllers.base.Solution` for the OCP controllers), None when
+    the solver had not returned by the deadline plus the margin (`LoopController.solve`)."""
 
     u: np.ndarray
     status: str
@@ -85,6 +90,9 @@ class LoopController:
         self._u_hi = np.asarray(system.u_high, dtype=np.float64)
         params = inspect.signature(controller.solve).parameters
         self.supports_deadline = "deadline_s" in params
+        self._plan: list[Any] | None = None  # [u_plan (N, n_u) physical, next input index]
+        self._pending: Future | None = None  # a solve that came after its decision
+        self._executor: ThreadPoolExecutor | None = None
         solver = getattr(controller, "solver", None)
         if self.supports_deadline and hasattr(solver, "prepare_deadline"):
             solver.prepare_deadline()  # not on the first decision's time
@@ -102,13 +110,32 @@ class LoopController:
             trim(*self._reference(r))
 
     def reset(self) -> None:
-        """A new run: forget the warm start and the last plan."""
+        """A new run: forget the warm start and the last plan (after a solve still running
+        from the last call has finished)."""
+        self._finish_pending()
         self.controller.reset()
+        self._plan = None
+
+    def close(self) -> None:
+        """Stop the solver thread (after its solve, if one runs). The controller stays
+        usable: the next solve with a deadline starts a new thread."""
+        self._finish_pending()
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
 
     def solve(self, x: Any, reference: Any, deadline_s: float | None = None) -> Decision:
         """The input for the measured state x (n_x,, physical) and the reference of the
         tracked states (n_tracked,, or one number when one tracked state varies), within
         `deadline_s` [s] plus `DEADLINE_MARGIN_S` when given (module doc).
+
+        With a deadline the solve runs on the controller's solver thread and this call waits
+        for it until the deadline plus the margin at most: if IPOPT has not returned by then
+        (a solver iteration in progress, or the thread stopped by the machine), the decision
+        is the fallback chain with `solution` None, and the solve finishes in the
+        background (the next call waits for it within its own deadline, and its plan and
+        warm start count for the next decisions). Without a deadline the solve runs in the
+        calling thread.
 
         # Errors
         ValueError (one line) for a malformed state, reference or deadline, or a deadline
@@ -117,33 +144,92 @@ class LoopController:
         t0 = time.perf_counter()
         x = check_state(x, self.system)
         ref = self._reference(reference)
-        if deadline_s is not None:
-            deadline_s = check_deadline(deadline_s)
-            if not self.supports_deadline:
-                raise ValueError(f"controller {self.name!r} takes no deadline (only the OCP "
-                                 "controllers can be stopped); call it without deadline_s")
-            sol = self.controller.solve(x, ref, deadline_s=deadline_s)
-        else:
-            sol = self.controller.solve(x, ref)
-        u = np.asarray(sol.u0, dtype=np.float64)
+        if deadline_s is None:
+            self._finish_pending()
+            return self._decide(x, ref, self.controller.solve(x, ref), t0)
+        deadline_s = check_deadline(deadline_s)
+        if not self.supports_deadline:
+            raise ValueError(f"controller {self.name!r} takes no deadline (only the OCP "
+                             "controllers can be stopped); call it without deadline_s")
+        # the decision is due by `due`; the fallback chain takes well under _RESERVE_S
+        due = t0 + deadline_s + DEADLINE_MARGIN_S - _RESERVE_S
+        if self._pending is not None:
+            if not _wait(self._pending, due):
+                return self._late(x, ref, t0)
+            self._harvest()
+        left = max(t0 + deadline_s - time.perf_counter(), 1e-9)
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="gemsmpc-solve")
+        future = self._executor.submit(self.controller.solve, x, ref, deadline_s=left)
+        if not _wait(future, due):
+            self._pending = future
+            return self._late(x, ref, t0)
+        return self._decide(x, ref, future.result(), t0)
+
+    # -- internals ------------------------------------------------------------------------
+    def _decide(self, x: np.ndarray, ref: tuple[float, ...], sol: Any, t0: float) -> Decision:
         fallback = None
-        if not sol.success:
-            u, fallback = self._fallback(x, ref, sol)
+        if sol.success:
+            u = np.asarray(sol.u0, dtype=np.float64)
+            self._keep_plan(sol, 1)
+        else:
+            u, fallback = self._fallback(x, ref)
         return Decision(u=np.clip(u, self._u_lo, self._u_hi), status=str(sol.status),
                         wall_time_s=time.perf_counter() - t0,
                         iterations=int(sol.iterations), fallback=fallback, solution=sol)
 
-    def _fallback(self, x: np.ndarray, ref: tuple[float, ...], sol: Any) -> tuple[Any, str]:
+    def _late(self, x: np.ndarray, ref: tuple[float, ...], t0: float) -> Decision:
+        """The decision when the solver has not returned by the deadline plus the margin."""
+        u, fallback = self._fallback(x, ref)
+        return Decision(u=np.clip(u, self._u_lo, self._u_hi), status=DEADLINE_STATUS,
+                        wall_time_s=time.perf_counter() - t0, iterations=0,
+                        fallback=fallback, solution=None)
+
+    def _keep_plan(self, sol: Any, next_input: int) -> None:
+        plan = getattr(sol, "u_plan", None)
+        self._plan = None if plan is None else [np.asarray(plan, dtype=np.float64), next_input]
+
+    def _harvest(self) -> None:
+        """The result of the solve that came after its decision: its plan is the newest
+        (its input 1 is for the cycle after the one it was solved for)."""
+        future, self._pending = self._pending, None
+        assert future is not None
+        try:
+            sol = future.result()
+        except Exception:  # the solve raised: nothing to keep (the controller flags, never raises)
+            return
+        if sol.success:
+            self._keep_plan(sol, 2)
+
+    def _finish_pending(self) -> None:
+        if self._pending is not None:
+            self._pending.exception()  # wait
+            self._harvest()
+
+    def _fallback(self, x: np.ndarray, ref: tuple[float, ...]) -> tuple[Any, str]:
+        """The fallback chain (module doc): (input, the rule that gave it)."""
         if self._policy is not None:
             feats = np.concatenate([x, np.asarray(ref, dtype=np.float64)])
             u = np.empty(len(self._safe))
             inside, _distance, _disagreement = self._policy.decide(feats, u)
             if inside:
                 return u, "learned policy"
-        own = getattr(sol, "fallback", None)
-        if own is not None and own.startswith("previous plan"):
-            return sol.u0, own
+        if self._plan is not None:
+            plan, i = self._plan
+            if i < len(plan):
+                self._plan[1] = i + 1
+                return plan[i].copy(), f"previous plan, input {i}"
+            self._plan = None
         return self._safe.copy(), "safe input"
+
+
+def _wait(future: Future, until: float) -> bool:
+    """Wait for `future` until the `time.perf_counter()` time `until`; True if it is done."""
+    try:
+        future.exception(timeout=max(until - time.perf_counter(), 0.0))
+    except FutureTimeout:
+        return False
+    return True
 
 
 class _Policy:
