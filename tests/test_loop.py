@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import gemsmpc
@@ -178,3 +179,32 @@ def test_a_controller_that_cannot_be_stopped_refuses_a_deadline(
     assert d.u.shape == (3,)
     with pytest.raises(ValueError, match="takes no deadline"):
         loop.solve(X0, 2.8, deadline_s=0.02)
+
+
+def test_a_solver_that_has_not_returned_by_the_deadline_does_not_hold_the_decision(
+    models_dir: Path,
+) -> None:
+    """The solve runs on the solver thread: when it has not returned by the deadline plus
+    the margin (here IPOPT is made to start 0.3 s late), the call returns the fallback
+    chain without it; the late solve's plan counts once it has finished."""
+    loop = gemsmpc.load_controller("gem", models_dir)
+    solver = loop.controller.solver
+    real = solver.solve
+
+    def late_start(*args, **kwargs):
+        time.sleep(0.3)
+        return real(*args, **kwargs)
+
+    solver.solve = late_start
+    d = loop.solve(X0, 2.8, deadline_s=0.01)
+    assert d.solution is None and d.status == DEADLINE_STATUS and d.fallback == "safe input"
+    assert d.wall_time_s < 0.3  # it did not wait for the solver
+    solver.solve = real
+    time.sleep(0.6)  # the late solve (its own deadline long past) has finished
+    ok = loop.solve(X0, 2.8)  # harvests it, then solves
+    assert ok.fallback is None and ok.solution.success
+    d = loop.solve(X0, 2.8, deadline_s=1e-6)
+    assert d.fallback == "previous plan, input 1"
+    np.testing.assert_array_equal(d.u, np.clip(ok.solution.u_plan[1], ENGINE.u_low,
+                                               ENGINE.u_high))
+    loop.close()
