@@ -18,6 +18,23 @@
 //! The input cost `(ũ_i − u_trim)ᵀR(·)` (without a saturation) and the slack penalty ρ Σ s are
 //! shared by both objectives and written here.
 
+/// `by_size!(blk, |b| call)`: `call` with `b` bound to `Blk::SMALL` when `blk` is the
+/// small block (n_x = n_u = 3), else to `blk` itself. The hot loops behind `call` are
+/// `#[inline(always)]`, so they are compiled twice: with constant bounds at the engine's
+/// size, and for any size.
+macro_rules! by_size {
+    ($blk:expr, |$b:ident| $call:expr) => {{
+        let blk: $crate::ocp::sample::layout::Blk = $blk;
+        if blk.is_small() {
+            let $b = $crate::ocp::sample::layout::Blk::SMALL;
+            $call
+        } else {
+            let $b = blk;
+            $call
+        }
+    }};
+}
+
 mod chance;
 mod gem;
 mod inputs;

@@ -112,8 +112,6 @@ pub(super) fn hessian(
     sigma: f64,
     hb: &mut [f64],
 ) {
-    // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
-    // the same code for every other size.
     if sigma == 0.0 {
         return;
     }
@@ -122,22 +120,9 @@ pub(super) fn hessian(
     let mut gm = std::mem::take(&mut st.in_gm);
     curv.fill(0.0);
     gm.fill(0.0);
-    if st.b.is_small() {
-        hessian_b(
-            Blk::SMALL,
-            kind,
-            r,
-            u_trim,
-            st,
-            sigma,
-            hb,
-            &mut curv,
-            &mut gm,
-        )
-    } else {
-        let b = st.b;
-        hessian_b(b, kind, r, u_trim, st, sigma, hb, &mut curv, &mut gm)
-    }
+    by_size!(st.b, |b| hessian_b(
+        b, kind, r, u_trim, st, sigma, hb, &mut curv, &mut gm
+    ));
     st.in_curv = curv;
     st.in_gm = gm;
 }

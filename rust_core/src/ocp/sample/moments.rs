@@ -95,14 +95,7 @@ impl Step {
     /// First order, the columns of block i−1 in the step's Jacobian group: the mean rows are
     /// row 0 of Z, ∂C is built from Z and X̃.
     pub fn sample_jacobian(&mut self, st: &Stage, cov: CovarianceMode, grp: &mut Group<'_>) {
-        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
-        // the same code for every other size.
-        if self.b.is_small() {
-            self.sample_jacobian_b(Blk::SMALL, st, cov, grp)
-        } else {
-            let b = self.b;
-            self.sample_jacobian_b(b, st, cov, grp)
-        }
+        by_size!(self.b, |b| self.sample_jacobian_b(b, st, cov, grp))
     }
 
     #[inline(always)]

@@ -248,14 +248,7 @@ impl Stage {
         blk: &[f64],
         with_jac: bool,
     ) -> Result<()> {
-        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
-        // the same code for every other size.
-        if self.b.is_small() {
-            self.propagate_b(Blk::SMALL, m, x0, blk, with_jac)
-        } else {
-            let b = self.b;
-            self.propagate_b(b, m, x0, blk, with_jac)
-        }
+        by_size!(self.b, |b| self.propagate_b(b, m, x0, blk, with_jac))
     }
 
     #[inline(always)]
@@ -353,14 +346,7 @@ impl Stage {
     /// (Z is needed when an adjoint on X̂ follows: constraints of the next step or the PC
     /// terminal cost).
     pub fn sample_jacobians(&mut self, with_z: bool) {
-        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
-        // the same code for every other size.
-        if self.b.is_small() {
-            self.sample_jacobians_b(Blk::SMALL, with_z)
-        } else {
-            let b = self.b;
-            self.sample_jacobians_b(b, with_z)
-        }
+        by_size!(self.b, |b| self.sample_jacobians_b(b, with_z))
     }
 
     #[inline(always)]
@@ -434,14 +420,7 @@ impl Stage {
 
     /// The sample adjoint `lam = Aᵀ Ψ` (component-major) from the PCE adjoint `psi`.
     pub fn adjoint_from_psi(&mut self) {
-        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
-        // the same code for every other size.
-        if self.b.is_small() {
-            self.adjoint_from_psi_b(Blk::SMALL)
-        } else {
-            let b = self.b;
-            self.adjoint_from_psi_b(b)
-        }
+        by_size!(self.b, |b| self.adjoint_from_psi_b(b))
     }
 
     #[inline(always)]
@@ -478,14 +457,7 @@ impl Stage {
     /// # Errors
     /// Model errors.
     pub fn add_model_hessian(&mut self, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
-        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
-        // the same code for every other size.
-        if self.b.is_small() {
-            self.add_model_hessian_b(Blk::SMALL, m, hb)
-        } else {
-            let b = self.b;
-            self.add_model_hessian_b(b, m, hb)
-        }
+        by_size!(self.b, |b| self.add_model_hessian_b(b, m, hb))
     }
 
     #[inline(always)]
@@ -583,14 +555,7 @@ impl Stage {
     /// Gauss–Newton-exact part of terms quadratic in the PCE coefficients (the Z must be
     /// current). Skipped when both forms are zero.
     pub fn add_pce_quadratic(&mut self, hb: &mut [f64], s0: &[f64], srest: &[f64]) {
-        // The hot loops compiled with constant bounds at n_x = n_u = 3 (`Blk::SMALL`),
-        // the same code for every other size.
-        if self.b.is_small() {
-            self.add_pce_quadratic_b(Blk::SMALL, hb, s0, srest)
-        } else {
-            let b = self.b;
-            self.add_pce_quadratic_b(b, hb, s0, srest)
-        }
+        by_size!(self.b, |b| self.add_pce_quadratic_b(b, hb, s0, srest))
     }
 
     #[inline(always)]
