@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gemsmpc
 import numpy as np
 import pytest
 from gemsmpc.controllers.baselines import BaselineSolution
@@ -168,8 +169,10 @@ def test_a_short_campaign_runs_and_its_data_load(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "gemsmpc.cli", "data", "--system", "cstr", "--cycles", "500",
          "--out", str(out), "--no-plots", "--no-progress"],
-        capture_output=True, text=True, cwd=ROOT,
-        env={"PYTHONPATH": str(ROOT / "python"), "PATH": "/usr/bin:/bin"},
+        capture_output=True, text=True, cwd=tmp_path,
+        # the gemsmpc this test imports (installed, or a source tree with its compiled core)
+        env={"PYTHONPATH": str(Path(gemsmpc.__file__).resolve().parent.parent),
+             "PATH": "/usr/bin:/bin"},
     )
     assert proc.returncode == 0, proc.stderr
     meta = json.loads((out / "metadata.json").read_text())
