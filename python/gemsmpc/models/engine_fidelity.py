@@ -48,6 +48,8 @@ GRID_CA50 = (2.0, 4.0, 6.0, 7.0, 8.0, 10.0, 12.0)
 GRID_IMEP = (2.2, 2.6, 3.0, 3.4, 3.9)
 LOBE_THRESHOLD = 5.0  # °CA
 NEAREST_SCALE = (2.0, 0.4)  # °CA, bar: the distance used to assign visits to grid states
+#: Half-widths of "data near" a conditional state (CA50 °CA, IMEP bar).
+NEAR_TOLERANCE = (0.5, 0.1)
 
 TARGETS: dict[str, float] = {
     "ca50_std_core": 0.06,

@@ -28,9 +28,22 @@ draw) is the sampling floor of every statistic; the engine's fidelity grid and t
 uncertainty model and the Gaussian model. The f̂ noise floor uses the true law's f, else the
 plant's ``mean(x, u)`` if it has one.
 
-The fixed conditional states (``EvaluationConfig.points``), the fidelity grid and its targets
-are the shipped engine's (of the shipped systems the only plant with a true residual law);
-they live in :mod:`gemsmpc.models.engine_fidelity`.
+Conditional states and grid (:func:`evaluation_states`; ``EvaluationConfig.points`` None):
+
+- the shipped virtual engine (:func:`gemsmpc.experiments.start.is_shipped_engine`): its
+  fixed states, fidelity grid, targets, lobe share, visit weights and done criterion
+  (:mod:`gemsmpc.models.engine_fidelity`, every number the engine's);
+- any other plant with a true law: the conditional states (with p-values and figures) are
+  the median residual state of the usable training records at each campaign operating
+  point (records within ``operating_tolerance`` of the point; all usable training records
+  if the system declares none), then ``reference.start`` if the system gives explicit
+  values; the grid is the product of the 10 %, 50 % and 90 % quantiles of each residual
+  state over the usable training records, keeping the nodes with at least
+  :data:`GRID_MIN_NEAR` usable training records "near" them (and at most
+  :data:`GRID_MAX_NODES`, those with the most records). "Near": within
+  :data:`NEAR_SHARE` of each residual state's box span. The grid's summary
+  (``grid_fidelity``) is per model the largest |std ratio − 1| of each residual state and
+  the mean energy distance over the nodes, with the truth-resample floor; no targets.
 """
 
 from __future__ import annotations
@@ -76,10 +89,14 @@ class EvaluationConfig:
     n_perm_subsample: int = 1_000
     n_permutations: int = 200
     bandwidth: float = 1.0
-    near_tolerance: tuple[float, float] = (0.5, 0.1)
-    points: tuple[tuple[float, float], ...] = ALL_POINTS
-    #: conditional states with a permutation p-value (the others: None, to save time)
-    p_value_points: tuple[tuple[float, float], ...] = PAPER_POINTS + GRID_POINTS
+    #: half-widths of "data near" a state, per residual state (None: the system's rule,
+    #: :func:`evaluation_states`)
+    near_tolerance: tuple[float, ...] | None = None
+    #: conditional states (None: the system's, :func:`evaluation_states`)
+    points: tuple[tuple[float, ...], ...] | None = None
+    #: conditional states with a permutation p-value (the others: None, to save time; None:
+    #: the system's)
+    p_value_points: tuple[tuple[float, ...], ...] | None = None
     n_figure_samples: int = 20_000
     #: draws for the lobe shares (`engine_fidelity`) at the states where the truth's share in
     #: the moment samples is ≥ ``lobe_min_share`` (through the Rust OCP decoder, which equals
@@ -94,6 +111,126 @@ class EvaluationConfig:
             raise ValueError("EvaluationConfig: sample sizes must be >= 2")
         if self.n_permutations < 1 or not self.bandwidth > 0:
             raise ValueError("EvaluationConfig: n_permutations >= 1 and bandwidth > 0 needed")
+
+
+# --- the conditional states ---------------------------------------------------------------
+
+#: "Near" a conditional state: within this share of each residual state's box span.
+NEAR_SHARE = 0.1
+#: Quantiles of each residual state (usable training records) spanning the generic grid.
+GRID_QUANTILES = (0.1, 0.5, 0.9)
+#: A grid node is kept if at least this many usable training records are near it.
+GRID_MIN_NEAR = 20
+#: At most this many grid nodes (those with the most records near them).
+GRID_MAX_NODES = 81
+
+
+@dataclass(frozen=True)
+class EvaluationStates:
+    """The conditional states of an evaluation: ``points`` (all, in order), ``p_value_points``
+    (with a permutation p-value), ``figure_points`` (kept for the figures), ``grid`` (the
+    fidelity grid), ``near_tolerance`` (per residual state) and ``rule`` (a sentence)."""
+
+    points: tuple[tuple[float, ...], ...]
+    p_value_points: tuple[tuple[float, ...], ...]
+    figure_points: tuple[tuple[float, ...], ...]
+    grid: tuple[tuple[float, ...], ...]
+    near_tolerance: tuple[float, ...]
+    rule: str
+    engine: bool
+
+
+def _near(xr: F64, point: F64, tol: F64) -> Any:
+    return np.all(np.abs(xr - point) <= tol, axis=1)
+
+
+def evaluation_states(system: Any, xr_train: F64) -> EvaluationStates:
+    """The conditional states and grid of ``system`` (module docstring), from the residual
+    states ``xr_train`` (m, n_r) of its usable training records (unused for the shipped
+    engine, whose states are fixed)."""
+    from gemsmpc.experiments.start import is_shipped_engine
+
+    if is_shipped_engine(system):
+        return EvaluationStates(ALL_POINTS, PAPER_POINTS + GRID_POINTS, PAPER_POINTS,
+                                fidelity.grid_points(), fidelity.NEAR_TOLERANCE,
+                                "the virtual engine's fixed states and grid "
+                                "(gemsmpc.models.engine_fidelity)", True)
+    d = system.dims
+    res = list(d.residual)
+    span = (system.x_high - system.x_low)[res]
+    tol = NEAR_SHARE * span
+    xr = np.asarray(xr_train, dtype=np.float64).reshape(-1, d.n_r)
+    pts: list[tuple[float, ...]] = []
+
+    def add(p: Any) -> None:
+        q = tuple(float(v) for v in np.asarray(p, dtype=np.float64))
+        if not any(np.allclose(q, r) for r in pts):
+            pts.append(q)
+
+    cp = system.campaign
+    if cp.operating_points:
+        idx = [system.state_names.index(n) for n in cp.operating_states]
+        full = np.full((xr.shape[0], d.n_x), np.nan)
+        full[:, res] = xr
+        for op in cp.operating_points:
+            cols = [full[:, i] for i in idx]
+            band = np.ones(xr.shape[0], dtype=bool)
+            for c, v, t in zip(cols, op, cp.operating_tolerance, strict=True):
+                band &= np.abs(c - v) <= t
+            if band.any():
+                add(np.median(xr[band], axis=0))
+    elif len(xr):
+        add(np.median(xr, axis=0))
+    start = system.reference.start
+    if not isinstance(start, str):
+        add(np.asarray(start, dtype=np.float64)[res])
+    conditional = tuple(pts)
+    grid: list[tuple[tuple[float, ...], int]] = []
+    if len(xr):
+        qs = np.quantile(xr, GRID_QUANTILES, axis=0)  # (n_q, n_r)
+        mesh = np.stack(np.meshgrid(*[qs[:, j] for j in range(d.n_r)], indexing="ij"), -1)
+        for node in mesh.reshape(-1, d.n_r):
+            n = int(_near(xr, node, tol).sum())
+            if n >= GRID_MIN_NEAR:
+                grid.append((tuple(float(v) for v in node), n))
+        if len(grid) > GRID_MAX_NODES:
+            keep = sorted(range(len(grid)), key=lambda i: -grid[i][1])[:GRID_MAX_NODES]
+            grid = [grid[i] for i in sorted(keep)]
+    nodes = tuple(g for g, _ in grid)
+    rule = (f"conditional states: the median residual state of the usable training records at "
+            f"each campaign operating point, then the reference start; grid: quantiles "
+            f"{', '.join(f'{q:g}' for q in GRID_QUANTILES)} of each residual state, nodes with "
+            f">= {GRID_MIN_NEAR} records within {NEAR_SHARE:g} of each box span")
+    return EvaluationStates(conditional + nodes, conditional, conditional, nodes,
+                            tuple(float(t) for t in tol), rule, False)
+
+
+def grid_fidelity(conditional: list[dict[str, Any]], names: list[str],
+                  labels: list[str]) -> dict[str, Any]:
+    """Per model (and the truth resample): the largest |std ratio − 1| of each residual state
+    over the grid nodes and the mean energy distance there (a system without the engine's
+    targets)."""
+    grid = [e for e in conditional if e.get("on_grid")]
+    out: dict[str, Any] = {"n_nodes": len(grid), "models": {}}
+    for k in [*names, "gaussian", "truth_resample"]:
+        rows = [e["models"][k] for e in grid if k in e["models"]]
+        if not rows:
+            continue
+        ratios = np.abs(np.array([r["std_ratio"] for r in rows]) - 1.0)
+        out["models"][k] = {
+            "max_std_error": dict(zip(labels, ratios.max(0).tolist(), strict=True)),
+            "mean_energy_distance": float(np.mean([r["energy_distance"] for r in rows])),
+        }
+    return out
+
+
+def format_grid_fidelity(g: Mapping[str, Any]) -> str:
+    lines = [f"conditional fidelity over the grid ({g['n_nodes']} nodes; vs the true r(x, w)): "
+             "largest |std ratio - 1| per residual state, mean energy distance"]
+    for k, r in g["models"].items():
+        errs = ", ".join(f"{lab} {100 * v:.1f}%" for lab, v in r["max_std_error"].items())
+        lines.append(f"  {k:15s} {errs}; energy {r['mean_energy_distance']:.4f}")
+    return "\n".join(lines)
 
 
 # --- statistics -----------------------------------------------------------------------------
@@ -354,7 +491,6 @@ def evaluate_models(
         prediction["note"] = (fidelity.NOISE_FLOOR_NOTE if eng is not None else
                               "noise floor = RMSE of the plant's own mean(x, u) on the same "
                               "records")
-    with_lobe = eng is not None
     n_noise = dims.noise_dim
 
     unc: dict[str, Any] = {row_name(models.uncertainty.kind): models.uncertainty,
@@ -371,7 +507,17 @@ def evaluate_models(
             eng.residual(take_residual(xs, dims.residual), r.standard_normal((len(xs),
                                                                               n_noise)))
         )
-    points = cfg.points if eng is not None else ()
+    xr_train = take_residual(x[tr], dims.residual)
+    est = evaluation_states(system, xr_train)
+    is_engine = est.engine
+    with_lobe = eng is not None and is_engine
+    points = (cfg.points if cfg.points is not None else est.points) if eng is not None else ()
+    p_points = cfg.p_value_points if cfg.p_value_points is not None else est.p_value_points
+    figure_points = est.figure_points if cfg.points is None else tuple(
+        p for p in points if any(np.allclose(p, q) for q in PAPER_POINTS))
+    grid_nodes = est.grid
+    near_tol = (cfg.near_tolerance if cfg.near_tolerance is not None else
+                est.near_tolerance)
     total = len(gen) + len(points) * (len(unc) + 2)
     bar = progress_bar(enabled=progress, total=total, desc="evaluation", unit="row", leave=False)
     marginal_rows: dict[str, Any] = {}
@@ -386,7 +532,7 @@ def evaluate_models(
 
     conditional = []
     cores: dict[int, Any] = {}
-    tol = np.asarray(cfg.near_tolerance, dtype=np.float64)
+    tol = np.asarray(near_tol, dtype=np.float64)
     for point in points:
         xc = np.asarray(point, dtype=np.float64)
         if xc.shape != (dims.n_r,):
@@ -403,21 +549,23 @@ def evaluate_models(
         near = usable & np.all(np.abs(take_residual(x, dims.residual) - xc) <= tol, axis=1)
         entry: dict[str, Any] = {
             "state": xc.tolist(),
-            "on_grid": fidelity.on_grid(xc),
-            "core": fidelity.is_core(xc),
+            "on_grid": (fidelity.on_grid(xc) if is_engine else
+                        any(np.allclose(xc, q) for q in grid_nodes)),
+            "core": fidelity.is_core(xc) if is_engine else False,
             "stress": float(np.asarray(eng.stress(xc))) if hasattr(eng, "stress") else None,
-            "truth": law_stats(truth),
+            "truth": law_stats(truth, with_lobe),
             "models": {},
             "n_data_near": int(near.sum()),
-            "data_near": law_stats(y_all[near]) if near.sum() >= 2 else None,
+            "data_near": law_stats(y_all[near], with_lobe) if near.sum() >= 2 else None,
         }
-        # MMD² and its p-value at the eight earlier states; the energy distance everywhere
-        with_p = any(np.allclose(xc, q) for q in cfg.p_value_points)
+        # MMD² and its p-value at the p-value states; the energy distance everywhere
+        with_p = any(np.allclose(xc, q) for q in p_points)
         tsub = truth_subsample(truth, scale, cfg, rng, kernel=with_p)
         for name, s in rows.items():
-            entry["models"][name] = compare(tsub, s, scale, cfg, rng, p_value=with_p)
+            entry["models"][name] = compare(tsub, s, scale, cfg, rng, p_value=with_p,
+                                            lobe=with_lobe)
             bar.update()
-        if (cfg.n_lobe_samples > cfg.n_samples
+        if (with_lobe and cfg.n_lobe_samples > cfg.n_samples
                 and entry["truth"][fidelity.LOBE_KEY] >= cfg.lobe_min_share):
             lobe = {"truth": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng, n_noise),
                     **{k: _lobe_model(mdl, xc, cfg.n_lobe_samples, rng, cores)
@@ -431,7 +579,7 @@ def evaluate_models(
                     entry["models"][k][fidelity.LOBE_KEY] = v
             entry["n_lobe_samples"] = cfg.n_lobe_samples
         conditional.append(entry)
-        if any(np.allclose(xc, q) for q in PAPER_POINTS):
+        if any(np.allclose(xc, q) for q in figure_points):
             k = cfg.n_figure_samples
             samples["conditional"].append({"state": xc, "truth": truth[:k],
                                            **{n: v[:k] for n, v in rows.items()},
@@ -440,7 +588,10 @@ def evaluate_models(
 
     units = ", ".join(system.state_units[i] for i in dims.residual)
     summary: dict[str, Any] = {
-        "config": {**asdict(cfg), "points": [list(p) for p in cfg.points]},
+        "config": {**asdict(cfg), "points": [list(p) for p in points],
+                   "p_value_points": [list(p) for p in p_points],
+                   "near_tolerance": list(near_tol)},
+        "states_rule": est.rule if cfg.points is None else "given (EvaluationConfig.points)",
         "units": f"moments in physical units ({units}); MMD2 / energy in scaled units",
         "scale": dict(zip(res_labels, scale.tolist(), strict=True)),
         "prediction": prediction,
@@ -449,7 +600,9 @@ def evaluate_models(
         "uncertainty_models": names,
         "labels": {k: _label(k) for k in [*names, "gaussian"]},
     }
-    if eng is not None:
+    if eng is not None and not is_engine:
+        summary["grid_fidelity"] = grid_fidelity(conditional, names, res_labels)
+    if eng is not None and is_engine:
         # the true law's fidelity protocol (the engine's grid and targets)
         summary["fidelity"] = {k: fidelity.check(conditional, k,
                                                  ceiling=k.startswith(TRUTH_ROW))
@@ -588,4 +741,6 @@ def format_table(summary: dict[str, Any]) -> str:
         lines.extend(fidelity.format_done_criterion(summary["done_criterion"]))
     if "fidelity" in summary:
         lines.append(format_fidelity(summary))
+    if "grid_fidelity" in summary:
+        lines.append(format_grid_fidelity(summary["grid_fidelity"]))
     return "\n".join(lines)

@@ -174,14 +174,15 @@ def plot_marginal_hist2d(samples: dict[str, Any], path: str | os.PathLike[str],
 
 
 def plot_conditional(cond: list[dict[str, Any]], path: str | os.PathLike[str],
-                     points: tuple[tuple[float, float], ...] = ((7.0, 3.0), (2.0, 2.2)),
-                     tolerance: tuple[float, float] = (0.5, 0.1),
+                     points: tuple[tuple[float, ...], ...] | None = None,
+                     tolerance: tuple[float, ...] = (0.5, 0.1),
                      models: tuple[str, ...] = _UNC, system: Any = None) -> Path:
     """Conditional residual laws at the paper's two states: truth r(x, w), the uncertainty
     models' and Gaussian draws (scatter), observed data near the state in red, and the
     densities of the first two residual states (a true law's figure: the engine's states)."""
     labels, names, units = _residual_names(system)
-    entries = [e for p in points for e in cond if np.allclose(e["state"], p)]
+    entries = (list(cond) if points is None else
+               [e for p in points for e in cond if np.allclose(e["state"], p)])
     if not entries:
         raise ValueError("plot_conditional: none of the requested states was evaluated")
     keys = ("truth", *models, "gaussian")
@@ -190,6 +191,7 @@ def plot_conditional(cond: list[dict[str, Any]], path: str | os.PathLike[str],
     axes = np.atleast_2d(fig.subplots(len(entries), len(keys) + 2))
     for row, e in zip(axes, entries, strict=True):
         st = e["state"]
+        where = ", ".join(f"{v:g} {u}" for v, u in zip(st, units, strict=False))
         near = e["data_near"]
         lims = _limits(*(e[k] for k in keys))
         for ax, k, color in zip(row[:len(keys)], keys, colors, strict=True):
@@ -198,10 +200,11 @@ def plot_conditional(cond: list[dict[str, Any]], path: str | os.PathLike[str],
             if len(near):
                 ax.scatter(near[:, 0], near[:, 1], s=9 if len(near) < 300 else 4, color="red",
                            alpha=0.8 if len(near) < 300 else 0.5,
-                           label=f"data near (±{tolerance[0]:g} {units[0]}, ±{tolerance[1]:g} "
-                                 f"{units[1]}), n = {len(near)}")
+                           label="data near (" + ", ".join(
+                               f"±{t:g} {u}" for t, u in zip(tolerance, units, strict=False))
+                           + f"), n = {len(near)}")
             name = "truth r(x, w)" if k == "truth" else _title(k)
-            ax.set_title(f"{name} at ({st[0]:g} {units[0]}, {st[1]:g} {units[1]})")
+            ax.set_title(f"{name} at ({where})", fontsize=9 if len(st) > 2 else None)
             ax.set_xlim(*lims[0])
             ax.set_ylim(*lims[1])
             ax.set_xlabel(labels[0])
@@ -220,7 +223,8 @@ def plot_conditional(cond: list[dict[str, Any]], path: str | os.PathLike[str],
             ax.set_xlabel(labels[j])
             ax.set_ylabel("density")
             ax.legend(fontsize=8)
-            ax.set_title(f"{names[j]} residual at ({st[0]:g}, {st[1]:g})")
+            ax.set_title(f"{names[j]} residual at (" + ", ".join(f"{v:g}" for v in st) + ")",
+                         fontsize=9 if len(st) > 2 else None)
     fig.suptitle("Conditional residual distributions")
     return _save(fig, path)
 
@@ -231,7 +235,7 @@ def plot_conditional_grid(summary: dict[str, Any], path: str | os.PathLike[str],
     at every evaluated state (a true law's figure)."""
     _, names, units = _residual_names(system)
     cond = summary["conditional"]
-    labels = [f"({e['state'][0]:g},{e['state'][1]:g})" for e in cond]
+    labels = ["(" + ",".join(f"{v:.3g}" for v in e["state"]) + ")" for e in cond]
     xs = np.arange(len(cond))
     fig = Figure(figsize=(13, 3.8), layout="constrained")
     axes = fig.subplots(1, 3)
@@ -308,7 +312,7 @@ def plot_all(evaluation: Any, info: dict[str, Any], out_dir: str | os.PathLike[s
     if summary["conditional"]:
         figs.append(plot_conditional_grid(summary, out / GRID_NAME, system=system))
     figs.append(plot_training(info, out / HISTORY_NAME))
-    if any(e.get("on_grid") for e in summary["conditional"]):
+    if "fidelity" in summary:  # the virtual engine's fidelity protocol
         from gemsmpc.report.engine_figures import plot_fidelity_grid, plot_visit_energy
 
         figs.append(plot_fidelity_grid(summary, out / FIDELITY_GRID_NAME))
