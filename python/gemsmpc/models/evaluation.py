@@ -538,13 +538,11 @@ def evaluate_models(
         if xc.shape != (dims.n_r,):
             raise ValueError(f"evaluation state {list(point)}: expected {dims.n_r} values "
                              f"(n_r = {dims.n_r}: {', '.join(res_labels)})")
-        xs = np.broadcast_to(xc, (cfg.n_samples, dims.n_r))
-        truth = np.asarray(eng.residual(xs, rng.standard_normal((cfg.n_samples, n_noise))))
+        truth = _truth_at(eng, xc, rng.standard_normal((cfg.n_samples, n_noise)))
         rows = {
             **{k: mdl.sample(xc, cfg.n_samples, rng) for k, mdl in unc.items()},
             "gaussian": models.gaussian.sample(xc, cfg.n_samples, rng),
-            "truth_resample": np.asarray(eng.residual(
-                xs, rng.standard_normal((cfg.n_samples, n_noise)))),
+            "truth_resample": _truth_at(eng, xc, rng.standard_normal((cfg.n_samples, n_noise))),
         }
         near = usable & np.all(np.abs(take_residual(x, dims.residual) - xc) <= tol, axis=1)
         entry: dict[str, Any] = {
@@ -619,6 +617,18 @@ def evaluate_models(
 
 
 _LOBE_CHUNK = 200_000
+
+
+def _truth_at(eng: Any, xc: F64, w: F64) -> F64:
+    """Draws (n, n_r) of the true r(xc, w) at one state: the state passed once as (1, n_r),
+    broadcast by the law against w (n, noise_dim) (a law whose f costs per state, e.g. a
+    quadrature, computes it once; the engine's numbers are bitwise those of a broadcast
+    (n, n_r) state); a law that does not broadcast gets the (n, n_r) state."""
+    n = w.shape[0]
+    r = np.asarray(eng.residual(xc[None, :], w))
+    if r.shape != (n, xc.shape[0]):
+        r = np.asarray(eng.residual(np.broadcast_to(xc, (n, xc.shape[0])), w))
+    return r
 
 
 def _lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator,
