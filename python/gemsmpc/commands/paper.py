@@ -86,6 +86,10 @@ QUICK = JobSettings(
     ablation_runs=2,
 )
 
+#: `--quick` on another system than the engine: the truth ceiling's states per epoch and in
+#: its scaling draw (`gemsmpc train --truth-states`).
+QUICK_TRUTH_STATES = 2_000
+
 
 def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
     """`job` for another system than the engine: its schedule (its own first cycles; the study
@@ -108,8 +112,14 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
         return law or e is None or e.variant != CEILING_VARIANT
 
     source = str(system.source) if system.source is not None else system.name
+    train = job.train_options
+    if job is QUICK and law and CEILING_VARIANT in job.variants:
+        # the truth ceiling distils the true law on 100,000 + epochs x 40,000 states: minutes
+        # for a law whose f costs per state (e.g. a quadrature); a short job distils fewer
+        train = (*train, "--truth-states", str(QUICK_TRUTH_STATES))
     return dataclasses.replace(
         job,
+        train_options=train,
         controllers=tuple(c for c in job.controllers if keep(c)),
         ablation_controllers=tuple(c for c in job.ablation_controllers if keep(c)),
         variants=tuple(v for v in job.variants if law or v != CEILING_VARIANT),

@@ -54,6 +54,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="uncertainty-model training epochs, of the variants too (default: "
                         "the type's: energy 400, wae / wae-paper 15 (the paper's), truth 600); "
                         "--epochs-wae is the older name")
+    p.add_argument("--truth-states", type=int_at_least(2), default=None, metavar="N",
+                   help="truth ceiling (the type or a variant): N states per epoch and in its "
+                        "residual-scaling draw (default 40000 and 100000; a short job on a "
+                        "plant whose true law is costly per state trains on fewer)")
     p.add_argument("--decoder-activation", choices=[a for a in ACTIVATIONS if a != "identity"],
                    default=None,
                    help=f"decoder hidden activation (default {WaeConfig.decoder_activation})")
@@ -93,6 +97,18 @@ def _system(args: argparse.Namespace) -> Any:
     return load_system(getattr(args, "system", None))
 
 
+def _truth_states(cfg: Any, args: argparse.Namespace) -> Any:
+    """``cfg`` with ``--truth-states`` applied if it is a truth-ceiling configuration."""
+    from dataclasses import replace
+
+    from gemsmpc.models.truth import TruthConfig
+
+    n = getattr(args, "truth_states", None)
+    if n is None or not isinstance(cfg, TruthConfig):
+        return cfg
+    return replace(cfg, states_per_epoch=n, scale_states=n)
+
+
 def uncertainty_config(args: argparse.Namespace) -> tuple[str, Any]:
     """(type, configuration) of the uncertainty model from the flags, with the latent
     dimension of the system (``args.system``; none: the virtual engine); ValueError naming
@@ -127,6 +143,7 @@ def uncertainty_config(args: argparse.Namespace) -> tuple[str, Any]:
                          f"not {kind}")
     if args.epochs_uncertainty is not None:
         cfg = replace(cfg, epochs=args.epochs_uncertainty)
+    cfg = _truth_states(cfg, args)
     if args.decoder_activation is not None:
         cfg = replace(cfg, decoder_activation=args.decoder_activation)
     if args.decoder_hidden is not None:
@@ -220,6 +237,10 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
                       replace(get_type(k).default_config(), epochs=args.epochs_uncertainty,
                               latent_dim=system.dims.n_w))
                   for k in variant_kinds}
+        if getattr(args, "truth_states", None) is not None and "truth" in chosen:
+            base = chosen["truth"] or replace(get_type("truth").default_config(),
+                                              latent_dim=system.dims.n_w)
+            chosen["truth"] = _truth_states(base, args)
         models = replace(models, variants=train_variants(ds, models, chosen, args.seed,
                                                          progress))
     t_variants = time.perf_counter() - t0

@@ -97,6 +97,8 @@ class TruthConfig:
     decoder_activation: str = "silu"
     epochs: int = 600
     states_per_epoch: int = 40_000
+    #: states of the one fixed draw that sets the residual scaling
+    scale_states: int = 100_000
     batch_size: int = 2048
     learning_rate: float = 1e-2
     learning_rate_final: float = 1e-5
@@ -118,9 +120,10 @@ class TruthConfig:
         if self.latent_dim < 1:
             raise ValueError("TruthConfig.latent_dim must be >= 1")
         if (self.epochs < 1 or self.batch_size < 1 or self.states_per_epoch < 2
+                or self.scale_states < 2
                 or not self.decoder_hidden or min(self.decoder_hidden) < 1):
             raise ValueError("TruthConfig: epochs, batch_size, hidden widths >= 1 and "
-                             "states_per_epoch >= 2 needed")
+                             "states_per_epoch, scale_states >= 2 needed")
         if not (0.0 <= self.uniform_share <= 1.0):
             raise ValueError("TruthConfig.uniform_share must be in [0, 1]")
         if box is not None and (not box or any(len(b) != 2 or not b[0] < b[1] for b in box)):
@@ -181,7 +184,7 @@ def train_truth(data: TrainingData, config: TruthConfig, seed: int,
                          f"system has n_r = {n_r} residual states")
     rng = np.random.default_rng(derive_seed(seed, "truth-states"))
     # residual scaling from one large fixed draw of the training distribution of states
-    x0 = _draw_states(rng, x_data, 100_000, config)
+    x0 = _draw_states(rng, x_data, config.scale_states, config)
     y0 = norm.residual_to_n(np.asarray(engine.residual(
         x0, rng.standard_normal(x0.shape[:-1] + (nw,)))))
     r_mean, r_std = y0.mean(0), y0.std(0)
