@@ -193,7 +193,7 @@ TABLE: dict[str, ControllerEntry] = {
         ControllerEntry("oracle", "ORACLE (knows f)", "#7f7f7f",
                         lambda system, plant, _m, opts: OracleController(system, plant, **opts),
                         needs_models=False,
-                        help="labelled baseline: inverts the engine's true f",
+                        help="labelled baseline: inverts the plant's true mean f",
                         check=_check_oracle_options),
         ControllerEntry("openloop", "OPEN LOOP (true trim)", "#9467bd",
                         lambda system, plant, _m, _opts: OpenLoopController(system, plant),
