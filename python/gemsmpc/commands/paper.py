@@ -93,7 +93,8 @@ QUICK_TRUTH_STATES = 2_000
 
 def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
     """`job` for another system than the engine: its schedule (its own first cycles; the study
-    at least 30 cycles past the schedule's last step, `--quick` 10), the oracle only for a
+    at least 30 cycles past the schedule's last step, `--quick` exactly 10; `--quick` trains
+    f̂ at its default epochs and the truth ceiling on `QUICK_TRUTH_STATES`), the oracle only for a
     plant with a mean, the truth-ceiling variant and rows only for a plant with a true
     residual law, the other ablation rows only where the plant has what they need."""
     from gemsmpc.controllers.table import TABLE
@@ -113,6 +114,12 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
 
     source = str(system.source) if system.source is not None else system.name
     train = job.train_options
+    if job is QUICK and "--epochs-fhat" in train:
+        # f̂ at its default epochs: 4 leave the CSTR's f̂ at twice its noise floor and the
+        # OCPs on it (PC-SMPC: IPOPT's 300 iterations on every solve) far slower than the
+        # training saved (f̂'s default training: seconds on the quick campaign)
+        i = train.index("--epochs-fhat")
+        train = train[:i] + train[i + 2:]
     if job is QUICK and law and CEILING_VARIANT in job.variants:
         # the truth ceiling distils the true law on 100,000 + epochs x 40,000 states: minutes
         # for a law whose f costs per state (e.g. a quadrature); a short job distils fewer
@@ -123,7 +130,7 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
         controllers=tuple(c for c in job.controllers if keep(c)),
         ablation_controllers=tuple(c for c in job.ablation_controllers if keep(c)),
         variants=tuple(v for v in job.variants if law or v != CEILING_VARIANT),
-        cycles=max(job.cycles, last + tail),
+        cycles=last + tail if job is QUICK else max(job.cycles, last + tail),
         segment=None,
         system=source,
     )
