@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from gemsmpc.models import engine_fidelity as ef
 from gemsmpc.models.evaluation import (
     GRID_MIN_NEAR,
