@@ -89,15 +89,13 @@ QUICK = JobSettings(
 #: `--quick` on another system than the engine: the truth ceiling's states per epoch and in
 #: its scaling draw (`gemsmpc train --truth-states`).
 QUICK_TRUTH_STATES = 2_000
-#: `--quick` on another system than the engine: the campaign's cycles.
-QUICK_DATA_CYCLES = 2_000
 
 
 def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
     """`job` for another system than the engine: its schedule (its own first cycles; the study
     at least 30 cycles past the schedule's last step, `--quick` exactly 10; `--quick` trains
-    f̂ at its default epochs, the truth ceiling on `QUICK_TRUTH_STATES`, a campaign of
-    `QUICK_DATA_CYCLES` and the paper's four controllers only), the oracle only for a
+    f̂ at its default epochs, the truth ceiling on `QUICK_TRUTH_STATES` and the paper's four
+    controllers only), the oracle only for a
     plant with a mean, the truth-ceiling variant and rows only for a plant with a true
     residual law, the other ablation rows only where the plant has what they need."""
     from gemsmpc.controllers.table import TABLE
@@ -117,13 +115,10 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
 
     source = str(system.source) if system.source is not None else system.name
     controllers = tuple(c for c in job.controllers if keep(c))
-    data_cycles = job.data_cycles
     if job is QUICK:
         # the paper's four only (the oracle's trim of a reference is a least-squares over the
-        # plant's mean: half a minute a run on the CSTR, whose mean is a quadrature), and a
-        # smaller campaign (its figures evaluate the plant's mean on every record)
+        # plant's mean: half a minute a run on the CSTR, whose mean is a quadrature)
         controllers = tuple(c for c in controllers if c in PAPER)
-        data_cycles = QUICK_DATA_CYCLES
     train = job.train_options
     if job is QUICK and "--epochs-fhat" in train:
         # f̂ at its default epochs: 4 leave the CSTR's f̂ at twice its noise floor and the
@@ -139,7 +134,6 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
         job,
         train_options=train,
         controllers=controllers,
-        data_cycles=data_cycles,
         ablation_controllers=tuple(c for c in job.ablation_controllers if keep(c)),
         variants=tuple(v for v in job.variants if law or v != CEILING_VARIANT),
         cycles=last + tail if job is QUICK else max(job.cycles, last + tail),
