@@ -86,10 +86,16 @@ QUICK = JobSettings(
     ablation_runs=2,
 )
 
+#: `--quick` on another system than the engine: the truth ceiling's states per epoch and in
+#: its scaling draw (`gemsmpc train --truth-states`).
+QUICK_TRUTH_STATES = 2_000
+
 
 def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
     """`job` for another system than the engine: its schedule (its own first cycles; the study
-    at least 30 cycles past the schedule's last step, `--quick` 10), the oracle only for a
+    at least 30 cycles past the schedule's last step, `--quick` exactly 10; `--quick` trains
+    f̂ at its default epochs, the truth ceiling on `QUICK_TRUTH_STATES` and the paper's four
+    controllers only), the oracle only for a
     plant with a mean, the truth-ceiling variant and rows only for a plant with a true
     residual law, the other ablation rows only where the plant has what they need."""
     from gemsmpc.controllers.table import TABLE
@@ -108,12 +114,29 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
         return law or e is None or e.variant != CEILING_VARIANT
 
     source = str(system.source) if system.source is not None else system.name
+    controllers = tuple(c for c in job.controllers if keep(c))
+    if job is QUICK:
+        # the paper's four only (the oracle's trim of a reference is a least-squares over the
+        # plant's mean: half a minute a run on the CSTR, whose mean is a quadrature)
+        controllers = tuple(c for c in controllers if c in PAPER)
+    train = job.train_options
+    if job is QUICK and "--epochs-fhat" in train:
+        # f̂ at its default epochs: 4 leave the CSTR's f̂ at twice its noise floor and the
+        # OCPs on it (PC-SMPC: IPOPT's 300 iterations on every solve) far slower than the
+        # training saved (f̂'s default training: seconds on the quick campaign)
+        i = train.index("--epochs-fhat")
+        train = train[:i] + train[i + 2:]
+    if job is QUICK and law and CEILING_VARIANT in job.variants:
+        # the truth ceiling distils the true law on 100,000 + epochs x 40,000 states: minutes
+        # for a law whose f costs per state (e.g. a quadrature); a short job distils fewer
+        train = (*train, "--truth-states", str(QUICK_TRUTH_STATES))
     return dataclasses.replace(
         job,
-        controllers=tuple(c for c in job.controllers if keep(c)),
+        train_options=train,
+        controllers=controllers,
         ablation_controllers=tuple(c for c in job.ablation_controllers if keep(c)),
         variants=tuple(v for v in job.variants if law or v != CEILING_VARIANT),
-        cycles=max(job.cycles, last + tail),
+        cycles=last + tail if job is QUICK else max(job.cycles, last + tail),
         segment=None,
         system=source,
     )
