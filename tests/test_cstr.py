@@ -110,7 +110,7 @@ def test_systems_load_by_name_and_the_safe_input_holds_the_reference() -> None:
     assert {"cstr", "cstr-constant"} <= set(shipped_systems())
     s = load_system("cstr")
     assert s.state_names == ("ca", "cb", "tr", "tk") and s.input_names == ("f", "qdot")
-    assert s.dims.n_r == 4 and s.noise_dim == 2 and s.latent_dim == 2 and s.horizon == 20
+    assert s.dims.n_r == 4 and s.noise_dim == 2 and s.latent_dim == 2 and s.horizon == 8
     assert s.reference.start == cstr.X0_DOMPC
     assert s.states[2].high == 140.0 and s.states[2].chance_eps == 0.1
     plant = s.make_plant()
