@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from gemsmpc.controllers.base import SLACK_ACTIVE_TOL
-from gemsmpc.controllers.multistage import import_do_mpc
+from gemsmpc.controllers.multistage import import_do_mpc, timed_build
 from gemsmpc.plant.interface import require_ode
 from gemsmpc.plant.ode import OdeModel
 from gemsmpc.system import System
@@ -130,13 +130,7 @@ class DompcOdeController:
         self.n_scenarios = self.ode.n_scenarios if robust else 1
         self._tracked = list(system.reference.tracked)
         self._fresh = True
-        do_mpc = import_do_mpc()
-        t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            # do-mpc's setup calls numpy functions on CasADi values (CasADi 3.8's notice)
-            warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
-            self._build(do_mpc)
-        self.setup_time = time.perf_counter() - t0
+        self.setup_time = timed_build(self._build, import_do_mpc())
 
     # --- the do-mpc problem ---------------------------------------------------------------------
     def _build(self, do_mpc: Any) -> None:

@@ -236,16 +236,9 @@ class _Policy:
     """The learned policy's Rust evaluation with its guard (`gemsmpc.policy.file`)."""
 
     def __init__(self, policy_dir: str | Path, system: Any) -> None:
-        from gemsmpc.policy.file import load_policy
+        from gemsmpc.controllers.policy import load_system_policy
 
-        p = load_policy(policy_dir)
-        d = system.dims
-        n_t = len(d.tracked)
-        if p.n_in != d.n_x + n_t or p.n_u != d.n_u:
-            raise ValueError(f"policy {policy_dir}: maps {p.n_in} -> {p.n_u} values, expected "
-                             f"(x ({d.n_x}), reference ({n_t})) -> u ({d.n_u}) of system "
-                             f"{system.name!r}")
-        self._core = p.to_core()
+        _file, self._core = load_system_policy(policy_dir, system)
         self._g = np.empty(2)
 
     def decide(self, features: np.ndarray, u: np.ndarray) -> tuple[bool, float, float]:

@@ -79,6 +79,17 @@ ScenarioSet = Literal["nominal", "axes", "gauss-hermite"]
 AfterRobust = Literal["mean", "hold"]
 
 
+def timed_build(build: Any, do_mpc: Any) -> float:
+    """Run `build(do_mpc)` (a controller's do-mpc setup) and return its wall time [s];
+    do-mpc's setup calls numpy functions on CasADi values, so CasADi 3.8's notice about them
+    is silenced for it."""
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
+        build(do_mpc)
+    return time.perf_counter() - t0
+
+
 def import_do_mpc() -> Any:
     """The `do_mpc` module; `MissingExtraError` (an ImportError) naming the extra when it is
     not installed."""
@@ -238,12 +249,7 @@ class MultistageController:
         self.n_scenarios = int(self.w_weights.size)
         self._warm: _Warm | None = None
         self._last_good: _Warm | None = None
-        t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            # do-mpc's setup calls numpy functions on CasADi values (CasADi 3.8's notice)
-            warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
-            self._build(do_mpc)
-        self.setup_time = time.perf_counter() - t0
+        self.setup_time = timed_build(self._build, do_mpc)
 
     # --- the do-mpc problem ---------------------------------------------------------------------
     def _build(self, do_mpc: Any) -> None:

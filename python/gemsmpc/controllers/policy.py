@@ -11,7 +11,7 @@ is handed to the fallback, status ``"guard: ..."``:
 - ``fallback="exact"`` (default): exact GEM-SMPC, solved **cold** (`reset()` first: its warm
   start would be the solution of some earlier, distant state), with the study's
   `ControllerConfig`; its Solution's iterations, slacks and fallback are reported;
-- ``fallback="safe"``: the system's safe input (the engine's: 195 °CA, 0.735 ms, 0.10 ms), no
+- ``fallback="safe"``: the system's safe input (its file's `safe` values), no
   models needed.
 
 `guard_count` counts the hand-overs since construction; in a study they are the rows whose
@@ -29,7 +29,7 @@ import numpy as np
 
 from gemsmpc.controllers.base import ReferenceParser, system_of
 from gemsmpc.controllers.config import ControllerConfig
-from gemsmpc.policy.file import load_policy
+from gemsmpc.policy.file import PolicyFile, load_policy
 from gemsmpc.system import System, load_system
 
 FALLBACKS = ("exact", "safe")
@@ -52,6 +52,21 @@ class PolicyDecision:
     fallback: str | None = None
     distance: float = float("nan")
     disagreement: float = float("nan")
+
+
+def load_system_policy(policy_dir: str | Path, system: System) -> tuple[PolicyFile, Any]:
+    """(the policy of `policy_dir`, its Rust evaluation `gemsmpc._core.Policy`) for
+    `system`. ValueError (one line) unless it maps (x (n_x), reference (n_tracked)) to u
+    (n_u) of the system; `ModelFileError` for a bad policy file."""
+    p = load_policy(policy_dir)
+    d = system.dims
+    n_t = len(d.tracked)
+    if p.n_in != d.n_x + n_t or p.n_u != d.n_u:
+        raise ValueError(
+            f"policy {policy_dir}: maps {p.n_in} -> {p.n_u} values, expected (x ({d.n_x}), "
+            f"reference ({n_t})) -> u ({d.n_u}) of system {system.name!r}"
+        )
+    return p, p.to_core()
 
 
 class PolicyController:
@@ -77,14 +92,7 @@ class PolicyController:
         self.system = sysm
         d = sysm.dims
         n_t = len(d.tracked)
-        self.policy = load_policy(policy_dir)
-        if self.policy.n_in != d.n_x + n_t or self.policy.n_u != d.n_u:
-            raise ValueError(
-                f"policy {policy_dir}: maps {self.policy.n_in} -> {self.policy.n_u} values, "
-                f"expected (x ({d.n_x}), reference ({n_t})) -> u ({d.n_u}) of system "
-                f"{sysm.name!r}"
-            )
-        self._core = self.policy.to_core()
+        self.policy, self._core = load_system_policy(policy_dir, sysm)
         self.fallback = fallback
         self._exact: Any = None
         if fallback == "exact":

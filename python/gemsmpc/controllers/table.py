@@ -101,6 +101,19 @@ class ControllerEntry:
         return self.variant is not None or bool(self.fixed)
 
 
+def _dompc_ode_entry(name: str, label: str, colour: str, robust: bool,
+                     what: str) -> ControllerEntry:
+    """A do-mpc peer on the plant's ODE model (`controllers/dompc_ode.py`): robust
+    (multi-stage over the example's scenarios) or nominal; no models needed."""
+    return ControllerEntry(
+        name, label, colour,
+        lambda system, plant, _m, opts: build_dompc_ode(system, plant, opts, robust=robust),
+        needs_models=False, needs_ode=True,
+        help=f"labelled peer: do-mpc's {what} objective and settings (plants with ode(); "
+             "optional extra 'multistage')",
+        check=lambda opts, system: check_dompc_ode_options(opts, robust))
+
+
 def _ocp_entry(name: str, label: str, colour: str, cls: type, help: str,
                variant: str | None = None, **fixed: Any) -> ControllerEntry:
     """The row of an OCP controller class: its options are `ControllerConfig` fields; with
@@ -168,23 +181,12 @@ TABLE: dict[str, ControllerEntry] = {
         # the do-mpc peers on their home ground (issue 22): do-mpc's NMPC on the plant's
         # published ODE model and example setup (controllers/dompc_ode.py); they know the true
         # model structure and the example's parameter scenarios, no models needed
-        ControllerEntry("dompc-ms-ode", "do-mpc multi-stage NMPC, ODE model", "#c49c94",
-                        lambda system, plant, _m, opts: build_dompc_ode(system, plant, opts,
-                                                                        robust=True),
-                        needs_models=False, needs_ode=True,
-                        help="labelled peer: do-mpc's multi-stage NMPC on the plant's "
-                             "published ODE model with the example's parameter scenarios, "
-                             "objective and settings (plants with ode(); optional extra "
-                             "'multistage')",
-                        check=lambda opts, system: check_dompc_ode_options(opts, True)),
-        ControllerEntry("dompc-nominal-ode", "do-mpc nominal NMPC, ODE model", "#e377c2",
-                        lambda system, plant, _m, opts: build_dompc_ode(system, plant, opts,
-                                                                        robust=False),
-                        needs_models=False, needs_ode=True,
-                        help="labelled peer: do-mpc's nominal NMPC on the plant's published "
-                             "ODE model (parameters nominal), the example's objective and "
-                             "settings (plants with ode(); optional extra 'multistage')",
-                        check=lambda opts, system: check_dompc_ode_options(opts, False)),
+        _dompc_ode_entry("dompc-ms-ode", "do-mpc multi-stage NMPC, ODE model", "#c49c94",
+                         True, "multi-stage NMPC on the plant's published ODE model with the "
+                         "example's parameter scenarios,"),
+        _dompc_ode_entry("dompc-nominal-ode", "do-mpc nominal NMPC, ODE model", "#e377c2",
+                         False, "nominal NMPC on the plant's published ODE model (parameters "
+                         "nominal), the example's"),
         ControllerEntry("gem-policy", "GEM-SMPC policy (learned)", "#17becf",
                         lambda system, plant, models, opts: _policy().build(models, opts),
                         help="learned approximation of GEM-SMPC (gemsmpc policy; "
