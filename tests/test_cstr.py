@@ -104,6 +104,18 @@ def test_residual_law_is_the_step() -> None:
     np.testing.assert_array_equal(law.reference_input, s.safe_input)
     np.testing.assert_allclose(law.residual(x[0], w[0]), law.residual(x[0], w[0], s.safe_input))
     assert len(law.TRUTH_STATE_BOX) == s.dims.n_r == 4
+    # draws at repeated states (the truth pool's (P, 1, 4) against (P, draws, 2), the data
+    # report's 20,000 at one state): the mean once per distinct state, the same residual
+    ww = np.random.default_rng(2).standard_normal((3, 4, 2))
+    pooled = law.residual(x[:3, None, :], ww)
+    assert pooled.shape == (3, 4, 4)
+    for i in range(3):
+        np.testing.assert_allclose(pooled[i], law.residual(np.tile(x[i], (4, 1)), ww[i]),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(pooled[i, 1], law.residual(x[i], ww[i, 1]),
+                                   rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(plant.residual(np.tile(x[0], (4, 1)), ww[0]), pooled[0],
+                               rtol=1e-12, atol=1e-12)
 
 
 def test_systems_load_by_name_and_the_safe_input_holds_the_reference() -> None:
@@ -118,7 +130,11 @@ def test_systems_load_by_name_and_the_safe_input_holds_the_reference() -> None:
     np.testing.assert_allclose(plant.mean(xs, s.safe_input), xs, atol=1e-8)
     assert abs(xs[1] - 0.6) < 1e-4 and xs[2] < 140.0 - 15.0
     c = load_system("cstr-constant")
-    assert c.to_dict() | {"name": "cstr", "plant": s.plant} == s.to_dict()
+    # the variant is the system but for its name, plant and the main job's [paper] table
+    # (the job of cstr runs it as a plant variant, on cstr's models: same model key)
+    main = {k: v for k, v in s.to_dict().items() if k != "paper"}
+    assert c.to_dict() | {"name": "cstr", "plant": s.plant} == main
+    assert c.model_key() == s.model_key() and c.paper == type(c.paper)()
     names = [m.name for m in s.metrics]
     assert names == ["share_tr_ge_140", "mean_excess_tr_140", "max_excess_tr_140",
                      "input_effort"]

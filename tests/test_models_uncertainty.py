@@ -277,6 +277,53 @@ def test_truth_ceiling_is_near_the_engine(ds):
         assert np.all(rms < 0.35 * truth_std), (x, rms, truth_std)
 
 
+def test_truth_pool_evaluates_the_law_once_on_a_fixed_set(ds):
+    """A law that declares TRUTH_POOL = (states, draws) is evaluated once, on (P, 1, n)
+    states against (P, draws, n_w) noise, and the decoder trained on that set is near the
+    law as with fresh draws; (0, 0) turns the pool off, bad pools are refused."""
+    from gemsmpc.models import Normalisation
+    from gemsmpc.models.training import usable_mask
+
+    eng = VirtualEngine()
+
+    class PooledLaw:
+        TRUTH_POOL = (3000, 4)
+
+        def __init__(self):
+            self.shapes = []
+
+        def residual(self, x, w):
+            self.shapes.append((np.shape(x), np.shape(w)))
+            return eng.residual(x, w)
+
+    us = usable_mask(ds) & ds.is_train
+    norm = Normalisation.fit(ds.x[us], ds.u[us])
+    xc = norm.x_to_n(ds.x[us, :2])
+    law = PooledLaw()
+    cfg = TruthConfig(epochs=40, states_per_epoch=8000, batch_size=512, learning_rate=5e-3)
+    model, hist = train_truth(TrainingData(np.zeros_like(xc), xc, norm, law), cfg, seed=0)
+    assert law.shapes == [((3000, 1, 2), (3000, 4, 2))]
+    assert model.config.pool == (3000, 4) and hist["epoch_mse"][-1] < hist["epoch_mse"][0]
+    w = np.random.default_rng(3).standard_normal((2000, 2))
+    xs = np.tile((7.0, 3.0), (2000, 1))
+    err = model.decode(w, xs) - eng.residual(xs, w)
+    assert np.all(np.sqrt((err**2).mean(0)) < 0.35 * eng.residual(xs, w).std(0))
+    # the pool is capped at scale_states; (0, 0): fresh draws every epoch
+    law2 = PooledLaw()
+    train_truth(TrainingData(np.zeros_like(xc), xc, norm, law2),
+                TruthConfig(epochs=1, states_per_epoch=500, scale_states=700), seed=0)
+    assert law2.shapes == [((700, 1, 2), (700, 4, 2))]
+    law3 = PooledLaw()
+    train_truth(TrainingData(np.zeros_like(xc), xc, norm, law3),
+                TruthConfig(epochs=2, states_per_epoch=500, scale_states=600, pool=(0, 0)),
+                seed=0)
+    assert [a for a, _ in law3.shapes] == [(600, 2), (500, 2), (500, 2)]
+    for bad in ((1, 4), (10, 0), (3,)):
+        with pytest.raises(ValueError, match="TruthConfig.pool"):
+            TruthConfig(pool=bad)
+    assert TruthConfig.from_dict(TruthConfig(pool=(10, 2)).to_dict()) == TruthConfig(pool=(10, 2))
+
+
 # --- fidelity targets ------------------------------------------------------------------------
 
 

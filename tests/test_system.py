@@ -55,6 +55,11 @@ def _rich() -> System:
     d["state"][0]["label"] = 'level "h" \\ tab\t ü \x7f'
     d["metric"].append({"name": "share_h_le_1", "kind": "share_le", "state": "h",
                         "threshold": 1.0})
+    d["paper"] = {"data_cycles": 2000, "runs": 7, "cycles": 40, "ablation_runs": 3,
+                  "controllers": ["nmpc", "pc"], "variants": ["other.toml"],
+                  "protocol": [{"name": "steps", "cycles": 30, "runs": 4,
+                                "schedule": [[0, 340.0], [10, 345.0]]},
+                               {"name": "hold", "cycles": 5, "schedule": [[0, 341.0]]}]}
     return System.from_dict(d)
 
 
@@ -327,6 +332,27 @@ BAD: list[tuple[str, Any, str]] = [
     ("tracked not a list", _set("reference.tracked", "T"), "reference.tracked: expected a list"),
     ("plant without class", _set("plant", "tank.py"), "plant: 'tank.py': expected"),
     ("normalisation unknown", _set("normalisation", "minmax"), "normalisation"),
+    ("unknown paper key", _set("paper", {"rums": 5}), "paper.rums: unknown key"),
+    ("paper runs 0", _set("paper", {"runs": 0}), "paper.runs: must be >= 1"),
+    ("paper controllers not a list", _set("paper", {"controllers": "nmpc"}),
+     "paper.controllers: expected a list"),
+    ("paper variant twice", _set("paper", {"variants": ["a.toml", "a.toml"]}),
+     "paper.variants: an entry is listed twice"),
+    ("protocol without cycles", _set("paper", {"protocol": [{"name": "p", "schedule": [[0, 340.0]]}]}),
+     "paper.protocol[0].cycles: missing key"),
+    ("protocol row past its cycles", _set("paper", {"protocol": [
+        {"name": "p", "cycles": 10, "schedule": [[0, 340.0], [10, 341.0]]}]}),
+     "paper.protocol[0].schedule: row at cycle 10 is past"),
+    ("protocol reference outside box", _set("paper", {"protocol": [
+        {"name": "p", "cycles": 10, "schedule": [[0, 400.0]]}]}),
+     "paper.protocol[0].schedule[0][1]: reference 400.0 of 'T' is outside"),
+    ("protocol named twice", _set("paper", {"protocol": [
+        {"name": "p", "cycles": 10, "schedule": [[0, 340.0]]},
+        {"name": "p", "cycles": 12, "schedule": [[0, 341.0]]}]}),
+     "paper.protocol[1].name: a second protocol named 'p'"),
+    ("protocol runs 0", _set("paper", {"protocol": [
+        {"name": "p", "cycles": 10, "runs": 0, "schedule": [[0, 340.0]]}]}),
+     "paper.protocol[0].runs: must be >= 1"),
 ]
 
 

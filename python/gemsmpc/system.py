@@ -41,7 +41,9 @@ __all__ = [
     "FailureSpec",
     "InputSpec",
     "MetricSpec",
+    "PaperSpec",
     "Plant",
+    "ProtocolSpec",
     "ReferenceSpec",
     "StateSpec",
     "System",
@@ -178,6 +180,39 @@ class CampaignSpec:
     operating_states: tuple[str, ...] = ()
     operating_tolerance: tuple[float, ...] = ()
     operating_points: tuple[tuple[float, ...], ...] = ()
+
+
+# --- the main job on this system (the [paper] table) ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class ProtocolSpec:
+    """A further study protocol of the main job: its `name` (the study folder's suffix),
+    `cycles` per run and reference `schedule` (rows as `ReferenceSpec.schedule`); the start
+    is the system's; `runs` None: the main study's."""
+
+    name: str
+    cycles: int
+    schedule: tuple[tuple[int, tuple[float, ...]], ...]
+    runs: int | None = None
+
+
+@dataclass(frozen=True)
+class PaperSpec:
+    """What `gemsmpc paper --system FILE` runs on this system (docs/systems.md, "The main
+    job"); every None keeps the job's default. `controllers`: the main study's rows (table
+    names, checked by the job); `variants`: further system files (relative to this file) or
+    shipped names whose plants the main study also runs, on this system's models (they must
+    agree with it on everything the models depend on: `System.model_key`); `protocols`:
+    further studies on this system with other reference schedules."""
+
+    data_cycles: int | None = None
+    runs: int | None = None
+    cycles: int | None = None
+    ablation_runs: int | None = None
+    controllers: tuple[str, ...] | None = None
+    variants: tuple[str, ...] = ()
+    protocols: tuple[ProtocolSpec, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -329,6 +364,7 @@ class System:
     failure: FailureSpec | None = None
     metrics: tuple[MetricSpec, ...] = ()
     campaign: CampaignSpec = field(default_factory=CampaignSpec)
+    paper: PaperSpec = field(default_factory=PaperSpec)
     source: Path | None = None
 
     # -- validation --------------------------------------------------------------------------
@@ -396,6 +432,7 @@ class System:
         put(self, "failure", self._failure(c, by_name, seen))
         put(self, "metrics", self._metrics(c, by_name, seen))
         put(self, "campaign", self._campaign(c, by_name))
+        put(self, "paper", self._paper(c, by_name))
 
         # the arrays of the properties, made once (read-only)
         put(self, "_x_low", _frozen([s.low for s in states]))
@@ -456,11 +493,34 @@ class System:
                              f"{', '.join(by_name)})")
         if len(set(tracked)) != len(tracked):
             raise c.fail("reference.tracked", f"a state is listed twice in {list(tracked)}")
-        if not isinstance(ref.schedule, list | tuple) or not ref.schedule:
-            raise c.fail("reference.schedule", "give at least one row [first cycle, values...]")
+        rows = self._schedule(c, ref.schedule, "reference.schedule", tracked, by_name)
+        start = ref.start
+        if isinstance(start, str):
+            if start not in START_POLICIES:
+                raise c.fail("reference.start", f"expected 'trim', 'safe' or {len(by_name)} "
+                             f"state values, got {start!r}")
+        elif isinstance(start, list | tuple | np.ndarray):
+            start = tuple(c.number(v, f"reference.start[{i}]") for i, v in enumerate(start))
+            if len(start) != len(by_name):
+                raise c.fail("reference.start", f"{len(start)} values for {len(by_name)} states")
+            for v, s in zip(start, by_name.values(), strict=True):
+                if not s.low <= v <= s.high:
+                    raise c.fail("reference.start", f"start {v} of {s.name!r} is outside its "
+                                 f"box [{s.low}, {s.high}]")
+        else:
+            raise c.fail("reference.start", f"expected 'trim', 'safe' or state values, got "
+                         f"{_show(start)}")
+        return ReferenceSpec(tracked=tracked, schedule=rows, start=start)
+
+    @staticmethod
+    def _schedule(c: _Checker, schedule: Any, key: str, tracked: tuple[str, ...],
+                  by_name: dict[str, StateSpec]) -> tuple[tuple[int, tuple[float, ...]], ...]:
+        """Validated schedule rows (first cycle, one value per tracked state)."""
+        if not isinstance(schedule, list | tuple) or not schedule:
+            raise c.fail(key, "give at least one row [first cycle, values...]")
         rows: list[tuple[int, tuple[float, ...]]] = []
-        for i, row in enumerate(ref.schedule):
-            k = f"reference.schedule[{i}]"
+        for i, row in enumerate(schedule):
+            k = f"{key}[{i}]"
             if not isinstance(row, list | tuple) or len(row) != 2:
                 raise c.fail(k, f"expected (first cycle, values), got {_show(row)}")
             first, values = row
@@ -483,23 +543,53 @@ class System:
                 raise c.fail(f"{k}[0]", f"first cycles must increase strictly ({first} after "
                              f"{rows[-1][0]})")
             rows.append((first, tuple(vals)))
-        start = ref.start
-        if isinstance(start, str):
-            if start not in START_POLICIES:
-                raise c.fail("reference.start", f"expected 'trim', 'safe' or {len(by_name)} "
-                             f"state values, got {start!r}")
-        elif isinstance(start, list | tuple | np.ndarray):
-            start = tuple(c.number(v, f"reference.start[{i}]") for i, v in enumerate(start))
-            if len(start) != len(by_name):
-                raise c.fail("reference.start", f"{len(start)} values for {len(by_name)} states")
-            for v, s in zip(start, by_name.values(), strict=True):
-                if not s.low <= v <= s.high:
-                    raise c.fail("reference.start", f"start {v} of {s.name!r} is outside its "
-                                 f"box [{s.low}, {s.high}]")
-        else:
-            raise c.fail("reference.start", f"expected 'trim', 'safe' or state values, got "
-                         f"{_show(start)}")
-        return ReferenceSpec(tracked=tracked, schedule=tuple(rows), start=start)
+        return tuple(rows)
+
+    def _paper(self, c: _Checker, by_name: dict[str, StateSpec]) -> PaperSpec:
+        pp = self.paper
+        if not isinstance(pp, PaperSpec):
+            raise c.fail("paper", f"expected a PaperSpec, got {_show(pp)}")
+
+        def opt_int(v: Any, key: str, minimum: int) -> int | None:
+            return None if v is None else c.integer(v, f"paper.{key}", minimum)
+
+        def strings(v: Any, key: str) -> tuple[str, ...]:
+            if not isinstance(v, list | tuple):
+                raise c.fail(f"paper.{key}", f"expected a list of strings, got {_show(v)}")
+            out = tuple(c.string(x, f"paper.{key}[{i}]") for i, x in enumerate(v))
+            if len(set(out)) != len(out):
+                raise c.fail(f"paper.{key}", f"an entry is listed twice in {list(out)}")
+            return out
+
+        protocols: list[ProtocolSpec] = []
+        if not isinstance(pp.protocols, list | tuple):
+            raise c.fail("paper.protocol", f"expected [[paper.protocol]] tables, got "
+                         f"{_show(pp.protocols)}")
+        for i, pr in enumerate(pp.protocols):
+            k = f"paper.protocol[{i}]"
+            if not isinstance(pr, ProtocolSpec):
+                raise c.fail(k, f"expected a ProtocolSpec, got {_show(pr)}")
+            name = c.name(pr.name, f"{k}.name")
+            if any(o.name == name for o in protocols):
+                raise c.fail(f"{k}.name", f"a second protocol named {name!r}")
+            cycles = c.integer(pr.cycles, f"{k}.cycles", 2)
+            rows = self._schedule(c, pr.schedule, f"{k}.schedule", self.reference.tracked,
+                                  by_name)
+            if rows[-1][0] >= cycles:
+                raise c.fail(f"{k}.schedule", f"row at cycle {rows[-1][0]} is past the "
+                             f"protocol's {cycles} cycles")
+            runs = None if pr.runs is None else c.integer(pr.runs, f"{k}.runs", 1)
+            protocols.append(ProtocolSpec(name=name, cycles=cycles, schedule=rows, runs=runs))
+        return PaperSpec(
+            data_cycles=opt_int(pp.data_cycles, "data_cycles", 100),
+            runs=opt_int(pp.runs, "runs", 1),
+            cycles=opt_int(pp.cycles, "cycles", 2),
+            ablation_runs=opt_int(pp.ablation_runs, "ablation_runs", 1),
+            controllers=None if pp.controllers is None else strings(pp.controllers,
+                                                                    "controllers"),
+            variants=strings(pp.variants, "variants"),
+            protocols=tuple(protocols),
+        )
 
     def _failure(
         self, c: _Checker, by_name: dict[str, StateSpec], seen: dict[str, str]
@@ -785,7 +875,32 @@ class System:
                 "operating_tolerance": list(cp.operating_tolerance),
                 "operating_points": [list(p) for p in cp.operating_points],
             }
+        pp = self.paper
+        if pp != PaperSpec():  # absent from a file that has no [paper] table
+            d["paper"] = _drop_none({
+                "data_cycles": pp.data_cycles, "runs": pp.runs, "cycles": pp.cycles,
+                "ablation_runs": pp.ablation_runs,
+                "controllers": None if pp.controllers is None else list(pp.controllers),
+                "variants": list(pp.variants) or None,
+                "protocol": [_drop_none({"name": r.name, "cycles": r.cycles, "runs": r.runs,
+                                         "schedule": [[f, *v] for f, v in r.schedule]})
+                             for r in pp.protocols] or None,
+            })
         return d
+
+    def model_key(self) -> dict[str, Any]:
+        """What trained models depend on: the states and inputs (names, units, boxes,
+        residual flags), the noise and latent dimensions, the normalisation. Models of one
+        system serve another with the same key (e.g. the same plant with its noise held per
+        run, or other weights or horizon)."""
+        d = self.to_dict()
+        return {"state": [{k: v for k, v in s.items() if k in ("name", "unit", "low", "high",
+                                                                "residual")}
+                          for s in d["state"]],
+                "input": [{k: v for k, v in s.items() if k in ("name", "unit", "low", "high")}
+                          for s in d["input"]],
+                "noise_dim": self.noise_dim, "latent_dim": self.latent_dim,
+                "normalisation": self.normalisation}
 
     def digest(self) -> str:
         """sha256 of the canonical JSON of `to_dict()` (the source file is not part of it)."""
@@ -862,6 +977,22 @@ class System:
                 for i, t in enumerate(trig)
             )
             campaign = CampaignSpec(**cp)
+        paper = PaperSpec()
+        if "paper" in top:
+            pp = _table(c, top["paper"], "paper", (), _PAPER_KEYS)
+            prot = pp.pop("protocol", [])
+            rows_of = []
+            for i, pr in enumerate(_array_of_tables(c, prot, "paper.protocol")):
+                t = _table(c, pr, f"paper.protocol[{i}]", ("name", "cycles", "schedule"),
+                           ("runs",))
+                sch = t["schedule"]
+                if not isinstance(sch, list) or not all(isinstance(r, list) and r for r in sch):
+                    raise c.fail(f"paper.protocol[{i}].schedule", f"expected rows [first "
+                                 f"cycle, values...], got {_show(sch)}")
+                rows_of.append(ProtocolSpec(name=t["name"], cycles=t["cycles"],
+                                            schedule=tuple((r[0], tuple(r[1:])) for r in sch),
+                                            runs=t.get("runs")))
+            paper = PaperSpec(**pp, protocols=tuple(rows_of))
         solver = top.get("solver", {})
         if not isinstance(solver, Mapping):
             raise c.fail("solver", f"expected a table of options, got {_show(solver)}")
@@ -870,7 +1001,7 @@ class System:
         return cls(
             **scalars, states=tuple(states), inputs=tuple(inputs), reference=reference,
             q=w["q"], r=w["r"], q_t=w.get("q_t"), solver=dict(solver), failure=failure,
-            metrics=metrics, campaign=campaign, source=src,
+            metrics=metrics, campaign=campaign, paper=paper, source=src,
         )
 
     @classmethod
@@ -1005,7 +1136,9 @@ def _import_file(file: Path, bad: Any) -> Any:
 _TOP_REQUIRED = ("name", "version", "plant", "noise_dim", "state", "input", "reference",
                  "weights")
 _TOP_OPTIONAL = ("horizon", "latent_dim", "chance_eps", "normalisation", "failure", "metric",
-                 "solver", "campaign")
+                 "solver", "campaign", "paper")
+_PAPER_KEYS = ("data_cycles", "runs", "cycles", "ablation_runs", "controllers", "variants",
+               "protocol")
 _CAMPAIGN_KEYS = ("hold_min", "hold_max", "safety_cycles", "triggers", "operating_states",
                   "operating_tolerance", "operating_points")
 _STATE_REQUIRED = ("name", "unit", "low", "high")

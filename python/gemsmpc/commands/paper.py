@@ -4,10 +4,13 @@ On the virtual engine (the default) it is the paper's job. `--system FILE` runs 
 stages on any system (`for_system`): its campaign, its models (the truth-ceiling variant
 only for a plant with a true residual law), the paper's four controllers (and the oracle
 when the plant has a mean) on the system's reference schedule, and the ablation's rows the
-plant supports.
+plant supports; the system file's `[paper]` table may set the sizes and the main study's
+rows, and add studies on plant variants (other system files the same models serve) and
+on further reference protocols (docs/systems.md, "The main job").
 
 Each stage writes into its own folder of `--out` (`data/`, `models/`, `study/`, `report/`,
-`ablation/{study,report}`) and is skipped when its outputs are complete and valid, so an
+`variants/NAME/{study,report}`, `protocols/NAME/{study,report}`, `ablation/{study,report}`)
+and is skipped when its outputs are complete and valid, so an
 interrupted job resumes where it stopped (the study stages also resume inside, run by run).
 `DIR/paper.json` holds the job's settings; another job into the same folder (e.g. `--quick`
 after a full job) is refused.
@@ -61,16 +64,25 @@ class JobSettings:
     #: `--system` of another system than the engine (its file or name), forwarded to every
     #: stage; None: the virtual engine (then absent from paper.json, as before systems)
     system: str | None = None
+    #: further main studies on plant variants: (name, system file) (`[paper] variants`)
+    plant_variants: tuple[tuple[str, str], ...] = ()
+    #: further studies on the main system: (name, runs, cycles, segment or None, schedule)
+    protocols: tuple[tuple[str, int, int, int | None, tuple[Any, ...]], ...] = ()
 
     def to_json(self) -> dict[str, Any]:
-        d = {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
-        if d["system"] is None:
-            del d["system"]
+        d = {k: _jsonable(v) for k, v in self.__dict__.items()}
+        for k in ("system", "plant_variants", "protocols"):
+            if not d[k]:  # absent for the engine, as before systems
+                del d[k]
         return d
 
     def system_argv(self) -> list[str]:
         """`--system` for the stages' commands (none for the engine)."""
         return [] if self.system is None else ["--system", self.system]
+
+
+def _jsonable(v: Any) -> Any:
+    return [_jsonable(x) for x in v] if isinstance(v, tuple | list) else v
 
 
 FULL = JobSettings()
@@ -89,6 +101,8 @@ QUICK = JobSettings(
 #: `--quick` on another system than the engine: the truth ceiling's states per epoch and in
 #: its scaling draw (`gemsmpc train --truth-states`).
 QUICK_TRUTH_STATES = 2_000
+#: `--quick` on another system: cycles per row of each further protocol's schedule.
+QUICK_SEGMENT = 4
 
 
 def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
@@ -97,7 +111,10 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
     f̂ at its default epochs, the truth ceiling on `QUICK_TRUTH_STATES` and the paper's four
     controllers only), the oracle only for a
     plant with a mean, the truth-ceiling variant and rows only for a plant with a true
-    residual law, the other ablation rows only where the plant has what they need."""
+    residual law, the other ablation rows only where the plant has what they need. The
+    system's `[paper]` table sets the full job's sizes and main rows (given ones; a row the
+    plant cannot run is refused, one line) and adds its plant variants and protocols (in
+    `--quick` too: the paper's four, 2 runs, each protocol row `QUICK_SEGMENT` cycles)."""
     from gemsmpc.controllers.table import TABLE
     from gemsmpc.experiments.ablation import CEILING_VARIANT, needs_plant_mean
     from gemsmpc.plant.interface import has_mean
@@ -114,7 +131,12 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
         return law or e is None or e.variant != CEILING_VARIANT
 
     source = str(system.source) if system.source is not None else system.name
+    pp = system.paper
+    quick = job is QUICK
     controllers = tuple(c for c in job.controllers if keep(c))
+    if pp.controllers is not None and not quick:
+        _check_rows(system, plant, pp.controllers)
+        controllers = pp.controllers
     if job is QUICK:
         # the paper's four only (the oracle's trim of a reference is a least-squares over the
         # plant's mean: half a minute a run on the CSTR, whose mean is a quadrature)
@@ -130,16 +152,60 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
         # the truth ceiling distils the true law on 100,000 + epochs x 40,000 states: minutes
         # for a law whose f costs per state (e.g. a quadrature); a short job distils fewer
         train = (*train, "--truth-states", str(QUICK_TRUTH_STATES))
+    if quick:
+        cycles = last + tail
+    else:
+        cycles = pp.cycles if pp.cycles is not None else max(job.cycles, last + tail)
+    full = {} if quick else {k: v for k, v in (
+        ("data_cycles", pp.data_cycles), ("runs", pp.runs),
+        ("ablation_runs", pp.ablation_runs)) if v is not None}
+    runs = job.runs if quick or pp.runs is None else pp.runs
+    protocols = tuple(
+        (pr.name, runs if quick or pr.runs is None else pr.runs,
+         QUICK_SEGMENT * (len(pr.schedule) + 1) if quick else pr.cycles,
+         QUICK_SEGMENT if quick else None, tuple((f, tuple(v)) for f, v in pr.schedule))
+        for pr in pp.protocols)
     return dataclasses.replace(
         job,
         train_options=train,
         controllers=controllers,
         ablation_controllers=tuple(c for c in job.ablation_controllers if keep(c)),
         variants=tuple(v for v in job.variants if law or v != CEILING_VARIANT),
-        cycles=last + tail if job is QUICK else max(job.cycles, last + tail),
+        cycles=cycles,
         segment=None,
         system=source,
+        plant_variants=tuple(_plant_variant(system, v) for v in pp.variants),
+        protocols=protocols,
+        **full,
     )
+
+
+def _check_rows(system: Any, plant: Any, rows: tuple[str, ...]) -> None:
+    """ValueError (one line) for a `[paper] controllers` row that is not in the controller
+    table or that the plant cannot run."""
+    from gemsmpc.controllers.table import TABLE
+    from gemsmpc.experiments.ablation import check_plant_rows
+
+    bad = [c for c in rows if c not in TABLE]
+    if bad:
+        raise ValueError(f"system {system.name!r}: [paper] controllers: {', '.join(bad)} not "
+                         f"in the controller table (gemsmpc study --list)")
+    check_plant_rows(system, plant, rows)
+
+
+def _plant_variant(system: Any, spec: str) -> tuple[str, str]:
+    """(name, file) of a `[paper] variants` entry: a file relative to the system's file, or
+    a shipped system's name; ValueError (one line) unless the same models serve it
+    (`System.model_key`)."""
+    from gemsmpc.system import load_system
+
+    here = None if system.source is None else Path(system.source).parent / spec
+    other = load_system(here if here is not None and here.is_file() else spec)
+    if other.model_key() != system.model_key():
+        raise ValueError(f"system {system.name!r}: [paper] variants: {spec!r} (system "
+                         f"{other.name!r}) differs in what the models depend on (states, "
+                         f"inputs, noise or latent dimension, normalisation)")
+    return other.name, str(other.source) if other.source is not None else other.name
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -307,17 +373,53 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
     )
 
 
+@dataclass(frozen=True)
+class _Study:
+    """One closed-loop study of the job: its stage name, folder (under OUT), system file
+    (None: the job's), rows, runs, cycles, schedule (None: the system's), segment and
+    plan-check draws."""
+
+    stage: str
+    folder: str
+    system: str | None
+    controllers: tuple[str, ...]
+    runs: int
+    cycles: int
+    schedule: tuple[Any, ...] | None
+    segment: int | None
+    plan_check_draws: int
+
+
+def studies(job: JobSettings) -> list[_Study]:
+    """The job's studies in order: the main one (the plan check on), one per plant variant
+    and per protocol (the main study's rows and runs), the ablation (its rows and runs, no
+    plan check: it compares closed loops, and the check is a third of a sample
+    controller's run)."""
+    draws = _STUDY.plan_check_draws
+    out = [_Study("study", "study", job.system, job.controllers, job.runs, job.cycles, None,
+                  job.segment, draws)]
+    out += [_Study(f"variant {name}", f"variants/{name}/study", file, job.controllers,
+                   job.runs, job.cycles, None, job.segment, draws)
+            for name, file in job.plant_variants]
+    out += [_Study(f"protocol {name}", f"protocols/{name}/study", job.system, job.controllers,
+                   runs, cycles, tuple(rows), seg, draws)
+            for name, runs, cycles, seg, rows in job.protocols]
+    out.append(_Study("ablation", "ablation/study", job.system, job.ablation_controllers,
+                      job.ablation_runs, job.cycles, None, job.segment,
+                      job.ablation_plan_check_draws))
+    return out
+
+
 def _stage_study(
     out: Path,
     job: JobSettings,
     upstream: str | None,
     args: argparse.Namespace,
-    stage: str = "study",
+    plan: _Study,
 ) -> str | None:
-    """The main study (`stage` "study": the table's controllers, `job.runs`) or the ablation
-    ("ablation": `job.ablation_controllers`, `job.ablation_runs`) into its folder."""
-    main = stage == "study"
-    folder = out / "study" if main else out / "ablation" / "study"
+    """One study of `studies(job)` into OUT/plan.folder; its fingerprint (None: skipped)."""
+    stage = plan.stage
+    folder = out / plan.folder
     if upstream is None:
         _say(f"[{stage}] skipped: no trained models")
         return None
@@ -326,21 +428,20 @@ def _stage_study(
     from gemsmpc.system import load_system
 
     settings = StudySettings(
-        system=load_system(job.system),
-        controllers=job.controllers if main else job.ablation_controllers,
-        runs=job.runs if main else job.ablation_runs,
-        cycles=job.cycles,
+        system=load_system(plan.system),
+        controllers=plan.controllers,
+        runs=plan.runs,
+        cycles=plan.cycles,
         seed=job.study_seed,
-        segment=job.segment,
-        # the plan check (OCP objective vs Monte Carlo) runs in the main study; the ablation
-        # compares closed loops and runs without it (a third of a sample controller's run)
-        plan_check_draws=_STUDY.plan_check_draws if main else job.ablation_plan_check_draws,
+        segment=plan.segment,
+        schedule=plan.schedule,
+        plan_check_draws=plan.plan_check_draws,
     )
     n = len(settings.controllers) * settings.runs
     where = f"Dask {args.scheduler}" if args.scheduler else f"{args.workers} workers"
     _say(
         f"[{stage}] {len(settings.controllers)} controllers × {settings.runs} runs × "
-        f"{job.cycles} cycles ({n} runs, {where}) -> {folder}"
+        f"{plan.cycles} cycles ({n} runs, {where}) -> {folder}"
     )
     t0 = time.perf_counter()
     res = run_study(
@@ -357,19 +458,17 @@ def _stage_study(
         f"{time.perf_counter() - t0:.1f} s"
     )
     return _fingerprint(
-        stage,
+        plan.stage,
         summary["study"]["settings_digest"],
         {c: e["runs"] for c, e in summary["controllers"].items()},
     )
 
 
-def _stage_report(
-    out: Path, job: JobSettings, upstream: str | None, stage: str = "report"
-) -> None:
-    """The report of the main study (`stage` "report") or of the ablation ("ablation")."""
-    main = stage == "report"
-    folder = out / "report" if main else out / "ablation" / "report"
-    study = out / "study" if main else out / "ablation" / "study"
+def _stage_report(out: Path, job: JobSettings, upstream: str | None, plan: _Study) -> None:
+    """The report of one study of `studies(job)`, into the `report` folder beside it."""
+    study = out / plan.folder
+    folder = study.parent / "report" if plan.folder != "study" else out / "report"
+    stage = "report" if plan.folder == "study" else f"{plan.stage} report"
     if upstream is None:
         _say(f"[{stage}] skipped: no study")
         return
@@ -403,9 +502,7 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     fp_data = _stage_data(out, job, progress)
     fp_models = _stage_models(out, job, fp_data, progress)
-    fp_study = _stage_study(out, job, fp_models, args)
-    _stage_report(out, job, fp_study)
-    fp_ablation = _stage_study(out, job, fp_models, args, stage="ablation")
-    _stage_report(out, job, fp_ablation, stage="ablation")
+    for plan in studies(job):
+        _stage_report(out, job, _stage_study(out, job, fp_models, args, plan), plan)
     _say(f"[paper] finished in {time.perf_counter() - t0:.1f} s ({out})")
     return 0

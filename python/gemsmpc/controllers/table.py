@@ -353,8 +353,11 @@ def build_controller(
     else:
         sysm = load_system(system)
         if e.needs_models and system_of(models).digest() != sysm.digest():
-            raise ValueError(f"controller {name!r}: the models are of system "
-                             f"{system_of(models).name!r}, the plant of {sysm.name!r}")
+            # models of a system that agrees on what they depend on serve it (Models.for_system)
+            try:
+                models = models.for_system(sysm)
+            except ValueError as exc:
+                raise ValueError(f"controller {name!r}: {exc} (the plant's)") from None
     return e.build(sysm, plant, models, options_for(name, config or {}))
 
 

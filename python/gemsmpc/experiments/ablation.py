@@ -63,11 +63,13 @@ def model_variants() -> tuple[str, ...]:
 def ablation_metrics(system: System | None = None) -> tuple[str, ...]:
     """The metrics of the ablation (lower is better for each): the variance of the first
     tracked state, then the declared `share_ge` metrics of that state (e.g. `h_variance`,
-    `share_h_ge_4`)."""
+    `share_h_ge_4`), then the declared `mean_excess` metrics of any state (the CSTR's
+    `mean_excess_tr_140`: what a chance constraint's controller buys on the excess)."""
     system = load_system(system)
     first = system.reference.tracked[0]
     shares = [m.name for m in system.metrics if m.kind == "share_ge" and m.state == first]
-    return (f"{first}_variance", *shares)
+    excess = [m.name for m in system.metrics if m.kind == "mean_excess"]
+    return (f"{first}_variance", *shares, *excess)
 
 
 def needs_plant_mean(name: str) -> bool:

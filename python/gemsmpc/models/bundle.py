@@ -85,6 +85,23 @@ class Models:
                              f"{self.uncertainty.latent_dim}; system {s.name!r} has n_w = "
                              f"{d.n_w} (its latent_dim)")
 
+    def for_system(self, system: System) -> Models:
+        """These models serving `system` (its weights, horizon, plant ...): allowed when it
+        agrees with the models' system on everything they depend on (`System.model_key`),
+        else ValueError (one line). The same object for the same system."""
+        import dataclasses
+
+        system = resolve_system(system)
+        if system == self.system:
+            return self
+        if system.model_key() != self.system.model_key():
+            raise ValueError(f"the models are of system {self.system.name!r}, not of "
+                             f"{system.name!r}: they differ in states, inputs, noise or "
+                             f"latent dimension or normalisation")
+        return dataclasses.replace(
+            self, system=system,
+            variants={k: v.for_system(system) for k, v in self.variants.items()})
+
     def variant(self, kind: str) -> Models:
         """The model set with uncertainty type `kind` on this f̂: this one if it is its type,
         else the variant; ValueError saying how to train a missing one."""

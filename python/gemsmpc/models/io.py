@@ -232,6 +232,10 @@ def _system_of(doc: dict[str, Any], model_dir: Path, wanted: Any) -> System:
             have = eng  # the shipped engine (its own source)
         elif want is not None and want == have:
             have = want  # the caller's (its source resolves a relative plant path)
+    if want is not None and want != have and want.model_key() == have.model_key():
+        # the models serve the wanted system: it differs only in what models do not depend
+        # on (its plant class, e.g. noise held per run; weights, horizon, reference)
+        return want
     if want is not None and want != have:
         raise ModelFileError(f"{model_dir} holds models of system {have.name!r} (digest "
                              f"{have.digest()[:12]}), not of {want.name!r} (digest "

@@ -16,6 +16,14 @@ the law's ``TRUTH_STATE_BOX`` if it declares one, its plant's closed-loop operat
 and boundary with a margin, else the range of the usable training states) and the rest
 resampled from the usable training states; one w ~ N(0, I_{n_w}) per state; target r(x, w)
 from the law's ``residual``.
+
+A law whose residual is dear per state (the CSTR's conditional mean is a quadrature: 1.7 ms a
+state) declares ``TRUTH_POOL = (states, draws)``: the trainer then draws ``states``
+conditioning states once (same rule), ``draws`` w per state, evaluates the law once on that
+fixed set (``residual`` broadcasts a (P, 1, n) state against (P, draws, n_w) noise, so the
+mean is computed once per state) and every epoch resamples ``states_per_epoch`` pairs of it;
+the scaling comes from the whole set. The law's pool is capped at ``scale_states`` states;
+``TruthConfig.pool`` overrides it (``(0, 0)``: fresh draws).
 """
 
 from __future__ import annotations
@@ -105,6 +113,9 @@ class TruthConfig:
     uniform_share: float = 0.5
     #: one (low, high) per residual state [physical]; None: the law's or the data's (module doc)
     state_box: tuple[tuple[float, float], ...] | None = None
+    #: (states, draws per state) of a fixed training set (module doc); None: the law's
+    #: ``TRUTH_POOL`` if it declares one, else fresh draws every epoch; (0, 0): fresh draws
+    pool: tuple[int, int] | None = None
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -112,6 +123,11 @@ class TruthConfig:
         box = None if self.state_box is None else tuple(
             tuple(float(v) for v in b) for b in self.state_box)
         object.__setattr__(self, "state_box", box)
+        if self.pool is not None:
+            pool = tuple(int(v) for v in self.pool)
+            object.__setattr__(self, "pool", pool)
+            if len(pool) != 2 or not (pool == (0, 0) or (pool[0] >= 2 and pool[1] >= 1)):
+                raise ValueError("TruthConfig.pool must be (states >= 2, draws >= 1) or (0, 0)")
         if self.decoder_activation not in ACTIVATIONS:
             raise ValueError(f"TruthConfig.decoder_activation: {self.decoder_activation!r} "
                              f"not in {ACTIVATIONS}")
@@ -135,6 +151,7 @@ class TruthConfig:
         d = asdict(self)
         d["decoder_hidden"] = list(self.decoder_hidden)
         d["state_box"] = None if self.state_box is None else [list(b) for b in self.state_box]
+        d["pool"] = None if self.pool is None else list(self.pool)
         return d
 
     @classmethod
@@ -144,6 +161,8 @@ class TruthConfig:
             d["decoder_hidden"] = tuple(d["decoder_hidden"])
         if d.get("state_box") is not None:
             d["state_box"] = tuple(tuple(b) for b in d["state_box"])
+        if d.get("pool") is not None:
+            d["pool"] = tuple(d["pool"])
         return cls(**d)
 
 
@@ -182,12 +201,33 @@ def train_truth(data: TrainingData, config: TruthConfig, seed: int,
     if len(config.state_box) != n_r:
         raise ValueError(f"TruthConfig.state_box has {len(config.state_box)} intervals, the "
                          f"system has n_r = {n_r} residual states")
+    if config.pool is None:
+        # the law's pool, at most `scale_states` states (the fixed draw's size: `gemsmpc
+        # train --truth-states` shrinks both)
+        pool = getattr(engine, "TRUTH_POOL", None)
+        if pool is not None:
+            pool = (min(int(pool[0]), config.scale_states), int(pool[1]))
+        config = dataclasses.replace(config, pool=pool)
     rng = np.random.default_rng(derive_seed(seed, "truth-states"))
-    # residual scaling from one large fixed draw of the training distribution of states
-    x0 = _draw_states(rng, x_data, config.scale_states, config)
-    y0 = norm.residual_to_n(np.asarray(engine.residual(
-        x0, rng.standard_normal(x0.shape[:-1] + (nw,)))))
-    r_mean, r_std = y0.mean(0), y0.std(0)
+    fixed = config.pool is not None and config.pool != (0, 0)
+    if fixed:
+        # one fixed set: the law once on (P, 1, n_r) states against (P, draws, n_w) noise
+        n_states, draws = config.pool
+        xp = _draw_states(rng, x_data, n_states, config)
+        wp = rng.standard_normal((n_states, draws, nw))
+        rp = np.asarray(engine.residual(xp[:, None, :], wp))
+        pool_x = np.repeat(xp, draws, axis=0)
+        pool_w = wp.reshape(-1, nw)
+        pool_y = norm.residual_to_n(rp.reshape(-1, rp.shape[-1]))
+        if not np.all(np.isfinite(pool_y)):
+            raise ValueError("train_truth: the law's residual is not finite on its pool")
+        r_mean, r_std = pool_y.mean(0), pool_y.std(0)
+    else:
+        # residual scaling from one large fixed draw of the training distribution of states
+        x0 = _draw_states(rng, x_data, config.scale_states, config)
+        y0 = norm.residual_to_n(np.asarray(engine.residual(
+            x0, rng.standard_normal(x0.shape[:-1] + (nw,)))))
+        r_mean, r_std = y0.mean(0), y0.std(0)
     dt = DTYPES[config.dtype]
     n = config.states_per_epoch
     bs = min(config.batch_size, n)
@@ -202,9 +242,13 @@ def train_truth(data: TrainingData, config: TruthConfig, seed: int,
         bar = progress_bar(range(config.epochs), enabled=progress,
                            desc="truth ceiling", unit="ep", leave=False)
         for _ in bar:
-            xs = _draw_states(rng, x_data, n, config)
-            w = rng.standard_normal((n, nw))
-            y = (norm.residual_to_n(np.asarray(engine.residual(xs, w))) - r_mean) / r_std
+            if fixed:
+                pick = rng.integers(0, len(pool_y), n)
+                xs, w, y = pool_x[pick], pool_w[pick], (pool_y[pick] - r_mean) / r_std
+            else:
+                xs = _draw_states(rng, x_data, n, config)
+                w = rng.standard_normal((n, nw))
+                y = (norm.residual_to_n(np.asarray(engine.residual(xs, w))) - r_mean) / r_std
             inp = torch.from_numpy(np.concatenate([w, norm.x_to_n(xs)], 1)).to(dt)
             tgt = torch.from_numpy(y).to(dt)
             perm = torch.randperm(n, generator=gen)

@@ -138,13 +138,6 @@ def integrate(
     us = [np.broadcast_to(u[..., i], lead) for i in range(2)]
     xs = _integrate_floats(xs, us, alpha, beta, h, substeps, _COMPONENTS)
     return np.stack(xs, axis=-1)
-    for _ in range(substeps):
-        k1 = rhs(x, u, alpha, beta)
-        k2 = rhs(x + 0.5 * h * k1, u, alpha, beta)
-        k3 = rhs(x + 0.5 * h * k2, u, alpha, beta)
-        k4 = rhs(x + h * k3, u, alpha, beta)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x
 
 
 #: numpy's exp for `rhs` on component arrays (no vertcat: rhs returns the components)
@@ -212,6 +205,18 @@ def mean_next(x: Any, u: Any, nodes: int = QUADRATURE_NODES) -> F64:
     return np.asarray(np.einsum("...nj,n->...j", out, wt))
 
 
+def _mean_of_distinct(x: F64, u: F64) -> F64:
+    """`mean_next(x, u)` (x.shape) for one u (2,), the quadrature once per distinct state
+    (draws at one state repeat it: the data report's 20,000, the truth pool's)."""
+    if u.shape != (2,) or x.ndim < 2:
+        return mean_next(x, u)
+    flat = x.reshape(-1, 4)
+    uniq, inverse = np.unique(flat, axis=0, return_inverse=True)
+    if len(uniq) == len(flat):
+        return mean_next(x, u)
+    return mean_next(uniq, u)[inverse.reshape(-1)].reshape(x.shape)
+
+
 def _steady(x0: F64, u: F64, fn: Any) -> F64:
     from scipy.optimize import root
 
@@ -250,6 +255,10 @@ class ResidualLaw:
     #: 145 °C (the closed loop crosses the soft limit 140).
     TRUTH_STATE_BOX: tuple[tuple[float, float], ...] = (
         (0.1, 2.0), (0.1, 2.0), (50.0, 145.0), (50.0, 140.0))
+    #: The truth ceiling's fixed training set (`gemsmpc.models.truth`): 20,000 states × 16
+    #: draws; the conditional mean costs 1.7 ms a state, so fresh draws every epoch (600 ×
+    #: 40,000 states) would take hours, this set about 40 s.
+    TRUTH_POOL: tuple[int, int] = (20_000, 16)
 
     def __init__(self, reference_input: Any) -> None:
         self.reference_input = np.asarray(reference_input, dtype=np.float64)
@@ -261,7 +270,7 @@ class ResidualLaw:
         x = np.asarray(x, dtype=np.float64)
         u = self.reference_input if u is None else np.asarray(u, dtype=np.float64)
         a, b = parameters(w)
-        return np.asarray(integrate(x, u, a, b) - mean_next(x, u))
+        return np.asarray(integrate(x, u, a, b) - _mean_of_distinct(x, u))
 
 
 class CSTRPlant:
@@ -308,6 +317,12 @@ class CSTRPlant:
         for _ in range(200):
             x = integrate(x, u, 1.0, 1.0, dt=0.05, substeps=25)
         return _steady(x, u, lambda z: mean_next(z, u))
+
+    def residual(self, x: Any, w: Any) -> F64:
+        """The one-step residual at the state x (..., 4) and noise w (..., 2), taken at
+        `REFERENCE_INPUT` (the safe input; `ResidualLaw.residual`), vectorised: the data
+        report's reference draws (20,000 at once instead of one plant step each)."""
+        return ResidualLaw(self.REFERENCE_INPUT).residual(x, w)
 
     def residual_law(self) -> ResidualLaw:
         """The true one-step law for the truth ceiling (`ResidualLaw`)."""

@@ -33,6 +33,9 @@ RESIDUALS_NAME = "data_residuals.png"
 _DPI = 120
 #: Reference draws at an operating point when the plant has no vectorised `residual`.
 _SLOW_REFERENCE_DRAWS = 2000
+#: Records of the residual figure (drawn seeded when there are more): the true residual needs
+#: the plant's mean at every record (the CSTR's: a quadrature, 1.7 ms a record).
+MAX_RESIDUAL_RECORDS = 10_000
 
 
 def unit_text(unit: str) -> str:
@@ -250,15 +253,23 @@ def _stress(plant: Any, x: F64) -> F64 | None:
 
 
 def true_residuals(
-    ds: Dataset, engine: Any = None, *, plant: Any = None
+    ds: Dataset, engine: Any = None, *, plant: Any = None, max_records: int | None = None,
+    seed: int = 0,
 ) -> tuple[Any, ...]:
     """(r, b, mask): the true residual r = x_{k+1} − mean(x_k, u_k) on the system's residual
     states, shape (m, n_r), the plant's stress b(x_k) (m,) (None if the plant has no
-    `stress`), for the records of `Dataset.valid_mask` (mask (n,))."""
+    `stress`), for the records of `Dataset.valid_mask` (mask (n,)); with `max_records`, at
+    most that many of them, drawn uniformly (seeded; a plant's mean may cost milliseconds a
+    call: the CSTR's is a quadrature)."""
     system = _system(ds)
     p = _plant(system, plant, engine)
     res = list(system.dims.residual)
     mask = ds.valid_mask()
+    idx = np.flatnonzero(mask)
+    if max_records is not None and len(idx) > max_records:
+        keep = np.random.default_rng(seed).choice(len(idx), max_records, replace=False)
+        mask = np.zeros_like(mask)
+        mask[idx[np.sort(keep)]] = True
     x = np.ascontiguousarray(ds.x[mask])
     u = np.ascontiguousarray(ds.u[mask])
     fx = _batch_mean(p, x, u, system.dims.n_x)
@@ -296,11 +307,12 @@ def plot_residuals(
     plant: Any = None,
     n_reference: int = 20_000,
     seed: int = 0,
+    max_records: int = MAX_RESIDUAL_RECORDS,
 ) -> Path:
     """The true residual on the residual states, coloured by the plant's stress b(x_k) if
     it has one: a scatter of the first two residual states (a histogram for one).
 
-    Left: all records fit for training. Then, per operating point of the system's
+    Left: the records fit for training (at most ``max_records``, drawn seeded). Then, per operating point of the system's
     `[campaign]` table (the engine: (7 °CA, 3 bar) and (2 °CA, 2.2 bar), ±0.5 °CA /
     ±0.1 bar), the records whose x_k lies within its tolerances, over ``n_reference`` grey
     draws of the plant's residual there (w ~ N(0, I), seeded; the other states at their box
@@ -308,7 +320,7 @@ def plot_residuals(
     """
     system = _system(ds)
     p = _plant(system, plant, engine)
-    r, b, mask = true_residuals(ds, plant=p)
+    r, b, mask = true_residuals(ds, plant=p, max_records=max_records, seed=seed)
     if r.shape[0] == 0:
         raise ValueError(f"no records without {failure_name(system)}: nothing to plot")
     res = list(system.dims.residual)
@@ -344,7 +356,9 @@ def plot_residuals(
         lo1, hi1 = np.quantile(r[:, 1], [0.001, 0.999])
         pad1 = max(0.05 * (hi1 - lo1), 1e-12)
         axes[0].set_ylim(lo1 - pad1, hi1 + pad1)
-    axes[0].set_title(f"all {r.shape[0]} records without {failure_name(system)}", fontsize=10)
+    n_ok = int(ds.valid_mask().sum())
+    which = "all" if r.shape[0] == n_ok else f"{r.shape[0]} of {n_ok}"
+    axes[0].set_title(f"{which} records without {failure_name(system)}", fontsize=10)
     centre = (np.asarray(system.x_low) + np.asarray(system.x_high)) / 2.0
     state_units = [unit_text(u) for u in system.state_units]
     for ax, point in zip(axes[1:], cp.operating_points, strict=True):
