@@ -338,7 +338,8 @@ BAD: list[tuple[str, Any, str]] = [
      "paper.controllers: expected a list"),
     ("paper variant twice", _set("paper", {"variants": ["a.toml", "a.toml"]}),
      "paper.variants: an entry is listed twice"),
-    ("protocol without cycles", _set("paper", {"protocol": [{"name": "p", "schedule": [[0, 340.0]]}]}),
+    ("protocol without cycles",
+     _set("paper", {"protocol": [{"name": "p", "schedule": [[0, 340.0]]}]}),
      "paper.protocol[0].cycles: missing key"),
     ("protocol row past its cycles", _set("paper", {"protocol": [
         {"name": "p", "cycles": 10, "schedule": [[0, 340.0], [10, 341.0]]}]}),
