@@ -316,7 +316,8 @@ def plot_residuals(
     operating point of the system's `[campaign]` table (the engine: (7 °CA, 3 bar) and
     (2 °CA, 2.2 bar), ±0.5 °CA / ±0.1 bar), the records whose x_k lies within its
     tolerances, over ``n_reference`` grey draws of the plant's residual there (w ~ N(0, I),
-    seeded; the other states at their box centre): the conditional distribution the uncertainty model has to learn there.
+    seeded; the other states at their box centre): the conditional distribution the
+    uncertainty model has to learn there.
     """
     system = _system(ds)
     p = _plant(system, plant, engine)
