@@ -21,10 +21,11 @@ from contextlib import contextmanager
 from typing import Any
 
 # Each entry is a subcommand, a module in `gemsmpc.commands` with `add_parser(subparsers)` and
-# `run(args)`, of the same name unless `_MODULES` names it (`import` is a Python keyword).
-COMMANDS: list[str] = ["data", "import", "train", "bench", "policy", "export", "study", "report",
-                       "paper"]
-_MODULES = {"import": "import_logs"}
+# `run(args)`, of the same name unless `_MODULES` names it (`import` is a Python keyword, and
+# a module name has no hyphen).
+COMMANDS: list[str] = ["data", "import", "train", "learning-curve", "bench", "policy", "export",
+                       "study", "report", "paper"]
+_MODULES = {"import": "import_logs", "learning-curve": "learning_curve"}
 #: Environment variable that turns on tracebacks (any value but "", "0", "false", "no").
 DEBUG_ENV = "GEMSMPC_DEBUG"
 _MAX_MESSAGE = 600

@@ -23,6 +23,32 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
     return parse
 
 
+def distinct_ints(minimum: int) -> Callable[[str], tuple[int, ...]]:
+    """argparse type: comma-separated distinct integers >= `minimum` ("5000,15000"), in the
+    order given, with a message naming the bad entry."""
+    check = int_at_least(minimum)
+
+    def parse(text: str) -> tuple[int, ...]:
+        parts = [p.strip() for p in text.split(",")]
+        if not text.strip() or any(not p for p in parts):
+            raise argparse.ArgumentTypeError(
+                f"must be comma-separated integers, got {text!r}")
+        values = []
+        for p in parts:
+            try:
+                values.append(check(p))
+            except argparse.ArgumentTypeError as exc:
+                raise argparse.ArgumentTypeError(f"{p!r} in {text!r}: {exc}") from None
+        dup = sorted({v for v in values if values.count(v) > 1})
+        if dup:
+            raise argparse.ArgumentTypeError(
+                f"duplicate value{'s' if len(dup) > 1 else ''} "
+                f"{', '.join(map(str, dup))} in {text!r}")
+        return tuple(values)
+
+    return parse
+
+
 def check_output_file(path: Path, option: str) -> None:
     """ValueError unless a file can be written at `path`: it is not a directory, and its
     nearest existing ancestor is a writable directory (nothing is created). Commands call it

@@ -39,6 +39,22 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="output directory (default results/models)")
     p.add_argument("--seed", type=int_at_least(0), default=0, metavar="S",
                    help="seed of training and evaluation (default 0)")
+    add_training_options(p)
+    p.add_argument("--variants", default=None, metavar="TYPE,TYPE",
+                   help="also train these uncertainty types (default configurations) on the "
+                        "same f̂ into OUT/variants/TYPE, for paired ablations (e.g. "
+                        "truth,wae-paper; the study's *-truth / *-paper controllers use them)")
+    p.add_argument("--eval-samples", type=int_at_least(100), default=100_000, metavar="N",
+                   help="samples per conditional state in the evaluation (default 100000)")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def add_training_options(p: argparse.ArgumentParser) -> None:
+    """The options of f̂ and the uncertainty model (``--epochs-fhat``, ``--uncertainty`` and
+    its configuration), shared by the commands that train (`gemsmpc train`, `gemsmpc
+    learning-curve`); :func:`train_config` reads them."""
     p.add_argument("--epochs-fhat", type=int_at_least(1), default=None, metavar="N",
                    help="f̂ training epochs (default 120)")
     p.add_argument("--uncertainty", choices=tuple(REGISTRY), default=None,
@@ -69,15 +85,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--latent-mmd", choices=LATENT_MMD, default=None,
                    help="WAE only: latent MMD on w alone (marginal = wae-paper) or on the pairs "
                         "(w, x) (joint = wae)")
-    p.add_argument("--variants", default=None, metavar="TYPE,TYPE",
-                   help="also train these uncertainty types (default configurations) on the "
-                        "same f̂ into OUT/variants/TYPE, for paired ablations (e.g. "
-                        "truth,wae-paper; the study's *-truth / *-paper controllers use them)")
-    p.add_argument("--eval-samples", type=int_at_least(100), default=100_000, metavar="N",
-                   help="samples per conditional state in the evaluation (default 100000)")
-    p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    return p
 
 
 def _widths(text: str) -> tuple[int, ...]:
@@ -196,6 +203,24 @@ def check_args(args: argparse.Namespace) -> tuple[str, Any, tuple[str, ...]]:
     return kind, ucfg, variant_kinds
 
 
+def train_config(args: argparse.Namespace, seed: int, kind: str | None = None,
+                 ucfg: Any = None) -> Any:
+    """The :class:`gemsmpc.models.training.TrainConfig` of the training flags
+    (:func:`add_training_options`) with ``seed``; ``kind`` / ``ucfg``: the uncertainty type
+    and configuration if already resolved (:func:`uncertainty_config`)."""
+    from dataclasses import replace
+
+    from gemsmpc.models.prediction import PredictionConfig
+    from gemsmpc.models.training import TrainConfig
+
+    if kind is None:
+        kind, ucfg = uncertainty_config(args)
+    pcfg = PredictionConfig()
+    if args.epochs_fhat is not None:
+        pcfg = replace(pcfg, epochs=args.epochs_fhat)
+    return TrainConfig(seed=seed, prediction=pcfg, uncertainty=kind, uncertainty_config=ucfg)
+
+
 def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = None) -> int:
     """Train, evaluate and write the files of `gemsmpc train` for the data set ``ds`` (any
     object with the arrays of :class:`gemsmpc.models.training.DatasetLike`) and the parsed
@@ -209,8 +234,7 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
         row_name,
     )
     from gemsmpc.models.io import save_models
-    from gemsmpc.models.prediction import PredictionConfig
-    from gemsmpc.models.training import TrainConfig, train_models
+    from gemsmpc.models.training import train_models
     from gemsmpc.models.variants import train_variants
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -219,11 +243,7 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
     progress = not args.no_progress
     out: Path = args.out
 
-    pcfg = PredictionConfig()
-    if args.epochs_fhat is not None:
-        pcfg = replace(pcfg, epochs=args.epochs_fhat)
-    cfg = TrainConfig(seed=args.seed, prediction=pcfg, uncertainty=kind,
-                      uncertainty_config=ucfg)
+    cfg = train_config(args, args.seed, kind, ucfg)
 
     t0 = time.perf_counter()
     models = train_models(ds, cfg, progress=progress, system=system)
