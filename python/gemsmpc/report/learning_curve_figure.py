@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter
 
 from gemsmpc.report.png import save_png
 
@@ -68,8 +69,12 @@ def plot_learning_curve(doc: dict[str, Any], out: str | os.PathLike[str]) -> Pat
                   "-" if key == "uncertainty" else "--")
     axes[1].set_title("energy score of the residual law (normalised)")
     axes[2].set_title("CRPS per residual state (normalised)")
+    sizes = sorted({int(p["size"]) for p in pts})
     for ax in axes:
         ax.set_xscale("log")
+        if sizes:  # the sizes themselves as ticks, in plain numbers
+            ax.set_xticks(sizes, [str(n) for n in sizes])
+            ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("training records n (first n of the training split)")
         ax.grid(True, which="both", alpha=0.3)
         if ax.has_data():
