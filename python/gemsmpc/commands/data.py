@@ -22,10 +22,39 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "data",
         help="run the excitation campaign on the system's plant and write the dataset",
         description=(
-            "Run the APRBS excitation campaign (with safety filter) on the plant of --system "
-            "(default: the virtual HCCI engine), write DIR/campaign.parquet + "
-            "DIR/metadata.json and the data figures (PNG)."
+            "Run the excitation campaign (with safety filter) of a data-collection design "
+            "(--design, default APRBS) on the plant of --system (default: the virtual HCCI "
+            "engine), write DIR/campaign.parquet + DIR/metadata.json and the data figures "
+            "(PNG)."
         ),
+    )
+    from gemsmpc.plant.designs import DEFAULT_DESIGN, DESIGNS
+
+    # checked in run(), not by argparse choices: a bad name is then one error line
+    p.add_argument(
+        "--design",
+        default=DEFAULT_DESIGN,
+        metavar="NAME",
+        help=f"data-collection design (default {DEFAULT_DESIGN}): "
+        + "; ".join(f"{d.name} = {d.help}" for d in DESIGNS.values()),
+    )
+    p.add_argument(
+        "--design-option",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="an option of the design (repeatable): "
+        + "; ".join(f"{d.name}: " + ", ".join(f"{k} (default {o.default}): {o.help}"
+                                              for k, o in d.options.items())
+                    for d in DESIGNS.values() if d.options),
+    )
+    p.add_argument(
+        "--models",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="the first model of a design that needs one (closed-loop): a models directory "
+        "of `gemsmpc train` (as `gemsmpc study --models`)",
     )
     p.add_argument(
         "--cycles",
@@ -64,6 +93,7 @@ def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | Non
     Returns a note for the summary, or None if there is nothing to replace.
     """
     from gemsmpc.plant.dataset import METADATA_NAME, PARQUET_NAME, DatasetError, read_metadata
+    from gemsmpc.plant.designs import design_key
 
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
@@ -76,6 +106,7 @@ def _check_existing(out: Path, wanted: dict[str, Any], force: bool) -> str | Non
         rec = meta.get("system")
         have["system"] = (f"{rec.get('name')} (digest {str(rec.get('digest'))[:12]})"
                           if isinstance(rec, dict) else None)
+        have["design"] = design_key(meta)
     except DatasetError as exc:
         if force:
             return f"replaced an unreadable dataset ({exc})"
@@ -99,11 +130,20 @@ def run(args: argparse.Namespace) -> int:
     from gemsmpc.plant.campaign import failure_count_key, failure_name, run_campaign
     from gemsmpc.plant.coverage import brief_line, write_coverage
     from gemsmpc.plant.dataset import SCHEMA_VERSION, load_dataset, update_generation, write_dataset
+    from gemsmpc.plant.designs import check_request, parse_option_args
     from gemsmpc.report.data_figures import unit_text
     from gemsmpc.system import load_system
 
     t_start = time.perf_counter()
     system = load_system(getattr(args, "system", None))
+    # the design, its options and --models are checked before any work
+    design, options = check_request(args.design, parse_option_args(args.design_option),
+                                    args.models is not None)
+    models_sha = None
+    if args.models is not None:
+        from gemsmpc.models.io import models_hash
+
+        models_sha = models_hash(args.models)  # FileNotFoundError names a missing directory
     plant = system.make_plant()
     out: Path = args.out
     cp = system.campaign
@@ -117,11 +157,13 @@ def run(args: argparse.Namespace) -> int:
                                         ("above", t.above)) if v is not None}
                      for t in cp.triggers],
         "system": f"{system.name} (digest {system.digest()[:12]})",
+        "design": {"name": design.name, "options": options, "models_sha256": models_sha},
     }
     note = _check_existing(out, wanted, args.force)
 
     campaign = run_campaign(
-        args.cycles, args.seed, progress=not args.no_progress, system=system, plant=plant
+        args.cycles, args.seed, progress=not args.no_progress, system=system, plant=plant,
+        design=design.name, design_options=options, models=args.models,
     )
     t_write = time.perf_counter()
     meta = write_dataset(campaign, out)
@@ -167,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
         f"system {system.name} {system.version}",
         f"  wall time     {timing['total_s']:.2f} s (campaign {timing['campaign_s']:.2f} s, "
         f"write {timing['write_s']:.2f} s, plots {timing['plots_s']:.2f} s)",
+        f"  design        {_design_line(meta)}",
         f"  {fcount:<13} {c[fcount]}",
         f"  safety        {c['safety_interventions']} interventions "
         f"({triggers} triggers), {c['safety_records']} records at u_safe",
@@ -189,4 +232,26 @@ def run(args: argparse.Namespace) -> int:
     print("\n".join(lines), file=sys.stdout)
     for w in report["warnings"]:
         print(f"gemsmpc data: warning: {w}", file=sys.stderr)
+    dc = meta["design"].get("counts", {})
+    if dc.get("solve_exceptions"):
+        # such records hold the controller's previous input (plus dither): say how many
+        print(f"gemsmpc data: warning: {dc['solve_exceptions']} of {dc['solves']} "
+              f"controller solves of the {design.name} design raised and kept the previous "
+              f"input, the first: {meta['design'].get('first_exception')}", file=sys.stderr)
     return 0
+
+
+def _design_line(meta: dict[str, Any]) -> str:
+    """The summary's design line: name, options, the budget when earlier cycles count."""
+    rec = meta["design"]
+    opts = ", ".join(f"{k}={v}" for k, v in rec["options"].items())
+    text = rec["name"] + (f" ({opts})" if opts else "")
+    budget = meta.get("budget_cycles_total")
+    if budget != meta["n_cycles"]:
+        first = rec.get("first_model", {})
+        text += (f"; budget {budget} cycles incl. the first model's "
+                 f"{first.get('data_budget_cycles_total')}")
+    counts = rec.get("counts")
+    if counts:
+        text += "; " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in counts.items())
+    return text

@@ -114,7 +114,11 @@ class Records:
 class Campaign(Records):
     """The records of one excitation campaign (see :class:`Records`) with how they were made:
     the seed, the plant's version (`engine_version`, the system's version; the key keeps its
-    old name), the settings and counts (as in metadata.json), the wall time and the system."""
+    old name), the settings and counts (as in metadata.json), the wall time and the system;
+    `design` the data-collection design's record (name, rule, options and what the design
+    adds, `gemsmpc.plant.designs`; empty: not recorded) and `budget_cycles_total` the plant
+    cycles these records cost, the design's earlier ones (a first model's data) included
+    (None: unknown)."""
 
     seed: int
     engine_version: str
@@ -122,6 +126,8 @@ class Campaign(Records):
     counts: dict[str, int] = field(default_factory=dict)
     wall_time_s: float = 0.0
     system: Any = None
+    design: dict[str, Any] = field(default_factory=dict)
+    budget_cycles_total: int | None = None
 
     @property
     def n_cycles(self) -> int:
@@ -250,6 +256,9 @@ def run_campaign(
     safety_cycles: int | None = None,
     triggers: Any = None,
     engine: Any = None,
+    design: str = "aprbs",
+    design_options: dict[str, Any] | None = None,
+    models: Any = None,
     **limits: Any,
 ) -> Campaign:
     """Run the excitation campaign (module doc) on a system's plant.
@@ -261,14 +270,20 @@ def run_campaign(
     replaces the threshold of the system's one-sided trigger on that state (the engine's
     ``dpmax_limit``, positive). ``engine`` (old form): a `VirtualEngine`-like object whose
     ``step(x, u, w)`` returns (x_next, misfire), for the virtual-engine system. ``progress``
-    shows a progress bar on stderr (`gemsmpc.progress`).
+    shows a progress bar on stderr (`gemsmpc.progress`). ``design`` names the
+    data-collection design (`gemsmpc.plant.designs`; default "aprbs", the module doc's),
+    ``design_options`` its options, ``models`` the first model of a design that needs one
+    (a `Models` or a models directory; closed-loop).
 
     Raises ValueError for bad arguments (a wrong shape names the system's dimension),
     ResourceLimitError (`gemsmpc.limits`) if the campaign cannot fit in memory, and
     RuntimeError if the plant returns non-finite values.
     """
+    from gemsmpc.plant.designs import DesignContext, check_request
     from gemsmpc.plant.interface import plant_failed
     from gemsmpc.system import load_system
+
+    the_design, options = check_request(design, design_options, models is not None)
 
     n_cycles = _check_int("n_cycles", n_cycles, MIN_CYCLES)
     seed = _check_int("seed", seed, 0)
@@ -288,17 +303,16 @@ def run_campaign(
     lo = np.asarray(sys_.u_low, dtype=np.float64)
     hi = np.asarray(sys_.u_high, dtype=np.float64)
     u_safe = np.array(sys_.safe_input, dtype=np.float64)
-    step, start, version = _stepper(sys_, plant, engine, plant_failed)
+    step, start, version, the_plant = _stepper(sys_, plant, engine, plant_failed)
 
     t0 = time.perf_counter()
     n = n_cycles
     rng = np.random.default_rng(seed)
     w = rng.standard_normal((n, d.noise_dim))
-    # Upper bound on the segments any input can need: full segments last >= hold_min cycles,
-    # and each intervention (>= safety_cycles records, then >= 1 APRBS record) truncates one.
-    m = n // cp.hold_min + n // (safety_cycles + 1) + 3
-    levels = rng.uniform(lo, hi, size=(m, n_u))
-    holds = rng.integers(cp.hold_min, cp.hold_max + 1, size=(m, n_u))
+    # the design draws from the same stream after the noise (aprbs: levels, then holds)
+    excitation = the_design.make(DesignContext(
+        system=sys_, plant=the_plant, n_cycles=n, safety_cycles=safety_cycles, rng=rng,
+        options=options, models=models))
 
     xs = np.empty((n + 1, n_x), dtype=np.float64)
     us = np.empty((n, n_u), dtype=np.float64)
@@ -309,12 +323,7 @@ def run_campaign(
     xs[0] = x0
 
     # Plain Python scalars in the loop: numpy call overhead per cycle would dominate.
-    lv = levels.tolist()
-    hd = holds.tolist()
-    inputs = range(n_u)
-    seg = [-1] * n_u
-    left = [0] * n_u
-    cur = [0.0] * n_u
+    next_input = excitation.input
     safe_row = u_safe.tolist()
     safe_left = 0
     interventions = failure_triggers = 0
@@ -333,16 +342,9 @@ def run_campaign(
                 safety[k] = True
                 safe_left -= 1
                 if safe_left == 0:
-                    left = [0] * n_u  # APRBS restarts with fresh segments
+                    excitation.restart()  # the design starts afresh (aprbs: new segments)
             else:
-                for j in inputs:
-                    if left[j] == 0:
-                        s = seg[j] + 1
-                        seg[j] = s
-                        cur[j] = lv[s][j]
-                        left[j] = hd[s][j]
-                    left[j] -= 1
-                us[k] = cur
+                us[k] = next_input(k, xs[k])
             is_fail = step(xs, us, w, k)
             hit = False
             for i, (j, below, above) in enumerate(rules):
@@ -410,13 +412,18 @@ def run_campaign(
         counts=counts,
         wall_time_s=wall,
         system=sys_,
+        design={"name": the_design.name, "rule": the_design.rule, "options": options,
+                **excitation.record()},
+        budget_cycles_total=(None if excitation.prior_cycles is None
+                             else n + int(excitation.prior_cycles)),
     )
 
 
-def _stepper(system: System, plant: Any, engine: Any, plant_failed: Any) -> tuple[Any, Any, str]:
-    """(step, start, version): `step(xs, us, w, k)` writes xs[k + 1] from xs[k], us[k], w[k]
-    and returns the failure flag; `start(u_safe)` is the first state; `version` the
-    plant's."""
+def _stepper(system: System, plant: Any, engine: Any, plant_failed: Any
+             ) -> tuple[Any, Any, str, Any]:
+    """(step, start, version, plant): `step(xs, us, w, k)` writes xs[k + 1] from xs[k],
+    us[k], w[k] and returns the failure flag; `start(u_safe)` is the first state; `version`
+    the plant's; `plant` the object stepped (the engine of the old form)."""
     n_x = system.dims.n_x
     if engine is not None:
         # the old form: an engine object whose step returns (x_next, misfire)
@@ -428,7 +435,8 @@ def _stepper(system: System, plant: Any, engine: Any, plant_failed: Any) -> tupl
                 return bool(mis)
         else:
             step = _fast_rows(fast)
-        return step, engine.steady_state, str(getattr(engine, "VERSION", system.version))
+        return (step, engine.steady_state, str(getattr(engine, "VERSION", system.version)),
+                engine)
 
     p = system.make_plant() if plant is None else plant
     if not callable(getattr(p, "step", None)):
@@ -454,7 +462,7 @@ def _stepper(system: System, plant: Any, engine: Any, plant_failed: Any) -> tupl
         def start(u: F64) -> F64:  # no steady state known: the centre of the state box
             return centre
 
-    return step, start, system.version
+    return step, start, system.version, p
 
 
 def _fast_rows(fast: Any) -> Any:

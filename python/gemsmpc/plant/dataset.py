@@ -253,7 +253,13 @@ def campaign_metadata(campaign: Campaign) -> dict[str, Any]:
 
     sys_ = _campaign_system(campaign)
     n_train = int(campaign.is_train.sum())
+    # how the data was collected (a campaign made without a design record has none)
+    design = getattr(campaign, "design", None)
+    how = ({"design": dict(design),
+            "budget_cycles_total": getattr(campaign, "budget_cycles_total", None)}
+           if design else {})
     return {
+        **how,
         "format": FORMAT_NAME,
         "schema_version": SCHEMA_VERSION,
         "system": system_record(sys_),
