@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     from gemsmpc.plant.campaign import failure_count_key, failure_name, run_campaign
     from gemsmpc.plant.coverage import brief_line, write_coverage
     from gemsmpc.plant.dataset import SCHEMA_VERSION, load_dataset, update_generation, write_dataset
-    from gemsmpc.plant.designs import check_request, parse_option_args
+    from gemsmpc.plant.designs import check_request, design_text, parse_option_args
     from gemsmpc.report.data_figures import unit_text
     from gemsmpc.system import load_system
 
@@ -157,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                                         ("above", t.above)) if v is not None}
                      for t in cp.triggers],
         "system": f"{system.name} (digest {system.digest()[:12]})",
-        "design": {"name": design.name, "options": options, "models_sha256": models_sha},
+        "design": design_text(design.name, options, models_sha),
     }
     note = _check_existing(out, wanted, args.force)
 
@@ -235,9 +235,10 @@ def run(args: argparse.Namespace) -> int:
     dc = meta["design"].get("counts", {})
     if dc.get("solve_exceptions"):
         # such records hold the controller's previous input (plus dither): say how many
+        first = meta["design"].get("first_exception")
         print(f"gemsmpc data: warning: {dc['solve_exceptions']} of {dc['solves']} "
-              f"controller solves of the {design.name} design raised and kept the previous "
-              f"input, the first: {meta['design'].get('first_exception')}", file=sys.stderr)
+              f"controller solves of the {design.name} design raised (each kept the previous "
+              f"input and ended its reference row), the first: {first}", file=sys.stderr)
     return 0
 
 

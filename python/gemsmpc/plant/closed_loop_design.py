@@ -11,17 +11,19 @@ Reference
     min/max are the state's values over the system's reference schedule rows, width its box
     width and m = `reference_margin` (m >= 1 gives the whole box). The levels are a grid so
     that an unreachable reference costs the controller one failed trim search (cached per
-    reference) rather than one per row. After the filter releases, a fresh row starts.
+    reference) rather than one per row. A row whose solve raises (e.g. a reference the
+    model cannot hold: no trim) ends after that record: the next record starts a fresh row.
+    After the filter releases, a fresh row starts.
 Input
     u_k = clip(u_c + d_k, box), u_c the controller's input for (x_k, r_k) and d_k ~ N(0,
-    diag((`dither` · input box width)²)) i.i.d. per cycle. A solve that raises (e.g. a
-    reference the model cannot hold: no trim) or returns a non-finite input keeps the
-    previous u_c (the safe input after the filter, which also resets the controller's warm
-    start); a solve the controller flags (failure or its own fallback) applies the input it
-    returns, as a study does (`gemsmpc.experiments.closed_loop.simulate_run`).
+    diag((`dither` · input box width)²)) i.i.d. per cycle. A solve that raises or returns
+    a non-finite input keeps the previous u_c (the safe input after the filter, which also
+    resets the controller's warm start); a solve the controller flags (failure or its own
+    fallback) applies the input it returns, as a study does
+    (`gemsmpc.experiments.closed_loop.simulate_run`).
 Randomness
-    After the campaign's noise: the reference holds (m,), the level indices (m, n_tracked),
-    the dither (n, n_u) ~ N(0, I), from the campaign's stream.
+    After the campaign's noise: the reference holds (n + 1,), the level indices
+    (n + 1, n_tracked), the dither (n, n_u) ~ N(0, I), from the campaign's stream.
 Budget
     The first model's data cycles count: `prior_cycles` is its dataset's
     `budget_cycles_total` (its own first model's cycles included), else its `n_cycles`.
@@ -122,7 +124,8 @@ class ClosedLoop(Excitation):
         self._ctrl = build_controller(CONTROLLER, ctx.plant, models, {}, system=sys_)
         self._lo, self._hi = ctx.box
         self._grid = reference_grid(sys_, opts["reference_margin"], opts["reference_levels"])
-        m = ctx.segments
+        # a row may end after one record (its solve raised), so as many rows as records
+        m = ctx.n_cycles + 1
         n_t = self._grid.shape[1]
         self._holds = ctx.rng.integers(cp.hold_min, cp.hold_max + 1, size=m).tolist()
         pick = ctx.rng.integers(0, self._grid.shape[0], size=(m, n_t))
@@ -151,6 +154,10 @@ class ClosedLoop(Excitation):
             self._counts["solve_exceptions"] += 1
             if self._first_exception is None:
                 self._first_exception = f"{type(exc).__name__}: {exc}"
+            # a lab does not hold a set-point its controller cannot serve: the next record
+            # starts a fresh row (an unreachable level's trim failure is cached, so a
+            # redraw of it costs no second search)
+            self._left = 0
         if sol is not None:
             u0 = np.asarray(sol.u0, dtype=np.float64).reshape(-1)
             if not (sol.success and sol.fallback is None):

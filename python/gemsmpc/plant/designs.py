@@ -269,7 +269,8 @@ DESIGNS: dict[str, Design] = {
                "dither",
                "the nmpc controller on the first model tracks reference rows held for "
                "hold_min..hold_max cycles, drawn from a grid over the schedule's span widened "
-               "by reference_margin; its input plus Gaussian dither, clipped to the box",
+               "by reference_margin (a row whose solve raises ends at once); its input plus "
+               "Gaussian dither, clipped to the box",
                options=_closed_loop_options(), needs_models=True),
     )
 }
@@ -336,12 +337,20 @@ def check_request(name: str, options: Mapping[str, Any] | None, has_models: bool
     return d, opts
 
 
-def design_key(meta: Mapping[str, Any]) -> dict[str, Any]:
-    """What identifies the design of a dataset's metadata (name, options, the first model's
-    models_sha256): a dataset from before designs existed is an aprbs one."""
+def design_key(meta: Mapping[str, Any]) -> str:
+    """What identifies the design of a dataset's metadata, as text: the name, the options
+    and the first model's models_sha256 (12 digits). A dataset from before designs existed
+    is an aprbs one."""
     rec = meta.get("design")
     if not isinstance(rec, Mapping):
-        return {"name": DEFAULT_DESIGN, "options": {}, "models_sha256": None}
-    first = rec.get("first_model")
-    return {"name": rec.get("name"), "options": rec.get("options", {}),
-            "models_sha256": first.get("models_sha256") if isinstance(first, Mapping) else None}
+        return DEFAULT_DESIGN
+    return design_text(rec.get("name"), rec.get("options") or {},
+                       (rec.get("first_model") or {}).get("models_sha256"))
+
+
+def design_text(name: Any, options: Mapping[str, Any], models_sha256: str | None) -> str:
+    """"name (k=v, ...; models <sha[:12]>)": a design request in one line."""
+    parts = [", ".join(f"{k}={options[k]}" for k in sorted(options))] if options else []
+    if models_sha256:
+        parts.append(f"models {str(models_sha256)[:12]}")
+    return f"{name} ({'; '.join(parts)})" if parts else str(name)
