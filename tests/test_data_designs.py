@@ -361,3 +361,14 @@ def test_python_api_refuses_bad_requests():
         run_campaign(100, design="nope", progress=False, system=TANK)
     with pytest.raises(ValueError, match="needs a first model"):
         run_campaign(100, design="closed-loop", progress=False, system=TANK)
+
+
+@pytest.mark.parametrize("module", ["designs", "closed_loop_design", "excitation"])
+def test_each_design_module_imports_first(module):
+    """No import cycle: any of the three modules can be the first one imported."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", f"import gemsmpc.plant.{module}"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -6,6 +6,12 @@ with a bench-style safety filter. The design (hold lengths, safety cycles, trigg
 operating points of the coverage counts) is the system's `[campaign]` table
 (`gemsmpc.system.CampaignSpec`; defaults: holds 5..30, 5 safety cycles, no triggers).
 
+Design
+    How the inputs of the records the filter does not set are chosen is the data-collection
+    design (`gemsmpc.plant.designs`, `run_campaign(design=...)`, `gemsmpc data --design`);
+    the default, APRBS below, is the campaign as it was before designs existed. The filter,
+    the noise, the records and the split are the same for every design.
+
 APRBS
     Each input j holds a level drawn uniformly from its box [u_low_j, u_high_j] for a hold
     length drawn uniformly from the integers hold_min..hold_max (inclusive); the inputs
@@ -28,7 +34,8 @@ Safety filter (the rule chosen here)
 Randomness
     One ``numpy.random.default_rng(seed)`` draws, in this order and all upfront: the plant
     noise w (n, noise_dim) ~ N(0, I), then the APRBS levels (m, n_u), then the hold lengths
-    (m, n_u). The noise of cycle k is therefore independent of the filter's activity.
+    (m, n_u) (another design makes its own draws after the noise). The noise of cycle k is
+    therefore independent of the filter's activity.
 
 Split
     Time-ordered, no shuffling: the first floor(0.8 n) records are the training set, the rest

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from gemsmpc.plant.designs import DesignContext, Excitation, Option, number_at_least
+from gemsmpc.plant.excitation import DesignContext, Excitation, Option, number_at_least
 
 F64 = npt.NDArray[np.float64]
 

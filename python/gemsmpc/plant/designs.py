@@ -40,61 +40,19 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from gemsmpc.plant.closed_loop_design import OPTIONS as CLOSED_LOOP_OPTIONS
+from gemsmpc.plant.closed_loop_design import ClosedLoop
+from gemsmpc.plant.excitation import DesignContext, Excitation, Option, number_at_least
+
 F64 = npt.NDArray[np.float64]
+
+__all__ = ["DEFAULT_DESIGN", "DESIGNS", "NAMES", "Aprbs", "Design", "DesignContext",
+           "Excitation", "Option", "SpaceFilling", "check_request", "design_key",
+           "design_text", "get_design", "number_at_least", "parse_option_args",
+           "resolve_options", "sobol_points"]
 
 #: The default design: the campaign as it was before designs existed.
 DEFAULT_DESIGN = "aprbs"
-
-
-@dataclass(frozen=True)
-class DesignContext:
-    """What a design is built from: the `system`, the `plant` the campaign steps,
-    ``n_cycles`` records, ``safety_cycles``, the campaign's `rng` (after the noise draw),
-    the design's checked ``options`` and the first ``models`` (a `Models`, or None)."""
-
-    system: Any
-    plant: Any
-    n_cycles: int
-    safety_cycles: int
-    rng: np.random.Generator
-    options: Mapping[str, Any] = field(default_factory=dict)
-    models: Any = None
-
-    @property
-    def segments(self) -> int:
-        """Upper bound on the held segments any stream can need: full segments last
-        >= hold_min cycles, and each intervention (>= safety_cycles records, then >= 1
-        design record) truncates one."""
-        n = self.n_cycles
-        return n // self.system.campaign.hold_min + n // (self.safety_cycles + 1) + 3
-
-    @property
-    def box(self) -> tuple[F64, F64]:
-        """(u_low, u_high) (n_u,) float64, the input box in the system's units."""
-        return (np.asarray(self.system.u_low, dtype=np.float64),
-                np.asarray(self.system.u_high, dtype=np.float64))
-
-
-class Excitation:
-    """The inputs of one campaign under a design.
-
-    `input(k, x)` returns u_k (n_u floats, inside the box) for a record the filter does not
-    set, given the state x_k (n_x,); it is called for k in increasing order. `restart()` is
-    called when the filter releases. `prior_cycles`: plant cycles spent before this campaign
-    that it builds on (a first model's data; None: unknown), counted in the budget.
-    `record()`: extra metadata of the design (JSON-able), stored under metadata "design".
-    """
-
-    prior_cycles: int | None = 0
-
-    def input(self, k: int, x: F64) -> list[float]:
-        raise NotImplementedError
-
-    def restart(self) -> None:
-        """The filter released the plant: the next `input` starts afresh."""
-
-    def record(self) -> dict[str, Any]:
-        return {}
 
 
 class Aprbs(Excitation):
@@ -189,38 +147,7 @@ class SpaceFilling(Excitation):
         return out
 
 
-# --- options ------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Option:
-    """A design option: its `default`, `parse` (text or value -> the checked value;
-    ValueError naming the problem) and `help` (with its unit)."""
-
-    default: Any
-    parse: Callable[[Any], Any]
-    help: str
-
-
-def number_at_least(minimum: float, integer: bool = False) -> Callable[[Any], Any]:
-    """Option parser: a finite number (an integer if `integer`) >= `minimum`."""
-
-    def parse(value: Any) -> Any:
-        if isinstance(value, bool):
-            raise ValueError(f"must be a number, got {value!r}")
-        try:
-            v = float(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"must be a number, got {value!r}") from None
-        if not np.isfinite(v) or v < minimum:
-            raise ValueError(f"must be a finite number >= {minimum:g}, got {value!r}")
-        if integer:
-            if v != int(v):
-                raise ValueError(f"must be an integer, got {value!r}")
-            return int(v)
-        return v
-
-    return parse
+# --- the registry ----------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -235,18 +162,6 @@ class Design:
     rule: str
     options: Mapping[str, Option] = field(default_factory=dict)
     needs_models: bool = False
-
-
-def _closed_loop(ctx: DesignContext) -> Excitation:
-    from gemsmpc.plant.closed_loop_design import ClosedLoop
-
-    return ClosedLoop(ctx)
-
-
-def _closed_loop_options() -> dict[str, Option]:
-    from gemsmpc.plant.closed_loop_design import OPTIONS
-
-    return OPTIONS
 
 
 DESIGNS: dict[str, Design] = {
@@ -264,14 +179,14 @@ DESIGNS: dict[str, Design] = {
                "space-filling; after the filter, the first point is pulled halfway to u_safe",
                "space-filling, the first segment after the filter at u_safe + (q - u_safe)/2 "
                "for the Sobol point q"),
-        Design("closed-loop", _closed_loop,
+        Design("closed-loop", ClosedLoop,
                "NMPC on a first model (--models) tracking held random references, input "
                "dither",
                "the nmpc controller on the first model tracks reference rows held for "
                "hold_min..hold_max cycles, drawn from a grid over the schedule's span widened "
                "by reference_margin (a row whose solve raises ends at once); its input plus "
                "Gaussian dither, clipped to the box",
-               options=_closed_loop_options(), needs_models=True),
+               options=CLOSED_LOOP_OPTIONS, needs_models=True),
     )
 }
 #: Every design name, in table order.
