@@ -55,6 +55,7 @@ def test_bench_quick_writes_the_documented_keys(model_dir, tmp_path, capsys):
         s = res["solve"]["multistage"]["do-mpc"][start]
         assert s["n"] == 4 and s["failures"] == 0 and 0 < s["median_s"] <= s["max_s"]
     assert res["construct_s"]["multistage"] > 0
+    assert "profile" not in res  # only with --profile (tests/test_bench_profile.py)
     table = capsys.readouterr().out
     assert "median ms" in table and "multistage do-mpc" in table
     # the machine beside the timings

@@ -45,6 +45,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "\"input_saturation\": 0, \"covariance_jitter\": 0}}",
     )
     p.add_argument(
+        "--profile",
+        action="store_true",
+        help="split each controller's solves into Rust evaluation, callback crossing, IPOPT "
+        "and per-solve Python work (the JSON's 'profile' and a second table); changes no "
+        "result",
+    )
+    p.add_argument(
         "--no-ablation",
         action="store_true",
         help="skip the warm-start variants (always skipped with --quick)",
@@ -84,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         ablation=not (args.quick or args.no_ablation),
         controller_config=per,
         system=args.system if getattr(args, "system", None) is not None else None,
+        profile=args.profile,
     )
     atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(format_table(result))

@@ -44,6 +44,7 @@ from gemsmpc.controllers.model_fns import FhatFns
 from gemsmpc.controllers.terminal import terminal_cost
 from gemsmpc.controllers.trim import Trim, TrimSolver
 from gemsmpc.nlp.ipopt import DEADLINE_STATUS, RustNlpSolver, SolveResult, SxNlpSolver
+from gemsmpc.nlp.profile import Laps, merge
 from gemsmpc.system import System, load_system
 
 SLACK_ACTIVE_TOL = 1e-6
@@ -106,6 +107,9 @@ class Solution:
 
     The distribution the sample OCPs (PC-SMPC, GEM-SMPC) plan for, physical units (empty
     tuples for NMPC, Gaussian SMPC and after a failure without a previous plan):
+    `profile`: where the solve spent its time when the controller profiles
+    (`set_profile(True)`; the record of `gemsmpc.nlp.profile`), else None.
+
     `x_samples[i-1]` (n_i, n_x) the predicted samples of the state at step i = 1..N (the OCP's
     propagation x̄_i through f̂ and the decoder), `sample_weights[i-1]` (n_i,) their
     expectation weights (every expectation of the OCP at step i is this weighted average;
@@ -136,6 +140,7 @@ class Solution:
     x_samples: tuple[np.ndarray, ...] = ()
     u_samples: tuple[np.ndarray, ...] = ()
     sample_weights: tuple[np.ndarray, ...] = ()
+    profile: dict[str, Any] | None = None
 
 
 def check_deadline(deadline_s: Any) -> float:
@@ -310,6 +315,7 @@ class OcpController(ABC):
 
     name: str = "controller"
     default_warm_start: str = "shift"
+    _profiling: bool = False
 
     def __init__(self, models: Any, config: ControllerConfig | None = None) -> None:
         # Serialises every public method (see the module doc, "Threads").
@@ -445,6 +451,14 @@ class OcpController(ABC):
     def horizon(self) -> int:
         return self.config.horizon
 
+    def set_profile(self, on: bool = True) -> None:
+        """Record where each solve spends its time in `Solution.profile` (the Rust calls, the
+        callback crossings, IPOPT, the per-solve Python work: `gemsmpc.nlp.profile`). Only
+        clocks and counters are read: every number of the solves stays the same."""
+        with self._lock:
+            self._profiling = bool(on)
+            self.solver.set_profile(self._profiling)
+
     def reset(self) -> None:
         """Forget the previous solution (the next solve starts cold)."""
         with self._lock:
@@ -504,18 +518,28 @@ class OcpController(ABC):
         warm: bool | None,
         deadline_s: float | None = None,
     ) -> Solution:
+        # profiling: laps of the per-solve work (gemsmpc.nlp.profile); None when off
+        prof = Laps() if self._profiling else None
         t0 = time.perf_counter()
         deadline = None if deadline_s is None else t0 + check_deadline(deadline_s)
         x = check_state(x, self.system)
+        if prof is not None:
+            n_trims = len(self._trims)
         trim = self._trims(*self._reference(reference))
         x_n = self.norm.x_to_n(x)
         use_warm = self._warm is not None and self.warm_mode != "none"
         if warm is not None:
             use_warm = use_warm and warm
         retried: str | None = None
+        if prof is not None:
+            prof.lap("reference")
         try:
             self._before_solve(x_n, trim, use_warm)
+            if prof is not None:
+                prof.lap("before_solve")
             self._set_parameters(self._params(x_n, trim))
+            if prof is not None:
+                prof.lap("parameters")
             if use_warm:
                 assert self._warm is not None
                 w = self._warm
@@ -525,23 +549,36 @@ class OcpController(ABC):
                     v0, lg0, lx0 = w.v, w.lam_g, w.lam_x
                 if self.config.warm_retarget and w.trim is not None and _moved(w.trim, trim):
                     v0 = self._retarget(v0, w.trim, trim)
+                if prof is not None:
+                    prof.lap("guess")
                 if self.config.warm_dual:
                     res = self.solver.solve(v0, lg0, lx0, warm=True, deadline=deadline)
                 else:
                     res = self.solver.solve(v0, warm=False, deadline=deadline)
+                if prof is not None:
+                    prof.lap("solver")
                 if (not res.success and self.config.retry_cold
                         and res.status != DEADLINE_STATUS):
                     first = res
-                    res = self.solver.solve(self._cold_guess(x_n, trim), warm=False,
-                                            deadline=deadline)
+                    v0 = self._cold_guess(x_n, trim)
+                    if prof is not None:
+                        prof.lap("guess")
+                    res = self.solver.solve(v0, warm=False, deadline=deadline)
+                    if prof is not None:
+                        prof.lap("solver")
+                        res.profile = merge(first.profile, res.profile)
                     res.iterations += first.iterations
                     res.wall_time += first.wall_time
                     res.callback_time += first.callback_time
                     res.warm = True
                     retried = first.status
             else:
-                res = self.solver.solve(self._cold_guess(x_n, trim), warm=False,
-                                        deadline=deadline)
+                v0 = self._cold_guess(x_n, trim)
+                if prof is not None:
+                    prof.lap("guess")
+                res = self.solver.solve(v0, warm=False, deadline=deadline)
+                if prof is not None:
+                    prof.lap("solver")
         except Exception as exc:  # a hook failed: flag, never raise
             res = SolveResult(
                 x=np.full(1, np.nan),
@@ -559,6 +596,9 @@ class OcpController(ABC):
             )
         sol = self._finish(res, x_n, trim, t0)
         sol.retried = retried
+        if prof is not None:
+            prof.lap("finish")
+            sol.profile = prof.record(res.profile, len(self._trims) - n_trims)
         return sol
 
     # --- internals -----------------------------------------------------------------------------

@@ -194,6 +194,10 @@ class TrimSolver:
         self._cache: dict[tuple[float, ...], Trim] = {}
         self._failed: dict[tuple[float, ...], str] = {}
 
+    def __len__(self) -> int:
+        """The number of references solved so far (trims and cached failures)."""
+        return len(self._cache) + len(self._failed)
+
     def __call__(self, *reference: float) -> Trim:
         """The trim of the reference: one physical value per tracked state (as arguments,
         or one sequence)."""

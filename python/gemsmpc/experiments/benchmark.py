@@ -31,6 +31,13 @@ The multistage controller has no callbacks (`cb` is 0: its whole solve is IPOPT 
 no Rust NLP (`ocp_eval_us`) and no warm-start variants (its warm start is do-mpc's).
 `platform`: the machine and the kernels the timings were taken on
 (`gemsmpc.platform.platform_info`).
+
+`profile` (with `profile=True`, `gemsmpc bench --profile`): per controller, backend and
+cold|warm, where the timed solves spent their time (`gemsmpc.nlp.profile.summarise`): the
+shares of the Rust evaluations, the callback crossings, IPOPT and the per-solve Python work in
+their summed wall time, each part's median per solve, the Python items, calls per IPOPT
+iteration. The profiled solves are the timed ones (profiling changes none of their numbers);
+the multistage controller is not profiled (do-mpc's solve has no such seams).
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ from gemsmpc.controllers.table import BENCH
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.experiments.start import start_state
+from gemsmpc.nlp.profile import PARTS, PYTHON_ITEMS, summarise
 from gemsmpc.platform import describe, platform_info
 from gemsmpc.system import System, load_system
 
@@ -209,6 +217,7 @@ def run_benchmark(
     ablation: bool = False,
     controller_config: Mapping[str, Any] | None = None,
     system: System | str | None = None,
+    profile: bool = False,
 ) -> dict[str, Any]:
     """The whole benchmark; returns the JSON-ready dict (keys in the module doc).
 
@@ -216,7 +225,8 @@ def run_benchmark(
     `ControllerConfig.for_system`); `controller_config`: changes to it per controller,
     `{name or "*": {field: value}}` (the study's `--controller-config` format), e.g.
     `{"*": {"pce_estimator": "paper"}}`. `system`: the controlled system (default: the
-    models'); ValueError if the models were trained for another one."""
+    models'); ValueError if the models were trained for another one. `profile`: profile the
+    timed solves (the `profile` key)."""
     say = progress or (lambda s: None)
     sysm = system_of(models)
     if system is not None and load_system(system) != sysm:
@@ -261,6 +271,14 @@ def run_benchmark(
         "controller_config": per,
         "platform": platform_info(),
     }
+    if profile:
+        out["profile"] = {}
+
+    def profiled(ctrl: Any) -> Any:
+        if profile and hasattr(ctrl, "set_profile"):
+            ctrl.set_profile(True)
+        return ctrl
+
     for name in controllers:
         cfg = cfg_for(name)
         out["solve"][name] = {}
@@ -268,6 +286,7 @@ def run_benchmark(
         t_build = time.perf_counter()
         rust = make_controller(name, models, cfg.with_(backend="rust"))
         out.setdefault("construct_s", {})[name] = time.perf_counter() - t_build
+        profiled(rust)
         tmpl = getattr(rust, "template_solution", None)
         if tmpl is not None:
             out.setdefault("gain_template", {})[name] = {
@@ -282,11 +301,19 @@ def run_benchmark(
         for backend in own if own is not None else backends:
             say(f"{name}: timing {backend} ...")
             first = backend == "rust" or own is not None
-            ctrl = rust if first else make_controller(name, models, cfg.with_(backend=backend))
+            ctrl = rust if first else profiled(
+                make_controller(name, models, cfg.with_(backend=backend)))
             cold = time_cold(ctrl, states, refs_all, idx)
             colds[backend] = cold
             warm = warm_rust if first else time_warm_from(ctrl, snaps, states, refs_all, idx)
             out["solve"][name][backend] = {"cold": solve_stats(cold), "warm": solve_stats(warm)}
+            if profile and hasattr(ctrl, "set_profile"):
+                out["profile"].setdefault(name, {})[backend] = {
+                    "cold": summarise(s.profile for s in cold),
+                    "warm": summarise(s.profile for s in warm),
+                }
+        if profile:
+            rust.set_profile(False)  # the evaluation timing and the variants below: as before
         if own is not None:
             continue  # no Rust NLP to evaluate, no warm-start variants (do-mpc's own rule)
         rust.reset()
@@ -327,6 +354,8 @@ def format_table(result: dict[str, Any]) -> str:
                     f"{s['iterations_median']:>5.0f} {1e3 * s['callback_s_median']:>7.2f} "
                     f"{1e3 * s['ipopt_s_median']:>8.2f} {s['failures']:>4d}"
                 )
+    if result.get("profile"):
+        lines.append(format_profile(result["profile"]))
     for name, x in result["speedup_casadi_over_rust"].items():
         lines.append(f"speedup casadi/rust (warm median) {name}: {x:.1f}x")
     for name, x in result["ocp_eval_us"].items():
@@ -351,3 +380,52 @@ def format_table(result: dict[str, Any]) -> str:
             )
     lines.append(f"platform: {describe(result.get('platform'))}")
     return "\n".join(lines)
+
+
+#: Short column names of the profile table's parts and Python items.
+_PART_LABEL = {"eval": "eval", "crossing": "cross", "ipopt": "ipopt", "python": "python"}
+_ITEM_LABEL = {"reference": "ref", "before_solve": "before", "parameters": "params",
+               "guess": "guess", "solver_glue": "glue", "finish": "finish"}
+
+
+def format_profile(profile: dict[str, Any]) -> str:
+    """The profile section as text: per controller, backend and start, the four parts' shares
+    of the summed wall time (%), the median solve, callbacks and Rust calls per IPOPT
+    iteration, CPU / wall; then the Python items' shares (%)."""
+    head = (f"{'controller':<10} {'backend':<7} {'start':<5} {'solve ms':>8} "
+            + " ".join(f"{_PART_LABEL[k] + ' %':>8}" for k in PARTS)
+            + f" {'cb/it':>6} {'rust/it':>7} {'cpu/wall':>8}")
+    lines = ["where the solves spend their time (shares of the wall time; eval = Rust calls "
+             "on rust, CasADi's SX functions on casadi)", head, "-" * len(head)]
+    items = []
+    for name, per_backend in profile.items():
+        for backend, per_start in per_backend.items():
+            for start, p in per_start.items():
+                if not p:
+                    continue
+                sh = p["shares"]
+                lines.append(
+                    f"{name:<10} {backend:<7} {start:<5} {p['total_ms_median']:>8.2f} "
+                    + " ".join(f"{100 * sh[k]:>8.1f}" for k in PARTS)
+                    + f" {p['callbacks_per_iteration'].get('total', 0.0):>6.2f}"
+                    f" {p['rust_calls_per_iteration'].get('total', 0.0):>7.2f}"
+                    f" {p['cpu_over_wall']:>8.2f}"
+                )
+                if p["trims_new"] and p["steady_n"]:
+                    lines.append(
+                        f"{'':<10} {'':<7} {start + '*':<5} {'':>8} "
+                        + " ".join(f"{100 * p['steady_shares'][k]:>8.1f}" for k in PARTS)
+                        + f"   (* the {p['steady_n']} of {p['n']} solves without a new trim)"
+                    )
+                items.append(
+                    f"{name:<10} {backend:<7} {start:<5} "
+                    + " ".join(f"{100 * p['python_shares'][k]:>6.1f}" for k in PYTHON_ITEMS)
+                    + f" {100 * p['crossing_shares']['py_glue']:>7.1f}"
+                    f" {100 * p['crossing_shares']['dispatch']:>8.1f} {p['trims_new']:>5d}"
+                )
+    ihead = (f"{'controller':<10} {'backend':<7} {'start':<5} "
+             + " ".join(f"{_ITEM_LABEL[k]:>6}" for k in PYTHON_ITEMS)
+             + f" {'pyglue':>7} {'dispatch':>8} {'trims':>5}")
+    title = ("the python part's items and the crossing's (% of the wall time; trims: solves "
+             "with a new trim)")
+    return "\n".join([*lines, title, ihead, "-" * len(ihead), *items])

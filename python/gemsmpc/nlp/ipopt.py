@@ -158,7 +158,9 @@ class SolveResult:
 
     `x`, `lam_g`, `lam_x` are the last iterate (NaN-filled if IPOPT never produced one).
     Times in seconds; `callback_time` is spent in the NLP callbacks (the Rust core and the
-    Python glue around it), the rest of `wall_time` is IPOPT and CasADi.
+    Python glue around it), the rest of `wall_time` is IPOPT and CasADi. `profile`: the
+    solve's timing record when the solver profiles (`set_profile(True)`; keys in
+    `gemsmpc.nlp.profile`), else None.
     """
 
     x: np.ndarray
@@ -174,6 +176,7 @@ class SolveResult:
     calls: dict[str, int] = field(default_factory=dict)
     warm: bool = False
     error: str | None = None
+    profile: dict[str, Any] | None = None
 
     @property
     def ipopt_time(self) -> float:
@@ -231,6 +234,17 @@ class _EvalCache:
     def reset_counters(self) -> None:
         self.calls = {"eval_f_g": 0, "eval_grad_jac": 0, "eval_hess": 0}
         self.time = 0.0
+        # profiling (`set_profile`): ns per method, and in the callbacks' bodies
+        self.ns = {"eval_f_g": 0, "eval_grad_jac": 0, "eval_hess": 0}
+        self.py_ns = 0
+
+    def set_profile(self, on: bool) -> None:
+        """Time each NLP method separately (perf_counter_ns) when on; off, the plain timer
+        (an instance attribute shadows the method: no test per call)."""
+        if on:
+            self._timed = self._timed_profiled  # type: ignore[method-assign]
+        else:
+            self.__dict__.pop("_timed", None)
 
     def invalidate(self) -> None:
         self._fg_key: bytes | None = None
@@ -246,6 +260,17 @@ class _EvalCache:
         finally:
             self.calls[method] += 1
             self.time += time.perf_counter() - t
+
+    def _timed_profiled(self, method: str, *args: Any) -> Any:
+        """`_timed` that also keeps the time per method in ns."""
+        t = time.perf_counter_ns()
+        try:
+            return getattr(self.nlp, method)(*args)
+        finally:
+            dt = time.perf_counter_ns() - t
+            self.calls[method] += 1
+            self.ns[method] += dt
+            self.time += dt * 1e-9
 
     def fg(self, v: np.ndarray) -> tuple[float, np.ndarray]:
         key = v.tobytes()
@@ -313,6 +338,24 @@ class _BufferCallback(ca.Callback):
 
     def has_eval_buffer(self) -> bool:
         return True
+
+    def set_profile(self, on: bool) -> None:
+        """Add the time in `_eval` (perf_counter_ns) to the oracle's `py_ns` when on; off,
+        `_eval` is the class's own again (no test per call)."""
+        if on:
+            inner = type(self)._eval
+            oracle = self.oracle
+
+            def timed(arg, res) -> bool:
+                t = time.perf_counter_ns()
+                try:
+                    return inner(self, arg, res)
+                finally:
+                    oracle.py_ns += time.perf_counter_ns() - t
+
+            self._eval = timed  # type: ignore[method-assign]
+        else:
+            self.__dict__.pop("_eval", None)
 
     def eval_buffer(self, arg, res) -> int:
         try:
@@ -459,6 +502,44 @@ class _TwoInstanceSolver:
     n_vars: int
     n_cons: int
     _lock: threading.RLock  # set first by each backend's __init__: one solve at a time
+    backend: str = ""
+    _profiling: bool = False
+
+    def set_profile(self, on: bool = True) -> None:
+        """Record where each solve spends its time in `SolveResult.profile`
+        (`gemsmpc.nlp.profile`); changes no number of the solve."""
+        with self._lock:
+            self._profiling = bool(on)
+            self._profile_hooks(self._profiling)
+
+    def _profile_hooks(self, on: bool) -> None:
+        """Switch the backend's own timers (the callbacks') on or off."""
+
+    def _profile_extra(self) -> dict[str, Any]:
+        """The backend's own entries of a solve's profile record."""
+        return {}
+
+    def _profile_record(
+        self, stats: Mapping[str, Any], call_ns: int, call_cpu_ns: int
+    ) -> dict[str, Any]:
+        """The solver's profile record of one `nlpsol` call (`gemsmpc.nlp.profile`)."""
+
+        def by_fn(prefix: str, scale: float) -> dict[str, int]:
+            n = len(prefix)
+            return {k[n:]: int(round(float(v) * scale)) for k, v in stats.items()
+                    if k.startswith(prefix) and k != f"{prefix}total"}
+
+        return {
+            "backend": self.backend,
+            "nlpsol_calls": 1,
+            "nlpsol_ns": int(call_ns),
+            "nlpsol_cpu_ns": int(call_cpu_ns),
+            "iterations": int(stats.get("iter_count", 0)),
+            "cb_wall_ns": by_fn("t_wall_", 1e9),
+            "cb_proc_ns": by_fn("t_proc_", 1e9),
+            "cb_calls": by_fn("n_call_", 1),
+            **self._profile_extra(),
+        }
 
     def _instances(
         self,
@@ -590,7 +671,13 @@ class _TwoInstanceSolver:
                 stop.deadline = deadline
             if deadline is not None and time.perf_counter() >= deadline:
                 return self._too_late(x0, args, use_warm, t0)
-            out = solver(**args)
+            if self._profiling:
+                c_call, t_call = time.process_time_ns(), time.perf_counter_ns()
+                out = solver(**args)
+                t_call = time.perf_counter_ns() - t_call
+                c_call = time.process_time_ns() - c_call
+            else:
+                out = solver(**args)
             stats = solver.stats()
         except Exception as exc:  # anything from CasADi/IPOPT/the NLP: flagged, not raised
             wall = time.perf_counter() - t0
@@ -618,6 +705,7 @@ class _TwoInstanceSolver:
         f, g = self._final_fg(out, x)
         callback_time, calls = self._callback_stats(stats)
         success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
+        profile = self._profile_record(stats, t_call, c_call) if self._profiling else None
         return SolveResult(
             x=x,
             f=float(f),
@@ -632,6 +720,7 @@ class _TwoInstanceSolver:
             calls=calls,
             warm=use_warm,
             error=None if success else self._error(status),
+            profile=profile,
         )
 
 
@@ -646,6 +735,7 @@ class _TwoInstanceSolver:
             success=False, status=DEADLINE_STATUS, iterations=0,
             wall_time=time.perf_counter() - t0, callback_time=0.0, warm=use_warm,
             error="the deadline had passed before the solve began",
+            profile={"backend": self.backend, "nlpsol_calls": 0} if self._profiling else None,
         )
 
 
@@ -657,6 +747,8 @@ class RustNlpSolver(_TwoInstanceSolver):
 
     Raises ValueError at construction if the NLP's sparsity is malformed; `solve` never raises.
     """
+
+    backend = "rust"
 
     def __init__(
         self,
@@ -726,6 +818,15 @@ class RustNlpSolver(_TwoInstanceSolver):
     def _callbacks(self) -> tuple[_BufferCallback, ...]:
         return (self._fg, self._grad_f, self._jac_g, self._hess_l)
 
+    def _profile_hooks(self, on: bool) -> None:
+        self.oracle.set_profile(on)
+        for cb in self._callbacks():
+            cb.set_profile(on)
+
+    def _profile_extra(self) -> dict[str, Any]:
+        o = self.oracle
+        return {"rust_ns": dict(o.ns), "rust_calls": dict(o.calls), "py_callback_ns": o.py_ns}
+
     def _bounds(self) -> Any:
         return self.nlp.bounds()
 
@@ -755,6 +856,8 @@ class SxNlpSolver(_TwoInstanceSolver):
     IPOPT gets CasADi's own exact Hessian. `callback_time` is CasADi's time in the NLP
     functions (its `t_wall_nlp_*` statistics).
     """
+
+    backend = "casadi"
 
     def __init__(
         self,
