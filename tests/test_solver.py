@@ -217,3 +217,41 @@ def test_sx_backend_matches_callback_backend():
         assert w.success and w.warm and w.iterations <= a.iterations
     bad = sx.solve(np.zeros(2), params=p)
     assert not bad.success and "x0_guess" in bad.error
+
+
+class _NonFinite(ToyNlp):
+    """The toy with one output made non-finite: `part` in "f", "g", "grad", "jac", "hess"."""
+
+    def __init__(self, part):
+        super().__init__()
+        self.part = part
+
+    def eval_f_g(self, v):
+        f, g = super().eval_f_g(v)
+        g = np.array(g, dtype=float)
+        if self.part == "g":
+            g[0] = np.nan
+        return (np.inf if self.part == "f" else f), g
+
+    def eval_grad_jac(self, v):
+        grad, jac = (np.array(a, dtype=float) for a in super().eval_grad_jac(v))
+        if self.part == "grad":
+            grad[0] = np.nan
+        if self.part == "jac":
+            jac[0] = np.nan
+        return grad, jac
+
+    def eval_hess(self, v, sigma, lam):
+        h = np.array(super().eval_hess(v, sigma, lam), dtype=float)
+        if self.part == "hess":
+            h[0] = np.inf
+        return h
+
+
+@pytest.mark.parametrize("part, what", [("f", "f or g"), ("g", "f or g"), ("grad", "gradient"),
+                                        ("jac", "Jacobian"), ("hess", "Hessian")])
+def test_non_finite_values_are_evaluation_errors(part, what):
+    # checked once per evaluation (the cache's flags), reported on every callback reading them
+    res = RustNlpSolver(_NonFinite(part)).solve(params={"x0": [1.0, 0.0], "x_ref": 2.0})
+    assert not res.success
+    assert f"non-finite {what}" in (res.error or ""), res.error

@@ -212,6 +212,9 @@ class _EvalCache:
     """The NLP object behind a cache keyed by the exact bytes of v, shared by the four
     CasADi callbacks (IPOPT asks for f, g, ∇f, ∂g/∂v separately, often at the same point:
     this spares those repeated crossings into the NLP); counts calls and time per method.
+    Whether the cached values are finite is checked once per evaluation (`fg_finite`,
+    `d_finite`: the flags of the entries `fg` and `derivs` returned last), not on every
+    callback that reads them.
     The Rust NLPs keep their own per-point cache of values and first derivatives, which
     `eval_hess` reuses; this one only saves the binding crossings and array copies."""
 
@@ -276,7 +279,9 @@ class _EvalCache:
         key = v.tobytes()
         if key != self._fg_key:
             f, g = self._timed("eval_f_g", v)
-            self._fg = (float(f), np.asarray(g, dtype=np.float64).ravel())
+            f, g = float(f), np.asarray(g, dtype=np.float64).ravel()
+            self._fg = (f, g)
+            self.fg_finite = (math.isfinite(f), _finite(g))
             self._fg_key = key
         assert self._fg is not None
         return self._fg
@@ -289,6 +294,7 @@ class _EvalCache:
                 np.asarray(grad, dtype=np.float64).ravel(),
                 np.asarray(jac, dtype=np.float64).ravel()[self.jac_perm],
             )
+            self.d_finite = (_finite(self._d[0]), _finite(self._d[1]))
             self._d_key = key
         assert self._d is not None
         return self._d
@@ -298,8 +304,9 @@ class _EvalCache:
         return np.asarray(h, dtype=np.float64).ravel()[self.hess_perm]
 
 
-def _finite(*arrays: Any) -> bool:
-    return all(np.all(np.isfinite(a)) for a in arrays)
+def _finite(a: np.ndarray) -> bool:
+    """All of `a` finite (the ufunc's own `all`: no Python-level reduction wrapper)."""
+    return bool(np.isfinite(a).all())
 
 
 class _BufferCallback(ca.Callback):
@@ -383,8 +390,9 @@ def _x(arg) -> np.ndarray:
 
 class _FG(_BufferCallback):
     def _eval(self, arg, res) -> bool:
-        f, g = self.oracle.fg(_x(arg))
-        if not (math.isfinite(f) and _finite(g)):
+        o = self.oracle
+        f, g = o.fg(_x(arg))
+        if not (o.fg_finite[0] and o.fg_finite[1]):
             self.last_error = "non-finite f or g"
             return False
         _out(res, 0, f)
@@ -404,14 +412,15 @@ class _ValueAndDerivative(_BufferCallback):
         if self._writes_nothing:  # g and ∂g/∂v of an NLP without constraints
             return True
         v = _x(arg)
+        o = self.oracle
         if res[0] is not None:
-            value = self.oracle.fg(v)[self.part]
-            if not _finite(value):
+            value = o.fg(v)[self.part]
+            if not o.fg_finite[self.part]:
                 self.last_error = f"non-finite {self.names[0]}"
                 return False
             _out(res, 0, value)
-        deriv = self.oracle.derivs(v)[self.part]
-        if not _finite(deriv):
+        deriv = o.derivs(v)[self.part]
+        if not o.d_finite[self.part]:
             self.last_error = f"non-finite {self.names[1]}"
             return False
         _out(res, 1, deriv)
