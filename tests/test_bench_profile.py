@@ -131,6 +131,8 @@ def test_bench_profile_flag(models, tmp_path, capsys):
             assert set(p["python_shares"]) == set(PYTHON_ITEMS)
             assert p["callbacks_per_iteration"]["total"] > 0
             assert p["iterations"] > 0
+            assert p["trims_new"] == 0  # the trims were solved before the timing
+        assert res["trim"][name]["references"] >= 1
     table = capsys.readouterr().out
     assert "where the solves spend their time" in table and "ipopt %" in table
 

@@ -32,6 +32,13 @@ no Rust NLP (`ocp_eval_us`) and no warm-start variants (its warm start is do-mpc
 `platform`: the machine and the kernels the timings were taken on
 (`gemsmpc.platform.platform_info`).
 
+Trims: every controller solves the trims of the references its timed solves will meet before
+any timing (`prime_trims`; `trim`: per controller, the number of references and the time),
+so no timed solve includes a trim search. Without it a solve at a reference new to its
+controller object includes that search (SLSQP, tens of ms): in the Rust backend's warm chain
+but not its cold solves (cached by then), in the CasADi backend's cold solves but not its
+warm ones.
+
 `profile` (with `profile=True`, `gemsmpc bench --profile`): per controller, backend and
 cold|warm, where the timed solves spent their time (`gemsmpc.nlp.profile.summarise`): the
 shares of the Rust evaluations, the callback crossings, IPOPT and the per-solve Python work in
@@ -137,6 +144,17 @@ def solve_stats(sols: list[Solution]) -> dict[str, Any]:
         "failures": int(sum(not s.success for s in sols)),
         "slack_active": int(sum(s.slack_active for s in sols)),
     }
+
+
+def prime_trims(controller: Any, refs: np.ndarray) -> dict[str, Any]:
+    """Solve (and cache) the controller's trims of the distinct references among the rows of
+    `refs` (cycles, n_tracked); returns their number and the time [s]."""
+    r = np.asarray(refs, dtype=np.float64)
+    rows = np.unique(r.reshape(r.shape[0], -1), axis=0)
+    t = time.perf_counter()
+    for row in rows:
+        controller.trim(*(float(v) for v in row))
+    return {"references": int(rows.shape[0]), "s": time.perf_counter() - t}
 
 
 def warm_chain(
@@ -287,6 +305,8 @@ def run_benchmark(
         rust = make_controller(name, models, cfg.with_(backend="rust"))
         out.setdefault("construct_s", {})[name] = time.perf_counter() - t_build
         profiled(rust)
+        # the references of the warm chain (every recorded state up to the last timed one)
+        out.setdefault("trim", {})[name] = prime_trims(rust, refs_all[: int(idx.max()) + 1])
         tmpl = getattr(rust, "template_solution", None)
         if tmpl is not None:
             out.setdefault("gain_template", {})[name] = {
@@ -303,6 +323,8 @@ def run_benchmark(
             first = backend == "rust" or own is not None
             ctrl = rust if first else profiled(
                 make_controller(name, models, cfg.with_(backend=backend)))
+            if not first:
+                prime_trims(ctrl, refs_all[idx])
             cold = time_cold(ctrl, states, refs_all, idx)
             colds[backend] = cold
             warm = warm_rust if first else time_warm_from(ctrl, snaps, states, refs_all, idx)
