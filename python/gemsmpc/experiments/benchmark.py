@@ -388,6 +388,9 @@ def format_table(result: dict[str, Any]) -> str:
             f"{100 * a['share_within']:.0f} % of {a['states']} states, max rel. diff "
             f"{a['max_rel_diff']:.2g}"
         )
+    for name, t in result.get("trim", {}).items():
+        lines.append(f"trims {name} (before the timing): {t['references']} references in "
+                     f"{1e3 * t['s']:.1f} ms")
     for name, t in result.get("gain_template", {}).items():
         lines.append(
             f"gain template {name} (once, at construction): {1e3 * t['wall_s']:.1f} ms, "
