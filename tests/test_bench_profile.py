@@ -118,14 +118,17 @@ def test_bench_profile_flag(models, tmp_path, capsys):
     d = tmp_path / "models"
     save_models(models, d)
     out = tmp_path / "bench.json"
-    rc = main(["bench", "--models", str(d), "--out", str(out), "--states", "2",
-               "--controllers", "nmpc,gem", "--backends", "rust", "--no-ablation", "--profile"])
+    # one state: warm chains of two solves; the multistage controller is timed, not profiled
+    rc = main(["bench", "--models", str(d), "--out", str(out), "--states", "1",
+               "--controllers", "nmpc,gem,multistage", "--backends", "rust", "--no-ablation",
+               "--profile"])
     assert rc == 0
     res = json.loads(out.read_text())
+    assert set(res["profile"]) == {"nmpc", "gem"} and "multistage" in res["solve"]
     for name in ("nmpc", "gem"):
         for start in ("cold", "warm"):
             p = res["profile"][name]["rust"][start]
-            assert p["n"] == res["n_states"] == 2
+            assert p["n"] == res["n_states"] == 1
             assert abs(sum(p["shares"].values()) - 1.0) < SHARE_TOL
             assert set(p["ms_median"]) == set(PARTS)
             assert set(p["python_shares"]) == set(PYTHON_ITEMS)

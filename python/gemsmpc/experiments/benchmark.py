@@ -334,7 +334,7 @@ def run_benchmark(
                     "cold": summarise(s.profile for s in cold),
                     "warm": summarise(s.profile for s in warm),
                 }
-        if profile:
+        if profile and hasattr(rust, "set_profile"):
             rust.set_profile(False)  # the evaluation timing and the variants below: as before
         if own is not None:
             continue  # no Rust NLP to evaluate, no warm-start variants (do-mpc's own rule)
