@@ -410,7 +410,7 @@ def format_table(result: dict[str, Any]) -> str:
 #: Short column names of the profile table's parts and Python items.
 _PART_LABEL = {"eval": "eval", "crossing": "cross", "ipopt": "ipopt", "python": "python"}
 _ITEM_LABEL = {"reference": "ref", "before_solve": "before", "parameters": "params",
-               "guess": "guess", "solver_glue": "glue", "finish": "finish"}
+               "guess": "guess", "solver_glue": "glue", "finish": "finish", "profiling": "prof"}
 
 
 def format_profile(profile: dict[str, Any]) -> str:

@@ -529,9 +529,10 @@ class _TwoInstanceSolver:
         return {}
 
     def _profile_record(
-        self, stats: Mapping[str, Any], call_ns: int, call_cpu_ns: int
+        self, stats: Mapping[str, Any], call_ns: int, call_cpu_ns: int, extra: dict[str, Any]
     ) -> dict[str, Any]:
-        """The solver's profile record of one `nlpsol` call (`gemsmpc.nlp.profile`)."""
+        """The solver's profile record of one `nlpsol` call (`gemsmpc.nlp.profile`); `extra`:
+        `_profile_extra()` taken right after the call."""
 
         def by_fn(prefix: str, scale: float) -> dict[str, int]:
             n = len(prefix)
@@ -547,7 +548,7 @@ class _TwoInstanceSolver:
             "cb_wall_ns": by_fn("t_wall_", 1e9),
             "cb_proc_ns": by_fn("t_proc_", 1e9),
             "cb_calls": by_fn("n_call_", 1),
-            **self._profile_extra(),
+            **extra,
         }
 
     def _instances(
@@ -685,6 +686,9 @@ class _TwoInstanceSolver:
                 out = solver(**args)
                 t_call = time.perf_counter_ns() - t_call
                 c_call = time.process_time_ns() - c_call
+                t_prof = time.perf_counter_ns()
+                extra = self._profile_extra()  # the NLP calls of IPOPT's, not `_final_fg`'s
+                t_prof = time.perf_counter_ns() - t_prof
             else:
                 out = solver(**args)
             stats = solver.stats()
@@ -714,7 +718,12 @@ class _TwoInstanceSolver:
         f, g = self._final_fg(out, x)
         callback_time, calls = self._callback_stats(stats)
         success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
-        profile = self._profile_record(stats, t_call, c_call) if self._profiling else None
+        profile = None
+        if self._profiling:
+            t_rec = time.perf_counter_ns()
+            profile = self._profile_record(stats, t_call, c_call, extra)
+            # the profile's own bookkeeping, apart from the glue it would otherwise inflate
+            profile["profiling_ns"] = t_prof + time.perf_counter_ns() - t_rec
         return SolveResult(
             x=x,
             f=float(f),

@@ -23,7 +23,9 @@ add up to its wall time exactly (they are differences of nested wall-clock inter
   `before_solve` (Gaussian SMPC's covariance propagation), `parameters` (building them and
   `set_parameters` on the Rust NLP), `guess` (shift / reuse, retarget, guess repair, or the
   cold guess), `solver_glue` (the solver's own work outside `nlpsol`: bounds, argument
-  arrays, `solver.stats()`, result arrays) and `finish` (decoding the plan, the Solution).
+  arrays, `solver.stats()`, result arrays), `finish` (decoding the plan, the Solution) and
+  `profiling` (the profile's own bookkeeping in the solver: reading the counters, the record;
+  the laps' clock reads are in the items they separate).
 
 Rust calls made outside IPOPT (`set_parameters`, the guess repair's sample propagation, the
 decoding's samples) count in `python`. `cpu_ns` is the process CPU time
@@ -46,7 +48,8 @@ import numpy as np
 #: The four parts of a solve (`split`), in this order.
 PARTS = ("eval", "crossing", "ipopt", "python")
 #: The items of `python` (`Solution.profile["python_ns"]`).
-PYTHON_ITEMS = ("reference", "before_solve", "parameters", "guess", "solver_glue", "finish")
+PYTHON_ITEMS = ("reference", "before_solve", "parameters", "guess", "solver_glue", "finish",
+                "profiling")
 
 
 class Laps:
@@ -71,8 +74,10 @@ class Laps:
         laps = dict(self.laps)
         s = dict(solver or {})
         nlpsol = int(s.get("nlpsol_ns", 0))
-        py = {k: int(laps.get(k, 0)) for k in PYTHON_ITEMS if k != "solver_glue"}
-        py["solver_glue"] = int(laps.get("solver", 0)) - nlpsol
+        own = int(s.get("profiling_ns", 0))
+        py = {k: int(laps.get(k, 0)) for k in PYTHON_ITEMS if k not in ("solver_glue", "profiling")}
+        py["solver_glue"] = int(laps.get("solver", 0)) - nlpsol - own
+        py["profiling"] = own
         return {
             "total_ns": int(self.last - self.start),
             "cpu_ns": int(cpu),
