@@ -142,10 +142,11 @@ def split(profile: Mapping[str, Any]) -> dict[str, Any]:
 def summarise(profiles: Iterable[Mapping[str, Any] | None]) -> dict[str, Any] | None:
     """The profile of a set of solves: `shares` of the four parts in the summed wall time
     (they sum to 1 up to float rounding), each part's median per solve [ms], the Python items'
-    and the crossing items' shares of the total, calls per IPOPT iteration (the callbacks as
-    CasADi counts them, `nlp_*`; the Rust calls behind them), the process CPU time over the
-    wall time, solves with a new trim (their trim solve is in `python`; `steady_shares`: the
-    shares over the other solves, `steady_n` of them). None if no solve was profiled."""
+    and the crossing items' shares of the total (and the Python items' medians [ms]), calls
+    per IPOPT iteration (the callbacks as CasADi counts them, `nlp_*`; the Rust calls behind
+    them), the process CPU time over the wall time, solves with a new trim (their trim solve
+    is in `python`; `steady_shares`: the shares over the other solves, `steady_n` of them).
+    None if no solve was profiled."""
     sp = [split(p) for p in profiles if p]
     if not sp:
         return None
@@ -174,6 +175,8 @@ def summarise(profiles: Iterable[Mapping[str, Any] | None]) -> dict[str, Any] | 
                             for k in ("py_glue", "dispatch")},
         "python_shares": {k: sum(x["python_items"].get(k, 0) for x in sp) / den
                           for k in PYTHON_ITEMS},
+        "python_ms_median": {k: float(np.median([x["python_items"].get(k, 0) for x in sp]) * 1e-6)
+                             for k in PYTHON_ITEMS},
         "iterations": iters,
         "nlpsol_calls": sum(x["nlpsol_calls"] for x in sp),
         "callbacks_per_iteration": per_iter("cb_calls"),
