@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from gemsmpc.plant.campaign import run_campaign
 from gemsmpc.plant.dataset import data_digest
@@ -28,20 +29,48 @@ def _digest(c) -> str:
     return data_digest(c.cycle, c.x, c.u, c.x_next, c.failed, c.safety, c.is_train)
 
 
-# The data digests of run_campaign(n, seed=3) before the design registry existed (commit
-# 760a50c): the default design must reproduce them bit for bit.
-APRBS_BEFORE = {
-    "engine": (600, "1af34e2c08be296a6be8b08f4cbe907f58eb7705c4d55fdd0a8d070d9184651d"),
-    "tank": (800, "6950989679beb5f84dd8fce7491aeb811140eefcae10827031d0d5f21caaac14"),
-    "tank-trigger": (800, "cd15ad907b12da9c181c5e0a04e3ab4e84a237cecaeedb0e33190128518d02d3"),
-}
+def _aprbs_before(c, system: System | None, seed: int) -> np.ndarray:
+    """The inputs (n, n_u) the campaign's APRBS gave before the design registry existed
+    (commit 760a50c), replayed on the records' own safety mask: one rng of `seed` draws the
+    noise (n, noise_dim), then the levels (m, n_u) uniform over the input box, then the holds
+    (m, n_u); a safety record is at the safe input and the APRBS restarts with fresh segments
+    after each run of them. Replayed on the same machine, so the comparison is exact on any
+    CPU (the digests of the states would depend on its floating point; docs/testing)."""
+    sys_ = load_system(system)
+    cp, d = sys_.campaign, sys_.dims
+    n = len(c.u)
+    rng = np.random.default_rng(seed)
+    rng.standard_normal((n, d.noise_dim))
+    m = n // cp.hold_min + n // (cp.safety_cycles + 1) + 3
+    levels = rng.uniform(sys_.u_low, sys_.u_high, size=(m, d.n_u))
+    holds = rng.integers(cp.hold_min, cp.hold_max + 1, size=(m, d.n_u))
+    seg, left, cur = [-1] * d.n_u, [0] * d.n_u, [0.0] * d.n_u
+    out = np.empty((n, d.n_u))
+    for k in range(n):
+        if c.safety[k]:
+            out[k] = sys_.safe_input
+            if k + 1 < n and not c.safety[k + 1]:
+                left = [0] * d.n_u  # the APRBS restarts after the filter's records
+            continue
+        for j in range(d.n_u):
+            if left[j] == 0:
+                seg[j] += 1
+                cur[j] = levels[seg[j], j]
+                left[j] = holds[seg[j], j]
+            left[j] -= 1
+        out[k] = cur
+    return out
 
 
-@pytest.mark.parametrize("name", sorted(APRBS_BEFORE))
+@pytest.mark.parametrize("name", ["engine", "tank", "tank-trigger"])
 def test_aprbs_is_bit_identical_to_the_campaign_before_designs(name):
     system = {"engine": None, "tank": TANK, "tank-trigger": _tank_with_trigger()}[name]
-    n, digest = APRBS_BEFORE[name]
-    assert _digest(run_campaign(n, seed=3, progress=False, system=system)) == digest
+    c = run_campaign(800, seed=3, progress=False, system=system)
+    assert c.safety.any() or name == "tank"  # the filter's restart is exercised
+    np.testing.assert_array_equal(c.u, _aprbs_before(c, system, 3))
+    # the default is aprbs, the same records
+    assert _digest(run_campaign(800, seed=3, progress=False, system=system,
+                                design="aprbs")) == _digest(c)
 
 
 # --- helpers -----------------------------------------------------------------------------
