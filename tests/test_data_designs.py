@@ -190,12 +190,14 @@ def test_space_filling_covers_the_input_box_more_evenly_than_aprbs():
 @pytest.mark.pipeline
 def test_cli_aprbs_default_is_unchanged_and_records_its_design(tmp_path):
     out = tmp_path / "d"
-    n, digest = APRBS_BEFORE["tank"]
+    n = 800
     rc, text = _cli(["data", "--system", str(TANK_FILE), "--cycles", str(n), "--seed", "3",
                      "--out", str(out), "--no-plots", "--no-progress"])
     assert rc == 0
     meta = _meta(out)
-    assert meta["data_sha256"] == digest
+    # the CLI's records are the API's default campaign (itself checked against the
+    # pre-design APRBS above)
+    assert meta["data_sha256"] == _digest(run_campaign(n, seed=3, progress=False, system=TANK))
     assert meta["design"]["name"] == "aprbs" and meta["design"]["options"] == {}
     assert meta["budget_cycles_total"] == n and "design        aprbs" in text
 
