@@ -388,6 +388,17 @@ class OcpController(ABC):
     @abstractmethod
     def _decode(self, v: np.ndarray, x_n: np.ndarray) -> Plan: ...
 
+    def _solve_cold(self, x_n: np.ndarray, trim: Trim, deadline: Any, prof: Any) -> Any:
+        """A cold solve from `_cold_guess` (the first solve, or the retry of a failed warm
+        one), with the profile's laps when profiling."""
+        v0 = self._cold_guess(x_n, trim)
+        if prof is not None:
+            prof.lap("guess")
+        res = self.solver.solve(v0, warm=False, deadline=deadline)
+        if prof is not None:
+            prof.lap("solver")
+        return res
+
     def _set_parameters(self, params: dict[str, Any]) -> None:
         """Set the OCP's parameters once per solve: on the Rust NLP through its solver (which
         drops its evaluation cache), and, on the CasADi backend, on both NLPs (the Rust NLP
@@ -560,12 +571,8 @@ class OcpController(ABC):
                 if (not res.success and self.config.retry_cold
                         and res.status != DEADLINE_STATUS):
                     first = res
-                    v0 = self._cold_guess(x_n, trim)
+                    res = self._solve_cold(x_n, trim, deadline, prof)
                     if prof is not None:
-                        prof.lap("guess")
-                    res = self.solver.solve(v0, warm=False, deadline=deadline)
-                    if prof is not None:
-                        prof.lap("solver")
                         res.profile = merge(first.profile, res.profile)
                     res.iterations += first.iterations
                     res.wall_time += first.wall_time
@@ -573,12 +580,7 @@ class OcpController(ABC):
                     res.warm = True
                     retried = first.status
             else:
-                v0 = self._cold_guess(x_n, trim)
-                if prof is not None:
-                    prof.lap("guess")
-                res = self.solver.solve(v0, warm=False, deadline=deadline)
-                if prof is not None:
-                    prof.lap("solver")
+                res = self._solve_cold(x_n, trim, deadline, prof)
         except Exception as exc:  # a hook failed: flag, never raise
             res = SolveResult(
                 x=np.full(1, np.nan),
