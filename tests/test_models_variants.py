@@ -146,3 +146,28 @@ def test_paper_rows_run_the_papers_formulation_on_the_literal_wae(saved):
         table.check_config({"gem-paper": {"pce_estimator": "cubature"}}, ["gem-paper"])
     with pytest.raises(ValueError, match="no 'wae-paper' variant"):
         table.build_controller("pc-paper", plant, replace(models, variants={}))
+
+
+def test_variants_trained_beside_the_main_model_on_two_processes_are_the_same(saved):
+    """train_models(variants=..., workers=2): the main model and the variants in spawned
+    processes (models/parallel.py), bitwise the models of one after the other in this
+    process (the saved fixture: train_models, then train_variants)."""
+    ds, models, _ = saved
+    small = {k: fast_type_config(k).uncertainty_config for k in ("truth", "wae-paper")}
+    both = train_models(ds, fast_type_config("energy"), variants=small, workers=2)
+    assert set(both.variants) == {"truth", "wae-paper"}
+    x = np.array([[7.0, 3.0], [3.0, 2.3], [11.0, 3.8]])
+    for got, want in [(both, models), *((both.variants[k], models.variants[k])
+                                        for k in small)]:
+        assert got.uncertainty.kind == want.uncertainty.kind
+        for xi in x:  # the same weights: the same draws, bit for bit
+            np.testing.assert_array_equal(got.uncertainty.sample(xi, 50, seed=3),
+                                          want.uncertainty.sample(xi, 50, seed=3))
+    t = both.info["training"]["timings"]
+    assert set(t["variants_s"]) == set(small) and t["uncertainty_and_variants_s"] > 0
+
+
+def test_the_main_type_as_a_variant_is_refused_before_training(saved):
+    ds, _, _ = saved
+    with pytest.raises(ValueError, match="'energy' is the main uncertainty model already"):
+        train_models(ds, fast_type_config("energy"), variants=["energy"])

@@ -68,6 +68,16 @@ def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert settings["study"]["plan_check_draws"] == StudySettings(("nmpc",)).plan_check_draws > 0
     assert settings["ablation/study"]["plan_check_draws"] == 0
     assert "plan_check" in summary["controllers"]["gem"]
+    # ... on the stratified third of the cycles: (cycle + run) mod 3 = 0
+    assert settings["study"]["plan_check_every"] == QUICK.plan_check_every == 3
+    import pyarrow.parquet as pq
+
+    gem_runs = [pq.read_table(f).to_pydict() for f in sorted((out / "study" / "runs" /
+                                                               "gem").glob("run_*.parquet"))]
+    solved_third = sum(ok and not fb and (k + r) % 3 == 0 for t in gem_runs
+                       for r, k, ok, fb in zip(t["run"], t["cycle"], t["success"],
+                                               t["fallback"], strict=True))
+    assert summary["controllers"]["gem"]["plan_check"]["cycles"] == solved_third > 0
 
     before = _mtimes(out)
     second = _paper(out)  # everything complete: every stage skipped, nothing rewritten

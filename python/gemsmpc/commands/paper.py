@@ -59,8 +59,13 @@ class JobSettings:
     # runs than the main table (its CIs show it).
     variants: tuple[str, ...] = ablation.model_variants()
     ablation_controllers: tuple[str, ...] = ablation.study_controllers()
-    ablation_runs: int = 10
+    ablation_runs: int = 20
     ablation_plan_check_draws: int = 0
+    #: the main studies check a stratified third of the cycles' plans (cycle k of run r when
+    #: (k + r) mod 3 = 0): the check is two thirds of a sample controller's run, and on the
+    #: main job's 50 runs its statistics on a third stayed inside the bootstrap CIs of the
+    #: full check's (docs/controllers.md, "The plan check")
+    plan_check_every: int = 3
     #: `--system` of another system than the engine (its file or name), forwarded to every
     #: stage; None: the virtual engine (then absent from paper.json, as before systems)
     system: str | None = None
@@ -221,7 +226,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--workers",
         type=int_at_least(1),
         default=2,
-        help="worker processes of the study (2: one per core of the target machine)",
+        help="worker processes of the studies and of the uncertainty models' training (2: "
+        "one per core of the target machine)",
     )
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask scheduler")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -351,7 +357,8 @@ def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
     )
 
 
-def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: bool) -> str | None:
+def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: bool,
+                  workers: int) -> str | None:
     folder = out / "models"
     if upstream is None:
         _say("[models] skipped: no data")
@@ -369,7 +376,8 @@ def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: b
         valid=_valid_models,
         noun="models",
         doing="training prediction and uncertainty models",
-        extra=[] if progress else ["--no-progress"],
+        # the workers do not change the models (models/parallel.py): not in the fingerprint
+        extra=["--workers", str(workers), *([] if progress else ["--no-progress"])],
     )
 
 
@@ -388,21 +396,22 @@ class _Study:
     schedule: tuple[Any, ...] | None
     segment: int | None
     plan_check_draws: int
+    plan_check_every: int = 1
 
 
 def studies(job: JobSettings) -> list[_Study]:
     """The job's studies in order: the main one (the plan check on), one per plant variant
     and per protocol (the main study's rows and runs), the ablation (its rows and runs, no
-    plan check: it compares closed loops, and the check is a third of a sample
-    controller's run)."""
-    draws = _STUDY.plan_check_draws
+    plan check: it compares closed loops, and the check is two thirds of a sample
+    controller's run); the others check the plans of `job.plan_check_every`'s cycles."""
+    draws, every = _STUDY.plan_check_draws, job.plan_check_every
     out = [_Study("study", "study", job.system, job.controllers, job.runs, job.cycles, None,
-                  job.segment, draws)]
+                  job.segment, draws, every)]
     out += [_Study(f"variant {name}", f"variants/{name}/study", file, job.controllers,
-                   job.runs, job.cycles, None, job.segment, draws)
+                   job.runs, job.cycles, None, job.segment, draws, every)
             for name, file in job.plant_variants]
     out += [_Study(f"protocol {name}", f"protocols/{name}/study", job.system, job.controllers,
-                   runs, cycles, tuple(rows), seg, draws)
+                   runs, cycles, tuple(rows), seg, draws, every)
             for name, runs, cycles, seg, rows in job.protocols]
     out.append(_Study("ablation", "ablation/study", job.system, job.ablation_controllers,
                       job.ablation_runs, job.cycles, None, job.segment,
@@ -436,6 +445,7 @@ def _stage_study(
         segment=plan.segment,
         schedule=plan.schedule,
         plan_check_draws=plan.plan_check_draws,
+        plan_check_every=plan.plan_check_every,
     )
     n = len(settings.controllers) * settings.runs
     where = f"Dask {args.scheduler}" if args.scheduler else f"{args.workers} workers"
@@ -501,7 +511,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     progress = not args.no_progress
     fp_data = _stage_data(out, job, progress)
-    fp_models = _stage_models(out, job, fp_data, progress)
+    fp_models = _stage_models(out, job, fp_data, progress, args.workers)
     for plan in studies(job):
         _stage_report(out, job, _stage_study(out, job, fp_models, args, plan), plan)
     _say(f"[paper] finished in {time.perf_counter() - t0:.1f} s ({out})")

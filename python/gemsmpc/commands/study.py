@@ -156,6 +156,14 @@ def add_study_options(p: argparse.ArgumentParser) -> None:
         help="Monte Carlo draws per step of the plan check of the sample controllers after "
         f"every solve (0: off; default {d.plan_check_draws})",
     )
+    p.add_argument(
+        "--plan-check-every",
+        type=int_at_least(1),
+        default=d.plan_check_every,
+        metavar="K",
+        help="check the plans of cycle k of run r only when (k + r) mod K = 0: a stratified "
+        f"sample of the cycles, K times fewer checks (default {d.plan_check_every}: every cycle)",
+    )
     p.add_argument("--bootstrap", type=int_at_least(1), default=2000, help="bootstrap resamples")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -265,6 +273,7 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         start=args.start,
         controller_config=config,
         plan_check_draws=args.plan_check_draws,
+        plan_check_every=args.plan_check_every,
         system=system,
         **reference_from_args(args, system),
     )

@@ -46,6 +46,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "truth,wae-paper; the study's *-truth / *-paper controllers use them)")
     p.add_argument("--eval-samples", type=int_at_least(100), default=100_000, metavar="N",
                    help="samples per conditional state in the evaluation (default 100000)")
+    p.add_argument("--workers", type=int_at_least(1), default=None, metavar="N",
+                   help="processes that train the uncertainty model and the variants side by "
+                        "side (each on one thread; the same models as one after the other; "
+                        "default: one per core)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -235,7 +239,6 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
     )
     from gemsmpc.models.io import save_models
     from gemsmpc.models.training import train_models
-    from gemsmpc.models.variants import train_variants
 
     t_start = time.perf_counter() if t_start is None else t_start
     kind, ucfg, variant_kinds = check_args(args)
@@ -244,26 +247,26 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
     out: Path = args.out
 
     cfg = train_config(args, args.seed, kind, ucfg)
+    from gemsmpc.models.parallel import default_workers
+    from gemsmpc.models.uncertainty import get_type
+
+    # --epochs-uncertainty sets the variants' epochs too (a short job trains all short)
+    chosen = {k: (None if args.epochs_uncertainty is None else
+                  replace(get_type(k).default_config(), epochs=args.epochs_uncertainty,
+                          latent_dim=system.dims.n_w))
+              for k in variant_kinds}
+    if getattr(args, "truth_states", None) is not None and "truth" in chosen:
+        base = chosen["truth"] or replace(get_type("truth").default_config(),
+                                          latent_dim=system.dims.n_w)
+        chosen["truth"] = _truth_states(base, args)
+    workers = getattr(args, "workers", None) or default_workers()
 
     t0 = time.perf_counter()
-    models = train_models(ds, cfg, progress=progress, system=system)
+    models = train_models(ds, cfg, progress=progress, system=system, variants=chosen,
+                          workers=workers)
     t_train = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    if variant_kinds:
-        from gemsmpc.models.uncertainty import get_type
-
-        # --epochs-uncertainty sets the variants' epochs too (a short job trains all short)
-        chosen = {k: (None if args.epochs_uncertainty is None else
-                      replace(get_type(k).default_config(), epochs=args.epochs_uncertainty,
-                              latent_dim=system.dims.n_w))
-                  for k in variant_kinds}
-        if getattr(args, "truth_states", None) is not None and "truth" in chosen:
-            base = chosen["truth"] or replace(get_type("truth").default_config(),
-                                              latent_dim=system.dims.n_w)
-            chosen["truth"] = _truth_states(base, args)
-        models = replace(models, variants=train_variants(ds, models, chosen, args.seed,
-                                                         progress))
-    t_variants = time.perf_counter() - t0
+    tm = models.info["training"]["timings"]
+    t_variants = sum(tm.get("variants_s", {}).values())
 
     t0 = time.perf_counter()
     ecfg = EvaluationConfig(n_samples=args.eval_samples, seed=args.seed)
@@ -311,7 +314,10 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
           f"{tm['uncertainty_s']:.1f} s, evaluation "
           f"{t_eval:.1f} s, figures {t_plots:.1f} s, total {s['timings']['total_s']:.1f} s")
     if variant_kinds:
-        print(f"variants: {', '.join(variant_kinds)} on the same f̂ ({t_variants:.1f} s)")
+        side = (f", beside it on {workers} processes: {tm['uncertainty_and_variants_s']:.1f} s "
+                "for all" if "uncertainty_and_variants_s" in tm and workers > 1 else "")
+        print(f"variants: {', '.join(variant_kinds)} on the same f̂ ({t_variants:.1f} s of "
+              f"training{side})")
     print(f"wrote    {json_path}, {out / 'weights.npz'}, {out / EVALUATION_NAME}")
     for k in variant_kinds:
         print(f"         {out / 'variants' / k}")

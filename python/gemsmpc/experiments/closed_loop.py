@@ -22,6 +22,7 @@ import numpy.typing as npt
 from gemsmpc.controllers.base import Controller
 from gemsmpc.experiments.protocol import (
     StudySettings,
+    plan_check_cycle,
     plan_check_entropy,
     run_draw,
     run_noise,
@@ -129,7 +130,8 @@ def simulate_run(
     start input at cycle 0) and is recorded as failed with `fallback` set.
     `on_solve(k, result)` sees each cycle's solve result (None when the solve raised).
     With `settings.plan_check_draws` > 0, a controller with `check_last_plan` (the sample
-    controllers) has each successful plan checked (the `plan_*` columns); the check runs
+    controllers) has each successful plan checked (the `plan_*` columns; on the cycles of
+    `plan_check_cycle`, NaN on the others); the check runs
     after the solve's timing and draws from its own stream. `system` (default: the
     settings' system) gives the columns, the input box and the failure rule
     (`plant_failed`); x0 (n_x,), u_start (n_u,) in its units. A plant with a
@@ -176,7 +178,7 @@ def simulate_run(
         check = None
         checker = getattr(controller, "check_last_plan", None)
         ok = sol is not None and sol.success and sol.fallback is None
-        if settings.plan_check_draws > 0 and checker is not None and ok:
+        if checker is not None and ok and plan_check_cycle(settings, run, k):
             entropy = plan_check_entropy(settings.seed, run, k)
             check = checker(settings.plan_check_draws, np.random.SeedSequence(entropy))
 

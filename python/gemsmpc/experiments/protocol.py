@@ -65,6 +65,11 @@ class StudySettings:
       GEM-SMPC) its plan is checked against a Monte Carlo evaluation of the same policy with
       this many fresh draws per step (`gemsmpc.controllers.plan_check`; seeded by
       `plan_check_entropy`); 0 turns the check off. It does not change the closed loop.
+    - `plan_check_every`: check the plans of the cycles k of run r with
+      (k + r) mod plan_check_every = 0 only (1: every cycle). Staggered across runs, so every
+      cycle index of the protocol is checked equally often: the checked cycles are a
+      stratified sample of the study's (`plan_check_cycle`). Recorded in the JSON only when
+      not 1 (the digests of studies from before it stay valid).
     """
 
     controllers: tuple[str, ...]
@@ -78,6 +83,7 @@ class StudySettings:
     controller_config: dict[str, Any] = field(default_factory=dict)
     slack_tol: float = SLACK_ACTIVE_TOL
     plan_check_draws: int = 10_000
+    plan_check_every: int = 1
     system: Any = None
     system_digest: str = ""
     schedule: Any = None
@@ -113,6 +119,10 @@ class StudySettings:
         pcd = self.plan_check_draws
         if not isinstance(pcd, int) or isinstance(pcd, bool) or pcd < 0 or pcd == 1:
             raise ValueError(f"plan_check_draws: 0 (off) or an integer >= 2, got {pcd!r}")
+        pce = self.plan_check_every
+        if not isinstance(pce, int) or isinstance(pce, bool) or pce < 1:
+            raise ValueError(f"plan_check_every: a positive integer (1: every cycle), got "
+                             f"{pce!r}")
         for key in ("runs", "cycles"):
             value = getattr(self, key)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -180,6 +190,8 @@ class StudySettings:
             "controller_config": self.controller_config,
             "slack_tol": self.slack_tol,
             "plan_check_draws": self.plan_check_draws,
+            **({} if self.plan_check_every == 1 else
+               {"plan_check_every": self.plan_check_every}),
         }
 
     @classmethod
@@ -217,7 +229,7 @@ class StudySettings:
 
 _JSON_KEYS = frozenset(("controllers", "runs", "cycles", "seed", "system", "system_digest",
                         "schedule", "start", "models_hash", "controller_config", "slack_tol",
-                        "plan_check_draws"))
+                        "plan_check_draws", "plan_check_every"))
 
 
 def json_digest(settings_json: dict[str, Any]) -> str:
@@ -334,6 +346,11 @@ def check_study_memory(settings: StudySettings, n_boot: int = 0) -> None:
 def run_seed_entropy(seed: int, run: int) -> list[int]:
     """The SeedSequence entropy of run `run`: (study seed, run) and nothing else."""
     return [int(seed), int(run)]
+
+
+def plan_check_cycle(settings: StudySettings, run: int, cycle: int) -> bool:
+    """Whether the plan of `cycle` of `run` is checked (`StudySettings.plan_check_every`)."""
+    return settings.plan_check_draws > 0 and (cycle + run) % settings.plan_check_every == 0
 
 
 def plan_check_entropy(seed: int, run: int, cycle: int) -> list[int]:

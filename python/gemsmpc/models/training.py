@@ -242,16 +242,27 @@ def train_uncertainty(ds: DatasetLike, prediction: PredictionModel, kind: str, c
 
 def train_models(ds: DatasetLike, config: TrainConfig | None = None,
                  progress: bool = False, engine: Any = None,
-                 system: System | None = None) -> Models:
+                 system: System | None = None, variants: Any = None,
+                 workers: int = 1) -> Models:
     """Fit normalisation, f̂, the uncertainty model of type ``config.uncertainty`` and the
     Gaussian model for ``system`` (None: the virtual engine); returns :class:`Models` with
     provenance, histories, timings and f̂ / residual metrics in ``info``. ``engine`` (default:
     the system's plant's true residual law) is used only by the truth ceiling, which is
-    refused (ValueError, one line) for a plant without one, before any training."""
+    refused (ValueError, one line) for a plant without one, before any training.
+    ``variants`` (types or {type: config or None}, `variants.resolve_variants`): further
+    uncertainty models on the same f̂, in ``Models.variants``; they and the main one train
+    on up to ``workers`` processes (`gemsmpc.models.parallel`; the same models as one after
+    the other)."""
+    from gemsmpc.models.parallel import train_uncertainties
+    from gemsmpc.models.variants import resolve_variants, variant_models
+
     cfg = config or TrainConfig()
     s = resolve_system(system)
     ucfg = cfg.resolved_uncertainty_config(s)
     engine = truth_law_for(cfg.uncertainty, s, engine)
+    extra = resolve_variants(s, variants or (), engine)
+    if cfg.uncertainty in extra:
+        raise ValueError(f"variants: {cfg.uncertainty!r} is the main uncertainty model already")
     check_data_system(ds, s)
     usable = usable_mask(ds, s)
     is_train = np.asarray(ds.is_train, dtype=bool)
@@ -275,9 +286,12 @@ def train_models(ds: DatasetLike, config: TrainConfig | None = None,
     y_tr = residuals(prediction, x[tr], u[tr], xn[tr])
     t0 = time.perf_counter()
     utype = get_type(cfg.uncertainty)
-    unc, u_hist = train_uncertainty(ds, prediction, cfg.uncertainty, ucfg, cfg.seed, progress,
-                                    engine, s)
-    timings["uncertainty_s"] = time.perf_counter() - t0
+    trained = train_uncertainties(ds, prediction, {cfg.uncertainty: ucfg, **extra}, cfg.seed,
+                                  s, engine, progress, workers)
+    unc, u_hist, timings["uncertainty_s"] = trained.pop(cfg.uncertainty)
+    if trained:
+        timings["uncertainty_and_variants_s"] = time.perf_counter() - t0
+        timings["variants_s"] = {k: t for k, (_, _, t) in trained.items()}
     if utype.config_type is WaeConfig:
         timings["wae_s"] = timings["uncertainty_s"]
 
@@ -320,4 +334,8 @@ def train_models(ds: DatasetLike, config: TrainConfig | None = None,
         },
         "metrics": metrics,
     }
-    return Models(norm, prediction, unc, gauss, info, system=s)
+    base = Models(norm, prediction, unc, gauss, info, system=s)
+    if not trained:
+        return base
+    return replace(base, variants=variant_models(base, {k: (m, h) for k, (m, h, _) in
+                                                        trained.items()}, cfg.seed))

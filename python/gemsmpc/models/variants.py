@@ -26,10 +26,11 @@ from gemsmpc.models.bundle import Models
 # The files of the variants live in gemsmpc.models.io (save_models writes them, load_models
 # reads them with load_variants); this module imports io, never the reverse.
 from gemsmpc.models.io import VARIANTS_DIR, load_variants
-from gemsmpc.models.training import check_latent_dim, train_uncertainty, truth_law_for
+from gemsmpc.models.training import check_latent_dim, truth_law_for
 from gemsmpc.models.uncertainty import get_type, kinds
 
-__all__ = ["VARIANTS_DIR", "load_variants", "parse_variants", "train_variants"]
+__all__ = ["VARIANTS_DIR", "load_variants", "parse_variants", "resolve_variants",
+           "train_variants", "variant_models"]
 
 
 def parse_variants(text: str, main_kind: str) -> tuple[str, ...]:
@@ -49,14 +50,12 @@ def parse_variants(text: str, main_kind: str) -> tuple[str, ...]:
     return names
 
 
-def train_variants(ds: Any, base: Models, variant_kinds: Sequence[str] | Mapping[str, Any],
-                   seed: int, progress: bool = False, engine: Any = None) -> dict[str, Models]:
-    """Each type of `variant_kinds` trained on the residuals of `base`'s f̂ with seed `seed`
-    (a sequence of types: their default configurations, with the system's latent dimension;
-    a mapping: {type: config or None}); returns {type: Models} sharing everything else (the
-    system too) with `base`. Every configuration (and the truth ceiling's true residual law)
-    is checked before any training."""
-    system = base.system
+def resolve_variants(system: Any, variant_kinds: Sequence[str] | Mapping[str, Any],
+                     engine: Any = None) -> dict[str, Any]:
+    """{type: configuration} of `variant_kinds` (a sequence of types: their default
+    configurations with the system's latent dimension; a mapping: {type: config or None}),
+    every configuration (and the truth ceiling's true residual law) checked (ValueError, one
+    line) before any training."""
     configs = (dict(variant_kinds) if isinstance(variant_kinds, Mapping)
                else dict.fromkeys(variant_kinds))
     resolved: dict[str, Any] = {}
@@ -68,12 +67,32 @@ def train_variants(ds: Any, base: Models, variant_kinds: Sequence[str] | Mapping
         check_latent_dim(kind, cfg, system)  # type: ignore[arg-type]
         truth_law_for(kind, system, engine)  # type: ignore[arg-type]
         resolved[kind] = cfg
+    return resolved
+
+
+def variant_models(base: Models, trained: Mapping[str, tuple[Any, Any]], seed: int
+                   ) -> dict[str, Models]:
+    """{type: Models}: `base` with each uncertainty model of `trained` ({type: (model,
+    history)}, trained on base's f̂ with seed `seed`) in place of its own."""
     out: dict[str, Models] = {}
-    for kind, cfg in resolved.items():
-        unc, history = train_uncertainty(ds, base.prediction, kind, cfg, seed, progress, engine,
-                                         system)
+    for kind, (unc, history) in trained.items():
         info = {k: v for k, v in base.info.items() if k not in ("metrics", "training")}
         info["variant_of"] = {"uncertainty": base.uncertainty.kind, "seed": seed}
         info["training"] = {"uncertainty_history": history}
         out[kind] = replace(base, uncertainty=unc, info=info, variants={})
     return out
+
+
+def train_variants(ds: Any, base: Models, variant_kinds: Sequence[str] | Mapping[str, Any],
+                   seed: int, progress: bool = False, engine: Any = None,
+                   workers: int = 1) -> dict[str, Models]:
+    """Each type of `variant_kinds` trained on the residuals of `base`'s f̂ with seed `seed`
+    (`resolve_variants`; on up to `workers` processes, `gemsmpc.models.parallel`); returns
+    {type: Models} sharing everything else (the system too) with `base`.
+    `train_models(..., variants=...)` trains them beside the main model instead."""
+    from gemsmpc.models.parallel import train_uncertainties
+
+    resolved = resolve_variants(base.system, variant_kinds, engine)
+    done = train_uncertainties(ds, base.prediction, resolved, seed, base.system, engine,
+                               progress, workers)
+    return variant_models(base, {k: (m, h) for k, (m, h, _) in done.items()}, seed)
