@@ -193,3 +193,59 @@ def test_scores_of_a_gaussian_law_match_the_closed_form():
     mse = fhat_mse(pred, t, ["a", "b", "c"])
     assert mse["physical"]["c"] == 0.0
     assert mse["normalised"]["b"] == pytest.approx(np.mean(y[:, 1] ** 2) / 4.0)
+
+
+@pytest.mark.pipeline
+def test_closed_loop_runs_add_the_room_and_the_fidelity_per_point(tmp_path):
+    """--closed-loop-runs on the virtual engine (a true residual law): each point gets the
+    truth ceiling on its f̂, the fidelity against the true law and a paired study whose
+    summary gives PC-/GEM-SMPC's share of the room; resuming reuses every part."""
+    data = tmp_path / "engine"
+    rc, _ = _run(["data", "--cycles", "2000", "--seed", "3", "--out", str(data), "--no-plots",
+                  "--no-progress"])
+    assert rc == 0
+    out = tmp_path / "cl"
+    extra = ["--closed-loop-runs", "2", "--closed-loop-cycles", "6", "--eval-samples", "200",
+             "--truth-states", "500", "--workers", "1"]
+
+    def curve() -> tuple[int, str]:
+        return _run(["learning-curve", "--data", str(data), "--sizes", "1200", "--seeds", "0",
+                     "--out", str(out), *FAST, *extra])
+
+    rc, text = curve()
+    assert rc == 0
+    doc = json.loads((out / "learning_curve.json").read_text())
+    assert doc["settings"]["closed_loop"] == {"runs": 2, "cycles": 6, "eval_samples": 200}
+    (p,) = doc["points"]
+    point = out / "points" / "n1200-seed0"
+    assert (point / "models" / "variants" / "truth" / "models.json").is_file()
+    summary = json.loads((point / "study" / "summary.json").read_text())
+    assert list(summary["controllers"]) == ["nmpc", "pc", "gem", "pc-truth", "gem-truth"]
+    assert summary["study"]["settings"]["cycles"] == 6
+    cl = p["closed_loop"]
+    assert cl["runs"] == 2 and set(cl["share"]) == {"pc", "gem"}
+    metric = next(iter(cl["room"]))
+    assert metric == "ca50_variance" and cl["room"][metric] == summary["room"][metric]
+    assert cl["share"]["pc"][metric] == summary["gain_realised"]["pc"][metric]
+    assert "share of the ca50_variance room: pc" in text
+    # the evaluation against the engine's true law: the visit-weighted energy distance
+    assert set(p["fidelity"]["visit_weighted_energy"]) >= {"energy", "truth-ceiling"}
+    png = out / "learning_curve.png"
+    assert png.stat().st_size > 0
+    # resumed with the same settings: nothing is recomputed
+    mtimes = {f: f.stat().st_mtime_ns for f in point.rglob("*") if f.is_file()}
+    rc, text = curve()
+    assert rc == 0 and "resuming: 1 point(s)" in text
+    assert mtimes == {f: f.stat().st_mtime_ns for f in point.rglob("*") if f.is_file()}
+
+
+def test_closed_loop_runs_need_a_true_law(tmp_path, capsys):
+    """A plant without a true residual law (tests/plants/reactor.toml): one line, before the
+    data is read or anything trained."""
+    reactor = Path(__file__).resolve().parent / "plants" / "reactor.toml"
+    rc = main(["learning-curve", "--system", str(reactor), "--data", str(tmp_path / "none"),
+               "--sizes", "100", "--closed-loop-runs", "2", "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--closed-loop-runs: system" in err and "has no true residual law" in err
+    assert not (tmp_path / "o").exists()

@@ -45,6 +45,20 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                                      f"CRPS (default {DEFAULT_SCORE_SAMPLES})")
     p.add_argument("--save-models", action="store_true",
                    help="also write each point's models to OUT/models/n<N>-seed<S>")
+    p.add_argument("--closed-loop-runs", type=int_at_least(2), default=None, metavar="R",
+                   help="plant with a true residual law only (the virtual engine): each point "
+                        "also gets the truth ceiling on its f̂, the fidelity against the true "
+                        "law and a paired study of NMPC, PC-/GEM-SMPC and their ceilings with "
+                        "R runs (the system's protocol): the share of the room each realises "
+                        "(OUT/points/n<N>-seed<S>)")
+    p.add_argument("--closed-loop-cycles", type=int_at_least(2), default=None, metavar="C",
+                   help="cycles per run of those studies (default: the system's protocol; "
+                        "fewer: its schedule's rows evenly spaced)")
+    p.add_argument("--eval-samples", type=int_at_least(100), default=None, metavar="N",
+                   help="samples per conditional state of the fidelity evaluation (default "
+                        "that of gemsmpc train)")
+    p.add_argument("--workers", type=int_at_least(1), default=None, metavar="N",
+                   help="worker processes of those studies (default: one per core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -64,6 +78,11 @@ def settings_of(args: argparse.Namespace, cfg: Any, ds: Any) -> dict[str, Any]:
         "system": {"name": system.name, "digest": system.digest()},
         "dataset": {"file_sha256": meta.get("file_sha256"),
                     "data_sha256": meta.get("data_sha256")},
+        # absent without the option (files from before it stay valid)
+        **({"closed_loop": {"runs": int(args.closed_loop_runs),
+                            "cycles": args.closed_loop_cycles,
+                            "eval_samples": args.eval_samples}}
+           if getattr(args, "closed_loop_runs", None) else {}),
     }
 
 
@@ -130,6 +149,11 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
+    runs = getattr(args, "closed_loop_runs", None)
+    if runs:
+        from gemsmpc.experiments.data_value import check_true_law
+
+        check_true_law(args.system)  # before any training
     ds = load_dataset(args.data, args.system)
     check_sizes(ds, args.sizes, args.system)
     t = test_records(ds, args.system)
@@ -158,6 +182,18 @@ def run(args: argparse.Namespace) -> int:
 
             point["models_dir"] = str(save_models(models, out / "models" /
                                                   f"n{n}-seed{seed}").parent)
+        if runs:
+            from gemsmpc.commands.train import variant_configs
+            from gemsmpc.experiments.data_value import closed_loop_point
+            from gemsmpc.models.learning_curve import prefix_mask
+            from gemsmpc.models.parallel import default_workers
+
+            point.update(closed_loop_point(
+                models, ds.subset(prefix_mask(ds, n)), seed, runs,
+                out / "points" / f"n{n}-seed{seed}", args.workers or default_workers(),
+                progress=not args.no_progress,
+                truth_config=variant_configs(args, ["truth"], args.system)["truth"],
+                cycles=args.closed_loop_cycles, eval_samples=args.eval_samples))
         doc["points"] = sorted([*doc["points"], jsonable(point)],
                                key=lambda p: (p["size"], p["seed"]))
         atomic_write_json(path, doc, sort_keys=False)
@@ -170,11 +206,20 @@ def run(args: argparse.Namespace) -> int:
 
 
 def format_point(p: dict[str, Any], kind: str) -> str:
-    """One line of a point: f̂ MSE (normalised, mean over states), energy scores."""
+    """One line of a point: f̂ MSE (normalised, mean over states), energy scores (and the
+    closed loop's shares of the room)."""
     mse = p["fhat_mse"]["normalised"]
-    return (f"n {p['size']} seed {p['seed']}: f̂ MSE {sum(mse.values()) / len(mse):.4g} "
+    line = (f"n {p['size']} seed {p['seed']}: f̂ MSE {sum(mse.values()) / len(mse):.4g} "
             f"(normalised, mean over states), energy score {kind} "
-            f"{p['uncertainty']['energy_score']:.4f}, Gaussian {p['gaussian']['energy_score']:.4f}")
+            f"{p['uncertainty']['energy_score']:.4f}, Gaussian "
+            f"{p['gaussian']['energy_score']:.4f}")
+    cl = p.get("closed_loop")
+    if cl:
+        metric = next(iter(cl["room"]))
+        shares = ", ".join(f"{row} {v[metric]['value']:+.2f} [{v[metric]['ci95'][0]:+.2f}, "
+                           f"{v[metric]['ci95'][1]:+.2f}]" for row, v in cl["share"].items())
+        line += f"; share of the {metric} room: {shares}"
+    return line
 
 
 def format_table(doc: dict[str, Any]) -> str:

@@ -45,6 +45,8 @@ class JobSettings:
 
     data_cycles: int = 50_000
     data_seed: int = 0
+    #: the data-collection design of the campaign (`gemsmpc data --design`, docs/data.md)
+    data_design: str = "aprbs"
     train_options: tuple[str, ...] = ()
     # The paper's four, then the labelled ORACLE baseline (knows the engine's f; cheap): the
     # noise floor of the virtual engine, for context.
@@ -344,6 +346,8 @@ def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
     folder = out / "data"
     argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder),
             *job.system_argv()]
+    if job.data_design != "aprbs":  # the aprbs campaign keeps its fingerprint
+        argv += ["--design", job.data_design]
     return _command_stage(
         "data",
         "data",
@@ -352,7 +356,7 @@ def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
         _fingerprint("data", argv),
         valid=_valid_data,
         noun="a dataset",
-        doing=f"excitation campaign, {job.data_cycles} cycles",
+        doing=f"excitation campaign ({job.data_design}), {job.data_cycles} cycles",
         extra=["--force"] + ([] if progress else ["--no-progress"]),
     )
 

@@ -225,11 +225,29 @@ def train_config(args: argparse.Namespace, seed: int, kind: str | None = None,
     return TrainConfig(seed=seed, prediction=pcfg, uncertainty=kind, uncertainty_config=ucfg)
 
 
+def variant_configs(args: argparse.Namespace, kinds: Any, system: Any) -> dict[str, Any]:
+    """{type: configuration or None (its default)} of the variants `kinds` under the
+    training flags: --epochs-uncertainty sets the variants' epochs too (a short job trains
+    all short), --truth-states the truth ceiling's states."""
+    from dataclasses import replace
+
+    from gemsmpc.models.uncertainty import get_type
+
+    chosen = {k: (None if args.epochs_uncertainty is None else
+                  replace(get_type(k).default_config(), epochs=args.epochs_uncertainty,
+                          latent_dim=system.dims.n_w))
+              for k in kinds}
+    if getattr(args, "truth_states", None) is not None and "truth" in chosen:
+        base = chosen["truth"] or replace(get_type("truth").default_config(),
+                                          latent_dim=system.dims.n_w)
+        chosen["truth"] = _truth_states(base, args)
+    return chosen
+
+
 def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = None) -> int:
     """Train, evaluate and write the files of `gemsmpc train` for the data set ``ds`` (any
     object with the arrays of :class:`gemsmpc.models.training.DatasetLike`) and the parsed
     flags ``args`` (``args.system``: the System; its data must be that system's)."""
-    from dataclasses import replace
 
     from gemsmpc.models.evaluation import (
         EvaluationConfig,
@@ -248,17 +266,8 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
 
     cfg = train_config(args, args.seed, kind, ucfg)
     from gemsmpc.models.parallel import default_workers
-    from gemsmpc.models.uncertainty import get_type
 
-    # --epochs-uncertainty sets the variants' epochs too (a short job trains all short)
-    chosen = {k: (None if args.epochs_uncertainty is None else
-                  replace(get_type(k).default_config(), epochs=args.epochs_uncertainty,
-                          latent_dim=system.dims.n_w))
-              for k in variant_kinds}
-    if getattr(args, "truth_states", None) is not None and "truth" in chosen:
-        base = chosen["truth"] or replace(get_type("truth").default_config(),
-                                          latent_dim=system.dims.n_w)
-        chosen["truth"] = _truth_states(base, args)
+    chosen = variant_configs(args, variant_kinds, system)
     workers = getattr(args, "workers", None) or default_workers()
 
     t0 = time.perf_counter()

@@ -56,8 +56,9 @@ def plot_learning_curve(doc: dict[str, Any], out: str | os.PathLike[str]) -> Pat
     labels = list(doc["test"]["scale"])
     res_labels = list(doc["test"]["residual_labels"])
     kind = doc["settings"]["uncertainty"]
-    fig = Figure(figsize=(13.5, 4.2), layout="constrained")
-    axes = fig.subplots(1, 3)
+    closed = [p for p in pts if p.get("closed_loop")]
+    fig = Figure(figsize=(18.0 if closed else 13.5, 4.2), layout="constrained")
+    axes = fig.subplots(1, 4 if closed else 3)
     for i, lab in enumerate(labels):
         _line(axes[0], pts, lambda p, lab=lab: p["fhat_mse"]["normalised"][lab], lab, f"C{i}")
     axes[0].set_title("f̂ test MSE per state (normalised²)")
@@ -67,6 +68,14 @@ def plot_learning_curve(doc: dict[str, Any], out: str | os.PathLike[str]) -> Pat
             _line(axes[2], pts, lambda p, key=key, lab=lab: p[key]["crps_normalised"][lab],
                   f"{name}, {lab}", f"C{j}" if key == "uncertainty" else f"C{j + 5}",
                   "-" if key == "uncertainty" else "--")
+    if closed:  # the closed loop: the share of the room each row realises
+        metric = next(iter(closed[0]["closed_loop"]["room"]))
+        for j, row in enumerate(closed[0]["closed_loop"]["share"]):
+            _line(axes[3], closed, lambda p, row=row: p["closed_loop"]["share"][row][metric]
+                  ["value"], {"pc": "PC-SMPC", "gem": "GEM-SMPC"}.get(row, row), f"C{j}")
+        axes[3].axhline(1.0, color="0.5", lw=0.8, ls="--")
+        axes[3].axhline(0.0, color="0.5", lw=0.8)
+        axes[3].set_title(f"share of the {metric} room realised (1 = ceiling)")
     axes[1].set_title("energy score of the residual law (normalised)")
     axes[2].set_title("CRPS per residual state (normalised)")
     sizes = sorted({int(p["size"]) for p in pts})
