@@ -51,18 +51,23 @@ def main() -> None:
     args = p.parse_args()
     rows = [r for r in args.rows.split(",") if r]
     studies = [_load(s) for s in args.study]
-    print(f"| data | cycles | NMPC {args.metric} | room [95 % CI] | "
+    print(f"| data | cycles | {args.metric}: NMPC / best ceiling / "
+          + " / ".join(rows) + " | room [95 % CI] | "
           + " | ".join(f"{r} share [95 % CI]" for r in rows) + " |")
     print("|---|---|---|---|" + "---|" * len(rows))
     for (label, s), spec in zip(studies, args.study, strict=True):
         room = s["room"][args.metric]
-        nmpc = s["controllers"][s["room"]["nominal"]][args.metric]
+        ctrl = s["controllers"]
+        values = [ctrl[s["room"]["nominal"]][args.metric],
+                  ctrl[room["best_ceiling_row"]][args.metric], *(ctrl[r][args.metric]
+                                                                 for r in rows)]
         cells = []
         for r in rows:
             g = s["gain_realised"][r][args.metric]
             cells.append(f"{g['value']:+.2f} [{g['ci95'][0]:+.2f}, {g['ci95'][1]:+.2f}]")
         lo, hi = room["ci95"]
-        print(f"| {label} | {_data(spec.split('=', 1)[1])} | {nmpc:.3f} | "
+        print(f"| {label} | {_data(spec.split('=', 1)[1])} | "
+              f"{' / '.join(f'{v:.3f}' for v in values)} | "
               f"{room['value']:.3f} [{lo:.3f}, {hi:.3f}] | " + " | ".join(cells) + " |")
     if args.out is None:
         return

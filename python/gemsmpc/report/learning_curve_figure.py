@@ -75,7 +75,7 @@ def plot_learning_curve(doc: dict[str, Any], out: str | os.PathLike[str]) -> Pat
                   ["value"], {"pc": "PC-SMPC", "gem": "GEM-SMPC"}.get(row, row), f"C{j}")
         axes[3].axhline(1.0, color="0.5", lw=0.8, ls="--")
         axes[3].axhline(0.0, color="0.5", lw=0.8)
-        axes[3].set_title(f"share of the {metric} room realised (1 = ceiling)")
+        axes[3].set_title(f"share of the {metric} room (1 = ceiling)")
     axes[1].set_title("energy score of the residual law (normalised)")
     axes[2].set_title("CRPS per residual state (normalised)")
     sizes = sorted({int(p["size"]) for p in pts})
