@@ -47,6 +47,15 @@ def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     assert first.returncode == 0, first.stderr
     assert json.loads((out / "paper.json").read_text())["quick"] is True
     assert (out / "data" / "campaign.parquet").exists()
+    # the closed-loop design: a first model's APRBS campaign and training, then NMPC on it
+    assert QUICK.data_design == "closed-loop"
+    meta = json.loads((out / "data" / "metadata.json").read_text())
+    assert meta["design"]["name"] == "closed-loop" and meta["n_cycles"] == 3_000
+    assert meta["budget_cycles_total"] == QUICK.data_cycles == 5_000
+    first = json.loads((out / "first" / "data" / "metadata.json").read_text())
+    assert first["n_cycles"] == QUICK.first_cycles and first["seed"] == QUICK.data_seed + 1
+    assert meta["design"]["first_model"]["data_sha256"] == first["data_sha256"]
+    assert (out / "first" / "models" / "models.json").exists()
     summary = json.loads((out / "study" / "summary.json").read_text())
     assert summary["study"]["complete"]
     assert list(summary["controllers"]) == list(QUICK.controllers)
@@ -82,8 +91,8 @@ def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     before = _mtimes(out)
     second = _paper(out)  # everything complete: every stage skipped, nothing rewritten
     assert second.returncode == 0, second.stderr
-    assert "[data] complete, skipped" in second.stderr
-    assert "[models] complete, skipped" in second.stderr
+    for stage in ("first data", "first model", "data", "models"):
+        assert f"[{stage}] complete, skipped" in second.stderr, stage
     after = _mtimes(out)
     for name, stamp in before.items():
         if not any(name.startswith(p) for p in
@@ -94,5 +103,6 @@ def test_quick_job_runs_every_stage_and_resumes(tmp_path: Path) -> None:
     (out / "data" / "campaign.parquet").unlink()
     third = _paper(out)
     assert third.returncode == 0, third.stderr
-    assert "[data] excitation campaign" in third.stderr
+    assert "[data] closed-loop campaign on the first model" in third.stderr
+    assert "[first model] complete, skipped" in third.stderr
     assert (out / "data" / "campaign.parquet").exists()

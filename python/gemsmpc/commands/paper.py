@@ -43,10 +43,16 @@ MARKER = ".stage.json"
 class JobSettings:
     """The embedded defaults of the main job (paper: 50,000 cycles, 50 runs × 120 cycles)."""
 
+    #: the data's budget in plant cycles (a first model's campaign included)
     data_cycles: int = 50_000
     data_seed: int = 0
-    #: the data-collection design of the campaign (`gemsmpc data --design`, docs/data.md)
-    data_design: str = "aprbs"
+    #: the data-collection design (`gemsmpc data --design`, docs/data.md): "closed-loop",
+    #: measured best on the engine (docs/models.md, "what the data buys": PC-SMPC takes the
+    #: whole room, against two thirds with APRBS at the same budget), logs `first_cycles`
+    #: APRBS cycles (seed data_seed + 1) for a first model (`gemsmpc train`, no figures),
+    #: then data_cycles − first_cycles cycles of NMPC on it; "aprbs": one APRBS campaign
+    data_design: str = "closed-loop"
+    first_cycles: int = 10_000
     train_options: tuple[str, ...] = ()
     # The paper's four, then the labelled ORACLE baseline (knows the engine's f; cheap): the
     # noise floor of the virtual engine, for context.
@@ -97,6 +103,7 @@ FULL = JobSettings()
 #: 16 cycles (the schedule's rows 4 cycles each).
 QUICK = JobSettings(
     data_cycles=5_000,
+    first_cycles=2_000,
     train_options=("--epochs-fhat", "4", "--epochs-wae", "3", "--eval-samples", "300"),
     runs=2,
     cycles=16,
@@ -174,6 +181,9 @@ def for_system(job: JobSettings, system: Any, plant: Any) -> JobSettings:
         for pr in pp.protocols)
     return dataclasses.replace(
         job,
+        # one APRBS campaign: the closed-loop design is measured on the engine only (and a
+        # closed loop of NMPC solves on a plant whose model is an ODE costs minutes)
+        data_design="aprbs",
         train_options=train,
         controllers=controllers,
         ablation_controllers=tuple(c for c in job.ablation_controllers if keep(c)),
@@ -343,22 +353,40 @@ def _command_stage(
 
 
 def _stage_data(out: Path, job: JobSettings, progress: bool) -> str | None:
+    """The data stage: one campaign of `job.data_design` into OUT/data; for "closed-loop"
+    first the first model's APRBS campaign and training (OUT/first/{data,models})."""
     folder = out / "data"
-    argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out", str(folder),
-            *job.system_argv()]
-    if job.data_design != "aprbs":  # the aprbs campaign keeps its fingerprint
-        argv += ["--design", job.data_design]
-    return _command_stage(
-        "data",
-        "data",
-        folder,
-        argv,
-        _fingerprint("data", argv),
-        valid=_valid_data,
-        noun="a dataset",
-        doing=f"excitation campaign ({job.data_design}), {job.data_cycles} cycles",
-        extra=["--force"] + ([] if progress else ["--no-progress"]),
-    )
+    extra = ["--force"] + ([] if progress else ["--no-progress"])
+    if job.data_design != "closed-loop":
+        argv = ["--cycles", str(job.data_cycles), "--seed", str(job.data_seed), "--out",
+                str(folder), *job.system_argv()]
+        if job.data_design != "aprbs":  # the aprbs campaign keeps its fingerprint
+            argv += ["--design", job.data_design]
+        return _command_stage("data", "data", folder, argv, _fingerprint("data", argv),
+                              valid=_valid_data, noun="a dataset",
+                              doing=f"excitation campaign, {job.data_cycles} cycles",
+                              extra=extra)
+    first = out / "first"
+    argv = ["--cycles", str(job.first_cycles), "--seed", str(job.data_seed + 1), "--out",
+            str(first / "data"), *job.system_argv()]
+    fp = _command_stage("first data", "data", first / "data", argv,
+                        _fingerprint("first data", argv), valid=_valid_data, noun="a dataset",
+                        doing=f"the first model's excitation campaign, {job.first_cycles} "
+                              "cycles", extra=extra)
+    argv = ["--data", str(first / "data"), "--out", str(first / "models"), "--no-plots",
+            *job.train_options, *job.system_argv()]
+    fp = _command_stage("first model", "train", first / "models", argv,
+                        _fingerprint("first model", argv, fp), valid=_valid_models,
+                        noun="models", doing="training the first model",
+                        extra=[] if progress else ["--no-progress"])
+    n = job.data_cycles - job.first_cycles
+    argv = ["--design", "closed-loop", "--models", str(first / "models"), "--cycles", str(n),
+            "--seed", str(job.data_seed), "--out", str(folder), *job.system_argv()]
+    return _command_stage("data", "data", folder, argv, _fingerprint("data", argv, fp),
+                          valid=_valid_data, noun="a dataset",
+                          doing=f"closed-loop campaign on the first model, {n} cycles "
+                                f"(budget {job.data_cycles} with the first campaign)",
+                          extra=extra)
 
 
 def _stage_models(out: Path, job: JobSettings, upstream: str | None, progress: bool,
