@@ -151,9 +151,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out} exists and is not a directory")
     runs = getattr(args, "closed_loop_runs", None)
     if runs:
-        from gemsmpc.experiments.data_value import check_true_law
+        from gemsmpc.commands.train import variant_configs
+        from gemsmpc.experiments.data_value import check_true_law, closed_loop_point
+        from gemsmpc.models.learning_curve import prefix_mask
+        from gemsmpc.models.parallel import default_workers
 
         check_true_law(args.system)  # before any training
+        truth_config = variant_configs(args, ["truth"], args.system)["truth"]
+        workers = args.workers or default_workers()
     ds = load_dataset(args.data, args.system)
     check_sizes(ds, args.sizes, args.system)
     t = test_records(ds, args.system)
@@ -183,17 +188,11 @@ def run(args: argparse.Namespace) -> int:
             point["models_dir"] = str(save_models(models, out / "models" /
                                                   f"n{n}-seed{seed}").parent)
         if runs:
-            from gemsmpc.commands.train import variant_configs
-            from gemsmpc.experiments.data_value import closed_loop_point
-            from gemsmpc.models.learning_curve import prefix_mask
-            from gemsmpc.models.parallel import default_workers
-
             point.update(closed_loop_point(
                 models, ds.subset(prefix_mask(ds, n)), seed, runs,
-                out / "points" / f"n{n}-seed{seed}", args.workers or default_workers(),
-                progress=not args.no_progress,
-                truth_config=variant_configs(args, ["truth"], args.system)["truth"],
-                cycles=args.closed_loop_cycles, eval_samples=args.eval_samples))
+                out / "points" / f"n{n}-seed{seed}", workers, progress=not args.no_progress,
+                truth_config=truth_config, cycles=args.closed_loop_cycles,
+                eval_samples=args.eval_samples))
         doc["points"] = sorted([*doc["points"], jsonable(point)],
                                key=lambda p: (p["size"], p["seed"]))
         atomic_write_json(path, doc, sort_keys=False)

@@ -248,7 +248,6 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
     """Train, evaluate and write the files of `gemsmpc train` for the data set ``ds`` (any
     object with the arrays of :class:`gemsmpc.models.training.DatasetLike`) and the parsed
     flags ``args`` (``args.system``: the System; its data must be that system's)."""
-
     from gemsmpc.models.evaluation import (
         EvaluationConfig,
         evaluate_models,
@@ -256,6 +255,7 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
         row_name,
     )
     from gemsmpc.models.io import save_models
+    from gemsmpc.models.parallel import default_workers
     from gemsmpc.models.training import train_models
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -265,8 +265,6 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
     out: Path = args.out
 
     cfg = train_config(args, args.seed, kind, ucfg)
-    from gemsmpc.models.parallel import default_workers
-
     chosen = variant_configs(args, variant_kinds, system)
     workers = getattr(args, "workers", None) or default_workers()
 

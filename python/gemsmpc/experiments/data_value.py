@@ -1,7 +1,7 @@
 """What a model set buys in the closed loop: the learning curve's `--closed-loop-runs`
 (docs/models.md, "How much data").
 
-On a plant with a true residual law (the virtual engine), a point of the learning curve (its
+On a plant with a true residual law (a simulated plant), a point of the learning curve (its
 models, trained on the first n records) also gets
 
 - the truth-ceiling variant on its f̂ (`variants.train_variants`, trained on the point's own
@@ -39,7 +39,7 @@ def check_true_law(system: Any) -> None:
     if not system_has_truth_law(system):
         raise ValueError(f"--closed-loop-runs: system {system.name!r} has no true residual "
                          "law (the truth ceiling, and so the room, needs one: a simulated "
-                         "plant such as the virtual engine)")
+                         "plant whose class provides residual_law())")
 
 
 def _fidelity(summary: dict[str, Any], kind: str) -> dict[str, Any]:

@@ -35,32 +35,32 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _train_one(ds: Any, prediction: Any, kind: str, config: Any, seed: int, engine: Any,
+def _train_one(ds: Any, prediction: Any, kind: str, config: Any, seed: int, law: Any,
                system: Any, progress: bool = False) -> tuple[Any, Any, float]:
     from gemsmpc.models.training import train_uncertainty
 
     t0 = time.perf_counter()
-    model, history = train_uncertainty(ds, prediction, kind, config, seed, progress, engine,
+    model, history = train_uncertainty(ds, prediction, kind, config, seed, progress, law,
                                        system)
     return model, history, time.perf_counter() - t0
 
 
 def train_uncertainties(ds: Any, prediction: Any, jobs: Mapping[str, Any], seed: int,
-                        system: Any, engine: Any = None, progress: bool = False,
+                        system: Any, law: Any = None, progress: bool = False,
                         workers: int = 1) -> dict[str, tuple[Any, Any, float]]:
     """`training.train_uncertainty(ds, prediction, kind, config, seed, ...)` for every
     {kind: config} of `jobs` (configurations resolved and checked by the caller), on up to
     `workers` processes; returns {kind: (model, history, seconds)} in the order of `jobs`.
-    `engine`: the true residual law of the truth ceiling (None: each process takes the
+    `law`: the true residual law of the truth ceiling (None: each process takes the
     system's plant's). An error of one training is raised here (the others are cancelled)."""
     workers = max(1, min(int(workers), len(jobs)))
     if workers == 1:
-        return {kind: _train_one(ds, prediction, kind, cfg, seed, engine, system, progress)
+        return {kind: _train_one(ds, prediction, kind, cfg, seed, law, system, progress)
                 for kind, cfg in jobs.items()}
     done: dict[str, tuple[Any, Any, float]] = {}
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(_train_one, ds, prediction, kind, cfg, seed, engine, system):
+        futures = {pool.submit(_train_one, ds, prediction, kind, cfg, seed, law, system):
                    kind for kind, cfg in jobs.items()}
         bar = progress_bar(total=len(futures), enabled=progress, leave=False, unit="model",
                            desc=f"uncertainty models ({workers} processes)")
@@ -70,8 +70,7 @@ def train_uncertainties(ds: Any, prediction: Any, jobs: Mapping[str, Any], seed:
                 bar.update(1)
                 bar.set_postfix_str(", ".join(done))
         except BaseException:
-            for fut in futures:
-                fut.cancel()
+            pool.shutdown(wait=False, cancel_futures=True)  # the queued ones never start
             raise
         finally:
             bar.close()

@@ -51,7 +51,7 @@ def parse_variants(text: str, main_kind: str) -> tuple[str, ...]:
 
 
 def resolve_variants(system: Any, variant_kinds: Sequence[str] | Mapping[str, Any],
-                     engine: Any = None) -> dict[str, Any]:
+                     law: Any = None) -> dict[str, Any]:
     """{type: configuration} of `variant_kinds` (a sequence of types: their default
     configurations with the system's latent dimension; a mapping: {type: config or None}),
     every configuration (and the truth ceiling's true residual law) checked (ValueError, one
@@ -65,7 +65,7 @@ def resolve_variants(system: Any, variant_kinds: Sequence[str] | Mapping[str, An
                if given is None else given)
         t.check_config(cfg)
         check_latent_dim(kind, cfg, system)  # type: ignore[arg-type]
-        truth_law_for(kind, system, engine)  # type: ignore[arg-type]
+        truth_law_for(kind, system, law)  # type: ignore[arg-type]
         resolved[kind] = cfg
     return resolved
 
