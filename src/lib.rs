@@ -7,6 +7,7 @@
 use pyo3::prelude::*;
 
 mod arrays;
+mod casadi_ext;
 mod engine;
 mod error;
 mod mlp;

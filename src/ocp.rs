@@ -7,7 +7,7 @@
 //! columns; the Hessian as its lower triangle). The layouts are in the core docs
 //! (`gemsmpc_core::ocp`).
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 
 use gemsmpc_core::model::BatchModel;
 use gemsmpc_core::ocp::{
@@ -24,6 +24,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PySlice};
 
 use crate::arrays::{f64_view, slice_of, value_error, vec_of};
+use crate::casadi_ext::{lock, Native, METHODS};
 use crate::error::PyCoreErr;
 use crate::mlp::Mlp;
 
@@ -184,14 +185,12 @@ fn v_view<'py>(
 
 /// Views of a point v (n_vars) and the multipliers lam (n_cons).
 fn point_views<'py>(
-    nlp: &dyn Nlp,
+    nlp: &Mutex<dyn Nlp>,
     v: &Bound<'py, PyAny>,
     lam: &Bound<'py, PyAny>,
 ) -> PyResult<(PyReadonlyArrayDyn<'py, f64>, PyReadonlyArrayDyn<'py, f64>)> {
-    Ok((
-        v_view(v, nlp.n_vars(), "v")?,
-        v_view(lam, nlp.n_cons(), "lam")?,
-    ))
+    let (nv, nc) = sizes(nlp);
+    Ok((v_view(v, nv, "v")?, v_view(lam, nc, "lam")?))
 }
 
 type Arr<'py> = Bound<'py, PyArray1<f64>>;
@@ -217,43 +216,54 @@ fn sparsity_py<'py>(py: Python<'py>, sp: &Sparsity) -> Pair<'py> {
 
 fn eval_f_g_py<'py>(
     py: Python<'py>,
-    nlp: &mut dyn Nlp,
+    nlp: &Mutex<dyn Nlp>,
     v: &Bound<'py, PyAny>,
 ) -> PyResult<(f64, Bound<'py, PyArray1<f64>>)> {
-    let vv = v_view(v, nlp.n_vars(), "v")?;
+    let (nv, nc) = sizes(nlp);
+    let vv = v_view(v, nv, "v")?;
     let vs = slice_of(&vv, "v")?;
-    let mut g = vec![0.0; nlp.n_cons()];
+    let mut g = vec![0.0; nc];
     let f = py
-        .detach(|| nlp.eval_f_g(vs, &mut g))
+        .detach(|| lock(nlp).eval_f_g(vs, &mut g))
         .map_err(PyCoreErr::from)?;
     Ok((f, PyArray1::from_vec(py, g)))
 }
 
+/// (n_vars, n_cons).
+fn sizes(nlp: &Mutex<dyn Nlp>) -> (usize, usize) {
+    let g = lock(nlp);
+    (g.n_vars(), g.n_cons())
+}
+
 fn eval_grad_jac_py<'py>(
     py: Python<'py>,
-    nlp: &mut dyn Nlp,
+    nlp: &Mutex<dyn Nlp>,
     v: &Bound<'py, PyAny>,
 ) -> PyResult<(Arr<'py>, Arr<'py>)> {
-    let vv = v_view(v, nlp.n_vars(), "v")?;
+    let (nv, nnz) = {
+        let g = lock(nlp);
+        (g.n_vars(), g.jac_sparsity().nnz())
+    };
+    let vv = v_view(v, nv, "v")?;
     let vs = slice_of(&vv, "v")?;
-    let mut grad = vec![0.0; nlp.n_vars()];
-    let mut jac = vec![0.0; nlp.jac_sparsity().nnz()];
-    py.detach(|| nlp.eval_grad_jac(vs, &mut grad, &mut jac))
+    let mut grad = vec![0.0; nv];
+    let mut jac = vec![0.0; nnz];
+    py.detach(|| lock(nlp).eval_grad_jac(vs, &mut grad, &mut jac))
         .map_err(PyCoreErr::from)?;
     Ok((PyArray1::from_vec(py, grad), PyArray1::from_vec(py, jac)))
 }
 
 fn eval_hess_py<'py>(
     py: Python<'py>,
-    nlp: &mut dyn Nlp,
+    nlp: &Mutex<dyn Nlp>,
     v: &Bound<'py, PyAny>,
     sigma: f64,
     lam: &Bound<'py, PyAny>,
 ) -> PyResult<Arr<'py>> {
     let (vv, lv) = point_views(nlp, v, lam)?;
     let (vs, ls) = (slice_of(&vv, "v")?, slice_of(&lv, "lam")?);
-    let mut hess = vec![0.0; nlp.hess_sparsity().nnz()];
-    py.detach(|| nlp.eval_hess(vs, sigma, ls, &mut hess))
+    let mut hess = vec![0.0; lock(nlp).hess_sparsity().nnz()];
+    py.detach(|| lock(nlp).eval_hess(vs, sigma, ls, &mut hess))
         .map_err(PyCoreErr::from)?;
     Ok(PyArray1::from_vec(py, hess))
 }
@@ -262,15 +272,15 @@ type All<'py> = (f64, Arr<'py>, Arr<'py>, Arr<'py>, Arr<'py>);
 
 fn eval_all_py<'py>(
     py: Python<'py>,
-    nlp: &mut dyn Nlp,
+    nlp: &Mutex<dyn Nlp>,
     v: &Bound<'py, PyAny>,
     sigma: f64,
     lam: &Bound<'py, PyAny>,
 ) -> PyResult<All<'py>> {
     let (vv, lv) = point_views(nlp, v, lam)?;
     let (vs, ls) = (slice_of(&vv, "v")?, slice_of(&lv, "lam")?);
-    let mut out = Evaluation::new(&*nlp);
-    py.detach(|| nlp.eval_all(vs, sigma, ls, &mut out))
+    let mut out = Evaluation::new(&*lock(nlp));
+    py.detach(|| lock(nlp).eval_all(vs, sigma, ls, &mut out))
         .map_err(PyCoreErr::from)?;
     Ok((
         out.f,
@@ -279,6 +289,24 @@ fn eval_all_py<'py>(
         PyArray1::from_vec(py, out.jac),
         PyArray1::from_vec(py, out.hess),
     ))
+}
+
+/// `casadi_stats()`: {"calls": {method: n}, "ns": {method: ns}, "last_error": str | None}.
+fn native_stats<'py>(
+    py: Python<'py>,
+    native: Option<&Arc<Native>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let (calls, ns, err) = native.map_or(([0; 3], [0; 3], None), |n| n.stats());
+    let (c, t) = (PyDict::new(py), PyDict::new(py));
+    for (k, name) in METHODS.iter().enumerate() {
+        c.set_item(name, calls[k])?;
+        t.set_item(name, ns[k])?;
+    }
+    let out = PyDict::new(py);
+    out.set_item("calls", c)?;
+    out.set_item("ns", t)?;
+    out.set_item("last_error", err)?;
+    Ok(out)
 }
 
 fn layout_dict<'py>(py: Python<'py>, layout: &[Slice]) -> PyResult<Bound<'py, PyDict>> {
@@ -301,47 +329,99 @@ fn as_model(m: &PyRef<'_, Mlp>) -> Arc<dyn BatchModel> {
 /// One `#[pymethods]` block per class (pyo3 without `multiple-pymethods` takes one): the
 /// class's own methods `$own`, then the [`Nlp`] methods both classes share.
 macro_rules! nlp_pymethods {
-    ($class:ident { $($own:tt)* }) => {
+    ($class:ident($core:ty) { $($own:tt)* }) => {
+        impl $class {
+            /// The NLP, locked (briefly: never across a wait for the GIL).
+            fn nlp(&self) -> MutexGuard<'_, $core> {
+                lock(&self.inner)
+            }
+
+            /// Drops the CasADi functions' cached point (after new parameters).
+            fn invalidate_native(&self) {
+                if let Some(n) = self.native.get() {
+                    n.invalidate();
+                }
+            }
+
+            fn native(&self) -> PyResult<&Arc<Native>> {
+                if let Some(n) = self.native.get() {
+                    return Ok(n);
+                }
+                let shared: Arc<Mutex<dyn Nlp>> = self.inner.clone();
+                let n = Native::register(shared).map_err(value_error)?;
+                Ok(self.native.get_or_init(|| n))
+            }
+        }
+
         #[pymethods]
         impl $class {
             $($own)*
 
+            /// The handle of this NLP for the CasADi external functions of `gemsmpc._core`
+            /// (`gemsmpc_nlp_fg`, `gemsmpc_nlp_grad_f`, `gemsmpc_nlp_jac_g`,
+            /// `gemsmpc_nlp_hess_l`; their parameter p is the handle), made the pending one:
+            /// `casadi.external` reads this NLP's patterns until `casadi_end()`.
+            fn casadi_begin(&self) -> PyResult<u64> {
+                let n = self.native()?;
+                Native::set_pending(Some(n.clone()));
+                Ok(n.id())
+            }
+
+            /// Ends `casadi_begin`: no pending patterns.
+            fn casadi_end(&self) {
+                Native::set_pending(None);
+            }
+
+            /// Zeroes the CasADi functions' counters and last error, drops their cached point.
+            fn casadi_reset(&self) {
+                if let Some(n) = self.native.get() {
+                    n.reset();
+                }
+            }
+
+            /// The CasADi functions' NLP evaluations since `casadi_reset`:
+            /// {"calls": {"eval_f_g", "eval_grad_jac", "eval_hess": count},
+            /// "ns": {same keys: wall time in ns}, "last_error": str or None}.
+            fn casadi_stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+                native_stats(py, self.native.get())
+            }
+
             /// Horizon N.
             #[getter]
             fn horizon(&self) -> usize {
-                self.inner.horizon()
+                self.nlp().horizon()
             }
 
             fn n_vars(&self) -> usize {
-                self.inner.n_vars()
+                self.nlp().n_vars()
             }
 
             fn n_cons(&self) -> usize {
-                self.inner.n_cons()
+                self.nlp().n_cons()
             }
 
             fn bounds<'py>(&self, py: Python<'py>) -> Four<'py> {
-                bounds_py(py, &self.inner)
+                bounds_py(py, &*self.nlp())
             }
 
             fn jac_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-                sparsity_py(py, self.inner.jac_sparsity())
+                sparsity_py(py, self.nlp().jac_sparsity())
             }
 
             fn hess_sparsity<'py>(&self, py: Python<'py>) -> Pair<'py> {
-                sparsity_py(py, self.inner.hess_sparsity())
+                sparsity_py(py, self.nlp().hess_sparsity())
             }
 
             fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-                layout_dict(py, &self.inner.var_layout())
+                layout_dict(py, &self.nlp().var_layout())
             }
 
             fn var_layout(&self) -> Vec<Slice> {
-                self.inner.var_layout()
+                self.nlp().var_layout()
             }
 
             fn con_layout(&self) -> Vec<Slice> {
-                self.inner.con_layout()
+                self.nlp().con_layout()
             }
 
             fn eval_f_g<'py>(
@@ -349,7 +429,7 @@ macro_rules! nlp_pymethods {
                 py: Python<'py>,
                 v: &Bound<'py, PyAny>,
             ) -> PyResult<(f64, Arr<'py>)> {
-                eval_f_g_py(py, &mut self.inner, v)
+                eval_f_g_py(py, &*self.inner, v)
             }
 
             fn eval_grad_jac<'py>(
@@ -357,7 +437,7 @@ macro_rules! nlp_pymethods {
                 py: Python<'py>,
                 v: &Bound<'py, PyAny>,
             ) -> PyResult<(Arr<'py>, Arr<'py>)> {
-                eval_grad_jac_py(py, &mut self.inner, v)
+                eval_grad_jac_py(py, &*self.inner, v)
             }
 
             fn eval_hess<'py>(
@@ -367,7 +447,7 @@ macro_rules! nlp_pymethods {
                 sigma: f64,
                 lam: &Bound<'py, PyAny>,
             ) -> PyResult<Arr<'py>> {
-                eval_hess_py(py, &mut self.inner, v, sigma, lam)
+                eval_hess_py(py, &*self.inner, v, sigma, lam)
             }
 
             fn eval_all<'py>(
@@ -377,7 +457,7 @@ macro_rules! nlp_pymethods {
                 sigma: f64,
                 lam: &Bound<'py, PyAny>,
             ) -> PyResult<All<'py>> {
-                eval_all_py(py, &mut self.inner, v, sigma, lam)
+                eval_all_py(py, &*self.inner, v, sigma, lam)
             }
         }
     };
@@ -386,10 +466,11 @@ macro_rules! nlp_pymethods {
 /// The GEM-SMPC / PC-SMPC NLP (kind "gem" | "pc"); see the stubs for the layout.
 #[pyclass(module = "gemsmpc._core", name = "SampleOcp")]
 pub struct PySampleOcp {
-    inner: CoreSample,
+    inner: Arc<Mutex<CoreSample>>,
+    native: OnceLock<Arc<Native>>,
 }
 
-nlp_pymethods!(PySampleOcp {
+nlp_pymethods!(PySampleOcp(CoreSample) {
     #[new]
     #[pyo3(signature = (
         kind, fhat, decoder, z0, a0, z, a, x_lo, x_hi, u_lo, u_hi, *,
@@ -495,19 +576,22 @@ nlp_pymethods!(PySampleOcp {
             .collect::<PyResult<Vec<_>>>()?;
         let inner = CoreSample::new(cfg, fm, dm, SampleSets { step0, steps })
             .map_err(PyCoreErr::from)?;
-        Ok(PySampleOcp { inner })
+        Ok(PySampleOcp {
+            inner: Arc::new(Mutex::new(inner)),
+            native: OnceLock::new(),
+        })
     }
 
     /// The dimensions: {"nx", "nu", "residual", "n_r", "n_w"}.
     #[getter]
     fn dims<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        dims_dict(py, self.inner.dims(), Some(self.inner.n_w()))
+        dims_dict(py, self.nlp().dims(), Some(self.nlp().n_w()))
     }
 
     /// "gem" or "pc".
     #[getter]
     fn kind(&self) -> &'static str {
-        match self.inner.config().kind {
+        match self.nlp().config().kind {
             SampleKind::Gem => "gem",
             SampleKind::Pc => "pc",
         }
@@ -516,7 +600,7 @@ nlp_pymethods!(PySampleOcp {
     /// "paper" or "product" (the MMD's pair term).
     #[getter]
     fn pair_term(&self) -> &'static str {
-        match self.inner.config().pair_term {
+        match self.nlp().config().pair_term {
             PairTerm::Paper => "paper",
             PairTerm::Product => "product",
         }
@@ -525,25 +609,25 @@ nlp_pymethods!(PySampleOcp {
     /// "gaussian", "energy" or "laplacian" (the MMD's kernel).
     #[getter]
     fn kernel(&self) -> &'static str {
-        self.inner.config().kernel.name()
+        self.nlp().config().kernel.name()
     }
 
     /// The MMD kernel's bandwidth h (normalised units).
     #[getter]
     fn bandwidth(&self) -> f64 {
-        self.inner.config().bandwidth
+        self.nlp().config().bandwidth
     }
 
     /// The smoothing ε = δ/h of the energy and Laplacian kernels.
     #[getter]
     fn kernel_smoothing(&self) -> f64 {
-        self.inner.config().kernel_smoothing
+        self.nlp().config().kernel_smoothing
     }
 
     /// The saturation half-widths δ (n_u,) of the sample inputs (normalised), or None.
     #[getter]
     fn saturation<'py>(&self, py: Python<'py>) -> Option<Arr<'py>> {
-        self.inner
+        self.nlp()
             .config()
             .saturation
             .as_ref()
@@ -553,13 +637,13 @@ nlp_pymethods!(PySampleOcp {
     /// ε added to the diagonal of the matched covariance.
     #[getter]
     fn jitter(&self) -> f64 {
-        self.inner.config().jitter
+        self.nlp().config().jitter
     }
 
     /// "equality" or "frobenius".
     #[getter]
     fn covariance(&self) -> &'static str {
-        match self.inner.config().covariance {
+        match self.nlp().config().covariance {
             CovarianceMode::Equality => "equality",
             CovarianceMode::Frobenius { .. } => "frobenius",
         }
@@ -571,16 +655,18 @@ nlp_pymethods!(PySampleOcp {
         x_ref: &Bound<'_, PyAny>,
         u_trim: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
-        let [a, b, c] = params(self.inner.dims(), x0, x_ref, u_trim)?;
-        let inner = &mut self.inner;
+        let [a, b, c] = params(self.nlp().dims(), x0, x_ref, u_trim)?;
+        let inner = &*self.inner;
         x0.py()
-            .detach(|| inner.set_parameters(&a, &b, &c))
+            .detach(|| lock(inner).set_parameters(&a, &b, &c))
             .map_err(PyCoreErr::from)?;
+        self.invalidate_native();
         Ok(())
     }
 
     fn parameters<'py>(&self, py: Python<'py>) -> (Arr<'py>, Arr<'py>, Arr<'py>) {
-        let (a, b, c) = self.inner.parameters();
+        let nlp = self.nlp();
+        let (a, b, c) = nlp.parameters();
         (
             PyArray1::from_slice(py, a),
             PyArray1::from_slice(py, b),
@@ -593,13 +679,13 @@ nlp_pymethods!(PySampleOcp {
         py: Python<'py>,
         v: &Bound<'py, PyAny>,
     ) -> PyResult<(Arr<'py>, Bound<'py, PyArray2<f64>>)> {
-        let vv = v_view(v, self.inner.n_vars(), "v")?;
+        let vv = v_view(v, self.nlp().n_vars(), "v")?;
         let vs = slice_of(&vv, "v")?;
-        let inner = &mut self.inner;
+        let inner = &*self.inner;
         let (m, c) = py
-            .detach(|| inner.terminal_moments(vs))
+            .detach(|| lock(inner).terminal_moments(vs))
             .map_err(PyCoreErr::from)?;
-        let nx = self.inner.dims().nx();
+        let nx = self.nlp().dims().nx();
         let cov = PyArray1::from_slice(py, &c).reshape([nx, nx])?;
         Ok((PyArray1::from_slice(py, &m), cov))
     }
@@ -609,11 +695,11 @@ nlp_pymethods!(PySampleOcp {
         py: Python<'py>,
         v: &Bound<'py, PyAny>,
     ) -> PyResult<Vec<Bound<'py, PyArray2<f64>>>> {
-        let vv = v_view(v, self.inner.n_vars(), "v")?;
+        let vv = v_view(v, self.nlp().n_vars(), "v")?;
         let vs = slice_of(&vv, "v")?;
-        let inner = &mut self.inner;
-        let all = py.detach(|| inner.samples(vs)).map_err(PyCoreErr::from)?;
-        rows_of(py, all, self.inner.dims().nx())
+        let inner = &*self.inner;
+        let all = py.detach(|| lock(inner).samples(vs)).map_err(PyCoreErr::from)?;
+        rows_of(py, all, self.nlp().dims().nx())
     }
 
     fn sample_inputs<'py>(
@@ -621,13 +707,13 @@ nlp_pymethods!(PySampleOcp {
         py: Python<'py>,
         v: &Bound<'py, PyAny>,
     ) -> PyResult<Vec<Bound<'py, PyArray2<f64>>>> {
-        let vv = v_view(v, self.inner.n_vars(), "v")?;
+        let vv = v_view(v, self.nlp().n_vars(), "v")?;
         let vs = slice_of(&vv, "v")?;
-        let inner = &mut self.inner;
+        let inner = &*self.inner;
         let all = py
-            .detach(|| inner.sample_inputs(vs))
+            .detach(|| lock(inner).sample_inputs(vs))
             .map_err(PyCoreErr::from)?;
-        rows_of(py, all, self.inner.dims().nu())
+        rows_of(py, all, self.nlp().dims().nu())
     }
 });
 
@@ -648,10 +734,11 @@ fn rows_of<'py>(
 /// The mean-only NLP of NMPC and Gaussian SMPC; see the stubs for the layout.
 #[pyclass(module = "gemsmpc._core", name = "MeanOcp")]
 pub struct PyMeanOcp {
-    inner: CoreMean,
+    inner: Arc<Mutex<CoreMean>>,
+    native: OnceLock<Arc<Native>>,
 }
 
-nlp_pymethods!(PyMeanOcp {
+nlp_pymethods!(PyMeanOcp(CoreMean) {
     #[new]
     #[pyo3(signature = (
         fhat, horizon, x_lo, x_hi, u_lo, u_hi, *, rho = DEFAULT_RHO, q = None, r = None,
@@ -697,7 +784,10 @@ nlp_pymethods!(PyMeanOcp {
             cfg.residual_b = dim_mat(b, "residual_b", nr, "n_r")?;
         }
         let inner = CoreMean::new(cfg, fm).map_err(PyCoreErr::from)?;
-        Ok(PyMeanOcp { inner })
+        Ok(PyMeanOcp {
+            inner: Arc::new(Mutex::new(inner)),
+            native: OnceLock::new(),
+        })
     }
 
     #[pyo3(signature = (x0, x_ref, u_trim, backoffs = None))]
@@ -708,9 +798,9 @@ nlp_pymethods!(PyMeanOcp {
         u_trim: &Bound<'_, PyAny>,
         backoffs: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<()> {
-        let [a, b, c] = params(self.inner.dims(), x0, x_ref, u_trim)?;
-        let nb = self.inner.horizon() - 1;
-        let rows = self.inner.dims().box_rows();
+        let [a, b, c] = params(self.nlp().dims(), x0, x_ref, u_trim)?;
+        let nb = self.nlp().horizon() - 1;
+        let rows = self.nlp().dims().box_rows();
         let bo = match backoffs {
             None => vec![0.0; rows * nb],
             Some(o) => {
@@ -726,16 +816,17 @@ nlp_pymethods!(PyMeanOcp {
                 }
             }
         };
-        self.inner
+        self.nlp()
             .set_parameters(&a, &b, &c, &bo)
             .map_err(PyCoreErr::from)?;
+        self.invalidate_native();
         Ok(())
     }
 
     /// The dimensions: {"nx", "nu", "residual", "n_r", "n_w": None}.
     #[getter]
     fn dims<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        dims_dict(py, self.inner.dims(), None)
+        dims_dict(py, self.nlp().dims(), None)
     }
 });
 

@@ -90,15 +90,27 @@ def test_the_parts_add_up_to_the_solve(pairs, name):
     assert summ["trims_new"] == 2
 
 
-def test_profiling_switches_off_and_costs_no_state(models):
-    c = make_controller("nmpc", models)
+@pytest.mark.parametrize("crossing", ["native", "python"])
+def test_profiling_switches_off_and_costs_no_state(models, crossing):
+    base = make_controller("nmpc", models)
+    c = make_controller("nmpc", models, base.config.with_(crossing=crossing))
+    assert c.solver.crossing == crossing
     c.set_profile(True)
-    assert c.solve(*STEPS[0][:2]).profile is not None
+    sol = c.solve(*STEPS[0][:2])
+    assert sol.profile is not None
+    sp = split(sol.profile)
+    assert sp["rust_calls"]["eval_hess"] == sp["cb_calls"]["nlp_hess_l"] >= 1
     c.set_profile(False)
     assert c.solve(*STEPS[1][:2]).profile is None
-    # off: the plain methods again, no per-instance timers left behind
-    assert "_timed" not in vars(c.solver.oracle)
-    assert all("_eval" not in vars(cb) for cb in c.solver._callbacks())
+    if crossing == "python":
+        # off: the plain methods again, no per-instance timers left behind
+        assert "_timed" not in vars(c.solver.oracle)
+        assert all("_eval" not in vars(cb) for cb in c.solver._callbacks())
+    else:
+        # no Python callbacks at all: the Rust side counts (always, two clock reads a call)
+        assert c.solver._callbacks() == ()
+        with pytest.raises(AttributeError):
+            c.solver.oracle  # noqa: B018
 
 
 def test_casadi_backend_profile(models):

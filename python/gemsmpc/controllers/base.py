@@ -342,7 +342,8 @@ class OcpController(ABC):
         self._u_index = step_index(self.var_layout, ("u",))
         self._x_index = step_index(self.var_layout, ("x", "xbar"), min_step=1)
         if self.config.backend == "rust":
-            self.solver: Any = RustNlpSolver(self._nlp, *self.ipopt_options())
+            self.solver: Any = RustNlpSolver(
+                self._nlp, *self.ipopt_options(), crossing=self.config.crossing)
         else:
             self.solver = self._make_casadi_solver()
 

@@ -13,7 +13,7 @@ from typing import Any, Literal
 import numpy as np
 
 from gemsmpc.checks import positive_number
-from gemsmpc.nlp.ipopt import IpoptConfig
+from gemsmpc.nlp.ipopt import CROSSINGS, IpoptConfig
 from gemsmpc.nlp.ocp import DEFAULT_KERNEL_SMOOTHING, MMD_KERNELS, kappa
 from gemsmpc.nlp.pce import ESTIMATORS
 from gemsmpc.system import load_system
@@ -237,7 +237,10 @@ class PropagationOptions:
 class SolverOptions:
     """How the OCPs are solved: the `backend` ("rust" or "casadi"), the warm start
     (`warm_start`, `warm_dual`, `warm_retarget`, `retry_cold`), the cold guess's gains
-    (`cold_gains`) and the IPOPT options (`ipopt`); see `ControllerConfig`."""
+    (`cold_gains`), the IPOPT options (`ipopt`) and how IPOPT reaches the Rust NLP
+    (`crossing`: "native", CasADi calling the core's C functions, or "python", CasADi
+    callbacks in Python; the same solves bit for bit, `gemsmpc.nlp.ipopt.CROSSINGS`); see
+    `ControllerConfig`."""
 
     backend: Literal["rust", "casadi"] = "rust"
     warm_start: Literal["auto", "shift", "reuse", "none"] = "auto"
@@ -246,11 +249,13 @@ class SolverOptions:
     retry_cold: bool = True
     cold_gains: Literal["auto", "template", "zero"] = "auto"
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
+    crossing: Literal["native", "python"] = "native"
 
     def __post_init__(self) -> None:
         if not isinstance(self.ipopt, IpoptConfig):
             raise ValueError("ipopt: expected an IpoptConfig")
         _choice(self.backend, "backend", ("rust", "casadi"))
+        _choice(self.crossing, "crossing", CROSSINGS)
         _choice(self.warm_start, "warm_start", ("auto", "shift", "reuse", "none"))
         _choice(self.cold_gains, "cold_gains", ("auto", "template", "zero"))
         for name in ("warm_dual", "warm_retarget", "retry_cold"):

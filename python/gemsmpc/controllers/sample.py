@@ -69,7 +69,8 @@ class _SampleController(OcpController):
         cold from the same guess. A failed solve leaves K̃ = 0."""
         solver = self.solver
         if self.config.backend != "rust":
-            solver = RustNlpSolver(self._nlp, *self.ipopt_options())
+            solver = RustNlpSolver(
+                self._nlp, *self.ipopt_options(), crossing=self.config.crossing)
         trim = self.trim(*self.template_reference())
         solver.set_parameters(self._params(trim.x_ref, trim))
         res = solver.solve(self._cold_guess(trim.x_ref, trim), warm=False)

@@ -233,3 +233,23 @@ class TrimSolver:
                 raise TrimError(msg) from None
             self._cache[key] = hit
         return hit
+
+
+def prime_trims(controller: object, references: object) -> int:
+    """Solve and cache `controller.trim` for the distinct rows of `references` (cycles,
+    n_tracked; physical values) now, so that no later solve spends its own time on one
+    (10-40 ms of SLSQP each for the engine's models). A reference without a trim stays a
+    cached failure: the solve that meets it raises as it would have. A controller without
+    `trim` is left alone. Returns the number of distinct references."""
+    trim = getattr(controller, "trim", None)
+    r = np.asarray(references, dtype=np.float64)
+    rows = np.unique(r.reshape(r.shape[0], -1), axis=0) if r.size else r.reshape(0, 0)
+    if trim is None:
+        return int(rows.shape[0])
+    for row in rows:
+        try:
+            trim(*(float(v) for v in row))
+        except TrimError:
+            pass  # cached by the solver; the cycle that needs it fails as before
+    return int(rows.shape[0])
+

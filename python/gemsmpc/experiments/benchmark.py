@@ -58,6 +58,7 @@ import numpy as np
 from gemsmpc.controllers import ControllerConfig, make_controller, table
 from gemsmpc.controllers.base import OcpController, Solution, system_of
 from gemsmpc.controllers.table import BENCH
+from gemsmpc.controllers.trim import prime_trims as trim_all
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.experiments.start import start_state
@@ -149,12 +150,9 @@ def solve_stats(sols: list[Solution]) -> dict[str, Any]:
 def prime_trims(controller: Any, refs: np.ndarray) -> dict[str, Any]:
     """Solve (and cache) the controller's trims of the distinct references among the rows of
     `refs` (cycles, n_tracked); returns their number and the time [s]."""
-    r = np.asarray(refs, dtype=np.float64)
-    rows = np.unique(r.reshape(r.shape[0], -1), axis=0)
     t = time.perf_counter()
-    for row in rows:
-        controller.trim(*(float(v) for v in row))
-    return {"references": int(rows.shape[0]), "s": time.perf_counter() - t}
+    n = trim_all(controller, refs)
+    return {"references": n, "s": time.perf_counter() - t}
 
 
 def warm_chain(

@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gemsmpc.controllers.base import Controller
+from gemsmpc.controllers.trim import prime_trims
 from gemsmpc.experiments.protocol import (
     StudySettings,
     plan_check_cycle,
@@ -126,8 +127,11 @@ def simulate_run(
     (length cycles).
 
     The controller is `reset()` first, so a reused controller gives the same run as a fresh
-    one. A solve that raises, or returns a non-finite u0, applies the previous input (the
-    start input at cycle 0) and is recorded as failed with `fallback` set.
+    one, and its trims of the run's references are solved before cycle 0 (`prime_trims`:
+    no cycle's `solve_time_s` holds a trim solve; the trims do not depend on when they are
+    solved, so the run is the same). A solve that raises, or returns a non-finite u0,
+    applies the previous input (the start input at cycle 0) and is recorded as failed with
+    `fallback` set.
     `on_solve(k, result)` sees each cycle's solve result (None when the solve raised).
     With `settings.plan_check_draws` > 0, a controller with `check_last_plan` (the sample
     controllers) has each successful plan checked (the `plan_*` columns; on the cycles of
@@ -154,6 +158,8 @@ def simulate_run(
     failed_col = out[failure_column(sys_)]
     u_low, u_high = sys_.u_low, sys_.u_high
     controller.reset()
+    # every trim of the run's schedule before its first cycle: no solve's time holds one
+    prime_trims(controller, ref)
     begin_run = getattr(plant, "begin_run", None)
     if callable(begin_run):
         begin_run(run_draw(settings.seed, run, sys_.noise_dim))

@@ -757,13 +757,150 @@ class _TwoInstanceSolver:
         )
 
 
+#: The CasADi external functions `gemsmpc._core` exports (`casadi_begin()` of a Rust NLP).
+NATIVE_FUNCTIONS = ("gemsmpc_nlp_fg", "gemsmpc_nlp_grad_f", "gemsmpc_nlp_jac_g",
+                    "gemsmpc_nlp_hess_l")
+#: The NLP's callbacks: "native" (CasADi calls the Rust core's C functions; no Python inside
+#: the solve) or "python" (`casadi.Callback`s over `_EvalCache`).
+CROSSINGS = ("native", "python")
+#: The flags every Rust-backed `nlpsol` gets.
+_RUST_NLPSOL = {
+    # These would need CasADi derivatives of the callbacks, which do not exist.
+    "no_nlp_grad": True,
+    "calc_lam_p": False,
+    "calc_lam_x": False,
+    "calc_f": False,
+    "calc_g": False,
+    "bound_consistency": False,
+    "error_on_fail": False,
+    "print_time": False,
+    "verbose_init": False,
+}
+
+
+class _PythonCrossing:
+    """The callbacks as `casadi.Callback`s in Python (any NLP with the duck-typed interface)."""
+
+    name = "python"
+
+    def __init__(self, nlp: Any) -> None:
+        self.nlp = nlp
+        self.oracle = o = _EvalCache(nlp)
+        self.nx, self.ng = o.nx, o.ng
+        nx, ng = o.nx, o.ng
+        dx, d1, d0 = ca.Sparsity.dense(nx, 1), ca.Sparsity.dense(1, 1), ca.Sparsity(0, 1)
+        dg = ca.Sparsity.dense(ng, 1)
+        self.fg = _FG("rust_fg", o, [dx], [d1, dg], ["x"], ["f", "g"])
+        self.grad_f = _GradF("rust_grad_f", o, [dx, d0], [d1, dx], ["x", "p"], ["f", "grad"])
+        self.jac_g = _JacG("rust_jac_g", o, [dx, d0], [dg, o.jac_sp], ["x", "p"], ["g", "jac"])
+        self.hess_l = _HessL("rust_hess_l", o, [dx, d0, d1, dg], [o.hess_sp],
+                             ["x", "p", "lam_f", "lam_g"], ["hess"])
+        x = ca.MX.sym("x", nx)
+        fg = self.fg(x)
+        self.problem = {"x": x, "f": fg[0], "g": fg[1]}
+        self.options = {"grad_f": self.grad_f, "jac_g": self.jac_g, "hess_lag": self.hess_l}
+
+    def callbacks(self) -> tuple[_BufferCallback, ...]:
+        return (self.fg, self.grad_f, self.jac_g, self.hess_l)
+
+    def solver_args(self) -> dict[str, Any]:
+        return {}
+
+    def invalidate(self) -> None:
+        self.oracle.invalidate()
+
+    def begin(self) -> None:
+        self.oracle.reset_counters()
+        for cb in self.callbacks():
+            cb.last_error = None
+
+    def profile_hooks(self, on: bool) -> None:
+        self.oracle.set_profile(on)
+        for cb in self.callbacks():
+            cb.set_profile(on)
+
+    def profile_extra(self) -> dict[str, Any]:
+        o = self.oracle
+        return {"rust_ns": dict(o.ns), "rust_calls": dict(o.calls), "py_callback_ns": o.py_ns}
+
+    def final_fg(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        return self.oracle.fg(x)  # cached: IPOPT evaluated its last iterate
+
+    def stats(self) -> tuple[float, dict[str, int]]:
+        return self.oracle.time, dict(self.oracle.calls)
+
+    def error(self) -> str | None:
+        return next((cb.last_error for cb in self.callbacks() if cb.last_error), None)
+
+
+class _NativeCrossing:
+    """The callbacks as the Rust core's CasADi external functions (`gemsmpc._core`'s
+    `casadi_begin`): IPOPT → CasADi → Rust, with no Python in between. The NLP's handle is
+    the parameter p of every function; the Rust side keeps the last point's values and first
+    derivatives (as `_EvalCache` does), counts and times its NLP calls, checks finiteness
+    and reports failures to IPOPT as evaluation errors."""
+
+    name = "native"
+
+    def __init__(self, nlp: Any) -> None:
+        from gemsmpc import _core
+
+        self.nlp = nlp
+        self.nx, self.ng = int(_get(nlp, "n_vars")), int(_get(nlp, "n_cons"))
+        self.handle = int(nlp.casadi_begin())
+        try:
+            fg, grad_f, jac_g, hess_l = (ca.external(f, _core.__file__)
+                                         for f in NATIVE_FUNCTIONS)
+        finally:
+            nlp.casadi_end()
+        self._functions = (fg, grad_f, jac_g, hess_l)
+        x, p = ca.MX.sym("x", self.nx), ca.MX.sym("p", 1)
+        out = fg(x, p)
+        self.problem = {"x": x, "p": p, "f": out[0], "g": out[1]}
+        self.options = {"grad_f": grad_f, "jac_g": jac_g, "hess_lag": hess_l}
+        self._p = np.array([float(self.handle)])
+
+    def solver_args(self) -> dict[str, Any]:
+        return {"p": self._p}
+
+    def invalidate(self) -> None:
+        """Nothing: the NLP's `set_parameters` drops the Rust side's cached point."""
+
+    def begin(self) -> None:
+        self.nlp.casadi_reset()
+
+    def profile_hooks(self, on: bool) -> None:
+        """Nothing: the Rust side always counts and times (two clock reads per call)."""
+
+    def profile_extra(self) -> dict[str, Any]:
+        st = self.nlp.casadi_stats()
+        return {"rust_ns": dict(st["ns"]), "rust_calls": dict(st["calls"]),
+                "py_callback_ns": 0}
+
+    def final_fg(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        f, g = self.nlp.eval_f_g(x)  # the NLP's own cache: IPOPT evaluated its last iterate
+        return float(f), np.asarray(g, dtype=np.float64).ravel()
+
+    def stats(self) -> tuple[float, dict[str, int]]:
+        st = self.nlp.casadi_stats()
+        return sum(st["ns"].values()) * 1e-9, dict(st["calls"])
+
+    def error(self) -> str | None:
+        return self.nlp.casadi_stats()["last_error"]
+
+
 class RustNlpSolver(_TwoInstanceSolver):
     """IPOPT on `nlp` (duck-typed interface above) with exact derivatives from `nlp`.
 
     `ipopt_options`: IPOPT options of the cold instance (default `IpoptConfig().cold()`);
     `warm_options`: extra options of the warm instance (default `IpoptConfig().warm()`).
+    `crossing` (`CROSSINGS`): how IPOPT reaches the NLP; default "native" for the Rust NLPs
+    (they have `casadi_begin`), "python" for any other object. Both give IPOPT the same
+    numbers: the solves are the same bit for bit (tested); "native" spares the Python
+    callbacks' cost per call (`docs/controllers.md`, "Where a solve spends its time").
 
-    Raises ValueError at construction if the NLP's sparsity is malformed; `solve` never raises.
+    Raises ValueError at construction if the NLP's sparsity is malformed or `crossing`
+    unknown or unavailable; `solve` never raises.
     """
 
     backend = "rust"
@@ -773,52 +910,36 @@ class RustNlpSolver(_TwoInstanceSolver):
         nlp: Any,
         ipopt_options: Mapping[str, Any] | None = None,
         warm_options: Mapping[str, Any] | None = None,
+        crossing: str | None = None,
     ) -> None:
         self._lock = threading.RLock()  # one solve at a time (module doc, "Threads")
         self.nlp = nlp
-        self.oracle = _EvalCache(nlp)
-        nx, ng = self.oracle.nx, self.oracle.ng
-        dx, d1, d0 = ca.Sparsity.dense(nx, 1), ca.Sparsity.dense(1, 1), ca.Sparsity(0, 1)
-        dg = ca.Sparsity.dense(ng, 1)
-        o = self.oracle
-        self._fg = _FG("rust_fg", o, [dx], [d1, dg], ["x"], ["f", "g"])
-        self._grad_f = _GradF("rust_grad_f", o, [dx, d0], [d1, dx], ["x", "p"], ["f", "grad"])
-        self._jac_g = _JacG("rust_jac_g", o, [dx, d0], [dg, o.jac_sp], ["x", "p"], ["g", "jac"])
-        self._hess_l = _HessL(
-            "rust_hess_l",
-            o,
-            [dx, d0, d1, dg],
-            [o.hess_sp],
-            ["x", "p", "lam_f", "lam_g"],
-            ["hess"],
-        )
-        x = ca.MX.sym("x", nx)
-        fg = self._fg(x)
-        self._problem = {"x": x, "f": fg[0], "g": fg[1]}
-        nlpsol_options = {
-            "grad_f": self._grad_f,
-            "jac_g": self._jac_g,
-            "hess_lag": self._hess_l,
-            # These would need CasADi derivatives of the callbacks, which do not exist.
-            "no_nlp_grad": True,
-            "calc_lam_p": False,
-            "calc_lam_x": False,
-            "calc_f": False,
-            "calc_g": False,
-            "bound_consistency": False,
-            "error_on_fail": False,
-            "print_time": False,
-            "verbose_init": False,
-        }
-        self._instances("rust", self._problem, nlpsol_options, ipopt_options, warm_options)
+        native = hasattr(nlp, "casadi_begin")
+        if crossing is None:
+            crossing = "native" if native else "python"
+        if crossing not in CROSSINGS:
+            raise ValueError(f"crossing: one of {', '.join(CROSSINGS)}, got {crossing!r}")
+        if crossing == "native" and not native:
+            raise ValueError("crossing 'native' needs a Rust NLP of gemsmpc._core "
+                             f"(with casadi_begin); {type(nlp).__name__} has none")
+        self._crossing = (_NativeCrossing if crossing == "native" else _PythonCrossing)(nlp)
+        self.crossing = crossing
+        c = self._crossing
+        self._instances("rust", c.problem, {**c.options, **_RUST_NLPSOL}, ipopt_options,
+                        warm_options)
+
+    @property
+    def oracle(self) -> _EvalCache:
+        """The Python crossing's cache (AttributeError on the native crossing)."""
+        return self._crossing.oracle  # type: ignore[union-attr]
 
     @property
     def n_vars(self) -> int:
-        return self.oracle.nx
+        return self._crossing.nx
 
     @property
     def n_cons(self) -> int:
-        return self.oracle.ng
+        return self._crossing.ng
 
     def set_parameters(self, params: Any) -> None:
         """Forward `params` (mapping → keywords, sequence → positional) and drop the cache."""
@@ -831,39 +952,38 @@ class RustNlpSolver(_TwoInstanceSolver):
                 self.nlp.set_parameters(*params)
             else:
                 self.nlp.set_parameters(params)
-            self.oracle.invalidate()
+            self._crossing.invalidate()
 
     def _callbacks(self) -> tuple[_BufferCallback, ...]:
-        return (self._fg, self._grad_f, self._jac_g, self._hess_l)
+        c = self._crossing
+        return c.callbacks() if isinstance(c, _PythonCrossing) else ()
 
     def _profile_hooks(self, on: bool) -> None:
-        self.oracle.set_profile(on)
-        for cb in self._callbacks():
-            cb.set_profile(on)
+        self._crossing.profile_hooks(on)
 
     def _profile_extra(self) -> dict[str, Any]:
-        o = self.oracle
-        return {"rust_ns": dict(o.ns), "rust_calls": dict(o.calls), "py_callback_ns": o.py_ns}
+        return self._crossing.profile_extra()
 
     def _bounds(self) -> Any:
         return self.nlp.bounds()
 
     def _begin(self) -> None:
-        self.oracle.reset_counters()
-        for cb in self._callbacks():
-            cb.last_error = None
+        self._crossing.begin()
+
+    def _solver_args(self) -> dict[str, Any]:
+        return self._crossing.solver_args()
 
     def _final_fg(self, out: Mapping[str, Any], x: np.ndarray) -> tuple[float, np.ndarray]:
         try:
-            return self.oracle.fg(x)  # cached: IPOPT evaluated its last iterate
+            return self._crossing.final_fg(x)
         except Exception:
             return math.nan, np.full(self.n_cons, np.nan)
 
     def _callback_stats(self, stats: Mapping[str, Any] | None) -> tuple[float, dict[str, int]]:
-        return self.oracle.time, dict(self.oracle.calls)
+        return self._crossing.stats()
 
     def _error(self, status: str) -> str | None:
-        return next((cb.last_error for cb in self._callbacks() if cb.last_error), None)
+        return self._crossing.error()
 
 
 class SxNlpSolver(_TwoInstanceSolver):

@@ -1,0 +1,171 @@
+"""The native crossing: IPOPT reaches the Rust NLPs through CasADi external functions of
+`gemsmpc._core` (`casadi_begin`), with no Python callback inside a solve.
+
+Against the Python callbacks (the other crossing, the same NLP): the same solves bit for bit
+and the same NLP evaluation counts; failures are evaluation errors IPOPT sees, never a crash;
+several NLPs of different sizes, and threads, keep their own patterns and handles."""
+
+from __future__ import annotations
+
+import threading
+
+import casadi as ca
+import numpy as np
+import pytest
+from gemsmpc import _core
+from gemsmpc.controllers import ControllerConfig, make_controller
+from gemsmpc.nlp.ipopt import NATIVE_FUNCTIONS, RustNlpSolver
+from tinymodels import tiny_models
+from toynlp import ToyNlp
+
+# cold, warm steps, a reference change (retarget, new trim), a forced cold solve
+STEPS = [
+    (np.array([7.0, 2.8, 2.4]), 2.8, None),
+    (np.array([7.2, 2.75, 2.35]), 2.8, None),
+    (np.array([7.4, 2.9, 2.3]), 3.2, None),
+    (np.array([7.5, 3.1, 2.2]), 3.2, None),
+    (np.array([9.5, 2.5, 1.8]), 3.2, False),
+]
+
+
+@pytest.fixture(scope="module")
+def models():
+    return tiny_models()
+
+
+def _controller(models, name, crossing, **changes):
+    base = make_controller(name, models).config
+    return make_controller(name, models, base.with_(crossing=crossing, **changes))
+
+
+def _run(ctrl):
+    return [ctrl.solve(x, ref, warm=warm) for x, ref, warm in STEPS]
+
+
+def _bytes(a) -> bytes:
+    return np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes()
+
+
+@pytest.mark.parametrize("name", ["nmpc", "gaussian", "pc", "gem"])
+def test_the_crossings_solve_the_same_bit_for_bit(models, name):
+    native, python = _controller(models, name, "native"), _controller(models, name, "python")
+    assert native.solver.crossing == "native" and python.solver.crossing == "python"
+    for a, b in zip(_run(native), _run(python), strict=True):
+        assert a.status == b.status and a.iterations == b.iterations and a.warm == b.warm
+        for field in ("u0", "u_plan", "x_mean", "x_cov", "slacks"):
+            assert _bytes(getattr(a, field)) == _bytes(getattr(b, field)), field
+        assert _bytes(a.objective) == _bytes(b.objective)
+    # the warm state IPOPT starts from next: primal and dual, the same bits
+    la, lb = native.last_iterate(), python.last_iterate()
+    assert la is not None and lb is not None
+    for x, y in zip(la, lb, strict=True):
+        assert _bytes(x) == _bytes(y)
+
+
+def test_the_crossings_count_the_same_evaluations(models):
+    """One eval_f_g per new point, one eval_grad_jac, one eval_hess per Hessian: the native
+    side's cache keyed by the exact x does what the Python callbacks' did."""
+    x0, ref = STEPS[0][0], STEPS[0][1]
+    counts = {}
+    for crossing in ("native", "python"):
+        c = _controller(models, "gem", crossing)
+        c.solve(x0, ref)
+        res = c.solver.solve(None, warm=False)  # from zero, the same parameters
+        counts[crossing] = (res.calls, res.iterations)
+        assert res.calls["eval_hess"] >= 1 and res.callback_time > 0.0
+    assert counts["native"] == counts["python"]
+
+
+def test_a_failed_evaluation_is_an_ipopt_error_not_a_crash(models):
+    c = _controller(models, "nmpc", "native")
+    c.solve(*STEPS[0][:2])
+    n = c.solver.n_vars
+    res = c.solver.solve(np.full(n, np.nan), warm=False)
+    assert not res.success and res.status != "Solve_Succeeded"
+    assert res.error is not None and "NaN or infinity" in res.error  # the core's own words
+    # the NLP and the solver are fine afterwards
+    assert c.solve(*STEPS[1][:2]).success
+
+
+def test_functions_loaded_by_hand_only_fail():
+    """The exported functions loaded without a pending NLP: every input and output is
+    empty (no handle can be passed), and an evaluation is an error, not a crash."""
+    for name in NATIVE_FUNCTIONS:
+        f = ca.external(name, _core.__file__)
+        assert all(f.sparsity_in(i).nnz() == 0 for i in range(f.n_in()))
+        with pytest.raises(RuntimeError, match="gemsmpc_nlp"):
+            f(*([ca.DM(0, 1)] * f.n_in()))
+
+
+def _fg_of(nlp):
+    """The fg function constructed for `nlp`, as the native crossing does."""
+    handle = nlp.casadi_begin()
+    try:
+        return handle, ca.external(NATIVE_FUNCTIONS[0], _core.__file__)
+    finally:
+        nlp.casadi_end()
+
+
+def test_a_wrong_or_dead_handle_is_an_evaluation_error(models):
+    c = _controller(models, "nmpc", "native")
+    assert c.solve(*STEPS[0][:2]).success
+    nlp = c.solver.nlp
+    handle, fg = _fg_of(nlp)
+    v = c.last_iterate()[0]
+    f, g = fg(v, float(handle))
+    f_ref, g_ref = nlp.eval_f_g(v)
+    assert float(f) == f_ref and np.array_equal(np.asarray(g).ravel(), g_ref)
+    for bad in (123456789.0, handle + 0.5, -1.0, np.nan):
+        with pytest.raises(RuntimeError):
+            fg(v, bad)
+    del c, nlp
+    import gc
+
+    gc.collect()
+    with pytest.raises(RuntimeError):  # the NLP is gone: its handle names nothing
+        fg(v, float(handle))
+
+
+def test_native_needs_a_rust_nlp_and_a_known_crossing():
+    with pytest.raises(ValueError, match="native"):
+        RustNlpSolver(ToyNlp(), crossing="native")
+    with pytest.raises(ValueError, match="crossing"):
+        RustNlpSolver(ToyNlp(), crossing="ctypes")
+    assert RustNlpSolver(ToyNlp()).crossing == "python"  # any duck-typed NLP: Python
+    with pytest.raises(ValueError, match="crossing"):
+        ControllerConfig.for_system().with_(crossing="fast")
+
+
+def test_nlps_of_different_sizes_keep_their_patterns(models):
+    """CasADi reads a function's patterns once, at construction: solvers made one after the
+    other (different horizons, so different sizes) solve as each does alone."""
+    short = _controller(models, "nmpc", "native", horizon=4)
+    long = _controller(models, "nmpc", "native", horizon=9)
+    assert short.solver.n_vars != long.solver.n_vars
+    alone = {h: _run(_controller(models, "nmpc", "native", horizon=h)) for h in (4, 9)}
+    for k, (x, ref, warm) in enumerate(STEPS):  # interleaved
+        for h, c in ((4, short), (9, long)):
+            s = c.solve(x, ref, warm=warm)
+            assert _bytes(s.u_plan) == _bytes(alone[h][k].u_plan)
+
+
+def test_solvers_in_threads_solve_as_alone(models):
+    alone = {name: _run(_controller(models, name, "native")) for name in ("nmpc", "pc")}
+    out: dict[str, list] = {}
+    errors: list[BaseException] = []
+
+    def work(name):
+        try:
+            out[name] = _run(_controller(models, name, "native"))
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(n,)) for n in alone]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for name, sols in alone.items():
+        for a, b in zip(sols, out[name], strict=True):
+            assert _bytes(a.u_plan) == _bytes(b.u_plan)
