@@ -331,7 +331,8 @@ fn as_model(m: &PyRef<'_, Mlp>) -> Arc<dyn BatchModel> {
 macro_rules! nlp_pymethods {
     ($class:ident($core:ty) { $($own:tt)* }) => {
         impl $class {
-            /// The NLP, locked (briefly: never across a wait for the GIL).
+            /// The NLP, locked: briefly, never across a wait for the GIL, and once per
+            /// statement (a second `nlp()` while the first guard lives waits forever).
             fn nlp(&self) -> MutexGuard<'_, $core> {
                 lock(&self.inner)
             }
@@ -585,7 +586,8 @@ nlp_pymethods!(PySampleOcp(CoreSample) {
     /// The dimensions: {"nx", "nu", "residual", "n_r", "n_w"}.
     #[getter]
     fn dims<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        dims_dict(py, self.nlp().dims(), Some(self.nlp().n_w()))
+        let nlp = self.nlp(); // one lock: a second in this statement would wait on the first
+        dims_dict(py, nlp.dims(), Some(nlp.n_w()))
     }
 
     /// "gem" or "pc".

@@ -17,6 +17,8 @@ pub(crate) enum Level {
     None,
     /// f and g (and the model inputs and outputs behind them).
     Values,
+    /// Also the model Jacobians behind them (what [`Problem::first_order`] needs).
+    ValuesJac,
     /// Also ∇f and the Jacobian values.
     Derivs,
 }
@@ -190,20 +192,37 @@ pub(crate) fn ensure<P: Problem>(p: &mut P, v: &[f64], level: Level) -> Result<(
     if p.state().holds(v, level) {
         return Ok(());
     }
+    // What the cache holds at this very v already (its values with their Jacobians, say).
+    let have = if p.state().v == v {
+        p.state().level
+    } else {
+        Level::None
+    };
     p.state_mut().level = Level::None;
-    match level {
+    let reached = match level {
         Level::None => return Ok(()),
-        Level::Values => p.values(v, false)?,
-        Level::Derivs => {
+        // The values pass computes the model Jacobians too. Why: IPOPT asks for the
+        // derivatives at nearly every point whose values it asks for (warm GEM-SMPC solves:
+        // 1.41 `eval_grad_jac` per 1.48 `eval_f_g`), the values come out the same bits
+        // either way, and the derivatives then need only the first-order pass instead of a
+        // second values pass (docs/controllers.md, "Where a solve spends its time").
+        Level::Values | Level::ValuesJac => {
             p.values(v, true)?;
+            Level::ValuesJac
+        }
+        Level::Derivs => {
+            if have < Level::ValuesJac {
+                p.values(v, true)?;
+            }
             p.first_order(v);
             let s = p.state_mut();
             s.jac.gather(&mut s.jac_values);
+            Level::Derivs
         }
-    }
+    };
     let s = p.state_mut();
     s.v.copy_from_slice(v);
-    s.level = level;
+    s.level = reached;
     Ok(())
 }
 
