@@ -356,7 +356,9 @@ impl Native {
         }
         s.fg_key = None;
         let nlp = &self.nlp;
-        let f = timed(s, 0, |s| lock(nlp).eval_f_g(x, &mut s.g))?;
+        // the values with the model Jacobians: IPOPT asks for the derivatives at nearly every
+        // point whose values it asks for (`Nlp::eval_f_g_ahead`)
+        let f = timed(s, 0, |s| lock(nlp).eval_f_g_ahead(x, &mut s.g))?;
         s.f = f;
         s.fg_finite = (f.is_finite(), all_finite(&s.g));
         s.fg_key = Some(x.to_vec());

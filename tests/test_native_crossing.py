@@ -172,25 +172,27 @@ def test_solvers_in_threads_solve_as_alone(models):
 
 
 @pytest.mark.parametrize("name", ["nmpc", "pc", "gem"])
-def test_values_do_not_depend_on_the_derivatives_being_asked_for(models, name):
-    """The values pass computes the model Jacobians too (`ensure` in the core's
-    ocp/eval.rs): f and g at a point are those of a values-only evaluation, and ∇f, J after
-    it are those of an evaluation from nothing (here to 1e-13 relative; on the machines
-    measured they were the same bits)."""
+def test_values_do_not_depend_on_the_derivatives_being_computed_along(models, name):
+    """The native crossing's f and g come from `eval_f_g_ahead` (the values pass with the
+    model Jacobians, core ocp/eval.rs): they are those of the plain values pass, and ∇f, J
+    after it are those of an evaluation from nothing (here to 1e-13 relative; on the
+    machines measured they were the same bits)."""
     c = _controller(models, name, "native")
     c.solve(*STEPS[0][:2])
     nlp = c.rust_nlp()
+    handle, fg = _fg_of(nlp)
     v0 = c.last_iterate()[0]
     rng = np.random.default_rng(0)
     for _ in range(5):
         v = v0 + 0.01 * rng.standard_normal(v0.size)
         nlp.eval_grad_jac(v + 1.0)  # another point cached
-        f1, g1 = nlp.eval_f_g(v)
-        d1 = nlp.eval_grad_jac(v)  # from the values' Jacobians
+        f1, g1 = nlp.eval_f_g(v)  # the plain values pass
+        nlp.eval_grad_jac(v + 1.0)
+        f2, g2 = fg(v, float(handle))  # values and model Jacobians
+        d1 = nlp.eval_grad_jac(v)  # the first-order pass on them
         nlp.eval_grad_jac(v + 1.0)
         d2 = nlp.eval_grad_jac(v)  # from nothing
-        f2, g2 = nlp.eval_f_g(v)
-        np.testing.assert_allclose(f1, f2, rtol=1e-13, atol=0)
-        np.testing.assert_allclose(g1, g2, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(float(f2), f1, rtol=1e-13, atol=0)
+        np.testing.assert_allclose(np.asarray(g2).ravel(), g1, rtol=1e-13, atol=1e-15)
         for a, b in zip(d1, d2, strict=True):
             np.testing.assert_array_equal(a, b)  # the same passes in the same order

@@ -438,6 +438,17 @@ pub trait Nlp: Send {
     /// # Errors
     /// Shape errors on wrong lengths, [`Error::NonFinite`] on a non-finite v, model errors.
     fn eval_f_g(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64>;
+    /// [`Nlp::eval_f_g`] for a solver that will most likely ask for the derivatives at v
+    /// next (IPOPT does at nearly every point whose values it asks for): the same f and g,
+    /// with the model Jacobians behind them computed along, so that a following
+    /// [`Nlp::eval_grad_jac`] at v needs only the first-order pass (the native crossing's
+    /// CasADi functions call this; the default is `eval_f_g`).
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_f_g`].
+    fn eval_f_g_ahead(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
+        self.eval_f_g(v, g)
+    }
     /// Objective gradient (n_vars) and Jacobian nonzeros.
     ///
     /// # Errors

@@ -201,12 +201,14 @@ pub(crate) fn ensure<P: Problem>(p: &mut P, v: &[f64], level: Level) -> Result<(
     p.state_mut().level = Level::None;
     let reached = match level {
         Level::None => return Ok(()),
-        // The values pass computes the model Jacobians too. Why: IPOPT asks for the
-        // derivatives at nearly every point whose values it asks for (warm GEM-SMPC solves:
-        // 1.41 `eval_grad_jac` per 1.48 `eval_f_g`), the values come out the same bits
-        // either way, and the derivatives then need only the first-order pass instead of a
-        // second values pass (docs/controllers.md, "Where a solve spends its time").
-        Level::Values | Level::ValuesJac => {
+        Level::Values => {
+            p.values(v, false)?;
+            Level::Values
+        }
+        // `Nlp::eval_f_g_ahead`: the values with the model Jacobians, so that the derivatives
+        // at this v then need only the first-order pass, not a second values pass (the
+        // values are the same bits either way: tested)
+        Level::ValuesJac => {
             p.values(v, true)?;
             Level::ValuesJac
         }
@@ -287,6 +289,14 @@ impl<P: Problem> Nlp for P {
         check_v(self, v)?;
         check_len("g", g.len(), self.n_cons())?;
         ensure(self, v, Level::Values)?;
+        g.copy_from_slice(&self.state().g);
+        Ok(self.state().f)
+    }
+
+    fn eval_f_g_ahead(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
+        check_v(self, v)?;
+        check_len("g", g.len(), self.n_cons())?;
+        ensure(self, v, Level::ValuesJac)?;
         g.copy_from_slice(&self.state().g);
         Ok(self.state().f)
     }
