@@ -6,7 +6,10 @@ in a loop:
 
 - `fg`: `eval_f_g` alone (a trial point IPOPT rejects);
 - `gj`: `eval_grad_jac` alone (from nothing);
-- `seq`: `eval_f_g`, `eval_grad_jac`, `eval_hess` at one point (an accepted iterate).
+- `seq`: `eval_f_g`, `eval_grad_jac`, `eval_hess` at one point (an accepted iterate);
+- `seq-ahead`: the same with f and g from the native crossing's CasADi function, as IPOPT
+  gets them (`Nlp::eval_f_g_ahead`: the values pass computes the model Jacobians along; a
+  build without the native crossing skips it).
 
     .venv/bin/python benches/eval_passes.py --models results/models --controller gem
 
@@ -53,7 +56,25 @@ def main() -> None:
         nlp.eval_grad_jac(x)
         nlp.eval_hess(x, 1.0, lam)
 
-    for name, f in (("fg", fg), ("gj", gj), ("seq", seq)):
+    passes = [("fg", fg), ("gj", gj), ("seq", seq)]
+    if hasattr(nlp, "casadi_begin"):
+        import casadi as ca
+        from gemsmpc import _core
+        from gemsmpc.nlp.ipopt import NATIVE_FUNCTIONS
+
+        handle = float(nlp.casadi_begin())
+        try:
+            fg_ext = ca.external(NATIVE_FUNCTIONS[0], _core.__file__)
+        finally:
+            nlp.casadi_end()
+
+        def seq_ahead(x):
+            fg_ext(x, handle)
+            nlp.eval_grad_jac(x)
+            nlp.eval_hess(x, 1.0, lam)
+
+        passes.append(("seq-ahead", seq_ahead))
+    for name, f in passes:
         per = []
         for _ in range(a.repeats):
             t = time.perf_counter()
