@@ -704,6 +704,22 @@ nlp_pymethods!(PySampleOcp(CoreSample) {
         rows_of(py, all, self.nlp().dims().nx())
     }
 
+    fn stage_samples<'py>(
+        &mut self,
+        py: Python<'py>,
+        v: &Bound<'py, PyAny>,
+        stage: usize,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let vv = v_view(v, self.nlp().n_vars(), "v")?;
+        let vs = slice_of(&vv, "v")?;
+        let inner = &*self.inner;
+        let xs = py
+            .detach(|| lock(inner).stage_samples(vs, stage))
+            .map_err(PyCoreErr::from)?;
+        let nx = self.nlp().dims().nx();
+        Ok(rows_of(py, vec![xs], nx)?.remove(0))
+    }
+
     fn sample_inputs<'py>(
         &mut self,
         py: Python<'py>,

@@ -196,3 +196,28 @@ def test_values_do_not_depend_on_the_derivatives_being_computed_along(models, na
         np.testing.assert_allclose(np.asarray(g2).ravel(), g1, rtol=1e-13, atol=1e-15)
         for a, b in zip(d1, d2, strict=True):
             np.testing.assert_array_equal(a, b)  # the same passes in the same order
+
+
+@pytest.mark.parametrize("name", ["pc", "gem"])
+def test_stage_samples_are_those_of_all_stages(models, name):
+    """`stage_samples(v, s)` (the guess repair's: one stage's propagation) gives the numbers
+    `samples(v)[s]` gives, bit for bit (the same propagation of the same block of v), from a
+    cold cache and from a cached other point, and leaves no stale cache behind."""
+    c = _controller(models, name, "native")
+    c.solve(*STEPS[0][:2])
+    nlp = c.rust_nlp()
+    v0 = c.last_iterate()[0]
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        v = v0 + 0.01 * rng.standard_normal(v0.size)
+        f_before, _ = nlp.eval_f_g(v0)  # v0 cached
+        alone = [nlp.stage_samples(v, s) for s in range(c.horizon)]
+        f_after, _ = nlp.eval_f_g(v0)  # recomputed: the stage buffers held v's numbers
+        assert f_after == f_before
+        every = nlp.samples(v)
+        assert len(every) == c.horizon
+        for a, b in zip(alone, every, strict=True):
+            assert a.shape == b.shape and a.tobytes() == np.ascontiguousarray(b).tobytes()
+        assert nlp.stage_samples(v, 1).tobytes() == np.ascontiguousarray(every[1]).tobytes()
+    with pytest.raises(ValueError, match="stage"):
+        nlp.stage_samples(v0, c.horizon)

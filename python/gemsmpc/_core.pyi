@@ -241,6 +241,9 @@ class SampleOcp:
         """PCE mean (n_x,) and covariance (n_x, n_x) of the state at step N."""
     def samples(self, v: F64) -> list[F64]:
         """Propagated samples of x_1..x_N, each (n_s, n_x)."""
+    def stage_samples(self, v: F64, stage: int) -> F64:
+        """``samples(v)[stage]`` (n_s, n_x), propagating that stage alone (ValueError if
+        stage >= horizon)."""
     def sample_inputs(self, v: F64) -> list[F64]:
         """The inputs the samples of steps 1..N-1 are propagated with, each (n_s, n_u):
         ``K_i xi_j + u_i``, saturated if ``saturation`` is set."""

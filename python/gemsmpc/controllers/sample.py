@@ -213,7 +213,7 @@ class _SampleController(OcpController):
         sets = self._sets
         projections = [np.asarray(sets.A0)] + [np.asarray(a) for a in sets.A]
         for i in range(1, self.horizon):
-            xs = self._nlp.samples(v)[i - 1]
+            xs = self._nlp.stage_samples(v, i - 1)  # that stage alone: the same numbers
             coef = projections[i - 1] @ xs
             eye = np.eye(self.n_x)
             cov = coef[1:].T @ coef[1:] + self.config.covariance_jitter * eye

@@ -107,7 +107,7 @@ impl EvalState {
         self.g.len()
     }
 
-    fn holds(&self, v: &[f64], level: Level) -> bool {
+    pub(crate) fn holds(&self, v: &[f64], level: Level) -> bool {
         self.level >= level && self.v == v
     }
 }

@@ -494,6 +494,38 @@ impl SampleOcp {
         Ok(self.stages.iter().map(|st| st.xbar.clone()).collect())
     }
 
+    /// The propagated samples x̄_{s+1} of stage s alone at v, (n_s × n_x) row-major: the same
+    /// numbers as `samples(v)[s]`, for the cost of one stage's propagation (a stage's samples
+    /// depend only on its own block of v: x₀ or x̄_s, L_s and the inputs and gains). Why: the
+    /// controllers' guess repair needs stage s after it changed the blocks of stage s − 1, N−1
+    /// times per guess. The cached point is dropped unless it is v.
+    ///
+    /// # Errors
+    /// As [`Nlp::eval_f_g`](super::Nlp::eval_f_g); [`Error::InvalidArgument`] if s >= N.
+    pub fn stage_samples(&mut self, v: &[f64], s: usize) -> Result<Vec<f64>> {
+        check_v(self, v)?;
+        let nh = self.lay.horizon;
+        if s >= nh {
+            return Err(Error::InvalidArgument(format!(
+                "stage {s}: the horizon has stages 0..{}",
+                nh - 1
+            )));
+        }
+        if !self.state().holds(v, Level::Values) {
+            // stage s's buffers are about to hold v's numbers: no other pass may read them as
+            // the cached point's
+            self.state_mut().invalidate();
+            let m = Models {
+                fhat: &*self.fhat,
+                dec: &*self.dec,
+            };
+            let bk = self.lay.b;
+            let off = bk.block_off(s);
+            self.stages[s].propagate(m, &self.params.x0, &v[off..off + bk.block_len(s)], false)?;
+        }
+        Ok(self.stages[s].xbar.clone())
+    }
+
     /// The inputs the samples are propagated with at v: for each stage s = 1..N−1 the
     /// (n_s × n_u) row-major sample inputs `K̃_s ξ⁽ʲ⁾ + ũ_s`, saturated if a saturation is set.
     ///
