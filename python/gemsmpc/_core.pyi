@@ -237,6 +237,18 @@ class SampleOcp:
         """Lower-triangle values of sigma ∇²f + Σ lam_k ∇²g_k; lam (n_cons,)."""
     def eval_all(self, v: F64, sigma: float, lam: F64) -> tuple[float, F64, F64, F64, F64]:
         """(f, g, grad, jacobian values, hessian values) in one pass."""
+    # The CasADi external functions of this module (gemsmpc_nlp_fg, gemsmpc_nlp_grad_f,
+    # gemsmpc_nlp_jac_g, gemsmpc_nlp_hess_l; parameter p = this NLP's handle): the native
+    # crossing of gemsmpc.nlp.ipopt.RustNlpSolver.
+    def casadi_begin(self) -> int:
+        """This NLP's handle, its patterns made the ones casadi.external reads until
+        casadi_end()."""
+    def casadi_end(self) -> None: ...
+    def casadi_reset(self) -> None:
+        """Zero the functions' counters and last error; drop their cached point."""
+    def casadi_stats(self) -> dict[str, Any]:
+        """{"calls": {method: n}, "ns": {method: ns}, "last_error": str | None} since
+        casadi_reset (methods eval_f_g, eval_grad_jac, eval_hess)."""
     def terminal_moments(self, v: F64) -> tuple[F64, F64]:
         """PCE mean (n_x,) and covariance (n_x, n_x) of the state at step N."""
     def samples(self, v: F64) -> list[F64]:
@@ -302,3 +314,15 @@ class MeanOcp:
     def eval_grad_jac(self, v: F64) -> tuple[F64, F64]: ...
     def eval_hess(self, v: F64, sigma: float, lam: F64) -> F64: ...
     def eval_all(self, v: F64, sigma: float, lam: F64) -> tuple[float, F64, F64, F64, F64]: ...
+    # The CasADi external functions of this module (gemsmpc_nlp_fg, gemsmpc_nlp_grad_f,
+    # gemsmpc_nlp_jac_g, gemsmpc_nlp_hess_l; parameter p = this NLP's handle): the native
+    # crossing of gemsmpc.nlp.ipopt.RustNlpSolver.
+    def casadi_begin(self) -> int:
+        """This NLP's handle, its patterns made the ones casadi.external reads until
+        casadi_end()."""
+    def casadi_end(self) -> None: ...
+    def casadi_reset(self) -> None:
+        """Zero the functions' counters and last error; drop their cached point."""
+    def casadi_stats(self) -> dict[str, Any]:
+        """{"calls": {method: n}, "ns": {method: ns}, "last_error": str | None} since
+        casadi_reset (methods eval_f_g, eval_grad_jac, eval_hess)."""
