@@ -17,7 +17,7 @@
 //! a double), looked up in a registry of weak references. The patterns: CasADi reads them
 //! once, when `casadi.external` constructs the function, and `casadi_begin()` makes them the
 //! pending ones until `casadi_end()` (the C API's sparsity functions take no argument to say
-//! whose). Outputs CasADi does not need come as null pointers.
+//! whose; the pending handle is per thread). Outputs CasADi does not need come as null pointers.
 //!
 //! Each handle keeps the last point's values and first derivatives (keyed by the exact x),
 //! as the Python callbacks did: IPOPT asks for f, g, ∇f and ∂g/∂x separately at one point,
@@ -27,6 +27,7 @@
 //! an evaluation error to IPOPT, which shortens its step; `casadi_stats()["last_error"]` says
 //! what happened. No Python object is touched here, so the GIL is neither needed nor taken.
 
+use std::cell::RefCell;
 use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -136,10 +137,12 @@ fn registry() -> &'static Mutex<HashMap<u64, Weak<Native>>> {
     REGISTRY.get_or_init(|| Mutex::new(HashMap::new()))
 }
 
-/// The handle whose patterns `casadi.external` reads now.
-fn pending() -> &'static Mutex<Option<Arc<Native>>> {
-    static PENDING: OnceLock<Mutex<Option<Arc<Native>>>> = OnceLock::new();
-    PENDING.get_or_init(|| Mutex::new(None))
+thread_local! {
+    /// The handle whose patterns `casadi.external` reads now, per thread: CasADi constructs
+    /// a function (and reads its patterns) in the thread that asks for it, so two threads
+    /// building solvers at once each read their own NLP's (a process-wide slot let one
+    /// thread's functions get the other's patterns).
+    static PENDING: RefCell<Option<Arc<Native>>> = const { RefCell::new(None) };
 }
 
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
@@ -203,9 +206,10 @@ impl Native {
         self.id
     }
 
-    /// Makes this handle's patterns the ones `casadi.external` reads (`None`: none).
+    /// Makes this handle's patterns the ones `casadi.external` reads in this thread
+    /// (`None`: none).
     pub(crate) fn set_pending(native: Option<Arc<Native>>) {
-        *lock(pending()) = native;
+        PENDING.with(|p| *p.borrow_mut() = native);
     }
 
     /// Forgets the cached point (the NLP's parameters changed).
@@ -317,10 +321,10 @@ fn pending_sparsity(f: impl FnOnce(&Patterns) -> *const CInt) -> *const CInt {
     // Without a pending handle (someone loaded the symbols on their own) every input and
     // output is empty: no p can name a handle (CasADi passes no values for it), so every
     // evaluation fails, and none reads or writes a buffer of another NLP's size.
-    match lock(pending()).as_ref() {
+    PENDING.with(|p| match p.borrow().as_ref() {
         Some(n) => f(&n.patterns),
         None => EMPTY.as_ptr(),
-    }
+    })
 }
 
 /// The registered handle `p`, if it is one.

@@ -166,9 +166,13 @@ def test_solvers_in_threads_solve_as_alone(models):
     for t in threads:
         t.join()
     assert not errors
+    # To rounding, not to the bit: numpy's OpenBLAS kernels in the controllers' Python steps
+    # (the guess repair's products, the trim's SLSQP) split their sums by the BLAS threads
+    # free at the moment (gemsmpc/blas.py), which two solving threads change.
     for name, sols in alone.items():
         for a, b in zip(sols, out[name], strict=True):
-            assert _bytes(a.u_plan) == _bytes(b.u_plan)
+            assert a.iterations == b.iterations
+            np.testing.assert_allclose(b.u_plan, a.u_plan, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["nmpc", "pc", "gem"])
@@ -221,3 +225,37 @@ def test_stage_samples_are_those_of_all_stages(models, name):
         assert nlp.stage_samples(v, 1).tobytes() == np.ascontiguousarray(every[1]).tobytes()
     with pytest.raises(ValueError, match="stage"):
         nlp.stage_samples(v0, c.horizon)
+
+
+def test_solvers_built_in_threads_at_once_read_their_own_patterns(models):
+    """CasADi reads a function's patterns while it builds it: threads building solvers for
+    NLPs of different sizes at the same moment each get their own NLP's (the pending
+    handle is per thread; the solver checks the sizes it was given)."""
+    horizons = (4, 5, 6, 7)
+    alone = {h: _controller(models, "nmpc", "native", horizon=h).solve(*STEPS[0][:2])
+             for h in horizons}
+    barrier = threading.Barrier(len(horizons))
+    errors: list[BaseException] = []
+    plans: dict[int, list] = {h: [] for h in horizons}
+
+    def work(h):
+        try:
+            for _ in range(4):
+                barrier.wait()
+                c = _controller(models, "nmpc", "native", horizon=h)
+                assert c.solver.n_vars == c.rust_nlp().n_vars()
+                plans[h].append(c.solve(*STEPS[0][:2]).u_plan)
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+            barrier.abort()
+
+    threads = [threading.Thread(target=work, args=(h,)) for h in horizons]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    for h in horizons:  # to rounding: see test_solvers_in_threads_solve_as_alone
+        assert len(plans[h]) == 4
+        for p in plans[h]:
+            np.testing.assert_allclose(p, alone[h].u_plan, rtol=1e-9, atol=1e-12)

@@ -854,6 +854,15 @@ class _NativeCrossing:
         finally:
             nlp.casadi_end()
         self._functions = (fg, grad_f, jac_g, hess_l)
+        # the patterns CasADi read must be this NLP's (sizes and nonzero counts)
+        jr, _ = nlp.jac_sparsity()
+        hr, _ = nlp.hess_sparsity()
+        got = (fg.sparsity_in(0).numel(), fg.sparsity_out(1).numel(),
+               jac_g.sparsity_out(1).nnz(), hess_l.sparsity_out(0).nnz())
+        want = (self.nx, self.ng, len(jr), len(hr))
+        if got != want:
+            raise RuntimeError(f"native crossing: CasADi read the patterns {got} (n_vars, "
+                               f"n_cons, Jacobian and Hessian nonzeros), not this NLP's {want}")
         x, p = ca.MX.sym("x", self.nx), ca.MX.sym("p", 1)
         out = fg(x, p)
         self.problem = {"x": x, "p": p, "f": out[0], "g": out[1]}
