@@ -103,11 +103,15 @@ struct Patterns {
 
 /// What a handle remembers between calls (reset by `casadi_reset`).
 struct State {
-    fg_key: Option<Vec<f64>>,
+    /// The point of `f`, `g` (valid when `fg_valid`; the buffer is reused).
+    fg_key: Vec<f64>,
+    fg_valid: bool,
     f: f64,
     g: Vec<f64>,
     fg_finite: (bool, bool),
-    d_key: Option<Vec<f64>>,
+    /// The point of `grad`, `jac` (valid when `d_valid`).
+    d_key: Vec<f64>,
+    d_valid: bool,
     grad: Vec<f64>,
     /// ∂g/∂x values in CasADi's order.
     jac: Vec<f64>,
@@ -182,11 +186,13 @@ impl Native {
             jac_perm: jac_perm.clone(),
             hess_perm: hess_perm.clone(),
             state: Mutex::new(State {
-                fg_key: None,
+                fg_key: Vec::with_capacity(n_vars),
+                fg_valid: false,
                 f: 0.0,
                 g: vec![0.0; n_cons],
                 fg_finite: (false, false),
-                d_key: None,
+                d_key: Vec::with_capacity(n_vars),
+                d_valid: false,
                 grad: vec![0.0; n_vars],
                 jac: vec![0.0; jac_perm.len()],
                 d_finite: (false, false),
@@ -215,15 +221,15 @@ impl Native {
     /// Forgets the cached point (the NLP's parameters changed).
     pub(crate) fn invalidate(&self) {
         let mut s = lock(&self.state);
-        s.fg_key = None;
-        s.d_key = None;
+        s.fg_valid = false;
+        s.d_valid = false;
     }
 
     /// Zeroes the counters, forgets the last error and the cached point.
     pub(crate) fn reset(&self) {
         let mut s = lock(&self.state);
-        s.fg_key = None;
-        s.d_key = None;
+        s.fg_valid = false;
+        s.d_valid = false;
         s.calls = [0; 3];
         s.ns = [0; 3];
         s.last_error = None;
@@ -355,26 +361,28 @@ fn timed<T>(
 impl Native {
     /// f and g at x, from the cache or one `eval_f_g`.
     fn fg(&self, s: &mut State, x: &[f64]) -> Result<(), ()> {
-        if s.fg_key.as_deref() == Some(x) {
+        if s.fg_valid && s.fg_key == x {
             return Ok(());
         }
-        s.fg_key = None;
+        s.fg_valid = false;
         let nlp = &self.nlp;
         // the values with the model Jacobians: IPOPT asks for the derivatives at nearly every
         // point whose values it asks for (`Nlp::eval_f_g_ahead`)
         let f = timed(s, 0, |s| lock(nlp).eval_f_g_ahead(x, &mut s.g))?;
         s.f = f;
         s.fg_finite = (f.is_finite(), all_finite(&s.g));
-        s.fg_key = Some(x.to_vec());
+        s.fg_key.clear();
+        s.fg_key.extend_from_slice(x);
+        s.fg_valid = true;
         Ok(())
     }
 
     /// ∇f and ∂g/∂x at x (CasADi's order), from the cache or one `eval_grad_jac`.
     fn derivs(&self, s: &mut State, x: &[f64]) -> Result<(), ()> {
-        if s.d_key.as_deref() == Some(x) {
+        if s.d_valid && s.d_key == x {
             return Ok(());
         }
-        s.d_key = None;
+        s.d_valid = false;
         let nlp = &self.nlp;
         timed(s, 1, |s| {
             let State { grad, jac_raw, .. } = s;
@@ -385,7 +393,9 @@ impl Native {
             *out = jac_raw[k];
         }
         s.d_finite = (all_finite(&s.grad), all_finite(&s.jac));
-        s.d_key = Some(x.to_vec());
+        s.d_key.clear();
+        s.d_key.extend_from_slice(x);
+        s.d_valid = true;
         Ok(())
     }
 

@@ -12,17 +12,7 @@ from gemsmpc.cli import main
 from gemsmpc.controllers import make_controller
 from gemsmpc.models import save_models
 from gemsmpc.nlp.profile import PARTS, PYTHON_ITEMS, split, summarise
-from tinymodels import tiny_models
-
-# a short closed-loop-like sequence: cold, warm steps, a reference change (retarget, a new
-# trim), a forced cold solve; (state, IMEP reference, warm)
-STEPS = [
-    (np.array([7.0, 2.8, 2.4]), 2.8, None),
-    (np.array([7.2, 2.75, 2.35]), 2.8, None),
-    (np.array([7.4, 2.9, 2.3]), 3.2, None),
-    (np.array([7.5, 3.1, 2.2]), 3.2, None),
-    (np.array([9.5, 2.5, 1.8]), 3.2, False),
-]
+from tinymodels import STEPS, tiny_models
 
 #: shares are ratios of integer-nanosecond sums that add up exactly: float rounding only
 SHARE_TOL = 1e-9

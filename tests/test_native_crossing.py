@@ -15,17 +15,8 @@ import pytest
 from gemsmpc import _core
 from gemsmpc.controllers import ControllerConfig, make_controller
 from gemsmpc.nlp.ipopt import NATIVE_FUNCTIONS, RustNlpSolver
-from tinymodels import tiny_models
+from tinymodels import STEPS, tiny_models
 from toynlp import ToyNlp
-
-# cold, warm steps, a reference change (retarget, new trim), a forced cold solve
-STEPS = [
-    (np.array([7.0, 2.8, 2.4]), 2.8, None),
-    (np.array([7.2, 2.75, 2.35]), 2.8, None),
-    (np.array([7.4, 2.9, 2.3]), 3.2, None),
-    (np.array([7.5, 3.1, 2.2]), 3.2, None),
-    (np.array([9.5, 2.5, 1.8]), 3.2, False),
-]
 
 
 @pytest.fixture(scope="module")

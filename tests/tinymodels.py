@@ -9,8 +9,19 @@ from __future__ import annotations
 import functools
 import types
 
+import numpy as np
 from gemsmpc.models import PredictionConfig, TrainConfig, WaeConfig, train_models
 from gemsmpc.plant.campaign import run_campaign
+
+# a short closed-loop-like sequence on these models: cold, warm steps, a reference change
+# (retarget, a new trim), a forced cold solve; (state, IMEP reference, warm)
+STEPS = [
+    (np.array([7.0, 2.8, 2.4]), 2.8, None),
+    (np.array([7.2, 2.75, 2.35]), 2.8, None),
+    (np.array([7.4, 2.9, 2.3]), 3.2, None),
+    (np.array([7.5, 3.1, 2.2]), 3.2, None),
+    (np.array([9.5, 2.5, 1.8]), 3.2, False),
+]
 
 
 @functools.lru_cache(maxsize=1)

@@ -786,8 +786,7 @@ class _PythonCrossing:
     def __init__(self, nlp: Any) -> None:
         self.nlp = nlp
         self.oracle = o = _EvalCache(nlp)
-        self.nx, self.ng = o.nx, o.ng
-        nx, ng = o.nx, o.ng
+        self.nx, self.ng = nx, ng = o.nx, o.ng
         dx, d1, d0 = ca.Sparsity.dense(nx, 1), ca.Sparsity.dense(1, 1), ca.Sparsity(0, 1)
         dg = ca.Sparsity.dense(ng, 1)
         self.fg = _FG("rust_fg", o, [dx], [d1, dg], ["x"], ["f", "g"])

@@ -256,6 +256,15 @@ pub(crate) fn check_len(what: &str, got: usize, expected: usize) -> Result<()> {
     }
 }
 
+/// f (returned) and g (into `g`) at v, evaluated up to `level` (`Values` or `ValuesJac`).
+fn f_g_at<P: Problem>(p: &mut P, v: &[f64], g: &mut [f64], level: Level) -> Result<f64> {
+    check_v(p, v)?;
+    check_len("g", g.len(), p.state().n_cons())?;
+    ensure(p, v, level)?;
+    g.copy_from_slice(&p.state().g);
+    Ok(p.state().f)
+}
+
 impl<P: Problem> Nlp for P {
     fn n_vars(&self) -> usize {
         self.state().n_vars()
@@ -286,19 +295,11 @@ impl<P: Problem> Nlp for P {
     }
 
     fn eval_f_g(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
-        check_v(self, v)?;
-        check_len("g", g.len(), self.n_cons())?;
-        ensure(self, v, Level::Values)?;
-        g.copy_from_slice(&self.state().g);
-        Ok(self.state().f)
+        f_g_at(self, v, g, Level::Values)
     }
 
     fn eval_f_g_ahead(&mut self, v: &[f64], g: &mut [f64]) -> Result<f64> {
-        check_v(self, v)?;
-        check_len("g", g.len(), self.n_cons())?;
-        ensure(self, v, Level::ValuesJac)?;
-        g.copy_from_slice(&self.state().g);
-        Ok(self.state().f)
+        f_g_at(self, v, g, Level::ValuesJac)
     }
 
     fn eval_grad_jac(&mut self, v: &[f64], grad: &mut [f64], jac: &mut [f64]) -> Result<()> {
