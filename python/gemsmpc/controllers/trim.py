@@ -238,7 +238,7 @@ class TrimSolver:
 def prime_trims(controller: object, references: object) -> int:
     """Solve and cache `controller.trim` for the distinct rows of `references` (cycles,
     n_tracked; physical values) now, so that no later solve spends its own time on one
-    (10-40 ms of SLSQP each for the engine's models). A reference without a trim stays a
+    (an SLSQP search each, tens of milliseconds). A reference without a trim stays a
     cached failure: the solve that meets it raises as it would have. A controller without
     `trim` is left alone. Returns the number of distinct references."""
     trim = getattr(controller, "trim", None)
