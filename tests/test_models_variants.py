@@ -148,11 +148,17 @@ def test_paper_rows_run_the_papers_formulation_on_the_literal_wae(saved):
         table.build_controller("pc-paper", plant, replace(models, variants={}))
 
 
-def test_variants_trained_beside_the_main_model_on_two_processes_are_the_same(saved):
+def test_variants_trained_beside_the_main_model_on_two_processes_are_the_same(saved,
+                                                                              monkeypatch):
     """train_models(variants=..., workers=2): the main model and the variants in spawned
     processes (models/parallel.py), bitwise the models of one after the other in this
-    process (the saved fixture: train_models, then train_variants)."""
+    process (the saved fixture: train_models, then train_variants). The workers are spawned
+    with one BLAS/OpenMP thread in their environment while this process's BLAS runs on all
+    cores: what a Dask nanny started earlier in the process leaves behind (CI caught the
+    main model one bit apart so, before trainings ran on one BLAS thread everywhere)."""
     ds, models, _ = saved
+    for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.setenv(k, "1")
     small = {k: fast_type_config(k).uncertainty_config for k in ("truth", "wae-paper")}
     both = train_models(ds, fast_type_config("energy"), variants=small, workers=2)
     assert set(both.variants) == {"truth", "wae-paper"}
@@ -165,6 +171,28 @@ def test_variants_trained_beside_the_main_model_on_two_processes_are_the_same(sa
                                           want.uncertainty.sample(xi, 50, seed=3))
     t = both.info["training"]["timings"]
     assert set(t["variants_s"]) == set(small) and t["uncertainty_and_variants_s"] > 0
+
+
+def test_every_training_runs_on_one_blas_thread(saved, monkeypatch):
+    """parallel._train_one: a training's numpy BLAS runs on one thread, whatever this
+    process's BLAS uses outside it (so the models do not depend on the thread count)."""
+    from gemsmpc.models import parallel, training
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    seen = []
+
+    def probe(*args, **kwargs):
+        seen.append({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+        return object(), {}
+
+    monkeypatch.setattr(training, "train_uncertainty", probe)
+    ds, models, _ = saved
+    with threadpool_limits(limits=2, user_api="blas"):
+        jobs = {"energy": None, "truth": None}
+        out = parallel.train_uncertainties(ds, models.prediction, jobs, 0, models.system)
+        after = {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    assert list(out) == ["energy", "truth"] and seen == [{1}, {1}]
+    assert after == {2}  # and restored after each
 
 
 def test_the_main_type_as_a_variant_is_refused_before_training(saved):

@@ -8,6 +8,14 @@ same calls of `training.train_uncertainty` with the same arguments in fresh proc
 bitwise the same models as one after the other (a test checks it), in the time of the
 longest instead of the sum.
 
+Each training also runs on one numpy BLAS thread (`gemsmpc.blas.one_blas_thread`), here and
+in the workers. The residuals of f̂ it trains on are numpy matrix products, and some OpenBLAS
+kernels round differently by thread count (measured: the Prescott kernels' dgemm of (n, 30)
+by (30, 30) differs in a few last bits between 1 and 2 threads). A spawned worker takes its
+thread count from the environment at spawn time, which is not always the parent's: a Dask
+nanny started in this process sets OPENBLAS_NUM_THREADS=1 (and OMP_, MKL_) in `os.environ`
+and leaves it there. CI caught a main model one bit apart that way.
+
 The workers are spawned (a forked torch is not safe), so each pays one import of torch (a
 few seconds); with one worker, or one model, everything runs in this process, with the
 per-epoch progress bars.
@@ -37,11 +45,13 @@ def default_workers() -> int:
 
 def _train_one(ds: Any, prediction: Any, kind: str, config: Any, seed: int, law: Any,
                system: Any, progress: bool = False) -> tuple[Any, Any, float]:
+    from gemsmpc.blas import one_blas_thread
     from gemsmpc.models.training import train_uncertainty
 
     t0 = time.perf_counter()
-    model, history = train_uncertainty(ds, prediction, kind, config, seed, progress, law,
-                                       system)
+    with one_blas_thread():
+        model, history = train_uncertainty(ds, prediction, kind, config, seed, progress, law,
+                                           system)
     return model, history, time.perf_counter() - t0
 
 
