@@ -11,6 +11,7 @@ mod casadi_ext;
 mod engine;
 mod error;
 mod mlp;
+mod mmd;
 mod ocp;
 mod pce;
 mod policy;
@@ -33,6 +34,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(simd_level, m)?)?;
     engine::register(m)?;
     mlp::register(m)?;
+    mmd::register(m)?;
     pce::register(m)?;
     ocp::register(m)?;
     policy::register(m)?;

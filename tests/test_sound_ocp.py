@@ -220,3 +220,44 @@ def test_bad_sound_settings_are_named(models):
     # off switches are valid
     c = make_controller("pc", models, ROOMY.with_(input_saturation=0.0))
     assert c.rust_nlp().saturation is None
+
+
+def _numpy_mc_mmd2(xs, x_ref, h, kernel, smoothing, shifts):
+    """The numpy twin of the plan check's Monte Carlo MMD² (its code before the Rust core
+    had it): pairs (j, j − s mod n) by np.roll, components summed in order."""
+    from gemsmpc.nlp.ocp import mmd_kernel_values
+
+    cols = [np.ascontiguousarray(xs[:, a]) for a in range(xs.shape[1])]
+    pair = 0.0
+    for s in range(1, shifts + 1):
+        d2 = sum((c - np.roll(c, s)) ** 2 for c in cols)
+        pair += float(mmd_kernel_values(kernel, d2, h, smoothing).mean())
+    dr = sum((c - x_ref[a]) ** 2 for a, c in enumerate(cols))
+    kr = float(mmd_kernel_values(kernel, dr, h, smoothing).mean())
+    return float(mmd_kernel_values(kernel, 0.0, h, smoothing)) + pair / shifts - 2.0 * kr
+
+
+@pytest.mark.parametrize("kernel", ["gaussian", "energy", "laplacian"])
+def test_monte_carlo_mmd_is_its_numpy_twin(kernel):
+    """plan_check._mc_mmd2 (the Rust core's estimator) against the numpy code it replaced, to
+    rounding, on a skewed cloud near and far from the point; and its errors."""
+    from gemsmpc import _core
+    from gemsmpc.controllers.plan_check import SHIFTS, _mc_mmd2
+
+    rng = np.random.default_rng(4)
+    xs = rng.standard_normal((10_000, 3)) * [0.3, 1.0, 2.0] + rng.exponential(0.5, (10_000, 1))
+    for x_ref in (np.zeros(3), np.array([1.5, -2.0, 0.7])):
+        for h, eps in ((2.5, 0.2), (0.4, 0.05)):
+            want = _numpy_mc_mmd2(xs, x_ref, h, kernel, eps, SHIFTS)
+            assert _mc_mmd2(xs, x_ref, h, kernel, eps) == pytest.approx(want, rel=1e-12,
+                                                                        abs=1e-14)
+    with pytest.raises(ValueError, match="shifts"):
+        _core.mc_mmd2_to_point(xs[:5], x_ref, kernel, 1.0, 0.2, 5)
+    with pytest.raises(ValueError, match="x_ref"):
+        _core.mc_mmd2_to_point(xs, x_ref[:2], kernel, 1.0, 0.2, 3)
+    with pytest.raises(ValueError, match="NaN"):
+        _core.mc_mmd2_to_point(np.full((4, 3), np.nan), x_ref, kernel, 1.0, 0.2, 3)
+    with pytest.raises(ValueError, match="kernel"):
+        _core.mc_mmd2_to_point(xs, x_ref, "cosine", 1.0, 0.2, 3)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        _core.mc_mmd2_to_point(xs[:, ::-1][:, :3].T.T[:, ::2], x_ref[:2], kernel, 1.0, 0.2, 3)

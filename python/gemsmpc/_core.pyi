@@ -117,6 +117,14 @@ MMD_KERNELS: tuple[str, ...]
 DEFAULT_KERNEL_SMOOTHING: float
 """Default smoothing ε = δ/h of the energy and Laplacian MMD kernels (0.2)."""
 
+def mc_mmd2_to_point(xs: F64, x_ref: F64, kernel: str, bandwidth: float, smoothing: float,
+                     shifts: int) -> float:
+    """Unbiased Monte Carlo MMD² of i.i.d. draws ``xs`` (n, d) (C-contiguous) to ``x_ref``
+    (d,): φ(0) + (1/S) Σ_s mean_j φ(‖x_j − x_{(j−s) mod n}‖²) − 2 mean_j φ(‖x_j − x_ref‖²)
+    over S = ``shifts`` cyclic shifts (1 ≤ S < n), the OCP's kernel ``kernel`` of bandwidth
+    ``bandwidth`` and smoothing ``smoothing``. ValueError naming a bad shape, shift count,
+    parameter or non-finite value."""
+
 def cantelli_kappa(eps: float) -> float:
     """Cantelli factor sqrt((1 - eps) / eps) for a chance level eps in (0, 1]; ValueError
     otherwise. ``cantelli_kappa(PAPER_EPS)`` is the default of both factors of SampleOcp."""

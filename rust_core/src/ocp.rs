@@ -174,6 +174,7 @@ mod tests_dims;
 
 pub use kernel::{MmdKernel, DEFAULT_KERNEL_SMOOTHING};
 pub use mean::{MeanOcp, MeanOcpConfig};
+pub use mmd::mc_mmd2_to_point;
 pub use sample::{
     decoder_latent_dim, CovarianceMode, PairTerm, SampleKind, SampleOcp, SampleOcpConfig,
     SampleSet, SampleSets, DEFAULT_BANDWIDTH, DEFAULT_FROBENIUS_WEIGHT, DEFAULT_SIGMA_SMOOTHING,

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from gemsmpc import _core
 from gemsmpc.nlp.ocp import DEFAULT_KERNEL_SMOOTHING, mmd_kernel_values, tri_to_mat
 
 __all__ = ["PlanCheck", "check_plan", "weighted_mmd2"]
@@ -118,17 +119,13 @@ def _mc_mmd2(
     smoothing: float = DEFAULT_KERNEL_SMOOTHING,
 ) -> float:
     """Unbiased Monte Carlo MMD² of i.i.d. samples `xs (n, n_x)` to the Dirac at x_ref, kernel
-    as in :func:`weighted_mmd2`: the pair term E k(x, x') over the pairs (j, j + s mod n),
-    s = 1..SHIFTS (independent draws)."""
-    cols = [np.ascontiguousarray(xs[:, a]) for a in range(xs.shape[1])]  # component-wise: fast
-    pair = 0.0
-    for s in range(1, SHIFTS + 1):
-        d2 = sum((c - np.roll(c, s)) ** 2 for c in cols)
-        pair += float(mmd_kernel_values(kernel, d2, h, smoothing).mean())
-    dr = sum((c - x_ref[a]) ** 2 for a, c in enumerate(cols))
-    kr = float(mmd_kernel_values(kernel, dr, h, smoothing).mean())
-    phi0 = float(mmd_kernel_values(kernel, 0.0, h, smoothing))
-    return phi0 + pair / SHIFTS - 2.0 * kr
+    as in :func:`weighted_mmd2`: the pair term E k(x, x') over the pairs (j, j − s mod n),
+    s = 1..SHIFTS (independent draws), those of numpy's `x − np.roll(x, s)`. In the Rust core
+    (`_core.mc_mmd2_to_point`: 320,000 kernel values per step at 10,000 draws; the numpy
+    twin in the tests agrees to rounding)."""
+    return float(_core.mc_mmd2_to_point(np.ascontiguousarray(xs, dtype=np.float64),
+                                        np.ascontiguousarray(x_ref, dtype=np.float64),
+                                        kernel, float(h), float(smoothing), SHIFTS))
 
 
 def _quad_mean(m: F64, d: F64) -> float:

@@ -29,6 +29,7 @@
 
 use super::kernel::{KernelSpec, MmdKernel};
 use crate::vmath::exp_neg;
+pub use monte_carlo::mc_mmd2_to_point;
 pub(crate) use radial::Derivs;
 
 /// Read-only inputs of one sample set.
@@ -110,6 +111,7 @@ macro_rules! multiversion {
     };
 }
 
+mod monte_carlo;
 mod radial;
 #[cfg(test)]
 mod tests;
