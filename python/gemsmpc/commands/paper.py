@@ -493,11 +493,15 @@ def _stage_study(
         workers=args.workers,
         scheduler=args.scheduler,
         progress=not args.no_progress,
+        # the runs the main study has with the same closed loop are copied from it
+        # (gemsmpc.experiments.reuse: the ablation's NMPC, PC- and GEM-SMPC runs)
+        reuse_from=None if plan.folder == "study" else out / "study",
     )
     summary = summarize(folder, n_boot=job.bootstrap)
+    copied = f", {len(res.reused)} copied from the main study" if res.reused else ""
     _say(
-        f"[{stage}] {len(res.computed)} runs computed, {res.skipped} already finished, "
-        f"{time.perf_counter() - t0:.1f} s"
+        f"[{stage}] {len(res.computed)} runs computed{copied}, "
+        f"{res.skipped - len(res.reused)} already finished, {time.perf_counter() - t0:.1f} s"
     )
     return _fingerprint(
         plan.stage,

@@ -26,7 +26,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from gemsmpc.controllers.table import build_controller, entry
 from gemsmpc.experiments.ablation import check_plant_rows
 from gemsmpc.experiments.closed_loop import simulate_run
 from gemsmpc.experiments.protocol import StudySettings, check_study_memory, json_digest
+from gemsmpc.experiments.reuse import copy_reusable_runs
 from gemsmpc.experiments.start import start_state
 from gemsmpc.experiments.storage import (
     check_study_dir,
@@ -140,6 +141,8 @@ class StudyResult:
     resumed: bool
     computed: list[tuple[str, int]]
     skipped: int
+    #: runs copied from `reuse_from` (`gemsmpc.experiments.reuse`), counted in `skipped` too
+    reused: list[tuple[str, int]] = field(default_factory=list)
 
 
 @dataclass
@@ -153,6 +156,7 @@ class PreparedStudy:
     resumed: bool
     study_dir: Path
     lock: DirectoryLock | None = None
+    reused: list[tuple[str, int]] = field(default_factory=list)
 
     def close(self) -> None:
         """Release the study directory (another process may open it then)."""
@@ -181,6 +185,7 @@ def prepare_study(
     out_dir: str | Path,
     models_dir: str | Path | None,
     keep_controllers: bool = True,
+    reuse_from: str | Path | None = None,
 ) -> PreparedStudy:
     """Check everything, then open (create or check) the study directory, hold it, and list
     the runs still to compute. The caller must `close()` the result (or use it in `with`).
@@ -193,7 +198,9 @@ def prepare_study(
     in-process executor reuses them), the start state (`start.start_state`), the study
     directory (`check_study_dir`). Then the directory is created
     and locked (`study_lock`, held until `close()`), leftover temporary files are removed,
-    the manifest is created and the finished runs are checked.
+    the manifest is created and the finished runs are checked. With `reuse_from` (another
+    study's directory), the runs still to compute that it has finished with the same closed
+    loop are copied from it (`gemsmpc.experiments.reuse`) and count as finished.
 
     # Errors
     ValueError for a model controller without models, unloadable models
@@ -244,6 +251,12 @@ def prepare_study(
         lock.acquire()
         resumed = open_study_dir(out, manifest)
         done = finished_runs(out, settings)
+        reused: list[tuple[str, int]] = []
+        if reuse_from is not None:
+            pending = [(c, r) for r in range(settings.runs) for c in settings.controllers
+                       if (c, r) not in done]
+            reused = copy_reusable_runs(reuse_from, out, settings, manifest, pending)
+            done |= set(reused)
     except BaseException:
         lock.release()
         if created:
@@ -263,7 +276,7 @@ def prepare_study(
         for c in settings.controllers
         if (c, r) not in done
     ]
-    return PreparedStudy(settings, tasks, len(done), resumed, out, lock)
+    return PreparedStudy(settings, tasks, len(done), resumed, out, lock, reused)
 
 
 def run_study(
@@ -274,8 +287,11 @@ def run_study(
     scheduler: str | None = None,
     progress: bool = True,
     on_run: Callable[[str, int, Path], None] | None = None,
+    reuse_from: str | Path | None = None,
 ) -> StudyResult:
     """Run (or resume) a study into `out_dir`; finished runs are skipped, never recomputed.
+    `reuse_from`: a study directory whose finished runs with the same closed loop are copied
+    instead of computed (`gemsmpc.experiments.reuse`; `StudyResult.reused`).
 
     `workers=1` runs in this process; `workers>1` in a spawn process pool; `scheduler` (an
     address) on a Dask cluster. `on_run(controller, run, path)` is called after each file.
@@ -286,7 +302,8 @@ def run_study(
         raise ValueError(f"workers: must be a positive integer, got {workers!r}")
     _check_scheduler(scheduler)
     in_process = not scheduler and workers == 1
-    with prepare_study(settings, out_dir, models_dir, keep_controllers=in_process) as prep:
+    with prepare_study(settings, out_dir, models_dir, keep_controllers=in_process,
+                       reuse_from=reuse_from) as prep:
         settings, tasks, n_done, out = prep.settings, prep.tasks, prep.n_done, prep.study_dir
         computed: list[tuple[str, int]] = []
         if tasks:
@@ -301,7 +318,7 @@ def run_study(
                     bar.update(1)
                     if on_run is not None:
                         on_run(res["controller"], res["run"], path)
-        return StudyResult(out, prep.resumed, computed, n_done)
+        return StudyResult(out, prep.resumed, computed, n_done, prep.reused)
 
 
 def _dask_key(t: RunTask) -> str:

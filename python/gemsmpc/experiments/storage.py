@@ -291,10 +291,12 @@ def read_manifest(study_dir: Path) -> dict[str, Any]:
 
 
 def write_run(
-    study_dir: Path, settings: StudySettings, controller: str, run: int, columns: dict[str, Any]
+    study_dir: Path, settings: StudySettings, controller: str, run: int, columns: dict[str, Any],
+    reused_from: dict[str, Any] | None = None,
 ) -> Path:
     """Write one run's record (the columns of `run_columns(settings.system)`) atomically;
-    returns its path."""
+    returns its path. `reused_from`: the study the run was copied from (`reuse`), kept in
+    the file's metadata."""
     kinds = run_columns(settings.system)
     schema = run_schema(settings.system)
     missing = [n for n in schema.names if n not in columns]
@@ -310,6 +312,7 @@ def write_run(
         "controller": controller,
         "run": run,
         "noise_seed_entropy": run_seed_entropy(settings.seed, run),
+        **({} if reused_from is None else {"reused_from": reused_from}),
     }
     table = pa.Table.from_arrays(arrays, schema=schema.with_metadata({_META_KEY: json.dumps(meta)}))
     sink = pa.BufferOutputStream()
