@@ -72,7 +72,8 @@ class JobSettings:
     #: the main studies check a stratified third of the cycles' plans (cycle k of run r when
     #: (k + r) mod 3 = 0): the check is two thirds of a sample controller's run, and on the
     #: main job's 50 runs its statistics on a third stayed inside the bootstrap CIs of the
-    #: full check's (docs/controllers.md, "The plan check")
+    #: full check's, again on the closed-loop design's models, where a quarter or a sixth did
+    #: not (docs/controllers.md, "The plan check"; benches/plan_check_share.py)
     plan_check_every: int = 3
     #: `--system` of another system than the engine (its file or name), forwarded to every
     #: stage; None: the virtual engine (then absent from paper.json, as before systems)
