@@ -129,7 +129,23 @@ def cantelli_kappa(eps: float) -> float:
     """Cantelli factor sqrt((1 - eps) / eps) for a chance level eps in (0, 1]; ValueError
     otherwise. ``cantelli_kappa(PAPER_EPS)`` is the default of both factors of SampleOcp."""
 
-class SampleOcp:
+class _CasadiExternal:
+    """The methods both NLPs have for the CasADi external functions of this module
+    (gemsmpc_nlp_fg, gemsmpc_nlp_grad_f, gemsmpc_nlp_jac_g, gemsmpc_nlp_hess_l; parameter
+    p = the NLP's handle): the native crossing of gemsmpc.nlp.ipopt.RustNlpSolver. (A stub
+    base only: at run time each class has its own methods.)"""
+
+    def casadi_begin(self) -> int:
+        """This NLP's handle, its patterns made the ones casadi.external reads until
+        casadi_end()."""
+    def casadi_end(self) -> None: ...
+    def casadi_reset(self) -> None:
+        """Zero the functions' counters and last error; drop their cached point."""
+    def casadi_stats(self) -> dict[str, Any]:
+        """{"calls": {method: n}, "ns": {method: ns}, "last_error": str | None} since
+        casadi_reset (methods eval_f_g, eval_grad_jac, eval_hess)."""
+
+class SampleOcp(_CasadiExternal):
     """GEM-SMPC (kind "gem") / PC-SMPC (kind "pc") NLP with exact derivatives (normalised units).
 
     Dimensions: n_x = ``fhat.n_out``, n_u = ``fhat.n_in − n_x`` (f̂: [x, u] -> x); ``residual``:
@@ -245,18 +261,6 @@ class SampleOcp:
         """Lower-triangle values of sigma ∇²f + Σ lam_k ∇²g_k; lam (n_cons,)."""
     def eval_all(self, v: F64, sigma: float, lam: F64) -> tuple[float, F64, F64, F64, F64]:
         """(f, g, grad, jacobian values, hessian values) in one pass."""
-    # The CasADi external functions of this module (gemsmpc_nlp_fg, gemsmpc_nlp_grad_f,
-    # gemsmpc_nlp_jac_g, gemsmpc_nlp_hess_l; parameter p = this NLP's handle): the native
-    # crossing of gemsmpc.nlp.ipopt.RustNlpSolver.
-    def casadi_begin(self) -> int:
-        """This NLP's handle, its patterns made the ones casadi.external reads until
-        casadi_end()."""
-    def casadi_end(self) -> None: ...
-    def casadi_reset(self) -> None:
-        """Zero the functions' counters and last error; drop their cached point."""
-    def casadi_stats(self) -> dict[str, Any]:
-        """{"calls": {method: n}, "ns": {method: ns}, "last_error": str | None} since
-        casadi_reset (methods eval_f_g, eval_grad_jac, eval_hess)."""
     def terminal_moments(self, v: F64) -> tuple[F64, F64]:
         """PCE mean (n_x,) and covariance (n_x, n_x) of the state at step N."""
     def samples(self, v: F64) -> list[F64]:
@@ -268,7 +272,7 @@ class SampleOcp:
         """The inputs the samples of steps 1..N-1 are propagated with, each (n_s, n_u):
         ``K_i xi_j + u_i``, saturated if ``saturation`` is set."""
 
-class MeanOcp:
+class MeanOcp(_CasadiExternal):
     """Mean-only NLP of NMPC and Gaussian SMPC (normalised units), multiple shooting.
 
     Dimensions: n_x = ``fhat.n_out``, n_u = ``fhat.n_in − n_x``; ``residual``: the sorted,
@@ -322,15 +326,3 @@ class MeanOcp:
     def eval_grad_jac(self, v: F64) -> tuple[F64, F64]: ...
     def eval_hess(self, v: F64, sigma: float, lam: F64) -> F64: ...
     def eval_all(self, v: F64, sigma: float, lam: F64) -> tuple[float, F64, F64, F64, F64]: ...
-    # The CasADi external functions of this module (gemsmpc_nlp_fg, gemsmpc_nlp_grad_f,
-    # gemsmpc_nlp_jac_g, gemsmpc_nlp_hess_l; parameter p = this NLP's handle): the native
-    # crossing of gemsmpc.nlp.ipopt.RustNlpSolver.
-    def casadi_begin(self) -> int:
-        """This NLP's handle, its patterns made the ones casadi.external reads until
-        casadi_end()."""
-    def casadi_end(self) -> None: ...
-    def casadi_reset(self) -> None:
-        """Zero the functions' counters and last error; drop their cached point."""
-    def casadi_stats(self) -> dict[str, Any]:
-        """{"calls": {method: n}, "ns": {method: ns}, "last_error": str | None} since
-        casadi_reset (methods eval_f_g, eval_grad_jac, eval_hess)."""

@@ -133,9 +133,9 @@ def _quad_mean(m: F64, d: F64) -> float:
     return float(np.sum(m * (d.T @ d)) / d.shape[0])
 
 
-def _propagate(net: Any, x: F64, u: F64, w: F64, residual: Any = (0, 1)) -> F64:
+def _propagate(net: Any, x: F64, u: F64, w: F64, residual: Any) -> F64:
     """f̂(x, u) + E g(w, x_r) for rows of x (n, n_x), u (n, n_u), w (n, n_w); the decoder's
-    residual acts on the states r = `residual` (the engine: 0, 1)."""
+    residual acts on the states r = `residual` (the system's `dims.residual`)."""
     y = np.asarray(net.fhat.forward(np.ascontiguousarray(np.column_stack([x, u]))))
     res = list(residual)
     r = np.asarray(net.decoder.forward(np.ascontiguousarray(np.column_stack([w, x[:, res]]))))

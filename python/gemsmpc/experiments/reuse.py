@@ -25,7 +25,6 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
-from gemsmpc.experiments.closed_loop import SOLVER_COLUMNS
 from gemsmpc.experiments.protocol import StudySettings
 from gemsmpc.experiments.storage import (
     check_run_file,
@@ -34,11 +33,11 @@ from gemsmpc.experiments.storage import (
     run_path,
     write_run,
 )
+from gemsmpc.experiments.summary import PLAN_COLUMNS
 
 __all__ = ["PLAN_COLUMNS", "copy_reusable_runs", "loop_key"]
 
-#: The plan check's columns (`closed_loop.SOLVER_COLUMNS`): the only ones a copy may change.
-PLAN_COLUMNS: tuple[str, ...] = tuple(k for k in SOLVER_COLUMNS if k.startswith("plan_"))
+# PLAN_COLUMNS (the summary's): the only columns a copy may change.
 
 #: Settings that do not change a run's closed loop (module doc).
 _NOT_LOOP = ("controllers", "runs", "plan_check_draws", "plan_check_every", "controller_config")

@@ -16,26 +16,17 @@
 //! one temporary array at a time.
 
 use super::super::kernel::{Energy, Gaussian, KernelSpec, Laplacian, MmdKernel, Radial};
-use super::{hsum, L};
+use super::{lane_sum, sq_dist_row};
 use crate::error::check_finite;
 use crate::{Error, Result};
 
-/// `(1/n) Σ_j φ(s_j)` with lane accumulators.
+/// `(1/n) Σ_j φ(s_j)`, `s` overwritten by the kernel values.
 #[inline(always)]
-fn mean_phi<K: Radial>(k: K, s2: &[f64]) -> f64 {
-    let mut acc = [0.0; L];
-    let chunks = s2.chunks_exact(L);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for l in 0..L {
-            acc[l] += k.phi(c[l]);
-        }
+fn mean_phi<K: Radial>(k: K, s: &mut [f64]) -> f64 {
+    for v in s.iter_mut() {
+        *v = k.phi(*v);
     }
-    let mut t = hsum(&acc);
-    for &v in rest {
-        t += k.phi(v);
-    }
-    t / s2.len() as f64
+    lane_sum(s) / s.len() as f64
 }
 
 /// `s2[j] = Σ_a (c_a[j] − c_a[(j − s) mod n])²` for the component-major draws `cm` (d × n).
@@ -73,16 +64,7 @@ fn estimate<K: Radial>(
         shifted_sq_dist(cm, n, s, s2);
         pair += mean_phi(k, s2);
     }
-    for (a, c) in cm.chunks_exact(n).enumerate() {
-        for (o, &x) in s2.iter_mut().zip(c) {
-            let t = x - x_ref[a];
-            if a == 0 {
-                *o = t * t;
-            } else {
-                *o += t * t;
-            }
-        }
-    }
+    sq_dist_row(x_ref, cm, s2);
     let kr = mean_phi(k, s2);
     k.phi(0.0) + pair / shifts as f64 - 2.0 * kr
 }
