@@ -220,6 +220,19 @@ fn bench(c: &mut Criterion) {
                 black_box(ocp.eval_f_g(black_box(&w), &mut g).expect("eval"))
             })
         });
+        // The same evaluation with the stage passes on two threads (wall time; needs two free
+        // cores to mean anything).
+        let mut two = sample_ocp(kind, &m);
+        two.set_threads(2).expect("threads");
+        c.bench_function(&format!("eval_all_{name}_2_threads"), |b| {
+            let mut out = Evaluation::new(&two);
+            b.iter(|| {
+                let w = fresh_point(&v, &mut k);
+                two.eval_all(black_box(&w), 1.0, &lambda, &mut out)
+                    .expect("eval");
+                black_box(out.f)
+            })
+        });
     }
     {
         let mut ocp = MeanOcp::new(MeanOcpConfig::new(N, boxes()), m.0.clone()).expect("mean ocp");

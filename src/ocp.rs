@@ -20,6 +20,7 @@ use gemsmpc_core::ocp::{
 use numpy::{
     PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
 };
+use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PySlice};
 
@@ -663,6 +664,20 @@ nlp_pymethods!(PySampleOcp(CoreSample) {
             .detach(|| lock(inner).set_parameters(&a, &b, &c))
             .map_err(PyCoreErr::from)?;
         self.invalidate_native();
+        Ok(())
+    }
+
+    /// Threads of the evaluations' stage passes (1: the calling thread); the results are
+    /// bitwise the same for every count.
+    #[getter]
+    fn threads(&self) -> usize {
+        self.nlp().threads()
+    }
+
+    fn set_threads(&mut self, n: i64) -> PyResult<()> {
+        let n = usize::try_from(n)
+            .map_err(|_| PyValueError::new_err(format!("threads: must be >= 1, got {n}")))?;
+        self.nlp().set_threads(n).map_err(PyCoreErr::from)?;
         Ok(())
     }
 

@@ -236,6 +236,13 @@ class SampleOcp(_CasadiExternal):
     def saturation(self) -> F64 | None: ...
     @property
     def jitter(self) -> float: ...
+    @property
+    def threads(self) -> int:
+        """Threads of every evaluation's passes (1: the calling thread)."""
+    def set_threads(self, n: int) -> None:
+        """Run the passes on ``n`` threads (1 <= n <= horizon; ValueError otherwise): the
+        stages and their model evaluations as tasks of a pool of n threads. The results are
+        bitwise the same for every n (``gemsmpc.nlp.threads``)."""
     def n_vars(self) -> int: ...
     def n_cons(self) -> int: ...
     def bounds(self) -> tuple[F64, F64, F64, F64]:

@@ -16,6 +16,7 @@ from gemsmpc.checks import positive_number
 from gemsmpc.nlp.ipopt import CROSSINGS, IpoptConfig
 from gemsmpc.nlp.ocp import DEFAULT_KERNEL_SMOOTHING, MMD_KERNELS, kappa
 from gemsmpc.nlp.pce import ESTIMATORS
+from gemsmpc.nlp.threads import check_threads
 from gemsmpc.system import load_system
 
 Matrix = tuple[tuple[float, ...], ...]
@@ -239,8 +240,9 @@ class SolverOptions:
     (`warm_start`, `warm_dual`, `warm_retarget`, `retry_cold`), the cold guess's gains
     (`cold_gains`), the IPOPT options (`ipopt`) and how IPOPT reaches the Rust NLP
     (`crossing`: "native", CasADi calling the core's C functions, or "python", CasADi
-    callbacks in Python; the same solves bit for bit, `gemsmpc.nlp.ipopt.CROSSINGS`); see
-    `ControllerConfig`."""
+    callbacks in Python; the same solves bit for bit, `gemsmpc.nlp.ipopt.CROSSINGS`), the
+    threads of a PC-/GEM-SMPC evaluation (`threads`: "auto" or n >= 1; the same solves bit
+    for bit, `gemsmpc.nlp.threads`); see `ControllerConfig`."""
 
     backend: Literal["rust", "casadi"] = "rust"
     warm_start: Literal["auto", "shift", "reuse", "none"] = "auto"
@@ -250,8 +252,10 @@ class SolverOptions:
     cold_gains: Literal["auto", "template", "zero"] = "auto"
     ipopt: IpoptConfig = field(default_factory=IpoptConfig)
     crossing: Literal["native", "python"] = "native"
+    threads: int | Literal["auto"] = "auto"
 
     def __post_init__(self) -> None:
+        check_threads(self.threads)
         if not isinstance(self.ipopt, IpoptConfig):
             raise ValueError("ipopt: expected an IpoptConfig")
         _choice(self.backend, "backend", ("rust", "casadi"))

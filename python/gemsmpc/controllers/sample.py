@@ -33,6 +33,7 @@ from gemsmpc.controllers.plan_check import PlanCheck, check_plan
 from gemsmpc.controllers.trim import Trim
 from gemsmpc.nlp.ipopt import RustNlpSolver, SolveResult
 from gemsmpc.nlp.ocp import OcpOptions, mat_to_tri, tri_to_mat
+from gemsmpc.nlp.threads import resolve_threads
 
 #: Variance (normalised) of the cold guess's L on the states without a residual.
 FREE_STATE_VARIANCE = 0.05
@@ -168,8 +169,10 @@ class _SampleController(OcpController):
         from gemsmpc.nlp import ocp as ocp_mod
 
         o = self.ocp_options()
-        return ocp_mod.sample_ocp(self.kind, self.networks.fhat, self.networks.decoder,
-                                  self._sets, o)
+        nlp = ocp_mod.sample_ocp(self.kind, self.networks.fhat, self.networks.decoder,
+                                 self._sets, o)
+        nlp.set_threads(resolve_threads(self.config.threads, nlp.horizon))
+        return nlp
 
     def _make_casadi_nlp(self) -> Any:
         from gemsmpc.nlp import casadi_ref as ocp_casadi

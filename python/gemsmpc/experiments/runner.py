@@ -114,7 +114,8 @@ def _init_worker() -> None:
         torch.set_num_threads(1)
 
 
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+# GEMSMPC_THREADS: the sample NLPs' evaluation threads (`gemsmpc.nlp.threads`).
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "GEMSMPC_THREADS")
 
 
 @contextmanager

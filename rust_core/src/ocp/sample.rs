@@ -38,6 +38,7 @@ macro_rules! by_size {
 mod chance;
 mod gem;
 mod inputs;
+mod lanes;
 mod layout;
 mod moments;
 mod pc;
@@ -58,6 +59,8 @@ use crate::error::check_finite;
 use crate::model::BatchModel;
 use crate::{Error, Result};
 use gem::Kernel;
+use lanes::Lanes;
+use layout::Group;
 use layout::Layout;
 use moments::Step;
 use propagation::{Models, Stage};
@@ -355,7 +358,48 @@ pub struct SampleOcp {
     kernels: Vec<Kernel>,
     /// Per constrained step i = 1..N−1 (index i−1): the moment-matching pieces.
     steps: Vec<Step>,
+    /// The threads of the passes (the calling one unless [`SampleOcp::set_threads`] says
+    /// otherwise).
+    lanes: Lanes,
     out: EvalState,
+}
+
+/// What one stage's part of a pass reads and writes: disjoint from every other stage's, so
+/// the stages of a pass can run on several threads.
+struct StageWork<'a> {
+    /// Stage index.
+    s: usize,
+    st: &'a mut Stage,
+    /// GEM: the stage's MMD kernel data.
+    kernel: Option<&'a mut Kernel>,
+    /// The step s + 1 this stage's samples feed (none for the last stage).
+    step: Option<&'a mut Step>,
+    /// The pass's block of this stage: its gradient block (first order) or its diagonal
+    /// Hessian block (second order); empty in the values pass.
+    out: &'a mut [f64],
+    /// First order: the Jacobian group of step s + 1.
+    grp: Option<Group<'a>>,
+}
+
+/// One [`StageWork`] per stage, in stage order, with empty outputs.
+fn stage_work<'a>(
+    stages: &'a mut [Stage],
+    kernels: &'a mut [Kernel],
+    steps: &'a mut [Step],
+) -> Vec<StageWork<'a>> {
+    let (mut ks, mut sp) = (kernels.iter_mut(), steps.iter_mut());
+    stages
+        .iter_mut()
+        .enumerate()
+        .map(|(s, st)| StageWork {
+            s,
+            st,
+            kernel: ks.next(),
+            step: sp.next(),
+            out: Default::default(),
+            grp: None,
+        })
+        .collect()
 }
 
 impl SampleOcp {
@@ -428,6 +472,7 @@ impl SampleOcp {
             stages,
             kernels,
             steps,
+            lanes: Lanes::one(),
             out,
         };
         ocp.stages[0].set_decoder_residuals(&*ocp.dec, &ocp.params.x0)?;
@@ -463,6 +508,23 @@ impl SampleOcp {
         self.params = Parameters::new(&self.cfg.dims, x0, x_ref, u_trim)?;
         self.out.invalidate();
         self.stages[0].set_decoder_residuals(&*self.dec, &self.params.x0)
+    }
+
+    /// Runs the passes of every evaluation on `n` threads (its stages and their model
+    /// evaluations as tasks; 1, the default, runs them on the calling thread). The results are bitwise the same for
+    /// every n (module `lanes`); what n buys depends on the free cores.
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] for n = 0, n above the horizon, or threads the operating
+    /// system refuses.
+    pub fn set_threads(&mut self, n: usize) -> Result<()> {
+        self.lanes = Lanes::new(n, self.lay.horizon)?;
+        Ok(())
+    }
+
+    /// Number of threads of the passes ([`SampleOcp::set_threads`]).
+    pub fn threads(&self) -> usize {
+        self.lanes.count()
     }
 
     /// Current parameters (x₀, x_ref, u_trim).
@@ -521,7 +583,13 @@ impl SampleOcp {
             };
             let bk = self.lay.b;
             let off = bk.block_off(s);
-            self.stages[s].propagate(m, &self.params.x0, &v[off..off + bk.block_len(s)], false)?;
+            self.stages[s].propagate(
+                m,
+                &self.params.x0,
+                &v[off..off + bk.block_len(s)],
+                false,
+                false,
+            )?;
         }
         Ok(self.stages[s].xbar.clone())
     }
@@ -645,14 +713,16 @@ impl Problem for SampleOcp {
         };
         let (x0, x_ref) = (&self.params.x0, &self.params.x_ref);
         let bk = self.lay.b;
-        for (s, st) in self.stages.iter_mut().enumerate() {
-            let off = bk.block_off(s);
-            st.propagate(m, x0, &v[off..off + bk.block_len(s)], with_jac)?;
-            if let Some(k) = self.kernels.get_mut(s) {
+        let mut work = stage_work(&mut self.stages, &mut self.kernels, &mut self.steps);
+        self.lanes.run(&mut work, |w, par| {
+            let off = bk.block_off(w.s);
+            w.st.propagate(m, x0, &v[off..off + bk.block_len(w.s)], with_jac, par)?;
+            if let Some(k) = w.kernel.as_deref_mut() {
                 // The kernel matrix once per point, reused by the derivative passes.
-                k.value(st, x_ref);
+                k.value(w.st, x_ref);
             }
-        }
+            Ok(())
+        })?;
         self.assemble_values(v);
         Ok(())
     }
@@ -671,28 +741,38 @@ impl Problem for SampleOcp {
         jloc.fill(0.0);
         // Through the samples: adjoints of the objective terms on X̂ and x̄ mapped to the
         // blocks, and the sample columns of the next step's Jacobian group.
-        for s in 0..nh {
-            let st = &mut self.stages[s];
-            let last = s + 1 == nh;
+        let mut work = stage_work(&mut self.stages, &mut self.kernels, &mut self.steps);
+        let blocks = lanes::chop(grad, (0..nh).map(|s| bk.block_len(s)));
+        let mut groups = lay.groups(jloc).into_iter();
+        for (w, g) in work.iter_mut().zip(blocks) {
+            w.out = g;
+            w.grp = groups.next();
+        }
+        let res = self.lanes.run(&mut work, |w, _| {
+            let st = &mut *w.st;
+            let last = w.s + 1 == nh;
             st.sample_jacobians(!last || pc);
             st.psi.fill(0.0);
             if pc && last {
                 pc::terminal_adjoint(cfg, p, st);
             }
-            if let (CovarianceMode::Frobenius { weight }, false) = (cov, last) {
-                self.steps[s].add_penalty_adjoint(st, weight);
+            if let (CovarianceMode::Frobenius { weight }, Some(step)) = (cov, &w.step) {
+                step.add_penalty_adjoint(st, weight);
             }
             st.adjoint_from_psi();
-            if gem {
-                self.kernels[s].add_adjoint(st, &p.x_ref);
+            if let Some(k) = w.kernel.as_deref_mut() {
+                k.add_adjoint(st, &p.x_ref);
             }
-            let bo = bk.block_off(s);
-            st.add_gradient(&mut grad[bo..bo + st.nb()]);
-            if !last {
-                let mut grp = lay.group(jloc, s + 1);
-                self.steps[s].sample_jacobian(st, cov, &mut grp);
+            st.add_gradient(w.out);
+            if let (Some(step), Some(grp)) = (w.step.as_deref_mut(), w.grp.as_mut()) {
+                step.sample_jacobian(st, cov, grp);
             }
-        }
+            Ok(())
+        });
+        debug_assert!(res.is_ok(), "the first-order stage pass cannot fail");
+        drop(work);
+        let grad = &mut self.out.grad;
+        let jloc = &mut self.out.jac.local;
         // Direct terms: inputs, moments of the blocks, chance constraints, slacks.
         quad(&cfg.r, &v[0..nu], &p.u_trim, Some(&mut grad[0..nu]));
         for i in 1..nh {
@@ -735,42 +815,50 @@ impl Problem for SampleOcp {
         let m = lay.rows_per_step();
         let hloc = &mut self.out.hess.local;
         hloc.fill(0.0);
-        // The quadratic forms (n_x × n_x) on row 0 and rows ≥ 1 of X̂, per stage.
-        let mut s0 = vec![0.0; nx * nx];
-        let mut srest = vec![0.0; nx * nx];
         // Through the samples: the adjoint on X̂ of σ f + λᵀ g (multipliers of the next
         // step's rows and the objective's terms on this stage) with its quadratic forms, the
         // models' curvature, the Gauss–Newton-exact terms and the MMD's sample Hessian.
-        for s in 0..nh {
-            let st = &mut self.stages[s];
-            let last = s + 1 == nh;
-            let hoff = lay.hess_diag[s];
+        let mut work = stage_work(&mut self.stages, &mut self.kernels, &mut self.steps);
+        let diag = lanes::chop(hloc, (0..nh).map(|s| bk.block_len(s).pow(2)));
+        for (w, hb) in work.iter_mut().zip(diag) {
+            w.out = hb;
+        }
+        self.lanes.run(&mut work, |w, par| {
+            // The quadratic forms (n_x × n_x) on row 0 and rows ≥ 1 of X̂.
+            let mut s0 = vec![0.0; nx * nx];
+            let mut srest = vec![0.0; nx * nx];
+            let st = &mut *w.st;
+            let last = w.s + 1 == nh;
             st.psi.fill(0.0);
-            s0.fill(0.0);
-            srest.fill(0.0);
-            if !last {
-                let r0 = s * m;
-                self.steps[s].adjoint(st, cov, sigma, &lambda[r0..r0 + m], &mut srest);
+            if let Some(step) = &w.step {
+                let r0 = w.s * m;
+                step.adjoint(st, cov, sigma, &lambda[r0..r0 + m], &mut srest);
             }
             if pc && last {
                 pc::terminal_second_order(cfg, p, st, sigma, &mut s0, &mut srest);
             }
             add_rows_times_sym(&mut st.psi, &st.xhat, st.p, &srest, nx);
             st.adjoint_from_psi();
-            if gem {
-                self.kernels[s].add_scaled_adjoint(st, sigma);
+            if let Some(k) = &w.kernel {
+                k.add_scaled_adjoint(st, sigma);
             }
-            let nbs = st.nb();
-            let hb = &mut hloc[hoff..hoff + nbs * nbs];
-            st.add_model_hessian(models, hb)?;
+            let hb = &mut *w.out;
+            st.add_model_hessian(models, hb, par)?;
             if !last || pc {
                 st.add_pce_quadratic(hb, &s0, &srest);
             }
-            if gem {
-                self.kernels[s].add_hessian(st, &p.x_ref, sigma, hb);
+            if let Some(k) = w.kernel.as_deref_mut() {
+                k.add_hessian(st, &p.x_ref, sigma, hb);
             }
-            if let (CovarianceMode::Frobenius { weight }, false) = (cov, last) {
-                self.steps[s].add_penalty_gauss_newton(s, lay, weight, sigma, hloc);
+            Ok(())
+        })?;
+        drop(work);
+        let hloc = &mut self.out.hess.local;
+        // Frobenius mode: the penalty's Gauss–Newton terms couple neighbouring blocks, so
+        // they are added after the stage pass, in stage order.
+        if let CovarianceMode::Frobenius { weight } = cov {
+            for (s, step) in self.steps.iter().enumerate() {
+                step.add_penalty_gauss_newton(s, lay, weight, sigma, hloc);
             }
         }
         // Direct terms: inputs, chance constraints, the terms quadratic in L, PC costs.

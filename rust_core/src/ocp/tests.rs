@@ -925,3 +925,79 @@ fn sound_value_matches_direct_formula() -> R {
     assert!(SampleOcp::new(cfg, f, g, sets).is_err());
     Ok(())
 }
+
+/// The stage passes on several threads give the one-thread evaluation bit for bit, for both
+/// objectives, both covariance modes and the sound formulation, and bad thread counts are
+/// errors.
+#[test]
+fn threads_give_the_same_bits() -> R {
+    let cases = [
+        (SampleKind::Gem, CovarianceMode::Equality, false),
+        (
+            SampleKind::Gem,
+            CovarianceMode::Frobenius { weight: 3.0 },
+            false,
+        ),
+        (SampleKind::Pc, CovarianceMode::Equality, true),
+        (SampleKind::Gem, CovarianceMode::Equality, true),
+        (
+            SampleKind::Pc,
+            CovarianceMode::Frobenius { weight: 2.0 },
+            false,
+        ),
+    ];
+    for (k, (kind, cov, snd)) in cases.into_iter().enumerate() {
+        let seed = 300 + 10 * k as u64;
+        let (f, g) = small_models(seed);
+        let mut cfg = SampleOcpConfig::new(kind, boxes());
+        cfg.covariance = cov;
+        if snd {
+            sound(&mut cfg);
+        }
+        let sets = random_sample_sets(5, 5, 3, 7, 4, 2, seed + 1)?;
+        let mut one = SampleOcp::new(cfg.clone(), f.clone(), g.clone(), sets.clone())?;
+        let p = Rng::new(seed + 2).normals(9, 0.5);
+        one.set_parameters(&p[0..3], &p[3..6], &p[6..9])?;
+        let v = random_sample_point(&one, 0.5, seed + 3);
+        let lambda = Rng::new(seed + 4).normals(one.n_cons(), 1.0);
+        let mut want = Evaluation::new(&one);
+        one.eval_all(&v, 0.7, &lambda, &mut want)?;
+        for n in [2, 3, 5] {
+            let mut many = SampleOcp::new(cfg.clone(), f.clone(), g.clone(), sets.clone())?;
+            many.set_parameters(&p[0..3], &p[3..6], &p[6..9])?;
+            many.set_threads(n)?;
+            assert_eq!(many.threads(), n);
+            let mut got = Evaluation::new(&many);
+            many.eval_all(&v, 0.7, &lambda, &mut got)?;
+            let bits = |e: &Evaluation| -> Vec<u64> {
+                std::iter::once(e.f)
+                    .chain(e.g.iter().copied())
+                    .chain(e.grad.iter().copied())
+                    .chain(e.jac.iter().copied())
+                    .chain(e.hess.iter().copied())
+                    .map(f64::to_bits)
+                    .collect()
+            };
+            assert_eq!(
+                bits(&want),
+                bits(&got),
+                "{kind:?} {cov:?} sound={snd}, {n} threads"
+            );
+            let mut g = vec![0.0; many.n_cons()];
+            let w: Vec<f64> = v.iter().map(|x| x + 1e-3).collect();
+            let mut g1 = vec![0.0; one.n_cons()];
+            assert_eq!(
+                many.eval_f_g(&w, &mut g)?.to_bits(),
+                one.eval_f_g(&w, &mut g1)?.to_bits()
+            );
+            assert_eq!(g, g1);
+        }
+        let mut bad = SampleOcp::new(cfg, f, g, sets)?;
+        for n in [0, 6] {
+            let err = bad.set_threads(n).expect_err("out of range");
+            assert!(err.to_string().contains("threads"), "{err}");
+        }
+        assert_eq!(bad.threads(), 1);
+    }
+    Ok(())
+}

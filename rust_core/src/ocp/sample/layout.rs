@@ -238,6 +238,30 @@ impl Layout {
         }
     }
 
+    /// The Jacobian groups of steps 1..N−1, in step order, cut from `jloc` (they lie one after
+    /// the other from offset 0).
+    pub fn groups<'a>(&self, jloc: &'a mut [f64]) -> Vec<Group<'a>> {
+        let m = self.rows_per_step();
+        let lens: Vec<usize> = (1..self.horizon).map(|i| m * self.group_cols(i)).collect();
+        debug_assert!(lens
+            .iter()
+            .scan(0, |off, l| {
+                let at = *off;
+                *off += l;
+                Some(at)
+            })
+            .eq(self.jac_group.iter().copied()));
+        super::lanes::chop(jloc, lens)
+            .into_iter()
+            .enumerate()
+            .map(|(k, loc)| Group {
+                loc,
+                ncl: self.group_cols(k + 1),
+                nbp: self.b.block_len(k),
+            })
+            .collect()
+    }
+
     /// Per step i, a dense local buffer `rows × group_cols(i)`; listed entries are exactly the
     /// structural nonzeros of each row.
     fn jacobian_pattern(&mut self) -> Assembly {

@@ -17,6 +17,7 @@
 //! which keeps the `Σ_j H_j ⊗ ζ_jζ_jᵀ` structure.
 
 use super::super::linalg::{gemm, gemv_t, sum_first};
+use super::lanes::fork;
 use super::layout::Blk;
 use super::saturation::Saturation;
 use super::SampleSet;
@@ -247,8 +248,9 @@ impl Stage {
         x0: &[f64],
         blk: &[f64],
         with_jac: bool,
+        par: bool,
     ) -> Result<()> {
-        by_size!(self.b, |b| self.propagate_b(b, m, x0, blk, with_jac))
+        by_size!(self.b, |b| self.propagate_b(b, m, x0, blk, with_jac, par))
     }
 
     #[inline(always)]
@@ -259,6 +261,7 @@ impl Stage {
         x0: &[f64],
         blk: &[f64],
         with_jac: bool,
+        par: bool,
     ) -> Result<()> {
         let (n, n_w, gin) = (self.n, self.n_w, self.gin());
         let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
@@ -304,15 +307,24 @@ impl Stage {
                     drow[n_w + k] = self.xin[nxu * j + r];
                 }
             }
-            if with_jac {
-                m.fhat
-                    .forward_jacobian(&self.xin, n, &mut self.fy, &mut self.fj)?;
-                m.dec
-                    .forward_jacobian(&self.din, n, &mut self.gy, &mut self.gj)?;
+            // f̂ and the decoder are independent here (`par`: on two threads).
+            let (xin, din) = (&self.xin, &self.din);
+            let (fy, fj, gy, gj) = (&mut self.fy, &mut self.fj, &mut self.gy, &mut self.gj);
+            let (rf, rg) = if with_jac {
+                fork(
+                    par,
+                    || m.fhat.forward_jacobian(xin, n, fy, fj),
+                    || m.dec.forward_jacobian(din, n, gy, gj),
+                )
             } else {
-                m.fhat.forward(&self.xin, n, &mut self.fy)?;
-                m.dec.forward(&self.din, n, &mut self.gy)?;
-            }
+                fork(
+                    par,
+                    || m.fhat.forward(xin, n, fy),
+                    || m.dec.forward(din, n, gy),
+                )
+            };
+            rf?;
+            rg?;
             for j in 0..n {
                 for o in 0..nx {
                     self.xbar[nx * j + o] = match self.rmap[o] {
@@ -456,12 +468,19 @@ impl Stage {
     ///
     /// # Errors
     /// Model errors.
-    pub fn add_model_hessian(&mut self, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
-        by_size!(self.b, |b| self.add_model_hessian_b(b, m, hb))
+    /// `par`: f̂'s and the decoder's Hessians on two threads (inside a pool's task).
+    pub fn add_model_hessian(&mut self, m: Models<'_>, hb: &mut [f64], par: bool) -> Result<()> {
+        by_size!(self.b, |b| self.add_model_hessian_b(b, m, hb, par))
     }
 
     #[inline(always)]
-    fn add_model_hessian_b(&mut self, b: Blk, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
+    fn add_model_hessian_b(
+        &mut self,
+        b: Blk,
+        m: Models<'_>,
+        hb: &mut [f64],
+        par: bool,
+    ) -> Result<()> {
         let (n, n_w, gin) = (self.n, self.n_w, self.gin());
         let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
         let nr = self.res.len();
@@ -488,10 +507,15 @@ impl Stage {
                 self.lamg[nr * j + k] = self.lam[r * n + j];
             }
         }
-        m.fhat
-            .hessian_contracted(&self.xin, n, &self.lamf, &mut self.hf)?;
-        m.dec
-            .hessian_contracted(&self.din, n, &self.lamg, &mut self.hg)?;
+        let (xin, din, lamf, lamg) = (&self.xin, &self.din, &self.lamf, &self.lamg);
+        let (hf, hg) = (&mut self.hf, &mut self.hg);
+        let (rf, rg) = fork(
+            par,
+            || m.fhat.hessian_contracted(xin, n, lamf, hf),
+            || m.dec.hessian_contracted(din, n, lamg, hg),
+        );
+        rf?;
+        rg?;
         let hn = nxu * nxu;
         for j in 0..n {
             let hgj = &self.hg[j * gin * gin..(j + 1) * gin * gin];
