@@ -241,7 +241,7 @@ class SampleOcp(_CasadiExternal):
         """Threads of every evaluation's passes (1: the calling thread)."""
     def set_threads(self, n: int) -> None:
         """Run the passes on ``n`` threads (1 <= n <= horizon; ValueError otherwise): the
-        stages and their model evaluations as tasks of a pool of n threads. The results are
+        calling thread and n - 1 helpers take stages from a shared counter. The results are
         bitwise the same for every n (``gemsmpc.nlp.threads``)."""
     def n_vars(self) -> int: ...
     def n_cons(self) -> int: ...

@@ -2,8 +2,8 @@
 
 Given the decision vector, the stages of a sample NLP are independent: each propagates its
 samples from its own decision block. The Rust core runs every pass (values, first and
-second order) on "lanes" of contiguous stages, the first on the calling thread and the
-others on a small pool of its own (`rust_core/src/ocp/sample/lanes.rs`). Each stage writes
+second order) on the calling thread and `threads - 1` helper threads of the NLP, which take
+stages from a shared counter (`rust_core/src/ocp/sample/lanes.rs`). Each stage writes
 only its own outputs and every sum across stages is formed after the pass in stage order,
 so the evaluations, the solves and the closed loops are bitwise the same for every thread
 count: the count changes the wall time only.
@@ -14,9 +14,9 @@ count: the count changes the wall time only.
 - else 1 if `OMP_NUM_THREADS` is 1: the study's local process pool sets both (one process
   per core, so threads would only oversubscribe), and Dask's nannies set
   `OMP_NUM_THREADS=1` in their workers;
-- else the CPUs this process may run on, at most `AUTO_MAX` (2: measured on 2 cores; a
-  hand-off per pass costs more than a lane of a few stages buys beyond that) and at most
-  the horizon.
+- else the CPUs this process may run on, at most `AUTO_MAX` (2: what was measured, on 2
+  cores; the paper's horizon has one small and three equal stages, so a third thread has
+  little left to take) and at most the horizon.
 """
 
 from __future__ import annotations

@@ -510,9 +510,10 @@ impl SampleOcp {
         self.stages[0].set_decoder_residuals(&*self.dec, &self.params.x0)
     }
 
-    /// Runs the passes of every evaluation on `n` threads (its stages and their model
-    /// evaluations as tasks; 1, the default, runs them on the calling thread). The results are bitwise the same for
-    /// every n (module `lanes`); what n buys depends on the free cores.
+    /// Runs the passes of every evaluation on `n` threads (the calling one and n − 1
+    /// helpers taking stages; 1, the default, runs them on the calling thread). The
+    /// results are bitwise the same for every n (module `lanes`); what n buys depends on
+    /// the free cores.
     ///
     /// # Errors
     /// [`Error::InvalidArgument`] for n = 0, n above the horizon, or threads the operating
@@ -583,13 +584,7 @@ impl SampleOcp {
             };
             let bk = self.lay.b;
             let off = bk.block_off(s);
-            self.stages[s].propagate(
-                m,
-                &self.params.x0,
-                &v[off..off + bk.block_len(s)],
-                false,
-                false,
-            )?;
+            self.stages[s].propagate(m, &self.params.x0, &v[off..off + bk.block_len(s)], false)?;
         }
         Ok(self.stages[s].xbar.clone())
     }
@@ -714,9 +709,9 @@ impl Problem for SampleOcp {
         let (x0, x_ref) = (&self.params.x0, &self.params.x_ref);
         let bk = self.lay.b;
         let mut work = stage_work(&mut self.stages, &mut self.kernels, &mut self.steps);
-        self.lanes.run(&mut work, |w, par| {
+        self.lanes.run(&mut work, |w| {
             let off = bk.block_off(w.s);
-            w.st.propagate(m, x0, &v[off..off + bk.block_len(w.s)], with_jac, par)?;
+            w.st.propagate(m, x0, &v[off..off + bk.block_len(w.s)], with_jac)?;
             if let Some(k) = w.kernel.as_deref_mut() {
                 // The kernel matrix once per point, reused by the derivative passes.
                 k.value(w.st, x_ref);
@@ -748,7 +743,7 @@ impl Problem for SampleOcp {
             w.out = g;
             w.grp = groups.next();
         }
-        let res = self.lanes.run(&mut work, |w, _| {
+        let res = self.lanes.run(&mut work, |w| {
             let st = &mut *w.st;
             let last = w.s + 1 == nh;
             st.sample_jacobians(!last || pc);
@@ -823,7 +818,7 @@ impl Problem for SampleOcp {
         for (w, hb) in work.iter_mut().zip(diag) {
             w.out = hb;
         }
-        self.lanes.run(&mut work, |w, par| {
+        self.lanes.run(&mut work, |w| {
             // The quadratic forms (n_x × n_x) on row 0 and rows ≥ 1 of X̂.
             let mut s0 = vec![0.0; nx * nx];
             let mut srest = vec![0.0; nx * nx];
@@ -843,7 +838,7 @@ impl Problem for SampleOcp {
                 k.add_scaled_adjoint(st, sigma);
             }
             let hb = &mut *w.out;
-            st.add_model_hessian(models, hb, par)?;
+            st.add_model_hessian(models, hb)?;
             if !last || pc {
                 st.add_pce_quadratic(hb, &s0, &srest);
             }

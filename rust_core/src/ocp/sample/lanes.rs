@@ -2,33 +2,141 @@
 //!
 //! Given v, the stages are independent: stage s propagates its samples from its own decision
 //! block (stage 0 from x₀) and writes only its own outputs (its gradient block, the Jacobian
-//! group of step s + 1, its diagonal Hessian block, its kernel data); inside a stage the
-//! evaluations of f̂ and of the decoder are independent too. Every sum across stages is
-//! formed after a pass, in stage order, and every model evaluation computes each sample's
-//! numbers the same way whichever thread runs it. So a pass can run its stages as tasks,
-//! each forking its two model evaluations ([`fork`]), on a small thread pool, and the
-//! results are bitwise the same for any number of threads.
+//! group of step s + 1, its diagonal Hessian block, its kernel data). Every sum across
+//! stages is formed after a pass, in stage order. So the stages of a pass can run on
+//! several threads and the results are bitwise the same for any number of threads.
 //!
-//! Why tasks of stages and model calls, and not a parallel GEMM: the products are small
-//! (tens of samples, widths of tens), far below the size where splitting one product pays
-//! for the hand-off; and the paper's horizon has three equal stages and a small one, which
-//! two threads cannot share evenly by whole stages. Work stealing balances the tasks.
+//! How: the calling thread and `n − 1` helper threads take stages from a shared counter
+//! until none is left (self-scheduling). The caller never waits for a helper to *start*,
+//! only for the stages a helper has taken, so a pass is never slower than on one thread
+//! by more than the hand-off (a few atomic operations and, for a parked helper, one
+//! `unpark`). A helper spins for [`SPIN`] after its last stage, so the passes of one
+//! evaluation find it awake, and then parks. Measured on the engine's GEM-SMPC NLP on two
+//! cores (docs/controllers.md, "Evaluation threads"): a pool whose caller blocks until the
+//! workers have run everything (rayon's `install`) gained nothing once IPOPT's 0.5 ms of
+//! work separated the evaluations; a helper spinning through a whole solve (2 ms) made
+//! IPOPT's own time longer; 50 µs kept the evaluation's gain.
+//!
+//! Why stages and not a parallel GEMM: the products are small (tens of samples, widths of
+//! tens), far below the size where splitting one product pays for the hand-off.
+
+use std::cell::UnsafeCell;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering::SeqCst};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::{Error, Result};
 
+/// How long a helper spins for the next pass before it parks: the passes of one
+/// evaluation follow each other within microseconds; IPOPT's own work between
+/// evaluations (hundreds of microseconds) is left to a parked helper (module doc).
+pub const SPIN: Duration = Duration::from_micros(50);
+
+/// The work of one pass: `call(i)` for every i < n, each i claimed by exactly one thread.
+#[derive(Clone, Copy)]
+struct Job {
+    /// Type-erased `&(dyn Fn(usize) + Sync)`, valid while the pass runs (see `Shared::gen`).
+    call: *const (dyn Fn(usize) + Sync),
+    n: usize,
+}
+
+/// What the caller and the helpers share.
+struct Shared {
+    /// The pass's number, bumped to publish a job and bumped again to close it. A helper
+    /// enters a pass (`inside`) only while its number is current, and the caller returns
+    /// only once no helper is inside: so no helper touches a job after its pass.
+    gen: AtomicU64,
+    /// The current job; written by the caller only while no helper is inside.
+    job: UnsafeCell<Job>,
+    /// Next index to claim.
+    next: AtomicUsize,
+    /// Indices finished.
+    done: AtomicUsize,
+    /// Helpers inside the current pass.
+    inside: AtomicUsize,
+    /// Helpers about to park or parked.
+    sleeping: AtomicUsize,
+    /// Whether a call panicked in this pass.
+    panicked: AtomicBool,
+    stop: AtomicBool,
+}
+
+// SAFETY: `job` is written only by the caller while no helper is inside a pass and read by
+// helpers only inside one (the protocol of `gen`/`inside`); the job's pointee is Sync.
+unsafe impl Sync for Shared {}
+unsafe impl Send for Shared {}
+
+fn nothing(_: usize) {}
+
+impl Shared {
+    /// Claims and runs indices of `job` until none is left.
+    fn work(&self, job: Job) {
+        loop {
+            let i = self.next.fetch_add(1, SeqCst);
+            if i >= job.n {
+                return;
+            }
+            // SAFETY: the pass is open (caller: it is running it; helper: it is inside).
+            let f = unsafe { &*job.call };
+            if catch_unwind(AssertUnwindSafe(|| f(i))).is_err() {
+                self.panicked.store(true, SeqCst);
+            }
+            self.done.fetch_add(1, SeqCst);
+        }
+    }
+
+    fn helper(&self) {
+        let mut seen = self.gen.load(SeqCst);
+        let mut idle = Instant::now();
+        loop {
+            if self.stop.load(SeqCst) {
+                return;
+            }
+            let g = self.gen.load(SeqCst);
+            if g != seen && g % 2 == 1 {
+                // An open pass: enter, and check it is still open.
+                self.inside.fetch_add(1, SeqCst);
+                if self.gen.load(SeqCst) == g {
+                    // SAFETY: inside an open pass the caller does not write the job.
+                    let job = unsafe { *self.job.get() };
+                    self.work(job);
+                }
+                self.inside.fetch_sub(1, SeqCst);
+                seen = g;
+                idle = Instant::now();
+                continue;
+            }
+            if idle.elapsed() < SPIN {
+                std::hint::spin_loop();
+                continue;
+            }
+            self.sleeping.fetch_add(1, SeqCst);
+            let g2 = self.gen.load(SeqCst);
+            if g2 == g && !self.stop.load(SeqCst) {
+                std::thread::park();
+            }
+            self.sleeping.fetch_sub(1, SeqCst);
+            idle = Instant::now();
+        }
+    }
+}
+
 /// The threads of one NLP's passes.
 pub(super) struct Lanes {
-    /// The pool (None: one thread, the calling one).
-    pool: Option<rayon::ThreadPool>,
+    shared: Arc<Shared>,
+    helpers: Vec<JoinHandle<()>>,
 }
 
 impl Lanes {
     /// Every pass on the calling thread.
     pub fn one() -> Self {
-        Lanes { pool: None }
+        Lanes::with_helpers(0).expect("no thread to start")
     }
 
-    /// `n` threads (1 ≤ n ≤ `max`, the number of stages).
+    /// `n` threads, the calling one and n − 1 helpers (1 ≤ n ≤ `max`, the number of
+    /// stages).
     ///
     /// # Errors
     /// [`Error::InvalidArgument`] for n = 0 or n above `max`, or when the operating system
@@ -39,59 +147,127 @@ impl Lanes {
                 "threads: between 1 and the number of stages ({max}), got {n}"
             )));
         }
-        if n == 1 {
-            return Ok(Lanes::one());
+        Lanes::with_helpers(n - 1)
+    }
+
+    fn with_helpers(k: usize) -> Result<Self> {
+        let noop: &'static (dyn Fn(usize) + Sync) = &nothing;
+        let shared = Arc::new(Shared {
+            gen: AtomicU64::new(0),
+            job: UnsafeCell::new(Job { call: noop, n: 0 }),
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            inside: AtomicUsize::new(0),
+            sleeping: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+        });
+        let mut lanes = Lanes {
+            shared,
+            helpers: Vec::with_capacity(k),
+        };
+        for h in 0..k {
+            let sh = Arc::clone(&lanes.shared);
+            let t = std::thread::Builder::new()
+                .name(format!("gemsmpc-lane-{}", h + 1))
+                .spawn(move || sh.helper())
+                .map_err(|e| {
+                    Error::InvalidArgument(format!("threads: cannot start {}: {e}", k + 1))
+                })?;
+            lanes.helpers.push(t); // on an error, Drop stops the ones started
         }
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .thread_name(|k| format!("gemsmpc-lane-{k}"))
-            .build()
-            .map_err(|e| Error::InvalidArgument(format!("threads: cannot start {n}: {e}")))?;
-        Ok(Lanes { pool: Some(pool) })
+        Ok(lanes)
     }
 
     /// Number of threads.
     pub fn count(&self) -> usize {
-        self.pool.as_ref().map_or(1, |p| p.current_num_threads())
+        self.helpers.len() + 1
     }
 
-    /// Runs `f(item, par)` for every item (one per stage); `par` says whether `f` runs on
-    /// the pool (then [`fork`] with it runs its two closures in parallel). Returns the error
-    /// of the lowest-numbered item that failed.
+    /// Runs `f(item)` for every item (one per stage), on this thread and the helpers.
+    /// Returns the error of the lowest-numbered item that failed; a panic in `f` is an
+    /// [`Error::Numerical`].
     pub fn run<T, F>(&self, items: &mut [T], f: F) -> Result<()>
     where
         T: Send,
-        F: Fn(&mut T, bool) -> Result<()> + Sync,
+        F: Fn(&mut T) -> Result<()> + Sync,
     {
-        let Some(pool) = &self.pool else {
+        if self.helpers.is_empty() {
             // As the loop it replaces: stop at the first error.
-            return items.iter_mut().try_for_each(|it| f(it, false));
+            return items.iter_mut().try_for_each(&f);
+        }
+        let n = items.len();
+        let mut results: Vec<Result<()>> = (0..n).map(|_| Ok(())).collect();
+        let (ip, rp) = (Ptr(items.as_mut_ptr()), Ptr(results.as_mut_ptr()));
+        let call = |i: usize| {
+            // SAFETY: each i < n is claimed by exactly one thread (`next`), and `items`
+            // and `results` outlive the pass (run returns after it is closed).
+            let (it, res) = unsafe { (&mut *ip.at(i), &mut *rp.at(i)) };
+            *res = f(it);
         };
-        let mut results: Vec<Result<()>> = (0..items.len()).map(|_| Ok(())).collect();
-        let f = &f;
-        pool.install(|| {
-            rayon::scope(|scope| {
-                for (it, res) in items.iter_mut().zip(results.iter_mut()) {
-                    scope.spawn(move |_| *res = f(it, true));
-                }
-            })
-        });
+        let call: &(dyn Fn(usize) + Sync) = &call;
+        let sh = &*self.shared;
+        // Open the pass. No helper is inside (the last pass waited for them).
+        // SAFETY: the pointer is used only while this pass is open; the lifetime is erased
+        // to store it, and the pass is closed before `call` goes out of scope.
+        let erased: *const (dyn Fn(usize) + Sync + 'static) = unsafe { std::mem::transmute(call) };
+        unsafe {
+            *sh.job.get() = Job { call: erased, n };
+        }
+        sh.next.store(0, SeqCst);
+        sh.done.store(0, SeqCst);
+        sh.panicked.store(false, SeqCst);
+        let open = sh.gen.fetch_add(1, SeqCst) + 1; // odd: open
+        debug_assert_eq!(open % 2, 1);
+        if sh.sleeping.load(SeqCst) > 0 {
+            for t in &self.helpers {
+                t.thread().unpark();
+            }
+        }
+        sh.work(Job { call: erased, n });
+        while sh.done.load(SeqCst) < n {
+            std::hint::spin_loop();
+        }
+        // Close the pass and wait for every helper that entered it to leave.
+        sh.gen.fetch_add(1, SeqCst);
+        while sh.inside.load(SeqCst) > 0 {
+            std::hint::spin_loop();
+        }
+        if sh.panicked.load(SeqCst) {
+            return Err(Error::Numerical(
+                "a stage of the NLP evaluation panicked".to_string(),
+            ));
+        }
         results.into_iter().collect()
     }
 }
 
-/// `(a(), b())`, in parallel on the current pool when `par` (inside [`Lanes::run`]).
-pub(super) fn fork<A, B, RA, RB>(par: bool, a: A, b: B) -> (RA, RB)
-where
-    A: FnOnce() -> RA + Send,
-    B: FnOnce() -> RB + Send,
-    RA: Send,
-    RB: Send,
-{
-    if par {
-        rayon::join(a, b)
-    } else {
-        (a(), b())
+impl Drop for Lanes {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, SeqCst);
+        for t in self.helpers.drain(..) {
+            t.thread().unpark();
+            let _ = t.join();
+        }
+    }
+}
+
+/// A raw pointer that may cross threads (the claims make each element's use exclusive).
+struct Ptr<T>(*mut T);
+impl<T> Clone for Ptr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Ptr<T> {}
+// SAFETY: see `Lanes::run`: each element is used by one thread at a time.
+unsafe impl<T: Send> Sync for Ptr<T> {}
+unsafe impl<T: Send> Send for Ptr<T> {}
+impl<T> Ptr<T> {
+    /// Element i (i < the slice's length).
+    fn at(self, i: usize) -> *mut T {
+        // SAFETY: callers pass i < n, the length of the slice the pointer came from.
+        unsafe { self.0.add(i) }
     }
 }
 
@@ -115,18 +291,19 @@ mod tests {
         for n in [1, 2, 3] {
             let lanes = Lanes::new(n, 9).expect("lanes");
             assert_eq!(lanes.count(), n);
+            for round in 0..200 {
+                let mut items: Vec<(usize, usize)> = (0..9).map(|i| (i, 0)).collect();
+                lanes
+                    .run(&mut items, |it| {
+                        it.1 += it.0 * 10 + 1;
+                        Ok(())
+                    })
+                    .expect("run");
+                assert!(items.iter().all(|&(i, v)| v == 10 * i + 1), "round {round}");
+            }
             let mut items: Vec<(usize, usize)> = (0..9).map(|i| (i, 0)).collect();
-            lanes
-                .run(&mut items, |it, par| {
-                    assert_eq!(par, n > 1);
-                    let (x, y) = fork(par, || it.0 * 10, || 1);
-                    it.1 += x + y;
-                    Ok(())
-                })
-                .expect("run");
-            assert!(items.iter().all(|&(i, v)| v == 10 * i + 1));
             let err = lanes
-                .run(&mut items, |it, _| {
+                .run(&mut items, |it| {
                     if it.0 >= 3 {
                         Err(Error::InvalidArgument(format!("stage {}", it.0)))
                     } else {
@@ -136,6 +313,37 @@ mod tests {
                 .expect_err("stages 3.. fail");
             assert!(err.to_string().contains("stage 3"), "{err}");
         }
+    }
+
+    #[test]
+    fn a_parked_helper_is_woken_and_a_panic_is_an_error() {
+        let lanes = Lanes::new(2, 4).expect("lanes");
+        std::thread::sleep(SPIN * 3); // the helper parks
+        let mut items = vec![0usize; 4];
+        lanes
+            .run(&mut items, |x| {
+                *x += 1;
+                Ok(())
+            })
+            .expect("run");
+        assert_eq!(items, vec![1; 4]);
+        let err = lanes
+            .run(&mut items, |x| {
+                if *x == 1 {
+                    panic!("boom");
+                }
+                Ok(())
+            })
+            .expect_err("a panic");
+        assert!(matches!(err, Error::Numerical(_)), "{err}");
+        // the lanes still work after it
+        lanes
+            .run(&mut items, |x| {
+                *x = 7;
+                Ok(())
+            })
+            .expect("run");
+        assert_eq!(items, vec![7; 4]);
     }
 
     #[test]

@@ -17,7 +17,6 @@
 //! which keeps the `Σ_j H_j ⊗ ζ_jζ_jᵀ` structure.
 
 use super::super::linalg::{gemm, gemv_t, sum_first};
-use super::lanes::fork;
 use super::layout::Blk;
 use super::saturation::Saturation;
 use super::SampleSet;
@@ -248,9 +247,8 @@ impl Stage {
         x0: &[f64],
         blk: &[f64],
         with_jac: bool,
-        par: bool,
     ) -> Result<()> {
-        by_size!(self.b, |b| self.propagate_b(b, m, x0, blk, with_jac, par))
+        by_size!(self.b, |b| self.propagate_b(b, m, x0, blk, with_jac))
     }
 
     #[inline(always)]
@@ -261,7 +259,6 @@ impl Stage {
         x0: &[f64],
         blk: &[f64],
         with_jac: bool,
-        par: bool,
     ) -> Result<()> {
         let (n, n_w, gin) = (self.n, self.n_w, self.gin());
         let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
@@ -307,24 +304,15 @@ impl Stage {
                     drow[n_w + k] = self.xin[nxu * j + r];
                 }
             }
-            // f̂ and the decoder are independent here (`par`: on two threads).
-            let (xin, din) = (&self.xin, &self.din);
-            let (fy, fj, gy, gj) = (&mut self.fy, &mut self.fj, &mut self.gy, &mut self.gj);
-            let (rf, rg) = if with_jac {
-                fork(
-                    par,
-                    || m.fhat.forward_jacobian(xin, n, fy, fj),
-                    || m.dec.forward_jacobian(din, n, gy, gj),
-                )
+            if with_jac {
+                m.fhat
+                    .forward_jacobian(&self.xin, n, &mut self.fy, &mut self.fj)?;
+                m.dec
+                    .forward_jacobian(&self.din, n, &mut self.gy, &mut self.gj)?;
             } else {
-                fork(
-                    par,
-                    || m.fhat.forward(xin, n, fy),
-                    || m.dec.forward(din, n, gy),
-                )
-            };
-            rf?;
-            rg?;
+                m.fhat.forward(&self.xin, n, &mut self.fy)?;
+                m.dec.forward(&self.din, n, &mut self.gy)?;
+            }
             for j in 0..n {
                 for o in 0..nx {
                     self.xbar[nx * j + o] = match self.rmap[o] {
@@ -468,19 +456,12 @@ impl Stage {
     ///
     /// # Errors
     /// Model errors.
-    /// `par`: f̂'s and the decoder's Hessians on two threads (inside a pool's task).
-    pub fn add_model_hessian(&mut self, m: Models<'_>, hb: &mut [f64], par: bool) -> Result<()> {
-        by_size!(self.b, |b| self.add_model_hessian_b(b, m, hb, par))
+    pub fn add_model_hessian(&mut self, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
+        by_size!(self.b, |b| self.add_model_hessian_b(b, m, hb))
     }
 
     #[inline(always)]
-    fn add_model_hessian_b(
-        &mut self,
-        b: Blk,
-        m: Models<'_>,
-        hb: &mut [f64],
-        par: bool,
-    ) -> Result<()> {
+    fn add_model_hessian_b(&mut self, b: Blk, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
         let (n, n_w, gin) = (self.n, self.n_w, self.gin());
         let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
         let nr = self.res.len();
@@ -507,15 +488,10 @@ impl Stage {
                 self.lamg[nr * j + k] = self.lam[r * n + j];
             }
         }
-        let (xin, din, lamf, lamg) = (&self.xin, &self.din, &self.lamf, &self.lamg);
-        let (hf, hg) = (&mut self.hf, &mut self.hg);
-        let (rf, rg) = fork(
-            par,
-            || m.fhat.hessian_contracted(xin, n, lamf, hf),
-            || m.dec.hessian_contracted(din, n, lamg, hg),
-        );
-        rf?;
-        rg?;
+        m.fhat
+            .hessian_contracted(&self.xin, n, &self.lamf, &mut self.hf)?;
+        m.dec
+            .hessian_contracted(&self.din, n, &self.lamg, &mut self.hg)?;
         let hn = nxu * nxu;
         for j in 0..n {
             let hgj = &self.hg[j * gin * gin..(j + 1) * gin * gin];
