@@ -63,7 +63,7 @@ use lanes::Lanes;
 use layout::Group;
 use layout::Layout;
 use moments::Step;
-use propagation::{Models, Stage};
+use propagation::{ModelCall, Models, Stage};
 use saturation::Saturation;
 use tri::{add_gram_l_hessian, add_rows_times_sym, pce_moments};
 
@@ -708,10 +708,22 @@ impl Problem for SampleOcp {
         };
         let (x0, x_ref) = (&self.params.x0, &self.params.x_ref);
         let bk = self.lay.b;
+        // The model inputs (cheap, here), every model evaluation of every stage side by
+        // side, then each stage's samples, PCE coefficients and kernel matrix.
+        for (s, st) in self.stages.iter_mut().enumerate() {
+            let off = bk.block_off(s);
+            st.prepare_inputs(x0, &v[off..off + bk.block_len(s)]);
+        }
+        let mut calls: Vec<ModelCall<'_>> = self
+            .stages
+            .iter_mut()
+            .flat_map(|st| st.forward_calls(m, with_jac))
+            .collect();
+        self.lanes.run(&mut calls, ModelCall::run)?;
+        drop(calls);
         let mut work = stage_work(&mut self.stages, &mut self.kernels, &mut self.steps);
         self.lanes.run(&mut work, |w| {
-            let off = bk.block_off(w.s);
-            w.st.propagate(m, x0, &v[off..off + bk.block_len(w.s)], with_jac)?;
+            w.st.finish_propagate()?;
             if let Some(k) = w.kernel.as_deref_mut() {
                 // The kernel matrix once per point, reused by the derivative passes.
                 k.value(w.st, x_ref);
@@ -813,20 +825,18 @@ impl Problem for SampleOcp {
         // Through the samples: the adjoint on X̂ of σ f + λᵀ g (multipliers of the next
         // step's rows and the objective's terms on this stage) with its quadratic forms, the
         // models' curvature, the Gauss–Newton-exact terms and the MMD's sample Hessian.
-        let mut work = stage_work(&mut self.stages, &mut self.kernels, &mut self.steps);
-        let diag = lanes::chop(hloc, (0..nh).map(|s| bk.block_len(s).pow(2)));
-        for (w, hb) in work.iter_mut().zip(diag) {
-            w.out = hb;
-        }
-        self.lanes.run(&mut work, |w| {
+        // Per stage (cheap, here): the adjoint on X̂ and the samples, and the models'
+        // multipliers; then every model Hessian of every stage side by side; then each
+        // stage's block.
+        let mut forms = Vec::with_capacity(nh);
+        for (s, st) in self.stages.iter_mut().enumerate() {
+            let last = s + 1 == nh;
             // The quadratic forms (n_x × n_x) on row 0 and rows ≥ 1 of X̂.
             let mut s0 = vec![0.0; nx * nx];
             let mut srest = vec![0.0; nx * nx];
-            let st = &mut *w.st;
-            let last = w.s + 1 == nh;
             st.psi.fill(0.0);
-            if let Some(step) = &w.step {
-                let r0 = w.s * m;
+            if let Some(step) = self.steps.get(s) {
+                let r0 = s * m;
                 step.adjoint(st, cov, sigma, &lambda[r0..r0 + m], &mut srest);
             }
             if pc && last {
@@ -834,13 +844,32 @@ impl Problem for SampleOcp {
             }
             add_rows_times_sym(&mut st.psi, &st.xhat, st.p, &srest, nx);
             st.adjoint_from_psi();
-            if let Some(k) = &w.kernel {
+            if let Some(k) = self.kernels.get(s) {
                 k.add_scaled_adjoint(st, sigma);
             }
+            st.prepare_model_hessian();
+            forms.push((s0, srest));
+        }
+        let mut calls: Vec<ModelCall<'_>> = self
+            .stages
+            .iter_mut()
+            .flat_map(|st| st.hessian_calls(models))
+            .collect();
+        self.lanes.run(&mut calls, ModelCall::run)?;
+        drop(calls);
+        let mut work = stage_work(&mut self.stages, &mut self.kernels, &mut self.steps);
+        let diag = lanes::chop(hloc, (0..nh).map(|s| bk.block_len(s).pow(2)));
+        for (w, hb) in work.iter_mut().zip(diag) {
+            w.out = hb;
+        }
+        self.lanes.run(&mut work, |w| {
+            let (s0, srest) = &forms[w.s];
+            let st = &mut *w.st;
+            let last = w.s + 1 == nh;
             let hb = &mut *w.out;
-            st.add_model_hessian(models, hb)?;
+            st.finish_model_hessian(hb);
             if !last || pc {
-                st.add_pce_quadratic(hb, &s0, &srest);
+                st.add_pce_quadratic(hb, s0, srest);
             }
             if let Some(k) = w.kernel.as_deref_mut() {
                 k.add_hessian(st, &p.x_ref, sigma, hb);

@@ -2,11 +2,16 @@
 //!
 //! Given v, the stages are independent: stage s propagates its samples from its own decision
 //! block (stage 0 from x₀) and writes only its own outputs (its gradient block, the Jacobian
-//! group of step s + 1, its diagonal Hessian block, its kernel data). Every sum across
-//! stages is formed after a pass, in stage order. So the stages of a pass can run on
-//! several threads and the results are bitwise the same for any number of threads.
+//! group of step s + 1, its diagonal Hessian block, its kernel data), and inside a stage the
+//! evaluations of f̂ and of the decoder are independent too. Every sum across stages is
+//! formed after a pass, in stage order. So a pass can run its items (the model evaluations
+//! of all stages, then the stages' own work) on several threads and the results are bitwise
+//! the same for any number of threads. Items of model calls balance the paper's horizon of
+//! one small and three equal stages, which whole stages on two threads could not (measured
+//! in `benches/ocp.rs`: GEM's eval_all on two threads 0.58–0.62 of one thread's, against
+//! 0.63–0.70 with whole stages).
 //!
-//! How: the calling thread and `n − 1` helper threads take stages from a shared counter
+//! How: the calling thread and `n − 1` helper threads take items from a shared counter
 //! until none is left (self-scheduling). The caller never waits for a helper to *start*,
 //! only for the stages a helper has taken, so a pass is never slower than on one thread
 //! by more than the hand-off (a few atomic operations and, for a parked helper, one
@@ -184,7 +189,7 @@ impl Lanes {
         self.helpers.len() + 1
     }
 
-    /// Runs `f(item)` for every item (one per stage), on this thread and the helpers.
+    /// Runs `f(item)` for every item, on this thread and the helpers.
     /// Returns the error of the lowest-numbered item that failed; a panic in `f` is an
     /// [`Error::Numerical`].
     pub fn run<T, F>(&self, items: &mut [T], f: F) -> Result<()>
@@ -193,7 +198,7 @@ impl Lanes {
         F: Fn(&mut T) -> Result<()> + Sync,
     {
         if self.helpers.is_empty() {
-            // As the loop it replaces: stop at the first error.
+            // As a plain loop: stop at the first error.
             return items.iter_mut().try_for_each(&f);
         }
         let n = items.len();

@@ -34,6 +34,59 @@ pub(super) struct Models<'a> {
     pub dec: &'a dyn BatchModel,
 }
 
+/// One model evaluation of a stage on borrowed buffers: a parallel pass runs the calls of
+/// all stages side by side (each writes only its own outputs).
+pub(super) enum ModelCall<'a> {
+    /// `y = model(x)` for n rows, and the input Jacobians if `jac`.
+    Forward {
+        model: &'a dyn BatchModel,
+        x: &'a [f64],
+        n: usize,
+        y: &'a mut [f64],
+        jac: Option<&'a mut [f64]>,
+    },
+    /// The contracted Hessians `h[j] = Σ_o lam[j, o] ∇²y_o(x_j)` for n rows.
+    Hessian {
+        model: &'a dyn BatchModel,
+        x: &'a [f64],
+        n: usize,
+        lam: &'a [f64],
+        h: &'a mut [f64],
+    },
+}
+
+impl ModelCall<'_> {
+    /// Runs the evaluation (the buffers hold at least n rows: the stage sized them).
+    ///
+    /// # Errors
+    /// Model errors.
+    pub fn run(&mut self) -> Result<()> {
+        match self {
+            ModelCall::Forward {
+                model,
+                x,
+                n,
+                y,
+                jac: Some(jac),
+            } => model.forward_jacobian(x, *n, y, jac),
+            ModelCall::Forward {
+                model,
+                x,
+                n,
+                y,
+                jac: None,
+            } => model.forward(x, *n, y),
+            ModelCall::Hessian {
+                model,
+                x,
+                n,
+                lam,
+                h,
+            } => model.hessian_contracted(x, *n, lam, h),
+        }
+    }
+}
+
 /// The data and scratch of one stage: its draws, the propagated samples and their
 /// derivatives. Sizes: n draws, P basis functions, nb block entries (n_u at stage 0,
 /// [`Blk::nb`] after), `ne` model evaluations of f̂ (1 at stage 0, where all samples share
@@ -237,7 +290,9 @@ impl Stage {
     }
 
     /// The samples of the stage and their PCE coefficients, from block `blk` (ũ₀ at stage 0,
-    /// with the state x₀); model Jacobians too if `with_jac`.
+    /// with the state x₀); model Jacobians too if `with_jac`. The three phases in order:
+    /// [`Stage::prepare_inputs`], the [`Stage::forward_calls`], [`Stage::finish_propagate`]
+    /// (a parallel pass runs the model calls of all stages between the other two).
     ///
     /// # Errors
     /// Model errors, non-finite samples.
@@ -248,78 +303,107 @@ impl Stage {
         blk: &[f64],
         with_jac: bool,
     ) -> Result<()> {
-        by_size!(self.b, |b| self.propagate_b(b, m, x0, blk, with_jac))
+        self.prepare_inputs(x0, blk);
+        for mut call in self.forward_calls(m, with_jac) {
+            call.run()?;
+        }
+        self.finish_propagate()
+    }
+
+    /// The model inputs of the samples from block `blk` (and x₀ at stage 0).
+    pub fn prepare_inputs(&mut self, x0: &[f64], blk: &[f64]) {
+        by_size!(self.b, |b| self.prepare_inputs_b(b, x0, blk))
     }
 
     #[inline(always)]
-    fn propagate_b(
-        &mut self,
-        b: Blk,
-        m: Models<'_>,
-        x0: &[f64],
-        blk: &[f64],
-        with_jac: bool,
-    ) -> Result<()> {
+    fn prepare_inputs_b(&mut self, b: Blk, x0: &[f64], blk: &[f64]) {
         let (n, n_w, gin) = (self.n, self.n_w, self.gin());
         let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
-        let nr = self.res.len();
         if self.first {
             self.xin[..nx].copy_from_slice(x0);
             self.xin[nx..nxu].copy_from_slice(blk);
-            if with_jac {
-                m.fhat
-                    .forward_jacobian(&self.xin, 1, &mut self.fy, &mut self.fj)?;
-            } else {
-                m.fhat.forward(&self.xin, 1, &mut self.fy)?;
+            return;
+        }
+        for (k, &(r, c)) in self.entry.iter().enumerate() {
+            self.theta[nz * r + c] = blk[k];
+        }
+        for j in 0..n {
+            let zt = &self.zeta[nz * j..nz * (j + 1)];
+            for r in 0..nxu {
+                let th = &self.theta[nz * r..nz * (r + 1)];
+                self.xin[nxu * j + r] = sum_first(nz, |c| th[c] * zt[c]);
             }
-            for j in 0..n {
-                for o in 0..nx {
-                    self.xbar[nx * j + o] = match self.rmap[o] {
-                        Some(k) => self.fy[o] + self.gy[nr * j + k],
-                        None => self.fy[o],
-                    };
+            if let Some(sat) = &self.sat {
+                for r in 0..nu {
+                    let (v, d1, d2) = sat.eval(r, self.xin[nxu * j + nx + r]);
+                    self.xin[nxu * j + nx + r] = v;
+                    self.sd1[nu * j + r] = d1;
+                    self.sd2[nu * j + r] = d2;
                 }
             }
-        } else {
-            for (k, &(r, c)) in self.entry.iter().enumerate() {
-                self.theta[nz * r + c] = blk[k];
+            let drow = &mut self.din[j * gin..(j + 1) * gin];
+            drow[..n_w].copy_from_slice(&self.w[j * n_w..(j + 1) * n_w]);
+            for (k, &r) in self.res.iter().enumerate() {
+                drow[n_w + k] = self.xin[nxu * j + r];
             }
-            for j in 0..n {
-                let zt = &self.zeta[nz * j..nz * (j + 1)];
-                for r in 0..nxu {
-                    let th = &self.theta[nz * r..nz * (r + 1)];
-                    self.xin[nxu * j + r] = sum_first(nz, |c| th[c] * zt[c]);
-                }
-                if let Some(sat) = &self.sat {
-                    for r in 0..nu {
-                        let (v, d1, d2) = sat.eval(r, self.xin[nxu * j + nx + r]);
-                        self.xin[nxu * j + nx + r] = v;
-                        self.sd1[nu * j + r] = d1;
-                        self.sd2[nu * j + r] = d2;
-                    }
-                }
-                let drow = &mut self.din[j * gin..(j + 1) * gin];
-                drow[..n_w].copy_from_slice(&self.w[j * n_w..(j + 1) * n_w]);
-                for (k, &r) in self.res.iter().enumerate() {
-                    drow[n_w + k] = self.xin[nxu * j + r];
-                }
-            }
-            if with_jac {
-                m.fhat
-                    .forward_jacobian(&self.xin, n, &mut self.fy, &mut self.fj)?;
-                m.dec
-                    .forward_jacobian(&self.din, n, &mut self.gy, &mut self.gj)?;
-            } else {
-                m.fhat.forward(&self.xin, n, &mut self.fy)?;
-                m.dec.forward(&self.din, n, &mut self.gy)?;
-            }
-            for j in 0..n {
-                for o in 0..nx {
-                    self.xbar[nx * j + o] = match self.rmap[o] {
-                        Some(k) => self.fy[nx * j + o] + self.gy[nr * j + k],
-                        None => self.fy[nx * j + o],
-                    };
-                }
+        }
+    }
+
+    /// The model evaluations of the values pass (after [`Stage::prepare_inputs`]): f̂ at
+    /// one point at stage 0 (the decoder's residuals are those of x₀, computed when it was
+    /// set), else f̂ and the decoder at the n samples; with Jacobians if `with_jac`.
+    pub fn forward_calls<'a>(&'a mut self, m: Models<'a>, with_jac: bool) -> Vec<ModelCall<'a>> {
+        let ne = if self.first { 1 } else { self.n };
+        let Stage {
+            xin,
+            din,
+            fy,
+            fj,
+            gy,
+            gj,
+            ..
+        } = self;
+        let f = ModelCall::Forward {
+            model: m.fhat,
+            x: xin,
+            n: ne,
+            y: fy,
+            jac: with_jac.then_some(&mut fj[..]),
+        };
+        if self.first {
+            return vec![f];
+        }
+        let g = ModelCall::Forward {
+            model: m.dec,
+            x: din,
+            n: ne,
+            y: gy,
+            jac: with_jac.then_some(&mut gj[..]),
+        };
+        vec![f, g]
+    }
+
+    /// The samples and their PCE coefficients from the model outputs (after the
+    /// [`Stage::forward_calls`]).
+    ///
+    /// # Errors
+    /// Non-finite samples.
+    pub fn finish_propagate(&mut self) -> Result<()> {
+        by_size!(self.b, |b| self.finish_propagate_b(b))
+    }
+
+    #[inline(always)]
+    fn finish_propagate_b(&mut self, b: Blk) -> Result<()> {
+        let (n, nx) = (self.n, b.nx);
+        let nr = self.res.len();
+        let first = self.first;
+        for j in 0..n {
+            let fo = if first { 0 } else { nx * j };
+            for o in 0..nx {
+                self.xbar[nx * j + o] = match self.rmap[o] {
+                    Some(k) => self.fy[fo + o] + self.gy[nr * j + k],
+                    None => self.fy[fo + o],
+                };
             }
         }
         check_finite("propagated samples", &self.xbar)?;
@@ -452,34 +536,20 @@ impl Stage {
         );
     }
 
-    /// `hb += ∂²(lamᵀ x̄)/∂(block)²` through the models (hb: nb × nb row-major).
-    ///
-    /// # Errors
-    /// Model errors.
-    pub fn add_model_hessian(&mut self, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
-        by_size!(self.b, |b| self.add_model_hessian_b(b, m, hb))
-    }
-
-    #[inline(always)]
-    fn add_model_hessian_b(&mut self, b: Blk, m: Models<'_>, hb: &mut [f64]) -> Result<()> {
-        let (n, n_w, gin) = (self.n, self.n_w, self.gin());
-        let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
+    /// Second order, `hb += ∂²(lamᵀ x̄)/∂(block)²` through the models (hb: nb × nb
+    /// row-major) in three phases: this one (the models' multipliers from the sample
+    /// adjoint `lam`: per sample, sample-major, or at stage 0, where f̂ is evaluated once,
+    /// their sums), the [`Stage::hessian_calls`], then [`Stage::finish_model_hessian`]. A
+    /// pass runs the model calls of all stages side by side between the other two.
+    pub fn prepare_model_hessian(&mut self) {
+        let (n, nx) = (self.n, self.b.nx);
         let nr = self.res.len();
         if self.first {
-            // One f̂ evaluation: the multipliers of all samples add up.
             for o in 0..nx {
                 self.lamf[o] = self.lam[o * n..(o + 1) * n].iter().sum();
             }
-            m.fhat
-                .hessian_contracted(&self.xin, 1, &self.lamf[..nx], &mut self.hf)?;
-            for k in 0..nu {
-                for k2 in 0..nu {
-                    hb[nu * k + k2] += self.hf[nxu * (nx + k) + nx + k2];
-                }
-            }
-            return Ok(());
+            return;
         }
-        // The models take per-sample multipliers (sample-major).
         for j in 0..n {
             for o in 0..nx {
                 self.lamf[nx * j + o] = self.lam[o * n + j];
@@ -488,10 +558,68 @@ impl Stage {
                 self.lamg[nr * j + k] = self.lam[r * n + j];
             }
         }
-        m.fhat
-            .hessian_contracted(&self.xin, n, &self.lamf, &mut self.hf)?;
-        m.dec
-            .hessian_contracted(&self.din, n, &self.lamg, &mut self.hg)?;
+    }
+
+    /// The contracted model Hessians of the second-order pass (after
+    /// [`Stage::prepare_model_hessian`]): f̂'s at one point at stage 0, else f̂'s and the
+    /// decoder's at the n samples.
+    pub fn hessian_calls<'a>(&'a mut self, m: Models<'a>) -> Vec<ModelCall<'a>> {
+        let nx = self.b.nx;
+        let Stage {
+            xin,
+            din,
+            lamf,
+            lamg,
+            hf,
+            hg,
+            ..
+        } = self;
+        if self.first {
+            return vec![ModelCall::Hessian {
+                model: m.fhat,
+                x: xin,
+                n: 1,
+                lam: &lamf[..nx],
+                h: hf,
+            }];
+        }
+        let n = self.n;
+        vec![
+            ModelCall::Hessian {
+                model: m.fhat,
+                x: xin,
+                n,
+                lam: lamf,
+                h: hf,
+            },
+            ModelCall::Hessian {
+                model: m.dec,
+                x: din,
+                n,
+                lam: lamg,
+                h: hg,
+            },
+        ]
+    }
+
+    /// `hb += ` the models' second-order term from their Hessians (after the
+    /// [`Stage::hessian_calls`]).
+    pub fn finish_model_hessian(&mut self, hb: &mut [f64]) {
+        by_size!(self.b, |b| self.finish_model_hessian_b(b, hb))
+    }
+
+    #[inline(always)]
+    fn finish_model_hessian_b(&mut self, b: Blk, hb: &mut [f64]) {
+        let (n, n_w, gin) = (self.n, self.n_w, self.gin());
+        let (nx, nu, nxu, nz) = (b.nx, b.nu, b.nxu(), b.nz());
+        if self.first {
+            for k in 0..nu {
+                for k2 in 0..nu {
+                    hb[nu * k + k2] += self.hf[nxu * (nx + k) + nx + k2];
+                }
+            }
+            return;
+        }
         let hn = nxu * nxu;
         for j in 0..n {
             let hgj = &self.hg[j * gin * gin..(j + 1) * gin * gin];
@@ -524,7 +652,6 @@ impl Stage {
                 hb[nb * k + k2] += self.tz[nzz * (nxu * r + r2) + nz * c + c2];
             }
         }
-        Ok(())
     }
 
     /// The chain rule of the saturation on the per-sample Hessians `hf` (of the adjoint-weighted
