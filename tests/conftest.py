@@ -6,6 +6,13 @@ import os
 
 import pytest
 
+# pytest-xdist runs one test process per core (`-n auto`), as a study's pool runs one run per
+# core: the sample NLPs' evaluations then stay on one thread each (`gemsmpc.nlp.threads`;
+# two processes with two threads each on two cores only wait for each other). The tests of
+# the threads ask for them explicitly.
+if os.environ.get("PYTEST_XDIST_WORKER") and "GEMSMPC_THREADS" not in os.environ:
+    os.environ["GEMSMPC_THREADS"] = "1"
+
 
 @pytest.fixture(autouse=True)
 def _environment_restored():

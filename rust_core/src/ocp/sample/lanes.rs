@@ -230,20 +230,32 @@ impl Lanes {
             }
         }
         sh.work(Job { call: erased, n });
-        while sh.done.load(SeqCst) < n {
-            std::hint::spin_loop();
-        }
+        wait_until(|| sh.done.load(SeqCst) >= n);
         // Close the pass and wait for every helper that entered it to leave.
         sh.gen.fetch_add(1, SeqCst);
-        while sh.inside.load(SeqCst) > 0 {
-            std::hint::spin_loop();
-        }
+        wait_until(|| sh.inside.load(SeqCst) == 0);
         if sh.panicked.load(SeqCst) {
             return Err(Error::Numerical(
                 "a stage of the NLP evaluation panicked".to_string(),
             ));
         }
         results.into_iter().collect()
+    }
+}
+
+/// Waits for `done()`: spinning for [`SPIN`], then yielding the core at every check. The
+/// caller waits only for items a helper has taken, so the wait is short while the helper
+/// runs; when the cores are oversubscribed (other processes, other NLPs' threads) the
+/// helper may be waiting for a core, and a caller that kept spinning would hold the core it
+/// needs.
+fn wait_until(done: impl Fn() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        if start.elapsed() < SPIN {
+            std::hint::spin_loop();
+        } else {
+            std::thread::yield_now();
+        }
     }
 }
 
