@@ -32,7 +32,7 @@ AUTO_MAX = 2
 
 def check_threads(value: Any, name: str = "threads") -> None:
     """ValueError unless `value` is "auto" or an integer >= 1."""
-    if value == "auto" and isinstance(value, str):
+    if isinstance(value, str) and value == "auto":
         return
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name}: 'auto' or an integer >= 1, got {value!r}")

@@ -176,7 +176,10 @@ pub(crate) trait Problem: Send {
     /// Model errors, non-finite model outputs.
     fn values(&mut self, v: &[f64], with_jac: bool) -> Result<()>;
     /// ∇f and the Jacobian's local blocks at v (after `values(v, true)`).
-    fn first_order(&mut self, v: &[f64]);
+    ///
+    /// # Errors
+    /// A failed pass on a helper thread (a panic there comes back as an error).
+    fn first_order(&mut self, v: &[f64]) -> Result<()>;
     /// The Hessian's local blocks at v (after what [`Problem::HESSIAN_NEEDS`] names).
     ///
     /// # Errors
@@ -216,7 +219,7 @@ pub(crate) fn ensure<P: Problem>(p: &mut P, v: &[f64], level: Level) -> Result<(
             if have < Level::ValuesJac {
                 p.values(v, true)?;
             }
-            p.first_order(v);
+            p.first_order(v)?;
             let s = p.state_mut();
             s.jac.gather(&mut s.jac_values);
             Level::Derivs

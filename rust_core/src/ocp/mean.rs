@@ -454,7 +454,7 @@ impl Problem for MeanOcp {
         Ok(())
     }
 
-    fn first_order(&mut self, v: &[f64]) {
+    fn first_order(&mut self, v: &[f64]) -> Result<()> {
         let n = self.n;
         let lay = self.lay;
         let (nx, nu, nxu, ncl) = (lay.nx, lay.nu, lay.nxu(), lay.gi_cols());
@@ -516,6 +516,7 @@ impl Problem for MeanOcp {
             Some(&mut grad[xn..xn + nx]),
         );
         grad[sl..sl + lay.ns].fill(self.cfg.rho);
+        Ok(())
     }
 
     fn second_order(&mut self, _v: &[f64], sigma: f64, lambda: &[f64]) -> Result<()> {

@@ -511,7 +511,8 @@ impl SampleOcp {
     }
 
     /// Runs the passes of every evaluation on `n` threads (the calling one and n − 1
-    /// helpers taking stages; 1, the default, runs them on the calling thread). The
+    /// helpers taking model calls and stages; 1, the default, runs them on the calling
+    /// thread). The
     /// results are bitwise the same for every n (module `lanes`); what n buys depends on
     /// the free cores.
     ///
@@ -734,7 +735,7 @@ impl Problem for SampleOcp {
         Ok(())
     }
 
-    fn first_order(&mut self, v: &[f64]) {
+    fn first_order(&mut self, v: &[f64]) -> Result<()> {
         let (gem, sat) = (self.gem(), self.saturating());
         let pc = !gem;
         let (cfg, p, lay) = (&self.cfg, &self.params, &self.lay);
@@ -755,7 +756,7 @@ impl Problem for SampleOcp {
             w.out = g;
             w.grp = groups.next();
         }
-        let res = self.lanes.run(&mut work, |w| {
+        self.lanes.run(&mut work, |w| {
             let st = &mut *w.st;
             let last = w.s + 1 == nh;
             st.sample_jacobians(!last || pc);
@@ -775,8 +776,7 @@ impl Problem for SampleOcp {
                 step.sample_jacobian(st, cov, grp);
             }
             Ok(())
-        });
-        debug_assert!(res.is_ok(), "the first-order stage pass cannot fail");
+        })?;
         drop(work);
         let grad = &mut self.out.grad;
         let jloc = &mut self.out.jac.local;
@@ -805,6 +805,7 @@ impl Problem for SampleOcp {
         }
         let sl = lay.slack_off();
         grad[sl..sl + bk.ns].fill(cfg.rho);
+        Ok(())
     }
 
     fn second_order(&mut self, v: &[f64], sigma: f64, lambda: &[f64]) -> Result<()> {

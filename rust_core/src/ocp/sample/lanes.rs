@@ -76,6 +76,21 @@ unsafe impl Send for Shared {}
 fn nothing(_: usize) {}
 
 impl Shared {
+    /// No job, no helper inside.
+    fn new() -> Self {
+        let noop: &'static (dyn Fn(usize) + Sync) = &nothing;
+        Shared {
+            gen: AtomicU64::new(0),
+            job: UnsafeCell::new(Job { call: noop, n: 0 }),
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            inside: AtomicUsize::new(0),
+            sleeping: AtomicUsize::new(0),
+            panicked: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+        }
+    }
+
     /// Claims and runs indices of `job` until none is left.
     fn work(&self, job: Job) {
         loop {
@@ -137,7 +152,10 @@ pub(super) struct Lanes {
 impl Lanes {
     /// Every pass on the calling thread.
     pub fn one() -> Self {
-        Lanes::with_helpers(0).expect("no thread to start")
+        Lanes {
+            shared: Arc::new(Shared::new()),
+            helpers: Vec::new(),
+        }
     }
 
     /// `n` threads, the calling one and n − 1 helpers (1 ≤ n ≤ `max`, the number of
@@ -156,21 +174,7 @@ impl Lanes {
     }
 
     fn with_helpers(k: usize) -> Result<Self> {
-        let noop: &'static (dyn Fn(usize) + Sync) = &nothing;
-        let shared = Arc::new(Shared {
-            gen: AtomicU64::new(0),
-            job: UnsafeCell::new(Job { call: noop, n: 0 }),
-            next: AtomicUsize::new(0),
-            done: AtomicUsize::new(0),
-            inside: AtomicUsize::new(0),
-            sleeping: AtomicUsize::new(0),
-            panicked: AtomicBool::new(false),
-            stop: AtomicBool::new(false),
-        });
-        let mut lanes = Lanes {
-            shared,
-            helpers: Vec::with_capacity(k),
-        };
+        let mut lanes = Lanes::one();
         for h in 0..k {
             let sh = Arc::clone(&lanes.shared);
             let t = std::thread::Builder::new()
