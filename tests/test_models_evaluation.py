@@ -156,3 +156,38 @@ def test_done_criterion_logic():
     assert not done_criterion(entry(1.95, -0.4))["wae"]["passed"]
     assert not done_criterion(entry(1.7, 0.1))["wae"]["passed"]
     assert done_criterion([])["available"] is False
+
+
+def test_model_draws_are_sample_through_the_rust_decoder(tmp_path):
+    """The evaluation's draws (`_model_draws`, the OCP decoder in Rust) are `sample`'s to
+    rounding, from the same latent draws: the generator is left where `sample` leaves it,
+    in one chunk and across chunks (the lobe shares' 200,000-draw chunks)."""
+    from gemsmpc.models import evaluation as ev
+
+    ds = tiny_dataset(tmp_path / "data")
+    m = train_models(ds, fast_config(seed=1))
+    for mdl in (m.uncertainty, m.gaussian):
+        norm = mdl.normalisation
+        assert (norm.n_r, norm.n_x) == (2, 3)
+        # a residual state (n_r,) and a whole state (n_x,)
+        for xc in (np.array([7.0, 3.0]), np.array([7.0, 3.0, 40.0])):
+            r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
+            ref = mdl.sample(xc, 2_000, r1)
+            got = ev._model_draws(mdl, xc, 2_000, r2, {})
+            assert got.shape == ref.shape == (2_000, mdl.normalisation.n_r)
+            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+            assert r1.standard_normal() == r2.standard_normal()
+    cores: dict[int, object] = {}
+    r1, r2 = np.random.default_rng(4), np.random.default_rng(4)
+    xc = np.array([7.0, 3.0])
+    old = ev._LOBE_CHUNK
+    try:
+        ev._LOBE_CHUNK = 700  # three chunks of draws
+        got = ev._model_draws(m.uncertainty, xc, 2_000, r2, cores)
+    finally:
+        ev._LOBE_CHUNK = old
+    ref = m.uncertainty.sample(xc, 2_000, r1)
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    assert r1.standard_normal() == r2.standard_normal()
+    with pytest.raises(ValueError, match="sample: x must be"):
+        ev._model_draws(m.uncertainty, np.zeros(5), 10, r1, cores)

@@ -540,8 +540,8 @@ def evaluate_models(
                              f"(n_r = {dims.n_r}: {', '.join(res_labels)})")
         truth = _truth_at(eng, xc, rng.standard_normal((cfg.n_samples, n_noise)))
         rows = {
-            **{k: mdl.sample(xc, cfg.n_samples, rng) for k, mdl in unc.items()},
-            "gaussian": models.gaussian.sample(xc, cfg.n_samples, rng),
+            **{k: _model_draws(mdl, xc, cfg.n_samples, rng, cores) for k, mdl in unc.items()},
+            "gaussian": _model_draws(models.gaussian, xc, cfg.n_samples, rng, cores),
             "truth_resample": _truth_at(eng, xc, rng.standard_normal((cfg.n_samples, n_noise))),
         }
         near = usable & np.all(np.abs(take_residual(x, dims.residual) - xc) <= tol, axis=1)
@@ -643,31 +643,49 @@ def _lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator,
     return hits / n
 
 
-def _lobe_model(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
-                cores: dict[int, Any]) -> float:
-    """Lobe share of ``n`` draws of an uncertainty model at xc, through its OCP decoder in
-    Rust when available (the same function as ``sample``, to 1e-12, ~8× faster)."""
-    norm = mdl.normalisation
+def _core_of(mdl: Any, cores: dict[int, Any]) -> Any:
+    """The OCP decoder of an uncertainty model in Rust (``ocp_decoder().to_core()``, built
+    once per model and kept in ``cores``), or None for a model without one."""
     if id(mdl) not in cores:
         try:
             cores[id(mdl)] = mdl.ocp_decoder().to_core()
         except (ImportError, AttributeError):
             cores[id(mdl)] = None
-    core = cores[id(mdl)]
+    return cores[id(mdl)]
+
+
+def _model_draws(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
+                 cores: dict[int, Any]) -> F64:
+    """``mdl.sample(xc, n, rng)`` (n, n_r) physical: the same latent draws from ``rng``,
+    decoded through the model's OCP decoder in Rust when it has one. The same function as
+    numpy's decoder to rounding (1e-15 relative; the residual scaling is folded into the last
+    layer) and 3–5× faster at 100,000 draws; the evaluation's running time is mostly these
+    decodes."""
+    core = _core_of(mdl, cores)
+    if core is None:
+        return np.asarray(mdl.sample(xc, n, rng), dtype=np.float64)
+    norm = mdl.normalisation
     xc = np.asarray(xc, dtype=np.float64)
     n_r = norm.n_r
+    if xc.shape not in ((norm.n_x,), (n_r,)):
+        raise ValueError(f"sample: x must be ({norm.n_x},) or ({n_r},), got {xc.shape}")
     xn = norm.x_to_n(xc if xc.shape == (n_r,) else take_residual(xc, norm.residual))
-    hits = 0
+    out = np.empty((n, n_r))
     for i in range(0, n, _LOBE_CHUNK):
         k = min(_LOBE_CHUNK, n - i)
-        w = rng.standard_normal((k, mdl.latent_dim))
-        if core is None:
-            y = mdl.decode(w, np.broadcast_to(xc, (k, xc.shape[-1])))
-        else:
-            inp = np.empty((k, mdl.latent_dim + n_r))
-            inp[:, :-n_r] = w
-            inp[:, -n_r:] = xn
-            y = norm.residual_from_n(np.asarray(core.forward(inp)))
+        inp = np.empty((k, mdl.latent_dim + n_r))
+        inp[:, :-n_r] = rng.standard_normal((k, mdl.latent_dim))
+        inp[:, -n_r:] = xn
+        out[i:i + k] = norm.residual_from_n(np.asarray(core.forward(inp)))
+    return out
+
+
+def _lobe_model(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
+                cores: dict[int, Any]) -> float:
+    """Lobe share of ``n`` draws of an uncertainty model at xc (`_model_draws`, in chunks)."""
+    hits = 0
+    for i in range(0, n, _LOBE_CHUNK):
+        y = _model_draws(mdl, xc, min(_LOBE_CHUNK, n - i), rng, cores)
         hits += int(np.count_nonzero(y[:, 0] > fidelity.LOBE_THRESHOLD))
     return hits / n
 
