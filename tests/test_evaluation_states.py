@@ -12,9 +12,9 @@ from gemsmpc.models import engine_fidelity as ef
 from gemsmpc.models.evaluation import (
     GRID_MIN_NEAR,
     NEAR_SHARE,
-    _truth_at,
     evaluation_states,
 )
+from gemsmpc.models.evaluation_draws import truth_at
 from gemsmpc.system import load_system
 
 TANK = Path(__file__).parent / "plants" / "tank.toml"
@@ -80,6 +80,6 @@ def test_truth_at_one_state_equals_the_broadcast_state():
         law = load_system(name).make_plant().residual_law()
         xc = np.asarray(xc)
         w = rng.standard_normal((50, 2))
-        once = _truth_at(law, xc, w)
+        once = truth_at(law, xc, w)
         full = np.asarray(law.residual(np.broadcast_to(xc, (50, xc.size)), w))
         assert once.shape == (50, xc.size) and np.array_equal(once, full)

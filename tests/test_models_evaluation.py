@@ -159,10 +159,10 @@ def test_done_criterion_logic():
 
 
 def test_model_draws_are_sample_through_the_rust_decoder(tmp_path):
-    """The evaluation's draws (`_model_draws`, the OCP decoder in Rust) are `sample`'s to
+    """The evaluation's draws (`model_draws`, the OCP decoder in Rust) are `sample`'s to
     rounding, from the same latent draws: the generator is left where `sample` leaves it,
     in one chunk and across chunks (the lobe shares' 200,000-draw chunks)."""
-    from gemsmpc.models import evaluation as ev
+    from gemsmpc.models import evaluation_draws as ev
 
     ds = tiny_dataset(tmp_path / "data")
     m = train_models(ds, fast_config(seed=1))
@@ -173,21 +173,50 @@ def test_model_draws_are_sample_through_the_rust_decoder(tmp_path):
         for xc in (np.array([7.0, 3.0]), np.array([7.0, 3.0, 40.0])):
             r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
             ref = mdl.sample(xc, 2_000, r1)
-            got = ev._model_draws(mdl, xc, 2_000, r2, {})
+            got = ev.model_draws(mdl, xc, 2_000, r2, {})
             assert got.shape == ref.shape == (2_000, mdl.normalisation.n_r)
             np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
             assert r1.standard_normal() == r2.standard_normal()
     cores: dict[int, object] = {}
     r1, r2 = np.random.default_rng(4), np.random.default_rng(4)
     xc = np.array([7.0, 3.0])
-    old = ev._LOBE_CHUNK
+    old = ev.CHUNK
     try:
-        ev._LOBE_CHUNK = 700  # three chunks of draws
-        got = ev._model_draws(m.uncertainty, xc, 2_000, r2, cores)
+        ev.CHUNK = 700  # three chunks of draws
+        got = ev.model_draws(m.uncertainty, xc, 2_000, r2, cores)
     finally:
-        ev._LOBE_CHUNK = old
+        ev.CHUNK = old
     ref = m.uncertainty.sample(xc, 2_000, r1)
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
     assert r1.standard_normal() == r2.standard_normal()
     with pytest.raises(ValueError, match="sample: x must be"):
-        ev._model_draws(m.uncertainty, np.zeros(5), 10, r1, cores)
+        ev.model_draws(m.uncertainty, np.zeros(5), 10, r1, cores)
+
+
+def test_threads_change_no_bit_of_the_evaluation(tmp_path, monkeypatch):
+    """The conditional states' work on 2 or 3 threads (`evaluation_draws.Tasks`) gives the
+    summary and the figure samples of the inline run, bit for bit: every draw is taken in the
+    inline order. With the lobe shares on 1,500 draws in chunks of 700 and a p-value state."""
+    from gemsmpc.models import evaluation_draws
+
+    monkeypatch.setattr(evaluation_draws, "CHUNK", 700)
+    ds = tiny_dataset(tmp_path / "data")
+    m = train_models(ds, fast_config(seed=1))
+    cfg = EvaluationConfig(n_samples=600, n_kernel=300, n_perm_subsample=150,
+                           n_permutations=20, points=((7.0, 3.0), (2.0, 2.2), (5.0, 3.0)),
+                           p_value_points=((7.0, 3.0),), n_lobe_samples=1_500,
+                           lobe_min_share=0.0)
+    one = evaluate_models(m, ds, _GaussEngine(), cfg, workers=1)
+    cond = one.summary["conditional"]
+    assert [e["n_lobe_samples"] for e in cond] == [1_500] * 3
+    assert cond[0]["models"]["wae-paper"]["mmd2_p_value"] is not None
+    assert cond[1]["models"]["wae-paper"]["mmd2_p_value"] is None
+    for w in (2, 3):
+        other = evaluate_models(m, ds, _GaussEngine(), cfg, workers=w)
+        assert other.summary == one.summary
+        for a, b in zip(one.samples["conditional"], other.samples["conditional"], strict=True):
+            assert a.keys() == b.keys()
+            assert all(np.array_equal(a[k], b[k]) for k in a)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="evaluation workers"):
+            evaluate_models(m, ds, _GaussEngine(), cfg, workers=bad)

@@ -407,12 +407,13 @@ def test_cli_trains_each_type(tmp_path):
 
 
 def test_lobe_share_through_the_ocp_decoder_equals_the_sampler(saved):
-    from gemsmpc.models.evaluation import _lobe_model
+    from gemsmpc.models.evaluation_draws import draw_lobe_model
 
     _, m, _ = saved
     xc = np.array([2.0, 2.2])
     n = 250_000  # two chunks
-    got = _lobe_model(m.uncertainty, xc, n, np.random.default_rng(4), {})
+    got = draw_lobe_model(m.uncertainty, xc, n, np.random.default_rng(4), {},
+                          fidelity.LOBE_THRESHOLD)()
     rng = np.random.default_rng(4)
     w = np.concatenate([rng.standard_normal((200_000, m.uncertainty.latent_dim)),
                         rng.standard_normal((50_000, m.uncertainty.latent_dim))])

@@ -279,7 +279,8 @@ def train_dataset(ds: Any, args: argparse.Namespace, t_start: float | None = Non
     ecfg = EvaluationConfig(n_samples=args.eval_samples, seed=args.seed)
     evaluation = evaluate_models(models, ds, None, ecfg, progress=progress,
                                  others={row_name(k): m.uncertainty
-                                         for k, m in models.variants.items()})
+                                         for k, m in models.variants.items()},
+                                 workers=workers)
     t_eval = time.perf_counter() - t0
 
     s = evaluation.summary

@@ -49,6 +49,7 @@ Conditional states and grid (:func:`evaluation_states`; ``EvaluationConfig.point
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -62,6 +63,14 @@ from gemsmpc.models.engine_fidelity import (
     PAPER_POINTS,
     done_criterion,
     format_fidelity,
+)
+from gemsmpc.models.evaluation_draws import (
+    DEFAULT_WORKERS,
+    Tasks,
+    draw_lobe_engine,
+    draw_lobe_model,
+    draw_model,
+    truth_at,
 )
 from gemsmpc.models.networks import F64
 from gemsmpc.models.normalisation import take_residual
@@ -324,16 +333,30 @@ def mmd_permutation_test(
     a = _as2("a", a)
     b = _as2("b", b)
     rng = np.random.default_rng(seed)
+    labels = permutation_labels(a.shape[0], b.shape[0], n_permutations, rng)
+    return _permutation_stat(a, b, bandwidth, labels)
+
+
+def permutation_labels(n: int, m: int, n_permutations: int,
+                       rng: np.random.Generator) -> F64:
+    """The permutation test's labels (n + m, n_permutations + 1): column 0 the observed
+    split (the first n are a's), each further column a random relabelling."""
+    labels = np.zeros((n + m, n_permutations + 1))
+    labels[:n, 0] = 1.0
+    for j in range(1, n_permutations + 1):
+        labels[rng.permutation(n + m)[:n], j] = 1.0
+    return labels
+
+
+def _permutation_stat(a: F64, b: F64, bandwidth: float, labels: F64) -> tuple[float, float]:
+    """`mmd_permutation_test` given its labels (`permutation_labels`)."""
     n, m = a.shape[0], b.shape[0]
+    n_permutations = labels.shape[1] - 1
     z = np.concatenate([a, b])
     sq = (z * z).sum(1)
     d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * z @ z.T, 0.0)
     np.fill_diagonal(d2, 0.0)
     k = np.exp((-0.5 / bandwidth**2) * d2)
-    labels = np.zeros((n + m, n_permutations + 1))
-    labels[:n, 0] = 1.0
-    for j in range(1, n_permutations + 1):
-        labels[rng.permutation(n + m)[:n], j] = 1.0
     ka = k @ labels
     krow = k.sum(1)
     sxx = (labels * ka).sum(0)
@@ -368,8 +391,15 @@ class TruthSubsample:
 def truth_subsample(truth: F64, scale: F64, cfg: EvaluationConfig, rng: np.random.Generator,
                     kernel: bool = True) -> TruthSubsample:
     truth = _as2("truth", truth)
+    return _subsample_with(truth, rng.permutation(truth.shape[0]), scale, cfg, kernel)
+
+
+def _subsample_with(truth: F64, it: np.ndarray, scale: F64, cfg: EvaluationConfig,
+                    kernel: bool) -> TruthSubsample:
+    """`truth_subsample` given its permutation ``it`` of the truth's rows."""
+    if it.shape != (truth.shape[0],):
+        raise ValueError(f"truth subsample: {it.shape[0]} indices for {truth.shape[0]} draws")
     ts = truth / scale
-    it = rng.permutation(ts.shape[0])
     sub = ts[it[:cfg.n_kernel]]
     return TruthSubsample(sub, ts[it[:cfg.n_perm_subsample]],
                           _pair_sums(sub, sub, cfg.bandwidth, True, kernel), kernel,
@@ -384,14 +414,42 @@ def compare(truth: F64 | TruthSubsample, model: F64, scale: F64, cfg: Evaluation
     None (energy distance only). ``lobe``: with the engine's lobe share."""
     t = truth if isinstance(truth, TruthSubsample) else truth_subsample(truth, scale, cfg, rng)
     model = _as2("model", model)
+    d = _compare_draws(t.perm_ts.shape[0], model.shape[0], cfg, rng, p_value)
+    return _compare_with(t, model, scale, cfg, d, lobe)
+
+
+@dataclass(frozen=True)
+class _CompareDraws:
+    """The random part of one `compare`: the model rows' permutation and the permutation
+    test's labels (None: no p-value)."""
+
+    n: int
+    im: np.ndarray
+    labels: F64 | None
+
+
+def _compare_draws(n_truth_perm: int, n: int, cfg: EvaluationConfig, rng: np.random.Generator,
+                   p_value: bool) -> _CompareDraws:
+    """`compare`'s draws for n model rows against a truth subsample whose permutation-test
+    part has ``n_truth_perm`` rows, in `compare`'s order."""
+    im = rng.permutation(n)
+    labels = (permutation_labels(n_truth_perm, min(cfg.n_perm_subsample, n),
+                                 cfg.n_permutations, rng) if p_value else None)
+    return _CompareDraws(n, im, labels)
+
+
+def _compare_with(t: TruthSubsample, model: F64, scale: F64, cfg: EvaluationConfig,
+                  d: _CompareDraws, lobe: bool) -> dict[str, Any]:
+    """`compare` given its draws (`_compare_draws`)."""
+    if model.shape[0] != d.n:
+        raise ValueError(f"compare: drawn for {d.n} model rows, got {model.shape[0]}")
     ms = model / scale
-    im = rng.permutation(ms.shape[0])
-    mmd, energy = kernel_and_energy(t.ts, ms[im[:cfg.n_kernel]], cfg.bandwidth, t.kernel,
+    mmd, energy = kernel_and_energy(t.ts, ms[d.im[:cfg.n_kernel]], cfg.bandwidth, t.kernel,
                                     t.self_sums)
     p = None
-    if p_value:
-        _, p = mmd_permutation_test(t.perm_ts, ms[im[:cfg.n_perm_subsample]], cfg.bandwidth,
-                                    cfg.n_permutations, rng)
+    if d.labels is not None:
+        _, p = _permutation_stat(t.perm_ts, ms[d.im[:cfg.n_perm_subsample]], cfg.bandwidth,
+                                 d.labels)
     mo = law_stats(model, lobe)
     tm = {"std": t.std}
     return {
@@ -448,6 +506,7 @@ def evaluate_models(
     config: EvaluationConfig | None = None,
     progress: bool = False,
     others: Mapping[str, Any] | None = None,
+    workers: int | None = None,
 ) -> Evaluation:
     """Evaluate f̂, the uncertainty model and the Gaussian model of ``models.system`` (see
     module docstring).
@@ -457,7 +516,8 @@ def evaluate_models(
     comparison), then ``gaussian``. ``engine``: the true residual law, with ``f(x, u) ->
     (..., n_x)`` and ``residual(x (..., n_r), w (..., noise_dim)) -> (..., n_r)`` (default:
     the system's plant's, if it has one; without one only f̂'s errors and the marginal case
-    are evaluated). Deterministic for a fixed ``config.seed``.
+    are evaluated). Deterministic for a fixed ``config.seed``: ``workers`` (threads for the
+    conditional states' work; None: `evaluation_draws.DEFAULT_WORKERS`) changes no bit.
     """
     cfg = config or EvaluationConfig()
     system = models.system
@@ -533,55 +593,72 @@ def evaluate_models(
     conditional = []
     cores: dict[int, Any] = {}
     tol = np.asarray(near_tol, dtype=np.float64)
-    for point in points:
-        xc = np.asarray(point, dtype=np.float64)
-        if xc.shape != (dims.n_r,):
-            raise ValueError(f"evaluation state {list(point)}: expected {dims.n_r} values "
-                             f"(n_r = {dims.n_r}: {', '.join(res_labels)})")
-        truth = _truth_at(eng, xc, rng.standard_normal((cfg.n_samples, n_noise)))
-        rows = {
-            **{k: _model_draws(mdl, xc, cfg.n_samples, rng, cores) for k, mdl in unc.items()},
-            "gaussian": _model_draws(models.gaussian, xc, cfg.n_samples, rng, cores),
-            "truth_resample": _truth_at(eng, xc, rng.standard_normal((cfg.n_samples, n_noise))),
-        }
-        near = usable & np.all(np.abs(take_residual(x, dims.residual) - xc) <= tol, axis=1)
-        entry: dict[str, Any] = {
-            "state": xc.tolist(),
-            "on_grid": (fidelity.on_grid(xc) if is_engine else
-                        any(np.allclose(xc, q) for q in grid_nodes)),
-            "core": fidelity.is_core(xc) if is_engine else False,
-            "stress": float(np.asarray(eng.stress(xc))) if hasattr(eng, "stress") else None,
-            "truth": law_stats(truth, with_lobe),
-            "models": {},
-            "n_data_near": int(near.sum()),
-            "data_near": law_stats(y_all[near], with_lobe) if near.sum() >= 2 else None,
-        }
-        # MMD² and its p-value at the p-value states; the energy distance everywhere
-        with_p = any(np.allclose(xc, q) for q in p_points)
-        tsub = truth_subsample(truth, scale, cfg, rng, kernel=with_p)
-        for name, s in rows.items():
-            entry["models"][name] = compare(tsub, s, scale, cfg, rng, p_value=with_p,
-                                            lobe=with_lobe)
-            bar.update()
-        if (with_lobe and cfg.n_lobe_samples > cfg.n_samples
-                and entry["truth"][fidelity.LOBE_KEY] >= cfg.lobe_min_share):
-            lobe = {"truth": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng, n_noise),
-                    **{k: _lobe_model(mdl, xc, cfg.n_lobe_samples, rng, cores)
+    n = cfg.n_samples
+    n_truth_perm = min(cfg.n_perm_subsample, n)
+    thr = fidelity.LOBE_THRESHOLD
+    with Tasks(DEFAULT_WORKERS if workers is None else workers) as tasks:
+        for point in points:
+            xc = np.asarray(point, dtype=np.float64)
+            if xc.shape != (dims.n_r,):
+                raise ValueError(f"evaluation state {list(point)}: expected {dims.n_r} values "
+                                 f"(n_r = {dims.n_r}: {', '.join(res_labels)})")
+            # Every draw of this state now, in one fixed order; the work on the draws on the
+            # tasks' threads (`gemsmpc.models.evaluation_draws`): the same bits either way.
+            truth_f = tasks.submit(truth_at, eng, xc, rng.standard_normal((n, n_noise)))
+            row_f = {k: tasks.submit(draw_model(mdl, xc, n, rng, cores))
+                     for k, mdl in unc.items()}
+            row_f["gaussian"] = tasks.submit(draw_model(models.gaussian, xc, n, rng, cores))
+            row_f["truth_resample"] = tasks.submit(truth_at, eng, xc,
+                                                   rng.standard_normal((n, n_noise)))
+            stats_f = tasks.submit(_stats_after, truth_f, with_lobe)
+            # MMD² and its p-value at the p-value states; the energy distance everywhere
+            with_p = any(np.allclose(xc, q) for q in p_points)
+            tsub_f = tasks.submit(_subsample_after, truth_f, rng.permutation(n), scale, cfg,
+                                  with_p)
+            cmp_f = {name: tasks.submit(_compare_after, tsub_f, f, scale, cfg,
+                                        _compare_draws(n_truth_perm, n, cfg, rng, with_p),
+                                        with_lobe)
+                     for name, f in row_f.items()}
+            near = usable & np.all(np.abs(take_residual(x, dims.residual) - xc) <= tol, axis=1)
+            entry: dict[str, Any] = {
+                "state": xc.tolist(),
+                "on_grid": (fidelity.on_grid(xc) if is_engine else
+                            any(np.allclose(xc, q) for q in grid_nodes)),
+                "core": fidelity.is_core(xc) if is_engine else False,
+                "stress": float(np.asarray(eng.stress(xc))) if hasattr(eng, "stress") else None,
+                "truth": stats_f.result(),
+                "models": {},
+                "n_data_near": int(near.sum()),
+                "data_near": law_stats(y_all[near], with_lobe) if near.sum() >= 2 else None,
+            }
+            lobe_f = None
+            if (with_lobe and cfg.n_lobe_samples > n
+                    and entry["truth"][fidelity.LOBE_KEY] >= cfg.lobe_min_share):
+                nl = cfg.n_lobe_samples
+                lobe_f = {
+                    "truth": tasks.submit(draw_lobe_engine(eng, xc, nl, rng, n_noise, thr)),
+                    **{k: tasks.submit(draw_lobe_model(mdl, xc, nl, rng, cores, thr))
                        for k, mdl in unc.items()},
-                    "gaussian": _lobe_model(models.gaussian, xc, cfg.n_lobe_samples, rng, cores),
-                    "truth_resample": _lobe_engine(eng, xc, cfg.n_lobe_samples, rng,
-                                                   n_noise)}
-            entry["truth"][fidelity.LOBE_KEY] = lobe["truth"]
-            for k, v in lobe.items():
-                if k != "truth":
-                    entry["models"][k][fidelity.LOBE_KEY] = v
-            entry["n_lobe_samples"] = cfg.n_lobe_samples
-        conditional.append(entry)
-        if any(np.allclose(xc, q) for q in figure_points):
-            k = cfg.n_figure_samples
-            samples["conditional"].append({"state": xc, "truth": truth[:k],
-                                           **{n: v[:k] for n, v in rows.items()},
-                                           "data_near": y_all[near]})
+                    "gaussian": tasks.submit(draw_lobe_model(models.gaussian, xc, nl, rng,
+                                                             cores, thr)),
+                    "truth_resample": tasks.submit(draw_lobe_engine(eng, xc, nl, rng, n_noise,
+                                                                    thr)),
+                }
+            for name, f in cmp_f.items():
+                entry["models"][name] = f.result()
+                bar.update()
+            if lobe_f is not None:
+                entry["truth"][fidelity.LOBE_KEY] = lobe_f["truth"].result()
+                for k, f in lobe_f.items():
+                    if k != "truth":
+                        entry["models"][k][fidelity.LOBE_KEY] = f.result()
+                entry["n_lobe_samples"] = cfg.n_lobe_samples
+            conditional.append(entry)
+            if any(np.allclose(xc, q) for q in figure_points):
+                k = cfg.n_figure_samples
+                samples["conditional"].append({"state": xc, "truth": truth_f.result()[:k],
+                                               **{nm: f.result()[:k] for nm, f in row_f.items()},
+                                               "data_near": y_all[near]})
     bar.close()
 
     units = ", ".join(system.state_units[i] for i in dims.residual)
@@ -616,78 +693,18 @@ def evaluate_models(
     return Evaluation(summary, samples)
 
 
-_LOBE_CHUNK = 200_000
+def _stats_after(truth_f: Future[F64], lobe: bool) -> dict[str, Any]:
+    return law_stats(truth_f.result(), lobe)
 
 
-def _truth_at(eng: Any, xc: F64, w: F64) -> F64:
-    """Draws (n, n_r) of the true r(xc, w) at one state: the state passed once as (1, n_r),
-    broadcast by the law against w (n, noise_dim) (a law whose f costs per state, e.g. a
-    quadrature, computes it once; the engine's numbers are bitwise those of a broadcast
-    (n, n_r) state); a law that does not broadcast gets the (n, n_r) state."""
-    n = w.shape[0]
-    r = np.asarray(eng.residual(xc[None, :], w))
-    if r.shape != (n, xc.shape[0]):
-        r = np.asarray(eng.residual(np.broadcast_to(xc, (n, xc.shape[0])), w))
-    return r
+def _subsample_after(truth_f: Future[F64], it: np.ndarray, scale: F64, cfg: EvaluationConfig,
+                     kernel: bool) -> TruthSubsample:
+    return _subsample_with(_as2("truth", truth_f.result()), it, scale, cfg, kernel)
 
 
-def _lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator,
-                 noise_dim: int = 2) -> float:
-    """Lobe share of ``n`` draws of the true law at xc (the engine's noise is 2-D)."""
-    hits = 0
-    for i in range(0, n, _LOBE_CHUNK):
-        k = min(_LOBE_CHUNK, n - i)
-        r = np.asarray(eng.residual(np.broadcast_to(xc, (k, len(xc))),
-                                    rng.standard_normal((k, noise_dim))))
-        hits += int(np.count_nonzero(r[:, 0] > fidelity.LOBE_THRESHOLD))
-    return hits / n
-
-
-def _core_of(mdl: Any, cores: dict[int, Any]) -> Any:
-    """The OCP decoder of an uncertainty model in Rust (``ocp_decoder().to_core()``, built
-    once per model and kept in ``cores``), or None for a model without one."""
-    if id(mdl) not in cores:
-        try:
-            cores[id(mdl)] = mdl.ocp_decoder().to_core()
-        except (ImportError, AttributeError):
-            cores[id(mdl)] = None
-    return cores[id(mdl)]
-
-
-def _model_draws(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
-                 cores: dict[int, Any]) -> F64:
-    """``mdl.sample(xc, n, rng)`` (n, n_r) physical: the same latent draws from ``rng``,
-    decoded through the model's OCP decoder in Rust when it has one. The same function as
-    numpy's decoder to rounding (1e-15 relative; the residual scaling is folded into the last
-    layer) and 3–5× faster at 100,000 draws; the evaluation's running time is mostly these
-    decodes."""
-    core = _core_of(mdl, cores)
-    if core is None:
-        return np.asarray(mdl.sample(xc, n, rng), dtype=np.float64)
-    norm = mdl.normalisation
-    xc = np.asarray(xc, dtype=np.float64)
-    n_r = norm.n_r
-    if xc.shape not in ((norm.n_x,), (n_r,)):
-        raise ValueError(f"sample: x must be ({norm.n_x},) or ({n_r},), got {xc.shape}")
-    xn = norm.x_to_n(xc if xc.shape == (n_r,) else take_residual(xc, norm.residual))
-    out = np.empty((n, n_r))
-    for i in range(0, n, _LOBE_CHUNK):
-        k = min(_LOBE_CHUNK, n - i)
-        inp = np.empty((k, mdl.latent_dim + n_r))
-        inp[:, :-n_r] = rng.standard_normal((k, mdl.latent_dim))
-        inp[:, -n_r:] = xn
-        out[i:i + k] = norm.residual_from_n(np.asarray(core.forward(inp)))
-    return out
-
-
-def _lobe_model(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
-                cores: dict[int, Any]) -> float:
-    """Lobe share of ``n`` draws of an uncertainty model at xc (`_model_draws`, in chunks)."""
-    hits = 0
-    for i in range(0, n, _LOBE_CHUNK):
-        y = _model_draws(mdl, xc, min(_LOBE_CHUNK, n - i), rng, cores)
-        hits += int(np.count_nonzero(y[:, 0] > fidelity.LOBE_THRESHOLD))
-    return hits / n
+def _compare_after(tsub_f: Future[TruthSubsample], row_f: Future[F64], scale: F64,
+                   cfg: EvaluationConfig, d: _CompareDraws, lobe: bool) -> dict[str, Any]:
+    return _compare_with(tsub_f.result(), _as2("model", row_f.result()), scale, cfg, d, lobe)
 
 
 TRUTH_ROW = "truth-ceiling"
