@@ -48,8 +48,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="samples per conditional state in the evaluation (default 100000)")
     p.add_argument("--workers", type=int_at_least(1), default=None, metavar="N",
                    help="processes that train the uncertainty model and the variants side by "
-                        "side (each on one thread; the same models as one after the other; "
-                        "default: one per core)")
+                        "side (each on one thread; the same models as one after the other), "
+                        "and the evaluation's threads (the same numbers; default: one per "
+                        "core)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
