@@ -159,7 +159,7 @@ def test_done_criterion_logic():
 
 
 def test_model_draws_are_sample_through_the_rust_decoder(tmp_path):
-    """The evaluation's draws (`model_draws`, the OCP decoder in Rust) are `sample`'s to
+    """The evaluation's draws (`draw_model`, the OCP decoder in Rust) are `sample`'s to
     rounding, from the same latent draws: the generator is left where `sample` leaves it,
     in one chunk and across chunks (the lobe shares' 200,000-draw chunks)."""
     from gemsmpc.models import evaluation_draws as ev
@@ -173,7 +173,7 @@ def test_model_draws_are_sample_through_the_rust_decoder(tmp_path):
         for xc in (np.array([7.0, 3.0]), np.array([7.0, 3.0, 40.0])):
             r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
             ref = mdl.sample(xc, 2_000, r1)
-            got = ev.model_draws(mdl, xc, 2_000, r2, {})
+            got = ev.draw_model(mdl, xc, 2_000, r2, {})()
             assert got.shape == ref.shape == (2_000, mdl.normalisation.n_r)
             np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
             assert r1.standard_normal() == r2.standard_normal()
@@ -183,14 +183,14 @@ def test_model_draws_are_sample_through_the_rust_decoder(tmp_path):
     old = ev.CHUNK
     try:
         ev.CHUNK = 700  # three chunks of draws
-        got = ev.model_draws(m.uncertainty, xc, 2_000, r2, cores)
+        got = ev.draw_model(m.uncertainty, xc, 2_000, r2, cores)()
     finally:
         ev.CHUNK = old
     ref = m.uncertainty.sample(xc, 2_000, r1)
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
     assert r1.standard_normal() == r2.standard_normal()
     with pytest.raises(ValueError, match="sample: x must be"):
-        ev.model_draws(m.uncertainty, np.zeros(5), 10, r1, cores)
+        ev.draw_model(m.uncertainty, np.zeros(5), 10, r1, cores)
 
 
 def test_threads_change_no_bit_of_the_evaluation(tmp_path, monkeypatch):

@@ -67,7 +67,7 @@ from gemsmpc.models.engine_fidelity import (
 from gemsmpc.models.evaluation_draws import (
     DEFAULT_WORKERS,
     Tasks,
-    draw_lobe_engine,
+    draw_lobe_law,
     draw_lobe_model,
     draw_model,
     truth_at,
@@ -395,15 +395,16 @@ def truth_subsample(truth: F64, scale: F64, cfg: EvaluationConfig, rng: np.rando
 
 
 def _subsample_with(truth: F64, it: np.ndarray, scale: F64, cfg: EvaluationConfig,
-                    kernel: bool) -> TruthSubsample:
-    """`truth_subsample` given its permutation ``it`` of the truth's rows."""
+                    kernel: bool, std: Any = None) -> TruthSubsample:
+    """`truth_subsample` given its permutation ``it`` of the truth's rows (and the truth's
+    std, if its moments are computed already)."""
     if it.shape != (truth.shape[0],):
         raise ValueError(f"truth subsample: {it.shape[0]} indices for {truth.shape[0]} draws")
     ts = truth / scale
     sub = ts[it[:cfg.n_kernel]]
     return TruthSubsample(sub, ts[it[:cfg.n_perm_subsample]],
                           _pair_sums(sub, sub, cfg.bandwidth, True, kernel), kernel,
-                          np.asarray(moments(truth)["std"]))
+                          np.asarray(moments(truth)["std"] if std is None else std))
 
 
 def compare(truth: F64 | TruthSubsample, model: F64, scale: F64, cfg: EvaluationConfig,
@@ -423,7 +424,6 @@ class _CompareDraws:
     """The random part of one `compare`: the model rows' permutation and the permutation
     test's labels (None: no p-value)."""
 
-    n: int
     im: np.ndarray
     labels: F64 | None
 
@@ -435,14 +435,14 @@ def _compare_draws(n_truth_perm: int, n: int, cfg: EvaluationConfig, rng: np.ran
     im = rng.permutation(n)
     labels = (permutation_labels(n_truth_perm, min(cfg.n_perm_subsample, n),
                                  cfg.n_permutations, rng) if p_value else None)
-    return _CompareDraws(n, im, labels)
+    return _CompareDraws(im, labels)
 
 
 def _compare_with(t: TruthSubsample, model: F64, scale: F64, cfg: EvaluationConfig,
                   d: _CompareDraws, lobe: bool) -> dict[str, Any]:
     """`compare` given its draws (`_compare_draws`)."""
-    if model.shape[0] != d.n:
-        raise ValueError(f"compare: drawn for {d.n} model rows, got {model.shape[0]}")
+    if model.shape[0] != d.im.shape[0]:
+        raise ValueError(f"compare: drawn for {d.im.shape[0]} model rows, got {model.shape[0]}")
     ms = model / scale
     mmd, energy = kernel_and_energy(t.ts, ms[d.im[:cfg.n_kernel]], cfg.bandwidth, t.kernel,
                                     t.self_sums)
@@ -613,8 +613,8 @@ def evaluate_models(
             stats_f = tasks.submit(_stats_after, truth_f, with_lobe)
             # MMD² and its p-value at the p-value states; the energy distance everywhere
             with_p = any(np.allclose(xc, q) for q in p_points)
-            tsub_f = tasks.submit(_subsample_after, truth_f, rng.permutation(n), scale, cfg,
-                                  with_p)
+            tsub_f = tasks.submit(_subsample_after, truth_f, stats_f, rng.permutation(n), scale,
+                                  cfg, with_p)
             cmp_f = {name: tasks.submit(_compare_after, tsub_f, f, scale, cfg,
                                         _compare_draws(n_truth_perm, n, cfg, rng, with_p),
                                         with_lobe)
@@ -636,13 +636,13 @@ def evaluate_models(
                     and entry["truth"][fidelity.LOBE_KEY] >= cfg.lobe_min_share):
                 nl = cfg.n_lobe_samples
                 lobe_f = {
-                    "truth": tasks.submit(draw_lobe_engine(eng, xc, nl, rng, n_noise, thr)),
+                    "truth": tasks.submit(draw_lobe_law(eng, xc, nl, rng, n_noise, thr)),
                     **{k: tasks.submit(draw_lobe_model(mdl, xc, nl, rng, cores, thr))
                        for k, mdl in unc.items()},
                     "gaussian": tasks.submit(draw_lobe_model(models.gaussian, xc, nl, rng,
                                                              cores, thr)),
-                    "truth_resample": tasks.submit(draw_lobe_engine(eng, xc, nl, rng, n_noise,
-                                                                    thr)),
+                    "truth_resample": tasks.submit(draw_lobe_law(eng, xc, nl, rng, n_noise,
+                                                                 thr)),
                 }
             for name, f in cmp_f.items():
                 entry["models"][name] = f.result()
@@ -697,9 +697,11 @@ def _stats_after(truth_f: Future[F64], lobe: bool) -> dict[str, Any]:
     return law_stats(truth_f.result(), lobe)
 
 
-def _subsample_after(truth_f: Future[F64], it: np.ndarray, scale: F64, cfg: EvaluationConfig,
-                     kernel: bool) -> TruthSubsample:
-    return _subsample_with(_as2("truth", truth_f.result()), it, scale, cfg, kernel)
+def _subsample_after(truth_f: Future[F64], stats_f: Future[dict[str, Any]], it: np.ndarray,
+                     scale: F64, cfg: EvaluationConfig, kernel: bool) -> TruthSubsample:
+    # the truth's std from its law_stats (the same moments), not computed a second time
+    return _subsample_with(_as2("truth", truth_f.result()), it, scale, cfg, kernel,
+                           stats_f.result()["std"])
 
 
 def _compare_after(tsub_f: Future[TruthSubsample], row_f: Future[F64], scale: F64,

@@ -9,7 +9,7 @@ drawn, and give the same bits. Here: the draws, each returning the computation a
 and `Tasks`, which runs thunks inline or on a small thread pool.
 
 Why threads: the work is numpy, scipy and Rust calls that release the GIL (the pair sums'
-`cdist`, the kernels' `exp`, `gemsmpc._core.Mlp.forward`, the engine's residual), and in
+`cdist`, the kernels' `exp`, `gemsmpc._core.Mlp.forward`, the law's residual), and in
 `gemsmpc train` the evaluation runs after the trainings, with the other cores idle.
 """
 
@@ -61,15 +61,15 @@ class Tasks:
         self.close()
 
 
-def truth_at(eng: Any, xc: F64, w: F64) -> F64:
+def truth_at(law: Any, xc: F64, w: F64) -> F64:
     """Draws (n, n_r) of the true r(xc, w) at one state: the state passed once as (1, n_r),
     broadcast by the law against w (n, noise_dim) (a law whose f costs per state, e.g. a
-    quadrature, computes it once; the engine's numbers are bitwise those of a broadcast
-    (n, n_r) state); a law that does not broadcast gets the (n, n_r) state."""
+    quadrature, computes it once; a broadcasting law gives the bits of a broadcast (n, n_r)
+    state); a law that does not broadcast gets the (n, n_r) state."""
     n = w.shape[0]
-    r = np.asarray(eng.residual(xc[None, :], w))
+    r = np.asarray(law.residual(xc[None, :], w))
     if r.shape != (n, xc.shape[0]):
-        r = np.asarray(eng.residual(np.broadcast_to(xc, (n, xc.shape[0])), w))
+        r = np.asarray(law.residual(np.broadcast_to(xc, (n, xc.shape[0])), w))
     return r
 
 
@@ -119,14 +119,8 @@ def draw_model(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
     return decode
 
 
-def model_draws(mdl: Any, xc: F64, n: int, rng: np.random.Generator,
-                cores: dict[int, Any]) -> F64:
-    """`draw_model`, computed at once."""
-    return draw_model(mdl, xc, n, rng, cores)()
-
-
-def draw_lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator, noise_dim: int,
-                     threshold: float) -> Callable[[], float]:
+def draw_lobe_law(law: Any, xc: F64, n: int, rng: np.random.Generator, noise_dim: int,
+                  threshold: float) -> Callable[[], float]:
     """The share of ``n`` draws of the true law at xc whose first component exceeds
     ``threshold``, as a thunk (the noise drawn now, in chunks)."""
     noise = [rng.standard_normal((min(CHUNK, n - i), noise_dim)) for i in range(0, n, CHUNK)]
@@ -134,7 +128,7 @@ def draw_lobe_engine(eng: Any, xc: F64, n: int, rng: np.random.Generator, noise_
     def share() -> float:
         hits = 0
         for w in noise:
-            r = np.asarray(eng.residual(np.broadcast_to(xc, (w.shape[0], len(xc))), w))
+            r = np.asarray(law.residual(np.broadcast_to(xc, (w.shape[0], len(xc))), w))
             hits += int(np.count_nonzero(r[:, 0] > threshold))
         return hits / n
 

@@ -512,9 +512,8 @@ impl SampleOcp {
 
     /// Runs the passes of every evaluation on `n` threads (the calling one and n − 1
     /// helpers taking model calls and stages; 1, the default, runs them on the calling
-    /// thread). The
-    /// results are bitwise the same for every n (module `lanes`); what n buys depends on
-    /// the free cores.
+    /// thread). The results are bitwise the same for every n (module `lanes`); what n buys
+    /// depends on the free cores.
     ///
     /// # Errors
     /// [`Error::InvalidArgument`] for n = 0, n above the horizon, or threads the operating
