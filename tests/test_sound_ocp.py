@@ -208,6 +208,26 @@ def test_weighted_mmd_matches_the_rust_objective(sound):
         check_plan(c, v, x_n, trim.x_ref, trim.u_trim, n_draws=1)
 
 
+@pytest.mark.parametrize("name", ["pc", "gem"])
+def test_plan_check_step_one_is_the_batch_pass(sound, name):
+    """The check evaluates f̂ once at step 1 (every draw starts at (x₀, ũ₀)); its samples of
+    x₁ equal the pass of all draws through f̂ and the decoder, from the same draws."""
+    c = sound[name]
+    x, ref = CASES[0]
+    c.reset()
+    c.solve(x, ref)
+    v, x_n, trim = c._last_solve
+    n = 500
+    chk = check_plan(c, v, x_n, trim.x_ref, trim.u_trim, n_draws=n, seed=3, keep_draws=True)
+    w = np.random.default_rng(3).standard_normal((n, c.n_w))  # the check's first draws
+    net, res = c.networks, list(c.system.dims.residual)
+    u0 = v[c.vsl["u_0"]]
+    x1 = np.asarray(net.fhat.forward(np.tile(np.concatenate([x_n, u0]), (n, 1))))
+    x1[:, res] += np.asarray(net.decoder.forward(np.column_stack([w, np.tile(x_n[res], (n, 1))])))
+    np.testing.assert_allclose(chk.mc_samples[0], x1, rtol=1e-13, atol=1e-13)
+    assert not np.array_equal(chk.mc_samples[0][0], chk.mc_samples[0][1])  # w differs by draw
+
+
 def test_bad_sound_settings_are_named(models):
     for kw, match in (
         ({"pce_estimator": "nnls"}, "pce_estimator"),

@@ -133,10 +133,13 @@ def _quad_mean(m: F64, d: F64) -> float:
     return float(np.sum(m * (d.T @ d)) / d.shape[0])
 
 
-def _propagate(net: Any, x: F64, u: F64, w: F64, residual: Any) -> F64:
+def _propagate(net: Any, x: F64, u: F64 | None, w: F64, residual: Any,
+               y: F64 | None = None) -> F64:
     """f̂(x, u) + E g(w, x_r) for rows of x (n, n_x), u (n, n_u), w (n, n_w); the decoder's
-    residual acts on the states r = `residual` (the system's `dims.residual`)."""
-    y = np.asarray(net.fhat.forward(np.ascontiguousarray(np.column_stack([x, u]))))
+    residual acts on the states r = `residual` (the system's `dims.residual`). `y` (n, n_x):
+    f̂(x, u) when the caller has it (then `u` is not read); it is overwritten."""
+    if y is None:
+        y = np.asarray(net.fhat.forward(np.ascontiguousarray(np.column_stack([x, u]))))
     res = list(residual)
     r = np.asarray(net.decoder.forward(np.ascontiguousarray(np.column_stack([w, x[:, res]]))))
     y[:, res] += r
@@ -224,7 +227,12 @@ def check_plan(
     mc_in = [ocp_in[0]]
     mc_out = []
     w = rng.standard_normal((n_draws, n_w))
-    x1 = _propagate(net, np.tile(x0, (n_draws, 1)), np.tile(u0, (n_draws, 1)), w, residual)
+    # Step 0 applies ũ₀ at x₀ for every draw: f̂ once, not n_draws times (a quarter of the
+    # check's f̂ passes at N = 4). A one-row pass may round differently from a row of a batch
+    # (its last bit; measured 2e-16).
+    f0 = np.asarray(net.fhat.forward(np.ascontiguousarray(np.concatenate([x0, u0])[None, :])))
+    x1 = _propagate(net, np.tile(x0, (n_draws, 1)), None, w, residual,
+                    y=np.tile(f0, (n_draws, 1)))
     mc_x = [x1]
     for i in range(1, n):
         xi = rng.standard_normal((n_draws, n_x))
