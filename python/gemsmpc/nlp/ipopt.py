@@ -503,6 +503,78 @@ class _StopAt(ca.Callback):
         return [int(d is not None and time.perf_counter() >= d)]
 
 
+class _BufferedNlpsol:
+    """One `nlpsol` instance called through CasADi's `FunctionBuffer`: its inputs and outputs
+    are arrays of this object that IPOPT's CasADi interface reads and writes in place.
+
+    Why: the keyword call `solver(x0=..., ...)` converts every numpy argument into a DM and
+    every result back, and walks CasADi's generic call path in Python; measured 0.4-0.5 ms
+    of a 0.8-1.2 ms zero-iteration solve of a 120-variable NLP
+    (`benches/bench_nlpsol_call.py`), more than NMPC's Rust evaluations of a whole solve.
+    The numbers are the same: both run the same `Nlpsol::eval` on the same values, and an
+    error (an ill-posed bound, say) raises the same RuntimeError.
+
+    `__call__(**args)` takes the keyword call's arguments (`x0`, `p`, `lbx`, ..., `lam_g0`;
+    absent ones are CasADi's defaults) and returns its results as new float arrays
+    (`x`, `f`, `g`, `lam_x`, `lam_g`, `lam_p`); `stats()` is the last call's `stats()`.
+    The buffer's memory keeps its function counters (`n_call_*`, `t_wall_*`, `t_proc_*`)
+    from call to call, where a keyword call starts them at zero: `stats()` gives the last
+    call's share, as the keyword call's `stats()` does.
+    """
+
+    _COUNTERS = ("n_call_", "t_wall_", "t_proc_")
+
+    def __init__(self, function: Any) -> None:
+        self.function = f = function
+        names = [f.name_in(i) for i in range(f.n_in())]
+        self._default = {n: float(f.default_in(i)) for i, n in enumerate(names)}
+        self._in = {n: np.full(f.nnz_in(i), self._default[n]) for i, n in enumerate(names)}
+        self._out = {f.name_out(i): np.zeros(f.nnz_out(i)) for i in range(f.n_out())}
+        # the buffer keeps raw pointers into these arrays: they are filled, never rebound
+        self._buf, self._eval = f.buffer()
+        for i, n in enumerate(names):
+            self._buf.set_arg(i, memoryview(self._in[n]))
+        for i, a in enumerate(self._out.values()):
+            self._buf.set_res(i, memoryview(a))
+        self._totals: dict[str, float] = {}
+        self._stats: dict[str, Any] = {}
+
+    def __call__(self, **args: Any) -> dict[str, np.ndarray]:
+        unknown = sorted(set(args) - set(self._in))
+        if unknown:
+            raise ValueError(f"{self.function.name()}: unknown arguments {unknown}")
+        for name, a in self._in.items():
+            v = args.get(name)
+            if v is None:
+                a.fill(self._default[name])
+                continue
+            v = np.asarray(v, dtype=np.float64).ravel()
+            if v.shape != a.shape:
+                raise ValueError(f"{self.function.name()}: {name} needs {a.size} values, "
+                                 f"got {v.size}")
+            a[...] = v
+        try:
+            self._eval()
+        finally:
+            self._take_stats()
+        if self._buf.ret():
+            raise RuntimeError(f"{self.function.name()}: evaluation failed "
+                               f"(return code {self._buf.ret()})")
+        return {name: a.copy() for name, a in self._out.items()}
+
+    def _take_stats(self) -> None:
+        raw = self._buf.stats()
+        last = dict(raw)
+        for k, v in raw.items():
+            if k.startswith(self._COUNTERS):
+                last[k] = v - self._totals.get(k, 0)
+                self._totals[k] = v
+        self._stats = last
+
+    def stats(self) -> dict[str, Any]:
+        return self._stats
+
+
 class _TwoInstanceSolver:
     """What both backends share: a cold and a warm IPOPT instance on one problem, and the
     `solve` around them. A backend sets `n_vars`, `n_cons`, `set_parameters` and `_bounds`;
@@ -564,18 +636,18 @@ class _TwoInstanceSolver:
         # never gets a deadline pays nothing for them
         self._spec = (prefix, dict(problem), dict(nlpsol_options))
         self._deadline_pair: tuple[Any, Any, _StopAt] | None = None
-        self._cold = ca.nlpsol(
+        self._cold = _BufferedNlpsol(ca.nlpsol(
             f"{prefix}_ipopt_cold",
             "ipopt",
             dict(problem),
             {**nlpsol_options, **_prefixed(self.ipopt_options)},
-        )
-        self._warm = ca.nlpsol(
+        ))
+        self._warm = _BufferedNlpsol(ca.nlpsol(
             f"{prefix}_ipopt_warm",
             "ipopt",
             dict(problem),
             {**nlpsol_options, **_prefixed(self.warm_options)},
-        )
+        ))
 
     def prepare_deadline(self) -> None:
         """Make the deadline instances now (else the first solve with a deadline makes
@@ -589,10 +661,10 @@ class _TwoInstanceSolver:
             prefix, problem, opts = self._spec
             stop = _StopAt(f"{prefix}_deadline", self.n_vars, self.n_cons)
             opts = {**opts, "iteration_callback": stop}
-            cold = ca.nlpsol(f"{prefix}_ipopt_cold_dl", "ipopt", problem,
-                             {**opts, **_prefixed(self.ipopt_options)})
-            warm = ca.nlpsol(f"{prefix}_ipopt_warm_dl", "ipopt", problem,
-                             {**opts, **_prefixed(self.warm_options)})
+            cold = _BufferedNlpsol(ca.nlpsol(f"{prefix}_ipopt_cold_dl", "ipopt", problem,
+                                             {**opts, **_prefixed(self.ipopt_options)}))
+            warm = _BufferedNlpsol(ca.nlpsol(f"{prefix}_ipopt_warm_dl", "ipopt", problem,
+                                             {**opts, **_prefixed(self.warm_options)}))
             self._deadline_pair = (cold, warm, stop)
         return self._deadline_pair
 
@@ -611,7 +683,7 @@ class _TwoInstanceSolver:
 
     def _final_fg(self, out: Mapping[str, Any], x: np.ndarray) -> tuple[float, np.ndarray]:
         """f and g at the last iterate `x`."""
-        return float(out["f"]), np.asarray(out["g"], dtype=np.float64).ravel()
+        return float(out["f"][0]), np.asarray(out["g"], dtype=np.float64).ravel()
 
     def _callback_stats(self, stats: Mapping[str, Any] | None) -> tuple[float, dict[str, int]]:
         """(callback_time, calls) of the solve (`stats` None: the solve raised)."""
