@@ -20,7 +20,6 @@ import time
 
 import casadi as ca
 import numpy as np
-
 from gemsmpc.nlp.ipopt import _BufferedNlpsol
 
 
@@ -69,12 +68,12 @@ def _controllers(a: argparse.Namespace) -> None:
                     lam_x0=w.lam_x, **s._solver_args())
         buf = s._warm
 
-        def keyword(s=s, f=buf.function):
+        def keyword(s=s, f=buf.function, args=args):
             s._begin()
             out = f(**args)
             return [np.asarray(out[k], dtype=np.float64).ravel() for k in ("x", "lam_g")]
 
-        def buffered(s=s, b=buf):
+        def buffered(s=s, b=buf, args=args):
             s._begin()
             out = b(**args)
             return [out["x"], out["lam_g"]]

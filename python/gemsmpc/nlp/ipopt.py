@@ -512,8 +512,8 @@ class _BufferedNlpsol:
     on one machine (`benches/bench_nlpsol_call.py`): 0.2 ms of a 1.4 ms warm NMPC call on
     the main job's models and of a 3.5 ms GEM-SMPC one, 0.28 ms of a 0.95 ms
     zero-iteration call of a 120-variable toy; NMPC's Rust evaluations of a whole warm
-    solve take 0.12 ms. The numbers are the same: both run the same `Nlpsol::eval` on the same values,
-    and an error (an ill-posed bound, say) raises the same RuntimeError.
+    solve take 0.12 ms. The numbers are the same: both run the same `Nlpsol::eval` on the
+    same values, and an error (an ill-posed bound, say) raises the same RuntimeError.
 
     `__call__(**args)` takes the keyword call's arguments (`x0`, `p`, `lbx`, ..., `lam_g0`;
     absent ones are CasADi's defaults) and returns its results as new float arrays
