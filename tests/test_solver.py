@@ -255,3 +255,68 @@ def test_non_finite_values_are_evaluation_errors(part, what):
     res = RustNlpSolver(_NonFinite(part)).solve(params={"x0": [1.0, 0.0], "x_ref": 2.0})
     assert not res.success
     assert f"non-finite {what}" in (res.error or ""), res.error
+
+
+def _keyword_and_buffered(max_iter=50):
+    """One toy nlpsol instance twice over: called by keyword and through `_BufferedNlpsol`."""
+    from gemsmpc.nlp.ipopt import _BufferedNlpsol
+
+    x = ca.MX.sym("x", 4)
+    p = ca.MX.sym("p", 1)
+    nlp = {"x": x, "p": p, "f": ca.sumsqr(x - p) + ca.sumsqr(ca.sin(x)),
+           "g": ca.vertcat(x[0] + x[1], x[2] - x[3])}
+    opts = {"ipopt": {"print_level": 0, "sb": "yes", "max_iter": max_iter},
+            "print_time": False, "error_on_fail": False}
+    return ca.nlpsol("kw", "ipopt", nlp, opts), _BufferedNlpsol(ca.nlpsol("buf", "ipopt", nlp, opts))
+
+
+def test_buffered_nlpsol_is_the_keyword_call():
+    """The FunctionBuffer call gives the keyword call's results bit for bit, its defaults for
+    absent arguments, fresh result arrays, and per-call statistics (the buffer's counters
+    run on from call to call; the wrapper reports each call's share)."""
+    kw, buf = _keyword_and_buffered()
+    cases = [
+        dict(x0=np.zeros(4), p=[1.0]),
+        dict(x0=np.ones(4), p=[0.5], lbx=-np.ones(4), ubx=np.full(4, 0.7), lbg=[-1.0, 0.0],
+             ubg=[1.0, 0.0]),
+        dict(x0=np.full(4, 0.3), p=[2.0], lam_x0=np.full(4, 0.1), lam_g0=[0.2, -0.2]),
+        dict(p=[1.5]),  # x0 absent: CasADi's default (zeros)
+    ]
+    held = []
+    for args in cases * 2:
+        want = kw(**args)
+        got = buf(**args)
+        for k in ("x", "f", "g", "lam_x", "lam_g"):
+            assert np.asarray(want[k]).ravel().tobytes() == got[k].tobytes(), k
+        a, b = kw.stats(), buf.stats()
+        assert a["return_status"] == b["return_status"] == "Solve_Succeeded"
+        assert a["iter_count"] == b["iter_count"]
+        for k in a:
+            if k.startswith("n_call_"):
+                assert a[k] == b[k], k
+        held.append(got["x"])
+    assert all(h is not held[0] for h in held[1:])  # results are copies, not the buffer
+    assert not np.array_equal(held[0], held[1])
+
+
+def test_buffered_nlpsol_errors_name_the_problem():
+    _, buf = _keyword_and_buffered()
+    with pytest.raises(ValueError, match="unknown arguments.*'x_0'"):
+        buf(x_0=np.zeros(4))
+    with pytest.raises(ValueError, match="x0 needs 4 values, got 3"):
+        buf(x0=np.zeros(3))
+    with pytest.raises(RuntimeError, match="LBX"):  # CasADi's own check, as for the keyword call
+        buf(x0=np.zeros(4), p=[1.0], lbx=np.ones(4), ubx=np.zeros(4))
+    res = buf(x0=np.zeros(4), p=[1.0])  # the buffer still works after an error
+    assert buf.stats()["return_status"] == "Solve_Succeeded" and np.all(np.isfinite(res["x"]))
+
+
+def test_an_ill_posed_bound_is_flagged_not_raised():
+    class Crossed(ToyNlp):
+        def bounds(self):
+            lbx, ubx, lbg, ubg = (np.array(b, dtype=float) for b in super().bounds())
+            lbx[0], ubx[0] = 1.0, 0.0
+            return lbx, ubx, lbg, ubg
+
+    res = RustNlpSolver(Crossed()).solve(params={"x0": [0.0, 0.0], "x_ref": 1.0})
+    assert not res.success and res.status == "Exception" and "LBX" in (res.error or "")
