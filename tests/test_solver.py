@@ -267,7 +267,8 @@ def _keyword_and_buffered(max_iter=50):
            "g": ca.vertcat(x[0] + x[1], x[2] - x[3])}
     opts = {"ipopt": {"print_level": 0, "sb": "yes", "max_iter": max_iter},
             "print_time": False, "error_on_fail": False}
-    return ca.nlpsol("kw", "ipopt", nlp, opts), _BufferedNlpsol(ca.nlpsol("buf", "ipopt", nlp, opts))
+    buffered = _BufferedNlpsol(ca.nlpsol("buf", "ipopt", nlp, opts))
+    return ca.nlpsol("kw", "ipopt", nlp, opts), buffered
 
 
 def test_buffered_nlpsol_is_the_keyword_call():
