@@ -128,8 +128,7 @@ def draw_lobe_law(law: Any, xc: F64, n: int, rng: np.random.Generator, noise_dim
     def share() -> float:
         hits = 0
         for w in noise:
-            r = np.asarray(law.residual(np.broadcast_to(xc, (w.shape[0], len(xc))), w))
-            hits += int(np.count_nonzero(r[:, 0] > threshold))
+            hits += int(np.count_nonzero(truth_at(law, xc, w)[:, 0] > threshold))
         return hits / n
 
     return share
