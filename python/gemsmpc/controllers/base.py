@@ -599,6 +599,9 @@ class OcpController(ABC):
             )
         sol = self._finish(res, x_n, trim, t0)
         sol.retried = retried
+        # the wall time to the end of the solve, the Solution built: the interval the
+        # profile's laps cover (a pause in the sample conversions counted in both)
+        sol.wall_time = time.perf_counter() - t0
         if prof is not None:
             prof.lap("finish")
             sol.profile = prof.record(res.profile, len(self._trims) - n_trims)
